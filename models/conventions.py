@@ -1,0 +1,54 @@
+"""Coordinate conventions a client can ask for, applied to parent-relative transforms.
+
+The authored frame is the BVH one: right-handed, Y up, centimetres (true of the Bandai
+Namco and GENEA data; BVH itself states no unit). A target convention is a change of
+basis ``C = scale * P`` with ``P`` a signed permutation (det -1 flips handedness).
+Conjugating every joint's transform by ``C`` maps the whole pose, so per joint:
+``location' = scale * P @ location`` and ``R' = P @ R @ P.T``.
+
+- ``authored``: unchanged.
+- ``unreal``: centimetres, Z up, left-handed: ``(x, y, z) -> (x, z, y)``, the axis swap
+  Unreal's FBX importer applies to Y-up files, so a character facing +Z in the BVH faces
+  +Y, like the UE mannequin.
+- ``unity``: metres, Y up, left-handed: ``(x, y, z) -> (-x, y, z) / 100``, the mirror
+  Unity's FBX importer applies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.rotations import FloatArray, matrix_to_quat, quat_to_matrix
+
+
+@dataclass(frozen=True)
+class CoordinateConvention:
+    name: str
+    basis: FloatArray  # (3, 3) signed permutation
+    scale: float  # target units per authored unit
+    units: str
+    up_axis: str
+    handedness: str
+
+    def convert_locations(self, locations: FloatArray) -> FloatArray:
+        return self.scale * (np.asarray(locations) @ self.basis.T)
+
+    def convert_rotations(self, rotations_xyzw: FloatArray) -> FloatArray:
+        if self.name == "authored":
+            return np.asarray(rotations_xyzw, dtype=np.float64)
+        matrices = quat_to_matrix(rotations_xyzw)
+        return matrix_to_quat(self.basis @ matrices @ self.basis.T)
+
+    def describe(self) -> dict[str, str]:
+        return {"coordinates": self.name, "units": self.units, "up_axis": self.up_axis, "handedness": self.handedness}
+
+
+CONVENTIONS: dict[str, CoordinateConvention] = {
+    "authored": CoordinateConvention("authored", np.eye(3), 1.0, "cm", "Y", "right"),
+    "unreal": CoordinateConvention(
+        "unreal", np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]), 1.0, "cm", "Z", "left"
+    ),
+    "unity": CoordinateConvention("unity", np.diag([-1.0, 1.0, 1.0]), 0.01, "m", "Y", "left"),
+}

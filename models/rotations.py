@@ -1,0 +1,244 @@
+"""Rotation math, vectorised over any leading shape (frames, joints, ...).
+
+Conventions (the project's one glossary, repeated in docs/ARCHITECTURE.md):
+
+- Quaternions are stored internally as ``(x, y, z, w)`` (scalar last, like scipy,
+  Unreal's FQuat and Unity). ``to_wxyz`` / ``from_wxyz`` convert at the edges.
+- Rotation matrices act on column vectors: ``v_parent = R @ v_local``.
+- Euler angles follow BVH: the channel order names *intrinsic* rotations applied
+  left to right, so channels ``Zrotation Xrotation Yrotation`` mean
+  ``R = Rz(z) @ Rx(x) @ Ry(y)`` (scipy: ``Rotation.from_euler("ZXY", ...)``).
+  Angles are in radians here; BVH files carry degrees (the bvh module converts).
+- 6D is the first two columns of the matrix, ``(..., 6)`` as ``[c0, c1]``.
+- Axis-angle is a rotation vector: unit axis times angle in radians.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+_AXIS_INDEX = {"X": 0, "Y": 1, "Z": 2}
+_EPS = 1e-12
+
+
+def _as_float(a: object) -> FloatArray:
+    return np.asarray(a, dtype=np.float64)
+
+
+# ---------------------------------------------------------------- quaternions
+
+
+def quat_identity(shape: tuple[int, ...] = ()) -> FloatArray:
+    q = np.zeros((*shape, 4))
+    q[..., 3] = 1.0
+    return q
+
+
+def quat_normalize(q: object) -> FloatArray:
+    q = _as_float(q)
+    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), _EPS)
+
+
+def to_wxyz(q_xyzw: object) -> FloatArray:
+    q = _as_float(q_xyzw)
+    return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
+
+
+def from_wxyz(q_wxyz: object) -> FloatArray:
+    q = _as_float(q_wxyz)
+    return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
+
+
+def quat_multiply(a: object, b: object) -> FloatArray:
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``)."""
+    a = _as_float(a)
+    b = _as_float(b)
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conjugate(q: object) -> FloatArray:
+    q = _as_float(q).copy()
+    q[..., :3] *= -1.0
+    return q
+
+
+def quat_canonical(q: object) -> FloatArray:
+    """Pick the sign with w >= 0, so equal rotations compare equal."""
+    q = _as_float(q)
+    return np.where(q[..., 3:4] < 0.0, -q, q)
+
+
+def quat_to_matrix(q: object) -> FloatArray:
+    x, y, z, w = np.moveaxis(quat_normalize(q), -1, 0)
+    m = np.empty((*x.shape, 3, 3))
+    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    m[..., 0, 1] = 2 * (x * y - z * w)
+    m[..., 0, 2] = 2 * (x * z + y * w)
+    m[..., 1, 0] = 2 * (x * y + z * w)
+    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    m[..., 1, 2] = 2 * (y * z - x * w)
+    m[..., 2, 0] = 2 * (x * z - y * w)
+    m[..., 2, 1] = 2 * (y * z + x * w)
+    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return m
+
+
+def matrix_to_quat(m: object) -> FloatArray:
+    """Shepperd's method: branch on the largest of trace and diagonal, stable everywhere."""
+    m = _as_float(m)
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    trace = m00 + m11 + m22
+    candidates = np.stack(
+        [
+            np.stack([1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
+            np.stack([m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1),
+            np.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22, m[..., 1, 0] - m[..., 0, 1]], -1),
+            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + trace], -1),
+        ],
+        axis=-2,
+    )
+    choice = np.argmax(np.stack([m00, m11, m22, trace], -1), axis=-1)
+    q = np.take_along_axis(candidates, choice[..., None, None], axis=-2)[..., 0, :]
+    return quat_canonical(quat_normalize(q))
+
+
+def quat_rotate(q: object, v: object) -> FloatArray:
+    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
+    q = _as_float(q)
+    v = _as_float(v)
+    u = q[..., :3]
+    w = q[..., 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def slerp(q0: object, q1: object, t: object) -> FloatArray:
+    """Spherical interpolation on the shortest arc; ``t`` broadcasts against (...,).
+
+    Antipodal inputs (q and -q, the same rotation) give that rotation; nearly equal
+    inputs fall back to normalised lerp where sin(theta) would lose precision.
+    """
+    q0 = quat_normalize(q0)
+    q1 = quat_normalize(q1)
+    t = _as_float(t)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0.0, -q1, q1)
+    dot = np.abs(dot)
+    near = dot > 0.9995
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin_theta = np.where(near, 1.0, np.sin(theta))
+    w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / sin_theta)
+    w1 = np.where(near, t, np.sin(t * theta) / sin_theta)
+    return quat_normalize(w0 * q0 + w1 * q1)
+
+
+# ---------------------------------------------------------------- Euler (BVH)
+
+
+def _check_order(order: str) -> tuple[int, int, int]:
+    order = order.upper()
+    if order not in EULER_ORDERS:
+        raise ValueError(f"Euler order must be one of {EULER_ORDERS}, got {order!r}")
+    i, j, k = (_AXIS_INDEX[c] for c in order)
+    return i, j, k
+
+
+def _axis_matrix(axis: int, angle: FloatArray) -> FloatArray:
+    c, s = np.cos(angle), np.sin(angle)
+    m = np.zeros((*angle.shape, 3, 3))
+    a, b = [(1, 2), (2, 0), (0, 1)][axis]
+    m[..., axis, axis] = 1.0
+    m[..., a, a] = c
+    m[..., b, b] = c
+    m[..., a, b] = -s
+    m[..., b, a] = s
+    return m
+
+
+def euler_to_matrix(angles_rad: object, order: str) -> FloatArray:
+    """``angles_rad[..., n]`` is the angle about axis ``order[n]``; intrinsic, left to right."""
+    i, j, k = _check_order(order)
+    a = _as_float(angles_rad)
+    return _axis_matrix(i, a[..., 0]) @ _axis_matrix(j, a[..., 1]) @ _axis_matrix(k, a[..., 2])
+
+
+def matrix_to_euler(m: object, order: str) -> FloatArray:
+    """Inverse of ``euler_to_matrix``; the middle angle lies in [-pi/2, pi/2].
+
+    At gimbal lock (middle angle at +-90 degrees) the first and last angles are not
+    unique; the last is set to 0 and the first absorbs the whole rotation.
+    """
+    i, j, k = _check_order(order)
+    m = _as_float(m)
+    # Sign of the permutation: +1 for cyclic orders (XYZ, YZX, ZXY).
+    s = 1.0 if (j - i) % 3 == 1 else -1.0
+    sin_b = np.clip(s * m[..., i, k], -1.0, 1.0)
+    b = np.arcsin(sin_b)
+    cos_b = np.sqrt(np.maximum(0.0, 1.0 - sin_b * sin_b))
+    locked = cos_b < 1e-9
+    a_free = np.arctan2(-s * m[..., j, k], m[..., k, k])
+    c_free = np.arctan2(-s * m[..., i, j], m[..., i, i])
+    a_locked = np.arctan2(s * m[..., k, j], m[..., j, j])
+    a = np.where(locked, a_locked, a_free)
+    c = np.where(locked, 0.0, c_free)
+    return np.stack([a, b, c], axis=-1)
+
+
+def euler_to_quat(angles_rad: object, order: str) -> FloatArray:
+    return matrix_to_quat(euler_to_matrix(angles_rad, order))
+
+
+def quat_to_euler(q: object, order: str) -> FloatArray:
+    return matrix_to_euler(quat_to_matrix(q), order)
+
+
+# ---------------------------------------------------------------- 6D, axis-angle
+
+
+def matrix_to_6d(m: object) -> FloatArray:
+    m = _as_float(m)
+    return np.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
+
+
+def sixd_to_matrix(d6: object) -> FloatArray:
+    """Gram-Schmidt on the two stored columns; the third is their cross product."""
+    d6 = _as_float(d6)
+    a1, a2 = d6[..., :3], d6[..., 3:6]
+    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), _EPS)
+    a2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
+    b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), _EPS)
+    b3 = np.cross(b1, b2)
+    return np.stack([b1, b2, b3], axis=-1)
+
+
+def quat_to_axis_angle(q: object) -> FloatArray:
+    q = quat_canonical(quat_normalize(q))
+    xyz = q[..., :3]
+    sin_half = np.linalg.norm(xyz, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(sin_half, q[..., 3:4])
+    # angle / sin(angle/2) -> 2 as the angle goes to 0.
+    scale = np.where(sin_half > 1e-8, angle / np.maximum(sin_half, _EPS), 2.0)
+    return xyz * scale
+
+
+def axis_angle_to_quat(rotvec: object) -> FloatArray:
+    v = _as_float(rotvec)
+    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(angle/2) / angle -> 1/2 as the angle goes to 0.
+    scale = np.where(angle > 1e-8, np.sin(half) / np.maximum(angle, _EPS), 0.5 - angle * angle / 48.0)
+    return np.concatenate([v * scale, np.cos(half)], axis=-1)

@@ -1,0 +1,54 @@
+"""Error codes, classified once.
+
+``PeerError`` is the client's fault: it becomes an ``error`` message with a stable
+code. Anything else raised while handling a message is our bug: the server logs the
+traceback and answers ``internal_error``. ``FATAL`` says whether the connection is
+closed after the reply (the stream cannot be trusted any more, or the peer may not
+stay); every other error leaves the session as it was.
+"""
+
+from __future__ import annotations
+
+ERROR_CODES: dict[str, str] = {
+    # code: what it means (docs/PROTOCOL.md lists the same table)
+    "malformed_frame": "TCP frame header invalid or stream ended inside a frame",
+    "payload_too_large": "message larger than the server's limit",
+    "malformed_message": "payload is not valid JSON / msgpack, or not an object",
+    "invalid_message": "a field is missing, of the wrong type or out of range",
+    "unknown_message_type": "the 'type' field names no client message",
+    "unsupported_version": "protocol version not spoken by this server",
+    "unsupported_option": "start asks for a format, encoding, pacing or convention we lack",
+    "unsupported_sample_rate": "sample_rate_hz not accepted",
+    "unsupported_audio_format": "audio_format not accepted",
+    "source_unavailable": "the requested motion source is not loaded on this server",
+    "not_started": "a message other than start arrived before start",
+    "already_started": "a second start on the same connection",
+    "already_ended": "input after end",
+    "bad_audio": "audio payload does not fit the session's sample format",
+    "unexpected_input": "input the session's source does not take",
+    "unknown_clip": "play names a clip the library does not have",
+    "unauthorized": "missing or wrong access token",
+    "server_full": "the server holds its maximum number of sessions",
+    "start_timeout": "no start within the handshake time",
+    "shutting_down": "the server is stopping",
+    "internal_error": "a bug on our side; the server log has the details",
+}
+
+FATAL: frozenset[str] = frozenset(
+    {"malformed_frame", "payload_too_large", "unauthorized", "server_full", "start_timeout", "shutting_down", "internal_error"}
+)
+
+
+class PeerError(Exception):
+    """The peer sent something we refuse; ``code`` is one of ``ERROR_CODES``."""
+
+    def __init__(self, code: str, message: str) -> None:
+        if code not in ERROR_CODES:
+            raise ValueError(f"unknown error code {code!r}")
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+    @property
+    def fatal(self) -> bool:
+        return self.code in FATAL

@@ -1,0 +1,52 @@
+"""Frame bodies for the three output formats, built from arrays already in the
+session's conventions (the caller converts units, axes and rotation order).
+
+- ``livelink``: Epic's JSONLiveLink record per joint, exactly
+  ``{"Name", "Parent", "Location": [x, y, z], "Rotation": [4 numbers], "Scale": [1, 1, 1]}``,
+  parents before children, -1 for the root.
+- ``livelink-euler``: the thesis's variant, ``Rotation`` as Euler degrees
+  ``[θx, θy, θz]`` of the rotation decomposed in the joint's BVH channel order.
+- ``arrays``: ``locations`` (J x 3) and ``rotations`` (J x 4) in skeleton order, for
+  msgpack clients; scales are all 1 and not sent.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+DECIMALS = 6
+
+
+def _rounded(array: NDArray[np.float64]) -> list[Any]:
+    # +0.0 turns -0.0 into 0.0 so equal poses give equal bytes.
+    return (np.round(array, DECIMALS) + 0.0).tolist()  # type: ignore[no-any-return]
+
+
+def livelink_records(
+    names: tuple[str, ...], parents: tuple[int, ...], locations: NDArray[np.float64], rotations: NDArray[np.float64]
+) -> list[dict[str, Any]]:
+    """``rotations``: (J, 4) quaternions in wire order, or (J, 3) Euler degrees."""
+    location_lists = _rounded(locations)
+    rotation_lists = _rounded(rotations)
+    return [
+        {"Name": name, "Parent": parent, "Location": location, "Rotation": rotation, "Scale": [1.0, 1.0, 1.0]}
+        for name, parent, location, rotation in zip(names, parents, location_lists, rotation_lists)
+    ]
+
+
+def livelink_body(
+    names: tuple[str, ...], parents: tuple[int, ...], locations: NDArray[np.float64], rotations: NDArray[np.float64]
+) -> dict[str, Any]:
+    return {"joints": livelink_records(names, parents, locations, rotations)}
+
+
+def arrays_body(locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> dict[str, Any]:
+    return {"locations": _rounded(locations), "rotations": _rounded(rotations)}
+
+
+def livelink_datagram(subject: str, records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Epic's JSONLiveLink UDP datagram: one object, the subject name as its only key."""
+    return {subject: records}

@@ -1,0 +1,317 @@
+"""Wire messages as frozen dataclasses, and their validation.
+
+Client messages are parsed from already-decoded objects (``dict``) by
+``parse_client_message``; server messages turn into plain objects with ``to_wire``.
+Every problem with a client message is a ``PeerError``; nothing else escapes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Union
+
+from protocol.errors import PeerError
+
+PROTOCOL_VERSION = 1
+
+SOURCES = ("clip", "speech")
+AUDIO_FORMATS = ("pcm_s16le", "f32le")
+SAMPLE_RATES_HZ = (8000, 16000, 22050, 24000, 32000, 44100, 48000)
+FRAME_FORMATS = ("livelink", "livelink-euler", "arrays")
+ENCODINGS = ("json", "msgpack")
+PACINGS = ("realtime", "asap")
+ROTATION_ORDERS = ("xyzw", "wxyz")
+COORDINATES = ("authored", "unreal", "unity")
+MAX_SUBJECT_CHARS = 64
+MAX_WORD_CHARS = 64
+
+
+# ------------------------------------------------------------------ client messages
+
+
+@dataclass(frozen=True)
+class Start:
+    version: int = PROTOCOL_VERSION
+    subject: str = "gesturestream"
+    source: str = "clip"
+    speaker: int | None = None
+    sample_rate_hz: int = 16000
+    audio_format: str = "pcm_s16le"
+    format: str = "livelink"
+    encoding: str = "json"
+    pacing: str = "realtime"
+    rotation_order: str = "xyzw"
+    coordinates: str = "authored"
+    duration_s: float | None = None
+    token: str | None = None
+
+
+@dataclass(frozen=True)
+class Audio:
+    data: bytes
+
+
+@dataclass(frozen=True)
+class Word:
+    word: str
+    start_s: float
+    end_s: float
+
+
+@dataclass(frozen=True)
+class Words:
+    words: tuple[Word, ...]
+
+
+@dataclass(frozen=True)
+class Play:
+    clip: str
+    loop: bool = False
+    blend_s: float = 0.3
+
+
+@dataclass(frozen=True)
+class End:
+    pass
+
+
+ClientMessage = Union[Start, Audio, Words, Play, End]
+
+
+# ------------------------------------------------------------------ server messages
+
+
+@dataclass(frozen=True)
+class Ready:
+    session_id: str
+    fps: float
+    subject: str
+    source: str
+    format: str
+    encoding: str
+    pacing: str
+    conventions: dict[str, str]
+    skeleton: dict[str, Any]  # names, parents, rest_offsets, rotation_orders
+    clips: tuple[str, ...]
+    send_queue_frames: int
+    duration_s: float | None
+    version: int = PROTOCOL_VERSION
+
+    def to_wire(self) -> dict[str, Any]:
+        return {
+            "type": "ready",
+            "version": self.version,
+            "session_id": self.session_id,
+            "fps": self.fps,
+            "subject": self.subject,
+            "source": self.source,
+            "format": self.format,
+            "encoding": self.encoding,
+            "pacing": self.pacing,
+            "conventions": dict(self.conventions),
+            "skeleton": self.skeleton,
+            "clips": list(self.clips),
+            "send_queue_frames": self.send_queue_frames,
+            "duration_s": self.duration_s,
+        }
+
+
+@dataclass(frozen=True)
+class FrameMessage:
+    """One animation frame; ``body`` holds the format's fields (``joints`` or arrays)."""
+
+    seq: int
+    time_s: float
+    body: dict[str, Any] = field(default_factory=dict)
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"type": "frame", "seq": self.seq, "time_s": self.time_s, **self.body}
+
+
+@dataclass(frozen=True)
+class Dropped:
+    """Frames the server dropped for a slow reader since the last notice."""
+
+    count: int
+    total: int
+    policy: str = "drop-oldest"
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"type": "dropped", "count": self.count, "total": self.total, "policy": self.policy}
+
+
+@dataclass(frozen=True)
+class EndMessage:
+    frames: int
+    dropped: int
+    reason: str  # "complete", "client_end", "shutdown"
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"type": "end", "frames": self.frames, "dropped": self.dropped, "reason": self.reason}
+
+
+@dataclass(frozen=True)
+class ErrorMessage:
+    code: str
+    message: str
+    fatal: bool
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"type": "error", "code": self.code, "message": self.message, "fatal": self.fatal}
+
+
+ServerMessage = Union[Ready, FrameMessage, Dropped, EndMessage, ErrorMessage]
+
+
+# ------------------------------------------------------------------ validation
+
+
+def _invalid(message: str) -> PeerError:
+    return PeerError("invalid_message", message)
+
+
+def _check_keys(obj: dict[str, Any], allowed: frozenset[str], kind: str) -> None:
+    unknown = sorted(set(obj) - allowed - {"type"})
+    if unknown:
+        raise _invalid(f"{kind}: unknown field(s) {unknown}")
+
+
+def _string(obj: dict[str, Any], key: str, default: str | None, kind: str, max_chars: int = 256) -> str:
+    value = obj.get(key, default)
+    if not isinstance(value, str):
+        raise _invalid(f"{kind}.{key} must be a string")
+    if not value or len(value) > max_chars:
+        raise _invalid(f"{kind}.{key} must have 1 to {max_chars} characters")
+    return value
+
+
+def _choice(obj: dict[str, Any], key: str, default: str, choices: tuple[str, ...], kind: str, code: str) -> str:
+    value = obj.get(key, default)
+    if not isinstance(value, str):
+        raise _invalid(f"{kind}.{key} must be a string")
+    if value not in choices:
+        raise PeerError(code, f"{kind}.{key}={value!r} is not one of {list(choices)}")
+    return value
+
+
+def _number(obj: dict[str, Any], key: str, default: float | None, kind: str, minimum: float = 0.0) -> float:
+    value = obj.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _invalid(f"{kind}.{key} must be a number")
+    if not math.isfinite(value) or value < minimum:
+        raise _invalid(f"{kind}.{key} must be finite and >= {minimum}")
+    return float(value)
+
+
+def _integer(obj: dict[str, Any], key: str, default: int | None, kind: str) -> int:
+    value = obj.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _invalid(f"{kind}.{key} must be an integer")
+    return value
+
+
+def _bool(obj: dict[str, Any], key: str, default: bool, kind: str) -> bool:
+    value = obj.get(key, default)
+    if not isinstance(value, bool):
+        raise _invalid(f"{kind}.{key} must be true or false")
+    return value
+
+
+_START_KEYS = frozenset(Start.__dataclass_fields__)
+
+
+def _parse_start(obj: dict[str, Any]) -> Start:
+    _check_keys(obj, _START_KEYS, "start")
+    if "version" not in obj:
+        raise _invalid("start.version is required")
+    version = _integer(obj, "version", None, "start")
+    if version != PROTOCOL_VERSION:
+        raise PeerError("unsupported_version", f"protocol version {version} is not supported; this server speaks {PROTOCOL_VERSION}")
+    subject = _string(obj, "subject", Start.subject, "start", MAX_SUBJECT_CHARS)
+    if not subject.isascii() or not subject.isprintable():
+        raise _invalid("start.subject must be printable ASCII (LiveLink reads names as ASCII)")
+    speaker = obj.get("speaker")
+    if speaker is not None and (isinstance(speaker, bool) or not isinstance(speaker, int) or speaker < 0):
+        raise _invalid("start.speaker must be a non-negative integer or null")
+    sample_rate_hz = _integer(obj, "sample_rate_hz", Start.sample_rate_hz, "start")
+    if sample_rate_hz not in SAMPLE_RATES_HZ:
+        raise PeerError("unsupported_sample_rate", f"sample_rate_hz={sample_rate_hz} is not one of {list(SAMPLE_RATES_HZ)}")
+    duration_s = obj.get("duration_s")
+    if duration_s is not None:
+        duration_s = _number(obj, "duration_s", None, "start")
+    token = obj.get("token")
+    if token is not None and not isinstance(token, str):
+        raise _invalid("start.token must be a string")
+    opt = "unsupported_option"
+    return Start(
+        version=version,
+        subject=subject,
+        source=_choice(obj, "source", Start.source, SOURCES, "start", opt),
+        speaker=speaker,
+        sample_rate_hz=sample_rate_hz,
+        audio_format=_choice(obj, "audio_format", Start.audio_format, AUDIO_FORMATS, "start", "unsupported_audio_format"),
+        format=_choice(obj, "format", Start.format, FRAME_FORMATS, "start", opt),
+        encoding=_choice(obj, "encoding", Start.encoding, ENCODINGS, "start", opt),
+        pacing=_choice(obj, "pacing", Start.pacing, PACINGS, "start", opt),
+        rotation_order=_choice(obj, "rotation_order", Start.rotation_order, ROTATION_ORDERS, "start", opt),
+        coordinates=_choice(obj, "coordinates", Start.coordinates, COORDINATES, "start", opt),
+        duration_s=duration_s,
+        token=token,
+    )
+
+
+def _parse_words(obj: dict[str, Any]) -> Words:
+    _check_keys(obj, frozenset({"words"}), "words")
+    items = obj.get("words")
+    if not isinstance(items, list):
+        raise _invalid("words.words must be a list")
+    words = []
+    for index, item in enumerate(items):
+        kind = f"words.words[{index}]"
+        if not isinstance(item, dict):
+            raise _invalid(f"{kind} must be an object")
+        _check_keys(item, frozenset({"word", "start_s", "end_s"}), kind)
+        word = _string(item, "word", None, kind, MAX_WORD_CHARS)
+        start_s = _number(item, "start_s", None, kind)
+        end_s = _number(item, "end_s", None, kind)
+        if end_s < start_s:
+            raise _invalid(f"{kind}: end_s {end_s} is before start_s {start_s}")
+        words.append(Word(word, start_s, end_s))
+    return Words(tuple(words))
+
+
+def _parse_play(obj: dict[str, Any]) -> Play:
+    _check_keys(obj, frozenset({"clip", "loop", "blend_s"}), "play")
+    blend_s = _number(obj, "blend_s", Play.blend_s, "play")
+    if blend_s > 10.0:
+        raise _invalid("play.blend_s must be at most 10 seconds")
+    return Play(clip=_string(obj, "clip", None, "play"), loop=_bool(obj, "loop", False, "play"), blend_s=blend_s)
+
+
+def _parse_audio(obj: dict[str, Any]) -> Audio:
+    _check_keys(obj, frozenset({"data"}), "audio")
+    data = obj.get("data")
+    if not isinstance(data, bytes):
+        raise _invalid("audio.data must be binary (msgpack bin)")
+    return Audio(data)
+
+
+def _parse_end(obj: dict[str, Any]) -> End:
+    _check_keys(obj, frozenset(), "end")
+    return End()
+
+
+_PARSERS = {"start": _parse_start, "words": _parse_words, "play": _parse_play, "audio": _parse_audio, "end": _parse_end}
+
+
+def parse_client_message(obj: object) -> ClientMessage:
+    if not isinstance(obj, dict):
+        raise PeerError("malformed_message", f"a message must be an object, got {type(obj).__name__}")
+    kind = obj.get("type")
+    if not isinstance(kind, str):
+        raise _invalid("message has no string 'type' field")
+    parser = _PARSERS.get(kind)
+    if parser is None:
+        raise PeerError("unknown_message_type", f"unknown message type {kind!r}; expected one of {sorted(_PARSERS)}")
+    return parser(obj)

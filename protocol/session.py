@@ -1,0 +1,165 @@
+"""One connection's protocol state machine, Sans-I/O.
+
+States: ``awaiting_start -> streaming -> draining -> closed``.
+
+- ``awaiting_start``: only ``start`` is taken. The server answers ``ready`` (through
+  ``encode``, which moves us to ``streaming``) or an error (we stay, the client may
+  try again unless the error is fatal).
+- ``streaming``: audio and words (speech source) or play (clip source), then ``end``.
+- ``draining``: after the client's ``end``; the server finishes and sends ``end``.
+- ``closed``: after the server's ``end`` or a fatal error.
+
+Transports feed whole messages: TCP through ``receive_frame`` (after
+``protocol.framing.FrameDecoder``), WebSocket through ``receive_text`` /
+``receive_binary``. Each returns the parsed client message or raises ``PeerError``.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Any
+
+import numpy as np
+
+from protocol.codec import decode_json, decode_msgpack, encode_json, encode_msgpack
+from protocol.errors import PeerError
+from protocol.framing import KIND_AUDIO, KIND_JSON, KIND_MSGPACK, Frame, encode_frame
+from protocol.messages import (
+    Audio,
+    ClientMessage,
+    End,
+    EndMessage,
+    ErrorMessage,
+    Play,
+    Ready,
+    ServerMessage,
+    Start,
+    Words,
+    parse_client_message,
+)
+
+
+class State(enum.Enum):
+    AWAITING_START = "awaiting_start"
+    STREAMING = "streaming"
+    DRAINING = "draining"
+    CLOSED = "closed"
+
+
+_BYTES_PER_SAMPLE = {"pcm_s16le": 2, "f32le": 4}
+_SOURCE_INPUTS: dict[str, tuple[type, ...]] = {"clip": (Play,), "speech": (Audio, Words)}
+
+
+class ServerProtocol:
+    def __init__(self) -> None:
+        self.state = State.AWAITING_START
+        self.start: Start | None = None
+        # Replies go in the encoding the client last wrote in, until ready fixes it.
+        self.encoding = "json"
+
+    # ------------------------------------------------------------ receiving
+
+    def receive_frame(self, frame: Frame) -> ClientMessage:
+        if frame.kind == KIND_AUDIO:
+            return self._accept(Audio(frame.payload))
+        if frame.kind == KIND_MSGPACK:
+            return self._receive_object(decode_msgpack(frame.payload), "msgpack")
+        assert frame.kind == KIND_JSON, frame.kind  # FrameDecoder admits no other kind
+        return self._receive_object(decode_json(frame.payload), "json")
+
+    def receive_text(self, text: str) -> ClientMessage:
+        return self._receive_object(decode_json(text), "json")
+
+    def receive_binary(self, data: bytes) -> ClientMessage:
+        """A binary WebSocket message: audio, unless the session speaks msgpack (then
+        audio travels as ``{"type": "audio", "data": <bin>}``). Before start, a binary
+        message is a msgpack start if it decodes as one, else audio too early."""
+        if self.state is State.AWAITING_START:
+            try:
+                obj = decode_msgpack(data)
+            except PeerError:
+                obj = None
+            if not isinstance(obj, dict):
+                raise PeerError("not_started", "binary audio before start; send start first")
+            return self._receive_object(obj, "msgpack")
+        if self.encoding == "msgpack":
+            return self._receive_object(decode_msgpack(data), "msgpack")
+        return self._accept(Audio(data))
+
+    def _receive_object(self, obj: Any, encoding: str) -> ClientMessage:
+        if self.state is State.AWAITING_START:
+            self.encoding = encoding
+        return self._accept(parse_client_message(obj))
+
+    def _accept(self, message: ClientMessage) -> ClientMessage:
+        """The transition table."""
+        if self.state is State.CLOSED:
+            raise PeerError("already_ended", "the session is closed")
+        if isinstance(message, Start):
+            if self.state is not State.AWAITING_START:
+                raise PeerError("already_started", "this connection already has a session")
+            return message
+        if self.state is State.AWAITING_START:
+            raise PeerError("not_started", f"{type(message).__name__.lower()} before start; send start first")
+        if self.state is State.DRAINING:
+            raise PeerError("already_ended", "input after end")
+        assert self.start is not None
+        if isinstance(message, End):
+            self.state = State.DRAINING
+            return message
+        if not isinstance(message, _SOURCE_INPUTS[self.start.source]):
+            raise PeerError(
+                "unexpected_input", f"a {self.start.source} session takes no {type(message).__name__.lower()} messages"
+            )
+        if isinstance(message, Audio):
+            self._check_audio(message.data)
+        return message
+
+    def _check_audio(self, data: bytes) -> None:
+        assert self.start is not None
+        width = _BYTES_PER_SAMPLE[self.start.audio_format]
+        if not data:
+            raise PeerError("bad_audio", "empty audio payload")
+        if len(data) % width:
+            raise PeerError(
+                "bad_audio", f"{len(data)} bytes is not a whole number of {self.start.audio_format} samples ({width} bytes each)"
+            )
+        if self.start.audio_format == "f32le":
+            samples = np.frombuffer(data, dtype="<f4")
+            if not np.all(np.isfinite(samples)) or np.max(np.abs(samples)) > 1000.0:
+                raise PeerError("bad_audio", "f32le audio must be finite samples in [-1, 1]; is it really float32?")
+
+    # ------------------------------------------------------------ sending
+
+    def accept_start(self, start: Start) -> None:
+        """The server took the start (it is about to send ``ready``)."""
+        if self.state is not State.AWAITING_START:
+            raise RuntimeError(f"accept_start in state {self.state}")
+        self.start = start
+        self.encoding = start.encoding
+
+    def _transition_for_send(self, message: ServerMessage) -> None:
+        if isinstance(message, Ready):
+            if self.start is None:
+                raise RuntimeError("ready before accept_start")
+            self.state = State.STREAMING
+        elif isinstance(message, EndMessage) or (isinstance(message, ErrorMessage) and message.fatal):
+            self.state = State.CLOSED
+
+    def encode(self, message: ServerMessage) -> bytes | str:
+        """For WebSocket: text in JSON sessions, binary in msgpack ones."""
+        self._transition_for_send(message)
+        wire = message.to_wire()
+        return encode_msgpack(wire) if self.encoding == "msgpack" else encode_json(wire)
+
+    def encode_frame(self, message: ServerMessage) -> bytes:
+        """For TCP: the same payload inside a length-prefixed frame."""
+        payload = self.encode(message)
+        if isinstance(payload, str):
+            return encode_frame(KIND_JSON, payload.encode("utf-8"))
+        return encode_frame(KIND_MSGPACK, payload)
+
+
+def error_message(error: PeerError) -> ErrorMessage:
+    return ErrorMessage(code=error.code, message=error.message, fatal=error.fatal)
+

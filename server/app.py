@@ -1,0 +1,153 @@
+"""The server: listeners, admission, shared models, shutdown."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import signal
+import ssl
+from http import HTTPStatus
+
+from websockets.asyncio.server import Server as WebSocketServer
+from websockets.asyncio.server import ServerConnection as WebSocketConnection
+from websockets.asyncio.server import serve as websocket_serve
+from websockets.http11 import Request, Response
+
+from models.clips import BUNDLED_CLIP_DIR, ClipLibrary
+from server.config import ServerConfig
+from server.connection import TcpTransport, WebSocketTransport, serve_connection
+from server.metrics import Metrics
+from server.udp import UdpSender
+
+log = logging.getLogger(__name__)
+
+
+class GestureServer:
+    def __init__(self, config: ServerConfig, library: ClipLibrary | None = None) -> None:
+        self.config = config
+        self.library = library or ClipLibrary.load(config.clip_dir or BUNDLED_CLIP_DIR, config.rest_clip)
+        self.metrics = Metrics()
+        self.stopping = asyncio.Event()
+        self.udp: UdpSender | None = None
+        self._sessions_held = 0
+        self._connections: set[asyncio.Task[None]] = set()
+        self._tcp_server: asyncio.Server | None = None
+        self._ws_server: WebSocketServer | None = None
+
+    # ------------------------------------------------------------ admission
+
+    def take_slot(self) -> bool:
+        if self._sessions_held >= self.config.max_sessions or self.stopping.is_set():
+            return False
+        self._sessions_held += 1
+        return True
+
+    def release_slot(self) -> None:
+        self._sessions_held -= 1
+
+    # ------------------------------------------------------------ listeners
+
+    def _ssl_context(self) -> ssl.SSLContext | None:
+        if self.config.tls_cert is None or self.config.tls_key is None:
+            return None
+        context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        context.minimum_version = ssl.TLSVersion.TLSv1_2
+        context.load_cert_chain(self.config.tls_cert, self.config.tls_key)
+        return context
+
+    async def start(self) -> None:
+        config = self.config
+        context = self._ssl_context()
+        if config.udp_target is not None:
+            self.udp = await UdpSender.connect(*config.udp_target, self.metrics)
+        if config.tcp_port is not None:
+            self._tcp_server = await asyncio.start_server(self._on_tcp, config.host, config.tcp_port, ssl=context)
+        if config.ws_port is not None:
+            self._ws_server = await websocket_serve(
+                self._on_websocket,
+                config.host,
+                config.ws_port,
+                ssl=context,
+                process_request=self._process_http,
+                max_size=config.max_message_bytes,
+                max_queue=16,
+                compression=None,
+            )
+        log.info("listening: websocket %s, tcp %s, udp target %s", self.ws_port, self.tcp_port, config.udp_target)
+
+    @property
+    def tcp_port(self) -> int | None:
+        return self._tcp_server.sockets[0].getsockname()[1] if self._tcp_server else None
+
+    @property
+    def ws_port(self) -> int | None:
+        return next(iter(self._ws_server.sockets)).getsockname()[1] if self._ws_server else None
+
+    def _track(self) -> None:
+        task = asyncio.current_task()
+        assert task is not None
+        self._connections.add(task)
+        task.add_done_callback(self._connections.discard)
+
+    async def _on_tcp(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._track()
+        await serve_connection(TcpTransport(reader, writer, self.config.max_message_bytes), self)
+
+    async def _on_websocket(self, websocket: WebSocketConnection) -> None:
+        self._track()
+        await serve_connection(WebSocketTransport(websocket), self)
+
+    def _process_http(self, connection: WebSocketConnection, request: Request) -> Response | None:
+        path = request.path.split("?", 1)[0]
+        if path == "/healthz":
+            body = json.dumps({"status": "stopping" if self.stopping.is_set() else "ok", "sessions": self._sessions_held})
+            status = HTTPStatus.SERVICE_UNAVAILABLE if self.stopping.is_set() else HTTPStatus.OK
+            return _respond(connection, status, body + "\n", "application/json")
+        if path == "/metrics":
+            return _respond(connection, HTTPStatus.OK, self.metrics.render(), "text/plain; version=0.0.4; charset=utf-8")
+        if "upgrade" not in request.headers.get("Connection", "").lower():
+            return _respond(connection, HTTPStatus.NOT_FOUND, "not found; WebSocket clients connect to any other path\n", "text/plain")
+        return None
+
+    # ------------------------------------------------------------ lifetime
+
+    @property
+    def connection_count(self) -> int:
+        return len(self._connections)
+
+    async def stop(self) -> None:
+        """End every session with ``end`` (reason shutdown), then close the listeners."""
+        self.stopping.set()
+        if self._tcp_server is not None:
+            self._tcp_server.close()
+        if self._connections:
+            _, pending = await asyncio.wait(set(self._connections), timeout=self.config.shutdown_grace_s)
+            for task in pending:
+                task.cancel()
+            await asyncio.gather(*pending, return_exceptions=True)
+        if self._ws_server is not None:
+            self._ws_server.close()
+            await self._ws_server.wait_closed()
+        if self._tcp_server is not None:
+            await self._tcp_server.wait_closed()
+        if self.udp is not None:
+            self.udp.close()
+
+    async def serve_until_signalled(self) -> None:
+        await self.start()
+        loop = asyncio.get_running_loop()
+        stop_requested = asyncio.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop_requested.set)
+        print(f"gesturestream: websocket on {self.config.host}:{self.ws_port}, tcp on {self.config.host}:{self.tcp_port}", flush=True)
+        await stop_requested.wait()
+        log.info("signal received, ending %d connections", self.connection_count)
+        await self.stop()
+
+
+def _respond(connection: WebSocketConnection, status: HTTPStatus, body: str, content_type: str) -> Response:
+    response = connection.respond(status, body)
+    del response.headers["Content-Type"]
+    response.headers["Content-Type"] = content_type
+    return response

@@ -1,0 +1,36 @@
+"""The server's one frozen configuration object, with safe defaults."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    host: str = "127.0.0.1"  # localhost only unless asked
+    ws_port: int | None = 8765  # WebSocket + HTTP /healthz, /metrics; None: off
+    tcp_port: int | None = 8766  # length-prefixed TCP; None: off
+    udp_target: tuple[str, int] | None = None  # JSONLiveLink datagrams for every session
+    udp_coordinates: str = "unreal"  # what Epic's plugin expects
+    max_sessions: int = 64
+    max_message_bytes: int = 1 << 20  # one client message, checked before buffering
+    send_queue_frames: int = 16  # frames buffered per session before realtime drops
+    control_queue_messages: int = 32  # errors / notices waiting to be written
+    start_timeout_s: float = 10.0
+    write_timeout_s: float = 10.0  # a client that reads nothing for this long is dropped
+    shutdown_grace_s: float = 5.0
+    token: str | None = None
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
+    clip_dir: Path | None = None  # None: the bundled clip library
+    rest_clip: str | None = None
+    default_blend_s: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.max_sessions < 1 or self.send_queue_frames < 1 or self.control_queue_messages < 1:
+            raise ValueError("max_sessions, send_queue_frames and control_queue_messages must be >= 1")
+        if self.max_message_bytes < 1024:
+            raise ValueError("max_message_bytes must be at least 1024")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("give both tls_cert and tls_key, or neither")

@@ -1,0 +1,249 @@
+"""Per-connection glue: transports feed the Sans-I/O protocol; one session per connection.
+
+Structured concurrency: after the handshake a reader, a producer and a writer task
+run; the connection ends when the writer has sent the last message, when the client
+vanishes, or on shutdown, and every task is cancelled and awaited in ``finally``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import uuid
+from collections import deque
+from typing import TYPE_CHECKING, Protocol
+
+from websockets.asyncio.server import ServerConnection as WebSocketConnection
+from websockets.exceptions import ConnectionClosed
+
+from protocol.errors import PeerError
+from protocol.framing import Frame, FrameDecoder
+from protocol.messages import ClientMessage, EndMessage, ErrorMessage, FrameMessage, Ready, ServerMessage, Start
+from protocol.session import ServerProtocol, State, error_message
+from server.session import Session
+
+if TYPE_CHECKING:
+    from server.app import GestureServer
+
+log = logging.getLogger(__name__)
+
+TCP_READ_BYTES = 65_536
+
+
+class Transport(Protocol):
+    protocol: ServerProtocol
+    peer: str
+
+    async def receive(self) -> ClientMessage | None:
+        """The next client message, None once the peer has closed; raises PeerError."""
+
+    async def send(self, message: ServerMessage) -> None: ...
+
+    async def close(self) -> None: ...
+
+
+class TcpTransport:
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, max_message_bytes: int) -> None:
+        self.protocol = ServerProtocol()
+        self.peer = str(writer.get_extra_info("peername"))
+        self._reader = reader
+        self._writer = writer
+        self._decoder = FrameDecoder(max_message_bytes)
+        self._frames: deque[Frame] = deque()
+
+    async def receive(self) -> ClientMessage | None:
+        while not self._frames:
+            data = await self._reader.read(TCP_READ_BYTES)
+            if not data:
+                self._decoder.receive_eof()
+                return None
+            self._frames.extend(self._decoder.receive_data(data))
+        return self.protocol.receive_frame(self._frames.popleft())
+
+    async def send(self, message: ServerMessage) -> None:
+        self._writer.write(self.protocol.encode_frame(message))
+        await self._writer.drain()
+
+    async def close(self) -> None:
+        self._writer.close()
+        try:
+            await self._writer.wait_closed()
+        except (ConnectionError, OSError):
+            pass
+
+
+class WebSocketTransport:
+    def __init__(self, websocket: WebSocketConnection) -> None:
+        self.protocol = ServerProtocol()
+        self.peer = str(websocket.remote_address)
+        self._websocket = websocket
+
+    async def receive(self) -> ClientMessage | None:
+        try:
+            data = await self._websocket.recv()
+        except ConnectionClosed:
+            return None
+        if isinstance(data, str):
+            return self.protocol.receive_text(data)
+        return self.protocol.receive_binary(data)
+
+    async def send(self, message: ServerMessage) -> None:
+        await self._websocket.send(self.protocol.encode(message))
+
+    async def close(self) -> None:
+        await self._websocket.close()
+
+
+async def serve_connection(transport: Transport, server: GestureServer) -> None:
+    metrics = server.metrics
+    metrics.connections_active += 1
+    slot_taken = False
+    try:
+        start = await _handshake(transport, server)
+        if start is None:
+            return
+        slot_taken = True
+        await _run_session(transport, server, start)
+    except (ConnectionError, ConnectionClosed, asyncio.TimeoutError) as error:
+        log.info("connection %s lost: %s", transport.peer, error or type(error).__name__)
+    finally:
+        if slot_taken:
+            server.release_slot()
+        metrics.connections_active -= 1
+        await transport.close()
+
+
+async def _send_error(transport: Transport, server: GestureServer, error: PeerError) -> None:
+    server.metrics.errors_total[error.code] += 1
+    await asyncio.wait_for(transport.send(error_message(error)), server.config.write_timeout_s)
+
+
+async def _handshake(transport: Transport, server: GestureServer) -> Start | None:
+    """Read until an acceptable start; None if the connection is to close."""
+    config = server.config
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + config.start_timeout_s
+    while True:
+        receive = asyncio.ensure_future(transport.receive())
+        stopping = asyncio.ensure_future(server.stopping.wait())
+        try:
+            await asyncio.wait([receive, stopping], timeout=max(0.0, deadline - loop.time()), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopping.cancel()
+        if not receive.done():
+            receive.cancel()
+            code = "shutting_down" if server.stopping.is_set() else "start_timeout"
+            await _send_error(transport, server, PeerError(code, f"no session started ({code})"))
+            return None
+        try:
+            message = receive.result()
+            if message is None:
+                return None
+            assert isinstance(message, Start)  # the protocol admits nothing else here
+            _authorize(message, server)
+            if message.source != "clip":
+                raise PeerError("source_unavailable", "this server has no speech model loaded yet; use source 'clip'")
+            if not server.take_slot():
+                raise PeerError("server_full", f"the server holds its maximum of {config.max_sessions} sessions")
+            return message
+        except PeerError as error:
+            if error.code in ("server_full", "unauthorized"):
+                server.metrics.sessions_refused_total += 1
+            await _send_error(transport, server, error)
+            if error.fatal:
+                return None
+
+
+def _authorize(start: Start, server: GestureServer) -> None:
+    expected = server.config.token
+    if expected is None:
+        return
+    if start.token is None or not hmac.compare_digest(start.token.encode(), expected.encode()):
+        raise PeerError("unauthorized", "missing or wrong access token")
+
+
+async def _run_session(transport: Transport, server: GestureServer, start: Start) -> None:
+    session_id = uuid.uuid4().hex[:16]
+    session = Session(session_id, start, server.library, server.config, server.metrics, server.udp)
+    transport.protocol.accept_start(start)
+    ready = Ready(
+        session_id=session_id,
+        fps=session.fps,
+        subject=start.subject,
+        source=start.source,
+        format=start.format,
+        encoding=start.encoding,
+        pacing=start.pacing,
+        conventions=session.framer.conventions_description(),
+        skeleton=session.framer.skeleton_description(),
+        clips=tuple(sorted(server.library.clips)),
+        send_queue_frames=server.config.send_queue_frames,
+        duration_s=start.duration_s,
+    )
+    await asyncio.wait_for(transport.send(ready), server.config.write_timeout_s)
+    server.metrics.sessions_started_total += 1
+    server.metrics.sessions_active += 1
+    log.info("session %s started for %s: %s", session_id, transport.peer, start)
+    reader = asyncio.ensure_future(_read_loop(transport, session, server))
+    producer = asyncio.ensure_future(session.produce())
+    writer = asyncio.ensure_future(_write_loop(transport, session, server))
+    stopping = asyncio.ensure_future(server.stopping.wait())
+    tasks = (reader, producer, writer, stopping)
+    waiting: set[asyncio.Future[object]] = {reader, producer, writer, stopping}
+    try:
+        while not writer.done():
+            done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
+            waiting -= done
+            if reader in done:
+                if reader.exception() is not None:
+                    raise reader.exception()  # type: ignore[misc]
+                if not reader.result():
+                    break  # the client vanished before its end: nobody to send to
+            if producer in done and not producer.cancelled() and producer.exception() is not None:
+                log.error("session %s: producer failed", session_id, exc_info=producer.exception())
+                session.queue.put_final(error_message(PeerError("internal_error", "internal server error")))
+            if stopping in done and not producer.done():
+                producer.cancel()
+                session.queue.put_final(session.end_message("shutdown"))
+        if writer.done() and writer.exception() is not None:
+            raise writer.exception()  # type: ignore[misc]
+    finally:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        server.metrics.sessions_active -= 1
+        server.metrics.frames_dropped_total += session.queue.dropped_total
+        log.info("session %s ended: %d frames, %d dropped", session_id, session.frames_made, session.queue.dropped_total)
+
+
+async def _read_loop(transport: Transport, session: Session, server: GestureServer) -> bool:
+    """Feed client messages to the session. Returns True if the client ended the
+    session with ``end`` (or a fatal error ended it) before closing, False if it vanished."""
+    while True:
+        try:
+            message = await transport.receive()
+            if message is None:
+                return transport.protocol.state is not State.STREAMING
+            session.handle(message)
+        except PeerError as error:
+            server.metrics.errors_total[error.code] += 1
+            if error.fatal:
+                session.queue.put_final(error_message(error))
+                return True
+            await session.queue.put_control(error_message(error))
+        except Exception:
+            log.exception("session %s: internal error handling a message", session.session_id)
+            server.metrics.errors_total["internal_error"] += 1
+            session.queue.put_final(error_message(PeerError("internal_error", "internal server error")))
+            return True
+
+
+async def _write_loop(transport: Transport, session: Session, server: GestureServer) -> None:
+    while True:
+        message = await session.queue.get()
+        await asyncio.wait_for(transport.send(message), server.config.write_timeout_s)
+        if isinstance(message, FrameMessage):
+            server.metrics.frames_sent_total += 1
+        elif isinstance(message, EndMessage) or (isinstance(message, ErrorMessage) and message.fatal):
+            return

@@ -1,0 +1,65 @@
+"""Turns a pose (authored units, xyzw) into a frame message in a session's format and
+conventions, and into Epic's JSONLiveLink datagram."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from models.conventions import CONVENTIONS
+from models.rotations import FloatArray, quat_to_euler, to_wxyz
+from models.skeleton import Skeleton
+from protocol.formats import arrays_body, livelink_body, livelink_records
+from protocol.messages import FrameMessage
+
+DEFAULT_EULER_ORDER = "XYZ"  # for joints that have no rotation channels
+
+
+class Framer:
+    def __init__(self, skeleton: Skeleton, frame_format: str, rotation_order: str, coordinates: str) -> None:
+        self.skeleton = skeleton
+        self.frame_format = frame_format
+        self.rotation_order = rotation_order
+        self.convention = CONVENTIONS[coordinates]
+        orders = [skeleton.rotation_order(j) or DEFAULT_EULER_ORDER for j in range(skeleton.joint_count)]
+        self.euler_orders = tuple(orders)
+        self._joints_by_order = {o: np.array([j for j, jo in enumerate(orders) if jo == o]) for o in set(orders)}
+
+    def skeleton_description(self) -> dict[str, Any]:
+        return {
+            "names": list(self.skeleton.names),
+            "parents": list(self.skeleton.parents),
+            "rest_offsets": np.round(self.convention.convert_locations(self.skeleton.offsets), 6).tolist(),
+            "euler_orders": list(self.euler_orders),
+        }
+
+    def conventions_description(self) -> dict[str, str]:
+        euler = "degrees, intrinsic, per joint in skeleton.euler_orders" if self.frame_format == "livelink-euler" else "n/a"
+        return {**self.convention.describe(), "rotation_order": self.rotation_order, "euler": euler}
+
+    def _wire_rotations(self, rotations: FloatArray) -> FloatArray:
+        if self.frame_format == "livelink-euler":
+            euler_deg = np.empty((rotations.shape[0], 3))
+            for order, joints in self._joints_by_order.items():
+                angles = np.degrees(quat_to_euler(rotations[joints], order))
+                # Stored as [θx, θy, θz] whatever the order they are applied in.
+                for position, axis in enumerate(order):
+                    euler_deg[joints, "XYZ".index(axis)] = angles[:, position]
+            return euler_deg
+        return to_wxyz(rotations) if self.rotation_order == "wxyz" else rotations
+
+    def frame(self, seq: int, time_s: float, translations: FloatArray, rotations: FloatArray) -> FrameMessage:
+        locations = self.convention.convert_locations(translations)
+        wire_rotations = self._wire_rotations(self.convention.convert_rotations(rotations))
+        if self.frame_format == "arrays":
+            body = arrays_body(locations, wire_rotations)
+        else:
+            body = livelink_body(self.skeleton.names, self.skeleton.parents, locations, wire_rotations)
+        return FrameMessage(seq=seq, time_s=round(time_s, 6), body=body)
+
+    def livelink_records(self, translations: FloatArray, rotations: FloatArray) -> list[dict[str, Any]]:
+        locations = self.convention.convert_locations(translations)
+        return livelink_records(
+            self.skeleton.names, self.skeleton.parents, locations, self._wire_rotations(self.convention.convert_rotations(rotations))
+        )

@@ -1,0 +1,112 @@
+"""One streaming session: its source, its pacing loop and its send queue.
+
+All per-session state lives here; the clip library is shared and read-only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from models.clips import ClipLibrary, ClipPlayer, UnknownClip
+from protocol.errors import PeerError
+from protocol.messages import ClientMessage, End, EndMessage, FrameMessage, Play, Start
+from server.config import ServerConfig
+from server.framer import Framer
+from server.metrics import Metrics
+from server.sendqueue import SendQueue
+from server.udp import UdpSender
+
+log = logging.getLogger(__name__)
+
+
+class Session:
+    def __init__(
+        self,
+        session_id: str,
+        start: Start,
+        library: ClipLibrary,
+        config: ServerConfig,
+        metrics: Metrics,
+        udp: UdpSender | None,
+    ) -> None:
+        self.session_id = session_id
+        self.start = start
+        self.fps = library.fps
+        self.player = ClipPlayer(library, config.default_blend_s)
+        self.framer = Framer(library.skeleton, start.format, start.rotation_order, start.coordinates)
+        self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
+        self.metrics = metrics
+        self.udp = udp
+        self.udp_framer = Framer(library.skeleton, "livelink", "xyzw", config.udp_coordinates) if udp else None
+        self.frame_limit = None if start.duration_s is None else round(start.duration_s * self.fps)
+        self.frames_made = 0
+        self._end_requested = False
+        self._input_arrived = asyncio.Event()
+
+    # ------------------------------------------------------------ input
+
+    def handle(self, message: ClientMessage) -> None:
+        """Apply one validated client message; raises PeerError for a refused one."""
+        if isinstance(message, Play):
+            try:
+                self.player.play(message.clip, loop=message.loop, blend_s=message.blend_s)
+            except UnknownClip:
+                known = sorted(self.player.library.clips)
+                raise PeerError("unknown_clip", f"no clip named {message.clip!r}; the library has {known}") from None
+        elif isinstance(message, End):
+            self._end_requested = True
+        self._input_arrived.set()
+
+    # ------------------------------------------------------------ output
+
+    def _finished_reason(self) -> str | None:
+        if self.frame_limit is not None and self.frames_made >= self.frame_limit:
+            return "complete"
+        # After the client's end: let a one-shot clip and its blend to rest finish.
+        if self._end_requested and (self.player.settled or self.player.looping):
+            return "client_end"
+        return None
+
+    def _make_frame(self) -> FrameMessage:
+        translations, rotations = self.player.next_pose()
+        seq = self.frames_made
+        frame = self.framer.frame(seq, seq / self.fps, translations, rotations)
+        self.frames_made += 1
+        if self.udp is not None and self.udp_framer is not None:
+            self.udp.send(self.start.subject, self.udp_framer.livelink_records(translations, rotations))
+        return frame
+
+    def end_message(self, reason: str) -> EndMessage:
+        return EndMessage(frames=self.frames_made, dropped=self.queue.dropped_total, reason=reason)
+
+    async def produce(self) -> None:
+        """Make frames until the session is over, then queue ``end``. Shutdown cancels
+        this task and queues ``end`` itself (see server.connection)."""
+        if self.start.pacing == "realtime":
+            reason = await self._produce_realtime()
+        else:
+            reason = await self._produce_asap()
+        self.queue.put_final(self.end_message(reason))
+
+    async def _produce_realtime(self) -> str:
+        loop = asyncio.get_running_loop()
+        start_time = loop.time()
+        while (reason := self._finished_reason()) is None:
+            # Absolute due times: lateness never accumulates into drift.
+            delay = start_time + self.frames_made / self.fps - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            self.queue.offer_frame(self._make_frame())
+        return reason
+
+    async def _produce_asap(self) -> str:
+        while (reason := self._finished_reason()) is None:
+            if self.frame_limit is None and self.player.settled and not self._end_requested:
+                # Nothing to play and no fixed length: wait for play or end.
+                self._input_arrived.clear()
+                await self._input_arrived.wait()
+                continue
+            await self.queue.put_frame(self._make_frame())
+        return reason
+

@@ -198,9 +198,7 @@ def parse_bvh(text: str) -> BvhMotion:
     except ValueError as error:
         raise BvhError(f"bad number in MOTION: {error}") from None
     if values.size != frame_count * channel_count:
-        raise BvhError(
-            f"MOTION has {values.size} values, expected {frame_count} frames x {channel_count} channels"
-        )
+        raise BvhError(f"MOTION has {values.size} values, expected {frame_count} frames x {channel_count} channels")
     return BvhMotion(skeleton=skeleton, frame_time_s=frame_time_s, channel_values=values.reshape(frame_count, channel_count))
 
 

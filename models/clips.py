@@ -78,8 +78,16 @@ class ClipLibrary:
         if rest_name not in clips:
             raise UnknownClip(rest_name)
         rest = clips[rest_name]
-        log.info("clip library: %d clips from %s, %d joints, %.3g fps", len(clips), directory, skeleton.joint_count, 1 / frame_time_s)
+        log.info(
+            "clip library: %d clips from %s, %d joints, %.3g fps", len(clips), directory, skeleton.joint_count, 1 / frame_time_s
+        )
         return cls(skeleton, nominal_fps(frame_time_s), clips, rest.translations[0].copy(), rest.rotations[0].copy())
+
+    def describe_clips(self) -> tuple[dict[str, object], ...]:
+        return tuple(
+            {"name": name, "frames": clip.frame_count, "duration_s": round(clip.frame_count / self.fps, 6)}
+            for name, clip in sorted(self.clips.items())
+        )
 
 
 def nominal_fps(frame_time_s: float) -> float:

@@ -104,9 +104,15 @@ def matrix_to_quat(m: object) -> FloatArray:
     trace = m00 + m11 + m22
     candidates = np.stack(
         [
-            np.stack([1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
-            np.stack([m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1),
-            np.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22, m[..., 1, 0] - m[..., 0, 1]], -1),
+            np.stack(
+                [1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1
+            ),
+            np.stack(
+                [m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1
+            ),
+            np.stack(
+                [m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22, m[..., 1, 0] - m[..., 0, 1]], -1
+            ),
             np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + trace], -1),
         ],
         axis=-2,
@@ -189,7 +195,8 @@ def matrix_to_euler(m: object, order: str) -> FloatArray:
     sin_b = np.clip(s * m[..., i, k], -1.0, 1.0)
     b = np.arcsin(sin_b)
     cos_b = np.sqrt(np.maximum(0.0, 1.0 - sin_b * sin_b))
-    locked = cos_b < 1e-9
+    # Below this the free formulas divide rounding noise; the locked ones err by < cos_b.
+    locked = cos_b < 1e-6
     a_free = np.arctan2(-s * m[..., j, k], m[..., k, k])
     c_free = np.arctan2(-s * m[..., i, j], m[..., i, i])
     a_locked = np.arctan2(s * m[..., k, j], m[..., j, j])

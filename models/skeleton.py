@@ -82,13 +82,16 @@ def forward_kinematics(
     return positions, global_rotations
 
 
-def complete_animation(skeleton: Skeleton, root_translation: FloatArray, local_rotations: FloatArray) -> LocalTransforms:
+def complete_animation(
+    skeleton: Skeleton, root_translation: FloatArray, local_rotations: FloatArray, root_joint: int = 0
+) -> LocalTransforms:
     """Thesis 3.2.2: from the root position and every joint's rotation, fill in each
     joint's parent-relative Location (its rest offset; the root's is the root position),
-    Rotation and Scale (1)."""
+    Rotation and Scale (1). ``root_joint`` is the joint that carries the root motion:
+    0 for most files, 1 (Hips, under a static ``joint_Root``) for Bandai Namco's."""
     root_translation = np.asarray(root_translation, dtype=np.float64)
     frame_count = root_translation.shape[0]
     locations = np.broadcast_to(skeleton.offsets, (frame_count, skeleton.joint_count, 3)).copy()
-    locations[:, 0] = root_translation
+    locations[:, root_joint] = root_translation
     rotations = quat_normalize(local_rotations) if len(local_rotations) else quat_identity((0, skeleton.joint_count))
     return LocalTransforms(locations=locations, rotations=rotations, scales=np.ones_like(locations))

@@ -29,4 +29,4 @@ def encode_json(obj: Any) -> str:
 
 
 def encode_msgpack(obj: Any) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)  # type: ignore[no-any-return]
+    return msgpack.packb(obj, use_bin_type=True)

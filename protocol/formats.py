@@ -22,7 +22,7 @@ DECIMALS = 6
 
 def _rounded(array: NDArray[np.float64]) -> list[Any]:
     # +0.0 turns -0.0 into 0.0 so equal poses give equal bytes.
-    return (np.round(array, DECIMALS) + 0.0).tolist()  # type: ignore[no-any-return]
+    return (np.round(array, DECIMALS) + 0.0).tolist()
 
 
 def livelink_records(
@@ -33,7 +33,7 @@ def livelink_records(
     rotation_lists = _rounded(rotations)
     return [
         {"Name": name, "Parent": parent, "Location": location, "Rotation": rotation, "Scale": [1.0, 1.0, 1.0]}
-        for name, parent, location, rotation in zip(names, parents, location_lists, rotation_lists)
+        for name, parent, location, rotation in zip(names, parents, location_lists, rotation_lists, strict=False)
     ]
 
 

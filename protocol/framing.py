@@ -66,9 +66,7 @@ class FrameDecoder:
                 if kind not in KINDS:
                     raise PeerError("malformed_frame", f"unknown frame kind byte {kind:#04x}")
                 if length > self.max_payload_bytes:
-                    raise PeerError(
-                        "payload_too_large", f"frame of {length} bytes exceeds the limit of {self.max_payload_bytes}"
-                    )
+                    raise PeerError("payload_too_large", f"frame of {length} bytes exceeds the limit of {self.max_payload_bytes}")
                 del self._buffer[: HEADER.size]
                 self._pending = (length, kind)
             length, kind = self._pending

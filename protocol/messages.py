@@ -8,8 +8,9 @@ Every problem with a client message is a ``PeerError``; nothing else escapes.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Union
+from typing import Any
 
 from protocol.errors import PeerError
 
@@ -69,6 +70,7 @@ class Play:
     clip: str
     loop: bool = False
     blend_s: float = 0.3
+    at_s: float | None = None  # session time to start at; None: now
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,7 @@ class End:
     pass
 
 
-ClientMessage = Union[Start, Audio, Words, Play, End]
+ClientMessage = Start | Audio | Words | Play | End
 
 
 # ------------------------------------------------------------------ server messages
@@ -93,7 +95,7 @@ class Ready:
     pacing: str
     conventions: dict[str, str]
     skeleton: dict[str, Any]  # names, parents, rest_offsets, rotation_orders
-    clips: tuple[str, ...]
+    clips: tuple[dict[str, Any], ...]  # {"name", "frames", "duration_s"}
     send_queue_frames: int
     duration_s: float | None
     version: int = PROTOCOL_VERSION
@@ -161,7 +163,7 @@ class ErrorMessage:
         return {"type": "error", "code": self.code, "message": self.message, "fatal": self.fatal}
 
 
-ServerMessage = Union[Ready, FrameMessage, Dropped, EndMessage, ErrorMessage]
+ServerMessage = Ready | FrameMessage | Dropped | EndMessage | ErrorMessage
 
 
 # ------------------------------------------------------------------ validation
@@ -227,7 +229,9 @@ def _parse_start(obj: dict[str, Any]) -> Start:
         raise _invalid("start.version is required")
     version = _integer(obj, "version", None, "start")
     if version != PROTOCOL_VERSION:
-        raise PeerError("unsupported_version", f"protocol version {version} is not supported; this server speaks {PROTOCOL_VERSION}")
+        raise PeerError(
+            "unsupported_version", f"protocol version {version} is not supported; this server speaks {PROTOCOL_VERSION}"
+        )
     subject = _string(obj, "subject", Start.subject, "start", MAX_SUBJECT_CHARS)
     if not subject.isascii() or not subject.isprintable():
         raise _invalid("start.subject must be printable ASCII (LiveLink reads names as ASCII)")
@@ -282,11 +286,12 @@ def _parse_words(obj: dict[str, Any]) -> Words:
 
 
 def _parse_play(obj: dict[str, Any]) -> Play:
-    _check_keys(obj, frozenset({"clip", "loop", "blend_s"}), "play")
+    _check_keys(obj, frozenset({"clip", "loop", "blend_s", "at_s"}), "play")
     blend_s = _number(obj, "blend_s", Play.blend_s, "play")
     if blend_s > 10.0:
         raise _invalid("play.blend_s must be at most 10 seconds")
-    return Play(clip=_string(obj, "clip", None, "play"), loop=_bool(obj, "loop", False, "play"), blend_s=blend_s)
+    at_s = None if obj.get("at_s") is None else _number(obj, "at_s", None, "play")
+    return Play(clip=_string(obj, "clip", None, "play"), loop=_bool(obj, "loop", False, "play"), blend_s=blend_s, at_s=at_s)
 
 
 def _parse_audio(obj: dict[str, Any]) -> Audio:
@@ -302,7 +307,13 @@ def _parse_end(obj: dict[str, Any]) -> End:
     return End()
 
 
-_PARSERS = {"start": _parse_start, "words": _parse_words, "play": _parse_play, "audio": _parse_audio, "end": _parse_end}
+_PARSERS: dict[str, Callable[[dict[str, Any]], ClientMessage]] = {
+    "start": _parse_start,
+    "words": _parse_words,
+    "play": _parse_play,
+    "audio": _parse_audio,
+    "end": _parse_end,
+}
 
 
 def parse_client_message(obj: object) -> ClientMessage:

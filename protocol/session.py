@@ -162,4 +162,3 @@ class ServerProtocol:
 
 def error_message(error: PeerError) -> ErrorMessage:
     return ErrorMessage(code=error.code, message=error.message, fatal=error.fatal)
-

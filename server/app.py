@@ -107,7 +107,9 @@ class GestureServer:
         if path == "/metrics":
             return _respond(connection, HTTPStatus.OK, self.metrics.render(), "text/plain; version=0.0.4; charset=utf-8")
         if "upgrade" not in request.headers.get("Connection", "").lower():
-            return _respond(connection, HTTPStatus.NOT_FOUND, "not found; WebSocket clients connect to any other path\n", "text/plain")
+            return _respond(
+                connection, HTTPStatus.NOT_FOUND, "not found; WebSocket clients connect to any other path\n", "text/plain"
+            )
         return None
 
     # ------------------------------------------------------------ lifetime
@@ -140,7 +142,10 @@ class GestureServer:
         stop_requested = asyncio.Event()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop_requested.set)
-        print(f"gesturestream: websocket on {self.config.host}:{self.ws_port}, tcp on {self.config.host}:{self.tcp_port}", flush=True)
+        print(
+            f"gesturestream: websocket on {self.config.host}:{self.ws_port}, tcp on {self.config.host}:{self.tcp_port}",
+            flush=True,
+        )
         await stop_requested.wait()
         log.info("signal received, ending %d connections", self.connection_count)
         await self.stop()

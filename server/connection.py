@@ -8,11 +8,12 @@ vanishes, or on shutdown, and every task is cancelled and awaited in ``finally``
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import logging
 import uuid
 from collections import deque
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.exceptions import ConnectionClosed
@@ -67,10 +68,8 @@ class TcpTransport:
 
     async def close(self) -> None:
         self._writer.close()
-        try:
+        with contextlib.suppress(ConnectionError, OSError):
             await self._writer.wait_closed()
-        except (ConnectionError, OSError):
-            pass
 
 
 class WebSocketTransport:
@@ -105,7 +104,7 @@ async def serve_connection(transport: Transport, server: GestureServer) -> None:
             return
         slot_taken = True
         await _run_session(transport, server, start)
-    except (ConnectionError, ConnectionClosed, asyncio.TimeoutError) as error:
+    except (TimeoutError, ConnectionError, ConnectionClosed) as error:
         log.info("connection %s lost: %s", transport.peer, error or type(error).__name__)
     finally:
         if slot_taken:
@@ -177,7 +176,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
         pacing=start.pacing,
         conventions=session.framer.conventions_description(),
         skeleton=session.framer.skeleton_description(),
-        clips=tuple(sorted(server.library.clips)),
+        clips=server.library.describe_clips(),
         send_queue_frames=server.config.send_queue_frames,
         duration_s=start.duration_s,
     )
@@ -190,7 +189,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
     writer = asyncio.ensure_future(_write_loop(transport, session, server))
     stopping = asyncio.ensure_future(server.stopping.wait())
     tasks = (reader, producer, writer, stopping)
-    waiting: set[asyncio.Future[object]] = {reader, producer, writer, stopping}
+    waiting: set[asyncio.Future[Any]] = {reader, producer, writer, stopping}
     try:
         while not writer.done():
             done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)

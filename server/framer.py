@@ -61,5 +61,8 @@ class Framer:
     def livelink_records(self, translations: FloatArray, rotations: FloatArray) -> list[dict[str, Any]]:
         locations = self.convention.convert_locations(translations)
         return livelink_records(
-            self.skeleton.names, self.skeleton.parents, locations, self._wire_rotations(self.convention.convert_rotations(rotations))
+            self.skeleton.names,
+            self.skeleton.parents,
+            locations,
+            self._wire_rotations(self.convention.convert_rotations(rotations)),
         )

@@ -6,6 +6,7 @@ All per-session state lives here; the clip library is shared and read-only.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import logging
 
 from models.clips import ClipLibrary, ClipPlayer, UnknownClip
@@ -18,6 +19,8 @@ from server.sendqueue import SendQueue
 from server.udp import UdpSender
 
 log = logging.getLogger(__name__)
+
+MAX_SCHEDULED_PLAYS = 64
 
 
 class Session:
@@ -43,20 +46,33 @@ class Session:
         self.frames_made = 0
         self._end_requested = False
         self._input_arrived = asyncio.Event()
+        self._scheduled: list[tuple[int, int, Play]] = []  # (frame, arrival order, play), sorted
+        self._plays_scheduled = 0
 
     # ------------------------------------------------------------ input
 
     def handle(self, message: ClientMessage) -> None:
         """Apply one validated client message; raises PeerError for a refused one."""
         if isinstance(message, Play):
-            try:
-                self.player.play(message.clip, loop=message.loop, blend_s=message.blend_s)
-            except UnknownClip:
+            if message.clip not in self.player.library.clips:
                 known = sorted(self.player.library.clips)
-                raise PeerError("unknown_clip", f"no clip named {message.clip!r}; the library has {known}") from None
+                raise PeerError("unknown_clip", f"no clip named {message.clip!r}; the library has {known}")
+            if message.at_s is None:
+                self._play(message)
+            elif len(self._scheduled) >= MAX_SCHEDULED_PLAYS:
+                raise PeerError("invalid_message", f"at most {MAX_SCHEDULED_PLAYS} plays may wait for their at_s")
+            else:
+                order = self._plays_scheduled = self._plays_scheduled + 1
+                bisect.insort(self._scheduled, (round(message.at_s * self.fps), order, message))
         elif isinstance(message, End):
             self._end_requested = True
         self._input_arrived.set()
+
+    def _play(self, message: Play) -> None:
+        try:
+            self.player.play(message.clip, loop=message.loop, blend_s=message.blend_s)
+        except UnknownClip:  # checked in handle(); the library never changes
+            raise AssertionError(message.clip) from None
 
     # ------------------------------------------------------------ output
 
@@ -64,11 +80,13 @@ class Session:
         if self.frame_limit is not None and self.frames_made >= self.frame_limit:
             return "complete"
         # After the client's end: let a one-shot clip and its blend to rest finish.
-        if self._end_requested and (self.player.settled or self.player.looping):
+        if self._end_requested and not self._scheduled and (self.player.settled or self.player.looping):
             return "client_end"
         return None
 
     def _make_frame(self) -> FrameMessage:
+        while self._scheduled and self._scheduled[0][0] <= self.frames_made:
+            self._play(self._scheduled.pop(0)[2])
         translations, rotations = self.player.next_pose()
         seq = self.frames_made
         frame = self.framer.frame(seq, seq / self.fps, translations, rotations)
@@ -102,11 +120,10 @@ class Session:
 
     async def _produce_asap(self) -> str:
         while (reason := self._finished_reason()) is None:
-            if self.frame_limit is None and self.player.settled and not self._end_requested:
+            if self.frame_limit is None and self.player.settled and not self._scheduled and not self._end_requested:
                 # Nothing to play and no fixed length: wait for play or end.
                 self._input_arrived.clear()
                 await self._input_arrived.wait()
                 continue
             await self.queue.put_frame(self._make_frame())
         return reason
-

@@ -1,0 +1,69 @@
+"""``gesturestream serve``: arguments to one ServerConfig, logging to stderr, run."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import os
+from pathlib import Path
+
+from server.app import GestureServer
+from server.config import ServerConfig
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def _port_or_off(text: str) -> int | None:
+    return None if text == "off" else int(text)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = ServerConfig()
+    parser.add_argument("--host", default=defaults.host, help="bind address (default: localhost only)")
+    parser.add_argument("--ws-port", type=_port_or_off, default=defaults.ws_port, help="WebSocket + HTTP port, or 'off'")
+    parser.add_argument("--tcp-port", type=_port_or_off, default=defaults.tcp_port, help="TCP port, or 'off'")
+    parser.add_argument("--udp-target", type=_host_port, metavar="HOST:PORT", help="also send every frame as JSONLiveLink UDP")
+    parser.add_argument("--udp-coordinates", default=defaults.udp_coordinates, choices=["authored", "unreal", "unity"])
+    parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
+    parser.add_argument("--max-message-bytes", type=int, default=defaults.max_message_bytes)
+    parser.add_argument("--send-queue-frames", type=int, default=defaults.send_queue_frames)
+    parser.add_argument("--clips", type=Path, default=None, help="directory of BVH clips (default: the bundled library)")
+    parser.add_argument("--rest-clip", default=None, help="clip whose first frame is the rest pose")
+    parser.add_argument("--token-file", type=Path, help="file holding the access token (or set GESTURESTREAM_TOKEN)")
+    parser.add_argument("--tls-cert", type=Path, help="PEM certificate: TLS on WebSocket and TCP")
+    parser.add_argument("--tls-key", type=Path, help="PEM private key for --tls-cert")
+    parser.add_argument("--log-level", default="INFO")
+
+
+def config_from_args(args: argparse.Namespace) -> ServerConfig:
+    token = os.environ.get("GESTURESTREAM_TOKEN") or None
+    if args.token_file is not None:
+        token = args.token_file.read_text(encoding="utf-8").strip()
+    return ServerConfig(
+        host=args.host,
+        ws_port=args.ws_port,
+        tcp_port=args.tcp_port,
+        udp_target=args.udp_target,
+        udp_coordinates=args.udp_coordinates,
+        max_sessions=args.max_sessions,
+        max_message_bytes=args.max_message_bytes,
+        send_queue_frames=args.send_queue_frames,
+        clip_dir=args.clips,
+        rest_clip=args.rest_clip,
+        token=token,
+        tls_cert=args.tls_cert,
+        tls_key=args.tls_key,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    server = GestureServer(config_from_args(args))
+    asyncio.run(server.serve_until_signalled())
+    return 0

@@ -1,0 +1,22 @@
+import os
+from pathlib import Path
+
+import pytest
+
+from models.clips import BUNDLED_CLIP_DIR
+
+FIXTURES = Path(__file__).parent / "fixtures"
+GENEA_SKELETON = FIXTURES / "genea2022_skeleton.bvh"
+BANDAI_CLIPS = sorted(BUNDLED_CLIP_DIR.glob("*.bvh"))
+
+# Scales every wait in the socket tests, for slow or loaded machines.
+TIMEOUT_SCALE = float(os.environ.get("GESTURESTREAM_TEST_TIMEOUT_SCALE", "1"))
+
+
+def scaled(seconds: float) -> float:
+    return seconds * TIMEOUT_SCALE
+
+
+@pytest.fixture
+def bandai_clip() -> Path:
+    return BUNDLED_CLIP_DIR / "bye.bvh"

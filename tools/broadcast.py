@@ -1,0 +1,115 @@
+"""Plays a prepared sequence of frames, at its frame rate, to consumers that need no
+model at all: UDP JSONLiveLink (Epic's plugin) and WebSocket watchers.
+
+A watcher connects and receives the ``ready`` message, then the frames as they are
+played (it sends nothing). Each watcher has a bounded queue that drops its oldest
+frame when the watcher reads too slowly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import deque
+from typing import Any
+
+from websockets.asyncio.server import Server as WebSocketServer
+from websockets.asyncio.server import ServerConnection as WebSocketConnection
+from websockets.asyncio.server import serve as websocket_serve
+from websockets.exceptions import ConnectionClosed
+
+from protocol.codec import encode_json
+from protocol.formats import livelink_datagram
+
+log = logging.getLogger(__name__)
+
+WATCHER_QUEUE_FRAMES = 16
+
+
+class _Watcher:
+    def __init__(self) -> None:
+        self.queue: deque[dict[str, Any]] = deque(maxlen=WATCHER_QUEUE_FRAMES)
+        self.readable = asyncio.Event()
+        self.dropped = 0
+
+    def offer(self, message: dict[str, Any]) -> None:
+        if len(self.queue) == self.queue.maxlen:
+            self.dropped += 1
+        self.queue.append(message)
+        self.readable.set()
+
+
+class Broadcaster:
+    def __init__(self, ready: dict[str, Any], frames: list[dict[str, Any]], loop: bool = False) -> None:
+        if not frames:
+            raise ValueError("nothing to play")
+        self.ready = ready
+        self.frames = frames
+        self.loop = loop
+        self.fps = float(ready["fps"])
+        self.subject = str(ready["subject"])
+        self._watchers: set[_Watcher] = set()
+        self._udp: asyncio.DatagramTransport | None = None
+        self._ws_server: WebSocketServer | None = None
+        self.frames_played = 0
+        self.datagrams_sent = 0
+
+    async def open_udp(self, host: str, port: int) -> None:
+        loop = asyncio.get_running_loop()
+        self._udp, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=(host, port))
+
+    async def open_websocket(self, host: str, port: int) -> int:
+        self._ws_server = await websocket_serve(self._on_watcher, host, port, compression=None)
+        return int(next(iter(self._ws_server.sockets)).getsockname()[1])
+
+    async def _on_watcher(self, websocket: WebSocketConnection) -> None:
+        watcher = _Watcher()
+        self._watchers.add(watcher)
+        try:
+            await websocket.send(encode_json(self.ready))
+            while True:
+                while not watcher.queue:
+                    watcher.readable.clear()
+                    await watcher.readable.wait()
+                message = watcher.queue.popleft()
+                await websocket.send(encode_json(message))
+                if message.get("type") == "end":
+                    return
+        except ConnectionClosed:
+            pass
+        finally:
+            self._watchers.discard(watcher)
+
+    def _emit(self, frame: dict[str, Any], seq: int) -> None:
+        message = {**frame, "seq": seq, "time_s": round(seq / self.fps, 6)}
+        for watcher in self._watchers:
+            watcher.offer(message)
+        if self._udp is not None and "joints" in frame:
+            self._udp.sendto(encode_json(livelink_datagram(self.subject, frame["joints"])).encode("ascii"))
+            self.datagrams_sent += 1
+
+    async def play(self, max_frames: int | None = None) -> None:
+        """Emit frame n at start + n/fps until the sequence (or ``max_frames``) is done."""
+        loop = asyncio.get_running_loop()
+        origin = loop.time()
+        seq = 0
+        while max_frames is None or seq < max_frames:
+            index = seq % len(self.frames) if self.loop else seq
+            if index >= len(self.frames):
+                break
+            delay = origin + seq / self.fps - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            self._emit(self.frames[index], seq)
+            seq += 1
+        self.frames_played = seq
+        end = {"type": "end", "frames": seq, "dropped": 0, "reason": "complete"}
+        for watcher in self._watchers:
+            watcher.offer(end)
+
+    async def close(self) -> None:
+        if self._ws_server is not None:
+            self._ws_server.close()
+            await self._ws_server.wait_closed()
+        if self._udp is not None:
+            self._udp.close()

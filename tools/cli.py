@@ -1,0 +1,34 @@
+"""The ``gesturestream`` command: serve, client, replay, play-bvh."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from server import cli as serve_cli
+    from tools import client, play_bvh, replay
+
+    parser = argparse.ArgumentParser(prog="gesturestream", description="speech / motion capture to streamed skeletal animation")
+    commands = parser.add_subparsers(dest="command", required=True)
+    for name, module, text in (
+        ("serve", serve_cli, "run the streaming server"),
+        ("client", client, "stream to a server; save BVH, a recording and latency figures"),
+        ("replay", replay, "re-send a recording and compare, or play its frames to a consumer"),
+        ("play-bvh", play_bvh, "stream a BVH file to UDP JSONLiveLink or WebSocket watchers"),
+    ):
+        sub = commands.add_parser(name, help=text, description=text)
+        module.add_arguments(sub)
+        sub.set_defaults(run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

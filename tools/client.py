@@ -1,0 +1,279 @@
+"""``gesturestream client``: stream a wav + words + speaker, or play clips; save what
+comes back as BVH and as a session recording; print latency and jitter."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+import wave
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from models.bvh import write_bvh
+from tools.frames import frames_to_bvh
+from tools.recording import Recorder
+from tools.wire import ClientConnection
+
+Inputs = Callable[[ClientConnection, dict[str, Any]], Awaitable[None]]
+
+
+class SessionRefused(RuntimeError):
+    def __init__(self, error: dict[str, Any]) -> None:
+        super().__init__(f"{error.get('code')}: {error.get('message')}")
+        self.error = error
+
+
+@dataclass
+class SessionResult:
+    ready: dict[str, Any]
+    frames: list[dict[str, Any]] = field(default_factory=list)
+    arrivals_s: list[float] = field(default_factory=list)  # monotonic arrival of each frame
+    end: dict[str, Any] | None = None
+    errors: list[dict[str, Any]] = field(default_factory=list)
+    dropped_notices: list[dict[str, Any]] = field(default_factory=list)
+    start_to_ready_s: float = 0.0
+    ready_to_first_frame_s: float | None = None
+
+
+async def run_session(
+    url: str,
+    start: dict[str, Any],
+    inputs: Inputs,
+    recorder: Recorder | None = None,
+    on_frame: Callable[[dict[str, Any]], None] | None = None,
+) -> SessionResult:
+    """Open, start, feed ``inputs`` while collecting frames until the server's ``end``."""
+    connection = await ClientConnection.open(url, recorder)
+    try:
+        sent_at = time.monotonic()
+        await connection.send(start)
+        ready = await connection.receive()
+        if ready is None:
+            raise ConnectionError("server closed before ready")
+        if ready.get("type") != "ready":
+            raise SessionRefused(ready)
+        ready_at = time.monotonic()
+        result = SessionResult(ready=ready, start_to_ready_s=ready_at - sent_at)
+        sender = asyncio.ensure_future(inputs(connection, ready))
+        try:
+            while (message := await connection.receive()) is not None:
+                kind = message.get("type")
+                if kind == "frame":
+                    now = time.monotonic()
+                    if not result.frames:
+                        result.ready_to_first_frame_s = now - ready_at
+                    result.frames.append(message)
+                    result.arrivals_s.append(now)
+                    if on_frame:
+                        on_frame(message)
+                elif kind == "dropped":
+                    result.dropped_notices.append(message)
+                elif kind == "error":
+                    result.errors.append(message)
+                    if message.get("fatal"):
+                        break
+                elif kind == "end":
+                    result.end = message
+                    break
+            if sender.done() and sender.exception() is not None:
+                raise sender.exception()  # type: ignore[misc]
+        finally:
+            sender.cancel()
+            await asyncio.gather(sender, return_exceptions=True)
+        return result
+    finally:
+        await connection.close()
+        if recorder:
+            recorder.close()
+
+
+# ------------------------------------------------------------ inputs
+
+
+def clip_inputs(plays: list[str], loop_last: bool = False, blend_s: float = 0.3) -> Inputs:
+    """Play the clips one after another, each scheduled with ``at_s`` from the clip
+    lengths in ``ready`` (so the result does not depend on network timing), then end."""
+
+    async def send(connection: ClientConnection, ready: dict[str, Any]) -> None:
+        lengths = {clip["name"]: clip["duration_s"] for clip in ready["clips"]}
+        at_s = 0.0
+        for index, name in enumerate(plays):
+            last = index == len(plays) - 1
+            await connection.send(
+                {"type": "play", "clip": name, "loop": loop_last and last, "blend_s": blend_s, "at_s": round(at_s, 6)}
+            )
+            at_s += lengths.get(name, 0.0)
+        if not loop_last:
+            await connection.send({"type": "end"})
+
+    return send
+
+
+def read_wav_pcm16(path: Path) -> tuple[bytes, int]:
+    """Mono 16-bit PCM bytes and the sample rate; stereo is mixed down."""
+    with wave.open(str(path), "rb") as reader:
+        if reader.getsampwidth() != 2:
+            raise ValueError(f"{path}: need 16-bit PCM, got {8 * reader.getsampwidth()}-bit")
+        channels, rate = reader.getnchannels(), reader.getframerate()
+        samples = np.frombuffer(reader.readframes(reader.getnframes()), dtype="<i2")
+    if channels > 1:
+        samples = samples.reshape(-1, channels).mean(axis=1).round().astype("<i2")
+    return samples.tobytes(), rate
+
+
+def read_words_tsv(path: Path) -> list[dict[str, Any]]:
+    """GENEA word timings: ``start<TAB>end<TAB>word`` per line, seconds."""
+    words = []
+    for number, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1):
+        if not line.strip():
+            continue
+        parts = line.split("\t")
+        if len(parts) < 3:
+            raise ValueError(f"{path}:{number}: expected start<TAB>end<TAB>word")
+        words.append({"word": parts[2].strip(), "start_s": float(parts[0]), "end_s": float(parts[1])})
+    return words
+
+
+def speech_inputs(pcm: bytes, sample_rate_hz: int, words: list[dict[str, Any]], chunk_ms: float, realtime: bool) -> Inputs:
+    """Audio in ``chunk_ms`` chunks (paced at real time or as fast as possible); each
+    word is sent once the audio has passed its end, as a streaming ASR would."""
+
+    async def send(connection: ClientConnection, ready: dict[str, Any]) -> None:
+        bytes_per_chunk = max(2, int(sample_rate_hz * chunk_ms / 1000) * 2)
+        pending = sorted(words, key=lambda w: w["end_s"])
+        origin = time.monotonic()
+        for offset in range(0, len(pcm), bytes_per_chunk):
+            chunk = pcm[offset : offset + bytes_per_chunk]
+            audio_end_s = (offset + len(chunk)) / 2 / sample_rate_hz
+            if realtime:
+                delay = origin + audio_end_s - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+            await connection.send_audio(chunk)
+            ready_words = [w for w in pending if w["end_s"] <= audio_end_s]
+            if ready_words:
+                pending = pending[len(ready_words) :]
+                await connection.send({"type": "words", "words": ready_words})
+        if pending:
+            await connection.send({"type": "words", "words": pending})
+        await connection.send({"type": "end"})
+
+    return send
+
+
+# ------------------------------------------------------------ statistics
+
+
+def timing_stats(arrivals_s: list[float], fps: float) -> dict[str, float]:
+    """Lateness of frame n against the first frame's arrival plus n/fps, and jitter
+    (|inter-arrival interval - 1/fps|), both in milliseconds."""
+    if len(arrivals_s) < 2:
+        return {}
+    arrivals = np.asarray(arrivals_s)
+    lateness_ms = 1000 * (arrivals - arrivals[0] - np.arange(len(arrivals)) / fps)
+    jitter_ms = 1000 * np.abs(np.diff(arrivals) - 1 / fps)
+    stats = {}
+    for name, values in (("lateness_ms", lateness_ms), ("jitter_ms", jitter_ms)):
+        for percentile in (50, 95, 99):
+            stats[f"{name}_p{percentile}"] = round(float(np.percentile(values, percentile)), 3)
+        stats[f"{name}_max"] = round(float(values.max()), 3)
+    return stats
+
+
+def summary(result: SessionResult) -> dict[str, Any]:
+    fps = float(result.ready["fps"])
+    summary = {
+        "frames": len(result.frames),
+        "end": result.end,
+        "errors": [f"{e['code']}: {e['message']}" for e in result.errors],
+        "frames_dropped": sum(n["count"] for n in result.dropped_notices),
+        "start_to_ready_ms": round(1000 * result.start_to_ready_s, 3),
+        "ready_to_first_frame_ms": None
+        if result.ready_to_first_frame_s is None
+        else round(1000 * result.ready_to_first_frame_s, 3),
+    }
+    if result.ready.get("pacing") == "realtime":
+        summary.update(timing_stats(result.arrivals_s, fps))
+    return summary
+
+
+# ------------------------------------------------------------ command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--url", default="ws://127.0.0.1:8765/", help="ws://, wss://, tcp:// or tcps:// server address")
+    parser.add_argument("--wav", type=Path, help="speech to stream (16-bit PCM wav; stereo is mixed down)")
+    parser.add_argument("--words", type=Path, help="GENEA word timings TSV: start<TAB>end<TAB>word")
+    parser.add_argument("--speaker", type=int, default=None, help="speaker id")
+    parser.add_argument("--play", action="append", default=[], metavar="CLIP", help="clip to play (repeat for a sequence)")
+    parser.add_argument("--loop", action="store_true", help="loop the last clip (stop with Ctrl-C or --duration)")
+    parser.add_argument("--duration", type=float, default=None, help="session length in seconds")
+    parser.add_argument("--asap", action="store_true", help="as fast as the server can (default: real time)")
+    parser.add_argument("--chunk-ms", type=float, default=20.0, help="audio chunk length")
+    parser.add_argument("--subject", default="gesturestream")
+    parser.add_argument("--format", default="livelink", choices=["livelink", "livelink-euler", "arrays"])
+    parser.add_argument("--encoding", default="json", choices=["json", "msgpack"])
+    parser.add_argument("--coordinates", default="authored", choices=["authored", "unreal", "unity"])
+    parser.add_argument("--rotation-order", default="xyzw", choices=["xyzw", "wxyz"])
+    parser.add_argument("--token", default=None, help="access token, if the server wants one")
+    parser.add_argument("--bvh", type=Path, help="write the received frames to this BVH file")
+    parser.add_argument("--record", type=Path, help="write a session recording (JSON Lines) here")
+    parser.add_argument("--stats-json", type=Path, help="write the printed statistics here too")
+
+
+def start_message(args: argparse.Namespace, source: str, sample_rate_hz: int = 16000) -> dict[str, Any]:
+    message: dict[str, Any] = {
+        "type": "start",
+        "version": 1,
+        "subject": args.subject,
+        "source": source,
+        "speaker": args.speaker,
+        "sample_rate_hz": sample_rate_hz,
+        "audio_format": "pcm_s16le",
+        "format": args.format,
+        "encoding": args.encoding,
+        "pacing": "asap" if args.asap else "realtime",
+        "rotation_order": args.rotation_order,
+        "coordinates": args.coordinates,
+        "duration_s": args.duration,
+    }
+    if args.token:
+        message["token"] = args.token
+    return message
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.wav is not None:
+        pcm, rate = read_wav_pcm16(args.wav)
+        words = read_words_tsv(args.words) if args.words else []
+        inputs = speech_inputs(pcm, rate, words, args.chunk_ms, realtime=not args.asap)
+        start = start_message(args, "speech", rate)
+    else:
+        inputs = clip_inputs(args.play, loop_last=args.loop)
+        start = start_message(args, "clip")
+        if not args.play and args.duration is None:
+            print("client: give --wav, --play CLIP or --duration", file=sys.stderr)
+            return 2
+    recorder = Recorder(args.record, args.url) if args.record else None
+    try:
+        result = asyncio.run(run_session(args.url, start, inputs, recorder))
+    except SessionRefused as refusal:
+        print(f"client: server refused the session: {refusal}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+    if args.bvh is not None and result.frames:
+        write_bvh(args.bvh, frames_to_bvh(result.ready, result.frames))
+    stats = summary(result)
+    text = json.dumps(stats, indent=2)
+    print(text)
+    if args.stats_json:
+        args.stats_json.write_text(text + "\n")
+    return 0 if result.end is not None and not result.errors else 1

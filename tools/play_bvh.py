@@ -1,0 +1,87 @@
+"""``gesturestream play-bvh FILE``: stream a BVH at its frame rate to a UDP JSONLiveLink
+endpoint (Epic's plugin) and/or to WebSocket watchers — the thesis's mocap-driven path."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from pathlib import Path
+from typing import Any
+
+from models.bvh import BvhError, read_bvh
+from models.clips import nominal_fps
+from protocol.messages import Ready
+from server.framer import Framer
+from tools.broadcast import WATCHER_QUEUE_FRAMES, Broadcaster
+
+
+def parse_host_port(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def bvh_broadcast_material(path: Path, subject: str, coordinates: str) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The ``ready`` message and livelink frames for a BVH file."""
+    motion = read_bvh(path)
+    framer = Framer(motion.skeleton, "livelink", "xyzw", coordinates)
+    fps = nominal_fps(motion.frame_time_s)
+    translations, rotations = motion.local_translations(), motion.local_rotations()
+    frames = [framer.frame(n, n / fps, translations[n], rotations[n]).to_wire() for n in range(motion.frame_count)]
+    ready = Ready(
+        session_id=f"play-bvh:{path.name}",
+        fps=fps,
+        subject=subject,
+        source="clip",
+        format="livelink",
+        encoding="json",
+        pacing="realtime",
+        conventions=framer.conventions_description(),
+        skeleton=framer.skeleton_description(),
+        clips=({"name": path.stem, "frames": motion.frame_count, "duration_s": round(motion.frame_count / fps, 6)},),
+        send_queue_frames=WATCHER_QUEUE_FRAMES,
+        duration_s=None,
+    ).to_wire()
+    return ready, frames
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", type=Path, help="BVH file")
+    parser.add_argument("--udp", type=parse_host_port, metavar="HOST:PORT", help="send JSONLiveLink datagrams here")
+    parser.add_argument("--ws-port", type=int, default=None, help="serve WebSocket watchers on this port")
+    parser.add_argument("--host", default="127.0.0.1", help="WebSocket bind address")
+    parser.add_argument("--subject", default="gesturestream")
+    parser.add_argument("--coordinates", default="unreal", choices=["authored", "unreal", "unity"])
+    parser.add_argument("--loop", action="store_true", help="loop until interrupted")
+
+
+async def _play(args: argparse.Namespace) -> None:
+    ready, frames = bvh_broadcast_material(args.file, args.subject, args.coordinates)
+    broadcaster = Broadcaster(ready, frames, loop=args.loop)
+    if args.udp:
+        await broadcaster.open_udp(*args.udp)
+    if args.ws_port is not None:
+        port = await broadcaster.open_websocket(args.host, args.ws_port)
+        print(f"play-bvh: websocket watchers on ws://{args.host}:{port}/", flush=True)
+    try:
+        await broadcaster.play()
+        await asyncio.sleep(0.2)  # let watchers flush the end message
+    finally:
+        await broadcaster.close()
+    print(f"play-bvh: {broadcaster.frames_played} frames, {broadcaster.datagrams_sent} datagrams", flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.udp and args.ws_port is None:
+        print("play-bvh: give --udp HOST:PORT and/or --ws-port PORT", file=sys.stderr)
+        return 2
+    try:
+        asyncio.run(_play(args))
+    except (BvhError, OSError) as error:
+        print(f"play-bvh: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+    return 0

@@ -1,0 +1,138 @@
+"""``gesturestream replay REC``: re-send a recording's inputs to a server with their
+original timing (or as fast as possible) and compare the frames with the recorded
+ones; or play the recorded frames to a consumer (UDP JSONLiveLink, WebSocket
+watchers) with no server and no model at all."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tools.broadcast import Broadcaster
+from tools.client import Inputs, SessionRefused, SessionResult, run_session
+from tools.frames import frame_arrays
+from tools.play_bvh import parse_host_port
+from tools.recording import Event, read_recording
+from tools.wire import ClientConnection
+
+
+@dataclass(frozen=True)
+class Comparison:
+    recorded_frames: int
+    replayed_frames: int
+    identical_frames: int
+    max_location_diff: float
+    max_rotation_diff: float
+
+    @property
+    def identical(self) -> bool:
+        return self.recorded_frames == self.replayed_frames == self.identical_frames
+
+
+@dataclass(frozen=True)
+class RecordedSession:
+    start: dict[str, Any]
+    inputs: list[Event]  # after start
+    ready: dict[str, Any]
+    ready_t_s: float  # when ready arrived: the inputs' timing is taken from here
+    frames: list[dict[str, Any]]
+
+
+def recorded_session(events: list[Event]) -> RecordedSession:
+    inputs = [e for e in events if e.direction == "in"]
+    if not inputs or inputs[0].message is None or inputs[0].message.get("type") != "start":
+        raise ValueError("the recording does not begin with a start message")
+    outputs = [e for e in events if e.direction == "out" and e.message is not None]
+    ready = next((e for e in outputs if e.message and e.message.get("type") == "ready"), None)
+    if ready is None or ready.message is None:
+        raise ValueError("the recording has no ready message")
+    frames = [e.message for e in outputs if e.message and e.message.get("type") == "frame"]
+    return RecordedSession(inputs[0].message, inputs[1:], ready.message, ready.t_s, frames)
+
+
+def replay_inputs(recorded: RecordedSession, asap: bool) -> Inputs:
+    """Each input sent at its recorded time after ready (or at once with ``asap``)."""
+
+    async def send(connection: ClientConnection, ready: dict[str, Any]) -> None:
+        origin = time.monotonic()
+        for event in recorded.inputs:
+            if not asap:
+                delay = origin + (event.t_s - recorded.ready_t_s) - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+            if event.audio is not None:
+                await connection.send_audio(event.audio)
+            elif event.message is not None:
+                await connection.send(event.message)
+
+    return send
+
+
+def compare_frames(recorded: list[dict[str, Any]], recorded_ready: dict[str, Any], replayed: SessionResult) -> Comparison:
+    identical = sum(1 for a, b in zip(recorded, replayed.frames, strict=False) if a == b)
+    max_location = max_rotation = 0.0
+    for a, b in zip(recorded, replayed.frames, strict=False):
+        location_a, rotation_a = frame_arrays(a, recorded_ready)
+        location_b, rotation_b = frame_arrays(b, replayed.ready)
+        max_location = max(max_location, float(np.abs(location_a - location_b).max()))
+        # q and -q are one rotation.
+        dot = np.abs(np.sum(rotation_a * rotation_b, axis=-1))
+        max_rotation = max(max_rotation, float(np.degrees(2 * np.arccos(np.clip(dot, -1, 1))).max()))
+    return Comparison(len(recorded), len(replayed.frames), identical, max_location, max_rotation)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, help="a session recording (gesturestream client --record)")
+    parser.add_argument("--url", help="re-send the inputs to this server and compare the frames")
+    parser.add_argument("--asap", action="store_true", help="re-send inputs without the original timing")
+    parser.add_argument(
+        "--udp", type=parse_host_port, metavar="HOST:PORT", help="play the recorded frames as JSONLiveLink datagrams"
+    )
+    parser.add_argument("--ws-port", type=int, default=None, help="play the recorded frames to WebSocket watchers on this port")
+    parser.add_argument("--host", default="127.0.0.1", help="WebSocket bind address for --ws-port")
+
+
+async def _play_recorded(ready: dict[str, Any], frames: list[dict[str, Any]], args: argparse.Namespace) -> None:
+    broadcaster = Broadcaster(ready, frames)
+    if args.udp:
+        await broadcaster.open_udp(*args.udp)
+    if args.ws_port is not None:
+        port = await broadcaster.open_websocket(args.host, args.ws_port)
+        print(f"replay: websocket watchers on ws://{args.host}:{port}/", flush=True)
+    try:
+        await broadcaster.play()
+        await asyncio.sleep(0.2)
+    finally:
+        await broadcaster.close()
+    print(f"replay: played {broadcaster.frames_played} recorded frames", flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    _, events = read_recording(args.recording)
+    recorded = recorded_session(events)
+    ready, frames = recorded.ready, recorded.frames
+    if args.url:
+        try:
+            result = asyncio.run(run_session(args.url, recorded.start, replay_inputs(recorded, args.asap)))
+        except SessionRefused as refusal:
+            print(f"replay: server refused the session: {refusal}", file=sys.stderr)
+            return 1
+        comparison = compare_frames(frames, ready, result)
+        print(json.dumps({**comparison.__dict__, "identical": comparison.identical}, indent=2))
+        return 0 if comparison.identical else 1
+    if args.udp or args.ws_port is not None:
+        if not frames:
+            print("replay: the recording has no frames", file=sys.stderr)
+            return 1
+        asyncio.run(_play_recorded(ready, frames, args))
+        return 0
+    print("replay: give --url, --udp or --ws-port", file=sys.stderr)
+    return 2

@@ -206,9 +206,20 @@ def _number(obj: dict[str, Any], key: str, default: float | None, kind: str, min
     return float(value)
 
 
+def _as_integer(value: object) -> int | None:
+    """JSON has one number type: 16000.0 is the integer 16000, as JSON Schema says too."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return None
+
+
 def _integer(obj: dict[str, Any], key: str, default: int | None, kind: str) -> int:
-    value = obj.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int):
+    value = _as_integer(obj.get(key, default))
+    if value is None:
         raise _invalid(f"{kind}.{key} must be an integer")
     return value
 
@@ -235,8 +246,8 @@ def _parse_start(obj: dict[str, Any]) -> Start:
     subject = _string(obj, "subject", Start.subject, "start", MAX_SUBJECT_CHARS)
     if not subject.isascii() or not subject.isprintable():
         raise _invalid("start.subject must be printable ASCII (LiveLink reads names as ASCII)")
-    speaker = obj.get("speaker")
-    if speaker is not None and (isinstance(speaker, bool) or not isinstance(speaker, int) or speaker < 0):
+    speaker = None if obj.get("speaker") is None else _as_integer(obj["speaker"])
+    if obj.get("speaker") is not None and (speaker is None or speaker < 0):
         raise _invalid("start.speaker must be a non-negative integer or null")
     sample_rate_hz = _integer(obj, "sample_rate_hz", Start.sample_rate_hz, "start")
     if sample_rate_hz not in SAMPLE_RATES_HZ:

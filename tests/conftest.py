@@ -20,3 +20,25 @@ def scaled(seconds: float) -> float:
 @pytest.fixture
 def bandai_clip() -> Path:
     return BUNDLED_CLIP_DIR / "bye.bvh"
+
+
+@pytest.fixture
+async def server():
+    """A real server on ephemeral ports (WebSocket + TCP) over the bundled clips."""
+    from server.app import GestureServer
+    from server.config import ServerConfig
+
+    instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0))
+    await instance.start()
+    yield instance
+    await instance.stop()
+
+
+@pytest.fixture
+def ws_url(server) -> str:
+    return f"ws://127.0.0.1:{server.ws_port}/"
+
+
+@pytest.fixture
+def tcp_url(server) -> str:
+    return f"tcp://127.0.0.1:{server.tcp_port}"

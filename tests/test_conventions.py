@@ -1,0 +1,40 @@
+"""Coordinate conventions: a change of basis applied to local transforms must equal the
+same change applied to the global pose (the whole skeleton moves rigidly)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from models.bvh import read_bvh
+from models.conventions import CONVENTIONS
+from models.skeleton import forward_kinematics
+
+
+@pytest.mark.parametrize("name", ["authored", "unreal", "unity"])
+def test_converted_local_pose_gives_converted_global_pose(name, bandai_clip):
+    convention = CONVENTIONS[name]
+    motion = read_bvh(bandai_clip)
+    translations, rotations = motion.local_translations(), motion.local_rotations()
+    positions, _ = forward_kinematics(motion.skeleton.parents, translations, rotations)
+    converted_positions, _ = forward_kinematics(
+        motion.skeleton.parents, convention.convert_locations(translations), convention.convert_rotations(rotations)
+    )
+    np.testing.assert_allclose(converted_positions, convention.convert_locations(positions), atol=1e-9)
+
+
+def test_rotation_conjugation_matches_scipy():
+    rotations = Rotation.random(100, random_state=1)
+    for convention in CONVENTIONS.values():
+        expected = convention.basis @ rotations.as_matrix() @ convention.basis.T
+        ours = Rotation.from_quat(convention.convert_rotations(rotations.as_quat())).as_matrix()
+        np.testing.assert_allclose(ours, expected, atol=1e-12)
+
+
+def test_axes_units_and_handedness():
+    up = np.array([0.0, 100.0, 0.0])  # one metre up, authored (cm, Y up)
+    np.testing.assert_allclose(CONVENTIONS["unreal"].convert_locations(up), [0, 0, 100])
+    np.testing.assert_allclose(CONVENTIONS["unity"].convert_locations(up), [0, 1, 0])
+    assert np.linalg.det(CONVENTIONS["unreal"].basis) == -1
+    assert np.linalg.det(CONVENTIONS["unity"].basis) == -1
+    assert CONVENTIONS["unreal"].describe() == {"coordinates": "unreal", "units": "cm", "up_axis": "Z", "handedness": "left"}
+    assert CONVENTIONS["unity"].describe()["units"] == "m"

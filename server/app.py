@@ -6,6 +6,7 @@ import asyncio
 import json
 import logging
 import signal
+import socket
 import ssl
 from http import HTTPStatus
 
@@ -18,6 +19,7 @@ from models.clips import BUNDLED_CLIP_DIR, ClipLibrary
 from server.config import ServerConfig
 from server.connection import TcpTransport, WebSocketTransport, serve_connection
 from server.metrics import Metrics
+from server.session import Session
 from server.udp import UdpSender
 
 log = logging.getLogger(__name__)
@@ -31,6 +33,7 @@ class GestureServer:
         self.stopping = asyncio.Event()
         self.udp: UdpSender | None = None
         self._sessions_held = 0
+        self.sessions: dict[str, Session] = {}  # live sessions by id, for inspection
         self._connections: set[asyncio.Task[None]] = set()
         self._tcp_server: asyncio.Server | None = None
         self._ws_server: WebSocketServer | None = None
@@ -90,12 +93,22 @@ class GestureServer:
         self._connections.add(task)
         task.add_done_callback(self._connections.discard)
 
+    def _limit_send_buffer(self, transport: asyncio.BaseTransport) -> None:
+        size = self.config.socket_send_buffer_bytes
+        sock = transport.get_extra_info("socket")
+        if size is not None and sock is not None:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
+        if isinstance(transport, asyncio.WriteTransport):
+            transport.set_write_buffer_limits(high=16_384)
+
     async def _on_tcp(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._track()
+        self._limit_send_buffer(writer.transport)
         await serve_connection(TcpTransport(reader, writer, self.config.max_message_bytes), self)
 
     async def _on_websocket(self, websocket: WebSocketConnection) -> None:
         self._track()
+        self._limit_send_buffer(websocket.transport)
         await serve_connection(WebSocketTransport(websocket), self)
 
     def _process_http(self, connection: WebSocketConnection, request: Request) -> Response | None:

@@ -16,6 +16,10 @@ class ServerConfig:
     max_sessions: int = 64
     max_message_bytes: int = 1 << 20  # one client message, checked before buffering
     send_queue_frames: int = 16  # frames buffered per session before realtime drops
+    # Kernel send buffer per client socket. Small on purpose: a realtime consumer that
+    # falls behind should lose old frames (counted, told) rather than queue seconds of
+    # stale ones in the kernel. Autotuned buffers reach megabytes on loopback.
+    socket_send_buffer_bytes: int | None = 65_536
     control_queue_messages: int = 32  # errors / notices waiting to be written
     start_timeout_s: float = 10.0
     write_timeout_s: float = 10.0  # a client that reads nothing for this long is dropped

@@ -20,7 +20,7 @@ from websockets.exceptions import ConnectionClosed
 
 from protocol.errors import PeerError
 from protocol.framing import Frame, FrameDecoder
-from protocol.messages import ClientMessage, EndMessage, ErrorMessage, FrameMessage, Ready, ServerMessage, Start
+from protocol.messages import ClientMessage, Dropped, EndMessage, ErrorMessage, FrameMessage, Ready, ServerMessage, Start
 from protocol.session import ServerProtocol, State, error_message
 from server.session import Session
 
@@ -113,9 +113,16 @@ async def serve_connection(transport: Transport, server: GestureServer) -> None:
         await transport.close()
 
 
+async def _send(transport: Transport, server: GestureServer, message: ServerMessage) -> None:
+    # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation that
+    # races with the send finishing, and the connection task would never end.
+    async with asyncio.timeout(server.config.write_timeout_s):
+        await transport.send(message)
+
+
 async def _send_error(transport: Transport, server: GestureServer, error: PeerError) -> None:
     server.metrics.errors_total[error.code] += 1
-    await asyncio.wait_for(transport.send(error_message(error)), server.config.write_timeout_s)
+    await _send(transport, server, error_message(error))
 
 
 async def _handshake(transport: Transport, server: GestureServer) -> Start | None:
@@ -180,10 +187,19 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
         send_queue_frames=server.config.send_queue_frames,
         duration_s=start.duration_s,
     )
-    await asyncio.wait_for(transport.send(ready), server.config.write_timeout_s)
+    server.sessions[session_id] = session
+    try:
+        await _send(transport, server, ready)
+        await _stream(transport, server, session)
+    finally:
+        del server.sessions[session_id]
+
+
+async def _stream(transport: Transport, server: GestureServer, session: Session) -> None:
+    session_id = session.session_id
     server.metrics.sessions_started_total += 1
     server.metrics.sessions_active += 1
-    log.info("session %s started for %s: %s", session_id, transport.peer, start)
+    log.info("session %s started for %s: %s", session_id, transport.peer, session.start)
     reader = asyncio.ensure_future(_read_loop(transport, session, server))
     producer = asyncio.ensure_future(session.produce())
     writer = asyncio.ensure_future(_write_loop(transport, session, server))
@@ -212,7 +228,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         server.metrics.sessions_active -= 1
-        server.metrics.frames_dropped_total += session.queue.dropped_total
+        server.metrics.frames_dropped_total += session.queue.unreported_dropped
         log.info("session %s ended: %d frames, %d dropped", session_id, session.frames_made, session.queue.dropped_total)
 
 
@@ -221,7 +237,10 @@ async def _read_loop(transport: Transport, session: Session, server: GestureServ
     session with ``end`` (or a fatal error ended it) before closing, False if it vanished."""
     while True:
         try:
-            message = await transport.receive()
+            try:
+                message = await transport.receive()
+            except ConnectionError:
+                message = None  # reset by the peer: the same as a close
             if message is None:
                 return transport.protocol.state is not State.STREAMING
             session.handle(message)
@@ -241,8 +260,10 @@ async def _read_loop(transport: Transport, session: Session, server: GestureServ
 async def _write_loop(transport: Transport, session: Session, server: GestureServer) -> None:
     while True:
         message = await session.queue.get()
-        await asyncio.wait_for(transport.send(message), server.config.write_timeout_s)
+        await _send(transport, server, message)
         if isinstance(message, FrameMessage):
             server.metrics.frames_sent_total += 1
+        elif isinstance(message, Dropped):
+            server.metrics.frames_dropped_total += message.count
         elif isinstance(message, EndMessage) or (isinstance(message, ErrorMessage) and message.fatal):
             return

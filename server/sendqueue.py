@@ -29,6 +29,11 @@ class SendQueue:
         self._frame_room = asyncio.Event()
         self._control_room = asyncio.Event()
 
+    @property
+    def unreported_dropped(self) -> int:
+        """Frames dropped since the last ``dropped`` notice went out."""
+        return self._pending_dropped
+
     def __len__(self) -> int:
         return len(self._frames) + len(self._control)
 

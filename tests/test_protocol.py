@@ -273,9 +273,9 @@ def test_fuzz_only_peer_errors_escape():
             if seed:
                 seed[rng.integers(len(seed))] = rng.integers(256)
         protocol = started("speech") if rng.random() < 0.5 else ServerProtocol()
-        for feed in (protocol.receive_binary, lambda b: protocol.receive_text(b.decode("utf-8", "replace"))):
+        for feed, payload in ((protocol.receive_binary, bytes(seed)), (protocol.receive_text, seed.decode("utf-8", "replace"))):
             try:
-                feed(bytes(seed))
+                feed(payload)  # type: ignore[operator]
             except PeerError as error:
                 assert error.code in ERROR_CODES
         decoder = FrameDecoder(4096)

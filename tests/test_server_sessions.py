@@ -77,7 +77,7 @@ async def test_every_format_and_convention_carries_the_same_pose(ws_url):
     reference = poses[("livelink", "xyzw")]
     for key, frames in poses.items():
         assert len(frames) == len(reference) == 30, key
-        for (loc, rot), (ref_loc, ref_rot) in zip(frames, reference):
+        for (loc, rot), (ref_loc, ref_rot) in zip(frames, reference, strict=True):
             np.testing.assert_allclose(loc, ref_loc, atol=1e-6)
             np.testing.assert_allclose(quat_to_matrix(rot), quat_to_matrix(ref_rot), atol=1e-5)
 

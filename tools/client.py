@@ -97,9 +97,10 @@ async def run_session(
 # ------------------------------------------------------------ inputs
 
 
-def clip_inputs(plays: list[str], loop_last: bool = False, blend_s: float = 0.3) -> Inputs:
+def clip_inputs(plays: list[str], loop_last: bool = False, blend_s: float = 0.3, send_end: bool = True) -> Inputs:
     """Play the clips one after another, each scheduled with ``at_s`` from the clip
-    lengths in ``ready`` (so the result does not depend on network timing), then end."""
+    lengths in ``ready`` (so the result does not depend on network timing), then end
+    (unless the last loops, or ``send_end`` is off because a duration ends the session)."""
 
     async def send(connection: ClientConnection, ready: dict[str, Any]) -> None:
         lengths = {clip["name"]: clip["duration_s"] for clip in ready["clips"]}
@@ -110,7 +111,7 @@ def clip_inputs(plays: list[str], loop_last: bool = False, blend_s: float = 0.3)
                 {"type": "play", "clip": name, "loop": loop_last and last, "blend_s": blend_s, "at_s": round(at_s, 6)}
             )
             at_s += lengths.get(name, 0.0)
-        if not loop_last:
+        if send_end and not loop_last:
             await connection.send({"type": "end"})
 
     return send
@@ -256,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
         inputs = speech_inputs(pcm, rate, words, args.chunk_ms, realtime=not args.asap)
         start = start_message(args, "speech", rate)
     else:
-        inputs = clip_inputs(args.play, loop_last=args.loop)
+        inputs = clip_inputs(args.play, loop_last=args.loop, send_end=args.duration is None)
         start = start_message(args, "clip")
         if not args.play and args.duration is None:
             print("client: give --wav, --play CLIP or --duration", file=sys.stderr)

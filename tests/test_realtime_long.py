@@ -1,0 +1,65 @@
+"""Pacing over minutes, and a real process stopped by SIGTERM."""
+
+import asyncio
+import json
+import os
+import signal
+import sys
+import time
+
+import websockets
+
+from tests.conftest import scaled
+from tools.client import clip_inputs, run_session, timing_stats
+
+START = {"type": "start", "version": 1}
+
+
+async def test_two_minute_realtime_session_is_exact_and_on_time(ws_url):
+    duration_s, fps = 120.0, 30.0
+    result = await run_session(
+        ws_url, {**START, "duration_s": duration_s}, clip_inputs(["wave_both_hands", "bye", "call"], loop_last=True)
+    )
+    expected_frames = int(duration_s * fps)
+    assert len(result.frames) == expected_frames
+    assert result.end == {"type": "end", "frames": expected_frames, "dropped": 0, "reason": "complete"}
+    assert [f["seq"] for f in result.frames] == list(range(expected_frames))
+    # Frame n is due at session start + n/fps. The session starts as ready is sent; we
+    # see ready at result.arrivals_s[0] - ready_to_first_frame_s (frame 0 is due at once).
+    started_at = result.arrivals_s[0] - result.ready_to_first_frame_s
+    last_due = started_at + (expected_frames - 1) / fps
+    lateness_s = result.arrivals_s[-1] - last_due
+    assert -0.005 < lateness_s < 1 / fps, f"last frame {1000 * lateness_s:.1f} ms from its due time"
+    stats = timing_stats(result.arrivals_s, fps)
+    assert stats["lateness_ms_p99"] < 1000 / fps
+
+
+async def test_sigterm_ends_sessions_with_end_and_exits_cleanly():
+    process = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    try:
+        line = (await asyncio.wait_for(process.stdout.readline(), scaled(20))).decode()
+        assert "websocket on" in line, line
+        port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
+        async with websockets.connect(f"ws://127.0.0.1:{port}/") as ws:
+            await ws.send(json.dumps({**START, "subject": "Term"}))
+            assert json.loads(await ws.recv())["type"] == "ready"
+            await ws.send(json.dumps({"type": "play", "clip": "call", "loop": True}))
+            for _ in range(5):
+                assert json.loads(await ws.recv())["type"] == "frame"
+            signalled_at = time.monotonic()
+            process.send_signal(signal.SIGTERM)
+            last = None
+            async for message in ws:
+                last = json.loads(message)
+            assert last is not None and last["type"] == "end" and last["reason"] == "shutdown"
+        code = await asyncio.wait_for(process.wait(), scaled(10))
+        assert code == 0
+        assert time.monotonic() - signalled_at < 5
+    finally:
+        if process.returncode is None:
+            process.kill()
+            await process.wait()

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from models.bvh import BvhError, read_bvh
-from models.rotations import FloatArray, slerp
+from models.rotations import FloatArray, quat_conjugate, quat_identity, quat_multiply, slerp
 from models.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -102,57 +102,42 @@ def smoothstep(x: float) -> float:
     return x * x * (3.0 - 2.0 * x)
 
 
-@dataclass
-class _Layer:
-    """A clip playing from a frame, or (clip None) a held pose."""
-
-    clip: Clip | None
-    frame: int
-    held_translations: FloatArray
-    held_rotations: FloatArray
-
-    def pose(self) -> tuple[FloatArray, FloatArray]:
-        if self.clip is None:
-            return self.held_translations, self.held_rotations
-        index = min(self.frame, self.clip.frame_count - 1)
-        return self.clip.translations[index], self.clip.rotations[index]
-
-
 class ClipPlayer:
     """Per-session clip playback; ``next_pose()`` advances one frame.
 
-    ``play`` cross-fades from the pose showing now (mid-blend included) to the new clip
-    over ``blend_s``, Slerp per joint with a smoothstep weight. A clip that ends blends
-    back to the rest pose (or, looping, into its own start) over the same time, so
-    there is never a pop.
+    Transitions use offset blending: at a change, the difference between the pose shown
+    now and the new motion's first pose becomes a per-joint offset (a rotation, Slerp'd
+    to identity, and a translation, faded linearly) that decays over ``blend_s`` with a
+    smoothstep, while the new motion plays with its own velocity. So the pose never
+    jumps and the motion never freezes; a loop whose ends nearly meet wraps seamlessly.
+    ``play`` starts a clip now; a one-shot clip ends by blending into the rest pose,
+    and a looping clip into its own start.
     """
 
     def __init__(self, library: ClipLibrary, default_blend_s: float = 0.3) -> None:
         self.library = library
         self.default_blend_s = default_blend_s
-        self._current = self._rest_layer()
-        self._previous: _Layer | None = None
+        self._clip: Clip | None = None  # None: the rest pose
+        self._frame = 0
         self._loop = False
         self._blend_s = default_blend_s
-        self._blend_frames = 0
+        self._offset: tuple[FloatArray, FloatArray] | None = None  # (translations, rotations)
+        self._blend_frames = 1
         self._blend_elapsed = 0
-
-    def _rest_layer(self) -> _Layer:
-        return _Layer(None, 0, self.library.rest_translations, self.library.rest_rotations)
 
     @property
     def playing(self) -> str | None:
         """Name of the clip now playing, None when holding the rest pose."""
-        return self._current.clip.name if self._current.clip is not None else None
+        return self._clip.name if self._clip is not None else None
 
     @property
     def looping(self) -> bool:
-        return self._loop and self._current.clip is not None
+        return self._loop and self._clip is not None
 
     @property
     def settled(self) -> bool:
         """Nothing plays and no blend is in progress."""
-        return self._current.clip is None and self._previous is None
+        return self._clip is None and self._offset is None
 
     def play(self, name: str, loop: bool = False, blend_s: float | None = None) -> None:
         clip = self.library.clips.get(name)
@@ -160,44 +145,47 @@ class ClipPlayer:
             raise UnknownClip(name)
         self._loop = loop
         self._blend_s = self.default_blend_s if blend_s is None else blend_s
-        self._start_blend(_Layer(clip, 0, clip.translations[0], clip.rotations[0]))
+        self._transition(clip)
 
-    def _start_blend(self, layer: _Layer) -> None:
-        translations, rotations = self._blended_pose()
-        # Freeze what shows now, so a blend started mid-blend does not jump.
-        self._previous = _Layer(None, 0, translations.copy(), rotations.copy())
-        self._current = layer
+    def _base_pose(self) -> tuple[FloatArray, FloatArray]:
+        if self._clip is None:
+            return self.library.rest_translations, self.library.rest_rotations
+        return self._clip.translations[self._frame], self._clip.rotations[self._frame]
+
+    def _shown_pose(self) -> tuple[FloatArray, FloatArray]:
+        translations, rotations = self._base_pose()
+        if self._offset is None:
+            return translations, rotations
+        remaining = 1.0 - smoothstep(self._blend_elapsed / self._blend_frames)
+        offset_translations, offset_rotations = self._offset
+        joint_count = rotations.shape[0]
+        decayed = slerp(quat_identity((joint_count,)), offset_rotations, np.full(joint_count, remaining))
+        return translations + remaining * offset_translations, quat_multiply(decayed, rotations)
+
+    def _transition(self, clip: Clip | None) -> None:
+        shown_translations, shown_rotations = self._shown_pose()
+        self._clip, self._frame = clip, 0
+        start_translations, start_rotations = self._base_pose()
+        self._offset = (
+            shown_translations - start_translations,
+            quat_multiply(shown_rotations, quat_conjugate(start_rotations)),
+        )
         self._blend_frames = max(1, round(self._blend_s * self.library.fps))
         self._blend_elapsed = 0
 
-    def _blended_pose(self) -> tuple[FloatArray, FloatArray]:
-        translations, rotations = self._current.pose()
-        if self._previous is None:
-            return translations, rotations
-        weight = smoothstep(self._blend_elapsed / self._blend_frames)
-        from_translations, from_rotations = self._previous.pose()
-        return (
-            from_translations + weight * (translations - from_translations),
-            slerp(from_rotations, rotations, np.full(rotations.shape[0], weight)),
-        )
-
     def next_pose(self) -> tuple[FloatArray, FloatArray]:
-        pose = self._blended_pose()
+        pose = self._shown_pose()
         self._advance()
         return pose
 
     def _advance(self) -> None:
-        if self._previous is not None:
+        if self._offset is not None:
             self._blend_elapsed += 1
             if self._blend_elapsed >= self._blend_frames:
-                self._previous = None
-        clip = self._current.clip
-        if clip is None:
+                self._offset = None
+        if self._clip is None:
             return
-        self._current.frame += 1
-        if self._current.frame >= clip.frame_count:
-            self._current.frame = clip.frame_count - 1
-            if self._loop:
-                self._start_blend(_Layer(clip, 0, clip.translations[0], clip.rotations[0]))
-            else:
-                self._start_blend(self._rest_layer())
+        self._frame += 1
+        if self._frame >= self._clip.frame_count:
+            self._frame = self._clip.frame_count - 1
+            self._transition(self._clip if self._loop else None)

@@ -2,6 +2,7 @@
 play-bvh tools end to end on real sockets."""
 
 import asyncio
+import itertools
 import json
 import socket
 from pathlib import Path
@@ -79,7 +80,7 @@ async def test_udp_frames_are_epics_datagrams_for_every_session():
         subject, bones = parse_like_jsonlivelink(datagram)
         by_subject.setdefault(subject, []).append(bones)
     assert sorted(by_subject) == ["Alice", "Bob"]
-    for subject, frames in by_subject.items():
+    for frames in by_subject.values():
         assert len(frames) == 30
         bone_lists = {tuple((b["Name"], b["Parent"]) for b in bones) for bones in frames}
         assert len(bone_lists) == 1  # stable bone list: the plugin reads it only once
@@ -120,7 +121,7 @@ async def test_recorded_session_replays_to_identical_frames(tmp_path, server, ws
     header, events = read_recording(path)
     assert header["format"] == "gesturestream-recording" and header["version"] == 1
     assert [e.direction for e in events[:2]] == ["in", "out"] and events[0].message["type"] == "start"
-    assert all(b.t_s >= a.t_s for a, b in zip(events, events[1:], strict=False))
+    assert all(b.t_s >= a.t_s for a, b in itertools.pairwise(events))
     recorded = recorded_session(events)
     assert len(recorded.frames) == len(original.frames) > 100
     # With the original timing over WebSocket, as fast as possible over TCP.

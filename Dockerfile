@@ -1,0 +1,21 @@
+# gesturestream server image: non-root, stops cleanly on SIGTERM (sessions get `end`).
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+WORKDIR /app
+COPY pyproject.toml README.md LICENSE ./
+COPY protocol ./protocol
+COPY models ./models
+COPY server ./server
+COPY tools ./tools
+RUN pip install . && useradd --create-home --uid 10001 gesturestream
+USER gesturestream
+
+# WebSocket + HTTP (/healthz, /metrics) and TCP.
+EXPOSE 8765 8766
+HEALTHCHECK --interval=10s --timeout=3s CMD python -c "import urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8765/healthz').status != 200)"
+STOPSIGNAL SIGTERM
+# Inside a container the server must bind all interfaces to be reachable; publish the
+# ports deliberately (docker run -p 127.0.0.1:8765:8765 ...).
+ENTRYPOINT ["gesturestream"]
+CMD ["serve", "--host", "0.0.0.0"]

@@ -231,3 +231,19 @@ def test_bundled_clips_have_their_attribution():
     for clip in BUNDLED_CLIP_DIR.glob("*.bvh"):
         assert f"`{clip.stem}`" in readme
     assert Path(BUNDLED_CLIP_DIR / "LICENSE-CC-BY-NC-4.0.txt").exists()
+
+
+def test_render_draws_a_strip(tmp_path):
+    out = tmp_path / "strip.png"
+    assert main(["render", str(BUNDLED_CLIP_DIR / "bow.bvh"), "-o", str(out), "--panels", "4"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+
+    pixels = matplotlib.image.imread(out)
+    ink = (pixels[..., :3].sum(axis=-1) < 1.5) & (pixels[..., 2] > pixels[..., 0])  # the bones' dark blue
+    height, width = ink.shape
+    # Every panel, in both rows (front and side views), has a figure drawn in it.
+    for row in range(2):
+        for panel in range(4):
+            cell = ink[row * height // 2 : (row + 1) * height // 2, panel * width // 4 : (panel + 1) * width // 4]
+            assert cell.sum() > 200

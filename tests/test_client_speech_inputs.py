@@ -1,0 +1,47 @@
+"""The client's speech inputs: wav and GENEA TSV readers, and the server's clear
+refusal while no speech model is loaded."""
+
+import asyncio
+import wave
+
+import numpy as np
+
+from tools.cli import main
+from tools.client import read_wav_pcm16, read_words_tsv
+
+
+def write_wav(path, samples: np.ndarray, rate: int, channels: int) -> None:
+    with wave.open(str(path), "wb") as writer:
+        writer.setnchannels(channels)
+        writer.setsampwidth(2)
+        writer.setframerate(rate)
+        writer.writeframes(samples.astype("<i2").tobytes())
+
+
+def test_wav_reader_mixes_stereo_to_mono(tmp_path):
+    left = np.full(1600, 1000, dtype=np.int16)
+    right = np.full(1600, 3000, dtype=np.int16)
+    write_wav(tmp_path / "s.wav", np.stack([left, right], axis=1).ravel(), 16000, 2)
+    pcm, rate = read_wav_pcm16(tmp_path / "s.wav")
+    assert rate == 16000
+    samples = np.frombuffer(pcm, dtype="<i2")
+    assert samples.shape == (1600,) and np.all(samples == 2000)
+
+
+def test_genea_tsv_reader(tmp_path):
+    (tmp_path / "w.tsv").write_text("0.10\t0.42\thello\n\n0.50\t0.91\tworld\n")
+    assert read_words_tsv(tmp_path / "w.tsv") == [
+        {"word": "hello", "start_s": 0.10, "end_s": 0.42},
+        {"word": "world", "start_s": 0.50, "end_s": 0.91},
+    ]
+
+
+async def test_speech_session_is_refused_clearly_until_the_model_ships(tmp_path, ws_url, capsys):
+    tone = (3000 * np.sin(2 * np.pi * 220 * np.arange(8000) / 16000)).astype(np.int16)
+    write_wav(tmp_path / "t.wav", tone, 16000, 1)
+    (tmp_path / "t.tsv").write_text("0.1\t0.3\thi\n")
+    code = await asyncio.to_thread(
+        main, ["client", "--url", ws_url, "--wav", str(tmp_path / "t.wav"), "--words", str(tmp_path / "t.tsv"), "--speaker", "2"]
+    )
+    assert code == 1
+    assert "source_unavailable" in capsys.readouterr().err

@@ -12,7 +12,7 @@ from server.app import GestureServer
 from server.config import ServerConfig
 
 
-def _host_port(text: str) -> tuple[str, int]:
+def parse_host_port(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
     if not host or not port.isdigit():
         raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
@@ -28,7 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=defaults.host, help="bind address (default: localhost only)")
     parser.add_argument("--ws-port", type=_port_or_off, default=defaults.ws_port, help="WebSocket + HTTP port, or 'off'")
     parser.add_argument("--tcp-port", type=_port_or_off, default=defaults.tcp_port, help="TCP port, or 'off'")
-    parser.add_argument("--udp-target", type=_host_port, metavar="HOST:PORT", help="also send every frame as JSONLiveLink UDP")
+    parser.add_argument(
+        "--udp-target", type=parse_host_port, metavar="HOST:PORT", help="also send every frame as JSONLiveLink UDP"
+    )
     parser.add_argument("--udp-coordinates", default=defaults.udp_coordinates, choices=["authored", "unreal", "unity"])
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
     parser.add_argument("--max-message-bytes", type=int, default=defaults.max_message_bytes)

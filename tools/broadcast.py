@@ -107,6 +107,20 @@ class Broadcaster:
         for watcher in self._watchers:
             watcher.offer(end)
 
+    async def play_to(self, udp: tuple[str, int] | None, ws_host: str, ws_port: int | None, label: str) -> None:
+        """Open the requested sinks, play everything, let watchers flush, close."""
+        if udp:
+            await self.open_udp(*udp)
+        if ws_port is not None:
+            port = await self.open_websocket(ws_host, ws_port)
+            print(f"{label}: websocket watchers on ws://{ws_host}:{port}/", flush=True)
+        try:
+            await self.play()
+            await asyncio.sleep(0.2)  # let watchers flush the end message
+        finally:
+            await self.close()
+        print(f"{label}: {self.frames_played} frames, {self.datagrams_sent} datagrams", flush=True)
+
     async def close(self) -> None:
         if self._ws_server is not None:
             self._ws_server.close()

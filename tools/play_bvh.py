@@ -12,15 +12,9 @@ from typing import Any
 from models.bvh import BvhError, read_bvh
 from models.clips import nominal_fps
 from protocol.messages import Ready
+from server.cli import parse_host_port
 from server.framer import Framer
 from tools.broadcast import WATCHER_QUEUE_FRAMES, Broadcaster
-
-
-def parse_host_port(text: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit():
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host, int(port)
 
 
 def bvh_broadcast_material(path: Path, subject: str, coordinates: str) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -59,18 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 async def _play(args: argparse.Namespace) -> None:
     ready, frames = bvh_broadcast_material(args.file, args.subject, args.coordinates)
-    broadcaster = Broadcaster(ready, frames, loop=args.loop)
-    if args.udp:
-        await broadcaster.open_udp(*args.udp)
-    if args.ws_port is not None:
-        port = await broadcaster.open_websocket(args.host, args.ws_port)
-        print(f"play-bvh: websocket watchers on ws://{args.host}:{port}/", flush=True)
-    try:
-        await broadcaster.play()
-        await asyncio.sleep(0.2)  # let watchers flush the end message
-    finally:
-        await broadcaster.close()
-    print(f"play-bvh: {broadcaster.frames_played} frames, {broadcaster.datagrams_sent} datagrams", flush=True)
+    await Broadcaster(ready, frames, loop=args.loop).play_to(args.udp, args.host, args.ws_port, "play-bvh")
 
 
 def run(args: argparse.Namespace) -> int:

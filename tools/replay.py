@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from server.cli import parse_host_port
 from tools.broadcast import Broadcaster
 from tools.client import Inputs, SessionRefused, SessionResult, run_session
 from tools.frames import frame_arrays
-from tools.play_bvh import parse_host_port
 from tools.recording import Event, read_recording
 from tools.wire import ClientConnection
 
@@ -100,21 +100,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="WebSocket bind address for --ws-port")
 
 
-async def _play_recorded(ready: dict[str, Any], frames: list[dict[str, Any]], args: argparse.Namespace) -> None:
-    broadcaster = Broadcaster(ready, frames)
-    if args.udp:
-        await broadcaster.open_udp(*args.udp)
-    if args.ws_port is not None:
-        port = await broadcaster.open_websocket(args.host, args.ws_port)
-        print(f"replay: websocket watchers on ws://{args.host}:{port}/", flush=True)
-    try:
-        await broadcaster.play()
-        await asyncio.sleep(0.2)
-    finally:
-        await broadcaster.close()
-    print(f"replay: played {broadcaster.frames_played} recorded frames", flush=True)
-
-
 def run(args: argparse.Namespace) -> int:
     _, events = read_recording(args.recording)
     recorded = recorded_session(events)
@@ -132,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         if not frames:
             print("replay: the recording has no frames", file=sys.stderr)
             return 1
-        asyncio.run(_play_recorded(ready, frames, args))
+        asyncio.run(Broadcaster(ready, frames).play_to(args.udp, args.host, args.ws_port, "replay"))
         return 0
     print("replay: give --url, --udp or --ws-port", file=sys.stderr)
     return 2

@@ -1,0 +1,201 @@
+"""Streaming audio features: log-mel + prosody (energy, pitch, voicing), identical
+whether the audio arrives whole or in chunks of any size.
+
+Frames are defined in time, not by an integer hop: frame ``k`` is centred on sample
+``round((k + 0.5) * sample_rate_hz / frame_rate_hz)``, and its analysis windows reach
+``window // 2`` samples either side (zeros before the first sample and, at ``finish``,
+after the last). A clip of D seconds has ``floor(D * frame_rate_hz)`` frames. The
+feature store (training) and the server (inference) run this same class, so the model
+sees the same numbers in both.
+
+Per frame, ``(n_mels + 3,)`` float32:
+``[log mel (n_mels), log RMS energy, log F0 in Hz (0 when unvoiced), voicing in [0, 1]]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+Float32Array = NDArray[np.float32]
+LOG_FLOOR = 1e-6
+
+
+@dataclass(frozen=True)
+class AudioFeatureConfig:
+    sample_rate_hz: int = 16_000
+    frame_rate_hz: float = 60.0  # two audio frames per 30 fps motion frame
+    mel_window: int = 512  # 32 ms at 16 kHz
+    n_mels: int = 64
+    fmin_hz: float = 40.0
+    fmax_hz: float = 8_000.0
+    pitch_window: int = 1024  # holds two periods of the lowest pitch
+    pitch_min_hz: float = 60.0
+    pitch_max_hz: float = 500.0
+    yin_threshold: float = 0.15
+
+    @property
+    def feature_dim(self) -> int:
+        return self.n_mels + 3
+
+    @property
+    def reach(self) -> int:
+        """Samples needed either side of a frame centre."""
+        return max(self.mel_window, self.pitch_window) // 2
+
+    def frame_count(self, sample_count: int) -> int:
+        return int(np.floor(sample_count * self.frame_rate_hz / self.sample_rate_hz + 1e-9))
+
+    def centre(self, frame: NDArray[np.int64]) -> NDArray[np.int64]:
+        return np.round((frame + 0.5) * self.sample_rate_hz / self.frame_rate_hz).astype(np.int64)
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+
+class AudioFeatureExtractor:
+    """Per-stream state: the samples still needed and the next frame index.
+
+    ``push(samples)`` returns the frames that became computable; ``finish()`` the rest
+    (right-padded with zeros). Only the sample buffer is state; it never grows beyond
+    one chunk plus two windows.
+    """
+
+    def __init__(self, config: AudioFeatureConfig, mel_basis: Float32Array | None = None) -> None:
+        self.config = config
+        self.mel_basis = mel_filterbank(config) if mel_basis is None else mel_basis
+        self._buffer = np.zeros(config.reach, dtype=np.float32)  # left zero padding
+        self._buffer_start = -config.reach  # absolute index of _buffer[0]
+        self._samples_seen = 0
+        self._next_frame = 0
+        self._finished = False
+
+    @property
+    def frames_done(self) -> int:
+        return self._next_frame
+
+    def push(self, samples: NDArray[np.floating]) -> Float32Array:
+        """Frames whose windows lie within the samples so far."""
+        if self._finished:
+            raise RuntimeError("push after finish")
+        samples = np.asarray(samples, dtype=np.float32).ravel()
+        self._buffer = np.concatenate([self._buffer, samples])
+        self._samples_seen += samples.size
+        return self._compute(available_end=self._samples_seen)
+
+    def finish(self) -> Float32Array:
+        """The remaining frames, their windows padded with zeros past the end."""
+        self._finished = True
+        self._buffer = np.concatenate([self._buffer, np.zeros(2 * self.config.reach, dtype=np.float32)])
+        return self._compute(available_end=None)
+
+    def _compute(self, available_end: int | None) -> Float32Array:
+        config = self.config
+        # A frame below the count for the samples seen so far exists whatever comes next.
+        frames = np.arange(self._next_frame, config.frame_count(self._samples_seen), dtype=np.int64)
+        centres = config.centre(frames)
+        if available_end is not None:
+            ready = centres + config.reach <= available_end
+            frames, centres = frames[ready], centres[ready]
+        if not frames.size:
+            return np.zeros((0, config.feature_dim), dtype=np.float32)
+        features = self._features(centres - self._buffer_start)
+        self._next_frame = int(frames[-1]) + 1
+        # Drop the samples no later frame needs.
+        next_centre = int(config.centre(np.array([self._next_frame]))[0])
+        drop = max(0, next_centre - config.reach - self._buffer_start)
+        self._buffer = self._buffer[drop:]
+        self._buffer_start += drop
+        return features
+
+    def _features(self, centres: NDArray[np.int64]) -> Float32Array:
+        config = self.config
+        half_mel, half_pitch = config.mel_window // 2, config.pitch_window // 2
+        mel_frames = self._buffer[centres[:, None] + np.arange(-half_mel, half_mel)[None, :]]
+        pitch_frames = self._buffer[centres[:, None] + np.arange(-half_pitch, half_pitch)[None, :]]
+        spectrum = np.abs(np.fft.rfft(mel_frames * _hann(config.mel_window), axis=1)) ** 2
+        # einsum, not a BLAS matmul: BLAS blocking depends on the batch size, and the
+        # result must not depend on how the audio was chunked.
+        mel = np.einsum("bf,mf->bm", spectrum.astype(np.float64), self.mel_basis.astype(np.float64), optimize=False)
+        log_mel = np.log(np.maximum(mel, LOG_FLOOR))
+        log_energy = np.log(np.maximum(np.sqrt(np.mean(mel_frames.astype(np.float64) ** 2, axis=1)), LOG_FLOOR))
+        log_f0, voicing = yin(pitch_frames, config)
+        return np.concatenate([log_mel, log_energy[:, None], log_f0[:, None], voicing[:, None]], axis=1).astype(np.float32)
+
+
+def extract_features(samples: NDArray[np.floating], config: AudioFeatureConfig) -> Float32Array:
+    """The whole clip at once (the same code path as streaming)."""
+    extractor = AudioFeatureExtractor(config)
+    return np.concatenate([extractor.push(samples), extractor.finish()], axis=0)
+
+
+def mel_filterbank(config: AudioFeatureConfig) -> Float32Array:
+    import librosa
+
+    return librosa.filters.mel(
+        sr=config.sample_rate_hz, n_fft=config.mel_window, n_mels=config.n_mels, fmin=config.fmin_hz, fmax=config.fmax_hz
+    ).astype(np.float32)
+
+
+_HANN_CACHE: dict[int, Float32Array] = {}
+
+
+def _hann(size: int) -> Float32Array:
+    if size not in _HANN_CACHE:
+        _HANN_CACHE[size] = np.hanning(size + 1)[:-1].astype(np.float32)
+    return _HANN_CACHE[size]
+
+
+def yin(frames: Float32Array, config: AudioFeatureConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """YIN (de Cheveigné and Kawahara, 2002), vectorised over frames ``(B, W)``.
+
+    Returns log F0 in Hz (0 where unvoiced) and voicing = 1 - the cumulative-mean-
+    normalised difference at the chosen lag, clipped to [0, 1].
+    """
+    x = frames.astype(np.float64)
+    batch, window = x.shape
+    tau_min = int(config.sample_rate_hz // config.pitch_max_hz)
+    tau_max = min(int(np.ceil(config.sample_rate_hz / config.pitch_min_hz)), window // 2)
+    span = window - tau_max  # integration length
+    if batch == 0:
+        return np.zeros(0), np.zeros(0)
+    size = 1 << int(np.ceil(np.log2(window + span)))
+    spectrum = np.fft.rfft(x, size, axis=1)
+    head = np.fft.rfft(x[:, :span], size, axis=1)
+    correlation = np.fft.irfft(spectrum * np.conj(head), size, axis=1)[:, : tau_max + 1]
+    squares = np.concatenate([np.zeros((batch, 1)), np.cumsum(x * x, axis=1)], axis=1)
+    lags = np.arange(tau_max + 1)
+    energy_lagged = squares[:, lags + span] - squares[:, lags]
+    difference = np.maximum(energy_lagged[:, :1] + energy_lagged - 2.0 * correlation, 0.0)
+    cumulative = np.cumsum(difference[:, 1:], axis=1)
+    cmnd = np.ones_like(difference)
+    cmnd[:, 1:] = difference[:, 1:] * lags[1:] / np.maximum(cumulative, 1e-12)
+    search = cmnd[:, tau_min : tau_max + 1]
+    below = search < config.yin_threshold
+    # First dip under the threshold, walked down to its local minimum; else the global minimum.
+    first = np.where(below.any(axis=1), below.argmax(axis=1), search.argmin(axis=1))
+    index = first.copy()
+    for _ in range(tau_max):
+        step = (index + 1 < search.shape[1]) & (
+            search[np.arange(batch), np.minimum(index + 1, search.shape[1] - 1)] < search[np.arange(batch), index]
+        )
+        if not step.any():
+            break
+        index = index + step
+    best = search[np.arange(batch), index]
+    tau = (index + tau_min).astype(np.float64)
+    # Parabolic interpolation between neighbours for sub-sample lag.
+    left = cmnd[np.arange(batch), np.maximum(index + tau_min - 1, 1)]
+    right = cmnd[np.arange(batch), np.minimum(index + tau_min + 1, tau_max)]
+    denominator = left - 2 * best + right
+    shift = np.where(
+        np.abs(denominator) > 1e-12, 0.5 * (left - right) / np.where(np.abs(denominator) > 1e-12, denominator, 1.0), 0.0
+    )
+    tau = tau + np.clip(shift, -0.5, 0.5)
+    voicing = np.clip(1.0 - best, 0.0, 1.0)
+    silent = energy_lagged[:, 0] < 1e-8 * span
+    voiced = (best < config.yin_threshold) & ~silent
+    log_f0 = np.where(voiced, np.log(config.sample_rate_hz / tau), 0.0)
+    return log_f0, np.where(silent, 0.0, voicing)

@@ -41,9 +41,8 @@ def build(out_dir: Path, batch_size: int = 256) -> Path:
     path = out_dir / TABLE_FILE
     np.savez_compressed(path, tokens=np.array(tokens), quantised=quantised, scales=scales.astype(np.float32))
     error = np.abs(quantised * scales[:, None] - table).max()
-    print(
-        f"{len(tokens)} tokens x {table.shape[1]} dims -> {path} ({path.stat().st_size / 1e6:.1f} MB), max quantisation error {error:.4f}"
-    )
+    size_mb = path.stat().st_size / 1e6
+    print(f"{len(tokens)} tokens x {table.shape[1]} dims -> {path} ({size_mb:.1f} MB), max quantisation error {error:.4f}")
     return path
 
 

@@ -37,7 +37,8 @@ class BvhMotion:
 
     @property
     def fps(self) -> float:
-        return 1.0 / self.frame_time_s
+        """The whole frame rate the file means (see ``nominal_fps``)."""
+        return nominal_fps(self.frame_time_s)
 
     def _channel_columns(self) -> list[dict[str, int]]:
         columns: list[dict[str, int]] = []
@@ -90,6 +91,13 @@ class BvhMotion:
                     values[:, column] = euler_deg[:, order.index(name[0].upper())]
                 column += 1
         return cls(skeleton=skeleton, frame_time_s=frame_time_s, channel_values=values)
+
+
+def nominal_fps(frame_time_s: float) -> float:
+    """BVH prints 1/30 s as 0.0333333; take the whole rate it means, so pacing and
+    frame counts use exactly 30 fps and not 30.00003."""
+    fps = 1.0 / frame_time_s
+    return float(round(fps)) if abs(fps - round(fps)) < 1e-3 else fps
 
 
 class _Tokens:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.bvh import BvhError, read_bvh
+from models.bvh import BvhError, nominal_fps, read_bvh
 from models.rotations import FloatArray, quat_conjugate, quat_identity, quat_multiply, slerp
 from models.skeleton import Skeleton
 
@@ -88,13 +88,6 @@ class ClipLibrary:
             {"name": name, "frames": clip.frame_count, "duration_s": round(clip.frame_count / self.fps, 6)}
             for name, clip in sorted(self.clips.items())
         )
-
-
-def nominal_fps(frame_time_s: float) -> float:
-    """BVH prints 1/30 s as 0.0333333; take the whole rate it means, so pacing and
-    frame counts use exactly 30 fps and not 30.00003."""
-    fps = 1.0 / frame_time_s
-    return float(round(fps)) if abs(fps - round(fps)) < 1e-3 else fps
 
 
 def smoothstep(x: float) -> float:

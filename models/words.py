@@ -13,6 +13,8 @@ import bisect
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True, order=True)
 class TimedWord:
@@ -53,3 +55,15 @@ class WordTimeline:
     @property
     def words(self) -> tuple[TimedWord, ...]:
         return tuple(self._words)
+
+
+def frame_span(start_s: float, end_s: float, fps: float) -> tuple[int, int]:
+    """Motion frames ``[first, stop)`` a word fills (thesis eq. 4.2/4.3): those whose
+    centre ``(k + 0.5) / fps`` lies in ``[start_s, end_s)``, and at least the frame that
+    holds the word's midpoint, so a very short word is never lost."""
+    first = int(np.ceil(start_s * fps - 0.5))
+    stop = int(np.ceil(end_s * fps - 0.5))
+    if stop <= first:
+        first = int(np.floor(0.5 * (start_s + end_s) * fps))
+        stop = first + 1
+    return max(first, 0), max(stop, 0)

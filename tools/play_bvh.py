@@ -9,8 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from models.bvh import BvhError, read_bvh
-from models.clips import nominal_fps
+from models.bvh import BvhError, nominal_fps, read_bvh
 from protocol.messages import Ready
 from server.cli import parse_host_port
 from server.framer import Framer

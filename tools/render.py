@@ -1,5 +1,6 @@
-"""Draw a BVH as a strip of stick-figure frames (PNG), to look at motion before
-claiming anything about it. ``gesturestream render FILE -o strip.png``."""
+"""Draw a BVH as a strip of stick-figure frames (PNG) or a video (MP4, optionally with
+its audio), to look at motion before claiming anything about it.
+``gesturestream render FILE -o strip.png --video clip.mp4 --audio speech.wav``."""
 
 from __future__ import annotations
 
@@ -56,9 +57,80 @@ def render_strip(motion: BvhMotion, out: Path, panels: int = 8, title: str = "",
     plt.close(figure)
 
 
+def render_video(
+    motion: BvhMotion, out: Path, audio: Path | None = None, up_axis: int = 1, title: str = "", fps: float | None = None
+) -> None:
+    """Front and side views, one video frame per motion frame, with the audio muxed in
+    when given (H.264 + AAC; ffmpeg from the imageio-ffmpeg package)."""
+    import subprocess
+
+    import imageio_ffmpeg
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    segments = bone_segments(motion)
+    horizontal = [a for a in range(3) if a != up_axis]
+    up = segments[..., up_axis]
+    low, high = up.min(), up.max()
+    half_width = 0.32 * (high - low)
+    figure, axes = plt.subplots(1, 2, figsize=(6.4, 6.4), dpi=100)
+    lines = []
+    for axis, across_axis, label in zip(axes, horizontal, ("front", "side"), strict=True):
+        centre = segments[..., across_axis].mean()
+        axis.set_xlim(centre - half_width, centre + half_width)
+        axis.set_ylim(low - 5, high + 5)
+        axis.set_aspect("equal")
+        axis.axis("off")
+        axis.set_title(label, fontsize=9)
+        lines.append([axis.plot([], [], color="#1f3b73", linewidth=2.0)[0] for _ in range(segments.shape[1])])
+    caption = figure.suptitle(title, fontsize=9)
+    figure.canvas.draw()
+    width, height = figure.canvas.get_width_height()
+    rate = fps or motion.fps
+    command = [
+        imageio_ffmpeg.get_ffmpeg_exe(),
+        "-y",
+        "-loglevel",
+        "error",
+        "-f",
+        "rawvideo",
+        "-pix_fmt",
+        "rgba",
+        "-s",
+        f"{width}x{height}",
+        "-r",
+        str(rate),
+        "-i",
+        "-",
+    ]
+    if audio is not None:
+        command += ["-i", str(audio), "-c:a", "aac", "-shortest"]
+    command += ["-c:v", "libx264", "-pix_fmt", "yuv420p", str(out)]
+    encoder = subprocess.Popen(command, stdin=subprocess.PIPE)
+    assert encoder.stdin is not None
+    try:
+        for frame in range(motion.frame_count):
+            for view, across_axis in enumerate(horizontal):
+                for bone, line in enumerate(lines[view]):
+                    line.set_data(segments[frame, bone, :, across_axis], up[frame, bone])
+            caption.set_text(f"{title}  {frame / motion.fps:6.2f} s".strip())
+            figure.canvas.draw()
+            encoder.stdin.write(bytes(figure.canvas.buffer_rgba()))
+    finally:
+        encoder.stdin.close()
+        encoder.wait()
+        plt.close(figure)
+    if encoder.returncode != 0:
+        raise RuntimeError(f"ffmpeg failed with exit code {encoder.returncode}")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", type=Path, help="BVH file")
-    parser.add_argument("-o", "--output", type=Path, required=True, help="PNG to write")
+    parser.add_argument("-o", "--output", type=Path, help="image strip (PNG) to write")
+    parser.add_argument("--video", type=Path, help="video (MP4) to write")
+    parser.add_argument("--audio", type=Path, help="wav to put under the video")
     parser.add_argument("--panels", type=int, default=8)
     parser.add_argument("--title", default="")
     parser.add_argument(
@@ -67,6 +139,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    render_strip(read_bvh(args.file), args.output, args.panels, args.title, up_axis="xyz".index(args.up_axis))
-    print(f"render: wrote {args.output}")
+    if args.output is None and args.video is None:
+        print("render: give -o STRIP.png and/or --video CLIP.mp4")
+        return 2
+    motion = read_bvh(args.file)
+    up = "xyz".index(args.up_axis)
+    if args.output is not None:
+        render_strip(motion, args.output, args.panels, args.title, up_axis=up)
+        print(f"render: wrote {args.output}")
+    if args.video is not None:
+        render_video(motion, args.video, args.audio, up_axis=up, title=args.title)
+        print(f"render: wrote {args.video}")
     return 0

@@ -1,0 +1,273 @@
+"""``gesturestream build-corpus OUT``: the demo corpus, in the GENEA 2022 layout.
+
+Real motion capture (Bandai Namco, ``--motion``, CC BY-NC 4.0) composed onto synthetic
+speech (Piper's CC0 joe voice and eSpeak NG voices): 8 speakers, each one voice and
+one motion style. Deterministic for a seed. Prints (and writes to OUT/report.json)
+minutes per speaker, gesture counts by kind, the silence ratio, blend-point figures
+and a word-timing check (energy inside words against the gaps between them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import random
+import wave
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from models.bvh import write_bvh
+
+TARGET_SAMPLE_RATE_HZ = 16_000
+DEFAULT_MOTION_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bandai-namco"
+
+
+@dataclass(frozen=True)
+class SpeakerSpec:
+    speaker_id: int
+    d1_style: str  # Bandai Namco dataset-1 style
+    d2_style: str  # dataset-2 style
+    engine: str  # "piper" or "espeak"
+    voice: str = ""
+    rate: float = 1.0  # piper length_scale, or espeak words per minute
+    pitch: int = 50
+
+
+SPEAKERS = (
+    SpeakerSpec(0, "normal", "normal", "piper", rate=1.0),
+    SpeakerSpec(1, "active", "active", "espeak", "en-us+m3", 185, 55),
+    SpeakerSpec(2, "feminine", "feminine", "espeak", "en-gb-x-rp+f2", 170, 70),
+    SpeakerSpec(3, "masculinity", "masculine", "piper", rate=0.9),
+    SpeakerSpec(4, "old", "elderly", "espeak", "en-gb-scotland+m2", 135, 35),
+    SpeakerSpec(5, "tired", "exhausted", "piper", rate=1.25),
+    SpeakerSpec(6, "childish", "youthful", "espeak", "en-us+f4", 180, 80),
+    SpeakerSpec(7, "proud", "masculine", "espeak", "en-us-nyc+m5", 160, 45),
+)
+
+
+def _speaker_voice(spec: SpeakerSpec) -> Any:
+    from tools.corpus.speech import EspeakSpeaker, PiperSpeaker
+
+    if spec.engine == "piper":
+        return PiperSpeaker(length_scale=spec.rate)
+    return EspeakSpeaker(spec.voice, int(spec.rate), spec.pitch)
+
+
+def _resample(audio: np.ndarray, rate: int) -> np.ndarray:
+    import librosa
+
+    if rate == TARGET_SAMPLE_RATE_HZ:
+        return audio
+    return librosa.resample(audio, orig_sr=rate, target_sr=TARGET_SAMPLE_RATE_HZ, res_type="soxr_hq").astype(np.float32)
+
+
+def _write_wav(path: Path, audio: np.ndarray) -> None:
+    with wave.open(str(path), "wb") as writer:
+        writer.setnchannels(1)
+        writer.setsampwidth(2)
+        writer.setframerate(TARGET_SAMPLE_RATE_HZ)
+        writer.writeframes((np.clip(audio, -1, 1) * 32767).astype("<i2").tobytes())
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _build_take(job: dict[str, Any]) -> dict[str, Any]:
+    """One take: speech, words, events, motion; written to its split's folders."""
+    from tools.corpus.motion import FPS, Composer, GestureEvent, load_style, measure_blends, to_bvh
+    from tools.corpus.sentences import TRIGGERS
+
+    spec: SpeakerSpec = job["spec"]
+    rng = np.random.default_rng(job["seed"])
+    key = f"voice{spec.speaker_id}"
+    if key not in _WORKER:
+        _WORKER[key] = _speaker_voice(spec)
+        _WORKER[f"style{spec.speaker_id}"] = load_style(Path(job["motion_dir"]), spec.d1_style, spec.d2_style)
+    voice, library = _WORKER[key], _WORKER[f"style{spec.speaker_id}"]
+    sentences: list[str] = job["sentences"]
+    pieces: list[np.ndarray] = [np.zeros(int(rng.uniform(0.6, 1.5) * TARGET_SAMPLE_RATE_HZ), np.float32)]
+    words: list[tuple[float, float, str]] = []
+    events: list[GestureEvent] = []
+    speech_s = 0.0
+    cursor_s = pieces[0].size / TARGET_SAMPLE_RATE_HZ
+    gaps: list[tuple[float, float]] = []
+    last_event_s = -10.0
+    for sentence in sentences:
+        if cursor_s >= job["seconds"]:
+            break
+        utterance = voice.say(sentence)
+        if utterance is None:
+            continue
+        audio = _resample(utterance.audio, utterance.sample_rate_hz)
+        pieces.append(audio)
+        stressed = [cursor_s + s for s in utterance.stressed_s]
+        lexical = False
+        for index, (start, end, word) in enumerate(utterance.words):
+            words.append((cursor_s + start, cursor_s + end, word))
+            if index + 1 < len(utterance.words) and utterance.words[index + 1][0] - end > 0.05:
+                gaps.append((cursor_s + end, cursor_s + utterance.words[index + 1][0]))
+            kind = TRIGGERS.get(word.lower())
+            if kind and cursor_s + start - last_event_s > 2.0:
+                events.append(GestureEvent(kind, round((cursor_s + start + 0.05) * FPS)))
+                last_event_s, lexical = cursor_s + start, True
+        if not lexical and cursor_s - last_event_s > 1.5:
+            onset = stressed[0] if stressed else cursor_s + utterance.words[0][0]
+            events.append(GestureEvent("beat", round(onset * FPS)))
+            last_event_s = onset
+        for moment in stressed or [cursor_s + w[0] for w in utterance.words[2::4]]:
+            if moment - last_event_s > 2.5:
+                events.append(GestureEvent("beat", round(moment * FPS)))
+                last_event_s = moment
+        speech_s += audio.size / TARGET_SAMPLE_RATE_HZ
+        cursor_s += audio.size / TARGET_SAMPLE_RATE_HZ
+        pause_s = rng.uniform(3.0, 5.0) if rng.random() < 0.15 else rng.uniform(0.3, 1.6)
+        pieces.append(np.zeros(int(pause_s * TARGET_SAMPLE_RATE_HZ), np.float32))
+        cursor_s += pause_s
+    audio = np.concatenate(pieces)
+    frames = math.floor(audio.size / TARGET_SAMPLE_RATE_HZ * FPS)
+    audio = audio[: round(frames / FPS * TARGET_SAMPLE_RATE_HZ)]
+    composer = Composer(library, rng)
+    translations, rotations, report = composer.compose(frames, events)
+    measure_blends(library.skeleton, translations, rotations, report, composer.root)
+    directory = Path(job["out"]) / job["split"]
+    name = job["name"]
+    _write_wav(directory / "wav" / f"{name}.wav", audio)
+    (directory / "tsv" / f"{name}.tsv").write_text("".join(f"{s:.3f}\t{e:.3f}\t{w}\n" for s, e, w in words if e <= frames / FPS))
+    write_bvh(directory / "bvh" / f"{name}.bvh", to_bvh(library.skeleton, translations, rotations, composer.root))
+    return {
+        "name": name,
+        "split": job["split"],
+        "speaker": spec.speaker_id,
+        "seconds": frames / FPS,
+        "speech_s": speech_s,
+        "gestures": report.gestures,
+        "max_blend_step_cm": report.max_blend_step_cm,
+        "capture_step_max_cm": report.capture_step_max_cm,
+        "max_blend_jerk_cm": report.max_blend_jerk_cm,
+        "capture_jerk_max_cm": report.capture_jerk_max_cm,
+        "foot_slide_cm_s": report.foot_slide_cm_s,
+        "capture_foot_slide_cm_s": report.capture_foot_slide_cm_s,
+        "timing_db": _word_timing_check(audio, words, gaps),
+    }
+
+
+def _word_timing_check(audio: np.ndarray, words: list[tuple[float, float, str]], gaps: list[tuple[float, float]]) -> float | None:
+    """Mean energy inside words over mean energy in the gaps between words, in dB:
+    accurate timings put the gaps in the pauses (a large positive number)."""
+
+    def energy(spans: list[tuple[float, float]]) -> float:
+        values = [audio[int(a * TARGET_SAMPLE_RATE_HZ) : int(b * TARGET_SAMPLE_RATE_HZ)] for a, b in spans]
+        values = [v for v in values if v.size]
+        return float(np.mean(np.concatenate(values) ** 2)) if values else 0.0
+
+    if not gaps:
+        return None
+    inside = energy([(s, e) for s, e, _ in words])
+    between = energy([(a + 0.01, b - 0.01) for a, b in gaps if b - a > 0.03])
+    return round(10 * math.log10(max(inside, 1e-12) / max(between, 1e-12)), 1) if between else None
+
+
+def build_corpus(
+    out: Path, motion_dir: Path, minutes: float, seed: int = 0, take_seconds: float = 75.0, workers: int = 2
+) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    from tools.corpus.sentences import sentence_pool
+
+    out = Path(out)
+    pool = sentence_pool(seed)
+    take_count = max(len(SPEAKERS), math.ceil(minutes * 60 / take_seconds))
+    rng = random.Random(seed)
+    jobs: list[dict[str, Any]] = []
+    cursor = 0
+    for index in range(take_count):
+        spec = SPEAKERS[index % len(SPEAKERS)]
+        split = "val" if index % 10 == 9 or (take_count <= 10 and index == take_count - 1) else "trn"
+        needed = max(4, int(take_seconds / 2.0) + 4)
+        sentences = [pool[(cursor + k) % len(pool)] for k in range(needed)]
+        cursor += needed
+        jobs.append(
+            {
+                "spec": spec,
+                "seed": rng.randrange(2**31),
+                "name": f"{split}_demo_{index:03d}",
+                "split": split,
+                "seconds": take_seconds,
+                "sentences": sentences,
+                "motion_dir": str(motion_dir),
+                "out": str(out),
+            }
+        )
+    for split in ("trn", "val"):
+        for sub in ("wav", "tsv", "bvh"):
+            (out / split / sub).mkdir(parents=True, exist_ok=True)
+    # Takes grouped by speaker so each worker loads a voice and a style once.
+    jobs.sort(key=lambda j: (j["spec"].speaker_id, j["name"]))
+    results = []
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(workers) as pool_workers:
+        for result in tqdm(
+            pool_workers.imap(_build_take, jobs, chunksize=1), total=len(jobs), desc="building takes", unit="take"
+        ):
+            results.append(result)
+    results.sort(key=lambda r: r["name"])
+    for split in ("trn", "val"):
+        rows = ["name,fingers,speaker_id"]
+        rows += [f"{r['name']},fingers_excl,{r['speaker']}" for r in results if r["split"] == split]
+        (out / split / f"{split}_metadata.csv").write_text("\n".join(rows) + "\n")
+    report = _report(results)
+    (out / "report.json").write_text(json.dumps({"report": report, "takes": results}, indent=2))
+    return report
+
+
+def _report(results: list[dict[str, Any]]) -> dict[str, Any]:
+    minutes = {str(s.speaker_id): 0.0 for s in SPEAKERS}
+    gestures: dict[str, int] = {}
+    for r in results:
+        minutes[str(r["speaker"])] += r["seconds"] / 60
+        for kind, count in r["gestures"].items():
+            gestures[kind] = gestures.get(kind, 0) + count
+    total_s = sum(r["seconds"] for r in results)
+    timing = [r["timing_db"] for r in results if r["timing_db"] is not None]
+    return {
+        "takes": len(results),
+        "total_minutes": round(total_s / 60, 2),
+        "minutes_per_speaker": {k: round(v, 2) for k, v in minutes.items()},
+        "speaker_styles": {str(s.speaker_id): f"{s.d1_style}/{s.d2_style} ({s.engine} {s.voice})".strip() for s in SPEAKERS},
+        "gesture_counts": dict(sorted(gestures.items())),
+        "silence_ratio": round(1 - sum(r["speech_s"] for r in results) / max(total_s, 1e-9), 3),
+        "blend_max_step_cm": round(max(r["max_blend_step_cm"] for r in results), 2),
+        "capture_step_max_cm": round(max(r["capture_step_max_cm"] for r in results), 2),
+        "blend_max_velocity_change_cm": round(max(r["max_blend_jerk_cm"] for r in results), 2),
+        "capture_velocity_change_max_cm": round(max(r["capture_jerk_max_cm"] for r in results), 2),
+        "foot_slide_at_blends_cm_s_median": round(float(np.median([r["foot_slide_cm_s"] for r in results])), 2),
+        "foot_slide_elsewhere_cm_s_median": round(float(np.median([r["capture_foot_slide_cm_s"] for r in results])), 2),
+        "word_timing_energy_words_over_gaps_db_median": round(float(np.median(timing)), 1) if timing else None,
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("output", type=Path, help="corpus root to write (trn/, val/)")
+    parser.add_argument(
+        "--motion", type=Path, default=DEFAULT_MOTION_DIR, help="Bandai Namco BVH folder (dataset-1/, dataset-2/)"
+    )
+    parser.add_argument("--minutes", type=float, default=130.0, help="total length (default: a little over 2 hours)")
+    parser.add_argument("--tiny", action="store_true", help="a few seconds per speaker, for tests")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.tiny:
+        report = build_corpus(
+            args.output, args.motion, minutes=len(SPEAKERS) * 8 / 60, seed=args.seed, take_seconds=8.0, workers=args.workers
+        )
+    else:
+        report = build_corpus(args.output, args.motion, args.minutes, args.seed, workers=args.workers)
+    print(json.dumps(report, indent=2))
+    return 0

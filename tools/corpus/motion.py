@@ -1,0 +1,309 @@
+"""Co-speech motion composed from real capture (Bandai Namco), for the demo corpus.
+
+Per speaker a motion style (the capture's own styles). The timeline of a take:
+- idle in silence and between gestures: low-motion stretches of the style's takes
+  (standing, breathing, weight shifts), played forward and backward so they never end
+  and never freeze;
+- lexical gestures on trigger words (tools/corpus/sentences.TRIGGERS), the clip's
+  stroke (peak hand speed) placed on the word's onset;
+- beat gestures (an excerpt around a stroke, at reduced amplitude) on stressed
+  syllables at utterance onsets and every few seconds of running speech.
+
+A gesture cross-fades with the idle stream that keeps running under it (Slerp per
+joint, smoothstep weight in over the first ``BLEND_S`` and out over the last), so pose
+and velocity stay continuous. Gestures drive the upper body only; hips and legs stay on
+the idle stream, so blend points cannot make the feet slide.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.bvh import BvhMotion, read_bvh
+from models.rotations import quat_conjugate, quat_multiply, slerp
+from models.skeleton import Skeleton, forward_kinematics
+
+FPS = 30.0
+BLEND_S = 0.3
+BEAT_GAIN = 0.55  # beats are smaller versions of a gesture
+FILE_PATTERN = re.compile(r"dataset-(\d)_([a-z-]+)_([a-z-]+)_(\d+)")
+
+# Gesture kind -> capture contents that express it, in order of preference.
+KIND_CONTENTS: dict[str, tuple[str, ...]] = {
+    "greeting": ("wave-right-hand", "wave-both-hands", "bye"),
+    "farewell": ("byebye", "bye", "wave-left-hand"),
+    "deictic": ("guide",),
+    "thanks": ("bow",),
+    "self": ("raise-up-right-hand", "raise-up-left-hand"),
+    "call": ("call", "raise-up-both-hands"),
+    "respond": ("respond", "raise-up-right-hand"),
+    "beat": ("raise-up-right-hand", "raise-up-left-hand", "guide", "respond"),
+}
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A piece of capture: local translations (F, J, 3) and rotations (F, J, 4)."""
+
+    translations: NDArray[np.float64]
+    rotations: NDArray[np.float64]
+    stroke: int = 0  # frame of peak hand speed
+    source: str = ""
+
+    @property
+    def frames(self) -> int:
+        return int(self.rotations.shape[0])
+
+
+@dataclass
+class StyleLibrary:
+    skeleton: Skeleton
+    gestures: dict[str, list[Segment]]  # content -> gesture parts (onset..offset)
+    idle: list[Segment]  # low-motion stretches
+
+    def for_kind(self, kind: str, rng: np.random.Generator) -> Segment | None:
+        for content in KIND_CONTENTS[kind]:
+            if self.gestures.get(content):
+                options = self.gestures[content]
+                return options[int(rng.integers(len(options)))]
+        return None
+
+
+def hand_speed(skeleton: Skeleton, translations: NDArray[np.float64], rotations: NDArray[np.float64]) -> NDArray[np.float64]:
+    positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
+    hands = [i for i, n in enumerate(skeleton.names) if n.lower().startswith("hand")]
+    speed = np.linalg.norm(np.diff(positions[:, hands], axis=0), axis=-1).max(axis=1)
+    return np.concatenate([speed[:1], speed])
+
+
+def body_speed(skeleton: Skeleton, translations: NDArray[np.float64], rotations: NDArray[np.float64]) -> NDArray[np.float64]:
+    positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
+    speed = np.linalg.norm(np.diff(positions, axis=0), axis=-1).max(axis=1)
+    return np.concatenate([speed[:1], speed])
+
+
+def hands_below_hips(skeleton: Skeleton, translations: NDArray[np.float64], rotations: NDArray[np.float64]) -> NDArray[np.bool_]:
+    positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
+    hands = [i for i, n in enumerate(skeleton.names) if n.lower().startswith("hand")]
+    hips = 1 if skeleton.joint_count > 1 and skeleton.parents[1] == 0 else 0
+    return np.all(positions[:, hands, 1] < positions[:, hips : hips + 1, 1] - 5.0, axis=1)
+
+
+def _smooth(values: NDArray[np.float64], width: int = 5) -> NDArray[np.float64]:
+    kernel = np.ones(width) / width
+    return np.convolve(np.pad(values, width // 2, mode="edge"), kernel, mode="valid")
+
+
+def load_style(motion_dir: Path, d1_style: str, d2_style: str) -> StyleLibrary:
+    """Gesture parts and idle stretches of one style; contents missing in that style come
+    from ``normal`` (the only style some contents were captured in)."""
+    files: dict[str, list[Path]] = {}
+    for path in sorted(Path(motion_dir).rglob("*.bvh")):
+        match = FILE_PATTERN.fullmatch(path.stem)
+        if not match:
+            continue
+        dataset, content, style = match.group(1), match.group(2), match.group(3)
+        wanted = d1_style if dataset == "1" else d2_style
+        if style == wanted or style == "normal":
+            files.setdefault(content, []).append(path)
+    skeleton: Skeleton | None = None
+    gestures: dict[str, list[Segment]] = {}
+    idle: list[Segment] = []
+    for content, paths in sorted(files.items()):
+        styled = [p for p in paths if p.stem.split("_")[2] != "normal"] or paths
+        for path in styled[:4]:
+            motion = read_bvh(path)
+            skeleton = skeleton or motion.skeleton
+            translations, rotations = motion.local_translations(), motion.local_rotations()
+            speed = _smooth(hand_speed(motion.skeleton, translations, rotations))
+            active = np.flatnonzero(speed > 0.2 * speed.max())
+            if active.size:
+                onset, offset = max(0, int(active[0]) - 6), min(motion.frame_count, int(active[-1]) + 6)
+                stroke = int(np.argmax(speed[onset:offset]))
+                gestures.setdefault(content, []).append(
+                    Segment(translations[onset:offset], rotations[onset:offset], stroke, path.stem)
+                )
+            calm = _smooth(body_speed(motion.skeleton, translations, rotations)) < 0.35
+            # Idle means standing with the hands down, not holding a gesture still.
+            calm &= hands_below_hips(motion.skeleton, translations, rotations)
+            for start, stop in _runs(calm, minimum=15):
+                idle.append(Segment(translations[start:stop], rotations[start:stop], 0, f"{path.stem}@{start}"))
+    if skeleton is None or not idle:
+        raise FileNotFoundError(f"{motion_dir}: no usable Bandai Namco takes for styles {d1_style}/{d2_style}")
+    return StyleLibrary(skeleton, gestures, idle)
+
+
+def _runs(mask: NDArray[np.bool_], minimum: int) -> list[tuple[int, int]]:
+    runs, start = [], None
+    for index, value in enumerate([*mask.tolist(), False]):
+        if value and start is None:
+            start = index
+        elif not value and start is not None:
+            if index - start >= minimum:
+                runs.append((start, index))
+            start = None
+    return runs
+
+
+@dataclass(frozen=True)
+class GestureEvent:
+    kind: str
+    stroke_frame: int  # where the stroke lands in the take
+
+
+@dataclass
+class CompositionReport:
+    gestures: dict[str, int]
+    blend_frames: list[int]
+    used: list[Segment] = field(default_factory=list)  # the capture the take drew on
+    max_blend_step_cm: float = 0.0  # largest per-frame joint displacement in blend windows
+    capture_step_max_cm: float = 0.0  # the largest within the capture segments used
+    max_blend_jerk_cm: float = 0.0  # largest change of per-frame displacement in blend windows
+    capture_jerk_max_cm: float = 0.0  # the largest within the capture segments used
+    foot_slide_cm_s: float = 0.0  # toe horizontal speed in contact, at blend points (median)
+    capture_foot_slide_cm_s: float = 0.0  # the same measure away from blend points
+
+
+class Composer:
+    """Builds one take's motion.
+
+    The lower body (root translation, hips, legs) always comes from the idle stream, so
+    the feet stay planted; gestures replace the upper body (the child of the hips that
+    leads to the head, and everything below it). The spine's local rotation is
+    re-expressed against the idle hips so the upper body keeps the gesture's own global
+    orientation (a bow still bows)."""
+
+    def __init__(self, library: StyleLibrary, rng: np.random.Generator) -> None:
+        self.library = library
+        self.rng = rng
+        skeleton = library.skeleton
+        self.root = 1 if skeleton.joint_count > 1 and skeleton.parents[1] == 0 else 0
+        self.blend_frames = round(BLEND_S * FPS)
+        children = [j for j, p in enumerate(skeleton.parents) if p == self.root]
+        head = next((j for j, n in enumerate(skeleton.names) if n.lower() == "head"), skeleton.joint_count - 1)
+        self.spine = next(c for c in children if _is_ancestor(skeleton.parents, c, head))
+        self.upper = [j for j in range(skeleton.joint_count) if _is_ancestor(skeleton.parents, self.spine, j)]
+
+    def _idle_stream(self, frames: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """One calm stretch of capture, played forward and backward (a ping-pong): it
+        never ends, never freezes, and has no seams."""
+        long_pieces = [p for p in self.library.idle if p.frames >= 30] or self.library.idle
+        piece = long_pieces[int(self.rng.integers(len(long_pieces)))]
+        order = (
+            np.concatenate([np.arange(piece.frames), np.arange(piece.frames - 2, 0, -1)])
+            if piece.frames > 2
+            else np.arange(piece.frames)
+        )
+        start = int(self.rng.integers(len(order)))
+        index = order[(start + np.arange(frames)) % len(order)]
+        translations, rotations = piece.translations[index].copy(), piece.rotations[index].copy()
+        translations[:, self.root, [0, 2]] -= translations[0, self.root, [0, 2]]  # stand at the origin
+        return translations, rotations
+
+    def compose(
+        self, frames: int, events: Sequence[GestureEvent]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], CompositionReport]:
+        idle_t, idle_r = self._idle_stream(frames)
+        out_t, out_r = idle_t.copy(), idle_r.copy()
+        upper = self.upper
+        counts: dict[str, int] = {}
+        blend_points: list[int] = []
+        used: list[Segment] = []
+        busy_until = 0
+        for event in sorted(events, key=lambda e: e.stroke_frame):
+            segment = self.library.for_kind(event.kind, self.rng)
+            if segment is None:
+                continue
+            if event.kind == "beat":  # an excerpt around the stroke
+                start, stop = max(0, segment.stroke - 12), min(segment.frames, segment.stroke + 14)
+                segment = Segment(
+                    segment.translations[start:stop], segment.rotations[start:stop], segment.stroke - start, segment.source
+                )
+            begin = event.stroke_frame - segment.stroke
+            end = begin + segment.frames
+            if begin < busy_until + 2 or begin < 1 or end + self.blend_frames >= frames:
+                continue
+            gesture = segment.rotations.copy()
+            # Keep the gesture's upper-body orientation on top of the idle hips.
+            hips_idle = idle_r[begin:end, self.root]
+            gesture[:, self.spine] = quat_multiply(
+                quat_multiply(quat_conjugate(hips_idle), gesture[:, self.root]), gesture[:, self.spine]
+            )
+            # Cross-fade with the idle stream under it, in over the first BLEND_S and out
+            # over the last: smoothstep weights keep pose and velocity continuous.
+            weight = np.ones(segment.frames)
+            ramp = smoothstep_array((np.arange(self.blend_frames) + 1) / (self.blend_frames + 1))
+            head = min(self.blend_frames, segment.frames)
+            weight[:head] = np.minimum(weight[:head], ramp[:head])
+            weight[segment.frames - head :] = np.minimum(weight[segment.frames - head :], ramp[:head][::-1])
+            if event.kind == "beat":
+                weight *= BEAT_GAIN  # smaller: part of the way from the idle pose
+            weights = np.repeat(weight[:, None], len(upper), axis=1)
+            out_r[begin:end, upper] = slerp(idle_r[begin:end][:, upper], gesture[:, upper], weights)
+            counts[event.kind] = counts.get(event.kind, 0) + 1
+            blend_points += [begin, end]
+            used.append(segment)
+            busy_until = end + self.blend_frames
+        return out_t, out_r, CompositionReport(counts, blend_points, used)
+
+
+def smoothstep_array(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _is_ancestor(parents: tuple[int, ...], ancestor: int, joint: int) -> bool:
+    while joint >= 0:
+        if joint == ancestor:
+            return True
+        joint = parents[joint]
+    return False
+
+
+def measure_blends(
+    skeleton: Skeleton, translations: NDArray[np.float64], rotations: NDArray[np.float64], report: CompositionReport, root: int
+) -> None:
+    """Fill the report's discontinuity figures: the largest joint step in the frames
+    around blend points against the capture's own 99th percentile step, and toe sliding
+    (horizontal toe speed while the toe is on the ground) at and away from blend points."""
+    positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
+    velocity = np.diff(positions, axis=0)
+    steps = np.linalg.norm(velocity, axis=-1).max(axis=1)
+    jerk = np.concatenate([[0.0], np.linalg.norm(np.diff(velocity, axis=0), axis=-1).max(axis=1)])
+    near = np.zeros(len(steps), dtype=bool)
+    blend = round(BLEND_S * FPS)
+    for begin, end in zip(report.blend_frames[::2], report.blend_frames[1::2], strict=True):
+        near[max(0, begin - 2) : begin + blend + 2] = True  # the fade in
+        near[max(0, end - blend - 2) : end + 2] = True  # the fade out
+    report.max_blend_step_cm = float(steps[near].max()) if near.any() else 0.0
+    report.max_blend_jerk_cm = float(jerk[near].max()) if near.any() else 0.0
+    for segment in report.used:  # the same measures on the raw capture
+        raw, _ = forward_kinematics(skeleton.parents, segment.translations, segment.rotations)
+        raw_velocity = np.diff(raw, axis=0)
+        report.capture_step_max_cm = max(report.capture_step_max_cm, float(np.linalg.norm(raw_velocity, axis=-1).max()))
+        if len(raw_velocity) > 1:
+            raw_jerk = float(np.linalg.norm(np.diff(raw_velocity, axis=0), axis=-1).max())
+            report.capture_jerk_max_cm = max(report.capture_jerk_max_cm, raw_jerk)
+    toes = [i for i, n in enumerate(skeleton.names) if n.lower().startswith("toe")]
+    if not toes:
+        return
+    toe = positions[:, toes]
+    height = toe[..., 1]
+    on_ground = height[1:] < height.min(axis=0) + 2.0
+    horizontal = np.linalg.norm(np.diff(toe[..., [0, 2]], axis=0), axis=-1) * FPS
+    at_blends = horizontal[near[:, None].repeat(len(toes), 1) & on_ground]
+    elsewhere = horizontal[~near[:, None].repeat(len(toes), 1) & on_ground]
+    report.foot_slide_cm_s = float(np.median(at_blends)) if at_blends.size else 0.0
+    report.capture_foot_slide_cm_s = float(np.median(elsewhere)) if elsewhere.size else 0.0
+
+
+def to_bvh(skeleton: Skeleton, translations: NDArray[np.float64], rotations: NDArray[np.float64], root: int) -> BvhMotion:
+    fixed = np.broadcast_to(skeleton.offsets, translations.shape).copy()
+    fixed[:, root] = translations[:, root]
+    return BvhMotion.from_transforms(skeleton, 1.0 / FPS, fixed, rotations)

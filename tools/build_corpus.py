@@ -38,10 +38,12 @@ class SpeakerSpec:
     pitch: int = 50
 
 
+# eSpeak NG variants f2, f3 and f5 add unseeded noise (their output differs from run to
+# run, measured); the variants below give the same samples every time.
 SPEAKERS = (
     SpeakerSpec(0, "normal", "normal", "piper", rate=1.0),
     SpeakerSpec(1, "active", "active", "espeak", "en-us+m3", 185, 55),
-    SpeakerSpec(2, "feminine", "feminine", "espeak", "en-gb-x-rp+f2", 170, 70),
+    SpeakerSpec(2, "feminine", "feminine", "espeak", "en-gb-x-rp+f4", 170, 70),
     SpeakerSpec(3, "masculinity", "masculine", "piper", rate=0.9),
     SpeakerSpec(4, "old", "elderly", "espeak", "en-gb-scotland+m2", 135, 35),
     SpeakerSpec(5, "tired", "exhausted", "piper", rate=1.25),
@@ -74,9 +76,6 @@ def _write_wav(path: Path, audio: np.ndarray) -> None:
         writer.writeframes((np.clip(audio, -1, 1) * 32767).astype("<i2").tobytes())
 
 
-_WORKER: dict[str, Any] = {}
-
-
 def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     """One take: speech, words, events, motion; written to its split's folders."""
     from tools.corpus.motion import FPS, Composer, GestureEvent, load_style, measure_blends, to_bvh
@@ -84,11 +83,8 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
 
     spec: SpeakerSpec = job["spec"]
     rng = np.random.default_rng(job["seed"])
-    key = f"voice{spec.speaker_id}"
-    if key not in _WORKER:
-        _WORKER[key] = _speaker_voice(spec)
-        _WORKER[f"style{spec.speaker_id}"] = load_style(Path(job["motion_dir"]), spec.d1_style, spec.d2_style)
-    voice, library = _WORKER[key], _WORKER[f"style{spec.speaker_id}"]
+    voice = _speaker_voice(spec)
+    library = load_style(Path(job["motion_dir"]), spec.d1_style, spec.d2_style)
     sentences: list[str] = job["sentences"]
     pieces: list[np.ndarray] = [np.zeros(int(rng.uniform(0.6, 1.5) * TARGET_SAMPLE_RATE_HZ), np.float32)]
     words: list[tuple[float, float, str]] = []
@@ -206,11 +202,11 @@ def build_corpus(
     for split in ("trn", "val"):
         for sub in ("wav", "tsv", "bvh"):
             (out / split / sub).mkdir(parents=True, exist_ok=True)
-    # Takes grouped by speaker so each worker loads a voice and a style once.
-    jobs.sort(key=lambda j: (j["spec"].speaker_id, j["name"]))
     results = []
     context = multiprocessing.get_context("spawn")
-    with context.Pool(workers) as pool_workers:
+    # One fresh process per take: eSpeak NG carries state from one utterance to the next
+    # inside a process, so a take is reproducible only when it starts from a fresh one.
+    with context.Pool(workers, maxtasksperchild=1) as pool_workers:
         for result in tqdm(
             pool_workers.imap(_build_take, jobs, chunksize=1), total=len(jobs), desc="building takes", unit="take"
         ):

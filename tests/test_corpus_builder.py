@@ -1,0 +1,104 @@
+"""The demo corpus builder, --tiny, on the bundled capture: real Piper and eSpeak NG
+speech, composed motion, the GENEA layout that the feature store reads unchanged."""
+
+import hashlib
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.bvh import read_bvh
+from models.clips import BUNDLED_CLIP_DIR
+from models.feature_store import FeatureStore, build_feature_store
+from models.genea import load_take, read_split
+from tools.build_corpus import SPEAKERS, build_corpus
+from tools.corpus.speech import EspeakSpeaker, PiperSpeaker
+
+
+def bundled_capture(directory: Path) -> Path:
+    """The bundled clips under their original Bandai Namco names (models/clips/README.md)."""
+    readme = (BUNDLED_CLIP_DIR / "README.md").read_text()
+    for short, original in re.findall(r"\| `(\w+)` \| `([\w.-]+)\.bvh` \|", readme):
+        shutil.copy(BUNDLED_CLIP_DIR / f"{short}.bvh", directory / f"{original}.bvh")
+    return directory
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demo")
+    motion = bundled_capture(tmp_path_factory.mktemp("capture"))
+    report = build_corpus(root / "corpus", motion, minutes=len(SPEAKERS) * 8 / 60, seed=1, take_seconds=8.0)
+    return root, motion, report
+
+
+def test_layout_speakers_and_report(tiny):
+    root, _, report = tiny
+    corpus = root / "corpus"
+    takes = read_split(corpus, "trn") + read_split(corpus, "val")
+    assert len(takes) == len(SPEAKERS) and {t.speaker for t in takes} == set(range(8))
+    assert {t.split for t in takes} == {"trn", "val"}
+    assert report["takes"] == 8 and set(report["minutes_per_speaker"]) == {str(i) for i in range(8)}
+    assert 0.05 < report["silence_ratio"] < 0.9
+    assert sum(report["gesture_counts"].values()) > 0
+    for take in takes:
+        data = load_take(take, 16000)
+        assert data.motion is not None and data.motion.skeleton.joint_count == 22
+        assert abs(data.duration_s - data.motion.frame_count / 30) < 1e-6
+        assert data.words and all(0 <= w.start_s < w.end_s <= data.duration_s + 1e-3 for w in data.words)
+
+
+def test_word_timings_put_the_gaps_in_quiet(tiny):
+    _, _, report = tiny
+    # Energy inside words over energy in the gaps between them.
+    assert report["word_timing_energy_words_over_gaps_db_median"] > 8
+
+
+def test_blends_do_not_pop_or_slide(tiny):
+    _, _, report = tiny
+    assert report["blend_max_velocity_change_cm"] < 2.0 * report["capture_velocity_change_max_cm"]
+    assert report["blend_max_step_cm"] < 1.5 * report["capture_step_max_cm"]
+    assert report["foot_slide_at_blends_cm_s_median"] <= report["foot_slide_elsewhere_cm_s_median"] + 0.5
+
+
+def test_idle_is_living_not_frozen(tiny):
+    root, _, _ = tiny
+    take = read_split(root / "corpus", "trn")[0]
+    motion = read_bvh(take.bvh_path)
+    rotations = motion.local_rotations()
+    # Every second of the take has some motion (no frozen pose) ...
+    change = np.abs(np.diff(rotations, axis=0)).max(axis=(1, 2))
+    per_second = change[: len(change) // 30 * 30].reshape(-1, 30).max(axis=1)
+    assert np.all(per_second > 1e-4)
+
+
+def test_the_feature_store_reads_the_corpus_unchanged(tiny):
+    root, _, _ = tiny
+    store = FeatureStore(build_feature_store(root / "corpus", root / "store"))
+    assert store.layout.dim == 3 + 6 * 21
+    assert {t["speaker"] for t in store.takes} == set(range(8))
+    assert store.meta["vocabulary"]
+
+
+def test_deterministic_for_a_seed(tiny, tmp_path):
+    root, motion, _ = tiny
+    build_corpus(tmp_path / "again", motion, minutes=len(SPEAKERS) * 8 / 60, seed=1, take_seconds=8.0)
+
+    def digest(directory: Path) -> dict[str, str]:
+        return {
+            str(p.relative_to(directory)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(directory.rglob("*"))
+            if p.is_file() and p.suffix in (".wav", ".tsv", ".bvh", ".csv")
+        }
+
+    assert digest(root / "corpus") == digest(tmp_path / "again")
+
+
+def test_synthesizers_give_word_timings():
+    for speaker in (PiperSpeaker(1.0), EspeakSpeaker("en-us+m3", 160, 50)):
+        utterance = speaker.say("Hello there, thank you for coming.")
+        assert utterance is not None
+        assert [w[2] for w in utterance.words] == ["Hello", "there", "thank", "you", "for", "coming"]
+        starts = [w[0] for w in utterance.words]
+        assert starts == sorted(starts) and utterance.words[-1][1] <= utterance.duration_s + 1e-6

@@ -117,7 +117,7 @@ def render_video(
                     line.set_data(segments[frame, bone, :, across_axis], up[frame, bone])
             caption.set_text(f"{title}  {frame / motion.fps:6.2f} s".strip())
             figure.canvas.draw()
-            encoder.stdin.write(bytes(figure.canvas.buffer_rgba()))
+            encoder.stdin.write(bytes(figure.canvas.buffer_rgba()))  # type: ignore[attr-defined]  # Agg canvas
     finally:
         encoder.stdin.close()
         encoder.wait()

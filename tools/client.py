@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from models.bvh import write_bvh
+from models.genea import read_words
 from tools.frames import frames_to_bvh
 from tools.recording import Recorder
 from tools.wire import ClientConnection
@@ -130,16 +131,8 @@ def read_wav_pcm16(path: Path) -> tuple[bytes, int]:
 
 
 def read_words_tsv(path: Path) -> list[dict[str, Any]]:
-    """GENEA word timings: ``start<TAB>end<TAB>word`` per line, seconds."""
-    words = []
-    for number, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1):
-        if not line.strip():
-            continue
-        parts = line.split("\t")
-        if len(parts) < 3:
-            raise ValueError(f"{path}:{number}: expected start<TAB>end<TAB>word")
-        words.append({"word": parts[2].strip(), "start_s": float(parts[0]), "end_s": float(parts[1])})
-    return words
+    """GENEA word timings (``start<TAB>end<TAB>word``, seconds) as ``words`` items."""
+    return [{"word": w.word, "start_s": w.start_s, "end_s": w.end_s} for w in read_words(path)]
 
 
 def speech_inputs(pcm: bytes, sample_rate_hz: int, words: list[dict[str, Any]], chunk_ms: float, realtime: bool) -> Inputs:

@@ -109,9 +109,10 @@ def read_words(path: Path) -> tuple[TimedWord, ...]:
         tokens = parts[2].split()
         if not tokens or end_s < start_s:
             continue
-        step = (end_s - start_s) / len(tokens)
+        # Shared evenly; the outer bounds stay exactly as written.
+        bounds = [start_s + (end_s - start_s) * i / len(tokens) for i in range(len(tokens))] + [end_s]
         for index, token in enumerate(tokens):
-            words.append(TimedWord(start_s + index * step, start_s + (index + 1) * step, token))
+            words.append(TimedWord(bounds[index], bounds[index + 1], token))
     return tuple(sorted(words))
 
 

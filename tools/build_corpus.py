@@ -111,11 +111,15 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
             if kind and cursor_s + start - last_event_s > 2.0:
                 events.append(GestureEvent(kind, round((cursor_s + start + 0.05) * FPS)))
                 last_event_s, lexical = cursor_s + start, True
+        if sentence.rstrip().endswith("?") and stressed and stressed[-1] - last_event_s > 2.0:
+            # A question: a raised hand on its last stressed syllable.
+            events.append(GestureEvent("self", round(stressed[-1] * FPS)))
+            last_event_s, lexical = stressed[-1], True
         if not lexical and cursor_s - last_event_s > 1.5:
             onset = stressed[0] if stressed else cursor_s + utterance.words[0][0]
             events.append(GestureEvent("beat", round(onset * FPS)))
             last_event_s = onset
-        for moment in stressed or [cursor_s + w[0] for w in utterance.words[2::4]]:
+        for moment in stressed:
             if moment - last_event_s > 2.5:
                 events.append(GestureEvent("beat", round(moment * FPS)))
                 last_event_s = moment

@@ -182,7 +182,26 @@ class EspeakSpeaker:
         timings = []
         for start, end, word in zip(starts, ends, words, strict=True):
             timings.append((start, _trim_trailing_quiet(audio, sample_rate, start, end), word))
-        return Utterance(audio, sample_rate, tuple(timings), ())
+        return Utterance(audio, sample_rate, tuple(timings), energy_peaks(audio, sample_rate))
+
+
+def energy_peaks(audio: NDArray[np.float32], sample_rate: int, spacing_s: float = 0.3) -> tuple[float, ...]:
+    """Times of energetic syllables: local maxima of the 50 ms-smoothed RMS envelope
+    above half its median-to-max range, at least ``spacing_s`` apart (eSpeak NG gives
+    no stress times; these stand in for them)."""
+    hop = int(0.01 * sample_rate)
+    frames = audio[: audio.size // hop * hop].reshape(-1, hop)
+    if frames.shape[0] < 3:
+        return ()
+    envelope = np.convolve(np.sqrt(np.mean(frames * frames, axis=1)), np.ones(5) / 5, mode="same")
+    threshold = np.median(envelope) + 0.5 * (envelope.max() - np.median(envelope))
+    peaks: list[float] = []
+    for index in range(1, len(envelope) - 1):
+        if envelope[index] >= threshold and envelope[index] >= envelope[index - 1] and envelope[index] > envelope[index + 1]:
+            time_s = index * hop / sample_rate
+            if not peaks or time_s - peaks[-1] >= spacing_s:
+                peaks.append(time_s)
+    return tuple(peaks)
 
 
 def _trim_trailing_quiet(audio: NDArray[np.float32], sample_rate: int, start_s: float, end_s: float) -> float:

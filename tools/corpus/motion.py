@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.bvh import BvhMotion, read_bvh
-from models.rotations import quat_conjugate, quat_multiply, slerp
+from models.rotations import quat_conjugate, quat_multiply, quat_rotate, slerp
 from models.skeleton import Skeleton, forward_kinematics
 
 FPS = 30.0
@@ -123,8 +123,11 @@ def load_style(motion_dir: Path, d1_style: str, d2_style: str) -> StyleLibrary:
             translations, rotations = motion.local_translations(), motion.local_rotations()
             speed = _smooth(hand_speed(motion.skeleton, translations, rotations))
             active = np.flatnonzero(speed > 0.2 * speed.max())
+            # Pre- and post-roll longer than the blend, so the cross-fades happen while the
+            # hands are slow where the take allows (many takes start mid-motion).
+            roll = round(BLEND_S * FPS) + 2
             if active.size:
-                onset, offset = max(0, int(active[0]) - 6), min(motion.frame_count, int(active[-1]) + 6)
+                onset, offset = max(0, int(active[0]) - roll), min(motion.frame_count, int(active[-1]) + roll)
                 stroke = int(np.argmax(speed[onset:offset]))
                 gestures.setdefault(content, []).append(
                     Segment(translations[onset:offset], rotations[onset:offset], stroke, path.stem)
@@ -221,7 +224,7 @@ class Composer:
             if segment is None:
                 continue
             if event.kind == "beat":  # an excerpt around the stroke
-                start, stop = max(0, segment.stroke - 12), min(segment.frames, segment.stroke + 14)
+                start, stop = max(0, segment.stroke - 16), min(segment.frames, segment.stroke + 16)
                 segment = Segment(
                     segment.translations[start:stop], segment.rotations[start:stop], segment.stroke - start, segment.source
                 )
@@ -230,11 +233,12 @@ class Composer:
             if begin < busy_until + 2 or begin < 1 or end + self.blend_frames >= frames:
                 continue
             gesture = segment.rotations.copy()
-            # Keep the gesture's upper-body orientation on top of the idle hips.
+            # Keep the gesture's upper-body orientation on top of the idle hips, turned
+            # about the vertical so the gesture faces where the character faces.
             hips_idle = idle_r[begin:end, self.root]
-            gesture[:, self.spine] = quat_multiply(
-                quat_multiply(quat_conjugate(hips_idle), gesture[:, self.root]), gesture[:, self.spine]
-            )
+            turn = _yaw_quat(_heading(hips_idle[0]) - _heading(gesture[0, self.root]))
+            hips_gesture = quat_multiply(np.broadcast_to(turn, (segment.frames, 4)), gesture[:, self.root])
+            gesture[:, self.spine] = quat_multiply(quat_multiply(quat_conjugate(hips_idle), hips_gesture), gesture[:, self.spine])
             # Cross-fade with the idle stream under it, in over the first BLEND_S and out
             # over the last: smoothstep weights keep pose and velocity continuous.
             weight = np.ones(segment.frames)
@@ -251,6 +255,19 @@ class Composer:
             used.append(segment)
             busy_until = end + self.blend_frames
         return out_t, out_r, CompositionReport(counts, blend_points, used)
+
+
+def _heading(rotation: NDArray[np.float64]) -> float:
+    """Angle about the vertical (Y) of a horizontal axis carried by ``rotation``."""
+    for axis in ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0)):
+        direction = quat_rotate(rotation, np.array(axis))
+        if np.hypot(direction[0], direction[2]) > 0.3:
+            return float(np.arctan2(direction[0], direction[2]))
+    return 0.0
+
+
+def _yaw_quat(angle: float) -> NDArray[np.float64]:
+    return np.array([0.0, np.sin(angle / 2), 0.0, np.cos(angle / 2)])
 
 
 def smoothstep_array(x: NDArray[np.float64]) -> NDArray[np.float64]:

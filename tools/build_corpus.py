@@ -24,6 +24,7 @@ import numpy as np
 from models.bvh import write_bvh
 
 TARGET_SAMPLE_RATE_HZ = 16_000
+SELF_GESTURE_PROBABILITY = 0.4
 DEFAULT_MOTION_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bandai-namco"
 
 
@@ -108,6 +109,8 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
             if index + 1 < len(utterance.words) and utterance.words[index + 1][0] - end > 0.05:
                 gaps.append((cursor_s + end, cursor_s + utterance.words[index + 1][0]))
             kind = TRIGGERS.get(word.lower())
+            if kind == "self" and rng.random() > SELF_GESTURE_PROBABILITY:
+                kind = None  # "I" and "me" are everywhere; a raised hand on each would dominate
             if kind and cursor_s + start - last_event_s > 2.0:
                 events.append(GestureEvent(kind, round((cursor_s + start + 0.05) * FPS)))
                 last_event_s, lexical = cursor_s + start, True

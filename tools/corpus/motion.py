@@ -165,6 +165,7 @@ class CompositionReport:
     gestures: dict[str, int]
     blend_frames: list[int]
     used: list[Segment] = field(default_factory=list)  # the capture the take drew on
+    fades: list[tuple[int, int, int, int]] = field(default_factory=list)  # (in start, in end, out start, out end)
     max_blend_step_cm: float = 0.0  # largest per-frame joint displacement in blend windows
     capture_step_max_cm: float = 0.0  # the largest within the capture segments used
     max_blend_jerk_cm: float = 0.0  # largest change of per-frame displacement in blend windows
@@ -193,6 +194,25 @@ class Composer:
         self.spine = next(c for c in children if _is_ancestor(skeleton.parents, c, head))
         self.upper = [j for j in range(skeleton.joint_count) if _is_ancestor(skeleton.parents, self.spine, j)]
 
+    def _fade_frames(
+        self,
+        idle_translation: NDArray[np.float64],
+        idle_rotation: NDArray[np.float64],
+        gesture: NDArray[np.float64],
+        segment: Segment,
+    ) -> int:
+        """Frames for a smoothstep fade between the idle pose and a gesture pose: the
+        smoothstep's peak rate (1.5 / frames) times the largest joint gap must stay
+        within the fastest step of the gesture's own capture."""
+        skeleton = self.library.skeleton
+        mixed = idle_rotation.copy()
+        mixed[self.upper] = gesture[self.upper]
+        both = forward_kinematics(skeleton.parents, np.stack([idle_translation] * 2), np.stack([idle_rotation, mixed]))[0]
+        gap_cm = float(np.linalg.norm(both[1] - both[0], axis=-1).max())
+        own = forward_kinematics(skeleton.parents, segment.translations, segment.rotations)[0]
+        fastest_cm = max(float(np.linalg.norm(np.diff(own, axis=0), axis=-1).max()), 1.0)
+        return int(np.clip(np.ceil(1.5 * gap_cm / fastest_cm), self.blend_frames, 3 * self.blend_frames))
+
     def _idle_stream(self, frames: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """One calm stretch of capture, played forward and backward (a ping-pong): it
         never ends, never freezes, and has no seams."""
@@ -218,6 +238,7 @@ class Composer:
         counts: dict[str, int] = {}
         blend_points: list[int] = []
         used: list[Segment] = []
+        fades: list[tuple[int, int, int, int]] = []
         busy_until = 0
         for event in sorted(events, key=lambda e: e.stroke_frame):
             segment = self.library.for_kind(event.kind, self.rng)
@@ -239,13 +260,20 @@ class Composer:
             turn = _yaw_quat(_heading(hips_idle[0]) - _heading(gesture[0, self.root]))
             hips_gesture = quat_multiply(np.broadcast_to(turn, (segment.frames, 4)), gesture[:, self.root])
             gesture[:, self.spine] = quat_multiply(quat_multiply(quat_conjugate(hips_idle), hips_gesture), gesture[:, self.spine])
-            # Cross-fade with the idle stream under it, in over the first BLEND_S and out
-            # over the last: smoothstep weights keep pose and velocity continuous.
+            # Cross-fade with the idle stream under it: smoothstep weights keep pose and
+            # velocity continuous. Each fade lasts at least BLEND_S, longer when the poses
+            # are far apart, so the sweep is no faster than the capture itself moves.
+            fade_in = self._fade_frames(idle_t[begin], idle_r[begin], gesture[0], segment)
+            fade_out = self._fade_frames(idle_t[end - 1], idle_r[end - 1], gesture[-1], segment)
+            fade_in = min(fade_in, segment.frames // 2)
+            fade_out = min(fade_out, segment.frames - fade_in)
             weight = np.ones(segment.frames)
-            ramp = smoothstep_array((np.arange(self.blend_frames) + 1) / (self.blend_frames + 1))
-            head = min(self.blend_frames, segment.frames)
-            weight[:head] = np.minimum(weight[:head], ramp[:head])
-            weight[segment.frames - head :] = np.minimum(weight[segment.frames - head :], ramp[:head][::-1])
+            weight[:fade_in] = smoothstep_array((np.arange(fade_in) + 1) / (fade_in + 1))
+            if fade_out:
+                weight[segment.frames - fade_out :] = np.minimum(
+                    weight[segment.frames - fade_out :], smoothstep_array((np.arange(fade_out) + 1) / (fade_out + 1))[::-1]
+                )
+            fades.append((begin, begin + fade_in, end - fade_out, end))
             if event.kind == "beat":
                 weight *= BEAT_GAIN  # smaller: part of the way from the idle pose
             weights = np.repeat(weight[:, None], len(upper), axis=1)
@@ -253,8 +281,8 @@ class Composer:
             counts[event.kind] = counts.get(event.kind, 0) + 1
             blend_points += [begin, end]
             used.append(segment)
-            busy_until = end + self.blend_frames
-        return out_t, out_r, CompositionReport(counts, blend_points, used)
+            busy_until = end + 2
+        return out_t, out_r, CompositionReport(counts, blend_points, used, fades)
 
 
 def _heading(rotation: NDArray[np.float64]) -> float:
@@ -294,10 +322,9 @@ def measure_blends(
     steps = np.linalg.norm(velocity, axis=-1).max(axis=1)
     jerk = np.concatenate([[0.0], np.linalg.norm(np.diff(velocity, axis=0), axis=-1).max(axis=1)])
     near = np.zeros(len(steps), dtype=bool)
-    blend = round(BLEND_S * FPS)
-    for begin, end in zip(report.blend_frames[::2], report.blend_frames[1::2], strict=True):
-        near[max(0, begin - 2) : begin + blend + 2] = True  # the fade in
-        near[max(0, end - blend - 2) : end + 2] = True  # the fade out
+    for fade_in_start, fade_in_end, fade_out_start, fade_out_end in report.fades:
+        near[max(0, fade_in_start - 2) : fade_in_end + 2] = True
+        near[max(0, fade_out_start - 2) : fade_out_end + 2] = True
     report.max_blend_step_cm = float(steps[near].max()) if near.any() else 0.0
     report.max_blend_jerk_cm = float(jerk[near].max()) if near.any() else 0.0
     for segment in report.used:  # the same measures on the raw capture

@@ -199,3 +199,26 @@ def yin(frames: Float32Array, config: AudioFeatureConfig) -> tuple[NDArray[np.fl
     voiced = (best < config.yin_threshold) & ~silent
     log_f0 = np.where(voiced, np.log(config.sample_rate_hz / tau), 0.0)
     return log_f0, np.where(silent, 0.0, voicing)
+
+
+class StreamingResampler:
+    """Client audio at any rate to the model's rate, chunk by chunk. soxr's stream
+    resampler gives the same samples whatever the chunking (tested), so a session fed
+    in pieces and the offline command fed whole see identical audio."""
+
+    def __init__(self, in_rate_hz: int, out_rate_hz: int) -> None:
+        import soxr
+
+        self.in_rate_hz, self.out_rate_hz = in_rate_hz, out_rate_hz
+        self._stream = None
+        if in_rate_hz != out_rate_hz:
+            self._stream = soxr.ResampleStream(in_rate_hz, out_rate_hz, 1, dtype="float32", quality="HQ")
+
+    def push(self, samples: NDArray[np.floating], last: bool = False) -> Float32Array:
+        samples = np.asarray(samples, dtype=np.float32)
+        if self._stream is None:
+            return samples.copy()
+        return np.asarray(self._stream.resample_chunk(samples, last=last), dtype=np.float32)
+
+    def finish(self) -> Float32Array:
+        return self.push(np.zeros(0, dtype=np.float32), last=True)

@@ -243,6 +243,7 @@ def _report(results: list[dict[str, Any]]) -> dict[str, Any]:
         "minutes_per_speaker": {k: round(v, 2) for k, v in minutes.items()},
         "speaker_styles": {str(s.speaker_id): f"{s.d1_style}/{s.d2_style} ({s.engine} {s.voice})".strip() for s in SPEAKERS},
         "gesture_counts": dict(sorted(gestures.items())),
+        "speech_minutes": round(sum(r["speech_s"] for r in results) / 60, 2),
         "silence_ratio": round(1 - sum(r["speech_s"] for r in results) / max(total_s, 1e-9), 3),
         "blend_max_step_cm": round(max(r["max_blend_step_cm"] for r in results), 2),
         "capture_step_max_cm": round(max(r["capture_step_max_cm"] for r in results), 2),
@@ -259,7 +260,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--motion", type=Path, default=DEFAULT_MOTION_DIR, help="Bandai Namco BVH folder (dataset-1/, dataset-2/)"
     )
-    parser.add_argument("--minutes", type=float, default=130.0, help="total length (default: a little over 2 hours)")
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        default=215.0,
+        help="total length; about 58%% is speech, so the default holds over 2 hours of speech",
+    )
     parser.add_argument("--tiny", action="store_true", help="a few seconds per speaker, for tests")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)

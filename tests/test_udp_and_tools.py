@@ -247,3 +247,15 @@ def test_render_draws_a_strip(tmp_path):
         for panel in range(4):
             cell = ink[row * height // 2 : (row + 1) * height // 2, panel * width // 4 : (panel + 1) * width // 4]
             assert cell.sum() > 200
+
+
+def test_bench_command_measures_real_sessions(tmp_path, capsys):
+    out, table = tmp_path / "bench.json", tmp_path / "bench.md"
+    assert main(["bench", "--sessions", "1,3", "--seconds", "1", "-o", str(out), "--markdown", str(table)]) == 0
+    result = json.loads(out.read_text())
+    assert [row["sessions"] for row in result["rows"]] == [1, 3]
+    for row in result["rows"]:
+        assert row["frames"] + row["dropped"] == row["expected_frames"] == row["sessions"] * 30
+        assert row["lateness_ms"]["p50"] <= row["lateness_ms"]["p99"] <= row["lateness_ms"]["max"]
+        assert row["server_rss_kb_peak"] >= row["server_rss_kb_idle"] > 0
+    assert "| 3 |" in table.read_text() and result["machine"]["cpu_count"]

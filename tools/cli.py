@@ -9,7 +9,7 @@ from collections.abc import Sequence
 
 def build_parser() -> argparse.ArgumentParser:
     from server import cli as serve_cli
-    from tools import build_corpus, client, features, play_bvh, render, replay
+    from tools import bench, build_corpus, client, features, play_bvh, render, replay
 
     parser = argparse.ArgumentParser(prog="gesturestream", description="speech / motion capture to streamed skeletal animation")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -18,6 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("client", client, "stream to a server; save BVH, a recording and latency figures"),
         ("replay", replay, "re-send a recording and compare, or play its frames to a consumer"),
         ("play-bvh", play_bvh, "stream a BVH file to UDP JSONLiveLink or WebSocket watchers"),
+        ("bench", bench, "measure latency, capacity and memory of real-time sessions"),
         ("render", render, "draw a BVH as a strip of stick-figure frames (PNG)"),
         ("build-corpus", build_corpus, "build the demo corpus: real capture composed onto synthetic speech"),
         ("features", features, "build the training feature store from a corpus in the GENEA 2022 layout"),

@@ -263,6 +263,9 @@ async def _write_loop(transport: Transport, session: Session, server: GestureSer
         await _send(transport, server, message)
         if isinstance(message, FrameMessage):
             server.metrics.frames_sent_total += 1
+            if session.start_time is not None:  # realtime: how late it left against its due time
+                due = session.start_time + message.seq / session.fps
+                server.metrics.frame_lateness.add(asyncio.get_running_loop().time() - due)
         elif isinstance(message, Dropped):
             server.metrics.frames_dropped_total += message.count
         elif isinstance(message, EndMessage) or (isinstance(message, ErrorMessage) and message.fatal):

@@ -5,6 +5,30 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
+import numpy as np
+
+
+class Reservoir:
+    """The last ``size`` values in a ring buffer: bounded memory, recent quantiles."""
+
+    def __init__(self, size: int = 65_536) -> None:
+        self._values = np.zeros(size)
+        self._count = 0
+
+    def add(self, value: float) -> None:
+        self._values[self._count % self._values.size] = value
+        self._count += 1
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    def quantiles(self, qs: tuple[float, ...] = (0.5, 0.9, 0.99, 1.0)) -> dict[float, float]:
+        filled = self._values[: min(self._count, self._values.size)]
+        if not filled.size:
+            return {}
+        return {q: float(np.quantile(filled, q)) for q in qs}
+
 
 @dataclass
 class Metrics:
@@ -16,6 +40,8 @@ class Metrics:
     frames_dropped_total: int = 0
     udp_datagrams_sent_total: int = 0
     errors_total: Counter[str] = field(default_factory=Counter)
+    # Realtime frames: send time minus due time (start + n / fps), seconds.
+    frame_lateness: Reservoir = field(default_factory=Reservoir)
 
     def render(self) -> str:
         lines = []
@@ -32,4 +58,8 @@ class Metrics:
         lines.append("# TYPE gesturestream_errors_total counter")
         for code, count in sorted(self.errors_total.items()):
             lines.append(f'gesturestream_errors_total{{code="{code}"}} {count}')
+        lines.append("# TYPE gesturestream_frame_send_lateness_seconds summary")
+        for quantile, seconds in self.frame_lateness.quantiles().items():
+            lines.append(f'gesturestream_frame_send_lateness_seconds{{quantile="{quantile:g}"}} {seconds:.6f}')
+        lines.append(f"gesturestream_frame_send_lateness_seconds_count {self.frame_lateness.count}")
         return "\n".join(lines) + "\n"

@@ -44,6 +44,7 @@ class Session:
         self.udp_framer = Framer(library.skeleton, "livelink", "xyzw", config.udp_coordinates) if udp else None
         self.frame_limit = None if start.duration_s is None else round(start.duration_s * self.fps)
         self.frames_made = 0
+        self.start_time: float | None = None  # loop time of frame 0's due time (realtime)
         self._end_requested = False
         self._input_arrived = asyncio.Event()
         self._scheduled: list[tuple[int, int, Play]] = []  # (frame, arrival order, play), sorted
@@ -109,7 +110,7 @@ class Session:
 
     async def _produce_realtime(self) -> str:
         loop = asyncio.get_running_loop()
-        start_time = loop.time()
+        self.start_time = start_time = loop.time()
         while (reason := self._finished_reason()) is None:
             # Absolute due times: lateness never accumulates into drift.
             delay = start_time + self.frames_made / self.fps - loop.time()

@@ -256,6 +256,9 @@ def test_bench_command_measures_real_sessions(tmp_path, capsys):
     assert [row["sessions"] for row in result["rows"]] == [1, 3]
     for row in result["rows"]:
         assert row["frames"] + row["dropped"] == row["expected_frames"] == row["sessions"] * 30
-        assert row["lateness_ms"]["p50"] <= row["lateness_ms"]["p99"] <= row["lateness_ms"]["max"]
+        late = row["client_arrival_lateness_ms"]
+        assert late["p50"] <= late["p99"] <= late["max"]
+        server = row["server_send_lateness_ms"]
+        assert server["p50"] <= server["p99"] <= server["max"]
         assert row["server_rss_kb_peak"] >= row["server_rss_kb_idle"] > 0
     assert "| 3 |" in table.read_text() and result["machine"]["cpu_count"]

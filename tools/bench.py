@@ -1,11 +1,12 @@
 """``gesturestream bench``: latency and capacity of the streaming server, measured from
 real clients over loopback, with the server in its own process.
 
-Scenario ``sessions`` (clip source): for each session count N, N real-time sessions run
-side by side for ``--seconds``; per frame, lateness = arrival - (that session's first
-arrival + n / fps). Reported per N: lateness p50/p95/p99/max, start-to-ready and
-ready-to-first-frame latency, dropped frames, and the server's resident memory per
-session (RSS with the sessions open minus RSS idle, over N). Results are printed and
+Scenario ``sessions`` (clip source): for each session count N, a fresh server and N
+real-time sessions side by side for ``--seconds``. Reported per N: the server's own
+send lateness (send time minus due time start + n / fps, from its /metrics summary),
+the clients' arrival lateness (arrival minus first arrival + n / fps), start-to-ready
+and ready-to-first-frame latency, dropped frames, and the server's resident memory per
+session (peak RSS with the sessions open minus RSS idle, over N; coarse). Results are printed and
 written as JSON and as a Markdown table (``--markdown``), with the machine described.
 """
 
@@ -22,8 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from tools.client import clip_inputs, run_session
 
 
 def _rss_kb(pid: int) -> int:
@@ -44,41 +43,75 @@ async def _start_server() -> tuple[asyncio.subprocess.Process, int]:
     return process, port
 
 
-async def _sessions(url: str, count: int, seconds: float, pid: int) -> dict[str, Any]:
-    start = {"type": "start", "version": 1, "duration_s": seconds}
-    idle_kb = _rss_kb(pid)
-    peak_kb = 0
+async def _light_session(url: str, seconds: float) -> tuple[list[float], float, float, int]:
+    """A client that costs little: it parses only the messages that are not frames,
+    so the bench measures the server rather than JSON decoding in the clients."""
+    import websockets
 
-    async def sample_memory() -> None:
-        nonlocal peak_kb
-        while True:
-            peak_kb = max(peak_kb, _rss_kb(pid))
-            await asyncio.sleep(0.25)
+    async with websockets.connect(url, compression=None) as ws:
+        sent = time.monotonic()
+        await ws.send(json.dumps({"type": "start", "version": 1, "duration_s": seconds}))
+        json.loads(await ws.recv())
+        ready_at = time.monotonic()
+        await ws.send(json.dumps({"type": "play", "clip": "wave_both_hands", "loop": True}))
+        arrivals: list[float] = []
+        dropped = 0
+        async for message in ws:
+            if isinstance(message, str) and message.startswith('{"type":"frame"'):
+                arrivals.append(time.monotonic())
+                continue
+            parsed = json.loads(message)
+            if parsed["type"] == "end":
+                dropped = int(parsed["dropped"])
+                break
+        return arrivals, ready_at - sent, (arrivals[0] - ready_at) if arrivals else 0.0, dropped
 
-    sampler = asyncio.ensure_future(sample_memory())
+
+def _server_lateness(port: int) -> dict[str, float]:
+    import urllib.request
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
+    found = {}
+    for line in text.splitlines():
+        if line.startswith("gesturestream_frame_send_lateness_seconds{"):
+            quantile = line.split('quantile="')[1].split('"')[0]
+            found[{"0.5": "p50", "0.9": "p90", "0.99": "p99", "1": "max"}[quantile]] = round(1000 * float(line.split()[-1]), 2)
+    return found
+
+
+async def _sessions(count: int, seconds: float) -> dict[str, Any]:
+    process, port = await _start_server()
     try:
-        results = await asyncio.gather(
-            *(run_session(url, start, clip_inputs(["wave_both_hands"], loop_last=True)) for _ in range(count))
-        )
+        url = f"ws://127.0.0.1:{port}/"
+        idle_kb = _rss_kb(process.pid)
+        peak_kb = 0
+
+        async def sample_memory() -> None:
+            nonlocal peak_kb
+            while True:
+                peak_kb = max(peak_kb, _rss_kb(process.pid))
+                await asyncio.sleep(0.25)
+
+        sampler = asyncio.ensure_future(sample_memory())
+        try:
+            results = await asyncio.gather(*(_light_session(url, seconds) for _ in range(count)))
+        finally:
+            sampler.cancel()
+        server_lateness_ms = await asyncio.to_thread(_server_lateness, port)
     finally:
-        sampler.cancel()
-    lateness_ms = np.concatenate(
-        [
-            1000 * (np.asarray(r.arrivals_s) - r.arrivals_s[0] - np.arange(len(r.arrivals_s)) / float(r.ready["fps"]))
-            for r in results
-        ]
-    )
-    ready_ms = [1000 * r.start_to_ready_s for r in results]
-    first_ms = [1000 * (r.ready_to_first_frame_s or 0.0) for r in results]
+        process.terminate()
+        await process.wait()
+    lateness_ms = np.concatenate([1000 * (np.asarray(a) - a[0] - np.arange(len(a)) / 30.0) for a, _, _, _ in results if a])
     return {
         "sessions": count,
-        "frames": int(sum(len(r.frames) for r in results)),
+        "frames": int(sum(len(a) for a, _, _, _ in results)),
         "expected_frames": int(count * round(seconds * 30)),
-        "dropped": int(sum(r.end["dropped"] for r in results if r.end)),
-        "lateness_ms": {f"p{q}": round(float(np.percentile(lateness_ms, q)), 2) for q in (50, 95, 99)}
+        "dropped": int(sum(d for _, _, _, d in results)),
+        "server_send_lateness_ms": server_lateness_ms,
+        "client_arrival_lateness_ms": {f"p{q}": round(float(np.percentile(lateness_ms, q)), 2) for q in (50, 95, 99)}
         | {"max": round(float(lateness_ms.max()), 2)},
-        "start_to_ready_ms_p50": round(float(np.median(ready_ms)), 2),
-        "ready_to_first_frame_ms_p50": round(float(np.median(first_ms)), 2),
+        "start_to_ready_ms_p50": round(float(np.median([1000 * r for _, r, _, _ in results])), 2),
+        "ready_to_first_frame_ms_p50": round(float(np.median([1000 * f for _, _, f, _ in results])), 2),
         "server_rss_kb_idle": idle_kb,
         "server_rss_kb_peak": peak_kb,
         "server_kb_per_session": round((peak_kb - idle_kb) / count, 1),
@@ -86,16 +119,11 @@ async def _sessions(url: str, count: int, seconds: float, pid: int) -> dict[str,
 
 
 async def _bench(counts: list[int], seconds: float) -> list[dict[str, Any]]:
-    process, port = await _start_server()
-    try:
-        rows = []
-        for count in counts:
-            rows.append(await _sessions(f"ws://127.0.0.1:{port}/", count, seconds, process.pid))
-            print(json.dumps(rows[-1]), flush=True)
-        return rows
-    finally:
-        process.terminate()
-        await process.wait()
+    rows = []
+    for count in counts:  # a fresh server for each count: its lateness summary is that run's
+        rows.append(await _sessions(count, seconds))
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
 
 
 def machine() -> dict[str, Any]:
@@ -109,7 +137,8 @@ def machine() -> dict[str, Any]:
 
 def markdown(rows: list[dict[str, Any]], seconds: float) -> str:
     header = (
-        "| sessions | frames (expected) | dropped | lateness p50 / p95 / p99 / max (ms) "
+        "| sessions | frames (expected) | dropped | server send lateness p50 / p90 / p99 / max (ms) "
+        "| client arrival lateness p50 / p99 (ms) "
         "| start→ready p50 (ms) | ready→first frame p50 (ms) | server KB per session |"
     )
     lines = [
@@ -117,15 +146,17 @@ def markdown(rows: list[dict[str, Any]], seconds: float) -> str:
         f"Machine: {machine()}; measured {time.strftime('%Y-%m-%d')}.",
         "",
         header,
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        late = " / ".join(str(r["lateness_ms"][k]) for k in ("p50", "p95", "p99", "max"))
+        server = " / ".join(str(r["server_send_lateness_ms"].get(k, "-")) for k in ("p50", "p90", "p99", "max"))
+        client = " / ".join(str(r["client_arrival_lateness_ms"][k]) for k in ("p50", "p99"))
         cells = [
             str(r["sessions"]),
             f"{r['frames']} ({r['expected_frames']})",
             str(r["dropped"]),
-            late,
+            server,
+            client,
             str(r["start_to_ready_ms_p50"]),
             str(r["ready_to_first_frame_ms_p50"]),
             str(r["server_kb_per_session"]),

@@ -176,14 +176,11 @@ def yin(frames: Float32Array, config: AudioFeatureConfig) -> tuple[NDArray[np.fl
     below = search < config.yin_threshold
     # First dip under the threshold, walked down to its local minimum; else the global minimum.
     first = np.where(below.any(axis=1), below.argmax(axis=1), search.argmin(axis=1))
-    index = first.copy()
-    for _ in range(tau_max):
-        step = (index + 1 < search.shape[1]) & (
-            search[np.arange(batch), np.minimum(index + 1, search.shape[1] - 1)] < search[np.arange(batch), index]
-        )
-        if not step.any():
-            break
-        index = index + step
+    # Walk down to the local minimum: the first lag at or after ``first`` whose next
+    # value does not fall (vectorised; the same answer as stepping one lag at a time).
+    stops = np.concatenate([search[:, 1:] >= search[:, :-1], np.ones((batch, 1), dtype=bool)], axis=1)
+    stops &= np.arange(search.shape[1])[None, :] >= first[:, None]
+    index = stops.argmax(axis=1)
     best = search[np.arange(batch), index]
     tau = (index + tau_min).astype(np.float64)
     # Parabolic interpolation between neighbours for sub-sample lag.

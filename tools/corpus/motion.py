@@ -250,28 +250,32 @@ class Composer:
                     segment.translations[start:stop], segment.rotations[start:stop], segment.stroke - start, segment.source
                 )
             begin = event.stroke_frame - segment.stroke
-            end = begin + segment.frames
+            if begin < busy_until + 2 or begin < 1 or begin + segment.frames + 3 * self.blend_frames >= frames:
+                continue
+            # Fades last at least BLEND_S, longer when the poses are far apart, so the
+            # sweep is no faster than the capture itself moves.
+            fade_in = self._fade_frames(idle_t[begin], idle_r[begin], segment.rotations[0], segment)
+            fade_out = self._fade_frames(idle_t[begin], idle_r[begin], segment.rotations[-1], segment)
+            # Ease the gesture in and out of its own motion too: played slowly at first
+            # and at the end (many capture takes start mid-motion), at full speed between.
+            gesture, warped_stroke, fade_in, fade_out = _eased(segment, fade_in, fade_out)
+            begin = event.stroke_frame - warped_stroke
+            end = begin + len(gesture)
             if begin < busy_until + 2 or begin < 1 or end + self.blend_frames >= frames:
                 continue
-            gesture = segment.rotations.copy()
             # Keep the gesture's upper-body orientation on top of the idle hips, turned
             # about the vertical so the gesture faces where the character faces.
             hips_idle = idle_r[begin:end, self.root]
             turn = _yaw_quat(_heading(hips_idle[0]) - _heading(gesture[0, self.root]))
-            hips_gesture = quat_multiply(np.broadcast_to(turn, (segment.frames, 4)), gesture[:, self.root])
+            hips_gesture = quat_multiply(np.broadcast_to(turn, (len(gesture), 4)), gesture[:, self.root])
             gesture[:, self.spine] = quat_multiply(quat_multiply(quat_conjugate(hips_idle), hips_gesture), gesture[:, self.spine])
             # Cross-fade with the idle stream under it: smoothstep weights keep pose and
-            # velocity continuous. Each fade lasts at least BLEND_S, longer when the poses
-            # are far apart, so the sweep is no faster than the capture itself moves.
-            fade_in = self._fade_frames(idle_t[begin], idle_r[begin], gesture[0], segment)
-            fade_out = self._fade_frames(idle_t[end - 1], idle_r[end - 1], gesture[-1], segment)
-            fade_in = min(fade_in, segment.frames // 2)
-            fade_out = min(fade_out, segment.frames - fade_in)
-            weight = np.ones(segment.frames)
+            # velocity continuous.
+            weight = np.ones(len(gesture))
             weight[:fade_in] = smoothstep_array((np.arange(fade_in) + 1) / (fade_in + 1))
             if fade_out:
-                weight[segment.frames - fade_out :] = np.minimum(
-                    weight[segment.frames - fade_out :], smoothstep_array((np.arange(fade_out) + 1) / (fade_out + 1))[::-1]
+                weight[len(gesture) - fade_out :] = np.minimum(
+                    weight[len(gesture) - fade_out :], smoothstep_array((np.arange(fade_out) + 1) / (fade_out + 1))[::-1]
                 )
             fades.append((begin, begin + fade_in, end - fade_out, end))
             if event.kind == "beat":
@@ -283,6 +287,32 @@ class Composer:
             used.append(segment)
             busy_until = end + 2
         return out_t, out_r, CompositionReport(counts, blend_points, used, fades)
+
+
+def _eased(segment: Segment, fade_in: int, fade_out: int) -> tuple[NDArray[np.float64], int, int, int]:
+    """The segment's rotations re-timed: the playback rate rises from 0 to 1 over the
+    first ``fade_in`` output frames and falls back to 0 over the last ``fade_out`` (both
+    smoothstep), full speed between. Returns the rotations (F', J, 4), the output frame
+    of the stroke, and the fades (shortened if the segment is too short for them)."""
+    last = segment.frames - 1
+    while True:
+        ramp_in = smoothstep_array((np.arange(fade_in) + 1) / (fade_in + 1))
+        ramp_out = smoothstep_array((np.arange(fade_out) + 1) / (fade_out + 1))[::-1]
+        middle = last - ramp_in.sum() - ramp_out.sum()
+        if middle >= 0 or (fade_in <= 1 and fade_out <= 1):
+            break
+        fade_in, fade_out = max(1, fade_in - 1), max(1, fade_out - 1)
+    steps = np.concatenate([[0.0], ramp_in, np.ones(int(np.floor(max(middle, 0.0)))), ramp_out])
+    times = np.minimum(np.cumsum(steps), last)
+    if times[-1] < last:
+        times = np.append(times, last)
+    low = np.floor(times).astype(int)
+    high = np.minimum(low + 1, last)
+    fraction = times - low
+    joints = segment.rotations.shape[1]
+    rotations = slerp(segment.rotations[low], segment.rotations[high], np.repeat(fraction[:, None], joints, axis=1))
+    stroke = int(np.searchsorted(times, segment.stroke))
+    return rotations, min(stroke, len(times) - 1), fade_in, min(fade_out, len(times) - fade_in)
 
 
 def _heading(rotation: NDArray[np.float64]) -> float:

@@ -129,3 +129,16 @@ async def test_many_sessions_at_once(transport, ws_url, tcp_url):
     for result in results:
         assert len(result.frames) == 30 and result.end is not None and result.end["reason"] == "complete"
     assert len({r.ready["session_id"] for r in results}) == 12
+
+
+async def test_metrics_summarise_how_late_frames_leave(server, ws_url):
+    await run_session(ws_url, {**START, "duration_s": 1.0}, no_inputs)
+    text = server.metrics.render()
+    assert "gesturestream_frame_send_lateness_seconds_count 30" in text
+    quantiles = {
+        line.split('quantile="')[1].split('"')[0]: float(line.split()[-1])
+        for line in text.splitlines()
+        if line.startswith("gesturestream_frame_send_lateness_seconds{")
+    }
+    assert set(quantiles) == {"0.5", "0.9", "0.99", "1"}
+    assert quantiles["0.5"] <= quantiles["0.99"] <= quantiles["1"] < 1.0  # seconds; an idle loopback server is far under

@@ -57,8 +57,9 @@ def test_word_timings_put_the_gaps_in_quiet(tiny):
 
 def test_blends_do_not_pop_or_slide(tiny):
     _, _, report = tiny
-    assert report["blend_max_velocity_change_cm"] < 2.0 * report["capture_velocity_change_max_cm"]
-    assert report["blend_max_step_cm"] < 1.5 * report["capture_step_max_cm"]
+    # Fades and eased playback keep blend windows within the capture's own motion.
+    assert report["blend_max_velocity_change_cm"] < 1.25 * report["capture_velocity_change_max_cm"]
+    assert report["blend_max_step_cm"] < 1.25 * report["capture_step_max_cm"]
     assert report["foot_slide_at_blends_cm_s_median"] <= report["foot_slide_elsewhere_cm_s_median"] + 0.5
 
 

@@ -75,24 +75,19 @@ class StyleLibrary:
         return None
 
 
-def hand_speed(skeleton: Skeleton, translations: NDArray[np.float64], rotations: NDArray[np.float64]) -> NDArray[np.float64]:
-    positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
-    hands = [i for i, n in enumerate(skeleton.names) if n.lower().startswith("hand")]
-    speed = np.linalg.norm(np.diff(positions[:, hands], axis=0), axis=-1).max(axis=1)
-    return np.concatenate([speed[:1], speed])
+def _hands(skeleton: Skeleton) -> list[int]:
+    return [i for i, n in enumerate(skeleton.names) if n.lower().startswith("hand")]
 
 
-def body_speed(skeleton: Skeleton, translations: NDArray[np.float64], rotations: NDArray[np.float64]) -> NDArray[np.float64]:
-    positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
+def _speed(positions: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Largest per-frame displacement over the given joints, (F,), first frame repeated."""
     speed = np.linalg.norm(np.diff(positions, axis=0), axis=-1).max(axis=1)
     return np.concatenate([speed[:1], speed])
 
 
-def hands_below_hips(skeleton: Skeleton, translations: NDArray[np.float64], rotations: NDArray[np.float64]) -> NDArray[np.bool_]:
-    positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
-    hands = [i for i, n in enumerate(skeleton.names) if n.lower().startswith("hand")]
+def hands_below_hips(skeleton: Skeleton, positions: NDArray[np.float64]) -> NDArray[np.bool_]:
     hips = 1 if skeleton.joint_count > 1 and skeleton.parents[1] == 0 else 0
-    return np.all(positions[:, hands, 1] < positions[:, hips : hips + 1, 1] - 5.0, axis=1)
+    return np.all(positions[:, _hands(skeleton), 1] < positions[:, hips : hips + 1, 1] - 5.0, axis=1)
 
 
 def _smooth(values: NDArray[np.float64], width: int = 5) -> NDArray[np.float64]:
@@ -121,7 +116,8 @@ def load_style(motion_dir: Path, d1_style: str, d2_style: str) -> StyleLibrary:
             motion = read_bvh(path)
             skeleton = skeleton or motion.skeleton
             translations, rotations = motion.local_translations(), motion.local_rotations()
-            speed = _smooth(hand_speed(motion.skeleton, translations, rotations))
+            positions, _ = forward_kinematics(motion.skeleton.parents, translations, rotations)
+            speed = _smooth(_speed(positions[:, _hands(motion.skeleton)]))
             active = np.flatnonzero(speed > 0.2 * speed.max())
             # Pre- and post-roll longer than the blend, so the cross-fades happen while the
             # hands are slow where the take allows (many takes start mid-motion).
@@ -132,9 +128,9 @@ def load_style(motion_dir: Path, d1_style: str, d2_style: str) -> StyleLibrary:
                 gestures.setdefault(content, []).append(
                     Segment(translations[onset:offset], rotations[onset:offset], stroke, path.stem)
                 )
-            calm = _smooth(body_speed(motion.skeleton, translations, rotations)) < 0.35
+            calm = _smooth(_speed(positions)) < 0.35
             # Idle means standing with the hands down, not holding a gesture still.
-            calm &= hands_below_hips(motion.skeleton, translations, rotations)
+            calm &= hands_below_hips(motion.skeleton, positions)
             for start, stop in _runs(calm, minimum=15):
                 idle.append(Segment(translations[start:stop], rotations[start:stop], 0, f"{path.stem}@{start}"))
     if skeleton is None or not idle:
@@ -163,7 +159,6 @@ class GestureEvent:
 @dataclass
 class CompositionReport:
     gestures: dict[str, int]
-    blend_frames: list[int]
     used: list[Segment] = field(default_factory=list)  # the capture the take drew on
     fades: list[tuple[int, int, int, int]] = field(default_factory=list)  # (in start, in end, out start, out end)
     max_blend_step_cm: float = 0.0  # largest per-frame joint displacement in blend windows
@@ -236,7 +231,6 @@ class Composer:
         out_t, out_r = idle_t.copy(), idle_r.copy()
         upper = self.upper
         counts: dict[str, int] = {}
-        blend_points: list[int] = []
         used: list[Segment] = []
         fades: list[tuple[int, int, int, int]] = []
         busy_until = 0
@@ -283,10 +277,9 @@ class Composer:
             weights = np.repeat(weight[:, None], len(upper), axis=1)
             out_r[begin:end, upper] = slerp(idle_r[begin:end][:, upper], gesture[:, upper], weights)
             counts[event.kind] = counts.get(event.kind, 0) + 1
-            blend_points += [begin, end]
             used.append(segment)
             busy_until = end + 2
-        return out_t, out_r, CompositionReport(counts, blend_points, used, fades)
+        return out_t, out_r, CompositionReport(counts, used, fades)
 
 
 def _eased(segment: Segment, fade_in: int, fade_out: int) -> tuple[NDArray[np.float64], int, int, int]:

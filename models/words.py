@@ -67,3 +67,15 @@ def frame_span(start_s: float, end_s: float, fps: float) -> tuple[int, int]:
         first = int(np.floor(0.5 * (start_s + end_s) * fps))
         stop = first + 1
     return max(first, 0), max(stop, 0)
+
+
+def frame_word_indices(words: Iterable[TimedWord], first_frame: int, stop_frame: int, fps: float) -> list[TimedWord | None]:
+    """For frames ``[first_frame, stop_frame)``, the word that fills each (or None),
+    by the same rule and order as the feature store: words in time order, each filling
+    its ``frame_span``, a later word overwriting an earlier one where they meet."""
+    out: list[TimedWord | None] = [None] * max(0, stop_frame - first_frame)
+    for word in sorted(words):
+        first, stop = frame_span(word.start_s, word.end_s, fps)
+        for frame in range(max(first, first_frame), min(stop, stop_frame)):
+            out[frame - first_frame] = word
+    return out

@@ -90,8 +90,9 @@ class ClipLibrary:
         )
 
 
-def smoothstep(x: float) -> float:
-    x = min(max(x, 0.0), 1.0)
+def smoothstep(x: FloatArray | float) -> FloatArray:
+    """3x^2 - 2x^3 on [0, 1], clamped outside; scalars or arrays."""
+    x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
 
 

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from models.bvh import BvhError, nominal_fps, read_bvh
+from models.bvh import BvhError, read_bvh
 from protocol.messages import Ready
 from server.cli import parse_host_port
 from server.framer import Framer
@@ -20,7 +20,7 @@ def bvh_broadcast_material(path: Path, subject: str, coordinates: str) -> tuple[
     """The ``ready`` message and livelink frames for a BVH file."""
     motion = read_bvh(path)
     framer = Framer(motion.skeleton, "livelink", "xyzw", coordinates)
-    fps = nominal_fps(motion.frame_time_s)
+    fps = motion.fps
     translations, rotations = motion.local_translations(), motion.local_rotations()
     frames = [framer.frame(n, n / fps, translations[n], rotations[n]).to_wire() for n in range(motion.frame_count)]
     ready = Ready(

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.bvh import BvhMotion, read_bvh
+from models.clips import smoothstep
 from models.rotations import quat_conjugate, quat_multiply, quat_rotate, slerp
 from models.skeleton import Skeleton, forward_kinematics
 
@@ -194,18 +195,16 @@ class Composer:
         idle_translation: NDArray[np.float64],
         idle_rotation: NDArray[np.float64],
         gesture: NDArray[np.float64],
-        segment: Segment,
+        fastest_cm: float,
     ) -> int:
         """Frames for a smoothstep fade between the idle pose and a gesture pose: the
         smoothstep's peak rate (1.5 / frames) times the largest joint gap must stay
-        within the fastest step of the gesture's own capture."""
+        within ``fastest_cm``, the fastest step of the gesture's own capture."""
         skeleton = self.library.skeleton
         mixed = idle_rotation.copy()
         mixed[self.upper] = gesture[self.upper]
         both = forward_kinematics(skeleton.parents, np.stack([idle_translation] * 2), np.stack([idle_rotation, mixed]))[0]
         gap_cm = float(np.linalg.norm(both[1] - both[0], axis=-1).max())
-        own = forward_kinematics(skeleton.parents, segment.translations, segment.rotations)[0]
-        fastest_cm = max(float(np.linalg.norm(np.diff(own, axis=0), axis=-1).max()), 1.0)
         return int(np.clip(np.ceil(1.5 * gap_cm / fastest_cm), self.blend_frames, 3 * self.blend_frames))
 
     def _idle_stream(self, frames: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -248,8 +247,10 @@ class Composer:
                 continue
             # Fades last at least BLEND_S, longer when the poses are far apart, so the
             # sweep is no faster than the capture itself moves.
-            fade_in = self._fade_frames(idle_t[begin], idle_r[begin], segment.rotations[0], segment)
-            fade_out = self._fade_frames(idle_t[begin], idle_r[begin], segment.rotations[-1], segment)
+            own = forward_kinematics(self.library.skeleton.parents, segment.translations, segment.rotations)[0]
+            fastest_cm = max(float(_speed(own).max()), 1.0)
+            fade_in = self._fade_frames(idle_t[begin], idle_r[begin], segment.rotations[0], fastest_cm)
+            fade_out = self._fade_frames(idle_t[begin], idle_r[begin], segment.rotations[-1], fastest_cm)
             # Ease the gesture in and out of its own motion too: played slowly at first
             # and at the end (many capture takes start mid-motion), at full speed between.
             gesture, warped_stroke, fade_in, fade_out = _eased(segment, fade_in, fade_out)
@@ -266,10 +267,10 @@ class Composer:
             # Cross-fade with the idle stream under it: smoothstep weights keep pose and
             # velocity continuous.
             weight = np.ones(len(gesture))
-            weight[:fade_in] = smoothstep_array((np.arange(fade_in) + 1) / (fade_in + 1))
+            weight[:fade_in] = smoothstep((np.arange(fade_in) + 1) / (fade_in + 1))
             if fade_out:
                 weight[len(gesture) - fade_out :] = np.minimum(
-                    weight[len(gesture) - fade_out :], smoothstep_array((np.arange(fade_out) + 1) / (fade_out + 1))[::-1]
+                    weight[len(gesture) - fade_out :], smoothstep((np.arange(fade_out) + 1) / (fade_out + 1))[::-1]
                 )
             fades.append((begin, begin + fade_in, end - fade_out, end))
             if event.kind == "beat":
@@ -289,8 +290,8 @@ def _eased(segment: Segment, fade_in: int, fade_out: int) -> tuple[NDArray[np.fl
     of the stroke, and the fades (shortened if the segment is too short for them)."""
     last = segment.frames - 1
     while True:
-        ramp_in = smoothstep_array((np.arange(fade_in) + 1) / (fade_in + 1))
-        ramp_out = smoothstep_array((np.arange(fade_out) + 1) / (fade_out + 1))[::-1]
+        ramp_in = smoothstep((np.arange(fade_in) + 1) / (fade_in + 1))
+        ramp_out = smoothstep((np.arange(fade_out) + 1) / (fade_out + 1))[::-1]
         middle = last - ramp_in.sum() - ramp_out.sum()
         if middle >= 0 or (fade_in <= 1 and fade_out <= 1):
             break
@@ -319,11 +320,6 @@ def _heading(rotation: NDArray[np.float64]) -> float:
 
 def _yaw_quat(angle: float) -> NDArray[np.float64]:
     return np.array([0.0, np.sin(angle / 2), 0.0, np.cos(angle / 2)])
-
-
-def smoothstep_array(x: NDArray[np.float64]) -> NDArray[np.float64]:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
 
 
 def _is_ancestor(parents: tuple[int, ...], ancestor: int, joint: int) -> bool:

@@ -1,0 +1,212 @@
+"""The exported gesture model on onnxruntime: loaded once, shared by every session.
+
+``OnnxGestureModel.load(directory)`` opens ``encoder.onnx`` and ``decoder_step.onnx``
+(written by ``tools/export_onnx.py``), reads the metadata both carry under the key
+``gesturestream`` and refuses a model whose files disagree, whose format it does not
+know, or whose graph inputs do not have the shapes the metadata promises. Sessions run
+one intra-op thread each: results do not depend on thread scheduling, and the server's
+inference scheduler owns the parallelism. Holds no per-session state.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.audio_features import AudioFeatureConfig, mel_filterbank
+from models.motion_features import MotionLayout
+
+DEFAULT_MODEL_DIR = Path(__file__).parent / "default"
+MODEL_FORMAT = "gesturestream-onnx"
+MODEL_FORMAT_VERSION = 1
+Float32Array = NDArray[np.float32]
+
+
+class ModelLoadError(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class DecoderState:
+    """One session's decoder KV cache: (layers, H, W, dh) each, and (W,) validity."""
+
+    cache_k: Float32Array
+    cache_v: Float32Array
+    cache_valid: Float32Array
+
+
+class OnnxGestureModel:
+    def __init__(self, directory: Path, meta: dict[str, Any], encoder: Any, decoder: Any) -> None:
+        self.directory = directory
+        self.meta = meta
+        self._encoder = encoder
+        self._decoder = decoder
+        config = meta["model_config"]
+        self.fps = float(meta["fps"])
+        self.keyframe_interval = int(meta["keyframe_interval"])
+        self.lookahead_frames = int(meta["lookahead_frames"])
+        self.encoder_context = int(meta["encoder_context"])
+        self.encoder_input_dim = int(meta["encoder_input_dim"])
+        self.cross_window = int(meta["cross_window"])
+        self.motion_dim = int(config["motion_dim"])
+        self.style_dim = int(config["style_dim"])
+        self.d_model = int(config["d_model"])
+        self.audio_dim = int(config["audio_dim"])
+        self.audio_frames_per_motion_frame = int(config["audio_frames_per_motion_frame"])
+        self.word_dim = int(config["word_dim"])
+        layers, _, heads, window, head_dim = meta["cache_shape"]
+        self.cache_shape = (int(layers), int(heads), int(window), int(head_dim))
+        self.layout = MotionLayout.from_dict(meta["layout"])
+        self.audio_config = AudioFeatureConfig(**meta["audio_features"])
+        norm = meta["normalisation"]
+        self.normalisation = norm["kind"]
+        self.motion_mean = np.asarray(norm["motion"]["mean"], np.float32)
+        self.motion_std = np.asarray(norm["motion"]["std"], np.float32)
+        self.motion_max = np.asarray(norm["motion"]["max"], np.float32)
+        self.audio_mean = np.asarray(norm["audio"]["mean"], np.float32)
+        self.audio_std = np.asarray(norm["audio"]["std"], np.float32)
+        speakers = meta["speakers"]
+        self.speaker_count = int(speakers["count"])
+        self._style_mean = np.asarray(speakers["style_mean"], np.float32)
+        self._style_std = np.asarray(speakers["style_std"], np.float32)
+        self._neutral_mean = np.asarray(speakers["neutral_mean"], np.float32)
+        self._neutral_std = np.asarray(speakers["neutral_std"], np.float32)
+
+    @classmethod
+    def load(cls, directory: Path = DEFAULT_MODEL_DIR) -> OnnxGestureModel:
+        import onnxruntime as ort
+
+        directory = Path(directory)
+        sessions, metas = [], []
+        for name in ("encoder.onnx", "decoder_step.onnx"):
+            path = directory / name
+            if not path.exists():
+                raise ModelLoadError(f"{path}: missing (export one with tools/export_onnx.py)")
+            options = ort.SessionOptions()
+            options.intra_op_num_threads = 1
+            options.inter_op_num_threads = 1
+            options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+            session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            text = session.get_modelmeta().custom_metadata_map.get("gesturestream")
+            if text is None:
+                raise ModelLoadError(f"{path}: no gesturestream metadata")
+            sessions.append(session)
+            metas.append(json.loads(text))
+        if metas[0] != metas[1]:
+            raise ModelLoadError(f"{directory}: encoder and decoder metadata differ (mixed exports)")
+        meta = metas[0]
+        if meta.get("format") != MODEL_FORMAT or meta.get("format_version") != MODEL_FORMAT_VERSION:
+            raise ModelLoadError(f"{directory}: model format {meta.get('format')} v{meta.get('format_version')} unknown")
+        model = cls(directory, meta, sessions[0], sessions[1])
+        model._check_graphs()
+        return model
+
+    def _check_graphs(self) -> None:
+        (features,) = self._encoder.get_inputs()
+        if features.shape[2] != self.encoder_input_dim:
+            raise ModelLoadError(f"encoder wants {features.shape[2]} features per frame, metadata says {self.encoder_input_dim}")
+        inputs = {i.name: i.shape for i in self._decoder.get_inputs()}
+        layers, heads, window, head_dim = self.cache_shape
+        expected = {  # the fixed dimensions of each input; batch is symbolic
+            "previous_pose": [self.motion_dim],
+            "style": [self.style_dim],
+            "memory": [self.cross_window, self.d_model],
+            "cache_k": [layers, heads, window, head_dim],
+            "cache_v": [layers, heads, window, head_dim],
+            "cache_valid": [window],
+        }
+        for name, fixed in expected.items():
+            shape = inputs.get(name)
+            if shape is None or [s for s in shape if isinstance(s, int)] != fixed:
+                raise ModelLoadError(f"decoder input {name} has shape {shape}, the metadata implies {fixed} + batch")
+        if self.layout.dim != self.motion_dim:
+            raise ModelLoadError(f"layout has {self.layout.dim} dims, the model {self.motion_dim}")
+
+    # ------------------------------------------------------------ shared tables
+
+    @cached_property
+    def mel_basis(self) -> Float32Array:
+        return mel_filterbank(self.audio_config)
+
+    @property
+    def version(self) -> str:
+        return str(self.meta["model_version"])
+
+    def speaker_style(self, speaker: int | None, seed: int) -> Float32Array:
+        """The style vector for a speaker id: mean + std * N(0, 1) noise from ``seed``.
+        An unknown speaker (None, or an id the model was not trained on) gets the
+        neutral style: the average of the trained speakers' distributions."""
+        if speaker is not None and 0 <= speaker < self.speaker_count:
+            mean, std = self._style_mean[speaker], self._style_std[speaker]
+        else:
+            mean, std = self._neutral_mean, self._neutral_std
+        noise = np.random.default_rng(seed).standard_normal(self.style_dim).astype(np.float32)
+        return (mean + std * noise).astype(np.float32)
+
+    def knows_speaker(self, speaker: int | None) -> bool:
+        return speaker is not None and 0 <= speaker < self.speaker_count
+
+    def normalise_audio(self, features: Float32Array) -> Float32Array:
+        return ((features - self.audio_mean) / self.audio_std).astype(np.float32)
+
+    def denormalise_motion(self, motion: Float32Array) -> Float32Array:
+        motion = np.asarray(motion, dtype=np.float32)
+        if self.normalisation == "zscore":
+            return motion * self.motion_std + self.motion_mean
+        result = motion.copy()
+        result[..., :3] = motion[..., :3] * (self.motion_max[:3] - self.motion_mean[:3] + 1e-8) + self.motion_mean[:3]
+        return result
+
+    def empty_state(self) -> DecoderState:
+        layers, heads, window, head_dim = self.cache_shape
+        zeros = np.zeros((layers, heads, window, head_dim), np.float32)
+        return DecoderState(zeros, zeros.copy(), np.zeros(window, np.float32))
+
+    # ------------------------------------------------------------ inference (batched)
+
+    def encode(self, features: Float32Array) -> Float32Array:
+        """(B, T_in, in) -> (B, T_in - context, d)."""
+        return self._encoder.run(None, {"features": np.ascontiguousarray(features, dtype=np.float32)})[0]
+
+    def decode_steps(
+        self, previous_pose: Float32Array, style: Float32Array, memory: Float32Array, states: list[DecoderState]
+    ) -> tuple[Float32Array, list[DecoderState]]:
+        """One keyframe for each of B sessions: (B, D), (B, S), (B, C, d) -> poses (B, D)."""
+        cache_k = np.stack([s.cache_k for s in states], axis=1)
+        cache_v = np.stack([s.cache_v for s in states], axis=1)
+        valid = np.stack([s.cache_valid for s in states])
+        pose, next_k, next_v, next_valid = self._decoder.run(
+            None,
+            {
+                "previous_pose": np.ascontiguousarray(previous_pose, dtype=np.float32),
+                "style": np.ascontiguousarray(style, dtype=np.float32),
+                "memory": np.ascontiguousarray(memory, dtype=np.float32),
+                "cache_k": cache_k,
+                "cache_v": cache_v,
+                "cache_valid": valid,
+            },
+        )
+        return pose, [DecoderState(next_k[:, b], next_v[:, b], next_valid[b]) for b in range(len(states))]
+
+    def generate_keyframes(self, features: Float32Array, style: Float32Array) -> Float32Array:
+        """Offline reference (export parity): the whole clip (T, in) encoded at once,
+        then every keyframe stepped. (T, in), (S,) -> (K, D) normalised."""
+        padded = np.concatenate([np.zeros((self.encoder_context, features.shape[1]), np.float32), features])
+        encoded = self.encode(padded[None])[0]
+        encoded = np.concatenate([np.zeros((self.cross_window - 1, self.d_model), np.float32), encoded])
+        count = (features.shape[0] - 1 - self.lookahead_frames) // self.keyframe_interval + 1
+        state = self.empty_state()
+        pose = np.zeros((1, self.motion_dim), np.float32)
+        poses = []
+        for k in range(count):
+            end = k * self.keyframe_interval + self.lookahead_frames  # in unpadded frames
+            memory = encoded[end : end + self.cross_window][None]
+            pose, (state,) = self.decode_steps(pose, style[None], memory, [state])
+            poses.append(pose[0])
+        return np.stack(poses)

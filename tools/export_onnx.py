@@ -1,0 +1,231 @@
+"""Export a trained checkpoint to the two ONNX files the server runs, then check them.
+
+    python tools/export_onnx.py RUN/best.pt -o MODEL_DIR --store STORE
+
+MODEL_DIR gets ``encoder.onnx`` (features ``(B, T_in, in)`` -> encoded
+``(B, T_in - context, d)``, valid causal convolutions) and ``decoder_step.onnx`` (one
+keyframe: previous pose, style, the keyframe's encoder window and the KV cache in; pose
+and the next cache out). Both carry the same metadata JSON under the key
+``gesturestream`` (models/onnx_model.py checks it at load): frame rate, keyframe
+interval, look-ahead, joint names/parents/offsets (the motion layout), normalisation,
+audio feature settings, cache shapes, speaker styles and the model version.
+
+Parity: onnxruntime against PyTorch on real inputs from STORE (validation takes, else
+training takes): the encoder on whole takes, and a long free-running autoregressive run
+(every take one after another, >= 600 keyframes); reports the largest error after
+denormalisation and fails above 1e-4.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PARITY_TOLERANCE = 1e-4
+MODEL_FORMAT = "gesturestream-onnx"
+MODEL_FORMAT_VERSION = 1
+
+
+def _metadata(state: dict[str, Any], model: Any) -> dict[str, Any]:
+    import torch
+
+    from training.model import ModelConfig
+
+    config = ModelConfig(**state["model_config"])
+    speakers = torch.arange(config.speakers)
+    with torch.no_grad():
+        mean, log_var = model.style.distribution(speakers)
+    std = torch.exp(0.5 * log_var)
+    store = state["store_meta"]
+    return {
+        "format": MODEL_FORMAT,
+        "format_version": MODEL_FORMAT_VERSION,
+        "model_config": config.to_dict(),
+        "fps": config.fps,
+        "keyframe_interval": config.keyframe_interval,
+        "lookahead_frames": config.lookahead_frames,
+        "lookahead_ms": config.lookahead_ms,
+        "encoder_context": config.encoder_context,
+        "encoder_input_dim": config.encoder_input_dim,
+        "cross_window": config.cross_window,
+        "cache_shape": [config.layers, "batch", config.heads, config.self_window, config.head_dim],
+        "layout": store["layout"],
+        "normalisation": {
+            "kind": store["normalisation"],
+            "motion": store["motion_stats"],
+            "audio": store["audio_stats"],
+        },
+        "audio_features": store["config"]["audio"],
+        "word_vectors": "models/word_vectors/minilm_wordpiece_int8.npz",
+        "speakers": {
+            "count": config.speakers,
+            "style_mean": mean.tolist(),
+            "style_std": std.tolist(),
+            # An unknown speaker: the average of the trained speakers' style distributions.
+            "neutral_mean": mean.mean(dim=0).tolist(),
+            "neutral_std": std.mean(dim=0).tolist(),
+        },
+        "training": {"train_config": state["train_config"], "step": state["step"]},
+    }
+
+
+def export(checkpoint: Path, out_dir: Path, model_version: str | None = None) -> Path:
+    import onnx
+    import torch
+    from torch import nn
+
+    from training.model import GestureModel, ModelConfig
+
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    config = ModelConfig(**state["model_config"])
+    model = GestureModel(config)
+    model.load_state_dict(state["model"])
+    model.eval()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta = _metadata(state, model)
+    digest = hashlib.sha256()
+    for name, tensor in sorted(state["model"].items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().numpy().tobytes())
+    meta["model_version"] = model_version or f"sha256:{digest.hexdigest()[:16]}"
+
+    class Step(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.decoder = model.decoder
+
+        def forward(self, previous_pose, style, memory, cache_k, cache_v, cache_valid):  # type: ignore[no-untyped-def]
+            return self.decoder.forward_step(previous_pose, style, memory, cache_k, cache_v, cache_valid)
+
+    batch = 2
+    features = torch.zeros(batch, config.encoder_context + 5, config.encoder_input_dim)
+    cache_k, cache_v, valid = model.decoder.empty_cache(batch)
+    step_inputs = (
+        torch.zeros(batch, config.motion_dim),
+        torch.zeros(batch, config.style_dim),
+        torch.zeros(batch, config.cross_window, config.d_model),
+        cache_k,
+        cache_v,
+        valid,
+    )
+    encoder_path, decoder_path = out_dir / "encoder.onnx", out_dir / "decoder_step.onnx"
+    with torch.no_grad():
+        torch.onnx.export(
+            model.encoder,
+            (features,),
+            encoder_path,
+            input_names=["features"],
+            output_names=["encoded"],
+            dynamic_axes={"features": {0: "batch", 1: "frames_in"}, "encoded": {0: "batch", 1: "frames_out"}},
+            opset_version=17,
+            dynamo=False,
+        )
+        torch.onnx.export(
+            Step(),
+            step_inputs,
+            decoder_path,
+            input_names=["previous_pose", "style", "memory", "cache_k", "cache_v", "cache_valid"],
+            output_names=["pose", "next_cache_k", "next_cache_v", "next_cache_valid"],
+            dynamic_axes={
+                "previous_pose": {0: "batch"},
+                "style": {0: "batch"},
+                "memory": {0: "batch"},
+                "cache_k": {1: "batch"},
+                "cache_v": {1: "batch"},
+                "cache_valid": {0: "batch"},
+                "pose": {0: "batch"},
+                "next_cache_k": {1: "batch"},
+                "next_cache_v": {1: "batch"},
+                "next_cache_valid": {0: "batch"},
+            },
+            opset_version=17,
+            dynamo=False,
+        )
+    text = json.dumps(meta)
+    for path in (encoder_path, decoder_path):
+        proto = onnx.load(path)
+        del proto.metadata_props[:]
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = "gesturestream", text
+        onnx.save(proto, path)
+    return out_dir
+
+
+def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: int = 600) -> dict[str, float]:
+    """Largest |onnxruntime - PyTorch| after denormalisation, on real inputs."""
+    import torch
+
+    from models.feature_store import FeatureStore
+    from models.onnx_model import OnnxGestureModel
+    from training.data import TrainingData
+    from training.model import GestureModel, ModelConfig, generate_keyframes
+
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    config = ModelConfig(**state["model_config"])
+    model = GestureModel(config)
+    model.load_state_dict(state["model"])
+    model.eval()
+    onnx_model = OnnxGestureModel.load(model_dir)
+    store = FeatureStore(store_dir)
+    try:
+        data = TrainingData(store, "validation")
+    except ValueError:
+        data = TrainingData(store, "train")
+    clips = [data.features(take, 0, take.motion.shape[0]) for take in data.takes]
+    speakers = [take.speaker for take in data.takes]
+    long_features = np.concatenate(clips)
+    while long_features.shape[0] < (min_keyframes + 2) * config.keyframe_interval + config.lookahead_frames:
+        long_features = np.concatenate([long_features, *clips])
+
+    encoder_error = 0.0
+    for clip in clips:
+        padded = np.concatenate([np.zeros((config.encoder_context, clip.shape[1]), np.float32), clip])[None]
+        with torch.no_grad():
+            expected = model.encoder(torch.from_numpy(padded)).numpy()
+        encoder_error = max(encoder_error, float(np.abs(onnx_model.encode(padded) - expected).max()))
+
+    keyframes = (long_features.shape[0] - 1 - config.lookahead_frames) // config.keyframe_interval + 1
+    style = np.asarray(onnx_model.speaker_style(speakers[0], seed=7), dtype=np.float32)[None]
+    with torch.no_grad():
+        expected_poses = generate_keyframes(model, torch.from_numpy(long_features[None]), torch.from_numpy(style), keyframes)
+    expected_poses_np = expected_poses[0].numpy()
+    actual = onnx_model.generate_keyframes(long_features, style[0])
+    denormalise = onnx_model.denormalise_motion
+    decoder_error = float(np.abs(denormalise(actual) - denormalise(expected_poses_np)).max())
+    return {
+        "encoder_max_abs_error": encoder_error,
+        "keyframes": float(keyframes),
+        "decoder_max_abs_error_denormalised": decoder_error,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("-o", "--out", type=Path, required=True)
+    parser.add_argument("--store", type=Path, required=True, help="feature store for the parity inputs")
+    parser.add_argument("--model-version", default=None)
+    parser.add_argument("--min-keyframes", type=int, default=600)
+    args = parser.parse_args(argv)
+    export(args.checkpoint, args.out, args.model_version)
+    report = parity(args.checkpoint, args.out, args.store, args.min_keyframes)
+    (args.out / "parity.json").write_text(json.dumps(report, indent=2) + "\n")
+    for key, value in report.items():
+        print(f"{key}: {value:.3g}")
+    worst = max(report["encoder_max_abs_error"], report["decoder_max_abs_error_denormalised"])
+    if worst > PARITY_TOLERANCE:
+        print(f"parity FAILED: {worst:.3g} > {PARITY_TOLERANCE}", file=sys.stderr)
+        return 1
+    print(f"parity ok: largest error {worst:.3g} <= {PARITY_TOLERANCE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    raise SystemExit(main())

@@ -1,0 +1,375 @@
+"""The gesture model (thesis chapter 4), made streamable. PyTorch; training and export only.
+
+Shapes: T motion frames at 30 fps, K keyframes (one every ``keyframe_interval`` frames),
+``encoder_input_dim`` = two stacked 60 Hz audio feature frames + one word vector per
+motion frame.
+
+* Feature-fusion encoder (4.1.3): a causal convolutional audio encoder and a causal TCN
+  text encoder (4 levels, 32 channels), concatenated per frame, then projected. Both are
+  *valid* convolutions: ``T_in`` input frames give ``T_in - encoder_context`` outputs,
+  output ``j`` depending on inputs ``j - context .. j`` only. Streaming runs it on fixed
+  blocks with the context in front; training pads the context with zeros in front, which
+  is what a session sees at its start.
+* Look-ahead: keyframe ``k`` (frame ``5k``) may see encoder outputs up to frame
+  ``5k + lookahead_frames`` and cross-attends to the last ``cross_window`` of them.
+* Speaker style (4.1.4): embedding -> mean, log-variance -> sampled style vector.
+* Decoder (4.1.4): pre-norm Transformer over keyframes, self-attention bounded to the
+  last ``self_window`` keyframes with ALiBi (relative linear) biases, so a step costs the
+  same at any session length; the KV cache is a fixed-size rolling buffer. Token ``k`` is
+  ``proj(previous keyframe pose) + proj(style)``, the previous pose of token 0 being the
+  zero (mean) pose: the thesis's <bos>, which also carries the style.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    motion_dim: int = 129
+    audio_dim: int = 67  # per 60 Hz audio frame
+    audio_frames_per_motion_frame: int = 2
+    word_dim: int = 384
+    speakers: int = 8
+    fps: float = 30.0
+    keyframe_interval: int = 5
+    lookahead_frames: int = 8
+    audio_channels: int = 128
+    text_channels: int = 32
+    encoder_levels: int = 4  # kernel 3, dilations 1, 2, 4, 8
+    d_model: int = 192
+    heads: int = 4
+    ff_size: int = 512
+    layers: int = 3
+    self_window: int = 24  # keyframes of history each step attends to (4 s)
+    cross_window: int = 10  # encoder frames each keyframe attends to
+    style_dim: int = 16
+    speaker_embedding_dim: int = 32
+    dropout: float = 0.1
+
+    @property
+    def encoder_input_dim(self) -> int:
+        return self.audio_dim * self.audio_frames_per_motion_frame + self.word_dim
+
+    @property
+    def encoder_context(self) -> int:
+        return sum(2 * 2**level for level in range(self.encoder_levels))
+
+    @property
+    def head_dim(self) -> int:
+        return self.d_model // self.heads
+
+    @property
+    def lookahead_ms(self) -> float:
+        return 1000.0 * self.lookahead_frames / self.fps
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def keyframe_count(frames: int, config: ModelConfig) -> int:
+    """Keyframes a window of ``frames`` frames can train: keyframe k needs input up to
+    frame ``5k + lookahead``."""
+    return max(0, (frames - 1 - config.lookahead_frames) // config.keyframe_interval + 1)
+
+
+class CausalConvStack(nn.Module):
+    """Valid dilated convolutions (kernel 3, dilation 2^level) with residuals: a TCN."""
+
+    def __init__(self, in_channels: int, channels: int, levels: int, dropout: float) -> None:
+        super().__init__()
+        self.inp = nn.Conv1d(in_channels, channels, 1)
+        self.convs = nn.ModuleList(nn.Conv1d(channels, channels, 3, dilation=2**level) for level in range(levels))
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor) -> Tensor:  # (B, C_in, T) -> (B, C, T - context)
+        x = self.inp(x)
+        for conv in self.convs:
+            y = self.dropout(F.gelu(conv(x)))
+            x = x[:, :, x.shape[2] - y.shape[2] :] + y
+        return x
+
+
+class FeatureFusionEncoder(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        audio_in = config.audio_dim * config.audio_frames_per_motion_frame
+        self.audio = CausalConvStack(audio_in, config.audio_channels, config.encoder_levels, config.dropout)
+        self.text = CausalConvStack(config.word_dim, config.text_channels, config.encoder_levels, config.dropout)
+        self.out = nn.Linear(config.audio_channels + config.text_channels, config.d_model)
+
+    def forward(self, features: Tensor) -> Tensor:
+        """(B, T_in, encoder_input_dim) -> (B, T_in - context, d_model)."""
+        audio_in = self.config.audio_dim * self.config.audio_frames_per_motion_frame
+        x = features.transpose(1, 2)
+        audio = self.audio(x[:, :audio_in])
+        text = self.text(x[:, audio_in:])
+        return self.out(torch.cat([audio, text], dim=1).transpose(1, 2))
+
+
+class SpeakerStyle(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.embedding = nn.Embedding(config.speakers, config.speaker_embedding_dim)
+        self.mean = nn.Linear(config.speaker_embedding_dim, config.style_dim)
+        self.log_var = nn.Linear(config.speaker_embedding_dim, config.style_dim)
+
+    def distribution(self, speaker: Tensor) -> tuple[Tensor, Tensor]:
+        embedded = self.embedding(speaker)
+        return self.mean(embedded), self.log_var(embedded).clamp(-8.0, 4.0)
+
+    def forward(self, speaker: Tensor, noise: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        mean, log_var = self.distribution(speaker)
+        return mean + torch.exp(0.5 * log_var) * noise, mean, log_var
+
+
+def alibi_slopes(heads: int) -> Tensor:
+    return torch.tensor([2.0 ** (-8.0 * (h + 1) / heads) for h in range(heads)])
+
+
+def _attend(q: Tensor, k: Tensor, v: Tensor, bias: Tensor) -> Tensor:
+    """q (..., Lq, dh), k/v (..., Lk, dh), bias broadcast to (..., Lq, Lk)."""
+    scores = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1]) + bias
+    return torch.softmax(scores, dim=-1) @ v
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        d = config.d_model
+        self.config = config
+        self.norm_self, self.norm_cross, self.norm_ff = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.self_out = nn.Linear(d, d)
+        self.cross_q = nn.Linear(d, d)
+        self.cross_kv = nn.Linear(d, 2 * d)
+        self.cross_out = nn.Linear(d, d)
+        self.ff = nn.Sequential(nn.Linear(d, config.ff_size), nn.GELU(), nn.Linear(config.ff_size, d))
+        self.dropout = nn.Dropout(config.dropout)
+
+    def _heads(self, x: Tensor) -> Tensor:  # (..., L, d) -> (..., H, L, dh)
+        h = self.config.heads
+        return x.reshape(*x.shape[:-1], h, self.config.head_dim).transpose(-2, -3)
+
+    def _merge(self, x: Tensor) -> Tensor:  # (..., H, L, dh) -> (..., L, d)
+        x = x.transpose(-2, -3)
+        return x.reshape(*x.shape[:-2], self.config.d_model)
+
+    def cross(self, x: Tensor, memory: Tensor) -> Tensor:
+        """x (B, K, d) queries; memory (B, K, C, d): each keyframe's own encoder window."""
+        q = self._heads(self.cross_q(self.norm_cross(x)).unsqueeze(2))  # (B, K, H, 1, dh)
+        k, v = self.cross_kv(memory).chunk(2, dim=-1)
+        attended = _attend(q, self._heads(k), self._heads(v), torch.zeros((), dtype=x.dtype))
+        return self.dropout(self.cross_out(self._merge(attended).squeeze(2)))
+
+    def forward_parallel(self, x: Tensor, memory: Tensor, self_bias: Tensor) -> Tensor:
+        q, k, v = self.qkv(self.norm_self(x)).chunk(3, dim=-1)
+        attended = _attend(self._heads(q), self._heads(k), self._heads(v), self_bias)
+        x = x + self.dropout(self.self_out(self._merge(attended)))
+        x = x + self.cross(x, memory)
+        return x + self.dropout(self.ff(self.norm_ff(x)))
+
+    def forward_step(
+        self, x: Tensor, memory: Tensor, cache_k: Tensor, cache_v: Tensor, cache_bias: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """x (B, 1, d); memory (B, 1, C, d); cache (B, H, W, dh); cache_bias (B, H, 1, W + 1)."""
+        q, k, v = self.qkv(self.norm_self(x)).chunk(3, dim=-1)
+        keys = torch.cat([cache_k, self._heads(k)], dim=2)
+        values = torch.cat([cache_v, self._heads(v)], dim=2)
+        attended = _attend(self._heads(q), keys, values, cache_bias)
+        x = x + self.self_out(self._merge(attended))
+        x = x + self.cross(x, memory)
+        x = x + self.ff(self.norm_ff(x))
+        return x, keys[:, :, 1:], values[:, :, 1:]
+
+
+NEG_INF = -1e9
+
+
+class MotionDecoder(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.pose_in = nn.Linear(config.motion_dim, config.d_model)
+        self.style_in = nn.Linear(config.style_dim, config.d_model)
+        self.layers = nn.ModuleList(DecoderLayer(config) for _ in range(config.layers))
+        self.norm = nn.LayerNorm(config.d_model)
+        self.pose_out = nn.Linear(config.d_model, config.motion_dim)
+        self.register_buffer("slopes", alibi_slopes(config.heads), persistent=False)
+
+    def parallel_bias(self, keyframes: int) -> Tensor:
+        """(H, K, K): ALiBi over the last ``self_window`` keyframes, causal."""
+        position = torch.arange(keyframes)
+        distance = (position[:, None] - position[None, :]).to(self.slopes.dtype)
+        allowed = (distance >= 0) & (distance <= self.config.self_window)
+        bias = -self.slopes[:, None, None] * distance[None]
+        return torch.where(allowed[None], bias, torch.full_like(bias, NEG_INF))
+
+    def forward_parallel(self, previous_poses: Tensor, style: Tensor, memory: Tensor) -> Tensor:
+        """Teacher forcing. previous_poses (B, K, motion_dim): the pose before each
+        keyframe (zeros for the first); style (B, S); memory (B, K, C, d) -> (B, K, motion_dim)."""
+        x = self.pose_in(previous_poses) + self.style_in(style)[:, None]
+        bias = self.parallel_bias(x.shape[1])
+        for layer in self.layers:
+            x = layer.forward_parallel(x, memory, bias)
+        return self.pose_out(self.norm(x))
+
+    def step_bias(self, cache_valid: Tensor) -> Tensor:
+        """cache_valid (B, W) of 0/1, oldest first -> (B, H, 1, W + 1) bias."""
+        window = self.config.self_window
+        distance = torch.arange(window, -1, -1, dtype=self.slopes.dtype)  # W .. 0
+        valid = torch.cat([cache_valid, torch.ones_like(cache_valid[:, :1])], dim=1)  # (B, W + 1)
+        bias = -self.slopes[None, :, None] * distance[None, None, :]  # (1, H, W + 1)
+        masked = (1.0 - valid)[:, None, :] * NEG_INF
+        return (bias + masked)[:, :, None, :]
+
+    def forward_step(
+        self, previous_pose: Tensor, style: Tensor, memory: Tensor, cache_k: Tensor, cache_v: Tensor, cache_valid: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """One keyframe. previous_pose (B, motion_dim), style (B, S), memory (B, C, d),
+        cache_k/v (layers, B, H, W, dh), cache_valid (B, W) -> pose, caches, valid."""
+        x = (self.pose_in(previous_pose) + self.style_in(style))[:, None]
+        bias = self.step_bias(cache_valid)
+        new_k, new_v = [], []
+        for index, layer in enumerate(self.layers):
+            x, k, v = layer.forward_step(x, memory[:, None], cache_k[index], cache_v[index], bias)
+            new_k.append(k)
+            new_v.append(v)
+        pose = self.pose_out(self.norm(x))[:, 0]
+        valid = torch.cat([cache_valid[:, 1:], torch.ones_like(cache_valid[:, :1])], dim=1)
+        return pose, torch.stack(new_k), torch.stack(new_v), valid
+
+    def empty_cache(self, batch: int) -> tuple[Tensor, Tensor, Tensor]:
+        c = self.config
+        shape = (c.layers, batch, c.heads, c.self_window, c.head_dim)
+        return torch.zeros(shape), torch.zeros(shape), torch.zeros(batch, c.self_window)
+
+
+class GestureModel(nn.Module):
+    """Generator: encoder + style + decoder."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = FeatureFusionEncoder(config)
+        self.style = SpeakerStyle(config)
+        self.decoder = MotionDecoder(config)
+
+    def encode_window(self, features: Tensor) -> Tensor:
+        """(B, T, in) -> (B, T, d): causal outputs, zero context in front (a session's start)."""
+        padded = F.pad(features, (0, 0, self.config.encoder_context, 0))
+        return self.encoder(padded)
+
+    def keyframe_memory(self, encoded: Tensor, keyframes: int) -> Tensor:
+        """(B, T, d) -> (B, K, C, d): for keyframe k, encoder frames
+        ``5k + L - C + 1 .. 5k + L`` (zeros before frame 0)."""
+        c = self.config
+        padded = F.pad(encoded, (0, 0, c.cross_window - 1, 0))
+        ends = torch.arange(keyframes) * c.keyframe_interval + c.lookahead_frames  # in unpadded frames
+        index = ends[:, None] + torch.arange(c.cross_window)[None, :]  # padded index of start..end
+        return padded[:, index]
+
+    def forward(
+        self, features: Tensor, speaker: Tensor, style_noise: Tensor, previous_poses: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """features (B, T, in); previous_poses (B, K, motion_dim) -> keyframe poses (B, K, motion_dim),
+        style mean, style log-variance."""
+        encoded = self.encode_window(features)
+        memory = self.keyframe_memory(encoded, previous_poses.shape[1])
+        style, mean, log_var = self.style(speaker, style_noise)
+        return self.decoder.forward_parallel(previous_poses, style, memory), mean, log_var
+
+
+def interpolate_keyframes(keyframes: Tensor, interval: int) -> Tensor:
+    """(B, K, D) -> (B, (K - 1) * interval + 1, D): linear in between (6D and root);
+    differentiable stand-in for the Slerp the server applies."""
+    t = torch.arange(interval, dtype=keyframes.dtype, device=keyframes.device) / interval
+    start, end = keyframes[:, :-1, None], keyframes[:, 1:, None]
+    between = start + t[None, None, :, None] * (end - start)
+    frames = between.reshape(keyframes.shape[0], -1, keyframes.shape[2])
+    return torch.cat([frames, keyframes[:, -1:]], dim=1)
+
+
+class _SequenceEncoder(nn.Module):
+    """Linear in, one Transformer encoder layer, global average pooling."""
+
+    def __init__(self, in_dim: int, d: int, dropout: float) -> None:
+        super().__init__()
+        self.inp = nn.Linear(in_dim, d)
+        self.layer = nn.TransformerEncoderLayer(d, 4, 2 * d, dropout, batch_first=True, norm_first=True)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.layer(self.inp(x)).mean(dim=1)
+
+
+class QualityDiscriminator(nn.Module):
+    """Two branches (pose, velocity), pooled and joined: a logit for 'real' (4.1.5)."""
+
+    def __init__(self, motion_dim: int, d: int = 128, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.pose = _SequenceEncoder(motion_dim, d, dropout)
+        self.velocity = _SequenceEncoder(motion_dim, d, dropout)
+        self.out = nn.Linear(2 * d, 1)
+
+    def forward(self, motion: Tensor) -> Tensor:  # (B, T, D) -> (B,)
+        velocity = motion[:, 1:] - motion[:, :-1]
+        return self.out(torch.cat([self.pose(motion[:, 1:]), self.velocity(velocity)], dim=1))[:, 0]
+
+
+class SemanticDiscriminator(nn.Module):
+    """Siamese audio and motion encoders into one space (4.1.5, fig. 4.7): the shared
+    Transformer layer extracts both; inputs are per motion frame (audio frames stacked)."""
+
+    def __init__(self, audio_dim: int, motion_dim: int, d: int = 128, embedding: int = 64, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.audio_in = nn.Linear(audio_dim, d)
+        self.motion_in = nn.Linear(2 * motion_dim, d)  # pose and velocity
+        self.shared = nn.TransformerEncoderLayer(d, 4, 2 * d, dropout, batch_first=True, norm_first=True)
+        self.out = nn.Linear(d, embedding)
+
+    def _embed(self, x: Tensor) -> Tensor:
+        return F.normalize(self.out(self.shared(x).mean(dim=1)), dim=-1)
+
+    def embed_audio(self, audio: Tensor) -> Tensor:
+        return self._embed(self.audio_in(audio))
+
+    def embed_motion(self, motion: Tensor) -> Tensor:
+        velocity = torch.cat([torch.zeros_like(motion[:, :1]), motion[:, 1:] - motion[:, :-1]], dim=1)
+        return self._embed(self.motion_in(torch.cat([motion, velocity], dim=-1)))
+
+    def distance(self, audio: Tensor, motion: Tensor) -> Tensor:
+        return torch.linalg.vector_norm(self.embed_audio(audio) - self.embed_motion(motion), dim=-1)
+
+
+def contrastive_loss(distance: Tensor, similar: Tensor, margin: float) -> Tensor:
+    """Eq. 4.10: y d^2 + (1 - y) max(margin - d, 0)^2."""
+    return (similar * distance**2 + (1 - similar) * F.relu(margin - distance) ** 2).mean()
+
+
+def kl_to_standard_normal(mean: Tensor, log_var: Tensor) -> Tensor:
+    return (-0.5 * (1 + log_var - mean**2 - log_var.exp()).sum(dim=-1)).mean()
+
+
+@torch.no_grad()
+def generate_keyframes(model: GestureModel, features: Tensor, style: Tensor, keyframes: int) -> Tensor:
+    """Free-running generation with the step decoder, as the server runs it:
+    features (B, T, in) for the whole clip, style (B, S) -> (B, K, motion_dim)."""
+    config = model.config
+    encoded = model.encode_window(features)
+    memory = model.keyframe_memory(encoded, keyframes)
+    cache_k, cache_v, valid = model.decoder.empty_cache(features.shape[0])
+    cache_k, cache_v, valid = cache_k.to(features), cache_v.to(features), valid.to(features)
+    pose = torch.zeros(features.shape[0], config.motion_dim, dtype=features.dtype, device=features.device)
+    poses = []
+    for k in range(keyframes):
+        pose, cache_k, cache_v, valid = model.decoder.forward_step(pose, style, memory[:, k], cache_k, cache_v, valid)
+        poses.append(pose)
+    return torch.stack(poses, dim=1)

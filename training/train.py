@@ -1,0 +1,361 @@
+"""``gesturestream train STORE -o RUN``: the generator, the quality discriminator
+(adversarial) and the frozen semantic discriminator (sync loss), thesis 4.1.5 and 4.2.
+
+Stage 1 trains the semantic discriminator (contrastive loss, matched vs 10-s-shifted
+pairs, margin 0.4, thesis 5.2); stage 2 trains the generator with
+``L = L_rec + beta L_kl + gamma L_quality + lambda L_sync`` (eq. 4.4) and scheduled
+sampling in two decoder passes (4.2), alternating with the quality discriminator.
+
+RUN holds ``config.json``, ``checkpoint.pt`` (latest; ``--resume`` continues from it,
+RNG states included), ``best.pt`` (lowest free-running validation error) and
+``metrics.jsonl``. Seeds are fixed. Under ``torchrun`` (WORLD_SIZE > 1) it runs
+DistributedDataParallel: NCCL on GPUs, gloo on CPUs; rank 0 logs and saves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+from models.feature_store import FeatureStore
+from training.data import TrainingData
+from training.model import (
+    GestureModel,
+    ModelConfig,
+    QualityDiscriminator,
+    SemanticDiscriminator,
+    contrastive_loss,
+    generate_keyframes,
+    interpolate_keyframes,
+    keyframe_count,
+    kl_to_standard_normal,
+)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 3000
+    semantic_steps: int = 600
+    batch: int = 16
+    frames: int = 300  # 10 s crops (thesis 5.1)
+    learning_rate: float = 3e-4
+    semantic_learning_rate: float = 1e-4
+    margin: float = 0.4  # contrastive margin (thesis 5.2)
+    kl_weight: float = 1e-3  # beta
+    quality_weight: float = 0.02  # gamma
+    sync_weight: float = 0.1  # lambda
+    velocity_weight: float = 1.0  # keyframe-to-keyframe velocity reconstruction
+    adversarial_from: float = 0.2  # fraction of generator steps before the GAN terms start
+    sampling_probability: float = 0.5  # scheduled sampling: chance a token sees the model's own pose
+    seed: int = 0
+    log_every: int = 25
+    validate_every: int = 250
+    checkpoint_every: int = 250
+
+
+def _device() -> torch.device:
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    return torch.device("cpu")
+
+
+def _tensor(batch: dict[str, Any], device: torch.device) -> dict[str, Tensor]:
+    return {k: torch.as_tensor(v, device=device) for k, v in batch.items()}
+
+
+def _keyframes(motion: Tensor, config: ModelConfig, count: int) -> Tensor:
+    return motion[:, : (count - 1) * config.keyframe_interval + 1 : config.keyframe_interval]
+
+
+def _previous(keyframes: Tensor) -> Tensor:
+    return torch.cat([torch.zeros_like(keyframes[:, :1]), keyframes[:, :-1]], dim=1)
+
+
+def _stacked_audio(features: Tensor, config: ModelConfig) -> Tensor:
+    return features[..., : config.audio_dim * config.audio_frames_per_motion_frame]
+
+
+class Trainer:
+    def __init__(self, store_dir: Path, run_dir: Path, model_config: ModelConfig, train_config: TrainConfig) -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.device = _device()
+        if self.world > 1:
+            torch.distributed.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        self.store = FeatureStore(store_dir)
+        self.train_data = TrainingData(self.store, "train")
+        try:
+            self.val_data: TrainingData | None = TrainingData(self.store, "validation")
+        except ValueError:
+            self.val_data = None
+        speakers = 1 + max(int(t["speaker"]) for t in self.store.takes)
+        self.model_config = replace(
+            model_config,
+            motion_dim=int(self.store.meta["motion_dim"]),
+            audio_dim=int(self.store.meta["audio_dim"]),
+            audio_frames_per_motion_frame=int(self.store.meta["audio_frames_per_motion_frame"]),
+            fps=float(self.store.meta["config"]["fps"]),
+            speakers=max(model_config.speakers, speakers),
+        )
+        self.config = train_config
+        self.run_dir = Path(run_dir)
+        torch.manual_seed(train_config.seed)
+        self.rng = np.random.default_rng([train_config.seed, self.rank])
+        mc = self.model_config
+        self.model = GestureModel(mc).to(self.device)
+        self.quality = QualityDiscriminator(mc.motion_dim).to(self.device)
+        self.semantic = SemanticDiscriminator(mc.audio_dim * mc.audio_frames_per_motion_frame, mc.motion_dim).to(self.device)
+        self.opt_model = torch.optim.AdamW(self.model.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
+        self.opt_quality = torch.optim.AdamW(self.quality.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
+        self.opt_semantic = torch.optim.AdamW(self.semantic.parameters(), lr=train_config.semantic_learning_rate)
+        self.step = 0  # semantic steps first, then generator steps
+        self.best_error = math.inf
+        # The generator runs under DDP; the discriminators, called through methods
+        # other than forward(), average their gradients by hand (_sync_grads).
+        self.wrapped_model: nn.Module = self.model
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.wrapped_model = DistributedDataParallel(self.model, device_ids=ids)
+
+    # ------------------------------------------------------------ persistence
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "model_config": self.model_config.to_dict(),
+            "train_config": asdict(self.config),
+            "store_meta": {k: self.store.meta[k] for k in ("layout", "normalisation", "motion_stats", "audio_stats", "config")},
+            "model": self.model.state_dict(),
+            "quality": self.quality.state_dict(),
+            "semantic": self.semantic.state_dict(),
+            "opt_model": self.opt_model.state_dict(),
+            "opt_quality": self.opt_quality.state_dict(),
+            "opt_semantic": self.opt_semantic.state_dict(),
+            "step": self.step,
+            "best_error": self.best_error,
+            "numpy_rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def save(self, name: str) -> None:
+        if self.rank != 0:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        partial = self.run_dir / f"{name}.partial"
+        torch.save(self.state(), partial)
+        partial.replace(self.run_dir / name)  # never a half-written checkpoint
+
+    def resume(self) -> bool:
+        path = self.run_dir / "checkpoint.pt"
+        if not path.exists():
+            return False
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        if state["model_config"] != self.model_config.to_dict():
+            raise ValueError(f"{path} was trained with another model config; start a new run directory")
+        for name in ("model", "quality", "semantic", "opt_model", "opt_quality", "opt_semantic"):
+            getattr(self, name).load_state_dict(state[name])
+        self.step, self.best_error = int(state["step"]), float(state["best_error"])
+        self.rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        return True
+
+    def log(self, record: dict[str, Any]) -> None:
+        if self.rank != 0:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        with open(self.run_dir / "metrics.jsonl", "a") as file:
+            file.write(json.dumps(record) + "\n")
+
+    # ------------------------------------------------------------ steps
+
+    def semantic_step(self) -> dict[str, float]:
+        c, mc = self.config, self.model_config
+        batch = _tensor(self.train_data.sample(self.rng, c.batch, c.frames), self.device)
+        count = keyframe_count(batch["motion"].shape[1], replace(mc, lookahead_frames=0))
+        real = interpolate_keyframes(_keyframes(batch["motion"], mc, count), mc.keyframe_interval)
+        shifted = interpolate_keyframes(_keyframes(batch["shifted_motion"], mc, count), mc.keyframe_interval)
+        audio = _stacked_audio(batch["features"], mc)[:, : real.shape[1]]
+        matched = self.semantic.distance(audio, real)
+        mismatched = self.semantic.distance(audio, shifted)
+        distances = torch.cat([matched, mismatched])
+        labels = torch.cat([torch.ones_like(matched), torch.zeros_like(mismatched)])
+        loss = contrastive_loss(distances, labels, c.margin)
+        self.opt_semantic.zero_grad()
+        loss.backward()
+        self._sync_grads(self.semantic)
+        self.opt_semantic.step()
+        return {
+            "semantic_loss": float(loss),
+            "matched_distance": float(matched.mean()),
+            "shifted_distance": float(mismatched.mean()),
+        }
+
+    def _sync_grads(self, module: nn.Module) -> None:
+        """Average gradients across ranks (used where a module is called outside DDP's forward)."""
+        if self.world == 1:
+            return
+        for parameter in module.parameters():
+            if parameter.grad is not None:
+                torch.distributed.all_reduce(parameter.grad)
+                parameter.grad /= self.world
+
+    def generator_step(self, generator_step: int, generator_steps: int) -> dict[str, float]:
+        c, mc = self.config, self.model_config
+        batch = _tensor(self.train_data.sample(self.rng, c.batch, c.frames), self.device)
+        count = keyframe_count(batch["motion"].shape[1], mc)
+        target = _keyframes(batch["motion"], mc, count)
+        noise = torch.randn(target.shape[0], mc.style_dim, device=self.device)
+        model = self.model
+        # Scheduled sampling (4.2): pass 1 teacher-forced, then each token sees its
+        # predecessor's prediction with probability p, pass 2 gives the output.
+        with torch.no_grad():
+            first, _, _ = model(batch["features"], batch["speaker"], noise, _previous(target))
+        use_model = torch.rand(target.shape[:2], device=self.device)[..., None] < c.sampling_probability
+        mixed = torch.where(use_model, first, target)
+        predicted, mean, log_var = self.wrapped_model(batch["features"], batch["speaker"], noise, _previous(mixed))
+        reconstruction = F.mse_loss(predicted, target)
+        velocity = F.mse_loss(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1])
+        kl = kl_to_standard_normal(mean, log_var)
+        fake = interpolate_keyframes(predicted, mc.keyframe_interval)
+        real = interpolate_keyframes(target, mc.keyframe_interval)
+        adversarial = generator_step >= c.adversarial_from * generator_steps
+        loss = reconstruction + c.velocity_weight * velocity + c.kl_weight * kl
+        record: dict[str, float] = {"reconstruction": float(reconstruction), "velocity": float(velocity), "kl": float(kl)}
+        if adversarial:
+            quality_logit = self.quality(fake)
+            quality_loss = F.binary_cross_entropy_with_logits(quality_logit, torch.ones_like(quality_logit))
+            audio = _stacked_audio(batch["features"], mc)[:, : fake.shape[1]]
+            sync = (self.semantic.distance(audio, fake) ** 2).mean()  # eq. 4.11, y = 1
+            loss = loss + c.quality_weight * quality_loss + c.sync_weight * sync
+            record |= {"quality_g": float(quality_loss), "sync": float(sync)}
+        self.opt_model.zero_grad()
+        loss.backward()
+        self.opt_model.step()
+        if adversarial:
+            real_logit = self.quality(real)
+            fake_logit = self.quality(fake.detach())
+            d_loss = F.binary_cross_entropy_with_logits(
+                real_logit, torch.ones_like(real_logit)
+            ) + F.binary_cross_entropy_with_logits(fake_logit, torch.zeros_like(fake_logit))
+            self.opt_quality.zero_grad()
+            d_loss.backward()
+            self._sync_grads(self.quality)
+            self.opt_quality.step()
+            record["quality_d"] = float(d_loss)
+        record["loss"] = float(loss)
+        return record
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        data = self.val_data or self.train_data
+        rng = np.random.default_rng(12345)  # the same windows every time
+        batch = _tensor(data.sample(rng, 16, self.config.frames), self.device)
+        mc = self.model_config
+        self.model.eval()
+        count = keyframe_count(batch["motion"].shape[1], mc)
+        target = _keyframes(batch["motion"], mc, count)
+        mean, _ = self.model.style.distribution(batch["speaker"])
+        free = generate_keyframes(self.model, batch["features"], mean, count)
+        forced, _, _ = self.model(batch["features"], batch["speaker"], torch.zeros_like(mean), _previous(target))
+        audio = _stacked_audio(batch["features"], mc)
+        fake = interpolate_keyframes(free, mc.keyframe_interval)
+        real = interpolate_keyframes(target, mc.keyframe_interval)
+        record = {
+            "val_free_l1": float((free - target).abs().mean()),
+            "val_forced_l1": float((forced - target).abs().mean()),
+            "val_sync_distance": float(self.semantic.distance(audio[:, : fake.shape[1]], fake).mean()),
+            "val_real_sync_distance": float(self.semantic.distance(audio[:, : real.shape[1]], real).mean()),
+            "val_motion_speed": float((free[:, 1:] - free[:, :-1]).abs().mean()),
+            "val_real_motion_speed": float((target[:, 1:] - target[:, :-1]).abs().mean()),
+        }
+        self.model.train()
+        return record
+
+    def run(self, resume: bool) -> Path:
+        from tqdm import tqdm
+
+        c = self.config
+        if resume and self.resume() and self.rank == 0:
+            print(f"resumed at step {self.step}")
+        if self.rank == 0:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / "config.json").write_text(
+                json.dumps({"model": self.model_config.to_dict(), "train": asdict(c)}, indent=2)
+            )
+        total = c.semantic_steps + c.steps
+        bar = tqdm(total=total, initial=self.step, desc="training", unit="step", disable=self.rank != 0)
+        started = time.monotonic()
+        while self.step < total:
+            if self.step < c.semantic_steps:
+                bar.set_description("semantic discriminator")
+                record = self.semantic_step()
+            else:
+                if self.semantic.training:
+                    self.semantic.requires_grad_(False)  # frozen from here on (4.1.5)
+                    self.semantic.eval()
+                bar.set_description("generator")
+                record = self.generator_step(self.step - c.semantic_steps, c.steps)
+            self.step += 1
+            bar.update(1)
+            if self.step % c.log_every == 0 or self.step == total:
+                bar.set_postfix({k: f"{v:.3f}" for k, v in record.items() if k in ("loss", "semantic_loss", "reconstruction")})
+                self.log({"step": self.step, "elapsed_s": round(time.monotonic() - started, 2)} | record)
+            if self.step > c.semantic_steps and (self.step % c.validate_every == 0 or self.step == total):
+                validation = self.validate()
+                self.log({"step": self.step} | validation)
+                if validation["val_free_l1"] < self.best_error:
+                    self.best_error = validation["val_free_l1"]
+                    self.save("best.pt")
+            if self.step % c.checkpoint_every == 0 or self.step == total:
+                self.save("checkpoint.pt")
+        bar.close()
+        if self.world > 1:
+            torch.distributed.destroy_process_group()
+        return self.run_dir
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("store", type=Path, help="feature store (gesturestream features)")
+    parser.add_argument("-o", "--out", type=Path, required=True, help="run directory")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN/checkpoint.pt")
+    parser.add_argument("--lookahead-ms", type=float, default=None, help="encoder look-ahead (default 250 ms)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    for field in fields(TrainConfig):
+        parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default), default=None)
+    for name in ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim"):
+        parser.add_argument("--" + name.replace("_", "-"), type=int, default=None)
+
+
+def configs_from_arguments(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:
+    train = TrainConfig(
+        **{f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None}
+    )
+    model = ModelConfig()
+    overrides = {n: getattr(args, n) for n in ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim")}
+    model = replace(model, **{k: v for k, v in overrides.items() if v is not None})
+    if args.lookahead_ms is not None:
+        model = replace(model, lookahead_frames=round(args.lookahead_ms * model.fps / 1000.0))
+    return model, train
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model_config, train_config = configs_from_arguments(args)
+    trainer = Trainer(args.store, args.out, model_config, train_config)
+    run_dir = trainer.run(resume=args.resume)
+    if trainer.rank == 0:
+        print(f"trained: {run_dir / 'best.pt'} (latest {run_dir / 'checkpoint.pt'})")
+    return 0

@@ -27,6 +27,7 @@ ERROR_CODES: dict[str, str] = {
     "bad_audio": "audio payload does not fit the session's sample format",
     "unexpected_input": "input the session's source does not take",
     "unknown_clip": "play names a clip the library does not have",
+    "audio_backlog": "audio arrives much faster than real time; the chunk was refused, send slower",
     "unauthorized": "missing or wrong access token",
     "server_full": "the server holds its maximum number of sessions",
     "start_timeout": "no start within the handshake time",

@@ -26,6 +26,9 @@ ROTATION_ORDERS = ("xyzw", "wxyz")
 COORDINATES = ("authored", "unreal", "unity")
 MAX_SUBJECT_CHARS = 64
 MAX_WORD_CHARS = 64
+MAX_GAIN = 3.0
+MAX_WORDS_WAIT_S = 5.0
+MAX_SPEAKER_ID = 1_000_000
 
 
 # ------------------------------------------------------------------ client messages
@@ -46,6 +49,17 @@ class Start:
     coordinates: str = "authored"
     duration_s: float | None = None
     token: str | None = None
+    seed: int = 0  # speech: the style sample; the same seed gives the same motion
+    gain: float = 1.0  # speech: motion amount, 0 .. MAX_GAIN
+    words_wait_s: float | None = None  # speech: how late words may arrive and still count
+
+
+@dataclass(frozen=True)
+class Style:
+    """Speech sessions: change speaker and/or gain mid-session (they glide, never pop)."""
+
+    speaker: int | None = None
+    gain: float | None = None
 
 
 @dataclass(frozen=True)
@@ -78,7 +92,7 @@ class End:
     pass
 
 
-ClientMessage = Start | Audio | Words | Play | End
+ClientMessage = Start | Audio | Words | Play | Style | End
 
 
 # ------------------------------------------------------------------ server messages
@@ -98,6 +112,7 @@ class Ready:
     clips: tuple[dict[str, Any], ...]  # {"name", "frames", "duration_s"}
     send_queue_frames: int
     duration_s: float | None
+    model: dict[str, Any] | None = None  # speech sessions: the model and latency facts
     version: int = PROTOCOL_VERSION
 
     def to_wire(self) -> dict[str, Any]:
@@ -116,6 +131,7 @@ class Ready:
             "clips": list(self.clips),
             "send_queue_frames": self.send_queue_frames,
             "duration_s": self.duration_s,
+            "model": self.model,
         }
 
 
@@ -246,9 +262,7 @@ def _parse_start(obj: dict[str, Any]) -> Start:
     subject = _string(obj, "subject", Start.subject, "start", MAX_SUBJECT_CHARS)
     if not subject.isascii() or not subject.isprintable():
         raise _invalid("start.subject must be printable ASCII (LiveLink reads names as ASCII)")
-    speaker = None if obj.get("speaker") is None else _as_integer(obj["speaker"])
-    if obj.get("speaker") is not None and (speaker is None or speaker < 0):
-        raise _invalid("start.speaker must be a non-negative integer or null")
+    speaker = _speaker(obj, "start")
     sample_rate_hz = _integer(obj, "sample_rate_hz", Start.sample_rate_hz, "start")
     if sample_rate_hz not in SAMPLE_RATES_HZ:
         raise PeerError("unsupported_sample_rate", f"sample_rate_hz={sample_rate_hz} is not one of {list(SAMPLE_RATES_HZ)}")
@@ -258,6 +272,13 @@ def _parse_start(obj: dict[str, Any]) -> Start:
     token = obj.get("token")
     if token is not None and not isinstance(token, str):
         raise _invalid("start.token must be a string")
+    seed = _integer(obj, "seed", Start.seed, "start")
+    if not 0 <= seed < 2**63:
+        raise _invalid("start.seed must be a non-negative 64-bit integer")
+    gain = _gain(obj, Start.gain, "start")
+    words_wait_s = None if obj.get("words_wait_s") is None else _number(obj, "words_wait_s", None, "start")
+    if words_wait_s is not None and words_wait_s > MAX_WORDS_WAIT_S:
+        raise _invalid(f"start.words_wait_s must be at most {MAX_WORDS_WAIT_S} seconds")
     opt = "unsupported_option"
     return Start(
         version=version,
@@ -273,7 +294,34 @@ def _parse_start(obj: dict[str, Any]) -> Start:
         coordinates=_choice(obj, "coordinates", Start.coordinates, COORDINATES, "start", opt),
         duration_s=duration_s,
         token=token,
+        seed=seed,
+        gain=gain,
+        words_wait_s=words_wait_s,
     )
+
+
+def _gain(obj: dict[str, Any], default: float, kind: str) -> float:
+    gain = _number(obj, "gain", default, kind)
+    if gain > MAX_GAIN:
+        raise _invalid(f"{kind}.gain must be within [0, {MAX_GAIN}]")
+    return gain
+
+
+def _speaker(obj: dict[str, Any], kind: str) -> int | None:
+    if obj.get("speaker") is None:
+        return None
+    speaker = _as_integer(obj["speaker"])
+    if speaker is None or not 0 <= speaker <= MAX_SPEAKER_ID:
+        raise _invalid(f"{kind}.speaker must be an integer in [0, {MAX_SPEAKER_ID}] or null")
+    return speaker
+
+
+def _parse_style(obj: dict[str, Any]) -> Style:
+    _check_keys(obj, frozenset({"speaker", "gain"}), "style")
+    if obj.get("speaker") is None and obj.get("gain") is None:
+        raise _invalid("style needs speaker and/or gain")
+    gain = None if obj.get("gain") is None else _gain(obj, 1.0, "style")
+    return Style(speaker=_speaker(obj, "style"), gain=gain)
 
 
 def _parse_words(obj: dict[str, Any]) -> Words:
@@ -322,6 +370,7 @@ _PARSERS: dict[str, Callable[[dict[str, Any]], ClientMessage]] = {
     "start": _parse_start,
     "words": _parse_words,
     "play": _parse_play,
+    "style": _parse_style,
     "audio": _parse_audio,
     "end": _parse_end,
 }

@@ -34,6 +34,7 @@ from protocol.messages import (
     Ready,
     ServerMessage,
     Start,
+    Style,
     Words,
     parse_client_message,
 )
@@ -47,7 +48,7 @@ class State(enum.Enum):
 
 
 _BYTES_PER_SAMPLE = {"pcm_s16le": 2, "f32le": 4}
-_SOURCE_INPUTS: dict[str, tuple[type, ...]] = {"clip": (Play,), "speech": (Audio, Words)}
+_SOURCE_INPUTS: dict[str, tuple[type, ...]] = {"clip": (Play,), "speech": (Audio, Words, Style)}
 
 
 class ServerProtocol:

@@ -16,24 +16,46 @@ from websockets.asyncio.server import serve as websocket_serve
 from websockets.http11 import Request, Response
 
 from models.clips import BUNDLED_CLIP_DIR, ClipLibrary
+from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+from models.word_vectors import WordVectors
 from server.config import ServerConfig
 from server.connection import TcpTransport, WebSocketTransport, serve_connection
+from server.inference import InferenceScheduler
 from server.metrics import Metrics
 from server.session import Session
+from server.speech_session import SpeechSession
 from server.udp import UdpSender
 
 log = logging.getLogger(__name__)
 
 
+def load_speech_model(config: ServerConfig) -> OnnxGestureModel | None:
+    """The configured model, else the bundled default; None when speech is off or no
+    model is bundled (clip sessions still work)."""
+    if not config.speech:
+        return None
+    directory = config.model_dir or DEFAULT_MODEL_DIR
+    if config.model_dir is None and not (directory / "encoder.onnx").exists():
+        log.warning("no bundled speech model at %s: speech sessions are refused", directory)
+        return None
+    return OnnxGestureModel.load(directory)  # a configured but broken model is an error
+
+
 class GestureServer:
-    def __init__(self, config: ServerConfig, library: ClipLibrary | None = None) -> None:
+    def __init__(self, config: ServerConfig, library: ClipLibrary | None = None, model: OnnxGestureModel | None = None) -> None:
         self.config = config
         self.library = library or ClipLibrary.load(config.clip_dir or BUNDLED_CLIP_DIR, config.rest_clip)
+        self.model = model if model is not None else load_speech_model(config)
         self.metrics = Metrics()
+        self.scheduler: InferenceScheduler | None = None
+        self.word_vectors: WordVectors | None = None
+        if self.model is not None:
+            self.scheduler = InferenceScheduler(self.model, config.max_batch_sessions, self.metrics)
+            self.word_vectors = WordVectors.load()
         self.stopping = asyncio.Event()
         self.udp: UdpSender | None = None
         self._sessions_held = 0
-        self.sessions: dict[str, Session] = {}  # live sessions by id, for inspection
+        self.sessions: dict[str, Session | SpeechSession] = {}  # live sessions by id, for inspection
         self._connections: set[asyncio.Task[None]] = set()
         self._tcp_server: asyncio.Server | None = None
         self._ws_server: WebSocketServer | None = None
@@ -62,6 +84,8 @@ class GestureServer:
     async def start(self) -> None:
         config = self.config
         context = self._ssl_context()
+        if self.scheduler is not None:
+            self.scheduler.start()
         if config.udp_target is not None:
             self.udp = await UdpSender.connect(*config.udp_target, self.metrics)
         if config.tcp_port is not None:
@@ -148,6 +172,8 @@ class GestureServer:
             await self._tcp_server.wait_closed()
         if self.udp is not None:
             self.udp.close()
+        if self.scheduler is not None:
+            self.scheduler.stop()
 
     async def serve_until_signalled(self) -> None:
         await self.start()

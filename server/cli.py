@@ -40,6 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--token-file", type=Path, help="file holding the access token (or set GESTURESTREAM_TOKEN)")
     parser.add_argument("--tls-cert", type=Path, help="PEM certificate: TLS on WebSocket and TCP")
     parser.add_argument("--tls-key", type=Path, help="PEM private key for --tls-cert")
+    parser.add_argument("--model", type=Path, default=None, help="exported speech model directory (default: the bundled one)")
+    parser.add_argument("--no-speech", action="store_true", help="load no speech model: clip sessions only")
+    parser.add_argument("--words-wait-s", type=float, default=defaults.words_wait_s, help="how late an ASR word may arrive (s)")
+    parser.add_argument("--max-batch-sessions", type=int, default=defaults.max_batch_sessions)
     parser.add_argument("--log-level", default="INFO")
 
 
@@ -61,6 +65,10 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         token=token,
         tls_cert=args.tls_cert,
         tls_key=args.tls_key,
+        model_dir=args.model,
+        speech=not args.no_speech,
+        words_wait_s=args.words_wait_s,
+        max_batch_sessions=args.max_batch_sessions,
     )
 
 

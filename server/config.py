@@ -30,6 +30,12 @@ class ServerConfig:
     clip_dir: Path | None = None  # None: the bundled clip library
     rest_clip: str | None = None
     default_blend_s: float = 0.3
+    # Speech: the exported model directory; None: the bundled default model, if present.
+    model_dir: Path | None = None
+    speech: bool = True  # False: serve clip sessions only (no model loaded)
+    words_wait_s: float = 0.0  # default for start.words_wait_s: how late an ASR word may arrive
+    max_audio_backlog_s: float = 120.0  # audio a session may queue ahead of inference
+    max_batch_sessions: int = 128  # sessions per batched model call
 
     def __post_init__(self) -> None:
         if self.max_sessions < 1 or self.send_queue_frames < 1 or self.control_queue_messages < 1:

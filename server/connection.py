@@ -23,6 +23,7 @@ from protocol.framing import Frame, FrameDecoder
 from protocol.messages import ClientMessage, Dropped, EndMessage, ErrorMessage, FrameMessage, Ready, ServerMessage, Start
 from protocol.session import ServerProtocol, State, error_message
 from server.session import Session
+from server.speech_session import SpeechSession
 
 if TYPE_CHECKING:
     from server.app import GestureServer
@@ -148,8 +149,8 @@ async def _handshake(transport: Transport, server: GestureServer) -> Start | Non
                 return None
             assert isinstance(message, Start)  # the protocol admits nothing else here
             _authorize(message, server)
-            if message.source != "clip":
-                raise PeerError("source_unavailable", "this server has no speech model loaded yet; use source 'clip'")
+            if message.source == "speech" and server.scheduler is None:
+                raise PeerError("source_unavailable", "this server runs without a speech model; use source 'clip'")
             if not server.take_slot():
                 raise PeerError("server_full", f"the server holds its maximum of {config.max_sessions} sessions")
             return message
@@ -171,7 +172,16 @@ def _authorize(start: Start, server: GestureServer) -> None:
 
 async def _run_session(transport: Transport, server: GestureServer, start: Start) -> None:
     session_id = uuid.uuid4().hex[:16]
-    session = Session(session_id, start, server.library, server.config, server.metrics, server.udp)
+    session: Session | SpeechSession
+    model_info = None
+    if start.source == "speech":
+        assert server.scheduler is not None and server.word_vectors is not None
+        session = SpeechSession(
+            session_id, start, server.scheduler, server.word_vectors, server.config, server.metrics, server.udp
+        )
+        model_info = session.model_description()
+    else:
+        session = Session(session_id, start, server.library, server.config, server.metrics, server.udp)
     transport.protocol.accept_start(start)
     ready = Ready(
         session_id=session_id,
@@ -186,6 +196,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
         clips=server.library.describe_clips(),
         send_queue_frames=server.config.send_queue_frames,
         duration_s=start.duration_s,
+        model=model_info,
     )
     server.sessions[session_id] = session
     try:
@@ -195,7 +206,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
         del server.sessions[session_id]
 
 
-async def _stream(transport: Transport, server: GestureServer, session: Session) -> None:
+async def _stream(transport: Transport, server: GestureServer, session: Session | SpeechSession) -> None:
     session_id = session.session_id
     server.metrics.sessions_started_total += 1
     server.metrics.sessions_active += 1
@@ -232,7 +243,7 @@ async def _stream(transport: Transport, server: GestureServer, session: Session)
         log.info("session %s ended: %d frames, %d dropped", session_id, session.frames_made, session.queue.dropped_total)
 
 
-async def _read_loop(transport: Transport, session: Session, server: GestureServer) -> bool:
+async def _read_loop(transport: Transport, session: Session | SpeechSession, server: GestureServer) -> bool:
     """Feed client messages to the session. Returns True if the client ended the
     session with ``end`` (or a fatal error ended it) before closing, False if it vanished."""
     while True:
@@ -257,15 +268,13 @@ async def _read_loop(transport: Transport, session: Session, server: GestureServ
             return True
 
 
-async def _write_loop(transport: Transport, session: Session, server: GestureServer) -> None:
+async def _write_loop(transport: Transport, session: Session | SpeechSession, server: GestureServer) -> None:
     while True:
         message = await session.queue.get()
         await _send(transport, server, message)
         if isinstance(message, FrameMessage):
             server.metrics.frames_sent_total += 1
-            if session.start_time is not None:  # realtime: how late it left against its due time
-                due = session.start_time + message.seq / session.fps
-                server.metrics.frame_lateness.add(asyncio.get_running_loop().time() - due)
+            session.frame_sent(message, asyncio.get_running_loop().time())
         elif isinstance(message, Dropped):
             server.metrics.frames_dropped_total += message.count
         elif isinstance(message, EndMessage) or (isinstance(message, ErrorMessage) and message.fatal):

@@ -42,6 +42,15 @@ class Metrics:
     errors_total: Counter[str] = field(default_factory=Counter)
     # Realtime frames: send time minus due time (start + n / fps), seconds.
     frame_lateness: Reservoir = field(default_factory=Reservoir)
+    # Speech frames: departure minus the arrival of the audio sample at the frame's instant
+    # (end to end), and minus the arrival of the last sample the frame needed (compute).
+    speech_latency: Reservoir = field(default_factory=Reservoir)
+    speech_compute_latency: Reservoir = field(default_factory=Reservoir)
+    speech_first_frame_latency: Reservoir = field(default_factory=lambda: Reservoir(4096))
+    encoder_seconds: Reservoir = field(default_factory=Reservoir)  # one batched encoder call
+    encoder_batch: Reservoir = field(default_factory=Reservoir)
+    decoder_seconds: Reservoir = field(default_factory=Reservoir)  # one batched decoder step
+    decoder_batch: Reservoir = field(default_factory=Reservoir)
 
     def render(self) -> str:
         lines = []
@@ -62,4 +71,17 @@ class Metrics:
         for quantile, seconds in self.frame_lateness.quantiles().items():
             lines.append(f'gesturestream_frame_send_lateness_seconds{{quantile="{quantile:g}"}} {seconds:.6f}')
         lines.append(f"gesturestream_frame_send_lateness_seconds_count {self.frame_lateness.count}")
+        for name, reservoir in (
+            ("speech_frame_latency_seconds", self.speech_latency),
+            ("speech_frame_compute_latency_seconds", self.speech_compute_latency),
+            ("speech_first_frame_latency_seconds", self.speech_first_frame_latency),
+            ("encoder_call_seconds", self.encoder_seconds),
+            ("encoder_batch_sessions", self.encoder_batch),
+            ("decoder_step_seconds", self.decoder_seconds),
+            ("decoder_batch_sessions", self.decoder_batch),
+        ):
+            lines.append(f"# TYPE gesturestream_{name} summary")
+            for quantile, value in reservoir.quantiles().items():
+                lines.append(f'gesturestream_{name}{{quantile="{quantile:g}"}} {value:.6f}')
+            lines.append(f"gesturestream_{name}_count {reservoir.count}")
         return "\n".join(lines) + "\n"

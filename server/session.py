@@ -96,6 +96,10 @@ class Session:
             self.udp.send(self.start.subject, self.udp_framer.livelink_records(translations, rotations))
         return frame
 
+    def frame_sent(self, message: FrameMessage, now: float) -> None:
+        if self.start_time is not None:  # realtime: how late it left against its due time
+            self.metrics.frame_lateness.add(now - (self.start_time + message.seq / self.fps))
+
     def end_message(self, reason: str) -> EndMessage:
         return EndMessage(frames=self.frames_made, dropped=self.queue.dropped_total, reason=reason)
 

@@ -9,7 +9,8 @@ from collections.abc import Sequence
 
 def build_parser() -> argparse.ArgumentParser:
     from server import cli as serve_cli
-    from tools import bench, build_corpus, client, features, play_bvh, render, replay
+    from tools import bench, build_corpus, client, features, generate, play_bvh, render, replay
+    from training import cli as train_cli
 
     parser = argparse.ArgumentParser(prog="gesturestream", description="speech / motion capture to streamed skeletal animation")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -22,6 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("render", render, "draw a BVH as a strip of stick-figure frames (PNG)"),
         ("build-corpus", build_corpus, "build the demo corpus: real capture composed onto synthetic speech"),
         ("features", features, "build the training feature store from a corpus in the GENEA 2022 layout"),
+        ("train", train_cli, "train the gesture model on a feature store (needs the train extra: torch)"),
+        ("generate", generate, "speech (WAV + word timings) to a BVH, offline, with the streaming pipeline"),
     ):
         sub = commands.add_parser(name, help=text, description=text)
         module.add_arguments(sub)

@@ -23,55 +23,12 @@ motion frame.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
 
 import torch
-import torch.nn.functional as F  # noqa: N812
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-
-@dataclass(frozen=True)
-class ModelConfig:
-    motion_dim: int = 129
-    audio_dim: int = 67  # per 60 Hz audio frame
-    audio_frames_per_motion_frame: int = 2
-    word_dim: int = 384
-    speakers: int = 8
-    fps: float = 30.0
-    keyframe_interval: int = 5
-    lookahead_frames: int = 8
-    audio_channels: int = 128
-    text_channels: int = 32
-    encoder_levels: int = 4  # kernel 3, dilations 1, 2, 4, 8
-    d_model: int = 192
-    heads: int = 4
-    ff_size: int = 512
-    layers: int = 3
-    self_window: int = 24  # keyframes of history each step attends to (4 s)
-    cross_window: int = 10  # encoder frames each keyframe attends to
-    style_dim: int = 16
-    speaker_embedding_dim: int = 32
-    dropout: float = 0.1
-
-    @property
-    def encoder_input_dim(self) -> int:
-        return self.audio_dim * self.audio_frames_per_motion_frame + self.word_dim
-
-    @property
-    def encoder_context(self) -> int:
-        return sum(2 * 2**level for level in range(self.encoder_levels))
-
-    @property
-    def head_dim(self) -> int:
-        return self.d_model // self.heads
-
-    @property
-    def lookahead_ms(self) -> float:
-        return 1000.0 * self.lookahead_frames / self.fps
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+from training.config import ModelConfig
 
 
 def keyframe_count(frames: int, config: ModelConfig) -> int:
@@ -311,24 +268,27 @@ class _SequenceEncoder(nn.Module):
 
 
 class QualityDiscriminator(nn.Module):
-    """Two branches (pose, velocity), pooled and joined: a logit for 'real' (4.1.5)."""
+    """Two branches (pose, velocity), pooled and joined: a logit for 'real' (4.1.5).
+    It reads keyframe sequences: the frames between keyframes are their interpolation
+    for real and generated motion alike, so the keyframes carry all the information."""
 
-    def __init__(self, motion_dim: int, d: int = 128, dropout: float = 0.1) -> None:
+    def __init__(self, motion_dim: int, d: int = 96, dropout: float = 0.1) -> None:
         super().__init__()
         self.pose = _SequenceEncoder(motion_dim, d, dropout)
         self.velocity = _SequenceEncoder(motion_dim, d, dropout)
         self.out = nn.Linear(2 * d, 1)
 
-    def forward(self, motion: Tensor) -> Tensor:  # (B, T, D) -> (B,)
-        velocity = motion[:, 1:] - motion[:, :-1]
-        return self.out(torch.cat([self.pose(motion[:, 1:]), self.velocity(velocity)], dim=1))[:, 0]
+    def forward(self, keyframes: Tensor) -> Tensor:  # (B, K, D) -> (B,)
+        velocity = keyframes[:, 1:] - keyframes[:, :-1]
+        return self.out(torch.cat([self.pose(keyframes[:, 1:]), self.velocity(velocity)], dim=1))[:, 0]
 
 
 class SemanticDiscriminator(nn.Module):
     """Siamese audio and motion encoders into one space (4.1.5, fig. 4.7): the shared
-    Transformer layer extracts both; inputs are per motion frame (audio frames stacked)."""
+    Transformer layer extracts both. Per keyframe: the audio of its ``interval`` frames
+    stacked, and the keyframe pose with its velocity."""
 
-    def __init__(self, audio_dim: int, motion_dim: int, d: int = 128, embedding: int = 64, dropout: float = 0.1) -> None:
+    def __init__(self, audio_dim: int, motion_dim: int, d: int = 96, embedding: int = 64, dropout: float = 0.1) -> None:
         super().__init__()
         self.audio_in = nn.Linear(audio_dim, d)
         self.motion_in = nn.Linear(2 * motion_dim, d)  # pose and velocity
@@ -341,12 +301,21 @@ class SemanticDiscriminator(nn.Module):
     def embed_audio(self, audio: Tensor) -> Tensor:
         return self._embed(self.audio_in(audio))
 
-    def embed_motion(self, motion: Tensor) -> Tensor:
-        velocity = torch.cat([torch.zeros_like(motion[:, :1]), motion[:, 1:] - motion[:, :-1]], dim=1)
-        return self._embed(self.motion_in(torch.cat([motion, velocity], dim=-1)))
+    def embed_motion(self, keyframes: Tensor) -> Tensor:
+        velocity = torch.cat([torch.zeros_like(keyframes[:, :1]), keyframes[:, 1:] - keyframes[:, :-1]], dim=1)
+        return self._embed(self.motion_in(torch.cat([keyframes, velocity], dim=-1)))
 
-    def distance(self, audio: Tensor, motion: Tensor) -> Tensor:
-        return torch.linalg.vector_norm(self.embed_audio(audio) - self.embed_motion(motion), dim=-1)
+    def distance(self, audio: Tensor, keyframes: Tensor) -> Tensor:
+        return torch.linalg.vector_norm(self.embed_audio(audio) - self.embed_motion(keyframes), dim=-1)
+
+
+def keyframe_audio(features: Tensor, config: ModelConfig, keyframes: int) -> Tensor:
+    """(B, T, in) -> (B, K, interval * stacked audio): the audio of frames 5k .. 5k + 4."""
+    stacked = features[..., : config.audio_dim * config.audio_frames_per_motion_frame]
+    needed = keyframes * config.keyframe_interval
+    if stacked.shape[1] < needed:
+        stacked = F.pad(stacked, (0, 0, 0, needed - stacked.shape[1]))
+    return stacked[:, :needed].reshape(stacked.shape[0], keyframes, -1)
 
 
 def contrastive_loss(distance: Tensor, similar: Tensor, margin: float) -> Tensor:

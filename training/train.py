@@ -19,49 +19,28 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F  # noqa: N812
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.feature_store import FeatureStore
+from training.config import ModelConfig, TrainConfig
 from training.data import TrainingData
 from training.model import (
     GestureModel,
-    ModelConfig,
     QualityDiscriminator,
     SemanticDiscriminator,
     contrastive_loss,
     generate_keyframes,
-    interpolate_keyframes,
+    keyframe_audio,
     keyframe_count,
     kl_to_standard_normal,
 )
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    steps: int = 3000
-    semantic_steps: int = 600
-    batch: int = 16
-    frames: int = 300  # 10 s crops (thesis 5.1)
-    learning_rate: float = 3e-4
-    semantic_learning_rate: float = 1e-4
-    margin: float = 0.4  # contrastive margin (thesis 5.2)
-    kl_weight: float = 1e-3  # beta
-    quality_weight: float = 0.02  # gamma
-    sync_weight: float = 0.1  # lambda
-    velocity_weight: float = 1.0  # keyframe-to-keyframe velocity reconstruction
-    adversarial_from: float = 0.2  # fraction of generator steps before the GAN terms start
-    sampling_probability: float = 0.5  # scheduled sampling: chance a token sees the model's own pose
-    seed: int = 0
-    log_every: int = 25
-    validate_every: int = 250
-    checkpoint_every: int = 250
 
 
 def _device() -> torch.device:
@@ -80,10 +59,6 @@ def _keyframes(motion: Tensor, config: ModelConfig, count: int) -> Tensor:
 
 def _previous(keyframes: Tensor) -> Tensor:
     return torch.cat([torch.zeros_like(keyframes[:, :1]), keyframes[:, :-1]], dim=1)
-
-
-def _stacked_audio(features: Tensor, config: ModelConfig) -> Tensor:
-    return features[..., : config.audio_dim * config.audio_frames_per_motion_frame]
 
 
 class Trainer:
@@ -115,7 +90,8 @@ class Trainer:
         mc = self.model_config
         self.model = GestureModel(mc).to(self.device)
         self.quality = QualityDiscriminator(mc.motion_dim).to(self.device)
-        self.semantic = SemanticDiscriminator(mc.audio_dim * mc.audio_frames_per_motion_frame, mc.motion_dim).to(self.device)
+        audio_per_keyframe = mc.audio_dim * mc.audio_frames_per_motion_frame * mc.keyframe_interval
+        self.semantic = SemanticDiscriminator(audio_per_keyframe, mc.motion_dim).to(self.device)
         self.opt_model = torch.optim.AdamW(self.model.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
         self.opt_quality = torch.optim.AdamW(self.quality.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
         self.opt_semantic = torch.optim.AdamW(self.semantic.parameters(), lr=train_config.semantic_learning_rate)
@@ -184,9 +160,9 @@ class Trainer:
         c, mc = self.config, self.model_config
         batch = _tensor(self.train_data.sample(self.rng, c.batch, c.frames), self.device)
         count = keyframe_count(batch["motion"].shape[1], replace(mc, lookahead_frames=0))
-        real = interpolate_keyframes(_keyframes(batch["motion"], mc, count), mc.keyframe_interval)
-        shifted = interpolate_keyframes(_keyframes(batch["shifted_motion"], mc, count), mc.keyframe_interval)
-        audio = _stacked_audio(batch["features"], mc)[:, : real.shape[1]]
+        real = _keyframes(batch["motion"], mc, count)
+        shifted = _keyframes(batch["shifted_motion"], mc, count)
+        audio = keyframe_audio(batch["features"], mc, count)
         matched = self.semantic.distance(audio, real)
         mismatched = self.semantic.distance(audio, shifted)
         distances = torch.cat([matched, mismatched])
@@ -197,7 +173,7 @@ class Trainer:
         self._sync_grads(self.semantic)
         self.opt_semantic.step()
         return {
-            "semantic_loss": float(loss),
+            "semantic_loss": float(loss.detach()),
             "matched_distance": float(matched.mean()),
             "shifted_distance": float(mismatched.mean()),
         }
@@ -228,15 +204,14 @@ class Trainer:
         reconstruction = F.mse_loss(predicted, target)
         velocity = F.mse_loss(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1])
         kl = kl_to_standard_normal(mean, log_var)
-        fake = interpolate_keyframes(predicted, mc.keyframe_interval)
-        real = interpolate_keyframes(target, mc.keyframe_interval)
+        fake, real = predicted, target
         adversarial = generator_step >= c.adversarial_from * generator_steps
         loss = reconstruction + c.velocity_weight * velocity + c.kl_weight * kl
         record: dict[str, float] = {"reconstruction": float(reconstruction), "velocity": float(velocity), "kl": float(kl)}
         if adversarial:
             quality_logit = self.quality(fake)
             quality_loss = F.binary_cross_entropy_with_logits(quality_logit, torch.ones_like(quality_logit))
-            audio = _stacked_audio(batch["features"], mc)[:, : fake.shape[1]]
+            audio = keyframe_audio(batch["features"], mc, count)
             sync = (self.semantic.distance(audio, fake) ** 2).mean()  # eq. 4.11, y = 1
             loss = loss + c.quality_weight * quality_loss + c.sync_weight * sync
             record |= {"quality_g": float(quality_loss), "sync": float(sync)}
@@ -269,14 +244,12 @@ class Trainer:
         mean, _ = self.model.style.distribution(batch["speaker"])
         free = generate_keyframes(self.model, batch["features"], mean, count)
         forced, _, _ = self.model(batch["features"], batch["speaker"], torch.zeros_like(mean), _previous(target))
-        audio = _stacked_audio(batch["features"], mc)
-        fake = interpolate_keyframes(free, mc.keyframe_interval)
-        real = interpolate_keyframes(target, mc.keyframe_interval)
+        audio = keyframe_audio(batch["features"], mc, count)
         record = {
             "val_free_l1": float((free - target).abs().mean()),
             "val_forced_l1": float((forced - target).abs().mean()),
-            "val_sync_distance": float(self.semantic.distance(audio[:, : fake.shape[1]], fake).mean()),
-            "val_real_sync_distance": float(self.semantic.distance(audio[:, : real.shape[1]], real).mean()),
+            "val_sync_distance": float(self.semantic.distance(audio, free).mean()),
+            "val_real_sync_distance": float(self.semantic.distance(audio, target).mean()),
             "val_motion_speed": float((free[:, 1:] - free[:, :-1]).abs().mean()),
             "val_real_motion_speed": float((target[:, 1:] - target[:, :-1]).abs().mean()),
         }
@@ -326,31 +299,9 @@ class Trainer:
         return self.run_dir
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("store", type=Path, help="feature store (gesturestream features)")
-    parser.add_argument("-o", "--out", type=Path, required=True, help="run directory")
-    parser.add_argument("--resume", action="store_true", help="continue from RUN/checkpoint.pt")
-    parser.add_argument("--lookahead-ms", type=float, default=None, help="encoder look-ahead (default 250 ms)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    for field in fields(TrainConfig):
-        parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default), default=None)
-    for name in ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim"):
-        parser.add_argument("--" + name.replace("_", "-"), type=int, default=None)
-
-
-def configs_from_arguments(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:
-    train = TrainConfig(
-        **{f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None}
-    )
-    model = ModelConfig()
-    overrides = {n: getattr(args, n) for n in ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim")}
-    model = replace(model, **{k: v for k, v in overrides.items() if v is not None})
-    if args.lookahead_ms is not None:
-        model = replace(model, lookahead_frames=round(args.lookahead_ms * model.fps / 1000.0))
-    return model, train
-
-
 def main(args: argparse.Namespace) -> int:
+    from training.config import configs_from_arguments
+
     if args.threads:
         torch.set_num_threads(args.threads)
     model_config, train_config = configs_from_arguments(args)

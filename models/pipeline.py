@@ -1,0 +1,321 @@
+"""One speech session's streaming pipeline: audio chunks and ASR words in, frames out.
+No sockets, no threads, no clocks: the server's scheduler (server/inference.py) and the
+offline ``gesturestream generate`` drive the same object.
+
+Per motion frame f (30 fps) the encoder input is two 60 Hz audio feature frames and the
+word vector of the word filling f (models/words.py, the feature store's rule). A frame's
+input is *settled* once its audio features exist and ``words_wait_s`` of audio has
+arrived after it (words arriving later than that no longer change it). The encoder runs
+on fixed blocks of ``keyframe_interval`` settled frames with ``encoder_context`` frames
+in front (zeros before the session's start): fixed shapes, so the numbers never depend
+on how the audio was chunked. Keyframe k (frame 5k) runs once encoder outputs reach
+frame ``5k + lookahead``; the frames between keyframes are Slerp (rotations) and linear
+(root) interpolation (models/keyframes.py). ``finish()`` pads the audio with silence to
+reach the last keyframe's look-ahead and yields exactly ``floor(samples * fps / rate)``
+frames, frame n stamped ``n / fps`` seconds of session audio.
+
+Speaker style and motion gain may change mid-session: both glide to their new value
+over ``STYLE_GLIDE_S``, so the change never pops.
+
+The work is split so a scheduler can batch it across sessions: ``encoder_block()`` /
+``accept_encoded()`` and ``decoder_input()`` / ``accept_decoded()``; ``run_until_blocked``
+does both for one session alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.audio_features import AudioFeatureExtractor, StreamingResampler
+from models.keyframes import Keyframe, KeyframeInterpolator
+from models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
+from models.word_vectors import WordVectors
+from models.words import TimedWord, WordTimeline, frame_word_indices
+
+STYLE_GLIDE_S = 0.5
+MAX_GAIN = 3.0
+
+
+@dataclass(frozen=True)
+class PipelineFrame:
+    seq: int
+    time_s: float  # session audio time this pose belongs to
+    translations: NDArray[np.float64]  # (J, 3) local
+    rotations: NDArray[np.float64]  # (J, 4) local, xyzw
+
+
+@dataclass(frozen=True)
+class DecoderInput:
+    previous_pose: Float32Array  # (D,)
+    style: Float32Array  # (S,)
+    memory: Float32Array  # (C, d)
+    state: DecoderState
+
+
+class SpeechPipeline:
+    def __init__(
+        self,
+        model: OnnxGestureModel,
+        word_vectors: WordVectors,
+        speaker: int | None = None,
+        seed: int = 0,
+        gain: float = 1.0,
+        input_rate_hz: int | None = None,
+        words_wait_s: float = 0.0,
+    ) -> None:
+        self.model = model
+        self.word_vectors = word_vectors
+        self.seed = seed
+        self.words_wait_s = words_wait_s
+        self.fps = model.fps
+        self.input_rate_hz = input_rate_hz or model.audio_config.sample_rate_hz
+        self._resampler = StreamingResampler(self.input_rate_hz, model.audio_config.sample_rate_hz)
+        self._extractor = AudioFeatureExtractor(model.audio_config, mel_basis=model.mel_basis)
+        self._words = WordTimeline()
+        self._word_cache: dict[str, Float32Array] = {}
+        self._input_samples = 0  # at the client's rate
+        self._model_samples = 0  # at the model's rate, silence padding excluded
+        self._audio_rows: list[Float32Array] = []  # normalised 60 Hz frames not yet grouped
+        self._audio_frames: list[Float32Array] = []  # per motion frame (2 x audio_dim), not yet settled
+        self._first_unsettled = 0  # motion frame index of _audio_frames[0]
+        context, width = model.encoder_context, model.encoder_input_dim
+        self._encoder_inputs: list[Float32Array] = [np.zeros(width, np.float32)] * context
+        self._encoded_frames = 0  # causal encoder outputs made
+        self._encoded = np.zeros((model.cross_window - 1, model.d_model), np.float32)  # window tail
+        self._encoded_start = -(model.cross_window - 1)  # frame index of _encoded[0]
+        self._state = model.empty_state()
+        self._previous_pose = np.zeros(model.motion_dim, np.float32)
+        self._keyframes = 0
+        self._interpolator = KeyframeInterpolator(model.keyframe_interval)
+        self._frames: list[PipelineFrame] = []
+        self._frames_out = 0
+        self._finished = False
+        self._total_frames: int | None = None
+        self._glide_keyframes = max(1, round(STYLE_GLIDE_S * self.fps / model.keyframe_interval))
+        self._style = model.speaker_style(speaker, seed)
+        self._style_from = self._style_to = self._style
+        self._gain = self._gain_from = self._gain_to = self._check_gain(gain)
+        self._glide_step = self._glide_keyframes
+        self.speaker = speaker
+
+    # ------------------------------------------------------------ input
+
+    @staticmethod
+    def _check_gain(gain: float) -> float:
+        if not 0.0 <= gain <= MAX_GAIN:
+            raise ValueError(f"gain must be within [0, {MAX_GAIN}]")
+        return float(gain)
+
+    def push_audio(self, samples: NDArray[np.floating]) -> None:
+        """Mono float samples in [-1, 1] at ``input_rate_hz``."""
+        if self._finished:
+            raise RuntimeError("audio after finish")
+        samples = np.asarray(samples, dtype=np.float32).ravel()
+        self._input_samples += samples.size
+        resampled = self._resampler.push(samples)
+        self._model_samples += resampled.size
+        self._add_audio_features(self._extractor.push(resampled))
+
+    def push_words(self, words: Iterable[TimedWord]) -> None:
+        """A batch of recognised words; a later batch revises the span it covers."""
+        self._words.insert(words)
+
+    def set_style(self, speaker: int | None = None, gain: float | None = None) -> None:
+        """Change speaker and/or gain; both glide over STYLE_GLIDE_S from where they are."""
+        self._style_from, self._gain_from = self._style, self._gain
+        if speaker is not None or gain is None:
+            self.speaker = speaker if speaker is not None else self.speaker
+            self._style_to = self.model.speaker_style(self.speaker, self.seed)
+        if gain is not None:
+            self._gain_to = self._check_gain(gain)
+        self._glide_step = 0
+
+    def finish(self) -> None:
+        """End of audio: pad with silence far enough for the last keyframe's look-ahead."""
+        if self._finished:
+            return
+        self._finished = True
+        self._total_frames = int(self._input_samples * self.fps // self.input_rate_hz)
+        resampled = self._resampler.finish()
+        self._model_samples += resampled.size
+        self._add_audio_features(self._extractor.push(resampled))
+        rate = self.model.audio_config.sample_rate_hz
+        needed_frames = (self._total_frames // self.model.keyframe_interval + 2) * self.model.keyframe_interval
+        needed_frames += self.model.lookahead_frames + 1
+        have_frames = self._first_unsettled + len(self._audio_frames)
+        pad_samples = max(0, int(np.ceil((needed_frames - have_frames) * rate / self.fps))) + self.model.audio_config.reach
+        self._add_audio_features(self._extractor.push(np.zeros(pad_samples, np.float32)))
+        self._add_audio_features(self._extractor.finish())
+
+    def _add_audio_features(self, features: Float32Array) -> None:
+        if not features.size:
+            return
+        per = self.model.audio_frames_per_motion_frame
+        self._audio_rows.extend(self.model.normalise_audio(features))
+        while len(self._audio_rows) >= per:
+            self._audio_frames.append(np.concatenate(self._audio_rows[:per]))
+            del self._audio_rows[:per]
+
+    def _settle(self) -> None:
+        """Move frames whose words can no longer change into the encoder input."""
+        if not self._audio_frames:
+            return
+        heard_s = self._model_samples / self.model.audio_config.sample_rate_hz
+        if self._finished:
+            count = len(self._audio_frames)
+        else:
+            last_settled = int(np.floor((heard_s - self.words_wait_s) * self.fps)) - 1
+            count = min(len(self._audio_frames), max(0, last_settled - self._first_unsettled + 1))
+        if count == 0:
+            return
+        first = self._first_unsettled
+        words = frame_word_indices(
+            self._words.words_between(first / self.fps, (first + count) / self.fps), first, first + count, self.fps
+        )
+        for audio, word in zip(self._audio_frames[:count], words, strict=True):
+            self._encoder_inputs.append(np.concatenate([audio, self._word_vector(word)]))
+        del self._audio_frames[:count]
+        self._first_unsettled += count
+        self._words.forget_before(self._first_unsettled / self.fps - 1.0)
+
+    def _word_vector(self, word: TimedWord | None) -> Float32Array:
+        if word is None:
+            return np.zeros(self.model.word_dim, np.float32)
+        vector = self._word_cache.get(word.word)
+        if vector is None:
+            vector = self._word_cache[word.word] = self.word_vectors.vector(word.word)
+            if len(self._word_cache) > 4096:
+                self._word_cache.clear()
+        return vector
+
+    # ------------------------------------------------------------ model work
+
+    def encoder_block(self) -> Float32Array | None:
+        """The next fixed-size encoder input (context + interval, in), or None."""
+        self._settle()
+        block = self.model.keyframe_interval
+        if len(self._encoder_inputs) < self.model.encoder_context + block:
+            return None
+        return np.stack(self._encoder_inputs[: self.model.encoder_context + block])
+
+    def accept_encoded(self, encoded: Float32Array) -> None:
+        """(interval, d) outputs for the block ``encoder_block`` returned."""
+        block = self.model.keyframe_interval
+        del self._encoder_inputs[:block]
+        self._encoded = np.concatenate([self._encoded, encoded])
+        self._encoded_frames += block
+
+    def decoder_input(self) -> DecoderInput | None:
+        model = self.model
+        end = self._keyframes * model.keyframe_interval + model.lookahead_frames
+        if self._encoded_frames <= end or self._keyframes_needed_reached():
+            return None
+        first = end - model.cross_window + 1 - self._encoded_start
+        memory = self._encoded[first : first + model.cross_window]
+        return DecoderInput(self._previous_pose, self._current_style(), memory, self._state)
+
+    def _keyframes_needed_reached(self) -> bool:
+        if self._total_frames is None:
+            return False
+        needed = -(-max(self._total_frames - 1, 0) // self.model.keyframe_interval) + 1
+        return self._keyframes >= needed
+
+    def _current_style(self) -> Float32Array:
+        t = min(1.0, self._glide_step / self._glide_keyframes)
+        return (self._style_from + t * (self._style_to - self._style_from)).astype(np.float32)
+
+    def accept_decoded(self, pose: Float32Array, state: DecoderState) -> None:
+        model = self.model
+        self._style = self._current_style()
+        t = min(1.0, self._glide_step / self._glide_keyframes)
+        self._gain = self._gain_from + t * (self._gain_to - self._gain_from)
+        self._glide_step += 1
+        self._previous_pose = np.asarray(pose, np.float32)
+        self._state = state
+        self._keyframes += 1
+        # Drop encoder outputs no later keyframe's window reaches.
+        next_first = self._keyframes * model.keyframe_interval + model.lookahead_frames - model.cross_window + 1
+        drop = max(0, next_first - self._encoded_start)
+        self._encoded = self._encoded[drop:]
+        self._encoded_start += drop
+        motion = model.denormalise_motion(self._previous_pose[None])
+        if self._gain != 1.0:  # scale the pose's departure from the corpus's mean pose
+            motion = model.motion_mean + self._gain * (motion - model.motion_mean)
+        translations, rotations = model.layout.decode(motion)
+        root = translations[0, model.layout.translation_joint]
+        key = Keyframe(root, rotations[0])
+        roots, frame_rotations = self._interpolator.push(key)
+        base = translations[0]
+        for index in range(roots.shape[0]):
+            local = base.copy()
+            local[model.layout.translation_joint] = roots[index]
+            self._emit(local, frame_rotations[index])
+        if self._keyframes_needed_reached() and self._total_frames is not None:
+            roots, frame_rotations = self._interpolator.finish(self._total_frames + 1)
+            for index in range(roots.shape[0]):
+                local = base.copy()
+                local[model.layout.translation_joint] = roots[index]
+                self._emit(local, frame_rotations[index])
+
+    def _emit(self, translations: NDArray[np.float64], rotations: NDArray[np.float64]) -> None:
+        if self._total_frames is not None and self._frames_out >= self._total_frames:
+            return
+        seq = self._frames_out
+        self._frames.append(PipelineFrame(seq, seq / self.fps, translations, rotations))
+        self._frames_out += 1
+
+    # ------------------------------------------------------------ output
+
+    def take_frames(self) -> list[PipelineFrame]:
+        frames, self._frames = self._frames, []
+        return frames
+
+    @property
+    def frames_out(self) -> int:
+        return self._frames_out
+
+    @property
+    def keyframes(self) -> int:
+        return self._keyframes
+
+    @property
+    def audio_seconds(self) -> float:
+        return self._input_samples / self.input_rate_hz
+
+    @property
+    def done(self) -> bool:
+        return self._total_frames is not None and self._frames_out >= self._total_frames and not self._frames
+
+    def run_until_blocked(self) -> None:
+        """Run every encoder block and decoder step the input allows, batch of one."""
+        while True:
+            block = self.encoder_block()
+            if block is not None:
+                self.accept_encoded(self.model.encode(block[None])[0])
+                continue
+            step = self.decoder_input()
+            if step is None:
+                return
+            poses, (state,) = self.model.decode_steps(step.previous_pose[None], step.style[None], step.memory[None], [step.state])
+            self.accept_decoded(poses[0], state)
+
+
+def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: float = 0.0) -> int:
+    """How many model-rate samples must have arrived before frame ``frame`` can be made:
+    its next keyframe, that keyframe's look-ahead, the encoder's block alignment, the
+    audio features' analysis window and the words wait. The algorithmic latency of the
+    frame is this instant minus the frame's own time."""
+    interval = model.keyframe_interval
+    keyframe = -(-frame // interval)
+    encoded_needed = keyframe * interval + model.lookahead_frames + 1
+    settled_needed = -(-encoded_needed // interval) * interval
+    config = model.audio_config
+    last_audio_frame = settled_needed * model.audio_frames_per_motion_frame - 1
+    centre = int(np.round((last_audio_frame + 0.5) * config.sample_rate_hz / config.frame_rate_hz))
+    words_samples = int(np.ceil(max(0.0, words_wait_s - 0.0) * config.sample_rate_hz))
+    by_words = int(np.ceil(settled_needed * config.sample_rate_hz / model.fps)) + words_samples
+    return max(centre + config.reach, by_words)

@@ -1,0 +1,184 @@
+"""The one inference scheduler: every speech session's model work, batched, off the loop.
+
+The event loop never runs the model. Sessions hand their input to their ``SpeechWork``
+inbox (a deque: appends from the loop, pops on the worker). One worker thread owns every
+pipeline: it drains the inboxes (feature extraction included), then repeats passes
+until no session has work: a pass stacks one encoder block from each session that has
+one into one onnxruntime call, then one decoder step from each session that can step
+into one call (at most ``max_batch`` sessions per call; the rest wait for the next pass,
+oldest first). Frames go to the session's outbox and the loop is told with
+``call_soon_threadsafe``. Only the worker touches a pipeline after registration.
+
+A session that ends is unregistered; a pass already holding it finishes that call and
+drops the results, and nothing keeps a reference to it afterwards.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from models.onnx_model import OnnxGestureModel
+from models.pipeline import PipelineFrame, SpeechPipeline
+from models.words import TimedWord
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SpeechWork:
+    """One session's side of the scheduler."""
+
+    pipeline: SpeechPipeline
+    on_frames: Callable[[list[PipelineFrame]], None]  # called on the loop thread
+    inbox: deque[tuple[str, Any]] = field(default_factory=deque)
+    queued_samples: int = 0  # input samples in the inbox, not yet in the pipeline
+    failed: BaseException | None = None
+
+
+class InferenceScheduler:
+    def __init__(self, model: OnnxGestureModel, max_batch: int, metrics: Any) -> None:
+        self.model = model
+        self.max_batch = max_batch
+        self.metrics = metrics
+        self._work: dict[str, SpeechWork] = {}
+        self._lock = threading.Lock()  # guards _work between loop and worker
+        self._wake = threading.Event()
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    # ------------------------------------------------------------ loop side
+
+    def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._running = True
+        self._thread = threading.Thread(target=self._worker, name="gesturestream-inference", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._running = False
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def register(self, session_id: str, work: SpeechWork) -> None:
+        with self._lock:
+            self._work[session_id] = work
+
+    def unregister(self, session_id: str) -> None:
+        with self._lock:
+            self._work.pop(session_id, None)
+
+    @property
+    def sessions(self) -> int:
+        with self._lock:
+            return len(self._work)
+
+    def submit(self, work: SpeechWork, kind: str, payload: Any = None, samples: int = 0) -> None:
+        work.queued_samples += samples
+        work.inbox.append((kind, payload, samples))  # type: ignore[arg-type]
+        self._wake.set()
+
+    # ------------------------------------------------------------ worker side
+
+    def _worker(self) -> None:
+        while self._running:
+            self._wake.wait()
+            self._wake.clear()
+            try:
+                while self._running and self._pass():
+                    pass
+            except Exception:  # a bug: log it, keep serving the other sessions
+                log.exception("inference pass failed")
+
+    def _deliver(self, work: SpeechWork) -> None:
+        frames = work.pipeline.take_frames()
+        if frames and self._loop is not None:
+            self._loop.call_soon_threadsafe(work.on_frames, frames)
+
+    def _fail(self, session_id: str, work: SpeechWork, error: BaseException) -> None:
+        log.error("session %s: pipeline failed", session_id, exc_info=error)
+        work.failed = error
+        self.unregister(session_id)
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(work.on_frames, [])
+
+    def _drain(self, session_id: str, work: SpeechWork) -> None:
+        pipeline = work.pipeline
+        while work.inbox:
+            kind, payload, samples = work.inbox.popleft()
+            if kind == "audio":
+                pipeline.push_audio(payload)
+                work.queued_samples -= samples
+            elif kind == "words":
+                pipeline.push_words(payload)
+            elif kind == "style":
+                speaker, gain = payload
+                pipeline.set_style(speaker=speaker, gain=gain)
+            elif kind == "finish":
+                pipeline.finish()
+
+    def _pass(self) -> bool:
+        with self._lock:
+            sessions = list(self._work.items())
+        model = self.model
+        for session_id, work in sessions:
+            try:
+                self._drain(session_id, work)
+            except Exception as error:
+                self._fail(session_id, work, error)
+        did_work = False
+        blocks = []
+        for session_id, work in sessions:
+            if work.failed is None and (block := work.pipeline.encoder_block()) is not None:
+                blocks.append((session_id, work, block))
+        for start in range(0, len(blocks), self.max_batch):
+            batch = blocks[start : start + self.max_batch]
+            began = time.perf_counter()
+            encoded = model.encode(np.stack([b for _, _, b in batch]))
+            self.metrics.encoder_seconds.add(time.perf_counter() - began)
+            self.metrics.encoder_batch.add(len(batch))
+            for (_, work, _), out in zip(batch, encoded, strict=True):
+                work.pipeline.accept_encoded(out)
+            did_work = True
+        steps = []
+        for session_id, work in sessions:
+            if work.failed is None and (step := work.pipeline.decoder_input()) is not None:
+                steps.append((session_id, work, step))
+        for start in range(0, len(steps), self.max_batch):
+            batch = steps[start : start + self.max_batch]
+            began = time.perf_counter()
+            poses, states = model.decode_steps(
+                np.stack([s.previous_pose for _, _, s in batch]),
+                np.stack([s.style for _, _, s in batch]),
+                np.stack([s.memory for _, _, s in batch]),
+                [s.state for _, _, s in batch],
+            )
+            self.metrics.decoder_seconds.add(time.perf_counter() - began)
+            self.metrics.decoder_batch.add(len(batch))
+            for (session_id, work, _), pose, state in zip(batch, poses, states, strict=True):
+                try:
+                    work.pipeline.accept_decoded(pose, state)
+                except Exception as error:
+                    self._fail(session_id, work, error)
+            did_work = True
+        with self._lock:
+            live = set(self._work)
+        for session_id, work in sessions:
+            if session_id in live:
+                self._deliver(work)
+        return did_work
+
+
+def words_from_message(words: Any) -> list[TimedWord]:
+    return [TimedWord(w.start_s, w.end_s, w.word) for w in words]

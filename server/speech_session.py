@@ -1,0 +1,179 @@
+"""One speech-driven session: client audio and words go to the inference scheduler,
+frames come back and go to the send queue. Per-session state only; the model is shared.
+
+Pacing: speech frames leave as soon as they are made (the audio's arrival paces them).
+``realtime`` drops the oldest queued frames for a slow reader, ``asap`` waits for it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections import deque
+
+import numpy as np
+
+from models.pipeline import PipelineFrame, SpeechPipeline, samples_needed_for_frame
+from models.word_vectors import WordVectors
+from protocol.errors import PeerError
+from protocol.messages import Audio, ClientMessage, End, EndMessage, FrameMessage, Start, Style, Words
+from server.config import ServerConfig
+from server.framer import Framer
+from server.inference import InferenceScheduler, SpeechWork, words_from_message
+from server.metrics import Metrics
+from server.sendqueue import SendQueue
+from server.udp import UdpSender
+
+
+class SpeechSession:
+    def __init__(
+        self,
+        session_id: str,
+        start: Start,
+        scheduler: InferenceScheduler,
+        word_vectors: WordVectors,
+        config: ServerConfig,
+        metrics: Metrics,
+        udp: UdpSender | None,
+    ) -> None:
+        model = scheduler.model
+        self.session_id = session_id
+        self.start = start
+        self.fps = model.fps
+        self.scheduler = scheduler
+        self.metrics = metrics
+        self.udp = udp
+        skeleton = model.layout.skeleton
+        self.framer = Framer(skeleton, start.format, start.rotation_order, start.coordinates)
+        self.udp_framer = Framer(skeleton, "livelink", "xyzw", config.udp_coordinates) if udp else None
+        self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
+        self.words_wait_s = config.words_wait_s if start.words_wait_s is None else start.words_wait_s
+        pipeline = SpeechPipeline(
+            model,
+            word_vectors,
+            speaker=start.speaker,
+            seed=start.seed,
+            gain=start.gain,
+            input_rate_hz=start.sample_rate_hz,
+            words_wait_s=self.words_wait_s,
+        )
+        self.work = SpeechWork(pipeline, self._on_frames)
+        self.max_backlog_samples = int(config.max_audio_backlog_s * start.sample_rate_hz)
+        self.frames_made = 0
+        self.start_time: float | None = None  # clip sessions' realtime origin; unused here
+        self._samples_in = 0
+        self._arrivals: deque[tuple[int, float]] = deque()  # (samples received so far, loop time)
+        self._end_time: float | None = None
+        self._first_audio_time: float | None = None
+        self._frames: deque[PipelineFrame] = deque()
+        self._frames_ready = asyncio.Event()
+        self._ended = False
+
+    def model_description(self) -> dict[str, object]:
+        model = self.scheduler.model
+        algorithmic_s = samples_needed_for_frame(model, 1, self.words_wait_s) / model.audio_config.sample_rate_hz - 1 / self.fps
+        return {
+            "version": model.version,
+            "lookahead_ms": round(1000 * model.lookahead_frames / self.fps, 3),
+            "keyframe_interval": model.keyframe_interval,
+            "speaker": self.start.speaker,
+            "speaker_known": model.knows_speaker(self.start.speaker),
+            "speakers": model.speaker_count,
+            "seed": self.start.seed,
+            "gain": self.start.gain,
+            "words_wait_s": self.words_wait_s,
+            "algorithmic_latency_ms_max": round(1000 * algorithmic_s, 1),
+        }
+
+    # ------------------------------------------------------------ input (loop thread)
+
+    def handle(self, message: ClientMessage) -> None:
+        loop_time = asyncio.get_running_loop().time()
+        if isinstance(message, Audio):
+            samples = self._decode_audio(message.data)
+            if self.work.queued_samples + samples.size > self.max_backlog_samples:
+                raise PeerError(
+                    "audio_backlog",
+                    f"more than {self.max_backlog_samples / self.start.sample_rate_hz:.0f} s of audio waiting; send at most real time",
+                )
+            self._samples_in += samples.size
+            self._arrivals.append((self._samples_in, loop_time))
+            if self._first_audio_time is None:
+                self._first_audio_time = loop_time
+            self.scheduler.submit(self.work, "audio", samples, samples.size)
+        elif isinstance(message, Words):
+            self.scheduler.submit(self.work, "words", words_from_message(message.words))
+        elif isinstance(message, Style):
+            self.scheduler.submit(self.work, "style", (message.speaker, message.gain))
+        elif isinstance(message, End):
+            self._ended = True
+            self._end_time = loop_time
+            self.scheduler.submit(self.work, "finish")
+
+    def _decode_audio(self, data: bytes) -> np.ndarray:
+        if self.start.audio_format == "f32le":
+            return np.frombuffer(data, dtype="<f4").astype(np.float32)
+        return np.frombuffer(data, dtype="<i2").astype(np.float32) / 32768.0
+
+    def _on_frames(self, frames: list[PipelineFrame]) -> None:
+        self._frames.extend(frames)
+        self._frames_ready.set()
+
+    # ------------------------------------------------------------ output
+
+    def end_message(self, reason: str) -> EndMessage:
+        return EndMessage(frames=self.frames_made, dropped=self.queue.dropped_total, reason=reason)
+
+    def _total_frames(self) -> int | None:
+        if not self._ended:
+            return None
+        return int(self._samples_in * self.fps // self.start.sample_rate_hz)
+
+    async def produce(self) -> None:
+        self.scheduler.register(self.session_id, self.work)
+        try:
+            while True:
+                total = self._total_frames()
+                if total is not None and self.frames_made >= total:
+                    break
+                await self._frames_ready.wait()
+                self._frames_ready.clear()
+                if self.work.failed is not None:
+                    raise RuntimeError(f"pipeline failed: {self.work.failed!r}")
+                while self._frames:
+                    frame = self._frames.popleft()
+                    message = self.framer.frame(frame.seq, frame.time_s, frame.translations, frame.rotations)
+                    self.frames_made += 1
+                    if self.udp is not None and self.udp_framer is not None:
+                        self.udp.send(self.start.subject, self.udp_framer.livelink_records(frame.translations, frame.rotations))
+                    if self.start.pacing == "realtime":
+                        self.queue.offer_frame(message)
+                    else:
+                        await self.queue.put_frame(message)
+            self.queue.put_final(self.end_message("client_end"))
+        finally:
+            self.scheduler.unregister(self.session_id)
+
+    def _arrival_of(self, sample: int, consume: bool) -> float | None:
+        """Loop time at which input sample index ``sample`` had arrived."""
+        arrivals = self._arrivals
+        while consume and len(arrivals) > 1 and arrivals[0][0] <= sample:
+            arrivals.popleft()
+        for received, loop_time in arrivals:
+            if received > sample:
+                return loop_time
+        return self._end_time
+
+    def frame_sent(self, message: FrameMessage, now: float) -> None:
+        rate = self.start.sample_rate_hz
+        model = self.scheduler.model
+        instant = int(message.seq * rate / self.fps)
+        needed_model = samples_needed_for_frame(model, message.seq, self.words_wait_s)
+        needed = int(np.ceil(needed_model * rate / model.audio_config.sample_rate_hz)) - 1
+        needed_at = self._arrival_of(needed, consume=False)
+        arrived = self._arrival_of(instant, consume=True)
+        if arrived is not None:
+            self.metrics.speech_latency.add(now - arrived)
+        if needed_at is not None:
+            self.metrics.speech_compute_latency.add(now - needed_at)
+        if message.seq == 0 and self._first_audio_time is not None:
+            self.metrics.speech_first_frame_latency.add(now - self._first_audio_time)

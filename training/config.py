@@ -1,0 +1,97 @@
+"""Model and training settings: plain dataclasses, importable without torch (the
+command line parser reads them)."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    motion_dim: int = 129
+    audio_dim: int = 67  # per 60 Hz audio frame
+    audio_frames_per_motion_frame: int = 2
+    word_dim: int = 384
+    speakers: int = 8
+    fps: float = 30.0
+    keyframe_interval: int = 5
+    lookahead_frames: int = 8
+    audio_channels: int = 128
+    text_channels: int = 32
+    encoder_levels: int = 4  # kernel 3, dilations 1, 2, 4, 8
+    d_model: int = 192
+    heads: int = 4
+    ff_size: int = 512
+    layers: int = 3
+    self_window: int = 24  # keyframes of history each step attends to (4 s)
+    cross_window: int = 10  # encoder frames each keyframe attends to
+    style_dim: int = 16
+    speaker_embedding_dim: int = 32
+    dropout: float = 0.1
+
+    @property
+    def encoder_input_dim(self) -> int:
+        return self.audio_dim * self.audio_frames_per_motion_frame + self.word_dim
+
+    @property
+    def encoder_context(self) -> int:
+        return sum(2 * 2**level for level in range(self.encoder_levels))
+
+    @property
+    def head_dim(self) -> int:
+        return self.d_model // self.heads
+
+    @property
+    def lookahead_ms(self) -> float:
+        return 1000.0 * self.lookahead_frames / self.fps
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 3000
+    semantic_steps: int = 600
+    batch: int = 16
+    frames: int = 300  # 10 s crops (thesis 5.1)
+    learning_rate: float = 3e-4
+    semantic_learning_rate: float = 1e-4
+    margin: float = 0.4  # contrastive margin (thesis 5.2)
+    kl_weight: float = 1e-3  # beta
+    quality_weight: float = 0.02  # gamma
+    sync_weight: float = 0.1  # lambda
+    velocity_weight: float = 1.0  # keyframe-to-keyframe velocity reconstruction
+    adversarial_from: float = 0.2  # fraction of generator steps before the GAN terms start
+    sampling_probability: float = 0.5  # scheduled sampling: chance a token sees the model's own pose
+    seed: int = 0
+    log_every: int = 25
+    validate_every: int = 250
+    checkpoint_every: int = 250
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("store", type=Path, help="feature store (gesturestream features)")
+    parser.add_argument("-o", "--out", type=Path, required=True, help="run directory")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN/checkpoint.pt")
+    parser.add_argument("--lookahead-ms", type=float, default=None, help="encoder look-ahead (default 250 ms)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    for field in fields(TrainConfig):
+        parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default), default=None)
+    for name in ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim"):
+        parser.add_argument("--" + name.replace("_", "-"), type=int, default=None)
+
+
+def configs_from_arguments(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:
+    train = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None})
+    model = ModelConfig()
+    overrides = {
+        n: getattr(args, n) for n in ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim")
+    }
+    model = replace(model, **{k: v for k, v in overrides.items() if v is not None})
+    if args.lookahead_ms is not None:
+        model = replace(model, lookahead_frames=round(args.lookahead_ms * model.fps / 1000.0))
+    return model, train

@@ -1,0 +1,375 @@
+"""``gesturestream evaluate STORE --model DIR [--checkpoint RUN/best.pt] -o OUT``:
+the chapter 5.6 metrics on held-out takes, for the model and for baselines.
+
+Methods: ``model`` (the exported ONNX model, the take's speaker, seed 0, keyframes Slerp-
+interpolated as the server does), ``ground_truth`` (reference), ``mean_pose`` (the
+training mean, held), ``shifted_gt`` (the take's own capture, circularly shifted by half
+its length), ``random_clip`` (another held-out take's capture). Per method: L1 / L2 of
+joint positions (cm) and of local rotations (axis-angle, rad) against the capture; FGD
+on window features against the training takes; diversity (5.13); multimodality (5.14,
+``--seeds`` styles for one audio); beat alignment (5.15); acceleration and jerk; with
+``--checkpoint`` (torch) the semantic-discriminator distance and the quality
+classifier's "real" probability. Also the model-card checks: motion in silence against
+speech, hand motion after trigger words against other words, and a nearest-centroid
+classifier telling speakers apart from generated motion.
+
+Prints a table; writes ``OUT/report.json`` and plots (``OUT/*.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.feature_store import FeatureStore
+from models.keyframes import Keyframe, KeyframeInterpolator
+from models.onnx_model import OnnxGestureModel
+from models.rotations import matrix_to_6d, quat_to_axis_angle, quat_to_matrix
+from models.skeleton import forward_kinematics
+from training import metrics
+
+TRIGGER_KINDS = ("greeting", "farewell", "thanks", "call", "deictic")
+Array = NDArray[np.float64]
+
+
+@dataclass
+class Motion:
+    translations: Array  # (F, J, 3)
+    rotations: Array  # (F, J, 4)
+    positions: Array  # (F, J, 3) global
+    normalised: NDArray[np.float32] | None = None  # (F, D) model features, for the discriminators
+
+    @property
+    def axis_angle(self) -> Array:
+        return quat_to_axis_angle(self.rotations)
+
+    @property
+    def sixd(self) -> Array:
+        return matrix_to_6d(quat_to_matrix(self.rotations)).reshape(len(self.rotations), -1)
+
+
+def _motion(model: OnnxGestureModel, translations: Array, rotations: Array) -> Motion:
+    positions, _ = forward_kinematics(model.layout.skeleton.parents, translations, rotations)
+    return Motion(translations, rotations, positions)
+
+
+def from_features(model: OnnxGestureModel, features: NDArray[np.float32]) -> Motion:
+    """Denormalised model features (F, D) -> Motion."""
+    translations, rotations = model.layout.decode(features)
+    return _motion(model, translations, rotations)
+
+
+def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int | None, seed: int, frames: int) -> Motion:
+    """The model on one take's encoder inputs; keyframes Slerp-interpolated to ``frames``."""
+    keyframes = model.generate_keyframes(inputs, model.speaker_style(speaker, seed))
+    denormalised = model.denormalise_motion(keyframes)
+    translations, rotations = model.layout.decode(denormalised)
+    joint = model.layout.translation_joint
+    interpolator = KeyframeInterpolator(model.keyframe_interval)
+    roots, rots = [], []
+    for k in range(len(keyframes)):
+        root, rot = interpolator.push(Keyframe(translations[k, joint], rotations[k]))
+        roots.append(root)
+        rots.append(rot)
+    root, rot = interpolator.finish(frames)
+    roots.append(root)
+    rots.append(rot)
+    all_roots, all_rots = np.concatenate(roots)[:frames], np.concatenate(rots)[:frames]
+    full_translations = np.broadcast_to(translations[:1], (frames, *translations.shape[1:])).copy()
+    full_translations[:, joint] = all_roots
+    motion = _motion(model, full_translations, all_rots)
+    motion.normalised = keyframes
+    return motion
+
+
+def hand_joints(names: tuple[str, ...]) -> list[int]:
+    hands = [i for i, n in enumerate(names) if "hand" in n.lower() or "wrist" in n.lower()]
+    return hands or list(range(len(names)))
+
+
+def speed_per_frame(positions: Array, fps: float, joints: list[int] | None = None) -> Array:
+    chosen = positions if joints is None else positions[:, joints]
+    speed = np.linalg.norm(np.diff(chosen, axis=0), axis=-1).mean(axis=1) * fps
+    return np.concatenate([speed[:1], speed])
+
+
+class Evaluation:
+    def __init__(self, store: FeatureStore, model: OnnxGestureModel, checkpoint: Path | None, seeds: int) -> None:
+        from training.data import TrainingData
+
+        self.store, self.model, self.seeds = store, model, seeds
+        self.val = TrainingData(store, "validation")
+        self.train = TrainingData(store, "train")
+        self.fps = self.val.fps
+        self.vocabulary: list[str] = list(store.meta["vocabulary"])
+        self.checkpoint = checkpoint
+        self.hands = hand_joints(model.layout.skeleton.names)
+
+    def ground_truth(self, take: Any) -> Motion:
+        motion = from_features(self.model, self.store.denormalise_motion(take.motion))
+        motion.normalised = take.motion
+        return motion
+
+    def run(self, progress: bool = True) -> dict[str, Any]:
+        from tqdm import tqdm
+
+        model, fps = self.model, self.fps
+        rng = np.random.default_rng(0)
+        mean_features = self.store.denormalise_motion(np.zeros((1, model.motion_dim), np.float32))
+        methods: dict[str, list[Motion]] = {k: [] for k in ("model", "ground_truth", "mean_pose", "shifted_gt", "random_clip")}
+        takes = self.val.takes
+        inputs = [self.val.features(t, 0, t.motion.shape[0]) for t in takes]
+        truths = []
+        for take, features in tqdm(list(zip(takes, inputs, strict=True)), desc="generating held-out takes", disable=not progress):
+            frames = take.motion.shape[0]
+            truth = self.ground_truth(take)
+            truths.append(truth)
+            methods["ground_truth"].append(truth)
+            methods["model"].append(generate(model, features, take.speaker, 0, frames))
+            held = np.repeat(mean_features, frames, axis=0)
+            methods["mean_pose"].append(from_features(model, held))
+            methods["mean_pose"][-1].normalised = np.zeros((frames, model.motion_dim), np.float32)
+            shift = frames // 2
+            shifted = np.roll(take.motion, shift, axis=0)
+            methods["shifted_gt"].append(from_features(model, self.store.denormalise_motion(shifted)))
+            methods["shifted_gt"][-1].normalised = shifted
+            others = [t for t in takes if t is not take] or [take]
+            other = others[int(rng.integers(len(others)))]
+            clip = (
+                np.resize(other.motion, (frames, other.motion.shape[1]))
+                if other.motion.shape[0] < frames
+                else other.motion[:frames]
+            )
+            methods["random_clip"].append(from_features(model, self.store.denormalise_motion(clip)))
+            methods["random_clip"][-1].normalised = clip
+
+        reference = np.concatenate(
+            [metrics.window_features(m.positions, m.sixd, fps) for m in (self.ground_truth(t) for t in self.train.takes)]
+        )
+        audio_beats = [metrics.audio_beats(self._log_mel(t), fps * self.val.per) for t in takes]
+        discriminators = self._discriminators()
+        table: dict[str, dict[str, float]] = {}
+        for name, motions in methods.items():
+            row: dict[str, float] = {}
+            row["l1_position_cm"] = float(
+                np.mean([metrics.l1(m.positions, t.positions) for m, t in zip(motions, truths, strict=True)])
+            )
+            row["l2_position_cm"] = float(
+                np.mean([metrics.l2(m.positions, t.positions) for m, t in zip(motions, truths, strict=True)])
+            )
+            row["l1_rotation_rad"] = float(
+                np.mean([metrics.l1(m.axis_angle, t.axis_angle) for m, t in zip(motions, truths, strict=True)])
+            )
+            row["l2_rotation_rad"] = float(
+                np.mean([metrics.l2(m.axis_angle, t.axis_angle) for m, t in zip(motions, truths, strict=True)])
+            )
+            generated_windows = np.concatenate([metrics.window_features(m.positions, m.sixd, fps) for m in motions])
+            row["fgd"] = metrics.frechet_distance(reference, generated_windows)
+            row["diversity_cm"] = float(np.mean([metrics.diversity(self._root_relative(m.positions)) for m in motions]))
+            row["beat_alignment"] = float(
+                np.mean(
+                    [
+                        metrics.beat_alignment(metrics.motion_beats(m.positions, fps), b)
+                        for m, b in zip(motions, audio_beats, strict=True)
+                    ]
+                )
+            )
+            row["acceleration_cm_s2"] = float(np.mean([metrics.derivative_magnitude(m.positions, fps, 2) for m in motions]))
+            row["jerk_cm_s3"] = float(np.mean([metrics.derivative_magnitude(m.positions, fps, 3) for m in motions]))
+            if discriminators is not None:
+                row |= discriminators(motions, inputs)
+            table[name] = row
+        table["model"]["multimodality_cm"] = self._multimodality(takes, inputs)
+        checks = self._checks(takes, inputs, methods["model"], truths)
+        return {"methods": table, "checks": checks, "takes": [t.name for t in takes], "model_version": model.version}
+
+    @staticmethod
+    def _root_relative(positions: Array) -> Array:
+        return positions - positions[:, :1]
+
+    def _log_mel(self, take: Any) -> Array:
+        per = self.val.per
+        audio = take.audio.reshape(take.audio.shape[0] * per, -1)
+        mean, std = self.store._audio_mean, self.store._audio_std
+        raw = audio * std + mean
+        return raw[:, : self.model.audio_config.n_mels]
+
+    def _multimodality(self, takes: list[Any], inputs: list[NDArray[np.float32]]) -> float:
+        values = []
+        for take, features in list(zip(takes, inputs, strict=True))[:4]:
+            frames = take.motion.shape[0]
+            runs = [
+                self._root_relative(generate(self.model, features, take.speaker, seed, frames).positions)
+                for seed in range(self.seeds)
+            ]
+            values.append(metrics.pairwise_l1(runs))
+        return float(np.mean(values))
+
+    def _discriminators(self) -> Any:
+        if self.checkpoint is None:
+            return None
+        import torch
+
+        from training.config import ModelConfig
+        from training.model import QualityDiscriminator, SemanticDiscriminator, keyframe_audio
+
+        state = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
+        config = ModelConfig(**state["model_config"])
+        quality = QualityDiscriminator(config.motion_dim)
+        quality.load_state_dict(state["quality"])
+        semantic = SemanticDiscriminator(
+            config.audio_dim * config.audio_frames_per_motion_frame * config.keyframe_interval, config.motion_dim
+        )
+        semantic.load_state_dict(state["semantic"])
+        quality.eval()
+        semantic.eval()
+        interval = config.keyframe_interval
+        window = 60  # keyframes: 10 s, the length both were trained on
+
+        def score(motions: list[Motion], inputs: list[NDArray[np.float32]]) -> dict[str, float]:
+            distances, probabilities = [], []
+            with torch.no_grad():
+                for motion, features in zip(motions, inputs, strict=True):
+                    assert motion.normalised is not None
+                    normalised = np.asarray(motion.normalised, np.float32)
+                    per_frame = len(normalised) > len(features) // interval + 2  # baselines hold every frame
+                    keys = normalised[::interval] if per_frame else normalised
+                    count = min(len(keys), len(features) // interval)
+                    for start in range(0, max(count - window, 0) + 1, window):
+                        k = torch.from_numpy(np.ascontiguousarray(keys[start : start + window]))[None]
+                        f = torch.from_numpy(np.ascontiguousarray(features[start * interval : (start + k.shape[1]) * interval]))[
+                            None
+                        ]
+                        audio = keyframe_audio(f, config, k.shape[1])
+                        distances.append(float(semantic.distance(audio, k)))
+                        probabilities.append(float(torch.sigmoid(quality(k))))
+            return {"semantic_distance": float(np.mean(distances)), "quality_real_probability": float(np.mean(probabilities))}
+
+        return score
+
+    def _checks(
+        self, takes: list[Any], inputs: list[NDArray[np.float32]], generated: list[Motion], truths: list[Motion]
+    ) -> dict[str, Any]:
+        fps = self.fps
+        checks: dict[str, Any] = {}
+        # Silence against speech: mean joint speed where no word is spoken for 1 s around.
+        for label, motions in (("model", generated), ("ground_truth", truths)):
+            silent_speed, speech_speed = [], []
+            for take, motion in zip(takes, motions, strict=True):
+                has_word = take.word_ids >= 0
+                near = np.convolve(has_word.astype(float), np.ones(round(fps)), mode="same") > 0
+                speed = speed_per_frame(motion.positions, fps)
+                if (~near).any():
+                    silent_speed.append(speed[~near].mean())
+                if near.any():
+                    speech_speed.append(speed[near].mean())
+            checks[f"{label}_speed_silence_cm_s"] = float(np.mean(silent_speed)) if silent_speed else None
+            checks[f"{label}_speed_speech_cm_s"] = float(np.mean(speech_speed)) if speech_speed else None
+        # Trigger words: hand speed over the 1.2 s after the word starts, against other words.
+        from tools.corpus.sentences import TRIGGERS
+
+        for label, motions in (("model", generated), ("ground_truth", truths)):
+            trigger, other = [], []
+            for take, motion in zip(takes, motions, strict=True):
+                speed = speed_per_frame(motion.positions, fps, self.hands)
+                ids = take.word_ids
+                starts = np.flatnonzero((ids >= 0) & (np.concatenate([[-1], ids[:-1]]) != ids))
+                for start in starts:
+                    word = self.vocabulary[int(ids[start])].strip(".,!?;:'\"").lower()
+                    window = speed[start : start + round(1.2 * fps)]
+                    if len(window) < round(0.6 * fps):
+                        continue
+                    (trigger if TRIGGERS.get(word) in TRIGGER_KINDS else other).append(window.mean())
+            checks[f"{label}_hand_speed_after_trigger_cm_s"] = float(np.mean(trigger)) if trigger else None
+            checks[f"{label}_hand_speed_after_other_words_cm_s"] = float(np.mean(other)) if other else None
+            checks[f"{label}_trigger_words"] = len(trigger)
+        checks["speaker_classifier"] = self._speaker_classifier(takes, inputs)
+        return checks
+
+    def _speaker_classifier(self, takes: list[Any], inputs: list[NDArray[np.float32]]) -> dict[str, float]:
+        """Generate every held-out take as every speaker; nearest-centroid on per-window
+        features (mean pose, joint speeds), leave-one-take-out; accuracy against chance."""
+        speakers = sorted({int(t["speaker"]) for t in self.store.takes})
+        features: dict[int, list[tuple[int, Array]]] = {}
+        for index, (take, take_inputs) in enumerate(zip(takes, inputs, strict=True)):
+            for speaker in speakers:
+                motion = generate(self.model, take_inputs, speaker, 0, take.motion.shape[0])
+                windows = metrics.window_features(motion.positions, motion.sixd, self.fps, window_s=4.0, hop_s=2.0)
+                features.setdefault(index, []).extend((speaker, w) for w in windows)
+        correct = total = 0
+        for held in features:
+            train_rows = [(s, w) for i, rows in features.items() if i != held for s, w in rows]
+            if not train_rows:
+                continue
+            matrix = np.stack([w for _, w in train_rows])
+            mean, std = matrix.mean(axis=0), matrix.std(axis=0) + 1e-6
+            centroids = {s: np.mean([(w - mean) / std for t, w in train_rows if t == s], axis=0) for s in speakers}
+            for speaker, window in features[held]:
+                scaled = (window - mean) / std
+                guess = min(centroids, key=lambda s: float(np.sum((scaled - centroids[s]) ** 2)))
+                correct += int(guess == speaker)
+                total += 1
+        return {"accuracy": correct / max(total, 1), "chance": 1.0 / len(speakers), "windows": float(total)}
+
+
+def print_table(report: dict[str, Any]) -> str:
+    table = report["methods"]
+    columns = sorted(
+        {k for row in table.values() for k in row}, key=lambda k: list(table["model"]).index(k) if k in table["model"] else 99
+    )
+    lines = ["| method | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for name, row in table.items():
+        lines.append(f"| {name} | " + " | ".join(f"{row[c]:.4g}" if c in row else "" for c in columns) + " |")
+    text = "\n".join(lines)
+    print(text)
+    print(json.dumps(report["checks"], indent=2))
+    return text
+
+
+def plot(report: dict[str, Any], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = report["methods"]
+    columns = list(table["model"])
+    figure, axes = plt.subplots(2, (len(columns) + 1) // 2, figsize=(3.0 * ((len(columns) + 1) // 2), 6.0), squeeze=False)
+    for axis, column in zip(axes.ravel(), columns, strict=False):
+        names = [n for n in table if column in table[n]]
+        axis.bar(
+            range(len(names)), [table[n][column] for n in names], color=["#c0392b" if n == "model" else "#7f8c8d" for n in names]
+        )
+        axis.set_xticks(range(len(names)), names, rotation=45, ha="right", fontsize=7)
+        axis.set_title(column, fontsize=9)
+    for axis in axes.ravel()[len(columns) :]:
+        axis.axis("off")
+    figure.tight_layout()
+    figure.savefig(out / "metrics.png", dpi=80)
+    plt.close(figure)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("store", type=Path, help="feature store with held-out (validation) takes")
+    parser.add_argument("--model", type=Path, required=True, help="exported model directory")
+    parser.add_argument(
+        "--checkpoint", type=Path, default=None, help="training checkpoint, for the discriminator metrics (torch)"
+    )
+    parser.add_argument("--seeds", type=int, default=5, help="styles per audio for multimodality")
+    parser.add_argument("-o", "--out", type=Path, required=True, help="report directory")
+
+
+def run(args: argparse.Namespace) -> int:
+    evaluation = Evaluation(FeatureStore(args.store), OnnxGestureModel.load(args.model), args.checkpoint, args.seeds)
+    report = evaluation.run()
+    args.out.mkdir(parents=True, exist_ok=True)
+    report["table_markdown"] = print_table(report)
+    (args.out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    plot(report, args.out)
+    return 0

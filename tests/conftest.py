@@ -42,3 +42,62 @@ def ws_url(server) -> str:
 @pytest.fixture
 def tcp_url(server) -> str:
     return f"tcp://127.0.0.1:{server.tcp_port}"
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    """A real train -> export -> parity run on a tiny corpus (seconds): the store, the
+    run directory and the exported model directory. Needs the train extra (torch)."""
+    pytest.importorskip("torch")
+    import argparse
+
+    from models.feature_store import build_feature_store
+    from tests.corpus_helpers import make_corpus
+    from tools import export_onnx
+    from training import config as train_config
+    from training import train
+
+    root = tmp_path_factory.mktemp("tiny-model")
+    make_corpus(root / "corpus", "bandai")
+    store = build_feature_store(root / "corpus", root / "store")
+    parser = argparse.ArgumentParser()
+    train_config.add_arguments(parser)
+    args = parser.parse_args(
+        [str(store), "-o", str(root / "run"), *TINY_TRAINING_ARGS, "--lookahead-ms", "100", "--threads", "1"]
+    )
+    train.main(args)
+    code = export_onnx.main([str(root / "run" / "best.pt"), "-o", str(root / "model"), "--store", str(store), "--min-keyframes", "200"])
+    assert code == 0, "export parity failed"
+    return {"store": store, "run": root / "run", "model": root / "model", "corpus": root / "corpus"}
+
+
+TINY_TRAINING_ARGS = [
+    "--steps", "12", "--semantic-steps", "4", "--batch", "2", "--validate-every", "6", "--log-every", "3",
+    "--checkpoint-every", "6", "--d-model", "32", "--layers", "1", "--heads", "2", "--ff-size", "64",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def onnx_model(tiny_model):
+    from models.onnx_model import OnnxGestureModel
+
+    return OnnxGestureModel.load(tiny_model["model"])
+
+
+@pytest.fixture(scope="session")
+def word_vectors():
+    from models.word_vectors import WordVectors
+
+    return WordVectors.load()
+
+
+@pytest.fixture
+async def speech_server(onnx_model):
+    """A real server with the tiny exported model loaded, on ephemeral ports."""
+    from server.app import GestureServer
+    from server.config import ServerConfig
+
+    instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0), model=onnx_model)
+    await instance.start()
+    yield instance
+    await instance.stop()

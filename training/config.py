@@ -79,6 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from RUN/checkpoint.pt")
     parser.add_argument("--lookahead-ms", type=float, default=None, help="encoder look-ahead (default 250 ms)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument(
+        "--stop-after", type=int, default=None, help="stop after this many steps in this invocation (time-limited jobs); --resume goes on"
+    )
     for field in fields(TrainConfig):
         parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default), default=None)
     for name in ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim"):

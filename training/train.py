@@ -256,7 +256,7 @@ class Trainer:
         self.model.train()
         return record
 
-    def run(self, resume: bool) -> Path:
+    def run(self, resume: bool, stop_after: int | None = None) -> Path:
         from tqdm import tqdm
 
         c = self.config
@@ -270,7 +270,8 @@ class Trainer:
         total = c.semantic_steps + c.steps
         bar = tqdm(total=total, initial=self.step, desc="training", unit="step", disable=self.rank != 0)
         started = time.monotonic()
-        while self.step < total:
+        last = total if stop_after is None else min(total, self.step + stop_after)
+        while self.step < last:
             if self.step < c.semantic_steps:
                 bar.set_description("semantic discriminator")
                 record = self.semantic_step()
@@ -291,7 +292,7 @@ class Trainer:
                 if validation["val_free_l1"] < self.best_error:
                     self.best_error = validation["val_free_l1"]
                     self.save("best.pt")
-            if self.step % c.checkpoint_every == 0 or self.step == total:
+            if self.step % c.checkpoint_every == 0 or self.step in (total, last):
                 self.save("checkpoint.pt")
         bar.close()
         if self.world > 1:
@@ -306,7 +307,7 @@ def main(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     model_config, train_config = configs_from_arguments(args)
     trainer = Trainer(args.store, args.out, model_config, train_config)
-    run_dir = trainer.run(resume=args.resume)
+    run_dir = trainer.run(resume=args.resume, stop_after=args.stop_after)
     if trainer.rank == 0:
         print(f"trained: {run_dir / 'best.pt'} (latest {run_dir / 'checkpoint.pt'})")
     return 0

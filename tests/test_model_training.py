@@ -1,0 +1,116 @@
+"""The PyTorch model, the training command, ONNX export and the loader's checks."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from models.onnx_model import ModelLoadError, OnnxGestureModel  # noqa: E402
+from training.config import ModelConfig  # noqa: E402
+from training.model import GestureModel, generate_keyframes, keyframe_count  # noqa: E402
+
+SMALL = ModelConfig(d_model=32, heads=2, layers=2, ff_size=64, self_window=6, cross_window=4, lookahead_frames=3, dropout=0.0)
+
+
+def test_step_decoder_reproduces_the_parallel_decoder_beyond_its_window():
+    """What trains (band-masked parallel) is what streams (rolling KV cache)."""
+    torch.manual_seed(0)
+    model = GestureModel(SMALL).eval()
+    frames = 160  # 32 keyframes: several times the 6-keyframe self-attention window
+    features = torch.randn(2, frames, SMALL.encoder_input_dim)
+    count = keyframe_count(frames, SMALL)
+    style = torch.randn(2, SMALL.style_dim)
+    free = generate_keyframes(model, features, style, count)
+    previous = torch.cat([torch.zeros_like(free[:, :1]), free[:, :-1]], dim=1)
+    memory = model.keyframe_memory(model.encode_window(features), count)
+    with torch.no_grad():
+        parallel = model.decoder.forward_parallel(previous, style, memory)
+    assert count > 4 * SMALL.self_window
+    assert torch.allclose(parallel, free, atol=1e-5)
+
+
+def test_encoder_is_causal_up_to_its_lookahead():
+    torch.manual_seed(0)
+    model = GestureModel(SMALL).eval()
+    features = torch.randn(1, 80, SMALL.encoder_input_dim)
+    changed = features.clone()
+    changed[:, 50:] += 1.0
+    count = keyframe_count(80, SMALL)
+    style = torch.zeros(1, SMALL.style_dim)
+    a = generate_keyframes(model, features, style, count)
+    b = generate_keyframes(model, changed, style, count)
+    # keyframe k sees input up to frame 5k + 3: keyframes 0..9 (frames <= 48) are untouched
+    last_untouched = (50 - 1 - SMALL.lookahead_frames) // SMALL.keyframe_interval
+    assert torch.equal(a[:, : last_untouched + 1], b[:, : last_untouched + 1])
+    assert not torch.allclose(a[:, last_untouched + 1], b[:, last_untouched + 1])
+
+
+def test_training_run_writes_checkpoints_metrics_and_exports_with_parity(tiny_model):
+    run = tiny_model["run"]
+    assert {"checkpoint.pt", "best.pt", "config.json", "metrics.jsonl"} <= {p.name for p in run.iterdir()}
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any("semantic_loss" in r for r in records)
+    assert any("val_free_l1" in r for r in records)
+    assert any("quality_d" in r for r in records)  # the adversarial phase ran
+    parity = json.loads((tiny_model["model"] / "parity.json").read_text())
+    assert parity["keyframes"] >= 200
+    assert parity["decoder_max_abs_error_denormalised"] <= 1e-4
+    assert parity["encoder_max_abs_error"] <= 1e-4
+
+
+def test_resume_continues_exactly(tiny_model, tmp_path):
+    """Stopping and resuming gives the same weights as one uninterrupted run."""
+    import argparse
+
+    from tests.conftest import TINY_TRAINING_ARGS
+    from training import config as train_config
+    from training import train
+
+    def run(out, *extra):
+        parser = argparse.ArgumentParser()
+        train_config.add_arguments(parser)
+        args = [str(tiny_model["store"]), "-o", str(out), *TINY_TRAINING_ARGS, "--threads", "1", "--resume", *extra]
+        train.main(parser.parse_args(args))
+        return torch.load(out / "checkpoint.pt", weights_only=False)["model"]
+
+    straight = run(tmp_path / "straight")
+    run(tmp_path / "resumed", "--stop-after", "9")  # stops inside the generator phase
+    resumed = run(tmp_path / "resumed")
+    for name, tensor in straight.items():
+        assert torch.equal(tensor, resumed[name]), name
+
+
+def test_exported_metadata_is_what_the_server_checks(onnx_model):
+    meta = onnx_model.meta
+    for key in ("fps", "keyframe_interval", "lookahead_ms", "layout", "normalisation", "audio_features", "cache_shape", "model_version"):
+        assert key in meta
+    assert onnx_model.fps == 30.0 and onnx_model.keyframe_interval == 5
+    assert onnx_model.lookahead_frames == 3  # 100 ms at 30 fps
+    assert meta["layout"]["names"] == list(onnx_model.layout.skeleton.names)
+
+
+def test_loader_refuses_mixed_exports(tiny_model, tmp_path):
+    import onnx
+
+    mixed = tmp_path / "mixed"
+    shutil.copytree(tiny_model["model"], mixed)
+    proto = onnx.load(mixed / "decoder_step.onnx")
+    meta = json.loads(proto.metadata_props[0].value)
+    meta["lookahead_frames"] = 15
+    proto.metadata_props[0].value = json.dumps(meta)
+    onnx.save(proto, mixed / "decoder_step.onnx")
+    with pytest.raises(ModelLoadError, match="differ"):
+        OnnxGestureModel.load(mixed)
+    (mixed / "encoder.onnx").unlink()
+    with pytest.raises(ModelLoadError, match="missing"):
+        OnnxGestureModel.load(mixed)
+
+
+def test_unknown_speaker_gets_the_neutral_style(onnx_model):
+    neutral = onnx_model.speaker_style(None, seed=1)
+    assert np.array_equal(onnx_model.speaker_style(10_000, seed=1), neutral)
+    assert not np.array_equal(onnx_model.speaker_style(0, seed=1), neutral)
+    assert not np.array_equal(onnx_model.speaker_style(0, seed=2), onnx_model.speaker_style(0, seed=1))

@@ -1,0 +1,133 @@
+"""The per-session streaming pipeline on a real exported model (onnxruntime)."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")  # the tiny model is trained in the suite
+
+from models.pipeline import SpeechPipeline  # noqa: E402
+from models.rotations import quat_multiply, quat_conjugate  # noqa: E402
+from models.words import TimedWord  # noqa: E402
+from tests.corpus_helpers import speechlike  # noqa: E402
+from tools.generate import generate_frames  # noqa: E402
+
+WORDS = [TimedWord(0.4, 0.8, "hello"), TimedWord(0.9, 1.3, "there"), TimedWord(2.6, 3.1, "thanks")]
+
+
+def _run(model, vectors, audio, chunks, rate=16000, words=WORDS, late_words=(), **options):
+    pipeline = SpeechPipeline(model, vectors, input_rate_hz=rate, **options)
+    pipeline.push_words(words)
+    frames, position = [], 0
+    pending_late = sorted(late_words, key=lambda w: w[0])
+    for size in chunks:
+        pipeline.push_audio(audio[position : position + size])
+        position += size
+        while pending_late and pending_late[0][0] <= position / rate:
+            pipeline.push_words([pending_late.pop(0)[1]])
+        pipeline.run_until_blocked()
+        frames += pipeline.take_frames()
+    pipeline.push_audio(audio[position:])
+    pipeline.finish()
+    pipeline.run_until_blocked()
+    return frames + pipeline.take_frames()
+
+
+def _same(a, b):
+    return len(a) == len(b) and all(
+        np.array_equal(x.rotations, y.rotations) and np.array_equal(x.translations, y.translations) for x, y in zip(a, b, strict=True)
+    )
+
+
+def test_random_chunking_gives_identical_frames_and_matches_generate(onnx_model, word_vectors):
+    audio = speechlike(6.2, 16000, 4).astype(np.float32)
+    rng = np.random.default_rng(1)
+    chunks = rng.integers(16, 32_000, size=400)  # 1 ms .. 2 s
+    reference = _run(onnx_model, word_vectors, audio, [len(audio)], speaker=1, seed=5)
+    chunked = _run(onnx_model, word_vectors, audio, chunks.tolist(), speaker=1, seed=5)
+    assert _same(reference, chunked)
+    offline = generate_frames(onnx_model, word_vectors, audio, 16000, WORDS, speaker=1, seed=5)
+    assert _same(reference, offline)
+    assert [f.seq for f in offline] == list(range(len(offline)))
+    assert offline[10].time_s == pytest.approx(10 / 30)
+
+
+@pytest.mark.parametrize(("seconds", "rate"), [(3.0, 16000), (2.71, 44100), (1.33, 8000), (0.05, 22050)])
+def test_frame_count_is_fps_times_duration(onnx_model, word_vectors, seconds, rate):
+    audio = speechlike(seconds, rate, 2).astype(np.float32)
+    frames = _run(onnx_model, word_vectors, audio, [rate // 3] * 20, rate=rate)
+    assert len(frames) == int(len(audio) * 30 // rate)
+
+
+def test_late_words_within_the_wait_count_and_missing_words_do_not_stall(onnx_model, word_vectors):
+    audio = speechlike(4.0, 16000, 1).astype(np.float32)
+    chunk = [320] * 400  # 20 ms, like a live microphone
+    upfront = _run(onnx_model, word_vectors, audio, chunk, words_wait_s=1.0, speaker=0)
+    # each word arrives 0.3 s after it ends: within 1 s of its start, the wait
+    late_words = [(w.end_s + 0.3, w) for w in WORDS]
+    late = _run(onnx_model, word_vectors, audio, chunk, words=[], late_words=late_words, words_wait_s=1.0, speaker=0)
+    assert _same(upfront, late)
+    too_late = _run(onnx_model, word_vectors, audio, chunk, words=[], late_words=late_words, words_wait_s=0.0, speaker=0)
+    assert not _same(too_late, upfront)  # with no wait they come too late to count
+    none = _run(onnx_model, word_vectors, audio, chunk, words=[], words_wait_s=1.0, speaker=0)
+    assert len(none) == len(upfront)
+    assert not _same(none, upfront)  # the words did change the motion
+
+
+def _angles(frames):
+    rotations = np.stack([f.rotations for f in frames])
+    relative = quat_multiply(quat_conjugate(rotations[:-1]), rotations[1:])
+    return 2 * np.arccos(np.clip(np.abs(relative[..., 3]), 0, 1))  # (F-1, J) per-frame angle steps
+
+
+def test_speaker_and_gain_changes_glide_without_a_pop(onnx_model, word_vectors):
+    audio = speechlike(6.0, 16000, 3).astype(np.float32)
+    steady_a = _run(onnx_model, word_vectors, audio, [16000] * 6, speaker=0, seed=2)
+    steady_b = _run(onnx_model, word_vectors, audio, [16000] * 6, speaker=1, seed=2, gain=2.0)
+    pipeline = SpeechPipeline(onnx_model, word_vectors, speaker=0, seed=2)
+    frames = []
+    for second in range(6):
+        if second == 3:
+            pipeline.set_style(speaker=1, gain=2.0)
+        pipeline.push_audio(audio[second * 16000 : (second + 1) * 16000])
+        pipeline.run_until_blocked()
+        frames += pipeline.take_frames()
+    pipeline.finish()
+    pipeline.run_until_blocked()
+    frames += pipeline.take_frames()
+    switched = _angles(frames).max(axis=1)
+    ceiling = max(_angles(steady_a).max(), _angles(steady_b).max())
+    assert switched.max() <= 1.05 * ceiling  # no step larger than steady motion of either style
+    assert not _same(frames, steady_a)
+
+
+def test_gain_zero_holds_the_mean_pose(onnx_model, word_vectors):
+    audio = speechlike(2.0, 16000, 3).astype(np.float32)
+    frames = _run(onnx_model, word_vectors, audio, [8000] * 4, gain=0.0)
+    rotations = np.stack([f.rotations for f in frames])
+    assert np.abs(np.abs(np.sum(rotations * rotations[:1], axis=-1)) - 1).max() < 1e-6
+
+
+def test_unknown_speaker_is_neutral_and_seeds_differ(onnx_model, word_vectors):
+    audio = speechlike(2.0, 16000, 3).astype(np.float32)
+    neutral = _run(onnx_model, word_vectors, audio, [16000] * 2, speaker=None, seed=0)
+    assert _same(neutral, _run(onnx_model, word_vectors, audio, [16000] * 2, speaker=4242, seed=0))
+    assert not _same(neutral, _run(onnx_model, word_vectors, audio, [16000] * 2, speaker=None, seed=1))
+
+
+def test_batched_model_calls_give_the_same_numbers_as_single_ones(onnx_model):
+    """The scheduler stacks sessions; a session's result must not depend on its company."""
+    rng = np.random.default_rng(0)
+    features = rng.standard_normal((6, onnx_model.encoder_context + 5, onnx_model.encoder_input_dim)).astype(np.float32)
+    together = onnx_model.encode(features)
+    alone = np.concatenate([onnx_model.encode(features[i : i + 1]) for i in range(6)])
+    assert np.array_equal(together, alone)
+    states = [onnx_model.empty_state() for _ in range(6)]
+    args = (
+        rng.standard_normal((6, onnx_model.motion_dim)).astype(np.float32),
+        rng.standard_normal((6, onnx_model.style_dim)).astype(np.float32),
+        rng.standard_normal((6, onnx_model.cross_window, onnx_model.d_model)).astype(np.float32),
+    )
+    poses, _ = onnx_model.decode_steps(*args, states)
+    for i in range(6):
+        single, _ = onnx_model.decode_steps(args[0][i : i + 1], args[1][i : i + 1], args[2][i : i + 1], [states[i]])
+        assert np.array_equal(single[0], poses[i])

@@ -36,6 +36,7 @@ class ServerConfig:
     words_wait_s: float = 0.0  # default for start.words_wait_s: how late an ASR word may arrive
     max_audio_backlog_s: float = 120.0  # audio a session may queue ahead of inference
     max_batch_sessions: int = 128  # sessions per batched model call
+    speech_queue_s: float = 2.0  # speech frames a session may queue before dropping the oldest
 
     def __post_init__(self) -> None:
         if self.max_sessions < 1 or self.send_queue_frames < 1 or self.control_queue_messages < 1:

@@ -45,7 +45,10 @@ class SpeechSession:
         skeleton = model.layout.skeleton
         self.framer = Framer(skeleton, start.format, start.rotation_order, start.coordinates)
         self.udp_framer = Framer(skeleton, "livelink", "xyzw", config.udp_coordinates) if udp else None
-        self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
+        # Frames come in bursts (one client chunk can make many): the realtime queue holds
+        # speech_queue_s of them before it drops the oldest for a slow reader.
+        capacity = max(config.send_queue_frames, round(config.speech_queue_s * self.fps))
+        self.queue = SendQueue(capacity, config.control_queue_messages)
         self.words_wait_s = config.words_wait_s if start.words_wait_s is None else start.words_wait_s
         pipeline = SpeechPipeline(
             model,

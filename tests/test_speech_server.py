@@ -1,0 +1,152 @@
+"""Speech sessions on a real server (real sockets, real onnxruntime, the tiny trained model)."""
+
+import asyncio
+import json
+
+import numpy as np
+import pytest
+import websockets
+
+pytest.importorskip("torch")  # the tiny model is trained in the suite
+
+from models.words import TimedWord  # noqa: E402
+from server.framer import Framer  # noqa: E402
+from tests.conftest import scaled  # noqa: E402
+from tests.corpus_helpers import speechlike  # noqa: E402
+from tools.client import run_session, speech_inputs  # noqa: E402
+from tools.generate import generate_frames  # noqa: E402
+from tools.recording import Recorder, read_recording  # noqa: E402
+from tools.replay import compare_frames, recorded_session, replay_inputs  # noqa: E402
+
+WORDS = [{"word": "hello", "start_s": 0.3, "end_s": 0.7}, {"word": "thanks", "start_s": 1.6, "end_s": 2.1}]
+
+
+def _pcm(seconds, seed, rate=16000):
+    return (speechlike(seconds, rate, seed) * 32767).astype("<i2").tobytes()
+
+
+def _expected_wire_frames(model, vectors, pcm, rate, speaker, seed, frame_format="livelink"):
+    samples = np.frombuffer(pcm, "<i2").astype(np.float32) / 32768.0
+    words = [TimedWord(w["start_s"], w["end_s"], w["word"]) for w in WORDS]
+    frames = generate_frames(model, vectors, samples, rate, words, speaker=speaker, seed=seed)
+    framer = Framer(model.layout.skeleton, frame_format, "xyzw", "authored")
+    # through JSON, as a client sees it
+    return [json.loads(json.dumps(framer.frame(f.seq, f.time_s, f.translations, f.rotations).to_wire())) for f in frames]
+
+
+def _start(**fields):
+    # Words follow their audio, as from a streaming recogniser: a 1 s wait lets them count
+    # however the server's worker interleaves them with the audio.
+    return {"type": "start", "version": 1, "source": "speech", "pacing": "asap", "words_wait_s": 1.0, **fields}
+
+
+@pytest.mark.parametrize("transport", ["ws", "tcp"])
+async def test_streamed_session_equals_offline_generate(speech_server, onnx_model, word_vectors, transport):
+    pcm = _pcm(3.0, 1, 22050)
+    url = f"ws://127.0.0.1:{speech_server.ws_port}/" if transport == "ws" else f"tcp://127.0.0.1:{speech_server.tcp_port}"
+    start = _start(speaker=1, seed=9, sample_rate_hz=22050, encoding="msgpack" if transport == "tcp" else "json")
+    result = await asyncio.wait_for(run_session(url, start, speech_inputs(pcm, 22050, WORDS, 40, realtime=False)), scaled(60))
+    assert result.ready["model"]["speaker_known"] is True
+    assert result.end["reason"] == "client_end"
+    expected = _expected_wire_frames(onnx_model, word_vectors, pcm, 22050, 1, 9)
+    assert len(result.frames) == len(expected) == int(3.0 * 30)
+    assert result.frames == expected
+
+
+async def test_concurrent_sessions_are_batched_and_each_matches_its_own_generation(speech_server, onnx_model, word_vectors):
+    url = f"ws://127.0.0.1:{speech_server.ws_port}/"
+    pcm = _pcm(4.0, 2)
+    seeds = [0, 1, 2, 3, 4, 5]
+    results = await asyncio.wait_for(
+        asyncio.gather(
+            *(run_session(url, _start(speaker=s % 2, seed=s), speech_inputs(pcm, 16000, WORDS, 100, realtime=True)) for s in seeds)
+        ),
+        scaled(60),
+    )
+    for seed, result in zip(seeds, results, strict=True):
+        assert result.frames == _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, seed % 2, seed)
+    assert max(speech_server.metrics.decoder_batch.quantiles().values()) > 1  # steps were batched across sessions
+    assert speech_server.scheduler.sessions == 0
+    assert speech_server.metrics.speech_latency.count > 0
+
+
+async def test_client_vanishing_mid_stream_releases_everything(speech_server):
+    url = f"ws://127.0.0.1:{speech_server.ws_port}/"
+    for _ in range(5):
+        async with websockets.connect(url) as ws:
+            await ws.send(json.dumps(_start()))
+            assert json.loads(await ws.recv())["type"] == "ready"
+            for _ in range(10):
+                await ws.send(np.zeros(1600, "<i2").tobytes())
+            await asyncio.sleep(0.05)
+        # closed without end, with inference in flight
+    for _ in range(100):
+        if not speech_server.sessions and speech_server.scheduler.sessions == 0:
+            break
+        await asyncio.sleep(0.05)
+    assert speech_server.sessions == {}
+    assert speech_server.scheduler.sessions == 0
+    assert speech_server.metrics.sessions_active == 0
+
+
+async def test_bad_speech_input_gets_stable_errors_and_the_session_goes_on(onnx_model):
+    from server.app import GestureServer
+    from server.config import ServerConfig
+
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, max_audio_backlog_s=0.5), model=onnx_model)
+    await server.start()
+    try:
+        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+            await ws.send(json.dumps(_start(gain=7)))
+            error = json.loads(await ws.recv())
+            assert (error["code"], error["fatal"]) == ("invalid_message", False)
+            await ws.send(json.dumps(_start(sample_rate_hz=12345)))
+            assert json.loads(await ws.recv())["code"] == "unsupported_sample_rate"
+            await ws.send(json.dumps(_start()))
+            assert json.loads(await ws.recv())["type"] == "ready"
+            await ws.send(json.dumps({"type": "play", "clip": "bye"}))
+            assert json.loads(await ws.recv())["code"] == "unexpected_input"
+            await ws.send(json.dumps({"type": "style"}))
+            assert json.loads(await ws.recv())["code"] == "invalid_message"
+            await ws.send(np.zeros(16000, "<i2").tobytes())  # 1 s at once: over the 0.5 s backlog
+            backlog = json.loads(await ws.recv())
+            assert (backlog["code"], backlog["fatal"]) == ("audio_backlog", False)
+            await ws.send(np.zeros(4000, "<i2").tobytes())
+            await ws.send(json.dumps({"type": "style", "speaker": 1, "gain": 0.5}))
+            await ws.send(json.dumps({"type": "end"}))
+            frames = []
+            while (message := json.loads(await ws.recv()))["type"] == "frame":
+                frames.append(message)
+            assert message["type"] == "end" and len(frames) == int(4000 * 30 // 16000)
+    finally:
+        await server.stop()
+
+
+async def test_recorded_speech_session_replays_identically(speech_server, tmp_path):
+    url = f"ws://127.0.0.1:{speech_server.ws_port}/"
+    path = tmp_path / "session.jsonl"
+    recorder = Recorder(path, url)
+    try:
+        await run_session(url, _start(speaker=0, seed=4, pacing="realtime"), speech_inputs(_pcm(2.5, 3), 16000, WORDS, 20, True), recorder)
+    finally:
+        recorder.close()
+    recorded = recorded_session(read_recording(path)[1])
+    assert len(recorded.frames) == 75
+    replayed = await run_session(url, recorded.start, replay_inputs(recorded, asap=False))
+    comparison = compare_frames(recorded.frames, recorded.ready, replayed)
+    assert comparison.identical, comparison
+
+
+async def test_server_without_a_model_refuses_speech_clearly():
+    from server.app import GestureServer
+    from server.config import ServerConfig
+
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await server.start()
+    try:
+        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+            await ws.send(json.dumps(_start()))
+            error = json.loads(await ws.recv())
+            assert error["code"] == "source_unavailable"
+    finally:
+        await server.stop()

@@ -23,7 +23,7 @@ class Reservoir:
     def count(self) -> int:
         return self._count
 
-    def quantiles(self, qs: tuple[float, ...] = (0.5, 0.9, 0.99, 1.0)) -> dict[float, float]:
+    def quantiles(self, qs: tuple[float, ...] = (0.5, 0.9, 0.95, 0.99, 1.0)) -> dict[float, float]:
         filled = self._values[: min(self._count, self._values.size)]
         if not filled.size:
             return {}

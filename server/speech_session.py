@@ -94,10 +94,8 @@ class SpeechSession:
         if isinstance(message, Audio):
             samples = self._decode_audio(message.data)
             if self.work.queued_samples + samples.size > self.max_backlog_samples:
-                raise PeerError(
-                    "audio_backlog",
-                    f"more than {self.max_backlog_samples / self.start.sample_rate_hz:.0f} s of audio waiting; send at most real time",
-                )
+                limit_s = self.max_backlog_samples / self.start.sample_rate_hz
+                raise PeerError("audio_backlog", f"more than {limit_s:.0f} s of audio waiting; send at most real time")
             self._samples_in += samples.size
             self._arrivals.append((self._samples_in, loop_time))
             if self._first_audio_time is None:

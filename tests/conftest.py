@@ -66,7 +66,9 @@ def tiny_model(tmp_path_factory):
         [str(store), "-o", str(root / "run"), *TINY_TRAINING_ARGS, "--lookahead-ms", "100", "--threads", "1"]
     )
     train.main(args)
-    code = export_onnx.main([str(root / "run" / "best.pt"), "-o", str(root / "model"), "--store", str(store), "--min-keyframes", "200"])
+    code = export_onnx.main(
+        [str(root / "run" / "best.pt"), "-o", str(root / "model"), "--store", str(store), "--min-keyframes", "200"]
+    )
     assert code == 0, "export parity failed"
     return {"store": store, "run": root / "run", "model": root / "model", "corpus": root / "corpus"}
 

@@ -85,7 +85,16 @@ def test_resume_continues_exactly(tiny_model, tmp_path):
 
 def test_exported_metadata_is_what_the_server_checks(onnx_model):
     meta = onnx_model.meta
-    for key in ("fps", "keyframe_interval", "lookahead_ms", "layout", "normalisation", "audio_features", "cache_shape", "model_version"):
+    for key in (
+        "fps",
+        "keyframe_interval",
+        "lookahead_ms",
+        "layout",
+        "normalisation",
+        "audio_features",
+        "cache_shape",
+        "model_version",
+    ):
         assert key in meta
     assert onnx_model.fps == 30.0 and onnx_model.keyframe_interval == 5
     assert onnx_model.lookahead_frames == 3  # 100 ms at 30 fps

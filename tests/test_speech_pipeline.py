@@ -5,11 +5,11 @@ import pytest
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
-from models.pipeline import SpeechPipeline  # noqa: E402
-from models.rotations import quat_multiply, quat_conjugate  # noqa: E402
-from models.words import TimedWord  # noqa: E402
-from tests.corpus_helpers import speechlike  # noqa: E402
-from tools.generate import generate_frames  # noqa: E402
+from models.pipeline import SpeechPipeline
+from models.rotations import quat_conjugate, quat_multiply
+from models.words import TimedWord
+from tests.corpus_helpers import speechlike
+from tools.generate import generate_frames
 
 WORDS = [TimedWord(0.4, 0.8, "hello"), TimedWord(0.9, 1.3, "there"), TimedWord(2.6, 3.1, "thanks")]
 
@@ -34,7 +34,8 @@ def _run(model, vectors, audio, chunks, rate=16000, words=WORDS, late_words=(), 
 
 def _same(a, b):
     return len(a) == len(b) and all(
-        np.array_equal(x.rotations, y.rotations) and np.array_equal(x.translations, y.translations) for x, y in zip(a, b, strict=True)
+        np.array_equal(x.rotations, y.rotations) and np.array_equal(x.translations, y.translations)
+        for x, y in zip(a, b, strict=True)
     )
 
 

@@ -9,14 +9,14 @@ import websockets
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
-from models.words import TimedWord  # noqa: E402
-from server.framer import Framer  # noqa: E402
-from tests.conftest import scaled  # noqa: E402
-from tests.corpus_helpers import speechlike  # noqa: E402
-from tools.client import run_session, speech_inputs  # noqa: E402
-from tools.generate import generate_frames  # noqa: E402
-from tools.recording import Recorder, read_recording  # noqa: E402
-from tools.replay import compare_frames, recorded_session, replay_inputs  # noqa: E402
+from models.words import TimedWord
+from server.framer import Framer
+from tests.conftest import scaled
+from tests.corpus_helpers import speechlike
+from tools.client import run_session, speech_inputs
+from tools.generate import generate_frames
+from tools.recording import Recorder, read_recording
+from tools.replay import compare_frames, recorded_session, replay_inputs
 
 WORDS = [{"word": "hello", "start_s": 0.3, "end_s": 0.7}, {"word": "thanks", "start_s": 1.6, "end_s": 2.1}]
 
@@ -59,7 +59,10 @@ async def test_concurrent_sessions_are_batched_and_each_matches_its_own_generati
     seeds = [0, 1, 2, 3, 4, 5]
     results = await asyncio.wait_for(
         asyncio.gather(
-            *(run_session(url, _start(speaker=s % 2, seed=s), speech_inputs(pcm, 16000, WORDS, 100, realtime=True)) for s in seeds)
+            *(
+                run_session(url, _start(speaker=s % 2, seed=s), speech_inputs(pcm, 16000, WORDS, 100, realtime=True))
+                for s in seeds
+            )
         ),
         scaled(60),
     )
@@ -117,7 +120,7 @@ async def test_bad_speech_input_gets_stable_errors_and_the_session_goes_on(onnx_
             frames = []
             while (message := json.loads(await ws.recv()))["type"] == "frame":
                 frames.append(message)
-            assert message["type"] == "end" and len(frames) == int(4000 * 30 // 16000)
+            assert message["type"] == "end" and len(frames) == (4000 * 30 // 16000)
     finally:
         await server.stop()
 
@@ -127,7 +130,9 @@ async def test_recorded_speech_session_replays_identically(speech_server, tmp_pa
     path = tmp_path / "session.jsonl"
     recorder = Recorder(path, url)
     try:
-        await run_session(url, _start(speaker=0, seed=4, pacing="realtime"), speech_inputs(_pcm(2.5, 3), 16000, WORDS, 20, True), recorder)
+        await run_session(
+            url, _start(speaker=0, seed=4, pacing="realtime"), speech_inputs(_pcm(2.5, 3), 16000, WORDS, 20, True), recorder
+        )
     finally:
         recorder.close()
     recorded = recorded_session(read_recording(path)[1])

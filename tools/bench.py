@@ -75,7 +75,8 @@ def _server_lateness(port: int) -> dict[str, float]:
     for line in text.splitlines():
         if line.startswith("gesturestream_frame_send_lateness_seconds{"):
             quantile = line.split('quantile="')[1].split('"')[0]
-            found[{"0.5": "p50", "0.9": "p90", "0.99": "p99", "1": "max"}[quantile]] = round(1000 * float(line.split()[-1]), 2)
+            key = {"0.5": "p50", "0.9": "p90", "0.95": "p95", "0.99": "p99", "1": "max"}[quantile]
+            found[key] = round(1000 * float(line.split()[-1]), 2)
     return found
 
 
@@ -165,7 +166,49 @@ def markdown(rows: list[dict[str, Any]], seconds: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+def speech_markdown(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| model | sessions | frames (expected) | dropped | end-to-end p50 / p95 / p99 (ms) | compute p50 / p95 / p99 (ms) "
+        "| first frame p50 (ms) | decoder batch p50 / max | server KB per session |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        e2e, compute = r["end_to_end_latency_ms"], r["compute_latency_ms"]
+        batch = r["decoder_batch_sessions"]
+        cells = [
+            Path(r["model"]).name,
+            str(r["sessions"]),
+            f"{r['frames']} ({r['expected_frames']})",
+            str(r["dropped"]),
+            " / ".join(str(e2e.get(k, "-")) for k in ("p50", "p95", "p99")),
+            " / ".join(str(compute.get(k, "-")) for k in ("p50", "p95", "p99")),
+            str(r["first_frame_latency_ms"].get("p50", "-")),
+            f"{batch.get('p50', '-')} / {batch.get('max', '-')}",
+            str(r["server_kb_per_session"]),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def offline_markdown(result: dict[str, Any]) -> str:
+    lines = ["| call | batch | p50 / p99 per call (ms) | per session p50 (ms) |", "|---|---|---|---|"]
+    for key in ("decoder_step", "encoder_block"):
+        for r in result[key]:
+            call = f"{r['call_ms']['p50']} / {r['call_ms']['p99']}"
+            lines.append(f"| {key} | {r['batch']} | {call} | {r['per_session_ms_p50']} |")
+    lines += ["", "| audio (s) | sample rate (Hz) | frames | generation p50 (s) | times real time |", "|---|---|---|---|---|"]
+    for r in result["offline_generation"]:
+        cells = [f"{r['audio_s']:g}", str(r["sample_rate_hz"]), str(r["frames"]), str(r["seconds_p50"])]
+        lines.append("| " + " | ".join([*cells, str(r["times_real_time"])]) + " |")
+    lines += ["", f"Memory per live session (traced allocations, 50 pipelines): {result['memory_per_session_kb']} KB."]
+    return "\n".join(lines) + "\n"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", choices=["clip", "speech", "offline"], default="clip")
+    parser.add_argument("--model", type=Path, default=None, help="speech/offline: model directory (default: bundled)")
+    parser.add_argument("--models", default=None, help="speech: comma-separated model directories, one row each (1 session)")
+    parser.add_argument("--chunk-ms", type=float, default=20.0, help="speech: client audio chunk")
     parser.add_argument("--sessions", default="1,10,50,100", help="comma-separated session counts")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each run")
     parser.add_argument("-o", "--output", type=Path, default=Path("bench-results/sessions.json"))
@@ -173,7 +216,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tools import bench_speech
+
     counts = [int(c) for c in args.sessions.split(",") if c]
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    if args.scenario == "offline":
+        result = bench_speech.offline(args.model)
+        args.output.write_text(json.dumps({"machine": machine(), **result}, indent=2))
+        table = offline_markdown(result)
+    if args.scenario == "speech":
+
+        async def rows_for() -> list[dict[str, Any]]:
+            rows = []
+            if args.models:
+                for directory in args.models.split(","):
+                    rows.append(await bench_speech.speech_row(1, args.seconds, args.chunk_ms, Path(directory)))
+                    print(json.dumps(rows[-1]), flush=True)
+            for count in counts:
+                rows.append(await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model))
+                print(json.dumps(rows[-1]), flush=True)
+            return rows
+
+        speech_rows = asyncio.run(rows_for())
+        args.output.write_text(json.dumps({"machine": machine(), "rows": speech_rows}, indent=2))
+        table = speech_markdown(speech_rows)
+    if args.scenario != "clip":
+        table = f"Machine: {machine()}; measured {time.strftime('%Y-%m-%d')}.\n\n" + table
+        print(table)
+        if args.markdown:
+            args.markdown.write_text(table)
+        return 0
     rows = asyncio.run(_bench(counts, args.seconds))
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps({"machine": machine(), "seconds": args.seconds, "rows": rows}, indent=2))

@@ -11,6 +11,7 @@ def build_parser() -> argparse.ArgumentParser:
     from server import cli as serve_cli
     from tools import bench, build_corpus, client, features, generate, play_bvh, render, replay
     from training import cli as train_cli
+    from training import evaluate
 
     parser = argparse.ArgumentParser(prog="gesturestream", description="speech / motion capture to streamed skeletal animation")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -24,6 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("build-corpus", build_corpus, "build the demo corpus: real capture composed onto synthetic speech"),
         ("features", features, "build the training feature store from a corpus in the GENEA 2022 layout"),
         ("train", train_cli, "train the gesture model on a feature store (needs the train extra: torch)"),
+        ("evaluate", evaluate, "chapter 5.6 metrics of an exported model and baselines on held-out takes"),
         ("generate", generate, "speech (WAV + word timings) to a BVH, offline, with the streaming pipeline"),
     ):
         sub = commands.add_parser(name, help=text, description=text)

@@ -205,7 +205,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--url", default="ws://127.0.0.1:8765/", help="ws://, wss://, tcp:// or tcps:// server address")
     parser.add_argument("--wav", type=Path, help="speech to stream (16-bit PCM wav; stereo is mixed down)")
     parser.add_argument("--words", type=Path, help="GENEA word timings TSV: start<TAB>end<TAB>word")
-    parser.add_argument("--speaker", type=int, default=None, help="speaker id")
+    parser.add_argument("--speaker", type=int, default=None, help="speaker id (unknown or none: the neutral style)")
+    parser.add_argument("--seed", type=int, default=0, help="speech: style sample")
+    parser.add_argument("--gain", type=float, default=1.0, help="speech: motion amount 0..3")
+    parser.add_argument("--words-wait", type=float, default=None, help="speech: seconds a word may arrive late and count")
+    parser.add_argument(
+        "--pcm-stdin", type=int, default=None, metavar="RATE",
+        help="speech from stdin: raw mono s16le at RATE Hz (a microphone: arecord -f S16_LE -r 16000 -c 1 -t raw | ...)",
+    )  # fmt: skip
     parser.add_argument("--play", action="append", default=[], metavar="CLIP", help="clip to play (repeat for a sequence)")
     parser.add_argument("--loop", action="store_true", help="loop the last clip (stop with Ctrl-C or --duration)")
     parser.add_argument("--duration", type=float, default=None, help="session length in seconds")
@@ -236,15 +243,38 @@ def start_message(args: argparse.Namespace, source: str, sample_rate_hz: int = 1
         "pacing": "asap" if args.asap else "realtime",
         "rotation_order": args.rotation_order,
         "coordinates": args.coordinates,
-        "duration_s": args.duration,
+        "duration_s": args.duration if source == "clip" else None,
     }
+    if source == "speech":
+        message |= {"seed": args.seed, "gain": args.gain, "words_wait_s": args.words_wait}
     if args.token:
         message["token"] = args.token
     return message
 
 
+def stdin_inputs(sample_rate_hz: int, chunk_ms: float) -> Inputs:
+    """Raw PCM from stdin as it comes (a live microphone paces itself); end at EOF."""
+
+    async def send(connection: ClientConnection, ready: dict[str, Any]) -> None:
+        loop = asyncio.get_running_loop()
+        size = max(2, int(sample_rate_hz * chunk_ms / 1000) * 2)
+        pending = b""
+        while chunk := await loop.run_in_executor(None, sys.stdin.buffer.read1, size):
+            pending += chunk
+            whole = len(pending) - len(pending) % 2
+            if whole:
+                await connection.send_audio(pending[:whole])
+                pending = pending[whole:]
+        await connection.send({"type": "end"})
+
+    return send
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.wav is not None:
+    if args.pcm_stdin is not None:
+        inputs = stdin_inputs(args.pcm_stdin, args.chunk_ms)
+        start = start_message(args, "speech", args.pcm_stdin)
+    elif args.wav is not None:
         pcm, rate = read_wav_pcm16(args.wav)
         words = read_words_tsv(args.words) if args.words else []
         inputs = speech_inputs(pcm, rate, words, args.chunk_ms, realtime=not args.asap)

@@ -179,10 +179,12 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
         data = TrainingData(store, "train")
     clips = [data.features(take, 0, take.motion.shape[0]) for take in data.takes]
     speakers = [take.speaker for take in data.takes]
-    long_features = np.concatenate(clips)
-    while long_features.shape[0] < (min_keyframes + 2) * config.keyframe_interval + config.lookahead_frames:
-        long_features = np.concatenate([long_features, *clips])
-
+    # The long run: takes one after another until it holds min_keyframes.
+    needed_frames = (min_keyframes + 2) * config.keyframe_interval + config.lookahead_frames
+    parts: list[np.ndarray] = []
+    while sum(len(p) for p in parts) < needed_frames:
+        parts.append(clips[len(parts) % len(clips)])
+    long_features = np.concatenate(parts)[: max(needed_frames, len(parts[0]))]
     encoder_error = 0.0
     for clip in clips:
         padded = np.concatenate([np.zeros((config.encoder_context, clip.shape[1]), np.float32), clip])[None]

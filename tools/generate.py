@@ -84,9 +84,8 @@ def run(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_bvh(args.out, motion)
     duration = len(samples) / rate
-    print(
-        f"{len(frames)} frames ({duration:.2f} s of audio) in {elapsed:.2f} s: {duration / max(elapsed, 1e-9):.0f}x real time -> {args.out}"
-    )
+    speed = duration / max(elapsed, 1e-9)
+    print(f"{len(frames)} frames ({duration:.2f} s of audio) in {elapsed:.2f} s: {speed:.0f}x real time -> {args.out}")
     if args.strip or args.video:
         from tools.render import render_strip, render_video
 

@@ -62,11 +62,12 @@ class TrainConfig:
     semantic_learning_rate: float = 1e-4
     margin: float = 0.4  # contrastive margin (thesis 5.2)
     kl_weight: float = 1e-3  # beta
-    quality_weight: float = 0.02  # gamma
+    quality_weight: float = 0.05  # gamma
     sync_weight: float = 0.1  # lambda
     velocity_weight: float = 1.0  # keyframe-to-keyframe velocity reconstruction
     adversarial_from: float = 0.2  # fraction of generator steps before the GAN terms start
     sampling_probability: float = 0.5  # scheduled sampling: chance a token sees the model's own pose
+    input_noise: float = 0.1  # Gaussian noise (normalised units) on the poses fed back in pass 2
     seed: int = 0
     log_every: int = 25
     validate_every: int = 250
@@ -80,7 +81,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lookahead-ms", type=float, default=None, help="encoder look-ahead (default 250 ms)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument(
-        "--stop-after", type=int, default=None, help="stop after this many steps in this invocation (time-limited jobs); --resume goes on"
+        "--stop-after",
+        type=int,
+        default=None,
+        help="stop after this many steps in this invocation (time-limited jobs); --resume goes on",
     )
     for field in fields(TrainConfig):
         parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default), default=None)

@@ -88,11 +88,6 @@ def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int 
     return motion
 
 
-def hand_joints(names: tuple[str, ...]) -> list[int]:
-    hands = [i for i, n in enumerate(names) if "hand" in n.lower() or "wrist" in n.lower()]
-    return hands or list(range(len(names)))
-
-
 def speed_per_frame(positions: Array, fps: float, joints: list[int] | None = None) -> Array:
     chosen = positions if joints is None else positions[:, joints]
     speed = np.linalg.norm(np.diff(chosen, axis=0), axis=-1).mean(axis=1) * fps
@@ -100,7 +95,9 @@ def speed_per_frame(positions: Array, fps: float, joints: list[int] | None = Non
 
 
 class Evaluation:
-    def __init__(self, store: FeatureStore, model: OnnxGestureModel, checkpoint: Path | None, seeds: int) -> None:
+    def __init__(
+        self, store: FeatureStore, model: OnnxGestureModel, checkpoint: Path | None, seeds: int, checks: bool = True
+    ) -> None:
         from training.data import TrainingData
 
         self.store, self.model, self.seeds = store, model, seeds
@@ -109,7 +106,7 @@ class Evaluation:
         self.fps = self.val.fps
         self.vocabulary: list[str] = list(store.meta["vocabulary"])
         self.checkpoint = checkpoint
-        self.hands = hand_joints(model.layout.skeleton.names)
+        self.with_checks = checks
 
     def ground_truth(self, take: Any) -> Motion:
         motion = from_features(self.model, self.store.denormalise_motion(take.motion))
@@ -186,8 +183,15 @@ class Evaluation:
                 row |= discriminators(motions, inputs)
             table[name] = row
         table["model"]["multimodality_cm"] = self._multimodality(takes, inputs)
-        checks = self._checks(takes, inputs, methods["model"], truths)
-        return {"methods": table, "checks": checks, "takes": [t.name for t in takes], "model_version": model.version}
+        checks = self._checks(takes, inputs, methods["model"], truths) if self.with_checks else {}
+        return {
+            "methods": table,
+            "checks": checks,
+            "takes": [t.name for t in takes],
+            "model_version": model.version,
+            "lookahead_ms": 1000.0 * model.lookahead_frames / model.fps,
+            "training_step": model.meta["training"]["step"],
+        }
 
     @staticmethod
     def _root_relative(positions: Array) -> Array:
@@ -271,26 +275,73 @@ class Evaluation:
                     speech_speed.append(speed[near].mean())
             checks[f"{label}_speed_silence_cm_s"] = float(np.mean(silent_speed)) if silent_speed else None
             checks[f"{label}_speed_speech_cm_s"] = float(np.mean(speech_speed)) if speech_speed else None
-        # Trigger words: hand speed over the 1.2 s after the word starts, against other words.
-        from tools.corpus.sentences import TRIGGERS
-
-        for label, motions in (("model", generated), ("ground_truth", truths)):
-            trigger, other = [], []
-            for take, motion in zip(takes, motions, strict=True):
-                speed = speed_per_frame(motion.positions, fps, self.hands)
-                ids = take.word_ids
-                starts = np.flatnonzero((ids >= 0) & (np.concatenate([[-1], ids[:-1]]) != ids))
-                for start in starts:
-                    word = self.vocabulary[int(ids[start])].strip(".,!?;:'\"").lower()
-                    window = speed[start : start + round(1.2 * fps)]
-                    if len(window) < round(0.6 * fps):
-                        continue
-                    (trigger if TRIGGERS.get(word) in TRIGGER_KINDS else other).append(window.mean())
-            checks[f"{label}_hand_speed_after_trigger_cm_s"] = float(np.mean(trigger)) if trigger else None
-            checks[f"{label}_hand_speed_after_other_words_cm_s"] = float(np.mean(other)) if other else None
-            checks[f"{label}_trigger_words"] = len(trigger)
+        checks["trigger_words"] = self._trigger_classifier(takes, generated, truths)
         checks["speaker_classifier"] = self._speaker_classifier(takes, inputs)
         return checks
+
+    def _word_windows(self, takes: list[Any], motions: list[Motion]) -> list[tuple[int, str, Array]]:
+        """(take, trigger kind or 'other', window) for every word onset: root-relative
+        joint positions over the 1.5 s after the onset, every third frame."""
+        from tools.corpus.sentences import TRIGGERS
+
+        length = round(1.5 * self.fps)
+        rows = []
+        for index, (take, motion) in enumerate(zip(takes, motions, strict=True)):
+            ids = take.word_ids
+            starts = np.flatnonzero((ids >= 0) & (np.concatenate([[-1], ids[:-1]]) != ids))
+            relative = self._root_relative(motion.positions)
+            for start in starts:
+                if start + length > len(relative):
+                    continue
+                word = self.vocabulary[int(ids[start])].strip(".,!?;:'\"").lower()
+                rows.append((index, TRIGGERS.get(word, "other"), relative[start : start + length : 3].ravel()))
+        return rows
+
+    def _trigger_classifier(self, takes: list[Any], generated: list[Motion], truths: list[Motion]) -> dict[str, Any]:
+        """Do trigger-word gestures follow their words? Nearest centroid over the motion
+        after each word onset, classes = trigger kinds + 'other', centroids from the
+        capture of the *other* held-out takes; accuracy on trigger words for the model's
+        motion and for the capture itself, against chance (1 / classes) and against the
+        model's motion at shuffled word times."""
+        truth_rows = self._word_windows(takes, truths)
+        model_rows = self._word_windows(takes, generated)
+        kinds = sorted({k for _, k, _ in truth_rows})
+
+        def accuracy(rows: list[tuple[int, str, Array]], shuffle: bool = False) -> float:
+            rng = np.random.default_rng(0)
+            correct = total = 0
+            for held in {i for i, _, _ in rows}:
+                train = [(k, w) for i, k, w in truth_rows if i != held]
+                if not train:
+                    continue
+                matrix = np.stack([w for _, w in train])
+                mean, std = matrix.mean(axis=0), matrix.std(axis=0) + 1e-6
+                centroids = {
+                    k: np.mean([(w - mean) / std for t, w in train if t == k], axis=0)
+                    for k in kinds
+                    if any(t == k for t, _ in train)
+                }
+                test = [(k, w) for i, k, w in rows if i == held]
+                labels = [k for k, _ in test]
+                if shuffle:
+                    labels = list(rng.permutation(labels))
+                for label, (_, window) in zip(labels, test, strict=True):
+                    if label == "other":
+                        continue
+                    scaled = (window - mean) / std
+                    guess = min(centroids, key=lambda k: float(np.sum((scaled - centroids[k]) ** 2)))
+                    correct += int(guess == label)
+                    total += 1
+            return correct / max(total, 1)
+
+        return {
+            "classes": kinds,
+            "chance": 1.0 / max(len(kinds), 1),
+            "model_accuracy": accuracy(model_rows),
+            "model_accuracy_shuffled_words": accuracy(model_rows, shuffle=True),
+            "ground_truth_accuracy": accuracy(truth_rows),
+            "trigger_words": sum(1 for _, k, _ in truth_rows if k != "other"),
+        }
 
     def _speaker_classifier(self, takes: list[Any], inputs: list[NDArray[np.float32]]) -> dict[str, float]:
         """Generate every held-out take as every speaker; nearest-centroid on per-window
@@ -362,11 +413,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--checkpoint", type=Path, default=None, help="training checkpoint, for the discriminator metrics (torch)"
     )
     parser.add_argument("--seeds", type=int, default=5, help="styles per audio for multimodality")
+    parser.add_argument("--no-checks", action="store_true", help="only the metrics table (skips the model-card checks)")
     parser.add_argument("-o", "--out", type=Path, required=True, help="report directory")
 
 
 def run(args: argparse.Namespace) -> int:
-    evaluation = Evaluation(FeatureStore(args.store), OnnxGestureModel.load(args.model), args.checkpoint, args.seeds)
+    evaluation = Evaluation(
+        FeatureStore(args.store), OnnxGestureModel.load(args.model), args.checkpoint, args.seeds, checks=not args.no_checks
+    )
     report = evaluation.run()
     args.out.mkdir(parents=True, exist_ok=True)
     report["table_markdown"] = print_table(report)

@@ -52,7 +52,9 @@ def frechet_distance(real: Array, generated: Array) -> float:
     from scipy import linalg
 
     mu_r, mu_g = real.mean(axis=0), generated.mean(axis=0)
-    sigma_r, sigma_g = np.cov(real, rowvar=False), np.cov(generated, rowvar=False)
+    # A small ridge: static joints make the covariances singular.
+    ridge = 1e-6 * np.eye(real.shape[1])
+    sigma_r, sigma_g = np.cov(real, rowvar=False) + ridge, np.cov(generated, rowvar=False) + ridge
     covmean, _ = linalg.sqrtm(sigma_r @ sigma_g, disp=False)
     covmean = np.real(covmean)
     return float(np.sum((mu_r - mu_g) ** 2) + np.trace(sigma_r + sigma_g - 2 * covmean))
@@ -94,7 +96,7 @@ def audio_beats(log_mel: Array, frame_rate_hz: float) -> Array:
     import librosa
 
     hop = 512
-    sr = int(round(frame_rate_hz * hop))
+    sr = round(frame_rate_hz * hop)
     envelope = librosa.onset.onset_strength(S=log_mel.T, sr=sr, hop_length=hop)
     _, beats = librosa.beat.beat_track(onset_envelope=envelope, sr=sr, hop_length=hop, units="time")
     return np.asarray(beats, dtype=np.float64)

@@ -200,6 +200,8 @@ class Trainer:
             first, _, _ = model(batch["features"], batch["speaker"], noise, _previous(target))
         use_model = torch.rand(target.shape[:2], device=self.device)[..., None] < c.sampling_probability
         mixed = torch.where(use_model, first, target)
+        if c.input_noise > 0:  # the model must not trust its history blindly: it will be its own
+            mixed = mixed + c.input_noise * torch.randn_like(mixed)
         predicted, mean, log_var = self.wrapped_model(batch["features"], batch["speaker"], noise, _previous(mixed))
         reconstruction = F.mse_loss(predicted, target)
         velocity = F.mse_loss(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1])

@@ -1,0 +1,255 @@
+"""Speech benchmarks for ``gesturestream bench --scenario speech|offline``, after NVIDIA's
+Audio2Face-3D performance test: percentiles over audio lengths, sample rates and
+session counts.
+
+``offline`` (in process): cost of one decoder step and one encoder block at several
+batch sizes (per call and per session), offline generation speed over audio lengths and
+sample rates (times real time), and memory per session (traced allocations of N live
+pipelines mid-stream, over N).
+
+``speech`` (a fresh server process per row, real WebSocket clients in this process
+streaming a WAV at real time in ``chunk_ms`` chunks with its words): per session count,
+from the server's /metrics: end-to-end latency (frame departure minus the arrival of the
+audio sample at the frame's instant) and compute latency (minus the arrival of the last
+sample the frame needed; the rest is algorithmic: look-ahead + keyframe interval +
+feature window), first-frame latency, frames and drops, server RSS per session. With
+``--models`` the single-session latency is measured for each model (one per look-ahead).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+QUANTILE_KEYS = {"0.5": "p50", "0.9": "p90", "0.95": "p95", "0.99": "p99", "1": "max"}
+
+
+def test_audio(seconds: float, rate: int, seed: int = 0) -> np.ndarray:
+    """Speech-like audio: voiced bursts with pauses (harmonics under a syllable envelope)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * rate)) / rate
+    pitch = 120 + 30 * np.sin(2 * np.pi * 0.3 * t)
+    voice = sum(np.sin(2 * np.pi * k * np.cumsum(pitch) / rate) / k for k in range(1, 6))
+    syllables = np.clip(np.sin(2 * np.pi * 4.0 * t), 0, None) * (np.sin(2 * np.pi * 0.25 * t) > -0.3)
+    return (0.3 * voice * syllables + 0.003 * rng.standard_normal(t.size)).astype(np.float32)
+
+
+def test_words(seconds: float) -> list[dict[str, Any]]:
+    vocabulary = ["hello", "there", "this", "is", "a", "test", "of", "the", "system", "thanks"]
+    words, t, i = [], 0.2, 0
+    while t + 0.3 < seconds:
+        words.append({"word": vocabulary[i % len(vocabulary)], "start_s": round(t, 3), "end_s": round(t + 0.25, 3)})
+        t += 0.35 if i % 8 != 7 else 1.2
+        i += 1
+    return words
+
+
+def _percentiles(values: list[float], scale: float = 1000.0) -> dict[str, float]:
+    array = np.asarray(values) * scale
+    return {f"p{q}": round(float(np.percentile(array, q)), 3) for q in (50, 95, 99)} | {"max": round(float(array.max()), 3)}
+
+
+# ------------------------------------------------------------ offline (in process)
+
+
+def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
+    from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+    from models.pipeline import SpeechPipeline
+    from models.word_vectors import WordVectors
+    from models.words import TimedWord
+    from tools.generate import generate_frames
+
+    model = OnnxGestureModel.load(model_dir or DEFAULT_MODEL_DIR)
+    vectors = WordVectors.load()
+    rng = np.random.default_rng(0)
+    result: dict[str, Any] = {"model_version": model.version, "decoder_step": [], "encoder_block": []}
+    for batch in (1, 8, 32, 100):
+        states = [model.empty_state() for _ in range(batch)]
+        pose = rng.standard_normal((batch, model.motion_dim)).astype(np.float32)
+        style = rng.standard_normal((batch, model.style_dim)).astype(np.float32)
+        memory = rng.standard_normal((batch, model.cross_window, model.d_model)).astype(np.float32)
+        block_shape = (batch, model.encoder_context + model.keyframe_interval, model.encoder_input_dim)
+        block = rng.standard_normal(block_shape).astype(np.float32)
+        step_times, block_times = [], []
+        for _ in range(max(20, 400 // batch)):
+            began = time.perf_counter()
+            _, states = model.decode_steps(pose, style, memory, states)
+            step_times.append(time.perf_counter() - began)
+            began = time.perf_counter()
+            model.encode(block)
+            block_times.append(time.perf_counter() - began)
+        for key, times in (("decoder_step", step_times), ("encoder_block", block_times)):
+            per_session_ms = round(1000 * float(np.median(times)) / batch, 4)
+            result[key].append({"batch": batch, "call_ms": _percentiles(times), "per_session_ms_p50": per_session_ms})
+    speed = []
+    for seconds in (5.0, 30.0, 120.0):
+        for rate in (16000, 44100, 48000):
+            audio = test_audio(seconds, rate)
+            words = [TimedWord(w["start_s"], w["end_s"], w["word"]) for w in test_words(seconds)]
+            times = []
+            for _ in range(repeats if seconds < 100 else 2):
+                began = time.perf_counter()
+                frames = generate_frames(model, vectors, audio, rate, words, speaker=0, seed=0)
+                times.append(time.perf_counter() - began)
+            median = float(np.median(times))
+            speed.append(
+                {
+                    "audio_s": seconds,
+                    "sample_rate_hz": rate,
+                    "frames": len(frames),
+                    "seconds_p50": round(median, 3),
+                    "times_real_time": round(seconds / median, 1),
+                }
+            )
+            print(json.dumps(speed[-1]), flush=True)
+    result["offline_generation"] = speed
+    # Memory per live session: N pipelines holding 5 s of streamed state each.
+    audio = test_audio(5.0, 16000)
+    count = 50
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    pipelines = []
+    for index in range(count):
+        pipeline = SpeechPipeline(model, vectors, speaker=index % 8, seed=index)
+        pipeline.push_audio(audio)
+        pipeline.run_until_blocked()
+        pipeline.take_frames()
+        pipelines.append(pipeline)
+    after = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    result["memory_per_session_kb"] = round((after - before) / count / 1024, 1)
+    return result
+
+
+# ------------------------------------------------------------ server (real sockets)
+
+
+async def _start_server(model_dir: Path | None) -> tuple[asyncio.subprocess.Process, int]:
+    extra = ["--model", str(model_dir)] if model_dir else []
+    process = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off", "--max-sessions", "1000",
+        "--log-level", "WARNING", *extra, stdout=asyncio.subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    assert process.stdout is not None
+    line = (await asyncio.wait_for(process.stdout.readline(), 60)).decode()
+    port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
+    return process, port
+
+
+async def _speech_client(
+    url: str, pcm: bytes, rate: int, words: list[dict[str, Any]], chunk_ms: float, seed: int
+) -> tuple[int, int]:
+    """Streams at real time; counts frames without parsing them (a light client)."""
+    import websockets
+
+    async with websockets.connect(url, compression=None, max_queue=None) as ws:
+        start = {"type": "start", "version": 1, "source": "speech", "speaker": seed % 8, "seed": seed, "sample_rate_hz": rate}
+        await ws.send(json.dumps(start))
+        ready = json.loads(await ws.recv())
+        assert ready["type"] == "ready", ready
+        frames = 0
+        dropped = 0
+        done = asyncio.Event()
+
+        async def read() -> None:
+            nonlocal frames, dropped
+            async for message in ws:
+                if isinstance(message, str) and message.startswith('{"type":"frame"'):
+                    frames += 1
+                    continue
+                parsed = json.loads(message)
+                if parsed["type"] == "end":
+                    dropped = int(parsed["dropped"])
+                    done.set()
+                    return
+
+        reader = asyncio.ensure_future(read())
+        step = max(2, int(rate * chunk_ms / 1000) * 2)
+        pending = sorted(words, key=lambda w: w["end_s"])
+        origin = time.monotonic()
+        for offset in range(0, len(pcm), step):
+            chunk = pcm[offset : offset + step]
+            end_s = (offset + len(chunk)) / 2 / rate
+            delay = origin + end_s - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            await ws.send(chunk)
+            ready_words = [w for w in pending if w["end_s"] <= end_s]
+            if ready_words:
+                pending = pending[len(ready_words) :]
+                await ws.send(json.dumps({"type": "words", "words": ready_words}))
+        await ws.send(json.dumps({"type": "end"}))
+        await asyncio.wait_for(done.wait(), 60)
+        await reader
+        return frames, dropped
+
+
+def _metrics(port: int) -> dict[str, dict[str, float]]:
+    import urllib.request
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
+    found: dict[str, dict[str, float]] = {}
+    for line in text.splitlines():
+        if line.startswith("gesturestream_") and "quantile=" in line:
+            name = line.split("{")[0].removeprefix("gesturestream_")
+            quantile = line.split('quantile="')[1].split('"')[0]
+            found.setdefault(name, {})[QUANTILE_KEYS.get(quantile, quantile)] = round(1000 * float(line.split()[-1]), 2)
+    return found
+
+
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+async def speech_row(count: int, seconds: float, chunk_ms: float, model_dir: Path | None, rate: int = 16000) -> dict[str, Any]:
+    process, port = await _start_server(model_dir)
+    try:
+        url = f"ws://127.0.0.1:{port}/"
+        pcm = (test_audio(seconds, rate) * 32767).astype("<i2").tobytes()
+        words = test_words(seconds)
+        idle_kb, peak_kb = _rss_kb(process.pid), 0
+
+        async def sample() -> None:
+            nonlocal peak_kb
+            while True:
+                peak_kb = max(peak_kb, _rss_kb(process.pid))
+                await asyncio.sleep(0.25)
+
+        sampler = asyncio.ensure_future(sample())
+        try:
+            results = await asyncio.gather(*(_speech_client(url, pcm, rate, words, chunk_ms, seed) for seed in range(count)))
+        finally:
+            sampler.cancel()
+        metrics = await asyncio.to_thread(_metrics, port)
+    finally:
+        process.terminate()
+        await process.wait()
+    expected = int(len(pcm) // 2 * 30 // rate)
+    return {
+        "sessions": count,
+        "audio_s": seconds,
+        "chunk_ms": chunk_ms,
+        "sample_rate_hz": rate,
+        "model": str(model_dir) if model_dir else "default",
+        "frames": sum(f for f, _ in results),
+        "expected_frames": count * expected,
+        "dropped": sum(d for _, d in results),
+        "end_to_end_latency_ms": metrics.get("speech_frame_latency_seconds", {}),
+        "compute_latency_ms": metrics.get("speech_frame_compute_latency_seconds", {}),
+        "first_frame_latency_ms": metrics.get("speech_first_frame_latency_seconds", {}),
+        "decoder_step_ms": metrics.get("decoder_step_seconds", {}),
+        "decoder_batch_sessions": {k: v / 1000 for k, v in metrics.get("decoder_batch_sessions", {}).items()},
+        "server_rss_kb_idle": idle_kb,
+        "server_kb_per_session": round((peak_kb - idle_kb) / count, 1),
+    }

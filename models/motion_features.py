@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from models.rotations import FloatArray, matrix_to_6d, matrix_to_quat, quat_to_matrix, sixd_to_matrix
 from models.skeleton import Skeleton
@@ -70,7 +71,7 @@ class MotionLayout:
         root = translations[:, self.translation_joint]
         return np.concatenate([root, sixd.reshape(len(root), -1)], axis=1).astype(np.float32)
 
-    def decode(self, features: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def decode(self, features: NDArray[np.floating[Any]]) -> tuple[FloatArray, FloatArray]:
         """``(F, dim)`` -> local translations ``(F, J, 3)`` and rotations ``(F, J, 4)``."""
         features = np.asarray(features, dtype=np.float64)
         frame_count = features.shape[0]

@@ -39,7 +39,7 @@ class SpeechWork:
 
     pipeline: SpeechPipeline
     on_frames: Callable[[list[PipelineFrame]], None]  # called on the loop thread
-    inbox: deque[tuple[str, Any]] = field(default_factory=deque)
+    inbox: deque[tuple[str, Any, int]] = field(default_factory=deque)  # (kind, payload, samples)
     queued_samples: int = 0  # input samples in the inbox, not yet in the pipeline
     failed: BaseException | None = None
 
@@ -86,7 +86,7 @@ class InferenceScheduler:
 
     def submit(self, work: SpeechWork, kind: str, payload: Any = None, samples: int = 0) -> None:
         work.queued_samples += samples
-        work.inbox.append((kind, payload, samples))  # type: ignore[arg-type]
+        work.inbox.append((kind, payload, samples))
         self._wake.set()
 
     # ------------------------------------------------------------ worker side
@@ -156,17 +156,17 @@ class InferenceScheduler:
             if work.failed is None and (step := work.pipeline.decoder_input()) is not None:
                 steps.append((session_id, work, step))
         for start in range(0, len(steps), self.max_batch):
-            batch = steps[start : start + self.max_batch]
+            step_batch = steps[start : start + self.max_batch]
             began = time.perf_counter()
             poses, states = model.decode_steps(
-                np.stack([s.previous_pose for _, _, s in batch]),
-                np.stack([s.style for _, _, s in batch]),
-                np.stack([s.memory for _, _, s in batch]),
-                [s.state for _, _, s in batch],
+                np.stack([s.previous_pose for _, _, s in step_batch]),
+                np.stack([s.style for _, _, s in step_batch]),
+                np.stack([s.memory for _, _, s in step_batch]),
+                [s.state for _, _, s in step_batch],
             )
             self.metrics.decoder_seconds.add(time.perf_counter() - began)
-            self.metrics.decoder_batch.add(len(batch))
-            for (session_id, work, _), pose, state in zip(batch, poses, states, strict=True):
+            self.metrics.decoder_batch.add(len(step_batch))
+            for (session_id, work, _), pose, state in zip(step_batch, poses, states, strict=True):
                 try:
                     work.pipeline.accept_decoded(pose, state)
                 except Exception as error:

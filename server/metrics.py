@@ -81,7 +81,7 @@ class Metrics:
             ("decoder_batch_sessions", self.decoder_batch),
         ):
             lines.append(f"# TYPE gesturestream_{name} summary")
-            for quantile, value in reservoir.quantiles().items():
-                lines.append(f'gesturestream_{name}{{quantile="{quantile:g}"}} {value:.6f}')
+            for quantile, number in reservoir.quantiles().items():
+                lines.append(f'gesturestream_{name}{{quantile="{quantile:g}"}} {number:.6f}')
             lines.append(f"gesturestream_{name}_count {reservoir.count}")
         return "\n".join(lines) + "\n"

@@ -123,3 +123,20 @@ def test_unknown_speaker_gets_the_neutral_style(onnx_model):
     assert np.array_equal(onnx_model.speaker_style(10_000, seed=1), neutral)
     assert not np.array_equal(onnx_model.speaker_style(0, seed=1), neutral)
     assert not np.array_equal(onnx_model.speaker_style(0, seed=2), onnx_model.speaker_style(0, seed=1))
+
+
+def test_distributed_training_runs_under_torchrun(tiny_model, tmp_path):
+    """Two gloo ranks on CPU: the DDP path users take on several machines."""
+    import subprocess
+    import sys
+
+    from tests.conftest import TINY_TRAINING_ARGS
+
+    args = list(TINY_TRAINING_ARGS)
+    args[args.index("--steps") + 1] = "6"
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "tools.cli", "train"]
+    command += [str(tiny_model["store"]), "-o", str(tmp_path / "ddp"), *args, "--threads", "1"]
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    state = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=False)
+    assert state["step"] == 6 + 4

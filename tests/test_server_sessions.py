@@ -140,5 +140,5 @@ async def test_metrics_summarise_how_late_frames_leave(server, ws_url):
         for line in text.splitlines()
         if line.startswith("gesturestream_frame_send_lateness_seconds{")
     }
-    assert set(quantiles) == {"0.5", "0.9", "0.99", "1"}
+    assert set(quantiles) == {"0.5", "0.9", "0.95", "0.99", "1"}
     assert quantiles["0.5"] <= quantiles["0.99"] <= quantiles["1"] < 1.0  # seconds; an idle loopback server is far under

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import sys
 import time
 import wave
@@ -259,7 +260,7 @@ def stdin_inputs(sample_rate_hz: int, chunk_ms: float) -> Inputs:
         loop = asyncio.get_running_loop()
         size = max(2, int(sample_rate_hz * chunk_ms / 1000) * 2)
         pending = b""
-        while chunk := await loop.run_in_executor(None, sys.stdin.buffer.read1, size):
+        while chunk := await loop.run_in_executor(None, os.read, sys.stdin.fileno(), size):
             pending += chunk
             whole = len(pending) - len(pending) % 2
             if whole:

@@ -152,6 +152,9 @@ NEG_INF = -1e9
 
 
 class MotionDecoder(nn.Module):
+    slopes: Tensor
+    layers: nn.ModuleList
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
@@ -176,6 +179,7 @@ class MotionDecoder(nn.Module):
         x = self.pose_in(previous_poses) + self.style_in(style)[:, None]
         bias = self.parallel_bias(x.shape[1])
         for layer in self.layers:
+            assert isinstance(layer, DecoderLayer)
             x = layer.forward_parallel(x, memory, bias)
         return self.pose_out(self.norm(x))
 
@@ -197,6 +201,7 @@ class MotionDecoder(nn.Module):
         bias = self.step_bias(cache_valid)
         new_k, new_v = [], []
         for index, layer in enumerate(self.layers):
+            assert isinstance(layer, DecoderLayer)
             x, k, v = layer.forward_step(x, memory[:, None], cache_k[index], cache_v[index], bias)
             new_k.append(k)
             new_v.append(v)

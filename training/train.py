@@ -174,8 +174,8 @@ class Trainer:
         self.opt_semantic.step()
         return {
             "semantic_loss": float(loss.detach()),
-            "matched_distance": float(matched.mean()),
-            "shifted_distance": float(mismatched.mean()),
+            "matched_distance": float(matched.detach().mean()),
+            "shifted_distance": float(mismatched.detach().mean()),
         }
 
     def _sync_grads(self, module: nn.Module) -> None:

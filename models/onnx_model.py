@@ -71,6 +71,7 @@ class OnnxGestureModel:
         self.motion_max = np.asarray(norm["motion"]["max"], np.float32)
         self.audio_mean = np.asarray(norm["audio"]["mean"], np.float32)
         self.audio_std = np.asarray(norm["audio"]["std"], np.float32)
+        self.input_noise = float(meta.get("training", {}).get("train_config", {}).get("input_noise", 0.0))
         speakers = meta["speakers"]
         self.speaker_count = int(speakers["count"])
         self._style_mean = np.asarray(speakers["style_mean"], np.float32)

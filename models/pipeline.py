@@ -96,6 +96,10 @@ class SpeechPipeline:
         self._finished = False
         self._total_frames: int | None = None
         self._glide_keyframes = max(1, round(STYLE_GLIDE_S * self.fps / model.keyframe_interval))
+        # The decoder was trained on fed-back poses with Gaussian noise (TrainConfig.input_noise);
+        # feeding it the same keeps it off a fixed point in steady input (silence would freeze).
+        self._pose_noise = model.input_noise
+        self._noise_rng = np.random.default_rng([seed, 1])
         self._style = model.speaker_style(speaker, seed)
         self._style_from = self._style_to = self._style
         self._gain = self._gain_from = self._gain_to = self._check_gain(gain)
@@ -216,7 +220,10 @@ class SpeechPipeline:
             return None
         first = end - model.cross_window + 1 - self._encoded_start
         memory = self._encoded[first : first + model.cross_window]
-        return DecoderInput(self._previous_pose, self._current_style(), memory, self._state)
+        previous = self._previous_pose
+        if self._pose_noise > 0:  # as in training: the fed-back pose carries a little noise
+            previous = (previous + self._pose_noise * self._noise_rng.standard_normal(previous.shape)).astype(np.float32)
+        return DecoderInput(previous, self._current_style(), memory, self._state)
 
     def _keyframes_needed_reached(self) -> bool:
         if self._total_frames is None:

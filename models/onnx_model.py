@@ -71,6 +71,7 @@ class OnnxGestureModel:
         self.motion_max = np.asarray(norm["motion"]["max"], np.float32)
         self.audio_mean = np.asarray(norm["audio"]["mean"], np.float32)
         self.audio_std = np.asarray(norm["audio"]["std"], np.float32)
+        self.start_pose = np.asarray(meta.get("start_pose", np.zeros(self.motion_dim)), np.float32)
         self.input_noise = float(meta.get("training", {}).get("train_config", {}).get("input_noise", 0.0))
         speakers = meta["speakers"]
         self.speaker_count = int(speakers["count"])
@@ -195,15 +196,19 @@ class OnnxGestureModel:
         )
         return pose, [DecoderState(next_k[:, b], next_v[:, b], next_valid[b]) for b in range(len(states))]
 
-    def generate_keyframes(self, features: Float32Array, style: Float32Array) -> Float32Array:
-        """Offline reference (export parity): the whole clip (T, in) encoded at once,
-        then every keyframe stepped. (T, in), (S,) -> (K, D) normalised."""
+    def generate_keyframes(
+        self, features: Float32Array, style: Float32Array, start_pose: Float32Array | None = None
+    ) -> Float32Array:
+        """Offline reference (export parity, evaluation): the whole clip (T, in) encoded
+        at once, then every keyframe stepped, without the pipeline's input noise.
+        (T, in), (S,) -> (K, D) normalised; the first step starts from ``start_pose``
+        (default: the model's, as sessions do)."""
         padded = np.concatenate([np.zeros((self.encoder_context, features.shape[1]), np.float32), features])
         encoded = self.encode(padded[None])[0]
         encoded = np.concatenate([np.zeros((self.cross_window - 1, self.d_model), np.float32), encoded])
         count = (features.shape[0] - 1 - self.lookahead_frames) // self.keyframe_interval + 1
         state = self.empty_state()
-        pose = np.zeros((1, self.motion_dim), np.float32)
+        pose = (self.start_pose if start_pose is None else np.asarray(start_pose, np.float32))[None]
         poses = []
         for k in range(count):
             end = k * self.keyframe_interval + self.lookahead_frames  # in unpadded frames

@@ -88,7 +88,7 @@ class SpeechPipeline:
         self._encoded = np.zeros((model.cross_window - 1, model.d_model), np.float32)  # window tail
         self._encoded_start = -(model.cross_window - 1)  # frame index of _encoded[0]
         self._state = model.empty_state()
-        self._previous_pose = np.zeros(model.motion_dim, np.float32)
+        self._previous_pose = model.start_pose.copy()  # see tools/export_onnx.start_pose
         self._keyframes = 0
         self._interpolator = KeyframeInterpolator(model.keyframe_interval)
         self._frames: list[PipelineFrame] = []

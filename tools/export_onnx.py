@@ -75,7 +75,20 @@ def _metadata(state: dict[str, Any], model: Any) -> dict[str, Any]:
     }
 
 
-def export(checkpoint: Path, out_dir: Path, model_version: str | None = None) -> Path:
+def start_pose(store_dir: Path) -> list[float]:
+    """The normalised training frame nearest the mean (a real, typical pose): what a
+    session's first keyframe is decoded from. Zeros (the mean itself) average the
+    capture's facings into no real pose, and the first half second shows it."""
+    from models.feature_store import FeatureStore
+
+    store = FeatureStore(store_dir)
+    frames = np.concatenate(
+        [store.normalise_motion(store.motion(i))[::10] for i, take in enumerate(store.takes) if take["split"] == "train"]
+    )
+    return frames[int(np.argmin(np.linalg.norm(frames, axis=1)))].astype(float).tolist()
+
+
+def export(checkpoint: Path, out_dir: Path, model_version: str | None = None, store_dir: Path | None = None) -> Path:
     import onnx
     import torch
     from torch import nn
@@ -94,6 +107,7 @@ def export(checkpoint: Path, out_dir: Path, model_version: str | None = None) ->
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().numpy().tobytes())
     meta["model_version"] = model_version or f"sha256:{digest.hexdigest()[:16]}"
+    meta["start_pose"] = start_pose(store_dir) if store_dir is not None else [0.0] * config.motion_dim
 
     class Step(nn.Module):
         def __init__(self) -> None:
@@ -197,7 +211,7 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
     with torch.no_grad():
         expected_poses = generate_keyframes(model, torch.from_numpy(long_features[None]), torch.from_numpy(style), keyframes)
     expected_poses_np = expected_poses[0].numpy()
-    actual = onnx_model.generate_keyframes(long_features, style[0])
+    actual = onnx_model.generate_keyframes(long_features, style[0], start_pose=np.zeros(config.motion_dim, np.float32))
     denormalise = onnx_model.denormalise_motion
     decoder_error = float(np.abs(denormalise(actual) - denormalise(expected_poses_np)).max())
     return {
@@ -215,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model-version", default=None)
     parser.add_argument("--min-keyframes", type=int, default=600)
     args = parser.parse_args(argv)
-    export(args.checkpoint, args.out, args.model_version)
+    export(args.checkpoint, args.out, args.model_version, args.store)
     report = parity(args.checkpoint, args.out, args.store, args.min_keyframes)
     (args.out / "parity.json").write_text(json.dumps(report, indent=2) + "\n")
     for key, value in report.items():

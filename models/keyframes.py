@@ -3,9 +3,10 @@
 interpolation for the root translation.
 
 Streaming and exact: keyframe ``k`` sits on frame ``k * interval``. ``push(key)`` returns
-the frames from the previous keyframe up to (not including) this one; ``finish(total)``
-returns the rest up to ``total`` frames, holding the last keyframe, so a session always
-yields exactly ``total`` frames whatever the number of keyframes.
+the frames after the previous keyframe up to and including this one (the first push:
+the keyframe alone), so a keyframe's own frame leaves as soon as it is decoded;
+``finish(total)`` returns the rest up to ``total`` frames, holding the last keyframe, so
+a session always yields exactly ``total`` frames whatever the number of keyframes.
 """
 
 from __future__ import annotations
@@ -36,11 +37,12 @@ class KeyframeInterpolator:
         return self._frames_out
 
     def push(self, key: Keyframe) -> tuple[FloatArray, FloatArray]:
-        """Frames ``[previous key, this key)``: root (n, 3) and rotations (n, J, 4)."""
+        """Frames ``(previous key, this key]``: root (n, 3) and rotations (n, J, 4)."""
         previous, self._previous = self._previous, key
         if previous is None:
-            return np.zeros((0, 3)), np.zeros((0, key.rotations.shape[0], 4))
-        t = np.arange(self.interval) / self.interval
+            self._frames_out += 1
+            return key.root_translation[None].copy(), key.rotations[None].copy()
+        t = np.arange(1, self.interval + 1) / self.interval
         root = previous.root_translation[None] + t[:, None] * (key.root_translation - previous.root_translation)[None]
         joints = key.rotations.shape[0]
         rotations = slerp(
@@ -48,6 +50,8 @@ class KeyframeInterpolator:
             np.broadcast_to(key.rotations, (self.interval, joints, 4)),
             np.repeat(t[:, None], joints, axis=1),
         )
+        # The keyframe's own frame is the keyframe exactly (Slerp at t = 1 may give -q).
+        root[-1], rotations[-1] = key.root_translation, key.rotations
         self._frames_out += self.interval
         return root, rotations
 

@@ -262,7 +262,7 @@ class SpeechPipeline:
             local[model.layout.translation_joint] = roots[index]
             self._emit(local, frame_rotations[index])
         if self._keyframes_needed_reached() and self._total_frames is not None:
-            roots, frame_rotations = self._interpolator.finish(self._total_frames + 1)
+            roots, frame_rotations = self._interpolator.finish(self._total_frames)
             for index in range(roots.shape[0]):
                 local = base.copy()
                 local[model.layout.translation_joint] = roots[index]

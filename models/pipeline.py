@@ -79,6 +79,8 @@ class SpeechPipeline:
         self._word_cache: dict[str, Float32Array] = {}
         self._input_samples = 0  # at the client's rate
         self._model_samples = 0  # at the model's rate, silence padding excluded
+        self._pending_audio: list[Float32Array] = []  # resampled, not yet through the extractor
+        self._next_extract_at = 0
         self._audio_rows: list[Float32Array] = []  # normalised 60 Hz frames not yet grouped
         self._audio_frames: list[Float32Array] = []  # per motion frame (2 x audio_dim), not yet settled
         self._first_unsettled = 0  # motion frame index of _audio_frames[0]
@@ -122,7 +124,21 @@ class SpeechPipeline:
         self._input_samples += samples.size
         resampled = self._resampler.push(samples)
         self._model_samples += resampled.size
-        self._add_audio_features(self._extractor.push(resampled))
+        self._pending_audio.append(resampled)
+        # Features are computed a block at a time, the moment the next encoder block's
+        # last audio frame becomes computable: no later than needed, and far fewer calls
+        # than one per small client chunk (per-call overhead dominated).
+        if self._model_samples >= self._next_extract_at:
+            self._extract()
+
+    def _extract(self) -> None:
+        samples = np.concatenate(self._pending_audio) if self._pending_audio else np.zeros(0, np.float32)
+        self._pending_audio = []
+        self._add_audio_features(self._extractor.push(samples))
+        per_block = self.model.keyframe_interval * self.model.audio_frames_per_motion_frame
+        last = (self._extractor.frames_done // per_block + 1) * per_block - 1
+        config = self.model.audio_config
+        self._next_extract_at = int(config.centre(np.array([last]))[0]) + config.reach
 
     def push_words(self, words: Iterable[TimedWord]) -> None:
         """A batch of recognised words; a later batch revises the span it covers."""
@@ -146,7 +162,8 @@ class SpeechPipeline:
         self._total_frames = int(self._input_samples * self.fps // self.input_rate_hz)
         resampled = self._resampler.finish()
         self._model_samples += resampled.size
-        self._add_audio_features(self._extractor.push(resampled))
+        self._pending_audio.append(resampled)
+        self._extract()
         rate = self.model.audio_config.sample_rate_hz
         needed_frames = (self._total_frames // self.model.keyframe_interval + 2) * self.model.keyframe_interval
         needed_frames += self.model.lookahead_frames + 1

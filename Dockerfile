@@ -8,6 +8,7 @@ COPY protocol ./protocol
 COPY models ./models
 COPY server ./server
 COPY tools ./tools
+COPY training ./training
 RUN pip install . && useradd --create-home --uid 10001 gesturestream
 USER gesturestream
 

@@ -1,5 +1,5 @@
-"""The client's speech inputs: wav and GENEA TSV readers, and the server's clear
-refusal while no speech model is loaded."""
+"""The client's speech inputs: wav and GENEA TSV readers, and the client command
+streaming a wav to a server with the bundled model."""
 
 import asyncio
 import wave
@@ -36,12 +36,17 @@ def test_genea_tsv_reader(tmp_path):
     ]
 
 
-async def test_speech_session_is_refused_clearly_until_the_model_ships(tmp_path, ws_url, capsys):
-    tone = (3000 * np.sin(2 * np.pi * 220 * np.arange(8000) / 16000)).astype(np.int16)
-    write_wav(tmp_path / "t.wav", tone, 16000, 1)
+async def test_client_streams_a_wav_and_gets_exactly_its_frames(tmp_path, ws_url, capsys):
+    import json
+
+    from models.bvh import read_bvh
+
+    tone = (3000 * np.sin(2 * np.pi * 220 * np.arange(44100) / 44100)).astype(np.int16)  # 1 s at 44.1 kHz
+    write_wav(tmp_path / "t.wav", np.stack([tone, tone], axis=1).ravel(), 44100, 2)
     (tmp_path / "t.tsv").write_text("0.1\t0.3\thi\n")
-    code = await asyncio.to_thread(
-        main, ["client", "--url", ws_url, "--wav", str(tmp_path / "t.wav"), "--words", str(tmp_path / "t.tsv"), "--speaker", "2"]
-    )
-    assert code == 1
-    assert "source_unavailable" in capsys.readouterr().err
+    args = ["client", "--url", ws_url, "--wav", str(tmp_path / "t.wav"), "--words", str(tmp_path / "t.tsv")]
+    code = await asyncio.to_thread(main, [*args, "--speaker", "2", "--bvh", str(tmp_path / "out.bvh")])
+    assert code == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["frames"] == 30 and stats["end"]["reason"] == "client_end"
+    assert read_bvh(tmp_path / "out.bvh").frame_count == 30

@@ -59,7 +59,7 @@ TCP_CASES = [
     ("wrong sample format", tcp_frame_json({**START, "audio_format": "mp3"}), "unsupported_audio_format", False, False),
     ("wrong sample rate", tcp_frame_json({**START, "sample_rate_hz": 11111}), "unsupported_sample_rate", False, False),
     ("unknown message", tcp_frame_json({"type": "dance"}), "unknown_message_type", False, False),
-    ("speech source not loaded", tcp_frame_json({**START, "source": "speech"}), "source_unavailable", False, False),
+    ("speech gain out of range", tcp_frame_json({**START, "source": "speech", "gain": 9}), "invalid_message", False, False),
 ]
 
 

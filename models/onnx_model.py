@@ -132,6 +132,22 @@ class OnnxGestureModel:
 
     # ------------------------------------------------------------ shared tables
 
+    def warm_up(self) -> None:
+        """Pay the first-use costs (librosa's filterbank, soxr's import, onnxruntime's
+        first runs) at load, not in the first session's start (~0.9 s measured)."""
+        from models.audio_features import StreamingResampler
+
+        _ = self.mel_basis
+        StreamingResampler(22050, self.audio_config.sample_rate_hz).push(np.zeros(64, np.float32))
+        self.encode(np.zeros((1, self.encoder_context + self.keyframe_interval, self.encoder_input_dim), np.float32))
+        state = self.empty_state()
+        self.decode_steps(
+            np.zeros((1, self.motion_dim), np.float32),
+            np.zeros((1, self.style_dim), np.float32),
+            np.zeros((1, self.cross_window, self.d_model), np.float32),
+            [state],
+        )
+
     @cached_property
     def mel_basis(self) -> Float32Array:
         return mel_filterbank(self.audio_config)

@@ -50,6 +50,7 @@ class GestureServer:
         self.scheduler: InferenceScheduler | None = None
         self.word_vectors: WordVectors | None = None
         if self.model is not None:
+            self.model.warm_up()
             self.scheduler = InferenceScheduler(self.model, config.max_batch_sessions, self.metrics)
             self.word_vectors = WordVectors.load()
         self.stopping = asyncio.Event()

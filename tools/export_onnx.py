@@ -22,6 +22,7 @@ import argparse
 import hashlib
 import json
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -129,7 +130,11 @@ def export(checkpoint: Path, out_dir: Path, model_version: str | None = None, st
         valid,
     )
     encoder_path, decoder_path = out_dir / "encoder.onnx", out_dir / "decoder_step.onnx"
-    with torch.no_grad():
+    # The TorchScript exporter is deprecated but is the one that needs no onnxscript; its
+    # tracer warns about the constant head size, which is meant to be constant.
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
         torch.onnx.export(
             model.encoder,
             (features,),

@@ -37,6 +37,9 @@ class ServerConfig:
     max_audio_backlog_s: float = 120.0  # audio a session may queue ahead of inference
     max_batch_sessions: int = 128  # sessions per batched model call
     speech_queue_s: float = 2.0  # speech frames a session may queue before dropping the oldest
+    # Realtime speech pacing: frame n leaves at (first audio sample's capture time) + n / fps
+    # + the model's largest algorithmic latency + this margin for compute.
+    speech_pacing_margin_s: float = 0.06
 
     def __post_init__(self) -> None:
         if self.max_sessions < 1 or self.send_queue_frames < 1 or self.control_queue_messages < 1:

@@ -46,6 +46,7 @@ class Metrics:
     # (end to end), and minus the arrival of the last sample the frame needed (compute).
     speech_latency: Reservoir = field(default_factory=Reservoir)
     speech_compute_latency: Reservoir = field(default_factory=Reservoir)
+    speech_pacing_lateness: Reservoir = field(default_factory=Reservoir)  # realtime: departure - due
     speech_first_frame_latency: Reservoir = field(default_factory=lambda: Reservoir(4096))
     encoder_seconds: Reservoir = field(default_factory=Reservoir)  # one batched encoder call
     encoder_batch: Reservoir = field(default_factory=Reservoir)
@@ -75,6 +76,7 @@ class Metrics:
             ("speech_frame_latency_seconds", self.speech_latency),
             ("speech_frame_compute_latency_seconds", self.speech_compute_latency),
             ("speech_first_frame_latency_seconds", self.speech_first_frame_latency),
+            ("speech_pacing_lateness_seconds", self.speech_pacing_lateness),
             ("encoder_call_seconds", self.encoder_seconds),
             ("encoder_batch_sessions", self.encoder_batch),
             ("decoder_step_seconds", self.decoder_seconds),

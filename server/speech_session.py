@@ -1,8 +1,12 @@
 """One speech-driven session: client audio and words go to the inference scheduler,
 frames come back and go to the send queue. Per-session state only; the model is shared.
 
-Pacing: speech frames leave as soon as they are made (the audio's arrival paces them).
-``realtime`` drops the oldest queued frames for a slow reader, ``asap`` waits for it.
+Pacing. ``asap``: frames leave as soon as they are made, five at a time (one keyframe
+releases the frames up to it), and the writer waits for a slow reader. ``realtime``:
+frame n leaves at ``origin + n / fps + delay``, evenly spaced -- origin is when the
+first audio sample was captured (first chunk's arrival minus its length), delay the
+model's largest algorithmic latency plus ``speech_pacing_margin_s`` -- a frame made
+later than that leaves at once; the oldest queued frames drop for a slow reader.
 """
 
 from __future__ import annotations
@@ -68,6 +72,13 @@ class SpeechSession:
         self._end_time: float | None = None
         self._first_audio_time: float | None = None
         self._frames: deque[PipelineFrame] = deque()
+        model_rate = model.audio_config.sample_rate_hz
+        algorithmic_s = max(
+            samples_needed_for_frame(model, n, self.words_wait_s) / model_rate - n / self.fps
+            for n in range(1, 2 * model.keyframe_interval + 1)
+        )
+        self.pacing_delay_s = algorithmic_s + config.speech_pacing_margin_s
+        self._origin: float | None = None  # loop time of the first sample's capture
         self._frames_ready = asyncio.Event()
         self._ended = False
 
@@ -85,6 +96,7 @@ class SpeechSession:
             "gain": self.start.gain,
             "words_wait_s": self.words_wait_s,
             "algorithmic_latency_ms_max": round(1000 * algorithmic_s, 1),
+            "realtime_delay_ms": round(1000 * self.pacing_delay_s, 1),
         }
 
     # ------------------------------------------------------------ input (loop thread)
@@ -100,6 +112,7 @@ class SpeechSession:
             self._arrivals.append((self._samples_in, loop_time))
             if self._first_audio_time is None:
                 self._first_audio_time = loop_time
+                self._origin = loop_time - samples.size / self.start.sample_rate_hz
             self.scheduler.submit(self.work, "audio", samples, samples.size)
         elif isinstance(message, Words):
             self.scheduler.submit(self.work, "words", words_from_message(message.words))
@@ -144,7 +157,14 @@ class SpeechSession:
                     frame = self._frames.popleft()
                     message = self.framer.frame(frame.seq, frame.time_s, frame.translations, frame.rotations)
                     self.frames_made += 1
-                    if self.udp is not None and self.udp_framer is not None:
+                    if self.start.pacing == "realtime":
+                        assert self._origin is not None  # frames exist only after audio
+                        due = self._origin + self.pacing_delay_s + frame.seq / self.fps
+                        wait = due - asyncio.get_running_loop().time()
+                        if wait > 0:
+                            await asyncio.sleep(wait)
+                        self.metrics.speech_pacing_lateness.add(max(0.0, -wait))
+                    if self.udp is not None and self.udp_framer is not None:  # paced as the stream
                         self.udp.send(self.start.subject, self.udp_framer.livelink_records(frame.translations, frame.rotations))
                     if self.start.pacing == "realtime":
                         self.queue.offer_frame(message)

@@ -155,3 +155,17 @@ async def test_server_without_a_model_refuses_speech_clearly():
             assert error["code"] == "source_unavailable"
     finally:
         await server.stop()
+
+
+async def test_realtime_pacing_spaces_frames_evenly_and_asap_sends_keyframe_bursts(speech_server):
+    url = f"ws://127.0.0.1:{speech_server.ws_port}/"
+    pcm = _pcm(3.0, 5)
+    paced = await run_session(url, _start(pacing="realtime"), speech_inputs(pcm, 16000, WORDS, 20, realtime=True))
+    burst = await run_session(url, _start(pacing="asap"), speech_inputs(pcm, 16000, WORDS, 20, realtime=True))
+    assert len(paced.frames) == len(burst.frames) == 90
+    assert paced.frames == burst.frames  # pacing changes when frames leave, not what they hold
+    together = lambda result: float(np.mean(np.diff(result.arrivals_s) < 0.005))  # noqa: E731
+    assert together(burst) > 0.5  # 4 of every 5 frames come right after another
+    assert together(paced) < 0.2
+    assert paced.ready["model"]["realtime_delay_ms"] > paced.ready["model"]["algorithmic_latency_ms_max"]
+    assert speech_server.metrics.speech_pacing_lateness.count == 90

@@ -145,18 +145,20 @@ async def _start_server(model_dir: Path | None) -> tuple[asyncio.subprocess.Proc
 
 
 async def _speech_client(
-    url: str, pcm: bytes, rate: int, words: list[dict[str, Any]], chunk_ms: float, seed: int
-) -> tuple[int, int]:
+    url: str, pcm: bytes, rate: int, words: list[dict[str, Any]], chunk_ms: float, seed: int, pacing: str
+) -> tuple[int, int, list[float]]:
     """Streams at real time; counts frames without parsing them (a light client)."""
     import websockets
 
     async with websockets.connect(url, compression=None, max_queue=None) as ws:
         start = {"type": "start", "version": 1, "source": "speech", "speaker": seed % 8, "seed": seed, "sample_rate_hz": rate}
+        start["pacing"] = pacing
         await ws.send(json.dumps(start))
         ready = json.loads(await ws.recv())
         assert ready["type"] == "ready", ready
         frames = 0
         dropped = 0
+        arrivals: list[float] = []
         done = asyncio.Event()
 
         async def read() -> None:
@@ -164,6 +166,7 @@ async def _speech_client(
             async for message in ws:
                 if isinstance(message, str) and message.startswith('{"type":"frame"'):
                     frames += 1
+                    arrivals.append(time.monotonic())
                     continue
                 parsed = json.loads(message)
                 if parsed["type"] == "end":
@@ -189,7 +192,7 @@ async def _speech_client(
         await ws.send(json.dumps({"type": "end"}))
         await asyncio.wait_for(done.wait(), 60)
         await reader
-        return frames, dropped
+        return frames, dropped, arrivals
 
 
 def _metrics(port: int) -> dict[str, dict[str, float]]:
@@ -212,7 +215,9 @@ def _rss_kb(pid: int) -> int:
     return 0
 
 
-async def speech_row(count: int, seconds: float, chunk_ms: float, model_dir: Path | None, rate: int = 16000) -> dict[str, Any]:
+async def speech_row(
+    count: int, seconds: float, chunk_ms: float, model_dir: Path | None, rate: int = 16000, pacing: str = "asap"
+) -> dict[str, Any]:
     process, port = await _start_server(model_dir)
     try:
         url = f"ws://127.0.0.1:{port}/"
@@ -228,7 +233,9 @@ async def speech_row(count: int, seconds: float, chunk_ms: float, model_dir: Pat
 
         sampler = asyncio.ensure_future(sample())
         try:
-            results = await asyncio.gather(*(_speech_client(url, pcm, rate, words, chunk_ms, seed) for seed in range(count)))
+            results = await asyncio.gather(
+                *(_speech_client(url, pcm, rate, words, chunk_ms, seed, pacing) for seed in range(count))
+            )
         finally:
             sampler.cancel()
         metrics = await asyncio.to_thread(_metrics, port)
@@ -236,16 +243,20 @@ async def speech_row(count: int, seconds: float, chunk_ms: float, model_dir: Pat
         process.terminate()
         await process.wait()
     expected = int(len(pcm) // 2 * 30 // rate)
+    jitter = np.concatenate([np.abs(np.diff(a) - 1 / 30) for _, _, a in results if len(a) > 1])
     return {
+        "pacing": pacing,
+        "client_jitter_ms": _percentiles(list(jitter)),
         "sessions": count,
         "audio_s": seconds,
         "chunk_ms": chunk_ms,
         "sample_rate_hz": rate,
         "model": str(model_dir) if model_dir else "default",
-        "frames": sum(f for f, _ in results),
+        "frames": sum(f for f, _, _ in results),
         "expected_frames": count * expected,
-        "dropped": sum(d for _, d in results),
+        "dropped": sum(d for _, d, _ in results),
         "end_to_end_latency_ms": metrics.get("speech_frame_latency_seconds", {}),
+        "pacing_lateness_ms": metrics.get("speech_pacing_lateness_seconds", {}),
         "compute_latency_ms": metrics.get("speech_frame_compute_latency_seconds", {}),
         "first_frame_latency_ms": metrics.get("speech_first_frame_latency_seconds", {}),
         "decoder_step_ms": metrics.get("decoder_step_seconds", {}),

@@ -72,7 +72,8 @@ class OnnxGestureModel:
         self.audio_mean = np.asarray(norm["audio"]["mean"], np.float32)
         self.audio_std = np.asarray(norm["audio"]["std"], np.float32)
         self.start_pose = np.asarray(meta.get("start_pose", np.zeros(self.motion_dim)), np.float32)
-        self.input_noise = float(meta.get("training", {}).get("train_config", {}).get("input_noise", 0.0))
+        trained_noise = float(meta.get("training", {}).get("train_config", {}).get("input_noise", 0.0))
+        self.input_noise = float(meta.get("inference_noise", trained_noise))
         speakers = meta["speakers"]
         self.speaker_count = int(speakers["count"])
         self._style_mean = np.asarray(speakers["style_mean"], np.float32)

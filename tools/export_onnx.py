@@ -89,7 +89,13 @@ def start_pose(store_dir: Path) -> list[float]:
     return frames[int(np.argmin(np.linalg.norm(frames, axis=1)))].astype(float).tolist()
 
 
-def export(checkpoint: Path, out_dir: Path, model_version: str | None = None, store_dir: Path | None = None) -> Path:
+def export(
+    checkpoint: Path,
+    out_dir: Path,
+    model_version: str | None = None,
+    store_dir: Path | None = None,
+    inference_noise: float | None = None,
+) -> Path:
     import onnx
     import torch
     from torch import nn
@@ -109,6 +115,8 @@ def export(checkpoint: Path, out_dir: Path, model_version: str | None = None, st
         digest.update(tensor.detach().cpu().numpy().tobytes())
     meta["model_version"] = model_version or f"sha256:{digest.hexdigest()[:16]}"
     meta["start_pose"] = start_pose(store_dir) if store_dir is not None else [0.0] * config.motion_dim
+    # Noise on the fed-back pose at inference (default: the training's input noise).
+    meta["inference_noise"] = float(state["train_config"].get("input_noise", 0.0) if inference_noise is None else inference_noise)
 
     class Step(nn.Module):
         def __init__(self) -> None:
@@ -233,8 +241,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--store", type=Path, required=True, help="feature store for the parity inputs")
     parser.add_argument("--model-version", default=None)
     parser.add_argument("--min-keyframes", type=int, default=600)
+    parser.add_argument(
+        "--inference-noise", type=float, default=None,
+        help="noise on the fed-back pose in sessions (default: the training input noise); less is smoother, 0 can freeze",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    export(args.checkpoint, args.out, args.model_version, args.store)
+    export(args.checkpoint, args.out, args.model_version, args.store, args.inference_noise)
     report = parity(args.checkpoint, args.out, args.store, args.min_keyframes)
     (args.out / "parity.json").write_text(json.dumps(report, indent=2) + "\n")
     for key, value in report.items():

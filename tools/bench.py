@@ -32,13 +32,29 @@ def _rss_kb(pid: int) -> int:
     return 0
 
 
-async def _start_server() -> tuple[asyncio.subprocess.Process, int]:
+class PeakRss:
+    """The server process's resident memory idle (at creation) and at its peak while
+    ``sample()`` runs (cancel it to stop)."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.idle_kb = _rss_kb(pid)
+        self.peak_kb = 0
+
+    async def sample(self) -> None:
+        while True:
+            self.peak_kb = max(self.peak_kb, _rss_kb(self.pid))
+            await asyncio.sleep(0.25)
+
+
+async def start_server(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
+    """A fresh ``gesturestream serve`` (WebSocket on an ephemeral port) and its port."""
     process = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off", "--max-sessions", "1000",
-        "--log-level", "WARNING", stdout=asyncio.subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        "--log-level", "WARNING", *extra, stdout=asyncio.subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip
     assert process.stdout is not None
-    line = (await asyncio.wait_for(process.stdout.readline(), 30)).decode()
+    line = (await asyncio.wait_for(process.stdout.readline(), 60)).decode()
     port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
     return process, port
 
@@ -81,19 +97,11 @@ def _server_lateness(port: int) -> dict[str, float]:
 
 
 async def _sessions(count: int, seconds: float) -> dict[str, Any]:
-    process, port = await _start_server()
+    process, port = await start_server()
     try:
         url = f"ws://127.0.0.1:{port}/"
-        idle_kb = _rss_kb(process.pid)
-        peak_kb = 0
-
-        async def sample_memory() -> None:
-            nonlocal peak_kb
-            while True:
-                peak_kb = max(peak_kb, _rss_kb(process.pid))
-                await asyncio.sleep(0.25)
-
-        sampler = asyncio.ensure_future(sample_memory())
+        memory = PeakRss(process.pid)
+        sampler = asyncio.ensure_future(memory.sample())
         try:
             results = await asyncio.gather(*(_light_session(url, seconds) for _ in range(count)))
         finally:
@@ -113,9 +121,9 @@ async def _sessions(count: int, seconds: float) -> dict[str, Any]:
         | {"max": round(float(lateness_ms.max()), 2)},
         "start_to_ready_ms_p50": round(float(np.median([1000 * r for _, r, _, _ in results])), 2),
         "ready_to_first_frame_ms_p50": round(float(np.median([1000 * f for _, _, f, _ in results])), 2),
-        "server_rss_kb_idle": idle_kb,
-        "server_rss_kb_peak": peak_kb,
-        "server_kb_per_session": round((peak_kb - idle_kb) / count, 1),
+        "server_rss_kb_idle": memory.idle_kb,
+        "server_rss_kb_peak": memory.peak_kb,
+        "server_kb_per_session": round((memory.peak_kb - memory.idle_kb) / count, 1),
     }
 
 

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import sys
 import time
 import tracemalloc
 from pathlib import Path
@@ -132,18 +130,6 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
 # ------------------------------------------------------------ server (real sockets)
 
 
-async def _start_server(model_dir: Path | None) -> tuple[asyncio.subprocess.Process, int]:
-    extra = ["--model", str(model_dir)] if model_dir else []
-    process = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off", "--max-sessions", "1000",
-        "--log-level", "WARNING", *extra, stdout=asyncio.subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
-    assert process.stdout is not None
-    line = (await asyncio.wait_for(process.stdout.readline(), 60)).decode()
-    port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
-    return process, port
-
-
 async def _speech_client(
     url: str, pcm: bytes, rate: int, words: list[dict[str, Any]], chunk_ms: float, seed: int, pacing: str
 ) -> tuple[int, int, list[float]]:
@@ -208,30 +194,18 @@ def _metrics(port: int) -> dict[str, dict[str, float]]:
     return found
 
 
-def _rss_kb(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    return 0
-
-
 async def speech_row(
     count: int, seconds: float, chunk_ms: float, model_dir: Path | None, rate: int = 16000, pacing: str = "asap"
 ) -> dict[str, Any]:
-    process, port = await _start_server(model_dir)
+    from tools.bench import PeakRss, start_server
+
+    process, port = await start_server(*(["--model", str(model_dir)] if model_dir else []))
     try:
         url = f"ws://127.0.0.1:{port}/"
         pcm = (test_audio(seconds, rate) * 32767).astype("<i2").tobytes()
         words = test_words(seconds)
-        idle_kb, peak_kb = _rss_kb(process.pid), 0
-
-        async def sample() -> None:
-            nonlocal peak_kb
-            while True:
-                peak_kb = max(peak_kb, _rss_kb(process.pid))
-                await asyncio.sleep(0.25)
-
-        sampler = asyncio.ensure_future(sample())
+        memory = PeakRss(process.pid)
+        sampler = asyncio.ensure_future(memory.sample())
         try:
             results = await asyncio.gather(
                 *(_speech_client(url, pcm, rate, words, chunk_ms, seed, pacing) for seed in range(count))
@@ -261,6 +235,6 @@ async def speech_row(
         "first_frame_latency_ms": metrics.get("speech_first_frame_latency_seconds", {}),
         "decoder_step_ms": metrics.get("decoder_step_seconds", {}),
         "decoder_batch_sessions": {k: v / 1000 for k, v in metrics.get("decoder_batch_sessions", {}).items()},
-        "server_rss_kb_idle": idle_kb,
-        "server_kb_per_session": round((peak_kb - idle_kb) / count, 1),
+        "server_rss_kb_idle": memory.idle_kb,
+        "server_kb_per_session": round((memory.peak_kb - memory.idle_kb) / count, 1),
     }

@@ -248,15 +248,18 @@ class SpeechPipeline:
         needed = -(-max(self._total_frames - 1, 0) // self.model.keyframe_interval) + 1
         return self._keyframes >= needed
 
+    def _glide(self) -> float:
+        """How far the current speaker/gain change has come, 0 .. 1."""
+        return min(1.0, self._glide_step / self._glide_keyframes)
+
     def _current_style(self) -> Float32Array:
-        t = min(1.0, self._glide_step / self._glide_keyframes)
+        t = self._glide()
         return (self._style_from + t * (self._style_to - self._style_from)).astype(np.float32)
 
     def accept_decoded(self, pose: Float32Array, state: DecoderState) -> None:
         model = self.model
         self._style = self._current_style()
-        t = min(1.0, self._glide_step / self._glide_keyframes)
-        self._gain = self._gain_from + t * (self._gain_to - self._gain_from)
+        self._gain = self._gain_from + self._glide() * (self._gain_to - self._gain_from)
         self._glide_step += 1
         self._previous_pose = np.asarray(pose, np.float32)
         self._state = state
@@ -272,25 +275,22 @@ class SpeechPipeline:
         translations, rotations = model.layout.decode(motion)
         root = translations[0, model.layout.translation_joint]
         key = Keyframe(root, rotations[0])
-        roots, frame_rotations = self._interpolator.push(key)
-        base = translations[0]
-        for index in range(roots.shape[0]):
-            local = base.copy()
-            local[model.layout.translation_joint] = roots[index]
-            self._emit(local, frame_rotations[index])
+        self._emit(translations[0], *self._interpolator.push(key))
         if self._keyframes_needed_reached() and self._total_frames is not None:
-            roots, frame_rotations = self._interpolator.finish(self._total_frames)
-            for index in range(roots.shape[0]):
-                local = base.copy()
-                local[model.layout.translation_joint] = roots[index]
-                self._emit(local, frame_rotations[index])
+            self._emit(translations[0], *self._interpolator.finish(self._total_frames))
 
-    def _emit(self, translations: NDArray[np.float64], rotations: NDArray[np.float64]) -> None:
-        if self._total_frames is not None and self._frames_out >= self._total_frames:
-            return
-        seq = self._frames_out
-        self._frames.append(PipelineFrame(seq, seq / self.fps, translations, rotations))
-        self._frames_out += 1
+    def _emit(self, base: NDArray[np.float64], roots: NDArray[np.float64], rotations: NDArray[np.float64]) -> None:
+        """Frames from interpolated roots (n, 3) and rotations (n, J, 4); every other
+        joint's translation is ``base``'s. Nothing past the session's last frame."""
+        joint = self.model.layout.translation_joint
+        for root, frame_rotations in zip(roots, rotations, strict=True):
+            if self._total_frames is not None and self._frames_out >= self._total_frames:
+                return
+            translations = base.copy()
+            translations[joint] = root
+            seq = self._frames_out
+            self._frames.append(PipelineFrame(seq, seq / self.fps, translations, frame_rotations))
+            self._frames_out += 1
 
     # ------------------------------------------------------------ output
 
@@ -340,6 +340,6 @@ def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: 
     config = model.audio_config
     last_audio_frame = settled_needed * model.audio_frames_per_motion_frame - 1
     centre = int(np.round((last_audio_frame + 0.5) * config.sample_rate_hz / config.frame_rate_hz))
-    words_samples = int(np.ceil(max(0.0, words_wait_s - 0.0) * config.sample_rate_hz))
+    words_samples = int(np.ceil(max(0.0, words_wait_s) * config.sample_rate_hz))
     by_words = int(np.ceil(settled_needed * config.sample_rate_hz / model.fps)) + words_samples
     return max(centre + config.reach, by_words)

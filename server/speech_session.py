@@ -73,18 +73,18 @@ class SpeechSession:
         self._first_audio_time: float | None = None
         self._frames: deque[PipelineFrame] = deque()
         model_rate = model.audio_config.sample_rate_hz
-        algorithmic_s = max(
+        # The largest wait any frame has for its audio (the pattern repeats every keyframe).
+        self.algorithmic_latency_s = max(
             samples_needed_for_frame(model, n, self.words_wait_s) / model_rate - n / self.fps
             for n in range(1, 2 * model.keyframe_interval + 1)
         )
-        self.pacing_delay_s = algorithmic_s + config.speech_pacing_margin_s
+        self.pacing_delay_s = self.algorithmic_latency_s + config.speech_pacing_margin_s
         self._origin: float | None = None  # loop time of the first sample's capture
         self._frames_ready = asyncio.Event()
         self._ended = False
 
     def model_description(self) -> dict[str, object]:
         model = self.scheduler.model
-        algorithmic_s = samples_needed_for_frame(model, 1, self.words_wait_s) / model.audio_config.sample_rate_hz - 1 / self.fps
         return {
             "version": model.version,
             "lookahead_ms": round(1000 * model.lookahead_frames / self.fps, 3),
@@ -95,7 +95,7 @@ class SpeechSession:
             "seed": self.start.seed,
             "gain": self.start.gain,
             "words_wait_s": self.words_wait_s,
-            "algorithmic_latency_ms_max": round(1000 * algorithmic_s, 1),
+            "algorithmic_latency_ms_max": round(1000 * self.algorithmic_latency_s, 1),
             "realtime_delay_ms": round(1000 * self.pacing_delay_s, 1),
         }
 

@@ -161,7 +161,9 @@ def yin(frames: Float32Array, config: AudioFeatureConfig) -> tuple[NDArray[np.fl
     span = window - tau_max  # integration length
     if batch == 0:
         return np.zeros(0), np.zeros(0)
-    size = 1 << int(np.ceil(np.log2(window + span)))
+    # Circular correlation of size >= window is exact for lags 0..tau_max: the head is
+    # zero past ``span`` and ``span - 1 + tau_max < window``, so no product wraps around.
+    size = 1 << int(np.ceil(np.log2(window)))
     spectrum = np.fft.rfft(x, size, axis=1)
     head = np.fft.rfft(x[:, :span], size, axis=1)
     correlation = np.fft.irfft(spectrum * np.conj(head), size, axis=1)[:, : tau_max + 1]

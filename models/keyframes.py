@@ -11,6 +11,7 @@ a session always yields exactly ``total`` frames whatever the number of keyframe
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,22 +39,7 @@ class KeyframeInterpolator:
 
     def push(self, key: Keyframe) -> tuple[FloatArray, FloatArray]:
         """Frames ``(previous key, this key]``: root (n, 3) and rotations (n, J, 4)."""
-        previous, self._previous = self._previous, key
-        if previous is None:
-            self._frames_out += 1
-            return key.root_translation[None].copy(), key.rotations[None].copy()
-        t = np.arange(1, self.interval + 1) / self.interval
-        root = previous.root_translation[None] + t[:, None] * (key.root_translation - previous.root_translation)[None]
-        joints = key.rotations.shape[0]
-        rotations = slerp(
-            np.broadcast_to(previous.rotations, (self.interval, joints, 4)),
-            np.broadcast_to(key.rotations, (self.interval, joints, 4)),
-            np.repeat(t[:, None], joints, axis=1),
-        )
-        # The keyframe's own frame is the keyframe exactly (Slerp at t = 1 may give -q).
-        root[-1], rotations[-1] = key.root_translation, key.rotations
-        self._frames_out += self.interval
-        return root, rotations
+        return push_keyframes([self], [key])[0]
 
     def finish(self, total_frames: int) -> tuple[FloatArray, FloatArray]:
         """The frames from the last keyframe to ``total_frames``, holding it."""
@@ -66,3 +52,37 @@ class KeyframeInterpolator:
             np.broadcast_to(self._previous.root_translation, (count, 3)).copy(),
             np.broadcast_to(self._previous.rotations, (count, joints, 4)).copy(),
         )
+
+
+def push_keyframes(
+    interpolators: Sequence[KeyframeInterpolator], keys: Sequence[Keyframe]
+) -> list[tuple[FloatArray, FloatArray]]:
+    """``push`` for several interpolators at once (one per session, same interval and
+    joints): one vectorised Slerp for all of them, because per-call numpy overhead, not
+    arithmetic, is the cost at one session. Each result equals its own ``push``. All
+    results are computed before any interpolator changes: an error changes nothing."""
+    results: list[tuple[FloatArray, FloatArray]] = []
+    moving = [(i, it._previous, k) for i, (it, k) in enumerate(zip(interpolators, keys, strict=True)) if it._previous is not None]
+    for key in keys:
+        results.append((key.root_translation[None].copy(), key.rotations[None].copy()))
+    if moving:
+        interval = interpolators[moving[0][0]].interval
+        joints = keys[moving[0][0]].rotations.shape[0]
+        t = np.arange(1, interval + 1) / interval
+        previous_roots = np.stack([p.root_translation for _, p, _ in moving])[:, None]
+        key_roots = np.stack([k.root_translation for _, _, k in moving])[:, None]
+        roots = previous_roots + t[None, :, None] * (key_roots - previous_roots)
+        shape = (len(moving), interval, joints, 4)
+        rotations = slerp(
+            np.broadcast_to(np.stack([p.rotations for _, p, _ in moving])[:, None], shape),
+            np.broadcast_to(np.stack([k.rotations for _, _, k in moving])[:, None], shape),
+            np.broadcast_to(t[None, :, None], shape[:3]),
+        )
+        for row, (index, _, key) in enumerate(moving):
+            # The keyframe's own frame is the keyframe exactly (Slerp at t = 1 may give -q).
+            roots[row, -1], rotations[row, -1] = key.root_translation, key.rotations
+            results[index] = (roots[row], rotations[row])
+    for interpolator, key, (root, _) in zip(interpolators, keys, results, strict=True):
+        interpolator._previous = key
+        interpolator._frames_out += len(root)
+    return results

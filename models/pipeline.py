@@ -24,14 +24,14 @@ does both for one session alone.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from models.audio_features import AudioFeatureExtractor, StreamingResampler
-from models.keyframes import Keyframe, KeyframeInterpolator
+from models.keyframes import Keyframe, KeyframeInterpolator, push_keyframes
 from models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
 from models.word_vectors import WordVectors
 from models.words import TimedWord, WordTimeline, frame_word_indices
@@ -257,9 +257,17 @@ class SpeechPipeline:
         return (self._style_from + t * (self._style_to - self._style_from)).astype(np.float32)
 
     def accept_decoded(self, pose: Float32Array, state: DecoderState) -> None:
+        accept_decoded_batch([self], np.asarray(pose)[None], [state])
+
+    def _next_gain(self) -> float:
+        """The gain the next keyframe gets (the glide's next point)."""
+        return self._gain_from + self._glide() * (self._gain_to - self._gain_from)
+
+    def _advance(self, pose: Float32Array, state: DecoderState) -> None:
+        """One keyframe's bookkeeping."""
         model = self.model
         self._style = self._current_style()
-        self._gain = self._gain_from + self._glide() * (self._gain_to - self._gain_from)
+        self._gain = self._next_gain()
         self._glide_step += 1
         self._previous_pose = np.asarray(pose, np.float32)
         self._state = state
@@ -269,15 +277,6 @@ class SpeechPipeline:
         drop = max(0, next_first - self._encoded_start)
         self._encoded = self._encoded[drop:]
         self._encoded_start += drop
-        motion = model.denormalise_motion(self._previous_pose[None])
-        if self._gain != 1.0:  # scale the pose's departure from the corpus's mean pose
-            motion = model.motion_mean + self._gain * (motion - model.motion_mean)
-        translations, rotations = model.layout.decode(motion)
-        root = translations[0, model.layout.translation_joint]
-        key = Keyframe(root, rotations[0])
-        self._emit(translations[0], *self._interpolator.push(key))
-        if self._keyframes_needed_reached() and self._total_frames is not None:
-            self._emit(translations[0], *self._interpolator.finish(self._total_frames))
 
     def _emit(self, base: NDArray[np.float64], roots: NDArray[np.float64], rotations: NDArray[np.float64]) -> None:
         """Frames from interpolated roots (n, 3) and rotations (n, J, 4); every other
@@ -326,6 +325,34 @@ class SpeechPipeline:
                 return
             poses, (state,) = self.model.decode_steps(step.previous_pose[None], step.style[None], step.memory[None], [step.state])
             self.accept_decoded(poses[0], state)
+
+
+def accept_decoded_batch(pipelines: Sequence[SpeechPipeline], poses: Float32Array, states: Sequence[DecoderState]) -> None:
+    """``accept_decoded`` for several sessions of one model: poses (B, D) are denormalised,
+    turned into rotations and Slerped as one batch (per-call numpy overhead, not
+    arithmetic, dominated at one session). Every session gets the numbers it would get
+    alone: all of it is row-wise."""
+    if not pipelines:
+        return
+    model = pipelines[0].model
+    # Everything that can fail runs before any pipeline changes (the scheduler then
+    # retries one session at a time to find the one at fault).
+    gains = np.array([p._next_gain() for p in pipelines])
+    motion = model.denormalise_motion(np.asarray(poses, np.float32))
+    scaled = gains != 1.0
+    if scaled.any():  # scale the pose's departure from the corpus's mean pose
+        motion[scaled] = model.motion_mean + gains[scaled, None].astype(np.float32) * (motion[scaled] - model.motion_mean)
+    translations, rotations = model.layout.decode(motion)
+    root_joint = model.layout.translation_joint
+    keys = [Keyframe(translations[b, root_joint], rotations[b]) for b in range(len(pipelines))]
+    interpolated = push_keyframes([p._interpolator for p in pipelines], keys)
+    for pipeline, pose, state, base, (roots, frame_rotations) in zip(
+        pipelines, poses, states, translations, interpolated, strict=True
+    ):
+        pipeline._advance(pose, state)
+        pipeline._emit(base, roots, frame_rotations)
+        if pipeline._keyframes_needed_reached() and pipeline._total_frames is not None:
+            pipeline._emit(base, *pipeline._interpolator.finish(pipeline._total_frames))
 
 
 def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: float = 0.0) -> int:

@@ -29,8 +29,12 @@ def livelink_records(
     names: tuple[str, ...], parents: tuple[int, ...], locations: NDArray[np.float64], rotations: NDArray[np.float64]
 ) -> list[dict[str, Any]]:
     """``rotations``: (J, 4) quaternions in wire order, or (J, 3) Euler degrees."""
-    location_lists = _rounded(locations)
-    rotation_lists = _rounded(rotations)
+    return _records(names, parents, _rounded(locations), _rounded(rotations))
+
+
+def _records(
+    names: tuple[str, ...], parents: tuple[int, ...], location_lists: list[Any], rotation_lists: list[Any]
+) -> list[dict[str, Any]]:
     return [
         {"Name": name, "Parent": parent, "Location": location, "Rotation": rotation, "Scale": [1.0, 1.0, 1.0]}
         for name, parent, location, rotation in zip(names, parents, location_lists, rotation_lists, strict=False)
@@ -41,6 +45,17 @@ def livelink_body(
     names: tuple[str, ...], parents: tuple[int, ...], locations: NDArray[np.float64], rotations: NDArray[np.float64]
 ) -> dict[str, Any]:
     return {"joints": livelink_records(names, parents, locations, rotations)}
+
+
+def livelink_bodies(
+    names: tuple[str, ...], parents: tuple[int, ...], locations: NDArray[np.float64], rotations: NDArray[np.float64]
+) -> list[dict[str, Any]]:
+    """``livelink_body`` for n frames at once: (n, J, 3) and (n, J, 4 or 3), rounded in
+    one numpy call."""
+    return [
+        {"joints": _records(names, parents, location_lists, rotation_lists)}
+        for location_lists, rotation_lists in zip(_rounded(locations), _rounded(rotations), strict=True)
+    ]
 
 
 def arrays_body(locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> dict[str, Any]:

@@ -10,7 +10,7 @@ import numpy as np
 from models.conventions import CONVENTIONS
 from models.rotations import FloatArray, quat_to_euler, to_wxyz
 from models.skeleton import Skeleton
-from protocol.formats import arrays_body, livelink_body, livelink_records
+from protocol.formats import arrays_body, livelink_bodies, livelink_records
 from protocol.messages import FrameMessage
 
 DEFAULT_EULER_ORDER = "XYZ"  # for joints that have no rotation channels
@@ -39,24 +39,36 @@ class Framer:
         return {**self.convention.describe(), "rotation_order": self.rotation_order, "euler": euler}
 
     def _wire_rotations(self, rotations: FloatArray) -> FloatArray:
+        """(..., J, 4) xyzw in the session's conventions -> the wire's rotations."""
         if self.frame_format == "livelink-euler":
-            euler_deg = np.empty((rotations.shape[0], 3))
+            euler_deg = np.empty((*rotations.shape[:-1], 3))
             for order, joints in self._joints_by_order.items():
-                angles = np.degrees(quat_to_euler(rotations[joints], order))
+                angles = np.degrees(quat_to_euler(rotations[..., joints, :], order))
                 # Stored as [θx, θy, θz] whatever the order they are applied in.
                 for position, axis in enumerate(order):
-                    euler_deg[joints, "XYZ".index(axis)] = angles[:, position]
+                    euler_deg[..., joints, "XYZ".index(axis)] = angles[..., position]
             return euler_deg
         return to_wxyz(rotations) if self.rotation_order == "wxyz" else rotations
 
     def frame(self, seq: int, time_s: float, translations: FloatArray, rotations: FloatArray) -> FrameMessage:
+        return self.frames([seq], [time_s], np.asarray(translations)[None], np.asarray(rotations)[None])[0]
+
+    def frames(
+        self, seqs: list[int], times_s: list[float], translations: FloatArray, rotations: FloatArray
+    ) -> list[FrameMessage]:
+        """Several frames, (n, J, 3) and (n, J, 4), converted in one go (numpy per-call
+        overhead dominated one frame at a time); each equals its own ``frame``."""
         locations = self.convention.convert_locations(translations)
         wire_rotations = self._wire_rotations(self.convention.convert_rotations(rotations))
         if self.frame_format == "arrays":
-            body = arrays_body(locations, wire_rotations)
+            bodies = [arrays_body(loc, rot) for loc, rot in zip(locations, wire_rotations, strict=True)]
         else:
-            body = livelink_body(self.skeleton.names, self.skeleton.parents, locations, wire_rotations)
-        return FrameMessage(seq=seq, time_s=round(time_s, 6), body=body)
+            names, parents = self.skeleton.names, self.skeleton.parents
+            bodies = livelink_bodies(names, parents, locations, wire_rotations)
+        return [
+            FrameMessage(seq=seq, time_s=round(time_s, 6), body=body)
+            for seq, time_s, body in zip(seqs, times_s, bodies, strict=True)
+        ]
 
     def livelink_records(self, translations: FloatArray, rotations: FloatArray) -> list[dict[str, Any]]:
         locations = self.convention.convert_locations(translations)

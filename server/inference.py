@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from models.onnx_model import OnnxGestureModel
-from models.pipeline import PipelineFrame, SpeechPipeline
+from models.pipeline import PipelineFrame, SpeechPipeline, accept_decoded_batch
 from models.words import TimedWord
 
 log = logging.getLogger(__name__)
@@ -166,11 +166,14 @@ class InferenceScheduler:
             )
             self.metrics.decoder_seconds.add(time.perf_counter() - began)
             self.metrics.decoder_batch.add(len(step_batch))
-            for (session_id, work, _), pose, state in zip(step_batch, poses, states, strict=True):
-                try:
-                    work.pipeline.accept_decoded(pose, state)
-                except Exception as error:
-                    self._fail(session_id, work, error)
+            try:
+                accept_decoded_batch([w.pipeline for _, w, _ in step_batch], poses, states)
+            except Exception:  # nothing was applied: one at a time finds the session at fault
+                for (session_id, work, _), pose, state in zip(step_batch, poses, states, strict=True):
+                    try:
+                        work.pipeline.accept_decoded(pose, state)
+                    except Exception as error:
+                        self._fail(session_id, work, error)
             did_work = True
         with self._lock:
             live = set(self._work)

@@ -154,25 +154,36 @@ class SpeechSession:
                 if self.work.failed is not None:
                     raise RuntimeError(f"pipeline failed: {self.work.failed!r}")
                 while self._frames:
-                    frame = self._frames.popleft()
-                    message = self.framer.frame(frame.seq, frame.time_s, frame.translations, frame.rotations)
-                    self.frames_made += 1
-                    if self.start.pacing == "realtime":
-                        assert self._origin is not None  # frames exist only after audio
-                        due = self._origin + self.pacing_delay_s + frame.seq / self.fps
-                        wait = due - asyncio.get_running_loop().time()
-                        if wait > 0:
-                            await asyncio.sleep(wait)
-                        self.metrics.speech_pacing_lateness.add(max(0.0, -wait))
-                    if self.udp is not None and self.udp_framer is not None:  # paced as the stream
-                        self.udp.send(self.start.subject, self.udp_framer.livelink_records(frame.translations, frame.rotations))
-                    if self.start.pacing == "realtime":
-                        self.queue.offer_frame(message)
-                    else:
-                        await self.queue.put_frame(message)
+                    ready = list(self._frames)
+                    self._frames.clear()
+                    messages = self.framer.frames(
+                        [f.seq for f in ready],
+                        [f.time_s for f in ready],
+                        np.stack([f.translations for f in ready]),
+                        np.stack([f.rotations for f in ready]),
+                    )
+                    for frame, message in zip(ready, messages, strict=True):
+                        await self._send(frame, message)
             self.queue.put_final(self.end_message("client_end"))
         finally:
             self.scheduler.unregister(self.session_id)
+
+    async def _send(self, frame: PipelineFrame, message: FrameMessage) -> None:
+        """One frame out: paced (realtime), to the UDP target, to the send queue."""
+        self.frames_made += 1
+        if self.start.pacing == "realtime":
+            assert self._origin is not None  # frames exist only after audio
+            due = self._origin + self.pacing_delay_s + frame.seq / self.fps
+            wait = due - asyncio.get_running_loop().time()
+            if wait > 0:
+                await asyncio.sleep(wait)
+            self.metrics.speech_pacing_lateness.add(max(0.0, -wait))
+        if self.udp is not None and self.udp_framer is not None:  # paced as the stream
+            self.udp.send(self.start.subject, self.udp_framer.livelink_records(frame.translations, frame.rotations))
+        if self.start.pacing == "realtime":
+            self.queue.offer_frame(message)
+        else:
+            await self.queue.put_frame(message)
 
     def _arrival_of(self, sample: int, consume: bool) -> float | None:
         """Loop time at which input sample index ``sample`` had arrived."""

@@ -38,3 +38,19 @@ def test_axes_units_and_handedness():
     assert np.linalg.det(CONVENTIONS["unity"].basis) == -1
     assert CONVENTIONS["unreal"].describe() == {"coordinates": "unreal", "units": "cm", "up_axis": "Z", "handedness": "left"}
     assert CONVENTIONS["unity"].describe()["units"] == "m"
+
+
+@pytest.mark.parametrize("frame_format", ["livelink", "livelink-euler", "arrays"])
+@pytest.mark.parametrize("coordinates", ["authored", "unreal", "unity"])
+def test_frames_made_together_equal_frames_made_one_at_a_time(frame_format, coordinates, bandai_clip):
+    """Sessions frame a keyframe's worth of poses in one call; the bytes must not change."""
+    from protocol.codec import encode_json
+    from server.framer import Framer
+
+    motion = read_bvh(bandai_clip)
+    translations, rotations = motion.local_translations()[:7], motion.local_rotations()[:7]
+    framer = Framer(motion.skeleton, frame_format, "wxyz", coordinates)
+    together = framer.frames(list(range(7)), [n / 30 for n in range(7)], translations, rotations)
+    for n, message in enumerate(together):
+        alone = framer.frame(n, n / 30, translations[n], rotations[n])
+        assert encode_json(message.to_wire()) == encode_json(alone.to_wire())

@@ -65,6 +65,7 @@ class TrainConfig:
     quality_weight: float = 0.05  # gamma
     sync_weight: float = 0.1  # lambda
     velocity_weight: float = 1.0  # keyframe-to-keyframe velocity reconstruction
+    acceleration_weight: float = 0.0  # keyframe second differences: penalises keyframe-rate jitter
     adversarial_from: float = 0.2  # fraction of generator steps before the GAN terms start
     sampling_probability: float = 0.5  # scheduled sampling: chance a token sees the model's own pose
     input_noise: float = 0.1  # Gaussian noise (normalised units) on the poses fed back in pass 2

@@ -57,6 +57,10 @@ def _keyframes(motion: Tensor, config: ModelConfig, count: int) -> Tensor:
     return motion[:, : (count - 1) * config.keyframe_interval + 1 : config.keyframe_interval]
 
 
+def _second_difference(keyframes: Tensor) -> Tensor:
+    return keyframes[:, 2:] - 2 * keyframes[:, 1:-1] + keyframes[:, :-2]
+
+
 def _previous(keyframes: Tensor) -> Tensor:
     return torch.cat([torch.zeros_like(keyframes[:, :1]), keyframes[:, :-1]], dim=1)
 
@@ -143,6 +147,14 @@ class Trainer:
         for name in ("model", "quality", "semantic", "opt_model", "opt_quality", "opt_semantic"):
             getattr(self, name).load_state_dict(state[name])
         self.step, self.best_error = int(state["step"]), float(state["best_error"])
+        # The run's config governs: a resumed run may go on at another learning rate.
+        for optimizer, rate in (
+            (self.opt_model, self.config.learning_rate),
+            (self.opt_quality, self.config.learning_rate),
+            (self.opt_semantic, self.config.semantic_learning_rate),
+        ):
+            for group in optimizer.param_groups:
+                group["lr"] = rate
         self.rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"])
         return True
@@ -205,11 +217,17 @@ class Trainer:
         predicted, mean, log_var = self.wrapped_model(batch["features"], batch["speaker"], noise, _previous(mixed))
         reconstruction = F.mse_loss(predicted, target)
         velocity = F.mse_loss(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1])
+        acceleration = F.mse_loss(_second_difference(predicted), _second_difference(target))
         kl = kl_to_standard_normal(mean, log_var)
         fake, real = predicted, target
         adversarial = generator_step >= c.adversarial_from * generator_steps
-        loss = reconstruction + c.velocity_weight * velocity + c.kl_weight * kl
-        record: dict[str, float] = {"reconstruction": float(reconstruction), "velocity": float(velocity), "kl": float(kl)}
+        loss = reconstruction + c.velocity_weight * velocity + c.acceleration_weight * acceleration + c.kl_weight * kl
+        record: dict[str, float] = {
+            "reconstruction": float(reconstruction),
+            "velocity": float(velocity),
+            "acceleration": float(acceleration),
+            "kl": float(kl),
+        }
         if adversarial:
             quality_logit = self.quality(fake)
             quality_loss = F.binary_cross_entropy_with_logits(quality_logit, torch.ones_like(quality_logit))

@@ -6,7 +6,9 @@ pipeline: it drains the inboxes (feature extraction included), then repeats pass
 until no session has work: a pass stacks one encoder block from each session that has
 one into one onnxruntime call, then one decoder step from each session that can step
 into one call (at most ``max_batch`` sessions per call; the rest wait for the next pass,
-oldest first). Frames go to the session's outbox and the loop is told with
+oldest first). A pass visits only the sessions with input or work left, and turns a
+decoder batch's poses into frames in one vectorised call (``accept_decoded_batch``).
+Frames go to the session's outbox and the loop is told with
 ``call_soon_threadsafe``. Only the worker touches a pipeline after registration.
 
 A session that ends is unregistered; a pass already holding it finishes that call and
@@ -42,6 +44,9 @@ class SpeechWork:
     inbox: deque[tuple[str, Any, int]] = field(default_factory=deque)  # (kind, payload, samples)
     queued_samples: int = 0  # input samples in the inbox, not yet in the pipeline
     failed: BaseException | None = None
+    # Work appears only with new input or after work done: a pass visits a session
+    # only then (100 idle visits per pass cost more than the work itself).
+    may_have_work: bool = True
 
 
 class InferenceScheduler:
@@ -130,7 +135,7 @@ class InferenceScheduler:
 
     def _pass(self) -> bool:
         with self._lock:
-            sessions = list(self._work.items())
+            sessions = [(i, w) for i, w in self._work.items() if w.inbox or w.may_have_work]
         model = self.model
         for session_id, work in sessions:
             try:
@@ -175,9 +180,11 @@ class InferenceScheduler:
                     except Exception as error:
                         self._fail(session_id, work, error)
             did_work = True
+        busy = {id(w) for _, w, _ in blocks} | {id(w) for _, w, _ in steps}
         with self._lock:
             live = set(self._work)
         for session_id, work in sessions:
+            work.may_have_work = id(work) in busy
             if session_id in live:
                 self._deliver(work)
         return did_work

@@ -37,9 +37,26 @@ class KeyframeInterpolator:
     def frames_out(self) -> int:
         return self._frames_out
 
+    @property
+    def previous(self) -> Keyframe | None:
+        return self._previous
+
     def push(self, key: Keyframe) -> tuple[FloatArray, FloatArray]:
         """Frames ``(previous key, this key]``: root (n, 3) and rotations (n, J, 4)."""
-        return push_keyframes([self], [key])[0]
+        return self.push_many([key])[0]
+
+    def push_many(self, keys: Sequence[Keyframe]) -> list[tuple[FloatArray, FloatArray]]:
+        """``push`` for each of ``keys`` in order, in one vectorised Slerp."""
+        results = interpolate_keyframes([self._previous, *keys[:-1]], keys, self.interval)
+        if keys:
+            self.advance(keys[-1], sum(len(root) for root, _ in results))
+        return results
+
+    def advance(self, key: Keyframe, frames: int) -> None:
+        """Account for keyframes framed outside (``interpolate_keyframes`` from this
+        interpolator's previous key): ``key`` is now the last, ``frames`` were made."""
+        self._previous = key
+        self._frames_out += frames
 
     def finish(self, total_frames: int) -> tuple[FloatArray, FloatArray]:
         """The frames from the last keyframe to ``total_frames``, holding it."""
@@ -54,35 +71,30 @@ class KeyframeInterpolator:
         )
 
 
-def push_keyframes(
-    interpolators: Sequence[KeyframeInterpolator], keys: Sequence[Keyframe]
+def interpolate_keyframes(
+    previous: Sequence[Keyframe | None], keys: Sequence[Keyframe], interval: int
 ) -> list[tuple[FloatArray, FloatArray]]:
-    """``push`` for several interpolators at once (one per session, same interval and
-    joints): one vectorised Slerp for all of them, because per-call numpy overhead, not
-    arithmetic, is the cost at one session. Each result equals its own ``push``. All
-    results are computed before any interpolator changes: an error changes nothing."""
-    results: list[tuple[FloatArray, FloatArray]] = []
-    moving = [(i, it._previous, k) for i, (it, k) in enumerate(zip(interpolators, keys, strict=True)) if it._previous is not None]
-    for key in keys:
-        results.append((key.root_translation[None].copy(), key.rotations[None].copy()))
-    if moving:
-        interval = interpolators[moving[0][0]].interval
-        joints = keys[moving[0][0]].rotations.shape[0]
-        t = np.arange(1, interval + 1) / interval
-        previous_roots = np.stack([p.root_translation for _, p, _ in moving])[:, None]
-        key_roots = np.stack([k.root_translation for _, _, k in moving])[:, None]
-        roots = previous_roots + t[None, :, None] * (key_roots - previous_roots)
-        shape = (len(moving), interval, joints, 4)
-        rotations = slerp(
-            np.broadcast_to(np.stack([p.rotations for _, p, _ in moving])[:, None], shape),
-            np.broadcast_to(np.stack([k.rotations for _, _, k in moving])[:, None], shape),
-            np.broadcast_to(t[None, :, None], shape[:3]),
-        )
-        for row, (index, _, key) in enumerate(moving):
-            # The keyframe's own frame is the keyframe exactly (Slerp at t = 1 may give -q).
-            roots[row, -1], rotations[row, -1] = key.root_translation, key.rotations
-            results[index] = (roots[row], rotations[row])
-    for interpolator, key, (root, _) in zip(interpolators, keys, results, strict=True):
-        interpolator._previous = key
-        interpolator._frames_out += len(root)
+    """For each pair, the frames ``(previous, key]`` (the key alone where previous is
+    None): one vectorised Slerp over all pairs, however many sessions and keyframes they
+    come from (per-call numpy overhead, not arithmetic, is the cost of one pair). Every
+    pair's result is the same as alone: all of it is row-wise."""
+    results = [(key.root_translation[None].copy(), key.rotations[None].copy()) for key in keys]
+    moving = [(i, p, k) for i, (p, k) in enumerate(zip(previous, keys, strict=True)) if p is not None]
+    if not moving:
+        return results
+    joints = moving[0][2].rotations.shape[0]
+    t = np.arange(1, interval + 1) / interval
+    previous_roots = np.stack([p.root_translation for _, p, _ in moving])[:, None]
+    key_roots = np.stack([k.root_translation for _, _, k in moving])[:, None]
+    roots = previous_roots + t[None, :, None] * (key_roots - previous_roots)
+    shape = (len(moving), interval, joints, 4)
+    rotations = slerp(
+        np.broadcast_to(np.stack([p.rotations for _, p, _ in moving])[:, None], shape),
+        np.broadcast_to(np.stack([k.rotations for _, _, k in moving])[:, None], shape),
+        np.broadcast_to(t[None, :, None], shape[:3]),
+    )
+    for row, (index, _, key) in enumerate(moving):
+        # The keyframe's own frame is the keyframe exactly (Slerp at t = 1 may give -q).
+        roots[row, -1], rotations[row, -1] = key.root_translation, key.rotations
+        results[index] = (roots[row], rotations[row])
     return results

@@ -17,7 +17,7 @@ frames, frame n stamped ``n / fps`` seconds of session audio.
 Speaker style and motion gain may change mid-session: both glide to their new value
 over ``STYLE_GLIDE_S``, so the change never pops.
 
-The work is split so a scheduler can batch it across sessions: ``encoder_block()`` /
+The work is split so a scheduler can batch it across sessions: ``encoder_blocks()`` /
 ``accept_encoded()`` and ``decoder_input()`` / ``accept_decoded()``; ``run_until_blocked``
 does both for one session alone.
 """
@@ -31,13 +31,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.audio_features import AudioFeatureExtractor, StreamingResampler
-from models.keyframes import Keyframe, KeyframeInterpolator, push_keyframes
+from models.keyframes import Keyframe, KeyframeInterpolator, interpolate_keyframes
 from models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
 from models.word_vectors import WordVectors
 from models.words import TimedWord, WordTimeline, frame_word_indices
 
 STYLE_GLIDE_S = 0.5
 MAX_GAIN = 3.0
+MAX_ENCODER_BLOCKS = 64  # per session per call: bounds one call's memory after a long upload
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,8 @@ class SpeechPipeline:
         self._previous_pose = model.start_pose.copy()  # see tools/export_onnx.start_pose
         self._keyframes = 0
         self._interpolator = KeyframeInterpolator(model.keyframe_interval)
+        self._pending_keyframes: list[tuple[Float32Array, float]] = []  # (pose, gain), not yet framed
+        self._last_base = np.zeros((model.layout.skeleton.joint_count, 3))  # last keyframe's translations
         self._frames: list[PipelineFrame] = []
         self._frames_out = 0
         self._finished = False
@@ -215,20 +218,24 @@ class SpeechPipeline:
 
     # ------------------------------------------------------------ model work
 
-    def encoder_block(self) -> Float32Array | None:
-        """The next fixed-size encoder input (context + interval, in), or None."""
+    def encoder_blocks(self, limit: int = MAX_ENCODER_BLOCKS) -> Float32Array | None:
+        """Every fixed-size encoder input ready now (at most ``limit``), stacked
+        ``(n, context + interval, in)``; None when there is none. Blocks run batched:
+        one onnxruntime call for all of them (the per-call cost dominated)."""
         self._settle()
-        block = self.model.keyframe_interval
-        if len(self._encoder_inputs) < self.model.encoder_context + block:
+        interval, context = self.model.keyframe_interval, self.model.encoder_context
+        count = min(limit, (len(self._encoder_inputs) - context) // interval)
+        if count <= 0:
             return None
-        return np.stack(self._encoder_inputs[: self.model.encoder_context + block])
+        inputs = np.stack(self._encoder_inputs[: context + count * interval])
+        return inputs[np.arange(count)[:, None] * interval + np.arange(context + interval)[None, :]]
 
     def accept_encoded(self, encoded: Float32Array) -> None:
-        """(interval, d) outputs for the block ``encoder_block`` returned."""
-        block = self.model.keyframe_interval
-        del self._encoder_inputs[:block]
-        self._encoded = np.concatenate([self._encoded, encoded])
-        self._encoded_frames += block
+        """(n, interval, d) outputs for the blocks ``encoder_blocks`` returned."""
+        count, interval = encoded.shape[0], self.model.keyframe_interval
+        del self._encoder_inputs[: count * interval]
+        self._encoded = np.concatenate([self._encoded, encoded.reshape(count * interval, -1)])
+        self._encoded_frames += count * interval
 
     def decoder_input(self) -> DecoderInput | None:
         model = self.model
@@ -257,7 +264,10 @@ class SpeechPipeline:
         return (self._style_from + t * (self._style_to - self._style_from)).astype(np.float32)
 
     def accept_decoded(self, pose: Float32Array, state: DecoderState) -> None:
-        accept_decoded_batch([self], np.asarray(pose)[None], [state])
+        """The decoder's pose for the next keyframe. Its frames are made when taken
+        (``take_frames``, or ``materialise_frames`` for many sessions at once)."""
+        self._advance(pose, state)
+        self._pending_keyframes.append((self._previous_pose, self._gain))
 
     def _next_gain(self) -> float:
         """The gain the next keyframe gets (the glide's next point)."""
@@ -294,6 +304,7 @@ class SpeechPipeline:
     # ------------------------------------------------------------ output
 
     def take_frames(self) -> list[PipelineFrame]:
+        materialise_frames([self])
         frames, self._frames = self._frames, []
         return frames
 
@@ -311,14 +322,19 @@ class SpeechPipeline:
 
     @property
     def done(self) -> bool:
-        return self._total_frames is not None and self._frames_out >= self._total_frames and not self._frames
+        return (
+            self._total_frames is not None
+            and self._frames_out >= self._total_frames
+            and not self._frames
+            and not self._pending_keyframes
+        )
 
     def run_until_blocked(self) -> None:
         """Run every encoder block and decoder step the input allows, batch of one."""
         while True:
-            block = self.encoder_block()
-            if block is not None:
-                self.accept_encoded(self.model.encode(block[None])[0])
+            blocks = self.encoder_blocks()
+            if blocks is not None:
+                self.accept_encoded(self.model.encode(blocks))
                 continue
             step = self.decoder_input()
             if step is None:
@@ -327,32 +343,39 @@ class SpeechPipeline:
             self.accept_decoded(poses[0], state)
 
 
-def accept_decoded_batch(pipelines: Sequence[SpeechPipeline], poses: Float32Array, states: Sequence[DecoderState]) -> None:
-    """``accept_decoded`` for several sessions of one model: poses (B, D) are denormalised,
-    turned into rotations and Slerped as one batch (per-call numpy overhead, not
-    arithmetic, dominated at one session). Every session gets the numbers it would get
-    alone: all of it is row-wise."""
-    if not pipelines:
+def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:
+    """Frames for every keyframe decoded and not yet framed, across ``pipelines`` (one
+    model): the poses are denormalised, turned into rotations and Slerped as one batch,
+    whatever sessions and keyframes they come from (per-call numpy overhead, not
+    arithmetic, is the cost of one keyframe). All of it is row-wise, so every session
+    gets the numbers it would get alone; everything that can fail runs before any
+    pipeline changes."""
+    rows = [(p, pose, gain) for p in pipelines for pose, gain in p._pending_keyframes]
+    if not rows:
         return
-    model = pipelines[0].model
-    # Everything that can fail runs before any pipeline changes (the scheduler then
-    # retries one session at a time to find the one at fault).
-    gains = np.array([p._next_gain() for p in pipelines])
-    motion = model.denormalise_motion(np.asarray(poses, np.float32))
+    model = rows[0][0].model
+    gains = np.array([gain for _, _, gain in rows])
+    motion = model.denormalise_motion(np.stack([pose for _, pose, _ in rows]))
     scaled = gains != 1.0
     if scaled.any():  # scale the pose's departure from the corpus's mean pose
         motion[scaled] = model.motion_mean + gains[scaled, None].astype(np.float32) * (motion[scaled] - model.motion_mean)
     translations, rotations = model.layout.decode(motion)
     root_joint = model.layout.translation_joint
-    keys = [Keyframe(translations[b, root_joint], rotations[b]) for b in range(len(pipelines))]
-    interpolated = push_keyframes([p._interpolator for p in pipelines], keys)
-    for pipeline, pose, state, base, (roots, frame_rotations) in zip(
-        pipelines, poses, states, translations, interpolated, strict=True
-    ):
-        pipeline._advance(pose, state)
+    keys = [Keyframe(translations[r, root_joint], rotations[r]) for r in range(len(rows))]
+    last: dict[int, Keyframe | None] = {}
+    previous = []
+    for (pipeline, _, _), key in zip(rows, keys, strict=True):
+        previous.append(last.get(id(pipeline), pipeline._interpolator.previous))
+        last[id(pipeline)] = key
+    interpolated = interpolate_keyframes(previous, keys, model.keyframe_interval)
+    for (pipeline, _, _), key, base, (roots, frame_rotations) in zip(rows, keys, translations, interpolated, strict=True):
+        pipeline._interpolator.advance(key, len(roots))
         pipeline._emit(base, roots, frame_rotations)
+        pipeline._last_base = base
+    for pipeline in {id(p): p for p, _, _ in rows}.values():
+        pipeline._pending_keyframes = []
         if pipeline._keyframes_needed_reached() and pipeline._total_frames is not None:
-            pipeline._emit(base, *pipeline._interpolator.finish(pipeline._total_frames))
+            pipeline._emit(pipeline._last_base, *pipeline._interpolator.finish(pipeline._total_frames))
 
 
 def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: float = 0.0) -> int:

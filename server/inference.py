@@ -3,11 +3,11 @@
 The event loop never runs the model. Sessions hand their input to their ``SpeechWork``
 inbox (a deque: appends from the loop, pops on the worker). One worker thread owns every
 pipeline: it drains the inboxes (feature extraction included), then repeats passes
-until no session has work: a pass stacks one encoder block from each session that has
-one into one onnxruntime call, then one decoder step from each session that can step
+until no session has work: a pass stacks the encoder blocks ready in each session into one
+onnxruntime call, then one decoder step from each session that can step
 into one call (at most ``max_batch`` sessions per call; the rest wait for the next pass,
-oldest first). A pass visits only the sessions with input or work left, and turns a
-decoder batch's poses into frames in one vectorised call (``accept_decoded_batch``).
+oldest first). A pass visits only the sessions with input or work left, and turns the
+new keyframes of all of them into frames in one vectorised call (``materialise_frames``).
 Frames go to the session's outbox and the loop is told with
 ``call_soon_threadsafe``. Only the worker touches a pipeline after registration.
 
@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from models.onnx_model import OnnxGestureModel
-from models.pipeline import PipelineFrame, SpeechPipeline, accept_decoded_batch
+from models.pipeline import PipelineFrame, SpeechPipeline, materialise_frames
 from models.words import TimedWord
 
 log = logging.getLogger(__name__)
@@ -145,16 +145,18 @@ class InferenceScheduler:
         did_work = False
         blocks = []
         for session_id, work in sessions:
-            if work.failed is None and (block := work.pipeline.encoder_block()) is not None:
-                blocks.append((session_id, work, block))
+            if work.failed is None and (ready := work.pipeline.encoder_blocks()) is not None:
+                blocks.append((session_id, work, ready))
         for start in range(0, len(blocks), self.max_batch):
             batch = blocks[start : start + self.max_batch]
             began = time.perf_counter()
-            encoded = model.encode(np.stack([b for _, _, b in batch]))
+            encoded = model.encode(np.concatenate([b for _, _, b in batch]))
             self.metrics.encoder_seconds.add(time.perf_counter() - began)
             self.metrics.encoder_batch.add(len(batch))
-            for (_, work, _), out in zip(batch, encoded, strict=True):
-                work.pipeline.accept_encoded(out)
+            row = 0
+            for _, work, ready in batch:
+                work.pipeline.accept_encoded(encoded[row : row + len(ready)])
+                row += len(ready)
             did_work = True
         steps = []
         for session_id, work in sessions:
@@ -171,22 +173,27 @@ class InferenceScheduler:
             )
             self.metrics.decoder_seconds.add(time.perf_counter() - began)
             self.metrics.decoder_batch.add(len(step_batch))
-            try:
-                accept_decoded_batch([w.pipeline for _, w, _ in step_batch], poses, states)
-            except Exception:  # nothing was applied: one at a time finds the session at fault
-                for (session_id, work, _), pose, state in zip(step_batch, poses, states, strict=True):
-                    try:
-                        work.pipeline.accept_decoded(pose, state)
-                    except Exception as error:
-                        self._fail(session_id, work, error)
+            for (session_id, work, _), pose, state in zip(step_batch, poses, states, strict=True):
+                try:
+                    work.pipeline.accept_decoded(pose, state)
+                except Exception as error:
+                    self._fail(session_id, work, error)
             did_work = True
         busy = {id(w) for _, w, _ in blocks} | {id(w) for _, w, _ in steps}
         with self._lock:
             live = set(self._work)
-        for session_id, work in sessions:
+        delivering = [(i, w) for i, w in sessions if i in live and w.failed is None]
+        try:  # every session's new keyframes framed in one vectorised call
+            materialise_frames([w.pipeline for _, w in delivering])
+        except Exception:  # nothing was changed: take_frames below finds the session at fault
+            log.exception("batched framing failed; framing one session at a time")
+        for _, work in sessions:
             work.may_have_work = id(work) in busy
-            if session_id in live:
+        for session_id, work in delivering:
+            try:
                 self._deliver(work)
+            except Exception as error:
+                self._fail(session_id, work, error)
         return did_work
 
 

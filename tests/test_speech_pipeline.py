@@ -5,7 +5,7 @@ import pytest
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
-from models.pipeline import SpeechPipeline, accept_decoded_batch
+from models.pipeline import SpeechPipeline, materialise_frames
 from models.rotations import quat_conjugate, quat_multiply
 from models.words import TimedWord
 from tests.corpus_helpers import speechlike
@@ -108,25 +108,32 @@ def test_gain_zero_holds_the_mean_pose(onnx_model, word_vectors):
     assert np.abs(np.abs(np.sum(rotations * rotations[:1], axis=-1)) - 1).max() < 1e-6
 
 
-def test_keyframes_accepted_as_a_batch_equal_one_session_at_a_time(onnx_model, word_vectors):
-    """The scheduler turns a batch of decoded poses into frames in one vectorised call;
-    each session (own gain glide, own history) must get exactly its frames alone."""
+def test_keyframes_framed_as_a_batch_equal_one_session_at_a_time(onnx_model, word_vectors):
+    """The scheduler turns the new keyframes of many sessions into frames in one
+    vectorised call; each session (own gain glide, own history) must get exactly the
+    frames it gets alone, keyframe by keyframe."""
     rng = np.random.default_rng(1)
     options = [dict(speaker=0, gain=1.0), dict(speaker=1, gain=2.5), dict(speaker=None, gain=0.4)]
     alone = [SpeechPipeline(onnx_model, word_vectors, **o) for o in options]
     together = [SpeechPipeline(onnx_model, word_vectors, **o) for o in options]
     together[1].set_style(gain=0.0)  # one of them mid-glide
     alone[1].set_style(gain=0.0)
+    alone_frames: list[list] = [[] for _ in alone]
     for _ in range(8):
         poses = rng.standard_normal((3, onnx_model.motion_dim)).astype(np.float32)
         states = [onnx_model.empty_state() for _ in range(3)]
-        accept_decoded_batch(together, poses, states)
-        for pipeline, pose, state in zip(alone, poses, states, strict=True):
+        for pipeline, pose, state in zip(together, poses, states, strict=True):
             pipeline.accept_decoded(pose, state)
-    for a, b in zip(alone, together, strict=True):
-        frames = b.take_frames()
-        assert len(frames) == 1 + 7 * onnx_model.keyframe_interval
-        assert _same(a.take_frames(), frames)
+        if rng.random() < 0.5:  # sometimes several keyframes pile up before framing
+            materialise_frames(together)
+        for pipeline, pose, state, frames in zip(alone, poses, states, alone_frames, strict=True):
+            pipeline.accept_decoded(pose, state)
+            frames += pipeline.take_frames()
+    materialise_frames(together)
+    for frames, pipeline in zip(alone_frames, together, strict=True):
+        framed_together = pipeline.take_frames()
+        assert len(framed_together) == 1 + 7 * onnx_model.keyframe_interval
+        assert _same(frames, framed_together)
 
 
 def test_unknown_speaker_is_neutral_and_seeds_differ(onnx_model, word_vectors):

@@ -176,23 +176,27 @@ def markdown(rows: list[dict[str, Any]], seconds: float) -> str:
 
 def speech_markdown(rows: list[dict[str, Any]]) -> str:
     lines = [
-        "| model | pacing | sessions | frames (expected) | dropped | end-to-end p50 / p95 / p99 (ms) "
-        "| compute p50 / p95 / p99 (ms) | client jitter p50 / p95 / p99 (ms) "
-        "| first frame p50 (ms) | decoder batch p50 / max | server KB per session |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| model | pacing | wire | chunk (ms) | sessions | frames (expected) | dropped "
+        "| end-to-end p50 / p95 / p99 (ms) | compute p50 / p95 / p99 (ms) | pacing lateness p50 / p99 / max (ms) "
+        "| client jitter p50 / p95 / p99 (ms) | first frame p50 (ms) | decoder batch p50 / max | server KB per session |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         e2e, compute = r["end_to_end_latency_ms"], r["compute_latency_ms"]
         batch = r["decoder_batch_sessions"]
         jitter = r["client_jitter_ms"]
+        late = r.get("pacing_lateness_ms", {}) if r["pacing"] == "realtime" else {}
         cells = [
             Path(r["model"]).name,
             r["pacing"],
+            r.get("wire", "livelink-json"),
+            f"{r['chunk_ms']:g}",
             str(r["sessions"]),
             f"{r['frames']} ({r['expected_frames']})",
             str(r["dropped"]),
             " / ".join(str(e2e.get(k, "-")) for k in ("p50", "p95", "p99")),
             " / ".join(str(compute.get(k, "-")) for k in ("p50", "p95", "p99")),
+            " / ".join(str(late.get(k, "-")) for k in ("p50", "p99", "max")),
             " / ".join(str(jitter.get(k, "-")) for k in ("p50", "p95", "p99")),
             str(r["first_frame_latency_ms"].get("p50", "-")),
             f"{batch.get('p50', '-')} / {batch.get('max', '-')}",
@@ -222,6 +226,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--models", default=None, help="speech: comma-separated model directories, one row each (1 session)")
     parser.add_argument("--chunk-ms", type=float, default=20.0, help="speech: client audio chunk")
     parser.add_argument("--realtime-sessions", default="", help="speech: also these counts with realtime pacing (jitter rows)")
+    parser.add_argument(
+        "--wire",
+        choices=["livelink-json", "arrays-msgpack"],
+        default="livelink-json",
+        help="speech: frame format and encoding the clients ask for",
+    )
     parser.add_argument("--sessions", default="1,10,50,100", help="comma-separated session counts")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each run")
     parser.add_argument("-o", "--output", type=Path, default=Path("bench-results/sessions.json"))
@@ -246,10 +256,14 @@ def run(args: argparse.Namespace) -> int:
                     rows.append(await bench_speech.speech_row(1, args.seconds, args.chunk_ms, Path(directory)))
                     print(json.dumps(rows[-1]), flush=True)
             for count in counts:
-                rows.append(await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model))
+                rows.append(await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model, wire=args.wire))
                 print(json.dumps(rows[-1]), flush=True)
             for count in [int(c) for c in args.realtime_sessions.split(",") if c]:
-                rows.append(await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model, pacing="realtime"))
+                rows.append(
+                    await bench_speech.speech_row(
+                        count, args.seconds, args.chunk_ms, args.model, pacing="realtime", wire=args.wire
+                    )
+                )
                 print(json.dumps(rows[-1]), flush=True)
             return rows
 

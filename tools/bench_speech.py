@@ -130,17 +130,32 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
 # ------------------------------------------------------------ server (real sockets)
 
 
+MSGPACK_FRAME_PREFIX = b"\xa4type\xa5frame"  # msgpack of the "type": "frame" entry
+
+
 async def _speech_client(
-    url: str, pcm: bytes, rate: int, words: list[dict[str, Any]], chunk_ms: float, seed: int, pacing: str
+    url: str,
+    pcm: bytes,
+    rate: int,
+    words: list[dict[str, Any]],
+    chunk_ms: float,
+    seed: int,
+    pacing: str,
+    wire: str = "livelink-json",
 ) -> tuple[int, int, list[float]]:
-    """Streams at real time; counts frames without parsing them (a light client)."""
+    """Streams at real time; counts frames without parsing them (a light client).
+    ``wire``: ``livelink-json`` (JSONLiveLink records, text) or ``arrays-msgpack``."""
+    import msgpack
     import websockets
 
     async with websockets.connect(url, compression=None, max_queue=None) as ws:
         start = {"type": "start", "version": 1, "source": "speech", "speaker": seed % 8, "seed": seed, "sample_rate_hz": rate}
         start["pacing"] = pacing
+        if wire == "arrays-msgpack":
+            start |= {"format": "arrays", "encoding": "msgpack"}
         await ws.send(json.dumps(start))
-        ready = json.loads(await ws.recv())
+        first = await ws.recv()
+        ready = json.loads(first) if isinstance(first, str) else msgpack.unpackb(first)
         assert ready["type"] == "ready", ready
         frames = 0
         dropped = 0
@@ -150,15 +165,22 @@ async def _speech_client(
         async def read() -> None:
             nonlocal frames, dropped
             async for message in ws:
-                if isinstance(message, str) and message.startswith('{"type":"frame"'):
+                if (isinstance(message, str) and message.startswith('{"type":"frame"')) or (
+                    isinstance(message, bytes) and MSGPACK_FRAME_PREFIX in message[:16]
+                ):
                     frames += 1
                     arrivals.append(time.monotonic())
                     continue
-                parsed = json.loads(message)
+                parsed = json.loads(message) if isinstance(message, str) else msgpack.unpackb(message)
                 if parsed["type"] == "end":
                     dropped = int(parsed["dropped"])
                     done.set()
                     return
+
+        packed = wire == "arrays-msgpack"  # a msgpack session's client writes msgpack too
+
+        def encode(message: dict[str, Any]) -> str | bytes:
+            return msgpack.packb(message) if packed else json.dumps(message)
 
         reader = asyncio.ensure_future(read())
         step = max(2, int(rate * chunk_ms / 1000) * 2)
@@ -170,12 +192,12 @@ async def _speech_client(
             delay = origin + end_s - time.monotonic()
             if delay > 0:
                 await asyncio.sleep(delay)
-            await ws.send(chunk)
+            await ws.send(msgpack.packb({"type": "audio", "data": chunk}) if packed else chunk)
             ready_words = [w for w in pending if w["end_s"] <= end_s]
             if ready_words:
                 pending = pending[len(ready_words) :]
-                await ws.send(json.dumps({"type": "words", "words": ready_words}))
-        await ws.send(json.dumps({"type": "end"}))
+                await ws.send(encode({"type": "words", "words": ready_words}))
+        await ws.send(encode({"type": "end"}))
         await asyncio.wait_for(done.wait(), 60)
         await reader
         return frames, dropped, arrivals
@@ -195,7 +217,13 @@ def _metrics(port: int) -> dict[str, dict[str, float]]:
 
 
 async def speech_row(
-    count: int, seconds: float, chunk_ms: float, model_dir: Path | None, rate: int = 16000, pacing: str = "asap"
+    count: int,
+    seconds: float,
+    chunk_ms: float,
+    model_dir: Path | None,
+    rate: int = 16000,
+    pacing: str = "asap",
+    wire: str = "livelink-json",
 ) -> dict[str, Any]:
     from tools.bench import PeakRss, start_server
 
@@ -208,7 +236,7 @@ async def speech_row(
         sampler = asyncio.ensure_future(memory.sample())
         try:
             results = await asyncio.gather(
-                *(_speech_client(url, pcm, rate, words, chunk_ms, seed, pacing) for seed in range(count))
+                *(_speech_client(url, pcm, rate, words, chunk_ms, seed, pacing, wire) for seed in range(count))
             )
         finally:
             sampler.cancel()
@@ -220,6 +248,7 @@ async def speech_row(
     jitter = np.concatenate([np.abs(np.diff(a) - 1 / 30) for _, _, a in results if len(a) > 1])
     return {
         "pacing": pacing,
+        "wire": wire,
         "client_jitter_ms": _percentiles(list(jitter)),
         "sessions": count,
         "audio_s": seconds,

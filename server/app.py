@@ -51,8 +51,8 @@ class GestureServer:
         self.word_vectors: WordVectors | None = None
         if self.model is not None:
             self.model.warm_up()
-            self.scheduler = InferenceScheduler(self.model, config.max_batch_sessions, self.metrics)
             self.word_vectors = WordVectors.load()
+            self.scheduler = InferenceScheduler(self.model, self.word_vectors, config.max_batch_sessions, self.metrics)
         self.stopping = asyncio.Event()
         self.udp: UdpSender | None = None
         self._sessions_held = 0

@@ -176,9 +176,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
     model_info = None
     if start.source == "speech":
         assert server.scheduler is not None and server.word_vectors is not None
-        session = SpeechSession(
-            session_id, start, server.scheduler, server.word_vectors, server.config, server.metrics, server.udp
-        )
+        session = SpeechSession(session_id, start, server.scheduler, server.config, server.metrics, server.udp)
         model_info = session.model_description()
     else:
         session = Session(session_id, start, server.library, server.config, server.metrics, server.udp)

@@ -1,15 +1,18 @@
-"""The one inference scheduler: every speech session's model work, batched, off the loop.
+"""The inference scheduler: every speech session's model work, batched, off the loop.
 
 The event loop never runs the model. Sessions hand their input to their ``SpeechWork``
-inbox (a deque: appends from the loop, pops on the worker). One worker thread owns every
-pipeline: it drains the inboxes (feature extraction included), then repeats passes
-until no session has work: a pass stacks the encoder blocks ready in each session into one
-onnxruntime call, then one decoder step from each session that can step
-into one call (at most ``max_batch`` sessions per call; the rest wait for the next pass,
-oldest first). A pass visits only the sessions with input or work left, and turns the
-new keyframes of all of them into frames in one vectorised call (``materialise_frames``).
-Frames go to the session's outbox and the loop is told with
-``call_soon_threadsafe``. Only the worker touches a pipeline after registration.
+inbox (a deque: appends from the loop, pops on the worker). A ``BatchRunner`` owns the
+pipelines and repeats passes until no session has work: a pass drains the inboxes
+(feature extraction included), stacks the encoder blocks ready in every session into one
+onnxruntime call, then one decoder step from each session that can step into one call
+(at most ``max_batch`` sessions per call; the rest wait for the next pass), and turns
+the new keyframes of all of them into frames in one vectorised call
+(``materialise_frames``). A pass visits only the sessions with input or work left.
+
+Two schedulers drive the runner. ``InferenceScheduler``: one worker thread in the
+server's process (simple; shares the interpreter lock with the event loop).
+``server/inference_process.py``: the runner in a child process, so the model work and
+the loop's socket work run on two cores. Both give a session exactly the same frames.
 
 A session that ends is unregistered; a pass already holding it finishes that call and
 drops the results, and nothing keeps a reference to it afterwards.
@@ -24,38 +27,196 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from models.onnx_model import OnnxGestureModel
 from models.pipeline import PipelineFrame, SpeechPipeline, materialise_frames
+from models.word_vectors import WordVectors
 from models.words import TimedWord
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """What a session's pipeline is built from (sent to a worker process as is)."""
+
+    speaker: int | None
+    seed: int
+    gain: float
+    input_rate_hz: int
+    words_wait_s: float
 
 
 @dataclass
 class SpeechWork:
     """One session's side of the scheduler."""
 
-    pipeline: SpeechPipeline
+    options: PipelineOptions
     on_frames: Callable[[list[PipelineFrame]], None]  # called on the loop thread
     inbox: deque[tuple[str, Any, int]] = field(default_factory=deque)  # (kind, payload, samples)
-    queued_samples: int = 0  # input samples in the inbox, not yet in the pipeline
+    queued_samples: int = 0  # input samples handed in, not yet in the pipeline
     failed: BaseException | None = None
+    pipeline: SpeechPipeline | None = None  # made by the runner that owns the session
     # Work appears only with new input or after work done: a pass visits a session
     # only then (100 idle visits per pass cost more than the work itself).
     may_have_work: bool = True
 
 
-class InferenceScheduler:
-    def __init__(self, model: OnnxGestureModel, max_batch: int, metrics: Any) -> None:
+class BatchMetrics(Protocol):
+    encoder_seconds: Any
+    encoder_batch: Any
+    decoder_seconds: Any
+    decoder_batch: Any
+
+
+class BatchRunner:
+    """The passes, with no threads and no loop: ``deliver(session_id, work, frames)``
+    and ``fail(session_id, work, error)`` say where results go."""
+
+    def __init__(
+        self,
+        model: OnnxGestureModel,
+        word_vectors: WordVectors,
+        max_batch: int,
+        metrics: BatchMetrics,
+        deliver: Callable[[str, SpeechWork, list[PipelineFrame]], None],
+        fail: Callable[[str, SpeechWork, BaseException], None],
+    ) -> None:
         self.model = model
+        self.word_vectors = word_vectors
         self.max_batch = max_batch
         self.metrics = metrics
+        self._deliver = deliver
+        self._on_fail = fail
         self._work: dict[str, SpeechWork] = {}
-        self._lock = threading.Lock()  # guards _work between loop and worker
+        self._lock = threading.Lock()  # guards _work between a loop thread and the passes
+
+    def add(self, session_id: str, work: SpeechWork) -> None:
+        o = work.options
+        work.pipeline = SpeechPipeline(
+            self.model,
+            self.word_vectors,
+            speaker=o.speaker,
+            seed=o.seed,
+            gain=o.gain,
+            input_rate_hz=o.input_rate_hz,
+            words_wait_s=o.words_wait_s,
+        )
+        with self._lock:
+            self._work[session_id] = work
+
+    def remove(self, session_id: str) -> None:
+        with self._lock:
+            self._work.pop(session_id, None)
+
+    @property
+    def sessions(self) -> int:
+        with self._lock:
+            return len(self._work)
+
+    def _fail(self, session_id: str, work: SpeechWork, error: BaseException) -> None:
+        log.error("session %s: pipeline failed", session_id, exc_info=error)
+        work.failed = error
+        self.remove(session_id)
+        self._on_fail(session_id, work, error)
+
+    @staticmethod
+    def _drain(work: SpeechWork) -> None:
+        pipeline = work.pipeline
+        assert pipeline is not None
+        while work.inbox:
+            kind, payload, samples = work.inbox.popleft()
+            if kind == "audio":
+                pipeline.push_audio(payload)
+                work.queued_samples -= samples
+            elif kind == "words":
+                pipeline.push_words(payload)
+            elif kind == "style":
+                speaker, gain = payload
+                pipeline.set_style(speaker=speaker, gain=gain)
+            elif kind == "finish":
+                pipeline.finish()
+
+    def run_pass(self) -> bool:
+        """One pass; True if it did model work (another pass may find more)."""
+        with self._lock:
+            sessions = [(i, w) for i, w in self._work.items() if w.inbox or w.may_have_work]
+        model = self.model
+        for session_id, work in sessions:
+            try:
+                self._drain(work)
+            except Exception as error:
+                self._fail(session_id, work, error)
+        did_work = False
+        blocks = []
+        for session_id, work in sessions:
+            if work.failed is None and work.pipeline and (ready := work.pipeline.encoder_blocks()) is not None:
+                blocks.append((session_id, work, ready))
+        for start in range(0, len(blocks), self.max_batch):
+            batch = blocks[start : start + self.max_batch]
+            began = time.perf_counter()
+            encoded = model.encode(np.concatenate([b for _, _, b in batch]))
+            self.metrics.encoder_seconds.add(time.perf_counter() - began)
+            self.metrics.encoder_batch.add(len(batch))
+            row = 0
+            for _, work, ready in batch:
+                assert work.pipeline is not None
+                work.pipeline.accept_encoded(encoded[row : row + len(ready)])
+                row += len(ready)
+            did_work = True
+        steps = []
+        for session_id, work in sessions:
+            if work.failed is None and work.pipeline and (step := work.pipeline.decoder_input()) is not None:
+                steps.append((session_id, work, step))
+        for start in range(0, len(steps), self.max_batch):
+            step_batch = steps[start : start + self.max_batch]
+            began = time.perf_counter()
+            poses, states = model.decode_steps(
+                np.stack([s.previous_pose for _, _, s in step_batch]),
+                np.stack([s.style for _, _, s in step_batch]),
+                np.stack([s.memory for _, _, s in step_batch]),
+                [s.state for _, _, s in step_batch],
+            )
+            self.metrics.decoder_seconds.add(time.perf_counter() - began)
+            self.metrics.decoder_batch.add(len(step_batch))
+            for (session_id, work, _), pose, state in zip(step_batch, poses, states, strict=True):
+                try:
+                    assert work.pipeline is not None
+                    work.pipeline.accept_decoded(pose, state)
+                except Exception as error:
+                    self._fail(session_id, work, error)
+            did_work = True
+        busy = {id(w) for _, w, _ in blocks} | {id(w) for _, w, _ in steps}
+        with self._lock:
+            live = set(self._work)
+        delivering = [(i, w) for i, w in sessions if i in live and w.failed is None and w.pipeline]
+        try:  # every session's new keyframes framed in one vectorised call
+            materialise_frames([w.pipeline for _, w in delivering if w.pipeline])
+        except Exception:  # nothing was changed: take_frames below finds the session at fault
+            log.exception("batched framing failed; framing one session at a time")
+        for _, work in sessions:
+            work.may_have_work = id(work) in busy
+        for session_id, work in delivering:
+            try:
+                assert work.pipeline is not None
+                frames = work.pipeline.take_frames()
+            except Exception as error:
+                self._fail(session_id, work, error)
+                continue
+            if frames:
+                self._deliver(session_id, work, frames)
+        return did_work
+
+
+class InferenceScheduler:
+    """The runner on one worker thread of the server's process."""
+
+    def __init__(self, model: OnnxGestureModel, word_vectors: WordVectors, max_batch: int, metrics: BatchMetrics) -> None:
+        self.model = model
+        self.runner = BatchRunner(model, word_vectors, max_batch, metrics, self._deliver, self._failed)
         self._wake = threading.Event()
         self._running = False
         self._thread: threading.Thread | None = None
@@ -77,17 +238,14 @@ class InferenceScheduler:
             self._thread = None
 
     def register(self, session_id: str, work: SpeechWork) -> None:
-        with self._lock:
-            self._work[session_id] = work
+        self.runner.add(session_id, work)
 
     def unregister(self, session_id: str) -> None:
-        with self._lock:
-            self._work.pop(session_id, None)
+        self.runner.remove(session_id)
 
     @property
     def sessions(self) -> int:
-        with self._lock:
-            return len(self._work)
+        return self.runner.sessions
 
     def submit(self, work: SpeechWork, kind: str, payload: Any = None, samples: int = 0) -> None:
         work.queued_samples += samples
@@ -101,100 +259,18 @@ class InferenceScheduler:
             self._wake.wait()
             self._wake.clear()
             try:
-                while self._running and self._pass():
+                while self._running and self.runner.run_pass():
                     pass
             except Exception:  # a bug: log it, keep serving the other sessions
                 log.exception("inference pass failed")
 
-    def _deliver(self, work: SpeechWork) -> None:
-        frames = work.pipeline.take_frames()
-        if frames and self._loop is not None:
+    def _deliver(self, session_id: str, work: SpeechWork, frames: list[PipelineFrame]) -> None:
+        if self._loop is not None:
             self._loop.call_soon_threadsafe(work.on_frames, frames)
 
-    def _fail(self, session_id: str, work: SpeechWork, error: BaseException) -> None:
-        log.error("session %s: pipeline failed", session_id, exc_info=error)
-        work.failed = error
-        self.unregister(session_id)
+    def _failed(self, session_id: str, work: SpeechWork, error: BaseException) -> None:
         if self._loop is not None:
             self._loop.call_soon_threadsafe(work.on_frames, [])
-
-    def _drain(self, session_id: str, work: SpeechWork) -> None:
-        pipeline = work.pipeline
-        while work.inbox:
-            kind, payload, samples = work.inbox.popleft()
-            if kind == "audio":
-                pipeline.push_audio(payload)
-                work.queued_samples -= samples
-            elif kind == "words":
-                pipeline.push_words(payload)
-            elif kind == "style":
-                speaker, gain = payload
-                pipeline.set_style(speaker=speaker, gain=gain)
-            elif kind == "finish":
-                pipeline.finish()
-
-    def _pass(self) -> bool:
-        with self._lock:
-            sessions = [(i, w) for i, w in self._work.items() if w.inbox or w.may_have_work]
-        model = self.model
-        for session_id, work in sessions:
-            try:
-                self._drain(session_id, work)
-            except Exception as error:
-                self._fail(session_id, work, error)
-        did_work = False
-        blocks = []
-        for session_id, work in sessions:
-            if work.failed is None and (ready := work.pipeline.encoder_blocks()) is not None:
-                blocks.append((session_id, work, ready))
-        for start in range(0, len(blocks), self.max_batch):
-            batch = blocks[start : start + self.max_batch]
-            began = time.perf_counter()
-            encoded = model.encode(np.concatenate([b for _, _, b in batch]))
-            self.metrics.encoder_seconds.add(time.perf_counter() - began)
-            self.metrics.encoder_batch.add(len(batch))
-            row = 0
-            for _, work, ready in batch:
-                work.pipeline.accept_encoded(encoded[row : row + len(ready)])
-                row += len(ready)
-            did_work = True
-        steps = []
-        for session_id, work in sessions:
-            if work.failed is None and (step := work.pipeline.decoder_input()) is not None:
-                steps.append((session_id, work, step))
-        for start in range(0, len(steps), self.max_batch):
-            step_batch = steps[start : start + self.max_batch]
-            began = time.perf_counter()
-            poses, states = model.decode_steps(
-                np.stack([s.previous_pose for _, _, s in step_batch]),
-                np.stack([s.style for _, _, s in step_batch]),
-                np.stack([s.memory for _, _, s in step_batch]),
-                [s.state for _, _, s in step_batch],
-            )
-            self.metrics.decoder_seconds.add(time.perf_counter() - began)
-            self.metrics.decoder_batch.add(len(step_batch))
-            for (session_id, work, _), pose, state in zip(step_batch, poses, states, strict=True):
-                try:
-                    work.pipeline.accept_decoded(pose, state)
-                except Exception as error:
-                    self._fail(session_id, work, error)
-            did_work = True
-        busy = {id(w) for _, w, _ in blocks} | {id(w) for _, w, _ in steps}
-        with self._lock:
-            live = set(self._work)
-        delivering = [(i, w) for i, w in sessions if i in live and w.failed is None]
-        try:  # every session's new keyframes framed in one vectorised call
-            materialise_frames([w.pipeline for _, w in delivering])
-        except Exception:  # nothing was changed: take_frames below finds the session at fault
-            log.exception("batched framing failed; framing one session at a time")
-        for _, work in sessions:
-            work.may_have_work = id(work) in busy
-        for session_id, work in delivering:
-            try:
-                self._deliver(work)
-            except Exception as error:
-                self._fail(session_id, work, error)
-        return did_work
 
 
 def words_from_message(words: Any) -> list[TimedWord]:

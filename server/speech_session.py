@@ -16,13 +16,12 @@ from collections import deque
 
 import numpy as np
 
-from models.pipeline import PipelineFrame, SpeechPipeline, samples_needed_for_frame
-from models.word_vectors import WordVectors
+from models.pipeline import PipelineFrame, samples_needed_for_frame
 from protocol.errors import PeerError
 from protocol.messages import Audio, ClientMessage, End, EndMessage, FrameMessage, Start, Style, Words
 from server.config import ServerConfig
 from server.framer import Framer
-from server.inference import InferenceScheduler, SpeechWork, words_from_message
+from server.inference import InferenceScheduler, PipelineOptions, SpeechWork, words_from_message
 from server.metrics import Metrics
 from server.sendqueue import SendQueue
 from server.udp import UdpSender
@@ -34,7 +33,6 @@ class SpeechSession:
         session_id: str,
         start: Start,
         scheduler: InferenceScheduler,
-        word_vectors: WordVectors,
         config: ServerConfig,
         metrics: Metrics,
         udp: UdpSender | None,
@@ -54,16 +52,8 @@ class SpeechSession:
         capacity = max(config.send_queue_frames, round(config.speech_queue_s * self.fps))
         self.queue = SendQueue(capacity, config.control_queue_messages)
         self.words_wait_s = config.words_wait_s if start.words_wait_s is None else start.words_wait_s
-        pipeline = SpeechPipeline(
-            model,
-            word_vectors,
-            speaker=start.speaker,
-            seed=start.seed,
-            gain=start.gain,
-            input_rate_hz=start.sample_rate_hz,
-            words_wait_s=self.words_wait_s,
-        )
-        self.work = SpeechWork(pipeline, self._on_frames)
+        options = PipelineOptions(start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s)
+        self.work = SpeechWork(options, self._on_frames)
         self.max_backlog_samples = int(config.max_audio_backlog_s * start.sample_rate_hz)
         self.frames_made = 0
         self.start_time: float | None = None  # clip sessions' realtime origin; unused here

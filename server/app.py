@@ -21,6 +21,7 @@ from models.word_vectors import WordVectors
 from server.config import ServerConfig
 from server.connection import TcpTransport, WebSocketTransport, serve_connection
 from server.inference import InferenceScheduler
+from server.inference_process import ProcessInferenceScheduler
 from server.metrics import Metrics
 from server.session import Session
 from server.speech_session import SpeechSession
@@ -47,12 +48,16 @@ class GestureServer:
         self.library = library or ClipLibrary.load(config.clip_dir or BUNDLED_CLIP_DIR, config.rest_clip)
         self.model = model if model is not None else load_speech_model(config)
         self.metrics = Metrics()
-        self.scheduler: InferenceScheduler | None = None
+        self.scheduler: InferenceScheduler | ProcessInferenceScheduler | None = None
         self.word_vectors: WordVectors | None = None
         if self.model is not None:
             self.model.warm_up()
             self.word_vectors = WordVectors.load()
-            self.scheduler = InferenceScheduler(self.model, self.word_vectors, config.max_batch_sessions, self.metrics)
+            self.scheduler = (
+                ProcessInferenceScheduler(self.model, config.max_batch_sessions, self.metrics)
+                if config.inference == "process"
+                else InferenceScheduler(self.model, self.word_vectors, config.max_batch_sessions, self.metrics)
+            )
         self.stopping = asyncio.Event()
         self.udp: UdpSender | None = None
         self._sessions_held = 0

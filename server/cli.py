@@ -44,6 +44,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-speech", action="store_true", help="load no speech model: clip sessions only")
     parser.add_argument("--words-wait-s", type=float, default=defaults.words_wait_s, help="how late an ASR word may arrive (s)")
     parser.add_argument("--max-batch-sessions", type=int, default=defaults.max_batch_sessions)
+    parser.add_argument(
+        "--inference",
+        choices=["process", "thread"],
+        default=defaults.inference,
+        help="model work in a child process (default: its own core) or a thread of the server",
+    )
     parser.add_argument("--log-level", default="INFO")
 
 
@@ -69,6 +75,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         speech=not args.no_speech,
         words_wait_s=args.words_wait_s,
         max_batch_sessions=args.max_batch_sessions,
+        inference=args.inference,
     )
 
 

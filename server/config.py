@@ -36,6 +36,9 @@ class ServerConfig:
     words_wait_s: float = 0.0  # default for start.words_wait_s: how late an ASR word may arrive
     max_audio_backlog_s: float = 120.0  # audio a session may queue ahead of inference
     max_batch_sessions: int = 128  # sessions per batched model call
+    # Where the model work runs: "process" (a child process: its own core, no shared
+    # interpreter lock with the sockets) or "thread" (in the server's process).
+    inference: str = "process"
     speech_queue_s: float = 2.0  # speech frames a session may queue before dropping the oldest
     # Realtime speech pacing: frame n leaves at (first audio sample's capture time) + n / fps
     # + the model's largest algorithmic latency + this margin for compute.
@@ -46,5 +49,7 @@ class ServerConfig:
             raise ValueError("max_sessions, send_queue_frames and control_queue_messages must be >= 1")
         if self.max_message_bytes < 1024:
             raise ValueError("max_message_bytes must be at least 1024")
+        if self.inference not in ("process", "thread"):
+            raise ValueError("inference must be 'process' or 'thread'")
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("give both tls_cert and tls_key, or neither")

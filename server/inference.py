@@ -56,6 +56,7 @@ class SpeechWork:
 
     options: PipelineOptions
     on_frames: Callable[[list[PipelineFrame]], None]  # called on the loop thread
+    session_id: str = ""  # set at registration
     inbox: deque[tuple[str, Any, int]] = field(default_factory=deque)  # (kind, payload, samples)
     queued_samples: int = 0  # input samples handed in, not yet in the pipeline
     failed: BaseException | None = None
@@ -238,6 +239,7 @@ class InferenceScheduler:
             self._thread = None
 
     def register(self, session_id: str, work: SpeechWork) -> None:
+        work.session_id = session_id
         self.runner.add(session_id, work)
 
     def unregister(self, session_id: str) -> None:

@@ -22,6 +22,7 @@ from protocol.messages import Audio, ClientMessage, End, EndMessage, FrameMessag
 from server.config import ServerConfig
 from server.framer import Framer
 from server.inference import InferenceScheduler, PipelineOptions, SpeechWork, words_from_message
+from server.inference_process import ProcessInferenceScheduler
 from server.metrics import Metrics
 from server.sendqueue import SendQueue
 from server.udp import UdpSender
@@ -32,7 +33,7 @@ class SpeechSession:
         self,
         session_id: str,
         start: Start,
-        scheduler: InferenceScheduler,
+        scheduler: InferenceScheduler | ProcessInferenceScheduler,
         config: ServerConfig,
         metrics: Metrics,
         udp: UdpSender | None,

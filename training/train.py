@@ -223,10 +223,10 @@ class Trainer:
         adversarial = generator_step >= c.adversarial_from * generator_steps
         loss = reconstruction + c.velocity_weight * velocity + c.acceleration_weight * acceleration + c.kl_weight * kl
         record: dict[str, float] = {
-            "reconstruction": float(reconstruction),
-            "velocity": float(velocity),
-            "acceleration": float(acceleration),
-            "kl": float(kl),
+            "reconstruction": reconstruction.item(),
+            "velocity": velocity.item(),
+            "acceleration": acceleration.item(),
+            "kl": kl.item(),
         }
         if adversarial:
             quality_logit = self.quality(fake)

@@ -1,0 +1,304 @@
+"""The inference scheduler with its runner in a child process.
+
+Why: in one process the model work and the event loop's socket work (JSON frames,
+WebSocket messages) share one interpreter lock, so on two cores they take turns; in a
+child process the passes get a core of their own (``gesturestream bench --scenario
+speech`` shows the difference, docs/BENCHMARKS.md).
+
+The child loads the same model directory and word vectors, owns every pipeline and runs
+``BatchRunner`` passes, exactly as the worker thread does (so a session's frames are the
+same in both). The two sides talk over one duplex pipe, each message a pickled list:
+
+- parent -> child: ``("open", id, PipelineOptions)``, ``("input", id, kind, payload,
+  samples)``, ``("close", id)``, ``("stop",)``;
+- child -> parent: ``("ready",)``, ``("frames", id, frames, samples_drained)``,
+  ``("failed", id, text)``, ``("metrics", {name: [values]})``.
+
+Neither side blocks its work on the pipe: the parent's sends go through a sender
+thread, and each side reads on a thread of its own. If the child dies, every session it
+held fails (the sessions end with an error, as for a pipeline failure) and a new child
+starts for the sessions that follow.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import multiprocessing
+import signal
+import threading
+import time
+from collections import deque
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from models.onnx_model import OnnxGestureModel
+from models.pipeline import PipelineFrame
+from server.inference import BatchRunner, SpeechWork
+
+log = logging.getLogger(__name__)
+
+METRICS_EVERY_S = 0.5
+START_TIMEOUT_S = 120.0
+
+
+class _Samples:
+    """Collects metric values in the child; shipped to the parent's reservoirs."""
+
+    def __init__(self) -> None:
+        self.values: list[float] = []
+
+    def add(self, value: float) -> None:
+        self.values.append(value)
+
+
+class _ChildMetrics:
+    def __init__(self) -> None:
+        self.encoder_seconds, self.encoder_batch = _Samples(), _Samples()
+        self.decoder_seconds, self.decoder_batch = _Samples(), _Samples()
+
+    def take(self) -> dict[str, list[float]]:
+        taken = {}
+        for name in ("encoder_seconds", "encoder_batch", "decoder_seconds", "decoder_batch"):
+            samples = getattr(self, name)
+            taken[name], samples.values = samples.values, []
+        return taken
+
+
+def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
+    from models.word_vectors import WordVectors
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent decides
+
+    model = OnnxGestureModel.load(Path(model_dir))
+    model.warm_up()
+    metrics = _ChildMetrics()
+    outgoing: list[tuple[Any, ...]] = []
+    works: dict[str, SpeechWork] = {}
+    received: dict[str, int] = {}  # input samples per session
+
+    def deliver(session_id: str, work: SpeechWork, frames: list[PipelineFrame]) -> None:
+        # samples now in the pipeline = received - still queued here
+        outgoing.append(("frames", session_id, frames, received.get(session_id, 0) - work.queued_samples))
+
+    def fail(session_id: str, work: SpeechWork, error: BaseException) -> None:
+        works.pop(session_id, None)
+        outgoing.append(("failed", session_id, repr(error)))
+
+    runner = BatchRunner(model, WordVectors.load(), max_batch, metrics, deliver, fail)
+    inbox: deque[list[tuple[Any, ...]]] = deque()
+    wake = threading.Event()
+    alive = True
+
+    def receive() -> None:  # the pipe never fills while a pass runs
+        nonlocal alive
+        try:
+            while True:
+                inbox.append(connection.recv())
+                wake.set()
+        except (EOFError, OSError):
+            alive = False
+            wake.set()
+
+    threading.Thread(target=receive, name="gesturestream-inference-receive", daemon=True).start()
+    connection.send([("ready",)])
+    last_metrics = time.monotonic()
+    while alive:
+        wake.wait(METRICS_EVERY_S)
+        wake.clear()
+        while inbox:
+            for message in inbox.popleft():
+                kind, *rest = message
+                if kind == "input":
+                    session_id, what, payload, samples = rest
+                    work = works.get(session_id)
+                    if work is not None:
+                        work.queued_samples += samples
+                        received[session_id] = received.get(session_id, 0) + samples
+                        work.inbox.append((what, payload, samples))
+                elif kind == "open":
+                    session_id, options = rest
+                    works[session_id] = SpeechWork(options, on_frames=lambda frames: None)
+                    runner.add(session_id, works[session_id])
+                elif kind == "close":
+                    works.pop(rest[0], None)
+                    received.pop(rest[0], None)
+                    runner.remove(rest[0])
+                elif kind == "stop":
+                    return
+        try:
+            while runner.run_pass():
+                pass
+        except Exception:  # a bug: log it, keep serving the other sessions
+            log.exception("inference pass failed")
+        if time.monotonic() - last_metrics >= METRICS_EVERY_S:
+            outgoing.append(("metrics", metrics.take()))
+            last_metrics = time.monotonic()
+        if outgoing:
+            batch, outgoing[:] = list(outgoing), []
+            try:
+                connection.send(batch)
+            except (BrokenPipeError, OSError):
+                return
+
+
+class ProcessInferenceScheduler:
+    """The scheduler interface of ``InferenceScheduler``, the runner in a child process."""
+
+    def __init__(self, model: OnnxGestureModel, max_batch: int, metrics: Any) -> None:
+        self.model = model
+        self.max_batch = max_batch
+        self.metrics = metrics
+        self._work: dict[str, SpeechWork] = {}
+        self._submitted: dict[str, int] = {}
+        self._outgoing: list[tuple[Any, ...]] = []
+        self._outgoing_lock = threading.Condition()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._process: Any = None
+        self._connection: Connection | None = None
+        self._running = False
+        self._threads: list[threading.Thread] = []
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._running = True
+        self._spawn()
+
+    def _spawn(self) -> None:
+        context = multiprocessing.get_context("spawn")  # no fork of a process with threads
+        parent_end, child_end = context.Pipe(duplex=True)
+        process = context.Process(
+            target=_child_main,
+            args=(child_end, str(self.model.directory), self.max_batch),
+            name="gesturestream-inference",
+            daemon=True,
+        )
+        process.start()
+        child_end.close()
+        if not parent_end.poll(START_TIMEOUT_S) or parent_end.recv() != [("ready",)]:
+            process.kill()
+            raise RuntimeError("the inference worker process did not start")
+        self._process, self._connection = process, parent_end
+        for target, name in ((self._receive, "receive"), (self._send_loop, "send")):
+            thread = threading.Thread(target=target, args=(parent_end,), name=f"gesturestream-inference-{name}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def stop(self) -> None:
+        self._running = False
+        self._send(("stop",))
+        with self._outgoing_lock:
+            self._outgoing_lock.notify_all()
+        if self._process is not None:
+            self._process.join(timeout=5.0)
+            if self._process.is_alive():
+                self._process.kill()
+        if self._connection is not None:
+            self._connection.close()
+        for thread in self._threads:
+            thread.join(timeout=5.0)
+        self._threads = []
+
+    # ------------------------------------------------------------ loop side
+
+    def register(self, session_id: str, work: SpeechWork) -> None:
+        work.session_id = session_id
+        self._work[session_id] = work
+        self._submitted[session_id] = 0
+        self._send(("open", session_id, work.options))
+        while work.inbox:  # input that came before the session was registered
+            kind, payload, samples = work.inbox.popleft()
+            work.queued_samples -= samples
+            self.submit(work, kind, payload, samples)
+
+    def unregister(self, session_id: str) -> None:
+        if self._work.pop(session_id, None) is not None:
+            self._submitted.pop(session_id, None)
+            self._send(("close", session_id))
+
+    @property
+    def sessions(self) -> int:
+        return len(self._work)
+
+    def submit(self, work: SpeechWork, kind: str, payload: Any = None, samples: int = 0) -> None:
+        session_id = work.session_id
+        if not session_id:  # not registered yet: held until it is
+            work.queued_samples += samples
+            work.inbox.append((kind, payload, samples))
+            return
+        if session_id not in self._work:
+            return  # ended or failed: nothing more goes to the child
+        work.queued_samples += samples
+        self._submitted[session_id] = self._submitted.get(session_id, 0) + samples
+        self._send(("input", session_id, kind, payload, samples))
+
+    def _send(self, message: tuple[Any, ...]) -> None:
+        with self._outgoing_lock:
+            self._outgoing.append(message)
+            self._outgoing_lock.notify()
+
+    # ------------------------------------------------------------ threads
+
+    def _send_loop(self, connection: Connection) -> None:
+        while True:
+            with self._outgoing_lock:
+                while not self._outgoing and self._running and connection is self._connection:
+                    self._outgoing_lock.wait()
+                batch, self._outgoing = self._outgoing, []
+            if batch:
+                try:
+                    connection.send(batch)
+                except (BrokenPipeError, OSError):
+                    return
+            if not self._running or connection is not self._connection:
+                return
+
+    def _receive(self, connection: Connection) -> None:
+        try:
+            while True:
+                batch = connection.recv()
+                if self._loop is not None:
+                    self._loop.call_soon_threadsafe(self._dispatch, batch)
+        except (EOFError, OSError):
+            pass
+        if self._running and self._loop is not None:
+            self._loop.call_soon_threadsafe(self._child_died, connection)
+
+    def _dispatch(self, batch: list[tuple[Any, ...]]) -> None:
+        for message in batch:
+            kind = message[0]
+            if kind == "frames":
+                _, session_id, frames, drained = message
+                work = self._work.get(session_id)
+                if work is not None:
+                    work.queued_samples = self._submitted.get(session_id, 0) - drained
+                    work.on_frames(frames)
+            elif kind == "failed":
+                _, session_id, text = message
+                work = self._work.pop(session_id, None)
+                if work is not None:
+                    work.failed = RuntimeError(text)
+                    work.on_frames([])
+            elif kind == "metrics":
+                for name, values in message[1].items():
+                    reservoir = getattr(self.metrics, name)
+                    for value in values:
+                        reservoir.add(value)
+
+    def _child_died(self, connection: Connection) -> None:
+        if connection is not self._connection or not self._running:
+            return
+        log.error("the inference worker process exited; its sessions fail, a new one starts")
+        held, self._work = self._work, {}
+        self._submitted = {}
+        for work in held.values():
+            work.failed = RuntimeError("inference worker process exited")
+            work.on_frames([])
+        with self._outgoing_lock:
+            self._outgoing = []
+            self._outgoing_lock.notify_all()
+        # Sessions that start meanwhile queue their messages for the new child.
+        threading.Thread(target=self._spawn, name="gesturestream-inference-respawn", daemon=True).start()

@@ -3,8 +3,10 @@ frames come back and go to the send queue. Per-session state only; the model is 
 
 Pacing. ``asap``: frames leave as soon as they are made, five at a time (one keyframe
 releases the frames up to it), and the writer waits for a slow reader. ``realtime``:
-frame n leaves at ``origin + n / fps + delay``, evenly spaced -- origin is when the
-first audio sample was captured (first chunk's arrival minus its length), delay the
+frame n leaves at ``origin + n / fps + delay``, evenly spaced -- origin is the first
+audio chunk's arrival (its samples arrived with its last one; so do those of every later
+chunk of that size sent at real time), at most ``MAX_CHUNK_ALLOWANCE_S`` after the first
+sample's capture; delay the
 model's largest algorithmic latency plus ``speech_pacing_margin_s`` -- a frame made
 later than that leaves at once; the oldest queued frames drop for a slow reader.
 """
@@ -26,6 +28,12 @@ from server.inference_process import ProcessInferenceScheduler
 from server.metrics import Metrics
 from server.sendqueue import SendQueue
 from server.udp import UdpSender
+
+# A realtime schedule counts from the first chunk's arrival: samples arrive a chunk at a
+# time, and counting from the first sample's capture made every frame late by up to a
+# chunk (measured: p99 45 ms late with 100 ms chunks, 0 with 20 ms). Capped so a client
+# that sends seconds of buffered audio first does not delay its whole session.
+MAX_CHUNK_ALLOWANCE_S = 0.5
 
 
 class SpeechSession:
@@ -70,7 +78,7 @@ class SpeechSession:
             for n in range(1, 2 * model.keyframe_interval + 1)
         )
         self.pacing_delay_s = self.algorithmic_latency_s + config.speech_pacing_margin_s
-        self._origin: float | None = None  # loop time of the first sample's capture
+        self._origin: float | None = None  # loop time the schedule counts from
         self._frames_ready = asyncio.Event()
         self._ended = False
 
@@ -103,7 +111,8 @@ class SpeechSession:
             self._arrivals.append((self._samples_in, loop_time))
             if self._first_audio_time is None:
                 self._first_audio_time = loop_time
-                self._origin = loop_time - samples.size / self.start.sample_rate_hz
+                first_chunk_s = samples.size / self.start.sample_rate_hz
+                self._origin = loop_time - first_chunk_s + min(first_chunk_s, MAX_CHUNK_ALLOWANCE_S)
             self.scheduler.submit(self.work, "audio", samples, samples.size)
         elif isinstance(message, Words):
             self.scheduler.submit(self.work, "words", words_from_message(message.words))

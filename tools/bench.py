@@ -176,10 +176,10 @@ def markdown(rows: list[dict[str, Any]], seconds: float) -> str:
 
 def speech_markdown(rows: list[dict[str, Any]]) -> str:
     lines = [
-        "| model | pacing | wire | chunk (ms) | sessions | frames (expected) | dropped "
+        "| model | inference | pacing | wire | chunk (ms) | stagger (s) | sessions | frames (expected) | dropped "
         "| end-to-end p50 / p95 / p99 (ms) | compute p50 / p95 / p99 (ms) | pacing lateness p50 / p99 / max (ms) "
         "| client jitter p50 / p95 / p99 (ms) | first frame p50 (ms) | decoder batch p50 / max | server KB per session |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         e2e, compute = r["end_to_end_latency_ms"], r["compute_latency_ms"]
@@ -188,9 +188,11 @@ def speech_markdown(rows: list[dict[str, Any]]) -> str:
         late = r.get("pacing_lateness_ms", {}) if r["pacing"] == "realtime" else {}
         cells = [
             Path(r["model"]).name,
+            r.get("inference", "thread"),
             r["pacing"],
             r.get("wire", "livelink-json"),
             f"{r['chunk_ms']:g}",
+            f"{r.get('stagger_s', 0.0):g}",
             str(r["sessions"]),
             f"{r['frames']} ({r['expected_frames']})",
             str(r["dropped"]),
@@ -232,6 +234,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="livelink-json",
         help="speech: frame format and encoding the clients ask for",
     )
+    parser.add_argument(
+        "--stagger-s", type=float, default=0.0, help="speech: spread the clients' starts over this long (0: all at once)"
+    )
+    parser.add_argument("--inference", choices=["process", "thread"], default="process", help="speech: the server's mode")
     parser.add_argument("--sessions", default="1,10,50,100", help="comma-separated session counts")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each run")
     parser.add_argument("-o", "--output", type=Path, default=Path("bench-results/sessions.json"))
@@ -248,6 +254,7 @@ def run(args: argparse.Namespace) -> int:
         args.output.write_text(json.dumps({"machine": machine(), **result}, indent=2))
         table = offline_markdown(result)
     if args.scenario == "speech":
+        common: dict[str, Any] = {"wire": args.wire, "stagger_s": args.stagger_s, "inference": args.inference}
 
         async def rows_for() -> list[dict[str, Any]]:
             rows = []
@@ -256,14 +263,11 @@ def run(args: argparse.Namespace) -> int:
                     rows.append(await bench_speech.speech_row(1, args.seconds, args.chunk_ms, Path(directory)))
                     print(json.dumps(rows[-1]), flush=True)
             for count in counts:
-                rows.append(await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model, wire=args.wire))
+                rows.append(await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model, **common))
                 print(json.dumps(rows[-1]), flush=True)
             for count in [int(c) for c in args.realtime_sessions.split(",") if c]:
-                rows.append(
-                    await bench_speech.speech_row(
-                        count, args.seconds, args.chunk_ms, args.model, pacing="realtime", wire=args.wire
-                    )
-                )
+                row = await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model, pacing="realtime", **common)
+                rows.append(row)
                 print(json.dumps(rows[-1]), flush=True)
             return rows
 

@@ -142,12 +142,14 @@ async def _speech_client(
     seed: int,
     pacing: str,
     wire: str = "livelink-json",
+    start_after_s: float = 0.0,
 ) -> tuple[int, int, list[float]]:
     """Streams at real time; counts frames without parsing them (a light client).
     ``wire``: ``livelink-json`` (JSONLiveLink records, text) or ``arrays-msgpack``."""
     import msgpack
     import websockets
 
+    await asyncio.sleep(start_after_s)
     async with websockets.connect(url, compression=None, max_queue=None) as ws:
         start = {"type": "start", "version": 1, "source": "speech", "speaker": seed % 8, "seed": seed, "sample_rate_hz": rate}
         start["pacing"] = pacing
@@ -224,10 +226,14 @@ async def speech_row(
     rate: int = 16000,
     pacing: str = "asap",
     wire: str = "livelink-json",
+    stagger_s: float = 0.0,
+    inference: str = "process",
 ) -> dict[str, Any]:
+    """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
+    sessions reach their keyframes in the same instant: the worst case)."""
     from tools.bench import PeakRss, start_server
 
-    process, port = await start_server(*(["--model", str(model_dir)] if model_dir else []))
+    process, port = await start_server("--inference", inference, *(["--model", str(model_dir)] if model_dir else []))
     try:
         url = f"ws://127.0.0.1:{port}/"
         pcm = (test_audio(seconds, rate) * 32767).astype("<i2").tobytes()
@@ -236,7 +242,10 @@ async def speech_row(
         sampler = asyncio.ensure_future(memory.sample())
         try:
             results = await asyncio.gather(
-                *(_speech_client(url, pcm, rate, words, chunk_ms, seed, pacing, wire) for seed in range(count))
+                *(
+                    _speech_client(url, pcm, rate, words, chunk_ms, seed, pacing, wire, seed / count * stagger_s)
+                    for seed in range(count)
+                )
             )
         finally:
             sampler.cancel()
@@ -249,6 +258,8 @@ async def speech_row(
     return {
         "pacing": pacing,
         "wire": wire,
+        "stagger_s": stagger_s,
+        "inference": inference,
         "client_jitter_ms": _percentiles(list(jitter)),
         "sessions": count,
         "audio_s": seconds,

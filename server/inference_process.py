@@ -12,7 +12,7 @@ same in both). The two sides talk over one duplex pipe, each message a pickled l
 - parent -> child: ``("open", id, PipelineOptions)``, ``("input", id, kind, payload,
   samples)``, ``("close", id)``, ``("stop",)``;
 - child -> parent: ``("ready",)``, ``("frames", id, frames, samples_drained)``,
-  ``("failed", id, text)``, ``("metrics", {name: [values]})``.
+  ``("failed", id, text)``, ``("metrics", {name: [values]}, sessions held)``.
 
 Neither side blocks its work on the pipe: the parent's sends go through a sender
 thread, and each side reads on a thread of its own. If the child dies, every session it
@@ -133,7 +133,7 @@ def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
         except Exception:  # a bug: log it, keep serving the other sessions
             log.exception("inference pass failed")
         if time.monotonic() - last_metrics >= METRICS_EVERY_S:
-            outgoing.append(("metrics", metrics.take()))
+            outgoing.append(("metrics", metrics.take(), runner.sessions))
             last_metrics = time.monotonic()
         if outgoing:
             batch, outgoing[:] = list(outgoing), []
@@ -159,6 +159,7 @@ class ProcessInferenceScheduler:
         self._connection: Connection | None = None
         self._running = False
         self._threads: list[threading.Thread] = []
+        self.child_sessions = 0  # sessions the child holds, as it last said (every 0.5 s)
 
     # ------------------------------------------------------------ lifecycle
 
@@ -181,7 +182,8 @@ class ProcessInferenceScheduler:
         if not parent_end.poll(START_TIMEOUT_S) or parent_end.recv() != [("ready",)]:
             process.kill()
             raise RuntimeError("the inference worker process did not start")
-        self._process, self._connection = process, parent_end
+        with self._outgoing_lock:
+            self._process, self._connection = process, parent_end
         for target, name in ((self._receive, "receive"), (self._send_loop, "send")):
             thread = threading.Thread(target=target, args=(parent_end,), name=f"gesturestream-inference-{name}", daemon=True)
             thread.start()
@@ -223,6 +225,10 @@ class ProcessInferenceScheduler:
     def sessions(self) -> int:
         return len(self._work)
 
+    @property
+    def worker_pid(self) -> int | None:
+        return self._process.pid if self._process is not None else None
+
     def submit(self, work: SpeechWork, kind: str, payload: Any = None, samples: int = 0) -> None:
         session_id = work.session_id
         if not session_id:  # not registered yet: held until it is
@@ -247,6 +253,8 @@ class ProcessInferenceScheduler:
             with self._outgoing_lock:
                 while not self._outgoing and self._running and connection is self._connection:
                     self._outgoing_lock.wait()
+                if connection is not self._connection:
+                    return  # that child is gone: what waits is for the next one
                 batch, self._outgoing = self._outgoing, []
             if batch:
                 try:
@@ -283,6 +291,7 @@ class ProcessInferenceScheduler:
                     work.failed = RuntimeError(text)
                     work.on_frames([])
             elif kind == "metrics":
+                self.child_sessions = message[2]
                 for name, values in message[1].items():
                     reservoir = getattr(self.metrics, name)
                     for value in values:
@@ -298,6 +307,7 @@ class ProcessInferenceScheduler:
             work.failed = RuntimeError("inference worker process exited")
             work.on_frames([])
         with self._outgoing_lock:
+            self._connection = None
             self._outgoing = []
             self._outgoing_lock.notify_all()
         # Sessions that start meanwhile queue their messages for the new child.

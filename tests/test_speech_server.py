@@ -2,6 +2,8 @@
 
 import asyncio
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -90,6 +92,39 @@ async def test_client_vanishing_mid_stream_releases_everything(speech_server):
     assert speech_server.sessions == {}
     assert speech_server.scheduler.sessions == 0
     assert speech_server.metrics.sessions_active == 0
+    for _ in range(100):  # the inference process lets go of them too (it reports every 0.5 s)
+        if speech_server.scheduler.child_sessions == 0:
+            break
+        await asyncio.sleep(0.05)
+    assert speech_server.scheduler.child_sessions == 0
+
+
+async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(onnx_model, word_vectors):
+    from server.app import GestureServer
+    from server.config import ServerConfig
+
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=0), model=onnx_model)
+    await server.start()
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        async with websockets.connect(url) as ws:
+            await ws.send(json.dumps(_start()))
+            assert json.loads(await ws.recv())["type"] == "ready"
+            await ws.send(np.zeros(8000, "<i2").tobytes())
+            os.kill(server.scheduler.worker_pid, signal.SIGKILL)
+            codes = []
+            async for message in ws:
+                if isinstance(message, str) and not message.startswith('{"type":"frame"'):
+                    codes.append(json.loads(message).get("code"))
+            assert "internal_error" in codes
+        pcm = _pcm(2.0, 3)
+        inputs = speech_inputs(pcm, 16000, WORDS, 40, realtime=False)
+        result = await asyncio.wait_for(run_session(url, _start(speaker=2, seed=4), inputs), scaled(60))
+        assert result.end["reason"] == "client_end"
+        expected = _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, 2, 4)
+        assert [f["joints"] for f in result.frames] == [f["joints"] for f in expected]
+    finally:
+        await server.stop()
 
 
 async def test_bad_speech_input_gets_stable_errors_and_the_session_goes_on(onnx_model):
@@ -169,3 +204,21 @@ async def test_realtime_pacing_spaces_frames_evenly_and_asap_sends_keyframe_burs
     assert together(paced) < 0.2
     assert paced.ready["model"]["realtime_delay_ms"] > paced.ready["model"]["algorithmic_latency_ms_max"]
     assert speech_server.metrics.speech_pacing_lateness.count == 90
+
+
+async def test_inference_thread_mode_serves_the_same_frames(onnx_model, word_vectors):
+    """--inference thread (the runner on a worker thread of the server's own process)."""
+    from server.app import GestureServer
+    from server.config import ServerConfig
+
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=0, inference="thread"), model=onnx_model)
+    await server.start()
+    try:
+        pcm = _pcm(2.5, 5, 22050)
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        inputs = speech_inputs(pcm, 22050, WORDS, 40, realtime=False)
+        result = await asyncio.wait_for(run_session(url, _start(speaker=3, seed=1, sample_rate_hz=22050), inputs), scaled(60))
+        expected = _expected_wire_frames(onnx_model, word_vectors, pcm, 22050, 3, 1)
+        assert [f["joints"] for f in result.frames] == [f["joints"] for f in expected]
+    finally:
+        await server.stop()

@@ -234,7 +234,7 @@ class Trainer:
             audio = keyframe_audio(batch["features"], mc, count)
             sync = (self.semantic.distance(audio, fake) ** 2).mean()  # eq. 4.11, y = 1
             loss = loss + c.quality_weight * quality_loss + c.sync_weight * sync
-            record |= {"quality_g": float(quality_loss), "sync": float(sync)}
+            record |= {"quality_g": quality_loss.item(), "sync": sync.item()}
         self.opt_model.zero_grad()
         loss.backward()
         self.opt_model.step()
@@ -248,8 +248,8 @@ class Trainer:
             d_loss.backward()
             self._sync_grads(self.quality)
             self.opt_quality.step()
-            record["quality_d"] = float(d_loss)
-        record["loss"] = float(loss)
+            record["quality_d"] = d_loss.item()
+        record["loss"] = loss.item()
         return record
 
     @torch.no_grad()

@@ -160,13 +160,22 @@ class ProcessInferenceScheduler:
         self._running = False
         self._threads: list[threading.Thread] = []
         self.child_sessions = 0  # sessions the child holds, as it last said (every 0.5 s)
+        self._spawner: threading.Thread | None = None
+        self._broken = False  # a child could not start: speech sessions fail at once
 
     # ------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._running = True
-        self._spawn()
+        self._start_child()
+
+    def _start_child(self) -> None:
+        """A child starts in the background (its imports and model load take a second or
+        two): the server listens at once, and sessions that start meanwhile queue their
+        messages for it; only their first frames wait."""
+        self._spawner = threading.Thread(target=self._spawn, name="gesturestream-inference-start", daemon=True)
+        self._spawner.start()
 
     def _spawn(self) -> None:
         context = multiprocessing.get_context("spawn")  # no fork of a process with threads
@@ -179,11 +188,22 @@ class ProcessInferenceScheduler:
         )
         process.start()
         child_end.close()
-        if not parent_end.poll(START_TIMEOUT_S) or parent_end.recv() != [("ready",)]:
-            process.kill()
-            raise RuntimeError("the inference worker process did not start")
+        deadline = time.monotonic() + START_TIMEOUT_S
+        ready = False
+        while self._running and process.is_alive() and time.monotonic() < deadline:
+            if parent_end.poll(0.05):
+                ready = parent_end.recv() == [("ready",)]
+                break
         with self._outgoing_lock:
-            self._process, self._connection = process, parent_end
+            if ready and self._running:
+                self._process, self._connection = process, parent_end
+        if self._connection is not parent_end:
+            process.kill()
+            parent_end.close()
+            if self._running and self._loop is not None:
+                log.error("the inference process did not start; speech sessions fail")
+                self._loop.call_soon_threadsafe(self._fail_all, "inference process did not start", True)
+            return
         for target, name in ((self._receive, "receive"), (self._send_loop, "send")):
             thread = threading.Thread(target=target, args=(parent_end,), name=f"gesturestream-inference-{name}", daemon=True)
             thread.start()
@@ -194,6 +214,8 @@ class ProcessInferenceScheduler:
         self._send(("stop",))
         with self._outgoing_lock:
             self._outgoing_lock.notify_all()
+        if self._spawner is not None:
+            self._spawner.join(timeout=5.0)
         if self._process is not None:
             self._process.join(timeout=5.0)
             if self._process.is_alive():
@@ -204,10 +226,24 @@ class ProcessInferenceScheduler:
             thread.join(timeout=5.0)
         self._threads = []
 
+    def _fail_all(self, reason: str, broken: bool = False) -> None:
+        """Every session held fails (it ends with an error); ``broken``: so do later ones."""
+        self._broken = self._broken or broken
+        held, self._work = self._work, {}
+        self._submitted = {}
+        for work in held.values():
+            work.failed = RuntimeError(reason)
+            work.on_frames([])
+
     # ------------------------------------------------------------ loop side
 
     def register(self, session_id: str, work: SpeechWork) -> None:
         work.session_id = session_id
+        if self._broken:
+            work.failed = RuntimeError("inference process did not start")
+            if self._loop is not None:
+                self._loop.call_soon(work.on_frames, [])
+            return
         self._work[session_id] = work
         self._submitted[session_id] = 0
         self._send(("open", session_id, work.options))
@@ -301,14 +337,9 @@ class ProcessInferenceScheduler:
         if connection is not self._connection or not self._running:
             return
         log.error("the inference worker process exited; its sessions fail, a new one starts")
-        held, self._work = self._work, {}
-        self._submitted = {}
-        for work in held.values():
-            work.failed = RuntimeError("inference worker process exited")
-            work.on_frames([])
+        self._fail_all("inference worker process exited")
         with self._outgoing_lock:
             self._connection = None
             self._outgoing = []
             self._outgoing_lock.notify_all()
-        # Sessions that start meanwhile queue their messages for the new child.
-        threading.Thread(target=self._spawn, name="gesturestream-inference-respawn", daemon=True).start()
+        self._start_child()

@@ -110,7 +110,9 @@ async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(o
         async with websockets.connect(url) as ws:
             await ws.send(json.dumps(_start()))
             assert json.loads(await ws.recv())["type"] == "ready"
-            await ws.send(np.zeros(8000, "<i2").tobytes())
+            await ws.send(np.zeros(48000, "<i2").tobytes())
+            first = await asyncio.wait_for(ws.recv(), scaled(30))  # the child is up and holds the session
+            assert first.startswith('{"type":"frame"')
             os.kill(server.scheduler.worker_pid, signal.SIGKILL)
             codes = []
             async for message in ws:

@@ -15,9 +15,10 @@ same in both). The two sides talk over one duplex pipe, each message a pickled l
   ``("failed", id, text)``, ``("metrics", {name: [values]}, sessions held)``.
 
 Neither side blocks its work on the pipe: the parent's sends go through a sender
-thread, and each side reads on a thread of its own. If the child dies, every session it
-held fails (the sessions end with an error, as for a pipeline failure) and a new child
-starts for the sessions that follow.
+thread, and each side reads on a thread of its own. A child starts in the background
+(the server listens at once; messages of sessions that start before it is ready wait
+for it). If the child dies, every session it held fails (the sessions end with an
+error, as for a pipeline failure) and a new child starts for the sessions that follow.
 """
 
 from __future__ import annotations

@@ -65,11 +65,25 @@ class FeatureStoreConfig:
         return data
 
 
+def gestures_path(take: GeneaTake) -> Path:
+    """The demo corpus's lexical-gesture annotations (tools/build_corpus.py), if any."""
+    return take.tsv_path.parent.parent / "gestures" / f"{take.name}.tsv"
+
+
+def read_gestures(take: GeneaTake, fps: float) -> list[list[Any]] | None:
+    """[[stroke frame, kind, trigger word], ...] or None where the corpus has none."""
+    path = gestures_path(take)
+    if not path.exists():
+        return None
+    rows = [line.split("\t") for line in path.read_text().splitlines() if line.strip()]
+    return [[round(float(r[0]) * fps), r[1], r[2] if len(r) > 2 else ""] for r in rows]
+
+
 def _fingerprint(takes: list[GeneaTake], config: FeatureStoreConfig) -> str:
     digest = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
     digest.update(str(STORE_VERSION).encode())
     for take in takes:
-        for path in (take.wav_path, take.tsv_path, take.bvh_path):
+        for path in (take.wav_path, take.tsv_path, take.bvh_path, gestures_path(take)):
             if path is not None and path.exists():
                 stat = path.stat()
                 digest.update(f"{path.name}:{stat.st_size}:{stat.st_mtime_ns}".encode())
@@ -191,6 +205,8 @@ def build_feature_store(corpus: Path, out: Path, config: FeatureStoreConfig | No
                 "words": len(data.words),
             }
         )
+        if (gestures := read_gestures(data.take, config.fps)) is not None:
+            take_entries[-1]["gestures"] = gestures
         for start in range(0, max(frame_count - window_frames, 0) + hop_frames, hop_frames):
             length = min(window_frames, frame_count - start)
             if length > 0:

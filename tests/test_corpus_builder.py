@@ -75,11 +75,26 @@ def test_idle_is_living_not_frozen(tiny):
 
 
 def test_the_feature_store_reads_the_corpus_unchanged(tiny):
-    root, _, _ = tiny
+    root, _, report = tiny
     store = FeatureStore(build_feature_store(root / "corpus", root / "store"))
     assert store.layout.dim == 3 + 6 * 21
     assert {t["speaker"] for t in store.takes} == set(range(8))
     assert store.meta["vocabulary"]
+    # The placed lexical gestures travel with each take: one per trigger word that got
+    # one, its stroke 0.05 s after that word's onset.
+    from tools.corpus.sentences import TRIGGERS
+
+    placed = [g for t in store.takes for g in t["gestures"]]
+    lexical_kinds = {k: n for k, n in report["gesture_counts"].items() if k != "beat"}
+    assert 0 < len(placed) <= sum(lexical_kinds.values())
+    vocabulary = store.meta["vocabulary"]
+    for index, take in enumerate(store.takes):
+        ids = store.word_ids(index)
+        for stroke, kind, word in take["gestures"]:
+            assert TRIGGERS[word] == kind
+            onset = stroke - round(0.05 * 30)
+            near = {vocabulary[i].strip(".,!?;:'\"").lower() for i in ids[max(0, onset - 1) : onset + 2] if i >= 0}
+            assert word in near
 
 
 def test_deterministic_for_a_seed(tiny, tmp_path):

@@ -5,6 +5,8 @@ speech (Piper's CC0 joe voice and eSpeak NG voices): 8 speakers, each one voice 
 one motion style. Deterministic for a seed. Prints (and writes to OUT/report.json)
 minutes per speaker, gesture counts by kind, the silence ratio, blend-point figures
 and a word-timing check (energy inside words against the gaps between them).
+Besides the GENEA files, ``OUT/<split>/gestures/<name>.tsv`` lists the lexical
+gestures placed (stroke time in s, kind, trigger word): not every trigger word gets one.
 """
 
 from __future__ import annotations
@@ -112,7 +114,7 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
             if kind == "self" and rng.random() > SELF_GESTURE_PROBABILITY:
                 kind = None  # "I" and "me" are everywhere; a raised hand on each would dominate
             if kind and cursor_s + start - last_event_s > 2.0:
-                events.append(GestureEvent(kind, round((cursor_s + start + 0.05) * FPS)))
+                events.append(GestureEvent(kind, round((cursor_s + start + 0.05) * FPS), word.lower()))
                 last_event_s, lexical = cursor_s + start, True
         if sentence.rstrip().endswith("?") and stressed and stressed[-1] - last_event_s > 2.0:
             # A question: a raised hand on its last stressed syllable.
@@ -141,6 +143,12 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     name = job["name"]
     _write_wav(directory / "wav" / f"{name}.wav", audio)
     (directory / "tsv" / f"{name}.tsv").write_text("".join(f"{s:.3f}\t{e:.3f}\t{w}\n" for s, e, w in words if e <= frames / FPS))
+    # The lexical gestures that were placed (a trigger word does not always get one):
+    # what the evaluation's trigger-word check scores against.
+    placed_lexical = [e for e in report.placed if e.cue]
+    (directory / "gestures" / f"{name}.tsv").write_text(
+        "".join(f"{e.stroke_frame / FPS:.3f}\t{e.kind}\t{e.cue}\n" for e in placed_lexical)
+    )
     write_bvh(directory / "bvh" / f"{name}.bvh", to_bvh(library.skeleton, translations, rotations, composer.root))
     return {
         "name": name,
@@ -207,7 +215,7 @@ def build_corpus(
             }
         )
     for split in ("trn", "val"):
-        for sub in ("wav", "tsv", "bvh"):
+        for sub in ("wav", "tsv", "bvh", "gestures"):
             (out / split / sub).mkdir(parents=True, exist_ok=True)
     results = []
     context = multiprocessing.get_context("spawn")

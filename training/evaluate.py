@@ -281,10 +281,16 @@ class Evaluation:
 
     def _word_windows(self, takes: list[Any], motions: list[Motion]) -> list[tuple[int, str, Array]]:
         """(take, trigger kind or 'other', window) for every word onset: root-relative
-        joint positions over the 1.5 s after the onset, every third frame."""
+        joint positions over the 1.5 s after the onset, every third frame.
+
+        Where the store carries the corpus's gesture annotations (the demo corpus), a
+        trigger word counts only if the corpus placed its gesture (many trigger words
+        get none: a 2 s refractory time, 'I'/'me' sampled, overlaps), so the check
+        scores gestures that exist; other trigger words are left out of both classes."""
         from tools.corpus.sentences import TRIGGERS
 
         length = round(1.5 * self.fps)
+        annotated = self._annotated_onsets(takes)
         rows = []
         for index, (take, motion) in enumerate(zip(takes, motions, strict=True)):
             ids = take.word_ids
@@ -294,8 +300,32 @@ class Evaluation:
                 if start + length > len(relative):
                     continue
                 word = self.vocabulary[int(ids[start])].strip(".,!?;:'\"").lower()
-                rows.append((index, TRIGGERS.get(word, "other"), relative[start : start + length : 3].ravel()))
+                kind = TRIGGERS.get(word, "other")
+                if annotated is not None and kind != "other":
+                    kind = annotated[index].get(int(start), "")
+                    if not kind:
+                        continue  # a trigger word the corpus did not gesture on
+                rows.append((index, kind, relative[start : start + length : 3].ravel()))
         return rows
+
+    def _annotated_onsets(self, takes: list[Any]) -> list[dict[int, str]] | None:
+        """Per take: word-onset frame -> kind of the lexical gesture placed on that word
+        (its stroke lands 0.05 s after the onset: tools/build_corpus.py), or None when the
+        store has no annotations."""
+        entries = {t["name"]: t for t in self.store.takes}
+        if not takes or any("gestures" not in entries[t.name] for t in takes):
+            return None
+        result = []
+        for take in takes:
+            ids = take.word_ids
+            starts = np.flatnonzero((ids >= 0) & (np.concatenate([[-1], ids[:-1]]) != ids))
+            onsets: dict[int, str] = {}
+            for stroke, kind, _ in entries[take.name]["gestures"]:
+                before = starts[starts <= stroke]
+                if before.size:
+                    onsets[int(before[-1])] = str(kind)
+            result.append(onsets)
+        return result
 
     def _trigger_classifier(self, takes: list[Any], generated: list[Motion], truths: list[Motion]) -> dict[str, Any]:
         """Do trigger-word gestures follow their words? Nearest centroid over the motion
@@ -341,6 +371,7 @@ class Evaluation:
             "model_accuracy_shuffled_words": accuracy(model_rows, shuffle=True),
             "ground_truth_accuracy": accuracy(truth_rows),
             "trigger_words": sum(1 for _, k, _ in truth_rows if k != "other"),
+            "scored": "placed lexical gestures" if self._annotated_onsets(takes) is not None else "every trigger word",
         }
 
     def _speaker_classifier(self, takes: list[Any], inputs: list[NDArray[np.float32]]) -> dict[str, float]:

@@ -155,6 +155,7 @@ def _runs(mask: NDArray[np.bool_], minimum: int) -> list[tuple[int, int]]:
 class GestureEvent:
     kind: str
     stroke_frame: int  # where the stroke lands in the take
+    cue: str = ""  # the trigger word that asked for it ("" for questions and beats)
 
 
 @dataclass
@@ -162,6 +163,7 @@ class CompositionReport:
     gestures: dict[str, int]
     used: list[Segment] = field(default_factory=list)  # the capture the take drew on
     fades: list[tuple[int, int, int, int]] = field(default_factory=list)  # (in start, in end, out start, out end)
+    placed: list[GestureEvent] = field(default_factory=list)  # the events that got a gesture
     max_blend_step_cm: float = 0.0  # largest per-frame joint displacement in blend windows
     capture_step_max_cm: float = 0.0  # the largest within the capture segments used
     max_blend_jerk_cm: float = 0.0  # largest change of per-frame displacement in blend windows
@@ -232,6 +234,7 @@ class Composer:
         counts: dict[str, int] = {}
         used: list[Segment] = []
         fades: list[tuple[int, int, int, int]] = []
+        placed: list[GestureEvent] = []
         busy_until = 0
         for event in sorted(events, key=lambda e: e.stroke_frame):
             segment = self.library.for_kind(event.kind, self.rng)
@@ -279,8 +282,9 @@ class Composer:
             out_r[begin:end, upper] = slerp(idle_r[begin:end][:, upper], gesture[:, upper], weights)
             counts[event.kind] = counts.get(event.kind, 0) + 1
             used.append(segment)
+            placed.append(event)
             busy_until = end + 2
-        return out_t, out_r, CompositionReport(counts, used, fades)
+        return out_t, out_r, CompositionReport(counts, used, fades, placed)
 
 
 def _eased(segment: Segment, fade_in: int, fade_out: int) -> tuple[NDArray[np.float64], int, int, int]:

@@ -118,3 +118,34 @@ def test_synthesizers_give_word_timings():
         assert [w[2] for w in utterance.words] == ["Hello", "there", "thank", "you", "for", "coming"]
         starts = [w[0] for w in utterance.words]
         assert starts == sorted(starts) and utterance.words[-1][1] <= utterance.duration_s + 1e-6
+
+
+def test_trigger_check_scores_only_the_gestures_the_corpus_placed(tiny):
+    """The evaluation's trigger-word rows are the placed lexical gestures, labelled with
+    their kind; trigger words that got no gesture are in neither class."""
+    pytest.importorskip("torch")  # training.evaluate lives in the train extra
+    from models.skeleton import forward_kinematics
+    from tools.corpus.sentences import TRIGGERS
+    from training.evaluate import Evaluation, Motion
+
+    root, _, _ = tiny
+    store = FeatureStore(build_feature_store(root / "corpus", root / "store"))
+    evaluation = Evaluation(store, None, None, 1)  # type: ignore[arg-type]  # no model needed for the rows
+    takes = evaluation.val.takes + evaluation.train.takes
+    motions = []
+    for take in takes:
+        translations, rotations = store.layout.decode(store.denormalise_motion(take.motion))
+        positions, _ = forward_kinematics(store.layout.skeleton.parents, translations, rotations)
+        motions.append(Motion(translations, rotations, positions))
+    rows = evaluation._word_windows(takes, motions)
+    scored = [kind for _, kind, _ in rows if kind != "other"]
+    placed = {t["name"]: t["gestures"] for t in store.takes}
+    trigger_onsets = 0
+    for take in takes:
+        ids = take.word_ids
+        onsets = np.flatnonzero((ids >= 0) & (np.concatenate([[-1], ids[:-1]]) != ids))
+        words = [store.meta["vocabulary"][int(ids[o])].strip(".,!?;:'\"").lower() for o in onsets]
+        trigger_onsets += sum(1 for w in words if w in TRIGGERS)
+    assert 0 < len(scored) <= sum(len(g) for g in placed.values())
+    assert len(scored) < trigger_onsets  # some trigger words got no gesture and are left out
+    assert set(scored) <= {kind for g in placed.values() for _, kind, _ in g}

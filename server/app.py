@@ -49,15 +49,12 @@ class GestureServer:
         self.model = model if model is not None else load_speech_model(config)
         self.metrics = Metrics()
         self.scheduler: InferenceScheduler | ProcessInferenceScheduler | None = None
-        self.word_vectors: WordVectors | None = None
-        if self.model is not None:
+        if self.model is not None and config.inference == "process":
+            # The child loads, warms and runs the model; this process only reads its metadata.
+            self.scheduler = ProcessInferenceScheduler(self.model, config.max_batch_sessions, self.metrics)
+        elif self.model is not None:
             self.model.warm_up()
-            self.word_vectors = WordVectors.load()
-            self.scheduler = (
-                ProcessInferenceScheduler(self.model, config.max_batch_sessions, self.metrics)
-                if config.inference == "process"
-                else InferenceScheduler(self.model, self.word_vectors, config.max_batch_sessions, self.metrics)
-            )
+            self.scheduler = InferenceScheduler(self.model, WordVectors.load(), config.max_batch_sessions, self.metrics)
         self.stopping = asyncio.Event()
         self.udp: UdpSender | None = None
         self._sessions_held = 0

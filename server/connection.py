@@ -175,7 +175,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
     session: Session | SpeechSession
     model_info = None
     if start.source == "speech":
-        assert server.scheduler is not None and server.word_vectors is not None
+        assert server.scheduler is not None
         session = SpeechSession(session_id, start, server.scheduler, server.config, server.metrics, server.udp)
         model_info = session.model_description()
     else:

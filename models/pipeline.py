@@ -317,6 +317,11 @@ class SpeechPipeline:
         return self._keyframes
 
     @property
+    def input_samples(self) -> int:
+        """Samples pushed so far, at the client's rate."""
+        return self._input_samples
+
+    @property
     def audio_seconds(self) -> float:
         return self._input_samples / self.input_rate_hz
 

@@ -59,6 +59,7 @@ class SpeechWork:
     session_id: str = ""  # set at registration
     inbox: deque[tuple[str, Any, int]] = field(default_factory=deque)  # (kind, payload, samples)
     queued_samples: int = 0  # input samples handed in, not yet in the pipeline
+    submitted_samples: int = 0  # input samples handed in since the start (process mode)
     failed: BaseException | None = None
     pipeline: SpeechPipeline | None = None  # made by the runner that owns the session
     # Work appears only with new input or after work done: a pass visits a session
@@ -108,6 +109,10 @@ class BatchRunner:
         )
         with self._lock:
             self._work[session_id] = work
+
+    def get(self, session_id: str) -> SpeechWork | None:
+        with self._lock:
+            return self._work.get(session_id)
 
     def remove(self, session_id: str) -> None:
         with self._lock:

@@ -11,7 +11,7 @@ same in both). The two sides talk over one duplex pipe, each message a pickled l
 
 - parent -> child: ``("open", id, PipelineOptions)``, ``("input", id, kind, payload,
   samples)``, ``("close", id)``, ``("stop",)``;
-- child -> parent: ``("ready",)``, ``("frames", id, frames, samples_drained)``,
+- child -> parent: ``("ready",)``, ``("frames", id, frames, samples in the pipeline)``,
   ``("failed", id, text)``, ``("metrics", {name: [values]}, sessions held)``.
 
 Neither side blocks its work on the pipe: the parent's sends go through a sender
@@ -76,15 +76,12 @@ def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
     model.warm_up()
     metrics = _ChildMetrics()
     outgoing: list[tuple[Any, ...]] = []
-    works: dict[str, SpeechWork] = {}
-    received: dict[str, int] = {}  # input samples per session
 
     def deliver(session_id: str, work: SpeechWork, frames: list[PipelineFrame]) -> None:
-        # samples now in the pipeline = received - still queued here
-        outgoing.append(("frames", session_id, frames, received.get(session_id, 0) - work.queued_samples))
+        assert work.pipeline is not None
+        outgoing.append(("frames", session_id, frames, work.pipeline.input_samples))
 
     def fail(session_id: str, work: SpeechWork, error: BaseException) -> None:
-        works.pop(session_id, None)
         outgoing.append(("failed", session_id, repr(error)))
 
     runner = BatchRunner(model, WordVectors.load(), max_batch, metrics, deliver, fail)
@@ -113,18 +110,13 @@ def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
                 kind, *rest = message
                 if kind == "input":
                     session_id, what, payload, samples = rest
-                    work = works.get(session_id)
-                    if work is not None:
+                    if (work := runner.get(session_id)) is not None:
                         work.queued_samples += samples
-                        received[session_id] = received.get(session_id, 0) + samples
                         work.inbox.append((what, payload, samples))
                 elif kind == "open":
                     session_id, options = rest
-                    works[session_id] = SpeechWork(options, on_frames=lambda frames: None)
-                    runner.add(session_id, works[session_id])
+                    runner.add(session_id, SpeechWork(options, on_frames=lambda frames: None))
                 elif kind == "close":
-                    works.pop(rest[0], None)
-                    received.pop(rest[0], None)
                     runner.remove(rest[0])
                 elif kind == "stop":
                     return
@@ -152,7 +144,6 @@ class ProcessInferenceScheduler:
         self.max_batch = max_batch
         self.metrics = metrics
         self._work: dict[str, SpeechWork] = {}
-        self._submitted: dict[str, int] = {}
         self._outgoing: list[tuple[Any, ...]] = []
         self._outgoing_lock = threading.Condition()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -231,7 +222,6 @@ class ProcessInferenceScheduler:
         """Every session held fails (it ends with an error); ``broken``: so do later ones."""
         self._broken = self._broken or broken
         held, self._work = self._work, {}
-        self._submitted = {}
         for work in held.values():
             work.failed = RuntimeError(reason)
             work.on_frames([])
@@ -246,7 +236,6 @@ class ProcessInferenceScheduler:
                 self._loop.call_soon(work.on_frames, [])
             return
         self._work[session_id] = work
-        self._submitted[session_id] = 0
         self._send(("open", session_id, work.options))
         while work.inbox:  # input that came before the session was registered
             kind, payload, samples = work.inbox.popleft()
@@ -255,7 +244,6 @@ class ProcessInferenceScheduler:
 
     def unregister(self, session_id: str) -> None:
         if self._work.pop(session_id, None) is not None:
-            self._submitted.pop(session_id, None)
             self._send(("close", session_id))
 
     @property
@@ -275,7 +263,7 @@ class ProcessInferenceScheduler:
         if session_id not in self._work:
             return  # ended or failed: nothing more goes to the child
         work.queued_samples += samples
-        self._submitted[session_id] = self._submitted.get(session_id, 0) + samples
+        work.submitted_samples += samples
         self._send(("input", session_id, kind, payload, samples))
 
     def _send(self, message: tuple[Any, ...]) -> None:
@@ -319,7 +307,7 @@ class ProcessInferenceScheduler:
                 _, session_id, frames, drained = message
                 work = self._work.get(session_id)
                 if work is not None:
-                    work.queued_samples = self._submitted.get(session_id, 0) - drained
+                    work.queued_samples = work.submitted_samples - drained
                     work.on_frames(frames)
             elif kind == "failed":
                 _, session_id, text = message

@@ -6,9 +6,9 @@ releases the frames up to it), and the writer waits for a slow reader. ``realtim
 frame n leaves at ``origin + n / fps + delay``, evenly spaced -- origin is the first
 audio chunk's arrival (its samples arrived with its last one; so do those of every later
 chunk of that size sent at real time), at most ``MAX_CHUNK_ALLOWANCE_S`` after the first
-sample's capture; delay the
-model's largest algorithmic latency plus ``speech_pacing_margin_s`` -- a frame made
-later than that leaves at once; the oldest queued frames drop for a slow reader.
+sample's capture; delay the model's largest algorithmic latency plus
+``speech_pacing_margin_s`` -- a frame made later than that leaves at once; the oldest
+queued frames drop for a slow reader.
 """
 
 from __future__ import annotations

@@ -126,7 +126,7 @@ def test_trigger_check_scores_only_the_gestures_the_corpus_placed(tiny):
     pytest.importorskip("torch")  # training.evaluate lives in the train extra
     from models.skeleton import forward_kinematics
     from tools.corpus.sentences import TRIGGERS
-    from training.evaluate import Evaluation, Motion
+    from training.evaluate import Evaluation, Motion, word_onsets
 
     root, _, _ = tiny
     store = FeatureStore(build_feature_store(root / "corpus", root / "store"))
@@ -137,14 +137,15 @@ def test_trigger_check_scores_only_the_gestures_the_corpus_placed(tiny):
         translations, rotations = store.layout.decode(store.denormalise_motion(take.motion))
         positions, _ = forward_kinematics(store.layout.skeleton.parents, translations, rotations)
         motions.append(Motion(translations, rotations, positions))
-    rows = evaluation._word_windows(takes, motions)
+    annotated = evaluation._annotated_onsets(takes)
+    assert annotated is not None
+    rows = evaluation._word_windows(takes, motions, annotated)
     scored = [kind for _, kind, _ in rows if kind != "other"]
     placed = {t["name"]: t["gestures"] for t in store.takes}
     trigger_onsets = 0
     for take in takes:
         ids = take.word_ids
-        onsets = np.flatnonzero((ids >= 0) & (np.concatenate([[-1], ids[:-1]]) != ids))
-        words = [store.meta["vocabulary"][int(ids[o])].strip(".,!?;:'\"").lower() for o in onsets]
+        words = [store.meta["vocabulary"][int(ids[o])].strip(".,!?;:'\"").lower() for o in word_onsets(ids)]
         trigger_onsets += sum(1 for w in words if w in TRIGGERS)
     assert 0 < len(scored) <= sum(len(g) for g in placed.values())
     assert len(scored) < trigger_onsets  # some trigger words got no gesture and are left out

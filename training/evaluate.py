@@ -88,6 +88,11 @@ def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int 
     return motion
 
 
+def word_onsets(word_ids: NDArray[np.int32]) -> NDArray[np.int64]:
+    """Frames where a word starts (its id differs from the frame before)."""
+    return np.flatnonzero((word_ids >= 0) & (np.concatenate([[-1], word_ids[:-1]]) != word_ids))
+
+
 def speed_per_frame(positions: Array, fps: float, joints: list[int] | None = None) -> Array:
     chosen = positions if joints is None else positions[:, joints]
     speed = np.linalg.norm(np.diff(chosen, axis=0), axis=-1).mean(axis=1) * fps
@@ -279,22 +284,24 @@ class Evaluation:
         checks["speaker_classifier"] = self._speaker_classifier(takes, inputs)
         return checks
 
-    def _word_windows(self, takes: list[Any], motions: list[Motion]) -> list[tuple[int, str, Array]]:
+    def _word_windows(
+        self, takes: list[Any], motions: list[Motion], annotated: list[dict[int, str]] | None
+    ) -> list[tuple[int, str, Array]]:
         """(take, trigger kind or 'other', window) for every word onset: root-relative
         joint positions over the 1.5 s after the onset, every third frame.
 
-        Where the store carries the corpus's gesture annotations (the demo corpus), a
-        trigger word counts only if the corpus placed its gesture (many trigger words
-        get none: a 2 s refractory time, 'I'/'me' sampled, overlaps), so the check
-        scores gestures that exist; other trigger words are left out of both classes."""
+        Where the store carries the corpus's gesture annotations (``annotated``, from
+        ``_annotated_onsets``), a trigger word counts only if the corpus placed its
+        gesture (many trigger words get none: a 2 s refractory time, 'I'/'me' sampled,
+        overlaps), so the check scores gestures that exist; other trigger words are left
+        out of both classes."""
         from tools.corpus.sentences import TRIGGERS
 
         length = round(1.5 * self.fps)
-        annotated = self._annotated_onsets(takes)
         rows = []
         for index, (take, motion) in enumerate(zip(takes, motions, strict=True)):
             ids = take.word_ids
-            starts = np.flatnonzero((ids >= 0) & (np.concatenate([[-1], ids[:-1]]) != ids))
+            starts = word_onsets(ids)
             relative = self._root_relative(motion.positions)
             for start in starts:
                 if start + length > len(relative):
@@ -318,7 +325,7 @@ class Evaluation:
         result = []
         for take in takes:
             ids = take.word_ids
-            starts = np.flatnonzero((ids >= 0) & (np.concatenate([[-1], ids[:-1]]) != ids))
+            starts = word_onsets(ids)
             onsets: dict[int, str] = {}
             for stroke, kind, _ in entries[take.name]["gestures"]:
                 before = starts[starts <= stroke]
@@ -333,8 +340,9 @@ class Evaluation:
         capture of the *other* held-out takes; accuracy on trigger words for the model's
         motion and for the capture itself, against chance (1 / classes) and against the
         model's motion at shuffled word times."""
-        truth_rows = self._word_windows(takes, truths)
-        model_rows = self._word_windows(takes, generated)
+        annotated = self._annotated_onsets(takes)
+        truth_rows = self._word_windows(takes, truths, annotated)
+        model_rows = self._word_windows(takes, generated, annotated)
         kinds = sorted({k for _, k, _ in truth_rows})
 
         def accuracy(rows: list[tuple[int, str, Array]], shuffle: bool = False) -> float:
@@ -371,7 +379,7 @@ class Evaluation:
             "model_accuracy_shuffled_words": accuracy(model_rows, shuffle=True),
             "ground_truth_accuracy": accuracy(truth_rows),
             "trigger_words": sum(1 for _, k, _ in truth_rows if k != "other"),
-            "scored": "placed lexical gestures" if self._annotated_onsets(takes) is not None else "every trigger word",
+            "scored": "placed lexical gestures" if annotated is not None else "every trigger word",
         }
 
     def _speaker_classifier(self, takes: list[Any], inputs: list[NDArray[np.float32]]) -> dict[str, float]:

@@ -95,7 +95,6 @@ class SpeechPipeline:
         self._keyframes = 0
         self._interpolator = KeyframeInterpolator(model.keyframe_interval)
         self._pending_keyframes: list[tuple[Float32Array, float]] = []  # (pose, gain), not yet framed
-        self._last_base = np.zeros((model.layout.skeleton.joint_count, 3))  # last keyframe's translations
         self._frames: list[PipelineFrame] = []
         self._frames_out = 0
         self._finished = False
@@ -288,14 +287,16 @@ class SpeechPipeline:
         self._encoded = self._encoded[drop:]
         self._encoded_start += drop
 
-    def _emit(self, base: NDArray[np.float64], roots: NDArray[np.float64], rotations: NDArray[np.float64]) -> None:
+    def _emit(self, roots: NDArray[np.float64], rotations: NDArray[np.float64]) -> None:
         """Frames from interpolated roots (n, 3) and rotations (n, J, 4); every other
-        joint's translation is ``base``'s. Nothing past the session's last frame."""
-        joint = self.model.layout.translation_joint
+        joint keeps the layout's static translation (what ``MotionLayout.decode`` gives
+        it). Nothing past the session's last frame."""
+        layout = self.model.layout
+        joint = layout.translation_joint
         for root, frame_rotations in zip(roots, rotations, strict=True):
             if self._total_frames is not None and self._frames_out >= self._total_frames:
                 return
-            translations = base.copy()
+            translations = layout.static_translations.copy()
             translations[joint] = root
             seq = self._frames_out
             self._frames.append(PipelineFrame(seq, seq / self.fps, translations, frame_rotations))
@@ -373,14 +374,13 @@ def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:
         previous.append(last.get(id(pipeline), pipeline._interpolator.previous))
         last[id(pipeline)] = key
     interpolated = interpolate_keyframes(previous, keys, model.keyframe_interval)
-    for (pipeline, _, _), key, base, (roots, frame_rotations) in zip(rows, keys, translations, interpolated, strict=True):
+    for (pipeline, _, _), key, (roots, frame_rotations) in zip(rows, keys, interpolated, strict=True):
         pipeline._interpolator.advance(key, len(roots))
-        pipeline._emit(base, roots, frame_rotations)
-        pipeline._last_base = base
+        pipeline._emit(roots, frame_rotations)
     for pipeline in {id(p): p for p, _, _ in rows}.values():
         pipeline._pending_keyframes = []
         if pipeline._keyframes_needed_reached() and pipeline._total_frames is not None:
-            pipeline._emit(pipeline._last_base, *pipeline._interpolator.finish(pipeline._total_frames))
+            pipeline._emit(*pipeline._interpolator.finish(pipeline._total_frames))
 
 
 def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: float = 0.0) -> int:

@@ -43,14 +43,9 @@ class KeyframeInterpolator:
 
     def push(self, key: Keyframe) -> tuple[FloatArray, FloatArray]:
         """Frames ``(previous key, this key]``: root (n, 3) and rotations (n, J, 4)."""
-        return self.push_many([key])[0]
-
-    def push_many(self, keys: Sequence[Keyframe]) -> list[tuple[FloatArray, FloatArray]]:
-        """``push`` for each of ``keys`` in order, in one vectorised Slerp."""
-        results = interpolate_keyframes([self._previous, *keys[:-1]], keys, self.interval)
-        if keys:
-            self.advance(keys[-1], sum(len(root) for root, _ in results))
-        return results
+        root, rotations = interpolate_keyframes([self._previous], [key], self.interval)[0]
+        self.advance(key, len(root))
+        return root, rotations
 
     def advance(self, key: Keyframe, frames: int) -> None:
         """Account for keyframes framed outside (``interpolate_keyframes`` from this

@@ -24,7 +24,7 @@ from models.motion_features import MotionLayout
 
 DEFAULT_MODEL_DIR = Path(__file__).parent / "default"
 MODEL_FORMAT = "gesturestream-onnx"
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2  # 2: streaming encoder step with explicit state
 Float32Array = NDArray[np.float32]
 
 
@@ -54,6 +54,8 @@ class OnnxGestureModel:
         self.encoder_context = int(meta["encoder_context"])
         self.encoder_input_dim = int(meta["encoder_input_dim"])
         self.cross_window = int(meta["cross_window"])
+        _, state_frames, state_channels = meta["encoder_state_shape"]
+        self.encoder_state_shape = (int(state_frames), int(state_channels))
         self.motion_dim = int(config["motion_dim"])
         self.style_dim = int(config["style_dim"])
         self.d_model = int(config["d_model"])
@@ -111,10 +113,11 @@ class OnnxGestureModel:
         return model
 
     def _check_graphs(self) -> None:
-        (features,) = self._encoder.get_inputs()
-        if features.shape[2] != self.encoder_input_dim:
-            raise ModelLoadError(f"encoder wants {features.shape[2]} features per frame, metadata says {self.encoder_input_dim}")
-        inputs = {i.name: i.shape for i in self._decoder.get_inputs()}
+        self._check_inputs(
+            "encoder",
+            self._encoder,
+            {"features": [self.keyframe_interval, self.encoder_input_dim], "encoder_state": list(self.encoder_state_shape)},
+        )
         layers, heads, window, head_dim = self.cache_shape
         expected = {  # the fixed dimensions of each input; batch is symbolic
             "previous_pose": [self.motion_dim],
@@ -124,12 +127,19 @@ class OnnxGestureModel:
             "cache_v": [layers, heads, window, head_dim],
             "cache_valid": [window],
         }
-        for name, fixed in expected.items():
-            shape = inputs.get(name)
-            if shape is None or [s for s in shape if isinstance(s, int)] != fixed:
-                raise ModelLoadError(f"decoder input {name} has shape {shape}, the metadata implies {fixed} + batch")
+        self._check_inputs("decoder", self._decoder, expected)
         if self.layout.dim != self.motion_dim:
             raise ModelLoadError(f"layout has {self.layout.dim} dims, the model {self.motion_dim}")
+
+    @staticmethod
+    def _check_inputs(graph: str, session: Any, expected: dict[str, list[int]]) -> None:
+        inputs = {i.name: i.shape for i in session.get_inputs()}
+        if set(inputs) != set(expected):
+            raise ModelLoadError(f"{graph} inputs are {sorted(inputs)}, format v{MODEL_FORMAT_VERSION} has {sorted(expected)}")
+        for name, fixed in expected.items():
+            shape = inputs[name]
+            if [s for s in shape if isinstance(s, int)] != fixed:
+                raise ModelLoadError(f"{graph} input {name} has shape {shape}, the metadata implies {fixed} + batch")
 
     # ------------------------------------------------------------ shared tables
 
@@ -140,7 +150,7 @@ class OnnxGestureModel:
 
         _ = self.mel_basis
         StreamingResampler(22050, self.audio_config.sample_rate_hz).push(np.zeros(64, np.float32))
-        self.encode(np.zeros((1, self.encoder_context + self.keyframe_interval, self.encoder_input_dim), np.float32))
+        _ = self.initial_encoder_state
         state = self.empty_state()
         self.decode_steps(
             np.zeros((1, self.motion_dim), np.float32),
@@ -152,6 +162,18 @@ class OnnxGestureModel:
     @cached_property
     def mel_basis(self) -> Float32Array:
         return mel_filterbank(self.audio_config)
+
+    @cached_property
+    def initial_encoder_state(self) -> Float32Array:
+        """(context, channels): the encoder's state after ``context`` zero frames, the
+        zero padding a session starts with (training pads the same; from any state that
+        many frames fill every level, so the start state does not matter)."""
+        frames = -(-self.encoder_context // self.keyframe_interval) * self.keyframe_interval
+        zeros = np.zeros((1, self.keyframe_interval, self.encoder_input_dim), np.float32)
+        state = np.zeros((1, *self.encoder_state_shape), np.float32)
+        for _ in range(frames // self.keyframe_interval):
+            _, state = self.encode(zeros, state)
+        return state[0]
 
     @property
     def version(self) -> str:
@@ -189,9 +211,28 @@ class OnnxGestureModel:
 
     # ------------------------------------------------------------ inference (batched)
 
-    def encode(self, features: Float32Array) -> Float32Array:
-        """(B, T_in, in) -> (B, T_in - context, d)."""
-        return self._encoder.run(None, {"features": np.ascontiguousarray(features, dtype=np.float32)})[0]
+    def encode(self, features: Float32Array, state: Float32Array) -> tuple[Float32Array, Float32Array]:
+        """One streaming step for B sessions: (B, interval, in), (B, context, channels)
+        -> encoded (B, interval, d), next state."""
+        encoded, next_state = self._encoder.run(
+            None,
+            {
+                "features": np.ascontiguousarray(features, dtype=np.float32),
+                "encoder_state": np.ascontiguousarray(state, dtype=np.float32),
+            },
+        )
+        return encoded, next_state
+
+    def encode_clip(self, features: Float32Array) -> Float32Array:
+        """(T, in), T a multiple of the interval -> (T, d): the clip stepped through the
+        encoder from a session's start state, block by block as sessions run it."""
+        interval = self.keyframe_interval
+        state = self.initial_encoder_state[None]
+        encoded = []
+        for start in range(0, features.shape[0], interval):
+            out, state = self.encode(features[None, start : start + interval], state)
+            encoded.append(out[0])
+        return np.concatenate(encoded) if encoded else np.zeros((0, self.d_model), np.float32)
 
     def decode_steps(
         self, previous_pose: Float32Array, style: Float32Array, memory: Float32Array, states: list[DecoderState]
@@ -216,13 +257,14 @@ class OnnxGestureModel:
     def generate_keyframes(
         self, features: Float32Array, style: Float32Array, start_pose: Float32Array | None = None
     ) -> Float32Array:
-        """Offline reference (export parity, evaluation): the whole clip (T, in) encoded
-        at once, then every keyframe stepped, without the pipeline's input noise.
+        """Offline reference (export parity, evaluation): the whole clip (T, in) through the
+        encoder, then every keyframe stepped, without the pipeline's input noise.
         (T, in), (S,) -> (K, D) normalised; the first step starts from ``start_pose``
         (default: the model's, as sessions do)."""
-        padded = np.concatenate([np.zeros((self.encoder_context, features.shape[1]), np.float32), features])
-        encoded = self.encode(padded[None])[0]
-        encoded = np.concatenate([np.zeros((self.cross_window - 1, self.d_model), np.float32), encoded])
+        interval = self.keyframe_interval
+        whole = -(-features.shape[0] // interval) * interval  # zeros after the end: outputs there are unused
+        padded = np.concatenate([features, np.zeros((whole - features.shape[0], features.shape[1]), np.float32)])
+        encoded = np.concatenate([np.zeros((self.cross_window - 1, self.d_model), np.float32), self.encode_clip(padded)])
         count = (features.shape[0] - 1 - self.lookahead_frames) // self.keyframe_interval + 1
         state = self.empty_state()
         pose = (self.start_pose if start_pose is None else np.asarray(start_pose, np.float32))[None]

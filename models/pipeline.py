@@ -5,10 +5,10 @@ offline ``gesturestream generate`` drive the same object.
 Per motion frame f (30 fps) the encoder input is two 60 Hz audio feature frames and the
 word vector of the word filling f (models/words.py, the feature store's rule). A frame's
 input is *settled* once its audio features exist and ``words_wait_s`` of audio has
-arrived after it (words arriving later than that no longer change it). The encoder runs
-on fixed blocks of ``keyframe_interval`` settled frames with ``encoder_context`` frames
-in front (zeros before the session's start): fixed shapes, so the numbers never depend
-on how the audio was chunked. Keyframe k (frame 5k) runs once encoder outputs reach
+arrived after it (words arriving later than that no longer change it). The encoder steps
+through fixed blocks of ``keyframe_interval`` settled frames, carrying its convolution
+state from block to block (a session starts from the state zero padding gives): fixed
+shapes, so the numbers never depend on how the audio was chunked. Keyframe k (frame 5k) runs once encoder outputs reach
 frame ``5k + lookahead``; the frames between keyframes are Slerp (rotations) and linear
 (root) interpolation (models/keyframes.py). ``finish()`` pads the audio with silence to
 reach the last keyframe's look-ahead and yields exactly ``floor(samples * fps / rate)``
@@ -17,7 +17,7 @@ frames, frame n stamped ``n / fps`` seconds of session audio.
 Speaker style and motion gain may change mid-session: both glide to their new value
 over ``STYLE_GLIDE_S``, so the change never pops.
 
-The work is split so a scheduler can batch it across sessions: ``encoder_blocks()`` /
+The work is split so a scheduler can batch it across sessions: ``encoder_input()`` /
 ``accept_encoded()`` and ``decoder_input()`` / ``accept_decoded()``; ``run_until_blocked``
 does both for one session alone.
 """
@@ -38,7 +38,7 @@ from models.words import TimedWord, WordTimeline, frame_word_indices
 
 STYLE_GLIDE_S = 0.5
 MAX_GAIN = 3.0
-MAX_ENCODER_BLOCKS = 64  # per session per call: bounds one call's memory after a long upload
+MAX_ENCODER_BLOCKS = 64  # per session per scheduler pass: bounds a pass after a long upload
 
 
 @dataclass(frozen=True)
@@ -85,8 +85,8 @@ class SpeechPipeline:
         self._audio_rows: list[Float32Array] = []  # normalised 60 Hz frames not yet grouped
         self._audio_frames: list[Float32Array] = []  # per motion frame (2 x audio_dim), not yet settled
         self._first_unsettled = 0  # motion frame index of _audio_frames[0]
-        context, width = model.encoder_context, model.encoder_input_dim
-        self._encoder_inputs: list[Float32Array] = [np.zeros(width, np.float32)] * context
+        self._encoder_inputs: list[Float32Array] = []  # settled frames not yet encoded
+        self._encoder_state = model.initial_encoder_state
         self._encoded_frames = 0  # causal encoder outputs made
         self._encoded = np.zeros((model.cross_window - 1, model.d_model), np.float32)  # window tail
         self._encoded_start = -(model.cross_window - 1)  # frame index of _encoded[0]
@@ -217,24 +217,23 @@ class SpeechPipeline:
 
     # ------------------------------------------------------------ model work
 
-    def encoder_blocks(self, limit: int = MAX_ENCODER_BLOCKS) -> Float32Array | None:
-        """Every fixed-size encoder input ready now (at most ``limit``), stacked
-        ``(n, context + interval, in)``; None when there is none. Blocks run batched:
-        one onnxruntime call for all of them (the per-call cost dominated)."""
+    def encoder_input(self) -> tuple[Float32Array, Float32Array] | None:
+        """The next encoder block, ``(interval, in)``, with the encoder state before it;
+        None until ``interval`` settled frames wait. Blocks run one after another (each
+        needs the state the one before leaves) and across sessions in one call."""
         self._settle()
-        interval, context = self.model.keyframe_interval, self.model.encoder_context
-        count = min(limit, (len(self._encoder_inputs) - context) // interval)
-        if count <= 0:
+        interval = self.model.keyframe_interval
+        if len(self._encoder_inputs) < interval:
             return None
-        inputs = np.stack(self._encoder_inputs[: context + count * interval])
-        return inputs[np.arange(count)[:, None] * interval + np.arange(context + interval)[None, :]]
+        return np.stack(self._encoder_inputs[:interval]), self._encoder_state
 
-    def accept_encoded(self, encoded: Float32Array) -> None:
-        """(n, interval, d) outputs for the blocks ``encoder_blocks`` returned."""
-        count, interval = encoded.shape[0], self.model.keyframe_interval
-        del self._encoder_inputs[: count * interval]
-        self._encoded = np.concatenate([self._encoded, encoded.reshape(count * interval, -1)])
-        self._encoded_frames += count * interval
+    def accept_encoded(self, encoded: Float32Array, state: Float32Array) -> None:
+        """The ``(interval, d)`` outputs and next state for the block ``encoder_input`` gave."""
+        interval = self.model.keyframe_interval
+        del self._encoder_inputs[:interval]
+        self._encoder_state = state
+        self._encoded = np.concatenate([self._encoded, encoded])
+        self._encoded_frames += interval
 
     def decoder_input(self) -> DecoderInput | None:
         model = self.model
@@ -338,9 +337,10 @@ class SpeechPipeline:
     def run_until_blocked(self) -> None:
         """Run every encoder block and decoder step the input allows, batch of one."""
         while True:
-            blocks = self.encoder_blocks()
-            if blocks is not None:
-                self.accept_encoded(self.model.encode(blocks))
+            block = self.encoder_input()
+            if block is not None:
+                encoded, encoder_state = self.model.encode(block[0][None], block[1][None])
+                self.accept_encoded(encoded[0], encoder_state[0])
                 continue
             step = self.decoder_input()
             if step is None:

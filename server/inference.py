@@ -3,8 +3,9 @@
 The event loop never runs the model. Sessions hand their input to their ``SpeechWork``
 inbox (a deque: appends from the loop, pops on the worker). A ``BatchRunner`` owns the
 pipelines and repeats passes until no session has work: a pass drains the inboxes
-(feature extraction included), stacks the encoder blocks ready in every session into one
-onnxruntime call, then one decoder step from each session that can step into one call
+(feature extraction included), steps the encoder through the blocks ready in every
+session (one block of each session per onnxruntime call, the state carried from block
+to block; rounds until none is left), then one decoder step from each session that can step into one call
 (at most ``max_batch`` sessions per call; the rest wait for the next pass), and turns
 the new keyframes of all of them into frames in one vectorised call
 (``materialise_frames``). A pass visits only the sessions with input or work left.
@@ -32,7 +33,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from models.onnx_model import OnnxGestureModel
-from models.pipeline import PipelineFrame, SpeechPipeline, materialise_frames
+from models.pipeline import MAX_ENCODER_BLOCKS, PipelineFrame, SpeechPipeline, materialise_frames
 from models.word_vectors import WordVectors
 from models.words import TimedWord
 
@@ -157,21 +158,30 @@ class BatchRunner:
             except Exception as error:
                 self._fail(session_id, work, error)
         did_work = False
-        blocks = []
-        for session_id, work in sessions:
-            if work.failed is None and work.pipeline and (ready := work.pipeline.encoder_blocks()) is not None:
-                blocks.append((session_id, work, ready))
-        for start in range(0, len(blocks), self.max_batch):
-            batch = blocks[start : start + self.max_batch]
-            began = time.perf_counter()
-            encoded = model.encode(np.concatenate([b for _, _, b in batch]))
-            self.metrics.encoder_seconds.add(time.perf_counter() - began)
-            self.metrics.encoder_batch.add(len(batch))
-            row = 0
-            for _, work, ready in batch:
+        # Encoder: one block per session per call (each block needs the state the one
+        # before left), rounds until no session has a block ready.
+        encoding = [(i, w) for i, w in sessions if w.failed is None]
+        busy: set[int] = set()
+        for _ in range(MAX_ENCODER_BLOCKS):
+            blocks = []
+            for session_id, work in encoding:
                 assert work.pipeline is not None
-                work.pipeline.accept_encoded(encoded[row : row + len(ready)])
-                row += len(ready)
+                if (ready := work.pipeline.encoder_input()) is not None:
+                    blocks.append((session_id, work, ready))
+            if not blocks:
+                break
+            for start in range(0, len(blocks), self.max_batch):
+                batch = blocks[start : start + self.max_batch]
+                began = time.perf_counter()
+                features = np.stack([b[0] for _, _, b in batch])
+                encoded, encoder_states = model.encode(features, np.stack([b[1] for _, _, b in batch]))
+                self.metrics.encoder_seconds.add(time.perf_counter() - began)
+                self.metrics.encoder_batch.add(len(batch))
+                for (_, work, _), out, encoder_state in zip(batch, encoded, encoder_states, strict=True):
+                    assert work.pipeline is not None
+                    work.pipeline.accept_encoded(out, encoder_state)
+            busy |= {id(w) for _, w, _ in blocks}
+            encoding = [(i, w) for i, w, _ in blocks]
             did_work = True
         steps = []
         for session_id, work in sessions:
@@ -195,7 +205,7 @@ class BatchRunner:
                 except Exception as error:
                     self._fail(session_id, work, error)
             did_work = True
-        busy = {id(w) for _, w, _ in blocks} | {id(w) for _, w, _ in steps}
+        busy |= {id(w) for _, w, _ in steps}
         with self._lock:
             live = set(self._work)
         delivering = [(i, w) for i, w in sessions if i in live and w.failed is None and w.pipeline]

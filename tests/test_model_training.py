@@ -32,6 +32,24 @@ def test_step_decoder_reproduces_the_parallel_decoder_beyond_its_window():
     assert torch.allclose(parallel, free, atol=1e-5)
 
 
+def test_streaming_encoder_steps_give_the_whole_window_numbers():
+    """What trains (valid convolutions over a zero-padded window) is what streams
+    (5-frame steps carrying each level's kept frames, from the zero-padding state)."""
+    torch.manual_seed(0)
+    model = GestureModel(SMALL).eval()
+    features = torch.randn(2, 120, SMALL.encoder_input_dim)
+    with torch.no_grad():
+        whole = model.encode_window(features)
+        state = model.encoder.initial_state(2)
+        steps = []
+        for start in range(0, 120, SMALL.keyframe_interval):
+            encoded, state = model.encoder.forward_stream(features[:, start : start + SMALL.keyframe_interval], state)
+            steps.append(encoded)
+    assert state.shape == (2, SMALL.encoder_context, SMALL.audio_channels + SMALL.text_channels)
+    assert torch.allclose(torch.cat(steps, dim=1), whole, atol=1e-6)
+    assert not torch.allclose(whole[:, 60:], model.encode_window(features[:, 60:]), atol=1e-3)  # the state matters
+
+
 def test_encoder_is_causal_up_to_its_lookahead():
     torch.manual_seed(0)
     model = GestureModel(SMALL).eval()

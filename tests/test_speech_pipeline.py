@@ -146,10 +146,12 @@ def test_unknown_speaker_is_neutral_and_seeds_differ(onnx_model, word_vectors):
 def test_batched_model_calls_give_the_same_numbers_as_single_ones(onnx_model):
     """The scheduler stacks sessions; a session's result must not depend on its company."""
     rng = np.random.default_rng(0)
-    features = rng.standard_normal((6, onnx_model.encoder_context + 5, onnx_model.encoder_input_dim)).astype(np.float32)
-    together = onnx_model.encode(features)
-    alone = np.concatenate([onnx_model.encode(features[i : i + 1]) for i in range(6)])
-    assert np.array_equal(together, alone)
+    features = rng.standard_normal((6, onnx_model.keyframe_interval, onnx_model.encoder_input_dim)).astype(np.float32)
+    encoder_states = rng.standard_normal((6, *onnx_model.encoder_state_shape)).astype(np.float32)
+    together = onnx_model.encode(features, encoder_states)
+    for i in range(6):
+        alone = onnx_model.encode(features[i : i + 1], encoder_states[i : i + 1])
+        assert np.array_equal(together[0][i], alone[0][0]) and np.array_equal(together[1][i], alone[1][0])
     states = [onnx_model.empty_state() for _ in range(6)]
     args = (
         rng.standard_normal((6, onnx_model.motion_dim)).astype(np.float32),

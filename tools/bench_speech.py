@@ -74,15 +74,15 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
         pose = rng.standard_normal((batch, model.motion_dim)).astype(np.float32)
         style = rng.standard_normal((batch, model.style_dim)).astype(np.float32)
         memory = rng.standard_normal((batch, model.cross_window, model.d_model)).astype(np.float32)
-        block_shape = (batch, model.encoder_context + model.keyframe_interval, model.encoder_input_dim)
-        block = rng.standard_normal(block_shape).astype(np.float32)
+        block = rng.standard_normal((batch, model.keyframe_interval, model.encoder_input_dim)).astype(np.float32)
+        encoder_state = np.repeat(model.initial_encoder_state[None], batch, axis=0)
         step_times, block_times = [], []
         for _ in range(max(20, 400 // batch)):
             began = time.perf_counter()
             _, states = model.decode_steps(pose, style, memory, states)
             step_times.append(time.perf_counter() - began)
             began = time.perf_counter()
-            model.encode(block)
+            model.encode(block, encoder_state)
             block_times.append(time.perf_counter() - began)
         for key, times in (("decoder_step", step_times), ("encoder_block", block_times)):
             per_session_ms = round(1000 * float(np.median(times)) / batch, 4)

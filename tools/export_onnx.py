@@ -2,16 +2,17 @@
 
     python tools/export_onnx.py RUN/best.pt -o MODEL_DIR --store STORE
 
-MODEL_DIR gets ``encoder.onnx`` (features ``(B, T_in, in)`` -> encoded
-``(B, T_in - context, d)``, valid causal convolutions) and ``decoder_step.onnx`` (one
-keyframe: previous pose, style, the keyframe's encoder window and the KV cache in; pose
-and the next cache out). Both carry the same metadata JSON under the key
+MODEL_DIR gets ``encoder.onnx`` (one streaming step: features ``(B, interval, in)`` and
+the convolution state ``(B, context, channels)`` in; encoded ``(B, interval, d)`` and the
+next state out) and ``decoder_step.onnx`` (one keyframe: previous pose, style, the
+keyframe's encoder window and the KV cache in; pose and the next cache out). Both carry the same metadata JSON under the key
 ``gesturestream`` (models/onnx_model.py checks it at load): frame rate, keyframe
 interval, look-ahead, joint names/parents/offsets (the motion layout), normalisation,
 audio feature settings, cache shapes, speaker styles and the model version.
 
 Parity: onnxruntime against PyTorch on real inputs from STORE (validation takes, else
-training takes): the encoder on whole takes, and a long free-running autoregressive run
+training takes): the streaming encoder stepped through whole takes against the
+PyTorch encoder run on each take at once, and a long free-running autoregressive run
 (every take one after another, >= 600 keyframes); reports the largest error after
 denormalisation and fails above 1e-4.
 """
@@ -30,7 +31,7 @@ import numpy as np
 
 PARITY_TOLERANCE = 1e-4
 MODEL_FORMAT = "gesturestream-onnx"
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2  # 2: streaming encoder step with explicit state
 
 
 def _metadata(state: dict[str, Any], model: Any) -> dict[str, Any]:
@@ -54,6 +55,7 @@ def _metadata(state: dict[str, Any], model: Any) -> dict[str, Any]:
         "lookahead_ms": config.lookahead_ms,
         "encoder_context": config.encoder_context,
         "encoder_input_dim": config.encoder_input_dim,
+        "encoder_state_shape": ["batch", config.encoder_context, model.encoder.state_channels],
         "cross_window": config.cross_window,
         "cache_shape": [config.layers, "batch", config.heads, config.self_window, config.head_dim],
         "layout": store["layout"],
@@ -126,8 +128,17 @@ def export(
         def forward(self, previous_pose, style, memory, cache_k, cache_v, cache_valid):  # type: ignore[no-untyped-def]
             return self.decoder.forward_step(previous_pose, style, memory, cache_k, cache_v, cache_valid)
 
+    class EncoderStep(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.encoder = model.encoder
+
+        def forward(self, features, state):  # type: ignore[no-untyped-def]
+            return self.encoder.forward_stream(features, state)
+
     batch = 2
-    features = torch.zeros(batch, config.encoder_context + 5, config.encoder_input_dim)
+    features = torch.zeros(batch, config.keyframe_interval, config.encoder_input_dim)
+    encoder_state = model.encoder.initial_state(batch)
     cache_k, cache_v, valid = model.decoder.empty_cache(batch)
     step_inputs = (
         torch.zeros(batch, config.motion_dim),
@@ -144,12 +155,12 @@ def export(
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         torch.onnx.export(
-            model.encoder,
-            (features,),
+            EncoderStep(),
+            (features, encoder_state),
             encoder_path,
-            input_names=["features"],
-            output_names=["encoded"],
-            dynamic_axes={"features": {0: "batch", 1: "frames_in"}, "encoded": {0: "batch", 1: "frames_out"}},
+            input_names=["features", "encoder_state"],
+            output_names=["encoded", "next_encoder_state"],
+            dynamic_axes={name: {0: "batch"} for name in ("features", "encoder_state", "encoded", "next_encoder_state")},
             opset_version=17,
             dynamo=False,
         )
@@ -214,10 +225,10 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
     long_features = np.concatenate(parts)[: max(needed_frames, len(parts[0]))]
     encoder_error = 0.0
     for clip in clips:
-        padded = np.concatenate([np.zeros((config.encoder_context, clip.shape[1]), np.float32), clip])[None]
+        frames = clip.shape[0] // config.keyframe_interval * config.keyframe_interval
         with torch.no_grad():
-            expected = model.encoder(torch.from_numpy(padded)).numpy()
-        encoder_error = max(encoder_error, float(np.abs(onnx_model.encode(padded) - expected).max()))
+            expected = model.encode_window(torch.from_numpy(clip[None, :frames])).numpy()[0]
+        encoder_error = max(encoder_error, float(np.abs(onnx_model.encode_clip(clip[:frames]) - expected).max()))
 
     keyframes = (long_features.shape[0] - 1 - config.lookahead_frames) // config.keyframe_interval + 1
     style = np.asarray(onnx_model.speaker_style(speakers[0], seed=7), dtype=np.float32)[None]

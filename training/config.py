@@ -75,6 +75,9 @@ class TrainConfig:
     checkpoint_every: int = 250
 
 
+MODEL_OVERRIDES = ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim", "text_channels")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("store", type=Path, help="feature store (gesturestream features)")
     parser.add_argument("-o", "--out", type=Path, required=True, help="run directory")
@@ -89,16 +92,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     for field in fields(TrainConfig):
         parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default), default=None)
-    for name in ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim"):
+    for name in MODEL_OVERRIDES:
         parser.add_argument("--" + name.replace("_", "-"), type=int, default=None)
 
 
 def configs_from_arguments(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:
     train = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None})
     model = ModelConfig()
-    overrides = {
-        n: getattr(args, n) for n in ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim")
-    }
+    overrides = {n: getattr(args, n) for n in MODEL_OVERRIDES}
     model = replace(model, **{k: v for k, v in overrides.items() if v is not None})
     if args.lookahead_ms is not None:
         model = replace(model, lookahead_frames=round(args.lookahead_ms * model.fps / 1000.0))

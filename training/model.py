@@ -53,6 +53,33 @@ class CausalConvStack(nn.Module):
             x = x[:, :, x.shape[2] - y.shape[2] :] + y
         return x
 
+    @property
+    def state_frames(self) -> list[int]:
+        """Frames of its input each level keeps between streaming steps (2 x dilation)."""
+        return [2 * int(conv.dilation[0]) for conv in self.convs]  # type: ignore[index]
+
+    def forward_stream(self, x: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
+        """The same numbers as ``forward`` over a long input, ``n`` frames at a time,
+        time-major: x (B, n, C_in), state (B, sum(state_frames), C): each level's last
+        input frames, level 0 first -> (B, n, C), next state. Each level computes only
+        its n new frames (``forward`` on a block recomputes the whole context), and as
+        one matrix product over batch and time: each convolution's three taps side by
+        side against its weights laid out to match (a per-sample convolution over five
+        frames ran at a third of the speed)."""
+        x = F.linear(x, self.inp.weight[:, :, 0], self.inp.bias)
+        kept, start = [], 0
+        for conv, width in zip(self.convs, self.state_frames, strict=True):
+            assert isinstance(conv, nn.Conv1d)
+            d = int(conv.dilation[0])
+            full = torch.cat([state[:, start : start + width], x], dim=1)
+            kept.append(full[:, -width:])
+            # Slices counted from the ends (constants in the exported graph, not shape arithmetic).
+            taps = torch.cat([full[:, : -2 * d], full[:, d:-d], full[:, 2 * d :]], dim=2)
+            weight = conv.weight.permute(0, 2, 1).reshape(conv.out_channels, -1)  # [tap][in channel]
+            x = x + self.dropout(F.gelu(F.linear(taps, weight, conv.bias)))
+            start += width
+        return x, torch.cat(kept, dim=1)
+
 
 class FeatureFusionEncoder(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
@@ -70,6 +97,28 @@ class FeatureFusionEncoder(nn.Module):
         audio = self.audio(x[:, :audio_in])
         text = self.text(x[:, audio_in:])
         return self.out(torch.cat([audio, text], dim=1).transpose(1, 2))
+
+    @property
+    def state_channels(self) -> int:
+        return self.config.audio_channels + self.config.text_channels
+
+    def forward_stream(self, features: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
+        """Streaming: features (B, n, in), state (B, context, audio + text channels)
+        -> encoded (B, n, d), next state. Starting from ``initial_state`` it gives
+        ``encode_window``'s numbers (a session's start: zeros in front)."""
+        audio_in = self.config.audio_dim * self.config.audio_frames_per_motion_frame
+        channels = self.config.audio_channels
+        audio, audio_state = self.audio.forward_stream(features[:, :, :audio_in], state[:, :, :channels])
+        text, text_state = self.text.forward_stream(features[:, :, audio_in:], state[:, :, channels:])
+        return self.out(torch.cat([audio, text], dim=2)), torch.cat([audio_state, text_state], dim=2)
+
+    def initial_state(self, batch: int = 1) -> Tensor:
+        """The state after ``context`` zero frames: what zero padding in front gives.
+        From any state, that many frames of input fill every level's kept frames."""
+        context = self.config.encoder_context
+        zeros = torch.zeros(batch, context, self.state_channels)
+        _, state = self.forward_stream(torch.zeros(batch, context, self.config.encoder_input_dim), zeros)
+        return state
 
 
 class SpeakerStyle(nn.Module):
@@ -134,16 +183,28 @@ class DecoderLayer(nn.Module):
         x = x + self.cross(x, memory)
         return x + self.dropout(self.ff(self.norm_ff(x)))
 
+    def _step_heads(self, x: Tensor, length: int = 1) -> Tensor:  # (B, length, d) -> (B, H, length, dh)
+        # Shapes as Python ints (batch -1): the exported step gets one Reshape, not shape arithmetic.
+        return x.reshape(-1, length, self.config.heads, self.config.head_dim).transpose(1, 2)
+
     def forward_step(
         self, x: Tensor, memory: Tensor, cache_k: Tensor, cache_v: Tensor, cache_bias: Tensor
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """x (B, 1, d); memory (B, 1, C, d); cache (B, H, W, dh); cache_bias (B, H, 1, W + 1)."""
+        """x (B, 1, d); memory (B, C, d); cache (B, H, W, dh); cache_bias (B, H, 1, W + 1).
+        The numbers of ``forward_parallel`` for one token."""
+        d = self.config.d_model
         q, k, v = self.qkv(self.norm_self(x)).chunk(3, dim=-1)
-        keys = torch.cat([cache_k, self._heads(k)], dim=2)
-        values = torch.cat([cache_v, self._heads(v)], dim=2)
-        attended = _attend(self._heads(q), keys, values, cache_bias)
-        x = x + self.self_out(self._merge(attended))
-        x = x + self.cross(x, memory)
+        keys = torch.cat([cache_k, self._step_heads(k)], dim=2)
+        values = torch.cat([cache_v, self._step_heads(v)], dim=2)
+        attended = _attend(self._step_heads(q), keys, values, cache_bias)
+        x = x + self.self_out(attended.transpose(1, 2).reshape(-1, 1, d))
+        cross_q = self._step_heads(self.cross_q(self.norm_cross(x)))
+        cross_k, cross_v = self.cross_kv(memory).chunk(2, dim=-1)
+        window = self.config.cross_window
+        attended = _attend(
+            cross_q, self._step_heads(cross_k, window), self._step_heads(cross_v, window), torch.zeros((), dtype=x.dtype)
+        )
+        x = x + self.cross_out(attended.transpose(1, 2).reshape(-1, 1, d))
         x = x + self.ff(self.norm_ff(x))
         return x, keys[:, :, 1:], values[:, :, 1:]
 
@@ -202,7 +263,7 @@ class MotionDecoder(nn.Module):
         new_k, new_v = [], []
         for index, layer in enumerate(self.layers):
             assert isinstance(layer, DecoderLayer)
-            x, k, v = layer.forward_step(x, memory[:, None], cache_k[index], cache_v[index], bias)
+            x, k, v = layer.forward_step(x, memory, cache_k[index], cache_v[index], bias)
             new_k.append(k)
             new_v.append(v)
         pose = self.pose_out(self.norm(x))[:, 0]

@@ -141,7 +141,9 @@ class GestureServer:
     def _process_http(self, connection: WebSocketConnection, request: Request) -> Response | None:
         path = request.path.split("?", 1)[0]
         if path == "/healthz":
-            body = json.dumps({"status": "stopping" if self.stopping.is_set() else "ok", "sessions": self._sessions_held})
+            inference = self.scheduler.state if self.scheduler is not None else "off"
+            status_text = "stopping" if self.stopping.is_set() else "ok"
+            body = json.dumps({"status": status_text, "sessions": self._sessions_held, "inference": inference})
             status = HTTPStatus.SERVICE_UNAVAILABLE if self.stopping.is_set() else HTTPStatus.OK
             return _respond(connection, status, body + "\n", "application/json")
         if path == "/metrics":

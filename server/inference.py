@@ -240,6 +240,10 @@ class InferenceScheduler:
 
     # ------------------------------------------------------------ loop side
 
+    @property
+    def state(self) -> str:
+        return "ready"  # the model loads before the server listens
+
     def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._running = True

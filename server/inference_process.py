@@ -251,6 +251,14 @@ class ProcessInferenceScheduler:
         return len(self._work)
 
     @property
+    def state(self) -> str:
+        """``starting`` until the child has loaded the model, then ``ready``; ``broken``
+        if it could not start (speech sessions then fail at once)."""
+        if self._broken:
+            return "broken"
+        return "ready" if self._connection is not None else "starting"
+
+    @property
     def worker_pid(self) -> int | None:
         return self._process.pid if self._process is not None else None
 

@@ -99,6 +99,14 @@ async def test_client_vanishing_mid_stream_releases_everything(speech_server):
     assert speech_server.scheduler.child_sessions == 0
 
 
+async def _health(port):
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n")
+    response = (await asyncio.wait_for(reader.read(65536), scaled(5))).decode()
+    writer.close()
+    return json.loads(response.split("\r\n\r\n", 1)[1])
+
+
 async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(onnx_model, word_vectors):
     from server.app import GestureServer
     from server.config import ServerConfig
@@ -113,6 +121,7 @@ async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(o
             await ws.send(np.zeros(48000, "<i2").tobytes())
             first = await asyncio.wait_for(ws.recv(), scaled(30))  # the child is up and holds the session
             assert first.startswith('{"type":"frame"')
+            assert (await _health(server.ws_port))["inference"] == "ready"
             os.kill(server.scheduler.worker_pid, signal.SIGKILL)
             codes = []
             async for message in ws:
@@ -125,6 +134,7 @@ async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(o
         assert result.end["reason"] == "client_end"
         expected = _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, 2, 4)
         assert [f["joints"] for f in result.frames] == [f["joints"] for f in expected]
+        assert (await _health(server.ws_port))["inference"] == "ready"  # the new child
     finally:
         await server.stop()
 

@@ -205,6 +205,23 @@ async def _speech_client(
         return frames, dropped, arrivals
 
 
+async def _inference_ready(port: int, timeout_s: float = 60.0) -> None:
+    """Wait for /healthz to say the inference process is up: the rows measure a
+    running server, not the model load (sessions started during it wait for it)."""
+    import urllib.request
+
+    url = f"http://127.0.0.1:{port}/healthz"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        health = await asyncio.to_thread(lambda: json.loads(urllib.request.urlopen(url, timeout=10).read()))
+        if health.get("inference") in ("ready", "off"):
+            return
+        if health.get("inference") == "broken":
+            raise RuntimeError("the server's inference process did not start")
+        await asyncio.sleep(0.1)
+    raise TimeoutError(f"inference not ready after {timeout_s} s")
+
+
 def _metrics(port: int) -> dict[str, dict[str, float]]:
     import urllib.request
 
@@ -235,6 +252,7 @@ async def speech_row(
 
     process, port = await start_server("--inference", inference, *(["--model", str(model_dir)] if model_dir else []))
     try:
+        await _inference_ready(port)
         url = f"ws://127.0.0.1:{port}/"
         pcm = (test_audio(seconds, rate) * 32767).astype("<i2").tobytes()
         words = test_words(seconds)

@@ -58,8 +58,13 @@ def livelink_bodies(
     ]
 
 
-def arrays_body(locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> dict[str, Any]:
-    return {"locations": _rounded(locations), "rotations": _rounded(rotations)}
+def arrays_bodies(locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> list[dict[str, Any]]:
+    """The ``arrays`` body of n frames, (n, J, 3) and (n, J, 4), rounded in one call:
+    ``{"locations": J x 3, "rotations": J x 4}`` each."""
+    return [
+        {"locations": location_lists, "rotations": rotation_lists}
+        for location_lists, rotation_lists in zip(_rounded(locations), _rounded(rotations), strict=True)
+    ]
 
 
 def livelink_datagram(subject: str, records: list[dict[str, Any]]) -> dict[str, Any]:

@@ -10,7 +10,7 @@ import numpy as np
 from models.conventions import CONVENTIONS
 from models.rotations import FloatArray, quat_to_euler, to_wxyz
 from models.skeleton import Skeleton
-from protocol.formats import arrays_body, livelink_bodies, livelink_records
+from protocol.formats import arrays_bodies, livelink_bodies, livelink_records
 from protocol.messages import FrameMessage
 
 DEFAULT_EULER_ORDER = "XYZ"  # for joints that have no rotation channels
@@ -61,7 +61,7 @@ class Framer:
         locations = self.convention.convert_locations(translations)
         wire_rotations = self._wire_rotations(self.convention.convert_rotations(rotations))
         if self.frame_format == "arrays":
-            bodies = [arrays_body(loc, rot) for loc, rot in zip(locations, wire_rotations, strict=True)]
+            bodies = arrays_bodies(locations, wire_rotations)
         else:
             names, parents = self.skeleton.names, self.skeleton.parents
             bodies = livelink_bodies(names, parents, locations, wire_rotations)

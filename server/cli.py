@@ -50,6 +50,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.inference,
         help="model work in a child process (default: its own core) or a thread of the server",
     )
+    parser.add_argument(
+        "--inference-processes",
+        type=int,
+        default=defaults.inference_processes,
+        help="with --inference process: how many child processes share the sessions (more cores)",
+    )
     parser.add_argument("--log-level", default="INFO")
 
 
@@ -76,6 +82,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         words_wait_s=args.words_wait_s,
         max_batch_sessions=args.max_batch_sessions,
         inference=args.inference,
+        inference_processes=args.inference_processes,
     )
 
 

@@ -39,6 +39,7 @@ class ServerConfig:
     # Where the model work runs: "process" (a child process: its own core, no shared
     # interpreter lock with the sockets) or "thread" (in the server's process).
     inference: str = "process"
+    inference_processes: int = 1  # with inference "process": sessions shared among this many children
     speech_queue_s: float = 2.0  # speech frames a session may queue before dropping the oldest
     # Realtime speech pacing: frame n leaves at (first audio sample's capture time) + n / fps
     # + the model's largest algorithmic latency + this margin for compute.
@@ -51,5 +52,7 @@ class ServerConfig:
             raise ValueError("max_message_bytes must be at least 1024")
         if self.inference not in ("process", "thread"):
             raise ValueError("inference must be 'process' or 'thread'")
+        if self.inference_processes < 1:
+            raise ValueError("inference_processes must be >= 1")
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("give both tls_cert and tls_key, or neither")

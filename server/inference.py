@@ -68,6 +68,20 @@ class SpeechWork:
     may_have_work: bool = True
 
 
+class Scheduler(Protocol):
+    """What a speech session needs of a scheduler (the thread one, the process one and
+    the sharded processes all provide it)."""
+
+    model: OnnxGestureModel
+
+    def register(self, session_id: str, work: SpeechWork) -> None: ...
+    def unregister(self, session_id: str) -> None: ...
+    def submit(self, work: SpeechWork, kind: str, payload: Any = None, samples: int = 0) -> None: ...
+
+    @property
+    def sessions(self) -> int: ...
+
+
 class BatchMetrics(Protocol):
     encoder_seconds: Any
     encoder_batch: Any

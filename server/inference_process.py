@@ -152,6 +152,7 @@ class ProcessInferenceScheduler:
         self._running = False
         self._threads: list[threading.Thread] = []
         self.child_sessions = 0  # sessions the child holds, as it last said (every 0.5 s)
+        self.registered_total = 0  # sessions ever given to this scheduler
         self._spawner: threading.Thread | None = None
         self._broken = False  # a child could not start: speech sessions fail at once
 
@@ -230,6 +231,7 @@ class ProcessInferenceScheduler:
 
     def register(self, session_id: str, work: SpeechWork) -> None:
         work.session_id = session_id
+        self.registered_total += 1
         if self._broken:
             work.failed = RuntimeError("inference process did not start")
             if self._loop is not None:
@@ -340,3 +342,61 @@ class ProcessInferenceScheduler:
             self._outgoing = []
             self._outgoing_lock.notify_all()
         self._start_child()
+
+
+class ShardedInferenceScheduler:
+    """Several inference processes, each a ``ProcessInferenceScheduler`` with its own
+    sessions: a new session goes to the process holding the fewest. A session's frames
+    do not depend on which process runs it or on its company (batched calls are
+    row-wise). More processes use more cores; each holds its own copy of the model."""
+
+    def __init__(self, model: OnnxGestureModel, max_batch: int, metrics: Any, processes: int) -> None:
+        if processes < 1:
+            raise ValueError("processes must be >= 1")
+        self.model = model
+        self.shards = [ProcessInferenceScheduler(model, max_batch, metrics) for _ in range(processes)]
+        self._shard_of: dict[str, ProcessInferenceScheduler] = {}
+
+    def start(self) -> None:
+        for shard in self.shards:
+            shard.start()
+
+    def stop(self) -> None:
+        for shard in self.shards:
+            shard.stop()
+
+    @property
+    def state(self) -> str:
+        states = {shard.state for shard in self.shards}
+        for state in ("broken", "starting"):
+            if state in states:
+                return state
+        return "ready"
+
+    def register(self, session_id: str, work: SpeechWork) -> None:
+        shard = min(self.shards, key=lambda s: s.sessions)
+        self._shard_of[session_id] = shard
+        shard.register(session_id, work)
+
+    def unregister(self, session_id: str) -> None:
+        shard = self._shard_of.pop(session_id, None)
+        if shard is not None:
+            shard.unregister(session_id)
+
+    def submit(self, work: SpeechWork, kind: str, payload: Any = None, samples: int = 0) -> None:
+        # Not registered yet: any shard holds it in the session's own inbox until it is.
+        shard = self._shard_of.get(work.session_id) if work.session_id else self.shards[0]
+        if shard is not None:
+            shard.submit(work, kind, payload, samples)
+
+    @property
+    def sessions(self) -> int:
+        return sum(shard.sessions for shard in self.shards)
+
+    @property
+    def child_sessions(self) -> int:
+        return sum(shard.child_sessions for shard in self.shards)
+
+    def worker_pid_of(self, session_id: str) -> int | None:
+        shard = self._shard_of.get(session_id)
+        return shard.worker_pid if shard is not None else None

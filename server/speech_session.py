@@ -23,8 +23,7 @@ from protocol.errors import PeerError
 from protocol.messages import Audio, ClientMessage, End, EndMessage, FrameMessage, Start, Style, Words
 from server.config import ServerConfig
 from server.framer import Framer
-from server.inference import InferenceScheduler, PipelineOptions, SpeechWork, words_from_message
-from server.inference_process import ProcessInferenceScheduler
+from server.inference import PipelineOptions, Scheduler, SpeechWork, words_from_message
 from server.metrics import Metrics
 from server.sendqueue import SendQueue
 from server.udp import UdpSender
@@ -41,7 +40,7 @@ class SpeechSession:
         self,
         session_id: str,
         start: Start,
-        scheduler: InferenceScheduler | ProcessInferenceScheduler,
+        scheduler: Scheduler,
         config: ServerConfig,
         metrics: Metrics,
         udp: UdpSender | None,

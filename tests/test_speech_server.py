@@ -234,3 +234,39 @@ async def test_inference_thread_mode_serves_the_same_frames(onnx_model, word_vec
         assert [f["joints"] for f in result.frames] == [f["joints"] for f in expected]
     finally:
         await server.stop()
+
+
+async def test_sessions_shared_among_inference_processes_each_match_their_generation(onnx_model, word_vectors):
+    """--inference-processes 2: sessions spread over two children, each one's frames as
+    if alone; both children let go of their sessions at the end."""
+    from server.app import GestureServer
+    from server.config import ServerConfig
+
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=0, inference_processes=2), model=onnx_model)
+    await server.start()
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        pcm = _pcm(2.0, 6)
+        seeds = [0, 1, 2, 3]
+        results = await asyncio.wait_for(
+            asyncio.gather(
+                *(
+                    run_session(url, _start(speaker=s, seed=s), speech_inputs(pcm, 16000, WORDS, 100, realtime=True))
+                    for s in seeds
+                )
+            ),
+            scaled(60),
+        )
+        for seed, result in zip(seeds, results, strict=True):
+            assert result.frames == _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, seed, seed)
+        pids = {shard.worker_pid for shard in server.scheduler.shards}
+        assert len(pids) == 2 and None not in pids
+        assert [shard.registered_total for shard in server.scheduler.shards] == [2, 2]
+        assert (await _health(server.ws_port))["inference"] == "ready"
+        for _ in range(100):
+            if server.scheduler.sessions == 0 and server.scheduler.child_sessions == 0:
+                break
+            await asyncio.sleep(0.1)
+        assert server.scheduler.sessions == 0 and server.scheduler.child_sessions == 0
+    finally:
+        await server.stop()

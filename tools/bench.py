@@ -238,6 +238,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--stagger-s", type=float, default=0.0, help="speech: spread the clients' starts over this long (0: all at once)"
     )
     parser.add_argument("--inference", choices=["process", "thread"], default="process", help="speech: the server's mode")
+    parser.add_argument("--inference-processes", type=int, default=1, help="speech: the server's inference processes")
     parser.add_argument("--sessions", default="1,10,50,100", help="comma-separated session counts")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each run")
     parser.add_argument("-o", "--output", type=Path, default=Path("bench-results/sessions.json"))
@@ -254,7 +255,12 @@ def run(args: argparse.Namespace) -> int:
         args.output.write_text(json.dumps({"machine": machine(), **result}, indent=2))
         table = offline_markdown(result)
     if args.scenario == "speech":
-        common: dict[str, Any] = {"wire": args.wire, "stagger_s": args.stagger_s, "inference": args.inference}
+        common: dict[str, Any] = {
+            "wire": args.wire,
+            "stagger_s": args.stagger_s,
+            "inference": args.inference,
+            "inference_processes": args.inference_processes,
+        }
 
         async def rows_for() -> list[dict[str, Any]]:
             rows = []

@@ -245,12 +245,14 @@ async def speech_row(
     wire: str = "livelink-json",
     stagger_s: float = 0.0,
     inference: str = "process",
+    inference_processes: int = 1,
 ) -> dict[str, Any]:
     """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case)."""
     from tools.bench import PeakRss, start_server
 
-    process, port = await start_server("--inference", inference, *(["--model", str(model_dir)] if model_dir else []))
+    mode = ["--inference", inference, "--inference-processes", str(inference_processes)]
+    process, port = await start_server(*mode, *(["--model", str(model_dir)] if model_dir else []))
     try:
         await _inference_ready(port)
         url = f"ws://127.0.0.1:{port}/"
@@ -277,7 +279,7 @@ async def speech_row(
         "pacing": pacing,
         "wire": wire,
         "stagger_s": stagger_s,
-        "inference": inference,
+        "inference": inference if inference_processes == 1 else f"{inference} x{inference_processes}",
         "client_jitter_ms": _percentiles(list(jitter)),
         "sessions": count,
         "audio_s": seconds,

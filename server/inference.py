@@ -89,6 +89,32 @@ class BatchMetrics(Protocol):
     decoder_batch: Any
 
 
+class _Samples:
+    def __init__(self) -> None:
+        self.values: list[float] = []
+
+    def add(self, value: float) -> None:
+        self.values.append(value)
+
+
+class CollectedMetrics:
+    """``BatchMetrics`` as plain lists (the inference child ships them to the parent's
+    reservoirs; offline generation reads them)."""
+
+    NAMES = ("encoder_seconds", "encoder_batch", "decoder_seconds", "decoder_batch")
+
+    def __init__(self) -> None:
+        self.encoder_seconds, self.encoder_batch = _Samples(), _Samples()
+        self.decoder_seconds, self.decoder_batch = _Samples(), _Samples()
+
+    def take(self) -> dict[str, list[float]]:
+        taken = {}
+        for name in self.NAMES:
+            samples = getattr(self, name)
+            taken[name], samples.values = samples.values, []
+        return taken
+
+
 class BatchRunner:
     """The passes, with no threads and no loop: ``deliver(session_id, work, frames)``
     and ``fail(session_id, work, error)`` say where results go."""

@@ -36,35 +36,12 @@ from typing import Any
 
 from models.onnx_model import OnnxGestureModel
 from models.pipeline import PipelineFrame
-from server.inference import BatchRunner, SpeechWork
+from server.inference import BatchRunner, CollectedMetrics, SpeechWork
 
 log = logging.getLogger(__name__)
 
 METRICS_EVERY_S = 0.5
 START_TIMEOUT_S = 120.0
-
-
-class _Samples:
-    """Collects metric values in the child; shipped to the parent's reservoirs."""
-
-    def __init__(self) -> None:
-        self.values: list[float] = []
-
-    def add(self, value: float) -> None:
-        self.values.append(value)
-
-
-class _ChildMetrics:
-    def __init__(self) -> None:
-        self.encoder_seconds, self.encoder_batch = _Samples(), _Samples()
-        self.decoder_seconds, self.decoder_batch = _Samples(), _Samples()
-
-    def take(self) -> dict[str, list[float]]:
-        taken = {}
-        for name in ("encoder_seconds", "encoder_batch", "decoder_seconds", "decoder_batch"):
-            samples = getattr(self, name)
-            taken[name], samples.values = samples.values, []
-        return taken
 
 
 def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
@@ -74,7 +51,7 @@ def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
 
     model = OnnxGestureModel.load(Path(model_dir))
     model.warm_up()
-    metrics = _ChildMetrics()
+    metrics = CollectedMetrics()
     outgoing: list[tuple[Any, ...]] = []
 
     def deliver(session_id: str, work: SpeechWork, frames: list[PipelineFrame]) -> None:

@@ -162,3 +162,32 @@ def test_batched_model_calls_give_the_same_numbers_as_single_ones(onnx_model):
     for i in range(6):
         single, _ = onnx_model.decode_steps(args[0][i : i + 1], args[1][i : i + 1], args[2][i : i + 1], [states[i]])
         assert np.array_equal(single[0], poses[i])
+
+
+def test_batched_generation_of_many_files_equals_one_at_a_time(tiny_model, onnx_model, word_vectors, tmp_path):
+    """`gesturestream generate A.wav B.wav C.wav -o DIR --processes 2`: each BVH is
+    byte-identical to the file's own one-clip run (words from each <stem>.tsv)."""
+    import argparse
+
+    from models.bvh import write_bvh
+    from tests.corpus_helpers import write_wav
+    from tools import generate
+
+    wavs = []
+    for index, (seconds, rate) in enumerate([(2.0, 16000), (3.1, 22050), (1.2, 48000)]):
+        path = tmp_path / f"clip{index}.wav"
+        write_wav(path, speechlike(seconds, rate, 10 + index), rate)
+        wavs.append(path)
+    (tmp_path / "clip1.tsv").write_text("0.4\t0.9\thello\n1.5\t2.0\tthanks\n")
+    parser = argparse.ArgumentParser()
+    generate.add_arguments(parser)
+    out_dir = tmp_path / "out"
+    argv = [*map(str, wavs), "-o", str(out_dir), "--model", str(tiny_model["model"]), "--speaker", "1", "--processes", "2"]
+    assert generate.run(parser.parse_args(argv)) == 0
+    for path in wavs:
+        samples, rate = generate.read_wav_float(path)
+        words = generate.read_words(path.with_suffix(".tsv")) if path.with_suffix(".tsv").exists() else ()
+        alone = generate.generate_frames(onnx_model, word_vectors, samples, rate, words, speaker=1, seed=0)
+        write_bvh(tmp_path / "alone.bvh", generate.frames_to_bvh(onnx_model, alone))
+        assert (out_dir / f"{path.stem}.bvh").read_bytes() == (tmp_path / "alone.bvh").read_bytes()
+    assert len(alone) == int(1.2 * 30)

@@ -218,6 +218,10 @@ def offline_markdown(result: dict[str, Any]) -> str:
     for r in result["offline_generation"]:
         cells = [f"{r['audio_s']:g}", str(r["sample_rate_hz"]), str(r["frames"]), str(r["seconds_p50"])]
         lines.append("| " + " | ".join([*cells, str(r["times_real_time"])]) + " |")
+    lines += ["", "| batch | clips x audio (s) | processes | wall time (s) | times real time |", "|---|---|---|---|---|"]
+    for r in result.get("offline_batch", []):
+        cells = [r["kind"], f"{r['clips']} x {r['audio_s_each']:g}", str(r["processes"]), str(r["seconds"])]
+        lines.append("| " + " | ".join([*cells, str(r["times_real_time"])]) + " |")
     lines += ["", f"Memory per live session (traced allocations, 50 pipelines): {result['memory_per_session_kb']} KB."]
     return "\n".join(lines) + "\n"
 

@@ -109,6 +109,7 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
             )
             print(json.dumps(speed[-1]), flush=True)
     result["offline_generation"] = speed
+    result["offline_batch"] = _batch_generation(model.directory)
     # Memory per live session: N pipelines holding 5 s of streamed state each.
     audio = test_audio(5.0, 16000)
     count = 50
@@ -125,6 +126,74 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
     tracemalloc.stop()
     result["memory_per_session_kb"] = round((after - before) / count / 1024, 1)
     return result
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _load_worker(model_dir: str) -> None:
+    from models.onnx_model import OnnxGestureModel
+    from models.word_vectors import WordVectors
+
+    _WORKER["model"] = OnnxGestureModel.load(Path(model_dir))
+    _WORKER["vectors"] = WordVectors.load()
+
+
+def _generate_in_worker(jobs: list[Any]) -> int:
+    from tools.generate import generate_many
+
+    return sum(len(frames) for frames in generate_many(_WORKER["model"], _WORKER["vectors"], jobs))
+
+
+def _batch_generation(model_dir: Path, clips: int = 16, seconds: float = 30.0) -> list[dict[str, Any]]:
+    """Many clips at once (``generate_many``: their steps batched): in this process; in
+    two worker processes that have loaded the model (a generation service); and
+    ``gesturestream generate`` on as many WAVs with two processes, wall time of the
+    whole command (process start-up, WAV reading, BVH writing included)."""
+    import multiprocessing
+    import tempfile
+    import wave
+    from concurrent.futures import ProcessPoolExecutor
+
+    from models.words import TimedWord
+    from tools.generate import GenerateJob, generate_files
+
+    words = tuple(TimedWord(w["start_s"], w["end_s"], w["word"]) for w in test_words(seconds))
+    jobs = [GenerateJob(np.roll(test_audio(seconds, 16000), 997 * i), 16000, words, i % 8, i) for i in range(clips)]
+    audio_s = clips * seconds
+    rows: list[dict[str, Any]] = []
+
+    def row(kind: str, processes: int, elapsed: float) -> None:
+        rows.append({"kind": kind, "clips": clips, "audio_s_each": seconds, "processes": processes, "seconds": round(elapsed, 3)})
+        rows[-1]["times_real_time"] = round(audio_s / elapsed, 1)
+        print(json.dumps(rows[-1]), flush=True)
+
+    _load_worker(str(model_dir))
+    began = time.perf_counter()
+    _generate_in_worker(jobs)
+    row("in memory", 1, time.perf_counter() - began)
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(2, mp_context=context, initializer=_load_worker, initargs=(str(model_dir),)) as pool:
+        list(pool.map(_generate_in_worker, [jobs[:1], jobs[1:2]]))  # both workers up and warm
+        began = time.perf_counter()
+        list(pool.map(_generate_in_worker, [jobs[0::2], jobs[1::2]]))
+        row("in memory, workers started", 2, time.perf_counter() - began)
+    with tempfile.TemporaryDirectory() as folder:
+        paths = []
+        for index, job in enumerate(jobs):
+            path = Path(folder) / f"clip{index:02d}.wav"
+            with wave.open(str(path), "wb") as writer:
+                writer.setnchannels(1)
+                writer.setsampwidth(2)
+                writer.setframerate(16000)
+                writer.writeframes((np.clip(job.samples, -1, 1) * 32767).astype("<i2").tobytes())
+            lines = [f"{w.start_s}\t{w.end_s}\t{w.word}" for w in words]
+            path.with_suffix(".tsv").write_text("\n".join(lines) + "\n")
+            paths.append(path)
+        began = time.perf_counter()
+        generate_files(paths, Path(folder) / "out", model_dir, speaker=0, processes=2)
+        row("generate command, WAV to BVH", 2, time.perf_counter() - began)
+    return rows
 
 
 # ------------------------------------------------------------ server (real sockets)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +48,54 @@ def generate_frames(
     return frames
 
 
+@dataclass(frozen=True)
+class GenerateJob:
+    """One clip for ``generate_many``."""
+
+    samples: np.ndarray
+    sample_rate_hz: int
+    words: tuple[TimedWord, ...] = ()
+    speaker: int | None = None
+    seed: int = 0
+    gain: float = 1.0
+
+
+def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list[GenerateJob]) -> list[list[PipelineFrame]]:
+    """Several clips at once, as the server runs concurrent sessions: one pipeline each,
+    their encoder and decoder steps batched into shared onnxruntime calls
+    (``server.inference.BatchRunner``). Each clip gets exactly ``generate_frames``'s
+    frames (batched calls are row-wise); what it saves is the per-call cost of steps
+    that one clip must make one at a time."""
+    from server.inference import BatchRunner, CollectedMetrics, PipelineOptions, SpeechWork
+
+    frames: list[list[PipelineFrame]] = [[] for _ in jobs]
+    failures: list[BaseException] = []
+
+    def deliver(session_id: str, work: SpeechWork, new: list[PipelineFrame]) -> None:
+        frames[int(session_id)].extend(new)
+
+    def fail(session_id: str, work: SpeechWork, error: BaseException) -> None:
+        failures.append(error)
+
+    runner = BatchRunner(model, word_vectors, max(1, len(jobs)), CollectedMetrics(), deliver, fail)
+    for index, job in enumerate(jobs):
+        options = PipelineOptions(job.speaker, job.seed, job.gain, job.sample_rate_hz, words_wait_s=0.0)
+        work = SpeechWork(options, on_frames=lambda _: None)
+        runner.add(str(index), work)
+        work.inbox.append(("words", tuple(job.words), 0))
+        chunk = max(1, int(CHUNK_S * job.sample_rate_hz))
+        for start in range(0, len(job.samples), chunk):
+            piece = job.samples[start : start + chunk]
+            work.inbox.append(("audio", piece, piece.size))
+        work.inbox.append(("finish", None, 0))
+    while runner.run_pass():
+        if failures:
+            raise failures[0]
+    if failures:
+        raise failures[0]
+    return frames
+
+
 def frames_to_bvh(model: OnnxGestureModel, frames: list[PipelineFrame]) -> BvhMotion:
     skeleton = model.layout.skeleton
     translations = np.stack([f.translations for f in frames]) if frames else np.zeros((0, skeleton.joint_count, 3))
@@ -61,21 +110,85 @@ def read_wav_float(path: Path) -> tuple[np.ndarray, int]:
     return np.frombuffer(pcm, dtype="<i2").astype(np.float32) / 32768.0, rate
 
 
+def generate_files(
+    audio_paths: list[Path],
+    out_dir: Path,
+    model_dir: Path,
+    speaker: int | None = None,
+    seed: int = 0,
+    gain: float = 1.0,
+    processes: int = 1,
+) -> list[tuple[Path, int, float]]:
+    """Many WAVs to ``out_dir/<stem>.bvh`` (words from ``<stem>.tsv`` beside each WAV,
+    if there is one): each process takes a contiguous share of the files and
+    generates them as one batch (``generate_many``). Returns (BVH, frames, audio s)."""
+    shares = [audio_paths[i::processes] for i in range(processes)]
+    shares = [share for share in shares if share]
+    arguments = [(share, out_dir, model_dir, speaker, seed, gain) for share in shares]
+    if len(shares) <= 1:
+        return [row for argument in arguments for row in _generate_share(*argument)]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(len(shares), mp_context=multiprocessing.get_context("spawn")) as pool:
+        results = list(pool.map(_generate_share, *zip(*arguments, strict=True)))
+    return [row for rows in results for row in rows]
+
+
+def _generate_share(
+    paths: list[Path], out_dir: Path, model_dir: Path, speaker: int | None, seed: int, gain: float
+) -> list[tuple[Path, int, float]]:
+    model = OnnxGestureModel.load(model_dir)
+    jobs = []
+    for path in paths:
+        samples, rate = read_wav_float(path)
+        words_path = path.with_suffix(".tsv")
+        words = tuple(read_words(words_path)) if words_path.exists() else ()
+        jobs.append(GenerateJob(samples, rate, words, speaker, seed, gain))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for path, job, frames in zip(paths, jobs, generate_many(model, WordVectors.load(), jobs), strict=True):
+        out = out_dir / f"{path.stem}.bvh"
+        write_bvh(out, frames_to_bvh(model, frames))
+        rows.append((out, len(frames), len(job.samples) / job.sample_rate_hz))
+    return rows
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("audio", type=Path, help="16-bit PCM WAV, any sample rate (mixed to mono)")
-    parser.add_argument("-o", "--out", type=Path, required=True, help="BVH to write")
-    parser.add_argument("--words", type=Path, default=None, help="word timings: start<TAB>end<TAB>word per line (seconds)")
+    parser.add_argument("audio", type=Path, nargs="+", help="16-bit PCM WAV, any sample rate (mixed to mono); several: a batch")
+    parser.add_argument("-o", "--out", type=Path, required=True, help="BVH to write (several WAVs: a directory)")
+    parser.add_argument(
+        "--words",
+        type=Path,
+        default=None,
+        help="word timings: start<TAB>end<TAB>word per line (seconds); several WAVs: each one's <stem>.tsv beside it",
+    )
     parser.add_argument("--speaker", type=int, default=None, help="speaker id; unknown or omitted: neutral style")
     parser.add_argument("--seed", type=int, default=0, help="style sample (the same seed gives the same motion)")
     parser.add_argument("--gain", type=float, default=1.0, help="motion amount, 0..3 (1: as trained)")
     parser.add_argument("--model", type=Path, default=DEFAULT_MODEL_DIR, help="exported model directory")
-    parser.add_argument("--video", type=Path, default=None, help="also render an MP4 with the audio")
-    parser.add_argument("--strip", type=Path, default=None, help="also render a PNG strip of frames")
+    parser.add_argument("--processes", type=int, default=1, help="several WAVs: processes sharing them (one per core)")
+    parser.add_argument("--video", type=Path, default=None, help="also render an MP4 with the audio (one WAV)")
+    parser.add_argument("--strip", type=Path, default=None, help="also render a PNG strip of frames (one WAV)")
 
 
 def run(args: argparse.Namespace) -> int:
+    if len(args.audio) > 1:
+        if args.words or args.video or args.strip:
+            raise SystemExit("with several WAVs, words come from each <stem>.tsv; --words/--video/--strip take one WAV")
+        if args.processes < 1:
+            raise SystemExit("--processes must be >= 1")
+        started = time.perf_counter()
+        rows = generate_files(args.audio, args.out, args.model, args.speaker, args.seed, args.gain, args.processes)
+        elapsed = time.perf_counter() - started
+        duration = sum(seconds for _, _, seconds in rows)
+        print(
+            f"{len(rows)} files ({duration:.1f} s of audio) in {elapsed:.2f} s: {duration / elapsed:.0f}x real time -> {args.out}"
+        )
+        return 0
+    (audio,) = args.audio
     model = OnnxGestureModel.load(args.model)
-    samples, rate = read_wav_float(args.audio)
+    samples, rate = read_wav_float(audio)
     words = read_words(args.words) if args.words else ()
     started = time.perf_counter()
     frames = generate_frames(model, WordVectors.load(), samples, rate, words, args.speaker, args.seed, args.gain)
@@ -90,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
         from tools.render import render_strip, render_video
 
         if args.strip:
-            render_strip(motion, args.strip, title=args.audio.name)
+            render_strip(motion, args.strip, title=audio.name)
         if args.video:
-            render_video(motion, args.video, audio=args.audio, title=args.audio.name)
+            render_video(motion, args.video, audio=audio, title=audio.name)
     return 0

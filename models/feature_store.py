@@ -71,12 +71,16 @@ def gestures_path(take: GeneaTake) -> Path:
 
 
 def read_gestures(take: GeneaTake, fps: float) -> list[list[Any]] | None:
-    """[[stroke frame, kind, trigger word], ...] or None where the corpus has none."""
+    """[[stroke frame, kind, trigger word], ...] or None where the corpus has none; a
+    fourth entry, the trigger word's onset frame, where the file gives it."""
     path = gestures_path(take)
     if not path.exists():
         return None
     rows = [line.split("\t") for line in path.read_text().splitlines() if line.strip()]
-    return [[round(float(r[0]) * fps), r[1], r[2] if len(r) > 2 else ""] for r in rows]
+    return [
+        [round(float(r[0]) * fps), r[1], r[2] if len(r) > 2 else "", *([round(float(r[3]) * fps)] if len(r) > 3 else [])]
+        for r in rows
+    ]
 
 
 def _fingerprint(takes: list[GeneaTake], config: FeatureStoreConfig) -> str:

@@ -150,3 +150,33 @@ def test_trigger_check_scores_only_the_gestures_the_corpus_placed(tiny):
     assert 0 < len(scored) <= sum(len(g) for g in placed.values())
     assert len(scored) < trigger_onsets  # some trigger words got no gesture and are left out
     assert set(scored) <= {kind for g in placed.values() for _, kind, _ in g}
+
+
+def test_gestures_can_begin_with_their_word(tiny, tmp_path):
+    """--gesture-timing start: each placed lexical gesture begins 0.05 s after its word's
+    onset (the annotation's fourth column), so its stroke comes later; the evaluation
+    scores it at that word."""
+    pytest.importorskip("torch")
+    from training.evaluate import Evaluation
+
+    _, motion, _ = tiny
+    out = tmp_path / "start"
+    build_corpus(out, motion, minutes=len(SPEAKERS) * 8 / 60, seed=1, take_seconds=8.0, gesture_timing="start")
+    rows = [line.split("\t") for path in sorted(out.glob("*/gestures/*.tsv")) for line in path.read_text().splitlines()]
+    assert rows and all(len(r) == 4 for r in rows)
+    onsets = {
+        path.stem: {round(float(line.split("\t")[0]), 3) for line in path.read_text().splitlines()}
+        for path in out.glob("*/tsv/*.tsv")
+    }
+    for path in out.glob("*/gestures/*.tsv"):
+        for stroke, _, _, cue in (line.split("\t") for line in path.read_text().splitlines()):
+            assert float(cue) in onsets[path.stem]  # a word's onset
+            assert float(stroke) > float(cue) + 0.05  # the gesture's own preparation comes first
+    store = FeatureStore(build_feature_store(out, tmp_path / "store"))
+    evaluation = Evaluation(store, None, None, 1)  # type: ignore[arg-type]
+    takes = evaluation.val.takes + evaluation.train.takes
+    annotated = evaluation._annotated_onsets(takes)
+    assert annotated is not None
+    entries = {t["name"]: t for t in store.takes}
+    for take, onset_kinds in zip(takes, annotated, strict=True):
+        assert set(onset_kinds) == {cue for _, _, _, cue in entries[take.name]["gestures"]}

@@ -114,8 +114,13 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
             if kind == "self" and rng.random() > SELF_GESTURE_PROBABILITY:
                 kind = None  # "I" and "me" are everywhere; a raised hand on each would dominate
             if kind and cursor_s + start - last_event_s > 2.0:
-                events.append(GestureEvent(kind, round((cursor_s + start + 0.05) * FPS), word.lower()))
-                last_event_s, lexical = cursor_s + start, True
+                onset_s = cursor_s + start
+                if job["gesture_timing"] == "start":  # the gesture begins with its word
+                    frame = round((onset_s + 0.05) * FPS)
+                    events.append(GestureEvent(kind, frame, word.lower(), begin_frame=frame, cue_s=onset_s))
+                else:  # its stroke lands on its word
+                    events.append(GestureEvent(kind, round((onset_s + 0.05) * FPS), word.lower()))
+                last_event_s, lexical = onset_s, True
         if sentence.rstrip().endswith("?") and stressed and stressed[-1] - last_event_s > 2.0:
             # A question: a raised hand on its last stressed syllable.
             events.append(GestureEvent("self", round(stressed[-1] * FPS)))
@@ -145,9 +150,14 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     (directory / "tsv" / f"{name}.tsv").write_text("".join(f"{s:.3f}\t{e:.3f}\t{w}\n" for s, e, w in words if e <= frames / FPS))
     # The lexical gestures that were placed (a trigger word does not always get one):
     # what the evaluation's trigger-word check scores against.
+    # With gestures that begin at their word, the stroke can land after later words: a
+    # fourth column gives the trigger word's onset.
     placed_lexical = [e for e in report.placed if e.cue]
     (directory / "gestures" / f"{name}.tsv").write_text(
-        "".join(f"{e.stroke_frame / FPS:.3f}\t{e.kind}\t{e.cue}\n" for e in placed_lexical)
+        "".join(
+            f"{e.stroke_frame / FPS:.3f}\t{e.kind}\t{e.cue}" + (f"\t{e.cue_s:.3f}\n" if e.cue_s is not None else "\n")
+            for e in placed_lexical
+        )
     )
     write_bvh(directory / "bvh" / f"{name}.bvh", to_bvh(library.skeleton, translations, rotations, composer.root))
     return {
@@ -183,9 +193,24 @@ def _word_timing_check(audio: np.ndarray, words: list[tuple[float, float, str]],
     return round(10 * math.log10(max(inside, 1e-12) / max(between, 1e-12)), 1) if between else None
 
 
+GESTURE_TIMINGS = ("stroke", "start")
+
+
 def build_corpus(
-    out: Path, motion_dir: Path, minutes: float, seed: int = 0, take_seconds: float = 75.0, workers: int = 2
+    out: Path,
+    motion_dir: Path,
+    minutes: float,
+    seed: int = 0,
+    take_seconds: float = 75.0,
+    workers: int = 2,
+    gesture_timing: str = "stroke",
 ) -> dict[str, Any]:
+    """``gesture_timing``: where a lexical gesture sits against its trigger word:
+    ``stroke`` (its stroke 0.05 s after the word's onset, the preparation before it:
+    the corpus the bundled model was trained on) or ``start`` (it begins 0.05 s after
+    the onset: what a model that sees only ``lookahead`` ahead can learn to follow)."""
+    if gesture_timing not in GESTURE_TIMINGS:
+        raise ValueError(f"gesture_timing must be one of {GESTURE_TIMINGS}")
     from tqdm import tqdm
 
     from tools.corpus.sentences import sentence_pool
@@ -212,6 +237,7 @@ def build_corpus(
                 "sentences": sentences,
                 "motion_dir": str(motion_dir),
                 "out": str(out),
+                "gesture_timing": gesture_timing,
             }
         )
     for split in ("trn", "val"):
@@ -277,14 +303,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tiny", action="store_true", help="a few seconds per speaker, for tests")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--gesture-timing",
+        choices=GESTURE_TIMINGS,
+        default="stroke",
+        help="lexical gestures: stroke on the trigger word (default) or beginning with it",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     if args.tiny:
-        report = build_corpus(
-            args.output, args.motion, minutes=len(SPEAKERS) * 8 / 60, seed=args.seed, take_seconds=8.0, workers=args.workers
-        )
+        minutes, take_seconds = len(SPEAKERS) * 8 / 60, 8.0
     else:
-        report = build_corpus(args.output, args.motion, args.minutes, args.seed, workers=args.workers)
+        minutes, take_seconds = args.minutes, 75.0
+    report = build_corpus(args.output, args.motion, minutes, args.seed, take_seconds, args.workers, args.gesture_timing)
     print(json.dumps(report, indent=2))
     return 0

@@ -317,8 +317,9 @@ class Evaluation:
 
     def _annotated_onsets(self, takes: list[Any]) -> list[dict[int, str]] | None:
         """Per take: word-onset frame -> kind of the lexical gesture placed on that word
-        (its stroke lands 0.05 s after the onset: tools/build_corpus.py), or None when the
-        store has no annotations."""
+        (the trigger word's onset where the annotation gives it; else the last onset
+        before the stroke, which lands 0.05 s after it: tools/build_corpus.py), or None
+        when the store has no annotations."""
         entries = {t["name"]: t for t in self.store.takes}
         if not takes or any("gestures" not in entries[t.name] for t in takes):
             return None
@@ -327,8 +328,8 @@ class Evaluation:
             ids = take.word_ids
             starts = word_onsets(ids)
             onsets: dict[int, str] = {}
-            for stroke, kind, _ in entries[take.name]["gestures"]:
-                before = starts[starts <= stroke]
+            for stroke, kind, _, *cue in entries[take.name]["gestures"]:
+                before = starts[starts <= (cue[0] if cue else stroke)]
                 if before.size:
                     onsets[int(before[-1])] = str(kind)
             result.append(onsets)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -156,6 +156,10 @@ class GestureEvent:
     kind: str
     stroke_frame: int  # where the stroke lands in the take
     cue: str = ""  # the trigger word that asked for it ("" for questions and beats)
+    # Where the gesture begins instead, if set: it starts there and its stroke lands
+    # where its own timing puts it (``placed`` reports that stroke frame).
+    begin_frame: int | None = None
+    cue_s: float | None = None  # the trigger word's onset, for lexical gestures
 
 
 @dataclass
@@ -245,7 +249,7 @@ class Composer:
                 segment = Segment(
                     segment.translations[start:stop], segment.rotations[start:stop], segment.stroke - start, segment.source
                 )
-            begin = event.stroke_frame - segment.stroke
+            begin = event.stroke_frame - segment.stroke if event.begin_frame is None else event.begin_frame
             if begin < busy_until + 2 or begin < 1 or begin + segment.frames + 3 * self.blend_frames >= frames:
                 continue
             # Fades last at least BLEND_S, longer when the poses are far apart, so the
@@ -257,7 +261,7 @@ class Composer:
             # Ease the gesture in and out of its own motion too: played slowly at first
             # and at the end (many capture takes start mid-motion), at full speed between.
             gesture, warped_stroke, fade_in, fade_out = _eased(segment, fade_in, fade_out)
-            begin = event.stroke_frame - warped_stroke
+            begin = event.stroke_frame - warped_stroke if event.begin_frame is None else event.begin_frame
             end = begin + len(gesture)
             if begin < busy_until + 2 or begin < 1 or end + self.blend_frames >= frames:
                 continue
@@ -282,7 +286,7 @@ class Composer:
             out_r[begin:end, upper] = slerp(idle_r[begin:end][:, upper], gesture[:, upper], weights)
             counts[event.kind] = counts.get(event.kind, 0) + 1
             used.append(segment)
-            placed.append(event)
+            placed.append(replace(event, stroke_frame=begin + warped_stroke))
             busy_until = end + 2
         return out_t, out_r, CompositionReport(counts, used, fades, placed)
 

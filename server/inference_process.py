@@ -373,7 +373,3 @@ class ShardedInferenceScheduler:
     @property
     def child_sessions(self) -> int:
         return sum(shard.child_sessions for shard in self.shards)
-
-    def worker_pid_of(self, session_id: str) -> int | None:
-        shard = self._shard_of.get(session_id)
-        return shard.worker_pid if shard is not None else None

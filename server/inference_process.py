@@ -19,6 +19,8 @@ thread, and each side reads on a thread of its own. A child starts in the backgr
 (the server listens at once; messages of sessions that start before it is ready wait
 for it). If the child dies, every session it held fails (the sessions end with an
 error, as for a pipeline failure) and a new child starts for the sessions that follow.
+``ShardedInferenceScheduler`` spreads the sessions over several such children
+(``--inference-processes``).
 """
 
 from __future__ import annotations

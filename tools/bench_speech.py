@@ -152,10 +152,10 @@ def _batch_generation(model_dir: Path, clips: int = 16, seconds: float = 30.0) -
     whole command (process start-up, WAV reading, BVH writing included)."""
     import multiprocessing
     import tempfile
-    import wave
     from concurrent.futures import ProcessPoolExecutor
 
     from models.words import TimedWord
+    from tools.client import write_wav_pcm16
     from tools.generate import GenerateJob, generate_files
 
     words = tuple(TimedWord(w["start_s"], w["end_s"], w["word"]) for w in test_words(seconds))
@@ -182,11 +182,7 @@ def _batch_generation(model_dir: Path, clips: int = 16, seconds: float = 30.0) -
         paths = []
         for index, job in enumerate(jobs):
             path = Path(folder) / f"clip{index:02d}.wav"
-            with wave.open(str(path), "wb") as writer:
-                writer.setnchannels(1)
-                writer.setsampwidth(2)
-                writer.setframerate(16000)
-                writer.writeframes((np.clip(job.samples, -1, 1) * 32767).astype("<i2").tobytes())
+            write_wav_pcm16(path, job.samples, job.sample_rate_hz)
             lines = [f"{w.start_s}\t{w.end_s}\t{w.word}" for w in words]
             path.with_suffix(".tsv").write_text("\n".join(lines) + "\n")
             paths.append(path)

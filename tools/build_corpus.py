@@ -16,7 +16,6 @@ import json
 import math
 import multiprocessing
 import random
-import wave
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -71,16 +70,9 @@ def _resample(audio: np.ndarray, rate: int) -> np.ndarray:
     return librosa.resample(audio, orig_sr=rate, target_sr=TARGET_SAMPLE_RATE_HZ, res_type="soxr_hq").astype(np.float32)
 
 
-def _write_wav(path: Path, audio: np.ndarray) -> None:
-    with wave.open(str(path), "wb") as writer:
-        writer.setnchannels(1)
-        writer.setsampwidth(2)
-        writer.setframerate(TARGET_SAMPLE_RATE_HZ)
-        writer.writeframes((np.clip(audio, -1, 1) * 32767).astype("<i2").tobytes())
-
-
 def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     """One take: speech, words, events, motion; written to its split's folders."""
+    from tools.client import write_wav_pcm16
     from tools.corpus.motion import FPS, Composer, GestureEvent, load_style, measure_blends, to_bvh
     from tools.corpus.sentences import TRIGGERS
 
@@ -146,7 +138,7 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     measure_blends(library.skeleton, translations, rotations, report, composer.root)
     directory = Path(job["out"]) / job["split"]
     name = job["name"]
-    _write_wav(directory / "wav" / f"{name}.wav", audio)
+    write_wav_pcm16(directory / "wav" / f"{name}.wav", audio, TARGET_SAMPLE_RATE_HZ)
     (directory / "tsv" / f"{name}.tsv").write_text("".join(f"{s:.3f}\t{e:.3f}\t{w}\n" for s, e, w in words if e <= frames / FPS))
     # The lexical gestures that were placed (a trigger word does not always get one):
     # what the evaluation's trigger-word check scores against.

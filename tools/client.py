@@ -131,6 +131,15 @@ def read_wav_pcm16(path: Path) -> tuple[bytes, int]:
     return samples.tobytes(), rate
 
 
+def write_wav_pcm16(path: Path, samples: np.ndarray, sample_rate_hz: int) -> None:
+    """Mono float samples in [-1, 1] (clipped) as a 16-bit PCM WAV."""
+    with wave.open(str(path), "wb") as writer:
+        writer.setnchannels(1)
+        writer.setsampwidth(2)
+        writer.setframerate(sample_rate_hz)
+        writer.writeframes((np.clip(samples, -1, 1) * 32767).astype("<i2").tobytes())
+
+
 def read_words_tsv(path: Path) -> list[dict[str, Any]]:
     """GENEA word timings (``start<TAB>end<TAB>word``, seconds) as ``words`` items."""
     return [{"word": w.word, "start_s": w.start_s, "end_s": w.end_s} for w in read_words(path)]

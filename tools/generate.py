@@ -88,9 +88,8 @@ def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list
             piece = job.samples[start : start + chunk]
             work.inbox.append(("audio", piece, piece.size))
         work.inbox.append(("finish", None, 0))
-    while runner.run_pass():
-        if failures:
-            raise failures[0]
+    while runner.run_pass() and not failures:
+        pass
     if failures:
         raise failures[0]
     return frames
@@ -120,8 +119,8 @@ def generate_files(
     processes: int = 1,
 ) -> list[tuple[Path, int, float]]:
     """Many WAVs to ``out_dir/<stem>.bvh`` (words from ``<stem>.tsv`` beside each WAV,
-    if there is one): each process takes a contiguous share of the files and
-    generates them as one batch (``generate_many``). Returns (BVH, frames, audio s)."""
+    if there is one): process i of N takes files i, i + N, i + 2N, ... and generates
+    them as one batch (``generate_many``). Returns (BVH, frames, audio s)."""
     shares = [audio_paths[i::processes] for i in range(processes)]
     shares = [share for share in shares if share]
     arguments = [(share, out_dir, model_dir, speaker, seed, gain) for share in shares]
@@ -143,7 +142,7 @@ def _generate_share(
     for path in paths:
         samples, rate = read_wav_float(path)
         words_path = path.with_suffix(".tsv")
-        words = tuple(read_words(words_path)) if words_path.exists() else ()
+        words = read_words(words_path) if words_path.exists() else ()
         jobs.append(GenerateJob(samples, rate, words, speaker, seed, gain))
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []

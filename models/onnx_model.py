@@ -168,10 +168,10 @@ class OnnxGestureModel:
         """(context, channels): the encoder's state after ``context`` zero frames, the
         zero padding a session starts with (training pads the same; from any state that
         many frames fill every level, so the start state does not matter)."""
-        frames = -(-self.encoder_context // self.keyframe_interval) * self.keyframe_interval
+        steps = -(-self.encoder_context // self.keyframe_interval)  # at least context frames
         zeros = np.zeros((1, self.keyframe_interval, self.encoder_input_dim), np.float32)
         state = np.zeros((1, *self.encoder_state_shape), np.float32)
-        for _ in range(frames // self.keyframe_interval):
+        for _ in range(steps):
             _, state = self.encode(zeros, state)
         return state[0]
 

@@ -8,9 +8,10 @@ input is *settled* once its audio features exist and ``words_wait_s`` of audio h
 arrived after it (words arriving later than that no longer change it). The encoder steps
 through fixed blocks of ``keyframe_interval`` settled frames, carrying its convolution
 state from block to block (a session starts from the state zero padding gives): fixed
-shapes, so the numbers never depend on how the audio was chunked. Keyframe k (frame 5k) runs once encoder outputs reach
-frame ``5k + lookahead``; the frames between keyframes are Slerp (rotations) and linear
-(root) interpolation (models/keyframes.py). ``finish()`` pads the audio with silence to
+shapes, so the numbers never depend on how the audio was chunked. Keyframe k (frame
+5k) runs once encoder outputs reach frame ``5k + lookahead``; the frames between
+keyframes are Slerp (rotations) and linear (root) interpolation (models/keyframes.py).
+``finish()`` pads the audio with silence to
 reach the last keyframe's look-ahead and yields exactly ``floor(samples * fps / rate)``
 frames, frame n stamped ``n / fps`` seconds of session audio.
 

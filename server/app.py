@@ -20,7 +20,7 @@ from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from models.word_vectors import WordVectors
 from server.config import ServerConfig
 from server.connection import TcpTransport, WebSocketTransport, serve_connection
-from server.inference import InferenceScheduler
+from server.inference import InferenceScheduler, Scheduler
 from server.inference_process import ProcessInferenceScheduler, ShardedInferenceScheduler
 from server.metrics import Metrics
 from server.session import Session
@@ -48,7 +48,7 @@ class GestureServer:
         self.library = library or ClipLibrary.load(config.clip_dir or BUNDLED_CLIP_DIR, config.rest_clip)
         self.model = model if model is not None else load_speech_model(config)
         self.metrics = Metrics()
-        self.scheduler: InferenceScheduler | ProcessInferenceScheduler | ShardedInferenceScheduler | None = None
+        self.scheduler: Scheduler | None = None
         if self.model is not None and config.inference == "process" and config.inference_processes > 1:
             self.scheduler = ShardedInferenceScheduler(
                 self.model, config.max_batch_sessions, self.metrics, config.inference_processes

@@ -5,8 +5,9 @@ inbox (a deque: appends from the loop, pops on the worker). A ``BatchRunner`` ow
 pipelines and repeats passes until no session has work: a pass drains the inboxes
 (feature extraction included), steps the encoder through the blocks ready in every
 session (one block of each session per onnxruntime call, the state carried from block
-to block; rounds until none is left), then one decoder step from each session that can step into one call
-(at most ``max_batch`` sessions per call; the rest wait for the next pass), and turns
+to block; rounds until none is left), then one decoder step from each session that can
+step into one call (at most ``max_batch`` sessions per call; the rest wait for the next
+pass), and turns
 the new keyframes of all of them into frames in one vectorised call
 (``materialise_frames``). A pass visits only the sessions with input or work left.
 
@@ -69,10 +70,16 @@ class SpeechWork:
 
 
 class Scheduler(Protocol):
-    """What a speech session needs of a scheduler (the thread one, the process one and
-    the sharded processes all provide it)."""
+    """What the server and its speech sessions need of a scheduler (the thread one, the
+    process one and the sharded processes all provide it)."""
 
     model: OnnxGestureModel
+
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+
+    @property
+    def state(self) -> str: ...
 
     def register(self, session_id: str, work: SpeechWork) -> None: ...
     def unregister(self, session_id: str) -> None: ...

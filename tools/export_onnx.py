@@ -5,8 +5,9 @@
 MODEL_DIR gets ``encoder.onnx`` (one streaming step: features ``(B, interval, in)`` and
 the convolution state ``(B, context, channels)`` in; encoded ``(B, interval, d)`` and the
 next state out) and ``decoder_step.onnx`` (one keyframe: previous pose, style, the
-keyframe's encoder window and the KV cache in; pose and the next cache out). Both carry the same metadata JSON under the key
-``gesturestream`` (models/onnx_model.py checks it at load): frame rate, keyframe
+keyframe's encoder window and the KV cache in; pose and the next cache out). Both
+carry the same metadata JSON under the key ``gesturestream`` (models/onnx_model.py
+checks it at load): frame rate, keyframe
 interval, look-ahead, joint names/parents/offsets (the motion layout), normalisation,
 audio feature settings, cache shapes, speaker styles and the model version.
 

@@ -17,6 +17,17 @@ def scaled(seconds: float) -> float:
     return seconds * TIMEOUT_SCALE
 
 
+async def http_get(port: int, path: str) -> str:
+    """The server's whole plain-HTTP answer to ``GET path`` (status line, headers, body)."""
+    import asyncio
+
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(f"GET {path} HTTP/1.1\r\nHost: localhost\r\n\r\n".encode())
+    response = (await asyncio.wait_for(reader.read(65536), scaled(5))).decode()
+    writer.close()
+    return response
+
+
 @pytest.fixture
 def bandai_clip() -> Path:
     return BUNDLED_CLIP_DIR / "bye.bvh"

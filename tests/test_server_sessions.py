@@ -12,7 +12,7 @@ import websockets
 from models.clips import BUNDLED_CLIP_DIR
 from models.rotations import quat_to_matrix
 from protocol import messages
-from tests.conftest import scaled
+from tests.conftest import http_get, scaled
 from tools.client import clip_inputs, run_session
 from tools.frames import frame_arrays
 
@@ -97,10 +97,7 @@ async def test_asap_clip_sequence_is_deterministic_and_ends_after_the_blend_to_r
 async def test_healthz_and_metrics(server, ws_url):
     await run_session(ws_url, {**START, "pacing": "asap", "duration_s": 0.5}, no_inputs)
     for path, expected in (("/healthz", '"status": "ok"'), ("/metrics", "gesturestream_frames_sent_total 15")):
-        reader, writer = await asyncio.open_connection("127.0.0.1", server.ws_port)
-        writer.write(f"GET {path} HTTP/1.1\r\nHost: localhost\r\n\r\n".encode())
-        response = (await asyncio.wait_for(reader.read(65536), scaled(5))).decode()
-        writer.close()
+        response = await http_get(server.ws_port, path)
         assert response.startswith("HTTP/1.1 200"), response
         assert expected in response
     assert "gesturestream_sessions_started_total 1" in server.metrics.render()

@@ -13,7 +13,7 @@ pytest.importorskip("torch")  # the tiny model is trained in the suite
 
 from models.words import TimedWord
 from server.framer import Framer
-from tests.conftest import scaled
+from tests.conftest import http_get, scaled
 from tests.corpus_helpers import speechlike
 from tools.client import run_session, speech_inputs
 from tools.generate import generate_frames
@@ -100,11 +100,7 @@ async def test_client_vanishing_mid_stream_releases_everything(speech_server):
 
 
 async def _health(port):
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    writer.write(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n")
-    response = (await asyncio.wait_for(reader.read(65536), scaled(5))).decode()
-    writer.close()
-    return json.loads(response.split("\r\n\r\n", 1)[1])
+    return json.loads((await http_get(port, "/healthz")).split("\r\n\r\n", 1)[1])
 
 
 async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(onnx_model, word_vectors):

@@ -6,7 +6,8 @@ one motion style. Deterministic for a seed. Prints (and writes to OUT/report.jso
 minutes per speaker, gesture counts by kind, the silence ratio, blend-point figures
 and a word-timing check (energy inside words against the gaps between them).
 Besides the GENEA files, ``OUT/<split>/gestures/<name>.tsv`` lists the lexical
-gestures placed (stroke time in s, kind, trigger word): not every trigger word gets one.
+gestures placed (stroke time in s, kind, trigger word, and with ``--gesture-timing
+start`` the word's onset in s): not every trigger word gets one.
 """
 
 from __future__ import annotations

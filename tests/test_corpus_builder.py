@@ -33,6 +33,12 @@ def tiny(tmp_path_factory):
     return root, motion, report
 
 
+@pytest.fixture(scope="module")
+def tiny_store(tiny):
+    root, _, _ = tiny
+    return FeatureStore(build_feature_store(root / "corpus", root / "store"))
+
+
 def test_layout_speakers_and_report(tiny):
     root, _, report = tiny
     corpus = root / "corpus"
@@ -120,16 +126,16 @@ def test_synthesizers_give_word_timings():
         assert starts == sorted(starts) and utterance.words[-1][1] <= utterance.duration_s + 1e-6
 
 
-def test_trigger_check_scores_only_the_gestures_the_corpus_placed(tiny):
+def test_trigger_check_scores_only_the_gestures_the_corpus_placed(tiny_store):
     """The evaluation's trigger-word rows are the placed lexical gestures, labelled with
     their kind; trigger words that got no gesture are in neither class."""
     pytest.importorskip("torch")  # training.evaluate lives in the train extra
     from models.skeleton import forward_kinematics
     from tools.corpus.sentences import TRIGGERS
-    from training.evaluate import Evaluation, Motion, word_onsets
+    from training.data import word_onsets
+    from training.evaluate import Evaluation, Motion
 
-    root, _, _ = tiny
-    store = FeatureStore(build_feature_store(root / "corpus", root / "store"))
+    store = tiny_store
     evaluation = Evaluation(store, None, None, 1)  # type: ignore[arg-type]  # no model needed for the rows
     takes = evaluation.val.takes + evaluation.train.takes
     motions = []
@@ -180,3 +186,38 @@ def test_gestures_can_begin_with_their_word(tiny, tmp_path):
     entries = {t["name"]: t for t in store.takes}
     for take, onset_kinds in zip(takes, annotated, strict=True):
         assert set(onset_kinds) == {cue for _, _, _, cue in entries[take.name]["gestures"]}
+
+
+def test_training_batches_label_the_window_after_each_placed_gesture(tiny_store, tmp_path):
+    """Training sees each placed gesture as its kind over the GESTURE_WINDOW_S after the
+    onset the evaluation scores it at, and nothing elsewhere; one generator step trains
+    the gesture-kind head on those labels."""
+    pytest.importorskip("torch")
+    from training.data import GESTURE_WINDOW_S, TrainingData, gesture_onsets
+
+    data = TrainingData(tiny_store, "train")
+    placed = {t["name"]: t["gestures"] for t in tiny_store.takes}
+    assert data.gesture_kinds == sorted({kind for g in placed.values() for _, kind, _ in g})
+    window = round(GESTURE_WINDOW_S * data.fps)
+    labelled = 0
+    for take in data.takes:
+        expected = np.zeros(take.motion.shape[0], np.int64)
+        for onset, kind in sorted(gesture_onsets(placed[take.name], take.word_ids).items()):
+            expected[onset : onset + window] = 1 + data.gesture_kinds.index(kind)
+        np.testing.assert_array_equal(take.gesture_kind, expected)
+        labelled += int((take.gesture_kind > 0).sum())
+    assert 0 < labelled < sum(t.motion.shape[0] for t in data.takes)
+    batch = data.sample(np.random.default_rng(0), 4, 60)
+    assert batch["gesture_kind"].shape == (4, 60)
+
+    import torch
+
+    from training.config import ModelConfig, TrainConfig
+    from training.train import Trainer
+
+    small = ModelConfig(d_model=32, heads=2, layers=1, ff_size=64, lookahead_frames=3)
+    trainer = Trainer(tiny_store.directory, tmp_path, small, TrainConfig(batch=2, frames=60, semantic_steps=0))
+    assert trainer.gesture_head.out_features == 1 + len(data.gesture_kinds)
+    before = trainer.gesture_head.weight.detach().clone()
+    record = trainer.generator_step(0, 10)
+    assert record["gesture_kind"] > 0 and not torch.equal(before, trainer.gesture_head.weight)

@@ -66,6 +66,12 @@ class TrainConfig:
     sync_weight: float = 0.1  # lambda
     velocity_weight: float = 1.0  # keyframe-to-keyframe velocity reconstruction
     acceleration_weight: float = 0.0  # keyframe second differences: penalises keyframe-rate jitter
+    # Lexical gestures (stores with the demo corpus's annotations; no effect elsewhere):
+    # reconstruction weight added on keyframes in a gesture's window (BEAT's semantic-
+    # relevance weighting), and an auxiliary loss that makes the decoder state name the
+    # gesture kind under way, so the word path must carry it.
+    gesture_weight: float = 2.0
+    gesture_kind_weight: float = 0.2
     adversarial_from: float = 0.2  # fraction of generator steps before the GAN terms start
     sampling_probability: float = 0.5  # scheduled sampling: chance a token sees the model's own pose
     input_noise: float = 0.1  # Gaussian noise (normalised units) on the poses fed back in pass 2

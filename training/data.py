@@ -8,7 +8,8 @@ the same take 10 s away (thesis 5.2), or of another take when the take is too sh
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,6 +17,25 @@ from numpy.typing import NDArray
 from models.feature_store import FeatureStore
 
 SHIFT_S = 10.0
+GESTURE_WINDOW_S = 1.5  # frames after a lexical gesture's cue that belong to it (the trigger check's window)
+
+
+def word_onsets(word_ids: NDArray[np.int32]) -> NDArray[np.int64]:
+    """Frames where a word starts (its id differs from the frame before)."""
+    return np.flatnonzero((word_ids >= 0) & (np.concatenate([[-1], word_ids[:-1]]) != word_ids))
+
+
+def gesture_onsets(gestures: list[list[Any]], word_ids: NDArray[np.int32]) -> dict[int, str]:
+    """Word-onset frame -> kind of the lexical gesture the corpus placed on that word:
+    the trigger word's onset where the annotation gives it (start-timed corpus), else
+    the last onset before the stroke (tools/build_corpus.py)."""
+    starts = word_onsets(word_ids)
+    onsets: dict[int, str] = {}
+    for stroke, kind, _, *cue in gestures:
+        before = starts[starts <= (cue[0] if cue else stroke)]
+        if before.size:
+            onsets[int(before[-1])] = str(kind)
+    return onsets
 
 
 @dataclass
@@ -25,6 +45,9 @@ class Take:
     motion: NDArray[np.float32]  # (F, D) normalised
     audio: NDArray[np.float32]  # (F, 2 * audio_dim) normalised, two frames stacked
     word_ids: NDArray[np.int32]  # (F,)
+    # (F,) 0 = no lexical gesture, k = the k-th of TrainingData.gesture_kinds (the
+    # GESTURE_WINDOW_S after its cue); all 0 where the corpus has no annotations
+    gesture_kind: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 class TrainingData:
@@ -34,19 +57,27 @@ class TrainingData:
         self.fps = float(store.meta["config"]["fps"])
         table = np.asarray(store.word_vectors, dtype=np.float32)
         self.word_table = np.concatenate([table.reshape(-1, 384), np.zeros((1, 384), np.float32)])  # row -1: no word
+        # Every split sees the same kinds, numbered from 1 (0 = none).
+        self.gesture_kinds = sorted({str(g[1]) for t in store.takes for g in t.get("gestures", [])})
+        window = round(GESTURE_WINDOW_S * self.fps)
         self.takes: list[Take] = []
         for index, entry in enumerate(store.takes):
             if entry["split"] != split:
                 continue
             frames = int(entry["frames"])
             audio = store.normalise_audio(store.audio(index)[: frames * self.per])
+            word_ids = np.asarray(store.word_ids(index))
+            kinds = np.zeros(frames, np.int64)
+            for onset, kind in sorted(gesture_onsets(entry.get("gestures", []), word_ids).items()):
+                kinds[onset : onset + window] = 1 + self.gesture_kinds.index(kind)
             self.takes.append(
                 Take(
                     entry["name"],
                     int(entry["speaker"]),
                     store.normalise_motion(store.motion(index)),
                     audio.reshape(frames, -1),
-                    np.asarray(store.word_ids(index)),
+                    word_ids,
+                    kinds,
                 )
             )
         if not self.takes:
@@ -69,12 +100,13 @@ class TrainingData:
         shift = round(SHIFT_S * self.fps)
         lengths = np.array([t.motion.shape[0] for t in self.takes], dtype=np.float64)
         chosen = rng.choice(len(self.takes), size=batch, p=lengths / lengths.sum())
-        features, motion, shifted, speakers = [], [], [], []
+        features, motion, shifted, speakers, kinds = [], [], [], [], []
         for index in chosen:
             take = self.takes[index]
             start = int(rng.integers(0, take.motion.shape[0] - frames + 1))
             features.append(self.features(take, start, start + frames))
             motion.append(take.motion[start : start + frames])
+            kinds.append(take.gesture_kind[start : start + frames])
             speakers.append(take.speaker)
             options = [s for s in (start - shift, start + shift) if 0 <= s <= take.motion.shape[0] - frames]
             if options:
@@ -88,4 +120,5 @@ class TrainingData:
             "motion": np.stack(motion),
             "shifted_motion": np.stack(shifted),
             "speaker": np.asarray(speakers, dtype=np.int64),
+            "gesture_kind": np.stack(kinds),
         }

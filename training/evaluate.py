@@ -33,6 +33,7 @@ from models.onnx_model import OnnxGestureModel
 from models.rotations import matrix_to_6d, quat_to_axis_angle, quat_to_matrix
 from models.skeleton import forward_kinematics
 from training import metrics
+from training.data import GESTURE_WINDOW_S, gesture_onsets, word_onsets
 
 TRIGGER_KINDS = ("greeting", "farewell", "thanks", "call", "deictic")
 Array = NDArray[np.float64]
@@ -86,11 +87,6 @@ def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int 
     motion = _motion(model, full_translations, all_rots)
     motion.normalised = keyframes
     return motion
-
-
-def word_onsets(word_ids: NDArray[np.int32]) -> NDArray[np.int64]:
-    """Frames where a word starts (its id differs from the frame before)."""
-    return np.flatnonzero((word_ids >= 0) & (np.concatenate([[-1], word_ids[:-1]]) != word_ids))
 
 
 def speed_per_frame(positions: Array, fps: float, joints: list[int] | None = None) -> Array:
@@ -297,7 +293,7 @@ class Evaluation:
         out of both classes."""
         from tools.corpus.sentences import TRIGGERS
 
-        length = round(1.5 * self.fps)
+        length = round(GESTURE_WINDOW_S * self.fps)
         rows = []
         for index, (take, motion) in enumerate(zip(takes, motions, strict=True)):
             ids = take.word_ids
@@ -323,17 +319,7 @@ class Evaluation:
         entries = {t["name"]: t for t in self.store.takes}
         if not takes or any("gestures" not in entries[t.name] for t in takes):
             return None
-        result = []
-        for take in takes:
-            ids = take.word_ids
-            starts = word_onsets(ids)
-            onsets: dict[int, str] = {}
-            for stroke, kind, _, *cue in entries[take.name]["gestures"]:
-                before = starts[starts <= (cue[0] if cue else stroke)]
-                if before.size:
-                    onsets[int(before[-1])] = str(kind)
-            result.append(onsets)
-        return result
+        return [gesture_onsets(entries[t.name]["gestures"], t.word_ids) for t in takes]
 
     def _trigger_classifier(self, takes: list[Any], generated: list[Motion], truths: list[Motion]) -> dict[str, Any]:
         """Do trigger-word gestures follow their words? Nearest centroid over the motion

@@ -234,15 +234,20 @@ class MotionDecoder(nn.Module):
         bias = -self.slopes[:, None, None] * distance[None]
         return torch.where(allowed[None], bias, torch.full_like(bias, NEG_INF))
 
-    def forward_parallel(self, previous_poses: Tensor, style: Tensor, memory: Tensor) -> Tensor:
+    def hidden_parallel(self, previous_poses: Tensor, style: Tensor, memory: Tensor) -> Tensor:
         """Teacher forcing. previous_poses (B, K, motion_dim): the pose before each
-        keyframe (zeros for the first); style (B, S); memory (B, K, C, d) -> (B, K, motion_dim)."""
+        keyframe (zeros for the first); style (B, S); memory (B, K, C, d) -> the
+        normalised last hidden state (B, K, d) that ``pose_out`` reads."""
         x = self.pose_in(previous_poses) + self.style_in(style)[:, None]
         bias = self.parallel_bias(x.shape[1])
         for layer in self.layers:
             assert isinstance(layer, DecoderLayer)
             x = layer.forward_parallel(x, memory, bias)
-        return self.pose_out(self.norm(x))
+        return self.norm(x)
+
+    def forward_parallel(self, previous_poses: Tensor, style: Tensor, memory: Tensor) -> Tensor:
+        """(B, K, motion_dim) keyframe poses; arguments as ``hidden_parallel``."""
+        return self.pose_out(self.hidden_parallel(previous_poses, style, memory))
 
     def step_bias(self, cache_valid: Tensor) -> Tensor:
         """cache_valid (B, W) of 0/1, oldest first -> (B, H, 1, W + 1) bias."""
@@ -302,13 +307,15 @@ class GestureModel(nn.Module):
 
     def forward(
         self, features: Tensor, speaker: Tensor, style_noise: Tensor, previous_poses: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """features (B, T, in); previous_poses (B, K, motion_dim) -> keyframe poses (B, K, motion_dim),
-        style mean, style log-variance."""
+        style mean, style log-variance, and the decoder's last hidden state (B, K, d) for
+        training's auxiliary heads."""
         encoded = self.encode_window(features)
         memory = self.keyframe_memory(encoded, previous_poses.shape[1])
         style, mean, log_var = self.style(speaker, style_noise)
-        return self.decoder.forward_parallel(previous_poses, style, memory), mean, log_var
+        hidden = self.decoder.hidden_parallel(previous_poses, style, memory)
+        return self.decoder.pose_out(hidden), mean, log_var, hidden
 
 
 def interpolate_keyframes(keyframes: Tensor, interval: int) -> Tensor:

@@ -4,7 +4,10 @@
 Stage 1 trains the semantic discriminator (contrastive loss, matched vs 10-s-shifted
 pairs, margin 0.4, thesis 5.2); stage 2 trains the generator with
 ``L = L_rec + beta L_kl + gamma L_quality + lambda L_sync`` (eq. 4.4) and scheduled
-sampling in two decoder passes (4.2), alternating with the quality discriminator.
+sampling in two decoder passes (4.2), alternating with the quality discriminator. Where
+the store carries lexical-gesture annotations (the demo corpus), L_rec weighs the
+keyframes of each gesture more and a linear head on the decoder state learns the kind
+of gesture under way (cross-entropy, training only).
 
 RUN holds ``config.json``, ``checkpoint.pt`` (latest; ``--resume`` continues from it,
 RNG states included), ``best.pt`` (lowest free-running validation error) and
@@ -61,6 +64,13 @@ def _second_difference(keyframes: Tensor) -> Tensor:
     return keyframes[:, 2:] - 2 * keyframes[:, 1:-1] + keyframes[:, :-2]
 
 
+def _weighted_mse(predicted: Tensor, target: Tensor, weight: Tensor) -> Tensor:
+    """Mean squared error with a weight per keyframe (B, K), normalised by the weights:
+    equal to F.mse_loss where every weight is 1."""
+    error = ((predicted - target) ** 2).mean(dim=-1)
+    return (weight * error).sum() / weight.sum()
+
+
 def _previous(keyframes: Tensor) -> Tensor:
     return torch.cat([torch.zeros_like(keyframes[:, :1]), keyframes[:, :-1]], dim=1)
 
@@ -99,6 +109,9 @@ class Trainer:
         self.opt_model = torch.optim.AdamW(self.model.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
         self.opt_quality = torch.optim.AdamW(self.quality.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
         self.opt_semantic = torch.optim.AdamW(self.semantic.parameters(), lr=train_config.semantic_learning_rate)
+        # Auxiliary gesture-kind head on the decoder state (training only, never exported).
+        self.gesture_head = nn.Linear(mc.d_model, 1 + len(self.train_data.gesture_kinds)).to(self.device)
+        self.opt_gesture = torch.optim.AdamW(self.gesture_head.parameters(), lr=train_config.learning_rate)
         self.step = 0  # semantic steps first, then generator steps
         self.best_error = math.inf
         # The generator runs under DDP; the discriminators, called through methods
@@ -120,6 +133,8 @@ class Trainer:
             "model": self.model.state_dict(),
             "quality": self.quality.state_dict(),
             "semantic": self.semantic.state_dict(),
+            "gesture_head": self.gesture_head.state_dict(),
+            "opt_gesture": self.opt_gesture.state_dict(),
             "opt_model": self.opt_model.state_dict(),
             "opt_quality": self.opt_quality.state_dict(),
             "opt_semantic": self.opt_semantic.state_dict(),
@@ -146,11 +161,15 @@ class Trainer:
             raise ValueError(f"{path} was trained with another model config; start a new run directory")
         for name in ("model", "quality", "semantic", "opt_model", "opt_quality", "opt_semantic"):
             getattr(self, name).load_state_dict(state[name])
+        if "gesture_head" in state:  # runs from before the head start it fresh
+            self.gesture_head.load_state_dict(state["gesture_head"])
+            self.opt_gesture.load_state_dict(state["opt_gesture"])
         self.step, self.best_error = int(state["step"]), float(state["best_error"])
         # The run's config governs: a resumed run may go on at another learning rate.
         for optimizer, rate in (
             (self.opt_model, self.config.learning_rate),
             (self.opt_quality, self.config.learning_rate),
+            (self.opt_gesture, self.config.learning_rate),
             (self.opt_semantic, self.config.semantic_learning_rate),
         ):
             for group in optimizer.param_groups:
@@ -209,21 +228,31 @@ class Trainer:
         # Scheduled sampling (4.2): pass 1 teacher-forced, then each token sees its
         # predecessor's prediction with probability p, pass 2 gives the output.
         with torch.no_grad():
-            first, _, _ = model(batch["features"], batch["speaker"], noise, _previous(target))
+            first, *_ = model(batch["features"], batch["speaker"], noise, _previous(target))
         use_model = torch.rand(target.shape[:2], device=self.device)[..., None] < c.sampling_probability
         mixed = torch.where(use_model, first, target)
         if c.input_noise > 0:  # the model must not trust its history blindly: it will be its own
             mixed = mixed + c.input_noise * torch.randn_like(mixed)
-        predicted, mean, log_var = self.wrapped_model(batch["features"], batch["speaker"], noise, _previous(mixed))
-        reconstruction = F.mse_loss(predicted, target)
-        velocity = F.mse_loss(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1])
+        predicted, mean, log_var, hidden = self.wrapped_model(batch["features"], batch["speaker"], noise, _previous(mixed))
+        kinds = _keyframes(batch["gesture_kind"][..., None], mc, count)[..., 0]  # (B, K), 0 = none
+        weight = 1.0 + c.gesture_weight * (kinds > 0).float()
+        reconstruction = _weighted_mse(predicted, target, weight)
+        velocity = _weighted_mse(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1], weight[:, 1:])
+        gesture_kind = F.cross_entropy(self.gesture_head(hidden).flatten(0, 1), kinds.flatten())
         acceleration = F.mse_loss(_second_difference(predicted), _second_difference(target))
         kl = kl_to_standard_normal(mean, log_var)
         fake, real = predicted, target
         adversarial = generator_step >= c.adversarial_from * generator_steps
-        loss = reconstruction + c.velocity_weight * velocity + c.acceleration_weight * acceleration + c.kl_weight * kl
+        loss = (
+            reconstruction
+            + c.velocity_weight * velocity
+            + c.acceleration_weight * acceleration
+            + c.kl_weight * kl
+            + c.gesture_kind_weight * gesture_kind
+        )
         record: dict[str, float] = {
             "reconstruction": reconstruction.item(),
+            "gesture_kind": gesture_kind.item(),
             "velocity": velocity.item(),
             "acceleration": acceleration.item(),
             "kl": kl.item(),
@@ -236,8 +265,11 @@ class Trainer:
             loss = loss + c.quality_weight * quality_loss + c.sync_weight * sync
             record |= {"quality_g": quality_loss.item(), "sync": sync.item()}
         self.opt_model.zero_grad()
+        self.opt_gesture.zero_grad()
         loss.backward()
+        self._sync_grads(self.gesture_head)
         self.opt_model.step()
+        self.opt_gesture.step()
         if adversarial:
             real_logit = self.quality(real)
             fake_logit = self.quality(fake.detach())
@@ -263,7 +295,7 @@ class Trainer:
         target = _keyframes(batch["motion"], mc, count)
         mean, _ = self.model.style.distribution(batch["speaker"])
         free = generate_keyframes(self.model, batch["features"], mean, count)
-        forced, _, _ = self.model(batch["features"], batch["speaker"], torch.zeros_like(mean), _previous(target))
+        forced, *_ = self.model(batch["features"], batch["speaker"], torch.zeros_like(mean), _previous(target))
         audio = keyframe_audio(batch["features"], mc, count)
         record = {
             "val_free_l1": float((free - target).abs().mean()),

@@ -4,7 +4,9 @@ The authored frame is the BVH one: right-handed, Y up, centimetres (true of the 
 Namco and GENEA data; BVH itself states no unit). A target convention is a change of
 basis ``C = scale * P`` with ``P`` a signed permutation (det -1 flips handedness).
 Conjugating every joint's transform by ``C`` maps the whole pose, so per joint:
-``location' = scale * P @ location`` and ``R' = P @ R @ P.T``.
+``location' = scale * P @ location`` and ``R' = P @ R @ P.T``. On quaternions that is
+``(x, y, z)' = det(P) * P @ (x, y, z)``, ``w' = w``: the rotation axis is a pseudovector
+and the angle is unchanged (sign then chosen with w >= 0, as everywhere).
 
 - ``authored``: unchanged.
 - ``unreal``: centimetres, Z up, left-handed: ``(x, y, z) -> (x, z, y)``, the axis swap
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.rotations import FloatArray, matrix_to_quat, quat_to_matrix
+from models.rotations import FloatArray, quat_canonical, quat_normalize
 
 
 @dataclass(frozen=True)
@@ -38,8 +40,11 @@ class CoordinateConvention:
     def convert_rotations(self, rotations_xyzw: FloatArray) -> FloatArray:
         if self.name == "authored":
             return np.asarray(rotations_xyzw, dtype=np.float64)
-        matrices = quat_to_matrix(rotations_xyzw)
-        return matrix_to_quat(self.basis @ matrices @ self.basis.T)
+        q = quat_normalize(rotations_xyzw)
+        converted = np.empty_like(q)
+        converted[..., :3] = q[..., :3] @ (np.linalg.det(self.basis) * self.basis.T)
+        converted[..., 3] = q[..., 3]
+        return quat_canonical(converted)
 
     def describe(self) -> dict[str, str]:
         return {"coordinates": self.name, "units": self.units, "up_axis": self.up_axis, "handedness": self.handedness}

@@ -8,10 +8,14 @@ session's conventions (the caller converts units, axes and rotation order).
   ``[θx, θy, θz]`` of the rotation decomposed in the joint's BVH channel order.
 - ``arrays``: ``locations`` (J x 3) and ``rotations`` (J x 4) in skeleton order, for
   msgpack clients; scales are all 1 and not sent.
+
+JSON sessions' livelink frames are written by ``LiveLinkJson`` from a per-skeleton
+template (the same numbers as the records through ``json.dumps``, a third of the time).
 """
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -56,6 +60,32 @@ def livelink_bodies(
         {"joints": _records(names, parents, location_lists, rotation_lists)}
         for location_lists, rotation_lists in zip(_rounded(locations), _rounded(rotations), strict=True)
     ]
+
+
+class LiveLinkJson:
+    """The ``"joints":[...]`` member of livelink frames as JSON text, from a template
+    made once per skeleton: numbers written ``%.6f`` after the same rounding as
+    ``livelink_records`` (so they parse to exactly its floats), names and parents fixed.
+    ``json.dumps`` spent most of a frame's time on float reprs and the records' dicts."""
+
+    def __init__(self, names: tuple[str, ...], parents: tuple[int, ...], rotation_width: int) -> None:
+        location = ",".join(["%.6f"] * 3)
+        rotation = ",".join(["%.6f"] * rotation_width)
+        records = [
+            f'{{"Name":{json.dumps(name).replace("%", "%%")},"Parent":{parent:d},'
+            f'"Location":[{location}],"Rotation":[{rotation}],"Scale":[1.0,1.0,1.0]}}'
+            for name, parent in zip(names, parents, strict=True)
+        ]
+        self.template = '"joints":[' + ",".join(records) + "]"
+
+    def members(self, locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> list[str]:
+        """(n, J, 3) and (n, J, rotation_width) -> n texts. Raises ValueError on a
+        non-finite number, as ``json.dumps(allow_nan=False)`` does."""
+        values = np.concatenate([np.round(locations, DECIMALS), np.round(rotations, DECIMALS)], axis=-1) + 0.0
+        if not np.isfinite(values).all():
+            raise ValueError("a frame with a non-finite number is not JSON")
+        template = self.template
+        return [template % tuple(frame) for frame in values.reshape(len(values), -1).tolist()]
 
 
 def arrays_bodies(locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> list[dict[str, Any]]:

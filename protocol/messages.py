@@ -7,6 +7,7 @@ Every problem with a client message is a ``PeerError``; nothing else escapes.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -137,14 +138,24 @@ class Ready:
 
 @dataclass(frozen=True)
 class FrameMessage:
-    """One animation frame; ``body`` holds the format's fields (``joints`` or arrays)."""
+    """One animation frame; ``body`` holds the format's fields (``joints`` or arrays),
+    or ``body_json`` the same fields as JSON members text (a JSON session's livelink
+    frames: ``protocol.formats.LiveLinkJson``), which ``json_text`` writes as is."""
 
     seq: int
     time_s: float
     body: dict[str, Any] = field(default_factory=dict)
+    body_json: str = ""
 
     def to_wire(self) -> dict[str, Any]:
-        return {"type": "frame", "seq": self.seq, "time_s": self.time_s, **self.body}
+        body = json.loads("{" + self.body_json + "}") if self.body_json else self.body
+        return {"type": "frame", "seq": self.seq, "time_s": self.time_s, **body}
+
+    def json_text(self) -> str:
+        """The JSON message text, ``encode_json(to_wire())``'s numbers without a parse."""
+        if not self.body_json:
+            raise ValueError("json_text needs body_json")
+        return f'{{"type":"frame","seq":{self.seq:d},"time_s":{float(self.time_s)!r},{self.body_json}}}'
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from protocol.messages import (
     End,
     EndMessage,
     ErrorMessage,
+    FrameMessage,
     Play,
     Ready,
     ServerMessage,
@@ -150,6 +151,8 @@ class ServerProtocol:
     def encode(self, message: ServerMessage) -> bytes | str:
         """For WebSocket: text in JSON sessions, binary in msgpack ones."""
         self._transition_for_send(message)
+        if self.encoding == "json" and isinstance(message, FrameMessage) and message.body_json:
+            return message.json_text()
         wire = message.to_wire()
         return encode_msgpack(wire) if self.encoding == "msgpack" else encode_json(wire)
 

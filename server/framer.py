@@ -10,14 +10,18 @@ import numpy as np
 from models.conventions import CONVENTIONS
 from models.rotations import FloatArray, quat_to_euler, to_wxyz
 from models.skeleton import Skeleton
-from protocol.formats import arrays_bodies, livelink_bodies, livelink_records
+from protocol.formats import LiveLinkJson, arrays_bodies, livelink_bodies, livelink_records
 from protocol.messages import FrameMessage
 
 DEFAULT_EULER_ORDER = "XYZ"  # for joints that have no rotation channels
 
 
 class Framer:
-    def __init__(self, skeleton: Skeleton, frame_format: str, rotation_order: str, coordinates: str) -> None:
+    def __init__(
+        self, skeleton: Skeleton, frame_format: str, rotation_order: str, coordinates: str, json_text: bool = False
+    ) -> None:
+        """``json_text``: livelink frames carry their body as JSON text (``body_json``),
+        for sessions that write JSON."""
         self.skeleton = skeleton
         self.frame_format = frame_format
         self.rotation_order = rotation_order
@@ -25,6 +29,11 @@ class Framer:
         orders = [skeleton.rotation_order(j) or DEFAULT_EULER_ORDER for j in range(skeleton.joint_count)]
         self.euler_orders = tuple(orders)
         self._joints_by_order = {o: np.array([j for j, jo in enumerate(orders) if jo == o]) for o in set(orders)}
+        self._json = (
+            LiveLinkJson(skeleton.names, skeleton.parents, 3 if frame_format == "livelink-euler" else 4)
+            if json_text and frame_format != "arrays"
+            else None
+        )
 
     def skeleton_description(self) -> dict[str, Any]:
         return {
@@ -60,6 +69,11 @@ class Framer:
         overhead dominated one frame at a time); each equals its own ``frame``."""
         locations = self.convention.convert_locations(translations)
         wire_rotations = self._wire_rotations(self.convention.convert_rotations(rotations))
+        if self._json is not None:
+            return [
+                FrameMessage(seq=seq, time_s=round(time_s, 6), body_json=text)
+                for seq, time_s, text in zip(seqs, times_s, self._json.members(locations, wire_rotations), strict=True)
+            ]
         if self.frame_format == "arrays":
             bodies = arrays_bodies(locations, wire_rotations)
         else:

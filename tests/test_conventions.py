@@ -7,6 +7,7 @@ from scipy.spatial.transform import Rotation
 
 from models.bvh import read_bvh
 from models.conventions import CONVENTIONS
+from models.rotations import matrix_to_quat
 from models.skeleton import forward_kinematics
 
 
@@ -26,8 +27,12 @@ def test_rotation_conjugation_matches_scipy():
     rotations = Rotation.random(100, random_state=1)
     for convention in CONVENTIONS.values():
         expected = convention.basis @ rotations.as_matrix() @ convention.basis.T
-        ours = Rotation.from_quat(convention.convert_rotations(rotations.as_quat())).as_matrix()
+        converted = convention.convert_rotations(rotations.as_quat())
+        ours = Rotation.from_quat(converted).as_matrix()
         np.testing.assert_allclose(ours, expected, atol=1e-12)
+        if convention.name != "authored":  # passed through as given
+            # The closed form gives the matrix route's quaternion, sign included (w >= 0).
+            np.testing.assert_allclose(converted, matrix_to_quat(expected), atol=1e-12)
 
 
 def test_axes_units_and_handedness():

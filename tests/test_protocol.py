@@ -11,7 +11,7 @@ import pytest
 from protocol import messages
 from protocol.codec import encode_json
 from protocol.errors import ERROR_CODES, PeerError
-from protocol.formats import livelink_body, livelink_datagram
+from protocol.formats import LiveLinkJson, livelink_bodies, livelink_body, livelink_datagram
 from protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
 from protocol.messages import Audio, End, Play, Start, Words, parse_client_message
 from protocol.session import ServerProtocol, State
@@ -186,6 +186,31 @@ def test_server_messages_validate_against_the_schema():
         validator("server_message").validate(message.to_wire())
     validator("livelink_datagram").validate(livelink_datagram("Avatar", body["joints"]))
     assert list(body["joints"][0]) == ["Name", "Parent", "Location", "Rotation", "Scale"]
+
+
+@pytest.mark.parametrize("rotation_width", [4, 3])
+def test_livelink_json_template_writes_the_numbers_json_dumps_writes(rotation_width):
+    """JSON sessions' livelink frames come from a per-skeleton template: parsed, each
+    frame equals the records through json.dumps exactly (names with quotes, a percent
+    sign and non-ASCII; tiny negatives, halves at the sixth decimal, large values)."""
+    names, parents = ('Hips "root"', "Spine%d", "Kopfé", "Hand\\L"), (-1, 0, 1, 2)
+    rng = np.random.default_rng(0)
+    locations = rng.normal(scale=80.0, size=(6, 4, 3))
+    rotations = rng.normal(size=(6, 4, rotation_width)) * (180.0 if rotation_width == 3 else 1.0)
+    locations[0, 0] = [-4e-7, 1234567.0000005, 2.5e-6]
+    rotations[1, 1, :3] = [-0.0, 1e-300, -0.9999995]
+    expected = livelink_bodies(names, parents, locations, rotations)
+    texts = LiveLinkJson(names, parents, rotation_width).members(locations, rotations)
+    assert len(texts) == 6
+    for time_s, (text, body) in enumerate(zip(texts, expected, strict=True)):
+        message = messages.FrameMessage(seq=time_s, time_s=time_s / 30, body_json=text)
+        assert json.loads(message.json_text()) == json.loads(
+            encode_json(messages.FrameMessage(time_s, time_s / 30, body).to_wire())
+        )
+        assert message.to_wire() == {"type": "frame", "seq": time_s, "time_s": time_s / 30, **body}
+    rotations[2, 3, 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        LiveLinkJson(names, parents, rotation_width).members(locations, rotations)
 
 
 # ---------------------------------------------------------------- the state machine

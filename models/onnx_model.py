@@ -255,12 +255,18 @@ class OnnxGestureModel:
         return pose, [DecoderState(next_k[:, b], next_v[:, b], next_valid[b]) for b in range(len(states))]
 
     def generate_keyframes(
-        self, features: Float32Array, style: Float32Array, start_pose: Float32Array | None = None
+        self,
+        features: Float32Array,
+        style: Float32Array,
+        start_pose: Float32Array | None = None,
+        follow: Float32Array | None = None,
     ) -> Float32Array:
         """Offline reference (export parity, evaluation): the whole clip (T, in) through the
         encoder, then every keyframe stepped, without the pipeline's input noise.
         (T, in), (S,) -> (K, D) normalised; the first step starts from ``start_pose``
-        (default: the model's, as sessions do)."""
+        (default: the model's, as sessions do). ``follow`` (K, D): poses fed back in
+        place of its own (step k sees ``follow[k - 1]``; the cache stays its own), so
+        export parity can step along PyTorch's trajectory."""
         interval = self.keyframe_interval
         whole = -(-features.shape[0] // interval) * interval  # zeros after the end: outputs there are unused
         padded = np.concatenate([features, np.zeros((whole - features.shape[0], features.shape[1]), np.float32)])
@@ -274,4 +280,6 @@ class OnnxGestureModel:
             memory = encoded[end : end + self.cross_window][None]
             pose, (state,) = self.decode_steps(pose, style[None], memory, [state])
             poses.append(pose[0])
+            if follow is not None:
+                pose = np.asarray(follow[k : k + 1], np.float32)
         return np.stack(poses)

@@ -77,6 +77,22 @@ def test_training_run_writes_checkpoints_metrics_and_exports_with_parity(tiny_mo
     assert parity["keyframes"] >= 200
     assert parity["decoder_max_abs_error_denormalised"] <= 1e-4
     assert parity["encoder_max_abs_error"] <= 1e-4
+    assert 0 <= parity["free_running_keyframes_within_tolerance"] <= parity["keyframes"]
+    assert parity["free_running_max_abs_difference_denormalised"] >= 0
+
+
+def test_parity_run_can_follow_a_given_trajectory(onnx_model):
+    """generate_keyframes(follow=...) feeds the given poses back instead of its own:
+    following its own free-running output reproduces it exactly; following other poses
+    changes what comes after the first step, not the first step."""
+    rng = np.random.default_rng(0)
+    features = rng.normal(size=(120, onnx_model.encoder_input_dim)).astype(np.float32)
+    style = onnx_model.speaker_style(1, seed=0)
+    free = onnx_model.generate_keyframes(features, style)
+    np.testing.assert_array_equal(onnx_model.generate_keyframes(features, style, follow=free), free)
+    other = onnx_model.generate_keyframes(features, style, follow=np.zeros_like(free))
+    np.testing.assert_array_equal(other[0], free[0])
+    assert not np.allclose(other[1:], free[1:])
 
 
 def test_resume_continues_exactly(tiny_model, tmp_path):

@@ -13,9 +13,13 @@ audio feature settings, cache shapes, speaker styles and the model version.
 
 Parity: onnxruntime against PyTorch on real inputs from STORE (validation takes, else
 training takes): the streaming encoder stepped through whole takes against the
-PyTorch encoder run on each take at once, and a long free-running autoregressive run
-(every take one after another, >= 600 keyframes); reports the largest error after
-denormalisation and fails above 1e-4.
+PyTorch encoder run on each take at once, and a long autoregressive run (every take
+one after another, >= 600 keyframes) in which onnxruntime steps along PyTorch's
+free-running trajectory (fed PyTorch's previous pose each step, its own KV cache all
+the way); reports the largest error after denormalisation and fails above 1e-4. The
+same run with both free-running is reported beside it: an autoregressive model feeds
+float rounding back and may amplify it at its own rate, so two correct runtimes can
+part after many steps (how far they stay within 1e-4 is in parity.json).
 """
 
 from __future__ import annotations
@@ -236,13 +240,23 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
     with torch.no_grad():
         expected_poses = generate_keyframes(model, torch.from_numpy(long_features[None]), torch.from_numpy(style), keyframes)
     expected_poses_np = expected_poses[0].numpy()
-    actual = onnx_model.generate_keyframes(long_features, style[0], start_pose=np.zeros(config.motion_dim, np.float32))
+    zero = np.zeros(config.motion_dim, np.float32)
     denormalise = onnx_model.denormalise_motion
-    decoder_error = float(np.abs(denormalise(actual) - denormalise(expected_poses_np)).max())
+    # The export's error: onnxruntime stepped along PyTorch's trajectory (each step fed
+    # PyTorch's previous pose, its KV cache its own over the whole run).
+    following = onnx_model.generate_keyframes(long_features, style[0], start_pose=zero, follow=expected_poses_np)
+    decoder_error = float(np.abs(denormalise(following) - denormalise(expected_poses_np)).max())
+    # Both free-running: float rounding fed back through an autoregressive model grows
+    # at the model's own rate (a model property, reported, not the export's error).
+    free = onnx_model.generate_keyframes(long_features, style[0], start_pose=zero)
+    free_error = np.abs(denormalise(free) - denormalise(expected_poses_np)).max(axis=1)
+    beyond = np.flatnonzero(free_error > PARITY_TOLERANCE)
     return {
         "encoder_max_abs_error": encoder_error,
         "keyframes": float(keyframes),
         "decoder_max_abs_error_denormalised": decoder_error,
+        "free_running_max_abs_difference_denormalised": float(free_error.max()),
+        "free_running_keyframes_within_tolerance": float(beyond[0] if beyond.size else keyframes),
     }
 
 

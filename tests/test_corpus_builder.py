@@ -29,7 +29,9 @@ def bundled_capture(directory: Path) -> Path:
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("demo")
     motion = bundled_capture(tmp_path_factory.mktemp("capture"))
-    report = build_corpus(root / "corpus", motion, minutes=len(SPEAKERS) * 8 / 60, seed=1, take_seconds=8.0)
+    report = build_corpus(
+        root / "corpus", motion, minutes=len(SPEAKERS) * 8 / 60, seed=1, take_seconds=8.0, gesture_timing="stroke"
+    )
     return root, motion, report
 
 
@@ -105,7 +107,7 @@ def test_the_feature_store_reads_the_corpus_unchanged(tiny):
 
 def test_deterministic_for_a_seed(tiny, tmp_path):
     root, motion, _ = tiny
-    build_corpus(tmp_path / "again", motion, minutes=len(SPEAKERS) * 8 / 60, seed=1, take_seconds=8.0)
+    build_corpus(tmp_path / "again", motion, minutes=len(SPEAKERS) * 8 / 60, seed=1, take_seconds=8.0, gesture_timing="stroke")
 
     def digest(directory: Path) -> dict[str, str]:
         return {
@@ -167,7 +169,7 @@ def test_gestures_can_begin_with_their_word(tiny, tmp_path):
 
     _, motion, _ = tiny
     out = tmp_path / "start"
-    build_corpus(out, motion, minutes=len(SPEAKERS) * 8 / 60, seed=1, take_seconds=8.0, gesture_timing="start")
+    build_corpus(out, motion, minutes=len(SPEAKERS) * 8 / 60, seed=1, take_seconds=8.0)  # the default: start
     rows = [line.split("\t") for path in sorted(out.glob("*/gestures/*.tsv")) for line in path.read_text().splitlines()]
     assert rows and all(len(r) == 4 for r in rows)
     onsets = {

@@ -7,7 +7,7 @@ minutes per speaker, gesture counts by kind, the silence ratio, blend-point figu
 and a word-timing check (energy inside words against the gaps between them).
 Besides the GENEA files, ``OUT/<split>/gestures/<name>.tsv`` lists the lexical
 gestures placed (stroke time in s, kind, trigger word, and with ``--gesture-timing
-start`` the word's onset in s): not every trigger word gets one.
+start``, the default, the word's onset in s): not every trigger word gets one.
 """
 
 from __future__ import annotations
@@ -196,12 +196,12 @@ def build_corpus(
     seed: int = 0,
     take_seconds: float = 75.0,
     workers: int = 2,
-    gesture_timing: str = "stroke",
+    gesture_timing: str = "start",
 ) -> dict[str, Any]:
     """``gesture_timing``: where a lexical gesture sits against its trigger word:
-    ``stroke`` (its stroke 0.05 s after the word's onset, the preparation before it:
-    the corpus the bundled model was trained on) or ``start`` (it begins 0.05 s after
-    the onset: what a model that sees only ``lookahead`` ahead can learn to follow)."""
+    ``start`` (it begins 0.05 s after the word's onset: what a model that sees only its
+    look-ahead ahead can learn to follow; the corpus the bundled model was trained on)
+    or ``stroke`` (its stroke 0.05 s after the onset, the preparation before it)."""
     if gesture_timing not in GESTURE_TIMINGS:
         raise ValueError(f"gesture_timing must be one of {GESTURE_TIMINGS}")
     from tqdm import tqdm
@@ -299,8 +299,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--gesture-timing",
         choices=GESTURE_TIMINGS,
-        default="stroke",
-        help="lexical gestures: stroke on the trigger word (default) or beginning with it",
+        default="start",
+        help="lexical gestures: beginning with the trigger word (default) or their stroke on it",
     )
 
 

@@ -20,7 +20,7 @@ class ModelConfig:
     keyframe_interval: int = 5
     lookahead_frames: int = 8
     audio_channels: int = 128
-    text_channels: int = 32
+    text_channels: int = 128  # as wide as the audio branch (32 before the start-timed default model)
     encoder_levels: int = 4  # kernel 3, dilations 1, 2, 4, 8
     d_model: int = 192
     heads: int = 4
@@ -54,8 +54,8 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 3000
-    semantic_steps: int = 600
+    steps: int = 4000
+    semantic_steps: int = 300
     batch: int = 16
     frames: int = 300  # 10 s crops (thesis 5.1)
     learning_rate: float = 3e-4
@@ -65,7 +65,7 @@ class TrainConfig:
     quality_weight: float = 0.05  # gamma
     sync_weight: float = 0.1  # lambda
     velocity_weight: float = 1.0  # keyframe-to-keyframe velocity reconstruction
-    acceleration_weight: float = 0.0  # keyframe second differences: penalises keyframe-rate jitter
+    acceleration_weight: float = 0.5  # keyframe second differences: penalises keyframe-rate jitter
     # Lexical gestures (stores with the demo corpus's annotations; no effect elsewhere):
     # reconstruction weight added on keyframes in a gesture's window (BEAT's semantic-
     # relevance weighting), and an auxiliary loss that makes the decoder state name the

@@ -174,3 +174,31 @@ def test_distributed_training_runs_under_torchrun(tiny_model, tmp_path):
     assert completed.returncode == 0, completed.stderr[-2000:]
     state = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=False)
     assert state["step"] == 6 + 4
+
+
+def test_evaluate_command_writes_the_table_checks_and_plots(tiny_model, tmp_path, capsys):
+    """`gesturestream evaluate` end to end on the tiny run: every metric for the model and
+    the four baselines, the model-card checks, a printed table and the plots."""
+    import argparse
+
+    from training import evaluate
+
+    parser = argparse.ArgumentParser()
+    evaluate.add_arguments(parser)
+    out = tmp_path / "eval"
+    store, model, checkpoint = str(tiny_model["store"]), str(tiny_model["model"]), str(tiny_model["run"] / "best.pt")
+    args = parser.parse_args([store, "--model", model, "--checkpoint", checkpoint, "--seeds", "2", "-o", str(out)])
+    assert evaluate.run(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    methods = report["methods"]
+    assert set(methods) == {"model", "ground_truth", "mean_pose", "shifted_gt", "random_clip"}
+    for name in ("l1_position_cm", "l2_rotation_rad", "fgd", "diversity_cm", "beat_alignment", "jerk_cm_s3"):
+        assert all(np.isfinite(row[name]) for row in methods.values()), name
+    assert "semantic_distance" in methods["model"] and "quality_real_probability" in methods["model"]
+    assert methods["ground_truth"]["l1_position_cm"] == 0 and methods["mean_pose"]["diversity_cm"] == 0
+    assert methods["model"]["l1_position_cm"] > 0 and "multimodality_cm" in methods["model"]
+    checks = report["checks"]
+    assert 0 <= checks["speaker_classifier"]["accuracy"] <= 1 and checks["trigger_words"]["chance"] > 0
+    assert checks["model_speed_speech_cm_s"] is not None
+    assert (out / "metrics.png").stat().st_size > 0
+    assert "| model |" in capsys.readouterr().out

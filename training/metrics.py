@@ -55,8 +55,7 @@ def frechet_distance(real: Array, generated: Array) -> float:
     # A small ridge: static joints make the covariances singular.
     ridge = 1e-6 * np.eye(real.shape[1])
     sigma_r, sigma_g = np.cov(real, rowvar=False) + ridge, np.cov(generated, rowvar=False) + ridge
-    covmean, _ = linalg.sqrtm(sigma_r @ sigma_g, disp=False)
-    covmean = np.real(covmean)
+    covmean = np.real(linalg.sqrtm(sigma_r @ sigma_g))  # (disp= is deprecated in SciPy 1.17)
     return float(np.sum((mu_r - mu_g) ** 2) + np.trace(sigma_r + sigma_g - 2 * covmean))
 
 

@@ -10,7 +10,9 @@ session's conventions (the caller converts units, axes and rotation order).
   msgpack clients; scales are all 1 and not sent.
 
 JSON sessions' livelink frames are written by ``LiveLinkJson`` from a per-skeleton
-template (the same numbers as the records through ``json.dumps``, a third of the time).
+template (the same numbers as the records through ``json.dumps``, a third of the time),
+msgpack sessions' arrays frames by ``ArraysMsgpack`` straight from numpy (the bytes
+``msgpack.packb`` writes for the lists, without making the lists).
 """
 
 from __future__ import annotations
@@ -86,6 +88,50 @@ class LiveLinkJson:
             raise ValueError("a frame with a non-finite number is not JSON")
         template = self.template
         return [template % tuple(frame) for frame in values.reshape(len(values), -1).tolist()]
+
+
+def _msgpack_array_header(length: int) -> bytes:
+    if length < 16:
+        return bytes([0x90 | length])
+    if length < 1 << 16:
+        return b"\xdc" + length.to_bytes(2, "big")
+    return b"\xdd" + length.to_bytes(4, "big")
+
+
+def _packed_vectors(values: NDArray[np.float64]) -> NDArray[np.void]:
+    """(..., W) floats -> (...) records of msgpack bytes: a W-array header, then each
+    number as msgpack float 64 (tag 0xcb, big-endian), as ``msgpack.packb`` writes a
+    list of Python floats."""
+    width = values.shape[-1]
+    fields: list[tuple[str, str]] = [("header", "u1")]
+    for index in range(width):
+        fields += [(f"tag{index}", "u1"), (f"value{index}", ">f8")]
+    packed = np.empty(values.shape[:-1], dtype=np.dtype(fields))
+    packed["header"] = 0x90 | width
+    for index in range(width):
+        packed[f"tag{index}"] = 0xCB
+        packed[f"value{index}"] = values[..., index]
+    return packed
+
+
+class ArraysMsgpack:
+    """The ``locations`` and ``rotations`` members of arrays frames as msgpack bytes,
+    written from numpy: byte for byte what ``msgpack.packb`` gives for
+    ``arrays_bodies``' lists (same rounding), without building 7 x J Python floats."""
+
+    def __init__(self, joints: int) -> None:
+        header = _msgpack_array_header(joints)
+        self._locations_key = b"\xa9locations" + header
+        self._rotations_key = b"\xa9rotations" + header
+
+    def members(self, locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> list[bytes]:
+        """(n, J, 3) and (n, J, 4) -> n byte strings (two map entries each)."""
+        packed_locations = _packed_vectors(np.round(locations, DECIMALS) + 0.0)
+        packed_rotations = _packed_vectors(np.round(rotations, DECIMALS) + 0.0)
+        return [
+            self._locations_key + frame_locations.tobytes() + self._rotations_key + frame_rotations.tobytes()
+            for frame_locations, frame_rotations in zip(packed_locations, packed_rotations, strict=True)
+        ]
 
 
 def arrays_bodies(locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> list[dict[str, Any]]:

@@ -13,6 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgpack
+
 from protocol.errors import PeerError
 
 PROTOCOL_VERSION = 1
@@ -140,16 +142,35 @@ class Ready:
 class FrameMessage:
     """One animation frame; ``body`` holds the format's fields (``joints`` or arrays),
     or ``body_json`` the same fields as JSON members text (a JSON session's livelink
-    frames: ``protocol.formats.LiveLinkJson``), which ``json_text`` writes as is."""
+    frames: ``protocol.formats.LiveLinkJson``), which ``json_text`` writes as is, or
+    ``body_msgpack`` the two arrays entries as msgpack bytes (a msgpack session's arrays
+    frames: ``protocol.formats.ArraysMsgpack``), which ``msgpack_bytes`` writes as is."""
 
     seq: int
     time_s: float
     body: dict[str, Any] = field(default_factory=dict)
     body_json: str = ""
+    body_msgpack: bytes = b""
 
     def to_wire(self) -> dict[str, Any]:
-        body = json.loads("{" + self.body_json + "}") if self.body_json else self.body
+        body = self.body
+        if self.body_json:
+            body = json.loads("{" + self.body_json + "}")
+        elif self.body_msgpack:
+            body = msgpack.unpackb(b"\x82" + self.body_msgpack)
         return {"type": "frame", "seq": self.seq, "time_s": self.time_s, **body}
+
+    def msgpack_bytes(self) -> bytes:
+        """The msgpack message, byte for byte ``packb(to_wire())``, without a parse."""
+        if not self.body_msgpack:
+            raise ValueError("msgpack_bytes needs body_msgpack")
+        return (
+            b"\x85\xa4type\xa5frame\xa3seq"
+            + msgpack.packb(self.seq)
+            + b"\xa6time_s"
+            + msgpack.packb(float(self.time_s))
+            + self.body_msgpack
+        )
 
     def json_text(self) -> str:
         """The JSON message text, ``encode_json(to_wire())``'s numbers without a parse."""

@@ -151,8 +151,11 @@ class ServerProtocol:
     def encode(self, message: ServerMessage) -> bytes | str:
         """For WebSocket: text in JSON sessions, binary in msgpack ones."""
         self._transition_for_send(message)
-        if self.encoding == "json" and isinstance(message, FrameMessage) and message.body_json:
-            return message.json_text()
+        if isinstance(message, FrameMessage):
+            if self.encoding == "json" and message.body_json:
+                return message.json_text()
+            if self.encoding == "msgpack" and message.body_msgpack:
+                return message.msgpack_bytes()
         wire = message.to_wire()
         return encode_msgpack(wire) if self.encoding == "msgpack" else encode_json(wire)
 

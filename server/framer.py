@@ -10,7 +10,7 @@ import numpy as np
 from models.conventions import CONVENTIONS
 from models.rotations import FloatArray, quat_to_euler, to_wxyz
 from models.skeleton import Skeleton
-from protocol.formats import LiveLinkJson, arrays_bodies, livelink_bodies, livelink_records
+from protocol.formats import ArraysMsgpack, LiveLinkJson, arrays_bodies, livelink_bodies, livelink_records
 from protocol.messages import FrameMessage
 
 DEFAULT_EULER_ORDER = "XYZ"  # for joints that have no rotation channels
@@ -18,10 +18,11 @@ DEFAULT_EULER_ORDER = "XYZ"  # for joints that have no rotation channels
 
 class Framer:
     def __init__(
-        self, skeleton: Skeleton, frame_format: str, rotation_order: str, coordinates: str, json_text: bool = False
+        self, skeleton: Skeleton, frame_format: str, rotation_order: str, coordinates: str, encoding: str | None = None
     ) -> None:
-        """``json_text``: livelink frames carry their body as JSON text (``body_json``),
-        for sessions that write JSON."""
+        """``encoding``: the session's; frames then carry their body already encoded
+        where there is a fast writer (livelink in JSON: ``body_json``; arrays in
+        msgpack: ``body_msgpack``). None: ``body`` dicts only."""
         self.skeleton = skeleton
         self.frame_format = frame_format
         self.rotation_order = rotation_order
@@ -31,9 +32,10 @@ class Framer:
         self._joints_by_order = {o: np.array([j for j, jo in enumerate(orders) if jo == o]) for o in set(orders)}
         self._json = (
             LiveLinkJson(skeleton.names, skeleton.parents, 3 if frame_format == "livelink-euler" else 4)
-            if json_text and frame_format != "arrays"
+            if encoding == "json" and frame_format != "arrays"
             else None
         )
+        self._msgpack = ArraysMsgpack(skeleton.joint_count) if encoding == "msgpack" and frame_format == "arrays" else None
 
     def skeleton_description(self) -> dict[str, Any]:
         return {
@@ -73,6 +75,11 @@ class Framer:
             return [
                 FrameMessage(seq=seq, time_s=round(time_s, 6), body_json=text)
                 for seq, time_s, text in zip(seqs, times_s, self._json.members(locations, wire_rotations), strict=True)
+            ]
+        if self._msgpack is not None:
+            return [
+                FrameMessage(seq=seq, time_s=round(time_s, 6), body_msgpack=packed)
+                for seq, time_s, packed in zip(seqs, times_s, self._msgpack.members(locations, wire_rotations), strict=True)
             ]
         if self.frame_format == "arrays":
             bodies = arrays_bodies(locations, wire_rotations)

@@ -37,9 +37,7 @@ class Session:
         self.start = start
         self.fps = library.fps
         self.player = ClipPlayer(library, config.default_blend_s)
-        self.framer = Framer(
-            library.skeleton, start.format, start.rotation_order, start.coordinates, json_text=start.encoding == "json"
-        )
+        self.framer = Framer(library.skeleton, start.format, start.rotation_order, start.coordinates, encoding=start.encoding)
         self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
         self.metrics = metrics
         self.udp = udp

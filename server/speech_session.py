@@ -53,7 +53,7 @@ class SpeechSession:
         self.metrics = metrics
         self.udp = udp
         skeleton = model.layout.skeleton
-        self.framer = Framer(skeleton, start.format, start.rotation_order, start.coordinates, json_text=start.encoding == "json")
+        self.framer = Framer(skeleton, start.format, start.rotation_order, start.coordinates, encoding=start.encoding)
         self.udp_framer = Framer(skeleton, "livelink", "xyzw", config.udp_coordinates) if udp else None
         # Frames come in bursts (one client chunk can make many): the realtime queue holds
         # speech_queue_s of them before it drops the oldest for a slow reader.

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from protocol import messages
-from protocol.codec import encode_json
+from protocol.codec import encode_json, encode_msgpack
 from protocol.errors import ERROR_CODES, PeerError
-from protocol.formats import LiveLinkJson, livelink_bodies, livelink_body, livelink_datagram
+from protocol.formats import ArraysMsgpack, LiveLinkJson, arrays_bodies, livelink_bodies, livelink_body, livelink_datagram
 from protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
 from protocol.messages import Audio, End, Play, Start, Words, parse_client_message
 from protocol.session import ServerProtocol, State
@@ -211,6 +211,28 @@ def test_livelink_json_template_writes_the_numbers_json_dumps_writes(rotation_wi
     rotations[2, 3, 0] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         LiveLinkJson(names, parents, rotation_width).members(locations, rotations)
+
+
+@pytest.mark.parametrize("joints", [4, 22, 83])
+def test_arrays_msgpack_writer_gives_the_bytes_msgpack_packb_gives(joints):
+    """msgpack sessions' arrays frames are written from numpy: byte for byte the message
+    msgpack.packb makes of the lists (array headers for fewer and more than 15 joints,
+    tiny negatives, large values, seq and time of every msgpack integer width)."""
+    rng = np.random.default_rng(joints)
+    locations = rng.normal(scale=80.0, size=(4, joints, 3))
+    rotations = rng.normal(size=(4, joints, 4))
+    locations[0, 0] = [-4e-7, 1234567.0000005, 2.5e-6]
+    packed = ArraysMsgpack(joints).members(locations, rotations)
+    bodies = arrays_bodies(locations, rotations)
+    for seq, (raw, body) in zip((0, 200, 70000, 2**33), zip(packed, bodies, strict=True), strict=True):
+        fast = messages.FrameMessage(seq=seq, time_s=seq / 30, body_msgpack=raw)
+        slow = messages.FrameMessage(seq=seq, time_s=seq / 30, body=body)
+        assert fast.msgpack_bytes() == encode_msgpack(slow.to_wire())
+        assert fast.to_wire() == slow.to_wire()
+    protocol = started(encoding="msgpack")
+    assert protocol.encode(messages.FrameMessage(seq=1, time_s=0.5, body_msgpack=packed[1])) == encode_msgpack(
+        messages.FrameMessage(seq=1, time_s=0.5, body=bodies[1]).to_wire()
+    )
 
 
 # ---------------------------------------------------------------- the state machine

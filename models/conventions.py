@@ -19,6 +19,7 @@ and the angle is unchanged (sign then chosen with w >= 0, as everywhere).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -42,9 +43,14 @@ class CoordinateConvention:
             return np.asarray(rotations_xyzw, dtype=np.float64)
         q = quat_normalize(rotations_xyzw)
         converted = np.empty_like(q)
-        converted[..., :3] = q[..., :3] @ (np.linalg.det(self.basis) * self.basis.T)
+        converted[..., :3] = q[..., :3] @ self._axis_map
         converted[..., 3] = q[..., 3]
         return quat_canonical(converted)
+
+    @cached_property
+    def _axis_map(self) -> FloatArray:
+        """``det(P) * P.T``: row vectors of quaternion axes times it give ``det(P) P xyz``."""
+        return np.linalg.det(self.basis) * self.basis.T
 
     def describe(self) -> dict[str, str]:
         return {"coordinates": self.name, "units": self.units, "up_axis": self.up_axis, "handedness": self.handedness}

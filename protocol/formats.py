@@ -98,15 +98,19 @@ def _msgpack_array_header(length: int) -> bytes:
     return b"\xdd" + length.to_bytes(4, "big")
 
 
-def _packed_vectors(values: NDArray[np.float64]) -> NDArray[np.void]:
-    """(..., W) floats -> (...) records of msgpack bytes: a W-array header, then each
-    number as msgpack float 64 (tag 0xcb, big-endian), as ``msgpack.packb`` writes a
-    list of Python floats."""
-    width = values.shape[-1]
+def _vector_record(width: int) -> np.dtype[np.void]:
+    """One W-vector as msgpack writes a list of W Python floats: a fixarray header, then
+    each number as float 64 (tag 0xcb, big-endian value)."""
     fields: list[tuple[str, str]] = [("header", "u1")]
     for index in range(width):
         fields += [(f"tag{index}", "u1"), (f"value{index}", ">f8")]
-    packed = np.empty(values.shape[:-1], dtype=np.dtype(fields))
+    return np.dtype(fields)
+
+
+def _packed_vectors(values: NDArray[np.float64], record: np.dtype[np.void]) -> NDArray[np.void]:
+    """(..., W) floats -> (...) records of ``record = _vector_record(W)``."""
+    width = values.shape[-1]
+    packed = np.empty(values.shape[:-1], dtype=record)
     packed["header"] = 0x90 | width
     for index in range(width):
         packed[f"tag{index}"] = 0xCB
@@ -123,11 +127,12 @@ class ArraysMsgpack:
         header = _msgpack_array_header(joints)
         self._locations_key = b"\xa9locations" + header
         self._rotations_key = b"\xa9rotations" + header
+        self._location_record, self._rotation_record = _vector_record(3), _vector_record(4)
 
     def members(self, locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> list[bytes]:
         """(n, J, 3) and (n, J, 4) -> n byte strings (two map entries each)."""
-        packed_locations = _packed_vectors(np.round(locations, DECIMALS) + 0.0)
-        packed_rotations = _packed_vectors(np.round(rotations, DECIMALS) + 0.0)
+        packed_locations = _packed_vectors(np.round(locations, DECIMALS) + 0.0, self._location_record)
+        packed_rotations = _packed_vectors(np.round(rotations, DECIMALS) + 0.0, self._rotation_record)
         return [
             self._locations_key + frame_locations.tobytes() + self._rotations_key + frame_rotations.tobytes()
             for frame_locations, frame_rotations in zip(packed_locations, packed_rotations, strict=True)

@@ -108,11 +108,14 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
                 kind = None  # "I" and "me" are everywhere; a raised hand on each would dominate
             if kind and cursor_s + start - last_event_s > 2.0:
                 onset_s = cursor_s + start
-                if job["gesture_timing"] == "start":  # the gesture begins with its word
-                    frame = round((onset_s + 0.05) * FPS)
-                    events.append(GestureEvent(kind, frame, word.lower(), begin_frame=frame, cue_s=onset_s))
-                else:  # its stroke lands on its word
-                    events.append(GestureEvent(kind, round((onset_s + 0.05) * FPS), word.lower()))
+                frame = round((onset_s + 0.05) * FPS)
+                # "start": the gesture begins with its word; "stroke": its stroke lands on it.
+                begins = job["gesture_timing"] == "start"
+                events.append(
+                    GestureEvent(
+                        kind, frame, word.lower(), begin_frame=frame if begins else None, cue_s=onset_s if begins else None
+                    )
+                )
                 last_event_s, lexical = onset_s, True
         if sentence.rstrip().endswith("?") and stressed and stressed[-1] - last_event_s > 2.0:
             # A question: a raised hand on its last stressed syllable.

@@ -8,7 +8,7 @@ the same take 10 s away (thesis 5.2), or of another take when the take is too sh
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -47,7 +47,7 @@ class Take:
     word_ids: NDArray[np.int32]  # (F,)
     # (F,) 0 = no lexical gesture, k = the k-th of TrainingData.gesture_kinds (the
     # GESTURE_WINDOW_S after its cue); all 0 where the corpus has no annotations
-    gesture_kind: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    gesture_kind: NDArray[np.int64]
 
 
 class TrainingData:

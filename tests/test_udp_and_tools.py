@@ -5,6 +5,9 @@ import asyncio
 import itertools
 import json
 import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import bvhio
@@ -262,3 +265,26 @@ def test_bench_command_measures_real_sessions(tmp_path, capsys):
         assert server["p50"] <= server["p99"] <= server["max"]
         assert row["server_rss_kb_peak"] >= row["server_rss_kb_idle"] > 0
     assert "| 3 |" in table.read_text() and result["machine"]["cpu_count"]
+
+
+def test_bench_cpu_use_counts_a_busy_server_and_its_child():
+    from tools.bench import CpuUse
+
+    # A "server" that idles while its child spins for 0.8 s: the child's CPU is counted
+    # as inference, not as the server's own.
+    script = (
+        "import subprocess, sys, time\n"
+        "child = subprocess.Popen([sys.executable, '-c', 'import time\\nend = time.monotonic() + 0.8\\n"
+        "while time.monotonic() < end: pass'])\n"
+        "time.sleep(0.3); child.wait(); time.sleep(0.3)\n"
+    )
+    server = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        time.sleep(0.2)  # the child is up
+        cpu = CpuUse(server.pid)
+        time.sleep(0.5)
+        used = cpu.stop()
+    finally:
+        server.wait()
+    assert used["server_inference_processes"] > 50
+    assert used["server_loop_process"] < 30

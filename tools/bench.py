@@ -32,6 +32,44 @@ def _rss_kb(pid: int) -> int:
     return 0
 
 
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of one live process (Linux /proc; 0 elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
+def child_pids(pid: int) -> list[int]:
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+class CpuUse:
+    """CPU the server (its process and its inference children) and this process (the
+    clients) spend between ``__init__`` and ``stop()``, as percent of one core."""
+
+    def __init__(self, server_pid: int) -> None:
+        self.server_pid = server_pid
+        self._began = time.monotonic()
+        self._server = process_cpu_s(server_pid)
+        self._children = {c: process_cpu_s(c) for c in child_pids(server_pid)}
+        self._clients = sum(os.times()[:2])
+
+    def stop(self) -> dict[str, float]:
+        elapsed = time.monotonic() - self._began
+        children = sum(process_cpu_s(c) - self._children.get(c, 0.0) for c in child_pids(self.server_pid))
+        used_s = {
+            "server_loop_process": process_cpu_s(self.server_pid) - self._server,
+            "server_inference_processes": children,
+            "clients": sum(os.times()[:2]) - self._clients,
+        }
+        return {name: round(100 * seconds / elapsed, 1) for name, seconds in used_s.items()}
+
+
 class PeakRss:
     """The server process's resident memory idle (at creation) and at its peak while
     ``sample()`` runs (cancel it to stop)."""
@@ -178,8 +216,9 @@ def speech_markdown(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| model | inference | pacing | wire | chunk (ms) | stagger (s) | sessions | frames (expected) | dropped "
         "| end-to-end p50 / p95 / p99 (ms) | compute p50 / p95 / p99 (ms) | pacing lateness p50 / p99 / max (ms) "
-        "| client jitter p50 / p95 / p99 (ms) | first frame p50 (ms) | decoder batch p50 / max | server KB per session |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| client jitter p50 / p95 / p99 (ms) | first frame p50 (ms) | decoder batch p50 / max | server KB per session "
+        "| CPU % of a core: server loop / inference / clients |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         e2e, compute = r["end_to_end_latency_ms"], r["compute_latency_ms"]
@@ -203,9 +242,13 @@ def speech_markdown(rows: list[dict[str, Any]]) -> str:
             str(r["first_frame_latency_ms"].get("p50", "-")),
             f"{batch.get('p50', '-')} / {batch.get('max', '-')}",
             str(r["server_kb_per_session"]),
+            " / ".join(str(r.get("cpu_percent", {}).get(k, "-")) for k in CPU_KEYS),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+CPU_KEYS = ("server_loop_process", "server_inference_processes", "clients")
 
 
 def offline_markdown(result: dict[str, Any]) -> str:

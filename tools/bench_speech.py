@@ -314,7 +314,7 @@ async def speech_row(
 ) -> dict[str, Any]:
     """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case)."""
-    from tools.bench import PeakRss, start_server
+    from tools.bench import CpuUse, PeakRss, start_server
 
     mode = ["--inference", inference, "--inference-processes", str(inference_processes)]
     process, port = await start_server(*mode, *(["--model", str(model_dir)] if model_dir else []))
@@ -325,6 +325,7 @@ async def speech_row(
         words = test_words(seconds)
         memory = PeakRss(process.pid)
         sampler = asyncio.ensure_future(memory.sample())
+        cpu = CpuUse(process.pid)
         try:
             results = await asyncio.gather(
                 *(
@@ -334,6 +335,7 @@ async def speech_row(
             )
         finally:
             sampler.cancel()
+        cpu_percent = cpu.stop()
         metrics = await asyncio.to_thread(_metrics, port)
     finally:
         process.terminate()
@@ -362,4 +364,5 @@ async def speech_row(
         "decoder_batch_sessions": {k: v / 1000 for k, v in metrics.get("decoder_batch_sessions", {}).items()},
         "server_rss_kb_idle": memory.idle_kb,
         "server_kb_per_session": round((memory.peak_kb - memory.idle_kb) / count, 1),
+        "cpu_percent": cpu_percent,
     }

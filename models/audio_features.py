@@ -63,9 +63,10 @@ class AudioFeatureExtractor:
     one chunk plus two windows.
     """
 
-    def __init__(self, config: AudioFeatureConfig, mel_basis: Float32Array | None = None) -> None:
+    def __init__(self, config: AudioFeatureConfig, mel_basis_t64: NDArray[np.float64] | None = None) -> None:
         self.config = config
-        self.mel_basis = mel_filterbank(config) if mel_basis is None else mel_basis
+        # (bins, mels) float64: shared by every stream of a model (made once, 131 KB).
+        self.mel_basis_t64 = mel_basis_for_features(config) if mel_basis_t64 is None else mel_basis_t64
         self._buffer = np.zeros(config.reach, dtype=np.float32)  # left zero padding
         self._buffer_start = -config.reach  # absolute index of _buffer[0]
         self._samples_seen = 0
@@ -78,20 +79,30 @@ class AudioFeatureExtractor:
 
     def push(self, samples: NDArray[np.floating]) -> Float32Array:
         """Frames whose windows lie within the samples so far."""
+        return self._features(self._push_windows(samples))
+
+    def finish(self) -> Float32Array:
+        """The remaining frames, their windows padded with zeros past the end."""
+        return self._features(self._finish_windows())
+
+    def _features(self, windows: FeatureWindows) -> Float32Array:
+        return frame_features(windows, self.config, self.mel_basis_t64)
+
+    def _push_windows(self, samples: NDArray[np.floating]) -> FeatureWindows:
+        """The analysis windows of the frames that became computable."""
         if self._finished:
             raise RuntimeError("push after finish")
         samples = np.asarray(samples, dtype=np.float32).ravel()
         self._buffer = np.concatenate([self._buffer, samples])
         self._samples_seen += samples.size
-        return self._compute(available_end=self._samples_seen)
+        return self._windows(available_end=self._samples_seen)
 
-    def finish(self) -> Float32Array:
-        """The remaining frames, their windows padded with zeros past the end."""
+    def _finish_windows(self) -> FeatureWindows:
         self._finished = True
         self._buffer = np.concatenate([self._buffer, np.zeros(2 * self.config.reach, dtype=np.float32)])
-        return self._compute(available_end=None)
+        return self._windows(available_end=None)
 
-    def _compute(self, available_end: int | None) -> Float32Array:
+    def _windows(self, available_end: int | None) -> FeatureWindows:
         config = self.config
         # A frame below the count for the samples seen so far exists whatever comes next.
         frames = np.arange(self._next_frame, config.frame_count(self._samples_seen), dtype=np.int64)
@@ -100,29 +111,53 @@ class AudioFeatureExtractor:
             ready = centres + config.reach <= available_end
             frames, centres = frames[ready], centres[ready]
         if not frames.size:
-            return np.zeros((0, config.feature_dim), dtype=np.float32)
-        features = self._features(centres - self._buffer_start)
+            return FeatureWindows.empty(config)
+        local = centres - self._buffer_start
+        half_mel, half_pitch = config.mel_window // 2, config.pitch_window // 2
+        windows = FeatureWindows(
+            self._buffer[local[:, None] + np.arange(-half_mel, half_mel)[None, :]],
+            self._buffer[local[:, None] + np.arange(-half_pitch, half_pitch)[None, :]],
+        )
         self._next_frame = int(frames[-1]) + 1
         # Drop the samples no later frame needs.
         next_centre = int(config.centre(np.array([self._next_frame]))[0])
         drop = max(0, next_centre - config.reach - self._buffer_start)
         self._buffer = self._buffer[drop:]
         self._buffer_start += drop
-        return features
+        return windows
 
-    def _features(self, centres: NDArray[np.int64]) -> Float32Array:
-        config = self.config
-        half_mel, half_pitch = config.mel_window // 2, config.pitch_window // 2
-        mel_frames = self._buffer[centres[:, None] + np.arange(-half_mel, half_mel)[None, :]]
-        pitch_frames = self._buffer[centres[:, None] + np.arange(-half_pitch, half_pitch)[None, :]]
-        spectrum = np.abs(np.fft.rfft(mel_frames * _hann(config.mel_window), axis=1)) ** 2
-        # einsum, not a BLAS matmul: BLAS blocking depends on the batch size, and the
-        # result must not depend on how the audio was chunked.
-        mel = np.einsum("bf,mf->bm", spectrum.astype(np.float64), self.mel_basis.astype(np.float64), optimize=False)
-        log_mel = np.log(np.maximum(mel, LOG_FLOOR))
-        log_energy = np.log(np.maximum(np.sqrt(np.mean(mel_frames.astype(np.float64) ** 2, axis=1)), LOG_FLOOR))
-        log_f0, voicing = yin(pitch_frames, config)
-        return np.concatenate([log_mel, log_energy[:, None], log_f0[:, None], voicing[:, None]], axis=1).astype(np.float32)
+
+@dataclass(frozen=True)
+class FeatureWindows:
+    """The analysis windows of consecutive frames: ``mel (n, mel_window)`` and
+    ``pitch (n, pitch_window)`` float32 samples."""
+
+    mel: Float32Array
+    pitch: Float32Array
+
+    @property
+    def count(self) -> int:
+        return int(self.mel.shape[0])
+
+    @staticmethod
+    def empty(config: AudioFeatureConfig) -> FeatureWindows:
+        return FeatureWindows(np.zeros((0, config.mel_window), np.float32), np.zeros((0, config.pitch_window), np.float32))
+
+
+def frame_features(windows: FeatureWindows, config: AudioFeatureConfig, mel_basis_t64: NDArray[np.float64]) -> Float32Array:
+    """``(n, feature_dim)`` features of ``n`` frames' windows. Row by row: a frame's
+    numbers never depend on which other frames share the call -- what makes features
+    identical under any chunking (tested)."""
+    if not windows.count:
+        return np.zeros((0, config.feature_dim), dtype=np.float32)
+    spectrum = np.abs(np.fft.rfft(windows.mel * _hann(config.mel_window), axis=1)) ** 2
+    # One BLAS call per frame (a stacked matmul loops over the stack), not one for the
+    # batch: a batched GEMM's blocking depends on the batch size, so its sums would too.
+    mel = np.matmul(spectrum.astype(np.float64)[:, None, :], mel_basis_t64)[:, 0, :]
+    log_mel = np.log(np.maximum(mel, LOG_FLOOR))
+    log_energy = np.log(np.maximum(np.sqrt(np.mean(windows.mel.astype(np.float64) ** 2, axis=1)), LOG_FLOOR))
+    log_f0, voicing = yin(windows.pitch, config)
+    return np.concatenate([log_mel, log_energy[:, None], log_f0[:, None], voicing[:, None]], axis=1).astype(np.float32)
 
 
 def extract_features(samples: NDArray[np.floating], config: AudioFeatureConfig) -> Float32Array:
@@ -137,6 +172,11 @@ def mel_filterbank(config: AudioFeatureConfig) -> Float32Array:
     return librosa.filters.mel(
         sr=config.sample_rate_hz, n_fft=config.mel_window, n_mels=config.n_mels, fmin=config.fmin_hz, fmax=config.fmax_hz
     ).astype(np.float32)
+
+
+def mel_basis_for_features(config: AudioFeatureConfig) -> NDArray[np.float64]:
+    """The filterbank as ``frame_features`` takes it: transposed, float64, contiguous."""
+    return np.ascontiguousarray(mel_filterbank(config).T, dtype=np.float64)
 
 
 _HANN_CACHE: dict[int, Float32Array] = {}
@@ -167,9 +207,14 @@ def yin(frames: Float32Array, config: AudioFeatureConfig) -> tuple[NDArray[np.fl
     spectrum = np.fft.rfft(x, size, axis=1)
     head = np.fft.rfft(x[:, :span], size, axis=1)
     correlation = np.fft.irfft(spectrum * np.conj(head), size, axis=1)[:, : tau_max + 1]
-    squares = np.concatenate([np.zeros((batch, 1)), np.cumsum(x * x, axis=1)], axis=1)
+    # energy_lagged[t] = sum of x^2 over [t, t + span): prefix sums are needed only at
+    # 0..tau_max and span..window (the middle is one sum).
+    power = x * x
+    head_prefix = np.concatenate([np.zeros((batch, 1)), np.cumsum(power[:, :tau_max], axis=1)], axis=1)
+    middle = head_prefix[:, -1:] + power[:, tau_max:span].sum(axis=1, keepdims=True)
+    tail_prefix = middle + np.concatenate([np.zeros((batch, 1)), np.cumsum(power[:, span:], axis=1)], axis=1)
     lags = np.arange(tau_max + 1)
-    energy_lagged = squares[:, lags + span] - squares[:, lags]
+    energy_lagged = tail_prefix - head_prefix
     difference = np.maximum(energy_lagged[:, :1] + energy_lagged - 2.0 * correlation, 0.0)
     cumulative = np.cumsum(difference[:, 1:], axis=1)
     cmnd = np.ones_like(difference)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.audio_features import AudioFeatureConfig, mel_filterbank
+from models.audio_features import AudioFeatureConfig, mel_basis_for_features
 from models.motion_features import MotionLayout
 
 DEFAULT_MODEL_DIR = Path(__file__).parent / "default"
@@ -148,7 +148,7 @@ class OnnxGestureModel:
         first runs) at load, not in the first session's start (~0.9 s measured)."""
         from models.audio_features import StreamingResampler
 
-        _ = self.mel_basis
+        _ = self.mel_basis_t64
         StreamingResampler(22050, self.audio_config.sample_rate_hz).push(np.zeros(64, np.float32))
         _ = self.initial_encoder_state
         state = self.empty_state()
@@ -160,8 +160,8 @@ class OnnxGestureModel:
         )
 
     @cached_property
-    def mel_basis(self) -> Float32Array:
-        return mel_filterbank(self.audio_config)
+    def mel_basis_t64(self) -> NDArray[np.float64]:
+        return mel_basis_for_features(self.audio_config)
 
     @cached_property
     def initial_encoder_state(self) -> Float32Array:

@@ -76,7 +76,7 @@ class SpeechPipeline:
         self.fps = model.fps
         self.input_rate_hz = input_rate_hz or model.audio_config.sample_rate_hz
         self._resampler = StreamingResampler(self.input_rate_hz, model.audio_config.sample_rate_hz)
-        self._extractor = AudioFeatureExtractor(model.audio_config, mel_basis=model.mel_basis)
+        self._extractor = AudioFeatureExtractor(model.audio_config, mel_basis_t64=model.mel_basis_t64)
         self._words = WordTimeline()
         self._word_cache: dict[str, Float32Array] = {}
         self._input_samples = 0  # at the client's rate

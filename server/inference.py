@@ -50,6 +50,14 @@ class PipelineOptions:
     gain: float
     input_rate_hz: int
     words_wait_s: float
+    audio_format: str = "s16le"  # of "pcm" input: the client's bytes as they came
+
+
+def decode_pcm(data: bytes, audio_format: str) -> np.ndarray:
+    """Client PCM bytes (already checked by the protocol) to float samples in [-1, 1]."""
+    if audio_format == "f32le":
+        return np.frombuffer(data, dtype="<f4").astype(np.float32)
+    return np.frombuffer(data, dtype="<i2").astype(np.float32) / 32768.0
 
 
 @dataclass
@@ -183,7 +191,10 @@ class BatchRunner:
         assert pipeline is not None
         while work.inbox:
             kind, payload, samples = work.inbox.popleft()
-            if kind == "audio":
+            if kind == "pcm":  # bytes: decoded here, off the loop (and cheap to pickle)
+                pipeline.push_audio(decode_pcm(payload, work.options.audio_format))
+                work.queued_samples -= samples
+            elif kind == "audio":
                 pipeline.push_audio(payload)
                 work.queued_samples -= samples
             elif kind == "words":

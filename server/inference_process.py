@@ -123,8 +123,12 @@ class ProcessInferenceScheduler:
         self.max_batch = max_batch
         self.metrics = metrics
         self._work: dict[str, SpeechWork] = {}
-        self._outgoing: list[tuple[Any, ...]] = []
+        self._outgoing: list[tuple[Any, ...]] = []  # for the sender thread, under the lock
         self._outgoing_lock = threading.Condition()
+        # What the loop sent this loop iteration: handed to the sender thread once, at
+        # the iteration's end (one wake-up per iteration, not one per audio chunk).
+        self._pending: list[tuple[Any, ...]] = []
+        self._flush_scheduled = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._process: Any = None
         self._connection: Connection | None = None
@@ -184,6 +188,7 @@ class ProcessInferenceScheduler:
     def stop(self) -> None:
         self._running = False
         self._send(("stop",))
+        self._flush()
         with self._outgoing_lock:
             self._outgoing_lock.notify_all()
         if self._spawner is not None:
@@ -256,9 +261,20 @@ class ProcessInferenceScheduler:
         self._send(("input", session_id, kind, payload, samples))
 
     def _send(self, message: tuple[Any, ...]) -> None:
+        """Loop thread only: queued for the sender thread at this iteration's end."""
+        self._pending.append(message)
+        if not self._flush_scheduled and self._loop is not None:
+            self._flush_scheduled = True
+            self._loop.call_soon(self._flush)
+
+    def _flush(self) -> None:
+        self._flush_scheduled = False
+        if not self._pending:
+            return
         with self._outgoing_lock:
-            self._outgoing.append(message)
+            self._outgoing.extend(self._pending)
             self._outgoing_lock.notify()
+        self._pending = []
 
     # ------------------------------------------------------------ threads
 
@@ -316,6 +332,7 @@ class ProcessInferenceScheduler:
             return
         log.error("the inference worker process exited; its sessions fail, a new one starts")
         self._fail_all("inference worker process exited")
+        self._pending = []
         with self._outgoing_lock:
             self._connection = None
             self._outgoing = []

@@ -60,7 +60,10 @@ class SpeechSession:
         capacity = max(config.send_queue_frames, round(config.speech_queue_s * self.fps))
         self.queue = SendQueue(capacity, config.control_queue_messages)
         self.words_wait_s = config.words_wait_s if start.words_wait_s is None else start.words_wait_s
-        options = PipelineOptions(start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s)
+        options = PipelineOptions(
+            start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s, start.audio_format
+        )
+        self._bytes_per_sample = 4 if start.audio_format == "f32le" else 2
         self.work = SpeechWork(options, self._on_frames)
         self.max_backlog_samples = int(config.max_audio_backlog_s * start.sample_rate_hz)
         self.frames_made = 0
@@ -102,17 +105,17 @@ class SpeechSession:
     def handle(self, message: ClientMessage) -> None:
         loop_time = asyncio.get_running_loop().time()
         if isinstance(message, Audio):
-            samples = self._decode_audio(message.data)
-            if self.work.queued_samples + samples.size > self.max_backlog_samples:
+            count = len(message.data) // self._bytes_per_sample  # whole samples: the protocol checked
+            if self.work.queued_samples + count > self.max_backlog_samples:
                 limit_s = self.max_backlog_samples / self.start.sample_rate_hz
                 raise PeerError("audio_backlog", f"more than {limit_s:.0f} s of audio waiting; send at most real time")
-            self._samples_in += samples.size
+            self._samples_in += count
             self._arrivals.append((self._samples_in, loop_time))
             if self._first_audio_time is None:
                 self._first_audio_time = loop_time
-                first_chunk_s = samples.size / self.start.sample_rate_hz
+                first_chunk_s = count / self.start.sample_rate_hz
                 self._origin = loop_time - first_chunk_s + min(first_chunk_s, MAX_CHUNK_ALLOWANCE_S)
-            self.scheduler.submit(self.work, "audio", samples, samples.size)
+            self.scheduler.submit(self.work, "pcm", message.data, count)
         elif isinstance(message, Words):
             self.scheduler.submit(self.work, "words", words_from_message(message.words))
         elif isinstance(message, Style):
@@ -121,11 +124,6 @@ class SpeechSession:
             self._ended = True
             self._end_time = loop_time
             self.scheduler.submit(self.work, "finish")
-
-    def _decode_audio(self, data: bytes) -> np.ndarray:
-        if self.start.audio_format == "f32le":
-            return np.frombuffer(data, dtype="<f4").astype(np.float32)
-        return np.frombuffer(data, dtype="<i2").astype(np.float32) / 32768.0
 
     def _on_frames(self, frames: list[PipelineFrame]) -> None:
         self._frames.extend(frames)

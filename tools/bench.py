@@ -41,6 +41,15 @@ def process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
+def steal_s() -> float:
+    """CPU seconds the hypervisor took from this virtual machine, all CPUs (Linux)."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    except OSError:
+        return 0.0
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
 def child_pids(pid: int) -> list[int]:
     try:
         return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
@@ -50,7 +59,8 @@ def child_pids(pid: int) -> list[int]:
 
 class CpuUse:
     """CPU the server (its process and its inference children) and this process (the
-    clients) spend between ``__init__`` and ``stop()``, as percent of one core."""
+    clients) spend between ``__init__`` and ``stop()``, as percent of one core; and the
+    time the hypervisor stole from this machine meanwhile (a noisy neighbour)."""
 
     def __init__(self, server_pid: int) -> None:
         self.server_pid = server_pid
@@ -58,6 +68,7 @@ class CpuUse:
         self._server = process_cpu_s(server_pid)
         self._children = {c: process_cpu_s(c) for c in child_pids(server_pid)}
         self._clients = sum(os.times()[:2])
+        self._steal = steal_s()
 
     def stop(self) -> dict[str, float]:
         elapsed = time.monotonic() - self._began
@@ -66,6 +77,7 @@ class CpuUse:
             "server_loop_process": process_cpu_s(self.server_pid) - self._server,
             "server_inference_processes": children,
             "clients": sum(os.times()[:2]) - self._clients,
+            "stolen_by_host": steal_s() - self._steal,
         }
         return {name: round(100 * seconds / elapsed, 1) for name, seconds in used_s.items()}
 
@@ -217,7 +229,7 @@ def speech_markdown(rows: list[dict[str, Any]]) -> str:
         "| model | inference | pacing | wire | chunk (ms) | stagger (s) | sessions | frames (expected) | dropped "
         "| end-to-end p50 / p95 / p99 (ms) | compute p50 / p95 / p99 (ms) | pacing lateness p50 / p99 / max (ms) "
         "| client jitter p50 / p95 / p99 (ms) | first frame p50 (ms) | decoder batch p50 / max | server KB per session "
-        "| CPU % of a core: server loop / inference / clients |",
+        "| CPU % of a core: server loop / inference / clients / stolen |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -248,7 +260,7 @@ def speech_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-CPU_KEYS = ("server_loop_process", "server_inference_processes", "clients")
+CPU_KEYS = ("server_loop_process", "server_inference_processes", "clients", "stolen_by_host")
 
 
 def offline_markdown(result: dict[str, Any]) -> str:

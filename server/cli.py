@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import logging
 import os
 from pathlib import Path
 
+from server import event_loop
 from server.app import GestureServer
 from server.config import ServerConfig
 
@@ -56,6 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.inference_processes,
         help="with --inference process: how many child processes share the sessions (more cores)",
     )
+    parser.add_argument(
+        "--event-loop",
+        choices=["auto", "asyncio", "uvloop"],
+        default=defaults.event_loop,
+        help="auto: uvloop where installed (less CPU per session), else asyncio's",
+    )
     parser.add_argument("--log-level", default="INFO")
 
 
@@ -82,12 +88,14 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         words_wait_s=args.words_wait_s,
         max_batch_sessions=args.max_batch_sessions,
         inference=args.inference,
+        event_loop=args.event_loop,
         inference_processes=args.inference_processes,
     )
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    server = GestureServer(config_from_args(args))
-    asyncio.run(server.serve_until_signalled())
+    config = config_from_args(args)
+    server = GestureServer(config)
+    event_loop.run(server.serve_until_signalled(), config.event_loop)
     return 0

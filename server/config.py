@@ -44,6 +44,7 @@ class ServerConfig:
     # Realtime speech pacing: frame n leaves at (first audio sample's capture time) + n / fps
     # + the model's largest algorithmic latency + this margin for compute.
     speech_pacing_margin_s: float = 0.06
+    event_loop: str = "auto"  # "auto" (uvloop where installed), "asyncio" or "uvloop"
 
     def __post_init__(self) -> None:
         if self.max_sessions < 1 or self.send_queue_frames < 1 or self.control_queue_messages < 1:
@@ -52,6 +53,8 @@ class ServerConfig:
             raise ValueError("max_message_bytes must be at least 1024")
         if self.inference not in ("process", "thread"):
             raise ValueError("inference must be 'process' or 'thread'")
+        if self.event_loop not in ("auto", "asyncio", "uvloop"):
+            raise ValueError("event_loop must be 'auto', 'asyncio' or 'uvloop'")
         if self.inference_processes < 1:
             raise ValueError("inference_processes must be >= 1")
         if (self.tls_cert is None) != (self.tls_key is None):

@@ -4,6 +4,7 @@ import asyncio
 import json
 import os
 import signal
+import sys
 
 import numpy as np
 import pytest
@@ -266,3 +267,31 @@ async def test_sessions_shared_among_inference_processes_each_match_their_genera
         assert server.scheduler.sessions == 0 and server.scheduler.child_sessions == 0
     finally:
         await server.stop()
+
+
+@pytest.mark.parametrize("loop", ["asyncio", "uvloop"])
+async def test_serve_command_on_each_event_loop_streams_what_generate_makes(tiny_model, onnx_model, word_vectors, loop):
+    """The real ``gesturestream serve`` process (inference child, threads, sockets) on
+    the standard loop and on uvloop gives the frames offline generation gives."""
+    if loop == "uvloop":
+        pytest.importorskip("uvloop")
+    process = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off",
+        "--model", str(tiny_model["model"]), "--event-loop", loop,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    try:
+        line = (await asyncio.wait_for(process.stdout.readline(), scaled(30))).decode()
+        port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
+        pcm = _pcm(2.0, 4)
+        start = _start(speaker=2, seed=5, sample_rate_hz=16000)
+        url = f"ws://127.0.0.1:{port}/"
+        result = await asyncio.wait_for(run_session(url, start, speech_inputs(pcm, 16000, WORDS, 20, realtime=False)), scaled(90))
+        assert result.end["reason"] == "client_end"
+        assert result.frames == _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, 2, 5)
+        process.send_signal(signal.SIGTERM)
+        assert await asyncio.wait_for(process.wait(), scaled(15)) == 0
+    finally:
+        if process.returncode is None:
+            process.kill()
+            await process.wait()

@@ -288,3 +288,22 @@ def test_bench_cpu_use_counts_a_busy_server_and_its_child():
         server.wait()
     assert used["server_inference_processes"] > 50
     assert used["server_loop_process"] < 30
+
+
+def test_event_loop_choice_is_checked():
+    from server import event_loop
+    from server.config import ServerConfig
+
+    assert event_loop.resolve("asyncio") == "asyncio"
+    assert event_loop.resolve("auto") == ("uvloop" if event_loop.uvloop_available() else "asyncio")
+    with pytest.raises(ValueError, match="event loop must be one of"):
+        event_loop.resolve("trio")
+    with pytest.raises(ValueError, match="event_loop"):
+        ServerConfig(event_loop="trio")
+
+    async def which() -> str:
+        return type(asyncio.get_running_loop()).__module__
+
+    assert event_loop.run(which(), "asyncio").startswith("asyncio")
+    if event_loop.uvloop_available():
+        assert event_loop.run(which(), "uvloop").startswith("uvloop")

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from server import event_loop
+
 
 def _rss_kb(pid: int) -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -146,8 +148,8 @@ def _server_lateness(port: int) -> dict[str, float]:
     return found
 
 
-async def _sessions(count: int, seconds: float) -> dict[str, Any]:
-    process, port = await start_server()
+async def _sessions(count: int, seconds: float, event_loop: str) -> dict[str, Any]:
+    process, port = await start_server("--event-loop", event_loop)
     try:
         url = f"ws://127.0.0.1:{port}/"
         memory = PeakRss(process.pid)
@@ -177,16 +179,17 @@ async def _sessions(count: int, seconds: float) -> dict[str, Any]:
     }
 
 
-async def _bench(counts: list[int], seconds: float) -> list[dict[str, Any]]:
+async def _bench(counts: list[int], seconds: float, event_loop: str) -> list[dict[str, Any]]:
     rows = []
     for count in counts:  # a fresh server for each count: its lateness summary is that run's
-        rows.append(await _sessions(count, seconds))
+        rows.append(await _sessions(count, seconds, event_loop))
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
 
-def machine() -> dict[str, Any]:
+def machine(loop: str = "auto") -> dict[str, Any]:
     return {
+        "event_loop": event_loop.resolve(loop),
         "cpu_count": os.cpu_count(),
         "platform": platform.platform(),
         "python": platform.python_version(),
@@ -194,7 +197,7 @@ def machine() -> dict[str, Any]:
     }
 
 
-def markdown(rows: list[dict[str, Any]], seconds: float) -> str:
+def markdown(rows: list[dict[str, Any]], seconds: float, loop: str = "auto") -> str:
     header = (
         "| sessions | frames (expected) | dropped | server send lateness p50 / p90 / p99 / max (ms) "
         "| client arrival lateness p50 / p99 (ms) "
@@ -202,7 +205,7 @@ def markdown(rows: list[dict[str, Any]], seconds: float) -> str:
     )
     lines = [
         f"Clip-source real-time sessions, {seconds:g} s each, WebSocket over loopback.",
-        f"Machine: {machine()}; measured {time.strftime('%Y-%m-%d')}.",
+        f"Machine: {machine(loop)}; measured {time.strftime('%Y-%m-%d')}.",
         "",
         header,
         "|---|---|---|---|---|---|---|---|",
@@ -298,6 +301,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--inference", choices=["process", "thread"], default="process", help="speech: the server's mode")
     parser.add_argument("--inference-processes", type=int, default=1, help="speech: the server's inference processes")
+    parser.add_argument(
+        "--event-loop",
+        choices=["auto", "asyncio", "uvloop"],
+        default="auto",
+        help="the server's event loop and the clients' (auto: uvloop where installed)",
+    )
     parser.add_argument("--sessions", default="1,10,50,100", help="comma-separated session counts")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each run")
     parser.add_argument("-o", "--output", type=Path, default=Path("bench-results/sessions.json"))
@@ -311,7 +320,7 @@ def run(args: argparse.Namespace) -> int:
     args.output.parent.mkdir(parents=True, exist_ok=True)
     if args.scenario == "offline":
         result = bench_speech.offline(args.model)
-        args.output.write_text(json.dumps({"machine": machine(), **result}, indent=2))
+        args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))
         table = offline_markdown(result)
     if args.scenario == "speech":
         common: dict[str, Any] = {
@@ -319,6 +328,7 @@ def run(args: argparse.Namespace) -> int:
             "stagger_s": args.stagger_s,
             "inference": args.inference,
             "inference_processes": args.inference_processes,
+            "event_loop": args.event_loop,
         }
 
         async def rows_for() -> list[dict[str, Any]]:
@@ -336,19 +346,19 @@ def run(args: argparse.Namespace) -> int:
                 print(json.dumps(rows[-1]), flush=True)
             return rows
 
-        speech_rows = asyncio.run(rows_for())
-        args.output.write_text(json.dumps({"machine": machine(), "rows": speech_rows}, indent=2))
+        speech_rows = event_loop.run(rows_for(), args.event_loop)
+        args.output.write_text(json.dumps({"machine": machine(args.event_loop), "rows": speech_rows}, indent=2))
         table = speech_markdown(speech_rows)
     if args.scenario != "clip":
-        table = f"Machine: {machine()}; measured {time.strftime('%Y-%m-%d')}.\n\n" + table
+        table = f"Machine: {machine(args.event_loop)}; measured {time.strftime('%Y-%m-%d')}.\n\n" + table
         print(table)
         if args.markdown:
             args.markdown.write_text(table)
         return 0
-    rows = asyncio.run(_bench(counts, args.seconds))
+    rows = event_loop.run(_bench(counts, args.seconds, args.event_loop), args.event_loop)
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps({"machine": machine(), "seconds": args.seconds, "rows": rows}, indent=2))
-    table = markdown(rows, args.seconds)
+    args.output.write_text(json.dumps({"machine": machine(args.event_loop), "seconds": args.seconds, "rows": rows}, indent=2))
+    table = markdown(rows, args.seconds, args.event_loop)
     print(table)
     if args.markdown:
         args.markdown.write_text(table)

@@ -311,12 +311,13 @@ async def speech_row(
     stagger_s: float = 0.0,
     inference: str = "process",
     inference_processes: int = 1,
+    event_loop: str = "auto",
 ) -> dict[str, Any]:
     """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case)."""
     from tools.bench import CpuUse, PeakRss, start_server
 
-    mode = ["--inference", inference, "--inference-processes", str(inference_processes)]
+    mode = ["--inference", inference, "--inference-processes", str(inference_processes), "--event-loop", event_loop]
     process, port = await start_server(*mode, *(["--model", str(model_dir)] if model_dir else []))
     try:
         await _inference_ready(port)
@@ -347,6 +348,7 @@ async def speech_row(
         "wire": wire,
         "stagger_s": stagger_s,
         "inference": inference if inference_processes == 1 else f"{inference} x{inference_processes}",
+        "event_loop": event_loop,
         "client_jitter_ms": _percentiles(list(jitter)),
         "sessions": count,
         "audio_s": seconds,

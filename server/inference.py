@@ -102,6 +102,7 @@ class BatchMetrics(Protocol):
     encoder_batch: Any
     decoder_seconds: Any
     decoder_batch: Any
+    inference_pass_seconds: Any
 
 
 class _Samples:
@@ -116,11 +117,12 @@ class CollectedMetrics:
     """``BatchMetrics`` as plain lists (the inference child ships them to the parent's
     reservoirs; offline generation reads them)."""
 
-    NAMES = ("encoder_seconds", "encoder_batch", "decoder_seconds", "decoder_batch")
+    NAMES = ("encoder_seconds", "encoder_batch", "decoder_seconds", "decoder_batch", "inference_pass_seconds")
 
     def __init__(self) -> None:
         self.encoder_seconds, self.encoder_batch = _Samples(), _Samples()
         self.decoder_seconds, self.decoder_batch = _Samples(), _Samples()
+        self.inference_pass_seconds = _Samples()
 
     def take(self) -> dict[str, list[float]]:
         taken = {}
@@ -207,6 +209,13 @@ class BatchRunner:
 
     def run_pass(self) -> bool:
         """One pass; True if it did model work (another pass may find more)."""
+        began = time.perf_counter()
+        did_work = self._pass()
+        if did_work:
+            self.metrics.inference_pass_seconds.add(time.perf_counter() - began)
+        return did_work
+
+    def _pass(self) -> bool:
         with self._lock:
             sessions = [(i, w) for i, w in self._work.items() if w.inbox or w.may_have_work]
         model = self.model

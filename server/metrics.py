@@ -47,11 +47,16 @@ class Metrics:
     speech_latency: Reservoir = field(default_factory=Reservoir)
     speech_compute_latency: Reservoir = field(default_factory=Reservoir)
     speech_pacing_lateness: Reservoir = field(default_factory=Reservoir)  # realtime: departure - due
+    # Realtime: a frame's arrival from inference minus its due time (negative: early, as
+    # it should be). Its tail says whether late frames were late out of the model (this
+    # high too) or held up on the loop (this low, pacing lateness high).
+    speech_ready_lateness: Reservoir = field(default_factory=Reservoir)
     speech_first_frame_latency: Reservoir = field(default_factory=lambda: Reservoir(4096))
     encoder_seconds: Reservoir = field(default_factory=Reservoir)  # one batched encoder call
     encoder_batch: Reservoir = field(default_factory=Reservoir)
     decoder_seconds: Reservoir = field(default_factory=Reservoir)  # one batched decoder step
     decoder_batch: Reservoir = field(default_factory=Reservoir)
+    inference_pass_seconds: Reservoir = field(default_factory=Reservoir)  # one runner pass that did work
 
     def render(self) -> str:
         lines = []
@@ -77,10 +82,12 @@ class Metrics:
             ("speech_frame_compute_latency_seconds", self.speech_compute_latency),
             ("speech_first_frame_latency_seconds", self.speech_first_frame_latency),
             ("speech_pacing_lateness_seconds", self.speech_pacing_lateness),
+            ("speech_frame_ready_lateness_seconds", self.speech_ready_lateness),
             ("encoder_call_seconds", self.encoder_seconds),
             ("encoder_batch_sessions", self.encoder_batch),
             ("decoder_step_seconds", self.decoder_seconds),
             ("decoder_batch_sessions", self.decoder_batch),
+            ("inference_pass_seconds", self.inference_pass_seconds),
         ):
             lines.append(f"# TYPE gesturestream_{name} summary")
             for quantile, number in reservoir.quantiles().items():

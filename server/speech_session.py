@@ -126,8 +126,16 @@ class SpeechSession:
             self.scheduler.submit(self.work, "finish")
 
     def _on_frames(self, frames: list[PipelineFrame]) -> None:
+        if self.start.pacing == "realtime" and self._origin is not None and frames:
+            now = asyncio.get_running_loop().time()
+            for frame in frames:
+                self.metrics.speech_ready_lateness.add(now - self._due(frame.seq))
         self._frames.extend(frames)
         self._frames_ready.set()
+
+    def _due(self, seq: int) -> float:
+        assert self._origin is not None  # frames exist only after audio
+        return self._origin + self.pacing_delay_s + seq / self.fps
 
     # ------------------------------------------------------------ output
 
@@ -169,9 +177,7 @@ class SpeechSession:
         """One frame out: paced (realtime), to the UDP target, to the send queue."""
         self.frames_made += 1
         if self.start.pacing == "realtime":
-            assert self._origin is not None  # frames exist only after audio
-            due = self._origin + self.pacing_delay_s + frame.seq / self.fps
-            wait = due - asyncio.get_running_loop().time()
+            wait = self._due(frame.seq) - asyncio.get_running_loop().time()
             if wait > 0:
                 await asyncio.sleep(wait)
             self.metrics.speech_pacing_lateness.add(max(0.0, -wait))

@@ -360,6 +360,8 @@ async def speech_row(
         "dropped": sum(d for _, d, _ in results),
         "end_to_end_latency_ms": metrics.get("speech_frame_latency_seconds", {}),
         "pacing_lateness_ms": metrics.get("speech_pacing_lateness_seconds", {}),
+        "ready_lateness_ms": metrics.get("speech_frame_ready_lateness_seconds", {}),
+        "inference_pass_ms": metrics.get("inference_pass_seconds", {}),
         "compute_latency_ms": metrics.get("speech_frame_compute_latency_seconds", {}),
         "first_frame_latency_ms": metrics.get("speech_first_frame_latency_seconds", {}),
         "decoder_step_ms": metrics.get("decoder_step_seconds", {}),

@@ -117,6 +117,46 @@ def test_resume_continues_exactly(tiny_model, tmp_path):
         assert torch.equal(tensor, resumed[name]), name
 
 
+def test_weight_average_is_kept_resumed_exactly_and_exported(tiny_model, tmp_path):
+    """--ema-decay: each generator step moves the checkpoint's moving average toward the
+    new weights by 1 - decay; resuming continues it exactly; export takes it (auto) or
+    the last weights (raw), each with parity."""
+    import argparse
+
+    from tests.conftest import TINY_TRAINING_ARGS
+    from tools import export_onnx
+    from training import config as train_config
+    from training import train
+
+    decay = 0.6
+
+    def run(out, *extra):
+        parser = argparse.ArgumentParser()
+        train_config.add_arguments(parser)
+        args = [str(tiny_model["store"]), "-o", str(out), *TINY_TRAINING_ARGS, "--threads", "1", "--resume"]
+        train.main(parser.parse_args([*args, "--ema-decay", str(decay), *extra]))
+        return torch.load(out / "checkpoint.pt", weights_only=False)
+
+    straight = run(tmp_path / "straight")
+    before = run(tmp_path / "resumed", "--stop-after", "9")  # inside the generator phase
+    after = run(tmp_path / "resumed", "--stop-after", "1")
+    for name, average in after["ema_model"].items():
+        if average.dtype.is_floating_point:
+            expected = before["ema_model"][name].lerp(after["model"][name], 1 - decay)
+            torch.testing.assert_close(average, expected, rtol=0, atol=1e-6)
+    resumed = run(tmp_path / "resumed")
+    for name, tensor in straight["ema_model"].items():
+        assert torch.equal(tensor, resumed["ema_model"][name]), name
+    assert any(not torch.equal(t, straight["ema_model"][n]) for n, t in straight["model"].items())
+    checkpoint, store = str(tmp_path / "straight" / "checkpoint.pt"), str(tiny_model["store"])
+    for which in ("auto", "raw"):
+        out = tmp_path / f"model-{which}"
+        assert export_onnx.main([checkpoint, "-o", str(out), "--store", store, "--min-keyframes", "50", "--weights", which]) == 0
+    assert OnnxGestureModel.load(tmp_path / "model-auto").version != OnnxGestureModel.load(tmp_path / "model-raw").version
+    with pytest.raises(ValueError, match="no moving-average"):
+        export_onnx.generator_weights({"model": {}}, "ema")
+
+
 def test_exported_metadata_is_what_the_server_checks(onnx_model):
     meta = onnx_model.meta
     for key in (

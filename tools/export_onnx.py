@@ -96,12 +96,25 @@ def start_pose(store_dir: Path) -> list[float]:
     return frames[int(np.argmin(np.linalg.norm(frames, axis=1)))].astype(float).tolist()
 
 
+def generator_weights(state: dict[str, Any], which: str = "auto") -> dict[str, Any]:
+    """The generator weights to export: ``ema`` (the moving average; ``auto`` takes it
+    when the checkpoint has one) or ``raw`` (the last step's)."""
+    if which not in ("auto", "ema", "raw"):
+        raise ValueError("weights must be auto, ema or raw")
+    if which == "ema" and "ema_model" not in state:
+        raise ValueError("the checkpoint has no moving-average weights (train with --ema-decay)")
+    if which in ("auto", "ema") and "ema_model" in state:
+        return dict(state["ema_model"])
+    return dict(state["model"])
+
+
 def export(
     checkpoint: Path,
     out_dir: Path,
     model_version: str | None = None,
     store_dir: Path | None = None,
     inference_noise: float | None = None,
+    which: str = "auto",
 ) -> Path:
     import onnx
     import torch
@@ -112,12 +125,13 @@ def export(
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     config = ModelConfig(**state["model_config"])
     model = GestureModel(config)
-    model.load_state_dict(state["model"])
+    weights = generator_weights(state, which)
+    model.load_state_dict(weights)
     model.eval()
     out_dir.mkdir(parents=True, exist_ok=True)
     meta = _metadata(state, model)
     digest = hashlib.sha256()
-    for name, tensor in sorted(state["model"].items()):
+    for name, tensor in sorted(weights.items()):
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().numpy().tobytes())
     meta["model_version"] = model_version or f"sha256:{digest.hexdigest()[:16]}"
@@ -200,7 +214,7 @@ def export(
     return out_dir
 
 
-def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: int = 600) -> dict[str, float]:
+def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: int = 600, which: str = "auto") -> dict[str, float]:
     """Largest |onnxruntime - PyTorch| after denormalisation, on real inputs."""
     import torch
 
@@ -212,7 +226,7 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     config = ModelConfig(**state["model_config"])
     model = GestureModel(config)
-    model.load_state_dict(state["model"])
+    model.load_state_dict(generator_weights(state, which))
     model.eval()
     onnx_model = OnnxGestureModel.load(model_dir)
     store = FeatureStore(store_dir)
@@ -271,9 +285,13 @@ def main(argv: list[str] | None = None) -> int:
         "--inference-noise", type=float, default=None,
         help="noise on the fed-back pose in sessions (default: the training input noise); less is smoother, 0 can freeze",
     )  # fmt: skip
+    parser.add_argument(
+        "--weights", choices=["auto", "ema", "raw"], default="auto",
+        help="the generator's moving-average weights (auto: when the checkpoint has them) or its last step's",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    export(args.checkpoint, args.out, args.model_version, args.store, args.inference_noise)
-    report = parity(args.checkpoint, args.out, args.store, args.min_keyframes)
+    export(args.checkpoint, args.out, args.model_version, args.store, args.inference_noise, args.weights)
+    report = parity(args.checkpoint, args.out, args.store, args.min_keyframes, args.weights)
     (args.out / "parity.json").write_text(json.dumps(report, indent=2) + "\n")
     for key, value in report.items():
         print(f"{key}: {value:.3g}")

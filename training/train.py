@@ -18,6 +18,7 @@ DistributedDataParallel: NCCL on GPUs, gloo on CPUs; rank 0 logs and saves.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -112,6 +113,10 @@ class Trainer:
         # Auxiliary gesture-kind head on the decoder state (training only, never exported).
         self.gesture_head = nn.Linear(mc.d_model, 1 + len(self.train_data.gesture_kinds)).to(self.device)
         self.opt_gesture = torch.optim.AdamW(self.gesture_head.parameters(), lr=train_config.learning_rate)
+        # The weights' moving average: a steadier generator than the last step's weights.
+        self.ema_model: GestureModel | None = None
+        if train_config.ema_decay > 0:
+            self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
         self.step = 0  # semantic steps first, then generator steps
         self.best_error = math.inf
         # The generator runs under DDP; the discriminators, called through methods
@@ -138,6 +143,7 @@ class Trainer:
             "opt_model": self.opt_model.state_dict(),
             "opt_quality": self.opt_quality.state_dict(),
             "opt_semantic": self.opt_semantic.state_dict(),
+            **({"ema_model": self.ema_model.state_dict()} if self.ema_model is not None else {}),
             "step": self.step,
             "best_error": self.best_error,
             "numpy_rng": self.rng.bit_generator.state,
@@ -164,6 +170,8 @@ class Trainer:
         if "gesture_head" in state:  # runs from before the head start it fresh
             self.gesture_head.load_state_dict(state["gesture_head"])
             self.opt_gesture.load_state_dict(state["opt_gesture"])
+        if self.ema_model is not None:  # a run without an average starts it from its weights
+            self.ema_model.load_state_dict(state.get("ema_model", state["model"]))
         self.step, self.best_error = int(state["step"]), float(state["best_error"])
         # The run's config governs: a resumed run may go on at another learning rate.
         for optimizer, rate in (
@@ -270,6 +278,7 @@ class Trainer:
         self._sync_grads(self.gesture_head)
         self.opt_model.step()
         self.opt_gesture.step()
+        self._update_average()
         if adversarial:
             real_logit = self.quality(real)
             fake_logit = self.quality(fake.detach())
@@ -283,6 +292,16 @@ class Trainer:
             record["quality_d"] = d_loss.item()
         record["loss"] = loss.item()
         return record
+
+    @torch.no_grad()
+    def _update_average(self) -> None:
+        if self.ema_model is None:
+            return
+        rate = 1.0 - self.config.ema_decay
+        for weight, latest in zip(self.ema_model.parameters(), self.model.parameters(), strict=True):
+            weight.lerp_(latest, rate)
+        for buffer, latest_buffer in zip(self.ema_model.buffers(), self.model.buffers(), strict=True):
+            buffer.copy_(latest_buffer)
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:

@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--event-loop",
-        choices=["auto", "asyncio", "uvloop"],
+        choices=event_loop.EVENT_LOOPS,
         default=defaults.event_loop,
         help="auto: uvloop where installed (less CPU per session), else asyncio's",
     )

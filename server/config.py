@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from server.event_loop import EVENT_LOOPS
+
 
 @dataclass(frozen=True)
 class ServerConfig:
@@ -53,8 +55,8 @@ class ServerConfig:
             raise ValueError("max_message_bytes must be at least 1024")
         if self.inference not in ("process", "thread"):
             raise ValueError("inference must be 'process' or 'thread'")
-        if self.event_loop not in ("auto", "asyncio", "uvloop"):
-            raise ValueError("event_loop must be 'auto', 'asyncio' or 'uvloop'")
+        if self.event_loop not in EVENT_LOOPS:
+            raise ValueError(f"event_loop must be one of {', '.join(EVENT_LOOPS)}")
         if self.inference_processes < 1:
             raise ValueError("inference_processes must be >= 1")
         if (self.tls_cert is None) != (self.tls_key is None):

@@ -303,7 +303,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inference-processes", type=int, default=1, help="speech: the server's inference processes")
     parser.add_argument(
         "--event-loop",
-        choices=["auto", "asyncio", "uvloop"],
+        choices=event_loop.EVENT_LOOPS,
         default="auto",
         help="the server's event loop and the clients' (auto: uvloop where installed)",
     )

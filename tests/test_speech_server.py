@@ -56,6 +56,19 @@ async def test_streamed_session_equals_offline_generate(speech_server, onnx_mode
     assert result.frames == expected
 
 
+async def test_float32_audio_gives_the_frames_of_the_same_samples_in_16_bit(speech_server, onnx_model, word_vectors):
+    """f32le audio is decoded in the inference process: the same samples sent as float32
+    give exactly the frames of offline generation on them."""
+    pcm = _pcm(2.0, 6)
+    floats = (np.frombuffer(pcm, "<i2").astype(np.float32) / 32768.0).astype("<f4").tobytes()
+    url = f"ws://127.0.0.1:{speech_server.ws_port}/"
+    start = _start(speaker=3, seed=2, sample_rate_hz=16000, audio_format="f32le")
+    # speech_inputs counts 2 bytes a sample: with 4 it sends words early, which is allowed.
+    result = await asyncio.wait_for(run_session(url, start, speech_inputs(floats, 16000, WORDS, 20, realtime=False)), scaled(60))
+    assert result.end["reason"] == "client_end"
+    assert result.frames == _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, 3, 2)
+
+
 async def test_concurrent_sessions_are_batched_and_each_matches_its_own_generation(speech_server, onnx_model, word_vectors):
     url = f"ws://127.0.0.1:{speech_server.ws_port}/"
     pcm = _pcm(4.0, 2)

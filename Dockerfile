@@ -9,7 +9,11 @@ COPY models ./models
 COPY server ./server
 COPY tools ./tools
 COPY training ./training
-RUN pip install . && useradd --create-home --uid 10001 gesturestream
+# librosa's numba cache is written once here (as root, beside the package), not by
+# server processes starting together (models/audio_features.warm_librosa_cache).
+RUN pip install . \
+    && python -c "from models.audio_features import warm_librosa_cache; warm_librosa_cache()" \
+    && useradd --create-home --uid 10001 gesturestream
 USER gesturestream
 
 # WebSocket + HTTP (/healthz, /metrics) and TCP.

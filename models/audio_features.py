@@ -174,6 +174,25 @@ def mel_filterbank(config: AudioFeatureConfig) -> Float32Array:
     ).astype(np.float32)
 
 
+def warm_librosa_cache() -> None:
+    """Compile librosa's numba functions that this project calls, in this one process.
+
+    Why: numba caches them beside the package, and processes that compile the same
+    function at the same moment (a fresh install whose server, inference children or
+    test workers start together) can leave a mismatched pair of cache files that
+    crashes a later call (numba issue 10128; seen here as a SIGSEGV in
+    ``librosa.util.localmax`` in a fresh checkout's tests). ``scripts/setup``, the
+    Dockerfile and the test session call this once, before anything runs in parallel.
+    """
+    import librosa
+
+    librosa.filters.mel(sr=16_000, n_fft=512, n_mels=8)
+    spectrum = np.abs(np.sin(np.arange(64 * 200) / 7.0)).reshape(64, 200)
+    for dtype in (np.float32, np.float64):  # the evaluation's log-mel is float32
+        envelope = librosa.onset.onset_strength(S=spectrum.astype(dtype), sr=30_720, hop_length=512)
+        librosa.beat.beat_track(onset_envelope=envelope, sr=30_720, hop_length=512, units="time")
+
+
 def mel_basis_for_features(config: AudioFeatureConfig) -> NDArray[np.float64]:
     """The filterbank as ``frame_features`` takes it: transposed, float64, contiguous."""
     return np.ascontiguousarray(mel_filterbank(config).T, dtype=np.float64)

@@ -13,6 +13,15 @@ BANDAI_CLIPS = sorted(BUNDLED_CLIP_DIR.glob("*.bvh"))
 TIMEOUT_SCALE = float(os.environ.get("GESTURESTREAM_TEST_TIMEOUT_SCALE", "1"))
 
 
+def pytest_sessionstart(session):
+    """librosa's numba cache made in this one process before any test starts servers,
+    inference children or torchrun workers that import librosa together (a race there
+    can leave cache files that crash a later call: models/audio_features.warm_librosa_cache)."""
+    from models.audio_features import warm_librosa_cache
+
+    warm_librosa_cache()
+
+
 def scaled(seconds: float) -> float:
     return seconds * TIMEOUT_SCALE
 

@@ -142,6 +142,12 @@ class ProcessInferenceScheduler:
         self.child_sessions = 0  # sessions the child holds, as it last said (every 0.5 s)
         self.registered_total = 0  # sessions ever given to this scheduler
         self._spawner: threading.Thread | None = None
+        # Set once this scheduler's first child is up or has failed; a shard's first child
+        # waits for the shard before it (``start_after``): children that import librosa
+        # at the same moment on a fresh install can corrupt numba's cache
+        # (models/audio_features.warm_librosa_cache).
+        self.first_start_done = threading.Event()
+        self.start_after: threading.Event | None = None
         self._broken = False  # a child could not start: speech sessions fail at once
 
     # ------------------------------------------------------------ lifecycle
@@ -159,6 +165,14 @@ class ProcessInferenceScheduler:
         self._spawner.start()
 
     def _spawn(self) -> None:
+        try:
+            if self.start_after is not None:
+                self.start_after.wait(START_TIMEOUT_S)
+            self._spawn_child()
+        finally:
+            self.first_start_done.set()
+
+    def _spawn_child(self) -> None:
         context = multiprocessing.get_context("spawn")  # no fork of a process with threads
         parent_end, child_end = context.Pipe(duplex=True)
         process = context.Process(
@@ -359,7 +373,8 @@ class ShardedInferenceScheduler:
         self._shard_of: dict[str, ProcessInferenceScheduler] = {}
 
     def start(self) -> None:
-        for shard in self.shards:
+        for before, shard in zip([None, *self.shards], self.shards, strict=False):
+            shard.start_after = before.first_start_done if before is not None else None
             shard.start()
 
     def stop(self) -> None:

@@ -308,3 +308,31 @@ async def test_serve_command_on_each_event_loop_streams_what_generate_makes(tiny
         if process.returncode is None:
             process.kill()
             await process.wait()
+
+
+async def test_an_inference_child_waits_for_the_one_before_it_to_start(onnx_model):
+    """Sharded children start one after another (on a fresh install, children importing
+    librosa together can corrupt numba's cache): one given ``start_after`` spawns only
+    once that event is set."""
+    import multiprocessing
+    import threading
+
+    from server.inference_process import ProcessInferenceScheduler
+
+    before = threading.Event()
+    scheduler = ProcessInferenceScheduler(onnx_model, 8, None)
+    scheduler.start_after = before
+    children_before = set(multiprocessing.active_children())
+    scheduler.start()
+    try:
+        await asyncio.sleep(1.0)
+        assert set(multiprocessing.active_children()) == children_before  # no child process yet
+        assert scheduler.state == "starting"
+        before.set()
+        deadline = asyncio.get_running_loop().time() + scaled(60)
+        while scheduler.state != "ready" and asyncio.get_running_loop().time() < deadline:
+            await asyncio.sleep(0.05)
+        assert scheduler.state == "ready" and scheduler.worker_pid is not None
+        assert scheduler.first_start_done.is_set()
+    finally:
+        await asyncio.to_thread(scheduler.stop)

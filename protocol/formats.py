@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
@@ -90,14 +91,6 @@ class LiveLinkJson:
         return [template % tuple(frame) for frame in values.reshape(len(values), -1).tolist()]
 
 
-def _msgpack_array_header(length: int) -> bytes:
-    if length < 16:
-        return bytes([0x90 | length])
-    if length < 1 << 16:
-        return b"\xdc" + length.to_bytes(2, "big")
-    return b"\xdd" + length.to_bytes(4, "big")
-
-
 def _vector_record(width: int) -> np.dtype[np.void]:
     """One W-vector as msgpack writes a list of W Python floats: a fixarray header, then
     each number as float 64 (tag 0xcb, big-endian value)."""
@@ -124,7 +117,7 @@ class ArraysMsgpack:
     ``arrays_bodies``' lists (same rounding), without building 7 x J Python floats."""
 
     def __init__(self, joints: int) -> None:
-        header = _msgpack_array_header(joints)
+        header = msgpack.Packer().pack_array_header(joints)
         self._locations_key = b"\xa9locations" + header
         self._rotations_key = b"\xa9rotations" + header
         self._location_record, self._rotation_record = _vector_record(3), _vector_record(4)

@@ -48,7 +48,7 @@ class State(enum.Enum):
     CLOSED = "closed"
 
 
-_BYTES_PER_SAMPLE = {"pcm_s16le": 2, "f32le": 4}
+BYTES_PER_SAMPLE = {"pcm_s16le": 2, "f32le": 4}
 _SOURCE_INPUTS: dict[str, tuple[type, ...]] = {"clip": (Play,), "speech": (Audio, Words, Style)}
 
 
@@ -119,7 +119,7 @@ class ServerProtocol:
 
     def _check_audio(self, data: bytes) -> None:
         assert self.start is not None
-        width = _BYTES_PER_SAMPLE[self.start.audio_format]
+        width = BYTES_PER_SAMPLE[self.start.audio_format]
         if not data:
             raise PeerError("bad_audio", "empty audio payload")
         if len(data) % width:

@@ -50,7 +50,7 @@ class PipelineOptions:
     gain: float
     input_rate_hz: int
     words_wait_s: float
-    audio_format: str = "s16le"  # of "pcm" input: the client's bytes as they came
+    audio_format: str = "pcm_s16le"  # of "pcm" input (start.audio_format): the client's bytes as they came
 
 
 def decode_pcm(data: bytes, audio_format: str) -> np.ndarray:

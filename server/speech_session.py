@@ -21,6 +21,7 @@ import numpy as np
 from models.pipeline import PipelineFrame, samples_needed_for_frame
 from protocol.errors import PeerError
 from protocol.messages import Audio, ClientMessage, End, EndMessage, FrameMessage, Start, Style, Words
+from protocol.session import BYTES_PER_SAMPLE
 from server.config import ServerConfig
 from server.framer import Framer
 from server.inference import PipelineOptions, Scheduler, SpeechWork, words_from_message
@@ -63,7 +64,7 @@ class SpeechSession:
         options = PipelineOptions(
             start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s, start.audio_format
         )
-        self._bytes_per_sample = 4 if start.audio_format == "f32le" else 2
+        self._bytes_per_sample = BYTES_PER_SAMPLE[start.audio_format]
         self.work = SpeechWork(options, self._on_frames)
         self.max_backlog_samples = int(config.max_audio_backlog_s * start.sample_rate_hz)
         self.frames_made = 0

@@ -96,11 +96,14 @@ def start_pose(store_dir: Path) -> list[float]:
     return frames[int(np.argmin(np.linalg.norm(frames, axis=1)))].astype(float).tolist()
 
 
+WEIGHTS = ("auto", "ema", "raw")
+
+
 def generator_weights(state: dict[str, Any], which: str = "auto") -> dict[str, Any]:
     """The generator weights to export: ``ema`` (the moving average; ``auto`` takes it
     when the checkpoint has one) or ``raw`` (the last step's)."""
-    if which not in ("auto", "ema", "raw"):
-        raise ValueError("weights must be auto, ema or raw")
+    if which not in WEIGHTS:
+        raise ValueError(f"weights must be one of {', '.join(WEIGHTS)}")
     if which == "ema" and "ema_model" not in state:
         raise ValueError("the checkpoint has no moving-average weights (train with --ema-decay)")
     if which in ("auto", "ema") and "ema_model" in state:
@@ -286,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         help="noise on the fed-back pose in sessions (default: the training input noise); less is smoother, 0 can freeze",
     )  # fmt: skip
     parser.add_argument(
-        "--weights", choices=["auto", "ema", "raw"], default="auto",
+        "--weights", choices=WEIGHTS, default="auto",
         help="the generator's moving-average weights (auto: when the checkpoint has them) or its last step's",
     )  # fmt: skip
     args = parser.parse_args(argv)

@@ -14,7 +14,12 @@ Per frame, ``(n_mels + 3,)`` float32:
 
 from __future__ import annotations
 
+import os
+import sys
+import tempfile
 from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -167,30 +172,109 @@ def extract_features(samples: NDArray[np.floating], config: AudioFeatureConfig) 
 
 
 def mel_filterbank(config: AudioFeatureConfig) -> Float32Array:
-    import librosa
-
+    librosa = import_librosa("filters")
     return librosa.filters.mel(
         sr=config.sample_rate_hz, n_fft=config.mel_window, n_mels=config.n_mels, fmin=config.fmin_hz, fmax=config.fmax_hz
     ).astype(np.float32)
 
 
-def warm_librosa_cache() -> None:
-    """Compile librosa's numba functions that this project calls, in this one process.
+# What this project calls: the feature filterbank, loading/resampling audio, and the
+# evaluation's beat tracker.
+LIBROSA_SUBMODULES_USED = ("filters", "core.audio", "onset", "beat")
+_COMPILE_LOCK: Any = None
 
-    Why: numba caches them beside the package, and processes that compile the same
-    function at the same moment (a fresh install whose server, inference children or
-    test workers start together) can leave a mismatched pair of cache files that
-    crashes a later call (numba issue 10128; seen here as a SIGSEGV in
-    ``librosa.util.localmax`` in a fresh checkout's tests). ``scripts/setup``, the
-    Dockerfile and the test session call this once, before anything runs in parallel.
+
+def librosa_compile_lock() -> Any:
+    """An inter-process lock around librosa's first import and numba compiles."""
+    global _COMPILE_LOCK
+    if _COMPILE_LOCK is None:  # one object per process: re-entrant, so nesting is safe
+        from filelock import FileLock
+
+        user = getattr(os, "getuid", lambda: "")()  # one lock per user: each may have its own cache
+        _COMPILE_LOCK = FileLock(str(Path(tempfile.gettempdir()) / f"gesturestream-numba-cache-{user}.lock"))
+    return _COMPILE_LOCK
+
+
+def import_librosa(*submodules: str) -> Any:
+    """librosa, with ``submodules`` (``"filters"``, ``"core.audio"``, ...) loaded, and
+    its numba cache made by one process first.
+
+    Why: numba caches compiled functions on disk, and the cache of a ``guvectorize``
+    function is two files whose ABI tags depend on the order in which the writing
+    process compiled things; when two processes compile at once (a fresh install's
+    ``build-corpus`` workers, inference children, torchrun ranks) each may write one
+    of the pair, and a later call crashes with SIGSEGV (numba issue 10128). Reproduced
+    here: four processes resampling with librosa on an empty cache, then a fifth
+    calling ``onset_detect``: SIGSEGV in 2 of 2 trials, and still 1 of 2 when each
+    process merely held a lock around its own imports. So the first process to get
+    here on a fresh cache compiles every librosa function this project calls, in one
+    order, under an inter-process lock (``warm_librosa_cache``), and leaves a marker;
+    the others wait for it, then only load. Every module of ours gets librosa here.
     """
+    import importlib
+
+    missing = [name for name in ("", *submodules) if f"librosa{'.' if name else ''}{name}" not in sys.modules]
+    if missing:
+        marker = _warm_marker()
+        if not marker.exists():
+            with librosa_compile_lock():
+                if not marker.exists():
+                    _warm_all()
+                    marker.touch()
+        for name in missing:
+            importlib.import_module(f"librosa.{name}" if name else "librosa")
+    import librosa
+
+    return librosa
+
+
+def _warm_marker() -> Path:
+    """A file that says: this librosa install's numba cache was made by one process.
+    Keyed by the install (path and inode, so a recreated venv warms again), the numba
+    version and NUMBA_CACHE_DIR."""
+    import hashlib
+    import importlib.metadata
+    import importlib.util
+
+    spec = importlib.util.find_spec("librosa")
+    package = Path(spec.origin).parent if spec is not None and spec.origin else Path("none")
+    stat = package.stat() if package.exists() else None
+    key = "|".join(
+        [
+            str(package),
+            str(stat.st_ino if stat else 0),
+            str(stat.st_mtime_ns if stat else 0),
+            importlib.metadata.version("numba"),
+            os.environ.get("NUMBA_CACHE_DIR", ""),
+        ]
+    )
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"gesturestream-numba-warm-{digest}"
+
+
+def _warm_all() -> None:
+    """Import and call every librosa function this project uses, in one fixed order."""
+    import importlib
+
+    for name in LIBROSA_SUBMODULES_USED:
+        importlib.import_module(f"librosa.{name}")
     import librosa
 
     librosa.filters.mel(sr=16_000, n_fft=512, n_mels=8)
+    noise = np.sin(np.arange(16_000) * 0.37).astype(np.float32)
+    librosa.resample(noise, orig_sr=22_050, target_sr=16_000, res_type="soxr_hq")
     spectrum = np.abs(np.sin(np.arange(64 * 200) / 7.0)).reshape(64, 200)
     for dtype in (np.float32, np.float64):  # the evaluation's log-mel is float32
         envelope = librosa.onset.onset_strength(S=spectrum.astype(dtype), sr=30_720, hop_length=512)
         librosa.beat.beat_track(onset_envelope=envelope, sr=30_720, hop_length=512, units="time")
+
+
+def warm_librosa_cache() -> None:
+    """Make librosa's numba cache now, in this process (``scripts/setup``, the
+    Dockerfile at build time, the test session start)."""
+    with librosa_compile_lock():
+        _warm_all()
+        _warm_marker().touch()
 
 
 def mel_basis_for_features(config: AudioFeatureConfig) -> NDArray[np.float64]:

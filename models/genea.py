@@ -117,8 +117,9 @@ def read_words(path: Path) -> tuple[TimedWord, ...]:
 
 
 def read_audio(path: Path, sample_rate_hz: int) -> NDArray[np.float32]:
-    import librosa
+    from models.audio_features import import_librosa
 
+    librosa = import_librosa("core.audio")
     samples, _ = librosa.load(str(path), sr=sample_rate_hz, mono=True, res_type="soxr_hq")
     return np.asarray(samples, dtype=np.float32)
 

@@ -31,12 +31,22 @@ ERROR_CODES: dict[str, str] = {
     "unauthorized": "missing or wrong access token",
     "server_full": "the server holds its maximum number of sessions",
     "start_timeout": "no start within the handshake time",
+    "idle_timeout": "a speech session sent nothing for too long; its slot is freed",
     "shutting_down": "the server is stopping",
     "internal_error": "a bug on our side; the server log has the details",
 }
 
 FATAL: frozenset[str] = frozenset(
-    {"malformed_frame", "payload_too_large", "unauthorized", "server_full", "start_timeout", "shutting_down", "internal_error"}
+    {
+        "malformed_frame",
+        "payload_too_large",
+        "unauthorized",
+        "server_full",
+        "start_timeout",
+        "idle_timeout",
+        "shutting_down",
+        "internal_error",
+    }
 )
 
 

@@ -31,7 +31,11 @@ MAX_SUBJECT_CHARS = 64
 MAX_WORD_CHARS = 64
 MAX_GAIN = 3.0
 MAX_WORDS_WAIT_S = 5.0
+MAX_BLEND_S = 10.0
 MAX_SPEAKER_ID = 1_000_000
+# Session times (duration_s, at_s, word times) are bounded so that frame arithmetic on
+# them stays finite: a week of session time is far beyond any real session.
+MAX_SESSION_TIME_S = 7 * 24 * 3600.0
 
 
 # ------------------------------------------------------------------ client messages
@@ -51,7 +55,7 @@ class Start:
     rotation_order: str = "xyzw"
     coordinates: str = "authored"
     duration_s: float | None = None
-    token: str | None = None
+    token: str | None = field(default=None, repr=False)  # a secret: never in a log line
     seed: int = 0  # speech: the style sample; the same seed gives the same motion
     gain: float = 1.0  # speech: motion amount, 0 .. MAX_GAIN
     words_wait_s: float | None = None  # speech: how late words may arrive and still count
@@ -222,6 +226,8 @@ def _invalid(message: str) -> PeerError:
 
 
 def _check_keys(obj: dict[str, Any], allowed: frozenset[str], kind: str) -> None:
+    if not all(isinstance(key, str) for key in obj):  # msgpack maps may have bin keys
+        raise _invalid(f"{kind}: field names must be strings")
     unknown = sorted(set(obj) - allowed - {"type"})
     if unknown:
         raise _invalid(f"{kind}: unknown field(s) {unknown}")
@@ -245,13 +251,20 @@ def _choice(obj: dict[str, Any], key: str, default: str, choices: tuple[str, ...
     return value
 
 
-def _number(obj: dict[str, Any], key: str, default: float | None, kind: str, minimum: float = 0.0) -> float:
+def _number(
+    obj: dict[str, Any], key: str, default: float | None, kind: str, minimum: float = 0.0, maximum: float = math.inf
+) -> float:
     value = obj.get(key, default)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise _invalid(f"{kind}.{key} must be a number")
-    if not math.isfinite(value) or value < minimum:
-        raise _invalid(f"{kind}.{key} must be finite and >= {minimum}")
-    return float(value)
+    try:
+        number = float(value)  # a 400-digit JSON integer does not fit a float
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number) or number < minimum or number > maximum:
+        bounds = f">= {minimum}" if maximum == math.inf else f"within [{minimum}, {maximum}]"
+        raise _invalid(f"{kind}.{key} must be finite and {bounds}")
+    return number
 
 
 def _as_integer(value: object) -> int | None:
@@ -300,7 +313,7 @@ def _parse_start(obj: dict[str, Any]) -> Start:
         raise PeerError("unsupported_sample_rate", f"sample_rate_hz={sample_rate_hz} is not one of {list(SAMPLE_RATES_HZ)}")
     duration_s = obj.get("duration_s")
     if duration_s is not None:
-        duration_s = _number(obj, "duration_s", None, "start")
+        duration_s = _number(obj, "duration_s", None, "start", maximum=MAX_SESSION_TIME_S)
     token = obj.get("token")
     if token is not None and not isinstance(token, str):
         raise _invalid("start.token must be a string")
@@ -308,9 +321,9 @@ def _parse_start(obj: dict[str, Any]) -> Start:
     if not 0 <= seed < 2**63:
         raise _invalid("start.seed must be a non-negative 64-bit integer")
     gain = _gain(obj, Start.gain, "start")
-    words_wait_s = None if obj.get("words_wait_s") is None else _number(obj, "words_wait_s", None, "start")
-    if words_wait_s is not None and words_wait_s > MAX_WORDS_WAIT_S:
-        raise _invalid(f"start.words_wait_s must be at most {MAX_WORDS_WAIT_S} seconds")
+    words_wait_s = None
+    if obj.get("words_wait_s") is not None:
+        words_wait_s = _number(obj, "words_wait_s", None, "start", maximum=MAX_WORDS_WAIT_S)
     opt = "unsupported_option"
     return Start(
         version=version,
@@ -333,10 +346,7 @@ def _parse_start(obj: dict[str, Any]) -> Start:
 
 
 def _gain(obj: dict[str, Any], default: float, kind: str) -> float:
-    gain = _number(obj, "gain", default, kind)
-    if gain > MAX_GAIN:
-        raise _invalid(f"{kind}.gain must be within [0, {MAX_GAIN}]")
-    return gain
+    return _number(obj, "gain", default, kind, maximum=MAX_GAIN)
 
 
 def _speaker(obj: dict[str, Any], kind: str) -> int | None:
@@ -368,8 +378,8 @@ def _parse_words(obj: dict[str, Any]) -> Words:
             raise _invalid(f"{kind} must be an object")
         _check_keys(item, frozenset({"word", "start_s", "end_s"}), kind)
         word = _string(item, "word", None, kind, MAX_WORD_CHARS)
-        start_s = _number(item, "start_s", None, kind)
-        end_s = _number(item, "end_s", None, kind)
+        start_s = _number(item, "start_s", None, kind, maximum=MAX_SESSION_TIME_S)
+        end_s = _number(item, "end_s", None, kind, maximum=MAX_SESSION_TIME_S)
         if end_s < start_s:
             raise _invalid(f"{kind}: end_s {end_s} is before start_s {start_s}")
         words.append(Word(word, start_s, end_s))
@@ -378,10 +388,8 @@ def _parse_words(obj: dict[str, Any]) -> Words:
 
 def _parse_play(obj: dict[str, Any]) -> Play:
     _check_keys(obj, frozenset({"clip", "loop", "blend_s", "at_s"}), "play")
-    blend_s = _number(obj, "blend_s", Play.blend_s, "play")
-    if blend_s > 10.0:
-        raise _invalid("play.blend_s must be at most 10 seconds")
-    at_s = None if obj.get("at_s") is None else _number(obj, "at_s", None, "play")
+    blend_s = _number(obj, "blend_s", Play.blend_s, "play", maximum=MAX_BLEND_S)
+    at_s = None if obj.get("at_s") is None else _number(obj, "at_s", None, "play", maximum=MAX_SESSION_TIME_S)
     return Play(clip=_string(obj, "clip", None, "play"), loop=_bool(obj, "loop", False, "play"), blend_s=blend_s, at_s=at_s)
 
 
@@ -411,6 +419,8 @@ _PARSERS: dict[str, Callable[[dict[str, Any]], ClientMessage]] = {
 def parse_client_message(obj: object) -> ClientMessage:
     if not isinstance(obj, dict):
         raise PeerError("malformed_message", f"a message must be an object, got {type(obj).__name__}")
+    if not all(isinstance(key, str) for key in obj):  # msgpack maps may have bin keys
+        raise _invalid("field names must be strings")
     kind = obj.get("type")
     if not isinstance(kind, str):
         raise _invalid("message has no string 'type' field")

@@ -49,6 +49,9 @@ class State(enum.Enum):
 
 
 BYTES_PER_SAMPLE = {"pcm_s16le": 2, "f32le": 4}
+# Float audio from resamplers and effects overshoots full scale a little: that much is
+# clipped to [-1, 1]; beyond it the payload is refused (likely not float32 at 1.0 scale).
+F32_MAX_ABS_SAMPLE = 1.5
 _SOURCE_INPUTS: dict[str, tuple[type, ...]] = {"clip": (Play,), "speech": (Audio, Words, Style)}
 
 
@@ -128,8 +131,12 @@ class ServerProtocol:
             )
         if self.start.audio_format == "f32le":
             samples = np.frombuffer(data, dtype="<f4")
-            if not np.all(np.isfinite(samples)) or np.max(np.abs(samples)) > 1000.0:
-                raise PeerError("bad_audio", "f32le audio must be finite samples in [-1, 1]; is it really float32?")
+            if not np.all(np.isfinite(samples)) or np.max(np.abs(samples)) > F32_MAX_ABS_SAMPLE:
+                raise PeerError(
+                    "bad_audio",
+                    f"f32le audio must be finite samples in [-1, 1] (up to +-{F32_MAX_ABS_SAMPLE:g} is taken as"
+                    " overshoot and clipped); is it really float32 at full scale 1.0?",
+                )
 
     # ------------------------------------------------------------ sending
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import signal
@@ -18,6 +19,7 @@ from websockets.http11 import Request, Response
 from models.clips import BUNDLED_CLIP_DIR, ClipLibrary
 from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from models.word_vectors import WordVectors
+from server.admission import AuthBackoff
 from server.config import ServerConfig
 from server.connection import TcpTransport, WebSocketTransport, serve_connection
 from server.inference import InferenceScheduler, Scheduler
@@ -62,6 +64,8 @@ class GestureServer:
         self.stopping = asyncio.Event()
         self.udp: UdpSender | None = None
         self._sessions_held = 0
+        self.pending_connections = 0  # connections whose session has not started (capped)
+        self.auth_backoff = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
         self.sessions: dict[str, Session | SpeechSession] = {}  # live sessions by id, for inspection
         self._connections: set[asyncio.Task[None]] = set()
         self._tcp_server: asyncio.Server | None = None
@@ -127,20 +131,24 @@ class GestureServer:
     def _limit_send_buffer(self, transport: asyncio.BaseTransport) -> None:
         size = self.config.socket_send_buffer_bytes
         sock = transport.get_extra_info("socket")
-        if size is not None and sock is not None:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
-        if isinstance(transport, asyncio.WriteTransport):
-            transport.set_write_buffer_limits(high=16_384)
+        # A client gone before we got here: its connection task finds that out itself.
+        with contextlib.suppress(OSError, RuntimeError):
+            if size is not None and sock is not None:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
+            if isinstance(transport, asyncio.WriteTransport):
+                transport.set_write_buffer_limits(high=16_384)
 
     async def _on_tcp(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._track()
         self._limit_send_buffer(writer.transport)
-        await serve_connection(TcpTransport(reader, writer, self.config.max_message_bytes), self)
+        config = self.config
+        await serve_connection(TcpTransport(reader, writer, config.max_message_bytes, config.max_start_message_bytes), self)
 
     async def _on_websocket(self, websocket: WebSocketConnection) -> None:
         self._track()
         self._limit_send_buffer(websocket.transport)
-        await serve_connection(WebSocketTransport(websocket), self)
+        config = self.config
+        await serve_connection(WebSocketTransport(websocket, config.max_message_bytes, config.max_start_message_bytes), self)
 
     def _process_http(self, connection: WebSocketConnection, request: Request) -> Response | None:
         path = request.path.split("?", 1)[0]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from server.event_loop import EVENT_LOOPS
@@ -17,6 +17,11 @@ class ServerConfig:
     udp_coordinates: str = "unreal"  # what Epic's plugin expects
     max_sessions: int = 64
     max_message_bytes: int = 1 << 20  # one client message, checked before buffering
+    # Before its session starts a connection costs us memory and a task but is nobody's
+    # session yet: at most this many such connections, each buffering at most
+    # max_start_message_bytes (a start message is a few hundred bytes).
+    max_pending_connections: int = 128
+    max_start_message_bytes: int = 65_536
     send_queue_frames: int = 16  # frames buffered per session before realtime drops
     # Kernel send buffer per client socket. Small on purpose: a realtime consumer that
     # falls behind should lose old frames (counted, told) rather than queue seconds of
@@ -26,7 +31,11 @@ class ServerConfig:
     start_timeout_s: float = 10.0
     write_timeout_s: float = 10.0  # a client that reads nothing for this long is dropped
     shutdown_grace_s: float = 5.0
-    token: str | None = None
+    token: str | None = field(default=None, repr=False)  # a secret: never in a log line
+    # A wrong token delays its refusal, per client address, doubling from this to
+    # auth_backoff_max_s (reset by a right token): guessing gets slow.
+    auth_backoff_s: float = 0.05
+    auth_backoff_max_s: float = 2.0
     tls_cert: Path | None = None
     tls_key: Path | None = None
     clip_dir: Path | None = None  # None: the bundled clip library
@@ -42,6 +51,9 @@ class ServerConfig:
     # interpreter lock with the sockets) or "thread" (in the server's process).
     inference: str = "process"
     inference_processes: int = 1  # with inference "process": sessions shared among this many children
+    # A speech session makes nothing without input: one that sends no message for this
+    # long (audio, silence included, or words) ends with idle_timeout and frees its slot.
+    speech_idle_timeout_s: float = 30.0
     speech_queue_s: float = 2.0  # speech frames a session may queue before dropping the oldest
     # Realtime speech pacing: frame n leaves at (first audio sample's capture time) + n / fps
     # + the model's largest algorithmic latency + this margin for compute.
@@ -51,8 +63,10 @@ class ServerConfig:
     def __post_init__(self) -> None:
         if self.max_sessions < 1 or self.send_queue_frames < 1 or self.control_queue_messages < 1:
             raise ValueError("max_sessions, send_queue_frames and control_queue_messages must be >= 1")
-        if self.max_message_bytes < 1024:
-            raise ValueError("max_message_bytes must be at least 1024")
+        if self.max_message_bytes < 1024 or self.max_start_message_bytes < 1024:
+            raise ValueError("max_message_bytes and max_start_message_bytes must be at least 1024")
+        if self.max_pending_connections < 1:
+            raise ValueError("max_pending_connections must be >= 1")
         if self.inference not in ("process", "thread"):
             raise ValueError("inference must be 'process' or 'thread'")
         if self.event_loop not in EVENT_LOOPS:

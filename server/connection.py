@@ -8,7 +8,6 @@ vanishes, or on shutdown, and every task is cancelled and awaited in ``finally``
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import hmac
 import logging
 import uuid
@@ -31,28 +30,50 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 TCP_READ_BYTES = 65_536
+# A closing socket whose peer reads nothing never drains: after this long it is aborted
+# (RST) instead of held with its queued bytes and fd until the peer goes.
+CLOSE_DRAIN_TIMEOUT_S = 1.0
 
 
 class Transport(Protocol):
     protocol: ServerProtocol
     peer: str
+    peer_host: str
 
     async def receive(self) -> ClientMessage | None:
         """The next client message, None once the peer has closed; raises PeerError."""
 
     async def send(self, message: ServerMessage) -> None: ...
 
+    def session_started(self) -> None:
+        """The start was taken: messages up to the full size limit are admitted now."""
+
     async def close(self) -> None: ...
 
 
+def _peer_host(address: object) -> str:
+    """The client's address without its port (what back-offs are counted by)."""
+    if isinstance(address, tuple) and address:
+        return str(address[0])
+    return str(address)
+
+
 class TcpTransport:
-    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, max_message_bytes: int) -> None:
+    def __init__(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, max_message_bytes: int, max_start_bytes: int
+    ) -> None:
         self.protocol = ServerProtocol()
-        self.peer = str(writer.get_extra_info("peername"))
+        address = writer.get_extra_info("peername")
+        self.peer = str(address)
+        self.peer_host = _peer_host(address)
         self._reader = reader
         self._writer = writer
-        self._decoder = FrameDecoder(max_message_bytes)
+        self._max_message_bytes = max_message_bytes
+        self._decoder = FrameDecoder(min(max_start_bytes, max_message_bytes))
         self._frames: deque[Frame] = deque()
+
+    def session_started(self) -> None:
+        self._decoder.max_payload_bytes = self._max_message_bytes
 
     async def receive(self) -> ClientMessage | None:
         while not self._frames:
@@ -64,20 +85,38 @@ class TcpTransport:
         return self.protocol.receive_frame(self._frames.popleft())
 
     async def send(self, message: ServerMessage) -> None:
-        self._writer.write(self.protocol.encode_frame(message))
+        data = self.protocol.encode_frame(message)
+        if self._writer.transport.is_closing():
+            raise ConnectionResetError("the connection is closed")
+        try:
+            self._writer.write(data)
+        except RuntimeError as error:  # uvloop: "unable to perform operation on <TCPTransport closed=True>"
+            raise ConnectionResetError(str(error)) from None
         await self._writer.drain()
 
     async def close(self) -> None:
         self._writer.close()
-        with contextlib.suppress(ConnectionError, OSError):
-            await self._writer.wait_closed()
+        try:
+            async with asyncio.timeout(CLOSE_DRAIN_TIMEOUT_S):
+                await self._writer.wait_closed()
+        except TimeoutError:  # the peer reads nothing: its queued bytes would never leave
+            self._writer.transport.abort()
+        except (ConnectionError, OSError, RuntimeError):
+            pass
 
 
 class WebSocketTransport:
-    def __init__(self, websocket: WebSocketConnection) -> None:
+    def __init__(self, websocket: WebSocketConnection, max_message_bytes: int, max_start_bytes: int) -> None:
         self.protocol = ServerProtocol()
         self.peer = str(websocket.remote_address)
+        self.peer_host = _peer_host(websocket.remote_address)
         self._websocket = websocket
+        self._max_message_bytes = max_message_bytes
+        # websockets checks each frame's length against this before reading the frame.
+        websocket.protocol.max_message_size = min(max_start_bytes, max_message_bytes)
+
+    def session_started(self) -> None:
+        self._websocket.protocol.max_message_size = self._max_message_bytes
 
     async def receive(self) -> ClientMessage | None:
         try:
@@ -99,15 +138,26 @@ async def serve_connection(transport: Transport, server: GestureServer) -> None:
     metrics = server.metrics
     metrics.connections_active += 1
     slot_taken = False
+    pending = True
+    server.pending_connections += 1
     try:
+        if server.pending_connections > server.config.max_pending_connections:
+            limit = server.config.max_pending_connections
+            await _send_error(transport, server, PeerError("server_full", f"{limit} connections are already waiting to start"))
+            return
         start = await _handshake(transport, server)
+        server.pending_connections -= 1
+        pending = False
         if start is None:
             return
         slot_taken = True
         await _run_session(transport, server, start)
     except (TimeoutError, ConnectionError, ConnectionClosed) as error:
+        metrics.connections_lost_total += 1
         log.info("connection %s lost: %s", transport.peer, error or type(error).__name__)
     finally:
+        if pending:
+            server.pending_connections -= 1
         if slot_taken:
             server.release_slot()
         metrics.connections_active -= 1
@@ -148,7 +198,11 @@ async def _handshake(transport: Transport, server: GestureServer) -> Start | Non
             if message is None:
                 return None
             assert isinstance(message, Start)  # the protocol admits nothing else here
-            _authorize(message, server)
+            if not _authorized(message, server):
+                # Refused after a delay that doubles per wrong token from this address.
+                await asyncio.sleep(server.auth_backoff.failed(transport.peer_host))
+                raise PeerError("unauthorized", "missing or wrong access token")
+            server.auth_backoff.succeeded(transport.peer_host)
             if message.source == "speech" and server.scheduler is None:
                 raise PeerError("source_unavailable", "this server runs without a speech model; use source 'clip'")
             if not server.take_slot():
@@ -162,12 +216,11 @@ async def _handshake(transport: Transport, server: GestureServer) -> Start | Non
                 return None
 
 
-def _authorize(start: Start, server: GestureServer) -> None:
+def _authorized(start: Start, server: GestureServer) -> bool:
     expected = server.config.token
     if expected is None:
-        return
-    if start.token is None or not hmac.compare_digest(start.token.encode(), expected.encode()):
-        raise PeerError("unauthorized", "missing or wrong access token")
+        return True
+    return start.token is not None and hmac.compare_digest(start.token.encode(), expected.encode())
 
 
 async def _run_session(transport: Transport, server: GestureServer, start: Start) -> None:
@@ -181,6 +234,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
     else:
         session = Session(session_id, start, server.library, server.config, server.metrics, server.udp)
     transport.protocol.accept_start(start)
+    transport.session_started()
     ready = Ready(
         session_id=session_id,
         fps=session.fps,
@@ -244,12 +298,20 @@ async def _stream(transport: Transport, server: GestureServer, session: Session 
 async def _read_loop(transport: Transport, session: Session | SpeechSession, server: GestureServer) -> bool:
     """Feed client messages to the session. Returns True if the client ended the
     session with ``end`` (or a fatal error ended it) before closing, False if it vanished."""
+    idle_timeout_s = server.config.speech_idle_timeout_s if isinstance(session, SpeechSession) else None
     while True:
         try:
             try:
-                message = await transport.receive()
+                streaming = transport.protocol.state is State.STREAMING
+                async with asyncio.timeout(idle_timeout_s if streaming else None):
+                    message = await transport.receive()
             except ConnectionError:
                 message = None  # reset by the peer: the same as a close
+            except TimeoutError:
+                server.metrics.errors_total["idle_timeout"] += 1
+                text = f"no audio or words for {idle_timeout_s:g} s; send silence to keep a session open"
+                session.queue.put_final(error_message(PeerError("idle_timeout", text)))
+                return True
             if message is None:
                 return transport.protocol.state is not State.STREAMING
             session.handle(message)

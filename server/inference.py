@@ -55,8 +55,8 @@ class PipelineOptions:
 
 def decode_pcm(data: bytes, audio_format: str) -> np.ndarray:
     """Client PCM bytes (already checked by the protocol) to float samples in [-1, 1]."""
-    if audio_format == "f32le":
-        return np.frombuffer(data, dtype="<f4").astype(np.float32)
+    if audio_format == "f32le":  # overshoot up to the protocol's bound is clipped
+        return np.clip(np.frombuffer(data, dtype="<f4"), -1.0, 1.0).astype(np.float32)
     return np.frombuffer(data, dtype="<i2").astype(np.float32) / 32768.0
 
 
@@ -216,63 +216,17 @@ class BatchRunner:
         return did_work
 
     def _pass(self) -> bool:
+        """Every step of one session is guarded: a session whose input or numbers make
+        its step raise fails alone (it ends with ``internal_error``); the rest of the
+        batch goes on. A batched model call that raises is retried one session at a
+        time, so only the session at fault fails."""
         with self._lock:
             sessions = [(i, w) for i, w in self._work.items() if w.inbox or w.may_have_work]
-        model = self.model
         for session_id, work in sessions:
-            try:
-                self._drain(work)
-            except Exception as error:
-                self._fail(session_id, work, error)
-        did_work = False
-        # Encoder: one block per session per call (each block needs the state the one
-        # before left), rounds until no session has a block ready.
-        encoding = [(i, w) for i, w in sessions if w.failed is None]
+            self._guarded(session_id, work, self._drain, work)
         busy: set[int] = set()
-        for _ in range(MAX_ENCODER_BLOCKS):
-            blocks = []
-            for session_id, work in encoding:
-                assert work.pipeline is not None
-                if (ready := work.pipeline.encoder_input()) is not None:
-                    blocks.append((session_id, work, ready))
-            if not blocks:
-                break
-            for start in range(0, len(blocks), self.max_batch):
-                batch = blocks[start : start + self.max_batch]
-                began = time.perf_counter()
-                features = np.stack([b[0] for _, _, b in batch])
-                encoded, encoder_states = model.encode(features, np.stack([b[1] for _, _, b in batch]))
-                self.metrics.encoder_seconds.add(time.perf_counter() - began)
-                self.metrics.encoder_batch.add(len(batch))
-                for (_, work, _), out, encoder_state in zip(batch, encoded, encoder_states, strict=True):
-                    assert work.pipeline is not None
-                    work.pipeline.accept_encoded(out, encoder_state)
-            busy |= {id(w) for _, w, _ in blocks}
-            encoding = [(i, w) for i, w, _ in blocks]
-            did_work = True
-        steps = []
-        for session_id, work in sessions:
-            if work.failed is None and work.pipeline and (step := work.pipeline.decoder_input()) is not None:
-                steps.append((session_id, work, step))
-        for start in range(0, len(steps), self.max_batch):
-            step_batch = steps[start : start + self.max_batch]
-            began = time.perf_counter()
-            poses, states = model.decode_steps(
-                np.stack([s.previous_pose for _, _, s in step_batch]),
-                np.stack([s.style for _, _, s in step_batch]),
-                np.stack([s.memory for _, _, s in step_batch]),
-                [s.state for _, _, s in step_batch],
-            )
-            self.metrics.decoder_seconds.add(time.perf_counter() - began)
-            self.metrics.decoder_batch.add(len(step_batch))
-            for (session_id, work, _), pose, state in zip(step_batch, poses, states, strict=True):
-                try:
-                    assert work.pipeline is not None
-                    work.pipeline.accept_decoded(pose, state)
-                except Exception as error:
-                    self._fail(session_id, work, error)
-            did_work = True
-        busy |= {id(w) for _, w, _ in steps}
+        did_work = self._encode(sessions, busy)
+        did_work = self._decode(sessions, busy) or did_work
         with self._lock:
             live = set(self._work)
         delivering = [(i, w) for i, w in sessions if i in live and w.failed is None and w.pipeline]
@@ -283,15 +237,96 @@ class BatchRunner:
         for _, work in sessions:
             work.may_have_work = id(work) in busy
         for session_id, work in delivering:
-            try:
-                assert work.pipeline is not None
-                frames = work.pipeline.take_frames()
-            except Exception as error:
-                self._fail(session_id, work, error)
-                continue
+            assert work.pipeline is not None
+            frames = self._guarded(session_id, work, work.pipeline.take_frames)
             if frames:
                 self._deliver(session_id, work, frames)
         return did_work
+
+    def _guarded(self, session_id: str, work: SpeechWork, step: Callable[..., Any], *args: Any) -> Any:
+        """``step(*args)`` for one session; if it raises, that session fails (None)."""
+        try:
+            return step(*args)
+        except Exception as error:
+            self._fail(session_id, work, error)
+            return None
+
+    def _live(self, sessions: list[tuple[str, SpeechWork]]) -> list[tuple[str, SpeechWork]]:
+        return [(i, w) for i, w in sessions if w.failed is None and w.pipeline is not None]
+
+    def _encode(self, sessions: list[tuple[str, SpeechWork]], busy: set[int]) -> bool:
+        """Encoder: one block per session per call (each block needs the state the one
+        before left), rounds until no session has a block ready."""
+        encoding = self._live(sessions)
+        did_work = False
+        for _ in range(MAX_ENCODER_BLOCKS):
+            blocks = []
+            for session_id, work in encoding:
+                assert work.pipeline is not None
+                if (ready := self._guarded(session_id, work, work.pipeline.encoder_input)) is not None:
+                    blocks.append((session_id, work, ready))
+            if not blocks:
+                break
+            for start in range(0, len(blocks), self.max_batch):
+                self._encode_batch(blocks[start : start + self.max_batch])
+            busy |= {id(w) for _, w, _ in blocks}
+            encoding = self._live([(i, w) for i, w, _ in blocks])
+            did_work = True
+        return did_work
+
+    def _encode_batch(self, batch: list[tuple[str, SpeechWork, Any]]) -> None:
+        began = time.perf_counter()
+        try:
+            features = np.stack([b[0] for _, _, b in batch])
+            encoded, encoder_states = self.model.encode(features, np.stack([b[1] for _, _, b in batch]))
+        except Exception as error:
+            if len(batch) == 1:
+                self._fail(batch[0][0], batch[0][1], error)
+                return
+            log.exception("batched encoder call failed; stepping its %d sessions one at a time", len(batch))
+            for one in batch:
+                self._encode_batch([one])
+            return
+        self.metrics.encoder_seconds.add(time.perf_counter() - began)
+        self.metrics.encoder_batch.add(len(batch))
+        for (session_id, work, _), out, encoder_state in zip(batch, encoded, encoder_states, strict=True):
+            assert work.pipeline is not None
+            self._guarded(session_id, work, work.pipeline.accept_encoded, out, encoder_state)
+
+    def _decode(self, sessions: list[tuple[str, SpeechWork]], busy: set[int]) -> bool:
+        """Decoder: one step of every session that can step, ``max_batch`` per call."""
+        steps = []
+        for session_id, work in self._live(sessions):
+            assert work.pipeline is not None
+            if (step := self._guarded(session_id, work, work.pipeline.decoder_input)) is not None:
+                steps.append((session_id, work, step))
+        for start in range(0, len(steps), self.max_batch):
+            self._decode_batch(steps[start : start + self.max_batch])
+        busy |= {id(w) for _, w, _ in steps}
+        return bool(steps)
+
+    def _decode_batch(self, batch: list[tuple[str, SpeechWork, Any]]) -> None:
+        began = time.perf_counter()
+        try:
+            poses, states = self.model.decode_steps(
+                np.stack([s.previous_pose for _, _, s in batch]),
+                np.stack([s.style for _, _, s in batch]),
+                np.stack([s.memory for _, _, s in batch]),
+                [s.state for _, _, s in batch],
+            )
+        except Exception as error:
+            if len(batch) == 1:
+                self._fail(batch[0][0], batch[0][1], error)
+                return
+            log.exception("batched decoder step failed; stepping its %d sessions one at a time", len(batch))
+            for one in batch:
+                self._decode_batch([one])
+            return
+        self.metrics.decoder_seconds.add(time.perf_counter() - began)
+        self.metrics.decoder_batch.add(len(batch))
+        for (session_id, work, _), pose, state in zip(batch, poses, states, strict=True):
+            assert work.pipeline is not None
+            self._guarded(session_id, work, work.pipeline.accept_decoded, pose, state)
 
 
 class InferenceScheduler:

@@ -34,6 +34,7 @@ class Reservoir:
 class Metrics:
     sessions_active: int = 0
     connections_active: int = 0
+    connections_lost_total: int = 0  # closed by the peer (reset, vanished) before the session's end
     sessions_started_total: int = 0
     sessions_refused_total: int = 0
     frames_sent_total: int = 0
@@ -63,6 +64,7 @@ class Metrics:
         for name, kind, value in (
             ("sessions_active", "gauge", self.sessions_active),
             ("connections_active", "gauge", self.connections_active),
+            ("connections_lost_total", "counter", self.connections_lost_total),
             ("sessions_started_total", "counter", self.sessions_started_total),
             ("sessions_refused_total", "counter", self.sessions_refused_total),
             ("frames_sent_total", "counter", self.frames_sent_total),

@@ -34,6 +34,10 @@ from server.udp import UdpSender
 # chunk (measured: p99 45 ms late with 100 ms chunks, 0 with 20 ms). Capped so a client
 # that sends seconds of buffered audio first does not delay its whole session.
 MAX_CHUNK_ALLOWANCE_S = 0.5
+# Words may come ahead of their audio (a TTS engine knows a sentence's timings first),
+# but not unboundedly: a word starting later than this past the audio received so far is
+# refused (it would only wait in the timeline).
+MAX_WORDS_AHEAD_S = 60.0
 
 
 class SpeechSession:
@@ -118,6 +122,14 @@ class SpeechSession:
                 self._origin = loop_time - first_chunk_s + min(first_chunk_s, MAX_CHUNK_ALLOWANCE_S)
             self.scheduler.submit(self.work, "pcm", message.data, count)
         elif isinstance(message, Words):
+            heard_s = self._samples_in / self.start.sample_rate_hz
+            for index, word in enumerate(message.words):
+                if word.start_s > heard_s + MAX_WORDS_AHEAD_S:
+                    raise PeerError(
+                        "invalid_message",
+                        f"words.words[{index}] starts at {word.start_s:g} s, more than {MAX_WORDS_AHEAD_S:g} s"
+                        f" after the {heard_s:.3f} s of audio received",
+                    )
             self.scheduler.submit(self.work, "words", words_from_message(message.words))
         elif isinstance(message, Style):
             self.scheduler.submit(self.work, "style", (message.speaker, message.gain))
@@ -125,6 +137,7 @@ class SpeechSession:
             self._ended = True
             self._end_time = loop_time
             self.scheduler.submit(self.work, "finish")
+            self._frames_ready.set()  # with no audio there are no frames to wake produce()
 
     def _on_frames(self, frames: list[PipelineFrame]) -> None:
         if self.start.pacing == "realtime" and self._origin is not None and frames:

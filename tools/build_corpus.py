@@ -64,8 +64,9 @@ def _speaker_voice(spec: SpeakerSpec) -> Any:
 
 
 def _resample(audio: np.ndarray, rate: int) -> np.ndarray:
-    import librosa
+    from models.audio_features import import_librosa
 
+    librosa = import_librosa("core.audio")
     if rate == TARGET_SAMPLE_RATE_HZ:
         return audio
     return librosa.resample(audio, orig_sr=rate, target_sr=TARGET_SAMPLE_RATE_HZ, res_type="soxr_hq").astype(np.float32)

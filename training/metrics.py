@@ -92,8 +92,9 @@ def motion_beats(positions: Array, fps: float, min_speed_ratio: float = 0.1) -> 
 
 def audio_beats(log_mel: Array, frame_rate_hz: float) -> Array:
     """Beat times (s) from librosa's beat tracker on the onset strength of the log-mel."""
-    import librosa
+    from models.audio_features import import_librosa
 
+    librosa = import_librosa("onset", "beat")
     hop = 512
     sr = round(frame_rate_hz * hop)
     envelope = librosa.onset.onset_strength(S=log_mel.T, sr=sr, hop_length=hop)

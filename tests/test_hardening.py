@@ -1,0 +1,459 @@
+"""The outside probe's defects, each reproduced on real sockets (or the real runner) and
+shown fixed: sessions that cannot hurt each other, slots that are always released,
+coded errors for hostile numbers, stalled TCP readers cut loose, no secrets in logs."""
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import os
+import socket
+import struct
+import time
+from collections import defaultdict
+
+import msgpack
+import numpy as np
+import pytest
+import websockets
+
+from protocol.errors import PeerError
+from protocol.messages import parse_client_message
+from server.app import GestureServer
+from server.config import ServerConfig
+from tests.conftest import http_get, scaled
+from tests.corpus_helpers import speechlike
+from tools.client import run_session, speech_inputs
+
+SPEECH_START = {"type": "start", "version": 1, "source": "speech"}
+HUGE_INTEGER = int("9" * 400)
+
+
+async def no_inputs(connection, ready) -> None:
+    """A clip session with a duration needs no input."""
+
+
+def _pcm(seconds: float, seed: int, rate: int = 16000) -> bytes:
+    return (speechlike(seconds, rate, seed) * 32767).astype("<i2").tobytes()
+
+
+# ------------------------------------------------------------------ hostile numbers and keys
+
+HOSTILE_MESSAGES = [
+    {"type": "start", "version": 1, "duration_s": 1e308},
+    {"type": "start", "version": 1, "duration_s": HUGE_INTEGER},
+    {"type": "start", "version": 1, "source": "speech", "gain": HUGE_INTEGER},
+    {"type": "start", "version": 1, "source": "speech", "words_wait_s": HUGE_INTEGER},
+    {"type": "play", "clip": "bye", "at_s": 1e308},
+    {"type": "play", "clip": "bye", "blend_s": HUGE_INTEGER},
+    {"type": "words", "words": [{"word": "hello", "start_s": 0, "end_s": 1e308}]},
+    {"type": "words", "words": [{"word": "hello", "start_s": HUGE_INTEGER, "end_s": HUGE_INTEGER}]},
+    {"type": "style", "gain": HUGE_INTEGER},
+]
+
+
+@pytest.mark.parametrize("message", HOSTILE_MESSAGES, ids=[json.dumps(m)[:60] for m in HOSTILE_MESSAGES])
+def test_numbers_too_large_for_a_session_are_invalid_messages(message):
+    with pytest.raises(PeerError) as caught:
+        parse_client_message(message)
+    assert caught.value.code == "invalid_message" and "must be finite" in caught.value.message
+
+
+def test_msgpack_maps_with_binary_keys_are_invalid_messages():
+    decoded = msgpack.unpackb(msgpack.packb({"type": "start", "version": 1, b"k": 1, "x": 2}), raw=False)
+    with pytest.raises(PeerError) as caught:
+        parse_client_message(decoded)
+    assert caught.value.code == "invalid_message"
+    nested = {"type": "words", "words": [{"word": "hi", "start_s": 0, "end_s": 1, b"k": 1}]}
+    with pytest.raises(PeerError) as caught:
+        parse_client_message(msgpack.unpackb(msgpack.packb(nested), raw=False))
+    assert caught.value.code == "invalid_message"
+
+
+async def test_hostile_numbers_inside_a_clip_session_leave_it_intact(server, tcp_url):
+    """The probe killed sessions with internal_error here; now each is a non-fatal
+    invalid_message and the session plays on to its end."""
+    from tools.wire import ClientConnection
+
+    connection = await ClientConnection.open(tcp_url)
+    try:
+        await connection.send({"type": "start", "version": 1, "duration_s": 1.0})
+        assert (await connection.receive())["type"] == "ready"
+        for message in HOSTILE_MESSAGES[4:6]:
+            await connection.send(message)
+        await connection.send({"type": "play", "clip": "bye"})
+        errors, frames = [], 0
+        while (message := await asyncio.wait_for(connection.receive(), scaled(10)))["type"] != "end":
+            if message["type"] == "error":
+                errors.append(message)
+            frames += message["type"] == "frame"
+        assert [(e["code"], e["fatal"]) for e in errors] == [("invalid_message", False)] * 2
+        assert message["reason"] == "complete" and frames == 30
+    finally:
+        await connection.close()
+
+
+async def test_mixed_key_msgpack_start_gets_a_coded_error_not_a_closed_connection(server):
+    async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+        await ws.send(msgpack.packb({"type": "start", "version": 1, b"k": 1, "x": 2}))
+        error = msgpack.unpackb(await asyncio.wait_for(ws.recv(), scaled(5)))
+        assert (error["code"], error["fatal"]) == ("invalid_message", False)
+        await ws.send(msgpack.packb({"type": "start", "version": 1, "duration_s": 0.1}))
+        assert json.loads(await asyncio.wait_for(ws.recv(), scaled(5)))["type"] == "ready"  # encoding: json
+
+
+# ------------------------------------------------------------------ one session's failure stays its own
+
+
+async def _inference_ready(server: GestureServer) -> None:
+    """Wait for the inference child to have loaded (so timing checks measure serving)."""
+    for _ in range(600):
+        if server.scheduler is not None and server.scheduler.state == "ready":
+            return
+        await asyncio.sleep(0.05)
+    raise AssertionError("the inference child did not start")
+
+
+def test_a_session_that_raises_inside_a_batch_fails_alone(onnx_model, word_vectors):
+    """Four sessions in one runner: s1's decoder step raises on purpose after a few
+    keyframes, s2 hands in a wrong-shaped decoder input (so the *batched* call raises).
+    Exactly those two fail; s0 and s3 make every frame, equal to their solo generation."""
+    from server.inference import BatchRunner, CollectedMetrics, PipelineOptions, SpeechWork
+    from tools.generate import generate_frames
+
+    delivered = defaultdict(list)
+    failed: dict[str, BaseException] = {}
+    runner = BatchRunner(
+        onnx_model,
+        word_vectors,
+        8,
+        CollectedMetrics(),
+        deliver=lambda session_id, work, frames: delivered[session_id].extend(frames),
+        fail=lambda session_id, work, error: failed.setdefault(session_id, error),
+    )
+    pcm = {f"s{i}": _pcm(2.0, seed=i) for i in range(4)}
+    works = {}
+    for i, session_id in enumerate(pcm):
+        works[session_id] = work = SpeechWork(PipelineOptions(i % 2, i, 1.0, 16000, 0.0), on_frames=lambda frames: None)
+        runner.add(session_id, work)
+    steps = {"n": 0}
+    faulty_accept = works["s1"].pipeline.accept_decoded
+
+    def raise_on_the_fourth(pose, state):
+        steps["n"] += 1
+        if steps["n"] == 4:
+            raise RuntimeError("raised on purpose")
+        faulty_accept(pose, state)
+
+    works["s1"].pipeline.accept_decoded = raise_on_the_fourth
+    real_input = works["s2"].pipeline.decoder_input
+
+    def wrong_shape():
+        step = real_input()
+        return None if step is None else dataclasses.replace(step, memory=step.memory[:-1])
+
+    works["s2"].pipeline.decoder_input = wrong_shape
+    for session_id, work in works.items():
+        data = pcm[session_id]
+        for offset in range(0, len(data), 3200):
+            chunk = data[offset : offset + 3200]
+            work.inbox.append(("pcm", chunk, len(chunk) // 2))
+        work.inbox.append(("finish", None, 0))
+    for _ in range(10_000):
+        if not runner.run_pass():
+            break
+    assert set(failed) == {"s1", "s2"}
+    assert "raised on purpose" in str(failed["s1"])
+    assert runner.sessions == 2
+    for session_id in ("s0", "s3"):
+        i = int(session_id[1])
+        samples = np.frombuffer(pcm[session_id], "<i2").astype(np.float32) / 32768.0
+        expected = generate_frames(onnx_model, word_vectors, samples, 16000, speaker=i % 2, seed=i)
+        got = delivered[session_id]
+        assert len(got) == len(expected) == 60
+        for a, b in zip(got, expected, strict=True):
+            np.testing.assert_array_equal(a.rotations, b.rotations)
+            np.testing.assert_array_equal(a.translations, b.translations)
+
+
+async def test_the_probes_word_times_do_not_stall_other_speech_sessions(speech_server, caplog):
+    """The probe: start, 1 s of audio, a word ending at 1e308 s, then 32-byte chunks every
+    millisecond. Then a healthy real-time session got no frame for 5-6 s; now the bad
+    client gets invalid_message and the healthy one's frames arrive evenly."""
+    url = f"ws://127.0.0.1:{speech_server.ws_port}/"
+    healthy_pcm = _pcm(3.0, seed=5)
+
+    async def hostile() -> list[dict]:
+        errors = []
+        async with websockets.connect(url) as ws:
+            await ws.send(json.dumps({**SPEECH_START, "pacing": "asap"}))
+            assert json.loads(await ws.recv())["type"] == "ready"
+            await ws.send(b"\x00\x01" * 16000)
+            await ws.send(json.dumps({"type": "words", "words": [{"word": "hello", "start_s": 0, "end_s": 1e308}]}))
+            await ws.send(json.dumps({"type": "words", "words": [{"word": "hello", "start_s": 900.0, "end_s": 901.0}]}))
+            began = time.monotonic()
+            while time.monotonic() - began < 2.0:
+                await ws.send(b"\x01\x00" * 16)
+                await asyncio.sleep(0.001)
+            await ws.send(json.dumps({"type": "end"}))
+            async for text in ws:
+                message = json.loads(text)
+                if message["type"] == "error":
+                    errors.append(message)
+                if message["type"] == "end":
+                    break
+        return errors
+
+    caplog.set_level(logging.INFO)
+    await _inference_ready(speech_server)
+    healthy_task = asyncio.ensure_future(
+        run_session(url, {**SPEECH_START, "speaker": 1}, speech_inputs(healthy_pcm, 16000, [], 20, realtime=True))
+    )
+    errors = await asyncio.wait_for(hostile(), scaled(30))
+    healthy = await asyncio.wait_for(healthy_task, scaled(30))
+    assert [(e["code"], e["fatal"]) for e in errors] == [("invalid_message", False)] * 2
+    assert "more than 60 s after" in errors[1]["message"]
+    assert len(healthy.frames) == 90 and not healthy.errors and not healthy.dropped_notices
+    gaps = np.diff(healthy.arrivals_s)
+    assert gaps.max() < scaled(0.2), f"a healthy frame waited {gaps.max():.3f} s"
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+# ------------------------------------------------------------------ slots always come back
+
+
+async def test_speech_sessions_that_end_without_accepted_audio_release_their_slots(onnx_model):
+    """The probe locked a --max-sessions 4 server with four such clients."""
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, max_sessions=4), model=onnx_model)
+    await server.start()
+    url = f"ws://127.0.0.1:{server.ws_port}/"
+    try:
+
+        async def end_at_once(bad_chunks: int) -> dict:
+            async with websockets.connect(url) as ws:
+                await ws.send(json.dumps(SPEECH_START))
+                assert json.loads(await ws.recv())["type"] == "ready"
+                for _ in range(bad_chunks):
+                    await ws.send(b"\x00\x00\x00")  # not whole 16-bit samples: refused
+                await asyncio.sleep(0.2)
+                await ws.send(json.dumps({"type": "end"}))
+                while (message := json.loads(await asyncio.wait_for(ws.recv(), scaled(5))))["type"] != "end":
+                    assert message["code"] == "bad_audio"
+                return message
+
+        for round_ in range(3):  # more clients than slots, a few at a time
+            ends = await asyncio.gather(*(end_at_once(45 if i % 2 else 0) for i in range(4)))
+            assert [e["frames"] for e in ends] == [0] * 4, round_
+        for _ in range(50):
+            health = json.loads((await http_get(server.ws_port, "/healthz")).split("\r\n\r\n", 1)[1])
+            if health["sessions"] == 0:
+                break
+            await asyncio.sleep(0.05)
+        assert health["sessions"] == 0
+        result = await asyncio.wait_for(run_session(url, SPEECH_START, speech_inputs(_pcm(0.5, 1), 16000, [], 20, False)), 30)
+        assert len(result.frames) == 15 and result.end["reason"] == "client_end"
+    finally:
+        await server.stop()
+
+
+async def test_a_speech_session_that_goes_quiet_ends_with_idle_timeout(onnx_model):
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech_idle_timeout_s=0.5), model=onnx_model)
+    await server.start()
+    try:
+        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+            await ws.send(json.dumps(SPEECH_START))
+            assert json.loads(await ws.recv())["type"] == "ready"
+            began = time.monotonic()
+            for _ in range(5):  # audio keeps it open
+                await ws.send(b"\x00\x00" * 3200)
+                await asyncio.sleep(0.3)
+            while (message := json.loads(await asyncio.wait_for(ws.recv(), scaled(5))))["type"] != "error":
+                pass
+            assert (message["code"], message["fatal"]) == ("idle_timeout", True)
+            assert time.monotonic() - began > 1.2 + 0.5 - 0.05  # the last audio came at 1.2 s
+        assert server.metrics.sessions_active == 0
+    finally:
+        await server.stop()
+
+
+# ------------------------------------------------------------------ stalled readers, pending connections
+
+
+def _established_at(local_port: int) -> int:
+    """ESTABLISHED TCP sockets whose local port is ``local_port`` (the server's side)."""
+    count = 0
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        if not os.path.exists(table):
+            continue
+        with open(table) as lines:
+            next(lines)
+            for line in lines:
+                fields = line.split()
+                count += int(fields[1].rsplit(":", 1)[1], 16) == local_port and fields[3] == "01"
+    return count
+
+
+async def test_tcp_clients_that_never_read_are_cut_loose_after_the_write_timeout():
+    """The probe: after the write timeout, sockets stayed ESTABLISHED with megabytes
+    queued and their fds held until the clients closed. Now the server aborts them."""
+    server = GestureServer(ServerConfig(ws_port=None, tcp_port=0, write_timeout_s=0.5))
+    await server.start()
+    clients = []
+    try:
+        for _ in range(20):
+            sock = socket.socket()
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            sock.setblocking(False)
+            await asyncio.get_running_loop().sock_connect(sock, ("127.0.0.1", server.tcp_port))
+            start = json.dumps({"type": "start", "version": 1, "pacing": "asap", "duration_s": 600}).encode()
+            from protocol.framing import KIND_JSON, encode_frame
+
+            sock.send(encode_frame(KIND_JSON, start))
+            clients.append(sock)
+        deadline = time.monotonic() + scaled(10)
+        while time.monotonic() < deadline and (server.metrics.connections_active or server.connection_count):
+            await asyncio.sleep(0.1)
+        assert server.metrics.connections_active == 0 and server.connection_count == 0
+        assert _established_at(server.tcp_port) == 0  # the probe found 64 sockets left here
+        for sock in clients:  # each sees its connection end (EOF or reset), not a stuck socket
+            sock.setblocking(True)
+            sock.settimeout(scaled(5))
+            with contextlib.suppress(ConnectionResetError):
+                while sock.recv(1 << 20):
+                    pass
+    finally:
+        for sock in clients:
+            sock.close()
+        await server.stop()
+
+
+async def test_connections_waiting_to_start_are_capped_and_bounded_in_size():
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=0, max_pending_connections=5, max_start_message_bytes=4096))
+    await server.start()
+    idle = []
+    try:
+        for _ in range(5):
+            idle.append(await asyncio.open_connection("127.0.0.1", server.tcp_port))
+        await asyncio.sleep(0.2)
+        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+            error = json.loads(await asyncio.wait_for(ws.recv(), scaled(5)))
+            assert (error["code"], error["fatal"]) == ("server_full", True) and "waiting to start" in error["message"]
+        for _, writer in idle:
+            writer.close()
+        await asyncio.sleep(0.2)
+        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+            await ws.send(json.dumps({"type": "start", "version": 1, "subject": "x" * 5000}))  # over 4096 before start
+            with pytest.raises(websockets.ConnectionClosed) as closed:
+                await asyncio.wait_for(ws.recv(), scaled(5))
+            assert closed.value.rcvd.code == 1009  # message too big
+        from tools.wire import ClientConnection
+
+        connection = await ClientConnection.open(f"tcp://127.0.0.1:{server.tcp_port}")
+        await connection.send({"type": "start", "version": 1, "subject": "x" * 5000})
+        error = await asyncio.wait_for(connection.receive(), scaled(5))
+        assert error["code"] == "payload_too_large"
+        await connection.close()
+        # after start, the full limit: a 200 KB message is taken (and refused for its content)
+        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+            await ws.send(json.dumps({"type": "start", "version": 1, "duration_s": 5}))
+            assert json.loads(await ws.recv())["type"] == "ready"
+            await ws.send(json.dumps({"type": "play", "clip": "y" * 200_000}))
+            while (message := json.loads(await asyncio.wait_for(ws.recv(), scaled(5))))["type"] != "error":
+                pass
+            assert message["code"] == "invalid_message"
+    finally:
+        for _, writer in idle:
+            writer.close()
+        await server.stop()
+
+
+# ------------------------------------------------------------------ tokens
+
+
+async def test_the_token_is_in_no_log_line_and_wrong_tokens_back_off(caplog):
+    secret = "s3cr3t-token-value-0123456789"
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, token=secret, auth_backoff_s=0.1, auth_backoff_max_s=0.4))
+    await server.start()
+    caplog.set_level(logging.DEBUG)
+    url = f"ws://127.0.0.1:{server.ws_port}/"
+    try:
+        result = await run_session(url, {"type": "start", "version": 1, "token": secret, "duration_s": 0.2}, no_inputs)
+        assert result.end["reason"] == "complete"
+        waits = []
+        for _ in range(4):
+            async with websockets.connect(url) as ws:
+                began = time.monotonic()
+                await ws.send(json.dumps({"type": "start", "version": 1, "token": "wrong"}))
+                assert json.loads(await ws.recv())["code"] == "unauthorized"
+                waits.append(time.monotonic() - began)
+        assert waits[0] >= 0.1 and waits[1] >= 0.2 and waits[2] >= 0.4 and waits[3] < 0.4 + scaled(0.3), waits
+        began = time.monotonic()
+        result = await run_session(url, {"type": "start", "version": 1, "token": secret, "duration_s": 0.1}, no_inputs)
+        assert result.start_to_ready_s < 0.1 + scaled(0.2)  # a right token is never delayed
+        async with websockets.connect(url) as ws:  # ... and it reset the back-off
+            began = time.monotonic()
+            await ws.send(json.dumps({"type": "start", "version": 1, "token": "wrong"}))
+            assert json.loads(await ws.recv())["code"] == "unauthorized"
+            assert time.monotonic() - began < 0.1 + scaled(0.15)
+    finally:
+        await server.stop()
+    text = "\n".join(f"{r.getMessage()} {r.exc_text or ''}" for r in caplog.records)
+    assert "session" in text and "started" in text  # the start line is there ...
+    assert secret not in text  # ... without the token
+    assert secret not in server.metrics.render()
+
+
+# ------------------------------------------------------------------ abrupt disconnects
+
+
+@pytest.mark.parametrize("loop_name", ["asyncio", "uvloop"])
+def test_abrupt_disconnects_are_counted_not_tracebacks(loop_name, caplog):
+    """Clients that reset their connections (RST) at every stage of a session, on both
+    transports: no ERROR log line, nothing left behind, each loss counted."""
+    pytest.importorskip(loop_name)
+    from server import event_loop
+
+    caplog.set_level(logging.INFO)
+
+    async def churn() -> GestureServer:
+        server = GestureServer(ServerConfig(ws_port=0, tcp_port=0))
+        await server.start()
+        try:
+            for cycle in range(120):
+                stage = cycle % 4
+                if cycle % 2:
+                    reader, writer = await asyncio.open_connection("127.0.0.1", server.tcp_port)
+                    transport = writer.transport
+                    if stage >= 1:
+                        from protocol.framing import KIND_JSON, encode_frame
+
+                        start = {"type": "start", "version": 1, "pacing": "asap", "duration_s": 30}
+                        writer.write(encode_frame(KIND_JSON, json.dumps(start).encode()))
+                        await writer.drain()
+                    if stage >= 2:
+                        await reader.read(1000 * stage)
+                else:
+                    ws = await websockets.connect(f"ws://127.0.0.1:{server.ws_port}/")
+                    transport = ws.transport
+                    if stage >= 1:
+                        await ws.send(json.dumps({"type": "start", "version": 1, "pacing": "asap", "duration_s": 30}))
+                    if stage >= 2:
+                        await ws.recv()
+                linger_off = struct.pack("ii", 1, 0)  # close with linger 0: an RST, mid-stream
+                transport.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, linger_off)
+                transport.abort()
+                if stage == 3:
+                    await asyncio.sleep(0.005)
+            deadline = time.monotonic() + scaled(10)
+            while time.monotonic() < deadline and (server.connection_count or server.metrics.connections_active):
+                await asyncio.sleep(0.05)
+            return server
+        finally:
+            await server.stop()
+
+    server = event_loop.run(churn(), loop_name)
+    assert server.metrics.connections_active == 0 and server.metrics.sessions_active == 0
+    assert server.pending_connections == 0
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR or "Traceback" in (r.exc_text or "")]
+    assert not errors, errors[0].getMessage()

@@ -76,6 +76,12 @@ class FrameDecoder:
             del self._buffer[:length]
             self._pending = None
 
+    def raise_pending_error(self) -> None:
+        """Raise the error found after the whole frames ``receive_data`` returned: call
+        it once those are handled (the bytes that would raise it have all arrived)."""
+        if self._error is not None:
+            raise self._error
+
     def receive_eof(self) -> None:
         if self._error is not None:
             raise self._error

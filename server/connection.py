@@ -77,6 +77,9 @@ class TcpTransport:
 
     async def receive(self) -> ClientMessage | None:
         while not self._frames:
+            # A bad header behind whole frames of the same read: its error now, not
+            # after more bytes that a waiting client will never send.
+            self._decoder.raise_pending_error()
             data = await self._reader.read(TCP_READ_BYTES)
             if not data:
                 self._decoder.receive_eof()

@@ -457,3 +457,24 @@ def test_abrupt_disconnects_are_counted_not_tracebacks(loop_name, caplog):
     assert server.pending_connections == 0
     errors = [r for r in caplog.records if r.levelno >= logging.ERROR or "Traceback" in (r.exc_text or "")]
     assert not errors, errors[0].getMessage()
+
+
+async def test_a_bad_tcp_header_behind_whole_frames_is_answered_at_once(server):
+    """Found by tools/fuzz.py: a start and a broken header in one write got the start's
+    answer, then nothing (the broken header's error waited for more bytes)."""
+    from protocol.framing import HEADER, KIND_JSON, encode_frame
+
+    reader, writer = await asyncio.open_connection("127.0.0.1", server.tcp_port)
+    start = json.dumps({"type": "start", "version": 1, "duration_s": 5}).encode()
+    writer.write(encode_frame(KIND_JSON, start) + HEADER.pack(2**40, KIND_JSON))
+    from tools.wire import ClientConnection
+
+    connection = ClientConnection(f"tcp://127.0.0.1:{server.tcp_port}")
+    connection._reader, connection._writer = reader, writer
+    codes = []
+    while (message := await asyncio.wait_for(connection.receive(), scaled(5))) is not None:
+        if message["type"] == "error":
+            codes.append((message["code"], message["fatal"]))
+            break
+    assert codes == [("payload_too_large", True)]
+    writer.close()

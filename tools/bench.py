@@ -285,7 +285,9 @@ def offline_markdown(result: dict[str, Any]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", choices=["clip", "speech", "offline"], default="clip")
+    parser.add_argument("--scenario", choices=["clip", "speech", "offline", "fuzz", "soak"], default="clip")
+    parser.add_argument("--inputs", type=int, default=5000, help="fuzz: hostile inputs to send (seeded, both transports)")
+    parser.add_argument("--seed", type=int, default=0, help="fuzz: the generator's seed")
     parser.add_argument("--model", type=Path, default=None, help="speech/offline: model directory (default: bundled)")
     parser.add_argument("--models", default=None, help="speech: comma-separated model directories, one row each (1 session)")
     parser.add_argument("--chunk-ms", type=float, default=20.0, help="speech: client audio chunk")
@@ -318,6 +320,14 @@ def run(args: argparse.Namespace) -> int:
 
     counts = [int(c) for c in args.sessions.split(",") if c]
     args.output.parent.mkdir(parents=True, exist_ok=True)
+    if args.scenario == "fuzz":
+        from tools.fuzz import run_fuzz
+
+        return run_fuzz(args.inputs, args.seed, args.output)
+    if args.scenario == "soak":
+        from tools.soak import run_soak
+
+        return run_soak(counts[0] if counts else 50, args.seconds, args.output, args.event_loop)
     if args.scenario == "offline":
         result = bench_speech.offline(args.model)
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))

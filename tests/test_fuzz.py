@@ -1,0 +1,15 @@
+"""A short run of the fuzzer (tools/fuzz.py) against a real ``gesturestream serve``
+process: every hostile input gets a documented code or a documented close, nothing
+crashes, hangs or logs a traceback, and the healthy session beside it keeps its pace."""
+
+from tools.fuzz import fuzz
+
+
+async def test_two_thousand_hostile_inputs_escape_nothing(tmp_path):
+    report = await fuzz(2000, seed=7, log_path=tmp_path / "server.log", progress=False)
+    assert report.inputs >= 2000 and report.cases > 300
+    assert report.escapes == 0, report.examples
+    assert {"invalid_message", "malformed_message", "unknown_message_type", "bad_audio"} <= set(report.codes)
+    assert report.healthy_frames > 100 and report.healthy_dropped == 0
+    assert report.healthy_max_gap_s < 0.5
+    assert report.server_fds_after <= report.server_fds_before + 2

@@ -33,6 +33,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--udp-coordinates", default=defaults.udp_coordinates, choices=["authored", "unreal", "unity"])
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
+    parser.add_argument(
+        "--max-pending-connections",
+        type=int,
+        default=defaults.max_pending_connections,
+        help="connections that have not started a session yet (more are refused with server_full)",
+    )
+    parser.add_argument(
+        "--max-start-message-bytes",
+        type=int,
+        default=defaults.max_start_message_bytes,
+        help="largest message before a session starts",
+    )
+    parser.add_argument(
+        "--speech-idle-timeout-s",
+        type=float,
+        default=defaults.speech_idle_timeout_s,
+        help="a speech session with no input for this long ends (idle_timeout)",
+    )
     parser.add_argument("--max-message-bytes", type=int, default=defaults.max_message_bytes)
     parser.add_argument("--send-queue-frames", type=int, default=defaults.send_queue_frames)
     parser.add_argument("--clips", type=Path, default=None, help="directory of BVH clips (default: the bundled library)")
@@ -77,6 +95,9 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         udp_coordinates=args.udp_coordinates,
         max_sessions=args.max_sessions,
         max_message_bytes=args.max_message_bytes,
+        max_pending_connections=args.max_pending_connections,
+        max_start_message_bytes=args.max_start_message_bytes,
+        speech_idle_timeout_s=args.speech_idle_timeout_s,
         send_queue_frames=args.send_queue_frames,
         clip_dir=args.clips,
         rest_clip=args.rest_clip,

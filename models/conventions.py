@@ -47,6 +47,20 @@ class CoordinateConvention:
         converted[..., 3] = q[..., 3]
         return quat_canonical(converted)
 
+    def to_authored_locations(self, locations: FloatArray) -> FloatArray:
+        """The inverse of ``convert_locations`` (P is orthogonal: P^-1 = P^T)."""
+        return (np.asarray(locations, dtype=np.float64) / self.scale) @ self.basis
+
+    def to_authored_rotations(self, rotations_xyzw: FloatArray) -> FloatArray:
+        """The inverse of ``convert_rotations``: xyz = det(P) P^T xyz'."""
+        if self.name == "authored":
+            return np.asarray(rotations_xyzw, dtype=np.float64)
+        q = quat_normalize(rotations_xyzw)
+        authored = np.empty_like(q)
+        authored[..., :3] = q[..., :3] @ np.linalg.inv(self._axis_map)
+        authored[..., 3] = q[..., 3]
+        return quat_canonical(authored)
+
     @cached_property
     def _axis_map(self) -> FloatArray:
         """``det(P) * P.T``: row vectors of quaternion axes times it give ``det(P) P xyz``."""

@@ -52,6 +52,9 @@ class FeatureStoreConfig:
     seed: int = 0
     normalisation: str = "zscore"
     splits: tuple[str, ...] = ("trn", "val")
+    # Channel-augmented copies of each training take's audio (noise, level, band, room:
+    # models/audio_augment.py), with the take's motion and words; 0: none.
+    augment_copies: int = 0
 
     def __post_init__(self) -> None:
         if self.normalisation not in NORMALISATIONS:
@@ -211,10 +214,18 @@ def build_feature_store(corpus: Path, out: Path, config: FeatureStoreConfig | No
         )
         if (gestures := read_gestures(data.take, config.fps)) is not None:
             take_entries[-1]["gestures"] = gestures
-        for start in range(0, max(frame_count - window_frames, 0) + hop_frames, hop_frames):
-            length = min(window_frames, frame_count - start)
-            if length > 0:
-                windows.append([index, start, length])
+        copies = [(index, name)]
+        if not validation:
+            for copy in range(1, config.augment_copies + 1):
+                copies.append((len(take_entries), _save_augmented_copy(out, name, data.audio, copy, config, frame_count)))
+                take_entries.append({**take_entries[index], "name": copies[-1][1], "augmented_from": name})
+                audio_stats.add(np.load(out / "takes" / f"{copies[-1][1]}.audio.npy"))
+                motion_stats.add(motion)
+        for entry_index, _ in copies:
+            for start in range(0, max(frame_count - window_frames, 0) + hop_frames, hop_frames):
+                length = min(window_frames, frame_count - start)
+                if length > 0:
+                    windows.append([entry_index, start, length])
     if not any(t["split"] == "train" for t in take_entries):
         raise ValueError("every take fell into validation; add takes or lower validation_fraction")
     word_table = np.stack([vectors.vector(w) for w in vocabulary]) if vocabulary else np.zeros((0, vectors.dim))
@@ -237,6 +248,28 @@ def build_feature_store(corpus: Path, out: Path, config: FeatureStoreConfig | No
     }
     meta_path.write_text(json.dumps(meta))
     return out
+
+
+def _save_augmented_copy(
+    out: Path, name: str, samples: NDArray[np.floating], copy: int, config: FeatureStoreConfig, frames: int
+) -> str:
+    """Copy ``copy`` of take ``name``: augmented audio's features; motion and words are
+    the take's own (hard links: no second copy on disk)."""
+    import os
+
+    from models.audio_augment import augment_speech, augmentation_seed
+
+    copy_name = f"{name}.aug{copy}"
+    rate = config.audio.sample_rate_hz
+    augmented = augment_speech(samples, rate, augmentation_seed(config.seed, name, copy))
+    audio_per_motion = round(config.audio.frame_rate_hz / config.fps)
+    audio = _fit(extract_features(augmented, config.audio), frames * audio_per_motion)
+    np.save(out / "takes" / f"{copy_name}.audio.npy", audio)
+    for kind in ("motion", "words"):
+        target = out / "takes" / f"{copy_name}.{kind}.npy"
+        target.unlink(missing_ok=True)
+        os.link(out / "takes" / f"{name}.{kind}.npy", target)
+    return copy_name
 
 
 def _fit(array: NDArray[np.float32], length: int) -> NDArray[np.float32]:

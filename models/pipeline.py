@@ -35,7 +35,7 @@ from models.audio_features import AudioFeatureExtractor, StreamingResampler
 from models.keyframes import Keyframe, KeyframeInterpolator, interpolate_keyframes
 from models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
 from models.word_vectors import WordVectors
-from models.words import TimedWord, WordTimeline, frame_word_indices
+from models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
 
 STYLE_GLIDE_S = 0.5
 MAX_GAIN = 3.0
@@ -86,6 +86,7 @@ class SpeechPipeline:
         self._audio_rows: list[Float32Array] = []  # normalised 60 Hz frames not yet grouped
         self._audio_frames: list[Float32Array] = []  # per motion frame (2 x audio_dim), not yet settled
         self._first_unsettled = 0  # motion frame index of _audio_frames[0]
+        self.late_words = 0  # words that arrived after some of their frames had settled
         self._encoder_inputs: list[Float32Array] = []  # settled frames not yet encoded
         self._encoder_state = model.initial_encoder_state
         self._encoded_frames = 0  # causal encoder outputs made
@@ -144,8 +145,15 @@ class SpeechPipeline:
         self._next_extract_at = int(config.centre(np.array([last]))[0]) + config.reach
 
     def push_words(self, words: Iterable[TimedWord]) -> None:
-        """A batch of recognised words; a later batch revises the span it covers."""
-        self._words.insert(words)
+        """A batch of recognised words; a later batch revises the span it covers. A word
+        that would fill frames already settled counts for nothing there: counted in
+        ``late_words`` (the session tells its client)."""
+        batch = list(words)
+        for word in batch:
+            first, stop = frame_span(word.start_s, word.end_s, self.fps)
+            if first < self._first_unsettled and stop > first:
+                self.late_words += 1
+        self._words.insert(batch)
 
     def set_style(self, speaker: int | None = None, gain: float | None = None) -> None:
         """Change speaker and/or gain; both glide over STYLE_GLIDE_S from where they are."""
@@ -399,3 +407,33 @@ def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: 
     words_samples = int(np.ceil(max(0.0, words_wait_s) * config.sample_rate_hz))
     by_words = int(np.ceil(settled_needed * config.sample_rate_hz / model.fps)) + words_samples
     return max(centre + config.reach, by_words)
+
+
+OFFLINE_CHUNK_S = 1.0  # audio per push when generating offline (any size gives the same frames)
+
+
+def generate_offline(
+    model: OnnxGestureModel,
+    word_vectors: WordVectors,
+    samples: NDArray[np.floating],
+    sample_rate_hz: int,
+    words: Iterable[TimedWord] = (),
+    speaker: int | None = None,
+    seed: int = 0,
+    gain: float = 1.0,
+) -> list[PipelineFrame]:
+    """A whole clip through the streaming pipeline, as a session would stream it (the
+    same frames for the same inputs): what ``gesturestream generate`` and the
+    evaluation's real-speech check run."""
+    pipeline = SpeechPipeline(model, word_vectors, speaker=speaker, seed=seed, gain=gain, input_rate_hz=sample_rate_hz)
+    pipeline.push_words(words)
+    chunk = max(1, int(OFFLINE_CHUNK_S * sample_rate_hz))
+    frames: list[PipelineFrame] = []
+    for start in range(0, len(samples), chunk):
+        pipeline.push_audio(samples[start : start + chunk])
+        pipeline.run_until_blocked()
+        frames.extend(pipeline.take_frames())
+    pipeline.finish()
+    pipeline.run_until_blocked()
+    frames.extend(pipeline.take_frames())
+    return frames

@@ -44,7 +44,7 @@ MAX_SESSION_TIME_S = 7 * 24 * 3600.0
 @dataclass(frozen=True)
 class Start:
     version: int = PROTOCOL_VERSION
-    subject: str = "gesturestream"
+    subject: str | None = None  # None: the server names it (gesturestream-<n>, in ready)
     source: str = "clip"
     speaker: int | None = None
     sample_rate_hz: int = 16000
@@ -304,9 +304,11 @@ def _parse_start(obj: dict[str, Any]) -> Start:
         raise PeerError(
             "unsupported_version", f"protocol version {version} is not supported; this server speaks {PROTOCOL_VERSION}"
         )
-    subject = _string(obj, "subject", Start.subject, "start", MAX_SUBJECT_CHARS)
-    if not subject.isascii() or not subject.isprintable():
-        raise _invalid("start.subject must be printable ASCII (LiveLink reads names as ASCII)")
+    subject = None
+    if obj.get("subject") is not None:
+        subject = _string(obj, "subject", None, "start", MAX_SUBJECT_CHARS)
+        if not subject.isascii() or not subject.isprintable():
+            raise _invalid("start.subject must be printable ASCII (LiveLink reads names as ASCII)")
     speaker = _speaker(obj, "start")
     sample_rate_hz = _integer(obj, "sample_rate_hz", Start.sample_rate_hz, "start")
     if sample_rate_hz not in SAMPLE_RATES_HZ:

@@ -19,7 +19,7 @@ from websockets.http11 import Request, Response
 from models.clips import BUNDLED_CLIP_DIR, ClipLibrary
 from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from models.word_vectors import WordVectors
-from server.admission import AuthBackoff
+from server.admission import AuthBackoff, SubjectRegistry
 from server.config import ServerConfig
 from server.connection import TcpTransport, WebSocketTransport, serve_connection
 from server.inference import InferenceScheduler, Scheduler
@@ -66,6 +66,7 @@ class GestureServer:
         self._sessions_held = 0
         self.pending_connections = 0  # connections whose session has not started (capped)
         self.auth_backoff = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
+        self.subjects = SubjectRegistry()
         self.sessions: dict[str, Session | SpeechSession] = {}  # live sessions by id, for inspection
         self._connections: set[asyncio.Task[None]] = set()
         self._tcp_server: asyncio.Server | None = None

@@ -44,7 +44,11 @@ class ServerConfig:
     # Speech: the exported model directory; None: the bundled default model, if present.
     model_dir: Path | None = None
     speech: bool = True  # False: serve clip sessions only (no model loaded)
-    words_wait_s: float = 0.0  # default for start.words_wait_s: how late an ASR word may arrive
+    # Default for start.words_wait_s: how late (after its frames' audio) an ASR word may
+    # arrive and still count. A live recogniser finalises a word after its end: 0.5 s
+    # covers a word of up to 0.5 s sent at its end (or a 0.3 s word 0.2 s after it). It
+    # adds to the latency; audio-only sessions start with words_wait_s 0.
+    words_wait_s: float = 0.5
     max_audio_backlog_s: float = 120.0  # audio a session may queue ahead of inference
     max_batch_sessions: int = 128  # sessions per batched model call
     # Where the model work runs: "process" (a child process: its own core, no shared

@@ -8,6 +8,7 @@ vanishes, or on shutdown, and every task is cancelled and awaited in ``finally``
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import hmac
 import logging
 import uuid
@@ -142,19 +143,21 @@ async def serve_connection(transport: Transport, server: GestureServer) -> None:
     metrics.connections_active += 1
     slot_taken = False
     pending = True
+    start: Start | None = None
+    session_id = uuid.uuid4().hex[:16]
     server.pending_connections += 1
     try:
         if server.pending_connections > server.config.max_pending_connections:
             limit = server.config.max_pending_connections
             await _send_error(transport, server, PeerError("server_full", f"{limit} connections are already waiting to start"))
             return
-        start = await _handshake(transport, server)
+        start = await _handshake(transport, server, session_id)
         server.pending_connections -= 1
         pending = False
         if start is None:
             return
         slot_taken = True
-        await _run_session(transport, server, start)
+        await _run_session(transport, server, start, session_id)
     except (TimeoutError, ConnectionError, ConnectionClosed) as error:
         metrics.connections_lost_total += 1
         log.info("connection %s lost: %s", transport.peer, error or type(error).__name__)
@@ -163,6 +166,8 @@ async def serve_connection(transport: Transport, server: GestureServer) -> None:
             server.pending_connections -= 1
         if slot_taken:
             server.release_slot()
+            assert start is not None and start.subject is not None  # named at the handshake
+            server.subjects.release(start.subject, session_id)
         metrics.connections_active -= 1
         await transport.close()
 
@@ -179,8 +184,9 @@ async def _send_error(transport: Transport, server: GestureServer, error: PeerEr
     await _send(transport, server, error_message(error))
 
 
-async def _handshake(transport: Transport, server: GestureServer) -> Start | None:
-    """Read until an acceptable start; None if the connection is to close."""
+async def _handshake(transport: Transport, server: GestureServer, session_id: str) -> Start | None:
+    """Read until an acceptable start (its subject named); None if the connection is to
+    close. A start returned holds a slot and its subject."""
     config = server.config
     loop = asyncio.get_running_loop()
     deadline = loop.time() + config.start_timeout_s
@@ -210,13 +216,27 @@ async def _handshake(transport: Transport, server: GestureServer) -> Start | Non
                 raise PeerError("source_unavailable", "this server runs without a speech model; use source 'clip'")
             if not server.take_slot():
                 raise PeerError("server_full", f"the server holds its maximum of {config.max_sessions} sessions")
-            return message
+            try:
+                subject = server.subjects.claim(
+                    message.subject, session_id, _joint_names(message, server), server.udp is not None
+                )
+            except PeerError:
+                server.release_slot()
+                raise
+            return dataclasses.replace(message, subject=subject)
         except PeerError as error:
             if error.code in ("server_full", "unauthorized"):
                 server.metrics.sessions_refused_total += 1
             await _send_error(transport, server, error)
             if error.fatal:
                 return None
+
+
+def _joint_names(start: Start, server: GestureServer) -> tuple[str, ...]:
+    """The bones this session will stream (what a LiveLink subject caches)."""
+    if start.source == "speech" and server.scheduler is not None:
+        return tuple(server.scheduler.model.layout.skeleton.names)
+    return tuple(server.library.skeleton.names)
 
 
 def _authorized(start: Start, server: GestureServer) -> bool:
@@ -226,8 +246,7 @@ def _authorized(start: Start, server: GestureServer) -> bool:
     return start.token is not None and hmac.compare_digest(start.token.encode(), expected.encode())
 
 
-async def _run_session(transport: Transport, server: GestureServer, start: Start) -> None:
-    session_id = uuid.uuid4().hex[:16]
+async def _run_session(transport: Transport, server: GestureServer, start: Start, session_id: str) -> None:
     session: Session | SpeechSession
     model_info = None
     if start.source == "speech":
@@ -241,7 +260,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
     ready = Ready(
         session_id=session_id,
         fps=session.fps,
-        subject=start.subject,
+        subject=start.subject or "",
         source=start.source,
         format=start.format,
         encoding=start.encoding,

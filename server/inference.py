@@ -71,6 +71,7 @@ class SpeechWork:
     queued_samples: int = 0  # input samples handed in, not yet in the pipeline
     submitted_samples: int = 0  # input samples handed in since the start (process mode)
     failed: BaseException | None = None
+    late_words: int = 0  # the pipeline's count, as last delivered with frames
     pipeline: SpeechPipeline | None = None  # made by the runner that owns the session
     # Work appears only with new input or after work done: a pass visits a session
     # only then (100 idle visits per pass cost more than the work itself).
@@ -388,6 +389,8 @@ class InferenceScheduler:
                 log.exception("inference pass failed")
 
     def _deliver(self, session_id: str, work: SpeechWork, frames: list[PipelineFrame]) -> None:
+        assert work.pipeline is not None
+        work.late_words = work.pipeline.late_words  # an int, read on the loop thread
         if self._loop is not None:
             self._loop.call_soon_threadsafe(work.on_frames, frames)
 

@@ -11,7 +11,8 @@ same in both). The two sides talk over one duplex pipe, each message a pickled l
 
 - parent -> child: ``("open", id, PipelineOptions)``, ``("input", id, kind, payload,
   samples)``, ``("close", id)``, ``("stop",)``;
-- child -> parent: ``("ready",)``, ``("frames", id, frames, samples in the pipeline)``,
+- child -> parent: ``("ready",)``, ``("frames", id, frames, samples in the pipeline,
+  late words)``,
   ``("failed", id, text)``, ``("metrics", {name: [values]}, sessions held)``.
 
 Neither side blocks its work on the pipe: the parent's sends go through a sender
@@ -63,7 +64,7 @@ def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
 
     def deliver(session_id: str, work: SpeechWork, frames: list[PipelineFrame]) -> None:
         assert work.pipeline is not None
-        outgoing.append(("frames", session_id, frames, work.pipeline.input_samples))
+        outgoing.append(("frames", session_id, frames, work.pipeline.input_samples, work.pipeline.late_words))
 
     def fail(session_id: str, work: SpeechWork, error: BaseException) -> None:
         outgoing.append(("failed", session_id, repr(error)))
@@ -328,10 +329,11 @@ class ProcessInferenceScheduler:
         for message in batch:
             kind = message[0]
             if kind == "frames":
-                _, session_id, frames, drained = message
+                _, session_id, frames, drained, late_words = message
                 work = self._work.get(session_id)
                 if work is not None:
                     work.queued_samples = work.submitted_samples - drained
+                    work.late_words = late_words
                     work.on_frames(frames)
             elif kind == "failed":
                 _, session_id, text = message

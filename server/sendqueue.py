@@ -61,6 +61,14 @@ class SendQueue:
         self._control.append(message)
         self._readable.set()
 
+    def offer_control(self, message: ErrorMessage) -> bool:
+        """A notice that may be lost: queued if the control lane has room."""
+        if len(self._control) >= self.control_capacity or self._final is not None:
+            return False
+        self._control.append(message)
+        self._readable.set()
+        return True
+
     def put_final(self, message: EndMessage | ErrorMessage) -> None:
         """The last message; a fatal error also discards frames not yet sent."""
         if self._final is None:

@@ -93,6 +93,7 @@ class Session:
         frame = self.framer.frame(seq, seq / self.fps, translations, rotations)
         self.frames_made += 1
         if self.udp is not None and self.udp_framer is not None:
+            assert self.start.subject is not None  # named at the handshake
             self.udp.send(self.start.subject, self.udp_framer.livelink_records(translations, rotations))
         return frame
 

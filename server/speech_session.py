@@ -14,13 +14,14 @@ queued frames drop for a slow reader.
 from __future__ import annotations
 
 import asyncio
+import math
 from collections import deque
 
 import numpy as np
 
 from models.pipeline import PipelineFrame, samples_needed_for_frame
 from protocol.errors import PeerError
-from protocol.messages import Audio, ClientMessage, End, EndMessage, FrameMessage, Start, Style, Words
+from protocol.messages import Audio, ClientMessage, End, EndMessage, ErrorMessage, FrameMessage, Start, Style, Words
 from protocol.session import BYTES_PER_SAMPLE
 from server.config import ServerConfig
 from server.framer import Framer
@@ -38,6 +39,7 @@ MAX_CHUNK_ALLOWANCE_S = 0.5
 # but not unboundedly: a word starting later than this past the audio received so far is
 # refused (it would only wait in the timeline).
 MAX_WORDS_AHEAD_S = 60.0
+WORDS_LATE_NOTICE_EVERY_S = 1.0  # words_late notices are rate-limited; the metric counts every word
 
 
 class SpeechSession:
@@ -88,6 +90,9 @@ class SpeechSession:
         self._origin: float | None = None  # loop time the schedule counts from
         self._frames_ready = asyncio.Event()
         self._ended = False
+        self._late_words_seen = 0  # counted in the metric
+        self._late_words_told = 0  # told to the client
+        self._late_notice_at = -math.inf
 
     def model_description(self) -> dict[str, object]:
         model = self.scheduler.model
@@ -140,12 +145,29 @@ class SpeechSession:
             self._frames_ready.set()  # with no audio there are no frames to wake produce()
 
     def _on_frames(self, frames: list[PipelineFrame]) -> None:
+        self._note_late_words()
         if self.start.pacing == "realtime" and self._origin is not None and frames:
             now = asyncio.get_running_loop().time()
             for frame in frames:
                 self.metrics.speech_ready_lateness.add(now - self._due(frame.seq))
         self._frames.extend(frames)
         self._frames_ready.set()
+
+    def _note_late_words(self) -> None:
+        """Count late words at once; tell the client at most every WORDS_LATE_NOTICE_EVERY_S."""
+        if self.work.late_words > self._late_words_seen:
+            self.metrics.words_late_total += self.work.late_words - self._late_words_seen
+            self._late_words_seen = self.work.late_words
+        now = asyncio.get_running_loop().time()
+        if self._late_words_seen > self._late_words_told and now - self._late_notice_at >= WORDS_LATE_NOTICE_EVERY_S:
+            late = self._late_words_seen - self._late_words_told
+            text = (
+                f"{late} word(s) arrived after their frames were made and counted for nothing there"
+                f" ({self._late_words_seen} in this session); words_wait_s is {self.words_wait_s:g} s:"
+                " send words sooner or start with a larger words_wait_s"
+            )
+            if self.queue.offer_control(ErrorMessage(code="words_late", message=text, fatal=False)):
+                self._late_words_told, self._late_notice_at = self._late_words_seen, now
 
     def _due(self, seq: int) -> float:
         assert self._origin is not None  # frames exist only after audio
@@ -196,6 +218,7 @@ class SpeechSession:
                 await asyncio.sleep(wait)
             self.metrics.speech_pacing_lateness.add(max(0.0, -wait))
         if self.udp is not None and self.udp_framer is not None:  # paced as the stream
+            assert self.start.subject is not None  # named at the handshake
             self.udp.send(self.start.subject, self.udp_framer.livelink_records(frame.translations, frame.rotations))
         if self.start.pacing == "realtime":
             self.queue.offer_frame(message)

@@ -280,6 +280,15 @@ async def test_a_speech_session_that_goes_quiet_ends_with_idle_timeout(onnx_mode
 # ------------------------------------------------------------------ stalled readers, pending connections
 
 
+def _open_fds() -> dict[str, str]:
+    """This process's open file descriptors and what they point at."""
+    fds = {}
+    for fd in os.listdir("/proc/self/fd"):
+        with contextlib.suppress(FileNotFoundError):  # the listing's own descriptor, gone
+            fds[fd] = os.readlink(f"/proc/self/fd/{fd}")
+    return fds
+
+
 def _established_at(local_port: int) -> int:
     """ESTABLISHED TCP sockets whose local port is ``local_port`` (the server's side)."""
     count = 0
@@ -326,6 +335,37 @@ async def test_tcp_clients_that_never_read_are_cut_loose_after_the_write_timeout
         for sock in clients:
             sock.close()
         await server.stop()
+
+
+async def test_websocket_clients_that_never_read_are_cut_loose_too():
+    """The same on WebSocket: clients whose sockets stop reading (paused transports,
+    4 KiB receive buffers) leave no session, connection or server socket behind once
+    the write timeout and websockets' close timeout have passed."""
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, write_timeout_s=0.5))
+    await server.start()
+    fds_before = _open_fds()
+    clients = []
+    try:
+        for _ in range(10):
+            sock = socket.socket()
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            sock.connect(("127.0.0.1", server.ws_port))
+            ws = await websockets.connect(f"ws://127.0.0.1:{server.ws_port}/", sock=sock, close_timeout=1)
+            await ws.send(json.dumps({"type": "start", "version": 1, "pacing": "asap", "duration_s": 600}))
+            ws.transport.pause_reading()
+            clients.append(ws)
+        deadline = time.monotonic() + scaled(25)
+        while time.monotonic() < deadline and (server.metrics.connections_active or server.connection_count):
+            await asyncio.sleep(0.1)
+        assert server.metrics.connections_active == 0 and server.connection_count == 0
+        assert _established_at(server.ws_port) == 0
+        assert server.metrics.sessions_active == 0 and server.pending_connections == 0
+    finally:
+        for ws in clients:
+            ws.transport.abort()
+        await asyncio.sleep(0.1)
+        await server.stop()
+    assert len(_open_fds()) <= len(fds_before)
 
 
 async def test_connections_waiting_to_start_are_capped_and_bounded_in_size():
@@ -417,7 +457,7 @@ def test_abrupt_disconnects_are_counted_not_tracebacks(loop_name, caplog):
     caplog.set_level(logging.INFO)
 
     async def churn() -> GestureServer:
-        server = GestureServer(ServerConfig(ws_port=0, tcp_port=0))
+        server = GestureServer(ServerConfig(ws_port=0, tcp_port=0, speech=False))  # clips: the transports are the subject
         await server.start()
         try:
             for cycle in range(120):
@@ -452,8 +492,16 @@ def test_abrupt_disconnects_are_counted_not_tracebacks(loop_name, caplog):
         finally:
             await server.stop()
 
+    async def nothing() -> None:
+        await asyncio.sleep(0)
+
+    event_loop.run(nothing(), loop_name)  # a loop's one-time process state (uvloop: libuv's pipes) first
+    fds_before = _open_fds()
     server = event_loop.run(churn(), loop_name)
+    fds_after = _open_fds()
+    assert len(fds_after) <= len(fds_before), {k: v for k, v in fds_after.items() if fds_before.get(k) != v}
     assert server.metrics.connections_active == 0 and server.metrics.sessions_active == 0
+    assert server._sessions_held == 0  # every slot came back
     assert server.pending_connections == 0
     errors = [r for r in caplog.records if r.levelno >= logging.ERROR or "Traceback" in (r.exc_text or "")]
     assert not errors, errors[0].getMessage()

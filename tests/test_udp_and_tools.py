@@ -156,7 +156,7 @@ async def test_replay_command_against_a_server_and_to_udp(tmp_path, ws_url):
     recorded = recorded_session(read_recording(path)[1])
     assert len(collector.datagrams) == len(recorded.frames)
     subject, bones = parse_like_jsonlivelink(collector.datagrams[-1])
-    assert subject == "gesturestream" and bones == recorded.frames[-1]["joints"]
+    assert subject == recorded.ready["subject"] == "gesturestream-1" and bones == recorded.frames[-1]["joints"]
 
 
 async def test_play_bvh_to_udp_and_websocket_watchers(tmp_path):

@@ -218,6 +218,9 @@ async def _speech_client(
     async with websockets.connect(url, compression=None, max_queue=None) as ws:
         start = {"type": "start", "version": 1, "source": "speech", "speaker": seed % 8, "seed": seed, "sample_rate_hz": rate}
         start["pacing"] = pacing
+        # Rows stay comparable with the earlier ones (and measure the model's own latency):
+        # no words wait (words sent at their end are then late for a few frames: counted).
+        start["words_wait_s"] = 0.0
         if wire == "arrays-msgpack":
             start |= {"format": "arrays", "encoding": "msgpack"}
         await ws.send(json.dumps(start))

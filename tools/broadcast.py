@@ -18,8 +18,11 @@ from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.asyncio.server import serve as websocket_serve
 from websockets.exceptions import ConnectionClosed
 
+from models.conventions import CONVENTIONS
 from protocol.codec import encode_json
 from protocol.formats import livelink_datagram
+from server.framer import Framer
+from tools.frames import frame_arrays, skeleton_from_ready
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +52,18 @@ class Broadcaster:
         self.fps = float(ready["fps"])
         self.subject = str(ready["subject"])
         self._watchers: set[_Watcher] = set()
+        # UDP goes to Epic's JSONLiveLink plugin, which reads Unreal coordinates, xyzw
+        # quaternions and 3/4/3 arrays: whatever the frames' own format and conventions
+        # (a recording in authored coordinates, Euler angles, wxyz or arrays), each
+        # datagram is converted from them.
+        self._session_convention = CONVENTIONS[ready["conventions"]["coordinates"]]
+        self._udp_framer = Framer(skeleton_from_ready(ready), "livelink", "xyzw", "unreal")
+        conventions = ready["conventions"]
+        self._already_jsonlivelink = (ready["format"], conventions["coordinates"], conventions["rotation_order"]) == (
+            "livelink",
+            "unreal",
+            "xyzw",
+        )
         self._udp: asyncio.DatagramTransport | None = None
         self._ws_server: WebSocketServer | None = None
         self.frames_played = 0
@@ -84,9 +99,19 @@ class Broadcaster:
         message = {**frame, "seq": seq, "time_s": round(seq / self.fps, 6)}
         for watcher in self._watchers:
             watcher.offer(message)
-        if self._udp is not None and "joints" in frame:
-            self._udp.sendto(encode_json(livelink_datagram(self.subject, frame["joints"])).encode("ascii"))
+        if self._udp is not None:
+            self._udp.sendto(encode_json(livelink_datagram(self.subject, self.udp_records(frame))).encode("ascii"))
             self.datagrams_sent += 1
+
+    def udp_records(self, frame: dict[str, Any]) -> list[dict[str, Any]]:
+        """One frame as JSONLiveLink records in Unreal coordinates."""
+        if self._already_jsonlivelink:
+            return list(frame["joints"])  # as they are: no second rounding
+        locations, rotations = frame_arrays(frame, self.ready)
+        convention = self._session_convention
+        return self._udp_framer.livelink_records(
+            convention.to_authored_locations(locations), convention.to_authored_rotations(rotations)
+        )
 
     async def play(self, max_frames: int | None = None) -> None:
         """Emit frame n at start + n/fps until the sequence (or ``max_frames``) is done."""

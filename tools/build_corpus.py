@@ -55,6 +55,9 @@ SPEAKERS = (
 )
 
 
+BEAT_GAP_S = 2.5  # the bundled model's corpus: a beat at most every 2.5 s
+
+
 def _speaker_voice(spec: SpeakerSpec) -> Any:
     from tools.corpus.speech import EspeakSpeaker, PiperSpeaker
 
@@ -127,7 +130,7 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
             events.append(GestureEvent("beat", round(onset * FPS)))
             last_event_s = onset
         for moment in stressed:
-            if moment - last_event_s > 2.5:
+            if moment - last_event_s > job["beat_gap_s"]:
                 events.append(GestureEvent("beat", round(moment * FPS)))
                 last_event_s = moment
         speech_s += audio.size / TARGET_SAMPLE_RATE_HZ
@@ -201,11 +204,14 @@ def build_corpus(
     take_seconds: float = 75.0,
     workers: int = 2,
     gesture_timing: str = "start",
+    beat_gap_s: float = BEAT_GAP_S,
 ) -> dict[str, Any]:
     """``gesture_timing``: where a lexical gesture sits against its trigger word:
     ``start`` (it begins 0.05 s after the word's onset: what a model that sees only its
     look-ahead ahead can learn to follow; the corpus the bundled model was trained on)
-    or ``stroke`` (its stroke 0.05 s after the onset, the preparation before it)."""
+    or ``stroke`` (its stroke 0.05 s after the onset, the preparation before it).
+    ``beat_gap_s``: a beat gesture lands on a stressed syllable at least this long after
+    the gesture before it (smaller: speech moves more than pauses do)."""
     if gesture_timing not in GESTURE_TIMINGS:
         raise ValueError(f"gesture_timing must be one of {GESTURE_TIMINGS}")
     from tqdm import tqdm
@@ -235,6 +241,7 @@ def build_corpus(
                 "motion_dir": str(motion_dir),
                 "out": str(out),
                 "gesture_timing": gesture_timing,
+                "beat_gap_s": beat_gap_s,
             }
         )
     for split in ("trn", "val"):
@@ -306,6 +313,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="start",
         help="lexical gestures: beginning with the trigger word (default) or their stroke on it",
     )
+    parser.add_argument(
+        "--beat-gap-s",
+        type=float,
+        default=BEAT_GAP_S,
+        help="least time from one gesture to a beat on a stressed syllable (smaller: more beats while speaking)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -313,6 +326,8 @@ def run(args: argparse.Namespace) -> int:
         minutes, take_seconds = len(SPEAKERS) * 8 / 60, 8.0
     else:
         minutes, take_seconds = args.minutes, 75.0
-    report = build_corpus(args.output, args.motion, minutes, args.seed, take_seconds, args.workers, args.gesture_timing)
+    report = build_corpus(
+        args.output, args.motion, minutes, args.seed, take_seconds, args.workers, args.gesture_timing, args.beat_gap_s
+    )
     print(json.dumps(report, indent=2))
     return 0

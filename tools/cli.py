@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 from collections.abc import Sequence
 
 
 def build_parser() -> argparse.ArgumentParser:
     from server import cli as serve_cli
-    from tools import bench, build_corpus, client, features, generate, play_bvh, render, replay
+    from tools import asr_words, bench, build_corpus, client, features, generate, play_bvh, render, replay
     from training import cli as train_cli
     from training import evaluate
 
@@ -27,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("train", train_cli, "train the gesture model on a feature store (needs the train extra: torch)"),
         ("evaluate", evaluate, "chapter 5.6 metrics of an exported model and baselines on held-out takes"),
         ("generate", generate, "speech (WAV + word timings) to a BVH, offline, with the streaming pipeline"),
+        ("asr-words", asr_words, "word timings from a real recogniser (PocketSphinx), <stem>.tsv beside each audio file"),
     ):
         sub = commands.add_parser(name, help=text, description=text)
         module.add_arguments(sub)
@@ -34,9 +36,53 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Optional extras by the module they bring: a command that needs one says which to install.
+EXTRA_FOR_MODULE = {
+    "matplotlib": "render",
+    "imageio_ffmpeg": "render",
+    "torch": "train",
+    "onnx": "train",
+    "piper": "corpus",
+    "espeakng_loader": "corpus",
+    "chatterbot_corpus": "corpus",
+    "yaml": "corpus",
+    "sentence_transformers": "wordvectors",
+    "pocketsphinx": "asr",
+    "audiomentations": "train",
+}
+
+
+class CommandError(Exception):
+    """A user's mistake or a missing piece: one line for the user, no traceback."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return int(args.run(args))
+    try:
+        return int(args.run(args))
+    except CommandError as error:
+        print(f"gesturestream {args.command}: {error}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as error:
+        top = (error.name or "").split(".")[0]
+        if top not in EXTRA_FOR_MODULE:
+            raise
+        extra = EXTRA_FOR_MODULE[top]
+        print(
+            f"gesturestream {args.command}: needs {top!r}, from the {extra!r} extra: pip install 'gesturestream[{extra}]'"
+            f" (in a clone: .venv/bin/pip install -e '.[{extra}]')",
+            file=sys.stderr,
+        )
+        return 2
+    except OSError as error:
+        if error.errno != errno.EADDRINUSE:
+            raise
+        print(
+            f"gesturestream {args.command}: {error.strerror}: another program (another gesturestream serve?) holds the"
+            " port; stop it or pick others with --ws-port/--tcp-port (0: any free port)",
+            file=sys.stderr,
+        )
+        return 2
 
 
 if __name__ == "__main__":

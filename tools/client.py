@@ -218,7 +218,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speaker", type=int, default=None, help="speaker id (unknown or none: the neutral style)")
     parser.add_argument("--seed", type=int, default=0, help="speech: style sample")
     parser.add_argument("--gain", type=float, default=1.0, help="speech: motion amount 0..3")
-    parser.add_argument("--words-wait", type=float, default=None, help="speech: seconds a word may arrive late and count")
+    parser.add_argument(
+        "--words-wait",
+        type=float,
+        default=None,
+        help="speech: seconds a word may arrive late and count (default: the server's, 0.5 s; 0 without --words)",
+    )
     parser.add_argument(
         "--pcm-stdin", type=int, default=None, metavar="RATE",
         help="speech from stdin: raw mono s16le at RATE Hz (a microphone: arecord -f S16_LE -r 16000 -c 1 -t raw | ...)",
@@ -228,7 +233,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="session length in seconds")
     parser.add_argument("--asap", action="store_true", help="as fast as the server can (default: real time)")
     parser.add_argument("--chunk-ms", type=float, default=20.0, help="audio chunk length")
-    parser.add_argument("--subject", default="gesturestream")
+    parser.add_argument("--subject", default=None, help="LiveLink subject (default: the server names one, in ready)")
     parser.add_argument("--format", default="livelink", choices=["livelink", "livelink-euler", "arrays"])
     parser.add_argument("--encoding", default="json", choices=["json", "msgpack"])
     parser.add_argument("--coordinates", default="authored", choices=["authored", "unreal", "unity"])
@@ -243,7 +248,7 @@ def start_message(args: argparse.Namespace, source: str, sample_rate_hz: int = 1
     message: dict[str, Any] = {
         "type": "start",
         "version": 1,
-        "subject": args.subject,
+        **({"subject": args.subject} if args.subject else {}),
         "source": source,
         "speaker": args.speaker,
         "sample_rate_hz": sample_rate_hz,
@@ -256,7 +261,9 @@ def start_message(args: argparse.Namespace, source: str, sample_rate_hz: int = 1
         "duration_s": args.duration if source == "clip" else None,
     }
     if source == "speech":
-        message |= {"seed": args.seed, "gain": args.gain, "words_wait_s": args.words_wait}
+        # No words file: no words will come, so the words wait would be latency for nothing.
+        words_wait = args.words_wait if args.words_wait is not None else (None if args.words else 0.0)
+        message |= {"seed": args.seed, "gain": args.gain, "words_wait_s": words_wait}
     if args.token:
         message["token"] = args.token
     return message

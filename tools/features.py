@@ -16,10 +16,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--validation-fraction", type=float, default=0.1, help="used when the corpus has no val/ split")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    parser.add_argument(
+        "--augment",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N channel-augmented copies of each training take's audio (noise, level, band, room; needs the train extra)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    config = FeatureStoreConfig(normalisation=args.normalisation, validation_fraction=args.validation_fraction, seed=args.seed)
+    config = FeatureStoreConfig(
+        normalisation=args.normalisation,
+        validation_fraction=args.validation_fraction,
+        seed=args.seed,
+        augment_copies=args.augment,
+    )
     out = build_feature_store(args.corpus, args.output, config, force=args.force)
     print(f"features: store at {out}")
     return 0

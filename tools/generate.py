@@ -8,6 +8,7 @@ whole file, so for the same seed it gives the same frames as a streamed session.
 from __future__ import annotations
 
 import argparse
+import glob
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,11 +18,9 @@ import numpy as np
 from models.bvh import BvhMotion, write_bvh
 from models.genea import read_words
 from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-from models.pipeline import PipelineFrame, SpeechPipeline
+from models.pipeline import OFFLINE_CHUNK_S, PipelineFrame, generate_offline
 from models.word_vectors import WordVectors
 from models.words import TimedWord
-
-CHUNK_S = 1.0
 
 
 def generate_frames(
@@ -34,18 +33,7 @@ def generate_frames(
     seed: int = 0,
     gain: float = 1.0,
 ) -> list[PipelineFrame]:
-    pipeline = SpeechPipeline(model, word_vectors, speaker=speaker, seed=seed, gain=gain, input_rate_hz=sample_rate_hz)
-    pipeline.push_words(words)
-    chunk = max(1, int(CHUNK_S * sample_rate_hz))
-    frames: list[PipelineFrame] = []
-    for start in range(0, len(samples), chunk):
-        pipeline.push_audio(samples[start : start + chunk])
-        pipeline.run_until_blocked()
-        frames.extend(pipeline.take_frames())
-    pipeline.finish()
-    pipeline.run_until_blocked()
-    frames.extend(pipeline.take_frames())
-    return frames
+    return generate_offline(model, word_vectors, samples, sample_rate_hz, words, speaker, seed, gain)
 
 
 @dataclass(frozen=True)
@@ -83,7 +71,7 @@ def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list
         work = SpeechWork(options, on_frames=lambda _: None)
         runner.add(str(index), work)
         work.inbox.append(("words", tuple(job.words), 0))
-        chunk = max(1, int(CHUNK_S * job.sample_rate_hz))
+        chunk = max(1, int(OFFLINE_CHUNK_S * job.sample_rate_hz))
         for start in range(0, len(job.samples), chunk):
             piece = job.samples[start : start + chunk]
             work.inbox.append(("audio", piece, piece.size))
@@ -171,7 +159,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strip", type=Path, default=None, help="also render a PNG strip of frames (one WAV)")
 
 
+def _expand(paths: list[Path]) -> list[Path]:
+    """Paths as given, with shell patterns (a quoted ``takes/*.wav``, or a shell that
+    does not expand them) expanded here; a pattern or file that finds nothing is an error."""
+    from tools.cli import CommandError
+
+    found: list[Path] = []
+    for path in paths:
+        text = str(path)
+        if any(char in text for char in "*?["):
+            matches = sorted(Path(p) for p in glob.glob(text))
+            if not matches:
+                raise CommandError(f"no file matches {text!r}")
+            found += matches
+        elif not path.is_file():
+            raise CommandError(f"no such WAV file: {text}")
+        else:
+            found.append(path)
+    return found
+
+
 def run(args: argparse.Namespace) -> int:
+    args.audio = _expand(args.audio)
     if len(args.audio) > 1:
         if args.words or args.video or args.strip:
             raise SystemExit("with several WAVs, words come from each <stem>.tsv; --words/--video/--strip take one WAV")

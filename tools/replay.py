@@ -76,6 +76,20 @@ def replay_inputs(recorded: RecordedSession, asap: bool) -> Inputs:
     return send
 
 
+def rotation_difference_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle of the rotation between quaternions ``a`` and ``b`` (..., 4), degrees.
+
+    From the chord between the unit quaternions (q and -q are one rotation): angle =
+    4 arcsin(|a - b| / 2). Not 2 arccos(a . b): the wire's 6-decimal quaternions are
+    not exactly unit, and arccos of a dot product a hair under 1 reads 0.2 degrees for
+    identical frames."""
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    b = np.where(np.sum(a * b, axis=-1, keepdims=True) < 0, -b, b)
+    chord = np.linalg.norm(a - b, axis=-1)
+    return np.degrees(4 * np.arcsin(np.clip(chord / 2, 0, 1)))
+
+
 def compare_frames(recorded: list[dict[str, Any]], recorded_ready: dict[str, Any], replayed: SessionResult) -> Comparison:
     identical = sum(1 for a, b in zip(recorded, replayed.frames, strict=False) if a == b)
     max_location = max_rotation = 0.0
@@ -83,9 +97,7 @@ def compare_frames(recorded: list[dict[str, Any]], recorded_ready: dict[str, Any
         location_a, rotation_a = frame_arrays(a, recorded_ready)
         location_b, rotation_b = frame_arrays(b, replayed.ready)
         max_location = max(max_location, float(np.abs(location_a - location_b).max()))
-        # q and -q are one rotation.
-        dot = np.abs(np.sum(rotation_a * rotation_b, axis=-1))
-        max_rotation = max(max_rotation, float(np.degrees(2 * np.arccos(np.clip(dot, -1, 1))).max()))
+        max_rotation = max(max_rotation, float(rotation_difference_deg(rotation_a, rotation_b).max()))
     return Comparison(len(recorded), len(replayed.frames), identical, max_location, max_rotation)
 
 

@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 SAMPLE_EVERY_S = 15.0
 FPS = 30.0
 
@@ -78,10 +80,13 @@ async def soak(sessions: int, seconds: float, event_loop: str = "auto") -> dict[
     finally:
         process.terminate()
         await process.wait()
+    # Drift: the last frame's offset (arrival - n / fps) against the session's median
+    # offset; a frame late at the start (sessions starting together) moves neither.
     drift_ms = []
     for _, _, arrivals in results:
         if len(arrivals) > 1:
-            drift_ms.append(1000 * ((arrivals[-1] - arrivals[0]) - (len(arrivals) - 1) / FPS))
+            offsets = np.asarray(arrivals) - np.arange(len(arrivals)) / FPS
+            drift_ms.append(1000 * float(offsets[-1] - np.median(offsets)))
     expected = int(len(pcm) // 2 * FPS // 16000)
     return {
         "sessions": sessions,

@@ -72,6 +72,9 @@ class TrainConfig:
     # gesture kind under way, so the word path must carry it.
     gesture_weight: float = 2.0
     gesture_kind_weight: float = 0.2
+    # Chance that a training crop has its words removed (zero word vectors), so motion
+    # must come from the audio when a client sends no words (0: never, as before).
+    word_dropout: float = 0.0
     adversarial_from: float = 0.2  # fraction of generator steps before the GAN terms start
     sampling_probability: float = 0.5  # scheduled sampling: chance a token sees the model's own pose
     input_noise: float = 0.1  # Gaussian noise (normalised units) on the poses fed back in pass 2

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 from models.feature_store import FeatureStore
 
 SHIFT_S = 10.0
+IGNORED_KIND = -100  # torch's cross-entropy ignore_index: no gesture label for the crop
 GESTURE_WINDOW_S = 1.5  # frames after a lexical gesture's cue that belong to it (the trigger check's window)
 
 
@@ -95,7 +96,12 @@ class TrainingData:
         words = self.word_table[take.word_ids[start:stop]]
         return np.concatenate([take.audio[start:stop], words], axis=1)
 
-    def sample(self, rng: np.random.Generator, batch: int, frames: int) -> dict[str, NDArray[np.generic]]:
+    def sample(
+        self, rng: np.random.Generator, batch: int, frames: int, word_dropout: float = 0.0
+    ) -> dict[str, NDArray[np.generic]]:
+        """``word_dropout``: the chance that a crop comes with no words at all (the word
+        vectors zero, as when no ASR words arrive), so the audio path has to carry the
+        motion; such a crop's lexical-gesture labels are ``IGNORED_KIND``."""
         frames = min(frames, self.shortest_take_frames)
         shift = round(SHIFT_S * self.fps)
         lengths = np.array([t.motion.shape[0] for t in self.takes], dtype=np.float64)
@@ -115,6 +121,12 @@ class TrainingData:
                 other_take = self.takes[int(rng.integers(len(self.takes)))]
                 other_start = int(rng.integers(0, other_take.motion.shape[0] - frames + 1))
             shifted.append(other_take.motion[other_start : other_start + frames])
+        if word_dropout > 0:  # drawn after the crops: the same crops as without dropout
+            audio_width = self.takes[0].audio.shape[1]
+            for crop in np.flatnonzero(rng.random(batch) < word_dropout):
+                features[crop] = features[crop].copy()
+                features[crop][:, audio_width:] = 0.0
+                kinds[crop] = np.full_like(kinds[crop], IGNORED_KIND)
         return {
             "features": np.stack(features),
             "motion": np.stack(motion),

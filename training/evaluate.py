@@ -433,7 +433,23 @@ def plot(report: dict[str, Any], out: Path) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("store", type=Path, help="feature store with held-out (validation) takes")
+    parser.add_argument(
+        "store",
+        type=Path,
+        nargs="?",
+        default=None,
+        help="feature store with held-out takes (optional with --real-speech)",
+    )
+    parser.add_argument(
+        "--real-speech",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also: does the motion follow the voice, on these audio files (word timings from <stem>.tsv beside them)",
+    )
+    parser.add_argument(
+        "--join", action="store_true", help="--real-speech: join the files with their own noise floor (pauses to compare)"
+    )
     parser.add_argument("--model", type=Path, required=True, help="exported model directory")
     parser.add_argument(
         "--checkpoint", type=Path, default=None, help="training checkpoint, for the discriminator metrics (torch)"
@@ -444,12 +460,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    evaluation = Evaluation(
-        FeatureStore(args.store), OnnxGestureModel.load(args.model), args.checkpoint, args.seeds, checks=not args.no_checks
-    )
-    report = evaluation.run()
+    if args.store is None and args.real_speech is None:
+        raise SystemExit("evaluate: give a feature store, --real-speech DIR, or both")
+    model = OnnxGestureModel.load(args.model)
+    report: dict[str, Any] = {}
     args.out.mkdir(parents=True, exist_ok=True)
-    report["table_markdown"] = print_table(report)
+    if args.store is not None:
+        report = Evaluation(FeatureStore(args.store), model, args.checkpoint, args.seeds, checks=not args.no_checks).run()
+        report["table_markdown"] = print_table(report)
+        plot(report, args.out)
+    if args.real_speech is not None:
+        from models.word_vectors import WordVectors
+        from training.voice_coupling import real_speech_check, real_speech_table
+
+        report["real_speech"] = real_speech_check(model, WordVectors.load(), args.real_speech, join=args.join)
+        report["real_speech_table_markdown"] = real_speech_table(report["real_speech"])
+        print(report["real_speech_table_markdown"])
     (args.out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    plot(report, args.out)
     return 0

@@ -34,7 +34,7 @@ from torch import Tensor, nn
 
 from models.feature_store import FeatureStore
 from training.config import ModelConfig, TrainConfig
-from training.data import TrainingData
+from training.data import IGNORED_KIND, TrainingData
 from training.model import (
     GestureModel,
     QualityDiscriminator,
@@ -228,7 +228,7 @@ class Trainer:
 
     def generator_step(self, generator_step: int, generator_steps: int) -> dict[str, float]:
         c, mc = self.config, self.model_config
-        batch = _tensor(self.train_data.sample(self.rng, c.batch, c.frames), self.device)
+        batch = _tensor(self.train_data.sample(self.rng, c.batch, c.frames, c.word_dropout), self.device)
         count = keyframe_count(batch["motion"].shape[1], mc)
         target = _keyframes(batch["motion"], mc, count)
         noise = torch.randn(target.shape[0], mc.style_dim, device=self.device)
@@ -246,7 +246,13 @@ class Trainer:
         weight = 1.0 + c.gesture_weight * (kinds > 0).float()
         reconstruction = _weighted_mse(predicted, target, weight)
         velocity = _weighted_mse(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1], weight[:, 1:])
-        gesture_kind = F.cross_entropy(self.gesture_head(hidden).flatten(0, 1), kinds.flatten())
+        # Crops without words carry no gesture labels (IGNORED_KIND); a sum over the
+        # labelled ones, not F.cross_entropy's mean, which is NaN when none is labelled.
+        labelled = (kinds.flatten() != IGNORED_KIND).sum().clamp(min=1)
+        gesture_kind = (
+            F.cross_entropy(self.gesture_head(hidden).flatten(0, 1), kinds.flatten(), ignore_index=IGNORED_KIND, reduction="sum")
+            / labelled
+        )
         acceleration = F.mse_loss(_second_difference(predicted), _second_difference(target))
         kl = kl_to_standard_normal(mean, log_var)
         fake, real = predicted, target

@@ -15,11 +15,33 @@ from tools.client import clip_inputs, run_session, timing_stats
 START = {"type": "start", "version": 1}
 
 
-async def test_two_minute_realtime_session_is_exact_and_on_time(ws_url):
+async def _serve(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
+    """``gesturestream serve`` in a process of its own, as deployed; (process, WebSocket port)."""
+    process = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0", *extra,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    line = (await asyncio.wait_for(process.stdout.readline(), scaled(20))).decode()
+    assert "websocket on" in line, line
+    return process, int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
+
+
+async def test_two_minute_realtime_session_is_exact_and_on_time():
+    """The server in its own process (clips only), the client here: the pacing measured
+    is the server's, not this test process's pauses (it holds torch and the suite's
+    fixtures; a half-second pause of an in-process server dropped 2 frames of 3600 once)."""
     duration_s, fps = 120.0, 30.0
-    result = await run_session(
-        ws_url, {**START, "duration_s": duration_s}, clip_inputs(["wave_both_hands", "bye", "call"], loop_last=True)
-    )
+    process, port = await _serve("--no-speech")
+    try:
+        result = await run_session(
+            f"ws://127.0.0.1:{port}/",
+            {**START, "duration_s": duration_s},
+            clip_inputs(["wave_both_hands", "bye", "call"], loop_last=True),
+        )
+    finally:
+        process.terminate()
+        await process.wait()
     expected_frames = int(duration_s * fps)
     assert len(result.frames) == expected_frames
     assert result.end == {"type": "end", "frames": expected_frames, "dropped": 0, "reason": "complete"}
@@ -35,15 +57,8 @@ async def test_two_minute_realtime_session_is_exact_and_on_time(ws_url):
 
 
 async def test_sigterm_ends_sessions_with_end_and_exits_cleanly():
-    process = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
+    process, port = await _serve()
     try:
-        line = (await asyncio.wait_for(process.stdout.readline(), scaled(20))).decode()
-        assert "websocket on" in line, line
-        port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
         async with websockets.connect(f"ws://127.0.0.1:{port}/") as ws:
             await ws.send(json.dumps({**START, "subject": "Term"}))
             assert json.loads(await ws.recv())["type"] == "ready"

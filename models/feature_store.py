@@ -217,9 +217,10 @@ def build_feature_store(corpus: Path, out: Path, config: FeatureStoreConfig | No
         copies = [(index, name)]
         if not validation:
             for copy in range(1, config.augment_copies + 1):
-                copies.append((len(take_entries), _save_augmented_copy(out, name, data.audio, copy, config, frame_count)))
-                take_entries.append({**take_entries[index], "name": copies[-1][1], "augmented_from": name})
-                audio_stats.add(np.load(out / "takes" / f"{copies[-1][1]}.audio.npy"))
+                copy_name, copy_audio = _save_augmented_copy(out, name, data.audio, copy, config, frame_count)
+                copies.append((len(take_entries), copy_name))
+                take_entries.append({**take_entries[index], "name": copy_name, "augmented_from": name})
+                audio_stats.add(copy_audio)
                 motion_stats.add(motion)
         for entry_index, _ in copies:
             for start in range(0, max(frame_count - window_frames, 0) + hop_frames, hop_frames):
@@ -252,9 +253,10 @@ def build_feature_store(corpus: Path, out: Path, config: FeatureStoreConfig | No
 
 def _save_augmented_copy(
     out: Path, name: str, samples: NDArray[np.floating], copy: int, config: FeatureStoreConfig, frames: int
-) -> str:
-    """Copy ``copy`` of take ``name``: augmented audio's features; motion and words are
-    the take's own (hard links: no second copy on disk)."""
+) -> tuple[str, NDArray[np.float32]]:
+    """Copy ``copy`` of take ``name``: augmented audio's features (saved, and returned
+    with the copy's name); motion and words are the take's own (hard links: no second
+    copy on disk)."""
     import os
 
     from models.audio_augment import augment_speech, augmentation_seed
@@ -269,7 +271,7 @@ def _save_augmented_copy(
         target = out / "takes" / f"{copy_name}.{kind}.npy"
         target.unlink(missing_ok=True)
         os.link(out / "takes" / f"{name}.{kind}.npy", target)
-    return copy_name
+    return copy_name, audio
 
 
 def _fit(array: NDArray[np.float32], length: int) -> NDArray[np.float32]:

@@ -276,23 +276,40 @@ class BatchRunner:
         return did_work
 
     def _encode_batch(self, batch: list[tuple[str, SpeechWork, Any]]) -> None:
+        def call(rows: list[tuple[str, SpeechWork, Any]]) -> tuple[Any, ...]:
+            return self.model.encode(np.stack([b[0] for _, _, b in rows]), np.stack([b[1] for _, _, b in rows]))
+
+        metrics = self.metrics
+        self._run_batch(batch, call, "accept_encoded", metrics.encoder_seconds, metrics.encoder_batch, "encoder call")
+
+    def _run_batch(
+        self,
+        batch: list[tuple[str, SpeechWork, Any]],
+        call: Callable[[list[tuple[str, SpeechWork, Any]]], tuple[Any, ...]],
+        accept: str,
+        seconds: Any,
+        sizes: Any,
+        what: str,
+    ) -> None:
+        """One batched model call; its outputs row by row to each pipeline's ``accept``
+        method. A call that raises is retried one session at a time, so that only the
+        session at fault fails."""
         began = time.perf_counter()
         try:
-            features = np.stack([b[0] for _, _, b in batch])
-            encoded, encoder_states = self.model.encode(features, np.stack([b[1] for _, _, b in batch]))
+            outputs = call(batch)
         except Exception as error:
             if len(batch) == 1:
                 self._fail(batch[0][0], batch[0][1], error)
                 return
-            log.exception("batched encoder call failed; stepping its %d sessions one at a time", len(batch))
+            log.exception("batched %s failed; stepping its %d sessions one at a time", what, len(batch))
             for one in batch:
-                self._encode_batch([one])
+                self._run_batch([one], call, accept, seconds, sizes, what)
             return
-        self.metrics.encoder_seconds.add(time.perf_counter() - began)
-        self.metrics.encoder_batch.add(len(batch))
-        for (session_id, work, _), out, encoder_state in zip(batch, encoded, encoder_states, strict=True):
+        seconds.add(time.perf_counter() - began)
+        sizes.add(len(batch))
+        for (session_id, work, _), *row in zip(batch, *outputs, strict=True):
             assert work.pipeline is not None
-            self._guarded(session_id, work, work.pipeline.accept_encoded, out, encoder_state)
+            self._guarded(session_id, work, getattr(work.pipeline, accept), *row)
 
     def _decode(self, sessions: list[tuple[str, SpeechWork]], busy: set[int]) -> bool:
         """Decoder: one step of every session that can step, ``max_batch`` per call."""
@@ -307,27 +324,16 @@ class BatchRunner:
         return bool(steps)
 
     def _decode_batch(self, batch: list[tuple[str, SpeechWork, Any]]) -> None:
-        began = time.perf_counter()
-        try:
-            poses, states = self.model.decode_steps(
-                np.stack([s.previous_pose for _, _, s in batch]),
-                np.stack([s.style for _, _, s in batch]),
-                np.stack([s.memory for _, _, s in batch]),
-                [s.state for _, _, s in batch],
+        def call(rows: list[tuple[str, SpeechWork, Any]]) -> tuple[Any, ...]:
+            return self.model.decode_steps(
+                np.stack([s.previous_pose for _, _, s in rows]),
+                np.stack([s.style for _, _, s in rows]),
+                np.stack([s.memory for _, _, s in rows]),
+                [s.state for _, _, s in rows],
             )
-        except Exception as error:
-            if len(batch) == 1:
-                self._fail(batch[0][0], batch[0][1], error)
-                return
-            log.exception("batched decoder step failed; stepping its %d sessions one at a time", len(batch))
-            for one in batch:
-                self._decode_batch([one])
-            return
-        self.metrics.decoder_seconds.add(time.perf_counter() - began)
-        self.metrics.decoder_batch.add(len(batch))
-        for (session_id, work, _), pose, state in zip(batch, poses, states, strict=True):
-            assert work.pipeline is not None
-            self._guarded(session_id, work, work.pipeline.accept_decoded, pose, state)
+
+        metrics = self.metrics
+        self._run_batch(batch, call, "accept_decoded", metrics.decoder_seconds, metrics.decoder_batch, "decoder step")
 
 
 class InferenceScheduler:

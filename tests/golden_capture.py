@@ -1,0 +1,178 @@
+"""Golden recordings: the exact bytes a fixed clip session and a fixed speech session
+put on the wire, in every frame format, encoding and coordinate convention, plus the
+JSONLiveLink datagrams of the UDP output. Captured from a real server (WebSocket, port
+0) with the bundled clips and the bundled default model; stored as the first 16 hex digits of a SHA-256 per
+message (and per datagram) in tests/golden/, so a refactor can show it changed nothing.
+
+Regenerate (only when the output is meant to change, e.g. a new default model; then
+capture with the code *before* any refactor, in a worktree of that commit):
+
+    python -m tests.golden_capture tests/golden/recordings.json
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import socket
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import websockets
+
+FIXTURES = Path(__file__).parent / "fixtures"
+SPEECH_WAV = FIXTURES / "speech_hello.wav"
+SPEECH_TSV = FIXTURES / "speech_hello.tsv"
+GOLDEN = Path(__file__).parent / "golden" / "recordings.json"
+
+# (name, start fields): every frame format, both encodings, both rotation orders, the
+# three coordinate conventions.
+VARIANTS: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("livelink-json-authored", {"format": "livelink", "encoding": "json"}),
+    ("livelink-euler-json-authored", {"format": "livelink-euler", "encoding": "json"}),
+    ("arrays-msgpack-authored", {"format": "arrays", "encoding": "msgpack"}),
+    ("livelink-json-unreal", {"format": "livelink", "encoding": "json", "coordinates": "unreal"}),
+    ("livelink-json-unity", {"format": "livelink", "encoding": "json", "coordinates": "unity"}),
+    (
+        "livelink-msgpack-unity-wxyz",
+        {"format": "livelink", "encoding": "msgpack", "coordinates": "unity", "rotation_order": "wxyz"},
+    ),
+    ("arrays-json-unreal", {"format": "arrays", "encoding": "json", "coordinates": "unreal"}),
+)
+CLIP_SECONDS = 3.0
+# Clip sessions pace in real time; plays are scheduled ahead (at_s) so the frames do not
+# depend on when the messages arrive.
+CLIP_PLAYS = (
+    {"type": "play", "clip": "bye", "at_s": 0.5, "blend_s": 0.3},
+    {"type": "play", "clip": "wave_right_hand", "at_s": 1.6, "blend_s": 0.4},
+)
+SPEECH_START = {"source": "speech", "pacing": "asap", "speaker": 2, "seed": 7, "sample_rate_hz": 22050, "words_wait_s": 1.0}
+CHUNK_SAMPLES = 2205  # 0.1 s at 22.05 kHz
+
+
+def _digest(data: bytes | str) -> str:
+    # 64 bits per message: enough to notice any change, a third of the file.
+    return hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()[:16]
+
+
+def _is_frame(message: bytes | str) -> bool:
+    if isinstance(message, str):
+        return json.loads(message).get("type") == "frame"
+    import msgpack
+
+    return msgpack.unpackb(message).get("type") == "frame"
+
+
+def _as_msgpack(item: bytes | str) -> bytes:
+    """A msgpack session's WebSocket client writes every message as msgpack, audio as
+    ``{"type": "audio", "data": <bin>}`` (docs/PROTOCOL.md)."""
+    import msgpack
+
+    obj = json.loads(item) if isinstance(item, str) else {"type": "audio", "data": item}
+    return bytes(msgpack.packb(obj))
+
+
+def _type(message: bytes | str) -> str:
+    if isinstance(message, str):
+        return str(json.loads(message).get("type"))
+    import msgpack
+
+    return str(msgpack.unpackb(message).get("type"))
+
+
+async def _session(url: str, start: dict[str, Any], inputs: list[bytes | str]) -> list[bytes | str]:
+    """Every frame message of one session, raw as it came off the socket."""
+    frames: list[bytes | str] = []
+    async with websockets.connect(url, max_size=None) as ws:
+        await ws.send(json.dumps({"type": "start", "version": 1, **start}))
+        ready = await ws.recv()
+        assert _type(ready) == "ready", ready
+        for item in inputs:
+            await ws.send(_as_msgpack(item) if start.get("encoding") == "msgpack" else item)
+        await ws.send(json.dumps({"type": "end"}))
+        async for message in ws:
+            kind = _type(message)
+            if kind == "frame":
+                frames.append(message)
+            elif kind == "end":
+                break
+            elif kind == "error":
+                raise RuntimeError(f"server error: {message!r}")
+    return frames
+
+
+def _speech_inputs() -> list[bytes | str]:
+    import soundfile
+
+    from models.genea import read_words
+
+    samples, rate = soundfile.read(SPEECH_WAV, dtype="int16")
+    assert rate == 22050
+    words = [{"word": w.word, "start_s": w.start_s, "end_s": w.end_s} for w in read_words(SPEECH_TSV)]
+    inputs: list[bytes | str] = [json.dumps({"type": "words", "words": words})]
+    pcm = np.asarray(samples, "<i2")
+    inputs += [pcm[i : i + CHUNK_SAMPLES].tobytes() for i in range(0, len(pcm), CHUNK_SAMPLES)]
+    return inputs
+
+
+async def capture() -> dict[str, Any]:
+    """The recordings: {session name: [sha256 of each frame message]} and the UDP
+    datagrams' digests (sorted by subject, then in arrival order)."""
+    from server.app import GestureServer
+    from server.config import ServerConfig
+
+    received: list[bytes] = []
+
+    class Receiver(asyncio.DatagramProtocol):
+        def datagram_received(self, data: bytes, addr: Any) -> None:
+            received.append(data)
+
+    loop = asyncio.get_running_loop()
+    transport, _ = await loop.create_datagram_endpoint(Receiver, local_addr=("127.0.0.1", 0))
+    transport.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    target = transport.get_extra_info("sockname")[:2]
+    config = ServerConfig(ws_port=0, tcp_port=None, udp_target=target, inference="thread")
+    server = GestureServer(config)
+    await server.start()
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        clip_inputs: list[bytes | str] = [json.dumps(play) for play in CLIP_PLAYS]
+        clip_runs = [
+            _session(url, {"source": "clip", "subject": f"clip-{name}", "duration_s": CLIP_SECONDS, **fields}, clip_inputs)
+            for name, fields in VARIANTS
+        ]
+        clip_frames = await asyncio.gather(*clip_runs)  # together: one real-time run
+        speech_frames = []
+        for name, fields in VARIANTS:  # one at a time: each alone in its batches
+            speech_frames.append(await _session(url, {**SPEECH_START, "subject": f"speech-{name}", **fields}, _speech_inputs()))
+        await asyncio.sleep(0.2)
+    finally:
+        await server.stop()
+    transport.close()
+    datagrams: dict[str, list[str]] = {}
+    for data in received:
+        subject = next(iter(json.loads(data)))
+        datagrams.setdefault(subject, []).append(_digest(data))
+    sessions: dict[str, list[str]] = {}
+    for (name, _), frames in zip(VARIANTS, clip_frames, strict=True):
+        sessions[f"clip-{name}"] = [_digest(f) for f in frames]
+    for (name, _), frames in zip(VARIANTS, speech_frames, strict=True):
+        sessions[f"speech-{name}"] = [_digest(f) for f in frames]
+    return {"sessions": sessions, "udp": dict(sorted(datagrams.items()))}
+
+
+def main(argv: list[str]) -> int:
+    out = Path(argv[0]) if argv else GOLDEN
+    recordings = asyncio.run(capture())
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(recordings, indent=1) + "\n")
+    counts = {name: len(digests) for name, digests in recordings["sessions"].items()}
+    print(json.dumps({"sessions": counts, "udp": {k: len(v) for k, v in recordings["udp"].items()}}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -125,11 +125,11 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
             # A question: a raised hand on its last stressed syllable.
             events.append(GestureEvent("self", round(stressed[-1] * FPS)))
             last_event_s, lexical = stressed[-1], True
-        if not lexical and cursor_s - last_event_s > 1.5:
+        if job["beats"] == "stressed" and not lexical and cursor_s - last_event_s > 1.5:
             onset = stressed[0] if stressed else cursor_s + utterance.words[0][0]
             events.append(GestureEvent("beat", round(onset * FPS)))
             last_event_s = onset
-        for moment in stressed:
+        for moment in stressed if job["beats"] == "stressed" else ():
             if moment - last_event_s > job["beat_gap_s"]:
                 events.append(GestureEvent("beat", round(moment * FPS)))
                 last_event_s = moment
@@ -143,6 +143,8 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     audio = audio[: round(frames / FPS * TARGET_SAMPLE_RATE_HZ)]
     composer = Composer(library, rng)
     translations, rotations, report = composer.compose(frames, events)
+    if job["beats"] == "prosody":
+        rotations = _prosody_beats(library, audio, rotations, report.fades, FPS)
     measure_blends(library.skeleton, translations, rotations, report, composer.root)
     directory = Path(job["out"]) / job["split"]
     name = job["name"]
@@ -177,6 +179,21 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _prosody_beats(library: Any, audio: np.ndarray, rotations: np.ndarray, fades: list[Any], fps: float) -> np.ndarray:
+    """The arms follow the take's own voice (tools/corpus/prosody.py)."""
+    from tools.corpus import prosody
+
+    raise_takes = {
+        side: (segment.translations, segment.rotations, segment.stroke)
+        for side, content in (("R", "raise-up-right-hand"), ("L", "raise-up-left-hand"))
+        for segment in library.gestures.get(content, [])[:1]
+    }
+    poses = prosody.gesture_space_pose(library.skeleton, raise_takes)
+    loudness = prosody.frame_loudness(audio, TARGET_SAMPLE_RATE_HZ, len(rotations), fps)
+    weight = prosody.layer_weight(loudness, [(start, stop) for start, _, _, stop in fades], fps)
+    return prosody.apply_layer(rotations, poses, weight)
+
+
 def _word_timing_check(audio: np.ndarray, words: list[tuple[float, float, str]], gaps: list[tuple[float, float]]) -> float | None:
     """Mean energy inside words over mean energy in the gaps between words, in dB:
     accurate timings put the gaps in the pauses (a large positive number)."""
@@ -194,6 +211,7 @@ def _word_timing_check(audio: np.ndarray, words: list[tuple[float, float, str]],
 
 
 GESTURE_TIMINGS = ("stroke", "start")
+BEAT_STYLES = ("prosody", "stressed")
 
 
 def build_corpus(
@@ -205,15 +223,20 @@ def build_corpus(
     workers: int = 2,
     gesture_timing: str = "start",
     beat_gap_s: float = BEAT_GAP_S,
+    beats: str = "prosody",
 ) -> dict[str, Any]:
     """``gesture_timing``: where a lexical gesture sits against its trigger word:
     ``start`` (it begins 0.05 s after the word's onset: what a model that sees only its
     look-ahead ahead can learn to follow; the corpus the bundled model was trained on)
     or ``stroke`` (its stroke 0.05 s after the onset, the preparation before it).
-    ``beat_gap_s``: a beat gesture lands on a stressed syllable at least this long after
-    the gesture before it (smaller: speech moves more than pauses do)."""
+    ``beats``: ``prosody`` (the default: the arms follow the voice's loudness, a beat on
+    each loud syllable, tools/corpus/prosody.py) or ``stressed`` (the bundled model's
+    corpus: a beat gesture on a stressed syllable at least ``beat_gap_s`` after the
+    gesture before it)."""
     if gesture_timing not in GESTURE_TIMINGS:
         raise ValueError(f"gesture_timing must be one of {GESTURE_TIMINGS}")
+    if beats not in BEAT_STYLES:
+        raise ValueError(f"beats must be one of {BEAT_STYLES}")
     from tqdm import tqdm
 
     from tools.corpus.sentences import sentence_pool
@@ -242,6 +265,7 @@ def build_corpus(
                 "out": str(out),
                 "gesture_timing": gesture_timing,
                 "beat_gap_s": beat_gap_s,
+                "beats": beats,
             }
         )
     for split in ("trn", "val"):
@@ -317,7 +341,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--beat-gap-s",
         type=float,
         default=BEAT_GAP_S,
-        help="least time from one gesture to a beat on a stressed syllable (smaller: more beats while speaking)",
+        help="--beats stressed: least time from one gesture to a beat on a stressed syllable",
+    )
+    parser.add_argument(
+        "--beats",
+        choices=BEAT_STYLES,
+        default="prosody",
+        help="prosody (default): the arms follow the voice's loudness, a beat on each loud syllable; "
+        "stressed: beat gestures on stressed syllables every --beat-gap-s (the bundled model's corpus)",
     )
 
 
@@ -327,7 +358,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         minutes, take_seconds = args.minutes, 75.0
     report = build_corpus(
-        args.output, args.motion, minutes, args.seed, take_seconds, args.workers, args.gesture_timing, args.beat_gap_s
+        args.output, args.motion, minutes, args.seed, take_seconds, args.workers, args.gesture_timing, args.beat_gap_s, args.beats
     )
     print(json.dumps(report, indent=2))
     return 0

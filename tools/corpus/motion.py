@@ -33,6 +33,7 @@ from models.skeleton import Skeleton, forward_kinematics
 FPS = 30.0
 BLEND_S = 0.3
 BEAT_GAIN = 0.55  # beats are smaller versions of a gesture
+UPRIGHT_MAX_TILT_DEG = 25.0  # idle stretches: the bottom of a bow is not standing
 FILE_PATTERN = re.compile(r"dataset-(\d)_([a-z-]+)_([a-z-]+)_(\d+)")
 
 # Gesture kind -> capture contents that express it, in order of preference.
@@ -91,6 +92,15 @@ def hands_below_hips(skeleton: Skeleton, positions: NDArray[np.float64]) -> NDAr
     return np.all(positions[:, _hands(skeleton), 1] < positions[:, hips : hips + 1, 1] - 5.0, axis=1)
 
 
+def upright(skeleton: Skeleton, positions: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Frames whose hips-to-head line is within ``UPRIGHT_MAX_TILT_DEG`` of vertical."""
+    hips = 1 if skeleton.joint_count > 1 and skeleton.parents[1] == 0 else 0
+    head = next((j for j, n in enumerate(skeleton.names) if n.lower() == "head"), skeleton.joint_count - 1)
+    line = positions[:, head] - positions[:, hips]
+    cosine = line[:, 1] / np.maximum(np.linalg.norm(line, axis=-1), 1e-9)
+    return cosine > np.cos(np.radians(UPRIGHT_MAX_TILT_DEG))
+
+
 def _smooth(values: NDArray[np.float64], width: int = 5) -> NDArray[np.float64]:
     kernel = np.ones(width) / width
     return np.convolve(np.pad(values, width // 2, mode="edge"), kernel, mode="valid")
@@ -130,8 +140,9 @@ def load_style(motion_dir: Path, d1_style: str, d2_style: str) -> StyleLibrary:
                     Segment(translations[onset:offset], rotations[onset:offset], stroke, path.stem)
                 )
             calm = _smooth(_speed(positions)) < 0.35
-            # Idle means standing with the hands down, not holding a gesture still.
-            calm &= hands_below_hips(motion.skeleton, positions)
+            # Idle means standing upright with the hands down, not holding a gesture
+            # (or the bottom of a bow) still.
+            calm &= hands_below_hips(motion.skeleton, positions) & upright(motion.skeleton, positions)
             for start, stop in _runs(calm, minimum=15):
                 idle.append(Segment(translations[start:stop], rotations[start:stop], 0, f"{path.stem}@{start}"))
     if skeleton is None or not idle:

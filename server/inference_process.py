@@ -6,14 +6,15 @@ child process the passes get a core of their own (``gesturestream bench --scenar
 speech`` shows the difference, docs/BENCHMARKS.md).
 
 The child loads the same model directory and word vectors, owns every pipeline and runs
-``BatchRunner`` passes, exactly as the worker thread does (so a session's frames are the
-same in both). The two sides talk over one duplex pipe, each message a pickled list:
+``models/batch.BatchRunner`` passes, exactly as the worker thread does (so a session's
+frames are the same in both). The two sides talk over one duplex pipe, each write a
+pickled list of the typed messages below (frozen dataclasses, read with ``match``):
 
-- parent -> child: ``("open", id, PipelineOptions)``, ``("input", id, kind, payload,
-  samples)``, ``("close", id)``, ``("stop",)``;
-- child -> parent: ``("ready",)``, ``("frames", id, frames, samples in the pipeline,
-  late words)``,
-  ``("failed", id, text)``, ``("metrics", {name: [values]}, sessions held)``.
+- parent -> child: ``OpenSession``, ``ToSession`` (one ``SessionInput``),
+  ``CloseSession``, ``StopChild``;
+- child -> parent: ``ChildReady``, ``FramesMade`` (frames, samples the pipeline has
+  taken in, late words), ``SessionFailed`` (an error code and a description),
+  ``ChildMetrics`` (every 0.5 s).
 
 Neither side blocks its work on the pipe: the parent's sends go through a sender
 thread, and each side reads on a thread of its own. A child starts in the background
@@ -34,18 +35,95 @@ import signal
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from models.batch import (
+    BatchRunner,
+    BatchSession,
+    CollectedMetrics,
+    PipelineFailure,
+    PipelineOptions,
+    SessionInput,
+)
 from models.onnx_model import OnnxGestureModel
 from models.pipeline import PipelineFrame
-from server.inference import BatchRunner, CollectedMetrics, SpeechWork
+from server.inference import SpeechWork
 
 log = logging.getLogger(__name__)
 
 METRICS_EVERY_S = 0.5
 START_TIMEOUT_S = 120.0
+
+
+# ------------------------------------------------------------------ parent -> child
+
+
+@dataclass(frozen=True)
+class OpenSession:
+    session_id: str
+    options: PipelineOptions
+
+
+@dataclass(frozen=True)
+class ToSession:
+    session_id: str
+    item: SessionInput
+
+
+@dataclass(frozen=True)
+class CloseSession:
+    session_id: str
+
+
+@dataclass(frozen=True)
+class StopChild:
+    pass
+
+
+ToChild = OpenSession | ToSession | CloseSession | StopChild
+
+
+# ------------------------------------------------------------------ child -> parent
+
+
+@dataclass(frozen=True)
+class ChildReady:
+    pass
+
+
+@dataclass(frozen=True)
+class FramesMade:
+    session_id: str
+    frames: list[PipelineFrame]
+    drained_samples: int  # input samples the pipeline has taken in, since the start
+    late_words: int
+
+
+@dataclass(frozen=True)
+class SessionFailed:
+    session_id: str
+    code: str  # a protocol error code (protocol/errors.py)
+    message: str
+
+
+@dataclass(frozen=True)
+class ChildMetrics:
+    samples: dict[str, list[float]]  # BatchMetrics name -> values since the last report
+    sessions: int  # sessions the child holds
+
+
+FromChild = ChildReady | FramesMade | SessionFailed | ChildMetrics
+
+
+def failure_message(session_id: str, error: BaseException) -> SessionFailed:
+    """An error as it crosses the pipe: its code (``internal_error`` unless it is a
+    ``PipelineFailure`` with one) and a one-line description."""
+    if isinstance(error, PipelineFailure):
+        return SessionFailed(session_id, error.code, error.message)
+    return SessionFailed(session_id, "internal_error", f"{type(error).__name__}: {error}")
 
 
 def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
@@ -60,17 +138,17 @@ def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
     # at 100 sessions: a full collection in a pass 25-30 ms -> 0.2 ms).
     gc.freeze()
     metrics = CollectedMetrics()
-    outgoing: list[tuple[Any, ...]] = []
+    outgoing: list[FromChild] = []
 
-    def deliver(session_id: str, work: SpeechWork, frames: list[PipelineFrame]) -> None:
+    def deliver(session_id: str, work: BatchSession, frames: list[PipelineFrame]) -> None:
         assert work.pipeline is not None
-        outgoing.append(("frames", session_id, frames, work.pipeline.input_samples, work.pipeline.late_words))
+        outgoing.append(FramesMade(session_id, frames, work.pipeline.input_samples, work.pipeline.late_words))
 
-    def fail(session_id: str, work: SpeechWork, error: BaseException) -> None:
-        outgoing.append(("failed", session_id, repr(error)))
+    def fail(session_id: str, work: BatchSession, error: BaseException) -> None:
+        outgoing.append(failure_message(session_id, error))
 
     runner = BatchRunner(model, vectors, max_batch, metrics, deliver, fail)
-    inbox: deque[list[tuple[Any, ...]]] = deque()
+    inbox: deque[list[ToChild]] = deque()
     wake = threading.Event()
     alive = True
 
@@ -85,33 +163,31 @@ def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
             wake.set()
 
     threading.Thread(target=receive, name="gesturestream-inference-receive", daemon=True).start()
-    connection.send([("ready",)])
+    connection.send([ChildReady()])
     last_metrics = time.monotonic()
     while alive:
         wake.wait(METRICS_EVERY_S)
         wake.clear()
         while inbox:
             for message in inbox.popleft():
-                kind, *rest = message
-                if kind == "input":
-                    session_id, what, payload, samples = rest
-                    if (work := runner.get(session_id)) is not None:
-                        work.queued_samples += samples
-                        work.inbox.append((what, payload, samples))
-                elif kind == "open":
-                    session_id, options = rest
-                    runner.add(session_id, SpeechWork(options, on_frames=lambda frames: None))
-                elif kind == "close":
-                    runner.remove(rest[0])
-                elif kind == "stop":
-                    return
+                match message:
+                    case ToSession(session_id=session_id, item=item):
+                        if (work := runner.get(session_id)) is not None:
+                            work.queued_samples += item.samples
+                            work.inbox.append(item)
+                    case OpenSession(session_id=session_id, options=options):
+                        runner.add(session_id, BatchSession(options))
+                    case CloseSession(session_id=session_id):
+                        runner.remove(session_id)
+                    case StopChild():
+                        return
         try:
             while runner.run_pass():
                 pass
         except Exception:  # a bug: log it, keep serving the other sessions
             log.exception("inference pass failed")
         if time.monotonic() - last_metrics >= METRICS_EVERY_S:
-            outgoing.append(("metrics", metrics.take(), runner.sessions))
+            outgoing.append(ChildMetrics(metrics.take(), runner.sessions))
             last_metrics = time.monotonic()
         if outgoing:
             batch, outgoing[:] = list(outgoing), []
@@ -129,11 +205,11 @@ class ProcessInferenceScheduler:
         self.max_batch = max_batch
         self.metrics = metrics
         self._work: dict[str, SpeechWork] = {}
-        self._outgoing: list[tuple[Any, ...]] = []  # for the sender thread, under the lock
+        self._outgoing: list[ToChild] = []  # for the sender thread, under the lock
         self._outgoing_lock = threading.Condition()
         # What the loop sent this loop iteration: handed to the sender thread once, at
         # the iteration's end (one wake-up per iteration, not one per audio chunk).
-        self._pending: list[tuple[Any, ...]] = []
+        self._pending: list[ToChild] = []
         self._flush_scheduled = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._process: Any = None
@@ -188,7 +264,7 @@ class ProcessInferenceScheduler:
         ready = False
         while self._running and process.is_alive() and time.monotonic() < deadline:
             if parent_end.poll(0.05):
-                ready = parent_end.recv() == [("ready",)]
+                ready = parent_end.recv() == [ChildReady()]
                 break
         with self._outgoing_lock:
             if ready and self._running:
@@ -207,7 +283,7 @@ class ProcessInferenceScheduler:
 
     def stop(self) -> None:
         self._running = False
-        self._send(("stop",))
+        self._send(StopChild())
         self._flush()
         with self._outgoing_lock:
             self._outgoing_lock.notify_all()
@@ -228,7 +304,7 @@ class ProcessInferenceScheduler:
         self._broken = self._broken or broken
         held, self._work = self._work, {}
         for work in held.values():
-            work.failed = RuntimeError(reason)
+            work.failed = PipelineFailure("internal_error", reason)
             work.on_frames([])
 
     # ------------------------------------------------------------ loop side
@@ -237,20 +313,20 @@ class ProcessInferenceScheduler:
         work.session_id = session_id
         self.registered_total += 1
         if self._broken:
-            work.failed = RuntimeError("inference process did not start")
+            work.failed = PipelineFailure("internal_error", "inference process did not start")
             if self._loop is not None:
                 self._loop.call_soon(work.on_frames, [])
             return
         self._work[session_id] = work
-        self._send(("open", session_id, work.options))
+        self._send(OpenSession(session_id, work.options))
         while work.inbox:  # input that came before the session was registered
-            kind, payload, samples = work.inbox.popleft()
-            work.queued_samples -= samples
-            self.submit(work, kind, payload, samples)
+            item = work.inbox.popleft()
+            work.queued_samples -= item.samples
+            self.submit(work, item)
 
     def unregister(self, session_id: str) -> None:
         if self._work.pop(session_id, None) is not None:
-            self._send(("close", session_id))
+            self._send(CloseSession(session_id))
 
     @property
     def sessions(self) -> int:
@@ -268,19 +344,19 @@ class ProcessInferenceScheduler:
     def worker_pid(self) -> int | None:
         return self._process.pid if self._process is not None else None
 
-    def submit(self, work: SpeechWork, kind: str, payload: Any = None, samples: int = 0) -> None:
+    def submit(self, work: SpeechWork, item: SessionInput) -> None:
         session_id = work.session_id
         if not session_id:  # not registered yet: held until it is
-            work.queued_samples += samples
-            work.inbox.append((kind, payload, samples))
+            work.queued_samples += item.samples
+            work.inbox.append(item)
             return
         if session_id not in self._work:
             return  # ended or failed: nothing more goes to the child
-        work.queued_samples += samples
-        work.submitted_samples += samples
-        self._send(("input", session_id, kind, payload, samples))
+        work.queued_samples += item.samples
+        work.submitted_samples += item.samples
+        self._send(ToSession(session_id, item))
 
-    def _send(self, message: tuple[Any, ...]) -> None:
+    def _send(self, message: ToChild) -> None:
         """Loop thread only: queued for the sender thread at this iteration's end."""
         self._pending.append(message)
         if not self._flush_scheduled and self._loop is not None:
@@ -325,28 +401,26 @@ class ProcessInferenceScheduler:
         if self._running and self._loop is not None:
             self._loop.call_soon_threadsafe(self._child_died, connection)
 
-    def _dispatch(self, batch: list[tuple[Any, ...]]) -> None:
+    def _dispatch(self, batch: list[FromChild]) -> None:
         for message in batch:
-            kind = message[0]
-            if kind == "frames":
-                _, session_id, frames, drained, late_words = message
-                work = self._work.get(session_id)
-                if work is not None:
-                    work.queued_samples = work.submitted_samples - drained
-                    work.late_words = late_words
-                    work.on_frames(frames)
-            elif kind == "failed":
-                _, session_id, text = message
-                work = self._work.pop(session_id, None)
-                if work is not None:
-                    work.failed = RuntimeError(text)
-                    work.on_frames([])
-            elif kind == "metrics":
-                self.child_sessions = message[2]
-                for name, values in message[1].items():
-                    reservoir = getattr(self.metrics, name)
-                    for value in values:
-                        reservoir.add(value)
+            match message:
+                case FramesMade(session_id=session_id, frames=frames, drained_samples=drained, late_words=late_words):
+                    work = self._work.get(session_id)
+                    if work is not None:
+                        work.queued_samples = work.submitted_samples - drained
+                        work.late_words = late_words
+                        work.on_frames(frames)
+                case SessionFailed(session_id=session_id, code=code, message=text):
+                    failed = self._work.pop(session_id, None)
+                    if failed is not None:
+                        failed.failed = PipelineFailure(code, text)
+                        failed.on_frames([])
+                case ChildMetrics(samples=samples, sessions=sessions):
+                    self.child_sessions = sessions
+                    for name, values in samples.items():
+                        reservoir = getattr(self.metrics, name)
+                        for value in values:
+                            reservoir.add(value)
 
     def _child_died(self, connection: Connection) -> None:
         if connection is not self._connection or not self._running:
@@ -401,11 +475,11 @@ class ShardedInferenceScheduler:
         if shard is not None:
             shard.unregister(session_id)
 
-    def submit(self, work: SpeechWork, kind: str, payload: Any = None, samples: int = 0) -> None:
+    def submit(self, work: SpeechWork, item: SessionInput) -> None:
         # Not registered yet: any shard holds it in the session's own inbox until it is.
         shard = self._shard_of.get(work.session_id) if work.session_id else self.shards[0]
         if shard is not None:
-            shard.submit(work, kind, payload, samples)
+            shard.submit(work, item)
 
     @property
     def sessions(self) -> int:

@@ -19,13 +19,14 @@ from collections import deque
 
 import numpy as np
 
+from models.batch import EndOfInput, PcmChunk, PipelineOptions, StyleChange, WordsUpdate
 from models.pipeline import PipelineFrame, samples_needed_for_frame
 from protocol.errors import PeerError
 from protocol.messages import Audio, ClientMessage, End, EndMessage, ErrorMessage, FrameMessage, Start, Style, Words
 from protocol.session import BYTES_PER_SAMPLE
 from server.config import ServerConfig
 from server.framer import Framer
-from server.inference import PipelineOptions, Scheduler, SpeechWork, words_from_message
+from server.inference import Scheduler, SpeechWork, words_from_message
 from server.metrics import Metrics
 from server.sendqueue import SendQueue
 from server.udp import UdpSender
@@ -71,7 +72,7 @@ class SpeechSession:
             start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s, start.audio_format
         )
         self._bytes_per_sample = BYTES_PER_SAMPLE[start.audio_format]
-        self.work = SpeechWork(options, self._on_frames)
+        self.work = SpeechWork(options, on_frames=self._on_frames)
         self.max_backlog_samples = int(config.max_audio_backlog_s * start.sample_rate_hz)
         self.frames_made = 0
         self.start_time: float | None = None  # clip sessions' realtime origin; unused here
@@ -125,7 +126,7 @@ class SpeechSession:
                 self._first_audio_time = loop_time
                 first_chunk_s = count / self.start.sample_rate_hz
                 self._origin = loop_time - first_chunk_s + min(first_chunk_s, MAX_CHUNK_ALLOWANCE_S)
-            self.scheduler.submit(self.work, "pcm", message.data, count)
+            self.scheduler.submit(self.work, PcmChunk(message.data, count))
         elif isinstance(message, Words):
             heard_s = self._samples_in / self.start.sample_rate_hz
             for index, word in enumerate(message.words):
@@ -135,13 +136,13 @@ class SpeechSession:
                         f"words.words[{index}] starts at {word.start_s:g} s, more than {MAX_WORDS_AHEAD_S:g} s"
                         f" after the {heard_s:.3f} s of audio received",
                     )
-            self.scheduler.submit(self.work, "words", words_from_message(message.words))
+            self.scheduler.submit(self.work, WordsUpdate(tuple(words_from_message(message.words))))
         elif isinstance(message, Style):
-            self.scheduler.submit(self.work, "style", (message.speaker, message.gain))
+            self.scheduler.submit(self.work, StyleChange(message.speaker, message.gain))
         elif isinstance(message, End):
             self._ended = True
             self._end_time = loop_time
-            self.scheduler.submit(self.work, "finish")
+            self.scheduler.submit(self.work, EndOfInput())
             self._frames_ready.set()  # with no audio there are no frames to wake produce()
 
     def _on_frames(self, frames: list[PipelineFrame]) -> None:

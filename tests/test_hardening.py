@@ -119,7 +119,7 @@ def test_a_session_that_raises_inside_a_batch_fails_alone(onnx_model, word_vecto
     """Four sessions in one runner: s1's decoder step raises on purpose after a few
     keyframes, s2 hands in a wrong-shaped decoder input (so the *batched* call raises).
     Exactly those two fail; s0 and s3 make every frame, equal to their solo generation."""
-    from server.inference import BatchRunner, CollectedMetrics, PipelineOptions, SpeechWork
+    from models.batch import BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PcmChunk, PipelineOptions
     from tools.generate import generate_frames
 
     delivered = defaultdict(list)
@@ -135,7 +135,7 @@ def test_a_session_that_raises_inside_a_batch_fails_alone(onnx_model, word_vecto
     pcm = {f"s{i}": _pcm(2.0, seed=i) for i in range(4)}
     works = {}
     for i, session_id in enumerate(pcm):
-        works[session_id] = work = SpeechWork(PipelineOptions(i % 2, i, 1.0, 16000, 0.0), on_frames=lambda frames: None)
+        works[session_id] = work = BatchSession(PipelineOptions(i % 2, i, 1.0, 16000, 0.0))
         runner.add(session_id, work)
     steps = {"n": 0}
     faulty_accept = works["s1"].pipeline.accept_decoded
@@ -158,8 +158,8 @@ def test_a_session_that_raises_inside_a_batch_fails_alone(onnx_model, word_vecto
         data = pcm[session_id]
         for offset in range(0, len(data), 3200):
             chunk = data[offset : offset + 3200]
-            work.inbox.append(("pcm", chunk, len(chunk) // 2))
-        work.inbox.append(("finish", None, 0))
+            work.inbox.append(PcmChunk(chunk, len(chunk) // 2))
+        work.inbox.append(EndOfInput())
     for _ in range(10_000):
         if not runner.run_pass():
             break

@@ -51,31 +51,38 @@ class GenerateJob:
 def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list[GenerateJob]) -> list[list[PipelineFrame]]:
     """Several clips at once, as the server runs concurrent sessions: one pipeline each,
     their encoder and decoder steps batched into shared onnxruntime calls
-    (``server.inference.BatchRunner``). Each clip gets exactly ``generate_frames``'s
+    (``models.batch.BatchRunner``, as the server's scheduler drives it). Each clip gets exactly ``generate_frames``'s
     frames (batched calls are row-wise); what it saves is the per-call cost of steps
     that one clip must make one at a time."""
-    from server.inference import BatchRunner, CollectedMetrics, PipelineOptions, SpeechWork
+    from models.batch import (
+        AudioChunk,
+        BatchRunner,
+        BatchSession,
+        CollectedMetrics,
+        EndOfInput,
+        PipelineOptions,
+        WordsUpdate,
+    )
 
     frames: list[list[PipelineFrame]] = [[] for _ in jobs]
     failures: list[BaseException] = []
 
-    def deliver(session_id: str, work: SpeechWork, new: list[PipelineFrame]) -> None:
+    def deliver(session_id: str, work: BatchSession, new: list[PipelineFrame]) -> None:
         frames[int(session_id)].extend(new)
 
-    def fail(session_id: str, work: SpeechWork, error: BaseException) -> None:
+    def fail(session_id: str, work: BatchSession, error: BaseException) -> None:
         failures.append(error)
 
     runner = BatchRunner(model, word_vectors, max(1, len(jobs)), CollectedMetrics(), deliver, fail)
     for index, job in enumerate(jobs):
         options = PipelineOptions(job.speaker, job.seed, job.gain, job.sample_rate_hz, words_wait_s=0.0)
-        work = SpeechWork(options, on_frames=lambda _: None)
+        work = BatchSession(options)
         runner.add(str(index), work)
-        work.inbox.append(("words", tuple(job.words), 0))
+        work.inbox.append(WordsUpdate(tuple(job.words)))
         chunk = max(1, int(OFFLINE_CHUNK_S * job.sample_rate_hz))
         for start in range(0, len(job.samples), chunk):
-            piece = job.samples[start : start + chunk]
-            work.inbox.append(("audio", piece, piece.size))
-        work.inbox.append(("finish", None, 0))
+            work.inbox.append(AudioChunk(job.samples[start : start + chunk]))
+        work.inbox.append(EndOfInput())
     while runner.run_pass() and not failures:
         pass
     if failures:

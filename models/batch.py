@@ -1,0 +1,361 @@
+"""Many speech sessions' model work, batched: the model-level API that the server's
+scheduler (server/inference.py, server/inference_process.py) and offline ``gesturestream
+generate`` both drive. No threads, no loop, no sockets.
+
+A ``BatchRunner`` owns one ``SpeechPipeline`` per session (``BatchSession``) and
+repeats passes until no session has work: a pass drains every session's inbox of typed
+inputs (``PcmChunk``, ``AudioChunk``, ``WordsUpdate``, ``StyleChange``,
+``EndOfInput``; feature extraction happens here), steps the encoder through the blocks
+ready in every session (one block of each session per onnxruntime call, the state
+carried from block to block; rounds until none is left), then one decoder step from
+each session that can step into one call (at most ``max_batch`` sessions per call; the
+rest wait for the next pass), and turns the new keyframes of all of them into frames in
+one vectorised call (``materialise_frames``). A pass visits only the sessions with
+input or work left. A session whose step raises fails alone (``fail``); a batched call
+that raises is retried one session at a time.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.onnx_model import OnnxGestureModel
+from models.pipeline import MAX_ENCODER_BLOCKS, PipelineFrame, SpeechPipeline, materialise_frames
+from models.word_vectors import WordVectors
+from models.words import TimedWord
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """What a session's pipeline is built from (sent to a worker process as is)."""
+
+    speaker: int | None
+    seed: int
+    gain: float
+    input_rate_hz: int
+    words_wait_s: float
+    audio_format: str = "pcm_s16le"  # of PcmChunk input (start.audio_format): the client's bytes as they came
+
+
+def decode_pcm(data: bytes, audio_format: str) -> NDArray[np.float32]:
+    """Client PCM bytes (already checked by the protocol) to float samples in [-1, 1]."""
+    if audio_format == "f32le":  # overshoot up to the protocol's bound is clipped
+        return np.clip(np.frombuffer(data, dtype="<f4"), -1.0, 1.0).astype(np.float32)
+    return np.frombuffer(data, dtype="<i2").astype(np.float32) / 32768.0
+
+
+# ------------------------------------------------------------------ a session's inputs
+
+
+@dataclass(frozen=True)
+class PcmChunk:
+    """Client PCM bytes as they came (decoded in the runner, off the event loop, and
+    cheap to pickle); ``samples`` at the session's input rate."""
+
+    data: bytes
+    samples: int
+
+
+@dataclass(frozen=True)
+class AudioChunk:
+    """Float samples in [-1, 1] at the session's input rate (offline generation)."""
+
+    audio: NDArray[np.float32]
+
+    @property
+    def samples(self) -> int:
+        return int(self.audio.size)
+
+
+@dataclass(frozen=True)
+class WordsUpdate:
+    words: tuple[TimedWord, ...]
+    samples: int = 0
+
+
+@dataclass(frozen=True)
+class StyleChange:
+    speaker: int | None
+    gain: float | None
+    samples: int = 0
+
+
+@dataclass(frozen=True)
+class EndOfInput:
+    samples: int = 0
+
+
+SessionInput = PcmChunk | AudioChunk | WordsUpdate | StyleChange | EndOfInput
+
+
+@dataclass
+class BatchSession:
+    """One session's side of a ``BatchRunner``."""
+
+    options: PipelineOptions
+    inbox: deque[SessionInput] = field(default_factory=deque)
+    queued_samples: int = 0  # input samples handed in, not yet in the pipeline
+    failed: BaseException | None = None
+    late_words: int = 0  # the pipeline's count, as last delivered with frames
+    pipeline: SpeechPipeline | None = None  # made by the runner that owns the session
+    # Work appears only with new input or after work done: a pass visits a session
+    # only then (100 idle visits per pass cost more than the work itself).
+    may_have_work: bool = True
+
+
+class PipelineFailure(RuntimeError):
+    """A session's pipeline failed: the error code for its client and a description."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class BatchMetrics(Protocol):
+    encoder_seconds: Any
+    encoder_batch: Any
+    decoder_seconds: Any
+    decoder_batch: Any
+    inference_pass_seconds: Any
+
+
+class _Samples:
+    def __init__(self) -> None:
+        self.values: list[float] = []
+
+    def add(self, value: float) -> None:
+        self.values.append(value)
+
+
+class CollectedMetrics:
+    """``BatchMetrics`` as plain lists (the inference child ships them to the parent's
+    reservoirs; offline generation reads them)."""
+
+    NAMES = ("encoder_seconds", "encoder_batch", "decoder_seconds", "decoder_batch", "inference_pass_seconds")
+
+    def __init__(self) -> None:
+        self.encoder_seconds, self.encoder_batch = _Samples(), _Samples()
+        self.decoder_seconds, self.decoder_batch = _Samples(), _Samples()
+        self.inference_pass_seconds = _Samples()
+
+    def take(self) -> dict[str, list[float]]:
+        taken = {}
+        for name in self.NAMES:
+            samples = getattr(self, name)
+            taken[name], samples.values = samples.values, []
+        return taken
+
+
+class BatchRunner:
+    """The passes, with no threads and no loop: ``deliver(session_id, work, frames)``
+    and ``fail(session_id, work, error)`` say where results go."""
+
+    def __init__(
+        self,
+        model: OnnxGestureModel,
+        word_vectors: WordVectors,
+        max_batch: int,
+        metrics: BatchMetrics,
+        deliver: Callable[[str, BatchSession, list[PipelineFrame]], None],
+        fail: Callable[[str, BatchSession, BaseException], None],
+    ) -> None:
+        self.model = model
+        self.word_vectors = word_vectors
+        self.max_batch = max_batch
+        self.metrics = metrics
+        self._deliver = deliver
+        self._on_fail = fail
+        self._work: dict[str, BatchSession] = {}
+        self._lock = threading.Lock()  # guards _work between a loop thread and the passes
+
+    def add(self, session_id: str, work: BatchSession) -> None:
+        o = work.options
+        work.pipeline = SpeechPipeline(
+            self.model,
+            self.word_vectors,
+            speaker=o.speaker,
+            seed=o.seed,
+            gain=o.gain,
+            input_rate_hz=o.input_rate_hz,
+            words_wait_s=o.words_wait_s,
+        )
+        with self._lock:
+            self._work[session_id] = work
+
+    def get(self, session_id: str) -> BatchSession | None:
+        with self._lock:
+            return self._work.get(session_id)
+
+    def remove(self, session_id: str) -> None:
+        with self._lock:
+            self._work.pop(session_id, None)
+
+    @property
+    def sessions(self) -> int:
+        with self._lock:
+            return len(self._work)
+
+    def _fail(self, session_id: str, work: BatchSession, error: BaseException) -> None:
+        log.error("session %s: pipeline failed", session_id, exc_info=error)
+        work.failed = error
+        self.remove(session_id)
+        self._on_fail(session_id, work, error)
+
+    @staticmethod
+    def _drain(work: BatchSession) -> None:
+        pipeline = work.pipeline
+        assert pipeline is not None
+        while work.inbox:
+            item = work.inbox.popleft()
+            match item:
+                case PcmChunk(data=data, samples=samples):
+                    pipeline.push_audio(decode_pcm(data, work.options.audio_format))
+                    work.queued_samples -= samples
+                case AudioChunk(audio=audio):
+                    pipeline.push_audio(audio)
+                    work.queued_samples -= item.samples
+                case WordsUpdate(words=words):
+                    pipeline.push_words(words)
+                case StyleChange(speaker=speaker, gain=gain):
+                    pipeline.set_style(speaker=speaker, gain=gain)
+                case EndOfInput():
+                    pipeline.finish()
+
+    def run_pass(self) -> bool:
+        """One pass; True if it did model work (another pass may find more)."""
+        began = time.perf_counter()
+        did_work = self._pass()
+        if did_work:
+            self.metrics.inference_pass_seconds.add(time.perf_counter() - began)
+        return did_work
+
+    def _pass(self) -> bool:
+        """Every step of one session is guarded: a session whose input or numbers make
+        its step raise fails alone (it ends with ``internal_error``); the rest of the
+        batch goes on. A batched model call that raises is retried one session at a
+        time, so only the session at fault fails."""
+        with self._lock:
+            sessions = [(i, w) for i, w in self._work.items() if w.inbox or w.may_have_work]
+        for session_id, work in sessions:
+            self._guarded(session_id, work, self._drain, work)
+        busy: set[int] = set()
+        did_work = self._encode(sessions, busy)
+        did_work = self._decode(sessions, busy) or did_work
+        with self._lock:
+            live = set(self._work)
+        delivering = [(i, w) for i, w in sessions if i in live and w.failed is None and w.pipeline]
+        try:  # every session's new keyframes framed in one vectorised call
+            materialise_frames([w.pipeline for _, w in delivering if w.pipeline])
+        except Exception:  # nothing was changed: take_frames below finds the session at fault
+            log.exception("batched framing failed; framing one session at a time")
+        for _, work in sessions:
+            work.may_have_work = id(work) in busy
+        for session_id, work in delivering:
+            assert work.pipeline is not None
+            frames = self._guarded(session_id, work, work.pipeline.take_frames)
+            if frames:
+                self._deliver(session_id, work, frames)
+        return did_work
+
+    def _guarded(self, session_id: str, work: BatchSession, step: Callable[..., Any], *args: Any) -> Any:
+        """``step(*args)`` for one session; if it raises, that session fails (None)."""
+        try:
+            return step(*args)
+        except Exception as error:
+            self._fail(session_id, work, error)
+            return None
+
+    def _live(self, sessions: list[tuple[str, BatchSession]]) -> list[tuple[str, BatchSession]]:
+        return [(i, w) for i, w in sessions if w.failed is None and w.pipeline is not None]
+
+    def _encode(self, sessions: list[tuple[str, BatchSession]], busy: set[int]) -> bool:
+        """Encoder: one block per session per call (each block needs the state the one
+        before left), rounds until no session has a block ready."""
+        encoding = self._live(sessions)
+        did_work = False
+        for _ in range(MAX_ENCODER_BLOCKS):
+            blocks = []
+            for session_id, work in encoding:
+                assert work.pipeline is not None
+                if (ready := self._guarded(session_id, work, work.pipeline.encoder_input)) is not None:
+                    blocks.append((session_id, work, ready))
+            if not blocks:
+                break
+            for start in range(0, len(blocks), self.max_batch):
+                self._encode_batch(blocks[start : start + self.max_batch])
+            busy |= {id(w) for _, w, _ in blocks}
+            encoding = self._live([(i, w) for i, w, _ in blocks])
+            did_work = True
+        return did_work
+
+    def _encode_batch(self, batch: list[tuple[str, BatchSession, Any]]) -> None:
+        def call(rows: list[tuple[str, BatchSession, Any]]) -> tuple[Any, ...]:
+            return self.model.encode(np.stack([b[0] for _, _, b in rows]), np.stack([b[1] for _, _, b in rows]))
+
+        metrics = self.metrics
+        self._run_batch(batch, call, "accept_encoded", metrics.encoder_seconds, metrics.encoder_batch, "encoder call")
+
+    def _run_batch(
+        self,
+        batch: list[tuple[str, BatchSession, Any]],
+        call: Callable[[list[tuple[str, BatchSession, Any]]], tuple[Any, ...]],
+        accept: str,
+        seconds: Any,
+        sizes: Any,
+        what: str,
+    ) -> None:
+        """One batched model call; its outputs row by row to each pipeline's ``accept``
+        method. A call that raises is retried one session at a time, so that only the
+        session at fault fails."""
+        began = time.perf_counter()
+        try:
+            outputs = call(batch)
+        except Exception as error:
+            if len(batch) == 1:
+                self._fail(batch[0][0], batch[0][1], error)
+                return
+            log.exception("batched %s failed; stepping its %d sessions one at a time", what, len(batch))
+            for one in batch:
+                self._run_batch([one], call, accept, seconds, sizes, what)
+            return
+        seconds.add(time.perf_counter() - began)
+        sizes.add(len(batch))
+        for (session_id, work, _), *row in zip(batch, *outputs, strict=True):
+            assert work.pipeline is not None
+            self._guarded(session_id, work, getattr(work.pipeline, accept), *row)
+
+    def _decode(self, sessions: list[tuple[str, BatchSession]], busy: set[int]) -> bool:
+        """Decoder: one step of every session that can step, ``max_batch`` per call."""
+        steps = []
+        for session_id, work in self._live(sessions):
+            assert work.pipeline is not None
+            if (step := self._guarded(session_id, work, work.pipeline.decoder_input)) is not None:
+                steps.append((session_id, work, step))
+        for start in range(0, len(steps), self.max_batch):
+            self._decode_batch(steps[start : start + self.max_batch])
+        busy |= {id(w) for _, w, _ in steps}
+        return bool(steps)
+
+    def _decode_batch(self, batch: list[tuple[str, BatchSession, Any]]) -> None:
+        def call(rows: list[tuple[str, BatchSession, Any]]) -> tuple[Any, ...]:
+            return self.model.decode_steps(
+                np.stack([s.previous_pose for _, _, s in rows]),
+                np.stack([s.style for _, _, s in rows]),
+                np.stack([s.memory for _, _, s in rows]),
+                [s.state for _, _, s in rows],
+            )
+
+        metrics = self.metrics
+        self._run_batch(batch, call, "accept_decoded", metrics.decoder_seconds, metrics.decoder_batch, "decoder step")

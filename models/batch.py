@@ -28,8 +28,9 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from models.motion import MotionFrame
 from models.onnx_model import OnnxGestureModel
-from models.pipeline import MAX_ENCODER_BLOCKS, PipelineFrame, SpeechPipeline, materialise_frames
+from models.pipeline import MAX_ENCODER_BLOCKS, SpeechPipeline, materialise_frames
 from models.word_vectors import WordVectors
 from models.words import TimedWord
 
@@ -168,7 +169,7 @@ class BatchRunner:
         word_vectors: WordVectors,
         max_batch: int,
         metrics: BatchMetrics,
-        deliver: Callable[[str, BatchSession, list[PipelineFrame]], None],
+        deliver: Callable[[str, BatchSession, list[MotionFrame]], None],
         fail: Callable[[str, BatchSession, BaseException], None],
     ) -> None:
         self.model = model

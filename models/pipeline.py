@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from models.audio_features import AudioFeatureExtractor, StreamingResampler
 from models.keyframes import Keyframe, KeyframeInterpolator, interpolate_keyframes
+from models.motion import MotionFrame
 from models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
 from models.word_vectors import WordVectors
 from models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
@@ -40,14 +41,6 @@ from models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
 STYLE_GLIDE_S = 0.5
 MAX_GAIN = 3.0
 MAX_ENCODER_BLOCKS = 64  # per session per scheduler pass: bounds a pass after a long upload
-
-
-@dataclass(frozen=True)
-class PipelineFrame:
-    seq: int
-    time_s: float  # session audio time this pose belongs to
-    translations: NDArray[np.float64]  # (J, 3) local
-    rotations: NDArray[np.float64]  # (J, 4) local, xyzw
 
 
 @dataclass(frozen=True)
@@ -97,7 +90,7 @@ class SpeechPipeline:
         self._keyframes = 0
         self._interpolator = KeyframeInterpolator(model.keyframe_interval)
         self._pending_keyframes: list[tuple[Float32Array, float]] = []  # (pose, gain), not yet framed
-        self._frames: list[PipelineFrame] = []
+        self._frames: list[MotionFrame] = []
         self._frames_out = 0
         self._finished = False
         self._total_frames: int | None = None
@@ -307,12 +300,12 @@ class SpeechPipeline:
             translations = layout.static_translations.copy()
             translations[joint] = root
             seq = self._frames_out
-            self._frames.append(PipelineFrame(seq, seq / self.fps, translations, frame_rotations))
+            self._frames.append(MotionFrame(seq, seq / self.fps, translations, frame_rotations))
             self._frames_out += 1
 
     # ------------------------------------------------------------ output
 
-    def take_frames(self) -> list[PipelineFrame]:
+    def take_frames(self) -> list[MotionFrame]:
         materialise_frames([self])
         frames, self._frames = self._frames, []
         return frames
@@ -421,14 +414,14 @@ def generate_offline(
     speaker: int | None = None,
     seed: int = 0,
     gain: float = 1.0,
-) -> list[PipelineFrame]:
+) -> list[MotionFrame]:
     """A whole clip through the streaming pipeline, as a session would stream it (the
     same frames for the same inputs): what ``gesturestream generate`` and the
     evaluation's real-speech check run."""
     pipeline = SpeechPipeline(model, word_vectors, speaker=speaker, seed=seed, gain=gain, input_rate_hz=sample_rate_hz)
     pipeline.push_words(words)
     chunk = max(1, int(OFFLINE_CHUNK_S * sample_rate_hz))
-    frames: list[PipelineFrame] = []
+    frames: list[MotionFrame] = []
     for start in range(0, len(samples), chunk):
         pipeline.push_audio(samples[start : start + chunk])
         pipeline.run_until_blocked()

@@ -26,8 +26,8 @@ from server.inference import InferenceScheduler, Scheduler
 from server.inference_process import ProcessInferenceScheduler, ShardedInferenceScheduler
 from server.metrics import Metrics
 from server.session import Session
+from server.sinks import Sink, build_sinks
 from server.speech_session import SpeechSession
-from server.udp import UdpSender
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,7 @@ class GestureServer:
             self.model.warm_up()
             self.scheduler = InferenceScheduler(self.model, WordVectors.load(), config.max_batch_sessions, self.metrics)
         self.stopping = asyncio.Event()
-        self.udp: UdpSender | None = None
+        self.sinks: list[Sink] = []  # outputs every session also goes to (server/sinks.py)
         self._sessions_held = 0
         self.pending_connections = 0  # connections whose session has not started (capped)
         self.auth_backoff = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
@@ -98,8 +98,7 @@ class GestureServer:
         context = self._ssl_context()
         if self.scheduler is not None:
             self.scheduler.start()
-        if config.udp_target is not None:
-            self.udp = await UdpSender.connect(*config.udp_target, self.metrics)
+        self.sinks = await build_sinks(config, self.metrics)
         if config.tcp_port is not None:
             self._tcp_server = await asyncio.start_server(self._on_tcp, config.host, config.tcp_port, ssl=context)
         if config.ws_port is not None:
@@ -113,7 +112,13 @@ class GestureServer:
                 max_queue=16,
                 compression=None,
             )
-        log.info("listening: websocket %s, tcp %s, udp target %s", self.ws_port, self.tcp_port, config.udp_target)
+        log.info(
+            "listening: websocket %s, tcp %s, udp target %s, sinks %s",
+            self.ws_port,
+            self.tcp_port,
+            config.udp_target,
+            [sink.name for sink in self.sinks] or "none",
+        )
 
     @property
     def tcp_port(self) -> int | None:
@@ -188,8 +193,9 @@ class GestureServer:
             await self._ws_server.wait_closed()
         if self._tcp_server is not None:
             await self._tcp_server.wait_closed()
-        if self.udp is not None:
-            self.udp.close()
+        for sink in self.sinks:
+            sink.close()
+        self.sinks = []
         if self.scheduler is not None:
             self.scheduler.stop()
 

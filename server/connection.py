@@ -217,9 +217,7 @@ async def _handshake(transport: Transport, server: GestureServer, session_id: st
             if not server.take_slot():
                 raise PeerError("server_full", f"the server holds its maximum of {config.max_sessions} sessions")
             try:
-                subject = server.subjects.claim(
-                    message.subject, session_id, _joint_names(message, server), server.udp is not None
-                )
+                subject = server.subjects.claim(message.subject, session_id, _joint_names(message, server), bool(server.sinks))
             except PeerError:
                 server.release_slot()
                 raise
@@ -251,10 +249,10 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
     model_info = None
     if start.source == "speech":
         assert server.scheduler is not None
-        session = SpeechSession(session_id, start, server.scheduler, server.config, server.metrics, server.udp)
+        session = SpeechSession(session_id, start, server.scheduler, server.config, server.metrics, server.sinks)
         model_info = session.model_description()
     else:
-        session = Session(session_id, start, server.library, server.config, server.metrics, server.udp)
+        session = Session(session_id, start, server.library, server.config, server.metrics, server.sinks)
     transport.protocol.accept_start(start)
     transport.session_started()
     ready = Ready(
@@ -278,6 +276,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
         await _stream(transport, server, session)
     finally:
         del server.sessions[session_id]
+        session.outputs.close()
 
 
 async def _stream(transport: Transport, server: GestureServer, session: Session | SpeechSession) -> None:

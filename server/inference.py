@@ -22,15 +22,15 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from models.batch import BatchMetrics, BatchRunner, BatchSession, SessionInput
+from models.motion import MotionFrame
 from models.onnx_model import OnnxGestureModel
-from models.pipeline import PipelineFrame
 from models.word_vectors import WordVectors
 from models.words import TimedWord
 
 log = logging.getLogger(__name__)
 
 
-def _no_frames(frames: list[PipelineFrame]) -> None:
+def _no_frames(frames: list[MotionFrame]) -> None:
     pass
 
 
@@ -39,7 +39,7 @@ class SpeechWork(BatchSession):
     """One session's side of the scheduler: the runner's session plus where its frames
     go on the loop thread."""
 
-    on_frames: Callable[[list[PipelineFrame]], None] = _no_frames  # called on the loop thread
+    on_frames: Callable[[list[MotionFrame]], None] = _no_frames  # called on the loop thread
     session_id: str = ""  # set at registration
     submitted_samples: int = 0  # input samples handed in since the start (process mode)
 
@@ -122,7 +122,7 @@ class InferenceScheduler:
             except Exception:  # a bug: log it, keep serving the other sessions
                 log.exception("inference pass failed")
 
-    def _deliver(self, session_id: str, work: BatchSession, frames: list[PipelineFrame]) -> None:
+    def _deliver(self, session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:
         assert isinstance(work, SpeechWork) and work.pipeline is not None
         work.late_words = work.pipeline.late_words  # an int, read on the loop thread
         if self._loop is not None:

@@ -48,8 +48,8 @@ from models.batch import (
     PipelineOptions,
     SessionInput,
 )
+from models.motion import MotionFrame
 from models.onnx_model import OnnxGestureModel
-from models.pipeline import PipelineFrame
 from server.inference import SpeechWork
 
 log = logging.getLogger(__name__)
@@ -97,7 +97,7 @@ class ChildReady:
 @dataclass(frozen=True)
 class FramesMade:
     session_id: str
-    frames: list[PipelineFrame]
+    frames: list[MotionFrame]
     drained_samples: int  # input samples the pipeline has taken in, since the start
     late_words: int
 
@@ -140,7 +140,7 @@ def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
     metrics = CollectedMetrics()
     outgoing: list[FromChild] = []
 
-    def deliver(session_id: str, work: BatchSession, frames: list[PipelineFrame]) -> None:
+    def deliver(session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:
         assert work.pipeline is not None
         outgoing.append(FramesMade(session_id, frames, work.pipeline.input_samples, work.pipeline.late_words))
 

@@ -10,13 +10,14 @@ import bisect
 import logging
 
 from models.clips import ClipLibrary, ClipPlayer, UnknownClip
+from models.motion import MotionFrame
 from protocol.errors import PeerError
 from protocol.messages import ClientMessage, End, EndMessage, FrameMessage, Play, Start
 from server.config import ServerConfig
 from server.framer import Framer
 from server.metrics import Metrics
 from server.sendqueue import SendQueue
-from server.udp import UdpSender
+from server.sinks import SessionOutputs, Sink
 
 log = logging.getLogger(__name__)
 
@@ -31,7 +32,7 @@ class Session:
         library: ClipLibrary,
         config: ServerConfig,
         metrics: Metrics,
-        udp: UdpSender | None,
+        sinks: list[Sink],
     ) -> None:
         self.session_id = session_id
         self.start = start
@@ -40,8 +41,8 @@ class Session:
         self.framer = Framer(library.skeleton, start.format, start.rotation_order, start.coordinates, encoding=start.encoding)
         self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
         self.metrics = metrics
-        self.udp = udp
-        self.udp_framer = Framer(library.skeleton, "livelink", "xyzw", config.udp_coordinates) if udp else None
+        assert start.subject is not None  # named at the handshake
+        self.outputs = SessionOutputs(sinks, start.subject, library.skeleton)
         self.frame_limit = None if start.duration_s is None else round(start.duration_s * self.fps)
         self.frames_made = 0
         self.start_time: float | None = None  # loop time of frame 0's due time (realtime)
@@ -92,9 +93,8 @@ class Session:
         seq = self.frames_made
         frame = self.framer.frame(seq, seq / self.fps, translations, rotations)
         self.frames_made += 1
-        if self.udp is not None and self.udp_framer is not None:
-            assert self.start.subject is not None  # named at the handshake
-            self.udp.send(self.start.subject, self.udp_framer.livelink_records(translations, rotations))
+        if self.outputs.streams:
+            self.outputs.publish(MotionFrame(seq, seq / self.fps, translations, rotations))
         return frame
 
     def frame_sent(self, message: FrameMessage, now: float) -> None:

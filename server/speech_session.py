@@ -20,7 +20,8 @@ from collections import deque
 import numpy as np
 
 from models.batch import EndOfInput, PcmChunk, PipelineOptions, StyleChange, WordsUpdate
-from models.pipeline import PipelineFrame, samples_needed_for_frame
+from models.motion import MotionFrame
+from models.pipeline import samples_needed_for_frame
 from protocol.errors import PeerError
 from protocol.messages import Audio, ClientMessage, End, EndMessage, ErrorMessage, FrameMessage, Start, Style, Words
 from protocol.session import BYTES_PER_SAMPLE
@@ -29,7 +30,7 @@ from server.framer import Framer
 from server.inference import Scheduler, SpeechWork, words_from_message
 from server.metrics import Metrics
 from server.sendqueue import SendQueue
-from server.udp import UdpSender
+from server.sinks import SessionOutputs, Sink
 
 # A realtime schedule counts from the first chunk's arrival: samples arrive a chunk at a
 # time, and counting from the first sample's capture made every frame late by up to a
@@ -51,7 +52,7 @@ class SpeechSession:
         scheduler: Scheduler,
         config: ServerConfig,
         metrics: Metrics,
-        udp: UdpSender | None,
+        sinks: list[Sink],
     ) -> None:
         model = scheduler.model
         self.session_id = session_id
@@ -59,10 +60,10 @@ class SpeechSession:
         self.fps = model.fps
         self.scheduler = scheduler
         self.metrics = metrics
-        self.udp = udp
         skeleton = model.layout.skeleton
         self.framer = Framer(skeleton, start.format, start.rotation_order, start.coordinates, encoding=start.encoding)
-        self.udp_framer = Framer(skeleton, "livelink", "xyzw", config.udp_coordinates) if udp else None
+        assert start.subject is not None  # named at the handshake
+        self.outputs = SessionOutputs(sinks, start.subject, skeleton)
         # Frames come in bursts (one client chunk can make many): the realtime queue holds
         # speech_queue_s of them before it drops the oldest for a slow reader.
         capacity = max(config.send_queue_frames, round(config.speech_queue_s * self.fps))
@@ -80,7 +81,7 @@ class SpeechSession:
         self._arrivals: deque[tuple[int, float]] = deque()  # (samples received so far, loop time)
         self._end_time: float | None = None
         self._first_audio_time: float | None = None
-        self._frames: deque[PipelineFrame] = deque()
+        self._frames: deque[MotionFrame] = deque()
         model_rate = model.audio_config.sample_rate_hz
         # The largest wait any frame has for its audio (the pattern repeats every keyframe).
         self.algorithmic_latency_s = max(
@@ -145,7 +146,7 @@ class SpeechSession:
             self.scheduler.submit(self.work, EndOfInput())
             self._frames_ready.set()  # with no audio there are no frames to wake produce()
 
-    def _on_frames(self, frames: list[PipelineFrame]) -> None:
+    def _on_frames(self, frames: list[MotionFrame]) -> None:
         self._note_late_words()
         if self.start.pacing == "realtime" and self._origin is not None and frames:
             now = asyncio.get_running_loop().time()
@@ -210,17 +211,15 @@ class SpeechSession:
         finally:
             self.scheduler.unregister(self.session_id)
 
-    async def _send(self, frame: PipelineFrame, message: FrameMessage) -> None:
-        """One frame out: paced (realtime), to the UDP target, to the send queue."""
+    async def _send(self, frame: MotionFrame, message: FrameMessage) -> None:
+        """One frame out: paced (realtime), to every sink, to the send queue."""
         self.frames_made += 1
         if self.start.pacing == "realtime":
             wait = self._due(frame.seq) - asyncio.get_running_loop().time()
             if wait > 0:
                 await asyncio.sleep(wait)
             self.metrics.speech_pacing_lateness.add(max(0.0, -wait))
-        if self.udp is not None and self.udp_framer is not None:  # paced as the stream
-            assert self.start.subject is not None  # named at the handshake
-            self.udp.send(self.start.subject, self.udp_framer.livelink_records(frame.translations, frame.rotations))
+        self.outputs.publish(frame)  # every sink, paced as the stream
         if self.start.pacing == "realtime":
             self.queue.offer_frame(message)
         else:

@@ -94,8 +94,8 @@ def test_ready_says_what_the_words_wait_costs(onnx_model):
     for wait in (0.0, 0.5):
         from protocol.messages import Start
 
-        start = Start(source="speech", words_wait_s=wait)
-        session = SpeechSession("x", start, _FakeScheduler(onnx_model), ServerConfig(), None, None)
+        start = Start(source="speech", subject="x", words_wait_s=wait)
+        session = SpeechSession("x", start, _FakeScheduler(onnx_model), ServerConfig(), None, [])
         costs[wait] = session.model_description()["realtime_delay_ms"]
     assert costs[0.5] - costs[0.0] == pytest.approx(500.0, abs=1000 / 30 + 1)
 

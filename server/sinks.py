@@ -1,0 +1,137 @@
+"""Where frames go besides a session's own connection: sinks.
+
+A sink is built once from the server's config (``build_sinks``: every registered
+factory gets the config and returns a sink or None) and serves every session: at a
+session's start it opens a ``SinkStream`` for that session's subject and skeleton;
+the session publishes each frame (``models/motion.MotionFrame``) once, when it leaves
+(paced as the stream), and each stream encodes it in its own format and coordinates. Streams never block and never
+queue without bound (UDP has no backpressure: a datagram that cannot go now is lost).
+
+The session's own connection is not a sink: it is the one output with backpressure
+(asap sessions wait for their client) and batched framing (server/framer.py).
+
+A new output is one module with a sink class and one ``register_sink`` call (see
+docs/ARCHITECTURE.md for a toy sink); ``JsonLiveLinkUdpSink`` below is the first.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Awaitable, Callable
+from typing import Protocol
+
+from models.motion import MotionFrame
+from models.skeleton import Skeleton
+from protocol.codec import encode_json
+from protocol.formats import livelink_datagram
+from server.config import ServerConfig
+from server.framer import Framer
+from server.metrics import Metrics
+
+log = logging.getLogger(__name__)
+
+MAX_DATAGRAM_BYTES = 65_507
+
+
+class SinkStream(Protocol):
+    def publish(self, frame: MotionFrame) -> None: ...
+    def close(self) -> None: ...
+
+
+class Sink(Protocol):
+    name: str
+
+    def open(self, subject: str, skeleton: Skeleton) -> SinkStream: ...
+    def close(self) -> None: ...
+
+
+SinkFactory = Callable[[ServerConfig, Metrics], Awaitable["Sink | None"]]
+SINK_FACTORIES: dict[str, SinkFactory] = {}
+
+
+def register_sink(name: str, factory: SinkFactory) -> None:
+    SINK_FACTORIES[name] = factory
+
+
+async def build_sinks(config: ServerConfig, metrics: Metrics) -> list[Sink]:
+    """The sinks this config asks for, in registration order."""
+    sinks: list[Sink] = []
+    for factory in SINK_FACTORIES.values():
+        sink = await factory(config, metrics)
+        if sink is not None:
+            sinks.append(sink)
+    return sinks
+
+
+class SessionOutputs:
+    """One session's streams, one per sink: publish a pose to all of them."""
+
+    def __init__(self, sinks: list[Sink], subject: str, skeleton: Skeleton) -> None:
+        self.streams = [sink.open(subject, skeleton) for sink in sinks]
+
+    def publish(self, frame: MotionFrame) -> None:
+        for stream in self.streams:
+            stream.publish(frame)
+
+    def close(self) -> None:
+        for stream in self.streams:
+            stream.close()
+
+
+# ------------------------------------------------------------------ JSONLiveLink over UDP
+
+
+class _DatagramProtocol(asyncio.DatagramProtocol):
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable and the like: the listener is not up yet; keep sending.
+        log.debug("udp send error: %s", exc)
+
+
+class JsonLiveLinkUdpSink:
+    """Each frame as exactly Epic's JSONLiveLink datagram ``{"<Subject>": [records]}``,
+    in ``udp_coordinates`` (Unreal's by default), quaternions xyzw."""
+
+    name = "jsonlivelink-udp"
+
+    def __init__(self, transport: asyncio.DatagramTransport, coordinates: str, metrics: Metrics) -> None:
+        self._transport = transport
+        self._coordinates = coordinates
+        self._metrics = metrics
+        self.dropped_oversize = 0
+
+    @classmethod
+    async def from_config(cls, config: ServerConfig, metrics: Metrics) -> JsonLiveLinkUdpSink | None:
+        if config.udp_target is None:
+            return None
+        loop = asyncio.get_running_loop()
+        transport, _ = await loop.create_datagram_endpoint(_DatagramProtocol, remote_addr=config.udp_target)
+        return cls(transport, config.udp_coordinates, metrics)
+
+    def open(self, subject: str, skeleton: Skeleton) -> _JsonLiveLinkStream:
+        return _JsonLiveLinkStream(self, subject, Framer(skeleton, "livelink", "xyzw", self._coordinates))
+
+    def send(self, payload: bytes) -> None:
+        if len(payload) > MAX_DATAGRAM_BYTES:
+            self.dropped_oversize += 1
+            return
+        self._transport.sendto(payload)
+        self._metrics.udp_datagrams_sent_total += 1
+
+    def close(self) -> None:
+        self._transport.close()
+
+
+class _JsonLiveLinkStream:
+    def __init__(self, sink: JsonLiveLinkUdpSink, subject: str, framer: Framer) -> None:
+        self._sink, self._subject, self._framer = sink, subject, framer
+
+    def publish(self, frame: MotionFrame) -> None:
+        records = self._framer.livelink_records(frame.translations, frame.rotations)
+        self._sink.send(encode_json(livelink_datagram(self._subject, records)).encode("ascii"))
+
+    def close(self) -> None:
+        pass
+
+
+register_sink(JsonLiveLinkUdpSink.name, JsonLiveLinkUdpSink.from_config)

@@ -17,8 +17,9 @@ import numpy as np
 
 from models.bvh import BvhMotion, write_bvh
 from models.genea import read_words
+from models.motion import MotionFrame
 from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-from models.pipeline import OFFLINE_CHUNK_S, PipelineFrame, generate_offline
+from models.pipeline import OFFLINE_CHUNK_S, generate_offline
 from models.word_vectors import WordVectors
 from models.words import TimedWord
 
@@ -32,7 +33,7 @@ def generate_frames(
     speaker: int | None = None,
     seed: int = 0,
     gain: float = 1.0,
-) -> list[PipelineFrame]:
+) -> list[MotionFrame]:
     return generate_offline(model, word_vectors, samples, sample_rate_hz, words, speaker, seed, gain)
 
 
@@ -48,7 +49,7 @@ class GenerateJob:
     gain: float = 1.0
 
 
-def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list[GenerateJob]) -> list[list[PipelineFrame]]:
+def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list[GenerateJob]) -> list[list[MotionFrame]]:
     """Several clips at once, as the server runs concurrent sessions: one pipeline each,
     their encoder and decoder steps batched into shared onnxruntime calls
     (``models.batch.BatchRunner``, as the server's scheduler drives it). Each clip gets exactly ``generate_frames``'s
@@ -64,10 +65,10 @@ def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list
         WordsUpdate,
     )
 
-    frames: list[list[PipelineFrame]] = [[] for _ in jobs]
+    frames: list[list[MotionFrame]] = [[] for _ in jobs]
     failures: list[BaseException] = []
 
-    def deliver(session_id: str, work: BatchSession, new: list[PipelineFrame]) -> None:
+    def deliver(session_id: str, work: BatchSession, new: list[MotionFrame]) -> None:
         frames[int(session_id)].extend(new)
 
     def fail(session_id: str, work: BatchSession, error: BaseException) -> None:
@@ -90,7 +91,7 @@ def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list
     return frames
 
 
-def frames_to_bvh(model: OnnxGestureModel, frames: list[PipelineFrame]) -> BvhMotion:
+def frames_to_bvh(model: OnnxGestureModel, frames: list[MotionFrame]) -> BvhMotion:
     skeleton = model.layout.skeleton
     translations = np.stack([f.translations for f in frames]) if frames else np.zeros((0, skeleton.joint_count, 3))
     rotations = np.stack([f.rotations for f in frames]) if frames else np.zeros((0, skeleton.joint_count, 4))

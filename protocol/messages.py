@@ -18,8 +18,6 @@ import msgpack
 from protocol.errors import PeerError
 
 PROTOCOL_VERSION = 1
-
-SOURCES = ("clip", "speech")
 AUDIO_FORMATS = ("pcm_s16le", "f32le")
 SAMPLE_RATES_HZ = (8000, 16000, 22050, 24000, 32000, 44100, 48000)
 FRAME_FORMATS = ("livelink", "livelink-euler", "arrays")
@@ -100,6 +98,25 @@ class End:
 
 
 ClientMessage = Start | Audio | Words | Play | Style | End
+
+
+@dataclass(frozen=True)
+class SourceInputs:
+    """What a session of one source takes while streaming, declared so the state machine
+    (protocol/session.py) routes and refuses by it: its message types, and the type a raw
+    binary payload is (None: the source takes none)."""
+
+    messages: tuple[type, ...]
+    binary: type | None
+
+
+# The session sources, by the name ``start.source`` gives. A new source is one entry
+# here (plus its message types above) and one in server/sources.py.
+SOURCE_INPUTS: dict[str, SourceInputs] = {
+    "clip": SourceInputs(messages=(Play,), binary=None),
+    "speech": SourceInputs(messages=(Audio, Words, Style), binary=Audio),
+}
+SOURCES = tuple(SOURCE_INPUTS)
 
 
 # ------------------------------------------------------------------ server messages

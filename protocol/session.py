@@ -5,7 +5,8 @@ States: ``awaiting_start -> streaming -> draining -> closed``.
 - ``awaiting_start``: only ``start`` is taken. The server answers ``ready`` (through
   ``encode``, which moves us to ``streaming``) or an error (we stay, the client may
   try again unless the error is fatal).
-- ``streaming``: audio and words (speech source) or play (clip source), then ``end``.
+- ``streaming``: the inputs its source declares (``messages.SOURCE_INPUTS``: audio,
+  words and style for speech; play for clips), then ``end``.
 - ``draining``: after the client's ``end``; the server finishes and sends ``end``.
 - ``closed``: after the server's ``end`` or a fatal error.
 
@@ -25,18 +26,16 @@ from protocol.codec import decode_json, decode_msgpack, encode_json, encode_msgp
 from protocol.errors import PeerError
 from protocol.framing import KIND_AUDIO, KIND_JSON, KIND_MSGPACK, Frame, encode_frame
 from protocol.messages import (
+    SOURCE_INPUTS,
     Audio,
     ClientMessage,
     End,
     EndMessage,
     ErrorMessage,
     FrameMessage,
-    Play,
     Ready,
     ServerMessage,
     Start,
-    Style,
-    Words,
     parse_client_message,
 )
 
@@ -52,7 +51,6 @@ BYTES_PER_SAMPLE = {"pcm_s16le": 2, "f32le": 4}
 # Float audio from resamplers and effects overshoots full scale a little: that much is
 # clipped to [-1, 1]; beyond it the payload is refused (likely not float32 at 1.0 scale).
 F32_MAX_ABS_SAMPLE = 1.5
-_SOURCE_INPUTS: dict[str, tuple[type, ...]] = {"clip": (Play,), "speech": (Audio, Words, Style)}
 
 
 class ServerProtocol:
@@ -66,7 +64,7 @@ class ServerProtocol:
 
     def receive_frame(self, frame: Frame) -> ClientMessage:
         if frame.kind == KIND_AUDIO:
-            return self._accept(Audio(frame.payload))
+            return self._accept(self._binary(frame.payload))
         if frame.kind == KIND_MSGPACK:
             return self._receive_object(decode_msgpack(frame.payload), "msgpack")
         assert frame.kind == KIND_JSON, frame.kind  # FrameDecoder admits no other kind
@@ -89,7 +87,18 @@ class ServerProtocol:
             return self._receive_object(obj, "msgpack")
         if self.encoding == "msgpack":
             return self._receive_object(decode_msgpack(data), "msgpack")
-        return self._accept(Audio(data))
+        return self._accept(self._binary(data))
+
+    def _binary(self, data: bytes) -> ClientMessage:
+        """A raw binary payload (a WebSocket binary message in a JSON session, a TCP 'A'
+        frame) as the message type its session's source declares for it."""
+        if self.start is None or self.state is not State.STREAMING:
+            return Audio(data)  # refused by _accept: before start, or after end
+        binary = SOURCE_INPUTS[self.start.source].binary
+        if binary is None:
+            raise PeerError("unexpected_input", f"a {self.start.source} session takes no binary payloads")
+        message: ClientMessage = binary(data)
+        return message
 
     def _receive_object(self, obj: Any, encoding: str) -> ClientMessage:
         if self.state is State.AWAITING_START:
@@ -112,7 +121,7 @@ class ServerProtocol:
         if isinstance(message, End):
             self.state = State.DRAINING
             return message
-        if not isinstance(message, _SOURCE_INPUTS[self.start.source]):
+        if not isinstance(message, SOURCE_INPUTS[self.start.source].messages):
             raise PeerError(
                 "unexpected_input", f"a {self.start.source} session takes no {type(message).__name__.lower()} messages"
             )

@@ -25,9 +25,8 @@ from server.connection import TcpTransport, WebSocketTransport, serve_connection
 from server.inference import InferenceScheduler, Scheduler
 from server.inference_process import ProcessInferenceScheduler, ShardedInferenceScheduler
 from server.metrics import Metrics
-from server.session import Session
 from server.sinks import Sink, build_sinks
-from server.speech_session import SpeechSession
+from server.sources import SourceSession
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +66,7 @@ class GestureServer:
         self.pending_connections = 0  # connections whose session has not started (capped)
         self.auth_backoff = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
         self.subjects = SubjectRegistry()
-        self.sessions: dict[str, Session | SpeechSession] = {}  # live sessions by id, for inspection
+        self.sessions: dict[str, SourceSession] = {}  # live sessions by id, for inspection
         self._connections: set[asyncio.Task[None]] = set()
         self._tcp_server: asyncio.Server | None = None
         self._ws_server: WebSocketServer | None = None

@@ -22,8 +22,7 @@ from protocol.errors import PeerError
 from protocol.framing import Frame, FrameDecoder
 from protocol.messages import ClientMessage, Dropped, EndMessage, ErrorMessage, FrameMessage, Ready, ServerMessage, Start
 from protocol.session import ServerProtocol, State, error_message
-from server.session import Session
-from server.speech_session import SpeechSession
+from server.sources import SOURCE_REGISTRY, SourceSession
 
 if TYPE_CHECKING:
     from server.app import GestureServer
@@ -212,8 +211,8 @@ async def _handshake(transport: Transport, server: GestureServer, session_id: st
                 await asyncio.sleep(server.auth_backoff.failed(transport.peer_host))
                 raise PeerError("unauthorized", "missing or wrong access token")
             server.auth_backoff.succeeded(transport.peer_host)
-            if message.source == "speech" and server.scheduler is None:
-                raise PeerError("source_unavailable", "this server runs without a speech model; use source 'clip'")
+            if (refusal := SOURCE_REGISTRY[message.source].unavailable(server)) is not None:
+                raise refusal
             if not server.take_slot():
                 raise PeerError("server_full", f"the server holds its maximum of {config.max_sessions} sessions")
             try:
@@ -232,9 +231,7 @@ async def _handshake(transport: Transport, server: GestureServer, session_id: st
 
 def _joint_names(start: Start, server: GestureServer) -> tuple[str, ...]:
     """The bones this session will stream (what a LiveLink subject caches)."""
-    if start.source == "speech" and server.scheduler is not None:
-        return tuple(server.scheduler.model.layout.skeleton.names)
-    return tuple(server.library.skeleton.names)
+    return tuple(SOURCE_REGISTRY[start.source].skeleton(server).names)
 
 
 def _authorized(start: Start, server: GestureServer) -> bool:
@@ -245,14 +242,7 @@ def _authorized(start: Start, server: GestureServer) -> bool:
 
 
 async def _run_session(transport: Transport, server: GestureServer, start: Start, session_id: str) -> None:
-    session: Session | SpeechSession
-    model_info = None
-    if start.source == "speech":
-        assert server.scheduler is not None
-        session = SpeechSession(session_id, start, server.scheduler, server.config, server.metrics, server.sinks)
-        model_info = session.model_description()
-    else:
-        session = Session(session_id, start, server.library, server.config, server.metrics, server.sinks)
+    session = SOURCE_REGISTRY[start.source].open(session_id, start, server)
     transport.protocol.accept_start(start)
     transport.session_started()
     ready = Ready(
@@ -268,7 +258,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
         clips=server.library.describe_clips(),
         send_queue_frames=server.config.send_queue_frames,
         duration_s=start.duration_s,
-        model=model_info,
+        model=session.model_description(),
     )
     server.sessions[session_id] = session
     try:
@@ -279,7 +269,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
         session.outputs.close()
 
 
-async def _stream(transport: Transport, server: GestureServer, session: Session | SpeechSession) -> None:
+async def _stream(transport: Transport, server: GestureServer, session: SourceSession) -> None:
     session_id = session.session_id
     server.metrics.sessions_started_total += 1
     server.metrics.sessions_active += 1
@@ -316,10 +306,10 @@ async def _stream(transport: Transport, server: GestureServer, session: Session 
         log.info("session %s ended: %d frames, %d dropped", session_id, session.frames_made, session.queue.dropped_total)
 
 
-async def _read_loop(transport: Transport, session: Session | SpeechSession, server: GestureServer) -> bool:
+async def _read_loop(transport: Transport, session: SourceSession, server: GestureServer) -> bool:
     """Feed client messages to the session. Returns True if the client ended the
     session with ``end`` (or a fatal error ended it) before closing, False if it vanished."""
-    idle_timeout_s = server.config.speech_idle_timeout_s if isinstance(session, SpeechSession) else None
+    idle_timeout_s = session.idle_timeout_s
     while True:
         try:
             try:
@@ -349,7 +339,7 @@ async def _read_loop(transport: Transport, session: Session | SpeechSession, ser
             return True
 
 
-async def _write_loop(transport: Transport, session: Session | SpeechSession, server: GestureServer) -> None:
+async def _write_loop(transport: Transport, session: SourceSession, server: GestureServer) -> None:
     while True:
         message = await session.queue.get()
         await _send(transport, server, message)

@@ -28,6 +28,7 @@ error, as for a pipeline failure) and a new child starts for the sessions that f
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import gc
 import logging
 import multiprocessing
@@ -268,9 +269,13 @@ class ProcessInferenceScheduler:
                 break
         with self._outgoing_lock:
             if ready and self._running:
-                self._process, self._connection = process, parent_end
+                previous, self._process, self._connection = self._process, process, parent_end
+                if previous is not None and not previous.is_alive():  # a child that died
+                    previous.close()
         if self._connection is not parent_end:
             process.kill()
+            process.join(5.0)
+            process.close()  # its sentinel descriptor too
             parent_end.close()
             if self._running and self._loop is not None:
                 log.error("the inference process did not start; speech sessions fail")
@@ -293,6 +298,9 @@ class ProcessInferenceScheduler:
             self._process.join(timeout=5.0)
             if self._process.is_alive():
                 self._process.kill()
+                self._process.join(timeout=5.0)
+            with contextlib.suppress(ValueError):  # still running after all: left to the OS
+                self._process.close()  # its sentinel descriptor too
         if self._connection is not None:
             self._connection.close()
         for thread in self._threads:

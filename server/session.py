@@ -25,6 +25,10 @@ MAX_SCHEDULED_PLAYS = 64
 
 
 class Session:
+    """A clip session (``source: clip``; server/sources.ClipSource opens it)."""
+
+    idle_timeout_s: float | None = None  # a clip session may wait for its next play for ever
+
     def __init__(
         self,
         session_id: str,
@@ -96,6 +100,9 @@ class Session:
         if self.outputs.streams:
             self.outputs.publish(MotionFrame(seq, seq / self.fps, translations, rotations))
         return frame
+
+    def model_description(self) -> None:
+        return None  # ready.model is for speech sessions
 
     def frame_sent(self, message: FrameMessage, now: float) -> None:
         if self.start_time is not None:  # realtime: how late it left against its due time

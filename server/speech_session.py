@@ -58,6 +58,7 @@ class SpeechSession:
         self.session_id = session_id
         self.start = start
         self.fps = model.fps
+        self.idle_timeout_s: float | None = config.speech_idle_timeout_s
         self.scheduler = scheduler
         self.metrics = metrics
         skeleton = model.layout.skeleton

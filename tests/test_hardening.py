@@ -343,6 +343,7 @@ async def test_websocket_clients_that_never_read_are_cut_loose_too():
     the write timeout and websockets' close timeout have passed."""
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, write_timeout_s=0.5))
     await server.start()
+    await _inference_ready(server)  # the child's pipe is not a connection's
     fds_before = _open_fds()
     clients = []
     try:

@@ -1,0 +1,113 @@
+"""Session sources behind one interface: what a ``start`` with ``source: <name>`` opens.
+
+A ``Source`` says whether it can serve now (``unavailable``), which skeleton its
+sessions stream (what a LiveLink subject caches), and opens a ``SourceSession``: the
+object that takes the client's inputs (``handle``; the protocol has already routed them
+by ``protocol.messages.SOURCE_INPUTS``), makes frames by due time into its send queue
+and to every sink (``produce``), describes itself in ``ready`` (``model_description``)
+and ends with an ``end_message``. The connection code (server/connection.py) knows
+only this interface.
+
+A new source: its client messages in protocol/messages.py and one ``SOURCE_INPUTS``
+entry there, a session class, and one ``register_source`` call here.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+from models.clips import ClipLibrary
+from models.skeleton import Skeleton
+from protocol.errors import PeerError
+from protocol.messages import SOURCES, ClientMessage, EndMessage, FrameMessage, Start
+from server.config import ServerConfig
+from server.framer import Framer
+from server.inference import Scheduler
+from server.metrics import Metrics
+from server.sendqueue import SendQueue
+from server.session import Session
+from server.sinks import SessionOutputs, Sink
+from server.speech_session import SpeechSession
+
+
+class ServerResources(Protocol):
+    """What sources draw on: shared, read-only (the server provides it)."""
+
+    config: ServerConfig
+    metrics: Metrics
+    library: ClipLibrary
+    scheduler: Scheduler | None
+    sinks: list[Sink]
+
+
+class SourceSession(Protocol):
+    session_id: str
+    start: Start
+    fps: float
+    framer: Framer
+    queue: SendQueue
+    outputs: SessionOutputs
+    frames_made: int
+    idle_timeout_s: float | None  # a streaming session with no input for this long ends
+
+    def handle(self, message: ClientMessage) -> None: ...
+    async def produce(self) -> None: ...
+    def frame_sent(self, message: FrameMessage, now: float) -> None: ...
+    def end_message(self, reason: str) -> EndMessage: ...
+    def model_description(self) -> dict[str, Any] | None: ...
+
+
+class Source(Protocol):
+    name: str
+
+    def unavailable(self, resources: ServerResources) -> PeerError | None: ...
+    def skeleton(self, resources: ServerResources) -> Skeleton: ...
+    def open(self, session_id: str, start: Start, resources: ServerResources) -> SourceSession: ...
+
+
+class ClipSource:
+    """Motion-capture clips from the server's library, played on ``play``."""
+
+    name = "clip"
+
+    def unavailable(self, resources: ServerResources) -> PeerError | None:
+        return None
+
+    def skeleton(self, resources: ServerResources) -> Skeleton:
+        return resources.library.skeleton
+
+    def open(self, session_id: str, start: Start, resources: ServerResources) -> Session:
+        return Session(session_id, start, resources.library, resources.config, resources.metrics, resources.sinks)
+
+
+class SpeechSource:
+    """Streamed audio (and ASR words) through the speech model."""
+
+    name = "speech"
+
+    def unavailable(self, resources: ServerResources) -> PeerError | None:
+        if resources.scheduler is None:
+            return PeerError("source_unavailable", "this server runs without a speech model; use source 'clip'")
+        return None
+
+    def skeleton(self, resources: ServerResources) -> Skeleton:
+        assert resources.scheduler is not None
+        return resources.scheduler.model.layout.skeleton
+
+    def open(self, session_id: str, start: Start, resources: ServerResources) -> SpeechSession:
+        assert resources.scheduler is not None
+        scheduler, config, metrics = resources.scheduler, resources.config, resources.metrics
+        return SpeechSession(session_id, start, scheduler, config, metrics, resources.sinks)
+
+
+SOURCE_REGISTRY: dict[str, Source] = {}
+
+
+def register_source(source: Source) -> None:
+    if source.name not in SOURCES:
+        raise ValueError(f"source {source.name!r} has no SOURCE_INPUTS entry in protocol/messages.py")
+    SOURCE_REGISTRY[source.name] = source
+
+
+register_source(ClipSource())
+register_source(SpeechSource())

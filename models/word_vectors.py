@@ -2,7 +2,7 @@
 
 The table (``models/word_vectors/``) holds one 384-d vector per WordPiece token of the
 all-MiniLM-L6-v2 vocabulary, made by running the sentence-transformer on each token
-alone (``tools/build_word_vectors.py``), stored as int8 with a per-row scale.
+alone (``training/build_word_vectors.py``), stored as int8 with a per-row scale.
 
 Lookup of a word: lower-cased and stripped of surrounding punctuation; a whole-word
 entry is used as it is; an out-of-vocabulary word falls back to the mean of its

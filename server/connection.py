@@ -13,7 +13,7 @@ import hmac
 import logging
 import uuid
 from collections import deque
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.exceptions import ConnectionClosed
@@ -22,10 +22,8 @@ from protocol.errors import PeerError
 from protocol.framing import Frame, FrameDecoder
 from protocol.messages import ClientMessage, Dropped, EndMessage, ErrorMessage, FrameMessage, Ready, ServerMessage, Start
 from protocol.session import ServerProtocol, State, error_message
-from server.sources import SOURCE_REGISTRY, SourceSession
-
-if TYPE_CHECKING:
-    from server.app import GestureServer
+from server.admission import AuthBackoff, SubjectRegistry
+from server.sources import SOURCE_REGISTRY, ServerResources, SourceSession
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +31,21 @@ TCP_READ_BYTES = 65_536
 # A closing socket whose peer reads nothing never drains: after this long it is aborted
 # (RST) instead of held with its queued bytes and fd until the peer goes.
 CLOSE_DRAIN_TIMEOUT_S = 1.0
+
+
+class ConnectionHost(ServerResources, Protocol):
+    """What a connection needs of the server (server/app.GestureServer provides it):
+    the sources' resources plus admission and shutdown state. A protocol, so this
+    module does not import the server that imports it."""
+
+    stopping: asyncio.Event
+    pending_connections: int
+    auth_backoff: AuthBackoff
+    subjects: SubjectRegistry
+    sessions: dict[str, SourceSession]
+
+    def take_slot(self) -> bool: ...
+    def release_slot(self) -> None: ...
 
 
 class Transport(Protocol):
@@ -137,7 +150,7 @@ class WebSocketTransport:
         await self._websocket.close()
 
 
-async def serve_connection(transport: Transport, server: GestureServer) -> None:
+async def serve_connection(transport: Transport, server: ConnectionHost) -> None:
     metrics = server.metrics
     metrics.connections_active += 1
     slot_taken = False
@@ -171,19 +184,19 @@ async def serve_connection(transport: Transport, server: GestureServer) -> None:
         await transport.close()
 
 
-async def _send(transport: Transport, server: GestureServer, message: ServerMessage) -> None:
+async def _send(transport: Transport, server: ConnectionHost, message: ServerMessage) -> None:
     # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation that
     # races with the send finishing, and the connection task would never end.
     async with asyncio.timeout(server.config.write_timeout_s):
         await transport.send(message)
 
 
-async def _send_error(transport: Transport, server: GestureServer, error: PeerError) -> None:
+async def _send_error(transport: Transport, server: ConnectionHost, error: PeerError) -> None:
     server.metrics.errors_total[error.code] += 1
     await _send(transport, server, error_message(error))
 
 
-async def _handshake(transport: Transport, server: GestureServer, session_id: str) -> Start | None:
+async def _handshake(transport: Transport, server: ConnectionHost, session_id: str) -> Start | None:
     """Read until an acceptable start (its subject named); None if the connection is to
     close. A start returned holds a slot and its subject."""
     config = server.config
@@ -229,19 +242,19 @@ async def _handshake(transport: Transport, server: GestureServer, session_id: st
                 return None
 
 
-def _joint_names(start: Start, server: GestureServer) -> tuple[str, ...]:
+def _joint_names(start: Start, server: ConnectionHost) -> tuple[str, ...]:
     """The bones this session will stream (what a LiveLink subject caches)."""
     return tuple(SOURCE_REGISTRY[start.source].skeleton(server).names)
 
 
-def _authorized(start: Start, server: GestureServer) -> bool:
+def _authorized(start: Start, server: ConnectionHost) -> bool:
     expected = server.config.token
     if expected is None:
         return True
     return start.token is not None and hmac.compare_digest(start.token.encode(), expected.encode())
 
 
-async def _run_session(transport: Transport, server: GestureServer, start: Start, session_id: str) -> None:
+async def _run_session(transport: Transport, server: ConnectionHost, start: Start, session_id: str) -> None:
     session = SOURCE_REGISTRY[start.source].open(session_id, start, server)
     transport.protocol.accept_start(start)
     transport.session_started()
@@ -269,7 +282,7 @@ async def _run_session(transport: Transport, server: GestureServer, start: Start
         session.outputs.close()
 
 
-async def _stream(transport: Transport, server: GestureServer, session: SourceSession) -> None:
+async def _stream(transport: Transport, server: ConnectionHost, session: SourceSession) -> None:
     session_id = session.session_id
     server.metrics.sessions_started_total += 1
     server.metrics.sessions_active += 1
@@ -306,7 +319,7 @@ async def _stream(transport: Transport, server: GestureServer, session: SourceSe
         log.info("session %s ended: %d frames, %d dropped", session_id, session.frames_made, session.queue.dropped_total)
 
 
-async def _read_loop(transport: Transport, session: SourceSession, server: GestureServer) -> bool:
+async def _read_loop(transport: Transport, session: SourceSession, server: ConnectionHost) -> bool:
     """Feed client messages to the session. Returns True if the client ended the
     session with ``end`` (or a fatal error ended it) before closing, False if it vanished."""
     idle_timeout_s = session.idle_timeout_s
@@ -339,7 +352,7 @@ async def _read_loop(transport: Transport, session: SourceSession, server: Gestu
             return True
 
 
-async def _write_loop(transport: Transport, session: SourceSession, server: GestureServer) -> None:
+async def _write_loop(transport: Transport, session: SourceSession, server: ConnectionHost) -> None:
     while True:
         message = await session.queue.get()
         await _send(transport, server, message)

@@ -90,7 +90,7 @@ def test_the_feature_store_reads_the_corpus_unchanged(tiny):
     assert store.meta["vocabulary"]
     # The placed lexical gestures travel with each take: one per trigger word that got
     # one, its stroke 0.05 s after that word's onset.
-    from tools.corpus.sentences import TRIGGERS
+    from models.gesture_words import TRIGGERS
 
     placed = [g for t in store.takes for g in t["gestures"]]
     lexical_kinds = {k: n for k, n in report["gesture_counts"].items() if k != "beat"}
@@ -132,8 +132,8 @@ def test_trigger_check_scores_only_the_gestures_the_corpus_placed(tiny_store):
     """The evaluation's trigger-word rows are the placed lexical gestures, labelled with
     their kind; trigger words that got no gesture are in neither class."""
     pytest.importorskip("torch")  # training.evaluate lives in the train extra
+    from models.gesture_words import TRIGGERS
     from models.skeleton import forward_kinematics
-    from tools.corpus.sentences import TRIGGERS
     from training.data import word_onsets
     from training.evaluate import Evaluation, Motion
 

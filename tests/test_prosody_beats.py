@@ -91,3 +91,28 @@ def test_idle_stretches_stand_upright(tmp_path):
     for segment in library.idle:
         positions, _ = forward_kinematics(library.skeleton.parents, segment.translations, segment.rotations)
         assert upright(library.skeleton, positions).all(), segment.source
+
+
+def test_the_layer_moves_no_more_abruptly_than_the_capture(tmp_path):
+    """The voice layer on a calm idle stream, driven by real speech: the hands' largest
+    per-frame velocity change stays below the largest in the style's gesture capture."""
+    library = load_style(bundled_capture(tmp_path), "normal", "normal")
+    skeleton = library.skeleton
+    raise_right = library.gestures["raise-up-right-hand"][0]
+    poses = prosody.gesture_space_pose(skeleton, {"R": (raise_right.translations, raise_right.rotations, raise_right.stroke)})
+    audio = read_audio(FIXTURE, RATE_HZ)
+    loudness = _loudness(audio)
+    idle = max(library.idle, key=lambda segment: segment.frames)
+    ping_pong = np.concatenate([np.arange(idle.frames), np.arange(idle.frames - 2, 0, -1)])  # as the composer plays it
+    index = ping_pong[np.arange(len(loudness)) % len(ping_pong)]
+    translations, rotations = idle.translations[index], idle.rotations[index]
+    layered = prosody.apply_layer(rotations, poses, prosody.layer_weight(loudness, [], FPS))
+    hands = [list(skeleton.names).index(name) for name in ("Hand_L", "Hand_R")]
+
+    def largest_velocity_change_cm(translations, rotations):
+        positions = forward_kinematics(skeleton.parents, translations, rotations)[0][:, hands]
+        return float(np.linalg.norm(np.diff(positions, n=2, axis=0), axis=-1).max())
+
+    capture = max(largest_velocity_change_cm(g.translations, g.rotations) for gs in library.gestures.values() for g in gs)
+    idle_alone = largest_velocity_change_cm(translations, rotations)
+    assert idle_alone < largest_velocity_change_cm(translations, layered) < capture

@@ -268,7 +268,7 @@ def test_bench_command_measures_real_sessions(tmp_path, capsys):
 
 
 def test_bench_cpu_use_counts_a_busy_server_and_its_child():
-    from tools.bench import CpuUse
+    from tools.measure import CpuUse
 
     # A "server" that idles while its child spins for 0.8 s: the child's CPU is counted
     # as inference, not as the server's own.

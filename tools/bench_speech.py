@@ -318,7 +318,7 @@ async def speech_row(
 ) -> dict[str, Any]:
     """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case)."""
-    from tools.bench import CpuUse, PeakRss, start_server
+    from tools.measure import CpuUse, PeakRss, start_server
 
     mode = ["--inference", inference, "--inference-processes", str(inference_processes), "--event-loop", event_loop]
     process, port = await start_server(*mode, *(["--model", str(model_dir)] if model_dir else []))

@@ -77,9 +77,9 @@ def _resample(audio: np.ndarray, rate: int) -> np.ndarray:
 
 def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     """One take: speech, words, events, motion; written to its split's folders."""
+    from models.gesture_words import TRIGGERS
     from tools.client import write_wav_pcm16
     from tools.corpus.motion import FPS, Composer, GestureEvent, load_style, measure_blends, to_bvh
-    from tools.corpus.sentences import TRIGGERS
 
     spec: SpeakerSpec = job["spec"]
     rng = np.random.default_rng(job["seed"])
@@ -143,9 +143,11 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     audio = audio[: round(frames / FPS * TARGET_SAMPLE_RATE_HZ)]
     composer = Composer(library, rng)
     translations, rotations, report = composer.compose(frames, events)
+    # The blend check is about the cross-fades: measured before the voice layer, whose
+    # own smoothness tests/test_prosody_beats.py checks against the capture's.
+    measure_blends(library.skeleton, translations, rotations, report, composer.root)
     if job["beats"] == "prosody":
         rotations = _prosody_beats(library, audio, rotations, report.fades, FPS)
-    measure_blends(library.skeleton, translations, rotations, report, composer.root)
     directory = Path(job["out"]) / job["split"]
     name = job["name"]
     write_wav_pcm16(directory / "wav" / f"{name}.wav", audio, TARGET_SAMPLE_RATE_HZ)

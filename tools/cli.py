@@ -7,6 +7,8 @@ import errno
 import sys
 from collections.abc import Sequence
 
+from tools.errors import CommandError
+
 
 def build_parser() -> argparse.ArgumentParser:
     from server import cli as serve_cli
@@ -50,10 +52,6 @@ EXTRA_FOR_MODULE = {
     "pocketsphinx": "asr",
     "audiomentations": "train",
 }
-
-
-class CommandError(Exception):
-    """A user's mistake or a missing piece: one line for the user, no traceback."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -25,7 +25,6 @@ import os
 import random
 import struct
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -38,6 +37,7 @@ from tqdm import tqdm
 
 from protocol.errors import ERROR_CODES
 from protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
+from tools.measure import start_server_logged
 
 ANSWER_TIMEOUT_S = 5.0
 HUGE: list[Any] = [10**400, -(10**400), 1e308, -1e308, 2**63, 2**64, -1, 0, 1e-320, 3.5, True, None, "1", [], {}]
@@ -329,29 +329,10 @@ async def _healthz(host: str, port: int) -> bool:
         return False
 
 
-def start_server(log_path: Path, extra: list[str] | None = None) -> tuple[subprocess.Popen[bytes], int, int]:
-    """``gesturestream serve`` on free ports; (process, websocket port, tcp port)."""
-    log = log_path.open("wb")
-    process = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0", *(extra or [])],
-        stdout=subprocess.PIPE,
-        stderr=log,
-        cwd=Path(__file__).resolve().parent.parent,
-    )
-    assert process.stdout is not None
-    line = process.stdout.readline().decode()  # "gesturestream: websocket on H:P, tcp on H:P"
-    if "websocket on" not in line:
-        process.kill()
-        raise RuntimeError(f"the server did not start: {log_path.read_text()[-2000:]}")
-    ws_port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
-    tcp_port = int(line.split("tcp on ")[1].strip().rsplit(":", 1)[1])
-    return process, ws_port, tcp_port
-
-
 async def fuzz(inputs: int, seed: int, log_path: Path, progress: bool = True) -> FuzzReport:
     rng = random.Random(seed)
     report = FuzzReport()
-    process, ws_port, tcp_port = start_server(log_path)
+    process, ws_port, tcp_port = start_server_logged(log_path)
     url = f"ws://127.0.0.1:{ws_port}/"
     began = time.monotonic()
     stop = asyncio.Event()

@@ -170,7 +170,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _expand(paths: list[Path]) -> list[Path]:
     """Paths as given, with shell patterns (a quoted ``takes/*.wav``, or a shell that
     does not expand them) expanded here; a pattern or file that finds nothing is an error."""
-    from tools.cli import CommandError
+    from tools.errors import CommandError
 
     found: list[Path] = []
     for path in paths:

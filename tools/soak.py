@@ -40,8 +40,8 @@ def _rss_mb(pid: int) -> float:
 
 
 async def soak(sessions: int, seconds: float, event_loop: str = "auto") -> dict[str, Any]:
-    from tools.bench import start_server
     from tools.bench_speech import _inference_ready, _metrics, _speech_client, test_audio, test_words
+    from tools.measure import start_server
 
     process, port = await start_server("--event-loop", event_loop)
     samples: list[dict[str, float]] = []

@@ -79,7 +79,7 @@ class TrainConfig:
     sampling_probability: float = 0.5  # scheduled sampling: chance a token sees the model's own pose
     input_noise: float = 0.1  # Gaussian noise (normalised units) on the poses fed back in pass 2
     # Exponential moving average of the generator's weights (0: off). Checkpoints carry
-    # both; export takes the average when a checkpoint has one (tools/export_onnx.py).
+    # both; export takes the average when a checkpoint has one (training/export.py).
     ema_decay: float = 0.0
     seed: int = 0
     log_every: int = 25

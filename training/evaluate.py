@@ -291,7 +291,7 @@ class Evaluation:
         gesture (many trigger words get none: a 2 s refractory time, 'I'/'me' sampled,
         overlaps), so the check scores gestures that exist; other trigger words are left
         out of both classes."""
-        from tools.corpus.sentences import TRIGGERS
+        from models.gesture_words import TRIGGERS
 
         length = round(GESTURE_WINDOW_S * self.fps)
         rows = []

@@ -4,7 +4,7 @@ Per speaker a motion style (the capture's own styles). The timeline of a take:
 - idle in silence and between gestures: low-motion stretches of the style's takes
   (standing, breathing, weight shifts), played forward and backward so they never end
   and never freeze;
-- lexical gestures on trigger words (tools/corpus/sentences.TRIGGERS), the clip's
+- lexical gestures on trigger words (models/gesture_words.TRIGGERS), the clip's
   stroke (peak hand speed) placed on the word's onset;
 - beat gestures (an excerpt around a stroke, at reduced amplitude) on stressed
   syllables at utterance onsets and every few seconds of running speech.

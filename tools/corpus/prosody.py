@@ -14,7 +14,8 @@ them learns neither. Here, per take:
   phrase goes on and return in the pauses;
 - beats: every local maximum of a fast follower above ``BEAT_THRESHOLD``, at least
   ``BEAT_MIN_GAP_S`` apart, adds a sin^2 bump of ``BEAT_DURATION_S`` whose height is the
-  peak's loudness (louder syllable, larger beat);
+  peak's loudness (louder syllable, larger beat); the sum is smoothed over
+  ``SMOOTHING_FRAMES`` (Hann);
 - the arms (shoulder, upper arm, lower arm, hand) slerp from the composed pose toward
   the gesture-space pose by that weight, the right arm fully and the left by
   ``LEFT_ARM_SHARE``; lexical gestures keep their own arms (the layer fades out over
@@ -47,6 +48,7 @@ BEAT_DURATION_S = 0.45
 BEAT_GAIN = 0.45
 LEFT_ARM_SHARE = 0.6
 GESTURE_FADE_FRAMES = 15  # the layer's fade around a lexical gesture's window
+SMOOTHING_FRAMES = 5  # Hann window over the weight (0.17 s)
 ARM_JOINTS = ("Shoulder", "UpperArm", "LowerArm", "Hand")
 SPACE_BELOW_CHEST_CM = 15.0
 
@@ -86,8 +88,8 @@ def beat_weights(loudness: Array, fps: float) -> tuple[Array, list[int]]:
         is_peak = fast[i] >= fast[i - 1] and fast[i] > fast[i + 1] and fast[i] > BEAT_THRESHOLD
         if is_peak and i - last >= BEAT_MIN_GAP_S * fps:
             span = np.arange(max(0, int(np.ceil(i - half))), min(frames, int(np.floor(i + half)) + 1))
-            bump = fast[i] * np.sin(np.pi * (span - i + half) / (2 * half)) ** 2
-            weights[span] = np.maximum(weights[span], bump)
+            # Summed, not the larger of two: a maximum of overlapping bumps has kinks.
+            weights[span] += fast[i] * np.sin(np.pi * (span - i + half) / (2 * half)) ** 2
             peaks.append(i)
             last = i
     return weights, peaks
@@ -119,9 +121,15 @@ def layer_weight(loudness: Array, gesture_windows: list[tuple[int, int]], fps: f
     free = np.ones(len(loudness))
     for start, stop in gesture_windows:
         free[start:stop] = 0.0
-    width = GESTURE_FADE_FRAMES
-    free = np.convolve(np.pad(free, width // 2, mode="edge"), np.ones(width) / width, mode="valid")
-    return np.clip(weight * free, 0.0, 1.0)
+    # Hann smoothing takes the corners off the followers' attacks and the gate's edges,
+    # so the hands change speed no more abruptly than the capture does
+    # (tests/test_prosody_beats.py).
+    return np.clip(_hann_smooth(weight, SMOOTHING_FRAMES) * _hann_smooth(free, GESTURE_FADE_FRAMES), 0.0, 1.0)
+
+
+def _hann_smooth(values: Array, width: int) -> Array:
+    kernel = np.hanning(width + 2)[1:-1]
+    return np.convolve(np.pad(values, width // 2, mode="edge"), kernel / kernel.sum(), mode="valid")
 
 
 def apply_layer(rotations: Array, poses: dict[str, tuple[list[int], Array]], weight: Array) -> Array:

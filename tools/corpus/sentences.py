@@ -10,17 +10,6 @@ from pathlib import Path
 
 ALLOWED = re.compile(r"[A-Za-z0-9 ,.'!?;:\-]+")
 
-# Trigger words -> gesture kind (tools/corpus/motion.py maps kinds to clips).
-TRIGGERS: dict[str, str] = {
-    **dict.fromkeys(["hello", "hi", "hey", "welcome", "morning", "greetings"], "greeting"),
-    **dict.fromkeys(["bye", "goodbye", "farewell", "later", "goodnight"], "farewell"),
-    **dict.fromkeys(["this", "there", "here", "that", "look", "way"], "deictic"),
-    **dict.fromkeys(["thanks", "thank", "grateful", "appreciate", "sorry"], "thanks"),
-    **dict.fromkeys(["i", "me", "my", "myself"], "self"),
-    **dict.fromkeys(["come", "excuse", "listen", "attention"], "call"),
-    **dict.fromkeys(["yes", "okay", "sure", "right", "exactly", "agree"], "respond"),
-}
-
 _TEMPLATES = {
     "greeting": [
         "Hello, it is good to see you {when}.",

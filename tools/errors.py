@@ -1,0 +1,8 @@
+"""The error a command raises for a user's mistake or a missing piece: tools/cli.py
+prints its one line, with no traceback, and exits 1."""
+
+from __future__ import annotations
+
+
+class CommandError(Exception):
+    """A user's mistake or a missing piece: one line for the user, no traceback."""

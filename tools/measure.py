@@ -1,0 +1,116 @@
+"""Measuring a server process from outside: a ``gesturestream serve`` started on free
+ports, its CPU (process and inference children) and memory, from Linux /proc. What the
+benches (tools/bench.py, tools/bench_speech.py), the soak and the fuzzer share."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of one live process (Linux /proc; 0 elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
+def steal_s() -> float:
+    """CPU seconds the hypervisor took from this virtual machine, all CPUs (Linux)."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    except OSError:
+        return 0.0
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
+def child_pids(pid: int) -> list[int]:
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+class CpuUse:
+    """CPU the server (its process and its inference children) and this process (the
+    clients) spend between ``__init__`` and ``stop()``, as percent of one core; and the
+    time the hypervisor stole from this machine meanwhile (a noisy neighbour)."""
+
+    def __init__(self, server_pid: int) -> None:
+        self.server_pid = server_pid
+        self._began = time.monotonic()
+        self._server = process_cpu_s(server_pid)
+        self._children = {c: process_cpu_s(c) for c in child_pids(server_pid)}
+        self._clients = sum(os.times()[:2])
+        self._steal = steal_s()
+
+    def stop(self) -> dict[str, float]:
+        elapsed = time.monotonic() - self._began
+        children = sum(process_cpu_s(c) - self._children.get(c, 0.0) for c in child_pids(self.server_pid))
+        used_s = {
+            "server_loop_process": process_cpu_s(self.server_pid) - self._server,
+            "server_inference_processes": children,
+            "clients": sum(os.times()[:2]) - self._clients,
+            "stolen_by_host": steal_s() - self._steal,
+        }
+        return {name: round(100 * seconds / elapsed, 1) for name, seconds in used_s.items()}
+
+
+class PeakRss:
+    """The server process's resident memory idle (at creation) and at its peak while
+    ``sample()`` runs (cancel it to stop)."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.idle_kb = _rss_kb(pid)
+        self.peak_kb = 0
+
+    async def sample(self) -> None:
+        while True:
+            self.peak_kb = max(self.peak_kb, _rss_kb(self.pid))
+            await asyncio.sleep(0.25)
+
+
+async def start_server(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
+    """A fresh ``gesturestream serve`` (WebSocket on an ephemeral port) and its port."""
+    process = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off", "--max-sessions", "1000",
+        "--log-level", "WARNING", *extra, stdout=asyncio.subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    assert process.stdout is not None
+    line = (await asyncio.wait_for(process.stdout.readline(), 60)).decode()
+    port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
+    return process, port
+
+
+def start_server_logged(log_path: Path, extra: list[str] | None = None) -> tuple[subprocess.Popen[bytes], int, int]:
+    """``gesturestream serve`` on free ports, its log to ``log_path``, started without a
+    loop (the fuzzer's own); (process, websocket port, tcp port)."""
+    log = log_path.open("wb")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0", *(extra or [])],
+        stdout=subprocess.PIPE,
+        stderr=log,
+        cwd=Path(__file__).resolve().parent.parent,
+    )
+    assert process.stdout is not None
+    line = process.stdout.readline().decode()  # "gesturestream: websocket on H:P, tcp on H:P"
+    if "websocket on" not in line:
+        process.kill()
+        raise RuntimeError(f"the server did not start: {log_path.read_text()[-2000:]}")
+    ws_port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
+    tcp_port = int(line.split("tcp on ")[1].strip().rsplit(":", 1)[1])
+    return process, ws_port, tcp_port

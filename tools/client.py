@@ -19,6 +19,7 @@ import numpy as np
 
 from models.bvh import write_bvh
 from models.genea import read_words
+from protocol import client as messages
 from tools.frames import frames_to_bvh
 from tools.recording import Recorder
 from tools.wire import ClientConnection
@@ -109,12 +110,10 @@ def clip_inputs(plays: list[str], loop_last: bool = False, blend_s: float = 0.3,
         at_s = 0.0
         for index, name in enumerate(plays):
             last = index == len(plays) - 1
-            await connection.send(
-                {"type": "play", "clip": name, "loop": loop_last and last, "blend_s": blend_s, "at_s": round(at_s, 6)}
-            )
+            await connection.send(messages.play(name, loop=loop_last and last, blend_s=blend_s, at_s=at_s))
             at_s += lengths.get(name, 0.0)
         if send_end and not loop_last:
-            await connection.send({"type": "end"})
+            await connection.send(messages.end())
 
     return send
 
@@ -164,10 +163,10 @@ def speech_inputs(pcm: bytes, sample_rate_hz: int, words: list[dict[str, Any]], 
             ready_words = [w for w in pending if w["end_s"] <= audio_end_s]
             if ready_words:
                 pending = pending[len(ready_words) :]
-                await connection.send({"type": "words", "words": ready_words})
+                await connection.send(messages.words(ready_words))
         if pending:
-            await connection.send({"type": "words", "words": pending})
-        await connection.send({"type": "end"})
+            await connection.send(messages.words(pending))
+        await connection.send(messages.end())
 
     return send
 
@@ -282,7 +281,7 @@ def stdin_inputs(sample_rate_hz: int, chunk_ms: float) -> Inputs:
             if whole:
                 await connection.send_audio(pending[:whole])
                 pending = pending[whole:]
-        await connection.send({"type": "end"})
+        await connection.send(messages.end())
 
     return send
 

@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.audio_features import AudioFeatureConfig, extract_features
-from models.genea import GeneaTake, load_take, read_split
+from models.genea import GeneaTake, TakeData, load_take, read_split
 from models.motion_features import MotionLayout
 from models.word_vectors import WordVectors
 from models.words import frame_span
@@ -153,9 +153,40 @@ def build_feature_store(corpus: Path, out: Path, config: FeatureStoreConfig | No
         log.info("feature store %s is up to date", out)
         return out
     (out / "takes").mkdir(parents=True, exist_ok=True)
+    loaded, layout = _load_takes(takes, config)
+    builder = _StoreBuilder(out, config, layout, has_val_split="val" in splits)
+    for data in tqdm(loaded, desc="computing features", unit="take"):
+        builder.add(data)
+    if not any(t["split"] == "train" for t in builder.take_entries):
+        raise ValueError("every take fell into validation; add takes or lower validation_fraction")
     vectors = WordVectors.load()
-    has_val_split = "val" in splits
-    audio_per_motion = round(config.audio.frame_rate_hz / config.fps)
+    vocabulary = builder.vocabulary
+    word_table = np.stack([vectors.vector(w) for w in vocabulary]) if vocabulary else np.zeros((0, vectors.dim))
+    np.save(out / "word_vectors.npy", word_table.astype(np.float32))
+    meta = {
+        "version": STORE_VERSION,
+        "fingerprint": fingerprint,
+        "corpus": str(corpus),
+        "config": config.to_dict(),
+        "layout": layout.to_dict(),
+        "motion_dim": layout.dim,
+        "audio_dim": config.audio.feature_dim,
+        "audio_frames_per_motion_frame": builder.audio_per_motion,
+        "normalisation": config.normalisation,
+        "motion_stats": builder.motion_stats.result(),
+        "audio_stats": builder.audio_stats.result(),
+        "vocabulary": list(vocabulary),
+        "takes": builder.take_entries,
+        "windows": builder.windows,
+    }
+    meta_path.write_text(json.dumps(meta))
+    return out
+
+
+def _load_takes(takes: list[GeneaTake], config: FeatureStoreConfig) -> tuple[list[TakeData], MotionLayout]:
+    """Every take's audio and motion, checked for one frame rate and one skeleton, and
+    the motion layout fitted to all of them."""
+    from tqdm import tqdm
 
     loaded = []
     for take in tqdm(takes, desc="reading takes", unit="take"):
@@ -173,35 +204,38 @@ def build_feature_store(corpus: Path, out: Path, config: FeatureStoreConfig | No
         skeleton,
         ((d.motion.local_translations(), d.motion.local_rotations()) for d in loaded if d.motion is not None),
     )
+    return loaded, layout
 
-    vocabulary: dict[str, int] = {}
-    motion_stats, audio_stats = _Running(), _Running()
-    take_entries: list[dict[str, Any]] = []
-    windows: list[list[int]] = []
-    window_frames, hop_frames = round(config.window_s * config.fps), round(config.hop_s * config.fps)
-    for data in tqdm(loaded, desc="computing features", unit="take"):
+
+class _StoreBuilder:
+    """The per-take work of ``build_feature_store``: features and word ids written, the
+    training statistics, the take entries (augmented copies too) and training windows."""
+
+    def __init__(self, out: Path, config: FeatureStoreConfig, layout: MotionLayout, has_val_split: bool) -> None:
+        self.out, self.config, self.layout, self.has_val_split = out, config, layout, has_val_split
+        self.audio_per_motion = round(config.audio.frame_rate_hz / config.fps)
+        self.vocabulary: dict[str, int] = {}
+        self.motion_stats, self.audio_stats = _Running(), _Running()
+        self.take_entries: list[dict[str, Any]] = []
+        self.windows: list[list[int]] = []
+
+    def add(self, data: TakeData) -> None:
+        config, out = self.config, self.out
         assert data.motion is not None
         name = data.take.name
-        motion = layout.encode(data.motion.local_translations(), data.motion.local_rotations())
+        motion = self.layout.encode(data.motion.local_translations(), data.motion.local_rotations())
         frame_count = motion.shape[0]
-        audio = extract_features(data.audio, config.audio)
         # Audio frames are defined in time; keep exactly two per motion frame.
-        audio = _fit(audio, frame_count * audio_per_motion)
-        word_ids = np.full(frame_count, -1, dtype=np.int32)
-        for word in data.words:
-            key = word.word.lower()
-            word_id = vocabulary.setdefault(key, len(vocabulary))
-            first, stop = frame_span(word.start_s, word.end_s, config.fps)
-            word_ids[first : min(stop, frame_count)] = word_id
+        audio = _fit(extract_features(data.audio, config.audio), frame_count * self.audio_per_motion)
         np.save(out / "takes" / f"{name}.motion.npy", motion)
         np.save(out / "takes" / f"{name}.audio.npy", audio)
-        np.save(out / "takes" / f"{name}.words.npy", word_ids)
-        validation = _is_validation(data.take, config, has_val_split)
+        np.save(out / "takes" / f"{name}.words.npy", self._word_ids(data, frame_count))
+        validation = _is_validation(data.take, config, self.has_val_split)
         if not validation:
-            motion_stats.add(motion)
-            audio_stats.add(audio)
-        index = len(take_entries)
-        take_entries.append(
+            self.motion_stats.add(motion)
+            self.audio_stats.add(audio)
+        index = len(self.take_entries)
+        self.take_entries.append(
             {
                 "name": name,
                 "speaker": data.take.speaker,
@@ -213,42 +247,34 @@ def build_feature_store(corpus: Path, out: Path, config: FeatureStoreConfig | No
             }
         )
         if (gestures := read_gestures(data.take, config.fps)) is not None:
-            take_entries[-1]["gestures"] = gestures
-        copies = [(index, name)]
+            self.take_entries[-1]["gestures"] = gestures
+        entries = [index]
         if not validation:
             for copy in range(1, config.augment_copies + 1):
                 copy_name, copy_audio = _save_augmented_copy(out, name, data.audio, copy, config, frame_count)
-                copies.append((len(take_entries), copy_name))
-                take_entries.append({**take_entries[index], "name": copy_name, "augmented_from": name})
-                audio_stats.add(copy_audio)
-                motion_stats.add(motion)
-        for entry_index, _ in copies:
-            for start in range(0, max(frame_count - window_frames, 0) + hop_frames, hop_frames):
-                length = min(window_frames, frame_count - start)
-                if length > 0:
-                    windows.append([entry_index, start, length])
-    if not any(t["split"] == "train" for t in take_entries):
-        raise ValueError("every take fell into validation; add takes or lower validation_fraction")
-    word_table = np.stack([vectors.vector(w) for w in vocabulary]) if vocabulary else np.zeros((0, vectors.dim))
-    np.save(out / "word_vectors.npy", word_table.astype(np.float32))
-    meta = {
-        "version": STORE_VERSION,
-        "fingerprint": fingerprint,
-        "corpus": str(corpus),
-        "config": config.to_dict(),
-        "layout": layout.to_dict(),
-        "motion_dim": layout.dim,
-        "audio_dim": config.audio.feature_dim,
-        "audio_frames_per_motion_frame": audio_per_motion,
-        "normalisation": config.normalisation,
-        "motion_stats": motion_stats.result(),
-        "audio_stats": audio_stats.result(),
-        "vocabulary": list(vocabulary),
-        "takes": take_entries,
-        "windows": windows,
-    }
-    meta_path.write_text(json.dumps(meta))
-    return out
+                entries.append(len(self.take_entries))
+                self.take_entries.append({**self.take_entries[index], "name": copy_name, "augmented_from": name})
+                self.audio_stats.add(copy_audio)
+                self.motion_stats.add(motion)
+        for entry_index in entries:
+            self._add_windows(entry_index, frame_count)
+
+    def _word_ids(self, data: TakeData, frame_count: int) -> NDArray[np.int32]:
+        """Per motion frame, the id of the word filling it (-1: none); new words join the
+        vocabulary in order of appearance."""
+        word_ids = np.full(frame_count, -1, dtype=np.int32)
+        for word in data.words:
+            word_id = self.vocabulary.setdefault(word.word.lower(), len(self.vocabulary))
+            first, stop = frame_span(word.start_s, word.end_s, self.config.fps)
+            word_ids[first : min(stop, frame_count)] = word_id
+        return word_ids
+
+    def _add_windows(self, entry_index: int, frame_count: int) -> None:
+        window_frames, hop_frames = round(self.config.window_s * self.config.fps), round(self.config.hop_s * self.config.fps)
+        for start in range(0, max(frame_count - window_frames, 0) + hop_frames, hop_frames):
+            length = min(window_frames, frame_count - start)
+            if length > 0:
+                self.windows.append([entry_index, start, length])
 
 
 def _save_augmented_copy(

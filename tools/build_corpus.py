@@ -17,13 +17,14 @@ import json
 import math
 import multiprocessing
 import random
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from models.bvh import write_bvh
+from tools.corpus.motion import FPS
 
 TARGET_SAMPLE_RATE_HZ = 16_000
 SELF_GESTURE_PROBABILITY = 0.4
@@ -75,79 +76,142 @@ def _resample(audio: np.ndarray, rate: int) -> np.ndarray:
     return librosa.resample(audio, orig_sr=rate, target_sr=TARGET_SAMPLE_RATE_HZ, res_type="soxr_hq").astype(np.float32)
 
 
+@dataclass
+class _Speech:
+    """A take's speech as it is spoken, utterance by utterance: audio pieces, words,
+    gesture events and the gaps between words (for the timing check)."""
+
+    job: dict[str, Any]
+    pieces: list[np.ndarray]
+    cursor_s: float
+    words: list[tuple[float, float, str]] = field(default_factory=list)
+    events: list[Any] = field(default_factory=list)  # tools/corpus/motion.GestureEvent
+    gaps: list[tuple[float, float]] = field(default_factory=list)
+    speech_s: float = 0.0
+    last_event_s: float = -10.0
+
+    def add(self, utterance: Any, sentence: str, rng: np.random.Generator) -> None:
+        """One utterance, its lexical (and, for ``--beats stressed``, beat) gestures, and
+        the pause after it."""
+        from tools.corpus.motion import GestureEvent
+
+        audio = _resample(utterance.audio, utterance.sample_rate_hz)
+        self.pieces.append(audio)
+        cursor_s = self.cursor_s
+        stressed = [cursor_s + s for s in utterance.stressed_s]
+        lexical = self._lexical_events(utterance, rng)
+        if sentence.rstrip().endswith("?") and stressed and stressed[-1] - self.last_event_s > 2.0:
+            # A question: a raised hand on its last stressed syllable.
+            self.events.append(GestureEvent("self", round(stressed[-1] * FPS)))
+            self.last_event_s, lexical = stressed[-1], True
+        if self.job["beats"] == "stressed":
+            self._stressed_beats(stressed, lexical, cursor_s + utterance.words[0][0])
+        self.speech_s += audio.size / TARGET_SAMPLE_RATE_HZ
+        self.cursor_s += audio.size / TARGET_SAMPLE_RATE_HZ
+        pause_s = rng.uniform(3.0, 5.0) if rng.random() < 0.15 else rng.uniform(0.3, 1.6)
+        self.pieces.append(np.zeros(int(pause_s * TARGET_SAMPLE_RATE_HZ), np.float32))
+        self.cursor_s += pause_s
+
+    def _lexical_events(self, utterance: Any, rng: np.random.Generator) -> bool:
+        """The utterance's words, and a gesture on each trigger word far enough from the
+        one before; True if one was placed."""
+        from models.gesture_words import TRIGGERS
+        from tools.corpus.motion import GestureEvent
+
+        cursor_s, lexical = self.cursor_s, False
+        for index, (start, end, word) in enumerate(utterance.words):
+            self.words.append((cursor_s + start, cursor_s + end, word))
+            if index + 1 < len(utterance.words) and utterance.words[index + 1][0] - end > 0.05:
+                self.gaps.append((cursor_s + end, cursor_s + utterance.words[index + 1][0]))
+            kind = TRIGGERS.get(word.lower())
+            if kind == "self" and rng.random() > SELF_GESTURE_PROBABILITY:
+                kind = None  # "I" and "me" are everywhere; a raised hand on each would dominate
+            if kind and cursor_s + start - self.last_event_s > 2.0:
+                onset_s = cursor_s + start
+                frame = round((onset_s + 0.05) * FPS)
+                # "start": the gesture begins with its word; "stroke": its stroke lands on it.
+                begins = self.job["gesture_timing"] == "start"
+                self.events.append(
+                    GestureEvent(
+                        kind, frame, word.lower(), begin_frame=frame if begins else None, cue_s=onset_s if begins else None
+                    )
+                )
+                self.last_event_s, lexical = onset_s, True
+        return lexical
+
+    def _stressed_beats(self, stressed: list[float], lexical: bool, first_word_s: float) -> None:
+        """``--beats stressed``: a beat at an utterance's onset without a lexical gesture,
+        and on stressed syllables at least ``beat_gap_s`` after the gesture before."""
+        from tools.corpus.motion import GestureEvent
+
+        if not lexical and self.cursor_s - self.last_event_s > 1.5:
+            onset = stressed[0] if stressed else first_word_s
+            self.events.append(GestureEvent("beat", round(onset * FPS)))
+            self.last_event_s = onset
+        for moment in stressed:
+            if moment - self.last_event_s > self.job["beat_gap_s"]:
+                self.events.append(GestureEvent("beat", round(moment * FPS)))
+                self.last_event_s = moment
+
+
 def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     """One take: speech, words, events, motion; written to its split's folders."""
-    from models.gesture_words import TRIGGERS
-    from tools.client import write_wav_pcm16
-    from tools.corpus.motion import FPS, Composer, GestureEvent, load_style, measure_blends, to_bvh
+    from tools.corpus.motion import Composer, load_style, measure_blends
 
     spec: SpeakerSpec = job["spec"]
     rng = np.random.default_rng(job["seed"])
     voice = _speaker_voice(spec)
     library = load_style(Path(job["motion_dir"]), spec.d1_style, spec.d2_style)
-    sentences: list[str] = job["sentences"]
-    pieces: list[np.ndarray] = [np.zeros(int(rng.uniform(0.6, 1.5) * TARGET_SAMPLE_RATE_HZ), np.float32)]
-    words: list[tuple[float, float, str]] = []
-    events: list[GestureEvent] = []
-    speech_s = 0.0
-    cursor_s = pieces[0].size / TARGET_SAMPLE_RATE_HZ
-    gaps: list[tuple[float, float]] = []
-    last_event_s = -10.0
-    for sentence in sentences:
-        if cursor_s >= job["seconds"]:
+    lead_in = np.zeros(int(rng.uniform(0.6, 1.5) * TARGET_SAMPLE_RATE_HZ), np.float32)
+    speech = _Speech(job, [lead_in], lead_in.size / TARGET_SAMPLE_RATE_HZ)
+    for sentence in job["sentences"]:
+        if speech.cursor_s >= job["seconds"]:
             break
-        utterance = voice.say(sentence)
-        if utterance is None:
-            continue
-        audio = _resample(utterance.audio, utterance.sample_rate_hz)
-        pieces.append(audio)
-        stressed = [cursor_s + s for s in utterance.stressed_s]
-        lexical = False
-        for index, (start, end, word) in enumerate(utterance.words):
-            words.append((cursor_s + start, cursor_s + end, word))
-            if index + 1 < len(utterance.words) and utterance.words[index + 1][0] - end > 0.05:
-                gaps.append((cursor_s + end, cursor_s + utterance.words[index + 1][0]))
-            kind = TRIGGERS.get(word.lower())
-            if kind == "self" and rng.random() > SELF_GESTURE_PROBABILITY:
-                kind = None  # "I" and "me" are everywhere; a raised hand on each would dominate
-            if kind and cursor_s + start - last_event_s > 2.0:
-                onset_s = cursor_s + start
-                frame = round((onset_s + 0.05) * FPS)
-                # "start": the gesture begins with its word; "stroke": its stroke lands on it.
-                begins = job["gesture_timing"] == "start"
-                events.append(
-                    GestureEvent(
-                        kind, frame, word.lower(), begin_frame=frame if begins else None, cue_s=onset_s if begins else None
-                    )
-                )
-                last_event_s, lexical = onset_s, True
-        if sentence.rstrip().endswith("?") and stressed and stressed[-1] - last_event_s > 2.0:
-            # A question: a raised hand on its last stressed syllable.
-            events.append(GestureEvent("self", round(stressed[-1] * FPS)))
-            last_event_s, lexical = stressed[-1], True
-        if job["beats"] == "stressed" and not lexical and cursor_s - last_event_s > 1.5:
-            onset = stressed[0] if stressed else cursor_s + utterance.words[0][0]
-            events.append(GestureEvent("beat", round(onset * FPS)))
-            last_event_s = onset
-        for moment in stressed if job["beats"] == "stressed" else ():
-            if moment - last_event_s > job["beat_gap_s"]:
-                events.append(GestureEvent("beat", round(moment * FPS)))
-                last_event_s = moment
-        speech_s += audio.size / TARGET_SAMPLE_RATE_HZ
-        cursor_s += audio.size / TARGET_SAMPLE_RATE_HZ
-        pause_s = rng.uniform(3.0, 5.0) if rng.random() < 0.15 else rng.uniform(0.3, 1.6)
-        pieces.append(np.zeros(int(pause_s * TARGET_SAMPLE_RATE_HZ), np.float32))
-        cursor_s += pause_s
-    audio = np.concatenate(pieces)
+        if (utterance := voice.say(sentence)) is not None:
+            speech.add(utterance, sentence, rng)
+    audio = np.concatenate(speech.pieces)
     frames = math.floor(audio.size / TARGET_SAMPLE_RATE_HZ * FPS)
     audio = audio[: round(frames / FPS * TARGET_SAMPLE_RATE_HZ)]
     composer = Composer(library, rng)
-    translations, rotations, report = composer.compose(frames, events)
+    translations, rotations, report = composer.compose(frames, speech.events)
     # The blend check is about the cross-fades: measured before the voice layer, whose
     # own smoothness tests/test_prosody_beats.py checks against the capture's.
     measure_blends(library.skeleton, translations, rotations, report, composer.root)
     if job["beats"] == "prosody":
         rotations = _prosody_beats(library, audio, rotations, report.fades, FPS)
+    _write_take(job, audio, speech.words, frames, report, library.skeleton, translations, rotations, composer.root)
+    return {
+        "name": job["name"],
+        "split": job["split"],
+        "speaker": spec.speaker_id,
+        "seconds": frames / FPS,
+        "speech_s": speech.speech_s,
+        "gestures": report.gestures,
+        "max_blend_step_cm": report.max_blend_step_cm,
+        "capture_step_max_cm": report.capture_step_max_cm,
+        "max_blend_jerk_cm": report.max_blend_jerk_cm,
+        "capture_jerk_max_cm": report.capture_jerk_max_cm,
+        "foot_slide_cm_s": report.foot_slide_cm_s,
+        "capture_foot_slide_cm_s": report.capture_foot_slide_cm_s,
+        "timing_db": _word_timing_check(audio, speech.words, speech.gaps),
+    }
+
+
+def _write_take(
+    job: dict[str, Any],
+    audio: np.ndarray,
+    words: list[tuple[float, float, str]],
+    frames: int,
+    report: Any,
+    skeleton: Any,
+    translations: np.ndarray,
+    rotations: np.ndarray,
+    root: int,
+) -> None:
+    """The take's WAV, word TSV, placed-gesture TSV and BVH, in its split's folders."""
+    from tools.client import write_wav_pcm16
+    from tools.corpus.motion import to_bvh
+
     directory = Path(job["out"]) / job["split"]
     name = job["name"]
     write_wav_pcm16(directory / "wav" / f"{name}.wav", audio, TARGET_SAMPLE_RATE_HZ)
@@ -163,22 +227,7 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
             for e in placed_lexical
         )
     )
-    write_bvh(directory / "bvh" / f"{name}.bvh", to_bvh(library.skeleton, translations, rotations, composer.root))
-    return {
-        "name": name,
-        "split": job["split"],
-        "speaker": spec.speaker_id,
-        "seconds": frames / FPS,
-        "speech_s": speech_s,
-        "gestures": report.gestures,
-        "max_blend_step_cm": report.max_blend_step_cm,
-        "capture_step_max_cm": report.capture_step_max_cm,
-        "max_blend_jerk_cm": report.max_blend_jerk_cm,
-        "capture_jerk_max_cm": report.capture_jerk_max_cm,
-        "foot_slide_cm_s": report.foot_slide_cm_s,
-        "capture_foot_slide_cm_s": report.capture_foot_slide_cm_s,
-        "timing_db": _word_timing_check(audio, words, gaps),
-    }
+    write_bvh(directory / "bvh" / f"{name}.bvh", to_bvh(skeleton, translations, rotations, root))
 
 
 def _prosody_beats(library: Any, audio: np.ndarray, rotations: np.ndarray, fades: list[Any], fps: float) -> np.ndarray:

@@ -58,14 +58,6 @@ def _digest(data: bytes | str) -> str:
     return hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()[:16]
 
 
-def _is_frame(message: bytes | str) -> bool:
-    if isinstance(message, str):
-        return json.loads(message).get("type") == "frame"
-    import msgpack
-
-    return msgpack.unpackb(message).get("type") == "frame"
-
-
 def _as_msgpack(item: bytes | str) -> bytes:
     """A msgpack session's WebSocket client writes every message as msgpack, audio as
     ``{"type": "audio", "data": <bin>}`` (docs/PROTOCOL.md)."""

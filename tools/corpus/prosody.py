@@ -54,16 +54,11 @@ SPACE_BELOW_CHEST_CM = 15.0
 
 
 def frame_loudness(audio: NDArray[np.floating], rate_hz: int, frames: int, fps: float) -> Array:
-    """(frames,) 0..1: each frame's RMS (two hops, centred) in dB over the take's top 30 dB."""
-    hop = rate_hz / fps
-    samples = np.asarray(audio, dtype=np.float64)
-    centres = (np.arange(frames) + 0.5) * hop
-    rms = np.zeros(frames)
-    for frame, centre in enumerate(centres):
-        lo, hi = max(0, round(centre - hop)), min(len(samples), round(centre + hop))
-        if hi > lo:
-            rms[frame] = np.sqrt(np.mean(samples[lo:hi] ** 2))
-    level_db = 20 * np.log10(np.maximum(rms, 1e-5))
+    """(frames,) 0..1: each frame's RMS (two hops, centred: the real-speech check's own
+    ``frame_rms``) in dB over the take's top 30 dB."""
+    from training.voice_coupling import frame_rms
+
+    level_db = 20 * np.log10(np.maximum(frame_rms(audio, rate_hz, frames, fps), 1e-5))
     top_db = np.percentile(level_db, 95) if frames else 0.0
     return np.clip((level_db - (top_db - LOUDNESS_RANGE_DB)) / LOUDNESS_RANGE_DB, 0.0, 1.0)
 

@@ -28,11 +28,11 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from models.motion import MotionFrame
-from models.onnx_model import OnnxGestureModel
-from models.pipeline import MAX_ENCODER_BLOCKS, SpeechPipeline, materialise_frames
-from models.word_vectors import WordVectors
-from models.words import TimedWord
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.models.pipeline import MAX_ENCODER_BLOCKS, SpeechPipeline, materialise_frames
+from gesturestream.models.word_vectors import WordVectors
+from gesturestream.models.words import TimedWord
 
 log = logging.getLogger(__name__)
 

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from models.rotations import FloatArray, euler_to_quat, quat_identity, quat_to_euler
-from models.skeleton import POSITION_CHANNELS, ROTATION_CHANNELS, Skeleton
+from gesturestream.models.rotations import FloatArray, euler_to_quat, quat_identity, quat_to_euler
+from gesturestream.models.skeleton import POSITION_CHANNELS, ROTATION_CHANNELS, Skeleton
 
 _KNOWN_CHANNELS = POSITION_CHANNELS + ROTATION_CHANNELS
 

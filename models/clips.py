@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from models.bvh import BvhError, nominal_fps, read_bvh
-from models.rotations import FloatArray, quat_conjugate, quat_identity, quat_multiply, slerp
-from models.skeleton import Skeleton
+from gesturestream.models.bvh import BvhError, nominal_fps, read_bvh
+from gesturestream.models.rotations import FloatArray, quat_conjugate, quat_identity, quat_multiply, slerp
+from gesturestream.models.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
 

@@ -23,7 +23,7 @@ from functools import cached_property
 
 import numpy as np
 
-from models.rotations import FloatArray, quat_canonical, quat_normalize
+from gesturestream.models.rotations import FloatArray, quat_canonical, quat_normalize
 
 
 @dataclass(frozen=True)

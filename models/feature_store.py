@@ -30,11 +30,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.audio_features import AudioFeatureConfig, extract_features
-from models.genea import GeneaTake, TakeData, load_take, read_split
-from models.motion_features import MotionLayout
-from models.word_vectors import WordVectors
-from models.words import frame_span
+from gesturestream.models.audio_features import AudioFeatureConfig, extract_features
+from gesturestream.models.genea import GeneaTake, TakeData, load_take, read_split
+from gesturestream.models.motion_features import MotionLayout
+from gesturestream.models.word_vectors import WordVectors
+from gesturestream.models.words import frame_span
 
 log = logging.getLogger(__name__)
 
@@ -285,7 +285,7 @@ def _save_augmented_copy(
     copy on disk)."""
     import os
 
-    from models.audio_augment import augment_speech, augmentation_seed
+    from gesturestream.models.audio_augment import augment_speech, augmentation_seed
 
     copy_name = f"{name}.aug{copy}"
     rate = config.audio.sample_rate_hz

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from models.bvh import BvhMotion, read_bvh
-from models.words import TimedWord
+from gesturestream.models.bvh import BvhMotion, read_bvh
+from gesturestream.models.words import TimedWord
 
 
 class CorpusError(ValueError):
@@ -117,7 +117,7 @@ def read_words(path: Path) -> tuple[TimedWord, ...]:
 
 
 def read_audio(path: Path, sample_rate_hz: int) -> NDArray[np.float32]:
-    from models.audio_features import import_librosa
+    from gesturestream.models.audio_features import import_librosa
 
     librosa = import_librosa("core.audio")
     samples, _ = librosa.load(str(path), sr=sample_rate_hz, mono=True, res_type="soxr_hq")

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.rotations import FloatArray, slerp
+from gesturestream.models.rotations import FloatArray, slerp
 
 
 @dataclass(frozen=True)

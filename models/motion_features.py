@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.rotations import FloatArray, matrix_to_6d, matrix_to_quat, quat_to_matrix, sixd_to_matrix
-from models.skeleton import Skeleton
+from gesturestream.models.rotations import FloatArray, matrix_to_6d, matrix_to_quat, quat_to_matrix, sixd_to_matrix
+from gesturestream.models.skeleton import Skeleton
 
 STATIC_TOLERANCE = 1e-6
 

@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.audio_features import AudioFeatureConfig, mel_basis_for_features
-from models.motion_features import MotionLayout
+from gesturestream.models.audio_features import AudioFeatureConfig, mel_basis_for_features
+from gesturestream.models.motion_features import MotionLayout
 
 DEFAULT_MODEL_DIR = Path(__file__).parent / "default"
 MODEL_FORMAT = "gesturestream-onnx"
@@ -146,7 +146,7 @@ class OnnxGestureModel:
     def warm_up(self) -> None:
         """Pay the first-use costs (librosa's filterbank, soxr's import, onnxruntime's
         first runs) at load, not in the first session's start (~0.9 s measured)."""
-        from models.audio_features import StreamingResampler
+        from gesturestream.models.audio_features import StreamingResampler
 
         _ = self.mel_basis_t64
         StreamingResampler(22050, self.audio_config.sample_rate_hz).push(np.zeros(64, np.float32))

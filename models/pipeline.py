@@ -31,12 +31,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from models.audio_features import AudioFeatureExtractor, StreamingResampler
-from models.keyframes import Keyframe, KeyframeInterpolator, interpolate_keyframes
-from models.motion import MotionFrame
-from models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
-from models.word_vectors import WordVectors
-from models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
+from gesturestream.models.audio_features import AudioFeatureExtractor, StreamingResampler
+from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator, interpolate_keyframes
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
+from gesturestream.models.word_vectors import WordVectors
+from gesturestream.models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
 
 STYLE_GLIDE_S = 0.5
 MAX_GAIN = 3.0

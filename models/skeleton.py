@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.rotations import FloatArray, quat_identity, quat_multiply, quat_normalize, quat_rotate
+from gesturestream.models.rotations import FloatArray, quat_identity, quat_multiply, quat_normalize, quat_rotate
 
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")

@@ -17,10 +17,10 @@ from __future__ import annotations
 import enum
 from typing import Any
 
-from protocol.codec import decode_json, decode_msgpack, encode_json, encode_msgpack
-from protocol.errors import PeerError
-from protocol.framing import KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
-from protocol.messages import PROTOCOL_VERSION, parse_client_message
+from gesturestream.protocol.codec import decode_json, decode_msgpack, encode_json, encode_msgpack
+from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.framing import KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
+from gesturestream.protocol.messages import PROTOCOL_VERSION, parse_client_message
 
 TRANSPORTS = ("websocket", "tcp")
 MAX_SERVER_MESSAGE_BYTES = 64 << 20

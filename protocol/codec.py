@@ -7,7 +7,7 @@ from typing import Any
 
 import msgpack
 
-from protocol.errors import PeerError
+from gesturestream.protocol.errors import PeerError
 
 
 def decode_json(payload: bytes | str) -> Any:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from protocol.errors import PeerError
+from gesturestream.protocol.errors import PeerError
 
 HEADER = struct.Struct("!QB")
 KIND_JSON = ord("J")

@@ -15,7 +15,7 @@ from typing import Any
 
 import msgpack
 
-from protocol.errors import PeerError
+from gesturestream.protocol.errors import PeerError
 
 PROTOCOL_VERSION = 1
 AUDIO_FORMATS = ("pcm_s16le", "f32le")

@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from protocol.codec import decode_json, decode_msgpack, encode_json, encode_msgpack
-from protocol.errors import PeerError
-from protocol.framing import KIND_AUDIO, KIND_JSON, KIND_MSGPACK, Frame, encode_frame
-from protocol.messages import (
+from gesturestream.protocol.codec import decode_json, decode_msgpack, encode_json, encode_msgpack
+from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.framing import KIND_AUDIO, KIND_JSON, KIND_MSGPACK, Frame, encode_frame
+from gesturestream.protocol.messages import (
     SOURCE_INPUTS,
     Audio,
     ClientMessage,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 
-from protocol.errors import PeerError
+from gesturestream.protocol.errors import PeerError
 
 
 class AuthBackoff:

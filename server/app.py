@@ -16,17 +16,17 @@ from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.asyncio.server import serve as websocket_serve
 from websockets.http11 import Request, Response
 
-from models.clips import BUNDLED_CLIP_DIR, ClipLibrary
-from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-from models.word_vectors import WordVectors
-from server.admission import AuthBackoff, SubjectRegistry
-from server.config import ServerConfig
-from server.connection import TcpTransport, WebSocketTransport, serve_connection
-from server.inference import InferenceScheduler, Scheduler
-from server.inference_process import ProcessInferenceScheduler, ShardedInferenceScheduler
-from server.metrics import Metrics
-from server.sinks import Sink, build_sinks
-from server.sources import SourceSession
+from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
+from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+from gesturestream.models.word_vectors import WordVectors
+from gesturestream.server.admission import AuthBackoff, SubjectRegistry
+from gesturestream.server.config import ServerConfig
+from gesturestream.server.connection import TcpTransport, WebSocketTransport, serve_connection
+from gesturestream.server.inference import InferenceScheduler, Scheduler
+from gesturestream.server.inference_process import ProcessInferenceScheduler, ShardedInferenceScheduler
+from gesturestream.server.metrics import Metrics
+from gesturestream.server.sinks import Sink, build_sinks
+from gesturestream.server.sources import SourceSession
 
 log = logging.getLogger(__name__)
 

@@ -7,9 +7,9 @@ import logging
 import os
 from pathlib import Path
 
-from server import event_loop
-from server.app import GestureServer
-from server.config import ServerConfig
+from gesturestream.server import event_loop
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
 
 
 def parse_host_port(text: str) -> tuple[str, int]:

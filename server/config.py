@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from server.event_loop import EVENT_LOOPS
+from gesturestream.server.event_loop import EVENT_LOOPS
 
 
 @dataclass(frozen=True)

@@ -18,12 +18,21 @@ from typing import Any, Protocol
 from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.exceptions import ConnectionClosed
 
-from protocol.errors import PeerError
-from protocol.framing import Frame, FrameDecoder
-from protocol.messages import ClientMessage, Dropped, EndMessage, ErrorMessage, FrameMessage, Ready, ServerMessage, Start
-from protocol.session import ServerProtocol, State, error_message
-from server.admission import AuthBackoff, SubjectRegistry
-from server.sources import SOURCE_REGISTRY, ServerResources, SourceSession
+from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.framing import Frame, FrameDecoder
+from gesturestream.protocol.messages import (
+    ClientMessage,
+    Dropped,
+    EndMessage,
+    ErrorMessage,
+    FrameMessage,
+    Ready,
+    ServerMessage,
+    Start,
+)
+from gesturestream.protocol.session import ServerProtocol, State, error_message
+from gesturestream.server.admission import AuthBackoff, SubjectRegistry
+from gesturestream.server.sources import SOURCE_REGISTRY, ServerResources, SourceSession
 
 log = logging.getLogger(__name__)
 

@@ -7,11 +7,11 @@ from typing import Any
 
 import numpy as np
 
-from models.conventions import CONVENTIONS
-from models.rotations import FloatArray, quat_to_euler, to_wxyz
-from models.skeleton import Skeleton
-from protocol.formats import ArraysMsgpack, LiveLinkJson, arrays_bodies, livelink_bodies, livelink_records
-from protocol.messages import FrameMessage
+from gesturestream.models.conventions import CONVENTIONS
+from gesturestream.models.rotations import FloatArray, quat_to_euler, to_wxyz
+from gesturestream.models.skeleton import Skeleton
+from gesturestream.protocol.formats import ArraysMsgpack, LiveLinkJson, arrays_bodies, livelink_bodies, livelink_records
+from gesturestream.protocol.messages import FrameMessage
 
 DEFAULT_EULER_ORDER = "XYZ"  # for joints that have no rotation channels
 

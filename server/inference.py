@@ -21,11 +21,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from models.batch import BatchMetrics, BatchRunner, BatchSession, SessionInput
-from models.motion import MotionFrame
-from models.onnx_model import OnnxGestureModel
-from models.word_vectors import WordVectors
-from models.words import TimedWord
+from gesturestream.models.batch import BatchMetrics, BatchRunner, BatchSession, SessionInput
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.models.word_vectors import WordVectors
+from gesturestream.models.words import TimedWord
 
 log = logging.getLogger(__name__)
 

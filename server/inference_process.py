@@ -41,7 +41,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from models.batch import (
+from gesturestream.models.batch import (
     BatchRunner,
     BatchSession,
     CollectedMetrics,
@@ -49,9 +49,9 @@ from models.batch import (
     PipelineOptions,
     SessionInput,
 )
-from models.motion import MotionFrame
-from models.onnx_model import OnnxGestureModel
-from server.inference import SpeechWork
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.server.inference import SpeechWork
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +128,7 @@ def failure_message(session_id: str, error: BaseException) -> SessionFailed:
 
 
 def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
-    from models.word_vectors import WordVectors
+    from gesturestream.models.word_vectors import WordVectors
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent decides
 

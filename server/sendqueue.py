@@ -13,7 +13,7 @@ from __future__ import annotations
 import asyncio
 from collections import deque
 
-from protocol.messages import Dropped, EndMessage, ErrorMessage, FrameMessage, ServerMessage
+from gesturestream.protocol.messages import Dropped, EndMessage, ErrorMessage, FrameMessage, ServerMessage
 
 
 class SendQueue:

@@ -9,15 +9,15 @@ import asyncio
 import bisect
 import logging
 
-from models.clips import ClipLibrary, ClipPlayer, UnknownClip
-from models.motion import MotionFrame
-from protocol.errors import PeerError
-from protocol.messages import ClientMessage, End, EndMessage, FrameMessage, Play, Start
-from server.config import ServerConfig
-from server.framer import Framer
-from server.metrics import Metrics
-from server.sendqueue import SendQueue
-from server.sinks import SessionOutputs, Sink
+from gesturestream.models.clips import ClipLibrary, ClipPlayer, UnknownClip
+from gesturestream.models.motion import MotionFrame
+from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.messages import ClientMessage, End, EndMessage, FrameMessage, Play, Start
+from gesturestream.server.config import ServerConfig
+from gesturestream.server.framer import Framer
+from gesturestream.server.metrics import Metrics
+from gesturestream.server.sendqueue import SendQueue
+from gesturestream.server.sinks import SessionOutputs, Sink
 
 log = logging.getLogger(__name__)
 

@@ -21,13 +21,13 @@ import logging
 from collections.abc import Awaitable, Callable
 from typing import Protocol
 
-from models.motion import MotionFrame
-from models.skeleton import Skeleton
-from protocol.codec import encode_json
-from protocol.formats import livelink_datagram
-from server.config import ServerConfig
-from server.framer import Framer
-from server.metrics import Metrics
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.skeleton import Skeleton
+from gesturestream.protocol.codec import encode_json
+from gesturestream.protocol.formats import livelink_datagram
+from gesturestream.server.config import ServerConfig
+from gesturestream.server.framer import Framer
+from gesturestream.server.metrics import Metrics
 
 log = logging.getLogger(__name__)
 

@@ -16,18 +16,18 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
-from models.clips import ClipLibrary
-from models.skeleton import Skeleton
-from protocol.errors import PeerError
-from protocol.messages import SOURCES, ClientMessage, EndMessage, FrameMessage, Start
-from server.config import ServerConfig
-from server.framer import Framer
-from server.inference import Scheduler
-from server.metrics import Metrics
-from server.sendqueue import SendQueue
-from server.session import Session
-from server.sinks import SessionOutputs, Sink
-from server.speech_session import SpeechSession
+from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.skeleton import Skeleton
+from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.messages import SOURCES, ClientMessage, EndMessage, FrameMessage, Start
+from gesturestream.server.config import ServerConfig
+from gesturestream.server.framer import Framer
+from gesturestream.server.inference import Scheduler
+from gesturestream.server.metrics import Metrics
+from gesturestream.server.sendqueue import SendQueue
+from gesturestream.server.session import Session
+from gesturestream.server.sinks import SessionOutputs, Sink
+from gesturestream.server.speech_session import SpeechSession
 
 
 class ServerResources(Protocol):

@@ -19,18 +19,18 @@ from collections import deque
 
 import numpy as np
 
-from models.batch import EndOfInput, PcmChunk, PipelineOptions, StyleChange, WordsUpdate
-from models.motion import MotionFrame
-from models.pipeline import samples_needed_for_frame
-from protocol.errors import PeerError
-from protocol.messages import Audio, ClientMessage, End, EndMessage, ErrorMessage, FrameMessage, Start, Style, Words
-from protocol.session import BYTES_PER_SAMPLE
-from server.config import ServerConfig
-from server.framer import Framer
-from server.inference import Scheduler, SpeechWork, words_from_message
-from server.metrics import Metrics
-from server.sendqueue import SendQueue
-from server.sinks import SessionOutputs, Sink
+from gesturestream.models.batch import EndOfInput, PcmChunk, PipelineOptions, StyleChange, WordsUpdate
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.pipeline import samples_needed_for_frame
+from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.messages import Audio, ClientMessage, End, EndMessage, ErrorMessage, FrameMessage, Start, Style, Words
+from gesturestream.protocol.session import BYTES_PER_SAMPLE
+from gesturestream.server.config import ServerConfig
+from gesturestream.server.framer import Framer
+from gesturestream.server.inference import Scheduler, SpeechWork, words_from_message
+from gesturestream.server.metrics import Metrics
+from gesturestream.server.sendqueue import SendQueue
+from gesturestream.server.sinks import SessionOutputs, Sink
 
 # A realtime schedule counts from the first chunk's arrival: samples arrive a chunk at a
 # time, and counting from the first sample's capture made every frame late by up to a

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from models.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.clips import BUNDLED_CLIP_DIR
 
 FIXTURES = Path(__file__).parent / "fixtures"
 GENEA_SKELETON = FIXTURES / "genea2022_skeleton.bvh"
@@ -17,7 +17,7 @@ def pytest_sessionstart(session):
     """librosa's numba cache made in this one process before any test starts servers,
     inference children or torchrun workers that import librosa together (a race there
     can leave cache files that crash a later call: models/audio_features.warm_librosa_cache)."""
-    from models.audio_features import warm_librosa_cache
+    from gesturestream.models.audio_features import warm_librosa_cache
 
     warm_librosa_cache()
 
@@ -45,8 +45,8 @@ def bandai_clip() -> Path:
 @pytest.fixture
 async def server():
     """A real server on ephemeral ports (WebSocket + TCP) over the bundled clips."""
-    from server.app import GestureServer
-    from server.config import ServerConfig
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
 
     instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0))
     await instance.start()
@@ -71,11 +71,11 @@ def tiny_model(tmp_path_factory):
     pytest.importorskip("torch")
     import argparse
 
-    from models.feature_store import build_feature_store
+    from gesturestream.models.feature_store import build_feature_store
+    from gesturestream.tools import export_onnx
+    from gesturestream.training import config as train_config
+    from gesturestream.training import train
     from tests.corpus_helpers import make_corpus
-    from tools import export_onnx
-    from training import config as train_config
-    from training import train
 
     root = tmp_path_factory.mktemp("tiny-model")
     make_corpus(root / "corpus", "bandai")
@@ -101,14 +101,14 @@ TINY_TRAINING_ARGS = [
 
 @pytest.fixture(scope="session")
 def onnx_model(tiny_model):
-    from models.onnx_model import OnnxGestureModel
+    from gesturestream.models.onnx_model import OnnxGestureModel
 
     return OnnxGestureModel.load(tiny_model["model"])
 
 
 @pytest.fixture(scope="session")
 def word_vectors():
-    from models.word_vectors import WordVectors
+    from gesturestream.models.word_vectors import WordVectors
 
     return WordVectors.load()
 
@@ -116,8 +116,8 @@ def word_vectors():
 @pytest.fixture
 async def speech_server(onnx_model):
     """A real server with the tiny exported model loaded, on ephemeral ports."""
-    from server.app import GestureServer
-    from server.config import ServerConfig
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
 
     instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0), model=onnx_model)
     await instance.start()

@@ -99,7 +99,7 @@ async def _session(url: str, start: dict[str, Any], inputs: list[bytes | str]) -
 def _speech_inputs() -> list[bytes | str]:
     import soundfile
 
-    from models.genea import read_words
+    from gesturestream.models.genea import read_words
 
     samples, rate = soundfile.read(SPEECH_WAV, dtype="int16")
     assert rate == 22050
@@ -113,8 +113,8 @@ def _speech_inputs() -> list[bytes | str]:
 async def capture() -> dict[str, Any]:
     """The recordings: {session name: [sha256 of each frame message]} and the UDP
     datagrams' digests (sorted by subject, then in arrival order)."""
-    from server.app import GestureServer
-    from server.config import ServerConfig
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
 
     received: list[bytes] = []
 

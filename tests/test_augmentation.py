@@ -4,8 +4,8 @@ word dropout in the training batches (issue 12's levers), on real parts."""
 import numpy as np
 import pytest
 
-from models.audio_augment import augment_speech, augmentation_seed
-from models.feature_store import FeatureStore, FeatureStoreConfig, build_feature_store
+from gesturestream.models.audio_augment import augment_speech, augmentation_seed
+from gesturestream.models.feature_store import FeatureStore, FeatureStoreConfig, build_feature_store
 from tests.corpus_helpers import make_corpus, speechlike
 
 RATE = 16000
@@ -50,7 +50,7 @@ def test_the_store_holds_augmented_copies_of_training_takes_only(tmp_path):
 
 def test_word_dropout_removes_a_crops_words_and_its_gesture_labels(tiny_model):
     pytest.importorskip("torch")
-    from training.data import IGNORED_KIND, TrainingData
+    from gesturestream.training.data import IGNORED_KIND, TrainingData
 
     data = TrainingData(FeatureStore(tiny_model["store"]), "train")
     audio_width = data.takes[0].audio.shape[1]

@@ -4,13 +4,13 @@ transports and in both encodings; mistakes are caught before they are sent."""
 
 import pytest
 
-from protocol import client as messages
-from protocol import messages as server_messages
-from protocol.client import ClientProtocol, ClientState
-from protocol.errors import PeerError
-from protocol.framing import FrameDecoder
-from protocol.messages import Audio, End, Play, Start, Words
-from protocol.session import ServerProtocol, State
+from gesturestream.protocol import client as messages
+from gesturestream.protocol import messages as server_messages
+from gesturestream.protocol.client import ClientProtocol, ClientState
+from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.framing import FrameDecoder
+from gesturestream.protocol.messages import Audio, End, Play, Start, Words
+from gesturestream.protocol.session import ServerProtocol, State
 
 
 def _ready(protocol: ServerProtocol, start: Start) -> bytes | str:

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from models.clips import ClipLibrary, ClipPlayer
-from models.skeleton import forward_kinematics
+from gesturestream.models.clips import ClipLibrary, ClipPlayer
+from gesturestream.models.skeleton import forward_kinematics
 
 
 @pytest.fixture(scope="module")

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from models.bvh import read_bvh
-from models.conventions import CONVENTIONS
-from models.rotations import matrix_to_quat
-from models.skeleton import forward_kinematics
+from gesturestream.models.bvh import read_bvh
+from gesturestream.models.conventions import CONVENTIONS
+from gesturestream.models.rotations import matrix_to_quat
+from gesturestream.models.skeleton import forward_kinematics
 
 
 @pytest.mark.parametrize("name", ["authored", "unreal", "unity"])
@@ -49,8 +49,8 @@ def test_axes_units_and_handedness():
 @pytest.mark.parametrize("coordinates", ["authored", "unreal", "unity"])
 def test_frames_made_together_equal_frames_made_one_at_a_time(frame_format, coordinates, bandai_clip):
     """Sessions frame a keyframe's worth of poses in one call; the bytes must not change."""
-    from protocol.codec import encode_json
-    from server.framer import Framer
+    from gesturestream.protocol.codec import encode_json
+    from gesturestream.server.framer import Framer
 
     motion = read_bvh(bandai_clip)
     translations, rotations = motion.local_translations()[:7], motion.local_rotations()[:7]

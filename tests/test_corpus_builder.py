@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.bvh import read_bvh
-from models.clips import BUNDLED_CLIP_DIR
-from models.feature_store import FeatureStore, build_feature_store
-from models.genea import load_take, read_split
-from tools.build_corpus import SPEAKERS, build_corpus
-from tools.corpus.speech import EspeakSpeaker, PiperSpeaker
+from gesturestream.models.bvh import read_bvh
+from gesturestream.models.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.feature_store import FeatureStore, build_feature_store
+from gesturestream.models.genea import load_take, read_split
+from gesturestream.tools.build_corpus import SPEAKERS, build_corpus
+from gesturestream.tools.corpus.speech import EspeakSpeaker, PiperSpeaker
 
 
 def bundled_capture(directory: Path) -> Path:
@@ -90,7 +90,7 @@ def test_the_feature_store_reads_the_corpus_unchanged(tiny):
     assert store.meta["vocabulary"]
     # The placed lexical gestures travel with each take: one per trigger word that got
     # one, its stroke 0.05 s after that word's onset.
-    from models.gesture_words import TRIGGERS
+    from gesturestream.models.gesture_words import TRIGGERS
 
     placed = [g for t in store.takes for g in t["gestures"]]
     lexical_kinds = {k: n for k, n in report["gesture_counts"].items() if k != "beat"}
@@ -132,10 +132,10 @@ def test_trigger_check_scores_only_the_gestures_the_corpus_placed(tiny_store):
     """The evaluation's trigger-word rows are the placed lexical gestures, labelled with
     their kind; trigger words that got no gesture are in neither class."""
     pytest.importorskip("torch")  # training.evaluate lives in the train extra
-    from models.gesture_words import TRIGGERS
-    from models.skeleton import forward_kinematics
-    from training.data import word_onsets
-    from training.evaluate import Evaluation, Motion
+    from gesturestream.models.gesture_words import TRIGGERS
+    from gesturestream.models.skeleton import forward_kinematics
+    from gesturestream.training.data import word_onsets
+    from gesturestream.training.evaluate import Evaluation, Motion
 
     store = tiny_store
     evaluation = Evaluation(store, None, None, 1)  # type: ignore[arg-type]  # no model needed for the rows
@@ -165,7 +165,7 @@ def test_gestures_can_begin_with_their_word(tiny, tmp_path):
     onset (the annotation's fourth column), so its stroke comes later; the evaluation
     scores it at that word."""
     pytest.importorskip("torch")
-    from training.evaluate import Evaluation
+    from gesturestream.training.evaluate import Evaluation
 
     _, motion, _ = tiny
     out = tmp_path / "start"
@@ -195,7 +195,7 @@ def test_training_batches_label_the_window_after_each_placed_gesture(tiny_store,
     onset the evaluation scores it at, and nothing elsewhere; one generator step trains
     the gesture-kind head on those labels."""
     pytest.importorskip("torch")
-    from training.data import GESTURE_WINDOW_S, TrainingData, gesture_onsets
+    from gesturestream.training.data import GESTURE_WINDOW_S, TrainingData, gesture_onsets
 
     data = TrainingData(tiny_store, "train")
     placed = {t["name"]: t["gestures"] for t in tiny_store.takes}
@@ -214,8 +214,8 @@ def test_training_batches_label_the_window_after_each_placed_gesture(tiny_store,
 
     import torch
 
-    from training.config import ModelConfig, TrainConfig
-    from training.train import Trainer
+    from gesturestream.training.config import ModelConfig, TrainConfig
+    from gesturestream.training.train import Trainer
 
     small = ModelConfig(d_model=32, heads=2, layers=1, ff_size=64, lookahead_frames=3)
     trainer = Trainer(tiny_store.directory, tmp_path, small, TrainConfig(batch=2, frames=60, semantic_steps=0))

@@ -6,13 +6,13 @@ import os
 import numpy as np
 import pytest
 
-from models.audio_features import AudioFeatureConfig, AudioFeatureExtractor
-from models.feature_store import FeatureStore, FeatureStoreConfig, build_feature_store
-from models.genea import load_take, read_split, read_words
-from models.skeleton import forward_kinematics
-from models.word_vectors import WordVectors
+from gesturestream.models.audio_features import AudioFeatureConfig, AudioFeatureExtractor
+from gesturestream.models.feature_store import FeatureStore, FeatureStoreConfig, build_feature_store
+from gesturestream.models.genea import load_take, read_split, read_words
+from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.word_vectors import WordVectors
+from gesturestream.tools.cli import main
 from tests.corpus_helpers import make_corpus
-from tools.cli import main
 
 
 @pytest.fixture(scope="module", params=["bandai", "genea"])

@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 import websockets
 
-from models.bvh import read_bvh
-from server.app import GestureServer
-from server.config import ServerConfig
+from gesturestream.models.bvh import read_bvh
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
+from gesturestream.tools.cli import main
+from gesturestream.tools.client import run_session, write_wav_pcm16
+from gesturestream.tools.recording import read_recording
+from gesturestream.tools.replay import recorded_session, rotation_difference_deg
 from tests.conftest import FIXTURES, scaled
 from tests.corpus_helpers import speechlike
 from tests.test_udp_and_tools import parse_like_jsonlivelink, udp_listener
-from tools.cli import main
-from tools.client import run_session, write_wav_pcm16
-from tools.recording import read_recording
-from tools.replay import recorded_session, rotation_difference_deg
 
 ROOT = Path(__file__).resolve().parent.parent
 WORDS = [{"word": "hello", "start_s": 0.3, "end_s": 0.7}, {"word": "thanks", "start_s": 1.6, "end_s": 2.1}]
@@ -88,11 +88,11 @@ async def test_words_too_late_to_count_are_told_and_counted(onnx_model):
 
 
 def test_ready_says_what_the_words_wait_costs(onnx_model):
-    from server.speech_session import SpeechSession
+    from gesturestream.server.speech_session import SpeechSession
 
     costs = {}
     for wait in (0.0, 0.5):
-        from protocol.messages import Start
+        from gesturestream.protocol.messages import Start
 
         start = Start(source="speech", subject="x", words_wait_s=wait)
         session = SpeechSession("x", start, _FakeScheduler(onnx_model), ServerConfig(), None, [])
@@ -214,8 +214,8 @@ async def test_each_session_gets_its_own_subject_and_explicit_ones_do_not_collid
 
 
 def test_a_subject_keeps_the_skeleton_it_was_first_streamed_with():
-    from protocol.errors import PeerError
-    from server.admission import SubjectRegistry
+    from gesturestream.protocol.errors import PeerError
+    from gesturestream.server.admission import SubjectRegistry
 
     registry = SubjectRegistry()
     bandai, genea = tuple(f"b{i}" for i in range(22)), tuple(f"g{i}" for i in range(83))
@@ -233,7 +233,7 @@ def test_a_subject_keeps_the_skeleton_it_was_first_streamed_with():
 
 
 def _command(*args: str, prelude: str = "") -> subprocess.CompletedProcess[str]:
-    code = f"import sys\n{prelude}\nfrom tools.cli import main\nsys.exit(main({list(args)!r}))"
+    code = f"import sys\n{prelude}\nfrom gesturestream.tools.cli import main\nsys.exit(main({list(args)!r}))"
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
 
 

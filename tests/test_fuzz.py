@@ -2,7 +2,7 @@
 process: every hostile input gets a documented code or a documented close, nothing
 crashes, hangs or logs a traceback, and the healthy session beside it keeps its pace."""
 
-from tools.fuzz import fuzz
+from gesturestream.tools.fuzz import fuzz
 
 
 async def test_two_thousand_hostile_inputs_escape_nothing(tmp_path):

@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 import websockets
 
-from protocol.errors import PeerError
-from protocol.messages import parse_client_message
-from server.app import GestureServer
-from server.config import ServerConfig
+from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.messages import parse_client_message
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
+from gesturestream.tools.client import run_session, speech_inputs
 from tests.conftest import http_get, scaled
 from tests.corpus_helpers import speechlike
-from tools.client import run_session, speech_inputs
 
 SPEECH_START = {"type": "start", "version": 1, "source": "speech"}
 HUGE_INTEGER = int("9" * 400)
@@ -74,7 +74,7 @@ def test_msgpack_maps_with_binary_keys_are_invalid_messages():
 async def test_hostile_numbers_inside_a_clip_session_leave_it_intact(server, tcp_url):
     """The probe killed sessions with internal_error here; now each is a non-fatal
     invalid_message and the session plays on to its end."""
-    from tools.wire import ClientConnection
+    from gesturestream.tools.wire import ClientConnection
 
     connection = await ClientConnection.open(tcp_url)
     try:
@@ -119,8 +119,8 @@ def test_a_session_that_raises_inside_a_batch_fails_alone(onnx_model, word_vecto
     """Four sessions in one runner: s1's decoder step raises on purpose after a few
     keyframes, s2 hands in a wrong-shaped decoder input (so the *batched* call raises).
     Exactly those two fail; s0 and s3 make every frame, equal to their solo generation."""
-    from models.batch import BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PcmChunk, PipelineOptions
-    from tools.generate import generate_frames
+    from gesturestream.models.batch import BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PcmChunk, PipelineOptions
+    from gesturestream.tools.generate import generate_frames
 
     delivered = defaultdict(list)
     failed: dict[str, BaseException] = {}
@@ -316,7 +316,7 @@ async def test_tcp_clients_that_never_read_are_cut_loose_after_the_write_timeout
             sock.setblocking(False)
             await asyncio.get_running_loop().sock_connect(sock, ("127.0.0.1", server.tcp_port))
             start = json.dumps({"type": "start", "version": 1, "pacing": "asap", "duration_s": 600}).encode()
-            from protocol.framing import KIND_JSON, encode_frame
+            from gesturestream.protocol.framing import KIND_JSON, encode_frame
 
             sock.send(encode_frame(KIND_JSON, start))
             clients.append(sock)
@@ -388,7 +388,7 @@ async def test_connections_waiting_to_start_are_capped_and_bounded_in_size():
             with pytest.raises(websockets.ConnectionClosed) as closed:
                 await asyncio.wait_for(ws.recv(), scaled(5))
             assert closed.value.rcvd.code == 1009  # message too big
-        from tools.wire import ClientConnection
+        from gesturestream.tools.wire import ClientConnection
 
         connection = await ClientConnection.open(f"tcp://127.0.0.1:{server.tcp_port}")
         await connection.send({"type": "start", "version": 1, "subject": "x" * 5000})
@@ -453,7 +453,7 @@ def test_abrupt_disconnects_are_counted_not_tracebacks(loop_name, caplog):
     """Clients that reset their connections (RST) at every stage of a session, on both
     transports: no ERROR log line, nothing left behind, each loss counted."""
     pytest.importorskip(loop_name)
-    from server import event_loop
+    from gesturestream.server import event_loop
 
     caplog.set_level(logging.INFO)
 
@@ -467,7 +467,7 @@ def test_abrupt_disconnects_are_counted_not_tracebacks(loop_name, caplog):
                     reader, writer = await asyncio.open_connection("127.0.0.1", server.tcp_port)
                     transport = writer.transport
                     if stage >= 1:
-                        from protocol.framing import KIND_JSON, encode_frame
+                        from gesturestream.protocol.framing import KIND_JSON, encode_frame
 
                         start = {"type": "start", "version": 1, "pacing": "asap", "duration_s": 30}
                         writer.write(encode_frame(KIND_JSON, json.dumps(start).encode()))
@@ -511,12 +511,12 @@ def test_abrupt_disconnects_are_counted_not_tracebacks(loop_name, caplog):
 async def test_a_bad_tcp_header_behind_whole_frames_is_answered_at_once(server):
     """Found by tools/fuzz.py: a start and a broken header in one write got the start's
     answer, then nothing (the broken header's error waited for more bytes)."""
-    from protocol.framing import HEADER, KIND_JSON, encode_frame
+    from gesturestream.protocol.framing import HEADER, KIND_JSON, encode_frame
 
     reader, writer = await asyncio.open_connection("127.0.0.1", server.tcp_port)
     start = json.dumps({"type": "start", "version": 1, "duration_s": 5}).encode()
     writer.write(encode_frame(KIND_JSON, start) + HEADER.pack(2**40, KIND_JSON))
-    from tools.wire import ClientConnection
+    from gesturestream.tools.wire import ClientConnection
 
     connection = ClientConnection(f"tcp://127.0.0.1:{server.tcp_port}")
     connection._reader, connection._writer = reader, writer

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from models.audio_features import StreamingResampler
-from models.keyframes import Keyframe, KeyframeInterpolator
+from gesturestream.models.audio_features import StreamingResampler
+from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator
 
 
 def test_frames_between_keyframes_are_slerp_and_lerp():

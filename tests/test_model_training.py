@@ -8,9 +8,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from models.onnx_model import ModelLoadError, OnnxGestureModel  # noqa: E402
-from training.config import ModelConfig  # noqa: E402
-from training.model import GestureModel, generate_keyframes, keyframe_count  # noqa: E402
+from gesturestream.models.onnx_model import ModelLoadError, OnnxGestureModel  # noqa: E402
+from gesturestream.training.config import ModelConfig  # noqa: E402
+from gesturestream.training.model import GestureModel, generate_keyframes, keyframe_count  # noqa: E402
 
 SMALL = ModelConfig(d_model=32, heads=2, layers=2, ff_size=64, self_window=6, cross_window=4, lookahead_frames=3, dropout=0.0)
 
@@ -99,9 +99,9 @@ def test_resume_continues_exactly(tiny_model, tmp_path):
     """Stopping and resuming gives the same weights as one uninterrupted run."""
     import argparse
 
+    from gesturestream.training import config as train_config
+    from gesturestream.training import train
     from tests.conftest import TINY_TRAINING_ARGS
-    from training import config as train_config
-    from training import train
 
     def run(out, *extra):
         parser = argparse.ArgumentParser()
@@ -123,10 +123,10 @@ def test_weight_average_is_kept_resumed_exactly_and_exported(tiny_model, tmp_pat
     the last weights (raw), each with parity."""
     import argparse
 
+    from gesturestream.tools import export_onnx
+    from gesturestream.training import config as train_config
+    from gesturestream.training import train
     from tests.conftest import TINY_TRAINING_ARGS
-    from tools import export_onnx
-    from training import config as train_config
-    from training import train
 
     decay = 0.6
 
@@ -208,7 +208,7 @@ def test_distributed_training_runs_under_torchrun(tiny_model, tmp_path):
 
     args = list(TINY_TRAINING_ARGS)
     args[args.index("--steps") + 1] = "6"
-    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "tools.cli", "train"]
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "gesturestream.tools.cli", "train"]
     command += [str(tiny_model["store"]), "-o", str(tmp_path / "ddp"), *args, "--threads", "1"]
     completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert completed.returncode == 0, completed.stderr[-2000:]
@@ -221,7 +221,7 @@ def test_evaluate_command_writes_the_table_checks_and_plots(tiny_model, tmp_path
     the four baselines, the model-card checks, a printed table and the plots."""
     import argparse
 
-    from training import evaluate
+    from gesturestream.training import evaluate
 
     parser = argparse.ArgumentParser()
     evaluate.add_arguments(parser)

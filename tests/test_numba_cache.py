@@ -12,12 +12,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 OURS = (
-    "from models.audio_features import import_librosa\n"
+    "from gesturestream.models.audio_features import import_librosa\n"
     "import numpy as np\n"
     "librosa = import_librosa('core.audio')\n"
     "y = np.random.default_rng(1).standard_normal(48000).astype('float32')\n"
     "librosa.resample(y, orig_sr=22050, target_sr=16000, res_type='soxr_hq')\n"
-    "from training.metrics import audio_beats\n"
+    "from gesturestream.training.metrics import audio_beats\n"
     "audio_beats(np.random.default_rng(2).standard_normal((600, 64)).astype('float32'), 60.0)\n"
 )
 ANYONES = (

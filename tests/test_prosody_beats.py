@@ -6,13 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from models.bvh import read_bvh
-from models.clips import BUNDLED_CLIP_DIR
-from models.genea import read_audio
-from models.skeleton import forward_kinematics
+from gesturestream.models.bvh import read_bvh
+from gesturestream.models.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.genea import read_audio
+from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.tools.corpus import prosody
+from gesturestream.tools.corpus.motion import load_style, upright
 from tests.test_corpus_builder import bundled_capture
-from tools.corpus import prosody
-from tools.corpus.motion import load_style, upright
 
 FIXTURE = Path(__file__).parent / "fixtures" / "speech_hello.wav"
 FPS = 30.0

@@ -8,13 +8,20 @@ import msgpack
 import numpy as np
 import pytest
 
-from protocol import messages
-from protocol.codec import encode_json, encode_msgpack
-from protocol.errors import ERROR_CODES, PeerError
-from protocol.formats import ArraysMsgpack, LiveLinkJson, arrays_bodies, livelink_bodies, livelink_body, livelink_datagram
-from protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
-from protocol.messages import Audio, End, Play, Start, Words, parse_client_message
-from protocol.session import ServerProtocol, State
+from gesturestream.protocol import messages
+from gesturestream.protocol.codec import encode_json, encode_msgpack
+from gesturestream.protocol.errors import ERROR_CODES, PeerError
+from gesturestream.protocol.formats import (
+    ArraysMsgpack,
+    LiveLinkJson,
+    arrays_bodies,
+    livelink_bodies,
+    livelink_body,
+    livelink_datagram,
+)
+from gesturestream.protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
+from gesturestream.protocol.messages import Audio, End, Play, Start, Words, parse_client_message
+from gesturestream.protocol.session import ServerProtocol, State
 
 SCHEMA = json.loads((Path(messages.__file__).parent / "schema.json").read_text())
 

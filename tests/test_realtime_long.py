@@ -9,8 +9,8 @@ import time
 
 import websockets
 
+from gesturestream.tools.client import clip_inputs, run_session, timing_stats
 from tests.conftest import scaled
-from tools.client import clip_inputs, run_session, timing_stats
 
 START = {"type": "start", "version": 1}
 
@@ -18,7 +18,7 @@ START = {"type": "start", "version": 1}
 async def _serve(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
     """``gesturestream serve`` in a process of its own, as deployed; (process, WebSocket port)."""
     process = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0", *extra,
+        sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0", *extra,
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip

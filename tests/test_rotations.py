@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from models import rotations as rot
+from gesturestream.models import rotations as rot
 
 RNG = np.random.default_rng(7)
 

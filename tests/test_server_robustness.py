@@ -14,12 +14,12 @@ import pytest
 import trustme
 import websockets
 
-from protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, FrameDecoder, encode_frame
-from server.app import GestureServer
-from server.config import ServerConfig
+from gesturestream.protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, FrameDecoder, encode_frame
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
+from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
+from gesturestream.tools.wire import ClientConnection
 from tests.conftest import scaled
-from tools.client import SessionRefused, clip_inputs, run_session
-from tools.wire import ClientConnection
 
 START = {"type": "start", "version": 1}
 

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import websockets
 
-from models.clips import BUNDLED_CLIP_DIR
-from models.rotations import quat_to_matrix
-from protocol import messages
+from gesturestream.models.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.rotations import quat_to_matrix
+from gesturestream.protocol import messages
+from gesturestream.tools.client import clip_inputs, run_session
+from gesturestream.tools.frames import frame_arrays
 from tests.conftest import http_get, scaled
-from tools.client import clip_inputs, run_session
-from tools.frames import frame_arrays
 
 SCHEMA = json.loads((Path(messages.__file__).parent / "schema.json").read_text())
 SERVER_MESSAGE = jsonschema.Draft202012Validator({"$ref": "#/$defs/server_message", "$defs": SCHEMA["$defs"]})
@@ -104,8 +104,8 @@ async def test_healthz_and_metrics(server, ws_url):
 
 
 async def test_clip_directory_option(tmp_path):
-    from server.app import GestureServer
-    from server.config import ServerConfig
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
 
     (tmp_path / "only.bvh").write_bytes((BUNDLED_CLIP_DIR / "guide.bvh").read_bytes())
     instance = GestureServer(ServerConfig(ws_port=0, tcp_port=None, clip_dir=tmp_path))

@@ -8,14 +8,14 @@ import asyncio
 import numpy as np
 import pytest
 
-from models.motion import MotionFrame
-from models.skeleton import Skeleton
-from server import sinks
-from server.app import GestureServer
-from server.config import ServerConfig
-from server.framer import Framer
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.skeleton import Skeleton
+from gesturestream.server import sinks
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
+from gesturestream.server.framer import Framer
+from gesturestream.tools.client import clip_inputs, run_session, speech_inputs
 from tests.conftest import scaled
-from tools.client import clip_inputs, run_session, speech_inputs
 
 
 class _Stream:

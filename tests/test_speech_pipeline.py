@@ -5,11 +5,11 @@ import pytest
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
-from models.pipeline import SpeechPipeline, materialise_frames
-from models.rotations import quat_conjugate, quat_multiply
-from models.words import TimedWord
+from gesturestream.models.pipeline import SpeechPipeline, materialise_frames
+from gesturestream.models.rotations import quat_conjugate, quat_multiply
+from gesturestream.models.words import TimedWord
+from gesturestream.tools.generate import generate_frames
 from tests.corpus_helpers import speechlike
-from tools.generate import generate_frames
 
 WORDS = [TimedWord(0.4, 0.8, "hello"), TimedWord(0.9, 1.3, "there"), TimedWord(2.6, 3.1, "thanks")]
 
@@ -169,9 +169,9 @@ def test_batched_generation_of_many_files_equals_one_at_a_time(tiny_model, onnx_
     byte-identical to the file's own one-clip run (words from each <stem>.tsv)."""
     import argparse
 
-    from models.bvh import write_bvh
+    from gesturestream.models.bvh import write_bvh
+    from gesturestream.tools import generate
     from tests.corpus_helpers import write_wav
-    from tools import generate
 
     wavs = []
     for index, (seconds, rate) in enumerate([(2.0, 16000), (3.1, 22050), (1.2, 48000)]):

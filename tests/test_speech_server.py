@@ -12,14 +12,14 @@ import websockets
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
-from models.words import TimedWord
-from server.framer import Framer
+from gesturestream.models.words import TimedWord
+from gesturestream.server.framer import Framer
+from gesturestream.tools.client import run_session, speech_inputs
+from gesturestream.tools.generate import generate_frames
+from gesturestream.tools.recording import Recorder, read_recording
+from gesturestream.tools.replay import compare_frames, recorded_session, replay_inputs
 from tests.conftest import http_get, scaled
 from tests.corpus_helpers import speechlike
-from tools.client import run_session, speech_inputs
-from tools.generate import generate_frames
-from tools.recording import Recorder, read_recording
-from tools.replay import compare_frames, recorded_session, replay_inputs
 
 WORDS = [{"word": "hello", "start_s": 0.3, "end_s": 0.7}, {"word": "thanks", "start_s": 1.6, "end_s": 2.1}]
 
@@ -118,8 +118,8 @@ async def _health(port):
 
 
 async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(onnx_model, word_vectors):
-    from server.app import GestureServer
-    from server.config import ServerConfig
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
 
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=0), model=onnx_model)
     await server.start()
@@ -150,8 +150,8 @@ async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(o
 
 
 async def test_bad_speech_input_gets_stable_errors_and_the_session_goes_on(onnx_model):
-    from server.app import GestureServer
-    from server.config import ServerConfig
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
 
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, max_audio_backlog_s=0.5), model=onnx_model)
     await server.start()
@@ -200,8 +200,8 @@ async def test_recorded_speech_session_replays_identically(speech_server, tmp_pa
 
 
 async def test_server_without_a_model_refuses_speech_clearly():
-    from server.app import GestureServer
-    from server.config import ServerConfig
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
 
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
     await server.start()
@@ -230,8 +230,8 @@ async def test_realtime_pacing_spaces_frames_evenly_and_asap_sends_keyframe_burs
 
 async def test_inference_thread_mode_serves_the_same_frames(onnx_model, word_vectors):
     """--inference thread (the runner on a worker thread of the server's own process)."""
-    from server.app import GestureServer
-    from server.config import ServerConfig
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
 
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=0, inference="thread"), model=onnx_model)
     await server.start()
@@ -249,8 +249,8 @@ async def test_inference_thread_mode_serves_the_same_frames(onnx_model, word_vec
 async def test_sessions_shared_among_inference_processes_each_match_their_generation(onnx_model, word_vectors):
     """--inference-processes 2: sessions spread over two children, each one's frames as
     if alone; both children let go of their sessions at the end."""
-    from server.app import GestureServer
-    from server.config import ServerConfig
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
 
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=0, inference_processes=2), model=onnx_model)
     await server.start()
@@ -289,7 +289,7 @@ async def test_serve_command_on_each_event_loop_streams_what_generate_makes(tiny
     if loop == "uvloop":
         pytest.importorskip("uvloop")
     process = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off",
+        sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off",
         "--model", str(tiny_model["model"]), "--event-loop", loop,
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip
@@ -317,7 +317,7 @@ async def test_an_inference_child_waits_for_the_one_before_it_to_start(onnx_mode
     import multiprocessing
     import threading
 
-    from server.inference_process import ProcessInferenceScheduler
+    from gesturestream.server.inference_process import ProcessInferenceScheduler
 
     before = threading.Event()
     scheduler = ProcessInferenceScheduler(onnx_model, 8, None)

@@ -14,17 +14,17 @@ import bvhio
 import numpy as np
 import pytest
 
-from models.bvh import read_bvh
-from models.clips import BUNDLED_CLIP_DIR
-from models.conventions import CONVENTIONS
-from models.skeleton import forward_kinematics
-from server.app import GestureServer
-from server.config import ServerConfig
+from gesturestream.models.bvh import read_bvh
+from gesturestream.models.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.conventions import CONVENTIONS
+from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
+from gesturestream.tools.cli import main
+from gesturestream.tools.client import clip_inputs, run_session
+from gesturestream.tools.recording import Recorder, read_recording
+from gesturestream.tools.replay import compare_frames, recorded_session, replay_inputs
 from tests.conftest import scaled
-from tools.cli import main
-from tools.client import clip_inputs, run_session
-from tools.recording import Recorder, read_recording
-from tools.replay import compare_frames, recorded_session, replay_inputs
 
 START = {"type": "start", "version": 1}
 FIELDS = ("Name", "Parent", "Location", "Rotation", "Scale")
@@ -268,7 +268,7 @@ def test_bench_command_measures_real_sessions(tmp_path, capsys):
 
 
 def test_bench_cpu_use_counts_a_busy_server_and_its_child():
-    from tools.measure import CpuUse
+    from gesturestream.tools.measure import CpuUse
 
     # A "server" that idles while its child spins for 0.8 s: the child's CPU is counted
     # as inference, not as the server's own.
@@ -291,8 +291,8 @@ def test_bench_cpu_use_counts_a_busy_server_and_its_child():
 
 
 def test_event_loop_choice_is_checked():
-    from server import event_loop
-    from server.config import ServerConfig
+    from gesturestream.server import event_loop
+    from gesturestream.server.config import ServerConfig
 
     assert event_loop.resolve("asyncio") == "asyncio"
     assert event_loop.resolve("auto") == ("uvloop" if event_loop.uvloop_available() else "asyncio")

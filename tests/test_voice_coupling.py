@@ -7,8 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
+from gesturestream.training.voice_coupling import coupling, frame_rms, speech_and_silence
 from tests.conftest import FIXTURES
-from training.voice_coupling import coupling, frame_rms, speech_and_silence
 
 FPS = 30.0
 RATE = 16000
@@ -61,7 +61,7 @@ def test_silence_runs_are_at_least_half_a_second_and_trimmed():
 
 def test_evaluate_real_speech_on_a_folder(tiny_model, tmp_path):
     pytest.importorskip("torch")
-    from tools.cli import main
+    from gesturestream.tools.cli import main
 
     folder = tmp_path / "voices"
     folder.mkdir()
@@ -90,8 +90,8 @@ def test_asr_words_writes_a_recognisers_timings_beside_the_audio(tmp_path):
     it writes is read by the project's reader, and most words it finds are the spoken
     ones near their true times."""
     pytest.importorskip("pocketsphinx")
-    from models.genea import read_words
-    from tools.cli import main
+    from gesturestream.models.genea import read_words
+    from gesturestream.tools.cli import main
 
     wav = tmp_path / "hello.wav"
     shutil.copy(FIXTURES / "speech_hello.wav", wav)

@@ -3,8 +3,8 @@ the store's: same frames, same vectors."""
 
 import numpy as np
 
-from models.word_vectors import WordVectors
-from models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
+from gesturestream.models.word_vectors import WordVectors
+from gesturestream.models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
 
 VECTORS = WordVectors.load()
 

@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from models.genea import read_audio
+    from gesturestream.models.genea import read_audio
 
     for path in tqdm(args.audio, desc="recognising", unit="file"):
         out = path.with_suffix(".tsv")

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from server import event_loop
-from tools.measure import PeakRss, start_server
+from gesturestream.server import event_loop
+from gesturestream.tools.measure import PeakRss, start_server
 
 
 async def _light_session(url: str, seconds: float) -> tuple[list[float], float, float, int]:
@@ -232,16 +232,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools import bench_speech
+    from gesturestream.tools import bench_speech
 
     counts = [int(c) for c in args.sessions.split(",") if c]
     args.output.parent.mkdir(parents=True, exist_ok=True)
     if args.scenario == "fuzz":
-        from tools.fuzz import run_fuzz
+        from gesturestream.tools.fuzz import run_fuzz
 
         return run_fuzz(args.inputs, args.seed, args.output)
     if args.scenario == "soak":
-        from tools.soak import run_soak
+        from gesturestream.tools.soak import run_soak
 
         return run_soak(counts[0] if counts else 50, args.seconds, args.output, args.event_loop)
     if args.scenario == "offline":

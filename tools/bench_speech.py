@@ -59,11 +59,11 @@ def _percentiles(values: list[float], scale: float = 1000.0) -> dict[str, float]
 
 
 def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
-    from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-    from models.pipeline import SpeechPipeline
-    from models.word_vectors import WordVectors
-    from models.words import TimedWord
-    from tools.generate import generate_frames
+    from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+    from gesturestream.models.pipeline import SpeechPipeline
+    from gesturestream.models.word_vectors import WordVectors
+    from gesturestream.models.words import TimedWord
+    from gesturestream.tools.generate import generate_frames
 
     model = OnnxGestureModel.load(model_dir or DEFAULT_MODEL_DIR)
     vectors = WordVectors.load()
@@ -132,15 +132,15 @@ _WORKER: dict[str, Any] = {}
 
 
 def _load_worker(model_dir: str) -> None:
-    from models.onnx_model import OnnxGestureModel
-    from models.word_vectors import WordVectors
+    from gesturestream.models.onnx_model import OnnxGestureModel
+    from gesturestream.models.word_vectors import WordVectors
 
     _WORKER["model"] = OnnxGestureModel.load(Path(model_dir))
     _WORKER["vectors"] = WordVectors.load()
 
 
 def _generate_in_worker(jobs: list[Any]) -> int:
-    from tools.generate import generate_many
+    from gesturestream.tools.generate import generate_many
 
     return sum(len(frames) for frames in generate_many(_WORKER["model"], _WORKER["vectors"], jobs))
 
@@ -154,9 +154,9 @@ def _batch_generation(model_dir: Path, clips: int = 16, seconds: float = 30.0) -
     import tempfile
     from concurrent.futures import ProcessPoolExecutor
 
-    from models.words import TimedWord
-    from tools.client import write_wav_pcm16
-    from tools.generate import GenerateJob, generate_files
+    from gesturestream.models.words import TimedWord
+    from gesturestream.tools.client import write_wav_pcm16
+    from gesturestream.tools.generate import GenerateJob, generate_files
 
     words = tuple(TimedWord(w["start_s"], w["end_s"], w["word"]) for w in test_words(seconds))
     jobs = [GenerateJob(np.roll(test_audio(seconds, 16000), 997 * i), 16000, words, i % 8, i) for i in range(clips)]
@@ -318,7 +318,7 @@ async def speech_row(
 ) -> dict[str, Any]:
     """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case)."""
-    from tools.measure import CpuUse, PeakRss, start_server
+    from gesturestream.tools.measure import CpuUse, PeakRss, start_server
 
     mode = ["--inference", inference, "--inference-processes", str(inference_processes), "--event-loop", event_loop]
     process, port = await start_server(*mode, *(["--model", str(model_dir)] if model_dir else []))

@@ -18,11 +18,11 @@ from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.asyncio.server import serve as websocket_serve
 from websockets.exceptions import ConnectionClosed
 
-from models.conventions import CONVENTIONS
-from protocol.codec import encode_json
-from protocol.formats import livelink_datagram
-from server.framer import Framer
-from tools.frames import frame_arrays, skeleton_from_ready
+from gesturestream.models.conventions import CONVENTIONS
+from gesturestream.protocol.codec import encode_json
+from gesturestream.protocol.formats import livelink_datagram
+from gesturestream.server.framer import Framer
+from gesturestream.tools.frames import frame_arrays, skeleton_from_ready
 
 log = logging.getLogger(__name__)
 

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from models.bvh import write_bvh
-from tools.corpus.motion import FPS
+from gesturestream.models.bvh import write_bvh
+from gesturestream.tools.corpus.motion import FPS
 
 TARGET_SAMPLE_RATE_HZ = 16_000
 SELF_GESTURE_PROBABILITY = 0.4
@@ -60,7 +60,7 @@ BEAT_GAP_S = 2.5  # the bundled model's corpus: a beat at most every 2.5 s
 
 
 def _speaker_voice(spec: SpeakerSpec) -> Any:
-    from tools.corpus.speech import EspeakSpeaker, PiperSpeaker
+    from gesturestream.tools.corpus.speech import EspeakSpeaker, PiperSpeaker
 
     if spec.engine == "piper":
         return PiperSpeaker(length_scale=spec.rate)
@@ -68,7 +68,7 @@ def _speaker_voice(spec: SpeakerSpec) -> Any:
 
 
 def _resample(audio: np.ndarray, rate: int) -> np.ndarray:
-    from models.audio_features import import_librosa
+    from gesturestream.models.audio_features import import_librosa
 
     librosa = import_librosa("core.audio")
     if rate == TARGET_SAMPLE_RATE_HZ:
@@ -93,7 +93,7 @@ class _Speech:
     def add(self, utterance: Any, sentence: str, rng: np.random.Generator) -> None:
         """One utterance, its lexical (and, for ``--beats stressed``, beat) gestures, and
         the pause after it."""
-        from tools.corpus.motion import GestureEvent
+        from gesturestream.tools.corpus.motion import GestureEvent
 
         audio = _resample(utterance.audio, utterance.sample_rate_hz)
         self.pieces.append(audio)
@@ -115,8 +115,8 @@ class _Speech:
     def _lexical_events(self, utterance: Any, rng: np.random.Generator) -> bool:
         """The utterance's words, and a gesture on each trigger word far enough from the
         one before; True if one was placed."""
-        from models.gesture_words import TRIGGERS
-        from tools.corpus.motion import GestureEvent
+        from gesturestream.models.gesture_words import TRIGGERS
+        from gesturestream.tools.corpus.motion import GestureEvent
 
         cursor_s, lexical = self.cursor_s, False
         for index, (start, end, word) in enumerate(utterance.words):
@@ -142,7 +142,7 @@ class _Speech:
     def _stressed_beats(self, stressed: list[float], lexical: bool, first_word_s: float) -> None:
         """``--beats stressed``: a beat at an utterance's onset without a lexical gesture,
         and on stressed syllables at least ``beat_gap_s`` after the gesture before."""
-        from tools.corpus.motion import GestureEvent
+        from gesturestream.tools.corpus.motion import GestureEvent
 
         if not lexical and self.cursor_s - self.last_event_s > 1.5:
             onset = stressed[0] if stressed else first_word_s
@@ -156,7 +156,7 @@ class _Speech:
 
 def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     """One take: speech, words, events, motion; written to its split's folders."""
-    from tools.corpus.motion import Composer, load_style, measure_blends
+    from gesturestream.tools.corpus.motion import Composer, load_style, measure_blends
 
     spec: SpeakerSpec = job["spec"]
     rng = np.random.default_rng(job["seed"])
@@ -209,8 +209,8 @@ def _write_take(
     root: int,
 ) -> None:
     """The take's WAV, word TSV, placed-gesture TSV and BVH, in its split's folders."""
-    from tools.client import write_wav_pcm16
-    from tools.corpus.motion import to_bvh
+    from gesturestream.tools.client import write_wav_pcm16
+    from gesturestream.tools.corpus.motion import to_bvh
 
     directory = Path(job["out"]) / job["split"]
     name = job["name"]
@@ -232,7 +232,7 @@ def _write_take(
 
 def _prosody_beats(library: Any, audio: np.ndarray, rotations: np.ndarray, fades: list[Any], fps: float) -> np.ndarray:
     """The arms follow the take's own voice (tools/corpus/prosody.py)."""
-    from tools.corpus import prosody
+    from gesturestream.tools.corpus import prosody
 
     raise_takes = {
         side: (segment.translations, segment.rotations, segment.stroke)
@@ -290,7 +290,7 @@ def build_corpus(
         raise ValueError(f"beats must be one of {BEAT_STYLES}")
     from tqdm import tqdm
 
-    from tools.corpus.sentences import sentence_pool
+    from gesturestream.tools.corpus.sentences import sentence_pool
 
     out = Path(out)
     pool = sentence_pool(seed)

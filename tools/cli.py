@@ -7,14 +7,14 @@ import errno
 import sys
 from collections.abc import Sequence
 
-from tools.errors import CommandError
+from gesturestream.tools.errors import CommandError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from server import cli as serve_cli
-    from tools import asr_words, bench, build_corpus, client, features, generate, play_bvh, render, replay
-    from training import cli as train_cli
-    from training import evaluate
+    from gesturestream.server import cli as serve_cli
+    from gesturestream.tools import asr_words, bench, build_corpus, client, features, generate, play_bvh, render, replay
+    from gesturestream.training import cli as train_cli
+    from gesturestream.training import evaluate
 
     parser = argparse.ArgumentParser(prog="gesturestream", description="speech / motion capture to streamed skeletal animation")
     commands = parser.add_subparsers(dest="command", required=True)

@@ -17,12 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from models.bvh import write_bvh
-from models.genea import read_words
-from protocol import client as messages
-from tools.frames import frames_to_bvh
-from tools.recording import Recorder
-from tools.wire import ClientConnection
+from gesturestream.models.bvh import write_bvh
+from gesturestream.models.genea import read_words
+from gesturestream.protocol import client as messages
+from gesturestream.tools.frames import frames_to_bvh
+from gesturestream.tools.recording import Recorder
+from gesturestream.tools.wire import ClientConnection
 
 Inputs = Callable[[ClientConnection, dict[str, Any]], Awaitable[None]]
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from models.feature_store import NORMALISATIONS, FeatureStoreConfig, build_feature_store
+from gesturestream.models.feature_store import NORMALISATIONS, FeatureStoreConfig, build_feature_store
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

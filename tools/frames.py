@@ -6,9 +6,9 @@ from typing import Any
 
 import numpy as np
 
-from models.bvh import BvhMotion
-from models.rotations import FloatArray, euler_to_quat, from_wxyz
-from models.skeleton import POSITION_CHANNELS, Skeleton
+from gesturestream.models.bvh import BvhMotion
+from gesturestream.models.rotations import FloatArray, euler_to_quat, from_wxyz
+from gesturestream.models.skeleton import POSITION_CHANNELS, Skeleton
 
 
 def frame_arrays(frame: dict[str, Any], ready: dict[str, Any]) -> tuple[FloatArray, FloatArray]:

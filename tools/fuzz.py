@@ -35,9 +35,9 @@ import msgpack
 import websockets
 from tqdm import tqdm
 
-from protocol.errors import ERROR_CODES
-from protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
-from tools.measure import start_server_logged
+from gesturestream.protocol.errors import ERROR_CODES
+from gesturestream.protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
+from gesturestream.tools.measure import start_server_logged
 
 ANSWER_TIMEOUT_S = 5.0
 HUGE: list[Any] = [10**400, -(10**400), 1e308, -1e308, 2**63, 2**64, -1, 0, 1e-320, 3.5, True, None, "1", [], {}]

@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from models.bvh import BvhMotion, write_bvh
-from models.genea import read_words
-from models.motion import MotionFrame
-from models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-from models.pipeline import OFFLINE_CHUNK_S, generate_offline
-from models.word_vectors import WordVectors
-from models.words import TimedWord
+from gesturestream.models.bvh import BvhMotion, write_bvh
+from gesturestream.models.genea import read_words
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+from gesturestream.models.pipeline import OFFLINE_CHUNK_S, generate_offline
+from gesturestream.models.word_vectors import WordVectors
+from gesturestream.models.words import TimedWord
 
 
 def generate_frames(
@@ -55,7 +55,7 @@ def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list
     (``models.batch.BatchRunner``, as the server's scheduler drives it). Each clip gets exactly ``generate_frames``'s
     frames (batched calls are row-wise); what it saves is the per-call cost of steps
     that one clip must make one at a time."""
-    from models.batch import (
+    from gesturestream.models.batch import (
         AudioChunk,
         BatchRunner,
         BatchSession,
@@ -99,7 +99,7 @@ def frames_to_bvh(model: OnnxGestureModel, frames: list[MotionFrame]) -> BvhMoti
 
 
 def read_wav_float(path: Path) -> tuple[np.ndarray, int]:
-    from tools.client import read_wav_pcm16
+    from gesturestream.tools.client import read_wav_pcm16
 
     pcm, rate = read_wav_pcm16(path)
     return np.frombuffer(pcm, dtype="<i2").astype(np.float32) / 32768.0, rate
@@ -170,7 +170,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _expand(paths: list[Path]) -> list[Path]:
     """Paths as given, with shell patterns (a quoted ``takes/*.wav``, or a shell that
     does not expand them) expanded here; a pattern or file that finds nothing is an error."""
-    from tools.errors import CommandError
+    from gesturestream.tools.errors import CommandError
 
     found: list[Path] = []
     for path in paths:
@@ -216,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
     speed = duration / max(elapsed, 1e-9)
     print(f"{len(frames)} frames ({duration:.2f} s of audio) in {elapsed:.2f} s: {speed:.0f}x real time -> {args.out}")
     if args.strip or args.video:
-        from tools.render import render_strip, render_video
+        from gesturestream.tools.render import render_strip, render_video
 
         if args.strip:
             render_strip(motion, args.strip, title=audio.name)

@@ -87,7 +87,7 @@ class PeakRss:
 async def start_server(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
     """A fresh ``gesturestream serve`` (WebSocket on an ephemeral port) and its port."""
     process = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off", "--max-sessions", "1000",
+        sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off", "--max-sessions", "1000",
         "--log-level", "WARNING", *extra, stdout=asyncio.subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip
     assert process.stdout is not None
@@ -101,7 +101,7 @@ def start_server_logged(log_path: Path, extra: list[str] | None = None) -> tuple
     loop (the fuzzer's own); (process, websocket port, tcp port)."""
     log = log_path.open("wb")
     process = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0", *(extra or [])],
+        [sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0", *(extra or [])],
         stdout=subprocess.PIPE,
         stderr=log,
         cwd=Path(__file__).resolve().parent.parent,

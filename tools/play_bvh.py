@@ -9,11 +9,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from models.bvh import BvhError, read_bvh
-from protocol.messages import Ready
-from server.cli import parse_host_port
-from server.framer import Framer
-from tools.broadcast import WATCHER_QUEUE_FRAMES, Broadcaster
+from gesturestream.models.bvh import BvhError, read_bvh
+from gesturestream.protocol.messages import Ready
+from gesturestream.server.cli import parse_host_port
+from gesturestream.server.framer import Framer
+from gesturestream.tools.broadcast import WATCHER_QUEUE_FRAMES, Broadcaster
 
 
 def bvh_broadcast_material(path: Path, subject: str, coordinates: str) -> tuple[dict[str, Any], list[dict[str, Any]]]:

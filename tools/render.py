@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from models.bvh import BvhMotion, read_bvh
-from models.rotations import FloatArray, quat_rotate
-from models.skeleton import forward_kinematics
+from gesturestream.models.bvh import BvhMotion, read_bvh
+from gesturestream.models.rotations import FloatArray, quat_rotate
+from gesturestream.models.skeleton import forward_kinematics
 
 
 def bone_segments(motion: BvhMotion) -> FloatArray:

@@ -16,12 +16,12 @@ from typing import Any
 
 import numpy as np
 
-from server.cli import parse_host_port
-from tools.broadcast import Broadcaster
-from tools.client import Inputs, SessionRefused, SessionResult, run_session
-from tools.frames import frame_arrays
-from tools.recording import Event, read_recording
-from tools.wire import ClientConnection
+from gesturestream.server.cli import parse_host_port
+from gesturestream.tools.broadcast import Broadcaster
+from gesturestream.tools.client import Inputs, SessionRefused, SessionResult, run_session
+from gesturestream.tools.frames import frame_arrays
+from gesturestream.tools.recording import Event, read_recording
+from gesturestream.tools.wire import ClientConnection
 
 
 @dataclass(frozen=True)

@@ -40,8 +40,8 @@ def _rss_mb(pid: int) -> float:
 
 
 async def soak(sessions: int, seconds: float, event_loop: str = "auto") -> dict[str, Any]:
-    from tools.bench_speech import _inference_ready, _metrics, _speech_client, test_audio, test_words
-    from tools.measure import start_server
+    from gesturestream.tools.bench_speech import _inference_ready, _metrics, _speech_client, test_audio, test_words
+    from gesturestream.tools.measure import start_server
 
     process, port = await start_server("--event-loop", event_loop)
     samples: list[dict[str, float]] = []
@@ -127,7 +127,7 @@ def _plot(result: dict[str, Any], path: Path) -> None:
 
 
 def run_soak(sessions: int, seconds: float, output: Path, event_loop: str = "auto") -> int:
-    from server import event_loop as loops
+    from gesturestream.server import event_loop as loops
 
     result = loops.run(soak(sessions, seconds, event_loop), event_loop)
     output.parent.mkdir(parents=True, exist_ok=True)

@@ -20,8 +20,8 @@ from websockets.asyncio.client import ClientConnection as WebSocketClient
 from websockets.asyncio.client import connect as websocket_connect
 from websockets.exceptions import ConnectionClosed
 
-from protocol.client import MAX_SERVER_MESSAGE_BYTES, ClientProtocol
-from tools.recording import Recorder
+from gesturestream.protocol.client import MAX_SERVER_MESSAGE_BYTES, ClientProtocol
+from gesturestream.tools.recording import Recorder
 
 MAX_MESSAGE_BYTES = MAX_SERVER_MESSAGE_BYTES
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 
-from training.config import add_arguments
+from gesturestream.training.config import add_arguments
 
 __all__ = ["add_arguments", "run"]
 
 
 def run(args: argparse.Namespace) -> int:
-    from training.train import main
+    from gesturestream.training.train import main
 
     return main(args)

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.feature_store import FeatureStore
+from gesturestream.models.feature_store import FeatureStore
 
 SHIFT_S = 10.0
 IGNORED_KIND = -100  # torch's cross-entropy ignore_index: no gesture label for the crop

@@ -27,13 +27,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.feature_store import FeatureStore
-from models.keyframes import Keyframe, KeyframeInterpolator
-from models.onnx_model import OnnxGestureModel
-from models.rotations import matrix_to_6d, quat_to_axis_angle, quat_to_matrix
-from models.skeleton import forward_kinematics
-from training import metrics
-from training.data import GESTURE_WINDOW_S, gesture_onsets, word_onsets
+from gesturestream.models.feature_store import FeatureStore
+from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator
+from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.models.rotations import matrix_to_6d, quat_to_axis_angle, quat_to_matrix
+from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.training import metrics
+from gesturestream.training.data import GESTURE_WINDOW_S, gesture_onsets, word_onsets
 
 TRIGGER_KINDS = ("greeting", "farewell", "thanks", "call", "deictic")
 Array = NDArray[np.float64]
@@ -99,7 +99,7 @@ class Evaluation:
     def __init__(
         self, store: FeatureStore, model: OnnxGestureModel, checkpoint: Path | None, seeds: int, checks: bool = True
     ) -> None:
-        from training.data import TrainingData
+        from gesturestream.training.data import TrainingData
 
         self.store, self.model, self.seeds = store, model, seeds
         self.val = TrainingData(store, "validation")
@@ -221,8 +221,8 @@ class Evaluation:
             return None
         import torch
 
-        from training.config import ModelConfig
-        from training.model import QualityDiscriminator, SemanticDiscriminator, keyframe_audio
+        from gesturestream.training.config import ModelConfig
+        from gesturestream.training.model import QualityDiscriminator, SemanticDiscriminator, keyframe_audio
 
         state = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
         config = ModelConfig(**state["model_config"])
@@ -291,7 +291,7 @@ class Evaluation:
         gesture (many trigger words get none: a 2 s refractory time, 'I'/'me' sampled,
         overlaps), so the check scores gestures that exist; other trigger words are left
         out of both classes."""
-        from models.gesture_words import TRIGGERS
+        from gesturestream.models.gesture_words import TRIGGERS
 
         length = round(GESTURE_WINDOW_S * self.fps)
         rows = []
@@ -470,8 +470,8 @@ def run(args: argparse.Namespace) -> int:
         report["table_markdown"] = print_table(report)
         plot(report, args.out)
     if args.real_speech is not None:
-        from models.word_vectors import WordVectors
-        from training.voice_coupling import real_speech_check, real_speech_table
+        from gesturestream.models.word_vectors import WordVectors
+        from gesturestream.training.voice_coupling import real_speech_check, real_speech_table
 
         report["real_speech"] = real_speech_check(model, WordVectors.load(), args.real_speech, join=args.join)
         report["real_speech_table_markdown"] = real_speech_table(report["real_speech"])

@@ -1,7 +1,7 @@
 """Export a trained checkpoint to the two ONNX files the server runs, then check them.
 
     python tools/export_onnx.py RUN/best.pt -o MODEL_DIR --store STORE
-    (or python -m training.export ...; PyTorch, the train extra)
+    (or python -m gesturestream.training.export ...; PyTorch, the train extra)
 
 MODEL_DIR gets ``encoder.onnx`` (one streaming step: features ``(B, interval, in)`` and
 the convolution state ``(B, context, channels)`` in; encoded ``(B, interval, d)`` and the
@@ -43,7 +43,7 @@ MODEL_FORMAT_VERSION = 2  # 2: streaming encoder step with explicit state
 def _metadata(state: dict[str, Any], model: Any) -> dict[str, Any]:
     import torch
 
-    from training.model import ModelConfig
+    from gesturestream.training.model import ModelConfig
 
     config = ModelConfig(**state["model_config"])
     speakers = torch.arange(config.speakers)
@@ -88,7 +88,7 @@ def start_pose(store_dir: Path) -> list[float]:
     """The normalised training frame nearest the mean (a real, typical pose): what a
     session's first keyframe is decoded from. Zeros (the mean itself) average the
     capture's facings into no real pose, and the first half second shows it."""
-    from models.feature_store import FeatureStore
+    from gesturestream.models.feature_store import FeatureStore
 
     store = FeatureStore(store_dir)
     frames = np.concatenate(
@@ -124,7 +124,7 @@ def export(
     import torch
     from torch import nn
 
-    from training.model import GestureModel, ModelConfig
+    from gesturestream.training.model import GestureModel, ModelConfig
 
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     config = ModelConfig(**state["model_config"])
@@ -222,10 +222,10 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
     """Largest |onnxruntime - PyTorch| after denormalisation, on real inputs."""
     import torch
 
-    from models.feature_store import FeatureStore
-    from models.onnx_model import OnnxGestureModel
-    from training.data import TrainingData
-    from training.model import GestureModel, ModelConfig, generate_keyframes
+    from gesturestream.models.feature_store import FeatureStore
+    from gesturestream.models.onnx_model import OnnxGestureModel
+    from gesturestream.training.data import TrainingData
+    from gesturestream.training.model import GestureModel, ModelConfig, generate_keyframes
 
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     config = ModelConfig(**state["model_config"])

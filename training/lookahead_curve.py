@@ -1,5 +1,5 @@
 """Motion quality against encoder look-ahead, from ``gesturestream evaluate`` reports:
-``python -m training.lookahead_curve REPORT.json ... -o curve.png`` (each report's model
+``python -m gesturestream.training.lookahead_curve REPORT.json ... -o curve.png`` (each report's model
 metadata names its look-ahead). Prints the table it plots."""
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from training.config import ModelConfig
+from gesturestream.training.config import ModelConfig
 
 
 def keyframe_count(frames: int, config: ModelConfig) -> int:

@@ -32,10 +32,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from models.feature_store import FeatureStore
-from training.config import ModelConfig, TrainConfig
-from training.data import IGNORED_KIND, TrainingData
-from training.model import (
+from gesturestream.models.feature_store import FeatureStore
+from gesturestream.training.config import ModelConfig, TrainConfig
+from gesturestream.training.data import IGNORED_KIND, TrainingData
+from gesturestream.training.model import (
     GestureModel,
     QualityDiscriminator,
     SemanticDiscriminator,
@@ -378,7 +378,7 @@ class Trainer:
 
 
 def main(args: argparse.Namespace) -> int:
-    from training.config import configs_from_arguments
+    from gesturestream.training.config import configs_from_arguments
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from models.bvh import BvhMotion, read_bvh
-from models.clips import smoothstep
-from models.rotations import quat_conjugate, quat_multiply, quat_rotate, slerp
-from models.skeleton import Skeleton, forward_kinematics
+from gesturestream.models.bvh import BvhMotion, read_bvh
+from gesturestream.models.clips import smoothstep
+from gesturestream.models.rotations import quat_conjugate, quat_multiply, quat_rotate, slerp
+from gesturestream.models.skeleton import Skeleton, forward_kinematics
 
 FPS = 30.0
 BLEND_S = 0.3

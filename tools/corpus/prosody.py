@@ -31,8 +31,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from models.rotations import slerp
-from models.skeleton import Skeleton, forward_kinematics
+from gesturestream.models.rotations import slerp
+from gesturestream.models.skeleton import Skeleton, forward_kinematics
 
 Array = NDArray[np.float64]
 
@@ -56,7 +56,7 @@ SPACE_BELOW_CHEST_CM = 15.0
 def frame_loudness(audio: NDArray[np.floating], rate_hz: int, frames: int, fps: float) -> Array:
     """(frames,) 0..1: each frame's RMS (two hops, centred: the real-speech check's own
     ``frame_rms``) in dB over the take's top 30 dB."""
-    from training.voice_coupling import frame_rms
+    from gesturestream.training.voice_coupling import frame_rms
 
     level_db = 20 * np.log10(np.maximum(frame_rms(audio, rate_hz, frames, fps), 1e-5))
     top_db = np.percentile(level_db, 95) if frames else 0.0

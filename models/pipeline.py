@@ -51,161 +51,118 @@ class DecoderInput:
     state: DecoderState
 
 
-class SpeechPipeline:
-    def __init__(
-        self,
-        model: OnnxGestureModel,
-        word_vectors: WordVectors,
-        speaker: int | None = None,
-        seed: int = 0,
-        gain: float = 1.0,
-        input_rate_hz: int | None = None,
-        words_wait_s: float = 0.0,
-    ) -> None:
+def _check_gain(gain: float) -> float:
+    if not 0.0 <= gain <= MAX_GAIN:
+        raise ValueError(f"gain must be within [0, {MAX_GAIN}]")
+    return float(gain)
+
+
+class _AudioFeatures:
+    """Client audio -> the model's rate -> normalised feature rows, grouped per motion
+    frame (``audio_frames_per_motion_frame`` rows each) until word settling takes them."""
+
+    def __init__(self, model: OnnxGestureModel, input_rate_hz: int) -> None:
         self.model = model
-        self.word_vectors = word_vectors
-        self.seed = seed
-        self.words_wait_s = words_wait_s
-        self.fps = model.fps
-        self.input_rate_hz = input_rate_hz or model.audio_config.sample_rate_hz
-        self._resampler = StreamingResampler(self.input_rate_hz, model.audio_config.sample_rate_hz)
+        self.input_rate_hz = input_rate_hz
+        self._resampler = StreamingResampler(input_rate_hz, model.audio_config.sample_rate_hz)
         self._extractor = AudioFeatureExtractor(model.audio_config, mel_basis_t64=model.mel_basis_t64)
-        self._words = WordTimeline()
-        self._word_cache: dict[str, Float32Array] = {}
-        self._input_samples = 0  # at the client's rate
-        self._model_samples = 0  # at the model's rate, silence padding excluded
+        self.input_samples = 0  # at the client's rate
+        self.model_samples = 0  # at the model's rate, silence padding excluded
         self._pending_audio: list[Float32Array] = []  # resampled, not yet through the extractor
         self._next_extract_at = 0
-        self._audio_rows: list[Float32Array] = []  # normalised 60 Hz frames not yet grouped
-        self._audio_frames: list[Float32Array] = []  # per motion frame (2 x audio_dim), not yet settled
-        self._first_unsettled = 0  # motion frame index of _audio_frames[0]
-        self.late_words = 0  # words that arrived after some of their frames had settled
-        self._encoder_inputs: list[Float32Array] = []  # settled frames not yet encoded
-        self._encoder_state = model.initial_encoder_state
-        self._encoded_frames = 0  # causal encoder outputs made
-        self._encoded = np.zeros((model.cross_window - 1, model.d_model), np.float32)  # window tail
-        self._encoded_start = -(model.cross_window - 1)  # frame index of _encoded[0]
-        self._state = model.empty_state()
-        self._previous_pose = model.start_pose.copy()  # see tools/export_onnx.start_pose
-        self._keyframes = 0
-        self._interpolator = KeyframeInterpolator(model.keyframe_interval)
-        self._pending_keyframes: list[tuple[Float32Array, float]] = []  # (pose, gain), not yet framed
-        self._frames: list[MotionFrame] = []
-        self._frames_out = 0
-        self._finished = False
-        self._total_frames: int | None = None
-        self._glide_keyframes = max(1, round(STYLE_GLIDE_S * self.fps / model.keyframe_interval))
-        # The decoder was trained on fed-back poses with Gaussian noise (TrainConfig.input_noise);
-        # feeding it the same keeps it off a fixed point in steady input (silence would freeze).
-        self._pose_noise = model.input_noise
-        self._noise_rng = np.random.default_rng([seed, 1])
-        self._style = model.speaker_style(speaker, seed)
-        self._style_from = self._style_to = self._style
-        self._gain = self._gain_from = self._gain_to = self._check_gain(gain)
-        self._glide_step = self._glide_keyframes
-        self.speaker = speaker
+        self._rows: list[Float32Array] = []  # normalised 60 Hz frames not yet grouped
+        self.frames: list[Float32Array] = []  # per motion frame (2 x audio_dim), not yet settled
 
-    # ------------------------------------------------------------ input
+    @property
+    def heard_s(self) -> float:
+        return self.model_samples / self.model.audio_config.sample_rate_hz
 
-    @staticmethod
-    def _check_gain(gain: float) -> float:
-        if not 0.0 <= gain <= MAX_GAIN:
-            raise ValueError(f"gain must be within [0, {MAX_GAIN}]")
-        return float(gain)
-
-    def push_audio(self, samples: NDArray[np.floating]) -> None:
-        """Mono float samples in [-1, 1] at ``input_rate_hz``."""
-        if self._finished:
-            raise RuntimeError("audio after finish")
-        samples = np.asarray(samples, dtype=np.float32).ravel()
-        self._input_samples += samples.size
+    def push(self, samples: Float32Array) -> None:
+        self.input_samples += samples.size
         resampled = self._resampler.push(samples)
-        self._model_samples += resampled.size
+        self.model_samples += resampled.size
         self._pending_audio.append(resampled)
         # Features are computed a block at a time, the moment the next encoder block's
         # last audio frame becomes computable: no later than needed, and far fewer calls
         # than one per small client chunk (per-call overhead dominated).
-        if self._model_samples >= self._next_extract_at:
+        if self.model_samples >= self._next_extract_at:
             self._extract()
 
     def _extract(self) -> None:
         samples = np.concatenate(self._pending_audio) if self._pending_audio else np.zeros(0, np.float32)
         self._pending_audio = []
-        self._add_audio_features(self._extractor.push(samples))
+        self._add(self._extractor.push(samples))
         per_block = self.model.keyframe_interval * self.model.audio_frames_per_motion_frame
         last = (self._extractor.frames_done // per_block + 1) * per_block - 1
         config = self.model.audio_config
         self._next_extract_at = int(config.centre(np.array([last]))[0]) + config.reach
 
-    def push_words(self, words: Iterable[TimedWord]) -> None:
-        """A batch of recognised words; a later batch revises the span it covers. A word
-        that would fill frames already settled counts for nothing there: counted in
-        ``late_words`` (the session tells its client)."""
-        batch = list(words)
-        for word in batch:
-            first, stop = frame_span(word.start_s, word.end_s, self.fps)
-            if first < self._first_unsettled and stop > first:
-                self.late_words += 1
-        self._words.insert(batch)
-
-    def set_style(self, speaker: int | None = None, gain: float | None = None) -> None:
-        """Change speaker and/or gain; both glide over STYLE_GLIDE_S from where they are."""
-        self._style_from, self._gain_from = self._style, self._gain
-        if speaker is not None or gain is None:
-            self.speaker = speaker if speaker is not None else self.speaker
-            self._style_to = self.model.speaker_style(self.speaker, self.seed)
-        if gain is not None:
-            self._gain_to = self._check_gain(gain)
-        self._glide_step = 0
-
-    def finish(self) -> None:
-        """End of audio: pad with silence far enough for the last keyframe's look-ahead."""
-        if self._finished:
-            return
-        self._finished = True
-        self._total_frames = int(self._input_samples * self.fps // self.input_rate_hz)
+    def finish(self, frames_needed: int, frames_settled: int) -> None:
+        """The rest of the audio, then silence until ``frames_needed`` motion frames
+        have features (``frames_settled`` of them already left ``frames``)."""
         resampled = self._resampler.finish()
-        self._model_samples += resampled.size
+        self.model_samples += resampled.size
         self._pending_audio.append(resampled)
         self._extract()
-        rate = self.model.audio_config.sample_rate_hz
-        needed_frames = (self._total_frames // self.model.keyframe_interval + 2) * self.model.keyframe_interval
-        needed_frames += self.model.lookahead_frames + 1
-        have_frames = self._first_unsettled + len(self._audio_frames)
-        pad_samples = max(0, int(np.ceil((needed_frames - have_frames) * rate / self.fps))) + self.model.audio_config.reach
-        self._add_audio_features(self._extractor.push(np.zeros(pad_samples, np.float32)))
-        self._add_audio_features(self._extractor.finish())
+        config = self.model.audio_config
+        have_frames = frames_settled + len(self.frames)
+        pad_samples = max(0, int(np.ceil((frames_needed - have_frames) * config.sample_rate_hz / self.model.fps)))
+        self._add(self._extractor.push(np.zeros(pad_samples + config.reach, np.float32)))
+        self._add(self._extractor.finish())
 
-    def _add_audio_features(self, features: Float32Array) -> None:
+    def _add(self, features: Float32Array) -> None:
         if not features.size:
             return
         per = self.model.audio_frames_per_motion_frame
-        self._audio_rows.extend(self.model.normalise_audio(features))
-        while len(self._audio_rows) >= per:
-            self._audio_frames.append(np.concatenate(self._audio_rows[:per]))
-            del self._audio_rows[:per]
+        self._rows.extend(self.model.normalise_audio(features))
+        while len(self._rows) >= per:
+            self.frames.append(np.concatenate(self._rows[:per]))
+            del self._rows[:per]
 
-    def _settle(self) -> None:
-        """Move frames whose words can no longer change into the encoder input."""
-        if not self._audio_frames:
-            return
-        heard_s = self._model_samples / self.model.audio_config.sample_rate_hz
-        if self._finished:
-            count = len(self._audio_frames)
+
+class _WordSettling:
+    """The ASR word timeline, and the rule that settles a frame's encoder input: its
+    audio features plus the vector of the word filling it, once ``words_wait_s`` of audio
+    has arrived after it (a later word no longer changes it: counted as late)."""
+
+    def __init__(self, model: OnnxGestureModel, word_vectors: WordVectors, words_wait_s: float) -> None:
+        self.model = model
+        self.word_vectors = word_vectors
+        self.words_wait_s = words_wait_s
+        self._words = WordTimeline()
+        self._word_cache: dict[str, Float32Array] = {}
+        self.first_unsettled = 0  # motion frame index of the features' first frame
+        self.late_words = 0  # words that arrived after some of their frames had settled
+
+    def push(self, batch: list[TimedWord]) -> None:
+        for word in batch:
+            first, stop = frame_span(word.start_s, word.end_s, self.model.fps)
+            if first < self.first_unsettled and stop > first:
+                self.late_words += 1
+        self._words.insert(batch)
+
+    def settle(self, features: _AudioFeatures, finished: bool) -> list[Float32Array]:
+        """Encoder input rows for the frames that can no longer change (taken from
+        ``features``)."""
+        if not features.frames:
+            return []
+        fps = self.model.fps
+        if finished:
+            count = len(features.frames)
         else:
-            last_settled = int(np.floor((heard_s - self.words_wait_s) * self.fps)) - 1
-            count = min(len(self._audio_frames), max(0, last_settled - self._first_unsettled + 1))
+            last_settled = int(np.floor((features.heard_s - self.words_wait_s) * fps)) - 1
+            count = min(len(features.frames), max(0, last_settled - self.first_unsettled + 1))
         if count == 0:
-            return
-        first = self._first_unsettled
-        words = frame_word_indices(
-            self._words.words_between(first / self.fps, (first + count) / self.fps), first, first + count, self.fps
-        )
-        for audio, word in zip(self._audio_frames[:count], words, strict=True):
-            self._encoder_inputs.append(np.concatenate([audio, self._word_vector(word)]))
-        del self._audio_frames[:count]
-        self._first_unsettled += count
-        self._words.forget_before(self._first_unsettled / self.fps - 1.0)
+            return []
+        first = self.first_unsettled
+        words = frame_word_indices(self._words.words_between(first / fps, (first + count) / fps), first, first + count, fps)
+        rows = [
+            np.concatenate([audio, self._word_vector(word)]) for audio, word in zip(features.frames[:count], words, strict=True)
+        ]
+        del features.frames[:count]
+        self.first_unsettled += count
+        self._words.forget_before(self.first_unsettled / fps - 1.0)
+        return rows
 
     def _word_vector(self, word: TimedWord | None) -> Float32Array:
         if word is None:
@@ -217,123 +174,263 @@ class SpeechPipeline:
                 self._word_cache.clear()
         return vector
 
+
+class _EncoderStream:
+    """Settled rows through the causal encoder in fixed blocks of ``keyframe_interval``,
+    its convolution state carried block to block; keeps the window of outputs the next
+    keyframes' cross-attention reaches."""
+
+    def __init__(self, model: OnnxGestureModel) -> None:
+        self.model = model
+        self.inputs: list[Float32Array] = []  # settled frames not yet encoded
+        self._state = model.initial_encoder_state
+        self.frames_encoded = 0  # causal encoder outputs made
+        self._outputs = np.zeros((model.cross_window - 1, model.d_model), np.float32)  # window tail
+        self._outputs_start = -(model.cross_window - 1)  # frame index of _outputs[0]
+
+    def next_block(self) -> tuple[Float32Array, Float32Array] | None:
+        interval = self.model.keyframe_interval
+        if len(self.inputs) < interval:
+            return None
+        return np.stack(self.inputs[:interval]), self._state
+
+    def accept(self, encoded: Float32Array, state: Float32Array) -> None:
+        interval = self.model.keyframe_interval
+        del self.inputs[:interval]
+        self._state = state
+        self._outputs = np.concatenate([self._outputs, encoded])
+        self.frames_encoded += interval
+
+    def memory(self, last_frame: int) -> Float32Array:
+        """The ``cross_window`` outputs ending at frame ``last_frame``."""
+        first = last_frame - self.model.cross_window + 1 - self._outputs_start
+        return self._outputs[first : first + self.model.cross_window]
+
+    def forget_before(self, frame: int) -> None:
+        drop = max(0, frame - self._outputs_start)
+        self._outputs = self._outputs[drop:]
+        self._outputs_start += drop
+
+
+class _StyleGlide:
+    """Speaker style and motion gain, each gliding to a new value over STYLE_GLIDE_S
+    (counted in keyframes) so a change never pops."""
+
+    def __init__(self, model: OnnxGestureModel, speaker: int | None, seed: int, gain: float) -> None:
+        self.model = model
+        self.seed = seed
+        self.speaker = speaker
+        self._glide_keyframes = max(1, round(STYLE_GLIDE_S * model.fps / model.keyframe_interval))
+        self._style = model.speaker_style(speaker, seed)
+        self._style_from = self._style_to = self._style
+        self.gain = self._gain_from = self._gain_to = _check_gain(gain)
+        self._step = self._glide_keyframes
+
+    def change(self, speaker: int | None, gain: float | None) -> None:
+        self._style_from, self._gain_from = self._style, self.gain
+        if speaker is not None or gain is None:
+            self.speaker = speaker if speaker is not None else self.speaker
+            self._style_to = self.model.speaker_style(self.speaker, self.seed)
+        if gain is not None:
+            self._gain_to = _check_gain(gain)
+        self._step = 0
+
+    def _progress(self) -> float:
+        """How far the current change has come, 0 .. 1."""
+        return min(1.0, self._step / self._glide_keyframes)
+
+    def style(self) -> Float32Array:
+        t = self._progress()
+        return (self._style_from + t * (self._style_to - self._style_from)).astype(np.float32)
+
+    def advance(self) -> None:
+        """One keyframe on: the style and gain it got become current."""
+        self._style = self.style()
+        self.gain = self._gain_from + self._progress() * (self._gain_to - self._gain_from)
+        self._step += 1
+
+
+class _DecoderStream:
+    """The autoregressive keyframe decoder's state (fed-back pose, attention cache), the
+    keyframes decoded and not yet framed, and the frames made from them."""
+
+    def __init__(self, model: OnnxGestureModel, seed: int) -> None:
+        self.model = model
+        self.state = model.empty_state()
+        self.previous_pose = model.start_pose.copy()  # see training/export.start_pose
+        self.keyframes = 0
+        self.interpolator = KeyframeInterpolator(model.keyframe_interval)
+        self.pending_keyframes: list[tuple[Float32Array, float]] = []  # (pose, gain), not yet framed
+        self.frames: list[MotionFrame] = []
+        self.frames_out = 0
+        self.total_frames: int | None = None  # known at finish
+        # The decoder was trained on fed-back poses with Gaussian noise (TrainConfig.input_noise);
+        # feeding it the same keeps it off a fixed point in steady input (silence would freeze).
+        self._pose_noise = model.input_noise
+        self._noise_rng = np.random.default_rng([seed, 1])
+
+    @property
+    def next_keyframe_reach(self) -> int:
+        """The last encoder frame the next keyframe's window reaches."""
+        return self.keyframes * self.model.keyframe_interval + self.model.lookahead_frames
+
+    def fed_back_pose(self) -> Float32Array:
+        previous = self.previous_pose
+        if self._pose_noise > 0:  # as in training: the fed-back pose carries a little noise
+            previous = (previous + self._pose_noise * self._noise_rng.standard_normal(previous.shape)).astype(np.float32)
+        return previous
+
+    def all_decoded(self) -> bool:
+        if self.total_frames is None:
+            return False
+        needed = -(-max(self.total_frames - 1, 0) // self.model.keyframe_interval) + 1
+        return self.keyframes >= needed
+
+    def advance(self, pose: Float32Array, state: DecoderState, gain: float) -> None:
+        self.previous_pose = np.asarray(pose, np.float32)
+        self.state = state
+        self.keyframes += 1
+        self.pending_keyframes.append((self.previous_pose, gain))
+
+    def emit(self, roots: NDArray[np.float64], rotations: NDArray[np.float64]) -> None:
+        """Frames from interpolated roots (n, 3) and rotations (n, J, 4); every other
+        joint keeps the layout's static translation (what ``MotionLayout.decode`` gives
+        it). Nothing past the session's last frame."""
+        layout = self.model.layout
+        joint = layout.translation_joint
+        fps = self.model.fps
+        for root, frame_rotations in zip(roots, rotations, strict=True):
+            if self.total_frames is not None and self.frames_out >= self.total_frames:
+                return
+            translations = layout.static_translations.copy()
+            translations[joint] = root
+            seq = self.frames_out
+            self.frames.append(MotionFrame(seq, seq / fps, translations, frame_rotations))
+            self.frames_out += 1
+
+
+class SpeechPipeline:
+    """One session's pipe, in five parts with their own state: audio features, word
+    settling, the encoder stream, the style glide and the decoder stream."""
+
+    def __init__(
+        self,
+        model: OnnxGestureModel,
+        word_vectors: WordVectors,
+        speaker: int | None = None,
+        seed: int = 0,
+        gain: float = 1.0,
+        input_rate_hz: int | None = None,
+        words_wait_s: float = 0.0,
+    ) -> None:
+        self.model = model
+        self.seed = seed
+        self.words_wait_s = words_wait_s
+        self.fps = model.fps
+        self.input_rate_hz = input_rate_hz or model.audio_config.sample_rate_hz
+        self._features = _AudioFeatures(model, self.input_rate_hz)
+        self._words = _WordSettling(model, word_vectors, words_wait_s)
+        self._encoder = _EncoderStream(model)
+        self._style = _StyleGlide(model, speaker, seed, gain)
+        self._decoder = _DecoderStream(model, seed)
+        self._finished = False
+
+    # ------------------------------------------------------------ input
+
+    def push_audio(self, samples: NDArray[np.floating]) -> None:
+        """Mono float samples in [-1, 1] at ``input_rate_hz``."""
+        if self._finished:
+            raise RuntimeError("audio after finish")
+        self._features.push(np.asarray(samples, dtype=np.float32).ravel())
+
+    def push_words(self, words: Iterable[TimedWord]) -> None:
+        """A batch of recognised words; a later batch revises the span it covers. A word
+        that would fill frames already settled counts for nothing there: counted in
+        ``late_words`` (the session tells its client)."""
+        self._words.push(list(words))
+
+    def set_style(self, speaker: int | None = None, gain: float | None = None) -> None:
+        """Change speaker and/or gain; both glide over STYLE_GLIDE_S from where they are."""
+        self._style.change(speaker, gain)
+
+    def finish(self) -> None:
+        """End of audio: pad with silence far enough for the last keyframe's look-ahead."""
+        if self._finished:
+            return
+        self._finished = True
+        total = self._decoder.total_frames = int(self._features.input_samples * self.fps // self.input_rate_hz)
+        interval = self.model.keyframe_interval
+        needed_frames = (total // interval + 2) * interval + self.model.lookahead_frames + 1
+        self._features.finish(needed_frames, self._words.first_unsettled)
+
     # ------------------------------------------------------------ model work
 
     def encoder_input(self) -> tuple[Float32Array, Float32Array] | None:
         """The next encoder block, ``(interval, in)``, with the encoder state before it;
         None until ``interval`` settled frames wait. Blocks run one after another (each
         needs the state the one before leaves) and across sessions in one call."""
-        self._settle()
-        interval = self.model.keyframe_interval
-        if len(self._encoder_inputs) < interval:
-            return None
-        return np.stack(self._encoder_inputs[:interval]), self._encoder_state
+        self._encoder.inputs.extend(self._words.settle(self._features, self._finished))
+        return self._encoder.next_block()
 
     def accept_encoded(self, encoded: Float32Array, state: Float32Array) -> None:
         """The ``(interval, d)`` outputs and next state for the block ``encoder_input`` gave."""
-        interval = self.model.keyframe_interval
-        del self._encoder_inputs[:interval]
-        self._encoder_state = state
-        self._encoded = np.concatenate([self._encoded, encoded])
-        self._encoded_frames += interval
+        self._encoder.accept(encoded, state)
 
     def decoder_input(self) -> DecoderInput | None:
-        model = self.model
-        end = self._keyframes * model.keyframe_interval + model.lookahead_frames
-        if self._encoded_frames <= end or self._keyframes_needed_reached():
+        reach = self._decoder.next_keyframe_reach
+        if self._encoder.frames_encoded <= reach or self._decoder.all_decoded():
             return None
-        first = end - model.cross_window + 1 - self._encoded_start
-        memory = self._encoded[first : first + model.cross_window]
-        previous = self._previous_pose
-        if self._pose_noise > 0:  # as in training: the fed-back pose carries a little noise
-            previous = (previous + self._pose_noise * self._noise_rng.standard_normal(previous.shape)).astype(np.float32)
-        return DecoderInput(previous, self._current_style(), memory, self._state)
-
-    def _keyframes_needed_reached(self) -> bool:
-        if self._total_frames is None:
-            return False
-        needed = -(-max(self._total_frames - 1, 0) // self.model.keyframe_interval) + 1
-        return self._keyframes >= needed
-
-    def _glide(self) -> float:
-        """How far the current speaker/gain change has come, 0 .. 1."""
-        return min(1.0, self._glide_step / self._glide_keyframes)
-
-    def _current_style(self) -> Float32Array:
-        t = self._glide()
-        return (self._style_from + t * (self._style_to - self._style_from)).astype(np.float32)
+        memory = self._encoder.memory(reach)
+        return DecoderInput(self._decoder.fed_back_pose(), self._style.style(), memory, self._decoder.state)
 
     def accept_decoded(self, pose: Float32Array, state: DecoderState) -> None:
         """The decoder's pose for the next keyframe. Its frames are made when taken
         (``take_frames``, or ``materialise_frames`` for many sessions at once)."""
-        self._advance(pose, state)
-        self._pending_keyframes.append((self._previous_pose, self._gain))
-
-    def _next_gain(self) -> float:
-        """The gain the next keyframe gets (the glide's next point)."""
-        return self._gain_from + self._glide() * (self._gain_to - self._gain_from)
-
-    def _advance(self, pose: Float32Array, state: DecoderState) -> None:
-        """One keyframe's bookkeeping."""
-        model = self.model
-        self._style = self._current_style()
-        self._gain = self._next_gain()
-        self._glide_step += 1
-        self._previous_pose = np.asarray(pose, np.float32)
-        self._state = state
-        self._keyframes += 1
+        self._style.advance()
+        self._decoder.advance(pose, state, self._style.gain)
         # Drop encoder outputs no later keyframe's window reaches.
-        next_first = self._keyframes * model.keyframe_interval + model.lookahead_frames - model.cross_window + 1
-        drop = max(0, next_first - self._encoded_start)
-        self._encoded = self._encoded[drop:]
-        self._encoded_start += drop
-
-    def _emit(self, roots: NDArray[np.float64], rotations: NDArray[np.float64]) -> None:
-        """Frames from interpolated roots (n, 3) and rotations (n, J, 4); every other
-        joint keeps the layout's static translation (what ``MotionLayout.decode`` gives
-        it). Nothing past the session's last frame."""
-        layout = self.model.layout
-        joint = layout.translation_joint
-        for root, frame_rotations in zip(roots, rotations, strict=True):
-            if self._total_frames is not None and self._frames_out >= self._total_frames:
-                return
-            translations = layout.static_translations.copy()
-            translations[joint] = root
-            seq = self._frames_out
-            self._frames.append(MotionFrame(seq, seq / self.fps, translations, frame_rotations))
-            self._frames_out += 1
+        self._encoder.forget_before(self._decoder.next_keyframe_reach - self.model.cross_window + 1)
 
     # ------------------------------------------------------------ output
 
     def take_frames(self) -> list[MotionFrame]:
         materialise_frames([self])
-        frames, self._frames = self._frames, []
+        frames, self._decoder.frames = self._decoder.frames, []
         return frames
 
     @property
+    def speaker(self) -> int | None:
+        return self._style.speaker
+
+    @property
+    def late_words(self) -> int:
+        return self._words.late_words
+
+    @property
     def frames_out(self) -> int:
-        return self._frames_out
+        return self._decoder.frames_out
 
     @property
     def keyframes(self) -> int:
-        return self._keyframes
+        return self._decoder.keyframes
 
     @property
     def input_samples(self) -> int:
         """Samples pushed so far, at the client's rate."""
-        return self._input_samples
+        return self._features.input_samples
 
     @property
     def audio_seconds(self) -> float:
-        return self._input_samples / self.input_rate_hz
+        return self._features.input_samples / self.input_rate_hz
 
     @property
     def done(self) -> bool:
+        decoder = self._decoder
         return (
-            self._total_frames is not None
-            and self._frames_out >= self._total_frames
-            and not self._frames
-            and not self._pending_keyframes
+            decoder.total_frames is not None
+            and decoder.frames_out >= decoder.total_frames
+            and not decoder.frames
+            and not decoder.pending_keyframes
         )
 
     def run_until_blocked(self) -> None:
@@ -358,10 +455,10 @@ def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:
     arithmetic, is the cost of one keyframe). All of it is row-wise, so every session
     gets the numbers it would get alone; everything that can fail runs before any
     pipeline changes."""
-    rows = [(p, pose, gain) for p in pipelines for pose, gain in p._pending_keyframes]
+    rows = [(p._decoder, pose, gain) for p in pipelines for pose, gain in p._decoder.pending_keyframes]
     if not rows:
         return
-    model = rows[0][0].model
+    model = pipelines[0].model
     gains = np.array([gain for _, _, gain in rows])
     motion = model.denormalise_motion(np.stack([pose for _, pose, _ in rows]))
     scaled = gains != 1.0
@@ -372,17 +469,17 @@ def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:
     keys = [Keyframe(translations[r, root_joint], rotations[r]) for r in range(len(rows))]
     last: dict[int, Keyframe | None] = {}
     previous = []
-    for (pipeline, _, _), key in zip(rows, keys, strict=True):
-        previous.append(last.get(id(pipeline), pipeline._interpolator.previous))
-        last[id(pipeline)] = key
+    for (decoder, _, _), key in zip(rows, keys, strict=True):
+        previous.append(last.get(id(decoder), decoder.interpolator.previous))
+        last[id(decoder)] = key
     interpolated = interpolate_keyframes(previous, keys, model.keyframe_interval)
-    for (pipeline, _, _), key, (roots, frame_rotations) in zip(rows, keys, interpolated, strict=True):
-        pipeline._interpolator.advance(key, len(roots))
-        pipeline._emit(roots, frame_rotations)
-    for pipeline in {id(p): p for p, _, _ in rows}.values():
-        pipeline._pending_keyframes = []
-        if pipeline._keyframes_needed_reached() and pipeline._total_frames is not None:
-            pipeline._emit(*pipeline._interpolator.finish(pipeline._total_frames))
+    for (decoder, _, _), key, (roots, frame_rotations) in zip(rows, keys, interpolated, strict=True):
+        decoder.interpolator.advance(key, len(roots))
+        decoder.emit(roots, frame_rotations)
+    for decoder in {id(d): d for d, _, _ in rows}.values():
+        decoder.pending_keyframes = []
+        if decoder.all_decoded() and decoder.total_frames is not None:
+            decoder.emit(*decoder.interpolator.finish(decoder.total_frames))
 
 
 def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: float = 0.0) -> int:

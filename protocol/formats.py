@@ -9,6 +9,11 @@ session's conventions (the caller converts units, axes and rotation order).
 - ``arrays``: ``locations`` (J x 3) and ``rotations`` (J x 4) in skeleton order, for
   msgpack clients; scales are all 1 and not sent.
 
+A session whose source has named curves (face blendshapes, ...; names announced in
+``ready.curves``) adds one member per frame: ``"curves": {name: value}`` in the livelink
+formats, ``"curves": [values]`` (a block in the announced order) in ``arrays``. Without
+curves the bodies are exactly as above.
+
 JSON sessions' livelink frames are written by ``LiveLinkJson`` from a per-skeleton
 template (the same numbers as the records through ``json.dumps``, a third of the time),
 msgpack sessions' arrays frames by ``ArraysMsgpack`` straight from numpy (the bytes
@@ -55,14 +60,23 @@ def livelink_body(
 
 
 def livelink_bodies(
-    names: tuple[str, ...], parents: tuple[int, ...], locations: NDArray[np.float64], rotations: NDArray[np.float64]
+    names: tuple[str, ...],
+    parents: tuple[int, ...],
+    locations: NDArray[np.float64],
+    rotations: NDArray[np.float64],
+    curve_names: tuple[str, ...] = (),
+    curves: NDArray[np.float64] | None = None,
 ) -> list[dict[str, Any]]:
     """``livelink_body`` for n frames at once: (n, J, 3) and (n, J, 4 or 3), rounded in
-    one numpy call."""
-    return [
+    one numpy call; ``curves`` (n, C) in ``curve_names`` order, when there are any."""
+    bodies: list[dict[str, Any]] = [
         {"joints": _records(names, parents, location_lists, rotation_lists)}
         for location_lists, rotation_lists in zip(_rounded(locations), _rounded(rotations), strict=True)
     ]
+    if curves is not None:
+        for body, values in zip(bodies, _rounded(curves), strict=True):
+            body["curves"] = dict(zip(curve_names, values, strict=True))
+    return bodies
 
 
 class LiveLinkJson:
@@ -71,24 +85,39 @@ class LiveLinkJson:
     ``livelink_records`` (so they parse to exactly its floats), names and parents fixed.
     ``json.dumps`` spent most of a frame's time on float reprs and the records' dicts."""
 
-    def __init__(self, names: tuple[str, ...], parents: tuple[int, ...], rotation_width: int) -> None:
+    def __init__(
+        self, names: tuple[str, ...], parents: tuple[int, ...], rotation_width: int, curve_names: tuple[str, ...] = ()
+    ) -> None:
         location = ",".join(["%.6f"] * 3)
         rotation = ",".join(["%.6f"] * rotation_width)
         records = [
-            f'{{"Name":{json.dumps(name).replace("%", "%%")},"Parent":{parent:d},'
+            f'{{"Name":{_template_text(name)},"Parent":{parent:d},'
             f'"Location":[{location}],"Rotation":[{rotation}],"Scale":[1.0,1.0,1.0]}}'
             for name, parent in zip(names, parents, strict=True)
         ]
         self.template = '"joints":[' + ",".join(records) + "]"
+        if curve_names:
+            self.template += ',"curves":{' + ",".join(f"{_template_text(name)}:%.6f" for name in curve_names) + "}"
 
-    def members(self, locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> list[str]:
-        """(n, J, 3) and (n, J, rotation_width) -> n texts. Raises ValueError on a
-        non-finite number, as ``json.dumps(allow_nan=False)`` does."""
-        values = np.concatenate([np.round(locations, DECIMALS), np.round(rotations, DECIMALS)], axis=-1) + 0.0
+    def members(
+        self, locations: NDArray[np.float64], rotations: NDArray[np.float64], curves: NDArray[np.float64] | None = None
+    ) -> list[str]:
+        """(n, J, 3), (n, J, rotation_width) and, with curve names, (n, C) -> n texts.
+        Raises ValueError on a non-finite number, as ``json.dumps(allow_nan=False)`` does."""
+        joints = np.concatenate([np.round(locations, DECIMALS), np.round(rotations, DECIMALS)], axis=-1)
+        values = joints.reshape(len(joints), -1)  # per joint: its location, then its rotation
+        if curves is not None:
+            values = np.concatenate([values, np.round(curves, DECIMALS)], axis=1)
+        values = values + 0.0
         if not np.isfinite(values).all():
             raise ValueError("a frame with a non-finite number is not JSON")
         template = self.template
-        return [template % tuple(frame) for frame in values.reshape(len(values), -1).tolist()]
+        return [template % tuple(frame) for frame in values.tolist()]
+
+
+def _template_text(name: str) -> str:
+    """A JSON string for a %-template: its own % signs doubled."""
+    return json.dumps(name).replace("%", "%%")
 
 
 def _vector_record(width: int) -> np.dtype[np.void]:
@@ -112,33 +141,53 @@ def _packed_vectors(values: NDArray[np.float64], record: np.dtype[np.void]) -> N
 
 
 class ArraysMsgpack:
-    """The ``locations`` and ``rotations`` members of arrays frames as msgpack bytes,
-    written from numpy: byte for byte what ``msgpack.packb`` gives for
-    ``arrays_bodies``' lists (same rounding), without building 7 x J Python floats."""
+    """The ``locations`` and ``rotations`` members of arrays frames (and ``curves``, with
+    any) as msgpack bytes, written from numpy: byte for byte what ``msgpack.packb`` gives
+    for ``arrays_bodies``' lists (same rounding), without building 7 x J Python floats."""
 
-    def __init__(self, joints: int) -> None:
+    def __init__(self, joints: int, curves: int = 0) -> None:
         header = msgpack.Packer().pack_array_header(joints)
         self._locations_key = b"\xa9locations" + header
         self._rotations_key = b"\xa9rotations" + header
         self._location_record, self._rotation_record = _vector_record(3), _vector_record(4)
+        # Curves are one list of C floats (C may pass fixarray's 15: ARKit has 52), so
+        # its header is written once here and each float as tag + big-endian value.
+        self.entries = 3 if curves else 2  # map entries per frame
+        self._curves_key = b"\xa6curves" + msgpack.Packer().pack_array_header(curves)
+        self._curve_floats = np.dtype([("tag", "u1"), ("value", ">f8")])
 
-    def members(self, locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> list[bytes]:
-        """(n, J, 3) and (n, J, 4) -> n byte strings (two map entries each)."""
+    def members(
+        self, locations: NDArray[np.float64], rotations: NDArray[np.float64], curves: NDArray[np.float64] | None = None
+    ) -> list[bytes]:
+        """(n, J, 3), (n, J, 4) and, with curves, (n, C) -> n byte strings (``entries``
+        map entries each)."""
         packed_locations = _packed_vectors(np.round(locations, DECIMALS) + 0.0, self._location_record)
         packed_rotations = _packed_vectors(np.round(rotations, DECIMALS) + 0.0, self._rotation_record)
-        return [
+        members = [
             self._locations_key + frame_locations.tobytes() + self._rotations_key + frame_rotations.tobytes()
             for frame_locations, frame_rotations in zip(packed_locations, packed_rotations, strict=True)
         ]
+        if curves is None:
+            return members
+        packed_curves = np.empty(np.shape(curves), dtype=self._curve_floats)
+        packed_curves["tag"] = 0xCB
+        packed_curves["value"] = np.round(curves, DECIMALS) + 0.0
+        return [member + self._curves_key + row.tobytes() for member, row in zip(members, packed_curves, strict=True)]
 
 
-def arrays_bodies(locations: NDArray[np.float64], rotations: NDArray[np.float64]) -> list[dict[str, Any]]:
+def arrays_bodies(
+    locations: NDArray[np.float64], rotations: NDArray[np.float64], curves: NDArray[np.float64] | None = None
+) -> list[dict[str, Any]]:
     """The ``arrays`` body of n frames, (n, J, 3) and (n, J, 4), rounded in one call:
-    ``{"locations": J x 3, "rotations": J x 4}`` each."""
-    return [
+    ``{"locations": J x 3, "rotations": J x 4}`` each, plus ``"curves": C`` with curves."""
+    bodies: list[dict[str, Any]] = [
         {"locations": location_lists, "rotations": rotation_lists}
         for location_lists, rotation_lists in zip(_rounded(locations), _rounded(rotations), strict=True)
     ]
+    if curves is not None:
+        for body, values in zip(bodies, _rounded(curves), strict=True):
+            body["curves"] = values
+    return bodies
 
 
 def livelink_datagram(subject: str, records: list[dict[str, Any]]) -> dict[str, Any]:

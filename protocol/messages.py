@@ -137,6 +137,7 @@ class Ready:
     send_queue_frames: int
     duration_s: float | None
     model: dict[str, Any] | None = None  # speech sessions: the model and latency facts
+    curves: tuple[str, ...] = ()  # the source's named curves, in their per-frame order
     version: int = PROTOCOL_VERSION
 
     def to_wire(self) -> dict[str, Any]:
@@ -156,6 +157,8 @@ class Ready:
             "send_queue_frames": self.send_queue_frames,
             "duration_s": self.duration_s,
             "model": self.model,
+            # only sources with curves announce them: every other ready stays as it was
+            **({"curves": list(self.curves)} if self.curves else {}),
         }
 
 
@@ -164,7 +167,8 @@ class FrameMessage:
     """One animation frame; ``body`` holds the format's fields (``joints`` or arrays),
     or ``body_json`` the same fields as JSON members text (a JSON session's livelink
     frames: ``protocol.formats.LiveLinkJson``), which ``json_text`` writes as is, or
-    ``body_msgpack`` the two arrays entries as msgpack bytes (a msgpack session's arrays
+    ``body_msgpack`` the arrays entries (``body_msgpack_entries`` of them: locations,
+    rotations and, with curves, curves) as msgpack bytes (a msgpack session's arrays
     frames: ``protocol.formats.ArraysMsgpack``), which ``msgpack_bytes`` writes as is."""
 
     seq: int
@@ -172,13 +176,14 @@ class FrameMessage:
     body: dict[str, Any] = field(default_factory=dict)
     body_json: str = ""
     body_msgpack: bytes = b""
+    body_msgpack_entries: int = 2
 
     def to_wire(self) -> dict[str, Any]:
         body = self.body
         if self.body_json:
             body = json.loads("{" + self.body_json + "}")
         elif self.body_msgpack:
-            body = msgpack.unpackb(b"\x82" + self.body_msgpack)
+            body = msgpack.unpackb(bytes([0x80 | self.body_msgpack_entries]) + self.body_msgpack)
         return {"type": "frame", "seq": self.seq, "time_s": self.time_s, **body}
 
     def msgpack_bytes(self) -> bytes:
@@ -186,7 +191,8 @@ class FrameMessage:
         if not self.body_msgpack:
             raise ValueError("msgpack_bytes needs body_msgpack")
         return (
-            b"\x85\xa4type\xa5frame\xa3seq"
+            bytes([0x80 | (3 + self.body_msgpack_entries)])  # a fixmap: type, seq, time_s + the body's
+            + b"\xa4type\xa5frame\xa3seq"
             + msgpack.packb(self.seq)
             + b"\xa6time_s"
             + msgpack.packb(float(self.time_s))
@@ -347,7 +353,7 @@ def _parse_start(obj: dict[str, Any]) -> Start:
     return Start(
         version=version,
         subject=subject,
-        source=_choice(obj, "source", Start.source, SOURCES, "start", opt),
+        source=_choice(obj, "source", Start.source, tuple(SOURCE_INPUTS), "start", opt),  # registered now
         speaker=speaker,
         sample_rate_hz=sample_rate_hz,
         audio_format=_choice(obj, "audio_format", Start.audio_format, AUDIO_FORMATS, "start", "unsupported_audio_format"),

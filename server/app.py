@@ -205,7 +205,8 @@ class GestureServer:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop_requested.set)
         print(
-            f"gesturestream: websocket on {self.config.host}:{self.ws_port}, tcp on {self.config.host}:{self.tcp_port}",
+            f"gesturestream: websocket on {self.config.host}:{self.ws_port}, tcp on "
+            + (f"{self.config.host}:{self.tcp_port}" if self.tcp_port is not None else "off"),
             flush=True,
         )
         await stop_requested.wait()

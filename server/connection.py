@@ -281,6 +281,7 @@ async def _run_session(transport: Transport, server: ConnectionHost, start: Star
         send_queue_frames=server.config.send_queue_frames,
         duration_s=start.duration_s,
         model=session.model_description(),
+        curves=session.framer.curve_names,
     )
     server.sessions[session_id] = session
     try:

@@ -46,7 +46,7 @@ class Session:
         self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
         self.metrics = metrics
         assert start.subject is not None  # named at the handshake
-        self.outputs = SessionOutputs(sinks, start.subject, library.skeleton)
+        self.outputs = SessionOutputs(sinks, start.subject, library.skeleton, self.framer.curve_names)
         self.frame_limit = None if start.duration_s is None else round(start.duration_s * self.fps)
         self.frames_made = 0
         self.start_time: float | None = None  # loop time of frame 0's due time (realtime)

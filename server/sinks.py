@@ -2,7 +2,8 @@
 
 A sink is built once from the server's config (``build_sinks``: every registered
 factory gets the config and returns a sink or None) and serves every session: at a
-session's start it opens a ``SinkStream`` for that session's subject and skeleton;
+session's start it opens a ``SinkStream`` for that session's subject, skeleton and curve
+names (``ready.curves``; empty for sources without curves);
 the session publishes each frame (``models/motion.MotionFrame``) once, when it leaves
 (paced as the stream), and each stream encodes it in its own format and coordinates. Streams never block and never
 queue without bound (UDP has no backpressure: a datagram that cannot go now is lost).
@@ -42,7 +43,7 @@ class SinkStream(Protocol):
 class Sink(Protocol):
     name: str
 
-    def open(self, subject: str, skeleton: Skeleton) -> SinkStream: ...
+    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...]) -> SinkStream: ...
     def close(self) -> None: ...
 
 
@@ -67,8 +68,8 @@ async def build_sinks(config: ServerConfig, metrics: Metrics) -> list[Sink]:
 class SessionOutputs:
     """One session's streams, one per sink: publish a pose to all of them."""
 
-    def __init__(self, sinks: list[Sink], subject: str, skeleton: Skeleton) -> None:
-        self.streams = [sink.open(subject, skeleton) for sink in sinks]
+    def __init__(self, sinks: list[Sink], subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> None:
+        self.streams = [sink.open(subject, skeleton, curve_names) for sink in sinks]
 
     def publish(self, frame: MotionFrame) -> None:
         for stream in self.streams:
@@ -90,7 +91,8 @@ class _DatagramProtocol(asyncio.DatagramProtocol):
 
 class JsonLiveLinkUdpSink:
     """Each frame as exactly Epic's JSONLiveLink datagram ``{"<Subject>": [records]}``,
-    in ``udp_coordinates`` (Unreal's by default), quaternions xyzw."""
+    in ``udp_coordinates`` (Unreal's by default), quaternions xyzw. Epic's plugin reads
+    bone records only, so curves are not sent."""
 
     name = "jsonlivelink-udp"
 
@@ -108,7 +110,7 @@ class JsonLiveLinkUdpSink:
         transport, _ = await loop.create_datagram_endpoint(_DatagramProtocol, remote_addr=config.udp_target)
         return cls(transport, config.udp_coordinates, metrics)
 
-    def open(self, subject: str, skeleton: Skeleton) -> _JsonLiveLinkStream:
+    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> _JsonLiveLinkStream:
         return _JsonLiveLinkStream(self, subject, Framer(skeleton, "livelink", "xyzw", self._coordinates))
 
     def send(self, payload: bytes) -> None:

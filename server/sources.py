@@ -19,7 +19,7 @@ from typing import Any, Protocol
 from gesturestream.models.clips import ClipLibrary
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol.errors import PeerError
-from gesturestream.protocol.messages import SOURCES, ClientMessage, EndMessage, FrameMessage, Start
+from gesturestream.protocol.messages import SOURCE_INPUTS, ClientMessage, EndMessage, FrameMessage, Start
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.framer import Framer
 from gesturestream.server.inference import Scheduler
@@ -104,7 +104,7 @@ SOURCE_REGISTRY: dict[str, Source] = {}
 
 
 def register_source(source: Source) -> None:
-    if source.name not in SOURCES:
+    if source.name not in SOURCE_INPUTS:
         raise ValueError(f"source {source.name!r} has no SOURCE_INPUTS entry in protocol/messages.py")
     SOURCE_REGISTRY[source.name] = source
 

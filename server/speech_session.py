@@ -64,7 +64,7 @@ class SpeechSession:
         skeleton = model.layout.skeleton
         self.framer = Framer(skeleton, start.format, start.rotation_order, start.coordinates, encoding=start.encoding)
         assert start.subject is not None  # named at the handshake
-        self.outputs = SessionOutputs(sinks, start.subject, skeleton)
+        self.outputs = SessionOutputs(sinks, start.subject, skeleton, self.framer.curve_names)
         # Frames come in bursts (one client chunk can make many): the realtime queue holds
         # speech_queue_s of them before it drops the oldest for a slow reader.
         capacity = max(config.send_queue_frames, round(config.speech_queue_s * self.fps))
@@ -200,12 +200,7 @@ class SpeechSession:
                 while self._frames:
                     ready = list(self._frames)
                     self._frames.clear()
-                    messages = self.framer.frames(
-                        [f.seq for f in ready],
-                        [f.time_s for f in ready],
-                        np.stack([f.translations for f in ready]),
-                        np.stack([f.rotations for f in ready]),
-                    )
+                    messages = self.framer.motion_frames(ready)
                     for frame, message in zip(ready, messages, strict=True):
                         await self._send(frame, message)
             self.queue.put_final(self.end_message("client_end"))

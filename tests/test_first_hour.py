@@ -16,6 +16,7 @@ import pytest
 import websockets
 
 from gesturestream.models.bvh import read_bvh
+from gesturestream.protocol import client as messages
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.tools.cli import main
@@ -72,12 +73,12 @@ async def test_words_too_late_to_count_are_told_and_counted(onnx_model):
         async def inputs(connection, ready):
             await connection.send_audio(pcm[: 16000 * 2 * 3])  # 3 s at once: frames up to ~2.4 s settle
             await asyncio.sleep(1.0)
-            await connection.send({"type": "words", "words": late_words})
+            await connection.send(messages.words(late_words))
             await connection.send_audio(pcm[16000 * 2 * 3 :])
             await asyncio.sleep(0.5)
-            await connection.send({"type": "end"})
+            await connection.send(messages.end())
 
-        start = {"type": "start", "version": 1, "source": "speech", "pacing": "asap"}
+        start = messages.start(source="speech", pacing="asap")
         result = await asyncio.wait_for(run_session(f"ws://127.0.0.1:{server.ws_port}/", start, inputs), scaled(30))
         assert result.ready["model"]["words_wait_s"] == 0.5
         notices = [e for e in result.errors if e["code"] == "words_late"]
@@ -187,13 +188,13 @@ async def test_each_session_gets_its_own_subject_and_explicit_ones_do_not_collid
     try:
 
         async def session(subject=None, seconds=1.0):
-            start = {"type": "start", "version": 1, "duration_s": seconds, **({"subject": subject} if subject else {})}
+            start = messages.start(duration_s=seconds, subject=subject)
             async with websockets.connect(url) as ws:
                 await ws.send(json.dumps(start))
                 first = json.loads(await ws.recv())
                 if first["type"] != "ready":
                     return first
-                await ws.send(json.dumps({"type": "play", "clip": "wave_right_hand", "loop": True}))
+                await ws.send(json.dumps(messages.play("wave_right_hand", loop=True)))
                 while json.loads(await ws.recv())["type"] != "end":
                     pass
                 return first

@@ -9,10 +9,11 @@ import time
 
 import websockets
 
+from gesturestream.protocol import client as messages
 from gesturestream.tools.client import clip_inputs, run_session, timing_stats
 from tests.conftest import scaled
 
-START = {"type": "start", "version": 1}
+START = messages.start()
 
 
 async def _serve(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
@@ -62,7 +63,7 @@ async def test_sigterm_ends_sessions_with_end_and_exits_cleanly():
         async with websockets.connect(f"ws://127.0.0.1:{port}/") as ws:
             await ws.send(json.dumps({**START, "subject": "Term"}))
             assert json.loads(await ws.recv())["type"] == "ready"
-            await ws.send(json.dumps({"type": "play", "clip": "call", "loop": True}))
+            await ws.send(json.dumps(messages.play("call", loop=True)))
             for _ in range(5):
                 assert json.loads(await ws.recv())["type"] == "frame"
             signalled_at = time.monotonic()

@@ -14,6 +14,7 @@ import pytest
 import trustme
 import websockets
 
+from gesturestream.protocol import client as messages
 from gesturestream.protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, FrameDecoder, encode_frame
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
@@ -21,7 +22,7 @@ from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
 from gesturestream.tools.wire import ClientConnection
 from tests.conftest import scaled
 
-START = {"type": "start", "version": 1}
+START = messages.start()
 
 
 async def receive_until_error(connection: ClientConnection) -> dict:
@@ -141,7 +142,7 @@ async def test_slow_reader_in_realtime_loses_frames_by_the_counted_policy(server
 
     await loop.sock_sendall(sock, tcp_frame_json({**START, "duration_s": 6.0}))
     assert (await receive())["type"] == "ready"
-    await loop.sock_sendall(sock, tcp_frame_json({"type": "play", "clip": "wave_both_hands", "loop": True}))
+    await loop.sock_sendall(sock, tcp_frame_json(messages.play("wave_both_hands", loop=True)))
     # Not reading for 5 s. The session's send queue never holds more than its capacity.
     peak = 0
     for _ in range(50):
@@ -177,7 +178,7 @@ async def test_200_vanishing_clients_leave_nothing_behind(server, ws_url, tcp_ur
         pacing = "asap" if index % 4 < 2 else "realtime"
         await connection.send({**START, "pacing": pacing})
         assert (await connection.receive())["type"] == "ready"
-        await connection.send({"type": "play", "clip": "call", "loop": True})
+        await connection.send(messages.play("call", loop=True))
         for _ in range(2):
             assert (await connection.receive())["type"] == "frame"
         # Gone without a goodbye: abort the socket under the client.

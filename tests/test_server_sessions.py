@@ -11,6 +11,7 @@ import websockets
 
 from gesturestream.models.clips import BUNDLED_CLIP_DIR
 from gesturestream.models.rotations import quat_to_matrix
+from gesturestream.protocol import client as client_messages
 from gesturestream.protocol import messages
 from gesturestream.tools.client import clip_inputs, run_session
 from gesturestream.tools.frames import frame_arrays
@@ -18,7 +19,7 @@ from tests.conftest import http_get, scaled
 
 SCHEMA = json.loads((Path(messages.__file__).parent / "schema.json").read_text())
 SERVER_MESSAGE = jsonschema.Draft202012Validator({"$ref": "#/$defs/server_message", "$defs": SCHEMA["$defs"]})
-START = {"type": "start", "version": 1}
+START = client_messages.start()
 
 
 async def no_inputs(connection, ready):
@@ -40,7 +41,7 @@ async def test_websocket_realtime_session_with_the_websockets_client(ws_url):
             "rotation_order": "xyzw",
             "euler": "n/a",
         }
-        await ws.send(json.dumps({"type": "play", "clip": "bye"}))
+        await ws.send(json.dumps(client_messages.play("bye")))
         frames = []
         while True:
             message = json.loads(await asyncio.wait_for(ws.recv(), scaled(5)))

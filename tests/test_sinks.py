@@ -10,6 +10,7 @@ import pytest
 
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.skeleton import Skeleton
+from gesturestream.protocol import client as messages
 from gesturestream.server import sinks
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
@@ -39,7 +40,7 @@ class RecordingSink:
         self.closed: list[str] = []
         self.shut = False
 
-    def open(self, subject: str, skeleton: Skeleton) -> _Stream:
+    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...]) -> _Stream:
         self.skeletons[subject] = skeleton
         return _Stream(self, subject)
 
@@ -73,13 +74,13 @@ async def test_a_registered_sink_sees_every_frame_of_every_session(recording_sin
         url = f"ws://127.0.0.1:{server.ws_port}/"
         clip = run_session(
             url,
-            {"type": "start", "version": 1, "subject": "clip-one", "pacing": "asap", "duration_s": 2.0},
+            messages.start(subject="clip-one", pacing="asap", duration_s=2.0),
             clip_inputs(["bye"]),
         )
         pcm = (np.sin(np.linspace(0, 600, 32000)) * 8000).astype("<i2").tobytes()
         speech = run_session(
             url,
-            {"type": "start", "version": 1, "subject": "speech-one", "source": "speech", "pacing": "asap", "words_wait_s": 0},
+            messages.start(subject="speech-one", source="speech", pacing="asap", words_wait_s=0),
             speech_inputs(pcm, 16000, [], 40, realtime=False),
         )
         clip_result, speech_result = await asyncio.wait_for(asyncio.gather(clip, speech), scaled(60))
@@ -118,7 +119,7 @@ async def test_the_toy_sink_in_the_architecture_doc_works(tmp_path, monkeypatch)
         await server.start()
         try:
             url = f"ws://127.0.0.1:{server.ws_port}/"
-            start = {"type": "start", "version": 1, "subject": "toy", "pacing": "realtime", "duration_s": 2.0}
+            start = messages.start(subject="toy", pacing="realtime", duration_s=2.0)
             result = await asyncio.wait_for(run_session(url, start, clip_inputs(["raise_right_hand"])), scaled(30))
         finally:
             await server.stop()

@@ -13,6 +13,7 @@ import websockets
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
 from gesturestream.models.words import TimedWord
+from gesturestream.protocol import client as messages
 from gesturestream.server.framer import Framer
 from gesturestream.tools.client import run_session, speech_inputs
 from gesturestream.tools.generate import generate_frames
@@ -40,6 +41,11 @@ def _expected_wire_frames(model, vectors, pcm, rate, speaker, seed, frame_format
 def _start(**fields):
     # Words follow their audio, as from a streaming recogniser: a 1 s wait lets them count
     # however the server's worker interleaves them with the audio.
+    return messages.start(**_raw_start(**fields))
+
+
+def _raw_start(**fields):
+    """A start as a dict, unchecked: for the starts the server must refuse."""
     return {"type": "start", "version": 1, "source": "speech", "pacing": "asap", "words_wait_s": 1.0, **fields}
 
 
@@ -157,10 +163,10 @@ async def test_bad_speech_input_gets_stable_errors_and_the_session_goes_on(onnx_
     await server.start()
     try:
         async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
-            await ws.send(json.dumps(_start(gain=7)))
+            await ws.send(json.dumps(_raw_start(gain=7)))
             error = json.loads(await ws.recv())
             assert (error["code"], error["fatal"]) == ("invalid_message", False)
-            await ws.send(json.dumps(_start(sample_rate_hz=12345)))
+            await ws.send(json.dumps(_raw_start(sample_rate_hz=12345)))
             assert json.loads(await ws.recv())["code"] == "unsupported_sample_rate"
             await ws.send(json.dumps(_start()))
             assert json.loads(await ws.recv())["type"] == "ready"
@@ -172,8 +178,8 @@ async def test_bad_speech_input_gets_stable_errors_and_the_session_goes_on(onnx_
             backlog = json.loads(await ws.recv())
             assert (backlog["code"], backlog["fatal"]) == ("audio_backlog", False)
             await ws.send(np.zeros(4000, "<i2").tobytes())
-            await ws.send(json.dumps({"type": "style", "speaker": 1, "gain": 0.5}))
-            await ws.send(json.dumps({"type": "end"}))
+            await ws.send(json.dumps(messages.style(speaker=1, gain=0.5)))
+            await ws.send(json.dumps(messages.end()))
             frames = []
             while (message := json.loads(await ws.recv()))["type"] == "frame":
                 frames.append(message)

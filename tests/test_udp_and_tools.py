@@ -18,6 +18,7 @@ from gesturestream.models.bvh import read_bvh
 from gesturestream.models.clips import BUNDLED_CLIP_DIR
 from gesturestream.models.conventions import CONVENTIONS
 from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.protocol import client as messages
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.tools.cli import main
@@ -26,7 +27,7 @@ from gesturestream.tools.recording import Recorder, read_recording
 from gesturestream.tools.replay import compare_frames, recorded_session, replay_inputs
 from tests.conftest import scaled
 
-START = {"type": "start", "version": 1}
+START = messages.start()
 FIELDS = ("Name", "Parent", "Location", "Rotation", "Scale")
 
 

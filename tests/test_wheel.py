@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from gesturestream.tools.client import clip_inputs, read_wav_pcm16, read_words_tsv, run_session, speech_inputs
+from gesturestream.protocol import client as messages
+from gesturestream.tools.client import read_wav_pcm16, read_words_tsv, run_session, speech_inputs
 from tests.conftest import FIXTURES, scaled
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -63,11 +64,20 @@ async def _serve(python_args: list[str], env: dict[str, str], cwd: Path) -> tupl
 
 async def _clip_and_speech_frames(port: int) -> tuple[list, list]:
     url = f"ws://127.0.0.1:{port}/"
-    clip = await run_session(url, {"type": "start", "version": 1, "source": "clip"}, clip_inputs(["wave_right_hand"]))
+
+    # Played at 0.5 s, not 0: a realtime clip session's frame 0 leaves at ready, so a play
+    # due then races the client's message; by frame 15 it has surely come.
+    async def plays(connection, ready):
+        await connection.send(messages.play("raise_right_hand", at_s=0.5, blend_s=0.3))
+        await connection.send(messages.end())
+
+    clip = await run_session(url, messages.start(source="clip"), plays)
     pcm, rate = read_wav_pcm16(FIXTURES / "speech_hello.wav")
-    start = {"type": "start", "version": 1, "source": "speech", "pacing": "asap", "speaker": 3, "seed": 1, "words_wait_s": 1.0}
+    start = {"source": "speech", "pacing": "asap", "speaker": 3, "seed": 1, "words_wait_s": 1.0}
     words = read_words_tsv(FIXTURES / "speech_hello.tsv")
-    speech = await run_session(url, {**start, "sample_rate_hz": rate}, speech_inputs(pcm, rate, words, 20, realtime=False))
+    speech = await run_session(
+        url, messages.start(**start, sample_rate_hz=rate), speech_inputs(pcm, rate, words, 20, realtime=False)
+    )
     assert clip.end is not None and speech.end is not None
     return clip.frames, speech.frames
 
@@ -96,5 +106,10 @@ async def test_a_server_run_from_the_wheel_alone_streams_what_the_clone_streams(
             process.terminate()
             await process.wait()
     assert len(wheel_clip) > 30 and len(wheel_speech) > 30
-    assert wheel_clip == clone_clip
-    assert wheel_speech == clone_speech
+    assert wheel_clip == clone_clip, _first_difference(wheel_clip, clone_clip)
+    assert wheel_speech == clone_speech, _first_difference(wheel_speech, clone_speech)
+
+
+def _first_difference(ours: list, theirs: list) -> str:
+    differing = [index for index, (a, b) in enumerate(zip(ours, theirs, strict=False)) if a != b]
+    return f"{len(ours)} vs {len(theirs)} frames; {len(differing)} differ, from {differing[:5]}"

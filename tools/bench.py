@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from gesturestream.protocol import client as messages
+from gesturestream.protocol.client import ClientProtocol
 from gesturestream.server import event_loop
 from gesturestream.tools.measure import PeakRss, start_server
 
@@ -32,19 +34,20 @@ async def _light_session(url: str, seconds: float) -> tuple[list[float], float, 
     so the bench measures the server rather than JSON decoding in the clients."""
     import websockets
 
+    client = ClientProtocol("websocket")
     async with websockets.connect(url, compression=None) as ws:
         sent = time.monotonic()
-        await ws.send(json.dumps({"type": "start", "version": 1, "duration_s": seconds}))
-        json.loads(await ws.recv())
+        await ws.send(client.encode(messages.start(duration_s=seconds)))
+        client.receive_websocket(await ws.recv())
         ready_at = time.monotonic()
-        await ws.send(json.dumps({"type": "play", "clip": "wave_both_hands", "loop": True}))
+        await ws.send(client.encode(messages.play("wave_both_hands", loop=True)))
         arrivals: list[float] = []
         dropped = 0
         async for message in ws:
             if isinstance(message, str) and message.startswith('{"type":"frame"'):
                 arrivals.append(time.monotonic())
                 continue
-            parsed = json.loads(message)
+            parsed = client.receive_websocket(message)
             if parsed["type"] == "end":
                 dropped = int(parsed["dropped"])
                 break

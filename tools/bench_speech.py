@@ -27,6 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from gesturestream.protocol import client as messages
+from gesturestream.protocol.client import ClientProtocol
+
 QUANTILE_KEYS = {"0.5": "p50", "0.9": "p90", "0.95": "p95", "0.99": "p99", "1": "max"}
 
 
@@ -211,21 +214,19 @@ async def _speech_client(
 ) -> tuple[int, int, list[float]]:
     """Streams at real time; counts frames without parsing them (a light client).
     ``wire``: ``livelink-json`` (JSONLiveLink records, text) or ``arrays-msgpack``."""
-    import msgpack
     import websockets
 
     await asyncio.sleep(start_after_s)
+    client = ClientProtocol("websocket")
     async with websockets.connect(url, compression=None, max_queue=None) as ws:
-        start = {"type": "start", "version": 1, "source": "speech", "speaker": seed % 8, "seed": seed, "sample_rate_hz": rate}
-        start["pacing"] = pacing
+        wire_options = {"format": "arrays", "encoding": "msgpack"} if wire == "arrays-msgpack" else {}
         # Rows stay comparable with the earlier ones (and measure the model's own latency):
         # no words wait (words sent at their end are then late for a few frames: counted).
-        start["words_wait_s"] = 0.0
-        if wire == "arrays-msgpack":
-            start |= {"format": "arrays", "encoding": "msgpack"}
-        await ws.send(json.dumps(start))
-        first = await ws.recv()
-        ready = json.loads(first) if isinstance(first, str) else msgpack.unpackb(first)
+        start = messages.start(
+            source="speech", speaker=seed % 8, seed=seed, sample_rate_hz=rate, pacing=pacing, words_wait_s=0.0, **wire_options
+        )
+        await ws.send(client.encode(start))
+        ready = client.receive_websocket(await ws.recv())
         assert ready["type"] == "ready", ready
         frames = 0
         dropped = 0
@@ -241,16 +242,11 @@ async def _speech_client(
                     frames += 1
                     arrivals.append(time.monotonic())
                     continue
-                parsed = json.loads(message) if isinstance(message, str) else msgpack.unpackb(message)
+                parsed = client.receive_websocket(message)
                 if parsed["type"] == "end":
                     dropped = int(parsed["dropped"])
                     done.set()
                     return
-
-        packed = wire == "arrays-msgpack"  # a msgpack session's client writes msgpack too
-
-        def encode(message: dict[str, Any]) -> str | bytes:
-            return msgpack.packb(message) if packed else json.dumps(message)
 
         reader = asyncio.ensure_future(read())
         step = max(2, int(rate * chunk_ms / 1000) * 2)
@@ -262,12 +258,12 @@ async def _speech_client(
             delay = origin + end_s - time.monotonic()
             if delay > 0:
                 await asyncio.sleep(delay)
-            await ws.send(msgpack.packb({"type": "audio", "data": chunk}) if packed else chunk)
+            await ws.send(client.encode_audio(chunk))  # in a msgpack session, msgpack too
             ready_words = [w for w in pending if w["end_s"] <= end_s]
             if ready_words:
                 pending = pending[len(ready_words) :]
-                await ws.send(encode({"type": "words", "words": ready_words}))
-        await ws.send(encode({"type": "end"}))
+                await ws.send(client.encode(messages.words(ready_words)))
+        await ws.send(client.encode(messages.end()))
         await asyncio.wait_for(done.wait(), 60)
         await reader
         return frames, dropped, arrivals

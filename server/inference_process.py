@@ -128,74 +128,88 @@ def failure_message(session_id: str, error: BaseException) -> SessionFailed:
 
 
 def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
-    from gesturestream.models.word_vectors import WordVectors
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent decides
+    _ChildLoop(connection, model_dir, max_batch).serve()
 
-    model = OnnxGestureModel.load(Path(model_dir))
-    model.warm_up()
-    vectors = WordVectors.load()
-    # What loading made lives for good: full collections while serving skip it (measured
-    # at 100 sessions: a full collection in a pass 25-30 ms -> 0.2 ms).
-    gc.freeze()
-    metrics = CollectedMetrics()
-    outgoing: list[FromChild] = []
 
-    def deliver(session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:
+class _ChildLoop:
+    """The child's side: the model loaded once, a thread that only receives (so the pipe
+    never fills while a pass runs), and a loop that applies what came, runs batched
+    passes while there is work, and sends back frames, failures and metrics."""
+
+    def __init__(self, connection: Connection, model_dir: str, max_batch: int) -> None:
+        from gesturestream.models.word_vectors import WordVectors
+
+        self.connection = connection
+        model = OnnxGestureModel.load(Path(model_dir))
+        model.warm_up()
+        vectors = WordVectors.load()
+        # What loading made lives for good: full collections while serving skip it (measured
+        # at 100 sessions: a full collection in a pass 25-30 ms -> 0.2 ms).
+        gc.freeze()
+        self.metrics = CollectedMetrics()
+        self.outgoing: list[FromChild] = []
+        self.runner = BatchRunner(model, vectors, max_batch, self.metrics, self._deliver, self._fail)
+        self.inbox: deque[list[ToChild]] = deque()
+        self.wake = threading.Event()
+        self.alive = True
+
+    def _deliver(self, session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:
         assert work.pipeline is not None
-        outgoing.append(FramesMade(session_id, frames, work.pipeline.input_samples, work.pipeline.late_words))
+        self.outgoing.append(FramesMade(session_id, frames, work.pipeline.input_samples, work.pipeline.late_words))
 
-    def fail(session_id: str, work: BatchSession, error: BaseException) -> None:
-        outgoing.append(failure_message(session_id, error))
+    def _fail(self, session_id: str, work: BatchSession, error: BaseException) -> None:
+        self.outgoing.append(failure_message(session_id, error))
 
-    runner = BatchRunner(model, vectors, max_batch, metrics, deliver, fail)
-    inbox: deque[list[ToChild]] = deque()
-    wake = threading.Event()
-    alive = True
-
-    def receive() -> None:  # the pipe never fills while a pass runs
-        nonlocal alive
+    def _receive(self) -> None:
         try:
             while True:
-                inbox.append(connection.recv())
-                wake.set()
+                self.inbox.append(self.connection.recv())
+                self.wake.set()
         except (EOFError, OSError):
-            alive = False
-            wake.set()
+            self.alive = False
+            self.wake.set()
 
-    threading.Thread(target=receive, name="gesturestream-inference-receive", daemon=True).start()
-    connection.send([ChildReady()])
-    last_metrics = time.monotonic()
-    while alive:
-        wake.wait(METRICS_EVERY_S)
-        wake.clear()
-        while inbox:
-            for message in inbox.popleft():
-                match message:
-                    case ToSession(session_id=session_id, item=item):
-                        if (work := runner.get(session_id)) is not None:
-                            work.queued_samples += item.samples
-                            work.inbox.append(item)
-                    case OpenSession(session_id=session_id, options=options):
-                        runner.add(session_id, BatchSession(options))
-                    case CloseSession(session_id=session_id):
-                        runner.remove(session_id)
-                    case StopChild():
+    def _apply(self, message: ToChild) -> bool:
+        """One message from the parent; False: stop."""
+        match message:
+            case ToSession(session_id=session_id, item=item):
+                if (work := self.runner.get(session_id)) is not None:
+                    work.queued_samples += item.samples
+                    work.inbox.append(item)
+            case OpenSession(session_id=session_id, options=options):
+                self.runner.add(session_id, BatchSession(options))
+            case CloseSession(session_id=session_id):
+                self.runner.remove(session_id)
+            case StopChild():
+                return False
+        return True
+
+    def serve(self) -> None:
+        threading.Thread(target=self._receive, name="gesturestream-inference-receive", daemon=True).start()
+        self.connection.send([ChildReady()])
+        last_metrics = time.monotonic()
+        while self.alive:
+            self.wake.wait(METRICS_EVERY_S)
+            self.wake.clear()
+            while self.inbox:
+                for message in self.inbox.popleft():
+                    if not self._apply(message):
                         return
-        try:
-            while runner.run_pass():
-                pass
-        except Exception:  # a bug: log it, keep serving the other sessions
-            log.exception("inference pass failed")
-        if time.monotonic() - last_metrics >= METRICS_EVERY_S:
-            outgoing.append(ChildMetrics(metrics.take(), runner.sessions))
-            last_metrics = time.monotonic()
-        if outgoing:
-            batch, outgoing[:] = list(outgoing), []
             try:
-                connection.send(batch)
-            except (BrokenPipeError, OSError):
-                return
+                while self.runner.run_pass():
+                    pass
+            except Exception:  # a bug: log it, keep serving the other sessions
+                log.exception("inference pass failed")
+            if time.monotonic() - last_metrics >= METRICS_EVERY_S:
+                self.outgoing.append(ChildMetrics(self.metrics.take(), self.runner.sessions))
+                last_metrics = time.monotonic()
+            if self.outgoing:
+                batch, self.outgoing[:] = list(self.outgoing), []
+                try:
+                    self.connection.send(batch)
+                except (BrokenPipeError, OSError):
+                    return
 
 
 class ProcessInferenceScheduler:

@@ -120,28 +120,50 @@ def export(
     inference_noise: float | None = None,
     which: str = "auto",
 ) -> Path:
-    import onnx
+    """The checkpoint's generator as ``encoder.onnx`` + ``decoder_step.onnx`` in
+    ``out_dir``, each stamped with the metadata the server reads."""
+    state, model, weights = _load_generator(checkpoint, which)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta = _metadata(state, model)
+    meta["model_version"] = model_version or f"sha256:{_weights_digest(weights)[:16]}"
+    meta["start_pose"] = start_pose(store_dir) if store_dir is not None else [0.0] * model.config.motion_dim
+    # Noise on the fed-back pose at inference (default: the training's input noise).
+    meta["inference_noise"] = float(state["train_config"].get("input_noise", 0.0) if inference_noise is None else inference_noise)
+    encoder_path, decoder_path = out_dir / "encoder.onnx", out_dir / "decoder_step.onnx"
+    _export_graphs(model, encoder_path, decoder_path)
+    for path in (encoder_path, decoder_path):
+        _stamp_metadata(path, meta)
+    return out_dir
+
+
+def _load_generator(checkpoint: Path, which: str) -> tuple[dict[str, Any], Any, dict[str, Any]]:
+    """(the checkpoint's state, its GestureModel in eval mode, the generator weights)."""
     import torch
-    from torch import nn
 
     from gesturestream.training.model import GestureModel, ModelConfig
 
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    config = ModelConfig(**state["model_config"])
-    model = GestureModel(config)
+    model = GestureModel(ModelConfig(**state["model_config"]))
     weights = generator_weights(state, which)
     model.load_state_dict(weights)
     model.eval()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    meta = _metadata(state, model)
+    return state, model, weights
+
+
+def _weights_digest(weights: dict[str, Any]) -> str:
     digest = hashlib.sha256()
     for name, tensor in sorted(weights.items()):
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().numpy().tobytes())
-    meta["model_version"] = model_version or f"sha256:{digest.hexdigest()[:16]}"
-    meta["start_pose"] = start_pose(store_dir) if store_dir is not None else [0.0] * config.motion_dim
-    # Noise on the fed-back pose at inference (default: the training's input noise).
-    meta["inference_noise"] = float(state["train_config"].get("input_noise", 0.0) if inference_noise is None else inference_noise)
+    return digest.hexdigest()
+
+
+def _export_graphs(model: Any, encoder_path: Path, decoder_path: Path) -> None:
+    """The streaming encoder block and the decoder step, batch dimension dynamic."""
+    import torch
+    from torch import nn
+
+    config = model.config
 
     class Step(nn.Module):
         def __init__(self) -> None:
@@ -171,7 +193,10 @@ def export(
         cache_v,
         valid,
     )
-    encoder_path, decoder_path = out_dir / "encoder.onnx", out_dir / "decoder_step.onnx"
+    batch_first = ("previous_pose", "style", "memory", "cache_valid", "pose", "next_cache_valid")
+    decoder_axes = {name: {0: "batch"} for name in batch_first} | {
+        name: {1: "batch"} for name in ("cache_k", "cache_v", "next_cache_k", "next_cache_v")
+    }
     # The TorchScript exporter is deprecated but is the one that needs no onnxscript; its
     # tracer warns about the constant head size, which is meant to be constant.
     with torch.no_grad(), warnings.catch_warnings():
@@ -193,29 +218,21 @@ def export(
             decoder_path,
             input_names=["previous_pose", "style", "memory", "cache_k", "cache_v", "cache_valid"],
             output_names=["pose", "next_cache_k", "next_cache_v", "next_cache_valid"],
-            dynamic_axes={
-                "previous_pose": {0: "batch"},
-                "style": {0: "batch"},
-                "memory": {0: "batch"},
-                "cache_k": {1: "batch"},
-                "cache_v": {1: "batch"},
-                "cache_valid": {0: "batch"},
-                "pose": {0: "batch"},
-                "next_cache_k": {1: "batch"},
-                "next_cache_v": {1: "batch"},
-                "next_cache_valid": {0: "batch"},
-            },
+            dynamic_axes=decoder_axes,
             opset_version=17,
             dynamo=False,
         )
-    text = json.dumps(meta)
-    for path in (encoder_path, decoder_path):
-        proto = onnx.load(path)
-        del proto.metadata_props[:]
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = "gesturestream", text
-        onnx.save(proto, path)
-    return out_dir
+
+
+def _stamp_metadata(path: Path, meta: dict[str, Any]) -> None:
+    """The server's metadata as the ONNX file's one ``gesturestream`` property."""
+    import onnx
+
+    proto = onnx.load(path)
+    del proto.metadata_props[:]
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = "gesturestream", json.dumps(meta)
+    onnx.save(proto, path)
 
 
 def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: int = 600, which: str = "auto") -> dict[str, float]:

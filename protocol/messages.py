@@ -57,6 +57,7 @@ class Start:
     seed: int = 0  # speech: the style sample; the same seed gives the same motion
     gain: float = 1.0  # speech: motion amount, 0 .. MAX_GAIN
     words_wait_s: float | None = None  # speech: how late words may arrive and still count
+    vmc_port: int | None = None  # this session also as VMC bundles to the client's own host, this port
 
 
 @dataclass(frozen=True)
@@ -349,6 +350,11 @@ def _parse_start(obj: dict[str, Any]) -> Start:
     words_wait_s = None
     if obj.get("words_wait_s") is not None:
         words_wait_s = _number(obj, "words_wait_s", None, "start", maximum=MAX_WORDS_WAIT_S)
+    vmc_port = None
+    if obj.get("vmc_port") is not None:
+        vmc_port = _integer(obj, "vmc_port", 0, "start")
+        if not 1 <= vmc_port <= 65535:
+            raise _invalid("start.vmc_port must be a UDP port, 1 to 65535")
     opt = "unsupported_option"
     return Start(
         version=version,
@@ -367,6 +373,7 @@ def _parse_start(obj: dict[str, Any]) -> Start:
         seed=seed,
         gain=gain,
         words_wait_s=words_wait_s,
+        vmc_port=vmc_port,
     )
 
 

@@ -16,6 +16,7 @@ from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.asyncio.server import serve as websocket_serve
 from websockets.http11 import Request, Response
 
+import gesturestream.server.vmc  # noqa: F401  (registers the VMC sink)
 from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
 from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from gesturestream.models.word_vectors import WordVectors
@@ -27,6 +28,7 @@ from gesturestream.server.inference_process import ProcessInferenceScheduler, Sh
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sinks import Sink, build_sinks
 from gesturestream.server.sources import SourceSession
+from gesturestream.server.viewer import viewer_response
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +168,9 @@ class GestureServer:
         if path == "/metrics":
             return _respond(connection, HTTPStatus.OK, self.metrics.render(), "text/plain; version=0.0.4; charset=utf-8")
         if "upgrade" not in request.headers.get("Connection", "").lower():
+            page = viewer_response(connection, path)
+            if page is not None:
+                return page
             return _respond(
                 connection, HTTPStatus.NOT_FOUND, "not found; WebSocket clients connect to any other path\n", "text/plain"
             )

@@ -32,6 +32,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--udp-target", type=parse_host_port, metavar="HOST:PORT", help="also send every frame as JSONLiveLink UDP"
     )
     parser.add_argument("--udp-coordinates", default=defaults.udp_coordinates, choices=["authored", "unreal", "unity"])
+    parser.add_argument(
+        "--vmc-target", type=parse_host_port, metavar="HOST:PORT",
+        help="also send every frame as VMC (OSC over UDP) for VTuber apps; their default port is 39539",
+    )  # fmt: skip
+    parser.add_argument(
+        "--humanoid-map", type=Path, metavar="FILE",
+        help="JSON map of HumanBodyBones to the --clips skeleton's joints, for --vmc-target (models/humanoid_maps/README.md)",
+    )  # fmt: skip
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
     parser.add_argument(
         "--max-pending-connections",
@@ -93,6 +101,8 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         tcp_port=args.tcp_port,
         udp_target=args.udp_target,
         udp_coordinates=args.udp_coordinates,
+        vmc_target=args.vmc_target,
+        humanoid_map=args.humanoid_map,
         max_sessions=args.max_sessions,
         max_message_bytes=args.max_message_bytes,
         max_pending_connections=args.max_pending_connections,

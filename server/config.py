@@ -15,6 +15,8 @@ class ServerConfig:
     tcp_port: int | None = 8766  # length-prefixed TCP; None: off
     udp_target: tuple[str, int] | None = None  # JSONLiveLink datagrams for every session
     udp_coordinates: str = "unreal"  # what Epic's plugin expects
+    vmc_target: tuple[str, int] | None = None  # VMC (OSC) bundles for every session
+    humanoid_map: Path | None = None  # a --clips skeleton's HumanBodyBones map, for VMC
     max_sessions: int = 64
     max_message_bytes: int = 1 << 20  # one client message, checked before buffering
     # Before its session starts a connection costs us memory and a task but is nobody's

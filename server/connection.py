@@ -32,6 +32,7 @@ from gesturestream.protocol.messages import (
 )
 from gesturestream.protocol.session import ServerProtocol, State, error_message
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry
+from gesturestream.server.sinks import build_session_sinks
 from gesturestream.server.sources import SOURCE_REGISTRY, ServerResources, SourceSession
 
 log = logging.getLogger(__name__)
@@ -265,6 +266,7 @@ def _authorized(start: Start, server: ConnectionHost) -> bool:
 
 async def _run_session(transport: Transport, server: ConnectionHost, start: Start, session_id: str) -> None:
     session = SOURCE_REGISTRY[start.source].open(session_id, start, server)
+    session.outputs.add_own(await build_session_sinks(start, transport.peer_host, server.metrics))
     transport.protocol.accept_start(start)
     transport.session_started()
     ready = Ready(

@@ -26,6 +26,7 @@ from gesturestream.models.motion import MotionFrame
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol.codec import encode_json
 from gesturestream.protocol.formats import livelink_datagram
+from gesturestream.protocol.messages import Start
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.framer import Framer
 from gesturestream.server.metrics import Metrics
@@ -49,10 +50,28 @@ class Sink(Protocol):
 
 SinkFactory = Callable[[ServerConfig, Metrics], Awaitable["Sink | None"]]
 SINK_FACTORIES: dict[str, SinkFactory] = {}
+# A session's own sinks, asked for in its start (e.g. ``vmc_port``): built at the
+# session's start from the start message and the client's host, closed at its end.
+SessionSinkFactory = Callable[[Start, str, Metrics], Awaitable["Sink | None"]]
+SESSION_SINK_FACTORIES: dict[str, SessionSinkFactory] = {}
 
 
 def register_sink(name: str, factory: SinkFactory) -> None:
     SINK_FACTORIES[name] = factory
+
+
+def register_session_sink(name: str, factory: SessionSinkFactory) -> None:
+    SESSION_SINK_FACTORIES[name] = factory
+
+
+async def build_session_sinks(start: Start, client_host: str, metrics: Metrics) -> list[Sink]:
+    """The sinks this session's start asks for."""
+    sinks: list[Sink] = []
+    for factory in SESSION_SINK_FACTORIES.values():
+        sink = await factory(start, client_host, metrics)
+        if sink is not None:
+            sinks.append(sink)
+    return sinks
 
 
 async def build_sinks(config: ServerConfig, metrics: Metrics) -> list[Sink]:
@@ -69,7 +88,14 @@ class SessionOutputs:
     """One session's streams, one per sink: publish a pose to all of them."""
 
     def __init__(self, sinks: list[Sink], subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> None:
+        self._describe = (subject, skeleton, curve_names)
         self.streams = [sink.open(subject, skeleton, curve_names) for sink in sinks]
+        self._own_sinks: list[Sink] = []
+
+    def add_own(self, sinks: list[Sink]) -> None:
+        """Sinks of this session alone (``build_session_sinks``): closed with it."""
+        self._own_sinks += sinks
+        self.streams += [sink.open(*self._describe) for sink in sinks]
 
     def publish(self, frame: MotionFrame) -> None:
         for stream in self.streams:
@@ -78,6 +104,8 @@ class SessionOutputs:
     def close(self) -> None:
         for stream in self.streams:
             stream.close()
+        for sink in self._own_sinks:
+            sink.close()
 
 
 # ------------------------------------------------------------------ JSONLiveLink over UDP

@@ -45,6 +45,7 @@ def test_the_wheel_installs_one_namespace_with_its_data(installed_wheel):
         "models/clips/wave_right_hand.bvh", "models/clips/LICENSE-CC-BY-NC-4.0.txt",
         "models/word_vectors/minilm_wordpiece_int8.npz",
         "protocol/schema.json", "tools/export_onnx.py", "tools/corpus/prosody.py", "server/py.typed",
+        "models/humanoid_maps/bandai-namco.json", "models/humanoid_maps/genea-2022.json",
     ):  # fmt: skip
         assert (package / needed).is_file(), needed
     entry_points = (installed_wheel / "gesturestream-0.1.0.dist-info" / "entry_points.txt").read_text()

@@ -1,5 +1,6 @@
 """Plays a prepared sequence of frames, at its frame rate, to consumers that need no
-model at all: UDP JSONLiveLink (Epic's plugin) and WebSocket watchers.
+model at all: UDP JSONLiveLink (Epic's plugin), VMC (VTuber apps: the server's VMC sink,
+server/vmc.py) and WebSocket watchers.
 
 A watcher connects and receives the ``ready`` message, then the frames as they are
 played (it sends nothing). Each watcher has a bounded queue that drops its oldest
@@ -11,17 +12,24 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections import deque
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 from websockets.asyncio.server import Server as WebSocketServer
 from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.asyncio.server import serve as websocket_serve
 from websockets.exceptions import ConnectionClosed
 
 from gesturestream.models.conventions import CONVENTIONS
+from gesturestream.models.motion import MotionFrame
 from gesturestream.protocol.codec import encode_json
 from gesturestream.protocol.formats import livelink_datagram
 from gesturestream.server.framer import Framer
+from gesturestream.server.metrics import Metrics
+from gesturestream.server.sinks import SinkStream
+from gesturestream.server.vmc import VmcSink
 from gesturestream.tools.frames import frame_arrays, skeleton_from_ready
 
 log = logging.getLogger(__name__)
@@ -65,13 +73,24 @@ class Broadcaster:
             "xyzw",
         )
         self._udp: asyncio.DatagramTransport | None = None
+        self._vmc_sink: VmcSink | None = None
+        self._vmc: SinkStream | None = None
         self._ws_server: WebSocketServer | None = None
         self.frames_played = 0
         self.datagrams_sent = 0
+        self.vmc_bundles_sent = 0
 
     async def open_udp(self, host: str, port: int) -> None:
         loop = asyncio.get_running_loop()
         self._udp, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=(host, port))
+
+    async def open_vmc(self, host: str, port: int, humanoid_map: Path | None = None) -> None:
+        """VMC bundles to ``host:port``, from the frames turned back into the skeleton's
+        authored units (the VMC sink's retarget needs them)."""
+        self._vmc_sink = await VmcSink.to_target((host, port), Metrics(), humanoid_map)
+        skeleton = skeleton_from_ready(self.ready)
+        authored = replace(skeleton, offsets=self._session_convention.to_authored_locations(skeleton.offsets))
+        self._vmc = self._vmc_sink.open(self.subject, authored, tuple(self.ready.get("curves", ())))
 
     async def open_websocket(self, host: str, port: int) -> int:
         self._ws_server = await websocket_serve(self._on_watcher, host, port, compression=None)
@@ -102,6 +121,20 @@ class Broadcaster:
         if self._udp is not None:
             self._udp.sendto(encode_json(livelink_datagram(self.subject, self.udp_records(frame))).encode("ascii"))
             self.datagrams_sent += 1
+        if self._vmc is not None:
+            self._vmc.publish(self.motion_frame(frame, seq))
+            self.vmc_bundles_sent += 1
+
+    def motion_frame(self, frame: dict[str, Any], seq: int) -> MotionFrame:
+        """A wire frame back in the skeleton's authored units, curves in ``ready.curves`` order."""
+        locations, rotations = frame_arrays(frame, self.ready)
+        convention = self._session_convention
+        curves = frame.get("curves")
+        if isinstance(curves, dict):
+            curves = [curves[name] for name in self.ready.get("curves", ())]
+        values = None if curves is None else np.asarray(curves, dtype=np.float64)
+        authored = convention.to_authored_locations(locations), convention.to_authored_rotations(rotations)
+        return MotionFrame(seq, seq / self.fps, *authored, values)
 
     def udp_records(self, frame: dict[str, Any]) -> list[dict[str, Any]]:
         """One frame as JSONLiveLink records in Unreal coordinates."""
@@ -132,10 +165,20 @@ class Broadcaster:
         for watcher in self._watchers:
             watcher.offer(end)
 
-    async def play_to(self, udp: tuple[str, int] | None, ws_host: str, ws_port: int | None, label: str) -> None:
+    async def play_to(
+        self,
+        udp: tuple[str, int] | None,
+        ws_host: str,
+        ws_port: int | None,
+        label: str,
+        vmc: tuple[str, int] | None = None,
+        humanoid_map: Path | None = None,
+    ) -> None:
         """Open the requested sinks, play everything, let watchers flush, close."""
         if udp:
             await self.open_udp(*udp)
+        if vmc:
+            await self.open_vmc(*vmc, humanoid_map=humanoid_map)
         if ws_port is not None:
             port = await self.open_websocket(ws_host, ws_port)
             print(f"{label}: websocket watchers on ws://{ws_host}:{port}/", flush=True)
@@ -144,7 +187,8 @@ class Broadcaster:
             await asyncio.sleep(0.2)  # let watchers flush the end message
         finally:
             await self.close()
-        print(f"{label}: {self.frames_played} frames, {self.datagrams_sent} datagrams", flush=True)
+        vmc_note = f", {self.vmc_bundles_sent} VMC bundles" if vmc else ""
+        print(f"{label}: {self.frames_played} frames, {self.datagrams_sent} datagrams{vmc_note}", flush=True)
 
     async def close(self) -> None:
         if self._ws_server is not None:
@@ -152,3 +196,5 @@ class Broadcaster:
             await self._ws_server.wait_closed()
         if self._udp is not None:
             self._udp.close()
+        if self._vmc_sink is not None:
+            self._vmc_sink.close()

@@ -1,5 +1,6 @@
 """``gesturestream play-bvh FILE``: stream a BVH at its frame rate to a UDP JSONLiveLink
-endpoint (Epic's plugin) and/or to WebSocket watchers — the thesis's mocap-driven path."""
+endpoint (Epic's plugin), a VMC receiver (VTuber apps) and/or WebSocket watchers — the
+thesis's mocap-driven path."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from gesturestream.models.bvh import BvhError, read_bvh
+from gesturestream.models.humanoid import HumanoidMapError
 from gesturestream.protocol.messages import Ready
 from gesturestream.server.cli import parse_host_port
 from gesturestream.server.framer import Framer
@@ -43,6 +45,8 @@ def bvh_broadcast_material(path: Path, subject: str, coordinates: str) -> tuple[
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", type=Path, help="BVH file")
     parser.add_argument("--udp", type=parse_host_port, metavar="HOST:PORT", help="send JSONLiveLink datagrams here")
+    parser.add_argument("--vmc", type=parse_host_port, metavar="HOST:PORT", help="send VMC (OSC) bundles here (port 39539)")
+    parser.add_argument("--humanoid-map", type=Path, metavar="FILE", help="HumanBodyBones map for a skeleton not bundled")
     parser.add_argument("--ws-port", type=int, default=None, help="serve WebSocket watchers on this port")
     parser.add_argument("--host", default="127.0.0.1", help="WebSocket bind address")
     parser.add_argument("--subject", default="gesturestream")
@@ -52,16 +56,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 async def _play(args: argparse.Namespace) -> None:
     ready, frames = bvh_broadcast_material(args.file, args.subject, args.coordinates)
-    await Broadcaster(ready, frames, loop=args.loop).play_to(args.udp, args.host, args.ws_port, "play-bvh")
+    broadcaster = Broadcaster(ready, frames, loop=args.loop)
+    await broadcaster.play_to(args.udp, args.host, args.ws_port, "play-bvh", args.vmc, args.humanoid_map)
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.udp and args.ws_port is None:
-        print("play-bvh: give --udp HOST:PORT and/or --ws-port PORT", file=sys.stderr)
+    if not args.udp and not args.vmc and args.ws_port is None:
+        print("play-bvh: give --udp HOST:PORT, --vmc HOST:PORT and/or --ws-port PORT", file=sys.stderr)
         return 2
     try:
         asyncio.run(_play(args))
-    except (BvhError, OSError) as error:
+    except (BvhError, OSError, HumanoidMapError) as error:
         print(f"play-bvh: {error}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

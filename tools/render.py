@@ -27,13 +27,30 @@ def bone_segments(motion: BvhMotion) -> FloatArray:
 
 def render_strip(motion: BvhMotion, out: Path, panels: int = 8, title: str = "", up_axis: int = 1) -> None:
     """Front view (top row) and side view (bottom row) of ``panels`` evenly spaced frames."""
+    _draw_strip(bone_segments(motion), motion.fps, out, panels, title, up_axis)
+
+
+def render_humanoid_strip(
+    positions: FloatArray, parent_index: object, out: Path, fps: float = 10.0, panels: int = 8, title: str = ""
+) -> None:
+    """A humanoid as a VMC receiver shows it: ``positions`` (F, B, 3) of its bones in
+    Unity axes (metres, Y up, facing +Z) with each bone's parent index (-1: none). Seen
+    from the front, as a camera facing it would: the character's right (+X) on the left."""
+    parents = [int(p) for p in np.asarray(parent_index)]
+    segments = np.stack([np.stack([positions[:, p], positions[:, j]], axis=1) for j, p in enumerate(parents) if p >= 0], axis=1)
+    screen = segments * np.array([-100.0, 100.0, 100.0])  # cm; x mirrored for the front view
+    _draw_strip(screen, fps, out, panels, title, up_axis=1)
+
+
+def _draw_strip(segments: FloatArray, fps: float, out: Path, panels: int, title: str, up_axis: int) -> None:
+    """``segments`` (F, bones, 2, 3): front view across axis 0 (or the first non-up
+    axis), side view across the other."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    segments = bone_segments(motion)
-    frames = np.linspace(0, motion.frame_count - 1, panels).round().astype(int)
+    frames = np.linspace(0, len(segments) - 1, panels).round().astype(int)
     horizontal = [a for a in range(3) if a != up_axis]  # front view across, side view across
     up = segments[..., up_axis]
     low, high = up.min(), up.max()
@@ -48,7 +65,7 @@ def render_strip(motion: BvhMotion, out: Path, panels: int = 8, title: str = "",
             axis.set_xlim(centre - half_width, centre + half_width)
             axis.set_ylim(low - 5, high + 5)
             axis.set_aspect("equal")
-            axis.set_title(f"{label} {frame / motion.fps:.2f} s", fontsize=8)
+            axis.set_title(f"{label} {frame / fps:.2f} s", fontsize=8)
             axis.axis("off")
     if title:
         figure.suptitle(title, fontsize=10)

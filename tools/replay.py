@@ -108,6 +108,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--udp", type=parse_host_port, metavar="HOST:PORT", help="play the recorded frames as JSONLiveLink datagrams"
     )
+    parser.add_argument("--vmc", type=parse_host_port, metavar="HOST:PORT", help="play the recorded frames as VMC bundles")
     parser.add_argument("--ws-port", type=int, default=None, help="play the recorded frames to WebSocket watchers on this port")
     parser.add_argument("--host", default="127.0.0.1", help="WebSocket bind address for --ws-port")
 
@@ -125,11 +126,11 @@ def run(args: argparse.Namespace) -> int:
         comparison = compare_frames(frames, ready, result)
         print(json.dumps({**comparison.__dict__, "identical": comparison.identical}, indent=2))
         return 0 if comparison.identical else 1
-    if args.udp or args.ws_port is not None:
+    if args.udp or args.vmc or args.ws_port is not None:
         if not frames:
             print("replay: the recording has no frames", file=sys.stderr)
             return 1
-        asyncio.run(Broadcaster(ready, frames).play_to(args.udp, args.host, args.ws_port, "replay"))
+        asyncio.run(Broadcaster(ready, frames).play_to(args.udp, args.host, args.ws_port, "replay", args.vmc))
         return 0
-    print("replay: give --url, --udp or --ws-port", file=sys.stderr)
+    print("replay: give --url, --udp, --vmc or --ws-port", file=sys.stderr)
     return 2

@@ -1,0 +1,271 @@
+// The live viewer: one WebSocket session at a time with the server that served this
+// page, frames drawn as a stick figure with three.js (vendored: three.module.min.js,
+// MIT, THREE-LICENSE.txt). Frames are asked for in the skeleton's authored coordinates
+// (cm, Y up, right-handed, like three.js) and drawn in metres.
+import * as THREE from "./three.module.min.js";
+
+const state = {
+  session: null, // "clip" | "microphone" | "file"
+  frames: 0,
+  dropped: 0,
+  errors: [],
+  latenciesMs: [],
+  arrivals: [],
+  handPathM: 0, // how far the right hand has travelled: motion that follows the audio moves it
+  ready: null,
+};
+window.viewerState = state; // for tests and the curious
+
+const stage = document.getElementById("stage");
+const statsBox = document.getElementById("stats");
+const statusBox = document.getElementById("status");
+
+// ------------------------------------------------------------------ the scene
+
+const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(window.devicePixelRatio);
+stage.appendChild(renderer.domElement);
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0xf4f5f7);
+const camera = new THREE.PerspectiveCamera(40, 1, 0.05, 50);
+camera.position.set(0, 1.1, 3.6);
+camera.lookAt(0, 0.9, 0);
+scene.add(new THREE.GridHelper(4, 16, 0x9aa3ad, 0xc9ced4));
+const boneGeometry = new THREE.BufferGeometry();
+const bones = new THREE.LineSegments(boneGeometry, new THREE.LineBasicMaterial({ color: 0x1f3b73 }));
+const jointGeometry = new THREE.BufferGeometry();
+const joints = new THREE.Points(jointGeometry, new THREE.PointsMaterial({ color: 0xd0532b, size: 0.035 }));
+scene.add(bones, joints);
+
+function resize() {
+  const width = stage.clientWidth, height = stage.clientHeight;
+  renderer.setSize(width, height);
+  camera.aspect = width / Math.max(1, height);
+  camera.updateProjectionMatrix();
+}
+window.addEventListener("resize", resize);
+resize();
+
+let skeleton = null; // {names, parents, hand}
+let lastHand = null;
+
+function drawFrame(records) {
+  // Forward kinematics of LiveLink records: parents come before their children.
+  const world = [], rotation = [];
+  for (let j = 0; j < records.length; j++) {
+    const r = records[j];
+    const local = new THREE.Vector3(r.Location[0], r.Location[1], r.Location[2]).multiplyScalar(0.01);
+    const q = new THREE.Quaternion(r.Rotation[0], r.Rotation[1], r.Rotation[2], r.Rotation[3]);
+    if (r.Parent < 0) {
+      world.push(local);
+      rotation.push(q);
+    } else {
+      world.push(local.applyQuaternion(rotation[r.Parent]).add(world[r.Parent]));
+      rotation.push(rotation[r.Parent].clone().multiply(q));
+    }
+  }
+  const segments = [];
+  for (let j = 1; j < records.length; j++) {
+    const p = world[records[j].Parent], c = world[j];
+    segments.push(p.x, p.y, p.z, c.x, c.y, c.z);
+  }
+  boneGeometry.setAttribute("position", new THREE.Float32BufferAttribute(segments, 3));
+  jointGeometry.setAttribute("position", new THREE.Float32BufferAttribute(world.flatMap((v) => [v.x, v.y, v.z]), 3));
+  const hand = world[skeleton.hand];
+  if (lastHand) state.handPathM += hand.distanceTo(lastHand);
+  lastHand = hand;
+}
+
+function animate() {
+  renderer.render(scene, camera);
+  requestAnimationFrame(animate);
+}
+animate();
+
+// ------------------------------------------------------------------ the session
+
+let socket = null;
+let audioStop = null; // stops the microphone or the file player
+let audioStartMs = null; // when the first audio sample was sent (performance.now())
+
+function setStatus(text) {
+  statusBox.textContent = text;
+}
+
+function stop() {
+  if (audioStop) audioStop();
+  audioStop = null;
+  if (socket && socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify({ type: "end" }));
+}
+
+function openSession(start, onReady) {
+  stop();
+  if (socket) socket.close();
+  Object.assign(state, { frames: 0, dropped: 0, latenciesMs: [], arrivals: [], handPathM: 0, ready: null });
+  lastHand = null;
+  audioStartMs = null;
+  const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/`;
+  const ws = new WebSocket(url);
+  socket = ws;
+  ws.onopen = () => ws.send(JSON.stringify({ type: "start", version: 1, coordinates: "authored", format: "livelink", ...start }));
+  ws.onmessage = (event) => {
+    const message = JSON.parse(event.data);
+    if (message.type === "ready") {
+      state.ready = message;
+      const names = message.skeleton.names;
+      const hand = ["Hand_R", "b_r_wrist", "RightHand"].map((n) => names.indexOf(n)).find((i) => i >= 0);
+      skeleton = { names, parents: message.skeleton.parents, hand: hand ?? names.length - 1 };
+      fillClips(message.clips);
+      setStatus(`session ${message.session_id}: ${message.source}, ${message.fps} fps`);
+      onReady(ws, message);
+    } else if (message.type === "frame") {
+      state.frames += 1;
+      const now = performance.now();
+      state.arrivals.push(now);
+      if (audioStartMs !== null) state.latenciesMs.push(now - audioStartMs - 1000 * message.time_s);
+      drawFrame(message.joints);
+    } else if (message.type === "dropped") {
+      state.dropped = message.total;
+    } else if (message.type === "error") {
+      state.errors.push(`${message.code}: ${message.message}`);
+      setStatus(`error ${message.code}: ${message.message}`);
+    } else if (message.type === "end") {
+      setStatus(`ended (${message.reason}): ${message.frames} frames, ${message.dropped} dropped`);
+    }
+  };
+  ws.onclose = () => {
+    if (audioStop) audioStop();
+    audioStop = null;
+  };
+}
+
+function fillClips(clips) {
+  const select = document.getElementById("clip");
+  const chosen = select.value;
+  select.replaceChildren(...clips.map((clip) => new Option(clip.name, clip.name, false, clip.name === chosen)));
+}
+
+function sendAudio(ws, int16) {
+  if (ws.readyState !== WebSocket.OPEN) return;
+  if (audioStartMs === null) audioStartMs = performance.now();
+  ws.send(int16);
+}
+
+function speechStart(rate) {
+  return {
+    source: "speech",
+    sample_rate_hz: rate,
+    speaker: Number(document.getElementById("speaker").value),
+    gain: Number(document.getElementById("gain").value),
+    words_wait_s: 0,
+  };
+}
+
+function audioContext() {
+  try {
+    return new AudioContext({ sampleRate: 16000 });
+  } catch {
+    return new AudioContext(); // its own rate: the server resamples (8-48 kHz)
+  }
+}
+
+document.getElementById("play-clip").onclick = () => {
+  state.session = "clip";
+  openSession({ source: "clip" }, (ws) => {
+    ws.send(JSON.stringify({ type: "play", clip: document.getElementById("clip").value, loop: true }));
+  });
+};
+
+document.getElementById("clip").onchange = () => {
+  if (state.session === "clip" && socket && socket.readyState === WebSocket.OPEN) {
+    socket.send(JSON.stringify({ type: "play", clip: document.getElementById("clip").value, loop: true }));
+  }
+};
+
+document.getElementById("microphone").onclick = async () => {
+  state.session = "microphone";
+  const media = await navigator.mediaDevices.getUserMedia({ audio: { channelCount: 1, echoCancellation: false } });
+  const context = audioContext();
+  await context.audioWorklet.addModule("/viewer/pcm-worklet.js");
+  openSession(speechStart(context.sampleRate), (ws) => {
+    const source = context.createMediaStreamSource(media);
+    const sender = new AudioWorkletNode(context, "pcm16-sender");
+    sender.port.onmessage = (event) => sendAudio(ws, event.data);
+    source.connect(sender);
+    audioStop = () => {
+      source.disconnect();
+      media.getTracks().forEach((track) => track.stop());
+      context.close();
+    };
+  });
+};
+
+document.getElementById("play-wav").onclick = async () => {
+  const file = document.getElementById("wav").files[0];
+  if (!file) return setStatus("choose a WAV file first");
+  state.session = "file";
+  const context = audioContext();
+  const decoded = await context.decodeAudioData(await file.arrayBuffer()); // at the context's rate
+  const mono = new Float32Array(decoded.length);
+  for (let c = 0; c < decoded.numberOfChannels; c++) {
+    const channel = decoded.getChannelData(c);
+    for (let i = 0; i < mono.length; i++) mono[i] += channel[i] / decoded.numberOfChannels;
+  }
+  const rate = decoded.sampleRate, step = Math.round(rate / 50); // 20 ms chunks at real time
+  openSession(speechStart(rate), (ws) => {
+    let sent = 0, timer = null;
+    const origin = performance.now();
+    const tick = () => {
+      while (sent < mono.length && (sent / rate) * 1000 <= performance.now() - origin) {
+        const chunk = mono.subarray(sent, sent + step);
+        const int16 = new Int16Array(chunk.length);
+        for (let i = 0; i < chunk.length; i++) int16[i] = Math.max(-1, Math.min(1, chunk[i])) * 0x7fff;
+        sendAudio(ws, int16.buffer);
+        sent += chunk.length;
+      }
+      if (sent >= mono.length) {
+        audioStop = null;
+        ws.send(JSON.stringify({ type: "end" }));
+        return;
+      }
+      timer = setTimeout(tick, 10);
+    };
+    tick();
+    audioStop = () => clearTimeout(timer);
+    context.close();
+  });
+};
+
+for (const id of ["speaker", "gain"]) {
+  document.getElementById(id).onchange = () => {
+    if (state.session !== "clip" && socket && socket.readyState === WebSocket.OPEN && state.ready) {
+      const value = Number(document.getElementById(id).value);
+      socket.send(JSON.stringify({ type: "style", [id]: value }));
+    }
+  };
+}
+
+document.getElementById("stop").onclick = stop;
+
+// ------------------------------------------------------------------ the numbers
+
+function median(values) {
+  if (!values.length) return null;
+  const sorted = [...values].sort((a, b) => a - b);
+  return sorted[Math.floor(sorted.length / 2)];
+}
+
+setInterval(() => {
+  if (!state.ready) return;
+  const now = performance.now();
+  state.arrivals = state.arrivals.filter((t) => now - t < 1000);
+  state.latenciesMs = state.latenciesMs.slice(-300);
+  const latency = median(state.latenciesMs);
+  statsBox.textContent = [
+    `frames    ${state.frames}`,
+    `fps       ${state.arrivals.length}`,
+    `latency   ${latency === null ? "n/a (clips)" : `${latency.toFixed(0)} ms (audio sent -> frame, median)`}`,
+    `dropped   ${state.dropped}`,
+    `errors    ${state.errors.length}`,
+  ].join("\n");
+}, 250);

@@ -1,0 +1,172 @@
+"""VMC (Virtual Motion Capture protocol) output: every session's frames as OSC bundles
+over UDP, for VTuber and avatar apps (VSeeFace, VMagicMirror, Warudo, VNyan, Unity with
+EVMC4U; default port 39539).
+
+One bundle per frame, built with python-osc:
+
+- ``/VMC/Ext/OK 1`` (a model is loaded), ``/VMC/Ext/T <session time s>``;
+- ``/VMC/Ext/Root/Pos "root" 0 0 0 0 0 0 1``: the avatar's root stays where the
+  receiver put it; the body moves by its hips;
+- ``/VMC/Ext/Bone/Pos <HumanBodyBones name> px py pz qx qy qz qw`` per mapped bone:
+  the local rotation a receiver sets on the avatar's bone (relative to its T-pose,
+  Unity axes: left-handed, Y up, facing +Z; models/humanoid.py), and the bone's
+  position: the hips' in metres, every other bone's T-pose offset from its parent in
+  this skeleton's proportions (receivers that copy bone positions, like EVMC4U with
+  ``BonePositionSynchronize``, then keep this skeleton's proportions: turn that off for an
+  avatar of another build);
+- with curves (``ready.curves``): ``/VMC/Ext/Blend/Val <name> <value>`` each, then
+  ``/VMC/Ext/Blend/Apply``.
+
+A skeleton with no humanoid map (models/humanoid_maps/, or ``--humanoid-map``) cannot
+drive a humanoid: its sessions send nothing here, logged once per skeleton.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+from pythonosc.osc_message_builder import OscMessageBuilder
+
+from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.humanoid import HumanoidMap, HumanoidPose, Retarget, map_for
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.skeleton import Skeleton
+from gesturestream.protocol.messages import Start
+from gesturestream.server.config import ServerConfig
+from gesturestream.server.metrics import Metrics
+from gesturestream.server.sinks import MAX_DATAGRAM_BYTES, register_session_sink, register_sink
+
+log = logging.getLogger(__name__)
+
+DEFAULT_VMC_PORT = 39539
+
+
+def _message(address: str, *arguments: Any) -> Any:
+    builder = OscMessageBuilder(address=address)
+    for argument in arguments:
+        builder.add_arg(argument)
+    return builder.build()
+
+
+def vmc_bundle(retarget: Retarget, pose: HumanoidPose, time_s: float, curves: tuple[tuple[str, float], ...] = ()) -> bytes:
+    """One frame's bundle (see the module docstring)."""
+    bundle = OscBundleBuilder(IMMEDIATELY)
+    bundle.add_content(_message("/VMC/Ext/OK", 1))
+    bundle.add_content(_message("/VMC/Ext/T", float(time_s)))
+    bundle.add_content(_message("/VMC/Ext/Root/Pos", "root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0))
+    positions = retarget.tpose_offsets.copy()
+    positions[0] = pose.hips_position
+    for name, position, rotation in zip(retarget.bones, positions.tolist(), pose.rotations.tolist(), strict=True):
+        bundle.add_content(_message("/VMC/Ext/Bone/Pos", name, *position, *rotation))
+    if curves:
+        for name, value in curves:
+            bundle.add_content(_message("/VMC/Ext/Blend/Val", name, float(value)))
+        bundle.add_content(_message("/VMC/Ext/Blend/Apply"))
+    return bytes(bundle.build().dgram)
+
+
+class _DatagramProtocol(asyncio.DatagramProtocol):
+    def error_received(self, exc: Exception) -> None:
+        log.debug("vmc send error: %s", exc)  # nobody listening yet: keep sending
+
+
+class Retargets:
+    """One ``Retarget`` per served skeleton, made on first use; the rest pose it starts
+    from is the clip library's (same joints) or else the skeleton's bind pose."""
+
+    def __init__(self, library: ClipLibrary | None, extra_map: HumanoidMap | None) -> None:
+        self._library = library
+        self._extra_map = extra_map
+        self._made: dict[tuple[str, ...], Retarget | None] = {}
+
+    def get(self, skeleton: Skeleton) -> Retarget | None:
+        key = skeleton.names
+        if key not in self._made:
+            self._made[key] = self._make(skeleton)
+        return self._made[key]
+
+    def _make(self, skeleton: Skeleton) -> Retarget | None:
+        humanoid = map_for(skeleton, self._extra_map)
+        if humanoid is None:
+            log.warning("vmc: no humanoid map for a skeleton of %d joints (%s, ...): its sessions send no VMC",
+                        skeleton.joint_count, ", ".join(skeleton.names[:3]))  # fmt: skip
+            return None
+        library = self._library
+        if library is not None and library.skeleton.names == skeleton.names:
+            rest_translations, rest_rotations = library.rest_translations, library.rest_rotations
+        else:
+            rest_translations, rest_rotations = skeleton.offsets, np.tile([0.0, 0.0, 0.0, 1.0], (skeleton.joint_count, 1))
+        return Retarget(skeleton, humanoid, rest_translations, rest_rotations)
+
+
+class VmcSink:
+    name = "vmc"
+
+    def __init__(self, transport: asyncio.DatagramTransport, retargets: Retargets, metrics: Metrics) -> None:
+        self._transport = transport
+        self._retargets = retargets
+        self._metrics = metrics
+        self.dropped_oversize = 0
+
+    @classmethod
+    async def from_config(cls, config: ServerConfig, metrics: Metrics) -> VmcSink | None:
+        if config.vmc_target is None:
+            return None
+        library = ClipLibrary.load(config.clip_dir, config.rest_clip) if config.clip_dir else None
+        return await cls.to_target(config.vmc_target, metrics, config.humanoid_map, library)
+
+    @classmethod
+    async def to_target(
+        cls, target: tuple[str, int], metrics: Metrics, humanoid_map: Path | None = None, library: ClipLibrary | None = None
+    ) -> VmcSink:
+        """A sink sending to ``target``; ``library``: where rest poses come from (the
+        bundled clips by default)."""
+        extra = HumanoidMap.load(humanoid_map) if humanoid_map is not None else None
+        loop = asyncio.get_running_loop()
+        transport, _ = await loop.create_datagram_endpoint(_DatagramProtocol, remote_addr=target)
+        return cls(transport, Retargets(library or ClipLibrary.load(), extra), metrics)
+
+    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> VmcStream:
+        return VmcStream(self, self._retargets.get(skeleton), curve_names)
+
+    def send(self, payload: bytes) -> None:
+        if len(payload) > MAX_DATAGRAM_BYTES:
+            self.dropped_oversize += 1
+            return
+        self._transport.sendto(payload)
+        self._metrics.vmc_bundles_sent_total += 1
+
+    def close(self) -> None:
+        self._transport.close()
+
+
+class VmcStream:
+    def __init__(self, sink: VmcSink, retarget: Retarget | None, curve_names: tuple[str, ...]) -> None:
+        self._sink, self._retarget, self._curve_names = sink, retarget, curve_names
+
+    def publish(self, frame: MotionFrame) -> None:
+        if self._retarget is None:
+            return
+        pose = self._retarget.pose(frame.translations, frame.rotations)
+        curves = () if frame.curves is None else tuple(zip(self._curve_names, frame.curves.tolist(), strict=True))
+        self._sink.send(vmc_bundle(self._retarget, pose, frame.time_s, curves))
+
+    def close(self) -> None:
+        pass
+
+
+async def _for_session(start: Start, client_host: str, metrics: Metrics) -> VmcSink | None:
+    """``start.vmc_port``: this session's bundles to the client's own host only (a
+    client cannot aim the server's datagrams at a third machine)."""
+    if start.vmc_port is None:
+        return None
+    return await VmcSink.to_target((client_host, start.vmc_port), metrics)
+
+
+register_sink(VmcSink.name, VmcSink.from_config)
+register_session_sink(VmcSink.name, _for_session)

@@ -1,0 +1,176 @@
+"""The live viewer page in a real browser: headless Chromium (Debian's ``chromium`` and
+``chromium-driver``) driven by Selenium loads the page from a server on port 0, streams a
+clip session and a speech session from a WAV file played as the microphone, and draws
+them. Skipped, with the reason, where Chromium or its driver is not installed."""
+
+import asyncio
+import base64
+import shutil
+import threading
+import time
+import wave
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
+from gesturestream.server.viewer import FILES, PAGE_DIR
+from tests.conftest import FIXTURES, http_get, scaled
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+DRIVER = shutil.which("chromedriver") or (
+    "/usr/lib/chromium/chromedriver" if Path("/usr/lib/chromium/chromedriver").exists() else None
+)
+
+
+async def test_the_page_and_its_modules_are_served_and_nothing_else():
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await server.start()
+    try:
+        page = await http_get(server.ws_port, "/")
+        assert page.startswith("HTTP/1.1 200") and "text/html" in page and '<script type="module"' in page
+        assert "Content-Security-Policy: default-src 'self'" in page  # nothing fetched from elsewhere
+        module = await http_get(server.ws_port, "/viewer/viewer.js")
+        assert module.startswith("HTTP/1.1 200") and "text/javascript" in module
+        assert (await http_get(server.ws_port, "/viewer/../config.py")).startswith("HTTP/1.1 404")
+        assert (await http_get(server.ws_port, "/viewer/secret")).startswith("HTTP/1.1 404")
+    finally:
+        await server.stop()
+    for name, _ in FILES.values():
+        assert (PAGE_DIR / name).is_file()
+    for text in (PAGE_DIR / "index.html", PAGE_DIR / "viewer.js"):  # no CDN, no remote URL
+        assert "http://" not in text.read_text() and "https://" not in text.read_text()
+
+
+class _ServerThread:
+    """A real server on port 0 in a thread of its own, so the browser can reach it while
+    the test drives Selenium synchronously."""
+
+    def __init__(self, config: ServerConfig) -> None:
+        self.config = config
+        self.port: int | None = None
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
+
+    async def _main(self) -> None:
+        self.server = GestureServer(self.config)
+        await self.server.start()
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        self.port = self.server.ws_port
+        self._ready.set()
+        await self._stop.wait()
+        await self.server.stop()
+
+    def __enter__(self) -> "_ServerThread":
+        self._thread.start()
+        assert self._ready.wait(scaled(60))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(scaled(20))
+
+
+def _browser(fake_audio: Path | None = None):
+    webdriver = pytest.importorskip("selenium.webdriver")
+    if CHROMIUM is None or DRIVER is None:
+        pytest.skip("headless Chromium and chromium-driver are not installed (apt-get install chromium chromium-driver)")
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1000,700",
+                 "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
+                 "--autoplay-policy=no-user-gesture-required", "--enable-unsafe-swiftshader"):  # fmt: skip
+        options.add_argument(flag)
+    if fake_audio is not None:
+        options.add_argument(f"--use-file-for-fake-audio-capture={fake_audio}")
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    from selenium.webdriver.chrome.service import Service
+
+    return webdriver.Chrome(options=options, service=Service(executable_path=DRIVER))
+
+
+def _wait(driver, condition, seconds: float, what: str):
+    deadline = time.monotonic() + scaled(seconds)
+    while time.monotonic() < deadline:
+        value = driver.execute_script(condition)
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}: {driver.execute_script('return JSON.stringify(window.viewerState)')}")
+
+
+def _canvas_png(driver) -> bytes:
+    data_url = driver.execute_script("return document.querySelector('canvas').toDataURL('image/png')")
+    return base64.b64decode(data_url.split(",", 1)[1])
+
+
+def _console_errors(driver) -> list[str]:
+    return [entry["message"] for entry in driver.get_log("browser") if entry["level"] in ("SEVERE", "ERROR")]
+
+
+def test_a_clip_session_in_the_browser_draws_moving_frames(tmp_path):
+    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, speech=False)) as server:
+        driver = _browser()
+        try:
+            driver.get(f"http://127.0.0.1:{server.port}/")
+            driver.find_element("id", "play-clip").click()
+            _wait(driver, "return window.viewerState.frames > 20", 20, "clip frames")
+            first = _canvas_png(driver)
+            time.sleep(0.7)
+            second = _canvas_png(driver)
+            (tmp_path / "first.png").write_bytes(first)
+            assert first != second  # the figure moved between the two
+            stats = driver.find_element("id", "stats").text
+            assert "frames" in stats and "dropped   0" in stats
+            driver.save_screenshot(str(tmp_path / "viewer.png"))
+            assert _console_errors(driver) == []
+        finally:
+            driver.quit()
+
+
+def _write_wav(path: Path, samples: np.ndarray, rate: int) -> None:
+    with wave.open(str(path), "wb") as out:
+        out.setnchannels(1)
+        out.setsampwidth(2)
+        out.setframerate(rate)
+        out.writeframes((np.clip(samples, -1, 1) * 32767).astype("<i2").tobytes())
+
+
+def _speech_session_hand_path(fake_audio: Path, seconds: float) -> tuple[float, int, list[str]]:
+    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
+        driver = _browser(fake_audio)
+        try:
+            driver.get(f"http://127.0.0.1:{server.port}/")
+            driver.find_element("id", "microphone").click()
+            _wait(driver, "return window.viewerState.frames > 30", 40, "speech frames")
+            start_path = driver.execute_script("return window.viewerState.handPathM")
+            start_frames = driver.execute_script("return window.viewerState.frames")
+            time.sleep(seconds)
+            path = driver.execute_script("return window.viewerState.handPathM") - start_path
+            frames = driver.execute_script("return window.viewerState.frames") - start_frames
+            return path, frames, _console_errors(driver)
+        finally:
+            driver.quit()
+
+
+def test_a_speech_session_from_the_microphone_moves_with_the_voice(tmp_path):
+    """Chromium's fake microphone plays a WAV file in a loop: a spoken sentence (the
+    fixture's, looped) moves the hands, silence much less."""
+    if CHROMIUM is None or DRIVER is None:
+        pytest.skip("headless Chromium and chromium-driver are not installed (apt-get install chromium chromium-driver)")
+    with wave.open(str(FIXTURES / "speech_hello.wav")) as source:
+        rate = source.getframerate()
+        speech = np.frombuffer(source.readframes(source.getnframes()), "<i2").astype(np.float32) / 32768
+    rows = [line.split("\t") for line in (FIXTURES / "speech_hello.tsv").read_text().splitlines() if line.strip()]
+    spoken = speech[int(float(rows[0][0]) * rate) : int(float(rows[-1][1]) * rate)]  # the sentence, no pauses around it
+    speech_file, silence_file = tmp_path / "speech.wav", tmp_path / "silence.wav"
+    _write_wav(speech_file, np.tile(spoken, 6), rate)
+    _write_wav(silence_file, np.zeros(len(spoken) * 6, np.float32), rate)
+    speech_path, speech_frames, speech_errors = _speech_session_hand_path(speech_file, 4.0)
+    silence_path, silence_frames, silence_errors = _speech_session_hand_path(silence_file, 4.0)
+    assert speech_errors == [] and silence_errors == []
+    assert speech_frames > 90 and silence_frames > 90  # ~30 fps for the 4 s
+    assert speech_path > 2.0 * silence_path, (speech_path, silence_path)

@@ -80,7 +80,7 @@ def _browser(fake_audio: Path | None = None):
         pytest.skip("headless Chromium and chromium-driver are not installed (apt-get install chromium chromium-driver)")
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1000,700",
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1100,820",
                  "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
                  "--autoplay-policy=no-user-gesture-required", "--enable-unsafe-swiftshader"):  # fmt: skip
         options.add_argument(flag)
@@ -174,3 +174,20 @@ def test_a_speech_session_from_the_microphone_moves_with_the_voice(tmp_path):
     assert speech_errors == [] and silence_errors == []
     assert speech_frames > 90 and silence_frames > 90  # ~30 fps for the 4 s
     assert speech_path > 2.0 * silence_path, (speech_path, silence_path)
+
+
+def test_a_wav_file_played_through_the_page_streams_speech():
+    if CHROMIUM is None or DRIVER is None:
+        pytest.skip("headless Chromium and chromium-driver are not installed (apt-get install chromium chromium-driver)")
+    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
+        driver = _browser()
+        try:
+            driver.get(f"http://127.0.0.1:{server.port}/")
+            driver.find_element("id", "wav").send_keys(str(FIXTURES / "speech_hello.wav"))
+            driver.find_element("id", "play-wav").click()
+            _wait(driver, "return window.viewerState.frames > 60", 40, "frames from the file")
+            ready = driver.execute_script("return window.viewerState.ready")
+            assert ready["source"] == "speech" and ready["model"]["words_wait_s"] == 0
+            assert _console_errors(driver) == []
+        finally:
+            driver.quit()

@@ -28,13 +28,16 @@ stage.appendChild(renderer.domElement);
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0xf4f5f7);
 const camera = new THREE.PerspectiveCamera(40, 1, 0.05, 50);
-camera.position.set(0, 1.1, 3.6);
-camera.lookAt(0, 0.9, 0);
+camera.position.set(0, 1.05, 2.9);
+camera.lookAt(0, 0.92, 0);
 scene.add(new THREE.GridHelper(4, 16, 0x9aa3ad, 0xc9ced4));
 const boneGeometry = new THREE.BufferGeometry();
 const bones = new THREE.LineSegments(boneGeometry, new THREE.LineBasicMaterial({ color: 0x1f3b73 }));
 const jointGeometry = new THREE.BufferGeometry();
 const joints = new THREE.Points(jointGeometry, new THREE.PointsMaterial({ color: 0xd0532b, size: 0.035 }));
+// The geometry is replaced every frame: never culled by a bounding sphere from an old one.
+bones.frustumCulled = false;
+joints.frustumCulled = false;
 scene.add(bones, joints);
 
 function resize() {
@@ -66,6 +69,7 @@ function drawFrame(records) {
   }
   const segments = [];
   for (let j = 1; j < records.length; j++) {
+    if (records[j].Parent === 0) continue; // the root is the ground point under the body, not a bone
     const p = world[records[j].Parent], c = world[j];
     segments.push(p.x, p.y, p.z, c.x, c.y, c.z);
   }
@@ -264,7 +268,7 @@ setInterval(() => {
   statsBox.textContent = [
     `frames    ${state.frames}`,
     `fps       ${state.arrivals.length}`,
-    `latency   ${latency === null ? "n/a (clips)" : `${latency.toFixed(0)} ms (audio sent -> frame, median)`}`,
+    `latency   ${latency === null ? "n/a (clips)" : `${latency.toFixed(0)} ms, audio -> frame`}`,
     `dropped   ${state.dropped}`,
     `errors    ${state.errors.length}`,
   ].join("\n");

@@ -134,9 +134,13 @@ class JsonLiveLinkUdpSink:
     async def from_config(cls, config: ServerConfig, metrics: Metrics) -> JsonLiveLinkUdpSink | None:
         if config.udp_target is None:
             return None
+        return await cls.to_target(config.udp_target, config.udp_coordinates, metrics)
+
+    @classmethod
+    async def to_target(cls, target: tuple[str, int], coordinates: str, metrics: Metrics) -> JsonLiveLinkUdpSink:
         loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(_DatagramProtocol, remote_addr=config.udp_target)
-        return cls(transport, config.udp_coordinates, metrics)
+        transport, _ = await loop.create_datagram_endpoint(_DatagramProtocol, remote_addr=target)
+        return cls(transport, coordinates, metrics)
 
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> _JsonLiveLinkStream:
         return _JsonLiveLinkStream(self, subject, Framer(skeleton, "livelink", "xyzw", self._coordinates))

@@ -25,10 +25,8 @@ from websockets.exceptions import ConnectionClosed
 from gesturestream.models.conventions import CONVENTIONS
 from gesturestream.models.motion import MotionFrame
 from gesturestream.protocol.codec import encode_json
-from gesturestream.protocol.formats import livelink_datagram
-from gesturestream.server.framer import Framer
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks import SinkStream
+from gesturestream.server.sinks import JsonLiveLinkUdpSink, Sink, SinkStream
 from gesturestream.server.vmc import VmcSink
 from gesturestream.tools.frames import frame_arrays, skeleton_from_ready
 
@@ -60,20 +58,16 @@ class Broadcaster:
         self.fps = float(ready["fps"])
         self.subject = str(ready["subject"])
         self._watchers: set[_Watcher] = set()
-        # UDP goes to Epic's JSONLiveLink plugin, which reads Unreal coordinates, xyzw
-        # quaternions and 3/4/3 arrays: whatever the frames' own format and conventions
-        # (a recording in authored coordinates, Euler angles, wxyz or arrays), each
-        # datagram is converted from them.
+        # UDP and VMC go through the server's own sinks (server/sinks.py, server/vmc.py),
+        # which read poses in the skeleton's authored units: each frame is converted back
+        # from its own format and conventions (a recording in Unity coordinates, Euler
+        # angles, wxyz or arrays), then each sink writes what its receiver reads (Epic's
+        # plugin: Unreal coordinates, xyzw, 3/4/3 arrays).
         self._session_convention = CONVENTIONS[ready["conventions"]["coordinates"]]
-        self._udp_framer = Framer(skeleton_from_ready(ready), "livelink", "xyzw", "unreal")
-        conventions = ready["conventions"]
-        self._already_jsonlivelink = (ready["format"], conventions["coordinates"], conventions["rotation_order"]) == (
-            "livelink",
-            "unreal",
-            "xyzw",
-        )
-        self._udp: asyncio.DatagramTransport | None = None
-        self._vmc_sink: VmcSink | None = None
+        skeleton = skeleton_from_ready(ready)
+        self._skeleton = replace(skeleton, offsets=self._session_convention.to_authored_locations(skeleton.offsets))
+        self._sinks: list[Sink] = []
+        self._udp: SinkStream | None = None
         self._vmc: SinkStream | None = None
         self._ws_server: WebSocketServer | None = None
         self.frames_played = 0
@@ -81,16 +75,16 @@ class Broadcaster:
         self.vmc_bundles_sent = 0
 
     async def open_udp(self, host: str, port: int) -> None:
-        loop = asyncio.get_running_loop()
-        self._udp, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=(host, port))
+        """JSONLiveLink datagrams to ``host:port``, in Unreal's coordinates."""
+        sink = await JsonLiveLinkUdpSink.to_target((host, port), "unreal", Metrics())
+        self._sinks.append(sink)
+        self._udp = sink.open(self.subject, self._skeleton, ())
 
     async def open_vmc(self, host: str, port: int, humanoid_map: Path | None = None) -> None:
-        """VMC bundles to ``host:port``, from the frames turned back into the skeleton's
-        authored units (the VMC sink's retarget needs them)."""
-        self._vmc_sink = await VmcSink.to_target((host, port), Metrics(), humanoid_map)
-        skeleton = skeleton_from_ready(self.ready)
-        authored = replace(skeleton, offsets=self._session_convention.to_authored_locations(skeleton.offsets))
-        self._vmc = self._vmc_sink.open(self.subject, authored, tuple(self.ready.get("curves", ())))
+        """VMC bundles to ``host:port``."""
+        sink = await VmcSink.to_target((host, port), Metrics(), humanoid_map)
+        self._sinks.append(sink)
+        self._vmc = sink.open(self.subject, self._skeleton, tuple(self.ready.get("curves", ())))
 
     async def open_websocket(self, host: str, port: int) -> int:
         self._ws_server = await websocket_serve(self._on_watcher, host, port, compression=None)
@@ -118,11 +112,14 @@ class Broadcaster:
         message = {**frame, "seq": seq, "time_s": round(seq / self.fps, 6)}
         for watcher in self._watchers:
             watcher.offer(message)
+        if self._udp is None and self._vmc is None:
+            return
+        pose = self.motion_frame(frame, seq)
         if self._udp is not None:
-            self._udp.sendto(encode_json(livelink_datagram(self.subject, self.udp_records(frame))).encode("ascii"))
+            self._udp.publish(pose)
             self.datagrams_sent += 1
         if self._vmc is not None:
-            self._vmc.publish(self.motion_frame(frame, seq))
+            self._vmc.publish(pose)
             self.vmc_bundles_sent += 1
 
     def motion_frame(self, frame: dict[str, Any], seq: int) -> MotionFrame:
@@ -135,16 +132,6 @@ class Broadcaster:
         values = None if curves is None else np.asarray(curves, dtype=np.float64)
         authored = convention.to_authored_locations(locations), convention.to_authored_rotations(rotations)
         return MotionFrame(seq, seq / self.fps, *authored, values)
-
-    def udp_records(self, frame: dict[str, Any]) -> list[dict[str, Any]]:
-        """One frame as JSONLiveLink records in Unreal coordinates."""
-        if self._already_jsonlivelink:
-            return list(frame["joints"])  # as they are: no second rounding
-        locations, rotations = frame_arrays(frame, self.ready)
-        convention = self._session_convention
-        return self._udp_framer.livelink_records(
-            convention.to_authored_locations(locations), convention.to_authored_rotations(rotations)
-        )
 
     async def play(self, max_frames: int | None = None) -> None:
         """Emit frame n at start + n/fps until the sequence (or ``max_frames``) is done."""
@@ -194,7 +181,5 @@ class Broadcaster:
         if self._ws_server is not None:
             self._ws_server.close()
             await self._ws_server.wait_closed()
-        if self._udp is not None:
-            self._udp.close()
-        if self._vmc_sink is not None:
-            self._vmc_sink.close()
+        for sink in self._sinks:
+            sink.close()

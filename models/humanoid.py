@@ -189,6 +189,10 @@ class Retarget:
         self.basis = self._character_basis(rest_positions, humanoid)  # columns: left, up, forward (authored)
         self.to_unity = _UNITY_AXES @ self.basis.T  # M: authored -> Unity axes
         tpose_positions, tpose_world = self._tpose(rest_positions, rest_world)
+        self.rest_world = rest_world  # (J, 3, 3) every joint's world rotation in the rest pose
+        self.rest_positions = rest_positions  # (J, 3)
+        self.tpose_world = tpose_world  # (J, 3, 3) and in the T-pose (authored axes)
+        self.tpose_positions = tpose_positions  # (J, 3) authored units
         self.tpose_inverse = np.swapaxes(tpose_world[self.joints], -1, -2)  # Q_b^-1
         unity_positions = tpose_positions[self.joints] @ self.to_unity.T * self.scale
         parents = np.where(self.parent_index >= 0, self.parent_index, 0)

@@ -1,0 +1,174 @@
+"""Video-driven skeleton without video: the bundled capture through forward kinematics
+gives MediaPipe-layout landmarks (tests/landmark_helpers.py); retargeted onto the same
+skeleton (models/pose_retarget.py) and filtered (models/pose_filters.py), it must come
+back near the capture. Errors and the filters' lag are printed, bounded and reported in
+the issue note."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.humanoid import MAP_DIR, HumanoidMap, Retarget
+from gesturestream.models.pose_filters import WEIGHTED_MEAN_DELAY_FRAMES, OneEuro, PoseFilter, WeightedMean
+from gesturestream.models.pose_retarget import L, LandmarkRetarget
+from gesturestream.models.skeleton import forward_kinematics
+from tests.landmark_helpers import synthetic_landmarks
+
+FPS = 30.0
+
+
+@pytest.fixture(scope="module")
+def library():
+    return ClipLibrary.load()
+
+
+@pytest.fixture(scope="module")
+def bandai(library):
+    return Retarget(
+        library.skeleton, HumanoidMap.load(MAP_DIR / "bandai-namco.json"), library.rest_translations, library.rest_rotations
+    )
+
+
+def _track(retarget, landmarks, visibility=None, filtered=False):
+    tracker = LandmarkRetarget(retarget)
+    pose_filter = PoseFilter() if filtered else None
+    translations, rotations = [], []
+    for frame in range(len(landmarks)):
+        seen = np.ones(len(L)) if visibility is None else visibility[frame]
+        t, q = tracker.pose(landmarks[frame], seen, 1 / FPS)
+        if pose_filter is not None:
+            q, _ = pose_filter(q, t[0], 1 / FPS)
+        translations.append(t)
+        rotations.append(q)
+    return np.array(translations), np.array(rotations)
+
+
+def _errors(retarget, clip, translations, rotations):
+    """Mapped joints: position error (cm, hips-relative) and world rotation error (degrees)."""
+    skeleton = retarget.skeleton
+    translations = translations.copy()
+    translations[:, : retarget.joints[0] + 1] = clip.translations[:, : retarget.joints[0] + 1]  # same hips place
+    ours, our_world = forward_kinematics(skeleton.parents, translations, rotations)
+    theirs, their_world = forward_kinematics(skeleton.parents, clip.translations, clip.rotations)
+    position_cm = np.linalg.norm(ours[:, retarget.joints] - theirs[:, retarget.joints], axis=-1)
+    a = Rotation.from_quat(our_world[:, retarget.joints].reshape(-1, 4))
+    b = Rotation.from_quat(their_world[:, retarget.joints].reshape(-1, 4))
+    rotation_deg = np.degrees((a * b.inv()).magnitude()).reshape(position_cm.shape)
+    return position_cm, rotation_deg
+
+
+def _jerk(positions):
+    return float(np.abs(np.diff(positions, n=3, axis=0)).mean())
+
+
+def test_the_capture_through_landmarks_and_back_stays_near_the_capture(library, bandai, capsys):
+    report = []
+    for name in ("wave_right_hand", "bow", "call", "guide"):
+        clip = library.clips[name]
+        translations, rotations = _track(bandai, synthetic_landmarks(bandai, clip.translations, clip.rotations))
+        position_cm, rotation_deg = _errors(bandai, clip, translations, rotations)
+        report.append((name, position_cm.mean(), position_cm.max(), rotation_deg.mean()))
+        assert position_cm.mean() < 1.5 and position_cm.max() < 8.0, name
+        assert rotation_deg.mean() < 15.0, name
+        # the bones the landmarks pin down fully: hands (wrist + fingers) and upper arms (the
+        # clips' elbows stay bent; a straight leg's twist is not in any landmark)
+        for bone in ("LeftHand", "RightHand", "LeftUpperArm", "RightUpperArm"):
+            assert rotation_deg[:, bandai.bones.index(bone)].mean() < 6.0, (name, bone)
+    with capsys.disabled():
+        for name, mean_cm, max_cm, mean_deg in report:
+            print(f"\n  {name}: position {mean_cm:.2f} cm mean, {max_cm:.2f} max; rotation {mean_deg:.1f} deg mean")
+
+
+def test_noise_dropouts_and_another_body_size_stay_bounded_and_the_filters_smooth(library, bandai, capsys):
+    clip = library.clips["call"]
+    clean = synthetic_landmarks(bandai, clip.translations, clip.rotations)
+    rng = np.random.default_rng(5)
+    noisy = clean * 1.15 + rng.normal(0.0, 0.015, clean.shape)  # 15 % taller, 1.5 cm noise per axis
+    visibility = np.ones((len(clean), len(L)))
+    lost = rng.random(len(clean)) < 0.1  # one frame in ten the right wrist is not seen
+    visibility[lost, L["right_wrist"]] = 0.0
+    raw = _track(bandai, noisy, visibility)
+    smooth = _track(bandai, noisy, visibility, filtered=True)
+    hand = bandai.skeleton.names.index("Hand_R")
+    raw_cm, raw_deg = _errors(bandai, clip, *raw)
+    smooth_cm, smooth_deg = _errors(bandai, clip, *smooth)
+    raw_positions = forward_kinematics(bandai.skeleton.parents, *raw)[0][:, hand]
+    smooth_positions = forward_kinematics(bandai.skeleton.parents, *smooth)[0][:, hand]
+    true_positions = forward_kinematics(bandai.skeleton.parents, clip.translations, clip.rotations)[0][:, hand]
+    assert smooth_cm.mean() < 4.0 and raw_cm.mean() < 5.0
+    assert _jerk(smooth_positions) < 0.3 * _jerk(raw_positions)  # the jitter goes
+    # The lag: the shift that best lines the filtered hand up with the true one.
+    shifts = range(0, 12)
+    misfit = [np.linalg.norm(smooth_positions[s:] - true_positions[: len(true_positions) - s], axis=-1).mean() for s in shifts]
+    lag_frames = int(np.argmin(misfit))
+    assert lag_frames <= 6  # 200 ms at 30 fps
+    with capsys.disabled():
+        jerks = f"hand jerk {_jerk(raw_positions):.3f} -> {_jerk(smooth_positions):.3f} cm/frame^3"
+        lag = f"lag {lag_frames} frames ({1000 * lag_frames / FPS:.0f} ms)"
+        print(f"\n  noisy call: position {raw_cm.mean():.2f} -> {smooth_cm.mean():.2f} cm mean, rotation "
+              f"{raw_deg.mean():.1f} -> {smooth_deg.mean():.1f} deg; {jerks}; {lag}")  # fmt: skip
+
+
+def test_a_bone_that_is_lost_glides_to_rest_and_never_jumps(library, bandai):
+    clip = library.clips["wave_right_hand"]
+    landmarks = synthetic_landmarks(bandai, clip.translations, clip.rotations)
+    visibility = np.ones((len(landmarks), len(L)))
+    visibility[60:, L["right_elbow"]] = 0.0  # the right arm vanishes from frame 60 on
+    _, rotations = _track(bandai, landmarks, visibility)
+    upper_arm = bandai.skeleton.names.index("UpperArm_R")
+    local = Rotation.from_quat(rotations[:, upper_arm])
+    steps = np.degrees((local[1:] * local[:-1].inv()).magnitude())
+    # no faster than the tracked arm itself moved before it was lost: a glide, not a jump
+    assert steps[59:].max() <= steps[:59].max()
+    rest = Rotation.from_quat(library.rest_rotations[upper_arm])
+    to_rest = np.degrees((local * rest.inv()).magnitude())
+    assert to_rest[-1] < 0.2 * to_rest[60]  # most of the way home after 4 s
+
+
+def test_left_and_right_are_not_mirrored(library, bandai):
+    clip = library.clips["wave_right_hand"]
+    translations, rotations = _track(bandai, synthetic_landmarks(bandai, clip.translations, clip.rotations))
+    names = bandai.skeleton.names
+    positions, _ = forward_kinematics(bandai.skeleton.parents, translations, rotations)
+    head = positions[:, names.index("Head"), 1]
+    assert (positions[:, names.index("Hand_R"), 1] > head).any()
+    assert not (positions[:, names.index("Hand_L"), 1] > head).any()
+
+
+# ------------------------------------------------------------------ the filters
+
+
+def test_the_one_euro_filter_with_no_speed_term_is_the_first_order_low_pass():
+    dt, cutoff = 1 / 30, 2.0
+    alpha = 1.0 / (1.0 + 1.0 / (2 * np.pi * cutoff) / dt)
+    euro = OneEuro(min_cutoff_hz=cutoff, beta=0.0)
+    signal = np.sin(np.linspace(0, 6, 60))[:, None] * [1.0, -2.0]
+    expected = signal[0].copy()
+    assert np.allclose(euro(signal[0], dt), expected)
+    for sample in signal[1:]:
+        expected = expected + alpha * (sample - expected)
+        assert np.allclose(euro(sample, dt), expected)
+
+
+def test_the_weighted_mean_is_equation_3_11_and_its_delay_two_thirds_of_a_frame():
+    mean = WeightedMean()
+    x = np.array([1.0, 4.0, 2.0, 8.0])
+    out = [float(mean(np.array(v))) for v in x]
+    assert out[2] == pytest.approx((3 * 2 + 2 * 4 + 1 * 1) / 6) and out[3] == pytest.approx((3 * 8 + 2 * 2 + 4) / 6)
+    assert pytest.approx(2 / 3) == WEIGHTED_MEAN_DELAY_FRAMES
+
+
+def test_quaternions_are_filtered_across_the_sign_flip():
+    """q and -q are one rotation: inputs that flip sign every frame filter to a smooth,
+    unit result, not through zero."""
+    pose_filter = PoseFilter()
+    angles = np.linspace(0, 1.0, 40)
+    outputs = []
+    for index, angle in enumerate(angles):
+        q = Rotation.from_euler("y", angle).as_quat()[None]
+        q = -q if index % 2 else q
+        out, _ = pose_filter(q, np.zeros(3), 1 / 30)
+        outputs.append(Rotation.from_quat(out[0]).as_euler("xyz")[1])
+        assert np.linalg.norm(out[0]) == pytest.approx(1.0)
+    assert np.all(np.diff(outputs) > -1e-9) and outputs[-1] == pytest.approx(1.0, abs=0.15)

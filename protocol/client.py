@@ -72,6 +72,14 @@ def style(speaker: int | None = None, gain: float | None = None) -> dict[str, An
     return _checked(message)
 
 
+def landmarks(points: list[list[float]], time_s: float, visibility: list[float] | None = None) -> dict[str, Any]:
+    """A pose session's frame: MediaPipe's 33 world landmarks (metres) and their visibility."""
+    message: dict[str, Any] = {"type": "landmarks", "time_s": round(time_s, 6), "points": points}
+    if visibility is not None:
+        message["visibility"] = visibility
+    return _checked(message)
+
+
 def end() -> dict[str, Any]:
     return {"type": "end"}
 

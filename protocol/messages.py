@@ -58,6 +58,8 @@ class Start:
     gain: float = 1.0  # speech: motion amount, 0 .. MAX_GAIN
     words_wait_s: float | None = None  # speech: how late words may arrive and still count
     vmc_port: int | None = None  # this session also as VMC bundles to the client's own host, this port
+    filter_min_cutoff_hz: float = 1.0  # pose: the 1-euro filter's cutoff at rest (lower: smoother, more lag)
+    filter_beta: float = 0.7  # pose: how fast its cutoff rises with speed (higher: less lag in fast motion)
 
 
 @dataclass(frozen=True)
@@ -98,7 +100,22 @@ class End:
     pass
 
 
-ClientMessage = Start | Audio | Words | Play | Style | End
+LANDMARK_COUNT = 33  # MediaPipe's pose landmarks, in its order (models/pose_retarget.LANDMARKS)
+MAX_LANDMARK_M = 10.0  # world landmarks are metres from the hips: a body fits well inside
+
+
+@dataclass(frozen=True)
+class Landmarks:
+    """Pose sessions: one video frame's body landmarks, MediaPipe's 33 world landmarks
+    (metres, origin between the hips, x to the image's right, y down, z away from the
+    camera), each one's visibility 0..1, and the frame's capture time."""
+
+    time_s: float
+    points: tuple[tuple[float, float, float], ...]
+    visibility: tuple[float, ...]
+
+
+ClientMessage = Start | Audio | Words | Play | Style | End | Landmarks
 
 
 @dataclass(frozen=True)
@@ -116,6 +133,7 @@ class SourceInputs:
 SOURCE_INPUTS: dict[str, SourceInputs] = {
     "clip": SourceInputs(messages=(Play,), binary=None),
     "speech": SourceInputs(messages=(Audio, Words, Style), binary=Audio),
+    "pose": SourceInputs(messages=(Landmarks,), binary=None),
 }
 SOURCES = tuple(SOURCE_INPUTS)
 
@@ -350,6 +368,10 @@ def _parse_start(obj: dict[str, Any]) -> Start:
     words_wait_s = None
     if obj.get("words_wait_s") is not None:
         words_wait_s = _number(obj, "words_wait_s", None, "start", maximum=MAX_WORDS_WAIT_S)
+    filter_min_cutoff_hz = _number(obj, "filter_min_cutoff_hz", Start.filter_min_cutoff_hz, "start", maximum=30.0)
+    if filter_min_cutoff_hz <= 0:
+        raise _invalid("start.filter_min_cutoff_hz must be above 0")
+    filter_beta = _number(obj, "filter_beta", Start.filter_beta, "start", maximum=100.0)
     vmc_port = None
     if obj.get("vmc_port") is not None:
         vmc_port = _integer(obj, "vmc_port", 0, "start")
@@ -374,6 +396,8 @@ def _parse_start(obj: dict[str, Any]) -> Start:
         gain=gain,
         words_wait_s=words_wait_s,
         vmc_port=vmc_port,
+        filter_min_cutoff_hz=filter_min_cutoff_hz,
+        filter_beta=filter_beta,
     )
 
 
@@ -418,6 +442,36 @@ def _parse_words(obj: dict[str, Any]) -> Words:
     return Words(tuple(words))
 
 
+def _parse_landmarks(obj: dict[str, Any]) -> Landmarks:
+    _check_keys(obj, frozenset({"time_s", "points", "visibility"}), "landmarks")
+    time_s = _number(obj, "time_s", None, "landmarks", maximum=MAX_SESSION_TIME_S)
+    points = obj.get("points")
+    if not isinstance(points, list) or len(points) != LANDMARK_COUNT:
+        raise _invalid(f"landmarks.points must be a list of {LANDMARK_COUNT} [x, y, z] points")
+    parsed = []
+    for index, point in enumerate(points):
+        if not isinstance(point, list) or len(point) != 3:
+            raise _invalid(f"landmarks.points[{index}] must be [x, y, z]")
+        parsed.append(tuple(_coordinate(value, f"landmarks.points[{index}]") for value in point))
+    visibility = obj.get("visibility", [1.0] * LANDMARK_COUNT)
+    if not isinstance(visibility, list) or len(visibility) != LANDMARK_COUNT:
+        raise _invalid(f"landmarks.visibility must be a list of {LANDMARK_COUNT} numbers")
+    seen = tuple(_number({"v": v}, "v", None, f"landmarks.visibility[{i}]", maximum=1.0) for i, v in enumerate(visibility))
+    return Landmarks(time_s=time_s, points=tuple(parsed), visibility=seen)  # type: ignore[arg-type]
+
+
+def _coordinate(value: object, kind: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _invalid(f"{kind} must hold numbers")
+    try:
+        number = float(value)
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number) or abs(number) > MAX_LANDMARK_M:
+        raise _invalid(f"{kind}: coordinates must be finite metres within +-{MAX_LANDMARK_M}")
+    return number
+
+
 def _parse_play(obj: dict[str, Any]) -> Play:
     _check_keys(obj, frozenset({"clip", "loop", "blend_s", "at_s"}), "play")
     blend_s = _number(obj, "blend_s", Play.blend_s, "play", maximum=MAX_BLEND_S)
@@ -445,6 +499,7 @@ _PARSERS: dict[str, Callable[[dict[str, Any]], ClientMessage]] = {
     "style": _parse_style,
     "audio": _parse_audio,
     "end": _parse_end,
+    "landmarks": _parse_landmarks,
 }
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 from typing import Any, Protocol
 
 from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.humanoid import Retarget
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import SOURCE_INPUTS, ClientMessage, EndMessage, FrameMessage, Start
@@ -24,6 +25,7 @@ from gesturestream.server.config import ServerConfig
 from gesturestream.server.framer import Framer
 from gesturestream.server.inference import Scheduler
 from gesturestream.server.metrics import Metrics
+from gesturestream.server.pose_session import PoseSession, pose_retarget
 from gesturestream.server.sendqueue import SendQueue
 from gesturestream.server.session import Session
 from gesturestream.server.sinks import SessionOutputs, Sink
@@ -100,6 +102,35 @@ class SpeechSource:
         return SpeechSession(session_id, start, scheduler, config, metrics, resources.sinks)
 
 
+class PoseSource:
+    """Tracked body landmarks from the client's video, onto the clip library's skeleton."""
+
+    name = "pose"
+
+    def __init__(self) -> None:
+        self._retargets: dict[int, Retarget | None] = {}  # per library (one per server)
+
+    def _retarget(self, resources: ServerResources) -> Retarget | None:
+        key = id(resources.library)
+        if key not in self._retargets:
+            self._retargets[key] = pose_retarget(resources.library)
+        return self._retargets[key]
+
+    def unavailable(self, resources: ServerResources) -> PeerError | None:
+        if self._retarget(resources) is None:
+            return PeerError("source_unavailable", "this server's clip skeleton has no humanoid map; pose sessions need one")
+        return None
+
+    def skeleton(self, resources: ServerResources) -> Skeleton:
+        return resources.library.skeleton
+
+    def open(self, session_id: str, start: Start, resources: ServerResources) -> PoseSession:
+        retarget = self._retarget(resources)
+        assert retarget is not None
+        config, metrics = resources.config, resources.metrics
+        return PoseSession(session_id, start, resources.library, retarget, config, metrics, resources.sinks)
+
+
 SOURCE_REGISTRY: dict[str, Source] = {}
 
 
@@ -111,3 +142,4 @@ def register_source(source: Source) -> None:
 
 register_source(ClipSource())
 register_source(SpeechSource())
+register_source(PoseSource())

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from gesturestream.models.clips import ClipLibrary
 from gesturestream.models.humanoid import MAP_DIR, HumanoidMap, Retarget
-from gesturestream.models.pose_filters import WEIGHTED_MEAN_DELAY_FRAMES, OneEuro, PoseFilter, WeightedMean
+from gesturestream.models.pose_filters import WEIGHTED_MEAN_DELAY_FRAMES, OneEuro, PoseFilter, PoseFilterSettings, WeightedMean
 from gesturestream.models.pose_retarget import L, LandmarkRetarget
 from gesturestream.models.skeleton import forward_kinematics
 from tests.landmark_helpers import synthetic_landmarks
@@ -172,3 +172,50 @@ def test_quaternions_are_filtered_across_the_sign_flip():
         outputs.append(Rotation.from_quat(out[0]).as_euler("xyz")[1])
         assert np.linalg.norm(out[0]) == pytest.approx(1.0)
     assert np.all(np.diff(outputs) > -1e-9) and outputs[-1] == pytest.approx(1.0, abs=0.15)
+
+
+# ------------------------------------------------------------------ the pose source over a socket
+
+
+async def test_a_pose_session_streams_the_retargeted_filtered_landmarks(library, bandai):
+    import asyncio
+    import json
+
+    from gesturestream.protocol import client as messages
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
+    from gesturestream.server.framer import Framer
+    from gesturestream.tools.client import run_session
+    from tests.conftest import scaled
+
+    clip = library.clips["call"]
+    landmarks = synthetic_landmarks(bandai, clip.translations[:45], clip.rotations[:45])
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await server.start()
+    try:
+
+        async def send(connection, ready):
+            await connection.send({"type": "landmarks", "time_s": 0.0, "points": [[0, 0, 0]] * 5})  # refused, not fatal
+            for frame, points in enumerate(landmarks):
+                await connection.send(messages.landmarks(np.round(points, 5).tolist(), frame / FPS))
+                await asyncio.sleep(1 / FPS)
+            await connection.send(messages.end())
+
+        start = messages.start(source="pose", format="livelink", filter_min_cutoff_hz=1.5)
+        result = await asyncio.wait_for(run_session(f"ws://127.0.0.1:{server.ws_port}/", start, send), scaled(30))
+    finally:
+        await server.stop()
+    assert [e["code"] for e in result.errors] == ["invalid_message"]
+    assert result.end["reason"] == "client_end" and result.end["dropped"] == 0
+    assert result.ready["source"] == "pose" and result.ready["skeleton"]["names"] == list(library.skeleton.names)
+    assert len(result.frames) == len(landmarks)
+    # what the same retarget and filter give offline, through the same framer
+    tracker, pose_filter = LandmarkRetarget(bandai), PoseFilter(PoseFilterSettings(min_cutoff_hz=1.5))
+    framer = Framer(library.skeleton, "livelink", "xyzw", "authored")
+    times = [round(frame / FPS, 6) for frame in range(len(landmarks))]  # as sent
+    for frame, (points, received) in enumerate(zip(landmarks, result.frames, strict=True)):
+        step = 1 / FPS if frame == 0 else times[frame] - times[frame - 1]
+        t, q = tracker.pose(np.round(points, 5), np.ones(len(L)), step)
+        q, _ = pose_filter(q, t[0], step)
+        expected = json.loads(json.dumps(framer.frame(frame, times[frame], t, q).to_wire()))
+        assert received["joints"] == expected["joints"], frame

@@ -12,7 +12,7 @@ from gesturestream.tools.errors import CommandError
 
 def build_parser() -> argparse.ArgumentParser:
     from gesturestream.server import cli as serve_cli
-    from gesturestream.tools import asr_words, bench, build_corpus, client, features, generate, play_bvh, render, replay
+    from gesturestream.tools import asr_words, bench, build_corpus, client, features, generate, play_bvh, render, replay, track
     from gesturestream.training import cli as train_cli
     from gesturestream.training import evaluate
 
@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("evaluate", evaluate, "chapter 5.6 metrics of an exported model and baselines on held-out takes"),
         ("generate", generate, "speech (WAV + word timings) to a BVH, offline, with the streaming pipeline"),
         ("asr-words", asr_words, "word timings from a real recogniser (PocketSphinx), <stem>.tsv beside each audio file"),
+        ("track", track, "a person in video (file or camera) drives the skeleton: MediaPipe landmarks, retargeted"),
     ):
         sub = commands.add_parser(name, help=text, description=text)
         module.add_arguments(sub)
@@ -51,6 +52,9 @@ EXTRA_FOR_MODULE = {
     "sentence_transformers": "wordvectors",
     "pocketsphinx": "asr",
     "audiomentations": "train",
+    "mediapipe": "video",
+    "cv2": "video",
+    "skimage": "video",
 }
 
 

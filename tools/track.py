@@ -1,0 +1,281 @@
+"""``gesturestream track VIDEO`` or ``--camera N``: a person in video drives the served
+skeleton (the thesis's section 3.3). MediaPipe's pose landmarker (the ``video`` extra,
+``mediapipe==0.10.14``, its model inside the wheel) finds 33 world landmarks per frame on
+the CPU; then either
+
+- ``--url ws://HOST:PORT/``: a ``pose`` session on a running server, which retargets,
+  filters and sends the frames to its client and every sink (UDP, VMC, the viewer); or
+- without ``--url``: retarget and filter here, straight to ``--udp`` (JSONLiveLink),
+  ``--vmc`` and/or ``--bvh``.
+
+A file plays at its own frame rate (``--asap``: as fast as it is tracked) with a
+progress bar; a camera runs until Ctrl-C or ``--max-frames``. At the end: frames, frames
+per second and milliseconds per stage (decode, landmarks, retarget + filter, send).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gesturestream.models.bvh import BvhMotion, write_bvh
+from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.motion import MotionFrame
+from gesturestream.models.pose_filters import PoseFilter, PoseFilterSettings
+from gesturestream.models.pose_retarget import LANDMARKS, L, LandmarkRetarget, TrackingSettings
+from gesturestream.protocol import client as messages
+from gesturestream.server.cli import parse_host_port
+from gesturestream.server.metrics import Metrics
+from gesturestream.server.pose_session import pose_retarget
+from gesturestream.server.sinks import JsonLiveLinkUdpSink, Sink, SinkStream
+from gesturestream.server.vmc import VmcSink
+from gesturestream.tools.errors import CommandError
+from gesturestream.tools.frames import frame_arrays
+from gesturestream.tools.wire import ClientConnection
+
+
+@dataclass
+class StageTimes:
+    """Seconds spent per stage, summed over frames."""
+
+    seconds: dict[str, float] = field(default_factory=lambda: {"decode": 0.0, "landmarks": 0.0, "retarget": 0.0, "send": 0.0})
+    frames: int = 0
+    tracked: int = 0
+
+    def summary(self, wall_s: float) -> dict[str, Any]:
+        per_frame = {name: round(1000 * total / max(self.frames, 1), 2) for name, total in self.seconds.items()}
+        return {"frames": self.frames, "with_a_person": self.tracked, "fps": round(self.frames / max(wall_s, 1e-9), 1),
+                "ms_per_frame": per_frame}  # fmt: skip
+
+
+class PoseTracker:
+    """MediaPipe's pose landmarker, one frame at a time (video mode: it tracks between frames)."""
+
+    def __init__(self, model_complexity: int = 1, static_images: bool = False) -> None:
+        try:
+            import mediapipe as mp
+        except ImportError:
+            raise CommandError("track needs the video extra: pip install 'gesturestream[video]'") from None
+        self._pose = mp.solutions.pose.Pose(
+            static_image_mode=static_images, model_complexity=model_complexity, min_detection_confidence=0.5
+        )
+
+    def landmarks(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(33, 3) world landmarks in metres and (33,) visibility, or None: nobody seen."""
+        result = self._pose.process(rgb)
+        if result.pose_world_landmarks is None:
+            return None
+        points = np.array([[p.x, p.y, p.z] for p in result.pose_world_landmarks.landmark])
+        visibility = np.array([p.visibility for p in result.pose_world_landmarks.landmark])
+        # A landmark outside the picture (legs below a half-body shot) is a guess, whatever
+        # its visibility says: such bones hold their rest pose instead.
+        image = np.array([[p.x, p.y] for p in result.pose_landmarks.landmark])
+        inside = np.all((image >= 0.0) & (image <= 1.0), axis=1)
+        return points, np.where(inside, visibility, 0.0)
+
+    def close(self) -> None:
+        self._pose.close()
+
+
+def mirror_landmarks(points: np.ndarray, visibility: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A selfie view's landmarks as the unmirrored view's: x flipped, left and right swapped."""
+    swap = [L[n.replace("left_", "right_")] if n.startswith("left_") else L[n.replace("right_", "left_")]
+            if n.startswith("right_") else L[n] for n in LANDMARKS]  # fmt: skip
+    flipped = points * np.array([-1.0, 1.0, 1.0])
+    return flipped[swap], visibility[swap]
+
+
+def _open_video(source: str | int) -> Any:
+    import cv2
+
+    capture = cv2.VideoCapture(source)
+    if not capture.isOpened():
+        raise CommandError(f"track: cannot open {'camera ' if isinstance(source, int) else ''}{source}")
+    return capture
+
+
+class _LocalOutputs:
+    """Retarget and filter here; frames to UDP / VMC sinks and a BVH."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.library = ClipLibrary.load()
+        retarget = pose_retarget(self.library)
+        assert retarget is not None  # the bundled skeleton has a map
+        self.tracker = LandmarkRetarget(retarget, TrackingSettings())
+        self.filter = PoseFilter(PoseFilterSettings(args.min_cutoff, args.beta))
+        self.root = int(retarget.joints[0])
+        self.sinks: list[Sink] = []
+        self.streams: list[SinkStream] = []
+        self.translations: list[np.ndarray] = []
+        self.rotations: list[np.ndarray] = []
+
+    async def open(self, args: argparse.Namespace) -> None:
+        skeleton = self.library.skeleton
+        if args.udp:
+            self.sinks.append(await JsonLiveLinkUdpSink.to_target(args.udp, "unreal", Metrics()))
+        if args.vmc:
+            self.sinks.append(await VmcSink.to_target(args.vmc, Metrics()))
+        self.streams = [sink.open(args.subject, skeleton, ()) for sink in self.sinks]
+
+    def frame(self, seq: int, time_s: float, points: np.ndarray, visibility: np.ndarray, step_s: float) -> None:
+        translations, rotations = self.tracker.pose(points, visibility, step_s)
+        rotations, _ = self.filter(rotations, translations[self.root], step_s)
+        motion = MotionFrame(seq, time_s, translations, rotations)
+        for stream in self.streams:
+            stream.publish(motion)
+        self.translations.append(translations)
+        self.rotations.append(rotations)
+
+    def close(self) -> None:
+        for sink in self.sinks:
+            sink.close()
+
+
+async def _track(args: argparse.Namespace) -> dict[str, Any]:
+    import cv2
+
+    source: str | int = args.camera if args.camera is not None else str(args.video)
+    capture = _open_video(source)
+    video_fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0) or 30.0
+    total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if args.camera is None else 0
+    tracker = PoseTracker(args.model_complexity)
+    times = StageTimes()
+    local = None if args.url else _LocalOutputs(args)
+    connection: ClientConnection | None = None
+    received: list[dict[str, Any]] = []
+    reader: asyncio.Task[None] | None = None
+    if local is not None:
+        await local.open(args)
+    else:
+        connection = await ClientConnection.open(args.url)
+        await connection.send(messages.start(source="pose", subject=args.subject, filter_min_cutoff_hz=args.min_cutoff,
+                                             filter_beta=args.beta))  # fmt: skip
+        ready = await connection.receive()
+        if ready is None or ready.get("type") != "ready":
+            raise CommandError(f"track: the server refused the pose session: {ready}")
+        received.append(ready)
+        reader = asyncio.ensure_future(_collect(connection, received))
+    from tqdm import tqdm
+
+    progress = tqdm(total=total or None, unit="frame", disable=args.camera is not None or not sys.stderr.isatty())
+    origin = time.monotonic()
+    previous_time_s: float | None = None
+    index = 0
+    try:
+        while args.max_frames is None or index < args.max_frames:
+            began = time.perf_counter()
+            ok, bgr = capture.read()
+            if not ok:
+                break
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            decoded = time.perf_counter()
+            found = tracker.landmarks(rgb)
+            located = time.perf_counter()
+            time_s = index / video_fps if args.camera is None else time.monotonic() - origin
+            times.frames += 1
+            times.seconds["decode"] += decoded - began
+            times.seconds["landmarks"] += located - decoded
+            if found is not None:
+                points, visibility = mirror_landmarks(*found) if args.mirror else found
+                times.tracked += 1
+                step_s = 1 / video_fps if previous_time_s is None else time_s - previous_time_s
+                previous_time_s = time_s
+                if local is not None:
+                    local.frame(times.tracked - 1, time_s, points, visibility, step_s)
+                    times.seconds["retarget"] += time.perf_counter() - located
+                elif connection is not None:
+                    sent = time.perf_counter()
+                    await connection.send(
+                        messages.landmarks(np.round(points, 5).tolist(), time_s, np.round(visibility, 4).tolist())
+                    )
+                    times.seconds["send"] += time.perf_counter() - sent
+            index += 1
+            progress.update(1)
+            if args.camera is None and not args.asap:  # a file plays at its own rate
+                delay = origin + index / video_fps - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+            else:
+                await asyncio.sleep(0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        progress.close()
+        capture.release()
+        tracker.close()
+    wall_s = time.monotonic() - origin
+    if connection is not None and reader is not None:
+        await connection.send(messages.end())
+        await asyncio.wait_for(reader, 30)
+        await connection.close()
+    summary = times.summary(wall_s)
+    if local is not None:
+        local.close()
+        summary["frames_out"] = len(local.rotations)
+        if args.bvh and local.rotations:
+            motion = BvhMotion.from_transforms(
+                local.library.skeleton, 1 / video_fps, np.array(local.translations), np.array(local.rotations)
+            )
+            write_bvh(args.bvh, motion)
+    else:
+        summary["frames_out"] = sum(1 for m in received if m.get("type") == "frame")
+        if args.bvh:
+            _received_bvh(args.bvh, received, video_fps)
+    return summary
+
+
+async def _collect(connection: ClientConnection, received: list[dict[str, Any]]) -> None:
+    while (message := await connection.receive()) is not None:
+        received.append(message)
+        if message.get("type") == "end":
+            return
+
+
+def _received_bvh(path: Path, received: list[dict[str, Any]], fps: float) -> None:
+    from gesturestream.tools.frames import skeleton_from_ready
+
+    ready = next((m for m in received if m.get("type") == "ready"), None)
+    frames = [m for m in received if m.get("type") == "frame"]
+    if ready is None or not frames:
+        return
+    skeleton = skeleton_from_ready(ready)
+    arrays = [frame_arrays(frame, ready) for frame in frames]
+    write_bvh(
+        path, BvhMotion.from_transforms(skeleton, 1 / fps, np.array([a for a, _ in arrays]), np.array([b for _, b in arrays]))
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("video", type=Path, nargs="?", help="a video file (or --camera N)")
+    parser.add_argument("--camera", type=int, default=None, help="a camera by index (OpenCV)")
+    parser.add_argument("--url", help="stream as a pose session to this server (ws://... or tcp://...)")
+    parser.add_argument("--udp", type=parse_host_port, metavar="HOST:PORT", help="JSONLiveLink datagrams here (without --url)")
+    parser.add_argument("--vmc", type=parse_host_port, metavar="HOST:PORT", help="VMC bundles here (without --url)")
+    parser.add_argument("--bvh", type=Path, help="record the motion as BVH")
+    parser.add_argument("--subject", default="gesturestream-video")
+    parser.add_argument("--mirror", action="store_true", help="the video is mirrored (a selfie view)")
+    parser.add_argument("--min-cutoff", type=float, default=PoseFilterSettings.min_cutoff_hz, help="1-euro cutoff at rest, Hz")
+    parser.add_argument("--beta", type=float, default=PoseFilterSettings.beta, help="1-euro speed coefficient")
+    parser.add_argument(
+        "--model-complexity", type=int, choices=[0, 1, 2], default=1, help="MediaPipe's pose model (0 lite, 1 full)"
+    )
+    parser.add_argument("--asap", action="store_true", help="a file as fast as it is tracked, not at its frame rate")
+    parser.add_argument("--max-frames", type=int, default=None)
+
+
+def run(args: argparse.Namespace) -> int:
+    if (args.video is None) == (args.camera is None):
+        raise CommandError("track: give a video file or --camera N")
+    if args.url and (args.udp or args.vmc):
+        raise CommandError("track: --udp and --vmc are for tracking without a server; a server has its own --udp-target")
+    summary = asyncio.run(_track(args))
+    print(json.dumps(summary, indent=2))
+    return 0 if summary["frames"] else 1

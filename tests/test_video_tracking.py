@@ -21,7 +21,7 @@ from gesturestream.server.app import GestureServer  # noqa: E402
 from gesturestream.server.config import ServerConfig  # noqa: E402
 from gesturestream.server.pose_session import pose_retarget  # noqa: E402
 from gesturestream.tools.cli import main  # noqa: E402
-from gesturestream.tools.track import PoseTracker, mirror_landmarks  # noqa: E402
+from gesturestream.tools.track import PoseTracker, astronaut_video, mirror_landmarks  # noqa: E402
 from tests.conftest import scaled  # noqa: E402
 
 
@@ -67,17 +67,8 @@ def test_the_photograph_gives_a_body_with_its_arms_on_their_own_sides(astronaut,
         tracker.close()
 
 
-def _write_video(path, image, frames=45, size=(640, 480)):
-    """The photo panned, zoomed and turned a little, as a 30 fps MP4 (black borders)."""
-    h, w = image.shape[:2]
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, size)
-    for i in range(frames):
-        t = i / (frames - 1)
-        m = cv2.getRotationMatrix2D((w / 2, h / 2), 6 * np.sin(2 * np.pi * t), 0.85 + 0.2 * t)
-        m[:, 2] += [(size[0] - w) / 2 + 50 * np.sin(2 * np.pi * t), (size[1] - h) / 2 + 15 * np.cos(2 * np.pi * t)]
-        frame = cv2.warpAffine(image, m, size, borderMode=cv2.BORDER_CONSTANT)
-        out.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-    out.release()
+def _write_video(path, image, frames=45):
+    return astronaut_video(path, frames)
 
 
 def test_a_video_of_the_photograph_tracks_without_losing_the_person(astronaut, tmp_path, capsys):
@@ -106,4 +97,5 @@ async def test_track_feeds_a_pose_session_on_a_server(astronaut, tmp_path, capsy
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["with_a_person"] == 30 and summary["frames_out"] == 30  # one frame back per tracked frame
+    assert 0 < summary["latency_ms_p50"] <= summary["latency_ms_p99"]  # video frame read -> its frame back
     assert read_bvh(bvh).frame_count == 30

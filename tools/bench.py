@@ -204,7 +204,7 @@ def offline_markdown(result: dict[str, Any]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", choices=["clip", "speech", "offline", "fuzz", "soak"], default="clip")
+    parser.add_argument("--scenario", choices=["clip", "speech", "offline", "fuzz", "soak", "track"], default="clip")
     parser.add_argument("--inputs", type=int, default=5000, help="fuzz: hostile inputs to send (seeded, both transports)")
     parser.add_argument("--seed", type=int, default=0, help="fuzz: the generator's seed")
     parser.add_argument("--model", type=Path, default=None, help="speech/offline: model directory (default: bundled)")
@@ -247,6 +247,18 @@ def run(args: argparse.Namespace) -> int:
         from gesturestream.tools.soak import run_soak
 
         return run_soak(counts[0] if counts else 50, args.seconds, args.output, args.event_loop)
+    if args.scenario == "track":
+        from gesturestream.tools.track import bench_track
+
+        result = bench_track(args.seconds)
+        args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))
+        ms = result["ms_per_frame"]
+        table = (
+            "| video | cores | frames | fps | ms per frame: decode / landmarks / retarget + filter | latency p50 / p99 (ms) |\n"
+            "|---|---|---|---|---|---|\n"
+            f"| {result['video']} | 1 (core {result['core']}) | {result['frames']} | {result['fps']} | "
+            f"{ms['decode']} / {ms['landmarks']} / {ms['retarget']} | {result['latency_ms_p50']} / {result['latency_ms_p99']} |\n"
+        )
     if args.scenario == "offline":
         result = bench_speech.offline(args.model)
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))

@@ -49,10 +49,17 @@ class StageTimes:
     seconds: dict[str, float] = field(default_factory=lambda: {"decode": 0.0, "landmarks": 0.0, "retarget": 0.0, "send": 0.0})
     frames: int = 0
     tracked: int = 0
+    # capture (the frame read from the video) -> its frame on the wire: sent to the sinks
+    # here, or back from the server with --url
+    latencies_s: list[float] = field(default_factory=list)
 
     def summary(self, wall_s: float) -> dict[str, Any]:
         per_frame = {name: round(1000 * total / max(self.frames, 1), 2) for name, total in self.seconds.items()}
-        return {"frames": self.frames, "with_a_person": self.tracked, "fps": round(self.frames / max(wall_s, 1e-9), 1),
+        latency = {}
+        if self.latencies_s:
+            p50, p99 = np.percentile(self.latencies_s, [50, 99])
+            latency = {"latency_ms_p50": round(1000 * float(p50), 1), "latency_ms_p99": round(1000 * float(p99), 1)}
+        return {**latency, "frames": self.frames, "with_a_person": self.tracked, "fps": round(self.frames / max(wall_s, 1e-9), 1),
                 "ms_per_frame": per_frame}  # fmt: skip
 
 
@@ -83,6 +90,25 @@ class PoseTracker:
 
     def close(self) -> None:
         self._pose.close()
+
+
+def astronaut_video(path: Path, frames: int = 45, size: tuple[int, int] = (640, 480)) -> Path:
+    """A test video: scikit-image's astronaut photograph (NASA, public domain) panned,
+    zoomed and turned a little, 30 fps MP4 with black borders."""
+    import cv2
+    from skimage import data
+
+    image = data.astronaut()
+    h, w = image.shape[:2]
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, size)  # type: ignore[attr-defined]
+    for i in range(frames):
+        t = i / max(frames - 1, 1)
+        m = cv2.getRotationMatrix2D((w / 2, h / 2), 6 * np.sin(2 * np.pi * t), 0.85 + 0.2 * t)
+        m[:, 2] += [(size[0] - w) / 2 + 50 * np.sin(2 * np.pi * t), (size[1] - h) / 2 + 15 * np.cos(2 * np.pi * t)]
+        frame = cv2.warpAffine(image, m, size, borderMode=cv2.BORDER_CONSTANT)
+        out.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    out.release()
+    return path
 
 
 def mirror_landmarks(points: np.ndarray, visibility: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -151,6 +177,7 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
     local = None if args.url else _LocalOutputs(args)
     connection: ClientConnection | None = None
     received: list[dict[str, Any]] = []
+    captured: dict[float, float] = {}  # time_s -> when its video frame was read (perf_counter)
     reader: asyncio.Task[None] | None = None
     if local is not None:
         await local.open(args)
@@ -162,7 +189,7 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
         if ready is None or ready.get("type") != "ready":
             raise CommandError(f"track: the server refused the pose session: {ready}")
         received.append(ready)
-        reader = asyncio.ensure_future(_collect(connection, received))
+        reader = asyncio.ensure_future(_collect(connection, received, captured, times))
     from tqdm import tqdm
 
     progress = tqdm(total=total or None, unit="frame", disable=args.camera is not None or not sys.stderr.isatty())
@@ -190,9 +217,12 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
                 previous_time_s = time_s
                 if local is not None:
                     local.frame(times.tracked - 1, time_s, points, visibility, step_s)
-                    times.seconds["retarget"] += time.perf_counter() - located
+                    done = time.perf_counter()
+                    times.seconds["retarget"] += done - located
+                    times.latencies_s.append(done - began)
                 elif connection is not None:
                     sent = time.perf_counter()
+                    captured[round(time_s, 6)] = began
                     await connection.send(
                         messages.landmarks(np.round(points, 5).tolist(), time_s, np.round(visibility, 4).tolist())
                     )
@@ -232,9 +262,13 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
     return summary
 
 
-async def _collect(connection: ClientConnection, received: list[dict[str, Any]]) -> None:
+async def _collect(
+    connection: ClientConnection, received: list[dict[str, Any]], captured: dict[float, float], times: StageTimes
+) -> None:
     while (message := await connection.receive()) is not None:
         received.append(message)
+        if message.get("type") == "frame" and (began := captured.pop(message["time_s"], None)) is not None:
+            times.latencies_s.append(time.perf_counter() - began)
         if message.get("type") == "end":
             return
 
@@ -279,3 +313,23 @@ def run(args: argparse.Namespace) -> int:
     summary = asyncio.run(_track(args))
     print(json.dumps(summary, indent=2))
     return 0 if summary["frames"] else 1
+
+
+def bench_track(seconds: float) -> dict[str, Any]:
+    """``gesturestream bench --scenario track``: the astronaut video at 640 x 480, tracked
+    as fast as it goes on one core (this process and its threads pinned to it), retargeted,
+    filtered and sent as JSONLiveLink datagrams to a local port."""
+    import os
+    import socket
+    import tempfile
+
+    core = min(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {core})
+    with tempfile.TemporaryDirectory() as scratch, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as receiver:
+        receiver.bind(("127.0.0.1", 0))
+        video = astronaut_video(Path(scratch) / "astronaut.mp4", frames=max(30, int(seconds * 30)))
+        parser = argparse.ArgumentParser()
+        add_arguments(parser)
+        args = parser.parse_args([str(video), "--asap", "--udp", f"127.0.0.1:{receiver.getsockname()[1]}"])
+        summary = asyncio.run(_track(args))
+    return {"video": "astronaut 640x480 30 fps", "core": core, **summary}

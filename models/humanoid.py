@@ -15,10 +15,11 @@ metres). This module finds that T-pose for a served skeleton and converts poses:
    humanoid bone below it.
 2. **Character frame.** From a standing rest pose: up is the skeleton's up axis, left the
    horizontal line from the right hip to the left one, forward = left x up.
-3. **T-pose.** From the rest pose, top-down, each limb and spine bone is swung (the
-   smallest rotation, twist kept) until it points where a T-pose has it: spine, neck and
-   head up, arms out to their side, legs down; hands, feet, toes and fingers keep their
-   rest orientation relative to their parent. ``Q_b`` is the world rotation of bone b's
+3. **T-pose.** From the rest pose, top-down, each limb bone is swung (the smallest
+   rotation, twist kept) until it points where a T-pose has it: arms out to their side,
+   legs down; the trunk keeps the rest pose's natural curve (hips, spine, neck and head as
+   they stand), and hands, feet, toes and fingers keep their rest orientation relative
+   to their parent. ``Q_b`` is the world rotation of bone b's
    joint in that T-pose.
 4. **Pose.** For a frame with world rotations ``W_j``: ``U_b = W_b Q_b^-1`` (how far the
    bone turned from its T-pose), changed into Unity's axes by the basis change ``M``
@@ -80,14 +81,11 @@ REQUIRED_BONES = (
 
 # Where each swung bone points in a T-pose (character axes: left, up, forward), and the
 # bones along its chain whose joint gives its direction (the first one mapped).
-_UP, _LEFT, _DOWN = (0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)
+_LEFT, _DOWN = (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)
 _RIGHT = (-1.0, 0.0, 0.0)
+# The trunk (hips to head) keeps the rest pose's natural curve: a standing person's spine
+# is an avatar's T-pose spine; only the limbs move to their T-pose directions.
 _SWUNG: dict[str, tuple[tuple[float, float, float], tuple[str, ...]]] = {
-    "Hips": (_UP, ("Spine", "Chest", "UpperChest", "Neck")),
-    "Spine": (_UP, ("Chest", "UpperChest", "Neck", "Head")),
-    "Chest": (_UP, ("UpperChest", "Neck", "Head")),
-    "UpperChest": (_UP, ("Neck", "Head")),
-    "Neck": (_UP, ("Head",)),
     "LeftShoulder": (_LEFT, ("LeftUpperArm",)),
     "LeftUpperArm": (_LEFT, ("LeftLowerArm",)),
     "LeftLowerArm": (_LEFT, ("LeftHand",)),

@@ -20,7 +20,8 @@ models/humanoid.py):
   for the forearm (pronation happens there, not in the wrist); the shin's from the thigh;
 - hands: the swing onto wrist -> middle of index and pinky, twist from the index-pinky
   line; feet: the swing onto ankle -> foot index (the skeleton's ankle -> toes);
-- bones with no landmark (shoulders, neck, toes) follow their parent.
+- bones with no landmark (shoulders, toes, fingers, jaw) keep their rest pose relative
+  to their parent; the neck is halfway between the chest and the head.
 
 A bone whose landmarks are not visible (visibility < ``min_visibility``) keeps its last
 good turn relative to its parent, gliding to the rest pose's over ``lost_glide_s``:
@@ -75,6 +76,13 @@ def _frame(primary: FloatArray, secondary: FloatArray) -> FloatArray:
     return np.stack([a, b, np.cross(a, b)], axis=1)
 
 
+def _trunk_frame(left: FloatArray, up: FloatArray) -> FloatArray:
+    """The thesis's trunk frame: X = left, Y = up (kept), X re-orthogonalised, Z = X x Y."""
+    frame = _frame(up, left)[:, [1, 0, 2]]  # columns: left', up, left' x up
+    frame[:, 2] = np.cross(frame[:, 0], frame[:, 1])
+    return frame
+
+
 def _swing(source: FloatArray, target: FloatArray) -> FloatArray:
     from gesturestream.models.humanoid import _rotation_between
 
@@ -116,7 +124,9 @@ class LandmarkRetarget:
         for side in ("Left", "Right"):
             self._tdir[f"{side}Hand"] = self._tdir[f"{side}LowerArm"]
             toes = f"{side}Toes"
-            self._tdir[f"{side}Foot"] = (t[joint[toes]] - t[joint[f"{side}Foot"]]) if toes in joint else retarget.basis[:, 2]
+            # ankle -> toe tip: the skeleton's toes joint, else forward and 30 degrees down
+            tip = t[joint[toes]] - t[joint[f"{side}Foot"]] if toes in joint else retarget.basis @ np.array([0.0, -0.5, 0.866])
+            self._tdir[f"{side}Foot"] = tip
         # Elbow and knee hinge axes, in each upper bone's T-pose frame, from the rest pose
         # (its elbows and knees are a little bent): they give the upper bones their twist.
         rest_p, rest_turn_all = retarget.rest_positions, retarget.rest_world @ np.swapaxes(retarget.tpose_world, -1, -2)
@@ -128,6 +138,16 @@ class LandmarkRetarget:
             hinge = np.cross(rest_p[b] - rest_p[a], rest_p[c] - rest_p[b])
             if np.linalg.norm(hinge) > 1e-6 * np.linalg.norm(rest_p[b] - rest_p[a]) * np.linalg.norm(rest_p[c] - rest_p[b]):
                 self._hinge[upper] = rest_turn_all[a].T @ (hinge / np.linalg.norm(hinge))
+
+        # The trunk frames the same landmarks' joints make standing (the T-pose keeps the
+        # rest's trunk; a skeleton whose shoulders sit forward of its hips has them tilted):
+        # the trunk's turns are measured from them.
+        def at(bone: str) -> FloatArray:
+            return retarget.rest_positions[joint[bone]]
+
+        up = (at("LeftUpperArm") + at("RightUpperArm")) / 2 - (at("LeftUpperLeg") + at("RightUpperLeg")) / 2
+        self._hips_tpose = _trunk_frame(at("LeftUpperLeg") - at("RightUpperLeg"), up)
+        self._chest_tpose = _trunk_frame(at("LeftUpperArm") - at("RightUpperArm"), up)
         # the rest pose's turn of each bone relative to its parent's: where a lost bone glides
         rest_turn = retarget.rest_world[retarget.joints] @ retarget.tpose_inverse
         self._rest_relative = {
@@ -167,25 +187,22 @@ class LandmarkRetarget:
         def mid(a: str, b: str) -> FloatArray:
             return (p[L[a]] + p[L[b]]) / 2
 
-        def trunk(left: FloatArray, up: FloatArray) -> FloatArray:
-            # X = left, Y = up (re-orthogonalised against X), Z = X x Y; T-pose frame = basis
-            frame = _frame(up, left)[:, [1, 0, 2]]  # columns: left', up, left' x up
-            frame[:, 2] = np.cross(frame[:, 0], frame[:, 1])
-            return frame @ basis.T
+        def trunk(left: FloatArray, up: FloatArray, tpose_frame: FloatArray) -> FloatArray:
+            return _trunk_frame(left, up) @ tpose_frame.T
 
         def visible(*names: str) -> bool:
             return bool(all(seen[L[n]] for n in names))
 
         up = mid("left_shoulder", "right_shoulder") - mid("left_hip", "right_hip")
         self._set(turns, "Hips", visible("left_hip", "right_hip", "left_shoulder", "right_shoulder"),
-                  lambda: trunk(p[L["left_hip"]] - p[L["right_hip"]], up), None, dt_s)  # fmt: skip
+                  lambda: trunk(p[L["left_hip"]] - p[L["right_hip"]], up, self._hips_tpose), None, dt_s)  # fmt: skip
         self._set(turns, "Chest", visible("left_hip", "right_hip", "left_shoulder", "right_shoulder"),
-                  lambda: trunk(p[L["left_shoulder"]] - p[L["right_shoulder"]], up), "Hips", dt_s)  # fmt: skip
+                  lambda: trunk(p[L["left_shoulder"]] - p[L["right_shoulder"]], up, self._chest_tpose), "Hips", dt_s)  # fmt: skip
         if "Chest" in turns and "Spine" in self._joint:
             turns["Spine"] = _slerp_matrix(turns["Hips"], turns["Chest"], 0.5)
         for name in ("UpperChest", "Neck"):
             if name in self._joint:
-                turns[name] = turns["Chest"]
+                turns[name] = turns["Chest"] @ self._rest_relative[name]
 
         def head() -> FloatArray:
             left = p[L["left_ear"]] - p[L["right_ear"]]
@@ -206,7 +223,7 @@ class LandmarkRetarget:
         for side, s in (("Left", "left"), ("Right", "right")):
             shoulder = f"{side}Shoulder"
             if shoulder in self._joint:
-                turns[shoulder] = turns["Chest"]
+                turns[shoulder] = turns["Chest"] @ self._rest_relative[shoulder]  # the clavicle as it stands
             arm_parent = shoulder if shoulder in self._joint else "Chest"
             upper_arm, forearm = p[L[f"{s}_elbow"]] - p[L[f"{s}_shoulder"]], p[L[f"{s}_wrist"]] - p[L[f"{s}_elbow"]]
             thigh, shin = p[L[f"{s}_knee"]] - p[L[f"{s}_hip"]], p[L[f"{s}_ankle"]] - p[L[f"{s}_knee"]]
@@ -238,7 +255,7 @@ class LandmarkRetarget:
                       self._limb(turns, f"{side}LowerLeg", f"{side}Foot", p[L[f"{s}_foot_index"]] - p[L[f"{s}_ankle"]]),
                       f"{side}LowerLeg", dt_s)  # fmt: skip
             if f"{side}Toes" in self._joint:
-                turns[f"{side}Toes"] = turns[f"{side}Foot"]
+                turns[f"{side}Toes"] = turns[f"{side}Foot"] @ self._rest_relative[f"{side}Toes"]
         return turns
 
     def _limb(self, turns: dict[str, FloatArray], parent: str, bone: str, observed: FloatArray, twist=None):  # type: ignore[no-untyped-def]
@@ -291,6 +308,9 @@ class LandmarkRetarget:
         """The skeleton's local translations (J, 3) and rotations (J, 4) for one frame."""
         turns = self.turns(landmarks, visibility, dt_s)
         retarget = self.retarget
+        for bone, parent_bone in zip(retarget.bones, retarget.parent_bone, strict=True):
+            if bone not in turns:  # no landmark of its own (fingers, jaw, eyes): held as it stands
+                turns[bone] = (turns[parent_bone] if parent_bone is not None else np.eye(3)) @ self._rest_relative[bone]
         skeleton = retarget.skeleton
         world = retarget.tpose_world.copy()
         for joint, owner in enumerate(self._bone_of_joint):

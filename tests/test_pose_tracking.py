@@ -219,3 +219,29 @@ async def test_a_pose_session_streams_the_retargeted_filtered_landmarks(library,
         q, _ = pose_filter(q, t[0], step)
         expected = json.loads(json.dumps(framer.frame(frame, times[frame], t, q).to_wire()))
         assert received["joints"] == expected["joints"], frame
+
+
+def test_the_genea_skeleton_takes_landmarks_too():
+    """The GENEA 2022 skeleton (T-pose bind pose, folded spine and twist bones): moderate
+    turns of its limbs through landmarks and back. (A bend spread over its four spine
+    joints comes back as the hips-to-shoulders turn shared halfway, not joint by joint.)"""
+    from gesturestream.models.bvh import read_bvh
+    from tests.conftest import GENEA_SKELETON
+
+    skeleton = read_bvh(GENEA_SKELETON).skeleton
+    identity = np.tile([0.0, 0.0, 0.0, 1.0], (skeleton.joint_count, 1))
+    genea = Retarget(skeleton, HumanoidMap.load(MAP_DIR / "genea-2022.json"), skeleton.offsets, identity)
+    rng = np.random.default_rng(11)
+    frames = 20
+    rotations = np.tile(identity, (frames, 1, 1))
+    for name in ("b_l_arm", "b_r_arm", "b_l_forearm", "b_r_forearm", "b_l_upleg", "b_r_leg"):
+        rotations[:, skeleton.names.index(name)] = Rotation.from_rotvec(rng.normal(0, 0.35, (frames, 3))).as_quat()
+    translations = np.broadcast_to(skeleton.offsets, (frames, skeleton.joint_count, 3)).copy()
+    landmarks = synthetic_landmarks(genea, translations, rotations)
+    tracker = LandmarkRetarget(genea)
+    ours = np.array([tracker.pose(points, np.ones(len(L)), 1 / FPS)[1] for points in landmarks])
+    got, _ = forward_kinematics(skeleton.parents, translations, ours)
+    want, _ = forward_kinematics(skeleton.parents, translations, rotations)
+    wrists = [skeleton.names.index(n) for n in ("b_l_wrist", "b_r_wrist", "b_head", "b_l_foot", "b_r_foot")]
+    error_cm = np.linalg.norm(got[:, wrists] - want[:, wrists], axis=-1)
+    assert error_cm.mean() < 3.0 and error_cm.max() < 10.0, error_cm.max()

@@ -293,10 +293,13 @@ class LandmarkRetarget:
             return
         parent_turn = turns[parent] if parent is not None else np.eye(3)
         if visible:
-            turn = make()
-            self._last_relative[bone] = parent_turn.T @ turn
-            turns[bone] = turn
-            return
+            with np.errstate(invalid="ignore", divide="ignore"):
+                turn = make()
+            # Landmarks on top of each other (or on one line) define no direction: unseen.
+            if np.isfinite(turn).all() and abs(np.linalg.det(turn) - 1.0) < 1e-6:
+                self._last_relative[bone] = parent_turn.T @ turn
+                turns[bone] = turn
+                return
         rest = self._rest_relative[bone]
         last = self._last_relative.get(bone, rest)
         glide = 1.0 - np.exp(-dt_s / max(self.settings.lost_glide_s, 1e-6))

@@ -245,3 +245,13 @@ def test_the_genea_skeleton_takes_landmarks_too():
     wrists = [skeleton.names.index(n) for n in ("b_l_wrist", "b_r_wrist", "b_head", "b_l_foot", "b_r_foot")]
     error_cm = np.linalg.norm(got[:, wrists] - want[:, wrists], axis=-1)
     assert error_cm.mean() < 3.0 and error_cm.max() < 10.0, error_cm.max()
+
+
+def test_degenerate_landmarks_give_a_finite_pose_not_a_failure(bandai):
+    """All points at one place, or on one line (found by the fuzzer): no direction to
+    follow, so the bones count as unseen and hold the rest pose; never a NaN frame."""
+    tracker = LandmarkRetarget(bandai)
+    for points in (np.zeros((len(L), 3)), np.linspace(0, 1, len(L))[:, None] * [1.0, 0.0, 0.0]):
+        _, rotations = tracker.pose(points, np.ones(len(L)), 1 / FPS)
+        assert np.isfinite(rotations).all()
+        assert np.allclose(np.linalg.norm(rotations, axis=-1), 1.0)

@@ -44,7 +44,7 @@ HUGE: list[Any] = [10**400, -(10**400), 1e308, -1e308, 2**63, 2**64, -1, 0, 1e-3
 START_FIELDS: dict[str, list[Any]] = {
     "version": [1, 2, "1", 1.0, None],
     "subject": ["Avatar", "", "x" * 100, "é", 5],
-    "source": ["clip", "speech", "video", 3],
+    "source": ["clip", "speech", "pose", "video", 3],
     "speaker": [0, 7, 10**7, -1, None, "a"],
     "sample_rate_hz": [16000, 22050, 11111, 16000.5, "16000"],
     "audio_format": ["pcm_s16le", "f32le", "mp3"],
@@ -109,7 +109,14 @@ def _start(rng: random.Random, source: str | None = None, hostile: bool = True) 
 
 
 def _session_message(rng: random.Random, source: str) -> dict[Any, Any] | bytes:
-    kind = rng.choice(["play", "words", "style", "audio", "bytes", "end", "start", "junk"])
+    kind = rng.choice(["play", "words", "style", "audio", "bytes", "end", "start", "junk", "landmarks"])
+    if kind == "landmarks":
+        count = rng.choice([33, 33, 33, 0, 5, 34])
+        point = [_value(rng, [0.1, -0.4, 0.0]) for _ in range(3)] if rng.random() < 0.8 else _value(rng, [[0, 0], "p"])
+        message = {"type": "landmarks", "time_s": _value(rng, [0.0, 0.5, 1e308, -1]), "points": [point] * count}
+        if rng.random() < 0.5:
+            message["visibility"] = [_value(rng, [1.0, 0.2, 2.0, -1])] * rng.choice([33, 3])
+        return message
     if kind == "play":
         return {"type": "play", "clip": rng.choice(["bye", "wave_right_hand", "nope", 3]), "loop": _value(rng, [False, True]),
                 "blend_s": _value(rng, [0.3, 0, 10, 11]), "at_s": _value(rng, [None, 0.1, 1e308])}  # fmt: skip
@@ -164,7 +171,7 @@ def make_case(rng: random.Random) -> tuple[str, list[bytes | str]]:
         messages = [_start(rng) if rng.random() < 0.7 else bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 40)))
                     for _ in range(rng.randint(1, 3))]  # fmt: skip
     else:  # a valid session, then hostile input inside it
-        source = rng.choice(["clip", "speech"])
+        source = rng.choice(["clip", "speech", "pose"])
         start = _start(rng, source, hostile=False)
         start["encoding"] = encoding
         messages = [start, *(_session_message(rng, source) for _ in range(rng.randint(1, 6)))]

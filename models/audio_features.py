@@ -84,16 +84,16 @@ class AudioFeatureExtractor:
 
     def push(self, samples: NDArray[np.floating]) -> Float32Array:
         """Frames whose windows lie within the samples so far."""
-        return self._features(self._push_windows(samples))
+        return self._features(self.push_windows(samples))
 
     def finish(self) -> Float32Array:
         """The remaining frames, their windows padded with zeros past the end."""
-        return self._features(self._finish_windows())
+        return self._features(self.finish_windows())
 
     def _features(self, windows: FeatureWindows) -> Float32Array:
         return frame_features(windows, self.config, self.mel_basis_t64)
 
-    def _push_windows(self, samples: NDArray[np.floating]) -> FeatureWindows:
+    def push_windows(self, samples: NDArray[np.floating]) -> FeatureWindows:
         """The analysis windows of the frames that became computable."""
         if self._finished:
             raise RuntimeError("push after finish")
@@ -102,7 +102,7 @@ class AudioFeatureExtractor:
         self._samples_seen += samples.size
         return self._windows(available_end=self._samples_seen)
 
-    def _finish_windows(self) -> FeatureWindows:
+    def finish_windows(self) -> FeatureWindows:
         self._finished = True
         self._buffer = np.concatenate([self._buffer, np.zeros(2 * self.config.reach, dtype=np.float32)])
         return self._windows(available_end=None)
@@ -147,6 +147,10 @@ class FeatureWindows:
     @staticmethod
     def empty(config: AudioFeatureConfig) -> FeatureWindows:
         return FeatureWindows(np.zeros((0, config.mel_window), np.float32), np.zeros((0, config.pitch_window), np.float32))
+
+    @staticmethod
+    def joined(parts: list[FeatureWindows]) -> FeatureWindows:
+        return FeatureWindows(np.concatenate([p.mel for p in parts]), np.concatenate([p.pitch for p in parts]))
 
 
 def frame_features(windows: FeatureWindows, config: AudioFeatureConfig, mel_basis_t64: NDArray[np.float64]) -> Float32Array:

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
-from gesturestream.models.pipeline import MAX_ENCODER_BLOCKS, SpeechPipeline, materialise_frames
+from gesturestream.models.pipeline import MAX_ENCODER_BLOCKS, SpeechPipeline, materialise_features, materialise_frames
 from gesturestream.models.word_vectors import WordVectors
 from gesturestream.models.words import TimedWord
 
@@ -192,6 +192,7 @@ class BatchRunner:
             input_rate_hz=o.input_rate_hz,
             words_wait_s=o.words_wait_s,
         )
+        work.pipeline._features.defer = True  # features for every session at once, per pass
         with self._lock:
             self._work[session_id] = work
 
@@ -234,6 +235,17 @@ class BatchRunner:
                 case EndOfInput():
                     pipeline.finish()
 
+    def _features(self, sessions: list[tuple[str, BatchSession]]) -> None:
+        """Every drained session's new audio features in one call; if that call raises,
+        one session at a time, so only the session at fault fails."""
+        pipelines = [w.pipeline for _, w in sessions if w.pipeline is not None and w.failed is None]
+        try:
+            materialise_features(pipelines)
+        except Exception:
+            for session_id, work in sessions:
+                if work.pipeline is not None and work.failed is None:
+                    self._guarded(session_id, work, work.pipeline._features.flush)
+
     def run_pass(self) -> bool:
         """One pass; True if it did model work (another pass may find more)."""
         began = time.perf_counter()
@@ -251,6 +263,7 @@ class BatchRunner:
             sessions = [(i, w) for i, w in self._work.items() if w.inbox or w.may_have_work]
         for session_id, work in sessions:
             self._guarded(session_id, work, self._drain, work)
+        self._features(sessions)
         busy: set[int] = set()
         did_work = self._encode(sessions, busy)
         did_work = self._decode(sessions, busy) or did_work

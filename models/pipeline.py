@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.audio_features import AudioFeatureExtractor, StreamingResampler
+from gesturestream.models.audio_features import AudioFeatureExtractor, FeatureWindows, StreamingResampler, frame_features
 from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator, interpolate_keyframes
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
@@ -70,6 +70,10 @@ class _AudioFeatures:
         self.model_samples = 0  # at the model's rate, silence padding excluded
         self._pending_audio: list[Float32Array] = []  # resampled, not yet through the extractor
         self._next_extract_at = 0
+        # With ``defer`` (a batch runner's pipelines), windows wait here and the runner
+        # computes every session's features in one call (``materialise_features``).
+        self.defer = False
+        self.deferred: list[FeatureWindows] = []
         self._rows: list[Float32Array] = []  # normalised 60 Hz frames not yet grouped
         self.frames: list[Float32Array] = []  # per motion frame (2 x audio_dim), not yet settled
 
@@ -91,7 +95,12 @@ class _AudioFeatures:
     def _extract(self) -> None:
         samples = np.concatenate(self._pending_audio) if self._pending_audio else np.zeros(0, np.float32)
         self._pending_audio = []
-        self._add(self._extractor.push(samples))
+        windows = self._extractor.push_windows(samples)
+        if self.defer:
+            if windows.count:
+                self.deferred.append(windows)
+        else:
+            self.add_features(frame_features(windows, self.model.audio_config, self.model.mel_basis_t64))
         per_block = self.model.keyframe_interval * self.model.audio_frames_per_motion_frame
         last = (self._extractor.frames_done // per_block + 1) * per_block - 1
         config = self.model.audio_config
@@ -104,13 +113,21 @@ class _AudioFeatures:
         self.model_samples += resampled.size
         self._pending_audio.append(resampled)
         self._extract()
+        self.flush()  # the padding below counts the frames that have features
         config = self.model.audio_config
         have_frames = frames_settled + len(self.frames)
         pad_samples = max(0, int(np.ceil((frames_needed - have_frames) * config.sample_rate_hz / self.model.fps)))
-        self._add(self._extractor.push(np.zeros(pad_samples + config.reach, np.float32)))
-        self._add(self._extractor.finish())
+        self.add_features(self._extractor.push(np.zeros(pad_samples + config.reach, np.float32)))
+        self.add_features(self._extractor.finish())
 
-    def _add(self, features: Float32Array) -> None:
+    def flush(self) -> None:
+        """The deferred windows' features, computed here (row-wise: the same numbers as
+        in any batch)."""
+        if self.deferred:
+            windows, self.deferred = FeatureWindows.joined(self.deferred), []
+            self.add_features(frame_features(windows, self.model.audio_config, self.model.mel_basis_t64))
+
+    def add_features(self, features: Float32Array) -> None:
         if not features.size:
             return
         per = self.model.audio_frames_per_motion_frame
@@ -369,6 +386,7 @@ class SpeechPipeline:
         """The next encoder block, ``(interval, in)``, with the encoder state before it;
         None until ``interval`` settled frames wait. Blocks run one after another (each
         needs the state the one before leaves) and across sessions in one call."""
+        self._features.flush()  # deferred windows not batched by a runner: here, alone
         self._encoder.inputs.extend(self._words.settle(self._features, self._finished))
         return self._encoder.next_block()
 
@@ -446,6 +464,25 @@ class SpeechPipeline:
                 return
             poses, (state,) = self.model.decode_steps(step.previous_pose[None], step.style[None], step.memory[None], [step.state])
             self.accept_decoded(poses[0], state)
+
+
+def materialise_features(pipelines: Sequence[SpeechPipeline]) -> None:
+    """The audio features of every deferred window across ``pipelines`` (one model) in one
+    call: the pitch tracker and the FFTs were a third of the inference process as one
+    small call per session per pass (docs/BENCHMARKS.md). ``frame_features`` is row-wise,
+    so each session gets the numbers it would get alone. Raises before any pipeline
+    changes."""
+    waiting = [p for p in pipelines if p._features.deferred]
+    if not waiting:
+        return
+    parts = [FeatureWindows.joined(p._features.deferred) for p in waiting]
+    model = waiting[0].model
+    features = frame_features(FeatureWindows.joined(parts), model.audio_config, model.mel_basis_t64)
+    start = 0
+    for pipeline, part in zip(waiting, parts, strict=True):
+        pipeline._features.deferred = []
+        pipeline._features.add_features(features[start : start + part.count])
+        start += part.count
 
 
 def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:

@@ -191,3 +191,37 @@ def test_batched_generation_of_many_files_equals_one_at_a_time(tiny_model, onnx_
         write_bvh(tmp_path / "alone.bvh", generate.frames_to_bvh(onnx_model, alone))
         assert (out_dir / f"{path.stem}.bvh").read_bytes() == (tmp_path / "alone.bvh").read_bytes()
     assert len(alone) == int(1.2 * 30)
+
+
+def test_features_computed_for_many_sessions_in_one_call_equal_each_alone(onnx_model, word_vectors):
+    """The batch runner defers every session's feature windows and computes them in one
+    call per pass (models/pipeline.materialise_features): each session's frames must be
+    exactly those of the same audio through a pipeline on its own."""
+    from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PipelineOptions
+    from gesturestream.models.pipeline import generate_offline
+
+    rates = (16000, 22050, 48000)
+    audio = [speechlike(2.5 + index, rate, seed=index).astype(np.float32) for index, rate in enumerate(rates)]
+    delivered: dict[str, list] = {str(i): [] for i in range(len(rates))}
+    runner = BatchRunner(onnx_model, word_vectors, 8, CollectedMetrics(), lambda sid, w, f: delivered[sid].extend(f),
+                         lambda sid, w, e: pytest.fail(f"{sid}: {e!r}"))  # fmt: skip
+    works = {}
+    for index, rate in enumerate(rates):
+        works[str(index)] = BatchSession(
+            PipelineOptions(speaker=index, seed=index, gain=1.0, input_rate_hz=rate, words_wait_s=0.0)
+        )
+        runner.add(str(index), works[str(index)])
+    chunks = [np.array_split(a, 7) for a in audio]
+    for step in range(7):  # interleaved, as sessions' audio arrives
+        for index in range(len(rates)):
+            works[str(index)].inbox.append(AudioChunk(chunks[index][step]))
+        while runner.run_pass():
+            pass
+    for index in range(len(rates)):
+        works[str(index)].inbox.append(EndOfInput())
+    while runner.run_pass():
+        pass
+    for index, rate in enumerate(rates):
+        alone = generate_offline(onnx_model, word_vectors, audio[index], rate, speaker=index, seed=index)
+        assert len(delivered[str(index)]) == len(alone)
+        assert _same(delivered[str(index)], alone)

@@ -41,6 +41,7 @@ from gesturestream.models.words import TimedWord, WordTimeline, frame_span, fram
 STYLE_GLIDE_S = 0.5
 MAX_GAIN = 3.0
 MAX_ENCODER_BLOCKS = 64  # per session per scheduler pass: bounds a pass after a long upload
+FEATURE_BATCH_ROWS = 64  # audio feature frames per call when many sessions' are computed together
 
 
 @dataclass(frozen=True)
@@ -477,7 +478,15 @@ def materialise_features(pipelines: Sequence[SpeechPipeline]) -> None:
         return
     parts = [FeatureWindows.joined(p._features.deferred) for p in waiting]
     model = waiting[0].model
-    features = frame_features(FeatureWindows.joined(parts), model.audio_config, model.mel_basis_t64)
+    windows = FeatureWindows.joined(parts)
+    # In slices: one call's float64 FFT temporaries for a thousand windows outgrow the
+    # CPU caches and cost more per row than small calls (measured: a server behind with
+    # its backlog in one call fell further behind).
+    features = np.concatenate([
+        frame_features(FeatureWindows(windows.mel[i : i + FEATURE_BATCH_ROWS], windows.pitch[i : i + FEATURE_BATCH_ROWS]),
+                       model.audio_config, model.mel_basis_t64)
+        for i in range(0, windows.count, FEATURE_BATCH_ROWS)
+    ])  # fmt: skip
     start = 0
     for pipeline, part in zip(waiting, parts, strict=True):
         pipeline._features.deferred = []

@@ -27,7 +27,10 @@ A bone whose landmarks are not visible (visibility < ``min_visibility``) keeps i
 good turn relative to its parent, gliding to the rest pose's over ``lost_glide_s``:
 never a jump. Every skeleton joint then gets the world rotation ``U_owner Q_j`` (its
 nearest mapped ancestor's turn times its own T-pose rotation), and local rotations follow.
-The hips keep their rest height (world landmarks carry no global position).
+World landmarks carry no global position (they are centred between the hips): the hips
+stand at their rest place, moved by a ``root_offset_m`` the caller estimates from the
+picture (tools/track.RootEstimator: the thesis's mid-hips of equation 3.3, in pixels,
+scaled to metres).
 """
 
 from __future__ import annotations
@@ -307,8 +310,12 @@ class LandmarkRetarget:
         self._last_relative[bone] = relative
         turns[bone] = parent_turn @ relative
 
-    def pose(self, landmarks: FloatArray, visibility: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
-        """The skeleton's local translations (J, 3) and rotations (J, 4) for one frame."""
+    def pose(
+        self, landmarks: FloatArray, visibility: FloatArray, dt_s: float, root_offset_m: FloatArray | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """The skeleton's local translations (J, 3) and rotations (J, 4) for one frame.
+        ``root_offset_m``: how far the body has moved since tracking began (metres,
+        MediaPipe's axes); the hips move by it from their rest place."""
         turns = self.turns(landmarks, visibility, dt_s)
         retarget = self.retarget
         for bone, parent_bone in zip(retarget.bones, retarget.parent_bone, strict=True):
@@ -323,4 +330,10 @@ class LandmarkRetarget:
         for joint, parent in enumerate(skeleton.parents):
             if parent >= 0:
                 local[joint] = world[parent].T @ world[joint]
-        return skeleton.offsets.copy(), matrix_to_quat(local)
+        translations = skeleton.offsets.copy()
+        if root_offset_m is not None:
+            hips = self._joint["Hips"]
+            moved = self._character_points(np.asarray(root_offset_m, dtype=np.float64)[None])[0]
+            parent = skeleton.parents[hips]
+            translations[hips] += world[parent].T @ moved if parent >= 0 else moved
+        return translations, matrix_to_quat(local)

@@ -72,11 +72,16 @@ def style(speaker: int | None = None, gain: float | None = None) -> dict[str, An
     return _checked(message)
 
 
-def landmarks(points: list[list[float]], time_s: float, visibility: list[float] | None = None) -> dict[str, Any]:
-    """A pose session's frame: MediaPipe's 33 world landmarks (metres) and their visibility."""
+def landmarks(
+    points: list[list[float]], time_s: float, visibility: list[float] | None = None, root_m: list[float] | None = None
+) -> dict[str, Any]:
+    """A pose session's frame: MediaPipe's 33 world landmarks (metres), their visibility and
+    the body's move since tracking began (metres, the same axes)."""
     message: dict[str, Any] = {"type": "landmarks", "time_s": round(time_s, 6), "points": points}
     if visibility is not None:
         message["visibility"] = visibility
+    if root_m is not None:
+        message["root_m"] = root_m
     return _checked(message)
 
 

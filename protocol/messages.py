@@ -102,6 +102,7 @@ class End:
 
 LANDMARK_COUNT = 33  # MediaPipe's pose landmarks, in its order (models/pose_retarget.LANDMARKS)
 MAX_LANDMARK_M = 10.0  # world landmarks are metres from the hips: a body fits well inside
+MAX_ROOT_M = 100.0  # how far a tracked body may walk from where it started
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,7 @@ class Landmarks:
     time_s: float
     points: tuple[tuple[float, float, float], ...]
     visibility: tuple[float, ...]
+    root_m: tuple[float, float, float] | None = None  # the body's move since tracking began, same axes
 
 
 ClientMessage = Start | Audio | Words | Play | Style | End | Landmarks
@@ -443,7 +445,7 @@ def _parse_words(obj: dict[str, Any]) -> Words:
 
 
 def _parse_landmarks(obj: dict[str, Any]) -> Landmarks:
-    _check_keys(obj, frozenset({"time_s", "points", "visibility"}), "landmarks")
+    _check_keys(obj, frozenset({"time_s", "points", "visibility", "root_m"}), "landmarks")
     time_s = _number(obj, "time_s", None, "landmarks", maximum=MAX_SESSION_TIME_S)
     points = obj.get("points")
     if not isinstance(points, list) or len(points) != LANDMARK_COUNT:
@@ -457,18 +459,23 @@ def _parse_landmarks(obj: dict[str, Any]) -> Landmarks:
     if not isinstance(visibility, list) or len(visibility) != LANDMARK_COUNT:
         raise _invalid(f"landmarks.visibility must be a list of {LANDMARK_COUNT} numbers")
     seen = tuple(_number({"v": v}, "v", None, f"landmarks.visibility[{i}]", maximum=1.0) for i, v in enumerate(visibility))
-    return Landmarks(time_s=time_s, points=tuple(parsed), visibility=seen)  # type: ignore[arg-type]
+    root_m = obj.get("root_m")
+    if root_m is not None:
+        if not isinstance(root_m, list) or len(root_m) != 3:
+            raise _invalid("landmarks.root_m must be [x, y, z] metres")
+        root_m = tuple(_coordinate(value, "landmarks.root_m", MAX_ROOT_M) for value in root_m)
+    return Landmarks(time_s=time_s, points=tuple(parsed), visibility=seen, root_m=root_m)  # type: ignore[arg-type]
 
 
-def _coordinate(value: object, kind: str) -> float:
+def _coordinate(value: object, kind: str, bound: float = MAX_LANDMARK_M) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise _invalid(f"{kind} must hold numbers")
     try:
         number = float(value)
     except OverflowError:
         number = math.inf
-    if not math.isfinite(number) or abs(number) > MAX_LANDMARK_M:
-        raise _invalid(f"{kind}: coordinates must be finite metres within +-{MAX_LANDMARK_M}")
+    if not math.isfinite(number) or abs(number) > bound:
+        raise _invalid(f"{kind}: coordinates must be finite metres within +-{bound}")
     return number
 
 

@@ -67,7 +67,7 @@ class PoseSession:
         self.frames_made = 0
         self._tracker = LandmarkRetarget(retarget)
         self._filter = PoseFilter(PoseFilterSettings(start.filter_min_cutoff_hz, start.filter_beta))
-        self._root_joint = int(retarget.joints[0])
+        self._hips = int(retarget.joints[0])
         self._pending: deque[Landmarks] = deque()
         self._dropped_inputs = 0
         self._last_time_s: float | None = None
@@ -101,8 +101,9 @@ class PoseSession:
         step_s = 1.0 / self.fps if self._last_time_s is None else landmarks.time_s - self._last_time_s
         step_s = min(max(step_s, 1e-3), MAX_STEP_S)
         self._last_time_s = landmarks.time_s
-        translations, rotations = self._tracker.pose(np.asarray(landmarks.points), np.asarray(landmarks.visibility), step_s)
-        rotations, _ = self._filter(rotations, translations[self._root_joint], step_s)
+        root = None if landmarks.root_m is None else np.asarray(landmarks.root_m)
+        translations, rotations = self._tracker.pose(np.asarray(landmarks.points), np.asarray(landmarks.visibility), step_s, root)
+        rotations, translations[self._hips] = self._filter(rotations, translations[self._hips], step_s)
         seq = self.frames_made
         self.frames_made += 1
         return MotionFrame(seq, landmarks.time_s, translations, rotations)

@@ -197,7 +197,8 @@ async def test_a_pose_session_streams_the_retargeted_filtered_landmarks(library,
         async def send(connection, ready):
             await connection.send({"type": "landmarks", "time_s": 0.0, "points": [[0, 0, 0]] * 5})  # refused, not fatal
             for frame, points in enumerate(landmarks):
-                await connection.send(messages.landmarks(np.round(points, 5).tolist(), frame / FPS))
+                root = [0.01 * frame, -0.002 * frame, 0.0]  # walking to the picture's right, rising a little
+                await connection.send(messages.landmarks(np.round(points, 5).tolist(), frame / FPS, root_m=root))
                 await asyncio.sleep(1 / FPS)
             await connection.send(messages.end())
 
@@ -215,8 +216,9 @@ async def test_a_pose_session_streams_the_retargeted_filtered_landmarks(library,
     times = [round(frame / FPS, 6) for frame in range(len(landmarks))]  # as sent
     for frame, (points, received) in enumerate(zip(landmarks, result.frames, strict=True)):
         step = 1 / FPS if frame == 0 else times[frame] - times[frame - 1]
-        t, q = tracker.pose(np.round(points, 5), np.ones(len(L)), step)
-        q, _ = pose_filter(q, t[0], step)
+        t, q = tracker.pose(np.round(points, 5), np.ones(len(L)), step, np.array([0.01 * frame, -0.002 * frame, 0.0]))
+        hips = bandai.joints[0]
+        q, t[hips] = pose_filter(q, t[hips], step)
         expected = json.loads(json.dumps(framer.frame(frame, times[frame], t, q).to_wire()))
         assert received["joints"] == expected["joints"], frame
 
@@ -255,3 +257,22 @@ def test_degenerate_landmarks_give_a_finite_pose_not_a_failure(bandai):
         _, rotations = tracker.pose(points, np.ones(len(L)), 1 / FPS)
         assert np.isfinite(rotations).all()
         assert np.allclose(np.linalg.norm(rotations, axis=-1), 1.0)
+
+
+def test_the_body_moves_by_the_root_offset(library, bandai):
+    """The capture's own hips path, given as the root offset (MediaPipe axes, metres from
+    where it began), moves the retargeted hips the same way."""
+    clip = library.clips["guide"]
+    landmarks = synthetic_landmarks(bandai, clip.translations, clip.rotations)
+    positions = forward_kinematics(bandai.skeleton.parents, clip.translations, clip.rotations)[0]
+    hips = bandai.joints[0]
+    moved = (positions[:, hips] - positions[0, hips]) @ bandai.basis / 100.0  # left, up, forward, metres
+    root_m = np.stack([moved[:, 0], -moved[:, 1], -moved[:, 2]], axis=1)  # MediaPipe: x = left, y down, z away
+    tracker = LandmarkRetarget(bandai)
+    ours = []
+    for points, root in zip(landmarks, root_m, strict=True):
+        t, q = tracker.pose(points, np.ones(len(L)), 1 / FPS, root)
+        ours.append(forward_kinematics(bandai.skeleton.parents, t[None], q[None])[0][0, hips])
+    ours = np.array(ours)
+    assert np.abs(moved).max() > 0.05  # the clip does move
+    assert np.linalg.norm((ours - ours[0]) - (positions[:, hips] - positions[0, hips]), axis=-1).max() < 0.5  # cm

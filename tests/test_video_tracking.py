@@ -21,7 +21,7 @@ from gesturestream.server.app import GestureServer  # noqa: E402
 from gesturestream.server.config import ServerConfig  # noqa: E402
 from gesturestream.server.pose_session import pose_retarget  # noqa: E402
 from gesturestream.tools.cli import main  # noqa: E402
-from gesturestream.tools.track import PoseTracker, astronaut_video, mirror_landmarks  # noqa: E402
+from gesturestream.tools.track import PoseTracker, RootEstimator, astronaut_video, mirror_landmarks  # noqa: E402
 from tests.conftest import scaled  # noqa: E402
 
 
@@ -99,3 +99,26 @@ async def test_track_feeds_a_pose_session_on_a_server(astronaut, tmp_path, capsy
     assert summary["with_a_person"] == 30 and summary["frames_out"] == 30  # one frame back per tracked frame
     assert 0 < summary["latency_ms_p50"] <= summary["latency_ms_p99"]  # video frame read -> its frame back
     assert read_bvh(bvh).frame_count == 30
+
+
+def test_the_root_follows_the_picture_sideways(astronaut, tmp_path):
+    """The pan video moves the photo 50 px left and right: the estimated root follows it
+    (x), in metres of the person's size."""
+    video = astronaut_video(tmp_path / "pan.mp4", frames=45)
+    capture = cv2.VideoCapture(str(video))
+    tracker, estimate = PoseTracker(), RootEstimator()
+    xs = []
+    try:
+        while True:
+            ok, bgr = capture.read()
+            if not ok:
+                break
+            found = tracker.landmarks(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            assert found is not None
+            xs.append(estimate(found[0], found[1], tracker.image_px)[0])
+    finally:
+        capture.release()
+        tracker.close()
+    pan = 50 * np.sin(2 * np.pi * np.arange(len(xs)) / (len(xs) - 1))  # px, as astronaut_video moves it
+    assert np.corrcoef(xs, pan)[0, 1] > 0.9
+    assert 0.05 < np.ptp(xs) < 1.0  # ~100 px of a ~500 px tall photo of a person: tens of cm

@@ -76,7 +76,8 @@ class PoseTracker:
         )
 
     def landmarks(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """(33, 3) world landmarks in metres and (33,) visibility, or None: nobody seen."""
+        """(33, 3) world landmarks in metres and (33,) visibility, or None: nobody seen.
+        ``self.image_px`` then holds the (33, 2) landmarks in the picture, in pixels."""
         result = self._pose.process(rgb)
         if result.pose_world_landmarks is None:
             return None
@@ -86,10 +87,59 @@ class PoseTracker:
         # its visibility says: such bones hold their rest pose instead.
         image = np.array([[p.x, p.y] for p in result.pose_landmarks.landmark])
         inside = np.all((image >= 0.0) & (image <= 1.0), axis=1)
+        self.image_px = image * [rgb.shape[1], rgb.shape[0]]
         return points, np.where(inside, visibility, 0.0)
 
     def close(self) -> None:
         self._pose.close()
+
+
+class RootEstimator:
+    """How far the body has moved since tracking began (metres, MediaPipe's axes: x to the
+    picture's right, y down), from the picture: the anchor's shift in pixels (mid-hips
+    when the hips are in the first picture, else mid-shoulders) times metres per pixel
+    (the torso's height, or the shoulders' width without hips, in the world landmarks
+    over the same in pixels). Depth from one camera is not estimated: z stays 0. A frame
+    without its anchor seen holds the last value."""
+
+    def __init__(self, min_visibility: float = 0.5) -> None:
+        self.min_visibility = min_visibility
+        self._anchor: tuple[str, str] | None = None
+        self._origin: np.ndarray | None = None
+        self._last = np.zeros(3)
+
+    def __call__(self, points: np.ndarray, visibility: np.ndarray, image_px: np.ndarray) -> np.ndarray:
+        def seen(*names: str) -> bool:
+            return all(visibility[L[name]] >= self.min_visibility for name in names)
+
+        if self._anchor is None:
+            if seen("left_hip", "right_hip", "left_shoulder", "right_shoulder"):
+                self._anchor = ("left_hip", "right_hip")
+            elif seen("left_shoulder", "right_shoulder"):
+                self._anchor = ("left_shoulder", "right_shoulder")
+            else:
+                return self._last
+        a, b = self._anchor
+        hips = a == "left_hip"
+        if not seen(a, b, *(("left_shoulder", "right_shoulder") if hips else ())):
+            return self._last
+
+        def middle(array: np.ndarray, first: str, second: str) -> np.ndarray:
+            return (array[L[first]] + array[L[second]]) / 2
+
+        pixel = middle(image_px, a, b)
+        if hips:  # the torso's height: the same seen from any side
+            metres = np.linalg.norm(middle(points, "left_shoulder", "right_shoulder") - middle(points, a, b))
+            pixels = np.linalg.norm(middle(image_px, "left_shoulder", "right_shoulder") - pixel)
+        else:
+            metres, pixels = np.linalg.norm(points[L[a]] - points[L[b]]), np.linalg.norm(image_px[L[a]] - image_px[L[b]])
+        if pixels < 1.0:
+            return self._last
+        if self._origin is None:
+            self._origin = pixel
+        moved = (pixel - self._origin) * metres / pixels
+        self._last = np.array([moved[0], moved[1], 0.0])
+        return self._last
 
 
 def astronaut_video(path: Path, frames: int = 45, size: tuple[int, int] = (640, 480)) -> Path:
@@ -151,9 +201,11 @@ class _LocalOutputs:
             self.sinks.append(await VmcSink.to_target(args.vmc, Metrics()))
         self.streams = [sink.open(args.subject, skeleton, ()) for sink in self.sinks]
 
-    def frame(self, seq: int, time_s: float, points: np.ndarray, visibility: np.ndarray, step_s: float) -> None:
-        translations, rotations = self.tracker.pose(points, visibility, step_s)
-        rotations, _ = self.filter(rotations, translations[self.root], step_s)
+    def frame(
+        self, seq: int, time_s: float, points: np.ndarray, visibility: np.ndarray, step_s: float, root_m: np.ndarray
+    ) -> None:
+        translations, rotations = self.tracker.pose(points, visibility, step_s, root_m)
+        rotations, translations[self.root] = self.filter(rotations, translations[self.root], step_s)
         motion = MotionFrame(seq, time_s, translations, rotations)
         for stream in self.streams:
             stream.publish(motion)
@@ -173,6 +225,7 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
     video_fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0) or 30.0
     total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if args.camera is None else 0
     tracker = PoseTracker(args.model_complexity)
+    root_estimator = RootEstimator()
     times = StageTimes()
     local = None if args.url else _LocalOutputs(args)
     connection: ClientConnection | None = None
@@ -212,11 +265,14 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
             times.seconds["landmarks"] += located - decoded
             if found is not None:
                 points, visibility = mirror_landmarks(*found) if args.mirror else found
+                root_m = root_estimator(found[0], found[1], tracker.image_px).copy()
+                if args.mirror:  # in a mirror, a step to the person's left shows to the picture's left
+                    root_m[0] = -root_m[0]
                 times.tracked += 1
                 step_s = 1 / video_fps if previous_time_s is None else time_s - previous_time_s
                 previous_time_s = time_s
                 if local is not None:
-                    local.frame(times.tracked - 1, time_s, points, visibility, step_s)
+                    local.frame(times.tracked - 1, time_s, points, visibility, step_s, root_m)
                     done = time.perf_counter()
                     times.seconds["retarget"] += done - located
                     times.latencies_s.append(done - began)
@@ -224,7 +280,9 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
                     sent = time.perf_counter()
                     captured[round(time_s, 6)] = began
                     await connection.send(
-                        messages.landmarks(np.round(points, 5).tolist(), time_s, np.round(visibility, 4).tolist())
+                        messages.landmarks(
+                            np.round(points, 5).tolist(), time_s, np.round(visibility, 4).tolist(), np.round(root_m, 5).tolist()
+                        )
                     )
                     times.seconds["send"] += time.perf_counter() - sent
             index += 1

@@ -1,6 +1,7 @@
 """Pacing over minutes, and a real process stopped by SIGTERM."""
 
 import asyncio
+import gc
 import json
 import os
 import signal
@@ -34,6 +35,11 @@ async def test_two_minute_realtime_session_is_exact_and_on_time():
     fixtures; a half-second pause of an in-process server dropped 2 frames of 3600 once)."""
     duration_s, fps = 120.0, 30.0
     process, port = await _serve("--no-speech")
+    # This process holds the whole suite's heap (torch, MediaPipe, fixtures): a full
+    # garbage collection of it mid-session paused the client for over a second once and
+    # its arrivals read as the server's lateness. Frozen, the measurement is the server's.
+    gc.collect()
+    gc.freeze()
     try:
         result = await run_session(
             f"ws://127.0.0.1:{port}/",
@@ -41,6 +47,7 @@ async def test_two_minute_realtime_session_is_exact_and_on_time():
             clip_inputs(["wave_both_hands", "bye", "call"], loop_last=True),
         )
     finally:
+        gc.unfreeze()
         process.terminate()
         await process.wait()
     expected_frames = int(duration_s * fps)

@@ -117,6 +117,31 @@ class _DatagramProtocol(asyncio.DatagramProtocol):
         log.debug("udp send error: %s", exc)
 
 
+class UdpTarget:
+    """One UDP destination for a sink: never blocks, drops a payload too big for a datagram."""
+
+    def __init__(self, transport: asyncio.DatagramTransport) -> None:
+        self._transport = transport
+        self.dropped_oversize = 0
+
+    @classmethod
+    async def open(cls, target: tuple[str, int]) -> UdpTarget:
+        loop = asyncio.get_running_loop()
+        transport, _ = await loop.create_datagram_endpoint(_DatagramProtocol, remote_addr=target)
+        return cls(transport)
+
+    def send(self, payload: bytes) -> bool:
+        """False: too big, not sent (counted)."""
+        if len(payload) > MAX_DATAGRAM_BYTES:
+            self.dropped_oversize += 1
+            return False
+        self._transport.sendto(payload)
+        return True
+
+    def close(self) -> None:
+        self._transport.close()
+
+
 class JsonLiveLinkUdpSink:
     """Each frame as exactly Epic's JSONLiveLink datagram ``{"<Subject>": [records]}``,
     in ``udp_coordinates`` (Unreal's by default), quaternions xyzw. Epic's plugin reads
@@ -124,11 +149,10 @@ class JsonLiveLinkUdpSink:
 
     name = "jsonlivelink-udp"
 
-    def __init__(self, transport: asyncio.DatagramTransport, coordinates: str, metrics: Metrics) -> None:
-        self._transport = transport
+    def __init__(self, udp: UdpTarget, coordinates: str, metrics: Metrics) -> None:
+        self._udp = udp
         self._coordinates = coordinates
         self._metrics = metrics
-        self.dropped_oversize = 0
 
     @classmethod
     async def from_config(cls, config: ServerConfig, metrics: Metrics) -> JsonLiveLinkUdpSink | None:
@@ -138,22 +162,17 @@ class JsonLiveLinkUdpSink:
 
     @classmethod
     async def to_target(cls, target: tuple[str, int], coordinates: str, metrics: Metrics) -> JsonLiveLinkUdpSink:
-        loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(_DatagramProtocol, remote_addr=target)
-        return cls(transport, coordinates, metrics)
+        return cls(await UdpTarget.open(target), coordinates, metrics)
 
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> _JsonLiveLinkStream:
         return _JsonLiveLinkStream(self, subject, Framer(skeleton, "livelink", "xyzw", self._coordinates))
 
     def send(self, payload: bytes) -> None:
-        if len(payload) > MAX_DATAGRAM_BYTES:
-            self.dropped_oversize += 1
-            return
-        self._transport.sendto(payload)
-        self._metrics.udp_datagrams_sent_total += 1
+        if self._udp.send(payload):
+            self._metrics.udp_datagrams_sent_total += 1
 
     def close(self) -> None:
-        self._transport.close()
+        self._udp.close()
 
 
 class _JsonLiveLinkStream:

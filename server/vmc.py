@@ -23,23 +23,21 @@ drive a humanoid: its sessions send nothing here, logged once per skeleton.
 
 from __future__ import annotations
 
-import asyncio
 import logging
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
 from gesturestream.models.clips import ClipLibrary
-from gesturestream.models.humanoid import HumanoidMap, HumanoidPose, Retarget, map_for
+from gesturestream.models.humanoid import HumanoidMap, HumanoidPose, Retarget, retarget_for
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol.messages import Start
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks import MAX_DATAGRAM_BYTES, register_session_sink, register_sink
+from gesturestream.server.sinks import UdpTarget, register_session_sink, register_sink
 
 log = logging.getLogger(__name__)
 
@@ -70,11 +68,6 @@ def vmc_bundle(retarget: Retarget, pose: HumanoidPose, time_s: float, curves: tu
     return bytes(bundle.build().dgram)
 
 
-class _DatagramProtocol(asyncio.DatagramProtocol):
-    def error_received(self, exc: Exception) -> None:
-        log.debug("vmc send error: %s", exc)  # nobody listening yet: keep sending
-
-
 class Retargets:
     """One ``Retarget`` per served skeleton, made on first use; the rest pose it starts
     from is the clip library's (same joints) or else the skeleton's bind pose."""
@@ -91,27 +84,20 @@ class Retargets:
         return self._made[key]
 
     def _make(self, skeleton: Skeleton) -> Retarget | None:
-        humanoid = map_for(skeleton, self._extra_map)
-        if humanoid is None:
+        retarget = retarget_for(skeleton, self._library, self._extra_map)
+        if retarget is None:
             log.warning("vmc: no humanoid map for a skeleton of %d joints (%s, ...): its sessions send no VMC",
                         skeleton.joint_count, ", ".join(skeleton.names[:3]))  # fmt: skip
-            return None
-        library = self._library
-        if library is not None and library.skeleton.names == skeleton.names:
-            rest_translations, rest_rotations = library.rest_translations, library.rest_rotations
-        else:
-            rest_translations, rest_rotations = skeleton.offsets, np.tile([0.0, 0.0, 0.0, 1.0], (skeleton.joint_count, 1))
-        return Retarget(skeleton, humanoid, rest_translations, rest_rotations)
+        return retarget
 
 
 class VmcSink:
     name = "vmc"
 
-    def __init__(self, transport: asyncio.DatagramTransport, retargets: Retargets, metrics: Metrics) -> None:
-        self._transport = transport
+    def __init__(self, udp: UdpTarget, retargets: Retargets, metrics: Metrics) -> None:
+        self._udp = udp
         self._retargets = retargets
         self._metrics = metrics
-        self.dropped_oversize = 0
 
     @classmethod
     async def from_config(cls, config: ServerConfig, metrics: Metrics) -> VmcSink | None:
@@ -127,22 +113,17 @@ class VmcSink:
         """A sink sending to ``target``; ``library``: where rest poses come from (the
         bundled clips by default)."""
         extra = HumanoidMap.load(humanoid_map) if humanoid_map is not None else None
-        loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(_DatagramProtocol, remote_addr=target)
-        return cls(transport, Retargets(library or ClipLibrary.load(), extra), metrics)
+        return cls(await UdpTarget.open(target), Retargets(library or ClipLibrary.load(), extra), metrics)
 
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> VmcStream:
         return VmcStream(self, self._retargets.get(skeleton), curve_names)
 
     def send(self, payload: bytes) -> None:
-        if len(payload) > MAX_DATAGRAM_BYTES:
-            self.dropped_oversize += 1
-            return
-        self._transport.sendto(payload)
-        self._metrics.vmc_bundles_sent_total += 1
+        if self._udp.send(payload):
+            self._metrics.vmc_bundles_sent_total += 1
 
     def close(self) -> None:
-        self._transport.close()
+        self._udp.close()
 
 
 class VmcStream:

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from gesturestream.models.clips import ClipLibrary
 from gesturestream.models.rotations import matrix_to_quat, quat_to_matrix
 from gesturestream.models.skeleton import Skeleton, forward_kinematics
 
@@ -157,6 +158,18 @@ def map_for(skeleton: Skeleton, extra: HumanoidMap | None = None) -> HumanoidMap
     return None
 
 
+def retarget_for(skeleton: Skeleton, library: ClipLibrary | None = None, extra: HumanoidMap | None = None) -> Retarget | None:
+    """``skeleton``'s retarget with its map (``extra`` first, then the bundled ones), from
+    the clip library's rest pose where the library has the same joints, else from the
+    skeleton's bind pose; None when no map fits."""
+    humanoid = map_for(skeleton, extra)
+    if humanoid is None:
+        return None
+    if library is not None and library.skeleton.names == skeleton.names:
+        return Retarget(skeleton, humanoid, library.rest_translations, library.rest_rotations)
+    return Retarget(skeleton, humanoid, skeleton.offsets, np.tile([0.0, 0.0, 0.0, 1.0], (skeleton.joint_count, 1)))
+
+
 @dataclass(frozen=True)
 class HumanoidPose:
     """One frame as a receiver gets it: Unity axes, metres."""
@@ -229,7 +242,7 @@ class Retarget:
             if child is None:
                 continue
             joint, child_joint = self.skeleton.names.index(self.map.bones[name]), self.skeleton.names.index(child)
-            swing = _rotation_between(positions[child_joint] - positions[joint], self.basis @ np.array(target_character))
+            swing = rotation_between(positions[child_joint] - positions[joint], self.basis @ np.array(target_character))
             subtree = [k for k in range(len(parents)) if _descends(k, joint, parents)]
             positions[subtree] = positions[joint] + (positions[subtree] - positions[joint]) @ swing.T
             world[subtree] = swing @ world[subtree]
@@ -277,7 +290,7 @@ def _descends(joint: int, ancestor: int, parents: tuple[int, ...]) -> bool:
     return False
 
 
-def _rotation_between(source: FloatArray, target: FloatArray) -> FloatArray:
+def rotation_between(source: FloatArray, target: FloatArray) -> FloatArray:
     """The smallest rotation (3 x 3) turning direction ``source`` onto ``target``."""
     a, b = source / np.linalg.norm(source), target / np.linalg.norm(target)
     axis = np.cross(a, b)

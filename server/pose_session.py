@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from gesturestream.models.clips import ClipLibrary
-from gesturestream.models.humanoid import Retarget, map_for
+from gesturestream.models.humanoid import Retarget, retarget_for
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.pose_filters import PoseFilter, PoseFilterSettings
 from gesturestream.models.pose_retarget import LandmarkRetarget
@@ -37,10 +37,8 @@ MAX_STEP_S = 0.5  # a longer gap between two frames is filtered as this one
 
 
 def pose_retarget(library: ClipLibrary) -> Retarget | None:
-    humanoid = map_for(library.skeleton)
-    if humanoid is None:
-        return None
-    return Retarget(library.skeleton, humanoid, library.rest_translations, library.rest_rotations)
+    """The clip library's skeleton as a humanoid (what pose sessions drive), or None."""
+    return retarget_for(library.skeleton, library)
 
 
 class PoseSession:

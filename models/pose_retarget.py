@@ -5,7 +5,7 @@ models/humanoid.py.
 Landmark axes (MediaPipe's world landmarks): origin between the hips, x to the image's
 right, y down, z away from the camera. A person facing a camera that is not mirrored has
 its left on the image's right, so the character axes are left = +x, up = -y, forward =
--z (``mirrored`` swaps left and right, for a selfie view).
+-z (a selfie view is turned into that first: ``mirror_landmarks``).
 
 Each humanoid bone gets ``U_b``, its turn away from the T-pose (authored axes, as in
 models/humanoid.py):
@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.humanoid import Retarget
+from gesturestream.models.humanoid import Retarget, rotation_between
 from gesturestream.models.rotations import matrix_to_quat
 
 FloatArray = NDArray[np.float64]
@@ -67,7 +67,6 @@ _LIMBS = {
 class TrackingSettings:
     min_visibility: float = 0.5
     lost_glide_s: float = 0.5  # a lost bone glides to its rest pose over about this long
-    mirrored: bool = False  # the image is a mirror (a selfie preview): swap left and right
 
 
 def _frame(primary: FloatArray, secondary: FloatArray) -> FloatArray:
@@ -86,10 +85,12 @@ def _trunk_frame(left: FloatArray, up: FloatArray) -> FloatArray:
     return frame
 
 
-def _swing(source: FloatArray, target: FloatArray) -> FloatArray:
-    from gesturestream.models.humanoid import _rotation_between
-
-    return _rotation_between(source, target)
+def mirror_landmarks(points: FloatArray, visibility: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """A selfie view's landmarks as the unmirrored view's: x flipped, left and right swapped."""
+    swap = [L[n.replace("left_", "right_")] if n.startswith("left_") else L[n.replace("right_", "left_")]
+            if n.startswith("right_") else L[n] for n in LANDMARKS]  # fmt: skip
+    flipped = points * np.array([-1.0, 1.0, 1.0])
+    return flipped[swap], visibility[swap]
 
 
 def _slerp_matrix(a: FloatArray, b: FloatArray, t: float) -> FloatArray:
@@ -172,17 +173,11 @@ class LandmarkRetarget:
     def _character_points(self, landmarks: FloatArray) -> FloatArray:
         """Landmarks (33, 3) in MediaPipe's world axes -> the skeleton's authored axes, cm."""
         left_up_forward = np.stack([landmarks[:, 0], -landmarks[:, 1], -landmarks[:, 2]], axis=1)
-        if self.settings.mirrored:
-            left_up_forward[:, 0] *= -1
         return left_up_forward @ self.retarget.basis.T * self.retarget.map.units_per_metre
 
     def turns(self, landmarks: FloatArray, visibility: FloatArray, dt_s: float) -> dict[str, FloatArray]:
         """Each humanoid bone's turn from the T-pose, ``U_b`` (3 x 3, authored axes)."""
         p = self._character_points(np.asarray(landmarks, dtype=np.float64))
-        if self.settings.mirrored:  # the estimator's left is then the person's right
-            swapped = [L[n.replace("left_", "right_")] if n.startswith("left_") else L[n.replace("right_", "left_")]
-                       if n.startswith("right_") else L[n] for n in LANDMARKS]  # fmt: skip
-            p, visibility = p[swapped], np.asarray(visibility)[swapped]
         seen = np.asarray(visibility) >= self.settings.min_visibility
         basis = self.retarget.basis  # the T-pose frame of the trunk: left, up, forward
         turns: dict[str, FloatArray] = {}
@@ -268,7 +263,7 @@ class LandmarkRetarget:
 
         def turn() -> FloatArray:
             carried = turns[parent] @ self._tdir[bone]
-            swung = _swing(carried, observed) @ turns[parent]
+            swung = rotation_between(carried, observed) @ turns[parent]
             if twist is None:
                 return swung
             reference, seen, weight = twist()

@@ -30,7 +30,7 @@ from gesturestream.models.bvh import BvhMotion, write_bvh
 from gesturestream.models.clips import ClipLibrary
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.pose_filters import PoseFilter, PoseFilterSettings
-from gesturestream.models.pose_retarget import LANDMARKS, L, LandmarkRetarget, TrackingSettings
+from gesturestream.models.pose_retarget import L, LandmarkRetarget, TrackingSettings, mirror_landmarks
 from gesturestream.protocol import client as messages
 from gesturestream.server.cli import parse_host_port
 from gesturestream.server.metrics import Metrics
@@ -159,14 +159,6 @@ def astronaut_video(path: Path, frames: int = 45, size: tuple[int, int] = (640, 
         out.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
     out.release()
     return path
-
-
-def mirror_landmarks(points: np.ndarray, visibility: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A selfie view's landmarks as the unmirrored view's: x flipped, left and right swapped."""
-    swap = [L[n.replace("left_", "right_")] if n.startswith("left_") else L[n.replace("right_", "left_")]
-            if n.startswith("right_") else L[n] for n in LANDMARKS]  # fmt: skip
-    flipped = points * np.array([-1.0, 1.0, 1.0])
-    return flipped[swap], visibility[swap]
 
 
 def _open_video(source: str | int) -> Any:

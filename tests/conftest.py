@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from gesturestream.models.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
 
 FIXTURES = Path(__file__).parent / "fixtures"
 GENEA_SKELETON = FIXTURES / "genea2022_skeleton.bvh"
@@ -123,3 +123,19 @@ async def speech_server(onnx_model):
     await instance.start()
     yield instance
     await instance.stop()
+
+
+@pytest.fixture(scope="module")
+def library():
+    """The bundled clip library."""
+    return ClipLibrary.load()
+
+
+@pytest.fixture(scope="module")
+def bandai(library):
+    """The bundled (Bandai Namco) skeleton as a humanoid, from the library's rest pose."""
+    from gesturestream.models.humanoid import MAP_DIR, HumanoidMap, Retarget
+
+    return Retarget(
+        library.skeleton, HumanoidMap.load(MAP_DIR / "bandai-namco.json"), library.rest_translations, library.rest_rotations
+    )

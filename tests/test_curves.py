@@ -13,7 +13,6 @@ import msgpack
 import numpy as np
 import pytest
 
-from gesturestream.models.clips import ClipLibrary
 from gesturestream.models.motion import MotionFrame
 from gesturestream.protocol import client as client_messages
 from gesturestream.protocol import messages
@@ -30,11 +29,6 @@ from tests.conftest import scaled
 
 SCHEMA = json.loads((Path(messages.__file__).parent / "schema.json").read_text())
 CURVES = ("jawOpen", "mouthSmile_L", "browInnerUp")  # ARKit-style names
-
-
-@pytest.fixture(scope="module")
-def library():
-    return ClipLibrary.load()
 
 
 def _poses(library, count):

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gesturestream.models.clips import ClipLibrary
 from gesturestream.models.humanoid import MAP_DIR, HumanoidMap, Retarget
 from gesturestream.models.pose_filters import WEIGHTED_MEAN_DELAY_FRAMES, OneEuro, PoseFilter, PoseFilterSettings, WeightedMean
 from gesturestream.models.pose_retarget import L, LandmarkRetarget
@@ -16,18 +15,6 @@ from gesturestream.models.skeleton import forward_kinematics
 from tests.landmark_helpers import synthetic_landmarks
 
 FPS = 30.0
-
-
-@pytest.fixture(scope="module")
-def library():
-    return ClipLibrary.load()
-
-
-@pytest.fixture(scope="module")
-def bandai(library):
-    return Retarget(
-        library.skeleton, HumanoidMap.load(MAP_DIR / "bandai-namco.json"), library.rest_translations, library.rest_rotations
-    )
 
 
 def _track(retarget, landmarks, visibility=None, filtered=False):

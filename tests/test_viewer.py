@@ -17,6 +17,7 @@ import pytest
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.viewer import FILES, PAGE_DIR
+from gesturestream.tools.client import write_wav_pcm16
 from tests.conftest import FIXTURES, http_get, scaled
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -131,14 +132,6 @@ def test_a_clip_session_in_the_browser_draws_moving_frames(tmp_path):
             driver.quit()
 
 
-def _write_wav(path: Path, samples: np.ndarray, rate: int) -> None:
-    with wave.open(str(path), "wb") as out:
-        out.setnchannels(1)
-        out.setsampwidth(2)
-        out.setframerate(rate)
-        out.writeframes((np.clip(samples, -1, 1) * 32767).astype("<i2").tobytes())
-
-
 def _speech_session_hand_path(fake_audio: Path, seconds: float) -> tuple[float, int, list[str]]:
     with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
         driver = _browser(fake_audio)
@@ -167,8 +160,8 @@ def test_a_speech_session_from_the_microphone_moves_with_the_voice(tmp_path):
     rows = [line.split("\t") for line in (FIXTURES / "speech_hello.tsv").read_text().splitlines() if line.strip()]
     spoken = speech[int(float(rows[0][0]) * rate) : int(float(rows[-1][1]) * rate)]  # the sentence, no pauses around it
     speech_file, silence_file = tmp_path / "speech.wav", tmp_path / "silence.wav"
-    _write_wav(speech_file, np.tile(spoken, 6), rate)
-    _write_wav(silence_file, np.zeros(len(spoken) * 6, np.float32), rate)
+    write_wav_pcm16(speech_file, np.tile(spoken, 6), rate)
+    write_wav_pcm16(silence_file, np.zeros(len(spoken) * 6, np.float32), rate)
     speech_path, speech_frames, speech_errors = _speech_session_hand_path(speech_file, 4.0)
     silence_path, silence_frames, silence_errors = _speech_session_hand_path(silence_file, 4.0)
     assert speech_errors == [] and silence_errors == []

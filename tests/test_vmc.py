@@ -21,7 +21,6 @@ from vmcp.events import (
 )
 
 from gesturestream.models.bvh import read_bvh
-from gesturestream.models.clips import ClipLibrary
 from gesturestream.models.humanoid import HUMAN_BONE_NAMES, MAP_DIR, HumanoidMap, Retarget, humanoid_positions, map_for
 from gesturestream.models.skeleton import forward_kinematics
 from gesturestream.protocol import client as messages
@@ -34,18 +33,6 @@ VMC_EVENTS = {
     event.ADDRESS_PATTERN: event
     for event in (StateEvent, RelativeTimeEvent, RootTransformEvent, BoneTransformEvent, BlendShapeEvent, BlendShapeApplyEvent)
 }
-
-
-@pytest.fixture(scope="module")
-def library():
-    return ClipLibrary.load()
-
-
-@pytest.fixture(scope="module")
-def bandai(library):
-    return Retarget(
-        library.skeleton, HumanoidMap.load(MAP_DIR / "bandai-namco.json"), library.rest_translations, library.rest_rotations
-    )
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import bisect
+import contextlib
 import logging
 
 from gesturestream.models.clips import ClipLibrary, ClipPlayer, UnknownClip
@@ -22,6 +23,10 @@ from gesturestream.server.sinks import SessionOutputs, Sink
 log = logging.getLogger(__name__)
 
 MAX_SCHEDULED_PLAYS = 64
+# A realtime clip session holds frame 0 until the client's first message after ready
+# (or this long): a play scheduled with at_s then always arrives before its frame, so
+# the frames depend on at_s only, never on how fast the network or the client was.
+FIRST_INPUT_WAIT_S = 0.25
 
 
 class Session:
@@ -122,6 +127,8 @@ class Session:
 
     async def _produce_realtime(self) -> str:
         loop = asyncio.get_running_loop()
+        with contextlib.suppress(TimeoutError):  # a watcher that sends nothing gets the rest pose
+            await asyncio.wait_for(self._input_arrived.wait(), FIRST_INPUT_WAIT_S)
         self.start_time = start_time = loop.time()
         while (reason := self._finished_reason()) is None:
             # Absolute due times: lateness never accumulates into drift.

@@ -95,6 +95,23 @@ async def test_asap_clip_sequence_is_deterministic_and_ends_after_the_blend_to_r
     assert first.end == {"type": "end", "frames": len(first.frames), "dropped": 0, "reason": "client_end"}
 
 
+async def test_a_realtime_clip_session_waits_for_the_first_play_so_at_s_never_races_the_clock(ws_url):
+    """A client slow to send its first play (here 0.15 s after ready, past frame 4) still
+    gets the clip from frame 0: the session holds frame 0 for the first message. A
+    client that sends nothing gets the rest pose after a short wait, not never."""
+
+    async def slow_play(connection, ready):
+        await asyncio.sleep(0.15)
+        await connection.send(client_messages.play("bye", at_s=0.0))
+        await connection.send(client_messages.end())
+
+    realtime = await run_session(ws_url, START, slow_play)
+    asap = await run_session(ws_url, {**START, "pacing": "asap"}, clip_inputs(["bye"]))
+    assert realtime.frames == asap.frames and realtime.end == asap.end
+    idle = await run_session(ws_url, {**START, "duration_s": 0.2}, no_inputs)
+    assert len(idle.frames) == 6 and idle.end is not None and idle.end["reason"] == "complete"
+
+
 async def test_healthz_and_metrics(server, ws_url):
     await run_session(ws_url, {**START, "pacing": "asap", "duration_s": 0.5}, no_inputs)
     for path, expected in (("/healthz", '"status": "ok"'), ("/metrics", "gesturestream_frames_sent_total 15")):

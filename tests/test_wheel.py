@@ -67,8 +67,7 @@ async def _serve(python_args: list[str], env: dict[str, str], cwd: Path) -> tupl
 async def _clip_and_speech_frames(port: int) -> tuple[list, list]:
     url = f"ws://127.0.0.1:{port}/"
 
-    # Played at 0.5 s, not 0: a realtime clip session's frame 0 leaves at ready, so a play
-    # due then races the client's message; by frame 15 it has surely come.
+    # Played at 0.5 s: frames 0-14 show the rest pose, then the clip.
     async def plays(connection, ready):
         await connection.send(messages.play("raise_right_hand", at_s=0.5, blend_s=0.3))
         await connection.send(messages.end())

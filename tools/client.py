@@ -100,21 +100,15 @@ async def run_session(
 # ------------------------------------------------------------ inputs
 
 
-# A realtime clip session sends frame 0 the moment it is ready, before any play can
-# arrive: a first play due at 0 s would land on frame 0 or 1 by network timing (and a
-# replay of the recording could differ). Scheduled a little later, it never races.
-FIRST_PLAY_AT_S = 0.2
-
-
 def clip_inputs(plays: list[str], loop_last: bool = False, blend_s: float = 0.3, send_end: bool = True) -> Inputs:
     """Play the clips one after another, each scheduled with ``at_s`` from the clip
-    lengths in ``ready`` (so the result does not depend on network timing; realtime
-    sessions start at ``FIRST_PLAY_AT_S``), then end (unless the last loops, or
+    lengths in ``ready`` (so the result does not depend on network timing: a realtime
+    clip session holds frame 0 for the first message), then end (unless the last loops, or
     ``send_end`` is off because a duration ends the session)."""
 
     async def send(connection: ClientConnection, ready: dict[str, Any]) -> None:
         lengths = {clip["name"]: clip["duration_s"] for clip in ready["clips"]}
-        at_s = FIRST_PLAY_AT_S if ready.get("pacing") == "realtime" else 0.0
+        at_s = 0.0
         for index, name in enumerate(plays):
             last = index == len(plays) - 1
             await connection.send(messages.play(name, loop=loop_last and last, blend_s=blend_s, at_s=at_s))

@@ -87,8 +87,8 @@ class _AudioFeatures:
         resampled = self._resampler.push(samples)
         self.model_samples += resampled.size
         self._pending_audio.append(resampled)
-        # Features are computed a block at a time, the moment the next encoder block's
-        # last audio frame becomes computable: no later than needed, and far fewer calls
+        # Features are computed the moment the next frame an encoder call waits for
+        # becomes computable (twice a block): no later than needed, and far fewer calls
         # than one per small client chunk (per-call overhead dominated).
         if self.model_samples >= self._next_extract_at:
             self._extract()
@@ -102,8 +102,14 @@ class _AudioFeatures:
                 self.deferred.append(windows)
         else:
             self.add_features(frame_features(windows, self.model.audio_config, self.model.mel_basis_t64))
-        per_block = self.model.keyframe_interval * self.model.audio_frames_per_motion_frame
-        last = (self._extractor.frames_done // per_block + 1) * per_block - 1
+        # The next motion frame someone waits for: a block's last frame (a whole encoder
+        # block) or a keyframe's look-ahead end (a part block, see _EncoderStream).
+        interval, per_frame = self.model.keyframe_interval, self.model.audio_frames_per_motion_frame
+        lookahead = self.model.lookahead_frames
+        frame = self._extractor.frames_done // per_frame
+        while (frame + 1) % interval and (frame - lookahead) % interval:
+            frame += 1
+        last = (frame + 1) * per_frame - 1
         config = self.model.audio_config
         self._next_extract_at = int(config.centre(np.array([last]))[0]) + config.reach
 
@@ -196,36 +202,66 @@ class _WordSettling:
 class _EncoderStream:
     """Settled rows through the causal encoder in fixed blocks of ``keyframe_interval``,
     its convolution state carried block to block; keeps the window of outputs the next
-    keyframes' cross-attention reaches."""
+    keyframes' cross-attention reaches.
+
+    A keyframe whose window ends inside a block need not wait for the whole block: the
+    encoder is causal, so the block's first rows, run with zero rows after them, give
+    exactly (bit for bit, tested) the outputs the whole block will give. Those
+    *provisional* outputs serve the keyframe now; the block runs again when it is whole,
+    and only that run moves the state on. This takes one frame (33 ms) off the latency at
+    the shipped model's 8-frame look-ahead."""
 
     def __init__(self, model: OnnxGestureModel) -> None:
         self.model = model
         self.inputs: list[Float32Array] = []  # settled frames not yet encoded
         self._state = model.initial_encoder_state
-        self.frames_encoded = 0  # causal encoder outputs made
+        self.frames_encoded = 0  # causal encoder outputs made from whole blocks
         self._outputs = np.zeros((model.cross_window - 1, model.d_model), np.float32)  # window tail
         self._outputs_start = -(model.cross_window - 1)  # frame index of _outputs[0]
+        self._provisional = np.zeros((0, model.d_model), np.float32)  # outputs after frames_encoded
+        self._rows_handed_out = 0  # rows of real input in the block encoder_input gave
 
-    def next_block(self) -> tuple[Float32Array, Float32Array] | None:
+    @property
+    def frames_available(self) -> int:
+        """Encoder outputs a keyframe may use: whole blocks' and provisional ones."""
+        return self.frames_encoded + len(self._provisional)
+
+    def next_block(self, frames_wanted: int) -> tuple[Float32Array, Float32Array] | None:
+        """The next whole block; or, when the next keyframe wants ``frames_wanted``
+        outputs and the rows for them are settled, the part block padded with zeros."""
         interval = self.model.keyframe_interval
-        if len(self.inputs) < interval:
-            return None
-        return np.stack(self.inputs[:interval]), self._state
+        if len(self.inputs) >= interval:
+            self._rows_handed_out = interval
+            return np.stack(self.inputs[:interval]), self._state
+        rows = len(self.inputs)
+        if self.frames_available < frames_wanted <= self.frames_encoded + rows:
+            self._rows_handed_out = rows
+            padding = np.zeros((interval - rows, self.model.encoder_input_dim), np.float32)
+            return np.concatenate([np.stack(self.inputs), padding]), self._state
+        return None
 
     def accept(self, encoded: Float32Array, state: Float32Array) -> None:
         interval = self.model.keyframe_interval
+        rows = self._rows_handed_out
+        if rows < interval:  # a part block: its real rows are exact, its state is not
+            self._provisional = encoded[:rows]
+            return
         del self.inputs[:interval]
         self._state = state
         self._outputs = np.concatenate([self._outputs, encoded])
+        self._provisional = self._provisional[:0]
         self.frames_encoded += interval
 
     def memory(self, last_frame: int) -> Float32Array:
         """The ``cross_window`` outputs ending at frame ``last_frame``."""
+        outputs = self._outputs
+        if last_frame >= self.frames_encoded:
+            outputs = np.concatenate([outputs, self._provisional])
         first = last_frame - self.model.cross_window + 1 - self._outputs_start
-        return self._outputs[first : first + self.model.cross_window]
+        return outputs[first : first + self.model.cross_window]
 
     def forget_before(self, frame: int) -> None:
-        drop = max(0, frame - self._outputs_start)
+        drop = max(0, min(frame - self._outputs_start, len(self._outputs)))
         self._outputs = self._outputs[drop:]
         self._outputs_start += drop
 
@@ -389,7 +425,9 @@ class SpeechPipeline:
         needs the state the one before leaves) and across sessions in one call."""
         self._features.flush()  # deferred windows not batched by a runner: here, alone
         self._encoder.inputs.extend(self._words.settle(self._features, self._finished))
-        return self._encoder.next_block()
+        if self._decoder.all_decoded():
+            return self._encoder.next_block(0)
+        return self._encoder.next_block(self._decoder.next_keyframe_reach + 1)
 
     def accept_encoded(self, encoded: Float32Array, state: Float32Array) -> None:
         """The ``(interval, d)`` outputs and next state for the block ``encoder_input`` gave."""
@@ -397,7 +435,7 @@ class SpeechPipeline:
 
     def decoder_input(self) -> DecoderInput | None:
         reach = self._decoder.next_keyframe_reach
-        if self._encoder.frames_encoded <= reach or self._decoder.all_decoded():
+        if self._encoder.frames_available <= reach or self._decoder.all_decoded():
             return None
         memory = self._encoder.memory(reach)
         return DecoderInput(self._decoder.fed_back_pose(), self._style.style(), memory, self._decoder.state)
@@ -530,19 +568,45 @@ def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:
 
 def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: float = 0.0) -> int:
     """How many model-rate samples must have arrived before frame ``frame`` can be made:
-    its next keyframe, that keyframe's look-ahead, the encoder's block alignment, the
-    audio features' analysis window and the words wait. The algorithmic latency of the
+    its next keyframe, that keyframe's look-ahead, the audio features' analysis window
+    and the words wait. The algorithmic latency of the
     frame is this instant minus the frame's own time."""
     interval = model.keyframe_interval
     keyframe = -(-frame // interval)
-    encoded_needed = keyframe * interval + model.lookahead_frames + 1
-    settled_needed = -(-encoded_needed // interval) * interval
+    # Through the keyframe's look-ahead, not to the end of its encoder block: a part
+    # block gives the outputs it needs (see _EncoderStream).
+    settled_needed = keyframe * interval + model.lookahead_frames + 1
     config = model.audio_config
     last_audio_frame = settled_needed * model.audio_frames_per_motion_frame - 1
     centre = int(np.round((last_audio_frame + 0.5) * config.sample_rate_hz / config.frame_rate_hz))
     words_samples = int(np.ceil(max(0.0, words_wait_s) * config.sample_rate_hz))
     by_words = int(np.ceil(settled_needed * config.sample_rate_hz / model.fps)) + words_samples
     return max(centre + config.reach, by_words)
+
+
+def latency_parts_s(model: OnnxGestureModel, words_wait_s: float = 0.0) -> dict[str, float]:
+    """What the largest algorithmic latency (the frame that waits longest; the pattern
+    repeats every keyframe) is made of, in seconds; the parts add up to it exactly.
+
+    ``keyframe_wait``: frames before a keyframe wait for it (they are Slerped between
+    two keyframes). ``lookahead``: the keyframe sees this far ahead. ``frame``: the
+    look-ahead's last frame needs its own 1/fps of audio. ``audio_window``: the feature
+    analysis window reaches past that frame's audio. ``words_wait``: the time a word
+    may come late, when it is longer than the analysis window (which it then hides)."""
+    config, fps, interval = model.audio_config, model.fps, model.keyframe_interval
+    rate = config.sample_rate_hz
+
+    def latency_s(frame: int) -> float:
+        return samples_needed_for_frame(model, frame, words_wait_s) / rate - frame / fps
+
+    worst = max(range(1, 2 * interval + 1), key=latency_s)
+    keyframe = -(-worst // interval) * interval
+    parts = {"keyframe_wait": (keyframe - worst) / fps, "lookahead": model.lookahead_frames / fps, "frame": 1 / fps}
+    rest = latency_s(worst) - sum(parts.values())
+    audio_bound = samples_needed_for_frame(model, worst, 0.0) >= samples_needed_for_frame(model, worst, words_wait_s)
+    parts["audio_window"] = rest if audio_bound else 0.0
+    parts["words_wait"] = 0.0 if audio_bound else rest
+    return parts
 
 
 OFFLINE_CHUNK_S = 1.0  # audio per push when generating offline (any size gives the same frames)

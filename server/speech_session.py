@@ -21,7 +21,7 @@ import numpy as np
 
 from gesturestream.models.batch import EndOfInput, PcmChunk, PipelineOptions, StyleChange, WordsUpdate
 from gesturestream.models.motion import MotionFrame
-from gesturestream.models.pipeline import samples_needed_for_frame
+from gesturestream.models.pipeline import latency_parts_s, samples_needed_for_frame
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import Audio, ClientMessage, End, EndMessage, ErrorMessage, FrameMessage, Start, Style, Words
 from gesturestream.protocol.session import BYTES_PER_SAMPLE
@@ -83,12 +83,10 @@ class SpeechSession:
         self._end_time: float | None = None
         self._first_audio_time: float | None = None
         self._frames: deque[MotionFrame] = deque()
-        model_rate = model.audio_config.sample_rate_hz
-        # The largest wait any frame has for its audio (the pattern repeats every keyframe).
-        self.algorithmic_latency_s = max(
-            samples_needed_for_frame(model, n, self.words_wait_s) / model_rate - n / self.fps
-            for n in range(1, 2 * model.keyframe_interval + 1)
-        )
+        # The largest wait any frame has for its audio, part by part (ready.model says).
+        self.latency_parts_s = latency_parts_s(model, self.words_wait_s)
+        self.algorithmic_latency_s = sum(self.latency_parts_s.values())
+        self.latency_parts_s["compute_margin"] = config.speech_pacing_margin_s
         self.pacing_delay_s = self.algorithmic_latency_s + config.speech_pacing_margin_s
         self._origin: float | None = None  # loop time the schedule counts from
         self._frames_ready = asyncio.Event()
@@ -111,6 +109,7 @@ class SpeechSession:
             "words_wait_s": self.words_wait_s,
             "algorithmic_latency_ms_max": round(1000 * self.algorithmic_latency_s, 1),
             "realtime_delay_ms": round(1000 * self.pacing_delay_s, 1),
+            "latency_parts_ms": {part: round(1000 * seconds, 1) for part, seconds in self.latency_parts_s.items()},
         }
 
     # ------------------------------------------------------------ input (loop thread)

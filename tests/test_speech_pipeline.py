@@ -5,7 +5,7 @@ import pytest
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
-from gesturestream.models.pipeline import SpeechPipeline, materialise_frames
+from gesturestream.models.pipeline import SpeechPipeline, materialise_frames, samples_needed_for_frame
 from gesturestream.models.rotations import quat_conjugate, quat_multiply
 from gesturestream.models.words import TimedWord
 from gesturestream.tools.generate import generate_frames
@@ -50,6 +50,30 @@ def test_random_chunking_gives_identical_frames_and_matches_generate(onnx_model,
     assert _same(reference, offline)
     assert [f.seq for f in offline] == list(range(len(offline)))
     assert offline[10].time_s == pytest.approx(10 / 30)
+
+
+@pytest.mark.parametrize("words_wait_s", [0.0, 0.5])
+def test_a_frame_is_made_once_the_samples_it_needs_have_arrived_and_not_before(onnx_model, word_vectors, words_wait_s):
+    """``samples_needed_for_frame`` (what ``ready.model`` reports as latency) is tight:
+    not rounded up to a whole encoder block, because a part block (zero rows after the
+    settled ones) serves the keyframe -- with exactly the whole block's numbers."""
+    audio = speechlike(3.0, 16000, 3).astype(np.float32)
+    whole = _run(onnx_model, word_vectors, audio, [len(audio)], words=(), words_wait_s=words_wait_s)
+    interval = onnx_model.keyframe_interval
+    assert (onnx_model.lookahead_frames + 1) % interval, "this model would never need a part block"
+    for frame in range(1, 3 * interval + 1):
+        needed = samples_needed_for_frame(onnx_model, frame, words_wait_s)
+        made = []
+        for count in (needed - 1, needed):
+            pipeline = SpeechPipeline(onnx_model, word_vectors, words_wait_s=words_wait_s)
+            frames = []
+            for start in range(0, count, 320):  # 20 ms chunks, as a microphone sends
+                pipeline.push_audio(audio[start : min(start + 320, count)])
+                pipeline.run_until_blocked()
+                frames += pipeline.take_frames()
+            made.append(len(frames) > frame)
+            assert _same(frames, whole[: len(frames)])
+        assert made == [False, True], (frame, needed)
 
 
 @pytest.mark.parametrize(("seconds", "rate"), [(3.0, 16000), (2.71, 44100), (1.33, 8000), (0.05, 22050)])

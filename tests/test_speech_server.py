@@ -230,7 +230,13 @@ async def test_realtime_pacing_spaces_frames_evenly_and_asap_sends_keyframe_burs
     together = lambda result: float(np.mean(np.diff(result.arrivals_s) < 0.005))  # noqa: E731
     assert together(burst) > 0.5  # 4 of every 5 frames come right after another
     assert together(paced) < 0.2
-    assert paced.ready["model"]["realtime_delay_ms"] > paced.ready["model"]["algorithmic_latency_ms_max"]
+    model = paced.ready["model"]
+    assert model["realtime_delay_ms"] > model["algorithmic_latency_ms_max"]
+    parts = model["latency_parts_ms"]  # what the delay is made of, part by part
+    assert set(parts) == {"keyframe_wait", "lookahead", "frame", "audio_window", "words_wait", "compute_margin"}
+    assert sum(parts.values()) == pytest.approx(model["realtime_delay_ms"], abs=0.3)
+    assert parts["lookahead"] == pytest.approx(model["lookahead_ms"], abs=0.1)
+    assert parts["words_wait"] == pytest.approx(1000 * model["words_wait_s"], abs=0.1)  # WORDS: the wait binds
     assert speech_server.metrics.speech_pacing_lateness.count == 90
 
 

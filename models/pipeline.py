@@ -87,8 +87,8 @@ class _AudioFeatures:
         resampled = self._resampler.push(samples)
         self.model_samples += resampled.size
         self._pending_audio.append(resampled)
-        # Features are computed the moment the next frame an encoder call waits for
-        # becomes computable (twice a block): no later than needed, and far fewer calls
+        # Features are computed a block at a time, the moment the next encoder block's
+        # last audio frame becomes computable: no later than needed, and far fewer calls
         # than one per small client chunk (per-call overhead dominated).
         if self.model_samples >= self._next_extract_at:
             self._extract()
@@ -102,13 +102,11 @@ class _AudioFeatures:
                 self.deferred.append(windows)
         else:
             self.add_features(frame_features(windows, self.model.audio_config, self.model.mel_basis_t64))
-        # The next motion frame someone waits for: a block's last frame (a whole encoder
-        # block) or a keyframe's look-ahead end (a part block, see _EncoderStream).
+        # The next encoder block's last frame: blocks end where keyframes' look-aheads
+        # end (see _EncoderStream).
         interval, per_frame = self.model.keyframe_interval, self.model.audio_frames_per_motion_frame
-        lookahead = self.model.lookahead_frames
         frame = self._extractor.frames_done // per_frame
-        while (frame + 1) % interval and (frame - lookahead) % interval:
-            frame += 1
+        frame += (self.model.lookahead_frames - frame) % interval
         last = (frame + 1) * per_frame - 1
         config = self.model.audio_config
         self._next_extract_at = int(config.centre(np.array([last]))[0]) + config.reach
@@ -204,64 +202,46 @@ class _EncoderStream:
     its convolution state carried block to block; keeps the window of outputs the next
     keyframes' cross-attention reaches.
 
-    A keyframe whose window ends inside a block need not wait for the whole block: the
-    encoder is causal, so the block's first rows, run with zero rows after them, give
-    exactly (bit for bit, tested) the outputs the whole block will give. Those
-    *provisional* outputs serve the keyframe now; the block runs again when it is whole,
-    and only that run moves the state on. This takes one frame (33 ms) off the latency at
-    the shipped model's 8-frame look-ahead."""
+    Blocks end where a keyframe's look-ahead ends (frame k * interval + lookahead), so a
+    keyframe never waits for frames after its window: with the shipped 8-frame
+    look-ahead that is one frame (33 ms) sooner than blocks starting at frame 0. The
+    first block starts with ``lead`` zero rows, the padding a session starts from
+    (``initial_encoder_state`` is the state after zero frames, and one more leaves it
+    as it is); their outputs are dropped. The encoder is causal and row-wise, so every
+    frame's output is bit for bit what any block phase gives (tested)."""
 
     def __init__(self, model: OnnxGestureModel) -> None:
         self.model = model
-        self.inputs: list[Float32Array] = []  # settled frames not yet encoded
+        interval = model.keyframe_interval
+        self.lead = (interval - (model.lookahead_frames + 1) % interval) % interval
+        self.inputs: list[Float32Array] = [np.zeros(model.encoder_input_dim, np.float32)] * self.lead
+        self._drop_rows = self.lead  # of the next block's outputs: the lead's
         self._state = model.initial_encoder_state
-        self.frames_encoded = 0  # causal encoder outputs made from whole blocks
+        self.frames_encoded = 0  # causal encoder outputs made
         self._outputs = np.zeros((model.cross_window - 1, model.d_model), np.float32)  # window tail
         self._outputs_start = -(model.cross_window - 1)  # frame index of _outputs[0]
-        self._provisional = np.zeros((0, model.d_model), np.float32)  # outputs after frames_encoded
-        self._rows_handed_out = 0  # rows of real input in the block encoder_input gave
 
-    @property
-    def frames_available(self) -> int:
-        """Encoder outputs a keyframe may use: whole blocks' and provisional ones."""
-        return self.frames_encoded + len(self._provisional)
-
-    def next_block(self, frames_wanted: int) -> tuple[Float32Array, Float32Array] | None:
-        """The next whole block; or, when the next keyframe wants ``frames_wanted``
-        outputs and the rows for them are settled, the part block padded with zeros."""
+    def next_block(self) -> tuple[Float32Array, Float32Array] | None:
         interval = self.model.keyframe_interval
-        if len(self.inputs) >= interval:
-            self._rows_handed_out = interval
-            return np.stack(self.inputs[:interval]), self._state
-        rows = len(self.inputs)
-        if self.frames_available < frames_wanted <= self.frames_encoded + rows:
-            self._rows_handed_out = rows
-            padding = np.zeros((interval - rows, self.model.encoder_input_dim), np.float32)
-            return np.concatenate([np.stack(self.inputs), padding]), self._state
-        return None
+        if len(self.inputs) < interval:
+            return None
+        return np.stack(self.inputs[:interval]), self._state
 
     def accept(self, encoded: Float32Array, state: Float32Array) -> None:
         interval = self.model.keyframe_interval
-        rows = self._rows_handed_out
-        if rows < interval:  # a part block: its real rows are exact, its state is not
-            self._provisional = encoded[:rows]
-            return
         del self.inputs[:interval]
         self._state = state
-        self._outputs = np.concatenate([self._outputs, encoded])
-        self._provisional = self._provisional[:0]
-        self.frames_encoded += interval
+        self._outputs = np.concatenate([self._outputs, encoded[self._drop_rows :]])
+        self.frames_encoded += interval - self._drop_rows
+        self._drop_rows = 0
 
     def memory(self, last_frame: int) -> Float32Array:
         """The ``cross_window`` outputs ending at frame ``last_frame``."""
-        outputs = self._outputs
-        if last_frame >= self.frames_encoded:
-            outputs = np.concatenate([outputs, self._provisional])
         first = last_frame - self.model.cross_window + 1 - self._outputs_start
-        return outputs[first : first + self.model.cross_window]
+        return self._outputs[first : first + self.model.cross_window]
 
     def forget_before(self, frame: int) -> None:
-        drop = max(0, min(frame - self._outputs_start, len(self._outputs)))
+        drop = max(0, frame - self._outputs_start)
         self._outputs = self._outputs[drop:]
         self._outputs_start += drop
 
@@ -425,9 +405,7 @@ class SpeechPipeline:
         needs the state the one before leaves) and across sessions in one call."""
         self._features.flush()  # deferred windows not batched by a runner: here, alone
         self._encoder.inputs.extend(self._words.settle(self._features, self._finished))
-        if self._decoder.all_decoded():
-            return self._encoder.next_block(0)
-        return self._encoder.next_block(self._decoder.next_keyframe_reach + 1)
+        return self._encoder.next_block()
 
     def accept_encoded(self, encoded: Float32Array, state: Float32Array) -> None:
         """The ``(interval, d)`` outputs and next state for the block ``encoder_input`` gave."""
@@ -435,7 +413,7 @@ class SpeechPipeline:
 
     def decoder_input(self) -> DecoderInput | None:
         reach = self._decoder.next_keyframe_reach
-        if self._encoder.frames_available <= reach or self._decoder.all_decoded():
+        if self._encoder.frames_encoded <= reach or self._decoder.all_decoded():
             return None
         memory = self._encoder.memory(reach)
         return DecoderInput(self._decoder.fed_back_pose(), self._style.style(), memory, self._decoder.state)
@@ -573,8 +551,7 @@ def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: 
     frame is this instant minus the frame's own time."""
     interval = model.keyframe_interval
     keyframe = -(-frame // interval)
-    # Through the keyframe's look-ahead, not to the end of its encoder block: a part
-    # block gives the outputs it needs (see _EncoderStream).
+    # Through the keyframe's look-ahead: encoder blocks end there (see _EncoderStream).
     settled_needed = keyframe * interval + model.lookahead_frames + 1
     config = model.audio_config
     last_audio_frame = settled_needed * model.audio_frames_per_motion_frame - 1

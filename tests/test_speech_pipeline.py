@@ -54,13 +54,13 @@ def test_random_chunking_gives_identical_frames_and_matches_generate(onnx_model,
 
 @pytest.mark.parametrize("words_wait_s", [0.0, 0.5])
 def test_a_frame_is_made_once_the_samples_it_needs_have_arrived_and_not_before(onnx_model, word_vectors, words_wait_s):
-    """``samples_needed_for_frame`` (what ``ready.model`` reports as latency) is tight:
-    not rounded up to a whole encoder block, because a part block (zero rows after the
-    settled ones) serves the keyframe -- with exactly the whole block's numbers."""
+    """``samples_needed_for_frame`` (what ``ready.model`` reports as latency) is tight,
+    streaming 20 ms chunks: encoder blocks end where a keyframe's look-ahead ends (a
+    zero lead row shifts them), and the frames are exactly the whole clip's."""
     audio = speechlike(3.0, 16000, 3).astype(np.float32)
     whole = _run(onnx_model, word_vectors, audio, [len(audio)], words=(), words_wait_s=words_wait_s)
     interval = onnx_model.keyframe_interval
-    assert (onnx_model.lookahead_frames + 1) % interval, "this model would never need a part block"
+    assert (onnx_model.lookahead_frames + 1) % interval, "this model's blocks would start at frame 0 anyway"
     for frame in range(1, 3 * interval + 1):
         needed = samples_needed_for_frame(onnx_model, frame, words_wait_s)
         made = []

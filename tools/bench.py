@@ -23,9 +23,11 @@ from typing import Any
 
 import numpy as np
 
+from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from gesturestream.protocol import client as messages
 from gesturestream.protocol.client import ClientProtocol
 from gesturestream.server import event_loop
+from gesturestream.tools.flops import arithmetic_line, arithmetic_report
 from gesturestream.tools.measure import PeakRss, start_server
 
 
@@ -146,13 +148,13 @@ def markdown(rows: list[dict[str, Any]], seconds: float, loop: str = "auto") -> 
     return "\n".join(lines) + "\n"
 
 
-def speech_markdown(rows: list[dict[str, Any]]) -> str:
+def speech_markdown(rows: list[dict[str, Any]], arithmetic: dict[str, Any] | None = None) -> str:
     lines = [
         "| model | inference | pacing | wire | chunk (ms) | stagger (s) | sessions | frames (expected) | dropped "
         "| end-to-end p50 / p95 / p99 (ms) | compute p50 / p95 / p99 (ms) | pacing lateness p50 / p99 / max (ms) "
         "| client jitter p50 / p95 / p99 (ms) | first frame p50 (ms) | decoder batch p50 / max | server KB per session "
-        "| CPU % of a core: server loop / inference / clients / stolen |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| CPU % of a core: server loop / inference / clients / stolen | per session: loop / inference |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         e2e, compute = r["end_to_end_latency_ms"], r["compute_latency_ms"]
@@ -177,9 +179,20 @@ def speech_markdown(rows: list[dict[str, Any]]) -> str:
             f"{batch.get('p50', '-')} / {batch.get('max', '-')}",
             str(r["server_kb_per_session"]),
             " / ".join(str(r.get("cpu_percent", {}).get(k, "-")) for k in CPU_KEYS),
+            _per_session_cpu(r),
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    if arithmetic is not None:
+        lines += ["", arithmetic_line(arithmetic)]
     return "\n".join(lines) + "\n"
+
+
+def _per_session_cpu(row: dict[str, Any]) -> str:
+    cpu, sessions = row.get("cpu_percent", {}), max(1, int(row["sessions"]))
+    keys = ("server_loop_process", "server_inference_processes")
+    if not all(key in cpu for key in keys):
+        return "-"
+    return " / ".join(f"{cpu[key] / sessions:.2f}" for key in keys)
 
 
 CPU_KEYS = ("server_loop_process", "server_inference_processes", "clients", "stolen_by_host")
@@ -200,6 +213,8 @@ def offline_markdown(result: dict[str, Any]) -> str:
         cells = [r["kind"], f"{r['clips']} x {r['audio_s_each']:g}", str(r["processes"]), str(r["seconds"])]
         lines.append("| " + " | ".join([*cells, str(r["times_real_time"])]) + " |")
     lines += ["", f"Memory per live session (traced allocations, 50 pipelines): {result['memory_per_session_kb']} KB."]
+    if "arithmetic" in result:
+        lines += ["", arithmetic_line(result["arithmetic"])]
     return "\n".join(lines) + "\n"
 
 
@@ -288,8 +303,10 @@ def run(args: argparse.Namespace) -> int:
             return rows
 
         speech_rows = event_loop.run(rows_for(), args.event_loop)
-        args.output.write_text(json.dumps({"machine": machine(args.event_loop), "rows": speech_rows}, indent=2))
-        table = speech_markdown(speech_rows)
+        arithmetic = arithmetic_report(OnnxGestureModel.load(args.model or DEFAULT_MODEL_DIR))
+        output = {"machine": machine(args.event_loop), "rows": speech_rows, "arithmetic": arithmetic}
+        args.output.write_text(json.dumps(output, indent=2))
+        table = speech_markdown(speech_rows, arithmetic)
     if args.scenario != "clip":
         table = f"Machine: {machine(args.event_loop)}; measured {time.strftime('%Y-%m-%d')}.\n\n" + table
         print(table)

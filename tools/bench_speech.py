@@ -66,6 +66,7 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
     from gesturestream.models.pipeline import SpeechPipeline
     from gesturestream.models.word_vectors import WordVectors
     from gesturestream.models.words import TimedWord
+    from gesturestream.tools.flops import arithmetic_report
     from gesturestream.tools.generate import generate_frames
 
     model = OnnxGestureModel.load(model_dir or DEFAULT_MODEL_DIR)
@@ -128,6 +129,7 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
     after = tracemalloc.get_traced_memory()[0]
     tracemalloc.stop()
     result["memory_per_session_kb"] = round((after - before) / count / 1024, 1)
+    result["arithmetic"] = arithmetic_report(model)
     return result
 
 

@@ -1,0 +1,36 @@
+"""FLOPs counted from onnxruntime's profile of a real exported graph (tools/flops.py)."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from gesturestream.tools.flops import core_flop_rate, graph_flops  # noqa: E402
+
+
+class _Block(torch.nn.Module):
+    """Two weight products, a GELU, and a product of two activations (attention's q k^T)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.first = torch.nn.Linear(64, 32)
+        self.second = torch.nn.Linear(32, 16)
+
+    def forward(self, x, keys):
+        hidden = self.second(torch.nn.functional.gelu(self.first(x)))  # (1, 5, 16)
+        return hidden @ keys.transpose(-1, -2)  # (1, 5, 7)
+
+
+def test_matrix_flops_counted_from_the_profile_are_2_m_k_n(tmp_path):
+    path = tmp_path / "block.onnx"
+    x, keys = torch.zeros(1, 5, 64), torch.zeros(1, 7, 16)
+    torch.onnx.export(_Block(), (x, keys), str(path), input_names=["x", "keys"], dynamo=False)
+    counted = graph_flops(path, {"x": x.numpy(), "keys": keys.numpy()})
+    expected = 2 * 5 * 64 * 32 + 2 * 5 * 32 * 16 + 2 * 5 * 7 * 16
+    assert counted["matrix_flops"] == expected
+    assert 0 < counted["other_flops"] < expected  # the biases and the GELU, one per element
+
+
+def test_one_core_rate_is_a_plausible_float32_rate():
+    rate = core_flop_rate(seconds=0.2, size=256)
+    assert 1e8 < rate < 1e13 and np.isfinite(rate)

@@ -74,8 +74,7 @@ def graph_flops(path: Path, feeds: dict[str, np.ndarray]) -> dict[str, float]:
 
 def model_flops(model: OnnxGestureModel) -> dict[str, Any]:
     """FLOPs of one encoder call and one decoder step (one session), and per second of
-    a session's audio: fps / keyframe_interval of each, plus as many part-block encoder
-    calls when streaming in small chunks (models/pipeline._EncoderStream)."""
+    a session's audio: fps / keyframe_interval of each."""
     state = model.empty_state()
     decoder_feeds = {
         "previous_pose": np.zeros((1, model.motion_dim), np.float32),
@@ -93,7 +92,7 @@ def model_flops(model: OnnxGestureModel) -> dict[str, Any]:
     encoder = graph_flops(model.directory / "encoder.onnx", encoder_feeds)
     calls_per_s = model.fps / model.keyframe_interval
     total = lambda counts: counts["matrix_flops"] + counts["other_flops"]  # noqa: E731
-    per_second = calls_per_s * (total(decoder) + 2 * total(encoder))
+    per_second = calls_per_s * (total(decoder) + total(encoder))
     return {
         "decoder_step": decoder,
         "encoder_call": encoder,
@@ -141,8 +140,8 @@ def arithmetic_line(report: dict[str, Any]) -> str:
         f"{(decoder['matrix_flops'] + decoder['other_flops']) / 1e6:.2f} MFLOP, encoder call "
         f"{(encoder['matrix_flops'] + encoder['other_flops']) / 1e6:.2f} MFLOP; "
         f"{report['flops_per_session_second'] / 1e6:.1f} MFLOP per session-second "
-        f"({report['calls_per_session_second']:.0f} decoder steps, {2 * report['calls_per_session_second']:.0f} "
-        f"encoder calls); one core here reaches {report['core_flops_per_s'] / 1e9:.1f} GFLOP/s "
+        f"({report['calls_per_session_second']:.0f} of each); "
+        f"one core here reaches {report['core_flops_per_s'] / 1e9:.1f} GFLOP/s "
         f"(float32 1024^3 product, one thread), so the arithmetic is "
         f"{report['core_share_per_session_percent']:.3f} % of a core per session "
         f"({report['sessions_per_core_at_that_rate']:.0f} sessions per core if nothing else cost)."

@@ -59,6 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.speech_idle_timeout_s,
         help="a speech session with no input for this long ends (idle_timeout)",
     )
+    parser.add_argument(
+        "--speech-margin-ms",
+        type=float,
+        default=1000 * defaults.speech_pacing_margin_s,
+        help="realtime speech frames leave this long after their audio allows, for compute (docs/BENCHMARKS.md has the tails)",
+    )
     parser.add_argument("--max-message-bytes", type=int, default=defaults.max_message_bytes)
     parser.add_argument("--send-queue-frames", type=int, default=defaults.send_queue_frames)
     parser.add_argument("--clips", type=Path, default=None, help="directory of BVH clips (default: the bundled library)")
@@ -108,6 +114,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         max_pending_connections=args.max_pending_connections,
         max_start_message_bytes=args.max_start_message_bytes,
         speech_idle_timeout_s=args.speech_idle_timeout_s,
+        speech_pacing_margin_s=args.speech_margin_ms / 1000,
         send_queue_frames=args.send_queue_frames,
         clip_dir=args.clips,
         rest_clip=args.rest_clip,

@@ -79,5 +79,7 @@ class ServerConfig:
             raise ValueError(f"event_loop must be one of {', '.join(EVENT_LOOPS)}")
         if self.inference_processes < 1:
             raise ValueError("inference_processes must be >= 1")
+        if not 0 <= self.speech_pacing_margin_s <= 10:
+            raise ValueError("speech_pacing_margin_s must be within 0-10 s")
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("give both tls_cert and tls_key, or neither")

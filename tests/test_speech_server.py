@@ -240,6 +240,36 @@ async def test_realtime_pacing_spaces_frames_evenly_and_asap_sends_keyframe_burs
     assert speech_server.metrics.speech_pacing_lateness.count == 90
 
 
+async def test_serve_speech_margin_ms_sets_the_compute_margin_of_the_realtime_delay(onnx_model):
+    """``serve --speech-margin-ms 15``: the margin in ready.model, the delay 45 ms less."""
+    import argparse
+
+    from gesturestream.server import cli
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
+
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    config = cli.config_from_args(parser.parse_args(["--ws-port", "0", "--tcp-port", "off", "--speech-margin-ms", "15"]))
+    assert config.speech_pacing_margin_s == pytest.approx(0.015)
+    with pytest.raises(ValueError, match="speech_pacing_margin_s"):
+        ServerConfig(speech_pacing_margin_s=-0.01)
+    delays = []
+    for margin_s in (config.speech_pacing_margin_s, ServerConfig().speech_pacing_margin_s):
+        server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech_pacing_margin_s=margin_s), model=onnx_model)
+        await server.start()
+        try:
+            pcm = _pcm(0.5, 5)
+            url = f"ws://127.0.0.1:{server.ws_port}/"
+            result = await run_session(url, _start(words_wait_s=0.0), speech_inputs(pcm, 16000, [], 20, realtime=False))
+        finally:
+            await server.stop()
+        model = result.ready["model"]
+        assert model["latency_parts_ms"]["compute_margin"] == pytest.approx(1000 * margin_s)
+        delays.append(model["realtime_delay_ms"])
+    assert delays[1] - delays[0] == pytest.approx(45.0, abs=0.2)
+
+
 async def test_inference_thread_mode_serves_the_same_frames(onnx_model, word_vectors):
     """--inference thread (the runner on a worker thread of the server's own process)."""
     from gesturestream.server.app import GestureServer

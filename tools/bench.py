@@ -237,6 +237,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--inference", choices=["process", "thread"], default="process", help="speech: the server's mode")
     parser.add_argument("--inference-processes", type=int, default=1, help="speech: the server's inference processes")
+    parser.add_argument("--margin-ms", type=float, default=None, help="speech: the server's --speech-margin-ms")
     parser.add_argument(
         "--event-loop",
         choices=event_loop.EVENT_LOOPS,
@@ -285,6 +286,7 @@ def run(args: argparse.Namespace) -> int:
             "inference": args.inference,
             "inference_processes": args.inference_processes,
             "event_loop": args.event_loop,
+            "margin_ms": args.margin_ms,
         }
 
         async def rows_for() -> list[dict[str, Any]]:

@@ -313,12 +313,15 @@ async def speech_row(
     inference: str = "process",
     inference_processes: int = 1,
     event_loop: str = "auto",
+    margin_ms: float | None = None,
 ) -> dict[str, Any]:
     """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case)."""
     from gesturestream.tools.measure import CpuUse, PeakRss, start_server
 
     mode = ["--inference", inference, "--inference-processes", str(inference_processes), "--event-loop", event_loop]
+    if margin_ms is not None:
+        mode += ["--speech-margin-ms", str(margin_ms)]
     process, port = await start_server(*mode, *(["--model", str(model_dir)] if model_dir else []))
     try:
         await _inference_ready(port)
@@ -348,6 +351,7 @@ async def speech_row(
         "pacing": pacing,
         "wire": wire,
         "stagger_s": stagger_s,
+        "margin_ms": margin_ms,
         "inference": inference if inference_processes == 1 else f"{inference} x{inference_processes}",
         "event_loop": event_loop,
         "client_jitter_ms": _percentiles(list(jitter)),

@@ -159,6 +159,26 @@ class CollectedMetrics:
         return taken
 
 
+class PassSpacing:
+    """Rounds of passes at most every ``interval_s``: what arrives meanwhile joins the
+    next round, so the model calls batch more sessions. A pass per client chunk made
+    calls of one or two sessions whose fixed costs dominated (measured in process,
+    100 staggered sessions: 121 % of a core with a pass per arrival, 66 % with passes
+    5 ms apart, 48 % 20 ms apart; docs/BENCHMARKS.md). Costs up to ``interval_s`` of
+    latency, which the realtime compute margin covers."""
+
+    def __init__(self, interval_s: float) -> None:
+        self.interval_s = interval_s
+        self._last = -float("inf")
+
+    def wait_turn(self) -> None:
+        """Sleep until ``interval_s`` after the last round began; this round begins now."""
+        delay = self._last + self.interval_s - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        self._last = time.monotonic()
+
+
 class BatchRunner:
     """The passes, with no threads and no loop: ``deliver(session_id, work, frames)``
     and ``fail(session_id, work, error)`` say where results go."""

@@ -54,14 +54,22 @@ class GestureServer:
         self.scheduler: Scheduler | None = None
         if self.model is not None and config.inference == "process" and config.inference_processes > 1:
             self.scheduler = ShardedInferenceScheduler(
-                self.model, config.max_batch_sessions, self.metrics, config.inference_processes
+                self.model,
+                config.max_batch_sessions,
+                self.metrics,
+                config.inference_processes,
+                config.inference_pass_interval_s,
             )
         elif self.model is not None and config.inference == "process":
             # The child loads, warms and runs the model; this process only reads its metadata.
-            self.scheduler = ProcessInferenceScheduler(self.model, config.max_batch_sessions, self.metrics)
+            self.scheduler = ProcessInferenceScheduler(
+                self.model, config.max_batch_sessions, self.metrics, config.inference_pass_interval_s
+            )
         elif self.model is not None:
             self.model.warm_up()
-            self.scheduler = InferenceScheduler(self.model, WordVectors.load(), config.max_batch_sessions, self.metrics)
+            self.scheduler = InferenceScheduler(
+                self.model, WordVectors.load(), config.max_batch_sessions, self.metrics, config.inference_pass_interval_s
+            )
         self.stopping = asyncio.Event()
         self.sinks: list[Sink] = []  # outputs every session also goes to (server/sinks.py)
         self._sessions_held = 0

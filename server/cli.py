@@ -65,6 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1000 * defaults.speech_pacing_margin_s,
         help="realtime speech frames leave this long after their audio allows, for compute (docs/BENCHMARKS.md has the tails)",
     )
+    parser.add_argument(
+        "--inference-pass-ms",
+        type=float,
+        default=1000 * defaults.inference_pass_interval_s,
+        help="inference passes at most this often, batching the sessions whose audio came meanwhile",
+    )
     parser.add_argument("--max-message-bytes", type=int, default=defaults.max_message_bytes)
     parser.add_argument("--send-queue-frames", type=int, default=defaults.send_queue_frames)
     parser.add_argument("--clips", type=Path, default=None, help="directory of BVH clips (default: the bundled library)")
@@ -115,6 +121,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         max_start_message_bytes=args.max_start_message_bytes,
         speech_idle_timeout_s=args.speech_idle_timeout_s,
         speech_pacing_margin_s=args.speech_margin_ms / 1000,
+        inference_pass_interval_s=args.inference_pass_ms / 1000,
         send_queue_frames=args.send_queue_frames,
         clip_dir=args.clips,
         rest_clip=args.rest_clip,

@@ -64,6 +64,9 @@ class ServerConfig:
     # Realtime speech pacing: frame n leaves at (first audio sample's capture time) + n / fps
     # + the model's largest algorithmic latency + this margin for compute.
     speech_pacing_margin_s: float = 0.06
+    # Inference passes at most this often, so model calls batch the sessions whose input
+    # came meanwhile (models/batch.PassSpacing); part of what the margin above covers.
+    inference_pass_interval_s: float = 0.02
     event_loop: str = "auto"  # "auto" (uvloop where installed), "asyncio" or "uvloop"
 
     def __post_init__(self) -> None:
@@ -81,5 +84,7 @@ class ServerConfig:
             raise ValueError("inference_processes must be >= 1")
         if not 0 <= self.speech_pacing_margin_s <= 10:
             raise ValueError("speech_pacing_margin_s must be within 0-10 s")
+        if not 0 <= self.inference_pass_interval_s <= 1:
+            raise ValueError("inference_pass_interval_s must be within 0-1 s")
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("give both tls_cert and tls_key, or neither")

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from gesturestream.models.batch import BatchMetrics, BatchRunner, BatchSession, SessionInput
+from gesturestream.models.batch import BatchMetrics, BatchRunner, BatchSession, PassSpacing, SessionInput
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.models.word_vectors import WordVectors
@@ -67,9 +67,17 @@ class Scheduler(Protocol):
 class InferenceScheduler:
     """The runner on one worker thread of the server's process."""
 
-    def __init__(self, model: OnnxGestureModel, word_vectors: WordVectors, max_batch: int, metrics: BatchMetrics) -> None:
+    def __init__(
+        self,
+        model: OnnxGestureModel,
+        word_vectors: WordVectors,
+        max_batch: int,
+        metrics: BatchMetrics,
+        pass_interval_s: float = 0.0,
+    ) -> None:
         self.model = model
         self.runner = BatchRunner(model, word_vectors, max_batch, metrics, self._deliver, self._failed)
+        self._spacing = PassSpacing(pass_interval_s)
         self._wake = threading.Event()
         self._running = False
         self._thread: threading.Thread | None = None
@@ -115,6 +123,7 @@ class InferenceScheduler:
     def _worker(self) -> None:
         while self._running:
             self._wake.wait()
+            self._spacing.wait_turn()
             self._wake.clear()
             try:
                 while self._running and self.runner.run_pass():

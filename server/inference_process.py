@@ -45,6 +45,7 @@ from gesturestream.models.batch import (
     BatchRunner,
     BatchSession,
     CollectedMetrics,
+    PassSpacing,
     PipelineFailure,
     PipelineOptions,
     SessionInput,
@@ -127,9 +128,9 @@ def failure_message(session_id: str, error: BaseException) -> SessionFailed:
     return SessionFailed(session_id, "internal_error", f"{type(error).__name__}: {error}")
 
 
-def _child_main(connection: Connection, model_dir: str, max_batch: int) -> None:
+def _child_main(connection: Connection, model_dir: str, max_batch: int, pass_interval_s: float = 0.0) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent decides
-    _ChildLoop(connection, model_dir, max_batch).serve()
+    _ChildLoop(connection, model_dir, max_batch, pass_interval_s).serve()
 
 
 class _ChildLoop:
@@ -137,7 +138,7 @@ class _ChildLoop:
     never fills while a pass runs), and a loop that applies what came, runs batched
     passes while there is work, and sends back frames, failures and metrics."""
 
-    def __init__(self, connection: Connection, model_dir: str, max_batch: int) -> None:
+    def __init__(self, connection: Connection, model_dir: str, max_batch: int, pass_interval_s: float = 0.0) -> None:
         from gesturestream.models.word_vectors import WordVectors
 
         self.connection = connection
@@ -152,6 +153,7 @@ class _ChildLoop:
         self.runner = BatchRunner(model, vectors, max_batch, self.metrics, self._deliver, self._fail)
         self.inbox: deque[list[ToChild]] = deque()
         self.wake = threading.Event()
+        self.spacing = PassSpacing(pass_interval_s)
         self.alive = True
 
     def _deliver(self, session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:
@@ -191,6 +193,7 @@ class _ChildLoop:
         last_metrics = time.monotonic()
         while self.alive:
             self.wake.wait(METRICS_EVERY_S)
+            self.spacing.wait_turn()  # what arrives meanwhile joins this round's passes
             self.wake.clear()
             while self.inbox:
                 for message in self.inbox.popleft():
@@ -215,9 +218,10 @@ class _ChildLoop:
 class ProcessInferenceScheduler:
     """The scheduler interface of ``InferenceScheduler``, the runner in a child process."""
 
-    def __init__(self, model: OnnxGestureModel, max_batch: int, metrics: Any) -> None:
+    def __init__(self, model: OnnxGestureModel, max_batch: int, metrics: Any, pass_interval_s: float = 0.0) -> None:
         self.model = model
         self.max_batch = max_batch
+        self.pass_interval_s = pass_interval_s
         self.metrics = metrics
         self._work: dict[str, SpeechWork] = {}
         self._outgoing: list[ToChild] = []  # for the sender thread, under the lock
@@ -269,7 +273,7 @@ class ProcessInferenceScheduler:
         parent_end, child_end = context.Pipe(duplex=True)
         process = context.Process(
             target=_child_main,
-            args=(child_end, str(self.model.directory), self.max_batch),
+            args=(child_end, str(self.model.directory), self.max_batch, self.pass_interval_s),
             name="gesturestream-inference",
             daemon=True,
         )
@@ -463,11 +467,13 @@ class ShardedInferenceScheduler:
     do not depend on which process runs it or on its company (batched calls are
     row-wise). More processes use more cores; each holds its own copy of the model."""
 
-    def __init__(self, model: OnnxGestureModel, max_batch: int, metrics: Any, processes: int) -> None:
+    def __init__(
+        self, model: OnnxGestureModel, max_batch: int, metrics: Any, processes: int, pass_interval_s: float = 0.0
+    ) -> None:
         if processes < 1:
             raise ValueError("processes must be >= 1")
         self.model = model
-        self.shards = [ProcessInferenceScheduler(model, max_batch, metrics) for _ in range(processes)]
+        self.shards = [ProcessInferenceScheduler(model, max_batch, metrics, pass_interval_s) for _ in range(processes)]
         self._shard_of: dict[str, ProcessInferenceScheduler] = {}
 
     def start(self) -> None:

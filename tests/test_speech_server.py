@@ -5,6 +5,7 @@ import json
 import os
 import signal
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -93,6 +94,38 @@ async def test_concurrent_sessions_are_batched_and_each_matches_its_own_generati
     assert max(speech_server.metrics.decoder_batch.quantiles().values()) > 1  # steps were batched across sessions
     assert speech_server.scheduler.sessions == 0
     assert speech_server.metrics.speech_latency.count > 0
+
+
+async def test_spaced_passes_batch_sessions_that_started_apart(onnx_model, word_vectors):
+    """Sessions 40 ms apart never share a keyframe instant; with passes 0.2 s apart
+    (``inference_pass_interval_s``) their steps still share calls, and each session's
+    frames are still its own generation's."""
+    from gesturestream.models.batch import PassSpacing
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
+
+    spacing = PassSpacing(0.05)
+    spacing.wait_turn()
+    began = time.monotonic()
+    spacing.wait_turn()
+    assert time.monotonic() - began >= 0.05
+    config = ServerConfig(ws_port=0, tcp_port=None, inference="thread", inference_pass_interval_s=0.2)
+    server = GestureServer(config, model=onnx_model)
+    await server.start()
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        pcm = _pcm(2.0, 3)
+
+        async def session(index: int):
+            await asyncio.sleep(0.04 * index)
+            return await run_session(url, _start(seed=index), speech_inputs(pcm, 16000, WORDS, 20, realtime=True))
+
+        results = await asyncio.wait_for(asyncio.gather(*(session(i) for i in range(4))), scaled(60))
+        for index, result in enumerate(results):
+            assert result.frames == _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, None, index)
+        assert server.metrics.decoder_batch.quantiles()[0.5] > 1
+    finally:
+        await server.stop()
 
 
 async def test_client_vanishing_mid_stream_releases_everything(speech_server):

@@ -219,7 +219,7 @@ def offline_markdown(result: dict[str, Any]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", choices=["clip", "speech", "offline", "fuzz", "soak", "track"], default="clip")
+    parser.add_argument("--scenario", choices=["clip", "speech", "offline", "stream", "fuzz", "soak", "track"], default="clip")
     parser.add_argument("--inputs", type=int, default=5000, help="fuzz: hostile inputs to send (seeded, both transports)")
     parser.add_argument("--seed", type=int, default=0, help="fuzz: the generator's seed")
     parser.add_argument("--model", type=Path, default=None, help="speech/offline: model directory (default: bundled)")
@@ -238,6 +238,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inference", choices=["process", "thread"], default="process", help="speech: the server's mode")
     parser.add_argument("--inference-processes", type=int, default=1, help="speech: the server's inference processes")
     parser.add_argument("--margin-ms", type=float, default=None, help="speech: the server's --speech-margin-ms")
+    parser.add_argument("--pass-ms", type=float, default=None, help="speech: the server's --inference-pass-ms")
     parser.add_argument(
         "--event-loop",
         choices=event_loop.EVENT_LOOPS,
@@ -275,6 +276,14 @@ def run(args: argparse.Namespace) -> int:
             f"| {result['video']} | 1 (core {result['core']}) | {result['frames']} | {result['fps']} | "
             f"{ms['decode']} / {ms['landmarks']} / {ms['retarget']} | {result['latency_ms_p50']} / {result['latency_ms_p99']} |\n"
         )
+    if args.scenario == "stream":
+        stream_rows = bench_speech.streaming_cost(args.model, counts, args.seconds, args.chunk_ms)
+        args.output.write_text(json.dumps({"machine": machine(args.event_loop), "rows": stream_rows}, indent=2))
+        table = "| sessions | audio (s) | chunk (ms) | frames | CPU % of a core | per session | decoder batch p50 |\n"
+        table += "|---|---|---|---|---|---|---|\n"
+        for r in stream_rows:
+            cells = [r["sessions"], r["audio_s"], r["chunk_ms"], r["frames"], r["cpu_percent_of_a_core"]]
+            table += "| " + " | ".join(str(c) for c in [*cells, r["per_session_percent"], r["decoder_batch_p50"]]) + " |\n"
     if args.scenario == "offline":
         result = bench_speech.offline(args.model)
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))
@@ -287,6 +296,7 @@ def run(args: argparse.Namespace) -> int:
             "inference_processes": args.inference_processes,
             "event_loop": args.event_loop,
             "margin_ms": args.margin_ms,
+            "pass_ms": args.pass_ms,
         }
 
         async def rows_for() -> list[dict[str, Any]]:

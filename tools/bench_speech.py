@@ -133,6 +133,58 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
     return result
 
 
+def streaming_cost(model_dir: Path | None, counts: list[int], seconds: float, chunk_ms: float) -> list[dict[str, Any]]:
+    """The inference side alone, in this process, no sockets: N sessions each pushing a
+    ``chunk_ms`` chunk per tick, every session's chunk of a tick then passes until no work
+    (so every call batches all N: the best case the child can reach). CPU seconds per
+    second of audio: a quieter measure of a lever than the socket bench's totals."""
+    from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, PipelineOptions
+    from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+    from gesturestream.models.word_vectors import WordVectors
+
+    model = OnnxGestureModel.load(model_dir or DEFAULT_MODEL_DIR)
+    vectors = WordVectors.load()
+    audio = test_audio(seconds, 16000)
+    chunk = max(1, round(chunk_ms * 16))
+    rows = []
+    for count in counts:
+        made = [0]
+
+        def deliver(session_id: str, work: BatchSession, frames: list[Any], made: list[int] = made) -> None:
+            made[0] += len(frames)
+
+        def fail(session_id: str, work: BatchSession, error: BaseException) -> None:
+            raise error
+
+        metrics = CollectedMetrics()
+        runner = BatchRunner(model, vectors, max(1, count), metrics, deliver, fail)
+        works = []
+        for index in range(count):
+            work = BatchSession(PipelineOptions(index % 8, index, 1.0, 16000, words_wait_s=0.0))
+            runner.add(str(index), work)
+            works.append(work)
+        cpu_began = time.process_time()
+        for start in range(0, len(audio), chunk):
+            for work in works:
+                work.inbox.append(AudioChunk(audio[start : start + chunk]))
+            while runner.run_pass():
+                pass
+        cpu_s = time.process_time() - cpu_began
+        rows.append(
+            {
+                "sessions": count,
+                "audio_s": seconds,
+                "chunk_ms": chunk_ms,
+                "frames": made[0],
+                "cpu_percent_of_a_core": round(100 * cpu_s / seconds, 1),
+                "per_session_percent": round(100 * cpu_s / seconds / count, 3),
+                "decoder_batch_p50": float(np.median(metrics.decoder_batch.values)) if metrics.decoder_batch.values else 0.0,
+            }
+        )
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 _WORKER: dict[str, Any] = {}
 
 
@@ -314,6 +366,7 @@ async def speech_row(
     inference_processes: int = 1,
     event_loop: str = "auto",
     margin_ms: float | None = None,
+    pass_ms: float | None = None,
 ) -> dict[str, Any]:
     """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case)."""
@@ -322,6 +375,8 @@ async def speech_row(
     mode = ["--inference", inference, "--inference-processes", str(inference_processes), "--event-loop", event_loop]
     if margin_ms is not None:
         mode += ["--speech-margin-ms", str(margin_ms)]
+    if pass_ms is not None:
+        mode += ["--inference-pass-ms", str(pass_ms)]
     process, port = await start_server(*mode, *(["--model", str(model_dir)] if model_dir else []))
     try:
         await _inference_ready(port)
@@ -352,6 +407,7 @@ async def speech_row(
         "wire": wire,
         "stagger_s": stagger_s,
         "margin_ms": margin_ms,
+        "pass_ms": pass_ms,
         "inference": inference if inference_processes == 1 else f"{inference} x{inference_processes}",
         "event_loop": event_loop,
         "client_jitter_ms": _percentiles(list(jitter)),

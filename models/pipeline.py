@@ -492,9 +492,11 @@ def materialise_features(pipelines: Sequence[SpeechPipeline]) -> None:
     waiting = [p for p in pipelines if p._features.deferred]
     if not waiting:
         return
-    parts = [FeatureWindows.joined(p._features.deferred) for p in waiting]
+    # One copy of every window into one array (joining each session's first, then all,
+    # copied each row twice: 13 % of the inference child at 100 sessions, py-spy).
+    counts = [sum(part.count for part in p._features.deferred) for p in waiting]
     model = waiting[0].model
-    windows = FeatureWindows.joined(parts)
+    windows = FeatureWindows.joined([part for p in waiting for part in p._features.deferred])
     # In slices: one call's float64 FFT temporaries for a thousand windows outgrow the
     # CPU caches and cost more per row than small calls (measured: a server behind with
     # its backlog in one call fell further behind).
@@ -504,10 +506,10 @@ def materialise_features(pipelines: Sequence[SpeechPipeline]) -> None:
         for i in range(0, windows.count, FEATURE_BATCH_ROWS)
     ])  # fmt: skip
     start = 0
-    for pipeline, part in zip(waiting, parts, strict=True):
+    for pipeline, count in zip(waiting, counts, strict=True):
         pipeline._features.deferred = []
-        pipeline._features.add_features(features[start : start + part.count])
-        start += part.count
+        pipeline._features.add_features(features[start : start + count])
+        start += count
 
 
 def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:

@@ -14,12 +14,18 @@ from gesturestream.models.motion import MotionFrame
 from gesturestream.models.rotations import FloatArray, quat_to_euler, to_wxyz
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol.formats import ArraysMsgpack, LiveLinkJson, arrays_bodies, livelink_bodies, livelink_records
-from gesturestream.protocol.messages import FrameMessage
+from gesturestream.protocol.messages import FrameMessage, Start
 
 DEFAULT_EULER_ORDER = "XYZ"  # for joints that have no rotation channels
 
 
 class Framer:
+    @classmethod
+    def for_start(cls, skeleton: Skeleton, start: Start, curve_names: tuple[str, ...] = ()) -> Framer:
+        """The framer a session's ``start`` asks for (format, rotation order,
+        coordinates, encoding): one place for what every source's session needs."""
+        return cls(skeleton, start.format, start.rotation_order, start.coordinates, start.encoding, curve_names)
+
     def __init__(
         self,
         skeleton: Skeleton,

@@ -56,7 +56,7 @@ class PoseSession:
         self.start = start
         self.fps = library.fps  # nominal: frames follow the client's video and carry its time_s
         skeleton = library.skeleton
-        self.framer = Framer(skeleton, start.format, start.rotation_order, start.coordinates, encoding=start.encoding)
+        self.framer = Framer.for_start(skeleton, start)
         self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
         self.metrics = metrics
         assert start.subject is not None

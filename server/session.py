@@ -47,7 +47,7 @@ class Session:
         self.start = start
         self.fps = library.fps
         self.player = ClipPlayer(library, config.default_blend_s)
-        self.framer = Framer(library.skeleton, start.format, start.rotation_order, start.coordinates, encoding=start.encoding)
+        self.framer = Framer.for_start(library.skeleton, start)
         self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
         self.metrics = metrics
         assert start.subject is not None  # named at the handshake

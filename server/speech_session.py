@@ -62,7 +62,7 @@ class SpeechSession:
         self.scheduler = scheduler
         self.metrics = metrics
         skeleton = model.layout.skeleton
-        self.framer = Framer(skeleton, start.format, start.rotation_order, start.coordinates, encoding=start.encoding)
+        self.framer = Framer.for_start(skeleton, start)
         assert start.subject is not None  # named at the handshake
         self.outputs = SessionOutputs(sinks, start.subject, skeleton, self.framer.curve_names)
         # Frames come in bursts (one client chunk can make many): the realtime queue holds

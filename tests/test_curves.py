@@ -108,9 +108,7 @@ class _BlinkSession:
         skeleton = resources.library.skeleton
         self.session_id, self.start, self.frames_made = session_id, start, 0
         self.skeleton = skeleton
-        self.framer = Framer(
-            skeleton, start.format, start.rotation_order, start.coordinates, start.encoding, ("jawOpen", "blink")
-        )
+        self.framer = Framer.for_start(skeleton, start, ("jawOpen", "blink"))
         self.queue = SendQueue(resources.config.send_queue_frames, resources.config.control_queue_messages)
         assert start.subject is not None
         self.outputs = SessionOutputs(resources.sinks, start.subject, skeleton, self.framer.curve_names)

@@ -83,28 +83,64 @@ class LiveLinkJson:
     """The ``"joints":[...]`` member of livelink frames as JSON text, from a template
     made once per skeleton: numbers written ``%.6f`` after the same rounding as
     ``livelink_records`` (so they parse to exactly its floats), names and parents fixed.
-    ``json.dumps`` spent most of a frame's time on float reprs and the records' dicts."""
+    ``json.dumps`` spent most of a frame's time on float reprs and the records' dicts.
+
+    With ``rest_locations`` (J, 3), the joints whose Location is exactly that in every
+    frame of a call are written from a template with those numbers already in it (the
+    same text): a speech session moves only its root, so 63 of 154 numbers a frame are
+    never formatted again. One template per set of such joints, made when first seen."""
 
     def __init__(
-        self, names: tuple[str, ...], parents: tuple[int, ...], rotation_width: int, curve_names: tuple[str, ...] = ()
+        self,
+        names: tuple[str, ...],
+        parents: tuple[int, ...],
+        rotation_width: int,
+        curve_names: tuple[str, ...] = (),
+        rest_locations: NDArray[np.float64] | None = None,
     ) -> None:
-        location = ",".join(["%.6f"] * 3)
-        rotation = ",".join(["%.6f"] * rotation_width)
-        records = [
-            f'{{"Name":{_template_text(name)},"Parent":{parent:d},'
-            f'"Location":[{location}],"Rotation":[{rotation}],"Scale":[1.0,1.0,1.0]}}'
-            for name, parent in zip(names, parents, strict=True)
-        ]
-        self.template = '"joints":[' + ",".join(records) + "]"
-        if curve_names:
-            self.template += ',"curves":{' + ",".join(f"{_template_text(name)}:%.6f" for name in curve_names) + "}"
+        self._names, self._parents, self._curve_names = names, parents, curve_names
+        self._rotation_width = rotation_width
+        self._rest = None if rest_locations is None else np.round(np.asarray(rest_locations, np.float64), DECIMALS) + 0.0
+        self._templates: dict[bytes, tuple[str, NDArray[np.bool_]]] = {}
+        self.template = self._build(np.zeros(len(names), dtype=bool))
+
+    def _build(self, fixed: NDArray[np.bool_]) -> str:
+        """The template with the Location of each ``fixed`` joint written out."""
+        rotation = ",".join(["%.6f"] * self._rotation_width)
+        records = []
+        for joint, (name, parent) in enumerate(zip(self._names, self._parents, strict=True)):
+            if fixed[joint]:
+                assert self._rest is not None
+                location = ",".join(f"{value:.6f}" for value in self._rest[joint].tolist())  # as %.6f writes it
+            else:
+                location = ",".join(["%.6f"] * 3)
+            records.append(
+                f'{{"Name":{_template_text(name)},"Parent":{parent:d},'
+                f'"Location":[{location}],"Rotation":[{rotation}],"Scale":[1.0,1.0,1.0]}}'
+            )
+        template = '"joints":[' + ",".join(records) + "]"
+        if self._curve_names:
+            template += ',"curves":{' + ",".join(f"{_template_text(name)}:%.6f" for name in self._curve_names) + "}"
+        return template
+
+    def _template_for(self, fixed: NDArray[np.bool_]) -> tuple[str, NDArray[np.bool_]]:
+        """The template for these fixed joints and the mask of the numbers it leaves."""
+        key = fixed.tobytes()
+        if key not in self._templates:
+            if len(self._templates) > 64:  # a source whose joints come and go: do not grow
+                self._templates.clear()
+            left = np.ones((len(fixed), 3 + self._rotation_width), dtype=bool)
+            left[fixed, :3] = False
+            self._templates[key] = (self._build(fixed), left.ravel())
+        return self._templates[key]
 
     def members(
         self, locations: NDArray[np.float64], rotations: NDArray[np.float64], curves: NDArray[np.float64] | None = None
     ) -> list[str]:
         """(n, J, 3), (n, J, rotation_width) and, with curve names, (n, C) -> n texts.
         Raises ValueError on a non-finite number, as ``json.dumps(allow_nan=False)`` does."""
-        joints = np.concatenate([np.round(locations, DECIMALS), np.round(rotations, DECIMALS)], axis=-1)
+        rounded_locations = np.round(locations, DECIMALS) + 0.0
+        joints = np.concatenate([rounded_locations, np.round(rotations, DECIMALS)], axis=-1)
         values = joints.reshape(len(joints), -1)  # per joint: its location, then its rotation
         if curves is not None:
             values = np.concatenate([values, np.round(curves, DECIMALS)], axis=1)
@@ -112,6 +148,12 @@ class LiveLinkJson:
         if not np.isfinite(values).all():
             raise ValueError("a frame with a non-finite number is not JSON")
         template = self.template
+        if self._rest is not None and len(values):
+            fixed = (rounded_locations == self._rest).all(axis=(0, 2))
+            if fixed.any():
+                template, left = self._template_for(fixed)
+                mask = left if curves is None else np.concatenate([left, np.ones(curves.shape[1], dtype=bool)])
+                values = values[:, mask]
         return [template % tuple(frame) for frame in values.tolist()]
 
 

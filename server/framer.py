@@ -48,8 +48,11 @@ class Framer:
         orders = [skeleton.rotation_order(j) or DEFAULT_EULER_ORDER for j in range(skeleton.joint_count)]
         self.euler_orders = tuple(orders)
         self._joints_by_order = {o: np.array([j for j, jo in enumerate(orders) if jo == o]) for o in set(orders)}
+        rest_locations = self.convention.convert_locations(skeleton.offsets[None])[0]  # as frames convert them
         self._json = (
-            LiveLinkJson(skeleton.names, skeleton.parents, 3 if frame_format == "livelink-euler" else 4, curve_names)
+            LiveLinkJson(
+                skeleton.names, skeleton.parents, 3 if frame_format == "livelink-euler" else 4, curve_names, rest_locations
+            )
             if encoding == "json" and frame_format != "arrays"
             else None
         )

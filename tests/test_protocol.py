@@ -220,6 +220,36 @@ def test_livelink_json_template_writes_the_numbers_json_dumps_writes(rotation_wi
         LiveLinkJson(names, parents, rotation_width).members(locations, rotations)
 
 
+@pytest.mark.parametrize("curves", [0, 2])
+def test_livelink_json_with_locations_at_rest_baked_in_writes_the_same_text(curves):
+    """Joints whose Location is the rest one in every frame of a call come from a
+    template with those numbers written in: the text is exactly the plain template's
+    (a rest of -0.0 and a location of +0.0, a joint at rest in some frames only, a
+    location one rounding step off its rest)."""
+    names, parents = ("Root", "Hips", "Spine", "Head", "Hand"), (-1, 0, 1, 2, 3)
+    rng = np.random.default_rng(1)
+    rest = rng.normal(scale=30.0, size=(5, 3))
+    rest[2] = [-0.0, 0.0, 12.5]
+    frames = 7
+    locations = np.repeat(rest[None], frames, axis=0)
+    locations[:, 0] = rng.normal(size=(frames, 3))  # the root moves
+    locations[:, 2, 0] = 0.0  # +0.0 where the rest has -0.0: the same text
+    locations[3, 3] += 0.3  # at rest in 6 frames of 7: not baked for this call
+    locations[:, 4, 1] += 1e-6  # one rounding step off: not baked
+    rotations = rng.normal(size=(frames, 5, 4))
+    curve_names = ("jawOpen", "blink")[:curves]
+    curve_values = rng.random((frames, curves)) if curves else None
+    plain = LiveLinkJson(names, parents, 4, curve_names).members(locations, rotations, curve_values)
+    baked = LiveLinkJson(names, parents, 4, curve_names, rest_locations=rest)
+    assert baked.members(locations, rotations, curve_values) == plain
+    one_at_a_time = [
+        baked.members(locations[i : i + 1], rotations[i : i + 1], None if curves == 0 else curve_values[i : i + 1])[0]
+        for i in range(frames)
+    ]
+    assert one_at_a_time == plain
+    assert len(baked._templates) >= 2  # a call with joint 3 at rest and one without
+
+
 @pytest.mark.parametrize("joints", [4, 22, 83])
 def test_arrays_msgpack_writer_gives_the_bytes_msgpack_packb_gives(joints):
     """msgpack sessions' arrays frames are written from numpy: byte for byte the message

@@ -240,6 +240,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--margin-ms", type=float, default=None, help="speech: the server's --speech-margin-ms")
     parser.add_argument("--pass-ms", type=float, default=None, help="speech: the server's --inference-pass-ms")
     parser.add_argument(
+        "--passes-per-chunk", type=int, default=1, help="stream: rounds of passes per chunk period (1: lockstep, best case)"
+    )
+    parser.add_argument(
         "--event-loop",
         choices=event_loop.EVENT_LOOPS,
         default="auto",
@@ -277,12 +280,12 @@ def run(args: argparse.Namespace) -> int:
             f"{ms['decode']} / {ms['landmarks']} / {ms['retarget']} | {result['latency_ms_p50']} / {result['latency_ms_p99']} |\n"
         )
     if args.scenario == "stream":
-        stream_rows = bench_speech.streaming_cost(args.model, counts, args.seconds, args.chunk_ms)
+        stream_rows = bench_speech.streaming_cost(args.model, counts, args.seconds, args.chunk_ms, args.passes_per_chunk)
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), "rows": stream_rows}, indent=2))
-        table = "| sessions | audio (s) | chunk (ms) | frames | CPU % of a core | per session | decoder batch p50 |\n"
-        table += "|---|---|---|---|---|---|---|\n"
+        table = "| sessions | audio (s) | chunk (ms) | passes per chunk | frames | CPU % of a core | per session "
+        table += "| decoder batch p50 |\n|---|---|---|---|---|---|---|---|\n"
         for r in stream_rows:
-            cells = [r["sessions"], r["audio_s"], r["chunk_ms"], r["frames"], r["cpu_percent_of_a_core"]]
+            cells = [r["sessions"], r["audio_s"], r["chunk_ms"], r["passes_per_chunk"], r["frames"], r["cpu_percent_of_a_core"]]
             table += "| " + " | ".join(str(c) for c in [*cells, r["per_session_percent"], r["decoder_batch_p50"]]) + " |\n"
     if args.scenario == "offline":
         result = bench_speech.offline(args.model)

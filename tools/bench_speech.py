@@ -133,19 +133,25 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
     return result
 
 
-def streaming_cost(model_dir: Path | None, counts: list[int], seconds: float, chunk_ms: float) -> list[dict[str, Any]]:
+def streaming_cost(
+    model_dir: Path | None, counts: list[int], seconds: float, chunk_ms: float, passes_per_chunk: int = 1
+) -> list[dict[str, Any]]:
     """The inference side alone, in this process, no sockets: N sessions each pushing a
-    ``chunk_ms`` chunk per tick, every session's chunk of a tick then passes until no work
-    (so every call batches all N: the best case the child can reach). CPU seconds per
-    second of audio: a quieter measure of a lever than the socket bench's totals."""
+    ``chunk_ms`` chunk per tick, their starts spread over a second (as independent users
+    start), then passes until no work. ``passes_per_chunk`` 1: every session's chunk of a
+    tick, then passes (as ``--inference-pass-ms`` = chunk_ms); P > 1: P rounds of passes
+    per tick, each after a 1/P share of the sessions' chunks (passes chunk_ms / P apart;
+    P = N: a pass per arrival). CPU seconds per second of audio: a quieter measure of a
+    lever than the socket bench's totals."""
     from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, PipelineOptions
     from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
     from gesturestream.models.word_vectors import WordVectors
 
     model = OnnxGestureModel.load(model_dir or DEFAULT_MODEL_DIR)
     vectors = WordVectors.load()
-    audio = test_audio(seconds, 16000)
+    audio = test_audio(seconds + 1.0, 16000)
     chunk = max(1, round(chunk_ms * 16))
+    ticks = int(seconds * 1000 / chunk_ms)
     rows = []
     for count in counts:
         made = [0]
@@ -163,18 +169,24 @@ def streaming_cost(model_dir: Path | None, counts: list[int], seconds: float, ch
             work = BatchSession(PipelineOptions(index % 8, index, 1.0, 16000, words_wait_s=0.0))
             runner.add(str(index), work)
             works.append(work)
+        first_tick = [int(i / count * 1000 / chunk_ms) for i in range(count)]  # session i starts i / N s late
+        sent = [0] * count
         cpu_began = time.process_time()
-        for start in range(0, len(audio), chunk):
-            for work in works:
-                work.inbox.append(AudioChunk(audio[start : start + chunk]))
-            while runner.run_pass():
-                pass
+        for tick in range(ticks):
+            for share in range(passes_per_chunk):
+                for index in range(share, count, passes_per_chunk):
+                    if tick >= first_tick[index]:
+                        works[index].inbox.append(AudioChunk(audio[sent[index] * chunk : (sent[index] + 1) * chunk]))
+                        sent[index] += 1
+                while runner.run_pass():
+                    pass
         cpu_s = time.process_time() - cpu_began
         rows.append(
             {
                 "sessions": count,
                 "audio_s": seconds,
                 "chunk_ms": chunk_ms,
+                "passes_per_chunk": passes_per_chunk,
                 "frames": made[0],
                 "cpu_percent_of_a_core": round(100 * cpu_s / seconds, 1),
                 "per_session_percent": round(100 * cpu_s / seconds / count, 3),

@@ -493,7 +493,8 @@ def materialise_features(pipelines: Sequence[SpeechPipeline]) -> None:
     if not waiting:
         return
     # One copy of every window into one array (joining each session's first, then all,
-    # copied each row twice: 13 % of the inference child at 100 sessions, py-spy).
+    # copied each row twice; py-spy put joining at 13 % of the inference child at 100
+    # sessions, though no gain was measurable in process).
     counts = [sum(part.count for part in p._features.deferred) for p in waiting]
     model = waiting[0].model
     windows = FeatureWindows.joined([part for p in waiting for part in p._features.deferred])

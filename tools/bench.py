@@ -240,7 +240,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--margin-ms", type=float, default=None, help="speech: the server's --speech-margin-ms")
     parser.add_argument("--pass-ms", type=float, default=None, help="speech: the server's --inference-pass-ms")
     parser.add_argument(
-        "--passes-per-chunk", type=int, default=1, help="stream: rounds of passes per chunk period (1: lockstep, best case)"
+        "--passes-per-chunk",
+        type=int,
+        default=1,
+        help="stream: rounds of passes per chunk period (1: a chunk period apart; the session count: one per arrival)",
     )
     parser.add_argument(
         "--event-loop",

@@ -84,10 +84,10 @@ class SpeechSession:
         self._first_audio_time: float | None = None
         self._frames: deque[MotionFrame] = deque()
         # The largest wait any frame has for its audio, part by part (ready.model says).
-        self.latency_parts_s = latency_parts_s(model, self.words_wait_s)
-        self.algorithmic_latency_s = sum(self.latency_parts_s.values())
-        self.latency_parts_s["compute_margin"] = config.speech_pacing_margin_s
-        self.pacing_delay_s = self.algorithmic_latency_s + config.speech_pacing_margin_s
+        algorithmic = latency_parts_s(model, self.words_wait_s)
+        self.algorithmic_latency_s = sum(algorithmic.values())
+        self.latency_parts_s = {**algorithmic, "compute_margin": config.speech_pacing_margin_s}
+        self.pacing_delay_s = sum(self.latency_parts_s.values())  # what ready.model's parts add up to
         self._origin: float | None = None  # loop time the schedule counts from
         self._frames_ready = asyncio.Event()
         self._ended = False

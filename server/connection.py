@@ -32,6 +32,7 @@ from gesturestream.protocol.messages import (
 )
 from gesturestream.protocol.session import ServerProtocol, State, error_message
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry
+from gesturestream.server.deadline import RepeatingDeadline
 from gesturestream.server.sinks import build_session_sinks
 from gesturestream.server.sources import SOURCE_REGISTRY, ServerResources, SourceSession
 
@@ -335,43 +336,53 @@ async def _read_loop(transport: Transport, session: SourceSession, server: Conne
     """Feed client messages to the session. Returns True if the client ended the
     session with ``end`` (or a fatal error ended it) before closing, False if it vanished."""
     idle_timeout_s = session.idle_timeout_s
-    while True:
-        try:
+    idle = RepeatingDeadline(None)  # one timer for every read, not one per read
+    try:
+        while True:
             try:
-                streaming = transport.protocol.state is State.STREAMING
-                async with asyncio.timeout(idle_timeout_s if streaming else None):
-                    message = await transport.receive()
-            except ConnectionError:
-                message = None  # reset by the peer: the same as a close
-            except TimeoutError:
-                server.metrics.errors_total["idle_timeout"] += 1
-                text = f"no audio or words for {idle_timeout_s:g} s; send silence to keep a session open"
-                session.queue.put_final(error_message(PeerError("idle_timeout", text)))
+                try:
+                    idle.seconds = idle_timeout_s if transport.protocol.state is State.STREAMING else None
+                    with idle:
+                        message = await transport.receive()
+                except ConnectionError:
+                    message = None  # reset by the peer: the same as a close
+                except TimeoutError:
+                    server.metrics.errors_total["idle_timeout"] += 1
+                    text = f"no audio or words for {idle_timeout_s:g} s; send silence to keep a session open"
+                    session.queue.put_final(error_message(PeerError("idle_timeout", text)))
+                    return True
+                if message is None:
+                    return transport.protocol.state is not State.STREAMING
+                session.handle(message)
+            except PeerError as error:
+                server.metrics.errors_total[error.code] += 1
+                if error.fatal:
+                    session.queue.put_final(error_message(error))
+                    return True
+                await session.queue.put_control(error_message(error))
+            except Exception:
+                log.exception("session %s: internal error handling a message", session.session_id)
+                server.metrics.errors_total["internal_error"] += 1
+                session.queue.put_final(error_message(PeerError("internal_error", "internal server error")))
                 return True
-            if message is None:
-                return transport.protocol.state is not State.STREAMING
-            session.handle(message)
-        except PeerError as error:
-            server.metrics.errors_total[error.code] += 1
-            if error.fatal:
-                session.queue.put_final(error_message(error))
-                return True
-            await session.queue.put_control(error_message(error))
-        except Exception:
-            log.exception("session %s: internal error handling a message", session.session_id)
-            server.metrics.errors_total["internal_error"] += 1
-            session.queue.put_final(error_message(PeerError("internal_error", "internal server error")))
-            return True
+    finally:
+        idle.close()
 
 
 async def _write_loop(transport: Transport, session: SourceSession, server: ConnectionHost) -> None:
-    while True:
-        message = await session.queue.get()
-        await _send(transport, server, message)
-        if isinstance(message, FrameMessage):
-            server.metrics.frames_sent_total += 1
-            session.frame_sent(message, asyncio.get_running_loop().time())
-        elif isinstance(message, Dropped):
-            server.metrics.frames_dropped_total += message.count
-        elif isinstance(message, EndMessage) or (isinstance(message, ErrorMessage) and message.fatal):
-            return
+    loop = asyncio.get_running_loop()
+    deadline = RepeatingDeadline(server.config.write_timeout_s)  # _send's timeout, one timer for every send
+    try:
+        while True:
+            message = await session.queue.get()
+            with deadline:
+                await transport.send(message)
+            if isinstance(message, FrameMessage):
+                server.metrics.frames_sent_total += 1
+                session.frame_sent(message, loop.time())
+            elif isinstance(message, Dropped):
+                server.metrics.frames_dropped_total += message.count
+            elif isinstance(message, EndMessage) or (isinstance(message, ErrorMessage) and message.fatal):
+                return
+    finally:
+        deadline.close()

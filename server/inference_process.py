@@ -11,13 +11,19 @@ frames are the same in both). The two sides talk over one duplex pipe, each writ
 pickled list of the typed messages below (frozen dataclasses, read with ``match``):
 
 - parent -> child: ``OpenSession``, ``ToSession`` (one ``SessionInput``),
-  ``CloseSession``, ``StopChild``;
+  ``CloseSession`` (the pipe's end stops the child);
 - child -> parent: ``ChildReady``, ``FramesMade`` (frames, samples the pipeline has
   taken in, late words), ``SessionFailed`` (an error code and a description),
   ``ChildMetrics`` (every 0.5 s).
 
-Neither side blocks its work on the pipe: the parent's sends go through a sender
-thread, and each side reads on a thread of its own. A child starts in the background
+Neither side uses a thread for the pipe. The parent's end lives on the event loop
+(``_ChildPipe``, an asyncio protocol that speaks ``multiprocessing.Connection``'s
+framing): writes never block the loop (what the kernel does not take waits in the
+transport's buffer, bounded by the sessions' audio backlog limits) and reads arrive as
+loop callbacks. The child reads everything waiting at the start of each round of
+passes. (Threads did this before: the parent's sender and receiver threads took ~14 %
+of its CPU at 100 sessions, measured per thread from /proc, the child's receiver ~5 %.)
+A child starts in the background
 (the server listens at once; messages of sessions that start before it is ready wait
 for it). If the child dies, every session it held fails (the sessions end with an
 error, as for a pipeline failure) and a new child starts for the sessions that follow.
@@ -32,14 +38,18 @@ import contextlib
 import gc
 import logging
 import multiprocessing
+import os
+import pickle
 import signal
+import socket
 import threading
 import time
-from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
+from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from gesturestream.models.batch import (
     BatchRunner,
@@ -80,12 +90,7 @@ class CloseSession:
     session_id: str
 
 
-@dataclass(frozen=True)
-class StopChild:
-    pass
-
-
-ToChild = OpenSession | ToSession | CloseSession | StopChild
+ToChild = OpenSession | ToSession | CloseSession
 
 
 # ------------------------------------------------------------------ child -> parent
@@ -134,9 +139,9 @@ def _child_main(connection: Connection, model_dir: str, max_batch: int, pass_int
 
 
 class _ChildLoop:
-    """The child's side: the model loaded once, a thread that only receives (so the pipe
-    never fills while a pass runs), and a loop that applies what came, runs batched
-    passes while there is work, and sends back frames, failures and metrics."""
+    """The child's side: the model loaded once, and a loop that takes everything waiting
+    on the pipe, runs rounds of batched passes while there is work, and sends back
+    frames, failures and metrics. The pipe's end (EOF) stops it."""
 
     def __init__(self, connection: Connection, model_dir: str, max_batch: int, pass_interval_s: float = 0.0) -> None:
         from gesturestream.models.word_vectors import WordVectors
@@ -151,10 +156,7 @@ class _ChildLoop:
         self.metrics = CollectedMetrics()
         self.outgoing: list[FromChild] = []
         self.runner = BatchRunner(model, vectors, max_batch, self.metrics, self._deliver, self._fail)
-        self.inbox: deque[list[ToChild]] = deque()
-        self.wake = threading.Event()
         self.spacing = PassSpacing(pass_interval_s)
-        self.alive = True
 
     def _deliver(self, session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:
         assert work.pipeline is not None
@@ -163,17 +165,7 @@ class _ChildLoop:
     def _fail(self, session_id: str, work: BatchSession, error: BaseException) -> None:
         self.outgoing.append(failure_message(session_id, error))
 
-    def _receive(self) -> None:
-        try:
-            while True:
-                self.inbox.append(self.connection.recv())
-                self.wake.set()
-        except (EOFError, OSError):
-            self.alive = False
-            self.wake.set()
-
-    def _apply(self, message: ToChild) -> bool:
-        """One message from the parent; False: stop."""
+    def _apply(self, message: ToChild) -> None:
         match message:
             case ToSession(session_id=session_id, item=item):
                 if (work := self.runner.get(session_id)) is not None:
@@ -183,36 +175,76 @@ class _ChildLoop:
                 self.runner.add(session_id, BatchSession(options))
             case CloseSession(session_id=session_id):
                 self.runner.remove(session_id)
-            case StopChild():
-                return False
-        return True
 
     def serve(self) -> None:
-        threading.Thread(target=self._receive, name="gesturestream-inference-receive", daemon=True).start()
         self.connection.send([ChildReady()])
         last_metrics = time.monotonic()
-        while self.alive:
-            self.wake.wait(METRICS_EVERY_S)
-            self.spacing.wait_turn()  # what arrives meanwhile joins this round's passes
-            self.wake.clear()
-            while self.inbox:
-                for message in self.inbox.popleft():
-                    if not self._apply(message):
-                        return
-            try:
-                while self.runner.run_pass():
-                    pass
-            except Exception:  # a bug: log it, keep serving the other sessions
-                log.exception("inference pass failed")
-            if time.monotonic() - last_metrics >= METRICS_EVERY_S:
-                self.outgoing.append(ChildMetrics(self.metrics.take(), self.runner.sessions))
-                last_metrics = time.monotonic()
-            if self.outgoing:
-                batch, self.outgoing[:] = list(self.outgoing), []
+        try:
+            while True:
+                self.connection.poll(METRICS_EVERY_S)  # input, the pipe's end, or time for metrics
+                self.spacing.wait_turn()  # what arrives meanwhile joins this round's passes
+                while self.connection.poll():  # everything waiting, without blocking
+                    for message in self.connection.recv():
+                        self._apply(message)
                 try:
+                    while self.runner.run_pass():
+                        pass
+                except Exception:  # a bug: log it, keep serving the other sessions
+                    log.exception("inference pass failed")
+                if time.monotonic() - last_metrics >= METRICS_EVERY_S:
+                    self.outgoing.append(ChildMetrics(self.metrics.take(), self.runner.sessions))
+                    last_metrics = time.monotonic()
+                if self.outgoing:
+                    batch, self.outgoing[:] = list(self.outgoing), []
                     self.connection.send(batch)
-                except (BrokenPipeError, OSError):
-                    return
+        except (EOFError, OSError):  # the parent closed its end (or is gone): stop
+            return
+
+
+class _ChildPipe(asyncio.Protocol):
+    """The parent's end of one child's pipe, on the event loop: the framing of
+    ``multiprocessing.Connection`` (a 4-byte big-endian length, or -1 and an 8-byte
+    one, then the pickle), so the child keeps its plain ``Connection``."""
+
+    def __init__(self, on_message: Callable[[list[FromChild]], None], on_lost: Callable[[_ChildPipe], None]) -> None:
+        self._on_message = on_message
+        self._on_lost = on_lost
+        self._buffer = bytearray()
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = cast(asyncio.Transport, transport)  # uvloop's is not a subclass
+
+    def data_received(self, data: bytes) -> None:
+        buffer = self._buffer
+        buffer += data
+        start = 0
+        while len(buffer) - start >= 4:
+            size = int.from_bytes(buffer[start : start + 4], "big", signed=True)
+            header = 4
+            if size == -1:
+                if len(buffer) - start < 12:
+                    break
+                size, header = int.from_bytes(buffer[start + 4 : start + 12], "big"), 12
+            end = start + header + size
+            if len(buffer) < end:
+                break
+            message = pickle.loads(memoryview(buffer)[start + header : end])
+            start = end
+            self._on_message(message)
+        del buffer[:start]
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._on_lost(self)
+
+    def send(self, messages: list[ToChild]) -> None:
+        """Written at once as far as the kernel takes it; the rest waits in the
+        transport (flow control is not needed: what can wait is bounded per session)."""
+        assert self.transport is not None
+        payload = ForkingPickler.dumps(messages)
+        size = len(payload)
+        header = size.to_bytes(4, "big", signed=True) if size <= 0x7FFFFFFF else b"\xff\xff\xff\xff" + size.to_bytes(8, "big")
+        self.transport.write(header + bytes(payload))
 
 
 class ProcessInferenceScheduler:
@@ -224,17 +256,16 @@ class ProcessInferenceScheduler:
         self.pass_interval_s = pass_interval_s
         self.metrics = metrics
         self._work: dict[str, SpeechWork] = {}
-        self._outgoing: list[ToChild] = []  # for the sender thread, under the lock
-        self._outgoing_lock = threading.Condition()
-        # What the loop sent this loop iteration: handed to the sender thread once, at
-        # the iteration's end (one wake-up per iteration, not one per audio chunk).
+        # What the loop sent this loop iteration: written to the child once, at the
+        # iteration's end (one write per iteration, not one per audio chunk); kept
+        # while no child is up.
         self._pending: list[ToChild] = []
         self._flush_scheduled = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._process: Any = None
-        self._connection: Connection | None = None
+        self._pipe: _ChildPipe | None = None  # the child's pipe, once it is up
+        self._socket: socket.socket | None = None  # the pipe's socket, for stop() from any thread
         self._running = False
-        self._threads: list[threading.Thread] = []
         self.child_sessions = 0  # sessions the child holds, as it last said (every 0.5 s)
         self.registered_total = 0  # sessions ever given to this scheduler
         self._spawner: threading.Thread | None = None
@@ -269,6 +300,7 @@ class ProcessInferenceScheduler:
             self.first_start_done.set()
 
     def _spawn_child(self) -> None:
+        """Spawner thread: start a child and wait for it to load; the loop takes its pipe."""
         context = multiprocessing.get_context("spawn")  # no fork of a process with threads
         parent_end, child_end = context.Pipe(duplex=True)
         process = context.Process(
@@ -285,33 +317,63 @@ class ProcessInferenceScheduler:
             if parent_end.poll(0.05):
                 ready = parent_end.recv() == [ChildReady()]
                 break
-        with self._outgoing_lock:
-            if ready and self._running:
-                previous, self._process, self._connection = self._process, process, parent_end
-                if previous is not None and not previous.is_alive():  # a child that died
-                    previous.close()
-        if self._connection is not parent_end:
-            process.kill()
-            process.join(5.0)
-            process.close()  # its sentinel descriptor too
+        if ready and self._running and self._loop is not None:
+            pipe_socket = socket.socket(fileno=os.dup(parent_end.fileno()))  # the same pipe, for asyncio
             parent_end.close()
-            if self._running and self._loop is not None:
-                log.error("the inference process did not start; speech sessions fail")
-                self._loop.call_soon_threadsafe(self._fail_all, "inference process did not start", True)
-            return
-        for target, name in ((self._receive, "receive"), (self._send_loop, "send")):
-            thread = threading.Thread(target=target, args=(parent_end,), name=f"gesturestream-inference-{name}", daemon=True)
-            thread.start()
-            self._threads.append(thread)
+            pipe_socket.setblocking(False)
+            try:
+                self._loop.call_soon_threadsafe(self._loop.create_task, self._attach(process, pipe_socket))
+                return
+            except RuntimeError:  # the loop is closed: as a failed start
+                pipe_socket.close()
+        else:
+            parent_end.close()
+        self._discard(process)
+        if self._running and self._loop is not None:
+            log.error("the inference process did not start; speech sessions fail")
+            self._loop.call_soon_threadsafe(self._fail_all, "inference process did not start", True)
+
+    @staticmethod
+    def _discard(process: Any) -> None:
+        process.kill()
+        process.join(5.0)
+        process.close()  # its sentinel descriptor too
+
+    async def _attach(self, process: Any, pipe_socket: socket.socket) -> None:
+        """Loop thread: the ready child's pipe becomes an asyncio transport; what waited
+        for it goes out."""
+        assert self._loop is not None
+        if self._running:
+            try:
+                _, pipe = await self._loop.connect_accepted_socket(
+                    lambda: _ChildPipe(self._dispatch, self._child_died), pipe_socket
+                )
+            except OSError:
+                log.exception("the inference process's pipe could not join the event loop")
+            else:
+                if self._running:
+                    previous, self._process = self._process, process
+                    if previous is not None and not previous.is_alive():  # a child that died
+                        previous.close()
+                    self._pipe, self._socket = pipe, pipe_socket
+                    self._flush()
+                    return
+                if pipe.transport is not None:
+                    pipe.transport.abort()
+        pipe_socket.close()
+        self._discard(process)
+        if self._running:
+            log.error("the inference process did not start; speech sessions fail")
+            self._fail_all("inference process did not start", True)
 
     def stop(self) -> None:
+        """From the loop thread or any other: the pipe's end stops the child."""
         self._running = False
-        self._send(StopChild())
-        self._flush()
-        with self._outgoing_lock:
-            self._outgoing_lock.notify_all()
         if self._spawner is not None:
             self._spawner.join(timeout=5.0)
+        if self._socket is not None:
+            with contextlib.suppress(OSError):
+                self._socket.shutdown(socket.SHUT_RDWR)  # the child reads EOF and returns
         if self._process is not None:
             self._process.join(timeout=5.0)
             if self._process.is_alive():
@@ -319,11 +381,16 @@ class ProcessInferenceScheduler:
                 self._process.join(timeout=5.0)
             with contextlib.suppress(ValueError):  # still running after all: left to the OS
                 self._process.close()  # its sentinel descriptor too
-        if self._connection is not None:
-            self._connection.close()
-        for thread in self._threads:
-            thread.join(timeout=5.0)
-        self._threads = []
+        pipe, self._pipe, self._socket = self._pipe, None, None
+        if pipe is not None and pipe.transport is not None and self._loop is not None:
+            try:
+                on_loop = asyncio.get_running_loop() is self._loop
+            except RuntimeError:
+                on_loop = False
+            if on_loop:
+                pipe.transport.abort()
+            elif not self._loop.is_closed():
+                self._loop.call_soon_threadsafe(pipe.transport.abort)
 
     def _fail_all(self, reason: str, broken: bool = False) -> None:
         """Every session held fails (it ends with an error); ``broken``: so do later ones."""
@@ -364,7 +431,7 @@ class ProcessInferenceScheduler:
         if it could not start (speech sessions then fail at once)."""
         if self._broken:
             return "broken"
-        return "ready" if self._connection is not None else "starting"
+        return "ready" if self._pipe is not None else "starting"
 
     @property
     def worker_pid(self) -> int | None:
@@ -383,7 +450,7 @@ class ProcessInferenceScheduler:
         self._send(ToSession(session_id, item))
 
     def _send(self, message: ToChild) -> None:
-        """Loop thread only: queued for the sender thread at this iteration's end."""
+        """Loop thread only: written to the child at this iteration's end."""
         self._pending.append(message)
         if not self._flush_scheduled and self._loop is not None:
             self._flush_scheduled = True
@@ -391,41 +458,9 @@ class ProcessInferenceScheduler:
 
     def _flush(self) -> None:
         self._flush_scheduled = False
-        if not self._pending:
-            return
-        with self._outgoing_lock:
-            self._outgoing.extend(self._pending)
-            self._outgoing_lock.notify()
-        self._pending = []
-
-    # ------------------------------------------------------------ threads
-
-    def _send_loop(self, connection: Connection) -> None:
-        while True:
-            with self._outgoing_lock:
-                while not self._outgoing and self._running and connection is self._connection:
-                    self._outgoing_lock.wait()
-                if connection is not self._connection:
-                    return  # that child is gone: what waits is for the next one
-                batch, self._outgoing = self._outgoing, []
-            if batch:
-                try:
-                    connection.send(batch)
-                except (BrokenPipeError, OSError):
-                    return
-            if not self._running or connection is not self._connection:
-                return
-
-    def _receive(self, connection: Connection) -> None:
-        try:
-            while True:
-                batch = connection.recv()
-                if self._loop is not None:
-                    self._loop.call_soon_threadsafe(self._dispatch, batch)
-        except (EOFError, OSError):
-            pass
-        if self._running and self._loop is not None:
-            self._loop.call_soon_threadsafe(self._child_died, connection)
+        if self._pending and self._pipe is not None:
+            self._pipe.send(self._pending)
+            self._pending = []
 
     def _dispatch(self, batch: list[FromChild]) -> None:
         for message in batch:
@@ -448,16 +483,13 @@ class ProcessInferenceScheduler:
                         for value in values:
                             reservoir.add(value)
 
-    def _child_died(self, connection: Connection) -> None:
-        if connection is not self._connection or not self._running:
+    def _child_died(self, pipe: _ChildPipe) -> None:
+        if pipe is not self._pipe or not self._running:
             return
         log.error("the inference worker process exited; its sessions fail, a new one starts")
         self._fail_all("inference worker process exited")
         self._pending = []
-        with self._outgoing_lock:
-            self._connection = None
-            self._outgoing = []
-            self._outgoing_lock.notify_all()
+        self._pipe, self._socket = None, None
         self._start_child()
 
 

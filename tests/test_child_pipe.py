@@ -1,0 +1,75 @@
+"""The parent's end of the inference child's pipe (server/inference_process._ChildPipe)
+against multiprocessing.Connection itself: the same framing both ways, whatever pieces
+the bytes arrive in (tier 1: a real OS pipe, no event loop needed)."""
+
+from __future__ import annotations
+
+import random
+import socket
+from typing import Any
+
+import numpy as np
+
+from gesturestream.models.batch import PcmChunk
+from gesturestream.server.inference_process import CloseSession, FramesMade, ToSession, _ChildPipe
+
+
+class _Transport:
+    """Collects what _ChildPipe writes (its only use of the transport)."""
+
+    def __init__(self) -> None:
+        self.written = bytearray()
+
+    def write(self, data: bytes) -> None:
+        self.written += data
+
+
+def test_what_a_connection_sends_arrives_whole_in_any_pieces() -> None:
+    import multiprocessing
+
+    ours, theirs = multiprocessing.Pipe(duplex=True)
+    batches = [[FramesMade("a" * 16, [], 16_000 * k, k)] for k in range(5)] + [
+        [CloseSession("b" * 16)],
+        [FramesMade("c" * 16, [], 3, 0)] * 200,
+    ]
+    for batch in batches:
+        theirs.send(batch)
+    raw_socket = socket.socket(fileno=ours.fileno())
+    raw_socket.setblocking(False)
+    raw = b""
+    while True:  # everything sent is in the kernel's buffer already
+        try:
+            raw += raw_socket.recv(1 << 20)
+        except BlockingIOError:
+            break
+    received: list[Any] = []
+    pipe = _ChildPipe(received.append, lambda _: None)
+    pieces = random.Random(1)
+    at = 0
+    while at < len(raw):  # 1- to 40-byte pieces: headers and pickles cut anywhere
+        step = pieces.randint(1, 40)
+        pipe.data_received(raw[at : at + step])
+        at += step
+    assert received == batches
+    raw_socket.detach()
+    ours.close()
+    theirs.close()
+
+
+def test_what_it_sends_a_connection_reads() -> None:
+    import multiprocessing
+
+    ours, theirs = multiprocessing.Pipe(duplex=True)
+    pipe = _ChildPipe(lambda _: None, lambda _: None)
+    transport = _Transport()
+    pipe.connection_made(transport)  # type: ignore[arg-type]
+    pcm = np.arange(640, dtype="<i2").tobytes()
+    batches = [[ToSession("s" * 16, PcmChunk(pcm, 320))], [CloseSession("t" * 16)] * 3]
+    for batch in batches:
+        pipe.send(batch)  # type: ignore[arg-type]
+    sender = socket.socket(fileno=ours.fileno())  # the same descriptor, to write the bytes
+    sender.sendall(bytes(transport.written))
+    sender.detach()
+    assert [theirs.recv() for _ in batches] == batches
+    ours.close()
+    theirs.close()

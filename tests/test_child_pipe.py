@@ -73,3 +73,24 @@ def test_what_it_sends_a_connection_reads() -> None:
     assert [theirs.recv() for _ in batches] == batches
     ours.close()
     theirs.close()
+
+
+def test_frames_cross_the_pipe_exactly_stacked_or_not() -> None:
+    import pickle
+    from multiprocessing.reduction import ForkingPickler
+
+    from gesturestream.models.motion import MotionFrame
+
+    values = np.random.default_rng(3)
+    plain = [MotionFrame(7 + i, (7 + i) / 30, values.normal(size=(22, 3)), values.normal(size=(22, 4))) for i in range(5)]
+    curved = [MotionFrame(i, i / 30, values.normal(size=(2, 3)), values.normal(size=(2, 4)), values.random(52)) for i in range(2)]
+    for frames in (plain, curved, []):
+        sent = FramesMade("s" * 16, frames, 12_345, 2)
+        received = pickle.loads(ForkingPickler.dumps(sent))
+        assert (received.session_id, received.drained_samples, received.late_words) == ("s" * 16, 12_345, 2)
+        assert len(received.frames) == len(frames)
+        for got, want in zip(received.frames, frames, strict=True):
+            assert (got.seq, got.time_s) == (want.seq, want.time_s)
+            for name in ("translations", "rotations", "curves"):
+                a, b = getattr(got, name), getattr(want, name)
+                assert (a is None and b is None) or (a.dtype == b.dtype and np.array_equal(a, b))

@@ -25,6 +25,7 @@ does both for one session alone.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -558,9 +559,11 @@ def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: 
     settled_needed = keyframe * interval + model.lookahead_frames + 1
     config = model.audio_config
     last_audio_frame = settled_needed * model.audio_frames_per_motion_frame - 1
-    centre = int(np.round((last_audio_frame + 0.5) * config.sample_rate_hz / config.frame_rate_hz))
-    words_samples = int(np.ceil(max(0.0, words_wait_s) * config.sample_rate_hz))
-    by_words = int(np.ceil(settled_needed * config.sample_rate_hz / model.fps)) + words_samples
+    # Python's round and math.ceil: numpy's answers (round half to even), a tenth of the
+    # time (this runs for every frame sent, for its latency metric).
+    centre = round((last_audio_frame + 0.5) * config.sample_rate_hz / config.frame_rate_hz)
+    words_samples = math.ceil(max(0.0, words_wait_s) * config.sample_rate_hz)
+    by_words = math.ceil(settled_needed * config.sample_rate_hz / model.fps) + words_samples
     return max(centre + config.reach, by_words)
 
 

@@ -17,8 +17,6 @@ import asyncio
 import math
 from collections import deque
 
-import numpy as np
-
 from gesturestream.models.batch import EndOfInput, PcmChunk, PipelineOptions, StyleChange, WordsUpdate
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.pipeline import latency_parts_s, samples_needed_for_frame
@@ -235,7 +233,7 @@ class SpeechSession:
         model = self.scheduler.model
         instant = int(message.seq * rate / self.fps)
         needed_model = samples_needed_for_frame(model, message.seq, self.words_wait_s)
-        needed = int(np.ceil(needed_model * rate / model.audio_config.sample_rate_hz)) - 1
+        needed = math.ceil(needed_model * rate / model.audio_config.sample_rate_hz) - 1
         needed_at = self._arrival_of(needed, consume=False)
         arrived = self._arrival_of(instant, consume=True)
         if arrived is not None:

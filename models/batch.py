@@ -159,6 +159,14 @@ class CollectedMetrics:
         return taken
 
 
+# A pass takes at most this much of a session's waiting audio. A server that fell behind
+# used to take its whole backlog in one pass, and a pass over 2.5 s of 150 sessions' audio
+# cost 1.5x per second of audio what passes of 0.5 s did (its windows and features
+# outgrow the caches: 0.72 % of a core per session against 0.47, measured in process),
+# so it fell further behind; bounded, the passes stay cheap and frames come back sooner.
+MAX_AUDIO_PER_PASS_S = 0.25
+
+
 class PassSpacing:
     """Rounds of passes at most every ``interval_s``: what arrives meanwhile joins the
     next round, so the model calls batch more sessions. A pass per client chunk made
@@ -237,10 +245,14 @@ class BatchRunner:
 
     @staticmethod
     def _drain(work: BatchSession) -> None:
+        """The session's input, in order, up to ``MAX_AUDIO_PER_PASS_S`` of audio; the
+        rest waits for the next pass (``_pass`` visits sessions whose inbox is not empty)."""
         pipeline = work.pipeline
         assert pipeline is not None
-        while work.inbox:
+        budget = MAX_AUDIO_PER_PASS_S * work.options.input_rate_hz  # input samples
+        while work.inbox and budget > 0:
             item = work.inbox.popleft()
+            budget -= item.samples
             match item:
                 case PcmChunk(data=data, samples=samples):
                     pipeline.push_audio(decode_pcm(data, work.options.audio_format))
@@ -267,7 +279,8 @@ class BatchRunner:
                     self._guarded(session_id, work, work.pipeline._features.flush)
 
     def run_pass(self) -> bool:
-        """One pass; True if it did model work (another pass may find more)."""
+        """One pass; True if it did model work or left input waiting (another pass may
+        find more)."""
         began = time.perf_counter()
         did_work = self._pass()
         if did_work:
@@ -301,7 +314,8 @@ class BatchRunner:
             frames = self._guarded(session_id, work, work.pipeline.take_frames)
             if frames:
                 self._deliver(session_id, work, frames)
-        return did_work
+        # Input left waiting (MAX_AUDIO_PER_PASS_S) is work for the next pass.
+        return did_work or any(work.inbox and work.failed is None for _, work in sessions)
 
     def _guarded(self, session_id: str, work: BatchSession, step: Callable[..., Any], *args: Any) -> Any:
         """``step(*args)`` for one session; if it raises, that session fails (None)."""

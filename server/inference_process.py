@@ -216,17 +216,19 @@ class _ChildLoop:
                 while self.connection.poll():  # everything waiting, without blocking
                     for message in self.connection.recv():
                         self._apply(message)
-                try:
-                    while self.runner.run_pass():
-                        pass
-                except Exception:  # a bug: log it, keep serving the other sessions
-                    log.exception("inference pass failed")
-                if time.monotonic() - last_metrics >= METRICS_EVERY_S:
-                    self.outgoing.append(ChildMetrics(self.metrics.take(), self.runner.sessions))
-                    last_metrics = time.monotonic()
-                if self.outgoing:
-                    batch, self.outgoing[:] = list(self.outgoing), []
-                    self.connection.send(batch)
+                more = True
+                while more:  # each pass's frames go back at once (a backlog takes several passes)
+                    try:
+                        more = self.runner.run_pass()
+                    except Exception:  # a bug: log it, keep serving the other sessions
+                        log.exception("inference pass failed")
+                        more = False
+                    if time.monotonic() - last_metrics >= METRICS_EVERY_S:
+                        self.outgoing.append(ChildMetrics(self.metrics.take(), self.runner.sessions))
+                        last_metrics = time.monotonic()
+                    if self.outgoing:
+                        batch, self.outgoing[:] = list(self.outgoing), []
+                        self.connection.send(batch)
         except (EOFError, OSError):  # the parent closed its end (or is gone): stop
             return
 

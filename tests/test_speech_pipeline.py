@@ -249,3 +249,44 @@ def test_features_computed_for_many_sessions_in_one_call_equal_each_alone(onnx_m
         alone = generate_offline(onnx_model, word_vectors, audio[index], rate, speaker=index, seed=index)
         assert len(delivered[str(index)]) == len(alone)
         assert _same(delivered[str(index)], alone)
+
+
+@pytest.mark.parametrize("share_s", [None, 0.05])
+def test_a_backlog_is_taken_a_bounded_share_a_pass_with_the_same_frames(onnx_model, word_vectors, monkeypatch, share_s):
+    """A server that fell behind finds seconds of a session's audio waiting: a pass takes
+    at most MAX_AUDIO_PER_PASS_S of it (one huge pass cost more per second of audio and
+    made it fall further behind), reports that input waits even when it could do no model
+    work yet (0.05 s shares: so its caller runs another pass), and the frames are those of
+    the clip alone."""
+    from gesturestream.models import batch
+    from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PipelineOptions
+    from gesturestream.models.pipeline import generate_offline
+
+    if share_s is not None:
+        monkeypatch.setattr(batch, "MAX_AUDIO_PER_PASS_S", share_s)
+    share = batch.MAX_AUDIO_PER_PASS_S
+
+    rate = 16000
+    audio = speechlike(3.0, rate, seed=7).astype(np.float32)
+    delivered: list = []
+    runner = BatchRunner(onnx_model, word_vectors, 8, CollectedMetrics(), lambda sid, w, f: delivered.extend(f),
+                         lambda sid, w, e: pytest.fail(f"{sid}: {e!r}"))  # fmt: skip
+    work = BatchSession(PipelineOptions(speaker=1, seed=2, gain=1.0, input_rate_hz=rate, words_wait_s=0.0))
+    runner.add("s", work)
+    chunk = rate // 50
+    for start in range(0, len(audio), chunk):
+        work.inbox.append(AudioChunk(audio[start : start + chunk]))
+    work.inbox.append(EndOfInput())
+    passes = 0
+    while True:
+        waiting_before = sum(item.samples for item in work.inbox)
+        more = runner.run_pass()
+        passes += 1
+        taken = waiting_before - sum(item.samples for item in work.inbox)
+        assert taken <= share * rate + chunk
+        if not more:
+            break
+    assert not work.inbox
+    assert passes >= len(audio) / (share * rate + chunk)
+    alone = generate_offline(onnx_model, word_vectors, audio, rate, speaker=1, seed=2)
+    assert _same(delivered, alone)

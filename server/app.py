@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import signal
@@ -213,6 +214,11 @@ class GestureServer:
 
     async def serve_until_signalled(self) -> None:
         await self.start()
+        # What starting made (imports, the model, the clip library) lives for good: the
+        # collector's full passes skip it from now on (they took 34-78 ms of the loop, one
+        # every ~6 s, at 150 sessions; measured with gc.callbacks).
+        gc.collect()
+        gc.freeze()
         loop = asyncio.get_running_loop()
         stop_requested = asyncio.Event()
         for sig in (signal.SIGTERM, signal.SIGINT):

@@ -263,7 +263,10 @@ class _ChildPipe(asyncio.Protocol):
                 break
             message = pickle.loads(memoryview(buffer)[start + header : end])
             start = end
-            self._on_message(message)
+            try:
+                self._on_message(message)
+            except Exception:  # a bug in handling one message: log it, keep the pipe
+                log.exception("handling a message from the inference process failed")
         del buffer[:start]
 
     def connection_lost(self, exc: Exception | None) -> None:

@@ -94,3 +94,26 @@ def test_frames_cross_the_pipe_exactly_stacked_or_not() -> None:
             for name in ("translations", "rotations", "curves"):
                 a, b = getattr(got, name), getattr(want, name)
                 assert (a is None and b is None) or (a.dtype == b.dtype and np.array_equal(a, b))
+
+
+def test_a_message_whose_handling_raises_does_not_stop_the_ones_after_it() -> None:
+    import multiprocessing
+
+    ours, theirs = multiprocessing.Pipe(duplex=True)
+    for index in range(3):
+        theirs.send([CloseSession(str(index))])
+    raw_socket = socket.socket(fileno=ours.fileno())
+    raw_socket.setblocking(False)
+    raw = raw_socket.recv(1 << 20)
+    handled: list[Any] = []
+
+    def handle(batch: list[Any]) -> None:
+        if batch[0].session_id == "1":
+            raise RuntimeError("a bug")
+        handled.append(batch)
+
+    _ChildPipe(handle, lambda _: None).data_received(raw)
+    assert handled == [[CloseSession("0")], [CloseSession("2")]]
+    raw_socket.detach()
+    ours.close()
+    theirs.close()

@@ -300,6 +300,7 @@ class ProcessInferenceScheduler:
         self._process: Any = None
         self._pipe: _ChildPipe | None = None  # the child's pipe, once it is up
         self._socket: socket.socket | None = None  # the pipe's socket, for stop() from any thread
+        self._attaching: set[asyncio.Task[None]] = set()
         self._running = False
         self.child_sessions = 0  # sessions the child holds, as it last said (every 0.5 s)
         self.registered_total = 0  # sessions ever given to this scheduler
@@ -357,7 +358,7 @@ class ProcessInferenceScheduler:
             parent_end.close()
             pipe_socket.setblocking(False)
             try:
-                self._loop.call_soon_threadsafe(self._loop.create_task, self._attach(process, pipe_socket))
+                self._loop.call_soon_threadsafe(self._begin_attach, process, pipe_socket)
                 return
             except RuntimeError:  # the loop is closed: as a failed start
                 pipe_socket.close()
@@ -373,6 +374,11 @@ class ProcessInferenceScheduler:
         process.kill()
         process.join(5.0)
         process.close()  # its sentinel descriptor too
+
+    def _begin_attach(self, process: Any, pipe_socket: socket.socket) -> None:
+        task = asyncio.get_running_loop().create_task(self._attach(process, pipe_socket))
+        self._attaching.add(task)  # the loop keeps only a weak reference to a task
+        task.add_done_callback(self._attaching.discard)
 
     async def _attach(self, process: Any, pipe_socket: socket.socket) -> None:
         """Loop thread: the ready child's pipe becomes an asyncio transport; what waited

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
 import json
 import logging
 import signal
@@ -24,6 +23,7 @@ from gesturestream.models.word_vectors import WordVectors
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.connection import TcpTransport, WebSocketTransport, serve_connection
+from gesturestream.server.gc_tuning import settle_after_start
 from gesturestream.server.inference import InferenceScheduler, Scheduler
 from gesturestream.server.inference_process import ProcessInferenceScheduler, ShardedInferenceScheduler
 from gesturestream.server.metrics import Metrics
@@ -214,11 +214,7 @@ class GestureServer:
 
     async def serve_until_signalled(self) -> None:
         await self.start()
-        # What starting made (imports, the model, the clip library) lives for good: the
-        # collector's full passes skip it from now on (they took 34-78 ms of the loop, one
-        # every ~6 s, at 150 sessions; measured with gc.callbacks).
-        gc.collect()
-        gc.freeze()
+        settle_after_start()  # server/gc_tuning.py: what starting made is frozen
         loop = asyncio.get_running_loop()
         stop_requested = asyncio.Event()
         for sig in (signal.SIGTERM, signal.SIGINT):

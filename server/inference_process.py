@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
 import logging
 import multiprocessing
 import os
@@ -65,6 +64,7 @@ from gesturestream.models.batch import (
 )
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.server.gc_tuning import settle_after_start
 from gesturestream.server.inference import SpeechWork
 
 log = logging.getLogger(__name__)
@@ -181,8 +181,8 @@ class _ChildLoop:
         model.warm_up()
         vectors = WordVectors.load()
         # What loading made lives for good: full collections while serving skip it (measured
-        # at 100 sessions: a full collection in a pass 25-30 ms -> 0.2 ms).
-        gc.freeze()
+        # at 100 sessions: a full collection in a pass 25-30 ms -> 0.2 ms); server/gc_tuning.py.
+        settle_after_start()
         self.metrics = CollectedMetrics()
         self.outgoing: list[FromChild] = []
         self.runner = BatchRunner(model, vectors, max_batch, self.metrics, self._deliver, self._fail)

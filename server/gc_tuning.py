@@ -3,11 +3,11 @@
 
 What starting made (imports, the model, the clip library) lives for good: frozen, the
 collector's full passes skip it (they took 34-78 ms of the loop, one every ~6 s, at 150
-sessions). Young collections run every 10,000 net allocations instead of 700: the
-frames queued for their due time (~0.5 s) were traversed again at every one. Summed
-gc.callbacks time in a 100-session run (loop + child), 5 alternating pairs: default
-180-956 ms, these 95-163 ms. Cycles are rare here; reference counting frees the rest at
-once either way.
+sessions). Young collections run every 10,000 net allocations instead of 700 (objects
+that live a while, such as frames queued ~0.5 s for their due time, are then traversed
+far less often -- the reasoning; the total is what was measured). Summed gc.callbacks
+time in a 100-session run (loop + child), 5 alternating pairs: default 210-956 ms, these
+67-163 ms. Cycles are rare here; reference counting frees the rest at once either way.
 """
 
 from __future__ import annotations

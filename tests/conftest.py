@@ -1,3 +1,4 @@
+import gc
 import os
 from pathlib import Path
 
@@ -35,6 +36,19 @@ async def http_get(port: int, path: str) -> str:
     response = (await asyncio.wait_for(reader.read(65536), scaled(5))).decode()
     writer.close()
     return response
+
+
+@pytest.fixture(autouse=True)
+def frozen_heap():
+    """What the process holds before a test is frozen while it runs, as ``serve`` freezes
+    what starting made (server/gc_tuning.py). Else a full collection of this process's
+    heap -- 660,000 objects after the suite's imports and earlier tests, 250-400 ms a
+    collection (measured) -- can stall the servers and clients a socket test runs on this
+    one loop (seen: a 0.45 s gap between a healthy session's frames). Both calls are
+    constant time; unfreezing hands what was frozen back to the collector."""
+    gc.freeze()
+    yield
+    gc.unfreeze()
 
 
 @pytest.fixture

@@ -110,7 +110,7 @@ class _AudioFeatures:
         frame += (self.model.lookahead_frames - frame) % interval
         last = (frame + 1) * per_frame - 1
         config = self.model.audio_config
-        self._next_extract_at = int(config.centre(np.array([last]))[0]) + config.reach
+        self._next_extract_at = config.centre_of(last) + config.reach
 
     def finish(self, frames_needed: int, frames_settled: int) -> None:
         """The rest of the audio, then silence until ``frames_needed`` motion frames
@@ -559,9 +559,9 @@ def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: 
     settled_needed = keyframe * interval + model.lookahead_frames + 1
     config = model.audio_config
     last_audio_frame = settled_needed * model.audio_frames_per_motion_frame - 1
-    # Python's round and math.ceil: numpy's answers (round half to even), a tenth of the
-    # time (this runs for every frame sent, for its latency metric).
-    centre = round((last_audio_frame + 0.5) * config.sample_rate_hz / config.frame_rate_hz)
+    # Python's round and math.ceil: numpy's answers, a tenth of the time (this runs for
+    # every frame sent, for its latency metric).
+    centre = config.centre_of(last_audio_frame)
     words_samples = math.ceil(max(0.0, words_wait_s) * config.sample_rate_hz)
     by_words = math.ceil(settled_needed * config.sample_rate_hz / model.fps) + words_samples
     return max(centre + config.reach, by_words)

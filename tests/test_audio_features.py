@@ -79,3 +79,36 @@ def test_buffer_stays_bounded():
     for start in range(0, samples.size, 160):
         extractor.push(samples[start : start + 160])
         assert extractor._buffer.size <= 160 + 2 * CONFIG.reach + CONFIG.sample_rate_hz / CONFIG.frame_rate_hz + 2
+
+
+@pytest.mark.parametrize(
+    ("rate_hz", "frame_rate_hz"), [(16_000, 60.0), (22_050, 60.0), (16_000, 50.0), (48_000, 60.0), (8_000, 30.0)]
+)
+def test_one_frame_centre_is_the_arrays_answer(rate_hz, frame_rate_hz):
+    config = AudioFeatureConfig(sample_rate_hz=rate_hz, frame_rate_hz=frame_rate_hz)
+    frames = np.arange(200_000, dtype=np.int64)
+    assert [config.centre_of(f) for f in frames.tolist()] == config.centre(frames).tolist()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_streamed_windows_are_the_padded_signal_around_each_centre(seed):
+    """Whatever the chunking, frame f's windows are the samples around its centre in the
+    clip padded with ``reach`` zeros either side (beyond them: zeros, as ``finish`` pads)."""
+    samples = speechlike(2.3, seed)
+    rng = np.random.default_rng(seed)
+    extractor = AudioFeatureExtractor(CONFIG)
+    parts, position = [], 0
+    while position < samples.size:
+        size = int(rng.integers(1, 5_000))
+        parts.append(extractor.push_windows(samples[position : position + size]))
+        position += size
+    parts.append(extractor.finish_windows())
+    mel = np.concatenate([p.mel for p in parts])
+    pitch = np.concatenate([p.pitch for p in parts])
+    reach = CONFIG.reach
+    padded = np.concatenate([np.zeros(reach, np.float32), samples, np.zeros(3 * reach, np.float32)])
+    centres = CONFIG.centre(np.arange(mel.shape[0], dtype=np.int64)) + reach
+    assert mel.shape[0] == CONFIG.frame_count(samples.size)
+    for window, got in ((CONFIG.mel_window, mel), (CONFIG.pitch_window, pitch)):
+        expected = padded[centres[:, None] + np.arange(-window // 2, window // 2)[None, :]]
+        np.testing.assert_array_equal(got, expected)

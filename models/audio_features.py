@@ -54,13 +54,10 @@ class AudioFeatureConfig:
     def frame_count(self, sample_count: int) -> int:
         return math.floor(sample_count * self.frame_rate_hz / self.sample_rate_hz + 1e-9)
 
-    def centre(self, frame: NDArray[np.int64]) -> NDArray[np.int64]:
-        return np.round((frame + 0.5) * self.sample_rate_hz / self.frame_rate_hz).astype(np.int64)
-
     def centre_of(self, frame: int) -> int:
-        """``centre`` of one frame, with Python's round (half to even, as numpy's: the
-        same float64 operations, equal answers, tested): 0.15 us against 3.8 for a
-        one-element array (measured)."""
+        """The sample at the centre of frame ``frame``'s windows. Python's round (half to
+        even, as numpy's: the same float64 operations, equal answers, tested): 0.15 us
+        against 3.8 for numpy on a one-element array (measured)."""
         return round((frame + 0.5) * self.sample_rate_hz / self.frame_rate_hz)
 
     def to_dict(self) -> dict[str, float | int]:

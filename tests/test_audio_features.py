@@ -84,10 +84,15 @@ def test_buffer_stays_bounded():
 @pytest.mark.parametrize(
     ("rate_hz", "frame_rate_hz"), [(16_000, 60.0), (22_050, 60.0), (16_000, 50.0), (48_000, 60.0), (8_000, 30.0)]
 )
-def test_one_frame_centre_is_the_arrays_answer(rate_hz, frame_rate_hz):
+def test_one_frame_centre_is_numpys_answer(rate_hz, frame_rate_hz):
     config = AudioFeatureConfig(sample_rate_hz=rate_hz, frame_rate_hz=frame_rate_hz)
     frames = np.arange(200_000, dtype=np.int64)
-    assert [config.centre_of(f) for f in frames.tolist()] == config.centre(frames).tolist()
+    assert [config.centre_of(f) for f in frames.tolist()] == _numpy_centres(frames, config).tolist()
+
+
+def _numpy_centres(frames, config):
+    """Frame centres as the extractor computed them with numpy before ``centre_of``."""
+    return np.round((frames + 0.5) * config.sample_rate_hz / config.frame_rate_hz).astype(np.int64)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -107,7 +112,7 @@ def test_streamed_windows_are_the_padded_signal_around_each_centre(seed):
     pitch = np.concatenate([p.pitch for p in parts])
     reach = CONFIG.reach
     padded = np.concatenate([np.zeros(reach, np.float32), samples, np.zeros(3 * reach, np.float32)])
-    centres = CONFIG.centre(np.arange(mel.shape[0], dtype=np.int64)) + reach
+    centres = _numpy_centres(np.arange(mel.shape[0], dtype=np.int64), CONFIG) + reach
     assert mel.shape[0] == CONFIG.frame_count(samples.size)
     for window, got in ((CONFIG.mel_window, mel), (CONFIG.pitch_window, pitch)):
         expected = padded[centres[:, None] + np.arange(-window // 2, window // 2)[None, :]]

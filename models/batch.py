@@ -208,6 +208,9 @@ class BatchRunner:
         self._on_fail = fail
         self._work: dict[str, BatchSession] = {}
         self._lock = threading.Lock()  # guards _work between a loop thread and the passes
+        # Seconds of session audio the passes have taken in: the unit a real-time session's
+        # cost is measured in (it sends one a second; server/admission.InferenceLoad).
+        self.audio_s_total = 0.0
 
     def add(self, session_id: str, work: BatchSession) -> None:
         o = work.options
@@ -243,16 +246,17 @@ class BatchRunner:
         self.remove(session_id)
         self._on_fail(session_id, work, error)
 
-    @staticmethod
-    def _drain(work: BatchSession) -> None:
+    def _drain(self, work: BatchSession) -> None:
         """The session's input, in order, up to ``MAX_AUDIO_PER_PASS_S`` of audio; the
-        rest waits for the next pass (``_pass`` visits sessions whose inbox is not empty)."""
+        rest waits for the next pass (``_pass`` visits sessions whose inbox is not empty).
+        Counts the audio taken in ``audio_s_total``."""
         pipeline = work.pipeline
         assert pipeline is not None
         budget = MAX_AUDIO_PER_PASS_S * work.options.input_rate_hz  # input samples
         while work.inbox and budget > 0:
             item = work.inbox.popleft()
             budget -= item.samples
+            self.audio_s_total += item.samples / work.options.input_rate_hz
             match item:
                 case PcmChunk(data=data, samples=samples):
                     pipeline.push_audio(decode_pcm(data, work.options.audio_format))

@@ -1,9 +1,10 @@
-"""Admission helpers that hold per-client state: the wrong-token back-off."""
+"""Admission helpers: the wrong-token back-off, LiveLink subject names, and how busy the
+inference worker is (what a new speech session would cost)."""
 
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 
 from gesturestream.protocol.errors import PeerError
 
@@ -84,3 +85,54 @@ class SubjectRegistry:
     def release(self, subject: str, session_id: str) -> None:
         if self._live.get(subject) == session_id:
             del self._live[subject]
+
+
+class InferenceLoad:
+    """How busy one inference worker is, from readings of two running totals it keeps
+    on its own clock and reports about every half second: its busy seconds (the wall
+    time of its rounds of passes, starved time included) and the seconds of session
+    audio its passes took in (``BatchRunner.audio_s_total``).
+
+    ``share``: busy seconds over wall seconds across the last ``window_s``.
+    ``per_session``: busy seconds per second of audio there, which is the share one
+    real-time session takes (it sends a second of audio a second) on this machine at
+    this hour, batching with its company included; the last figure measured stands
+    while no audio comes (a burst after a quiet spell is judged by it). Measured per
+    second of audio, a session that sends faster than real time (``asap``) costs what
+    its audio costs, not the whole worker it keeps busy. ``expected_share(n)`` is
+    ``n * per_session``: at few sessions a second of audio costs more (smaller batches),
+    so the estimate errs high as sessions are added. Readings are appended from the
+    worker's thread (deque appends are atomic) and read on the loop.
+    """
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_s = window_s
+        self._readings: deque[tuple[float, float, float]] = deque()  # (clock, busy, audio) seconds
+        self._known_cost: float | None = None  # per_session, as last measured with audio
+
+    def add(self, clock_s: float, busy_s: float, audio_s: float) -> None:
+        readings = self._readings
+        if readings and (clock_s < readings[-1][0] or busy_s < readings[-1][1] or audio_s < readings[-1][2]):
+            readings.clear()  # a new worker (its clock and totals start again)
+        readings.append((clock_s, busy_s, audio_s))
+        while len(readings) > 2 and readings[1][0] <= clock_s - self.window_s:
+            readings.popleft()
+        first, last = readings[0], readings[-1]
+        if last[2] > first[2]:
+            self._known_cost = (last[1] - first[1]) / (last[2] - first[2])
+
+    @property
+    def share(self) -> float | None:
+        readings = list(self._readings)  # a copy: the worker may append meanwhile
+        if len(readings) < 2 or readings[-1][0] <= readings[0][0]:
+            return None
+        return (readings[-1][1] - readings[0][1]) / (readings[-1][0] - readings[0][0])
+
+    @property
+    def per_session(self) -> float | None:
+        return self._known_cost
+
+    def expected_share(self, sessions: int) -> float | None:
+        """The share ``sessions`` real-time sessions would take; None until audio was measured."""
+        cost = self.per_session
+        return None if cost is None else sessions * cost

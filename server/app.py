@@ -171,10 +171,18 @@ class GestureServer:
         if path == "/healthz":
             inference = self.scheduler.state if self.scheduler is not None else "off"
             status_text = "stopping" if self.stopping.is_set() else "ok"
-            body = json.dumps({"status": status_text, "sessions": self._sessions_held, "inference": inference})
+            health: dict[str, object] = {"status": status_text, "sessions": self._sessions_held, "inference": inference}
+            if self.scheduler is not None:  # what admission judges by (server/admission.InferenceLoad)
+                share, cost = self.scheduler.load_share, self.scheduler.session_share
+                health["inference_busy_share"] = None if share is None else round(share, 4)
+                health["speech_session_share"] = None if cost is None else round(cost, 5)
+            body = json.dumps(health)
             status = HTTPStatus.SERVICE_UNAVAILABLE if self.stopping.is_set() else HTTPStatus.OK
             return _respond(connection, status, body + "\n", "application/json")
         if path == "/metrics":
+            if self.scheduler is not None:
+                self.metrics.inference_load_share = self.scheduler.load_share
+                self.metrics.inference_session_share = self.scheduler.session_share
             return _respond(connection, HTTPStatus.OK, self.metrics.render(), "text/plain; version=0.0.4; charset=utf-8")
         if "upgrade" not in request.headers.get("Connection", "").lower():
             page = viewer_response(connection, path)

@@ -67,6 +67,11 @@ class ServerConfig:
     # Inference passes at most this often, so model calls batch the sessions whose input
     # came meanwhile (models/batch.PassSpacing); part of what the margin above covers.
     inference_pass_interval_s: float = 0.02
+    # A new speech session is refused (server_busy) when the speech sessions it would make
+    # would need more than this share of an inference worker's time, at what a second of
+    # audio costs there now (server/admission.InferenceLoad): past it, every session's frames
+    # fall behind together. None: no such check (only max_sessions).
+    max_inference_load: float | None = 0.8
     event_loop: str = "auto"  # "auto" (uvloop where installed), "asyncio" or "uvloop"
 
     def __post_init__(self) -> None:
@@ -84,6 +89,8 @@ class ServerConfig:
             raise ValueError("inference_processes must be >= 1")
         if not 0 <= self.speech_pacing_margin_s <= 10:
             raise ValueError("speech_pacing_margin_s must be within 0-10 s")
+        if self.max_inference_load is not None and not 0 < self.max_inference_load <= 10:
+            raise ValueError("max_inference_load must be within (0, 10], or None")
         if not 0 <= self.inference_pass_interval_s <= 1:
             raise ValueError("inference_pass_interval_s must be within 0-1 s")
         if (self.tls_cert is None) != (self.tls_key is None):

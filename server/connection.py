@@ -246,7 +246,7 @@ async def _handshake(transport: Transport, server: ConnectionHost, session_id: s
                 raise
             return dataclasses.replace(message, subject=subject)
         except PeerError as error:
-            if error.code in ("server_full", "unauthorized"):
+            if error.code in ("server_full", "server_busy", "unauthorized"):
                 server.metrics.sessions_refused_total += 1
             await _send_error(transport, server, error)
             if error.fatal:
@@ -267,27 +267,28 @@ def _authorized(start: Start, server: ConnectionHost) -> bool:
 
 async def _run_session(transport: Transport, server: ConnectionHost, start: Start, session_id: str) -> None:
     session = SOURCE_REGISTRY[start.source].open(session_id, start, server)
-    session.outputs.add_own(await build_session_sinks(start, transport.peer_host, server.metrics))
-    transport.protocol.accept_start(start)
-    transport.session_started()
-    ready = Ready(
-        session_id=session_id,
-        fps=session.fps,
-        subject=start.subject or "",
-        source=start.source,
-        format=start.format,
-        encoding=start.encoding,
-        pacing=start.pacing,
-        conventions=session.framer.conventions_description(),
-        skeleton=session.framer.skeleton_description(),
-        clips=server.library.describe_clips(),
-        send_queue_frames=server.config.send_queue_frames,
-        duration_s=start.duration_s,
-        model=session.model_description(),
-        curves=session.framer.curve_names,
-    )
+    # Live from here, before any await: admission (a source's ``unavailable``) counts it.
     server.sessions[session_id] = session
     try:
+        session.outputs.add_own(await build_session_sinks(start, transport.peer_host, server.metrics))
+        transport.protocol.accept_start(start)
+        transport.session_started()
+        ready = Ready(
+            session_id=session_id,
+            fps=session.fps,
+            subject=start.subject or "",
+            source=start.source,
+            format=start.format,
+            encoding=start.encoding,
+            pacing=start.pacing,
+            conventions=session.framer.conventions_description(),
+            skeleton=session.framer.skeleton_description(),
+            clips=server.library.describe_clips(),
+            send_queue_frames=server.config.send_queue_frames,
+            duration_s=start.duration_s,
+            model=session.model_description(),
+            curves=session.framer.curve_names,
+        )
         await _send(transport, server, ready)
         await _stream(transport, server, session)
     finally:

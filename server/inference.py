@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -26,8 +27,11 @@ from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.models.word_vectors import WordVectors
 from gesturestream.models.words import TimedWord
+from gesturestream.server.admission import InferenceLoad
 
 log = logging.getLogger(__name__)
+
+LOAD_READING_EVERY_S = 0.5  # how often a worker notes its busy time (admission.InferenceLoad)
 
 
 def _no_frames(frames: list[MotionFrame]) -> None:
@@ -63,6 +67,21 @@ class Scheduler(Protocol):
     @property
     def sessions(self) -> int: ...
 
+    def expected_load(self, sessions: int) -> float | None:
+        """The share of a worker's time ``sessions`` speech sessions would take, by what
+        sessions cost now; None before anything was measured."""
+        ...
+
+    @property
+    def load_share(self) -> float | None:
+        """The busiest worker's share of its time in passes, over the last seconds."""
+        ...
+
+    @property
+    def session_share(self) -> float | None:
+        """What one speech session costs a worker now (the dearest worker's figure)."""
+        ...
+
 
 class InferenceScheduler:
     """The runner on one worker thread of the server's process."""
@@ -82,6 +101,7 @@ class InferenceScheduler:
         self._running = False
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.load = InferenceLoad()  # how busy the worker thread is (read by admission)
 
     # ------------------------------------------------------------ loop side
 
@@ -113,6 +133,17 @@ class InferenceScheduler:
     def sessions(self) -> int:
         return self.runner.sessions
 
+    def expected_load(self, sessions: int) -> float | None:
+        return self.load.expected_share(sessions)
+
+    @property
+    def load_share(self) -> float | None:
+        return self.load.share
+
+    @property
+    def session_share(self) -> float | None:
+        return self.load.per_session
+
     def submit(self, work: SpeechWork, item: SessionInput) -> None:
         work.queued_samples += item.samples
         work.inbox.append(item)
@@ -121,15 +152,25 @@ class InferenceScheduler:
     # ------------------------------------------------------------ worker side
 
     def _worker(self) -> None:
+        busy_s = 0.0  # wall time of rounds, for admission (server/admission.InferenceLoad)
+        last_reading = time.monotonic()
+        self.load.add(last_reading, busy_s, self.runner.audio_s_total)
         while self._running:
-            self._wake.wait()
+            # Woken by input, or every LOAD_READING_EVERY_S for a load reading.
+            self._wake.wait(LOAD_READING_EVERY_S)
             self._spacing.wait_turn()
             self._wake.clear()
+            round_began = time.monotonic()
             try:
                 while self._running and self.runner.run_pass():
                     pass
             except Exception:  # a bug: log it, keep serving the other sessions
                 log.exception("inference pass failed")
+            now = time.monotonic()
+            busy_s += now - round_began
+            if now - last_reading >= LOAD_READING_EVERY_S:
+                self.load.add(now, busy_s, self.runner.audio_s_total)
+                last_reading = now
 
     def _deliver(self, session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:
         assert isinstance(work, SpeechWork) and work.pipeline is not None

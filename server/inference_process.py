@@ -64,6 +64,7 @@ from gesturestream.models.batch import (
 )
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.server.admission import InferenceLoad
 from gesturestream.server.gc_tuning import settle_after_start
 from gesturestream.server.inference import SpeechWork
 
@@ -150,6 +151,9 @@ class SessionFailed:
 class ChildMetrics:
     samples: dict[str, list[float]]  # BatchMetrics name -> values since the last report
     sessions: int  # sessions the child holds
+    clock_s: float  # the child's monotonic clock at this report
+    busy_s: float  # wall seconds its rounds of passes took since it started (admission.InferenceLoad)
+    audio_s: float  # seconds of session audio its passes took in since it started
 
 
 FromChild = ChildReady | FramesMade | SessionFailed | ChildMetrics
@@ -209,10 +213,13 @@ class _ChildLoop:
     def serve(self) -> None:
         self.connection.send([ChildReady()])
         last_metrics = time.monotonic()
+        busy_s = 0.0  # wall time of rounds, for admission (server/admission.InferenceLoad)
+        self.outgoing.append(ChildMetrics({}, 0, last_metrics, busy_s, self.runner.audio_s_total))
         try:
             while True:
                 self.connection.poll(METRICS_EVERY_S)  # input, the pipe's end, or time for metrics
                 self.spacing.wait_turn()  # what arrives meanwhile joins this round's passes
+                round_began = time.monotonic()
                 while self.connection.poll():  # everything waiting, without blocking
                     for message in self.connection.recv():
                         self._apply(message)
@@ -223,12 +230,16 @@ class _ChildLoop:
                     except Exception:  # a bug: log it, keep serving the other sessions
                         log.exception("inference pass failed")
                         more = False
-                    if time.monotonic() - last_metrics >= METRICS_EVERY_S:
-                        self.outgoing.append(ChildMetrics(self.metrics.take(), self.runner.sessions))
-                        last_metrics = time.monotonic()
+                    now = time.monotonic()
+                    if now - last_metrics >= METRICS_EVERY_S:
+                        runner, busy_now = self.runner, busy_s + now - round_began
+                        report = ChildMetrics(self.metrics.take(), runner.sessions, now, busy_now, runner.audio_s_total)
+                        self.outgoing.append(report)
+                        last_metrics = now
                     if self.outgoing:
                         batch, self.outgoing[:] = list(self.outgoing), []
                         self.connection.send(batch)
+                busy_s += time.monotonic() - round_began
         except (EOFError, OSError):  # the parent closed its end (or is gone): stop
             return
 
@@ -303,6 +314,7 @@ class ProcessInferenceScheduler:
         self._attaching: set[asyncio.Task[None]] = set()
         self._running = False
         self.child_sessions = 0  # sessions the child holds, as it last said (every 0.5 s)
+        self.load = InferenceLoad()  # how busy the child is, as it said
         self.registered_total = 0  # sessions ever given to this scheduler
         self._spawner: threading.Thread | None = None
         # Set once this scheduler's first child is up or has failed; a shard's first child
@@ -466,6 +478,17 @@ class ProcessInferenceScheduler:
     def sessions(self) -> int:
         return len(self._work)
 
+    def expected_load(self, sessions: int) -> float | None:
+        return self.load.expected_share(sessions)
+
+    @property
+    def load_share(self) -> float | None:
+        return self.load.share
+
+    @property
+    def session_share(self) -> float | None:
+        return self.load.per_session
+
     @property
     def state(self) -> str:
         """``starting`` until the child has loaded the model, then ``ready``; ``broken``
@@ -517,8 +540,9 @@ class ProcessInferenceScheduler:
                     if failed is not None:
                         failed.failed = PipelineFailure(code, text)
                         failed.on_frames([])
-                case ChildMetrics(samples=samples, sessions=sessions):
+                case ChildMetrics(samples=samples, sessions=sessions, clock_s=clock_s, busy_s=busy_s, audio_s=audio_s):
                     self.child_sessions = sessions
+                    self.load.add(clock_s, busy_s, audio_s)
                     for name, values in samples.items():
                         reservoir = getattr(self.metrics, name)
                         for value in values:
@@ -585,6 +609,22 @@ class ShardedInferenceScheduler:
     @property
     def sessions(self) -> int:
         return sum(shard.sessions for shard in self.shards)
+
+    def expected_load(self, sessions: int) -> float | None:
+        """Sessions spread evenly (each new one goes to the shard holding the fewest), at
+        the dearest cost any shard measured."""
+        cost = self.session_share
+        return None if cost is None else -(-sessions // len(self.shards)) * cost
+
+    @property
+    def load_share(self) -> float | None:
+        shares = [share for shard in self.shards if (share := shard.load_share) is not None]
+        return max(shares, default=None)
+
+    @property
+    def session_share(self) -> float | None:
+        costs = [cost for shard in self.shards if (cost := shard.session_share) is not None]
+        return max(costs, default=None)
 
     @property
     def child_sessions(self) -> int:

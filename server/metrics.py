@@ -60,6 +60,10 @@ class Metrics:
     decoder_seconds: Reservoir = field(default_factory=Reservoir)  # one batched decoder step
     decoder_batch: Reservoir = field(default_factory=Reservoir)
     inference_pass_seconds: Reservoir = field(default_factory=Reservoir)  # one runner pass that did work
+    # Set by the server before each render: the busiest inference worker's share of its
+    # time in passes (last 2 s), and what it measures one speech session to cost.
+    inference_load_share: float | None = None
+    inference_session_share: float | None = None
 
     def render(self) -> str:
         lines = []
@@ -76,6 +80,12 @@ class Metrics:
             ("words_late_total", "counter", self.words_late_total),
         ):
             lines += [f"# TYPE gesturestream_{name} {kind}", f"gesturestream_{name} {value}"]
+        for name, share in (
+            ("inference_load_share", self.inference_load_share),
+            ("inference_session_share", self.inference_session_share),
+        ):
+            if share is not None:
+                lines += [f"# TYPE gesturestream_{name} gauge", f"gesturestream_{name} {share:.6f}"]
         lines.append("# TYPE gesturestream_errors_total counter")
         for code, count in sorted(self.errors_total.items()):
             lines.append(f'gesturestream_errors_total{{code="{code}"}} {count}')

@@ -40,6 +40,7 @@ class ServerResources(Protocol):
     library: ClipLibrary
     scheduler: Scheduler | None
     sinks: list[Sink]
+    sessions: dict[str, SourceSession]  # the live sessions (one is added as it opens)
 
 
 class SourceSession(Protocol):
@@ -88,8 +89,21 @@ class SpeechSource:
     name = "speech"
 
     def unavailable(self, resources: ServerResources) -> PeerError | None:
-        if resources.scheduler is None:
+        scheduler = resources.scheduler
+        if scheduler is None:
             return PeerError("source_unavailable", "this server runs without a speech model; use source 'clip'")
+        limit = resources.config.max_inference_load
+        if limit is not None:
+            live = sum(1 for session in resources.sessions.values() if session.start.source == self.name)
+            expected = scheduler.expected_load(live + 1)
+            if expected is not None and expected > limit:
+                share = scheduler.load_share
+                busy = "" if share is None else f" (busy {share:.0%} of the time now)"
+                return PeerError(
+                    "server_busy",
+                    f"inference would need {expected:.0%} of its time for {live + 1} speech sessions{busy},"
+                    f" over this server's limit of {limit:.0%}: try again later or another server",
+                )
         return None
 
     def skeleton(self, resources: ServerResources) -> Skeleton:

@@ -27,6 +27,18 @@ def scaled(seconds: float) -> float:
     return seconds * TIMEOUT_SCALE
 
 
+async def inference_ready(server) -> None:
+    """Wait for a server's inference child to have loaded the model, so timing checks
+    measure serving, not its start (sessions that start sooner wait for it: tested apart)."""
+    import asyncio
+
+    for _ in range(int(scaled(600))):
+        if server.scheduler is not None and server.scheduler.state == "ready":
+            return
+        await asyncio.sleep(0.05)
+    raise AssertionError("the inference child did not start")
+
+
 async def http_get(port: int, path: str) -> str:
     """The server's whole plain-HTTP answer to ``GET path`` (status line, headers, body)."""
     import asyncio

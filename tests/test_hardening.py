@@ -23,7 +23,7 @@ from gesturestream.protocol.messages import parse_client_message
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.tools.client import run_session, speech_inputs
-from tests.conftest import http_get, scaled
+from tests.conftest import http_get, inference_ready, scaled
 from tests.corpus_helpers import speechlike
 
 SPEECH_START = {"type": "start", "version": 1, "source": "speech"}
@@ -104,15 +104,6 @@ async def test_mixed_key_msgpack_start_gets_a_coded_error_not_a_closed_connectio
 
 
 # ------------------------------------------------------------------ one session's failure stays its own
-
-
-async def _inference_ready(server: GestureServer) -> None:
-    """Wait for the inference child to have loaded (so timing checks measure serving)."""
-    for _ in range(600):
-        if server.scheduler is not None and server.scheduler.state == "ready":
-            return
-        await asyncio.sleep(0.05)
-    raise AssertionError("the inference child did not start")
 
 
 def test_a_session_that_raises_inside_a_batch_fails_alone(onnx_model, word_vectors):
@@ -206,7 +197,7 @@ async def test_the_probes_word_times_do_not_stall_other_speech_sessions(speech_s
         return errors
 
     caplog.set_level(logging.INFO)
-    await _inference_ready(speech_server)
+    await inference_ready(speech_server)
     healthy_task = asyncio.ensure_future(
         run_session(url, {**SPEECH_START, "speaker": 1}, speech_inputs(healthy_pcm, 16000, [], 20, realtime=True))
     )
@@ -343,7 +334,7 @@ async def test_websocket_clients_that_never_read_are_cut_loose_too():
     the write timeout and websockets' close timeout have passed."""
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, write_timeout_s=0.5))
     await server.start()
-    await _inference_ready(server)  # the child's pipe is not a connection's
+    await inference_ready(server)  # the child's pipe is not a connection's
     fds_before = _open_fds()
     clients = []
     try:

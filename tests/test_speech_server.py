@@ -20,7 +20,7 @@ from gesturestream.tools.client import run_session, speech_inputs
 from gesturestream.tools.generate import generate_frames
 from gesturestream.tools.recording import Recorder, read_recording
 from gesturestream.tools.replay import compare_frames, recorded_session, replay_inputs
-from tests.conftest import http_get, scaled
+from tests.conftest import http_get, inference_ready, scaled
 from tests.corpus_helpers import speechlike
 
 WORDS = [{"word": "hello", "start_s": 0.3, "end_s": 0.7}, {"word": "thanks", "start_s": 1.6, "end_s": 2.1}]
@@ -256,6 +256,8 @@ async def test_server_without_a_model_refuses_speech_clearly():
 async def test_realtime_pacing_spaces_frames_evenly_and_asap_sends_keyframe_bursts(speech_server):
     url = f"ws://127.0.0.1:{speech_server.ws_port}/"
     pcm = _pcm(3.0, 5)
+    # Frames made while the child still loads leave late, together: pacing is measured after.
+    await inference_ready(speech_server)
     paced = await run_session(url, _start(pacing="realtime"), speech_inputs(pcm, 16000, WORDS, 20, realtime=True))
     burst = await run_session(url, _start(pacing="asap"), speech_inputs(pcm, 16000, WORDS, 20, realtime=True))
     assert len(paced.frames) == len(burst.frames) == 90

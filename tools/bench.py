@@ -135,7 +135,7 @@ def markdown(rows: list[dict[str, Any]], seconds: float, loop: str = "auto") -> 
         server = " / ".join(str(r["server_send_lateness_ms"].get(k, "-")) for k in ("p50", "p90", "p99", "max"))
         client = " / ".join(str(r["client_arrival_lateness_ms"][k]) for k in ("p50", "p99"))
         cells = [
-            str(r["sessions"]),
+            _sessions_cell(r),
             f"{r['frames']} ({r['expected_frames']})",
             str(r["dropped"]),
             server,
@@ -148,13 +148,29 @@ def markdown(rows: list[dict[str, Any]], seconds: float, loop: str = "auto") -> 
     return "\n".join(lines) + "\n"
 
 
+def _load_cell(row: dict[str, Any]) -> str:
+    """The inference worker's busy share while the most sessions ran (/healthz)."""
+    load = row.get("inference_load") or {}
+    if load.get("busy_share_p50") is None:
+        return "-"
+    return f"{100 * load['busy_share_p50']:.0f} / {100 * load['busy_share_max']:.0f}, {100 * load['session_share_p50']:.2f}"
+
+
+def _sessions_cell(row: dict[str, Any]) -> str:
+    """The clients, and with a load limit how many of them it refused (server_busy)."""
+    limit = row.get("max_load_pct", 0)
+    return f"{row['sessions']} ({row.get('refused_busy', 0)}: {limit:g} %)" if limit else str(row["sessions"])
+
+
 def speech_markdown(rows: list[dict[str, Any]], arithmetic: dict[str, Any] | None = None) -> str:
     lines = [
-        "| model | inference | pacing | wire | chunk (ms) | stagger (s) | sessions | frames (expected) | dropped "
+        "| model | inference | pacing | wire | chunk (ms) | stagger (s) | sessions (refused: load limit %) "
+        "| frames (expected) | dropped "
         "| end-to-end p50 / p95 / p99 (ms) | compute p50 / p95 / p99 (ms) | pacing lateness p50 / p99 / max (ms) "
         "| client jitter p50 / p95 / p99 (ms) | first frame p50 (ms) | decoder batch p50 / max | server KB per session "
-        "| CPU % of a core: server loop / inference / clients / stolen | per session: loop / inference |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| CPU % of a core: server loop / inference / clients / stolen | per session: loop / inference "
+        "| inference busy p50 / max, one session (% of its time) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         e2e, compute = r["end_to_end_latency_ms"], r["compute_latency_ms"]
@@ -168,7 +184,7 @@ def speech_markdown(rows: list[dict[str, Any]], arithmetic: dict[str, Any] | Non
             r.get("wire", "livelink-json"),
             f"{r['chunk_ms']:g}",
             f"{r.get('stagger_s', 0.0):g}",
-            str(r["sessions"]),
+            _sessions_cell(r),
             f"{r['frames']} ({r['expected_frames']})",
             str(r["dropped"]),
             " / ".join(str(e2e.get(k, "-")) for k in ("p50", "p95", "p99")),
@@ -180,6 +196,7 @@ def speech_markdown(rows: list[dict[str, Any]], arithmetic: dict[str, Any] | Non
             str(r["server_kb_per_session"]),
             " / ".join(str(r.get("cpu_percent", {}).get(k, "-")) for k in CPU_KEYS),
             _per_session_cpu(r),
+            _load_cell(r),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     if arithmetic is not None:
@@ -239,6 +256,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inference-processes", type=int, default=1, help="speech: the server's inference processes")
     parser.add_argument("--margin-ms", type=float, default=None, help="speech: the server's --speech-margin-ms")
     parser.add_argument("--pass-ms", type=float, default=None, help="speech: the server's --inference-pass-ms")
+    parser.add_argument(
+        "--max-load",
+        type=float,
+        default=0.0,
+        metavar="PERCENT",
+        help="speech: the server's --max-inference-load (0, the default here: off, so each row runs every session)",
+    )
     parser.add_argument(
         "--passes-per-chunk",
         type=int,
@@ -303,6 +327,7 @@ def run(args: argparse.Namespace) -> int:
             "event_loop": args.event_loop,
             "margin_ms": args.margin_ms,
             "pass_ms": args.pass_ms,
+            "max_load_pct": args.max_load,
         }
 
         async def rows_for() -> list[dict[str, Any]]:

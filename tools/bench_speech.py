@@ -277,9 +277,10 @@ async def _speech_client(
     pacing: str,
     wire: str = "livelink-json",
     start_after_s: float = 0.0,
-) -> tuple[int, int, list[float]]:
+) -> tuple[int, int, list[float]] | None:
     """Streams at real time; counts frames without parsing them (a light client).
-    ``wire``: ``livelink-json`` (JSONLiveLink records, text) or ``arrays-msgpack``."""
+    ``wire``: ``livelink-json`` (JSONLiveLink records, text) or ``arrays-msgpack``.
+    None: the server refused the session with ``server_busy``."""
     import websockets
 
     await asyncio.sleep(start_after_s)
@@ -293,6 +294,8 @@ async def _speech_client(
         )
         await ws.send(client.encode(start))
         ready = client.receive_websocket(await ws.recv())
+        if ready["type"] == "error" and ready["code"] == "server_busy":
+            return None  # refused by the load limit (--max-load): counted, not streamed
         assert ready["type"] == "ready", ready
         frames = 0
         dropped = 0
@@ -352,6 +355,36 @@ async def _inference_ready(port: int, timeout_s: float = 60.0) -> None:
     raise TimeoutError(f"inference not ready after {timeout_s} s")
 
 
+async def _sample_load(port: int, samples: list[tuple[int, float, float]], every_s: float = 0.5) -> None:
+    """/healthz's inference load every ``every_s`` while a row runs (cancel to stop):
+    (sessions, busy share, one session's share) once both are measured. /healthz, not
+    /metrics: its quantiles cost the loop milliseconds."""
+    import urllib.request
+
+    url = f"http://127.0.0.1:{port}/healthz"
+    while True:
+        health = await asyncio.to_thread(lambda: json.loads(urllib.request.urlopen(url, timeout=10).read()))
+        share, cost = health.get("inference_busy_share"), health.get("speech_session_share")
+        if share is not None and cost is not None:
+            samples.append((int(health["sessions"]), float(share), float(cost)))
+        await asyncio.sleep(every_s)
+
+
+def _load_summary(samples: list[tuple[int, float, float]]) -> dict[str, float | None]:
+    """Busy share (median and largest) and a session's share, over the readings taken
+    while the most sessions were live."""
+    if not samples:
+        return {"busy_share_p50": None, "busy_share_max": None, "session_share_p50": None}
+    most = max(n for n, _, _ in samples)
+    full = [(share, cost) for n, share, cost in samples if n == most]
+    return {
+        "sessions": most,
+        "busy_share_p50": round(float(np.median([s for s, _ in full])), 3),
+        "busy_share_max": round(max(s for s, _ in full), 3),
+        "session_share_p50": round(float(np.median([c for _, c in full])), 4),
+    }
+
+
 def _metrics(port: int) -> dict[str, dict[str, float]]:
     import urllib.request
 
@@ -379,12 +412,16 @@ async def speech_row(
     event_loop: str = "auto",
     margin_ms: float | None = None,
     pass_ms: float | None = None,
+    max_load_pct: float = 0.0,
 ) -> dict[str, Any]:
     """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
-    sessions reach their keyframes in the same instant: the worst case)."""
+    sessions reach their keyframes in the same instant: the worst case).
+    ``max_load_pct``: the server's ``--max-inference-load`` (0, the default here: off, so
+    a row measures what ``count`` sessions do; else refused sessions are counted)."""
     from gesturestream.tools.measure import CpuUse, PeakRss, start_server
 
     mode = ["--inference", inference, "--inference-processes", str(inference_processes), "--event-loop", event_loop]
+    mode += ["--max-inference-load", str(max_load_pct)]
     if margin_ms is not None:
         mode += ["--speech-margin-ms", str(margin_ms)]
     if pass_ms is not None:
@@ -397,9 +434,11 @@ async def speech_row(
         words = test_words(seconds)
         memory = PeakRss(process.pid)
         sampler = asyncio.ensure_future(memory.sample())
+        load_samples: list[tuple[int, float, float]] = []
+        load_sampler = asyncio.ensure_future(_sample_load(port, load_samples))
         cpu = CpuUse(process.pid)
         try:
-            results = await asyncio.gather(
+            outcomes = await asyncio.gather(
                 *(
                     _speech_client(url, pcm, rate, words, chunk_ms, seed, pacing, wire, seed / count * stagger_s)
                     for seed in range(count)
@@ -407,13 +446,15 @@ async def speech_row(
             )
         finally:
             sampler.cancel()
+            load_sampler.cancel()
         cpu_percent = cpu.stop()
         metrics = await asyncio.to_thread(_metrics, port)
     finally:
         process.terminate()
         await process.wait()
+    results = [outcome for outcome in outcomes if outcome is not None]
     expected = int(len(pcm) // 2 * 30 // rate)
-    jitter = np.concatenate([np.abs(np.diff(a) - 1 / 30) for _, _, a in results if len(a) > 1])
+    jitter = np.concatenate([np.abs(np.diff(a) - 1 / 30) for _, _, a in results if len(a) > 1] or [np.zeros(0)])
     return {
         "pacing": pacing,
         "wire": wire,
@@ -422,14 +463,16 @@ async def speech_row(
         "pass_ms": pass_ms,
         "inference": inference if inference_processes == 1 else f"{inference} x{inference_processes}",
         "event_loop": event_loop,
-        "client_jitter_ms": _percentiles(list(jitter)),
+        "client_jitter_ms": _percentiles(list(jitter)) if jitter.size else {},
         "sessions": count,
+        "max_load_pct": max_load_pct,
+        "refused_busy": count - len(results),
         "audio_s": seconds,
         "chunk_ms": chunk_ms,
         "sample_rate_hz": rate,
         "model": str(model_dir) if model_dir else "default",
         "frames": sum(f for f, _, _ in results),
-        "expected_frames": count * expected,
+        "expected_frames": len(results) * expected,
         "dropped": sum(d for _, d, _ in results),
         "end_to_end_latency_ms": metrics.get("speech_frame_latency_seconds", {}),
         "pacing_lateness_ms": metrics.get("speech_pacing_lateness_seconds", {}),
@@ -440,6 +483,7 @@ async def speech_row(
         "decoder_step_ms": metrics.get("decoder_step_seconds", {}),
         "decoder_batch_sessions": {k: v / 1000 for k, v in metrics.get("decoder_batch_sessions", {}).items()},
         "server_rss_kb_idle": memory.idle_kb,
-        "server_kb_per_session": round((memory.peak_kb - memory.idle_kb) / count, 1),
+        "server_kb_per_session": round((memory.peak_kb - memory.idle_kb) / max(1, len(results)), 1),
         "cpu_percent": cpu_percent,
+        "inference_load": _load_summary(load_samples),
     }

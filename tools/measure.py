@@ -85,10 +85,13 @@ class PeakRss:
 
 
 async def start_server(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
-    """A fresh ``gesturestream serve`` (WebSocket on an ephemeral port) and its port."""
+    """A fresh ``gesturestream serve`` (WebSocket on an ephemeral port) and its port.
+    Benchmarks run the sessions they ask for: no session limit, no load limit (``extra``
+    may set one: the last of a flag wins)."""
     process = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off", "--max-sessions", "1000",
-        "--log-level", "WARNING", *extra, stdout=asyncio.subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        "--max-inference-load", "0", "--log-level", "WARNING", *extra,
+        stdout=asyncio.subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip
     assert process.stdout is not None
     line = (await asyncio.wait_for(process.stdout.readline(), 60)).decode()

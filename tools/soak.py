@@ -69,7 +69,7 @@ async def soak(sessions: int, seconds: float, event_loop: str = "auto") -> dict[
 
         sampler = asyncio.ensure_future(sample())
         try:
-            results = await asyncio.gather(
+            outcomes = await asyncio.gather(
                 *(
                     _speech_client(url, pcm, 16000, words, 20.0, seed, "realtime", start_after_s=seed / sessions * 5.0)
                     for seed in range(sessions)
@@ -80,6 +80,8 @@ async def soak(sessions: int, seconds: float, event_loop: str = "auto") -> dict[
     finally:
         process.terminate()
         await process.wait()
+    results = [outcome for outcome in outcomes if outcome is not None]  # the server runs without a load limit
+    assert len(results) == sessions, "a soak session was refused"
     # Drift: the last frame's offset (arrival - n / fps) against the session's median
     # offset; a frame late at the start (sessions starting together) moves neither.
     drift_ms = []

@@ -1,0 +1,143 @@
+"""Load admission (tier 1: the arithmetic of admission.InferenceLoad; tier 2: a real
+server refusing a speech session with server_busy while it keeps serving the others)."""
+
+import asyncio
+import json
+
+import pytest
+import websockets
+
+from gesturestream.server.admission import InferenceLoad
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
+from tests.conftest import http_get, inference_ready, scaled
+
+SPEECH_START = {"type": "start", "version": 1, "source": "speech", "words_wait_s": 0.0}
+
+
+def test_share_is_busy_time_over_wall_time_within_the_window() -> None:
+    load = InferenceLoad(window_s=2.0)
+    assert load.share is None and load.per_session is None and load.expected_share(5) is None
+    load.add(10.0, 0.0, 0.0)
+    load.add(10.5, 0.1, 2.0)  # 20 % busy over the first half second
+    assert load.share == pytest.approx(0.2)
+    for step in range(1, 9):  # then 60 % busy for 4 s: the first interval leaves the window
+        load.add(10.5 + 0.5 * step, 0.1 + 0.3 * step, 2.0 + 2.0 * step)
+    assert load.share == pytest.approx(0.6)
+
+
+def test_a_session_costs_busy_time_per_second_of_audio() -> None:
+    load = InferenceLoad(window_s=10.0)
+    load.add(0.0, 0.0, 0.0)
+    load.add(1.0, 0.01, 0.0)  # idle: no cost measured from it
+    assert load.per_session is None and load.expected_share(3) is None
+    load.add(2.0, 0.31, 10.0)  # 10 real-time sessions for a second
+    assert load.per_session == pytest.approx(0.31 / 10)  # the window's busy time, idle rounds included
+    load.add(3.0, 1.11, 30.0)
+    assert load.per_session == pytest.approx(1.11 / 30)
+    assert load.expected_share(20) == pytest.approx(20 * 1.11 / 30)
+
+
+def test_a_session_sending_faster_than_real_time_costs_its_audio_not_the_busy_worker() -> None:
+    load = InferenceLoad()
+    load.add(0.0, 0.0, 0.0)
+    load.add(0.5, 0.49, 12.0)  # one asap session: the worker 98 % busy on 12 s of audio
+    assert load.share == pytest.approx(0.98)
+    assert load.expected_share(2) == pytest.approx(2 * 0.49 / 12)  # room for real-time sessions
+
+
+def test_the_last_cost_stands_through_a_quiet_spell_and_a_new_worker_starts_afresh() -> None:
+    load = InferenceLoad(window_s=1.0)
+    load.add(0.0, 0.0, 0.0)
+    load.add(0.5, 0.2, 4.0)  # 5 % a session
+    for step in range(1, 6):  # sessions all gone: idle readings
+        load.add(0.5 + 0.5 * step, 0.2, 4.0)
+    assert load.share == pytest.approx(0.0)
+    assert load.per_session == pytest.approx(0.05)
+    assert load.expected_share(4) == pytest.approx(0.2)  # judged by the cost last measured
+    load.add(0.1, 0.0, 0.0)  # a restarted worker: its clock and totals begin again
+    assert load.share is None
+    load.add(0.6, 0.1, 1.0)
+    assert load.share == pytest.approx(0.2) and load.per_session == pytest.approx(0.1)
+
+
+# ------------------------------------------------------------------ tier 2: real sockets
+
+
+async def _stream(ws, seconds: float, chunk_s: float = 0.02) -> int:
+    """Sends ``seconds`` of quiet noise at real time; returns the frames received meanwhile."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    frames = 0
+    chunk = (0.01 * rng.standard_normal(int(16000 * chunk_s)) * 32767).astype("<i2").tobytes()
+    loop = asyncio.get_running_loop()
+    began = loop.time()
+    sent = 0
+    while sent * chunk_s < seconds:
+        await ws.send(chunk)
+        sent += 1
+        try:
+            while True:
+                message = await asyncio.wait_for(ws.recv(), max(0.0, began + sent * chunk_s - loop.time()))
+                frames += isinstance(message, str) and message.startswith('{"type":"frame"')
+        except TimeoutError:
+            pass
+    return frames
+
+
+@pytest.mark.parametrize("inference", ["thread", "process"])
+async def test_a_speech_start_is_refused_with_server_busy_when_the_load_would_pass_the_limit(onnx_model, inference) -> None:
+    # A limit no second session fits under: one session's measured cost is far above it.
+    config = ServerConfig(ws_port=0, tcp_port=None, inference=inference, max_inference_load=1e-6)
+    server = GestureServer(config, model=onnx_model)
+    await server.start()
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        await inference_ready(server)  # the child loads the model in the background
+        async with websockets.connect(url) as first:
+            # The first is admitted: nothing is measured yet.
+            await first.send(json.dumps({**SPEECH_START, "pacing": "asap"}))
+            assert json.loads(await first.recv())["type"] == "ready"
+            frames_before = await _stream(first, scaled(1.5))  # readings with a session come every 0.5 s
+            metrics = await http_get(server.ws_port, "/metrics")
+            assert "gesturestream_inference_session_share" in metrics
+            health = json.loads((await http_get(server.ws_port, "/healthz")).split("\r\n\r\n", 1)[1])
+            assert 0 < health["inference_busy_share"] <= 1 and health["speech_session_share"] > 0
+            async with websockets.connect(url) as second:
+                await second.send(json.dumps(SPEECH_START))
+                refusal = json.loads(await second.recv())
+                assert (refusal["type"], refusal["code"], refusal["fatal"]) == ("error", "server_busy", True)
+                assert "limit" in refusal["message"] and "2 speech sessions" in refusal["message"]
+                with pytest.raises(websockets.ConnectionClosed):
+                    await asyncio.wait_for(second.recv(), scaled(5))
+            # A clip session is not the inference's load: admitted.
+            async with websockets.connect(url) as clip:
+                await clip.send(json.dumps({"type": "start", "version": 1, "source": "clip", "duration_s": 0.2}))
+                assert json.loads(await clip.recv())["type"] == "ready"
+            # The admitted session goes on as before.
+            frames_after = await _stream(first, scaled(1.0))
+            assert frames_before > 0 and frames_after > 0
+        metrics = await http_get(server.ws_port, "/metrics")
+        assert 'gesturestream_errors_total{code="server_busy"} 1' in metrics
+        assert "gesturestream_sessions_refused_total 1" in metrics
+    finally:
+        await server.stop()
+
+
+async def test_without_a_load_limit_the_second_session_is_admitted(onnx_model) -> None:
+    config = ServerConfig(ws_port=0, tcp_port=None, inference="thread", max_inference_load=None)
+    server = GestureServer(config, model=onnx_model)
+    await server.start()
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        async with websockets.connect(url) as first:
+            await first.send(json.dumps({**SPEECH_START, "pacing": "asap"}))
+            assert json.loads(await first.recv())["type"] == "ready"
+            await _stream(first, scaled(1.5))
+            assert server.scheduler is not None and server.scheduler.expected_load(2) is not None
+            async with websockets.connect(url) as second:
+                await second.send(json.dumps(SPEECH_START))
+                assert json.loads(await second.recv())["type"] == "ready"
+    finally:
+        await server.stop()

@@ -91,7 +91,7 @@ class InferenceLoad:
     """How busy one inference worker is, from readings of two running totals it keeps
     on its own clock and reports about every half second: its busy seconds (the wall
     time of its rounds of passes, starved time included) and the seconds of session
-    audio its passes took in (``BatchRunner.audio_s_total``).
+    audio its passes took in (``BatchRunner.audio_s_total``), with the sessions it holds.
 
     ``share``: busy seconds over wall seconds across the last ``window_s``.
     ``per_session``: busy seconds per second of audio there, which is the share one
@@ -100,26 +100,33 @@ class InferenceLoad:
     while no audio comes (a burst after a quiet spell is judged by it). Measured per
     second of audio, a session that sends faster than real time (``asap``) costs what
     its audio costs, not the whole worker it keeps busy. ``expected_share(n)`` is
-    ``n * per_session``: at few sessions a second of audio costs more (smaller batches),
-    so the estimate errs high as sessions are added. Readings are appended from the
-    worker's thread (deque appends are atomic) and read on the loop.
+    ``n * per_session``. ``trusted_sessions``: how many sessions that figure may speak
+    for, twice as many as it was measured with (at least ``BLIND_SESSIONS``): a cost
+    measured with a few young sessions (no decoder steps yet, small batches) is no
+    guide to a crowd, so a burst is let in in doublings, a reading apart. Readings are
+    appended from the worker's thread (deque appends are atomic) and read on the loop.
     """
+
+    BLIND_SESSIONS = 8  # admitted before anything is measured
+    TRUST_FACTOR = 2.0
 
     def __init__(self, window_s: float = 2.0) -> None:
         self.window_s = window_s
-        self._readings: deque[tuple[float, float, float]] = deque()  # (clock, busy, audio) seconds
+        self._readings: deque[tuple[float, float, float, int]] = deque()  # (clock, busy, audio) s, sessions
         self._known_cost: float | None = None  # per_session, as last measured with audio
+        self._measured_sessions = 0  # the sessions held at the reading that measured it
 
-    def add(self, clock_s: float, busy_s: float, audio_s: float) -> None:
+    def add(self, clock_s: float, busy_s: float, audio_s: float, sessions: int) -> None:
         readings = self._readings
         if readings and (clock_s < readings[-1][0] or busy_s < readings[-1][1] or audio_s < readings[-1][2]):
             readings.clear()  # a new worker (its clock and totals start again)
-        readings.append((clock_s, busy_s, audio_s))
+        readings.append((clock_s, busy_s, audio_s, sessions))
         while len(readings) > 2 and readings[1][0] <= clock_s - self.window_s:
             readings.popleft()
         first, last = readings[0], readings[-1]
         if last[2] > first[2]:
             self._known_cost = (last[1] - first[1]) / (last[2] - first[2])
+            self._measured_sessions = last[3]
 
     @property
     def share(self) -> float | None:
@@ -131,6 +138,10 @@ class InferenceLoad:
     @property
     def per_session(self) -> float | None:
         return self._known_cost
+
+    @property
+    def trusted_sessions(self) -> int:
+        return max(self.BLIND_SESSIONS, int(self.TRUST_FACTOR * self._measured_sessions))
 
     def expected_share(self, sessions: int) -> float | None:
         """The share ``sessions`` real-time sessions would take; None until audio was measured."""

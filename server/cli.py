@@ -79,6 +79,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="refuse a speech session (server_busy) when the speech sessions would need more than this %% of an"
         " inference worker's time, at what a second of audio costs there now; 0: off (only --max-sessions)",
     )
+    parser.add_argument(
+        "--admission-wait-s",
+        type=float,
+        default=defaults.admission_wait_s,
+        help="a speech start refused for load waits this long for room before server_busy",
+    )
     parser.add_argument("--max-message-bytes", type=int, default=defaults.max_message_bytes)
     parser.add_argument("--send-queue-frames", type=int, default=defaults.send_queue_frames)
     parser.add_argument("--clips", type=Path, default=None, help="directory of BVH clips (default: the bundled library)")
@@ -131,6 +137,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         speech_pacing_margin_s=args.speech_margin_ms / 1000,
         inference_pass_interval_s=args.inference_pass_ms / 1000,
         max_inference_load=args.max_inference_load / 100 if args.max_inference_load > 0 else None,
+        admission_wait_s=args.admission_wait_s,
         send_queue_frames=args.send_queue_frames,
         clip_dir=args.clips,
         rest_clip=args.rest_clip,

@@ -71,7 +71,11 @@ class ServerConfig:
     # would need more than this share of an inference worker's time, at what a second of
     # audio costs there now (server/admission.InferenceLoad): past it, every session's frames
     # fall behind together. None: no such check (only max_sessions).
-    max_inference_load: float | None = 0.8
+    max_inference_load: float | None = 0.7
+    # A speech start refused for load waits this long for room (rechecked every 0.25 s,
+    # as load readings come) before server_busy is the answer: a burst of starts is let
+    # in as far as the readings allow instead of refused at once.
+    admission_wait_s: float = 5.0
     event_loop: str = "auto"  # "auto" (uvloop where installed), "asyncio" or "uvloop"
 
     def __post_init__(self) -> None:
@@ -91,6 +95,8 @@ class ServerConfig:
             raise ValueError("speech_pacing_margin_s must be within 0-10 s")
         if self.max_inference_load is not None and not 0 < self.max_inference_load <= 10:
             raise ValueError("max_inference_load must be within (0, 10], or None")
+        if not 0 <= self.admission_wait_s <= 60:
+            raise ValueError("admission_wait_s must be within 0-60 s")
         if not 0 <= self.inference_pass_interval_s <= 1:
             raise ValueError("inference_pass_interval_s must be within 0-1 s")
         if (self.tls_cert is None) != (self.tls_key is None):

@@ -235,7 +235,7 @@ async def _handshake(transport: Transport, server: ConnectionHost, session_id: s
                 await asyncio.sleep(server.auth_backoff.failed(transport.peer_host))
                 raise PeerError("unauthorized", "missing or wrong access token")
             server.auth_backoff.succeeded(transport.peer_host)
-            if (refusal := SOURCE_REGISTRY[message.source].unavailable(server)) is not None:
+            if (refusal := await _room_for(message, server)) is not None:
                 raise refusal
             if not server.take_slot():
                 raise PeerError("server_full", f"the server holds its maximum of {config.max_sessions} sessions")
@@ -251,6 +251,23 @@ async def _handshake(transport: Transport, server: ConnectionHost, session_id: s
             await _send_error(transport, server, error)
             if error.fatal:
                 return None
+
+
+ADMISSION_RECHECK_S = 0.25  # a load reading comes every 0.5 s
+
+
+async def _room_for(start: Start, server: ConnectionHost) -> PeerError | None:
+    """Why the start's source cannot take it (None: it can). A refusal for load
+    (``server_busy``) is rechecked until ``admission_wait_s`` has passed; the caller
+    admits on the same loop step as the last check, so nothing else is let in between."""
+    source = SOURCE_REGISTRY[start.source]
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + server.config.admission_wait_s
+    while (refusal := source.unavailable(server)) is not None and refusal.code == "server_busy":
+        if loop.time() + ADMISSION_RECHECK_S > deadline or server.stopping.is_set():
+            break
+        await asyncio.sleep(ADMISSION_RECHECK_S)
+    return refusal
 
 
 def _joint_names(start: Start, server: ConnectionHost) -> tuple[str, ...]:

@@ -82,6 +82,11 @@ class Scheduler(Protocol):
         """What one speech session costs a worker now (the dearest worker's figure)."""
         ...
 
+    @property
+    def trusted_sessions(self) -> int:
+        """How many sessions that cost may speak for (admission.InferenceLoad)."""
+        ...
+
 
 class InferenceScheduler:
     """The runner on one worker thread of the server's process."""
@@ -144,6 +149,10 @@ class InferenceScheduler:
     def session_share(self) -> float | None:
         return self.load.per_session
 
+    @property
+    def trusted_sessions(self) -> int:
+        return self.load.trusted_sessions
+
     def submit(self, work: SpeechWork, item: SessionInput) -> None:
         work.queued_samples += item.samples
         work.inbox.append(item)
@@ -154,7 +163,7 @@ class InferenceScheduler:
     def _worker(self) -> None:
         busy_s = 0.0  # wall time of rounds, for admission (server/admission.InferenceLoad)
         last_reading = time.monotonic()
-        self.load.add(last_reading, busy_s, self.runner.audio_s_total)
+        self.load.add(last_reading, busy_s, self.runner.audio_s_total, 0)
         while self._running:
             # Woken by input, or every LOAD_READING_EVERY_S for a load reading.
             self._wake.wait(LOAD_READING_EVERY_S)
@@ -169,7 +178,7 @@ class InferenceScheduler:
             now = time.monotonic()
             busy_s += now - round_began
             if now - last_reading >= LOAD_READING_EVERY_S:
-                self.load.add(now, busy_s, self.runner.audio_s_total)
+                self.load.add(now, busy_s, self.runner.audio_s_total, self.runner.sessions)
                 last_reading = now
 
     def _deliver(self, session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:

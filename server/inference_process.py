@@ -490,6 +490,10 @@ class ProcessInferenceScheduler:
         return self.load.per_session
 
     @property
+    def trusted_sessions(self) -> int:
+        return self.load.trusted_sessions
+
+    @property
     def state(self) -> str:
         """``starting`` until the child has loaded the model, then ``ready``; ``broken``
         if it could not start (speech sessions then fail at once)."""
@@ -542,7 +546,7 @@ class ProcessInferenceScheduler:
                         failed.on_frames([])
                 case ChildMetrics(samples=samples, sessions=sessions, clock_s=clock_s, busy_s=busy_s, audio_s=audio_s):
                     self.child_sessions = sessions
-                    self.load.add(clock_s, busy_s, audio_s)
+                    self.load.add(clock_s, busy_s, audio_s, sessions)
                     for name, values in samples.items():
                         reservoir = getattr(self.metrics, name)
                         for value in values:
@@ -625,6 +629,10 @@ class ShardedInferenceScheduler:
     def session_share(self) -> float | None:
         costs = [cost for shard in self.shards if (cost := shard.session_share) is not None]
         return max(costs, default=None)
+
+    @property
+    def trusted_sessions(self) -> int:
+        return sum(shard.trusted_sessions for shard in self.shards)
 
     @property
     def child_sessions(self) -> int:

@@ -95,6 +95,12 @@ class SpeechSource:
         limit = resources.config.max_inference_load
         if limit is not None:
             live = sum(1 for session in resources.sessions.values() if session.start.source == self.name)
+            if live + 1 > scheduler.trusted_sessions:
+                return PeerError(
+                    "server_busy",
+                    f"{live + 1} speech sessions are more than the inference's last load reading can speak for"
+                    f" ({scheduler.trusted_sessions}): try again in a second",
+                )
             expected = scheduler.expected_load(live + 1)
             if expected is not None and expected > limit:
                 share = scheduler.load_share

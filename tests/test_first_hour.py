@@ -61,12 +61,12 @@ async def test_a_live_client_with_every_default_equals_offline_generation(tiny_m
 
 
 async def test_words_too_late_to_count_are_told_and_counted(onnx_model):
-    from tests.test_hardening import _inference_ready
+    from tests.conftest import inference_ready
 
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=None), model=onnx_model)
     await server.start()
     try:
-        await _inference_ready(server)  # else all input waits for the child and is drained at once
+        await inference_ready(server)  # else all input waits for the child and is drained at once
         pcm = (speechlike(4.0, 16000, 2) * 32767).astype("<i2").tobytes()
         late_words = [{"word": "hello", "start_s": 0.2, "end_s": 0.5}]
 

@@ -18,47 +18,59 @@ SPEECH_START = {"type": "start", "version": 1, "source": "speech", "words_wait_s
 def test_share_is_busy_time_over_wall_time_within_the_window() -> None:
     load = InferenceLoad(window_s=2.0)
     assert load.share is None and load.per_session is None and load.expected_share(5) is None
-    load.add(10.0, 0.0, 0.0)
-    load.add(10.5, 0.1, 2.0)  # 20 % busy over the first half second
+    load.add(10.0, 0.0, 0.0, 4)
+    load.add(10.5, 0.1, 2.0, 4)  # 20 % busy over the first half second
     assert load.share == pytest.approx(0.2)
     for step in range(1, 9):  # then 60 % busy for 4 s: the first interval leaves the window
-        load.add(10.5 + 0.5 * step, 0.1 + 0.3 * step, 2.0 + 2.0 * step)
+        load.add(10.5 + 0.5 * step, 0.1 + 0.3 * step, 2.0 + 2.0 * step, 4)
     assert load.share == pytest.approx(0.6)
 
 
 def test_a_session_costs_busy_time_per_second_of_audio() -> None:
     load = InferenceLoad(window_s=10.0)
-    load.add(0.0, 0.0, 0.0)
-    load.add(1.0, 0.01, 0.0)  # idle: no cost measured from it
+    load.add(0.0, 0.0, 0.0, 0)
+    load.add(1.0, 0.01, 0.0, 0)  # idle: no cost measured from it
     assert load.per_session is None and load.expected_share(3) is None
-    load.add(2.0, 0.31, 10.0)  # 10 real-time sessions for a second
+    load.add(2.0, 0.31, 10.0, 10)  # 10 real-time sessions for a second
     assert load.per_session == pytest.approx(0.31 / 10)  # the window's busy time, idle rounds included
-    load.add(3.0, 1.11, 30.0)
+    load.add(3.0, 1.11, 30.0, 20)
     assert load.per_session == pytest.approx(1.11 / 30)
     assert load.expected_share(20) == pytest.approx(20 * 1.11 / 30)
 
 
 def test_a_session_sending_faster_than_real_time_costs_its_audio_not_the_busy_worker() -> None:
     load = InferenceLoad()
-    load.add(0.0, 0.0, 0.0)
-    load.add(0.5, 0.49, 12.0)  # one asap session: the worker 98 % busy on 12 s of audio
+    load.add(0.0, 0.0, 0.0, 1)
+    load.add(0.5, 0.49, 12.0, 1)  # one asap session: the worker 98 % busy on 12 s of audio
     assert load.share == pytest.approx(0.98)
     assert load.expected_share(2) == pytest.approx(2 * 0.49 / 12)  # room for real-time sessions
 
 
 def test_the_last_cost_stands_through_a_quiet_spell_and_a_new_worker_starts_afresh() -> None:
     load = InferenceLoad(window_s=1.0)
-    load.add(0.0, 0.0, 0.0)
-    load.add(0.5, 0.2, 4.0)  # 5 % a session
+    load.add(0.0, 0.0, 0.0, 8)
+    load.add(0.5, 0.2, 4.0, 8)  # 5 % a session
     for step in range(1, 6):  # sessions all gone: idle readings
-        load.add(0.5 + 0.5 * step, 0.2, 4.0)
+        load.add(0.5 + 0.5 * step, 0.2, 4.0, 0)
     assert load.share == pytest.approx(0.0)
     assert load.per_session == pytest.approx(0.05)
     assert load.expected_share(4) == pytest.approx(0.2)  # judged by the cost last measured
-    load.add(0.1, 0.0, 0.0)  # a restarted worker: its clock and totals begin again
+    load.add(0.1, 0.0, 0.0, 0)  # a restarted worker: its clock and totals begin again
     assert load.share is None
-    load.add(0.6, 0.1, 1.0)
+    load.add(0.6, 0.1, 1.0, 2)
     assert load.share == pytest.approx(0.2) and load.per_session == pytest.approx(0.1)
+
+
+def test_a_cost_speaks_for_twice_the_sessions_it_was_measured_with() -> None:
+    load = InferenceLoad()
+    assert load.trusted_sessions == InferenceLoad.BLIND_SESSIONS  # nothing measured yet
+    load.add(0.0, 0.0, 0.0, 0)
+    load.add(0.5, 0.1, 0.0, 12)  # sessions, but no audio taken in yet: nothing measured
+    assert load.trusted_sessions == InferenceLoad.BLIND_SESSIONS
+    load.add(1.0, 0.2, 6.0, 12)
+    assert load.trusted_sessions == 24
+    load.add(1.5, 0.3, 12.0, 3)  # sessions ended: the figure speaks for fewer
+    assert load.trusted_sessions == InferenceLoad.BLIND_SESSIONS
 
 
 # ------------------------------------------------------------------ tier 2: real sockets
@@ -89,7 +101,7 @@ async def _stream(ws, seconds: float, chunk_s: float = 0.02) -> int:
 @pytest.mark.parametrize("inference", ["thread", "process"])
 async def test_a_speech_start_is_refused_with_server_busy_when_the_load_would_pass_the_limit(onnx_model, inference) -> None:
     # A limit no second session fits under: one session's measured cost is far above it.
-    config = ServerConfig(ws_port=0, tcp_port=None, inference=inference, max_inference_load=1e-6)
+    config = ServerConfig(ws_port=0, tcp_port=None, inference=inference, max_inference_load=1e-6, admission_wait_s=0.5)
     server = GestureServer(config, model=onnx_model)
     await server.start()
     try:
@@ -139,5 +151,32 @@ async def test_without_a_load_limit_the_second_session_is_admitted(onnx_model) -
             async with websockets.connect(url) as second:
                 await second.send(json.dumps(SPEECH_START))
                 assert json.loads(await second.recv())["type"] == "ready"
+    finally:
+        await server.stop()
+
+
+async def test_a_burst_of_speech_starts_is_let_in_as_load_readings_come(onnx_model) -> None:
+    """Twelve starts at once on a fresh server: the first InferenceLoad.BLIND_SESSIONS
+    are admitted at once, the rest wait for a reading with sessions (none refused)."""
+    config = ServerConfig(ws_port=0, tcp_port=None, inference="thread", max_inference_load=10.0, admission_wait_s=scaled(20))
+    server = GestureServer(config, model=onnx_model)
+    await server.start()
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+
+        async def client() -> float:
+            async with websockets.connect(url) as ws:
+                loop = asyncio.get_running_loop()
+                asked = loop.time()
+                await ws.send(json.dumps({**SPEECH_START, "pacing": "asap"}))
+                reply = json.loads(await asyncio.wait_for(ws.recv(), scaled(30)))
+                assert reply["type"] == "ready", reply
+                waited = loop.time() - asked
+                await _stream(ws, 2.0)
+                return waited
+
+        waits = await asyncio.gather(*(client() for _ in range(12)))
+        assert sum(wait >= 0.25 for wait in waits) >= 12 - InferenceLoad.BLIND_SESSIONS
+        assert sum(wait < 0.25 for wait in waits) >= 1
     finally:
         await server.stop()

@@ -157,7 +157,8 @@ def _load_cell(row: dict[str, Any]) -> str:
 
 
 def _sessions_cell(row: dict[str, Any]) -> str:
-    """The clients, and with a load limit how many of them it refused (server_busy)."""
+    """The clients, and with a load limit how many of them it refused (server_busy, or
+    server_full while too many starts waited for room)."""
     limit = row.get("max_load_pct", 0)
     return f"{row['sessions']} ({row.get('refused_busy', 0)}: {limit:g} %)" if limit else str(row["sessions"])
 

@@ -280,7 +280,8 @@ async def _speech_client(
 ) -> tuple[int, int, list[float]] | None:
     """Streams at real time; counts frames without parsing them (a light client).
     ``wire``: ``livelink-json`` (JSONLiveLink records, text) or ``arrays-msgpack``.
-    None: the server refused the session with ``server_busy``."""
+    None: the server refused the session (``server_busy``, or ``server_full`` while
+    ``--max-pending-connections`` starts waited for room)."""
     import websockets
 
     await asyncio.sleep(start_after_s)
@@ -292,10 +293,13 @@ async def _speech_client(
         start = messages.start(
             source="speech", speaker=seed % 8, seed=seed, sample_rate_hz=rate, pacing=pacing, words_wait_s=0.0, **wire_options
         )
-        await ws.send(client.encode(start))
-        ready = client.receive_websocket(await ws.recv())
-        if ready["type"] == "error" and ready["code"] == "server_busy":
-            return None  # refused by the load limit (--max-load): counted, not streamed
+        try:
+            await ws.send(client.encode(start))
+            ready = client.receive_websocket(await ws.recv())
+        except websockets.ConnectionClosed:  # refused before the start was read (server_full: too many waiting)
+            return None
+        if ready["type"] == "error" and ready["code"] in ("server_busy", "server_full"):
+            return None  # refused by the load limit (--max-load) or while too many waited for it
         assert ready["type"] == "ready", ready
         frames = 0
         dropped = 0

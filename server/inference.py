@@ -88,7 +88,29 @@ class Scheduler(Protocol):
         ...
 
 
-class InferenceScheduler:
+class OneWorkerLoad:
+    """The scheduler's load members for a scheduler with one worker, from that
+    worker's readings in ``self.load``."""
+
+    load: InferenceLoad
+
+    def expected_load(self, sessions: int) -> float | None:
+        return self.load.expected_share(sessions)
+
+    @property
+    def load_share(self) -> float | None:
+        return self.load.share
+
+    @property
+    def session_share(self) -> float | None:
+        return self.load.per_session
+
+    @property
+    def trusted_sessions(self) -> int:
+        return self.load.trusted_sessions
+
+
+class InferenceScheduler(OneWorkerLoad):
     """The runner on one worker thread of the server's process."""
 
     def __init__(
@@ -137,21 +159,6 @@ class InferenceScheduler:
     @property
     def sessions(self) -> int:
         return self.runner.sessions
-
-    def expected_load(self, sessions: int) -> float | None:
-        return self.load.expected_share(sessions)
-
-    @property
-    def load_share(self) -> float | None:
-        return self.load.share
-
-    @property
-    def session_share(self) -> float | None:
-        return self.load.per_session
-
-    @property
-    def trusted_sessions(self) -> int:
-        return self.load.trusted_sessions
 
     def submit(self, work: SpeechWork, item: SessionInput) -> None:
         work.queued_samples += item.samples

@@ -66,7 +66,7 @@ from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.server.admission import InferenceLoad
 from gesturestream.server.gc_tuning import settle_after_start
-from gesturestream.server.inference import SpeechWork
+from gesturestream.server.inference import OneWorkerLoad, SpeechWork
 
 log = logging.getLogger(__name__)
 
@@ -293,7 +293,7 @@ class _ChildPipe(asyncio.Protocol):
         self.transport.write(header + bytes(payload))
 
 
-class ProcessInferenceScheduler:
+class ProcessInferenceScheduler(OneWorkerLoad):
     """The scheduler interface of ``InferenceScheduler``, the runner in a child process."""
 
     def __init__(self, model: OnnxGestureModel, max_batch: int, metrics: Any, pass_interval_s: float = 0.0) -> None:
@@ -477,21 +477,6 @@ class ProcessInferenceScheduler:
     @property
     def sessions(self) -> int:
         return len(self._work)
-
-    def expected_load(self, sessions: int) -> float | None:
-        return self.load.expected_share(sessions)
-
-    @property
-    def load_share(self) -> float | None:
-        return self.load.share
-
-    @property
-    def session_share(self) -> float | None:
-        return self.load.per_session
-
-    @property
-    def trusted_sessions(self) -> int:
-        return self.load.trusted_sessions
 
     @property
     def state(self) -> str:

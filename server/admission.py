@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict, deque
+from collections.abc import Callable
 
 from gesturestream.protocol.errors import PeerError
 
@@ -147,3 +148,20 @@ class InferenceLoad:
         """The share ``sessions`` real-time sessions would take; None until audio was measured."""
         cost = self.per_session
         return None if cost is None else sessions * cost
+
+
+def sessions_to_shed(
+    ready_lateness_s: list[float], expected_load: Callable[[int], float | None], limit: float, late_s: float
+) -> int:
+    """How many of the newest speech sessions to end when the machine slowed after they
+    were admitted: none unless some session's frames come from inference more than
+    ``late_s`` after they were due (``ready_lateness_s``: each live speech session's
+    latest, oldest session first); then as many as must go for the rest to fit under
+    ``limit`` at the cost measured now. Never the last one (alone it is as late either
+    way), and none while no cost is measured."""
+    if not ready_lateness_s or max(ready_lateness_s) <= late_s:
+        return 0
+    keep = len(ready_lateness_s)
+    while keep > 1 and (expected := expected_load(keep)) is not None and expected > limit:
+        keep -= 1
+    return len(ready_lateness_s) - keep

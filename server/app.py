@@ -20,7 +20,7 @@ import gesturestream.server.vmc  # noqa: F401  (registers the VMC sink)
 from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
 from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from gesturestream.models.word_vectors import WordVectors
-from gesturestream.server.admission import AuthBackoff, SubjectRegistry
+from gesturestream.server.admission import AuthBackoff, SubjectRegistry, sessions_to_shed
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.connection import TcpTransport, WebSocketTransport, serve_connection
 from gesturestream.server.gc_tuning import settle_after_start
@@ -29,9 +29,13 @@ from gesturestream.server.inference_process import ProcessInferenceScheduler, Sh
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sinks import Sink, build_sinks
 from gesturestream.server.sources import SourceSession
+from gesturestream.server.speech_session import SpeechSession
 from gesturestream.server.viewer import viewer_response
 
 log = logging.getLogger(__name__)
+
+SHED_CHECK_EVERY_S = 0.5  # as often as the inference reports its load
+SHED_COOLDOWN_S = 2.0  # the load window: after shedding, the cost is measured afresh
 
 
 def load_speech_model(config: ServerConfig) -> OnnxGestureModel | None:
@@ -81,6 +85,7 @@ class GestureServer:
         self._connections: set[asyncio.Task[None]] = set()
         self._tcp_server: asyncio.Server | None = None
         self._ws_server: WebSocketServer | None = None
+        self._shedder: asyncio.Future[None] | None = None  # _shed_when_behind, with a model and a limit
 
     # ------------------------------------------------------------ admission
 
@@ -108,6 +113,8 @@ class GestureServer:
         context = self._ssl_context()
         if self.scheduler is not None:
             self.scheduler.start()
+            if config.max_inference_load is not None and config.shed_late_s is not None:
+                self._shedder = asyncio.ensure_future(self._shed_when_behind(config.max_inference_load, config.shed_late_s))
         self.sinks = await build_sinks(config, self.metrics)
         if config.tcp_port is not None:
             self._tcp_server = await asyncio.start_server(self._on_tcp, config.host, config.tcp_port, ssl=context)
@@ -199,9 +206,38 @@ class GestureServer:
     def connection_count(self) -> int:
         return len(self._connections)
 
+    async def _shed_when_behind(self, limit: float, late_s: float) -> None:
+        """Every SHED_CHECK_EVERY_S: if realtime speech frames come from inference more
+        than ``late_s`` late, end the newest speech sessions past what fits under the load
+        limit at the cost measured now (server/admission.sessions_to_shed); then wait a
+        load window before judging again, so the cost is measured on those that stay."""
+        scheduler = self.scheduler
+        assert scheduler is not None
+        while True:
+            await asyncio.sleep(SHED_CHECK_EVERY_S)
+            speech = [s for s in self.sessions.values() if isinstance(s, SpeechSession)]  # in admission order
+            count = sessions_to_shed([s.ready_lateness_s for s in speech], scheduler.expected_load, limit, late_s)
+            if not count:
+                continue
+            late_ms = 1000 * max(s.ready_lateness_s for s in speech)
+            text = (
+                f"inference fell {late_ms:.0f} ms behind real time (the machine slowed): {len(speech) - count} speech"
+                f" sessions fit under this server's limit of {limit:.0%}; the {count} newest end. Reconnect later or elsewhere"
+            )
+            log.warning("load shedding: %s", text)
+            for session in speech[-count:]:
+                session.shed(text)
+            self.metrics.sessions_shed_total += count
+            self.metrics.errors_total["server_busy"] += count
+            await asyncio.sleep(max(0.0, SHED_COOLDOWN_S - SHED_CHECK_EVERY_S))
+
     async def stop(self) -> None:
         """End every session with ``end`` (reason shutdown), then close the listeners."""
         self.stopping.set()
+        if self._shedder is not None:
+            self._shedder.cancel()
+            await asyncio.gather(self._shedder, return_exceptions=True)
+            self._shedder = None
         if self._tcp_server is not None:
             self._tcp_server.close()
         if self._connections:

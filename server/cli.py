@@ -85,6 +85,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.admission_wait_s,
         help="a speech start refused for load waits this long for room before server_busy",
     )
+    parser.add_argument(
+        "--shed-late-s",
+        type=float,
+        default=defaults.shed_late_s if defaults.shed_late_s is not None else 0,
+        help="when real-time speech frames come this late from inference, end the newest speech sessions past"
+        " --max-inference-load (server_busy); 0: never",
+    )
     parser.add_argument("--max-message-bytes", type=int, default=defaults.max_message_bytes)
     parser.add_argument("--send-queue-frames", type=int, default=defaults.send_queue_frames)
     parser.add_argument("--clips", type=Path, default=None, help="directory of BVH clips (default: the bundled library)")
@@ -138,6 +145,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         inference_pass_interval_s=args.inference_pass_ms / 1000,
         max_inference_load=args.max_inference_load / 100 if args.max_inference_load > 0 else None,
         admission_wait_s=args.admission_wait_s,
+        shed_late_s=args.shed_late_s if args.shed_late_s > 0 else None,
         send_queue_frames=args.send_queue_frames,
         clip_dir=args.clips,
         rest_clip=args.rest_clip,

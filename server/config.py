@@ -76,6 +76,11 @@ class ServerConfig:
     # as load readings come) before server_busy is the answer: a burst of starts is let
     # in as far as the readings allow instead of refused at once.
     admission_wait_s: float = 5.0
+    # When realtime speech frames come from inference more than this long after they were
+    # due (the machine slowed after admission), the newest speech sessions beyond what
+    # fits under max_inference_load at the cost measured now end with server_busy, so the
+    # rest catch up (server/admission.sessions_to_shed). None: never.
+    shed_late_s: float | None = 1.0
     event_loop: str = "auto"  # "auto" (uvloop where installed), "asyncio" or "uvloop"
 
     def __post_init__(self) -> None:
@@ -95,6 +100,8 @@ class ServerConfig:
             raise ValueError("speech_pacing_margin_s must be within 0-10 s")
         if self.max_inference_load is not None and not 0 < self.max_inference_load <= 10:
             raise ValueError("max_inference_load must be within (0, 10], or None")
+        if self.shed_late_s is not None and not 0 <= self.shed_late_s <= 60:
+            raise ValueError("shed_late_s must be within 0-60 s, or None")
         if not 0 <= self.admission_wait_s <= 60:
             raise ValueError("admission_wait_s must be within 0-60 s")
         if not 0 <= self.inference_pass_interval_s <= 1:

@@ -37,6 +37,7 @@ class Metrics:
     connections_lost_total: int = 0  # closed by the peer (reset, vanished) before the session's end
     sessions_started_total: int = 0
     sessions_refused_total: int = 0
+    sessions_shed_total: int = 0  # speech sessions ended with server_busy because inference fell behind
     frames_sent_total: int = 0
     frames_dropped_total: int = 0
     udp_datagrams_sent_total: int = 0
@@ -73,6 +74,7 @@ class Metrics:
             ("connections_lost_total", "counter", self.connections_lost_total),
             ("sessions_started_total", "counter", self.sessions_started_total),
             ("sessions_refused_total", "counter", self.sessions_refused_total),
+            ("sessions_shed_total", "counter", self.sessions_shed_total),
             ("frames_sent_total", "counter", self.frames_sent_total),
             ("frames_dropped_total", "counter", self.frames_dropped_total),
             ("udp_datagrams_sent_total", "counter", self.udp_datagrams_sent_total),

@@ -93,8 +93,10 @@ class SpeechSource:
         if scheduler is None:
             return PeerError("source_unavailable", "this server runs without a speech model; use source 'clip'")
         limit = resources.config.max_inference_load
-        if limit is not None:
-            live = sum(1 for session in resources.sessions.values() if session.start.source == self.name)
+        if limit is None:
+            return None
+        live = sum(1 for session in resources.sessions.values() if session.start.source == self.name)
+        if live > 0:  # a lone session is always taken (it would be as late alone either way)
             if live + 1 > scheduler.trusted_sessions:
                 return PeerError(
                     "server_busy",

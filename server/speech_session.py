@@ -92,6 +92,10 @@ class SpeechSession:
         self._late_words_seen = 0  # counted in the metric
         self._late_words_told = 0  # told to the client
         self._late_notice_at = -math.inf
+        # Realtime: how late the latest delivery from inference came (its first frame's
+        # arrival minus due time; negative: early); what load shedding looks at. -inf: none
+        # yet, or asap.
+        self.ready_lateness_s = -math.inf
 
     def model_description(self) -> dict[str, object]:
         model = self.scheduler.model
@@ -150,6 +154,7 @@ class SpeechSession:
             now = asyncio.get_running_loop().time()
             for frame in frames:
                 self.metrics.speech_ready_lateness.add(now - self._due(frame.seq))
+            self.ready_lateness_s = now - self._due(frames[0].seq)  # the one that waited longest
         self._frames.extend(frames)
         self._frames_ready.set()
 
@@ -174,6 +179,11 @@ class SpeechSession:
         return self._origin + self.pacing_delay_s + seq / self.fps
 
     # ------------------------------------------------------------ output
+
+    def shed(self, reason: str) -> None:
+        """End the session now with a fatal ``server_busy`` (load shedding; frames not yet
+        sent are discarded: they are late already)."""
+        self.queue.put_final(ErrorMessage(code="server_busy", message=reason, fatal=True))
 
     def end_message(self, reason: str) -> EndMessage:
         return EndMessage(frames=self.frames_made, dropped=self.queue.dropped_total, reason=reason)

@@ -7,7 +7,7 @@ import json
 import pytest
 import websockets
 
-from gesturestream.server.admission import InferenceLoad
+from gesturestream.server.admission import InferenceLoad, sessions_to_shed
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from tests.conftest import http_get, inference_ready, scaled
@@ -73,11 +73,28 @@ def test_a_cost_speaks_for_twice_the_sessions_it_was_measured_with() -> None:
     assert load.trusted_sessions == InferenceLoad.BLIND_SESSIONS
 
 
+def test_shedding_ends_the_newest_sessions_past_the_limit_only_when_frames_are_late() -> None:
+    cost = 0.125  # each session 12.5 % of the worker (binary fractions: exact sums)
+
+    def expected(n: int) -> float:
+        return n * cost
+
+    on_time, late = [-0.05] * 10, [-0.05] * 9 + [1.5]
+    assert sessions_to_shed(on_time, expected, 0.75, 1.0) == 0  # over the limit, but on time: nothing
+    assert sessions_to_shed(late, expected, 0.75, 1.0) == 4  # 6 fit under 75 %
+    assert sessions_to_shed(late, expected, 0.75, 2.0) == 0  # not late enough
+    assert sessions_to_shed(late[:5], expected, 0.75, 1.0) == 0  # 5 fit
+    assert sessions_to_shed([2.0, 2.0], lambda n: 5.0 * n, 0.7, 1.0) == 1  # never the last one
+    assert sessions_to_shed(late, lambda n: None, 0.7, 1.0) == 0  # nothing measured: nothing to go by
+    assert sessions_to_shed([], expected, 0.7, 1.0) == 0
+
+
 # ------------------------------------------------------------------ tier 2: real sockets
 
 
-async def _stream(ws, seconds: float, chunk_s: float = 0.02) -> int:
-    """Sends ``seconds`` of quiet noise at real time; returns the frames received meanwhile."""
+async def _stream(ws, seconds: float, chunk_s: float = 0.02, others: list | None = None) -> int:
+    """Sends ``seconds`` of quiet noise at real time; returns the frames received meanwhile
+    (the other messages go to ``others``)."""
     import numpy as np
 
     rng = np.random.default_rng(0)
@@ -92,7 +109,10 @@ async def _stream(ws, seconds: float, chunk_s: float = 0.02) -> int:
         try:
             while True:
                 message = await asyncio.wait_for(ws.recv(), max(0.0, began + sent * chunk_s - loop.time()))
-                frames += isinstance(message, str) and message.startswith('{"type":"frame"')
+                if isinstance(message, str) and message.startswith('{"type":"frame"'):
+                    frames += 1
+                elif others is not None:
+                    others.append(json.loads(message))
         except TimeoutError:
             pass
     return frames
@@ -178,5 +198,51 @@ async def test_a_burst_of_speech_starts_is_let_in_as_load_readings_come(onnx_mod
         waits = await asyncio.gather(*(client() for _ in range(12)))
         assert sum(wait >= 0.25 for wait in waits) >= 12 - InferenceLoad.BLIND_SESSIONS
         assert sum(wait < 0.25 for wait in waits) >= 1
+    finally:
+        await server.stop()
+
+
+async def test_when_frames_fall_behind_the_newest_speech_session_is_shed_and_the_other_goes_on(onnx_model) -> None:
+    """A limit no two sessions fit under, frames due with no compute margin while passes
+    run only every 0.2 s (so frames come late) and a shedding threshold of 0: of two sessions admitted
+    together (before anything was measured), the newer ends with server_busy and the
+    older keeps streaming."""
+    config = ServerConfig(
+        ws_port=0,
+        tcp_port=None,
+        inference="thread",
+        max_inference_load=1e-6,
+        shed_late_s=0.0,
+        speech_pacing_margin_s=0.0,
+        inference_pass_interval_s=0.2,
+        admission_wait_s=0.0,
+    )
+    server = GestureServer(config, model=onnx_model)
+    await server.start()
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+
+        async def session(name: str) -> tuple[str, int, dict]:
+            async with websockets.connect(url) as ws:
+                await ws.send(json.dumps({**SPEECH_START, "subject": name}))
+                assert json.loads(await ws.recv())["type"] == "ready"
+                frames, others = 0, []
+                try:
+                    frames = await _stream(ws, scaled(4.0), others=others)
+                    await ws.send(json.dumps({"type": "end"}))
+                    while (message := json.loads(await asyncio.wait_for(ws.recv(), scaled(10))))["type"] == "frame":
+                        frames += 1
+                except websockets.ConnectionClosed:
+                    message = others[-1] if others else {"type": "closed"}
+                return name, frames, message
+
+        first, second = await asyncio.gather(session("older"), session("newer"))
+        outcomes = {name: last for name, _, last in (first, second)}
+        shed = [name for name, last in outcomes.items() if last.get("code") == "server_busy"]
+        assert len(shed) == 1, outcomes
+        assert outcomes[shed[0]]["fatal"] and "fell" in outcomes[shed[0]]["message"]
+        kept = next(result for result in (first, second) if result[0] not in shed)
+        assert kept[2]["type"] == "end" and kept[1] > 60, kept  # streamed on to its end
+        assert server.metrics.sessions_shed_total == 1
     finally:
         await server.stop()

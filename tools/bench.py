@@ -160,12 +160,13 @@ def _sessions_cell(row: dict[str, Any]) -> str:
     """The clients, and with a load limit how many of them it refused (server_busy, or
     server_full while too many starts waited for room)."""
     limit = row.get("max_load_pct", 0)
-    return f"{row['sessions']} ({row.get('refused_busy', 0)}: {limit:g} %)" if limit else str(row["sessions"])
+    refused, shed = row.get("refused_busy", 0), row.get("shed", 0)
+    return f"{row['sessions']} ({refused} refused, {shed} shed: {limit:g} %)" if limit else str(row["sessions"])
 
 
 def speech_markdown(rows: list[dict[str, Any]], arithmetic: dict[str, Any] | None = None) -> str:
     lines = [
-        "| model | inference | pacing | wire | chunk (ms) | stagger (s) | sessions (refused: load limit %) "
+        "| model | inference | pacing | wire | chunk (ms) | stagger (s) | sessions (refused, shed: load limit %) "
         "| frames (expected) | dropped "
         "| end-to-end p50 / p95 / p99 (ms) | compute p50 / p95 / p99 (ms) | pacing lateness p50 / p99 / max (ms) "
         "| client jitter p50 / p95 / p99 (ms) | first frame p50 (ms) | decoder batch p50 / max | server KB per session "
@@ -265,6 +266,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="speech: the server's --max-inference-load (0, the default here: off, so each row runs every session)",
     )
     parser.add_argument(
+        "--shed-late-s",
+        type=float,
+        default=None,
+        help="speech: the server's --shed-late-s (with --max-load; 0: never shed; default: the server's)",
+    )
+    parser.add_argument(
         "--passes-per-chunk",
         type=int,
         default=1,
@@ -329,6 +336,7 @@ def run(args: argparse.Namespace) -> int:
             "margin_ms": args.margin_ms,
             "pass_ms": args.pass_ms,
             "max_load_pct": args.max_load,
+            "shed_late_s": args.shed_late_s,
         }
 
         async def rows_for() -> list[dict[str, Any]]:

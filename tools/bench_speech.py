@@ -277,11 +277,12 @@ async def _speech_client(
     pacing: str,
     wire: str = "livelink-json",
     start_after_s: float = 0.0,
-) -> tuple[int, int, list[float]] | None:
+) -> tuple[int, int, list[float], bool] | None:
     """Streams at real time; counts frames without parsing them (a light client).
     ``wire``: ``livelink-json`` (JSONLiveLink records, text) or ``arrays-msgpack``.
     None: the server refused the session (``server_busy``, or ``server_full`` while
-    ``--max-pending-connections`` starts waited for room)."""
+    ``--max-pending-connections`` starts waited for room); the last item says whether
+    load shedding ended it (``server_busy`` mid-stream)."""
     import websockets
 
     await asyncio.sleep(start_after_s)
@@ -303,11 +304,12 @@ async def _speech_client(
         assert ready["type"] == "ready", ready
         frames = 0
         dropped = 0
+        shed = False
         arrivals: list[float] = []
         done = asyncio.Event()
 
         async def read() -> None:
-            nonlocal frames, dropped
+            nonlocal frames, dropped, shed
             async for message in ws:
                 if (isinstance(message, str) and message.startswith('{"type":"frame"')) or (
                     isinstance(message, bytes) and MSGPACK_FRAME_PREFIX in message[:16]
@@ -316,8 +318,9 @@ async def _speech_client(
                     arrivals.append(time.monotonic())
                     continue
                 parsed = client.receive_websocket(message)
-                if parsed["type"] == "end":
-                    dropped = int(parsed["dropped"])
+                if parsed["type"] == "end" or (parsed["type"] == "error" and parsed.get("code") == "server_busy"):
+                    dropped = int(parsed.get("dropped", 0))
+                    shed = parsed["type"] == "error"  # load shedding ended it (--shed-late-s)
                     done.set()
                     return
 
@@ -326,20 +329,26 @@ async def _speech_client(
         pending = sorted(words, key=lambda w: w["end_s"])
         origin = time.monotonic()
         for offset in range(0, len(pcm), step):
+            if shed:
+                break
             chunk = pcm[offset : offset + step]
             end_s = (offset + len(chunk)) / 2 / rate
             delay = origin + end_s - time.monotonic()
             if delay > 0:
                 await asyncio.sleep(delay)
-            await ws.send(client.encode_audio(chunk))  # in a msgpack session, msgpack too
-            ready_words = [w for w in pending if w["end_s"] <= end_s]
-            if ready_words:
-                pending = pending[len(ready_words) :]
-                await ws.send(client.encode(messages.words(ready_words)))
-        await ws.send(client.encode(messages.end()))
+            try:
+                await ws.send(client.encode_audio(chunk))  # in a msgpack session, msgpack too
+                ready_words = [w for w in pending if w["end_s"] <= end_s]
+                if ready_words:
+                    pending = pending[len(ready_words) :]
+                    await ws.send(client.encode(messages.words(ready_words)))
+            except websockets.ConnectionClosed:
+                break  # shed (the reader saw why) or gone
+        if not shed:
+            await ws.send(client.encode(messages.end()))
         await asyncio.wait_for(done.wait(), 60)
         await reader
-        return frames, dropped, arrivals
+        return frames, dropped, arrivals, shed
 
 
 async def _inference_ready(port: int, timeout_s: float = 60.0) -> None:
@@ -417,6 +426,7 @@ async def speech_row(
     margin_ms: float | None = None,
     pass_ms: float | None = None,
     max_load_pct: float = 0.0,
+    shed_late_s: float | None = None,
 ) -> dict[str, Any]:
     """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case).
@@ -426,6 +436,8 @@ async def speech_row(
 
     mode = ["--inference", inference, "--inference-processes", str(inference_processes), "--event-loop", event_loop]
     mode += ["--max-inference-load", str(max_load_pct)]
+    if shed_late_s is not None:
+        mode += ["--shed-late-s", str(shed_late_s)]
     if margin_ms is not None:
         mode += ["--speech-margin-ms", str(margin_ms)]
     if pass_ms is not None:
@@ -456,7 +468,8 @@ async def speech_row(
     finally:
         process.terminate()
         await process.wait()
-    results = [outcome for outcome in outcomes if outcome is not None]
+    admitted = [outcome for outcome in outcomes if outcome is not None]
+    results = [(frames, dropped, arrivals) for frames, dropped, arrivals, shed in admitted if not shed]
     expected = int(len(pcm) // 2 * 30 // rate)
     jitter = np.concatenate([np.abs(np.diff(a) - 1 / 30) for _, _, a in results if len(a) > 1] or [np.zeros(0)])
     return {
@@ -470,7 +483,9 @@ async def speech_row(
         "client_jitter_ms": _percentiles(list(jitter)) if jitter.size else {},
         "sessions": count,
         "max_load_pct": max_load_pct,
-        "refused_busy": count - len(results),
+        "refused_busy": count - len(admitted),
+        "shed": len(admitted) - len(results),
+        "shed_late_s": shed_late_s,
         "audio_s": seconds,
         "chunk_ms": chunk_ms,
         "sample_rate_hz": rate,

@@ -80,7 +80,7 @@ async def soak(sessions: int, seconds: float, event_loop: str = "auto") -> dict[
     finally:
         process.terminate()
         await process.wait()
-    results = [outcome for outcome in outcomes if outcome is not None]  # the server runs without a load limit
+    results = [(f, d, a) for f, d, a, _ in (o for o in outcomes if o is not None)]  # no load limit: none refused
     assert len(results) == sessions, "a soak session was refused"
     # Drift: the last frame's offset (arrival - n / fps) against the session's median
     # offset; a frame late at the start (sessions starting together) moves neither.

@@ -215,7 +215,8 @@ class GestureServer:
         assert scheduler is not None
         while True:
             await asyncio.sleep(SHED_CHECK_EVERY_S)
-            speech = [s for s in self.sessions.values() if isinstance(s, SpeechSession)]  # in admission order
+            # In admission order; one already shed may wait for its writer: not counted twice.
+            speech = [s for s in self.sessions.values() if isinstance(s, SpeechSession) and s.shed_reason is None]
             count = sessions_to_shed([s.ready_lateness_s for s in speech], scheduler.expected_load, limit, late_s)
             if not count:
                 continue

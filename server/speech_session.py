@@ -96,6 +96,7 @@ class SpeechSession:
         # arrival minus due time; negative: early); what load shedding looks at. -inf: none
         # yet, or asap.
         self.ready_lateness_s = -math.inf
+        self.shed_reason: str | None = None  # set once load shedding ended it
 
     def model_description(self) -> dict[str, object]:
         model = self.scheduler.model
@@ -183,6 +184,7 @@ class SpeechSession:
     def shed(self, reason: str) -> None:
         """End the session now with a fatal ``server_busy`` (load shedding; frames not yet
         sent are discarded: they are late already)."""
+        self.shed_reason = reason
         self.queue.put_final(ErrorMessage(code="server_busy", message=reason, fatal=True))
 
     def end_message(self, reason: str) -> EndMessage:

@@ -95,7 +95,10 @@ class SpeechSource:
         limit = resources.config.max_inference_load
         if limit is None:
             return None
-        live = sum(1 for session in resources.sessions.values() if session.start.source == self.name)
+        # A shed session is off the worker already (SpeechSession.shed): it costs nothing.
+        live = sum(
+            1 for session in resources.sessions.values() if isinstance(session, SpeechSession) and session.shed_reason is None
+        )
         if live > 0:  # a lone session is always taken (it would be as late alone either way)
             if live + 1 > scheduler.trusted_sessions:
                 return PeerError(

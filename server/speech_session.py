@@ -118,6 +118,8 @@ class SpeechSession:
     # ------------------------------------------------------------ input (loop thread)
 
     def handle(self, message: ClientMessage) -> None:
+        if self.shed_reason is not None:
+            return  # shed: its error is on the way; nothing more goes to inference
         loop_time = asyncio.get_running_loop().time()
         if isinstance(message, Audio):
             count = len(message.data) // self._bytes_per_sample  # whole samples: the protocol checked
@@ -185,6 +187,9 @@ class SpeechSession:
         """End the session now with a fatal ``server_busy`` (load shedding; frames not yet
         sent are discarded: they are late already)."""
         self.shed_reason = reason
+        # Off the inference worker at once, not when the writer has sent the error: a
+        # client that reads slowly would otherwise keep costing the load it was shed for.
+        self.scheduler.unregister(self.session_id)
         self.queue.put_final(ErrorMessage(code="server_busy", message=reason, fatal=True))
 
     def end_message(self, reason: str) -> EndMessage:

@@ -246,3 +246,44 @@ async def test_when_frames_fall_behind_the_newest_speech_session_is_shed_and_the
         assert server.metrics.sessions_shed_total == 1
     finally:
         await server.stop()
+
+
+@pytest.mark.parametrize("inference", ["thread", "process"])
+async def test_a_shed_session_leaves_the_inference_worker_at_once_and_takes_no_more_input(onnx_model, inference) -> None:
+    """Shedding takes the session off the worker when it is judged, not when its client
+    has read the error (a slow reader would keep costing the load it was shed for); audio
+    it sends meanwhile goes nowhere, and admission no longer counts it."""
+    from gesturestream.protocol.messages import Audio
+    from gesturestream.server.sources import SOURCE_REGISTRY
+    from gesturestream.server.speech_session import SpeechSession
+
+    # A limit no second session fits under: a shed session still counted would refuse the next.
+    config = ServerConfig(ws_port=0, tcp_port=None, inference=inference, max_inference_load=1e-6, shed_late_s=None)
+    server = GestureServer(config, model=onnx_model)
+    await server.start()
+    try:
+        await inference_ready(server)
+        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+            await ws.send(json.dumps(SPEECH_START))
+            assert json.loads(await ws.recv())["type"] == "ready"
+            assert await _stream(ws, scaled(1.0)) > 0
+            (session,) = server.sessions.values()
+            assert isinstance(session, SpeechSession) and server.scheduler is not None
+            assert server.scheduler.sessions == 1
+            speech = SOURCE_REGISTRY["speech"]
+            assert speech.unavailable(server) is not None  # measured by now: a second would not fit
+            queued = session.work.queued_samples
+            session.shed("fell behind (test)")
+            assert server.scheduler.sessions == 0  # in the same step, before any send
+            session.handle(Audio(b"\x00\x00" * 320))
+            assert session.work.queued_samples == queued
+            assert speech.unavailable(server) is None  # the shed one is not counted as live
+            others: list = []
+            with pytest.raises(websockets.ConnectionClosed):
+                while True:
+                    message = await asyncio.wait_for(ws.recv(), scaled(5))
+                    if not message.startswith('{"type":"frame"'):
+                        others.append(json.loads(message))
+            assert [(m["type"], m["code"], m["fatal"]) for m in others] == [("error", "server_busy", True)]
+    finally:
+        await server.stop()

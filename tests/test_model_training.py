@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,39 +14,43 @@ from gesturestream.training.config import ModelConfig  # noqa: E402
 from gesturestream.training.model import GestureModel, generate_keyframes, keyframe_count  # noqa: E402
 
 SMALL = ModelConfig(d_model=32, heads=2, layers=2, ff_size=64, self_window=6, cross_window=4, lookahead_frames=3, dropout=0.0)
+# Keyframes every 3 frames (`train --keyframe-interval 3`): what a lower-latency model would use.
+SMALL_EVERY_3 = replace(SMALL, keyframe_interval=3)
 
 
-def test_step_decoder_reproduces_the_parallel_decoder_beyond_its_window():
+@pytest.mark.parametrize("config", [SMALL, SMALL_EVERY_3], ids=["keyframes-every-5", "keyframes-every-3"])
+def test_step_decoder_reproduces_the_parallel_decoder_beyond_its_window(config):
     """What trains (band-masked parallel) is what streams (rolling KV cache)."""
     torch.manual_seed(0)
-    model = GestureModel(SMALL).eval()
-    frames = 160  # 32 keyframes: several times the 6-keyframe self-attention window
-    features = torch.randn(2, frames, SMALL.encoder_input_dim)
-    count = keyframe_count(frames, SMALL)
-    style = torch.randn(2, SMALL.style_dim)
+    model = GestureModel(config).eval()
+    frames = 160  # 32 or 53 keyframes: several times the 6-keyframe self-attention window
+    features = torch.randn(2, frames, config.encoder_input_dim)
+    count = keyframe_count(frames, config)
+    style = torch.randn(2, config.style_dim)
     free = generate_keyframes(model, features, style, count)
     previous = torch.cat([torch.zeros_like(free[:, :1]), free[:, :-1]], dim=1)
     memory = model.keyframe_memory(model.encode_window(features), count)
     with torch.no_grad():
         parallel = model.decoder.forward_parallel(previous, style, memory)
-    assert count > 4 * SMALL.self_window
+    assert count > 4 * config.self_window
     assert torch.allclose(parallel, free, atol=1e-5)
 
 
-def test_streaming_encoder_steps_give_the_whole_window_numbers():
+@pytest.mark.parametrize("config", [SMALL, SMALL_EVERY_3], ids=["keyframes-every-5", "keyframes-every-3"])
+def test_streaming_encoder_steps_give_the_whole_window_numbers(config):
     """What trains (valid convolutions over a zero-padded window) is what streams
-    (5-frame steps carrying each level's kept frames, from the zero-padding state)."""
+    (keyframe-interval steps carrying each level's kept frames, from the zero-padding state)."""
     torch.manual_seed(0)
-    model = GestureModel(SMALL).eval()
-    features = torch.randn(2, 120, SMALL.encoder_input_dim)
+    model = GestureModel(config).eval()
+    features = torch.randn(2, 120, config.encoder_input_dim)
     with torch.no_grad():
         whole = model.encode_window(features)
         state = model.encoder.initial_state(2)
         steps = []
-        for start in range(0, 120, SMALL.keyframe_interval):
-            encoded, state = model.encoder.forward_stream(features[:, start : start + SMALL.keyframe_interval], state)
+        for start in range(0, 120, config.keyframe_interval):
+            encoded, state = model.encoder.forward_stream(features[:, start : start + config.keyframe_interval], state)
             steps.append(encoded)
-    assert state.shape == (2, SMALL.encoder_context, SMALL.audio_channels + SMALL.text_channels)
+    assert state.shape == (2, config.encoder_context, config.audio_channels + config.text_channels)
     assert torch.allclose(torch.cat(steps, dim=1), whole, atol=1e-6)
     assert not torch.allclose(whole[:, 60:], model.encode_window(features[:, 60:]), atol=1e-3)  # the state matters
 

@@ -87,7 +87,17 @@ class TrainConfig:
     checkpoint_every: int = 250
 
 
-MODEL_OVERRIDES = ("d_model", "layers", "heads", "ff_size", "self_window", "cross_window", "style_dim", "text_channels")
+MODEL_OVERRIDES = (
+    "keyframe_interval",
+    "d_model",
+    "layers",
+    "heads",
+    "ff_size",
+    "self_window",
+    "cross_window",
+    "style_dim",
+    "text_channels",
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -29,7 +29,7 @@ from gesturestream.server.inference_process import ProcessInferenceScheduler, Sh
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sinks import Sink, build_sinks
 from gesturestream.server.sources import SourceSession
-from gesturestream.server.speech_session import SpeechSession
+from gesturestream.server.speech_session import speech_sessions_on_worker
 from gesturestream.server.viewer import viewer_response
 
 log = logging.getLogger(__name__)
@@ -215,8 +215,7 @@ class GestureServer:
         assert scheduler is not None
         while True:
             await asyncio.sleep(SHED_CHECK_EVERY_S)
-            # In admission order; one already shed may wait for its writer: not counted twice.
-            speech = [s for s in self.sessions.values() if isinstance(s, SpeechSession) and s.shed_reason is None]
+            speech = speech_sessions_on_worker(self.sessions.values())
             count = sessions_to_shed([s.ready_lateness_s for s in speech], scheduler.expected_load, limit, late_s)
             if not count:
                 continue

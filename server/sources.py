@@ -29,7 +29,7 @@ from gesturestream.server.pose_session import PoseSession, pose_retarget
 from gesturestream.server.sendqueue import SendQueue
 from gesturestream.server.session import Session
 from gesturestream.server.sinks import SessionOutputs, Sink
-from gesturestream.server.speech_session import SpeechSession
+from gesturestream.server.speech_session import SpeechSession, speech_sessions_on_worker
 
 
 class ServerResources(Protocol):
@@ -95,10 +95,7 @@ class SpeechSource:
         limit = resources.config.max_inference_load
         if limit is None:
             return None
-        # A shed session is off the worker already (SpeechSession.shed): it costs nothing.
-        live = sum(
-            1 for session in resources.sessions.values() if isinstance(session, SpeechSession) and session.shed_reason is None
-        )
+        live = len(speech_sessions_on_worker(resources.sessions.values()))
         if live > 0:  # a lone session is always taken (it would be as late alone either way)
             if live + 1 > scheduler.trusted_sessions:
                 return PeerError(

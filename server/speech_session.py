@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import math
 from collections import deque
+from collections.abc import Iterable
 
 from gesturestream.models.batch import EndOfInput, PcmChunk, PipelineOptions, StyleChange, WordsUpdate
 from gesturestream.models.motion import MotionFrame
@@ -259,3 +260,10 @@ class SpeechSession:
             self.metrics.speech_compute_latency.add(now - needed_at)
         if message.seq == 0 and self._first_audio_time is not None:
             self.metrics.speech_first_frame_latency.add(now - self._first_audio_time)
+
+
+def speech_sessions_on_worker(sessions: Iterable[object]) -> list[SpeechSession]:
+    """The speech sessions the inference worker serves, in admission order: what load
+    admission counts and shedding judges. A shed one is off the worker already
+    (``SpeechSession.shed``), though it may wait for its writer to send the error."""
+    return [session for session in sessions if isinstance(session, SpeechSession) and session.shed_reason is None]

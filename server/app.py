@@ -186,6 +186,9 @@ class GestureServer:
             body = json.dumps(health)
             status = HTTPStatus.SERVICE_UNAVAILABLE if self.stopping.is_set() else HTTPStatus.OK
             return _respond(connection, status, body + "\n", "application/json")
+        if path == "/clips":  # the viewer's clip list before any session (what ready.clips holds)
+            body = json.dumps({"clips": list(self.library.describe_clips())})
+            return _respond(connection, HTTPStatus.OK, body + "\n", "application/json")
         if path == "/metrics":
             if self.scheduler is not None:
                 self.metrics.inference_load_share = self.scheduler.load_share

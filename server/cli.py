@@ -5,8 +5,14 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import ssl
+import sys
 from pathlib import Path
 
+from gesturestream.models.bvh import BvhError
+from gesturestream.models.clips import UnknownClip
+from gesturestream.models.humanoid import HumanoidMapError
+from gesturestream.models.onnx_model import ModelLoadError
 from gesturestream.server import event_loop
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
@@ -121,7 +127,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.event_loop,
         help="auto: uvloop where installed (less CPU per session), else asyncio's",
     )
-    parser.add_argument("--log-level", default="INFO")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"], type=str.upper)
+
+
+class ServeSetupError(Exception):
+    """A serve option that cannot work (a missing folder or file): one line, exit 2."""
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    for option, path, kind in (
+        ("--clips", args.clips, "folder"),
+        ("--model", args.model, "folder"),
+        ("--token-file", args.token_file, "file"),
+        ("--tls-cert", args.tls_cert, "file"),
+        ("--tls-key", args.tls_key, "file"),
+        ("--humanoid-map", args.humanoid_map, "file"),
+    ):
+        if path is None:
+            continue
+        if not path.exists():
+            raise ServeSetupError(f"{option} {path}: no such {kind}")
+        if (kind == "folder") != path.is_dir():
+            raise ServeSetupError(f"{option} {path}: not a {kind}")
 
 
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
@@ -163,8 +190,24 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    config = config_from_args(args)
-    server = GestureServer(config)
-    event_loop.run(server.serve_until_signalled(), config.event_loop)
+    try:
+        _check_paths(args)
+        config = config_from_args(args)
+        logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        server = GestureServer(config)
+    except (ServeSetupError, ModelLoadError, BvhError, HumanoidMapError, ValueError) as error:
+        return _refuse(f"{'--model ' if isinstance(error, ModelLoadError) else ''}{error}")
+    except UnknownClip as error:
+        return _refuse(f"--rest-clip {error.args[0]}: no such clip in the library")
+    except FileNotFoundError as error:
+        return _refuse(str(error))
+    try:
+        event_loop.run(server.serve_until_signalled(), config.event_loop)
+    except ssl.SSLError as error:
+        return _refuse(f"--tls-cert/--tls-key: {error.reason or error}")
     return 0
+
+
+def _refuse(message: str) -> int:
+    print(f"gesturestream serve: {message}", file=sys.stderr)
+    return 2

@@ -1,8 +1,17 @@
-"""Golden recordings: the exact bytes a fixed clip session and a fixed speech session
-put on the wire, in every frame format, encoding and coordinate convention, plus the
-JSONLiveLink datagrams of the UDP output. Captured from a real server (WebSocket, port
-0) with the bundled clips and the bundled default model; stored as the first 16 hex digits of a SHA-256 per
-message (and per datagram) in tests/golden/, so a refactor can show it changed nothing.
+"""Golden recordings: what a fixed clip session and a fixed speech session put on the
+wire, in every frame format, encoding and coordinate convention, plus the JSONLiveLink
+datagrams of the UDP output. Captured from a real server (WebSocket, port 0) with the
+bundled clips and the bundled default model, so a refactor can show it changed nothing.
+
+- Clip sessions (BVH keyframes and Slerp in numpy): the exact bytes, stored as the first
+  16 hex digits of a SHA-256 per message (and per datagram) in tests/golden/recordings.json.
+- Speech sessions: the numbers, not the bytes. The model's arithmetic (onnxruntime's
+  and OpenBLAS's kernels) is chosen per CPU, so another processor rounds the 6th decimal
+  of some frames the other way (seen: an AMD EPYC without AVX-512 against the Intel
+  machine of the first capture, first byte difference at frame 78 of 384, the code
+  unchanged). Each speech stream, in every format and convention, is decoded back to
+  the skeleton's authored local transforms and compared with one reference,
+  tests/golden/speech_reference.npz, within SPEECH_TOLERANCE.
 
 Regenerate (only when the output is meant to change, e.g. a new default model; then
 capture with the code *before* any refactor, in a worktree of that commit):
@@ -27,6 +36,13 @@ FIXTURES = Path(__file__).parent / "fixtures"
 SPEECH_WAV = FIXTURES / "speech_hello.wav"
 SPEECH_TSV = FIXTURES / "speech_hello.tsv"
 GOLDEN = Path(__file__).parent / "golden" / "recordings.json"
+SPEECH_REFERENCE = Path(__file__).parent / "golden" / "speech_reference.npz"
+# How far a speech stream may be from the reference. Measured on the capture's machine:
+# the same code gives 5.2e-5 cm (the wire's 6 decimals in metres, Unity's convention) and
+# 6e-7 (quaternion components); with onnxruntime's graph optimisations off (other kernels,
+# other rounding: a stand-in for another CPU) 5.2e-5 cm and 1.1e-6; any OPENBLAS_CORETYPE
+# the same. The bounds are 20x and 90x those, far under what a change of the code moves.
+SPEECH_TOLERANCE = {"location_cm": 1e-3, "rotation": 1e-4}
 
 # (name, start fields): every frame format, both encodings, both rotation orders, the
 # three coordinate conventions.
@@ -75,8 +91,14 @@ def _type(message: bytes | str) -> str:
     return str(msgpack.unpackb(message).get("type"))
 
 
-async def _session(url: str, start: dict[str, Any], inputs: list[bytes | str]) -> list[bytes | str]:
-    """Every frame message of one session, raw as it came off the socket."""
+def _decode(message: bytes | str) -> dict[str, Any]:
+    import msgpack
+
+    return dict(json.loads(message) if isinstance(message, str) else msgpack.unpackb(message))
+
+
+async def _session(url: str, start: dict[str, Any], inputs: list[bytes | str]) -> tuple[dict[str, Any], list[bytes | str]]:
+    """The ready message and every frame message of one session, raw as it came off the socket."""
     frames: list[bytes | str] = []
     async with websockets.connect(url, max_size=None) as ws:
         await ws.send(json.dumps({"type": "start", "version": 1, **start}))
@@ -93,7 +115,33 @@ async def _session(url: str, start: dict[str, Any], inputs: list[bytes | str]) -
                 break
             elif kind == "error":
                 raise RuntimeError(f"server error: {message!r}")
-    return frames
+    return _decode(ready), frames
+
+
+def authored_transforms(ready: dict[str, Any], frames: list[bytes | str]) -> tuple[np.ndarray, np.ndarray]:
+    """A session's frames as the skeleton's authored local locations (F, J, 3) and xyzw
+    rotations (F, J, 4, sign made canonical), whatever format and convention it used."""
+    from gesturestream.models.conventions import CONVENTIONS
+    from gesturestream.models.rotations import quat_canonical
+    from gesturestream.tools.frames import frame_arrays
+
+    convention = CONVENTIONS[ready["conventions"]["coordinates"]]
+    arrays = [frame_arrays(_decode(frame), ready) for frame in frames]
+    locations = convention.to_authored_locations(np.array([a for a, _ in arrays]))
+    rotations = quat_canonical(convention.to_authored_rotations(np.array([b for _, b in arrays])))
+    return locations, rotations
+
+
+def datagram_transforms(datagrams: list[bytes], coordinates: str) -> tuple[np.ndarray, np.ndarray]:
+    """JSONLiveLink datagrams ({subject: bones}) as authored local transforms, as above."""
+    from gesturestream.models.conventions import CONVENTIONS
+    from gesturestream.models.rotations import quat_canonical
+
+    convention = CONVENTIONS[coordinates]
+    bones = [next(iter(json.loads(data).values())) for data in datagrams]
+    locations = np.array([[bone["Location"] for bone in frame] for frame in bones], dtype=np.float64)
+    rotations = np.array([[bone["Rotation"] for bone in frame] for frame in bones], dtype=np.float64)
+    return convention.to_authored_locations(locations), quat_canonical(convention.to_authored_rotations(rotations))
 
 
 def _speech_inputs() -> list[bytes | str]:
@@ -136,33 +184,48 @@ async def capture() -> dict[str, Any]:
             _session(url, {"source": "clip", "subject": f"clip-{name}", "duration_s": CLIP_SECONDS, **fields}, clip_inputs)
             for name, fields in VARIANTS
         ]
-        clip_frames = await asyncio.gather(*clip_runs)  # together: one real-time run
-        speech_frames = []
+        clip_frames = [frames for _, frames in await asyncio.gather(*clip_runs)]  # together: one real-time run
+        speech_runs = []
         for name, fields in VARIANTS:  # one at a time: each alone in its batches
-            speech_frames.append(await _session(url, {**SPEECH_START, "subject": f"speech-{name}", **fields}, _speech_inputs()))
+            speech_runs.append(await _session(url, {**SPEECH_START, "subject": f"speech-{name}", **fields}, _speech_inputs()))
         await asyncio.sleep(0.2)
     finally:
         await server.stop()
     transport.close()
-    datagrams: dict[str, list[str]] = {}
+    datagrams: dict[str, list[bytes]] = {}
     for data in received:
-        subject = next(iter(json.loads(data)))
-        datagrams.setdefault(subject, []).append(_digest(data))
+        datagrams.setdefault(next(iter(json.loads(data))), []).append(data)
     sessions: dict[str, list[str]] = {}
     for (name, _), frames in zip(VARIANTS, clip_frames, strict=True):
         sessions[f"clip-{name}"] = [_digest(f) for f in frames]
-    for (name, _), frames in zip(VARIANTS, speech_frames, strict=True):
-        sessions[f"speech-{name}"] = [_digest(f) for f in frames]
-    return {"sessions": sessions, "udp": dict(sorted(datagrams.items()))}
+    speech = {
+        f"sessions/speech-{name}": authored_transforms(ready, frames)
+        for (name, _), (ready, frames) in zip(VARIANTS, speech_runs, strict=True)
+    }
+    for subject, data in sorted(datagrams.items()):
+        if subject.startswith("speech-"):
+            speech[f"udp/{subject}"] = datagram_transforms(data, config.udp_coordinates)
+    udp = {subject: [_digest(d) for d in data] for subject, data in sorted(datagrams.items()) if subject.startswith("clip-")}
+    return {"sessions": sessions, "udp": udp, "speech": speech}
 
 
 def main(argv: list[str]) -> int:
     out = Path(argv[0]) if argv else GOLDEN
     recordings = asyncio.run(capture())
     out.parent.mkdir(parents=True, exist_ok=True)
+    speech = recordings.pop("speech")
     out.write_text(json.dumps(recordings, indent=1) + "\n")
+    locations, rotations = speech["sessions/speech-livelink-json-authored"]
+    np.savez_compressed(
+        out.parent / SPEECH_REFERENCE.name, locations=locations.astype(np.float32), rotations=rotations.astype(np.float32)
+    )
     counts = {name: len(digests) for name, digests in recordings["sessions"].items()}
-    print(json.dumps({"sessions": counts, "udp": {k: len(v) for k, v in recordings["udp"].items()}}, indent=1))
+    print(
+        json.dumps(
+            {"sessions": counts, "udp": {k: len(v) for k, v in recordings["udp"].items()}, "speech frames": len(locations)},
+            indent=1,
+        )
+    )
     return 0
 
 

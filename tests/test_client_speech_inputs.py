@@ -7,7 +7,7 @@ import wave
 import numpy as np
 
 from gesturestream.tools.cli import main
-from gesturestream.tools.client import read_wav_pcm16, read_words_tsv
+from gesturestream.tools.client import read_speech_pcm16, read_words_tsv
 
 
 def write_wav(path, samples: np.ndarray, rate: int, channels: int) -> None:
@@ -22,7 +22,7 @@ def test_wav_reader_mixes_stereo_to_mono(tmp_path):
     left = np.full(1600, 1000, dtype=np.int16)
     right = np.full(1600, 3000, dtype=np.int16)
     write_wav(tmp_path / "s.wav", np.stack([left, right], axis=1).ravel(), 16000, 2)
-    pcm, rate = read_wav_pcm16(tmp_path / "s.wav")
+    pcm, rate = read_speech_pcm16(tmp_path / "s.wav")
     assert rate == 16000
     samples = np.frombuffer(pcm, dtype="<i2")
     assert samples.shape == (1600,) and np.all(samples == 2000)

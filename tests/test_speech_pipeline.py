@@ -9,6 +9,7 @@ from gesturestream.models.pipeline import SpeechPipeline, materialise_frames, sa
 from gesturestream.models.rotations import quat_conjugate, quat_multiply
 from gesturestream.models.words import TimedWord
 from gesturestream.tools.generate import generate_frames
+from gesturestream.tools.speech_files import read_word_file
 from tests.corpus_helpers import speechlike
 
 WORDS = [TimedWord(0.4, 0.8, "hello"), TimedWord(0.9, 1.3, "there"), TimedWord(2.6, 3.1, "thanks")]
@@ -209,8 +210,8 @@ def test_batched_generation_of_many_files_equals_one_at_a_time(tiny_model, onnx_
     argv = [*map(str, wavs), "-o", str(out_dir), "--model", str(tiny_model["model"]), "--speaker", "1", "--processes", "2"]
     assert generate.run(parser.parse_args(argv)) == 0
     for path in wavs:
-        samples, rate = generate.read_wav_float(path)
-        words = generate.read_words(path.with_suffix(".tsv")) if path.with_suffix(".tsv").exists() else ()
+        samples, rate = generate.read_speech_float(path)
+        words = read_word_file(path.with_suffix(".tsv")) if path.with_suffix(".tsv").exists() else ()
         alone = generate.generate_frames(onnx_model, word_vectors, samples, rate, words, speaker=1, seed=0)
         write_bvh(tmp_path / "alone.bvh", generate.frames_to_bvh(onnx_model, alone))
         assert (out_dir / f"{path.stem}.bvh").read_bytes() == (tmp_path / "alone.bvh").read_bytes()

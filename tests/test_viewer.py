@@ -1,10 +1,13 @@
 """The live viewer page in a real browser: headless Chromium (Debian's ``chromium`` and
 ``chromium-driver``) driven by Selenium loads the page from a server on port 0, streams a
 clip session and a speech session from a WAV file played as the microphone, and draws
-them. Skipped, with the reason, where Chromium or its driver is not installed."""
+them. Skipped, with the reason, where Chromium or its driver is not installed, except
+where GESTURESTREAM_REQUIRE_BROWSER=1 (.ci/run sets it): there a missing browser fails."""
 
 import asyncio
 import base64
+import json
+import os
 import shutil
 import threading
 import time
@@ -24,6 +27,16 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 DRIVER = shutil.which("chromedriver") or (
     "/usr/lib/chromium/chromedriver" if Path("/usr/lib/chromium/chromedriver").exists() else None
 )
+browser_test = pytest.mark.slow  # a headless browser: 10-40 s a test
+
+
+def _require_browser() -> None:
+    if CHROMIUM is not None and DRIVER is not None:
+        return
+    reason = "headless Chromium and chromium-driver are not installed (apt-get install chromium chromium-driver)"
+    if os.environ.get("GESTURESTREAM_REQUIRE_BROWSER") == "1":
+        pytest.fail(reason)
+    pytest.skip(reason)
 
 
 async def test_the_page_and_its_modules_are_served_and_nothing_else():
@@ -37,6 +50,11 @@ async def test_the_page_and_its_modules_are_served_and_nothing_else():
         assert module.startswith("HTTP/1.1 200") and "text/javascript" in module
         assert (await http_get(server.ws_port, "/viewer/../config.py")).startswith("HTTP/1.1 404")
         assert (await http_get(server.ws_port, "/viewer/secret")).startswith("HTTP/1.1 404")
+        clips = await http_get(server.ws_port, "/clips")  # the page's clip list before any session
+        assert clips.startswith("HTTP/1.1 200") and "application/json" in clips
+        listed = json.loads(clips.split("\r\n\r\n", 1)[1])["clips"]
+        assert [clip["name"] for clip in listed] == [clip["name"] for clip in server.library.describe_clips()]
+        assert len(listed) > 5
     finally:
         await server.stop()
     for name, _ in FILES.values():
@@ -77,8 +95,7 @@ class _ServerThread:
 
 def _browser(fake_audio: Path | None = None):
     webdriver = pytest.importorskip("selenium.webdriver")
-    if CHROMIUM is None or DRIVER is None:
-        pytest.skip("headless Chromium and chromium-driver are not installed (apt-get install chromium chromium-driver)")
+    _require_browser()
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
     for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1100,820",
@@ -112,6 +129,7 @@ def _console_errors(driver) -> list[str]:
     return [entry["message"] for entry in driver.get_log("browser") if entry["level"] in ("SEVERE", "ERROR")]
 
 
+@browser_test
 def test_a_clip_session_in_the_browser_draws_moving_frames(tmp_path):
     with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, speech=False)) as server:
         driver = _browser()
@@ -149,11 +167,11 @@ def _speech_session_hand_path(fake_audio: Path, seconds: float) -> tuple[float, 
             driver.quit()
 
 
+@browser_test
 def test_a_speech_session_from_the_microphone_moves_with_the_voice(tmp_path):
     """Chromium's fake microphone plays a WAV file in a loop: a spoken sentence (the
     fixture's, looped) moves the hands, silence much less."""
-    if CHROMIUM is None or DRIVER is None:
-        pytest.skip("headless Chromium and chromium-driver are not installed (apt-get install chromium chromium-driver)")
+    _require_browser()
     with wave.open(str(FIXTURES / "speech_hello.wav")) as source:
         rate = source.getframerate()
         speech = np.frombuffer(source.readframes(source.getnframes()), "<i2").astype(np.float32) / 32768
@@ -169,9 +187,9 @@ def test_a_speech_session_from_the_microphone_moves_with_the_voice(tmp_path):
     assert speech_path > 2.0 * silence_path, (speech_path, silence_path)
 
 
+@browser_test
 def test_a_wav_file_played_through_the_page_streams_speech():
-    if CHROMIUM is None or DRIVER is None:
-        pytest.skip("headless Chromium and chromium-driver are not installed (apt-get install chromium chromium-driver)")
+    _require_browser()
     with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
         driver = _browser()
         try:
@@ -181,6 +199,43 @@ def test_a_wav_file_played_through_the_page_streams_speech():
             _wait(driver, "return window.viewerState.frames > 60", 40, "frames from the file")
             ready = driver.execute_script("return window.viewerState.ready")
             assert ready["source"] == "speech" and ready["model"]["words_wait_s"] == 0
+            assert _console_errors(driver) == []
+        finally:
+            driver.quit()
+
+
+@browser_test
+def test_the_page_lists_every_clip_before_any_session():
+    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, speech=False)) as server:
+        driver = _browser()
+        try:
+            driver.get(f"http://127.0.0.1:{server.port}/")
+            count = "return document.getElementById('clip').options.length"
+            _wait(driver, f"{count} > 1", 10, "the clip list")
+            names = driver.execute_script("return [...document.getElementById('clip').options].map((o) => o.value)")
+            assert names == [clip["name"] for clip in server.server.library.describe_clips()]
+            assert driver.execute_script("return window.viewerState.frames") == 0  # no session was needed
+            assert _console_errors(driver) == []
+        finally:
+            driver.quit()
+
+
+@browser_test
+def test_a_flac_file_played_through_the_page_streams_speech(tmp_path):
+    """The page's file input takes what the browser decodes (FLAC here; WAV above)."""
+    _require_browser()
+    import soundfile
+
+    samples, rate = soundfile.read(FIXTURES / "speech_hello.wav", dtype="int16")
+    soundfile.write(tmp_path / "speech.flac", samples[: 5 * rate], rate, subtype="PCM_16")
+    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
+        driver = _browser()
+        try:
+            driver.get(f"http://127.0.0.1:{server.port}/")
+            driver.find_element("id", "wav").send_keys(str(tmp_path / "speech.flac"))
+            driver.find_element("id", "play-wav").click()
+            _wait(driver, "return window.viewerState.frames > 60", 40, "frames from the FLAC file")
+            assert driver.execute_script("return window.viewerState.ready")["source"] == "speech"
             assert _console_errors(driver) == []
         finally:
             driver.quit()

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from gesturestream.protocol import client as messages
-from gesturestream.tools.client import read_wav_pcm16, read_words_tsv, run_session, speech_inputs
+from gesturestream.tools.client import read_speech_pcm16, read_words_tsv, run_session, speech_inputs
 from tests.conftest import FIXTURES, scaled
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -73,7 +73,7 @@ async def _clip_and_speech_frames(port: int) -> tuple[list, list]:
         await connection.send(messages.end())
 
     clip = await run_session(url, messages.start(source="clip"), plays)
-    pcm, rate = read_wav_pcm16(FIXTURES / "speech_hello.wav")
+    pcm, rate = read_speech_pcm16(FIXTURES / "speech_hello.wav")
     start = {"source": "speech", "pacing": "asap", "speaker": 3, "seed": 1, "words_wait_s": 1.0}
     words = read_words_tsv(FIXTURES / "speech_hello.tsv")
     speech = await run_session(

@@ -1,4 +1,7 @@
-"""The ``gesturestream`` command: serve, client, replay, play-bvh."""
+"""The ``gesturestream`` command: one sub-command per tool (``gesturestream --help``
+lists them: serve, client, replay, play-bvh, bench, render, build-corpus, features,
+train, evaluate, generate, asr-words, track). A user's mistake is one line on stderr
+and exit code 2 (tools/errors.py), never a traceback."""
 
 from __future__ import annotations
 
@@ -10,6 +13,32 @@ from collections.abc import Sequence
 from gesturestream.tools.errors import CommandError
 
 
+class HelpWithDefaults(argparse.HelpFormatter):
+    """Each option's help says its default, where it has a telling one (not None or a
+    switch's False) and the text does not already say it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            action.option_strings
+            and default not in (None, False, argparse.SUPPRESS)
+            and "default" not in text
+            and not isinstance(action, argparse._HelpAction | argparse._VersionAction)
+        ):
+            text += " (default: %(default)s)"
+        return text
+
+
+def package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("gesturestream")
+    except PackageNotFoundError:  # run from a tree that was never installed
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from gesturestream.server import cli as serve_cli
     from gesturestream.tools import asr_words, bench, build_corpus, client, features, generate, play_bvh, render, replay, track
@@ -17,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     from gesturestream.training import evaluate
 
     parser = argparse.ArgumentParser(prog="gesturestream", description="speech / motion capture to streamed skeletal animation")
+    parser.add_argument("--version", action="version", version=f"gesturestream {package_version()}")
     commands = parser.add_subparsers(dest="command", required=True)
     for name, module, text in (
         ("serve", serve_cli, "run the streaming server"),
@@ -33,8 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
         ("asr-words", asr_words, "word timings from a real recogniser (PocketSphinx), <stem>.tsv beside each audio file"),
         ("track", track, "a person in video (file or camera) drives the skeleton: MediaPipe landmarks, retargeted"),
     ):
-        sub = commands.add_parser(name, help=text, description=text)
+        sub = commands.add_parser(name, help=text, description=text, formatter_class=HelpWithDefaults)
         module.add_arguments(sub)
+        for action in sub._actions:  # argparse shows no help line at all for an option without help
+            if action.help is None and action.option_strings and action.default not in (None, False):
+                action.help = "default: %(default)s"
         sub.set_defaults(run=module.run)
     return parser
 
@@ -65,6 +98,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CommandError as error:
         print(f"gesturestream {args.command}: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130
     except ModuleNotFoundError as error:
         top = (error.name or "").split(".")[0]
         if top not in EXTRA_FOR_MODULE:

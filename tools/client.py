@@ -18,11 +18,12 @@ from typing import Any
 import numpy as np
 
 from gesturestream.models.bvh import write_bvh
-from gesturestream.models.genea import read_words
 from gesturestream.protocol import client as messages
+from gesturestream.tools.errors import CommandError
 from gesturestream.tools.frames import frames_to_bvh
 from gesturestream.tools.recording import Recorder
-from gesturestream.tools.wire import ClientConnection
+from gesturestream.tools.speech_files import read_speech_file, read_word_file
+from gesturestream.tools.wire import ClientConnection, check_url
 
 Inputs = Callable[[ClientConnection, dict[str, Any]], Awaitable[None]]
 
@@ -119,16 +120,11 @@ def clip_inputs(plays: list[str], loop_last: bool = False, blend_s: float = 0.3,
     return send
 
 
-def read_wav_pcm16(path: Path) -> tuple[bytes, int]:
-    """Mono 16-bit PCM bytes and the sample rate; stereo is mixed down."""
-    with wave.open(str(path), "rb") as reader:
-        if reader.getsampwidth() != 2:
-            raise ValueError(f"{path}: need 16-bit PCM, got {8 * reader.getsampwidth()}-bit")
-        channels, rate = reader.getnchannels(), reader.getframerate()
-        samples = np.frombuffer(reader.readframes(reader.getnframes()), dtype="<i2")
-    if channels > 1:
-        samples = samples.reshape(-1, channels).mean(axis=1).round().astype("<i2")
-    return samples.tobytes(), rate
+def read_speech_pcm16(path: Path) -> tuple[bytes, int]:
+    """Any audio file the decoder reads (tools/speech_files.py) as mono 16-bit PCM bytes,
+    the wire's audio, and the rate to stream it at."""
+    audio = read_speech_file(path)
+    return audio.pcm_s16le(), audio.sample_rate_hz
 
 
 def write_wav_pcm16(path: Path, samples: np.ndarray, sample_rate_hz: int) -> None:
@@ -141,8 +137,9 @@ def write_wav_pcm16(path: Path, samples: np.ndarray, sample_rate_hz: int) -> Non
 
 
 def read_words_tsv(path: Path) -> list[dict[str, Any]]:
-    """GENEA word timings (``start<TAB>end<TAB>word``, seconds) as ``words`` items."""
-    return [{"word": w.word, "start_s": w.start_s, "end_s": w.end_s} for w in read_words(path)]
+    """GENEA word timings (``start<TAB>end<TAB>word``, seconds) as ``words`` items; a
+    missing or malformed file is a CommandError."""
+    return [{"word": w.word, "start_s": w.start_s, "end_s": w.end_s} for w in read_word_file(path)]
 
 
 def speech_inputs(pcm: bytes, sample_rate_hz: int, words: list[dict[str, Any]], chunk_ms: float, realtime: bool) -> Inputs:
@@ -213,7 +210,10 @@ def summary(result: SessionResult) -> dict[str, Any]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--url", default="ws://127.0.0.1:8765/", help="ws://, wss://, tcp:// or tcps:// server address")
-    parser.add_argument("--wav", type=Path, help="speech to stream (16-bit PCM wav; stereo is mixed down)")
+    parser.add_argument(
+        "--wav", type=Path, metavar="AUDIO",
+        help="speech to stream: WAV (any bit depth), FLAC, OGG, MP3; stereo is mixed down",
+    )  # fmt: skip
     parser.add_argument("--words", type=Path, help="GENEA word timings TSV: start<TAB>end<TAB>word")
     parser.add_argument("--speaker", type=int, default=None, help="speaker id (unknown or none: the neutral style)")
     parser.add_argument("--seed", type=int, default=0, help="speech: style sample")
@@ -287,29 +287,44 @@ def stdin_inputs(sample_rate_hz: int, chunk_ms: float) -> Inputs:
     return send
 
 
+def refuse_conflicting_options(args: argparse.Namespace) -> None:
+    """One session has one source: options for another are refused, not silently dropped."""
+    sources = [name for name, given in (("--wav", args.wav), ("--pcm-stdin", args.pcm_stdin), ("--play", args.play)) if given]
+    if len(sources) > 1:
+        raise CommandError(f"{' and '.join(sources)} are two sources; a session streams one (speech or clips)")
+    if args.words is not None and args.wav is None:
+        raise CommandError("--words goes with --wav (the word timings of that file)")
+    if args.loop and not args.play:
+        raise CommandError("--loop loops the last --play clip; give --play CLIP")
+    if not sources and args.duration is None:
+        raise CommandError("give --wav AUDIO, --pcm-stdin RATE, --play CLIP or --duration S")
+
+
 def run(args: argparse.Namespace) -> int:
+    check_url(args.url)
+    refuse_conflicting_options(args)
     if args.pcm_stdin is not None:
         inputs = stdin_inputs(args.pcm_stdin, args.chunk_ms)
         start = start_message(args, "speech", args.pcm_stdin)
     elif args.wav is not None:
-        pcm, rate = read_wav_pcm16(args.wav)
+        pcm, rate = read_speech_pcm16(args.wav)
         words = read_words_tsv(args.words) if args.words else []
         inputs = speech_inputs(pcm, rate, words, args.chunk_ms, realtime=not args.asap)
         start = start_message(args, "speech", rate)
     else:
         inputs = clip_inputs(args.play, loop_last=args.loop, send_end=args.duration is None)
         start = start_message(args, "clip")
-        if not args.play and args.duration is None:
-            print("client: give --wav, --play CLIP or --duration", file=sys.stderr)
-            return 2
     recorder = Recorder(args.record, args.url) if args.record else None
     try:
         result = asyncio.run(run_session(args.url, start, inputs, recorder))
     except SessionRefused as refusal:
-        print(f"client: server refused the session: {refusal}", file=sys.stderr)
-        return 1
+        raise CommandError(f"the server refused the session: {refusal}") from None
     except KeyboardInterrupt:
         return 130
+    except ConnectionError as error:
+        if isinstance(error, CommandError):
+            raise
+        raise CommandError(f"the connection to {args.url} was lost: {error or type(error).__name__}") from None
     if args.bvh is not None and result.frames:
         write_bvh(args.bvh, frames_to_bvh(result.ready, result.frames))
     stats = summary(result)

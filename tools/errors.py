@@ -1,5 +1,6 @@
 """The error a command raises for a user's mistake or a missing piece: tools/cli.py
-prints its one line, with no traceback, and exits 1."""
+prints its one line, with no traceback, and exits 2 (as argparse does for a
+mistake in the options)."""
 
 from __future__ import annotations
 

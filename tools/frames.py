@@ -2,13 +2,29 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gesturestream.models.bvh import BvhMotion
+from gesturestream.models.bvh import BvhError, BvhMotion, read_bvh
 from gesturestream.models.rotations import FloatArray, euler_to_quat, from_wxyz
 from gesturestream.models.skeleton import POSITION_CHANNELS, Skeleton
+
+
+def read_bvh_for_command(path: Path) -> BvhMotion:
+    """A BVH named on the command line; missing, unreadable or not BVH is one CommandError line."""
+    from gesturestream.tools.errors import CommandError
+
+    if not path.is_file():
+        raise CommandError(f"no such BVH file: {path}")
+    try:
+        return read_bvh(path)
+    except UnicodeDecodeError:
+        raise CommandError(f"{path}: not a BVH file (BVH is plain text: HIERARCHY, then MOTION)") from None
+    except BvhError as error:
+        detail = str(error) if str(error).startswith(str(path)) else f"{path}: {error}"
+        raise CommandError(f"not a BVH file we can read ({detail})") from None
 
 
 def frame_arrays(frame: dict[str, Any], ready: dict[str, Any]) -> tuple[FloatArray, FloatArray]:

@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from gesturestream.models.bvh import BvhMotion, write_bvh
-from gesturestream.models.genea import read_words
 from gesturestream.models.motion import MotionFrame
-from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, ModelLoadError, OnnxGestureModel
 from gesturestream.models.pipeline import OFFLINE_CHUNK_S, generate_offline
 from gesturestream.models.word_vectors import WordVectors
 from gesturestream.models.words import TimedWord
+from gesturestream.tools.errors import CommandError
+from gesturestream.tools.speech_files import read_speech_file, read_word_file
 
 
 def generate_frames(
@@ -98,11 +99,19 @@ def frames_to_bvh(model: OnnxGestureModel, frames: list[MotionFrame]) -> BvhMoti
     return BvhMotion.from_transforms(skeleton, 1.0 / model.fps, translations, rotations)
 
 
-def read_wav_float(path: Path) -> tuple[np.ndarray, int]:
-    from gesturestream.tools.client import read_wav_pcm16
+def read_speech_float(path: Path, quiet: bool = False) -> tuple[np.ndarray, int]:
+    """Any audio file the decoder reads, mono float32, at the rate a live session of the
+    same file streams it at (tools/speech_files.py), so offline and live agree."""
+    audio = read_speech_file(path, quiet=quiet)
+    return audio.samples, audio.sample_rate_hz
 
-    pcm, rate = read_wav_pcm16(path)
-    return np.frombuffer(pcm, dtype="<i2").astype(np.float32) / 32768.0, rate
+
+def load_model(model_dir: Path) -> OnnxGestureModel:
+    """The exported model in ``model_dir``; a folder that holds none is a one-line error."""
+    try:
+        return OnnxGestureModel.load(model_dir)
+    except ModelLoadError as error:
+        raise CommandError(str(error)) from None
 
 
 def generate_files(
@@ -133,12 +142,12 @@ def generate_files(
 def _generate_share(
     paths: list[Path], out_dir: Path, model_dir: Path, speaker: int | None, seed: int, gain: float
 ) -> list[tuple[Path, int, float]]:
-    model = OnnxGestureModel.load(model_dir)
+    model = load_model(model_dir)
     jobs = []
     for path in paths:
-        samples, rate = read_wav_float(path)
+        samples, rate = read_speech_float(path)
         words_path = path.with_suffix(".tsv")
-        words = read_words(words_path) if words_path.exists() else ()
+        words = read_word_file(words_path) if words_path.exists() else ()
         jobs.append(GenerateJob(samples, rate, words, speaker, seed, gain))
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -150,8 +159,11 @@ def _generate_share(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("audio", type=Path, nargs="+", help="16-bit PCM WAV, any sample rate (mixed to mono); several: a batch")
-    parser.add_argument("-o", "--out", type=Path, required=True, help="BVH to write (several WAVs: a directory)")
+    parser.add_argument(
+        "audio", type=Path, nargs="+",
+        help="speech: WAV (any bit depth), FLAC, OGG or MP3, 8-48 kHz (mixed to mono); several: a batch",
+    )  # fmt: skip
+    parser.add_argument("-o", "--out", type=Path, required=True, help="BVH to write (several files: a directory)")
     parser.add_argument(
         "--words",
         type=Path,
@@ -170,8 +182,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _expand(paths: list[Path]) -> list[Path]:
     """Paths as given, with shell patterns (a quoted ``takes/*.wav``, or a shell that
     does not expand them) expanded here; a pattern or file that finds nothing is an error."""
-    from gesturestream.tools.errors import CommandError
-
     found: list[Path] = []
     for path in paths:
         text = str(path)
@@ -181,7 +191,7 @@ def _expand(paths: list[Path]) -> list[Path]:
                 raise CommandError(f"no file matches {text!r}")
             found += matches
         elif not path.is_file():
-            raise CommandError(f"no such WAV file: {text}")
+            raise CommandError(f"no such audio file: {text}")
         else:
             found.append(path)
     return found
@@ -191,9 +201,9 @@ def run(args: argparse.Namespace) -> int:
     args.audio = _expand(args.audio)
     if len(args.audio) > 1:
         if args.words or args.video or args.strip:
-            raise SystemExit("with several WAVs, words come from each <stem>.tsv; --words/--video/--strip take one WAV")
+            raise CommandError("with several files, words come from each <stem>.tsv; --words/--video/--strip take one file")
         if args.processes < 1:
-            raise SystemExit("--processes must be >= 1")
+            raise CommandError("--processes must be >= 1")
         started = time.perf_counter()
         rows = generate_files(args.audio, args.out, args.model, args.speaker, args.seed, args.gain, args.processes)
         elapsed = time.perf_counter() - started
@@ -203,9 +213,9 @@ def run(args: argparse.Namespace) -> int:
         )
         return 0
     (audio,) = args.audio
-    model = OnnxGestureModel.load(args.model)
-    samples, rate = read_wav_float(audio)
-    words = read_words(args.words) if args.words else ()
+    samples, rate = read_speech_float(audio)
+    words = read_word_file(args.words) if args.words else ()
+    model = load_model(args.model)
     started = time.perf_counter()
     frames = generate_frames(model, WordVectors.load(), samples, rate, words, args.speaker, args.seed, args.gain)
     elapsed = time.perf_counter() - started

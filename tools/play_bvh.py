@@ -6,16 +6,17 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import sys
 from pathlib import Path
 from typing import Any
 
-from gesturestream.models.bvh import BvhError, read_bvh
+from gesturestream.models.bvh import read_bvh
 from gesturestream.models.humanoid import HumanoidMapError
 from gesturestream.protocol.messages import Ready
 from gesturestream.server.cli import parse_host_port
 from gesturestream.server.framer import Framer
 from gesturestream.tools.broadcast import WATCHER_QUEUE_FRAMES, Broadcaster
+from gesturestream.tools.errors import CommandError
+from gesturestream.tools.frames import read_bvh_for_command
 
 
 def bvh_broadcast_material(path: Path, subject: str, coordinates: str) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -62,13 +63,12 @@ async def _play(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if not args.udp and not args.vmc and args.ws_port is None:
-        print("play-bvh: give --udp HOST:PORT, --vmc HOST:PORT and/or --ws-port PORT", file=sys.stderr)
-        return 2
+        raise CommandError("give --udp HOST:PORT, --vmc HOST:PORT and/or --ws-port PORT")
+    read_bvh_for_command(args.file)  # a missing or broken file: one line, before any socket opens
     try:
         asyncio.run(_play(args))
-    except (BvhError, OSError, HumanoidMapError) as error:
-        print(f"play-bvh: {error}", file=sys.stderr)
-        return 1
+    except HumanoidMapError as error:
+        raise CommandError(str(error)) from None
     except KeyboardInterrupt:
         return 130
     return 0

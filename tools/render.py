@@ -9,9 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from gesturestream.models.bvh import BvhMotion, read_bvh
+from gesturestream.models.bvh import BvhMotion
 from gesturestream.models.rotations import FloatArray, quat_rotate
 from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.tools.errors import CommandError
+from gesturestream.tools.frames import read_bvh_for_command
+from gesturestream.tools.speech_files import read_speech_file
 
 
 def bone_segments(motion: BvhMotion) -> FloatArray:
@@ -157,9 +160,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.output is None and args.video is None:
-        print("render: give -o STRIP.png and/or --video CLIP.mp4")
-        return 2
-    motion = read_bvh(args.file)
+        raise CommandError("give -o STRIP.png and/or --video CLIP.mp4")
+    if args.audio is not None and args.video is None:
+        raise CommandError("--audio goes under a --video")
+    motion = read_bvh_for_command(args.file)
+    if args.audio is not None:
+        read_speech_file(args.audio, quiet=True)  # ffmpeg muxes any format; a bad file is told before the slow drawing
     up = "xyz".index(args.up_axis)
     if args.output is not None:
         render_strip(motion, args.output, args.panels, args.title, up_axis=up)

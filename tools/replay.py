@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,9 +18,10 @@ import numpy as np
 from gesturestream.server.cli import parse_host_port
 from gesturestream.tools.broadcast import Broadcaster
 from gesturestream.tools.client import Inputs, SessionRefused, SessionResult, run_session
+from gesturestream.tools.errors import CommandError
 from gesturestream.tools.frames import frame_arrays
 from gesturestream.tools.recording import Event, read_recording
-from gesturestream.tools.wire import ClientConnection
+from gesturestream.tools.wire import ClientConnection, check_url
 
 
 @dataclass(frozen=True)
@@ -113,24 +113,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="WebSocket bind address for --ws-port")
 
 
+def load_recording(path: Path) -> RecordedSession:
+    """A recording for the command line: what is wrong with it is one CommandError line."""
+    if not path.is_file():
+        raise CommandError(f"no such recording: {path} (make one with gesturestream client --record FILE)")
+    try:
+        _, events = read_recording(path)
+        return recorded_session(events)
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as error:  # JSONDecodeError is a ValueError
+        detail = str(error) if str(error).startswith(str(path)) else f"{path}: {error}"
+        raise CommandError(f"not a session recording ({detail}); make one with gesturestream client --record FILE") from None
+
+
 def run(args: argparse.Namespace) -> int:
-    _, events = read_recording(args.recording)
-    recorded = recorded_session(events)
+    if not (args.url or args.udp or args.vmc or args.ws_port is not None):
+        raise CommandError("give --url (re-send to a server), --udp, --vmc or --ws-port (play its frames)")
+    if args.url:
+        check_url(args.url)
+    recorded = load_recording(args.recording)
     ready, frames = recorded.ready, recorded.frames
     if args.url:
         try:
             result = asyncio.run(run_session(args.url, recorded.start, replay_inputs(recorded, args.asap)))
         except SessionRefused as refusal:
-            print(f"replay: server refused the session: {refusal}", file=sys.stderr)
-            return 1
+            raise CommandError(f"the server refused the session: {refusal}") from None
         comparison = compare_frames(frames, ready, result)
         print(json.dumps({**comparison.__dict__, "identical": comparison.identical}, indent=2))
         return 0 if comparison.identical else 1
-    if args.udp or args.vmc or args.ws_port is not None:
-        if not frames:
-            print("replay: the recording has no frames", file=sys.stderr)
-            return 1
-        asyncio.run(Broadcaster(ready, frames).play_to(args.udp, args.host, args.ws_port, "replay", args.vmc))
-        return 0
-    print("replay: give --url, --udp, --vmc or --ws-port", file=sys.stderr)
-    return 2
+    if not frames:
+        raise CommandError(f"{args.recording}: the recording has no frames to play")
+    asyncio.run(Broadcaster(ready, frames).play_to(args.udp, args.host, args.ws_port, "replay", args.vmc))
+    return 0

@@ -11,15 +11,23 @@ the CPU; then either
 A file plays at its own frame rate (``--asap``: as fast as it is tracked) with a
 progress bar; a camera runs until Ctrl-C or ``--max-frames``. At the end: frames, frames
 per second and milliseconds per stage (decode, landmarks, retarget + filter, send).
+
+MediaPipe's own start-up lines (TFLite, glog, protobuf) are hidden unless ``--verbose``:
+the landmarker is made and run once on a blank picture with stderr closed, before the
+first frame is read, so that warm-up is neither printed nor measured.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
+import os
 import sys
 import time
+import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +47,7 @@ from gesturestream.server.sinks import JsonLiveLinkUdpSink, Sink, SinkStream
 from gesturestream.server.vmc import VmcSink
 from gesturestream.tools.errors import CommandError
 from gesturestream.tools.frames import frame_arrays
-from gesturestream.tools.wire import ClientConnection
+from gesturestream.tools.wire import ClientConnection, check_url
 
 
 @dataclass
@@ -66,14 +74,22 @@ class StageTimes:
 class PoseTracker:
     """MediaPipe's pose landmarker, one frame at a time (video mode: it tracks between frames)."""
 
-    def __init__(self, model_complexity: int = 1, static_images: bool = False) -> None:
-        try:
-            import mediapipe as mp
-        except ImportError:
-            raise CommandError("track needs the video extra: pip install 'gesturestream[video]'") from None
-        self._pose = mp.solutions.pose.Pose(
-            static_image_mode=static_images, model_complexity=model_complexity, min_detection_confidence=0.5
-        )
+    def __init__(self, model_complexity: int = 1, static_images: bool = False, verbose: bool = True) -> None:
+        with contextlib.nullcontext() if verbose else _native_stderr_closed():
+            if not verbose:
+                os.environ.setdefault("GLOG_minloglevel", "2")  # read when MediaPipe's library loads
+                os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+                warnings.filterwarnings("ignore", module="google.protobuf")
+            try:
+                import mediapipe as mp
+            except ImportError:
+                raise CommandError("track needs the video extra: pip install 'gesturestream[video]'") from None
+            self._pose = mp.solutions.pose.Pose(
+                static_image_mode=static_images, model_complexity=model_complexity, min_detection_confidence=0.5
+            )
+            # The first call builds the graph and the TFLite delegate (and logs): done here,
+            # on a blank picture, not on the first frame that is timed.
+            self._pose.process(np.zeros((64, 64, 3), dtype=np.uint8))
 
     def landmarks(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """(33, 3) world landmarks in metres and (33,) visibility, or None: nobody seen.
@@ -92,6 +108,21 @@ class PoseTracker:
 
     def close(self) -> None:
         self._pose.close()
+
+
+@contextlib.contextmanager
+def _native_stderr_closed() -> Iterator[None]:
+    """File descriptor 2 to /dev/null for a while: MediaPipe's C++ logs write there
+    directly, past Python's sys.stderr."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 class RootEstimator:
@@ -166,7 +197,7 @@ def _open_video(source: str | int) -> Any:
 
     capture = cv2.VideoCapture(source)
     if not capture.isOpened():
-        raise CommandError(f"track: cannot open {'camera ' if isinstance(source, int) else ''}{source}")
+        raise CommandError(f"cannot open {'camera ' if isinstance(source, int) else ''}{source}")
     return capture
 
 
@@ -216,7 +247,6 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
     capture = _open_video(source)
     video_fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0) or 30.0
     total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if args.camera is None else 0
-    tracker = PoseTracker(args.model_complexity)
     root_estimator = RootEstimator()
     times = StageTimes()
     local = None if args.url else _LocalOutputs(args)
@@ -232,9 +262,10 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
                                              filter_beta=args.beta))  # fmt: skip
         ready = await connection.receive()
         if ready is None or ready.get("type") != "ready":
-            raise CommandError(f"track: the server refused the pose session: {ready}")
+            raise CommandError(f"the server refused the pose session: {ready}")
         received.append(ready)
         reader = asyncio.ensure_future(_collect(connection, received, captured, times))
+    tracker = PoseTracker(args.model_complexity, verbose=args.verbose)  # after the server said yes: its warm-up takes seconds
     from tqdm import tqdm
 
     progress = tqdm(total=total or None, unit="frame", disable=args.camera is not None or not sys.stderr.isatty())
@@ -353,13 +384,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--asap", action="store_true", help="a file as fast as it is tracked, not at its frame rate")
     parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--verbose", action="store_true", help="show MediaPipe's own log lines too")
 
 
 def run(args: argparse.Namespace) -> int:
     if (args.video is None) == (args.camera is None):
-        raise CommandError("track: give a video file or --camera N")
+        raise CommandError("give a video file or --camera N")
     if args.url and (args.udp or args.vmc):
-        raise CommandError("track: --udp and --vmc are for tracking without a server; a server has its own --udp-target")
+        raise CommandError("--udp and --vmc are for tracking without a server; a server has its own --udp-target")
+    if not (args.url or args.udp or args.vmc or args.bvh):
+        raise CommandError("no output: give --url (a server), --udp, --vmc and/or --bvh")
+    if args.video is not None and not args.video.is_file():
+        raise CommandError(f"no such video file: {args.video}")
+    if args.url:
+        check_url(args.url)
+    if not args.verbose:  # OpenCV's own lines (a camera it cannot open) before ours; read when cv2 loads
+        os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
     summary = asyncio.run(_track(args))
     print(json.dumps(summary, indent=2))
     return 0 if summary["frames"] else 1

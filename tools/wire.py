@@ -18,12 +18,32 @@ from urllib.parse import urlsplit
 
 from websockets.asyncio.client import ClientConnection as WebSocketClient
 from websockets.asyncio.client import connect as websocket_connect
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from gesturestream.protocol.client import MAX_SERVER_MESSAGE_BYTES, ClientProtocol
+from gesturestream.tools.errors import CommandError
 from gesturestream.tools.recording import Recorder
 
 MAX_MESSAGE_BYTES = MAX_SERVER_MESSAGE_BYTES
+URL_SCHEMES = ("ws", "wss", "tcp", "tcps")
+URL_HELP = "ws://HOST:8765/ or wss:// (WebSocket), tcp://HOST:8766 or tcps:// (TCP)"
+
+
+class ServerUnreachable(CommandError, ConnectionError):
+    """No session could be opened at the address: a one-line answer for the user."""
+
+
+def check_url(url: str) -> None:
+    """Refuse, before any connection, an address no gesturestream server can have."""
+    parts = urlsplit(url)
+    if parts.scheme not in URL_SCHEMES:
+        raise CommandError(f"{url!r} is not a server address: use {URL_HELP}")
+    try:
+        port = parts.port
+    except ValueError:
+        raise CommandError(f"{url!r}: the port is not a number") from None
+    if not parts.hostname or (parts.scheme in ("tcp", "tcps") and port is None):
+        raise CommandError(f"{url!r} names no host and port: use {URL_HELP}")
 
 
 class ClientConnection:
@@ -45,19 +65,32 @@ class ClientConnection:
     async def open(
         cls, url: str, recorder: Recorder | None = None, ssl_context: ssl.SSLContext | None = None
     ) -> ClientConnection:
+        check_url(url)
         connection = cls(url, recorder)
         parts = urlsplit(url)
-        if parts.scheme in ("ws", "wss"):
-            connection._websocket = await websocket_connect(
-                url, ssl=ssl_context if parts.scheme == "wss" else None, max_size=MAX_MESSAGE_BYTES, compression=None
-            )
-        elif parts.scheme in ("tcp", "tcps"):
-            context = ssl_context or (ssl.create_default_context() if parts.scheme == "tcps" else None)
-            connection._reader, connection._writer = await asyncio.open_connection(
-                parts.hostname, parts.port, ssl=context, server_hostname=parts.hostname if context else None
-            )
-        else:
-            raise ValueError(f"unsupported URL scheme {parts.scheme!r}; use ws, wss, tcp or tcps")
+        try:
+            if parts.scheme in ("ws", "wss"):
+                connection._websocket = await websocket_connect(
+                    url, ssl=ssl_context if parts.scheme == "wss" else None, max_size=MAX_MESSAGE_BYTES, compression=None
+                )
+            else:
+                context = ssl_context or (ssl.create_default_context() if parts.scheme == "tcps" else None)
+                connection._reader, connection._writer = await asyncio.open_connection(
+                    parts.hostname, parts.port, ssl=context, server_hostname=parts.hostname if context else None
+                )
+        except ssl.SSLError as error:
+            raise ServerUnreachable(f"TLS with {url} failed: {error.reason or error}") from None
+        except (ConnectionRefusedError, TimeoutError) as error:
+            reason = "nothing listens there" if isinstance(error, ConnectionRefusedError) else "it did not answer"
+            raise ServerUnreachable(
+                f"cannot connect to {url}: {reason}; start a server (gesturestream serve) or fix --url"
+            ) from None
+        except OSError as error:
+            raise ServerUnreachable(f"cannot connect to {url}: {error.strerror or error}") from None
+        except (InvalidHandshake, InvalidURI) as error:
+            raise ServerUnreachable(
+                f"{url} did not answer as a gesturestream WebSocket port ({error}); the TCP port takes tcp://"
+            ) from None
         return connection
 
     async def send(self, message: dict[str, Any]) -> None:

@@ -143,6 +143,12 @@ function openSession(start, onReady) {
   };
 }
 
+// The clip list on load, from the server (GET /clips); each session's ready refreshes it.
+fetch("/clips")
+  .then((response) => (response.ok ? response.json() : Promise.reject(new Error(`HTTP ${response.status}`))))
+  .then((body) => fillClips(body.clips))
+  .catch((error) => setStatus(`could not list the clips: ${error.message}`));
+
 function fillClips(clips) {
   const select = document.getElementById("clip");
   const chosen = select.value;
@@ -206,10 +212,16 @@ document.getElementById("microphone").onclick = async () => {
 
 document.getElementById("play-wav").onclick = async () => {
   const file = document.getElementById("wav").files[0];
-  if (!file) return setStatus("choose a WAV file first");
+  if (!file) return setStatus("choose an audio file first");
   state.session = "file";
   const context = audioContext();
-  const decoded = await context.decodeAudioData(await file.arrayBuffer()); // at the context's rate
+  let decoded;
+  try {
+    decoded = await context.decodeAudioData(await file.arrayBuffer()); // the browser's decoder, at the context's rate
+  } catch (error) {
+    context.close();
+    return setStatus(`${file.name}: the browser cannot decode it (WAV, FLAC, OGG and MP3 play): ${error.message}`);
+  }
   const mono = new Float32Array(decoded.length);
   for (let c = 0; c < decoded.numberOfChannels; c++) {
     const channel = decoded.getChannelData(c);

@@ -113,6 +113,7 @@ def test_rates_the_protocol_lacks_are_resampled_the_same_way_live_and_offline(tm
         read_speech_file(tmp_path / "phone.wav")
 
 
+@pytest.mark.slow
 def test_generate_gives_the_same_motion_for_a_flac_as_for_its_wav(tmp_path, tiny_model):
     """FLAC is lossless: the same samples, so the same BVH byte for byte; an OGG of the
     same speech gives the same number of frames."""
@@ -130,6 +131,7 @@ def test_generate_gives_the_same_motion_for_a_flac_as_for_its_wav(tmp_path, tiny
     assert read_bvh(outputs["ogg"]).frame_count == read_bvh(outputs["wav"]).frame_count
 
 
+@pytest.mark.slow
 async def test_the_client_streams_an_mp3_to_a_server(tmp_path, speech_server):
     samples, rate = soundfile.read(SPEECH, dtype="int16")
     stereo = np.stack([samples, samples], axis=1) / 32768.0

@@ -8,6 +8,8 @@ from gesturestream.models.audio_augment import augment_speech, augmentation_seed
 from gesturestream.models.feature_store import FeatureStore, FeatureStoreConfig, build_feature_store
 from tests.corpus_helpers import make_corpus, speechlike
 
+pytestmark = pytest.mark.slow  # builds an augmented feature store
+
 RATE = 16000
 
 

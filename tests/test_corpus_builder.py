@@ -16,6 +16,8 @@ from gesturestream.models.genea import load_take, read_split
 from gesturestream.tools.build_corpus import SPEAKERS, build_corpus
 from gesturestream.tools.corpus.speech import EspeakSpeaker, PiperSpeaker
 
+pytestmark = pytest.mark.slow  # builds corpora with the real synthesizers: ~2 min
+
 
 def bundled_capture(directory: Path) -> Path:
     """The bundled clips under their original Bandai Namco names (models/clips/README.md)."""

@@ -14,6 +14,8 @@ from gesturestream.tools.client import write_wav_pcm16
 from tests.conftest import FIXTURES
 from tests.test_first_hour import _command, _one_clear_line
 
+pytestmark = pytest.mark.system  # each mistake in its own process
+
 ROOT = Path(__file__).resolve().parent.parent
 CLIP = str(ROOT / "models" / "clips" / "bye.bvh")
 

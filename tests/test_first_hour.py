@@ -34,6 +34,7 @@ WORDS = [{"word": "hello", "start_s": 0.3, "end_s": 0.7}, {"word": "thanks", "st
 # ------------------------------------------------------------------ 1. live words, every default
 
 
+@pytest.mark.slow
 async def test_a_live_client_with_every_default_equals_offline_generation(tiny_model, onnx_model, tmp_path):
     """`gesturestream client --wav --words` sends each word at its end, in real time;
     with the server's defaults its BVH equals `gesturestream generate` on the same files
@@ -60,6 +61,7 @@ async def test_a_live_client_with_every_default_equals_offline_generation(tiny_m
     assert difference.max() < 1e-3, f"{difference.max():.4f} degrees apart"
 
 
+@pytest.mark.slow
 async def test_words_too_late_to_count_are_told_and_counted(onnx_model):
     from tests.conftest import inference_ready
 
@@ -118,6 +120,7 @@ def _readme_python_example() -> str:
     return blocks[0]
 
 
+@pytest.mark.slow
 async def test_the_readme_python_example_runs_right_on_a_22_khz_wav(speech_server, tmp_path, capsys, monkeypatch):
     """The old example hard-coded 16 kHz: 529 frames (17.6 s of motion) for this 12.8 s
     fixture at 22.05 kHz. Run as written (only the server's port differs)."""
@@ -146,6 +149,7 @@ async def test_the_readme_python_example_runs_right_on_a_22_khz_wav(speech_serve
     ],
     ids=["authored", "euler", "wxyz-unity", "arrays-msgpack"],
 )
+@pytest.mark.slow
 async def test_replay_to_udp_converts_any_recording_to_what_the_plugin_reads(options, tmp_path, ws_url):
     reference, recording = tmp_path / "unreal.jsonl", tmp_path / "other.jsonl"
     common = ["client", "--url", ws_url, "--play", "wave_right_hand", "--asap", "--record"]
@@ -180,6 +184,7 @@ def test_rotation_difference_of_identical_rounded_quaternions_is_zero():
 # ------------------------------------------------------------------ 4. one subject per session
 
 
+@pytest.mark.slow
 async def test_each_session_gets_its_own_subject_and_explicit_ones_do_not_collide():
     transport, collector, port = await udp_listener()
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, udp_target=("127.0.0.1", port)))

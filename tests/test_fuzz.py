@@ -2,9 +2,12 @@
 process: every hostile input gets a documented code or a documented close, nothing
 crashes, hangs or logs a traceback, and the healthy session beside it keeps its pace."""
 
+import pytest
+
 from gesturestream.tools.fuzz import fuzz
 
 
+@pytest.mark.slow
 async def test_two_thousand_hostile_inputs_escape_nothing(tmp_path):
     report = await fuzz(2000, seed=7, log_path=tmp_path / "server.log", progress=False)
     assert report.inputs >= 2000 and report.cases > 300

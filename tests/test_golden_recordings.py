@@ -8,10 +8,12 @@ made and when to regenerate them)."""
 import json
 
 import numpy as np
+import pytest
 
 from tests.golden_capture import GOLDEN, SPEECH_REFERENCE, SPEECH_TOLERANCE, capture
 
 
+@pytest.mark.slow
 async def test_the_wire_equals_the_golden_recordings():
     expected = json.loads(GOLDEN.read_text())
     actual = await capture()

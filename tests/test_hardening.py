@@ -168,6 +168,7 @@ def test_a_session_that_raises_inside_a_batch_fails_alone(onnx_model, word_vecto
             np.testing.assert_array_equal(a.translations, b.translations)
 
 
+@pytest.mark.slow
 async def test_the_probes_word_times_do_not_stall_other_speech_sessions(speech_server, caplog):
     """The probe: start, 1 s of audio, a word ending at 1e308 s, then 32-byte chunks every
     millisecond. Then a healthy real-time session got no frame for 5-6 s; now the bad
@@ -328,6 +329,7 @@ async def test_tcp_clients_that_never_read_are_cut_loose_after_the_write_timeout
         await server.stop()
 
 
+@pytest.mark.slow
 async def test_websocket_clients_that_never_read_are_cut_loose_too():
     """The same on WebSocket: clients whose sockets stop reading (paused transports,
     4 KiB receive buffers) leave no session, connection or server socket behind once

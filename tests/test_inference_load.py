@@ -119,6 +119,7 @@ async def _stream(ws, seconds: float, chunk_s: float = 0.02, others: list | None
 
 
 @pytest.mark.parametrize("inference", ["thread", "process"])
+@pytest.mark.slow
 async def test_a_speech_start_is_refused_with_server_busy_when_the_load_would_pass_the_limit(onnx_model, inference) -> None:
     # A limit no second session fits under: one session's measured cost is far above it.
     config = ServerConfig(ws_port=0, tcp_port=None, inference=inference, max_inference_load=1e-6, admission_wait_s=0.5)
@@ -202,6 +203,7 @@ async def test_a_burst_of_speech_starts_is_let_in_as_load_readings_come(onnx_mod
         await server.stop()
 
 
+@pytest.mark.slow
 async def test_when_frames_fall_behind_the_newest_speech_session_is_shed_and_the_other_goes_on(onnx_model) -> None:
     """A limit no two sessions fit under, frames due with no compute margin while passes
     run only every 0.2 s (so frames come late) and a shedding threshold of 0: of two sessions admitted
@@ -249,6 +251,7 @@ async def test_when_frames_fall_behind_the_newest_speech_session_is_shed_and_the
 
 
 @pytest.mark.parametrize("inference", ["thread", "process"])
+@pytest.mark.slow
 async def test_a_shed_session_leaves_the_inference_worker_at_once_and_takes_no_more_input(onnx_model, inference) -> None:
     """Shedding takes the session off the worker when it is judged, not when its client
     has read the error (a slow reader would keep costing the load it was shed for); audio

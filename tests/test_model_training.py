@@ -13,6 +13,8 @@ from gesturestream.models.onnx_model import ModelLoadError, OnnxGestureModel  # 
 from gesturestream.training.config import ModelConfig  # noqa: E402
 from gesturestream.training.model import GestureModel, generate_keyframes, keyframe_count  # noqa: E402
 
+pytestmark = pytest.mark.slow  # PyTorch training runs
+
 SMALL = ModelConfig(d_model=32, heads=2, layers=2, ff_size=64, self_window=6, cross_window=4, lookahead_frames=3, dropout=0.0)
 # Keyframes every 3 frames (`train --keyframe-interval 3`): what a lower-latency model would use.
 SMALL_EVERY_3 = replace(SMALL, keyframe_interval=3)

@@ -9,6 +9,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # processes racing on a cold numba cache: ~2 min
+
 ROOT = Path(__file__).resolve().parent.parent
 
 OURS = (

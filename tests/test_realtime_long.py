@@ -8,11 +8,14 @@ import signal
 import sys
 import time
 
+import pytest
 import websockets
 
 from gesturestream.protocol import client as messages
 from gesturestream.tools.client import clip_inputs, run_session, timing_stats
 from tests.conftest import scaled
+
+pytestmark = pytest.mark.slow  # two minutes of real time
 
 START = messages.start()
 

@@ -121,6 +121,7 @@ async def test_websocket_bad_input(server, ws_url):
     await healthy
 
 
+@pytest.mark.slow
 async def test_slow_reader_in_realtime_loses_frames_by_the_counted_policy(server):
     """A client that stops reading: the server drops the oldest frames, says so, and
     its memory stays bounded; the frames it does get are in order."""
@@ -171,6 +172,7 @@ def _open_fds() -> int:
     return len(os.listdir("/proc/self/fd"))
 
 
+@pytest.mark.slow
 async def test_200_vanishing_clients_leave_nothing_behind(server, ws_url, tcp_url):
     async def vanish(index: int) -> None:
         url = tcp_url if index % 2 else ws_url

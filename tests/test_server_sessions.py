@@ -95,6 +95,7 @@ async def test_asap_clip_sequence_is_deterministic_and_ends_after_the_blend_to_r
     assert first.end == {"type": "end", "frames": len(first.frames), "dropped": 0, "reason": "client_end"}
 
 
+@pytest.mark.slow
 async def test_a_realtime_clip_session_waits_for_the_first_play_so_at_s_never_races_the_clock(ws_url):
     """A client slow to send its first play (here 0.15 s after ready, past frame 4) still
     gets the clip from frame 0: the session holds frame 0 for the first message. A

@@ -189,6 +189,7 @@ def test_batched_model_calls_give_the_same_numbers_as_single_ones(onnx_model):
         assert np.array_equal(single[0], poses[i])
 
 
+@pytest.mark.slow
 def test_batched_generation_of_many_files_equals_one_at_a_time(tiny_model, onnx_model, word_vectors, tmp_path):
     """`gesturestream generate A.wav B.wav C.wav -o DIR --processes 2`: each BVH is
     byte-identical to the file's own one-clip run (words from each <stem>.tsv)."""

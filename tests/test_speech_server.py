@@ -51,6 +51,7 @@ def _raw_start(**fields):
 
 
 @pytest.mark.parametrize("transport", ["ws", "tcp"])
+@pytest.mark.slow
 async def test_streamed_session_equals_offline_generate(speech_server, onnx_model, word_vectors, transport):
     pcm = _pcm(3.0, 1, 22050)
     url = f"ws://127.0.0.1:{speech_server.ws_port}/" if transport == "ws" else f"tcp://127.0.0.1:{speech_server.tcp_port}"
@@ -63,6 +64,7 @@ async def test_streamed_session_equals_offline_generate(speech_server, onnx_mode
     assert result.frames == expected
 
 
+@pytest.mark.slow
 async def test_float32_audio_gives_the_frames_of_the_same_samples_in_16_bit(speech_server, onnx_model, word_vectors):
     """f32le audio is decoded in the inference process: the same samples sent as float32
     give exactly the frames of offline generation on them."""
@@ -76,6 +78,7 @@ async def test_float32_audio_gives_the_frames_of_the_same_samples_in_16_bit(spee
     assert result.frames == _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, 3, 2)
 
 
+@pytest.mark.slow
 async def test_concurrent_sessions_are_batched_and_each_matches_its_own_generation(speech_server, onnx_model, word_vectors):
     url = f"ws://127.0.0.1:{speech_server.ws_port}/"
     pcm = _pcm(4.0, 2)
@@ -156,6 +159,7 @@ async def _health(port):
     return json.loads((await http_get(port, "/healthz")).split("\r\n\r\n", 1)[1])
 
 
+@pytest.mark.slow
 async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(onnx_model, word_vectors):
     from gesturestream.server.app import GestureServer
     from gesturestream.server.config import ServerConfig
@@ -188,6 +192,7 @@ async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(o
         await server.stop()
 
 
+@pytest.mark.slow
 async def test_bad_speech_input_gets_stable_errors_and_the_session_goes_on(onnx_model):
     from gesturestream.server.app import GestureServer
     from gesturestream.server.config import ServerConfig
@@ -221,6 +226,7 @@ async def test_bad_speech_input_gets_stable_errors_and_the_session_goes_on(onnx_
         await server.stop()
 
 
+@pytest.mark.slow
 async def test_recorded_speech_session_replays_identically(speech_server, tmp_path):
     url = f"ws://127.0.0.1:{speech_server.ws_port}/"
     path = tmp_path / "session.jsonl"
@@ -253,6 +259,7 @@ async def test_server_without_a_model_refuses_speech_clearly():
         await server.stop()
 
 
+@pytest.mark.slow
 async def test_realtime_pacing_spaces_frames_evenly_and_asap_sends_keyframe_bursts(speech_server):
     url = f"ws://127.0.0.1:{speech_server.ws_port}/"
     pcm = _pcm(3.0, 5)
@@ -275,6 +282,7 @@ async def test_realtime_pacing_spaces_frames_evenly_and_asap_sends_keyframe_burs
     assert speech_server.metrics.speech_pacing_lateness.count == 90
 
 
+@pytest.mark.slow
 async def test_serve_speech_margin_ms_sets_the_compute_margin_of_the_realtime_delay(onnx_model):
     """``serve --speech-margin-ms 15``: the margin in ready.model, the delay 45 ms less."""
     import argparse
@@ -323,6 +331,7 @@ async def test_inference_thread_mode_serves_the_same_frames(onnx_model, word_vec
         await server.stop()
 
 
+@pytest.mark.slow
 async def test_sessions_shared_among_inference_processes_each_match_their_generation(onnx_model, word_vectors):
     """--inference-processes 2: sessions spread over two children, each one's frames as
     if alone; both children let go of their sessions at the end."""
@@ -360,6 +369,7 @@ async def test_sessions_shared_among_inference_processes_each_match_their_genera
 
 
 @pytest.mark.parametrize("loop", ["asyncio", "uvloop"])
+@pytest.mark.slow
 async def test_serve_command_on_each_event_loop_streams_what_generate_makes(tiny_model, onnx_model, word_vectors, loop):
     """The real ``gesturestream serve`` process (inference child, threads, sockets) on
     the standard loop and on uvloop gives the frames offline generation gives."""
@@ -387,6 +397,7 @@ async def test_serve_command_on_each_event_loop_streams_what_generate_makes(tiny
             await process.wait()
 
 
+@pytest.mark.slow
 async def test_an_inference_child_waits_for_the_one_before_it_to_start(onnx_model):
     """Sharded children start one after another (on a fresh install, children importing
     librosa together can corrupt numba's cache): one given ``start_after`` spawns only

@@ -118,6 +118,7 @@ async def test_client_bvh_output_is_read_by_bvhio_and_matches_the_source(tmp_pat
         assert np.abs(theirs - ours[frame]).max() < 1e-3
 
 
+@pytest.mark.slow
 async def test_recorded_session_replays_to_identical_frames(tmp_path, server, ws_url, tcp_url):
     path = tmp_path / "session.jsonl"
     start = {**START, "subject": "Rec", "coordinates": "unity", "format": "livelink"}
@@ -139,6 +140,7 @@ async def test_recorded_session_replays_to_identical_frames(tmp_path, server, ws
     assert not comparison.identical and comparison.max_rotation_diff > 1.0
 
 
+@pytest.mark.slow
 async def test_replay_command_against_a_server_and_to_udp(tmp_path, ws_url):
     path = tmp_path / "session.jsonl"
     assert (
@@ -253,6 +255,7 @@ def test_render_draws_a_strip(tmp_path):
             assert cell.sum() > 200
 
 
+@pytest.mark.slow
 def test_bench_command_measures_real_sessions(tmp_path, capsys):
     out, table = tmp_path / "bench.json", tmp_path / "bench.md"
     assert main(["bench", "--sessions", "1,3", "--seconds", "1", "-o", str(out), "--markdown", str(table)]) == 0

@@ -71,6 +71,7 @@ def _write_video(path, image, frames=45):
     return astronaut_video(path, frames)
 
 
+@pytest.mark.slow
 def test_a_video_of_the_photograph_tracks_without_losing_the_person(astronaut, tmp_path, capsys):
     video, bvh = tmp_path / "astronaut.mp4", tmp_path / "tracked.bvh"
     _write_video(video, astronaut)
@@ -101,6 +102,7 @@ async def test_track_feeds_a_pose_session_on_a_server(astronaut, tmp_path, capsy
     assert read_bvh(bvh).frame_count == 30
 
 
+@pytest.mark.slow
 def test_the_root_follows_the_picture_sideways(astronaut, tmp_path):
     """The pan video moves the photo 50 px left and right: the estimated root follows it
     (x), in metres of the person's size."""

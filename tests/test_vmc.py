@@ -160,6 +160,7 @@ def _parse_both_ways(datagram: bytes) -> list[tuple[str, tuple]]:
     return ours
 
 
+@pytest.mark.slow
 async def test_a_server_sends_every_frame_as_one_valid_vmc_bundle():
     loop = asyncio.get_running_loop()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -249,6 +250,7 @@ def _same_rotations(received: dict[str, np.ndarray], expected: dict[str, np.ndar
         assert turned < degrees, (name, turned)
 
 
+@pytest.mark.slow
 async def test_play_bvh_and_replay_send_the_same_bundles_as_the_sink(library, bandai, tmp_path):
     from gesturestream.server.vmc import vmc_bundle
     from gesturestream.tools.cli import main

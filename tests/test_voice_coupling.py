@@ -10,6 +10,8 @@ import pytest
 from gesturestream.training.voice_coupling import coupling, frame_rms, speech_and_silence
 from tests.conftest import FIXTURES
 
+pytestmark = pytest.mark.slow  # evaluates real-speech folders with the shipped model
+
 FPS = 30.0
 RATE = 16000
 

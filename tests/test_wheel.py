@@ -17,6 +17,8 @@ from gesturestream.protocol import client as messages
 from gesturestream.tools.client import read_speech_pcm16, read_words_tsv, run_session, speech_inputs
 from tests.conftest import FIXTURES, scaled
 
+pytestmark = pytest.mark.system  # the built wheel alone, a server from it
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

@@ -293,7 +293,7 @@ def test_track_a_video_to_a_vtuber_app_and_a_bvh(workspace):
     receiver = _receiver()
     line = list(COMMANDS)[18].replace("127.0.0.1:39539", f"127.0.0.1:{receiver.getsockname()[1]}")
     result = workspace.sh(line)
-    assert "Traceback" not in result.stderr and "W0000" not in result.stderr  # MediaPipe's own log stays hidden
+    assert result.stderr == ""  # MediaPipe's, TFLite's, OpenCV's and protobuf's own lines stay hidden (--verbose shows them)
     summary = json.loads(result.stdout)
     assert summary["frames"] == 30 and summary["with_a_person"] >= 25
     assert read_bvh(workspace.folder / "talk.bvh").frame_count == summary["frames_out"]

@@ -102,6 +102,26 @@ async def test_track_feeds_a_pose_session_on_a_server(astronaut, tmp_path, capsy
     assert read_bvh(bvh).frame_count == 30
 
 
+async def test_track_times_frames_back_from_a_server_as_they_come_when_tracking_is_slower_than_the_video(tmp_path, capsys):
+    """A 240 fps video: the landmarker (tens of ms a frame) is always behind it. The frames
+    coming back were read only when the loop next waited -- at the end of the run -- and
+    the latency said p50 2.4 s for a 3 s run (measured); now they are read while the
+    landmarker works: within a few frames' work of their capture."""
+    video = astronaut_video(tmp_path / "fast.mp4", frames=40, fps=240.0)
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await server.start()
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        code = await asyncio.wait_for(asyncio.to_thread(main, ["track", str(video), "--url", url]), scaled(60))
+    finally:
+        await server.stop()
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    work_ms = summary["ms_per_frame"]["decode"] + summary["ms_per_frame"]["landmarks"] + summary["ms_per_frame"]["send"]
+    assert summary["frames_out"] == 40
+    assert summary["latency_ms_p50"] < 3 * work_ms + 100, summary
+
+
 @pytest.mark.slow
 def test_the_root_follows_the_picture_sideways(astronaut, tmp_path):
     """The pan video moves the photo 50 px left and right: the estimated root follows it

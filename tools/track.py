@@ -173,15 +173,15 @@ class RootEstimator:
         return self._last
 
 
-def astronaut_video(path: Path, frames: int = 45, size: tuple[int, int] = (640, 480)) -> Path:
+def astronaut_video(path: Path, frames: int = 45, size: tuple[int, int] = (640, 480), fps: float = 30.0) -> Path:
     """A test video: scikit-image's astronaut photograph (NASA, public domain) panned,
-    zoomed and turned a little, 30 fps MP4 with black borders."""
+    zoomed and turned a little, an MP4 (30 fps unless told) with black borders."""
     import cv2
     from skimage import data
 
     image = data.astronaut()
     h, w = image.shape[:2]
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, size)  # type: ignore[attr-defined]
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)  # type: ignore[attr-defined]
     for i in range(frames):
         t = i / max(frames - 1, 1)
         m = cv2.getRotationMatrix2D((w / 2, h / 2), 6 * np.sin(2 * np.pi * t), 0.85 + 0.2 * t)
@@ -280,7 +280,9 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
                 break
             rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             decoded = time.perf_counter()
-            found = tracker.landmarks(rgb)
+            # In a thread, so that frames coming back from a server are read (and timed) while
+            # the landmarker works, not after it: it holds the core for tens of milliseconds.
+            found = await asyncio.to_thread(tracker.landmarks, rgb) if connection is not None else tracker.landmarks(rgb)
             located = time.perf_counter()
             time_s = index / video_fps if args.camera is None else time.monotonic() - origin
             times.frames += 1
@@ -310,12 +312,10 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
                     times.seconds["send"] += time.perf_counter() - sent
             index += 1
             progress.update(1)
-            if args.camera is None and not args.asap:  # a file plays at its own rate
-                delay = origin + index / video_fps - time.monotonic()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-            else:
-                await asyncio.sleep(0)
+            # A file plays at its own rate; behind it (tracking slower than the video) or with
+            # --asap, the loop still yields once a frame so the frames coming back are read.
+            delay = origin + index / video_fps - time.monotonic() if args.camera is None and not args.asap else 0.0
+            await asyncio.sleep(max(delay, 0.0))
     except KeyboardInterrupt:
         pass
     finally:

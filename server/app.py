@@ -33,6 +33,11 @@ from gesturestream.server.speech_session import speech_sessions_on_worker
 from gesturestream.server.viewer import viewer_response
 
 log = logging.getLogger(__name__)
+# websockets logs every frame's bytes at DEBUG, a start's token among them: its connections
+# log here, a logger that never takes DEBUG, whatever --log-level says (the handshake and
+# errors still log at INFO and above).
+WEBSOCKETS_LOG = logging.getLogger("gesturestream.server.websockets")
+WEBSOCKETS_LOG.setLevel(logging.INFO)
 
 SHED_CHECK_EVERY_S = 0.5  # as often as the inference reports its load
 SHED_COOLDOWN_S = 2.0  # the load window: after shedding, the cost is measured afresh
@@ -128,6 +133,7 @@ class GestureServer:
                 max_size=config.max_message_bytes,
                 max_queue=16,
                 compression=None,
+                logger=WEBSOCKETS_LOG,
             )
         log.info(
             "listening: websocket %s, tcp %s, udp target %s, sinks %s",

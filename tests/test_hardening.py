@@ -22,7 +22,7 @@ from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import parse_client_message
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
-from gesturestream.tools.client import run_session, speech_inputs
+from gesturestream.tools.client import SessionRefused, run_session, speech_inputs
 from tests.conftest import http_get, inference_ready, scaled
 from tests.corpus_helpers import speechlike
 
@@ -436,6 +436,28 @@ async def test_the_token_is_in_no_log_line_and_wrong_tokens_back_off(caplog):
     assert "session" in text and "started" in text  # the start line is there ...
     assert secret not in text  # ... without the token
     assert secret not in server.metrics.render()
+
+
+async def test_the_token_is_in_no_log_line_at_debug_on_either_transport(caplog):
+    """websockets logs each frame's first bytes at DEBUG: a start that begins with its
+    token put it in the log (seen in an outside probe at --log-level DEBUG)."""
+    secret = "s3cr3t-9f8e7d6c5b4a"
+    caplog.set_level(logging.DEBUG)
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=0, token=secret, auth_backoff_s=0.01, auth_backoff_max_s=0.01))
+    await server.start()
+    try:
+        for url in (f"ws://127.0.0.1:{server.ws_port}/", f"tcp://127.0.0.1:{server.tcp_port}"):
+            for token in (secret, secret + "-wrong"):
+                start = {"token": token, "type": "start", "version": 1, "duration_s": 0.1}  # the token first
+                try:
+                    await run_session(url, start, no_inputs)
+                except SessionRefused as refused:
+                    assert refused.error["code"] == "unauthorized"
+    finally:
+        await server.stop()
+    assert logging.getLogger("websockets").isEnabledFor(logging.DEBUG)  # its default loggers would log the frames
+    text = "\n".join(f"{r.name} {r.getMessage()} {r.exc_text or ''}" for r in caplog.records)
+    assert "s3cr3t" not in text
 
 
 # ------------------------------------------------------------------ abrupt disconnects

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import ssl
 from collections import deque
 from typing import Any
@@ -25,6 +26,9 @@ from gesturestream.tools.errors import CommandError
 from gesturestream.tools.recording import Recorder
 
 MAX_MESSAGE_BYTES = MAX_SERVER_MESSAGE_BYTES
+# websockets logs each frame's bytes at DEBUG (a start's token among them): never here.
+WEBSOCKETS_LOG = logging.getLogger("gesturestream.tools.websockets")
+WEBSOCKETS_LOG.setLevel(logging.INFO)
 URL_SCHEMES = ("ws", "wss", "tcp", "tcps")
 URL_HELP = "ws://HOST:8765/ or wss:// (WebSocket), tcp://HOST:8766 or tcps:// (TCP)"
 
@@ -71,8 +75,9 @@ class ClientConnection:
         try:
             if parts.scheme in ("ws", "wss"):
                 connection._websocket = await websocket_connect(
-                    url, ssl=ssl_context if parts.scheme == "wss" else None, max_size=MAX_MESSAGE_BYTES, compression=None
-                )
+                    url, ssl=ssl_context if parts.scheme == "wss" else None, max_size=MAX_MESSAGE_BYTES, compression=None,
+                    logger=WEBSOCKETS_LOG,
+                )  # fmt: skip
             else:
                 context = ssl_context or (ssl.create_default_context() if parts.scheme == "tcps" else None)
                 connection._reader, connection._writer = await asyncio.open_connection(

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
+import ipaddress
 import json
 import logging
 import signal
 import socket
 import ssl
 from http import HTTPStatus
+from urllib.parse import urlsplit
 
 from websockets.asyncio.server import Server as WebSocketServer
 from websockets.asyncio.server import ServerConnection as WebSocketConnection
@@ -180,6 +183,30 @@ class GestureServer:
         await serve_connection(WebSocketTransport(websocket, config.max_message_bytes, config.max_start_message_bytes), self)
 
     def _process_http(self, connection: WebSocketConnection, request: Request) -> Response | None:
+        """Plain HTTP (GET and HEAD: health, clips, metrics, the viewer) or, for a WebSocket
+        upgrade from an allowed origin, None: the handshake goes on."""
+        upgrade = "upgrade" in request.headers.get("Connection", "").lower()
+        if request.method == "GET" and upgrade:
+            origins, hosts = request.headers.get_all("Origin"), request.headers.get_all("Host")
+            origin = origins[0] if len(origins) == 1 else None if not origins else "(several)"
+            host = hosts[0] if len(hosts) == 1 else None
+            if origin is not None and not origin_allowed(origin, host, self.config.allowed_origins):
+                # A web page from another site would reach this server through the user's
+                # browser (cross-site WebSocket hijacking): only engines, tools and the
+                # server's own page connect unless told.
+                log.info("refused a WebSocket from origin %r (not in --allowed-origins)", origin[:200])
+                text = f"origin {origin[:200]} is not allowed; the server's operator can add it with --allowed-origins\n"
+                return _respond(connection, HTTPStatus.FORBIDDEN, text, "text/plain")
+            return None
+        if request.method not in ("GET", "HEAD"):
+            refused = _respond(connection, HTTPStatus.METHOD_NOT_ALLOWED, "only GET and HEAD\n", "text/plain")
+            refused.headers["Allow"] = "GET, HEAD"
+            return refused
+        response = self._http_answer(connection, request)
+        # HEAD: the same status and headers (Content-Length included), no body.
+        return dataclasses.replace(response, body=b"") if request.method == "HEAD" else response
+
+    def _http_answer(self, connection: WebSocketConnection, request: Request) -> Response:
         path = request.path.split("?", 1)[0]
         if path == "/healthz":
             inference = self.scheduler.state if self.scheduler is not None else "off"
@@ -200,14 +227,10 @@ class GestureServer:
                 self.metrics.inference_load_share = self.scheduler.load_share
                 self.metrics.inference_session_share = self.scheduler.session_share
             return _respond(connection, HTTPStatus.OK, self.metrics.render(), "text/plain; version=0.0.4; charset=utf-8")
-        if "upgrade" not in request.headers.get("Connection", "").lower():
-            page = viewer_response(connection, path)
-            if page is not None:
-                return page
-            return _respond(
-                connection, HTTPStatus.NOT_FOUND, "not found; WebSocket clients connect to any other path\n", "text/plain"
-            )
-        return None
+        page = viewer_response(connection, path)
+        if page is not None:
+            return page
+        return _respond(connection, HTTPStatus.NOT_FOUND, "not found; WebSocket clients may connect at any path\n", "text/plain")
 
     # ------------------------------------------------------------ lifetime
 
@@ -280,6 +303,26 @@ class GestureServer:
         await stop_requested.wait()
         log.info("signal received, ending %d connections", self.connection_count)
         await self.stop()
+
+
+def origin_allowed(origin: str, host_header: str | None, allowed: tuple[str, ...]) -> bool:
+    """A browser's WebSocket ``Origin``: one listed (``*``: any), or the server's own page
+    reached by an IP address or ``localhost`` (same origin as the ``Host`` it asked for).
+    A same-origin page under a domain name is not enough on its own: DNS rebinding can give
+    an attacker's domain this server's address; such names go in the list."""
+    if "*" in allowed or origin in allowed:
+        return True
+    parts = urlsplit(origin)
+    if parts.scheme not in ("http", "https") or host_header is None or parts.netloc != host_header:
+        return False
+    hostname = parts.hostname or ""
+    if hostname == "localhost":
+        return True
+    try:
+        ipaddress.ip_address(hostname)
+    except ValueError:
+        return False
+    return True
 
 
 def _respond(connection: WebSocketConnection, status: HTTPStatus, body: str, content_type: str) -> Response:

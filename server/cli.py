@@ -103,6 +103,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clips", type=Path, default=None, help="directory of BVH clips (default: the bundled library)")
     parser.add_argument("--rest-clip", default=None, help="clip whose first frame is the rest pose")
     parser.add_argument("--token-file", type=Path, help="file holding the access token (or set GESTURESTREAM_TOKEN)")
+    parser.add_argument(
+        "--allowed-origins", nargs="+", default=[], metavar="ORIGIN",
+        help="web pages from these origins (http://app.example:3000; '*': any) may open WebSocket sessions; by default only"
+        " the server's own page and clients that send no Origin (engines, tools)",
+    )  # fmt: skip
     parser.add_argument("--tls-cert", type=Path, help="PEM certificate: TLS on WebSocket and TCP")
     parser.add_argument("--tls-key", type=Path, help="PEM private key for --tls-cert")
     parser.add_argument("--model", type=Path, default=None, help="exported speech model directory (default: the bundled one)")
@@ -177,6 +182,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         clip_dir=args.clips,
         rest_clip=args.rest_clip,
         token=token,
+        allowed_origins=tuple(args.allowed_origins),
         tls_cert=args.tls_cert,
         tls_key=args.tls_key,
         model_dir=args.model,

@@ -38,6 +38,10 @@ class ServerConfig:
     # auth_backoff_max_s (reset by a right token): guessing gets slow.
     auth_backoff_s: float = 0.05
     auth_backoff_max_s: float = 2.0
+    # Browser pages from these origins may open WebSocket sessions ("*": any); without
+    # them only clients that send no Origin (engines, tools) and the server's own page
+    # (by IP address or localhost) may (server/app.origin_allowed).
+    allowed_origins: tuple[str, ...] = ()
     tls_cert: Path | None = None
     tls_key: Path | None = None
     clip_dir: Path | None = None  # None: the bundled clip library

@@ -542,3 +542,76 @@ async def test_a_bad_tcp_header_behind_whole_frames_is_answered_at_once(server):
             break
     assert codes == [("payload_too_large", True)]
     writer.close()
+
+
+# ------------------------------------------------------------------ browsers and HTTP
+
+
+async def _upgrade_status(port: int, origin: str | None, host: str) -> int:
+    """The status a WebSocket handshake with this Origin and Host gets (101: switched),
+    written by hand so both headers are exactly what a browser would send."""
+    headers = f"Host: {host}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n"
+    headers += "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n" + (f"Origin: {origin}\r\n" if origin else "")
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(f"GET / HTTP/1.1\r\n{headers}\r\n".encode())
+    await writer.drain()
+    status_line = await asyncio.wait_for(reader.readline(), scaled(5))
+    writer.close()
+    return int(status_line.split()[1])
+
+
+async def test_browser_pages_from_other_sites_cannot_open_sessions():
+    """Cross-site WebSocket hijacking: any page open in the user's browser could start
+    sessions (an outside probe's `Origin: http://evil.example` got `ready`)."""
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await server.start()
+    port = server.ws_port
+    own = f"127.0.0.1:{port}"
+    try:
+        assert await _upgrade_status(port, None, own) == 101  # engines and tools send no Origin
+        assert await _upgrade_status(port, f"http://{own}", own) == 101  # the server's own page
+        assert await _upgrade_status(port, f"http://localhost:{port}", f"localhost:{port}") == 101
+        assert await _upgrade_status(port, "http://evil.example", own) == 403
+        assert await _upgrade_status(port, f"http://evil.example:{port}", f"evil.example:{port}") == 403  # DNS rebinding
+        assert await _upgrade_status(port, "null", own) == 403  # a sandboxed frame or a file:// page
+        assert (await http_get(port, "/healthz")).startswith("HTTP/1.1 200")  # plain HTTP is unaffected
+    finally:
+        await server.stop()
+    listed = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False, allowed_origins=("http://app.example:3000",)))
+    await listed.start()
+    try:
+        own = f"127.0.0.1:{listed.ws_port}"
+        assert await _upgrade_status(listed.ws_port, "http://app.example:3000", own) == 101
+        assert await _upgrade_status(listed.ws_port, "http://app.example:3001", own) == 403
+    finally:
+        await listed.stop()
+
+
+async def _raw_http(port: int, request: str) -> bytes:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(request.encode())
+    await writer.drain()
+    answer = b""
+    with contextlib.suppress(asyncio.TimeoutError, ConnectionError):
+        while chunk := await asyncio.wait_for(reader.read(65536), scaled(2)):
+            answer += chunk
+    writer.close()
+    return answer
+
+
+async def test_head_has_no_body_and_other_methods_are_405():
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await server.start()
+    try:
+        get = await _raw_http(server.ws_port, "GET / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        head = await _raw_http(server.ws_port, "HEAD / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        _, get_body = get.split(b"\r\n\r\n", 1)
+        head_headers, head_body = head.split(b"\r\n\r\n", 1)
+        assert head.startswith(b"HTTP/1.1 200") and head_body == b"" and len(get_body) > 1000
+        assert f"Content-Length: {len(get_body)}".encode() in head_headers  # what a GET would send
+        for method in ("POST", "OPTIONS", "PUT", "FOO"):
+            answer = await _raw_http(server.ws_port, f"{method} / HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\n\r\n")
+            assert answer.startswith(b"HTTP/1.1 405"), (method, answer[:80])
+            assert b"Allow: GET, HEAD" in answer and b"<html" not in answer.lower()
+    finally:
+        await server.stop()

@@ -15,7 +15,11 @@ class AuthBackoff:
 
     The delay doubles with each wrong token from an address (``base_s``, 2x, 4x, ... up
     to ``max_s``), a right token forgets the address, and so does a minute without a
-    wrong one. At most ``max_addresses`` are remembered (the oldest go first), so a
+    wrong one. While an address waits for a refusal it is in penalty: a start with a
+    token from it is refused at once, its token not even compared (``penalty_s``), so
+    guesses sent in parallel learn no more than sequential ones and hold no slot while
+    they wait (an outside probe's 120 parallel guesses got 25/s when each waited only its
+    own delay). At most ``max_addresses`` are remembered (the oldest go first), so a
     spray of addresses costs bounded memory.
     """
 
@@ -25,18 +29,25 @@ class AuthBackoff:
         self.base_s = base_s
         self.max_s = max_s
         self.max_addresses = max_addresses
-        self._failures: OrderedDict[str, tuple[int, float]] = OrderedDict()  # host -> (count, last time)
+        # host -> (wrong tokens, last wrong token, end of its penalty), monotonic seconds
+        self._failures: OrderedDict[str, tuple[int, float, float]] = OrderedDict()
+
+    def penalty_s(self, host: str) -> float:
+        """Seconds until ``host`` may have a token compared again (0: now)."""
+        entry = self._failures.get(host)
+        return 0.0 if entry is None else max(0.0, entry[2] - time.monotonic())
 
     def failed(self, host: str) -> float:
         """Record a wrong token from ``host``; the seconds to wait before refusing it."""
         now = time.monotonic()
-        count, last = self._failures.pop(host, (0, now))
+        count, last, _ = self._failures.pop(host, (0, now, now))
         if now - last > self.FORGET_AFTER_S:
             count = 0
-        self._failures[host] = (count + 1, now)
+        delay = min(self.max_s, self.base_s * 2.0**count)
+        self._failures[host] = (count + 1, now, now + delay)
         while len(self._failures) > self.max_addresses:
             self._failures.popitem(last=False)
-        return min(self.max_s, self.base_s * 2.0**count)
+        return delay
 
     def succeeded(self, host: str) -> None:
         self._failures.pop(host, None)

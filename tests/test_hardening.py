@@ -615,3 +615,31 @@ async def test_head_has_no_body_and_other_methods_are_405():
             assert b"Allow: GET, HEAD" in answer and b"<html" not in answer.lower()
     finally:
         await server.stop()
+
+
+async def test_parallel_wrong_tokens_learn_no_more_than_sequential_ones():
+    """120 wrong tokens at once over TLS TCP sustained 25 guesses/s when each waited only
+    its own delay. Now, while one wrong token from an address waits for its refusal, the
+    others are refused at once without being compared, and hold no slot."""
+    secret = "right-token-4242"
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=0, token=secret, auth_backoff_s=0.4, auth_backoff_max_s=0.8))
+    await server.start()
+    urls = [f"ws://127.0.0.1:{server.ws_port}/", f"tcp://127.0.0.1:{server.tcp_port}"]
+
+    async def guess(index: int, token: str) -> str:
+        try:
+            await run_session(urls[index % 2], {"type": "start", "version": 1, "token": token, "duration_s": 0.1}, no_inputs)
+        except SessionRefused as refused:
+            assert refused.error["code"] == "unauthorized" and refused.error["fatal"] is True
+            return "compared" if "wrong access token" in refused.error["message"] else "not compared"
+        return "started"
+
+    try:
+        first = asyncio.ensure_future(guess(0, "wrong-0"))
+        await asyncio.sleep(0.1)  # it is being made to wait (0.4 s)
+        burst = await asyncio.gather(*(guess(i, f"wrong-{i}") for i in range(1, 41)))
+        assert burst == ["not compared"] * 40  # refused while the first waits: not queued behind it
+        assert await first == "compared"
+        assert await guess(1, secret) == "started"  # after the refusal, a right token is served
+    finally:
+        await server.stop()

@@ -34,10 +34,9 @@ class FrameDecoder:
     """Feed bytes with ``receive_data``; whole frames come out; ``receive_eof`` at the end."""
 
     def __init__(self, max_payload_bytes: int) -> None:
-        self.max_payload_bytes = max_payload_bytes
+        self.max_payload_bytes = max_payload_bytes  # may be raised between calls (after a start)
         self._buffer = bytearray()
         self._pending: tuple[int, int] | None = None  # (length, kind) of the frame being read
-        self._error: PeerError | None = None  # raised after the whole frames before it
 
     @property
     def buffered_bytes(self) -> int:
@@ -45,18 +44,21 @@ class FrameDecoder:
 
     def receive_data(self, data: bytes) -> list[Frame]:
         """Whole frames in ``data``; a bad header raises, after the frames before it."""
-        if self._error is not None:
-            raise self._error
         self._buffer += data
+        return self.buffered_frames()
+
+    def buffered_frames(self) -> list[Frame]:
+        """Whole frames in the bytes already received, judged by the limit as it is now.
+        A bad header raises; behind whole frames it is left in the buffer and raises on the
+        next call instead (those frames are handled first), so a limit raised meanwhile
+        -- a start taken in the same read as a large message -- judges it anew."""
         frames: list[Frame] = []
         try:
             self._split(frames)
-        except PeerError as error:
+        except PeerError:
             if not frames:
                 raise
-            self._error = error
         return frames
-
     def _split(self, frames: list[Frame]) -> None:
         while True:
             if self._pending is None:
@@ -67,7 +69,7 @@ class FrameDecoder:
                     raise PeerError("malformed_frame", f"unknown frame kind byte {kind:#04x}")
                 if length > self.max_payload_bytes:
                     raise PeerError("payload_too_large", f"frame of {length} bytes exceeds the limit of {self.max_payload_bytes}")
-                del self._buffer[: HEADER.size]
+                del self._buffer[: HEADER.size]  # only a good header is taken
                 self._pending = (length, kind)
             length, kind = self._pending
             if len(self._buffer) < length:
@@ -76,14 +78,8 @@ class FrameDecoder:
             del self._buffer[:length]
             self._pending = None
 
-    def raise_pending_error(self) -> None:
-        """Raise the error found after the whole frames ``receive_data`` returned: call
-        it once those are handled (the bytes that would raise it have all arrived)."""
-        if self._error is not None:
-            raise self._error
-
     def receive_eof(self) -> None:
-        if self._error is not None:
-            raise self._error
+        if self._pending is None and len(self._buffer) >= HEADER.size:
+            self._split([])  # a bad header left behind whole frames raises its own error
         if self._pending is not None or self._buffer:
             raise PeerError("malformed_frame", f"stream ended inside a frame ({len(self._buffer)} bytes pending)")

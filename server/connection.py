@@ -101,9 +101,12 @@ class TcpTransport:
 
     async def receive(self) -> ClientMessage | None:
         while not self._frames:
-            # A bad header behind whole frames of the same read: its error now, not
+            # What is left of earlier reads first, judged by the limit as it is now (raised
+            # once a start is taken): a bad header behind whole frames raises here, not
             # after more bytes that a waiting client will never send.
-            self._decoder.raise_pending_error()
+            self._frames.extend(self._decoder.buffered_frames())
+            if self._frames:
+                break
             data = await self._reader.read(TCP_READ_BYTES)
             if not data:
                 self._decoder.receive_eof()

@@ -544,6 +544,31 @@ async def test_a_bad_tcp_header_behind_whole_frames_is_answered_at_once(server):
     writer.close()
 
 
+async def test_a_large_tcp_message_in_the_same_write_as_start_is_judged_by_the_session_limit(server):
+    """The 64 KiB limit before a start judged the message behind it in the same read (an
+    outside probe's 282 KB landmarks after its start); the start is taken first now, and
+    the message behind it has the session's 1 MiB limit."""
+    from gesturestream.protocol.framing import KIND_JSON, encode_frame
+    from gesturestream.tools.wire import ClientConnection
+
+    reader, writer = await asyncio.open_connection("127.0.0.1", server.tcp_port)
+    start = json.dumps({"type": "start", "version": 1, "pacing": "asap", "duration_s": 0.5}).encode()
+    large = json.dumps({"type": "play", "clip": "bye", "padding": "x" * 300_000}).encode()  # 300 KB
+    writer.write(encode_frame(KIND_JSON, start) + encode_frame(KIND_JSON, large))
+    connection = ClientConnection(f"tcp://127.0.0.1:{server.tcp_port}")
+    connection._reader, connection._writer = reader, writer
+    kinds, codes = [], []
+    while (message := await asyncio.wait_for(connection.receive(), scaled(5))) is not None:
+        kinds.append(message["type"])
+        if message["type"] == "error":
+            codes.append(message["code"])
+        if message["type"] == "end":
+            break
+    assert "payload_too_large" not in codes and kinds[0] == "ready" and kinds[-1] == "end", (kinds[:3], codes)
+    assert kinds.count("frame") == 15  # 0.5 s: the session went on
+    writer.close()
+
+
 # ------------------------------------------------------------------ browsers and HTTP
 
 

@@ -59,6 +59,7 @@ class FrameDecoder:
             if not frames:
                 raise
         return frames
+
     def _split(self, frames: list[Frame]) -> None:
         while True:
             if self._pending is None:

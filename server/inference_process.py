@@ -167,9 +167,29 @@ def failure_message(session_id: str, error: BaseException) -> SessionFailed:
     return SessionFailed(session_id, "internal_error", f"{type(error).__name__}: {error}")
 
 
-def _child_main(connection: Connection, model_dir: str, max_batch: int, pass_interval_s: float = 0.0) -> None:
+def _child_main(
+    connection: Connection, model_dir: str, max_batch: int, pass_interval_s: float = 0.0, parent_pid: int | None = None
+) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent decides
+    die_with_parent(parent_pid)
     _ChildLoop(connection, model_dir, max_batch, pass_interval_s).serve()
+
+
+def die_with_parent(parent_pid: int | None, every_s: float = 0.5) -> None:
+    """End this child when the server dies, even a SIGKILLed one: the pipe's EOF stops a
+    serving child, but one still loading the model reads no pipe (seen: a child alive a
+    minute or two after its parent, reparented to pid 1). A daemon thread checks the
+    parent every ``every_s``. (Linux's parent-death signal would follow the spawner
+    *thread* that started the child, which ends once the child is ready.)"""
+    if parent_pid is None:
+        return
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(every_s)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="gesturestream-parent-watch", daemon=True).start()
 
 
 class _ChildLoop:
@@ -353,7 +373,7 @@ class ProcessInferenceScheduler(OneWorkerLoad):
         parent_end, child_end = context.Pipe(duplex=True)
         process = context.Process(
             target=_child_main,
-            args=(child_end, str(self.model.directory), self.max_batch, self.pass_interval_s),
+            args=(child_end, str(self.model.directory), self.max_batch, self.pass_interval_s, os.getpid()),
             name="gesturestream-inference",
             daemon=True,
         )

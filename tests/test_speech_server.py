@@ -1,11 +1,13 @@
 """Speech sessions on a real server (real sockets, real onnxruntime, the tiny trained model)."""
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -424,3 +426,59 @@ async def test_an_inference_child_waits_for_the_one_before_it_to_start(onnx_mode
         assert scheduler.first_start_done.is_set()
     finally:
         await asyncio.to_thread(scheduler.stop)
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        with contextlib.suppress(OSError):
+            found += [int(child) for child in (task / "children").read_text().split()]
+    return found
+
+
+def _running(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return "\nState:\tZ" not in status  # a zombie has exited
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads the process tree from Linux's /proc")
+async def test_the_inference_child_exits_when_the_server_is_killed_while_it_loads():
+    """SIGKILL of the server while its child loads the model: the child read no pipe then
+    and lived on (reparented) until its load ended; it watches its parent now."""
+    process = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off",
+        stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    child = None
+    try:
+        for _ in range(int(scaled(600))):  # the server starts its child at once
+            spawned = [pid for pid in _children(process.pid) if "inference" in _cmdline(pid) or "spawn_main" in _cmdline(pid)]
+            if spawned:
+                child = spawned[0]
+                break
+            await asyncio.sleep(0.01)
+        assert child is not None, "no inference child appeared"
+        process.kill()
+        await process.wait()
+        for _ in range(int(scaled(300))):
+            if not _running(child):
+                break
+            await asyncio.sleep(0.01)
+        assert not _running(child), "the inference child outlived the server by 3 s"
+    finally:
+        if process.returncode is None:
+            process.kill()
+            await process.wait()
+        if child is not None and _running(child):
+            os.kill(child, signal.SIGKILL)
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""

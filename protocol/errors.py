@@ -36,6 +36,7 @@ ERROR_CODES: dict[str, str] = {
     "start_timeout": "no start within the handshake time",
     "idle_timeout": "a speech session sent nothing for too long; its slot is freed",
     "shutting_down": "the server is stopping",
+    "inference_restarted": "the inference worker died and a new one starts: this session ended, start a new one",
     "internal_error": "a bug on our side; the server log has the details",
 }
 
@@ -49,6 +50,7 @@ FATAL: frozenset[str] = frozenset(
         "start_timeout",
         "idle_timeout",
         "shutting_down",
+        "inference_restarted",
         "internal_error",
     }
 )

@@ -465,12 +465,12 @@ class ProcessInferenceScheduler(OneWorkerLoad):
             elif not self._loop.is_closed():
                 self._loop.call_soon_threadsafe(pipe.transport.abort)
 
-    def _fail_all(self, reason: str, broken: bool = False) -> None:
-        """Every session held fails (it ends with an error); ``broken``: so do later ones."""
+    def _fail_all(self, reason: str, broken: bool = False, code: str = "internal_error") -> None:
+        """Every session held fails (it ends with ``code``); ``broken``: so do later ones."""
         self._broken = self._broken or broken
         held, self._work = self._work, {}
         for work in held.values():
-            work.failed = PipelineFailure("internal_error", reason)
+            work.failed = PipelineFailure(code, reason)
             work.on_frames([])
 
     # ------------------------------------------------------------ loop side
@@ -560,8 +560,9 @@ class ProcessInferenceScheduler(OneWorkerLoad):
     def _child_died(self, pipe: _ChildPipe) -> None:
         if pipe is not self._pipe or not self._running:
             return
-        log.error("the inference worker process exited; its sessions fail, a new one starts")
-        self._fail_all("inference worker process exited")
+        held = len(self._work)
+        log.error("the inference worker process exited; its %d session(s) end (inference_restarted), a new one starts", held)
+        self._fail_all("the inference worker died; a new one starts: start a new session", code="inference_restarted")
         self._pending = []
         self._pipe, self._socket = None, None
         self._start_child()

@@ -23,7 +23,7 @@ from gesturestream.models.motion import MotionFrame
 from gesturestream.models.pipeline import latency_parts_s, samples_needed_for_frame
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import Audio, ClientMessage, End, EndMessage, ErrorMessage, FrameMessage, Start, Style, Words
-from gesturestream.protocol.session import BYTES_PER_SAMPLE
+from gesturestream.protocol.session import BYTES_PER_SAMPLE, error_message
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.framer import Framer
 from gesturestream.server.inference import Scheduler, SpeechWork, words_from_message
@@ -210,8 +210,12 @@ class SpeechSession:
                     break
                 await self._frames_ready.wait()
                 self._frames_ready.clear()
-                if self.work.failed is not None:
-                    raise RuntimeError(f"pipeline failed: {self.work.failed!r}")
+                if (failure := self.work.failed) is not None:
+                    if failure.code == "internal_error":
+                        raise RuntimeError(f"pipeline failed: {failure!r}")  # a bug: logged with its traceback
+                    # An event the scheduler logged once for all its sessions: the code, no traceback.
+                    self.queue.put_final(error_message(PeerError(failure.code, failure.message)))
+                    return
                 while self._frames:
                     ready = list(self._frames)
                     self._frames.clear()

@@ -162,10 +162,15 @@ async def _health(port):
 
 
 @pytest.mark.slow
-async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(onnx_model, word_vectors):
+async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(onnx_model, word_vectors, caplog):
+    """Its sessions end with a retryable code, logged once for the event (it was
+    internal_error, "our bug", and one traceback per session)."""
+    import logging
+
     from gesturestream.server.app import GestureServer
     from gesturestream.server.config import ServerConfig
 
+    caplog.set_level(logging.INFO)
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=0), model=onnx_model)
     await server.start()
     try:
@@ -182,7 +187,9 @@ async def test_inference_process_dying_fails_its_sessions_and_a_new_one_serves(o
             async for message in ws:
                 if isinstance(message, str) and not message.startswith('{"type":"frame"'):
                     codes.append(json.loads(message).get("code"))
-            assert "internal_error" in codes
+            assert codes == ["inference_restarted"]
+        errors = [record for record in caplog.records if record.levelno >= logging.ERROR]
+        assert len(errors) == 1 and "inference_restarted" in errors[0].getMessage() and errors[0].exc_info is None
         pcm = _pcm(2.0, 3)
         inputs = speech_inputs(pcm, 16000, WORDS, 40, realtime=False)
         result = await asyncio.wait_for(run_session(url, _start(speaker=2, seed=4), inputs), scaled(60))

@@ -18,7 +18,7 @@ import math
 from collections import deque
 from collections.abc import Iterable
 
-from gesturestream.models.batch import EndOfInput, PcmChunk, PipelineOptions, StyleChange, WordsUpdate
+from gesturestream.models.batch import EndOfInput, PcmChunk, PipelineFailure, PipelineOptions, StyleChange, WordsUpdate
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.pipeline import latency_parts_s, samples_needed_for_frame
 from gesturestream.protocol.errors import PeerError
@@ -211,7 +211,7 @@ class SpeechSession:
                 await self._frames_ready.wait()
                 self._frames_ready.clear()
                 if (failure := self.work.failed) is not None:
-                    if failure.code == "internal_error":
+                    if not isinstance(failure, PipelineFailure) or failure.code == "internal_error":
                         raise RuntimeError(f"pipeline failed: {failure!r}")  # a bug: logged with its traceback
                     # An event the scheduler logged once for all its sessions: the code, no traceback.
                     self.queue.put_final(error_message(PeerError(failure.code, failure.message)))

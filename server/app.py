@@ -11,6 +11,7 @@ import logging
 import signal
 import socket
 import ssl
+from collections import Counter
 from http import HTTPStatus
 from urllib.parse import urlsplit
 
@@ -87,6 +88,7 @@ class GestureServer:
         self.sinks: list[Sink] = []  # outputs every session also goes to (server/sinks.py)
         self._sessions_held = 0
         self.pending_connections = 0  # connections whose session has not started (capped)
+        self.pending_by_address: Counter[str] = Counter()  # ... per client address (capped too)
         self.auth_backoff = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
         self.subjects = SubjectRegistry()
         self.sessions: dict[str, SourceSession] = {}  # live sessions by id, for inspection
@@ -125,7 +127,10 @@ class GestureServer:
                 self._shedder = asyncio.ensure_future(self._shed_when_behind(config.max_inference_load, config.shed_late_s))
         self.sinks = await build_sinks(config, self.metrics)
         if config.tcp_port is not None:
-            self._tcp_server = await asyncio.start_server(self._on_tcp, config.host, config.tcp_port, ssl=context)
+            self._tcp_server = await asyncio.start_server(
+                self._on_tcp, config.host, config.tcp_port, ssl=context,
+                ssl_handshake_timeout=config.handshake_timeout_s if context is not None else None,
+            )  # fmt: skip
         if config.ws_port is not None:
             self._ws_server = await websocket_serve(
                 self._on_websocket,
@@ -137,6 +142,8 @@ class GestureServer:
                 max_queue=16,
                 compression=None,
                 logger=WEBSOCKETS_LOG,
+                open_timeout=config.handshake_timeout_s,  # the HTTP upgrade
+                ssl_handshake_timeout=config.handshake_timeout_s if context is not None else None,  # to create_server
             )
         log.info(
             "listening: websocket %s, tcp %s, udp target %s, sinks %s",

@@ -54,6 +54,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="connections that have not started a session yet (more are refused with server_full)",
     )
     parser.add_argument(
+        "--max-pending-per-address",
+        type=int,
+        default=defaults.max_pending_per_address,
+        help="of those, from one client address (more are refused with server_full)",
+    )
+    parser.add_argument(
+        "--handshake-timeout-s",
+        type=float,
+        default=defaults.handshake_timeout_s,
+        help="a TLS handshake or WebSocket upgrade not done by then is closed",
+    )
+    parser.add_argument(
         "--max-start-message-bytes",
         type=int,
         default=defaults.max_start_message_bytes,
@@ -171,6 +183,8 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         max_sessions=args.max_sessions,
         max_message_bytes=args.max_message_bytes,
         max_pending_connections=args.max_pending_connections,
+        max_pending_per_address=args.max_pending_per_address,
+        handshake_timeout_s=args.handshake_timeout_s,
         max_start_message_bytes=args.max_start_message_bytes,
         speech_idle_timeout_s=args.speech_idle_timeout_s,
         speech_pacing_margin_s=args.speech_margin_ms / 1000,

@@ -23,6 +23,12 @@ class ServerConfig:
     # session yet: at most this many such connections, each buffering at most
     # max_start_message_bytes (a start message is a few hundred bytes).
     max_pending_connections: int = 128
+    # ... and at most this many of them from one address, so that one client cannot fill
+    # the waiting room for everyone (an outside probe's 128 idle TCP connections did).
+    max_pending_per_address: int = 64
+    # A TLS handshake, and a WebSocket's HTTP upgrade, must be done within this: a silent
+    # connection holds a file descriptor and no session (TLS-TCP held them 60 s).
+    handshake_timeout_s: float = 5.0
     max_start_message_bytes: int = 65_536
     send_queue_frames: int = 16  # frames buffered per session before realtime drops
     # Kernel send buffer per client socket. Small on purpose: a realtime consumer that
@@ -92,8 +98,10 @@ class ServerConfig:
             raise ValueError("max_sessions, send_queue_frames and control_queue_messages must be >= 1")
         if self.max_message_bytes < 1024 or self.max_start_message_bytes < 1024:
             raise ValueError("max_message_bytes and max_start_message_bytes must be at least 1024")
-        if self.max_pending_connections < 1:
-            raise ValueError("max_pending_connections must be >= 1")
+        if self.max_pending_connections < 1 or self.max_pending_per_address < 1:
+            raise ValueError("max_pending_connections and max_pending_per_address must be >= 1")
+        if self.handshake_timeout_s <= 0:
+            raise ValueError("handshake_timeout_s must be > 0")
         if self.inference not in ("process", "thread"):
             raise ValueError("inference must be 'process' or 'thread'")
         if self.event_loop not in EVENT_LOOPS:

@@ -12,7 +12,7 @@ import dataclasses
 import hmac
 import logging
 import uuid
-from collections import deque
+from collections import Counter, deque
 from typing import Any, Protocol
 
 from websockets.asyncio.server import ServerConnection as WebSocketConnection
@@ -51,6 +51,7 @@ class ConnectionHost(ServerResources, Protocol):
 
     stopping: asyncio.Event
     pending_connections: int
+    pending_by_address: Counter[str]  # connections not started yet, per client address
     auth_backoff: AuthBackoff
     subjects: SubjectRegistry
     sessions: dict[str, SourceSession]
@@ -171,14 +172,21 @@ async def serve_connection(transport: Transport, server: ConnectionHost) -> None
     pending = True
     start: Start | None = None
     session_id = uuid.uuid4().hex[:16]
+    address = transport.peer_host
     server.pending_connections += 1
+    server.pending_by_address[address] += 1
     try:
         if server.pending_connections > server.config.max_pending_connections:
             limit = server.config.max_pending_connections
             await _send_error(transport, server, PeerError("server_full", f"{limit} connections are already waiting to start"))
             return
+        if server.pending_by_address[address] > server.config.max_pending_per_address:
+            limit = server.config.max_pending_per_address
+            text = f"{limit} connections from your address are already waiting to start; start sessions on them or close them"
+            await _send_error(transport, server, PeerError("server_full", text))
+            return
         start = await _handshake(transport, server, session_id)
-        server.pending_connections -= 1
+        _leave_waiting_room(server, address)
         pending = False
         if start is None:
             return
@@ -189,13 +197,20 @@ async def serve_connection(transport: Transport, server: ConnectionHost) -> None
         log.info("connection %s lost: %s", transport.peer, error or type(error).__name__)
     finally:
         if pending:
-            server.pending_connections -= 1
+            _leave_waiting_room(server, address)
         if slot_taken:
             server.release_slot()
             assert start is not None and start.subject is not None  # named at the handshake
             server.subjects.release(start.subject, session_id)
         metrics.connections_active -= 1
         await transport.close()
+
+
+def _leave_waiting_room(server: ConnectionHost, address: str) -> None:
+    server.pending_connections -= 1
+    server.pending_by_address[address] -= 1
+    if server.pending_by_address[address] <= 0:
+        del server.pending_by_address[address]  # bounded: only addresses waiting now
 
 
 async def _send(transport: Transport, server: ConnectionHost, message: ServerMessage) -> None:

@@ -8,6 +8,7 @@ import os
 import socket
 import ssl
 import struct
+import time
 import tracemalloc
 
 import pytest
@@ -301,3 +302,52 @@ async def test_stop_ends_every_session_with_end(server, ws_url, tcp_url):
         result = await asyncio.wait_for(future, scaled(5))
         assert result.end is not None and result.end["reason"] == "shutdown"
         assert result.end["frames"] >= len(result.frames) > 0
+
+
+async def test_one_address_cannot_fill_the_waiting_room_for_everyone():
+    """128 idle TCP connections from one address gave every new start from anyone
+    server_full for 10 s; now an address holds at most max_pending_per_address of them."""
+    instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0, speech=False, max_pending_per_address=4))
+    await instance.start()
+    idle = []
+    try:
+        for _ in range(4):
+            idle.append(await asyncio.open_connection("127.0.0.1", instance.tcp_port))
+        for _ in range(50):  # until the server has taken all four
+            if instance.pending_connections == 4:
+                break
+            await asyncio.sleep(0.02)
+        with pytest.raises(SessionRefused) as refused:
+            await run_session(f"tcp://127.0.0.1:{instance.tcp_port}", {**START, "duration_s": 0.1}, clip_inputs([]))
+        assert refused.value.error["code"] == "server_full" and "your address" in refused.value.error["message"]
+        # Another address (Linux routes all of 127/8 to loopback) is served meanwhile.
+        other = socket.create_connection(("127.0.0.1", instance.ws_port), source_address=("127.0.0.2", 0))
+        async with websockets.connect(f"ws://127.0.0.1:{instance.ws_port}/", sock=other) as ws:
+            await ws.send(json.dumps({**START, "duration_s": 0.1}))
+            assert json.loads(await ws.recv())["type"] == "ready"
+    finally:
+        for _, writer in idle:
+            writer.close()
+        await instance.stop()
+    assert not instance.pending_by_address  # nothing left counted
+
+
+async def test_a_silent_tls_connection_is_closed_after_the_handshake_timeout(tmp_path):
+    """Silent connections on the TLS TCP port were held 60 s each (300 of them took 335 fds)."""
+    authority = trustme.CA()
+    certificate = authority.issue_cert("localhost", "127.0.0.1")
+    cert_path, key_path = tmp_path / "cert.pem", tmp_path / "key.pem"
+    certificate.cert_chain_pems[0].write_to_path(cert_path)
+    certificate.private_key_pem.write_to_path(key_path)
+    config = ServerConfig(ws_port=0, tcp_port=0, speech=False, tls_cert=cert_path, tls_key=key_path, handshake_timeout_s=0.5)
+    instance = GestureServer(config)
+    await instance.start()
+    try:
+        for port in (instance.tcp_port, instance.ws_port):
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)  # plain TCP: no ClientHello ever
+            began = time.monotonic()
+            assert await asyncio.wait_for(reader.read(1024), scaled(10)) == b""  # closed by the server
+            assert time.monotonic() - began < 0.5 + scaled(2.0)
+            writer.close()
+    finally:
+        await instance.stop()

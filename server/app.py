@@ -27,6 +27,7 @@ from gesturestream.models.word_vectors import WordVectors
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry, sessions_to_shed
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.connection import TcpTransport, WebSocketTransport, serve_connection
+from gesturestream.server.fd_budget import ensure_descriptors
 from gesturestream.server.gc_tuning import settle_after_start
 from gesturestream.server.inference import InferenceScheduler, Scheduler
 from gesturestream.server.inference_process import ProcessInferenceScheduler, ShardedInferenceScheduler
@@ -120,6 +121,7 @@ class GestureServer:
 
     async def start(self) -> None:
         config = self.config
+        ensure_descriptors(config)
         context = self._ssl_context()
         if self.scheduler is not None:
             self.scheduler.start()

@@ -8,6 +8,8 @@ import os
 import socket
 import ssl
 import struct
+import subprocess
+import sys
 import time
 import tracemalloc
 
@@ -351,3 +353,23 @@ async def test_a_silent_tls_connection_is_closed_after_the_handshake_timeout(tmp
             writer.close()
     finally:
         await instance.stop()
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX resource limits")
+def test_a_short_open_files_limit_is_raised_or_told_at_start():
+    """Under `ulimit -n 1024` the default configuration fits; a smaller soft limit is raised
+    toward the hard one, and one that cannot be raised enough is one warning line."""
+    script = (
+        "import logging, resource, sys\n"
+        "logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format='%(levelname)s %(message)s')\n"
+        "from gesturestream.server.config import ServerConfig\n"
+        "from gesturestream.server.fd_budget import ensure_descriptors\n"
+        "soft, hard = int(sys.argv[1]), int(sys.argv[2])\n"
+        "resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))\n"
+        "print(ensure_descriptors(ServerConfig(max_sessions=500)))\n"
+    )
+    raised = subprocess.run([sys.executable, "-c", script, "100", "4096"], capture_output=True, text=True, check=True)
+    assert raised.stdout.strip() == "(692, 692)", raised.stdout  # 500 + 128 + 64, raised from 100
+    short = subprocess.run([sys.executable, "-c", script, "100", "200"], capture_output=True, text=True, check=True)
+    lines = short.stdout.strip().splitlines()
+    assert lines[-1] == "(692, 200)" and len(lines) == 2 and lines[0].startswith("WARNING open files limit 200"), lines

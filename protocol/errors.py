@@ -29,6 +29,7 @@ ERROR_CODES: dict[str, str] = {
     "unknown_clip": "play names a clip the library does not have",
     "words_late": "notice: words arrived after their frames were made and counted for nothing there",
     "audio_backlog": "audio arrives much faster than real time; the chunk was refused, send slower",
+    "rate_limited": "more input of one kind than a session can use (e.g. words denser than speech); it was refused",
     "unauthorized": "missing or wrong access token",
     "server_full": "the server holds its maximum number of sessions",
     "server_busy": "the inference has no room for another speech session now (its measured load); try later or elsewhere",

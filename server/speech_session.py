@@ -40,6 +40,11 @@ MAX_CHUNK_ALLOWANCE_S = 0.5
 # but not unboundedly: a word starting later than this past the audio received so far is
 # refused (it would only wait in the timeline).
 MAX_WORDS_AHEAD_S = 60.0
+# Speech holds 2-4 words a second (6 when fast); a recogniser that revises its words sends
+# some again. More than this many per second of audio heard (plus the look-ahead above)
+# is no speech: refused, so a flood of words cannot stall the inference (an outside
+# probe's 2,000-word messages back to back stalled every speech session 8-9 s).
+MAX_WORDS_PER_AUDIO_S = 20
 WORDS_LATE_NOTICE_EVERY_S = 1.0  # words_late notices are rate-limited; the metric counts every word
 
 
@@ -78,6 +83,7 @@ class SpeechSession:
         self.frames_made = 0
         self.start_time: float | None = None  # clip sessions' realtime origin; unused here
         self._samples_in = 0
+        self._words_in = 0  # words accepted (MAX_WORDS_PER_AUDIO_S)
         self._arrivals: deque[tuple[int, float]] = deque()  # (samples received so far, loop time)
         self._end_time: float | None = None
         self._first_audio_time: float | None = None
@@ -136,6 +142,14 @@ class SpeechSession:
             self.scheduler.submit(self.work, PcmChunk(message.data, count))
         elif isinstance(message, Words):
             heard_s = self._samples_in / self.start.sample_rate_hz
+            allowed = int(MAX_WORDS_PER_AUDIO_S * (heard_s + MAX_WORDS_AHEAD_S))
+            if self._words_in + len(message.words) > allowed:
+                raise PeerError(
+                    "rate_limited",
+                    f"{len(message.words)} more word(s) refused: {self._words_in} already, and speech holds at most"
+                    f" {MAX_WORDS_PER_AUDIO_S} a second of audio ({allowed} for the {heard_s:.1f} s heard and"
+                    f" {MAX_WORDS_AHEAD_S:g} s ahead)",
+                )
             for index, word in enumerate(message.words):
                 if word.start_s > heard_s + MAX_WORDS_AHEAD_S:
                     raise PeerError(
@@ -143,6 +157,7 @@ class SpeechSession:
                         f"words.words[{index}] starts at {word.start_s:g} s, more than {MAX_WORDS_AHEAD_S:g} s"
                         f" after the {heard_s:.3f} s of audio received",
                     )
+            self._words_in += len(message.words)
             self.scheduler.submit(self.work, WordsUpdate(tuple(words_from_message(message.words))))
         elif isinstance(message, Style):
             self.scheduler.submit(self.work, StyleChange(message.speaker, message.gain))

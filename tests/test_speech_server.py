@@ -489,3 +489,25 @@ def _cmdline(pid: int) -> str:
         return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
     except OSError:
         return ""
+
+
+async def test_words_denser_than_speech_are_refused_and_the_session_goes_on(speech_server):
+    """A flood of 2,000-word messages stalled every speech session 8-9 s (an outside
+    probe; 7.3 s measured here beside one): words past 20 a second of audio heard (plus the
+    60 s look-ahead) are refused with rate_limited, not sent to the inference."""
+    async with websockets.connect(f"ws://127.0.0.1:{speech_server.ws_port}/") as ws:
+        await ws.send(json.dumps(_start()))
+        assert json.loads(await ws.recv())["type"] == "ready"
+        await ws.send(np.zeros(16000, "<i2").tobytes())  # 1 s heard: 20 x 61 = 1220 words allowed
+        word = {"word": "hi", "start_s": 0.5, "end_s": 0.6}
+        await ws.send(json.dumps({"type": "words", "words": [word] * 1200}))
+        await ws.send(json.dumps({"type": "words", "words": [word] * 21}))  # 1221: one too many
+        await ws.send(json.dumps({"type": "words", "words": [word] * 20}))  # 1220: fits
+        await ws.send(json.dumps(messages.end()))
+        errors, frames = [], 0
+        while (message := json.loads(await asyncio.wait_for(ws.recv(), scaled(30))))["type"] != "end":
+            if message["type"] == "error":
+                errors.append((message["code"], message["fatal"]))
+            frames += message["type"] == "frame"
+    assert errors == [("rate_limited", False)]
+    assert frames == 30

@@ -238,7 +238,12 @@ def offline_markdown(result: dict[str, Any]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", choices=["clip", "speech", "offline", "stream", "fuzz", "soak", "track"], default="clip")
+    parser.add_argument(
+        "--scenario", choices=["clip", "speech", "offline", "stream", "fuzz", "soak", "track", "flood"], default="clip"
+    )
+    parser.add_argument(
+        "--floods", default="style,audio,words,play", help="flood: the message kinds one client floods with, one run each"
+    )
     parser.add_argument("--inputs", type=int, default=5000, help="fuzz: hostile inputs to send (seeded, both transports)")
     parser.add_argument("--seed", type=int, default=0, help="fuzz: the generator's seed")
     parser.add_argument("--model", type=Path, default=None, help="speech/offline: model directory (default: bundled)")
@@ -298,6 +303,14 @@ def run(args: argparse.Namespace) -> int:
         from gesturestream.tools.fuzz import run_fuzz
 
         return run_fuzz(args.inputs, args.seed, args.output)
+    if args.scenario == "flood":
+        from gesturestream.tools.errors import CommandError
+        from gesturestream.tools.flood import FLOODS, run_flood
+
+        kinds = [kind for kind in args.floods.split(",") if kind]
+        if not kinds or set(kinds) - set(FLOODS):
+            raise CommandError(f"--floods takes {', '.join(FLOODS)} (comma-separated)")
+        return run_flood(kinds, args.seconds, args.output, args.model)
     if args.scenario == "soak":
         from gesturestream.tools.soak import run_soak
 

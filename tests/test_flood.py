@@ -1,0 +1,22 @@
+"""The flood harness (`gesturestream bench --scenario flood`) end to end, small: a
+flooder process sends 2,000-word messages beside a real-time clip session and a
+real-time speech session on a real server. What must hold whatever the machine's speed:
+the flood is refused (rate_limited) rather than sent to the inference, and the healthy
+sessions get every frame. Their worst gaps are figures for docs/BENCHMARKS.md, not
+asserted here (timing on a shared machine)."""
+
+import pytest
+
+from gesturestream.tools.flood import LEAD_S, flood
+
+pytestmark = pytest.mark.slow  # a server, a model child and a flooder process: ~10 s
+
+
+async def test_a_words_flood_is_refused_and_the_healthy_sessions_get_every_frame(tiny_model):
+    seconds = 1.5
+    result = await flood("words", seconds, tiny_model["model"])
+    total_s = seconds + 2 * LEAD_S
+    assert result["flood_messages"] > 0 and result["flood_errors"].get("rate_limited", 0) > 0, result
+    assert result["clip"]["frames"] == round(total_s * 30) and result["clip"]["dropped"] == 0
+    assert result["speech"]["frames"] == int(total_s * 50) * 320 * 30 // 16000 and result["speech"]["errors"] == []
+    print(f"worst gaps: clip {result['clip']['worst_gap_s']} s, speech {result['speech']['worst_gap_s']} s")

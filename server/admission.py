@@ -53,6 +53,28 @@ class AuthBackoff:
         self._failures.pop(host, None)
 
 
+class MessageBudget:
+    """A connection's message rate: a token bucket of ``burst`` messages refilled at
+    ``per_s``; a message costs one, and one more per KiB of text (parsing JSON is what a
+    large message costs the loop). ``take`` answers how long to wait before the next
+    message may be read: a
+    client over its budget is read slower (its socket fills, its sends block), so its
+    flood costs the loop no more than ``per_s`` messages a second and stalls nobody else."""
+
+    def __init__(self, per_s: float, burst: int) -> None:
+        self.per_s = per_s
+        self.burst = float(burst)
+        self._tokens = float(burst)
+        self._at = time.monotonic()
+
+    def take(self, cost: float = 1.0) -> float:
+        now = time.monotonic()
+        self._tokens = min(self.burst, self._tokens + (now - self._at) * self.per_s)
+        self._at = now
+        self._tokens -= cost
+        return 0.0 if self._tokens >= 0 else -self._tokens / self.per_s
+
+
 class SubjectRegistry:
     """LiveLink subject names of the live sessions.
 

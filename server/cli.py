@@ -111,6 +111,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " --max-inference-load (server_busy); 0: never",
     )
     parser.add_argument("--max-message-bytes", type=int, default=defaults.max_message_bytes)
+    parser.add_argument(
+        "--max-messages-per-s",
+        type=float,
+        default=defaults.max_messages_per_s,
+        help="a session's messages are read at most this fast after --message-burst (past it: read slower, told once)",
+    )
+    parser.add_argument("--message-burst", type=int, default=defaults.message_burst)
     parser.add_argument("--send-queue-frames", type=int, default=defaults.send_queue_frames)
     parser.add_argument("--clips", type=Path, default=None, help="directory of BVH clips (default: the bundled library)")
     parser.add_argument("--rest-clip", default=None, help="clip whose first frame is the rest pose")
@@ -182,6 +189,8 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         humanoid_map=args.humanoid_map,
         max_sessions=args.max_sessions,
         max_message_bytes=args.max_message_bytes,
+        max_messages_per_s=args.max_messages_per_s,
+        message_burst=args.message_burst,
         max_pending_connections=args.max_pending_connections,
         max_pending_per_address=args.max_pending_per_address,
         handshake_timeout_s=args.handshake_timeout_s,

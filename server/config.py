@@ -31,6 +31,12 @@ class ServerConfig:
     handshake_timeout_s: float = 5.0
     max_start_message_bytes: int = 65_536
     send_queue_frames: int = 16  # frames buffered per session before realtime drops
+    # A session's messages are read at most this fast (after a burst): real-time audio is
+    # 50-100 a second, a pose session's landmarks 30-60, a file sent asap fits the burst
+    # (5,000 chunks of 20 ms = 100 s of audio). Past it the client is read slower and told
+    # once (rate_limited, not fatal): a flood stalls no other session.
+    max_messages_per_s: float = 1000.0
+    message_burst: int = 5000
     # Kernel send buffer per client socket. Small on purpose: a realtime consumer that
     # falls behind should lose old frames (counted, told) rather than queue seconds of
     # stale ones in the kernel. Autotuned buffers reach megabytes on loopback.
@@ -100,6 +106,8 @@ class ServerConfig:
             raise ValueError("max_message_bytes and max_start_message_bytes must be at least 1024")
         if self.max_pending_connections < 1 or self.max_pending_per_address < 1:
             raise ValueError("max_pending_connections and max_pending_per_address must be >= 1")
+        if self.max_messages_per_s <= 0 or self.message_burst < 1:
+            raise ValueError("max_messages_per_s must be > 0 and message_burst >= 1")
         if self.handshake_timeout_s <= 0:
             raise ValueError("handshake_timeout_s must be > 0")
         if self.inference not in ("process", "thread"):

@@ -19,7 +19,7 @@ from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.exceptions import ConnectionClosed
 
 from gesturestream.protocol.errors import PeerError
-from gesturestream.protocol.framing import Frame, FrameDecoder
+from gesturestream.protocol.framing import KIND_JSON, Frame, FrameDecoder
 from gesturestream.protocol.messages import (
     ClientMessage,
     Dropped,
@@ -31,7 +31,7 @@ from gesturestream.protocol.messages import (
     Start,
 )
 from gesturestream.protocol.session import ServerProtocol, State, error_message
-from gesturestream.server.admission import AuthBackoff, SubjectRegistry
+from gesturestream.server.admission import AuthBackoff, MessageBudget, SubjectRegistry
 from gesturestream.server.deadline import RepeatingDeadline
 from gesturestream.server.sinks import build_session_sinks
 from gesturestream.server.sources import SOURCE_REGISTRY, ServerResources, SourceSession
@@ -65,6 +65,8 @@ class Transport(Protocol):
     peer: str
     peer_host: str
 
+    last_text_bytes: int  # the size of the last text (JSON) message received, for the message budget
+
     async def receive(self) -> ClientMessage | None:
         """The next client message, None once the peer has closed; raises PeerError."""
 
@@ -96,6 +98,7 @@ class TcpTransport:
         self._max_message_bytes = max_message_bytes
         self._decoder = FrameDecoder(min(max_start_bytes, max_message_bytes))
         self._frames: deque[Frame] = deque()
+        self.last_text_bytes = 0
 
     def session_started(self) -> None:
         self._decoder.max_payload_bytes = self._max_message_bytes
@@ -113,7 +116,9 @@ class TcpTransport:
                 self._decoder.receive_eof()
                 return None
             self._frames.extend(self._decoder.receive_data(data))
-        return self.protocol.receive_frame(self._frames.popleft())
+        frame = self._frames.popleft()
+        self.last_text_bytes = len(frame.payload) if frame.kind == KIND_JSON else 0
+        return self.protocol.receive_frame(frame)
 
     async def send(self, message: ServerMessage) -> None:
         data = self.protocol.encode_frame(message)
@@ -145,6 +150,7 @@ class WebSocketTransport:
         self._max_message_bytes = max_message_bytes
         # websockets checks each frame's length against this before reading the frame.
         websocket.protocol.max_message_size = min(max_start_bytes, max_message_bytes)
+        self.last_text_bytes = 0
 
     def session_started(self) -> None:
         self._websocket.protocol.max_message_size = self._max_message_bytes
@@ -155,7 +161,9 @@ class WebSocketTransport:
         except ConnectionClosed:
             return None
         if isinstance(data, str):
+            self.last_text_bytes = len(data)
             return self.protocol.receive_text(data)
+        self.last_text_bytes = 0  # audio, or msgpack (cheap to parse): one token a message
         return self.protocol.receive_binary(data)
 
     async def send(self, message: ServerMessage) -> None:
@@ -377,9 +385,21 @@ async def _read_loop(transport: Transport, session: SourceSession, server: Conne
     session with ``end`` (or a fatal error ended it) before closing, False if it vanished."""
     idle_timeout_s = session.idle_timeout_s
     idle = RepeatingDeadline(None)  # one timer for every read, not one per read
+    budget = MessageBudget(server.config.max_messages_per_s, server.config.message_burst)
+    told_over_budget = False
     try:
         while True:
             try:
+                if (wait_s := budget.take(1.0 + transport.last_text_bytes // 1024)) > 0:
+                    if not told_over_budget:
+                        told_over_budget = True
+                        server.metrics.errors_total["rate_limited"] += 1
+                        text = (
+                            f"more than {server.config.max_messages_per_s:g} messages a second (a KiB of text counts one):"
+                            " read slower from now on"
+                        )
+                        await session.queue.put_control(error_message(PeerError("rate_limited", text)))
+                    await asyncio.sleep(wait_s)
                 try:
                     idle.seconds = idle_timeout_s if transport.protocol.state is State.STREAMING else None
                     with idle:

@@ -668,3 +668,34 @@ async def test_parallel_wrong_tokens_learn_no_more_than_sequential_ones():
         assert await guess(1, secret) == "started"  # after the refusal, a right token is served
     finally:
         await server.stop()
+
+
+async def test_a_client_over_its_message_budget_is_read_slower_and_told_once():
+    """A flood of small valid messages took the loop from every other session (an outside
+    probe: style messages at 50,000/s, the healthy speech session's worst gap 5.5-6.6 s).
+    Past its burst a connection is read at most max_messages_per_s: 600 messages at
+    200/s after a burst of 100 take at least (600 - 100) / 200 = 2.5 s to be read."""
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False, max_messages_per_s=200, message_burst=100))
+    await server.start()
+    try:
+        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
+            await ws.send(json.dumps({"type": "start", "version": 1, "duration_s": 30}))  # real time: it lasts
+            assert json.loads(await ws.recv())["type"] == "ready"
+            began = time.monotonic()
+            for _ in range(600):
+                await ws.send(json.dumps({"type": "play", "clip": "bye", "blend_s": 0.1}))
+            await ws.send(json.dumps({"type": "end"}))
+            notices, end = [], None
+            async for message in ws:
+                decoded = json.loads(message)
+                if decoded["type"] == "error":
+                    notices.append((decoded["code"], decoded["fatal"]))
+                elif decoded["type"] == "end":
+                    end = decoded
+                    break
+            took = time.monotonic() - began
+    finally:
+        await server.stop()
+    assert notices == [("rate_limited", False)]
+    assert end is not None and end["reason"] == "client_end"  # the session went on to its end
+    assert took >= 2.5 - 0.1, took

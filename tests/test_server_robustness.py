@@ -256,12 +256,18 @@ async def test_access_token():
         await instance.stop()
 
 
-async def test_tls_on_websocket_and_tcp(tmp_path):
+def _tls_files(tmp_path) -> tuple[trustme.CA, object, object]:
+    """A test authority and a certificate for localhost / 127.0.0.1, as PEM files."""
     authority = trustme.CA()
     certificate = authority.issue_cert("localhost", "127.0.0.1")
     cert_path, key_path = tmp_path / "cert.pem", tmp_path / "key.pem"
     certificate.cert_chain_pems[0].write_to_path(cert_path)
     certificate.private_key_pem.write_to_path(key_path)
+    return authority, cert_path, key_path
+
+
+async def test_tls_on_websocket_and_tcp(tmp_path):
+    authority, cert_path, key_path = _tls_files(tmp_path)
     instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0, tls_cert=cert_path, tls_key=key_path))
     await instance.start()
     client_context = ssl.create_default_context()
@@ -336,11 +342,7 @@ async def test_one_address_cannot_fill_the_waiting_room_for_everyone():
 
 async def test_a_silent_tls_connection_is_closed_after_the_handshake_timeout(tmp_path):
     """Silent connections on the TLS TCP port were held 60 s each (300 of them took 335 fds)."""
-    authority = trustme.CA()
-    certificate = authority.issue_cert("localhost", "127.0.0.1")
-    cert_path, key_path = tmp_path / "cert.pem", tmp_path / "key.pem"
-    certificate.cert_chain_pems[0].write_to_path(cert_path)
-    certificate.private_key_pem.write_to_path(key_path)
+    _, cert_path, key_path = _tls_files(tmp_path)
     config = ServerConfig(ws_port=0, tcp_port=0, speech=False, tls_cert=cert_path, tls_key=key_path, handshake_timeout_s=0.5)
     instance = GestureServer(config)
     await instance.start()

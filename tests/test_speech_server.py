@@ -128,7 +128,8 @@ async def test_spaced_passes_batch_sessions_that_started_apart(onnx_model, word_
         results = await asyncio.wait_for(asyncio.gather(*(session(i) for i in range(4))), scaled(60))
         for index, result in enumerate(results):
             assert result.frames == _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, None, index)
-        assert server.metrics.decoder_batch.quantiles()[0.5] > 1, (server.metrics.decoder_batch.quantiles(), server.metrics.decoder_batch.count)
+        batches = server.metrics.decoder_batch
+        assert batches.quantiles()[0.5] > 1, (batches.quantiles(), batches.count)
     finally:
         await server.stop()
 

@@ -188,15 +188,25 @@ def test_a_speech_session_from_the_microphone_moves_with_the_voice(tmp_path):
 
 
 @browser_test
-def test_a_wav_file_played_through_the_page_streams_speech():
+@pytest.mark.parametrize("kind", ["wav", "flac"])
+def test_an_audio_file_played_through_the_page_streams_speech(tmp_path, kind):
+    """The page's file input takes what the browser decodes: the WAV fixture, and 5 s of
+    it as FLAC."""
     _require_browser()
+    path = FIXTURES / "speech_hello.wav"
+    if kind == "flac":
+        import soundfile
+
+        samples, rate = soundfile.read(path, dtype="int16")
+        path = tmp_path / "speech.flac"
+        soundfile.write(path, samples[: 5 * rate], rate, subtype="PCM_16")
     with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
         driver = _browser()
         try:
             driver.get(f"http://127.0.0.1:{server.port}/")
-            driver.find_element("id", "wav").send_keys(str(FIXTURES / "speech_hello.wav"))
+            driver.find_element("id", "wav").send_keys(str(path))
             driver.find_element("id", "play-wav").click()
-            _wait(driver, "return window.viewerState.frames > 60", 40, "frames from the file")
+            _wait(driver, "return window.viewerState.frames > 60", 40, f"frames from the {kind} file")
             ready = driver.execute_script("return window.viewerState.ready")
             assert ready["source"] == "speech" and ready["model"]["words_wait_s"] == 0
             assert _console_errors(driver) == []
@@ -215,27 +225,6 @@ def test_the_page_lists_every_clip_before_any_session():
             names = driver.execute_script("return [...document.getElementById('clip').options].map((o) => o.value)")
             assert names == [clip["name"] for clip in server.server.library.describe_clips()]
             assert driver.execute_script("return window.viewerState.frames") == 0  # no session was needed
-            assert _console_errors(driver) == []
-        finally:
-            driver.quit()
-
-
-@browser_test
-def test_a_flac_file_played_through_the_page_streams_speech(tmp_path):
-    """The page's file input takes what the browser decodes (FLAC here; WAV above)."""
-    _require_browser()
-    import soundfile
-
-    samples, rate = soundfile.read(FIXTURES / "speech_hello.wav", dtype="int16")
-    soundfile.write(tmp_path / "speech.flac", samples[: 5 * rate], rate, subtype="PCM_16")
-    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
-        driver = _browser()
-        try:
-            driver.get(f"http://127.0.0.1:{server.port}/")
-            driver.find_element("id", "wav").send_keys(str(tmp_path / "speech.flac"))
-            driver.find_element("id", "play-wav").click()
-            _wait(driver, "return window.viewerState.frames > 60", 40, "frames from the FLAC file")
-            assert driver.execute_script("return window.viewerState.ready")["source"] == "speech"
             assert _console_errors(driver) == []
         finally:
             driver.quit()

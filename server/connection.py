@@ -131,6 +131,19 @@ class TcpTransport:
         await self._writer.drain()
 
     async def close(self) -> None:
+        transport = self._writer.transport
+        if not transport.is_closing() and transport.can_write_eof():
+            # A lingering close: closing a socket with unread bytes from the peer sends an RST,
+            # and the peer's kernel may drop our last message (an error) before its client
+            # reads it (the fuzzer's rare "closed without an error"). Say we are done, then
+            # read and discard what the peer still sends, until it closes or a moment passes.
+            try:
+                self._writer.write_eof()
+                async with asyncio.timeout(CLOSE_DRAIN_TIMEOUT_S):
+                    while await self._reader.read(TCP_READ_BYTES):
+                        pass
+            except (TimeoutError, ConnectionError, OSError, RuntimeError):
+                pass
         self._writer.close()
         try:
             async with asyncio.timeout(CLOSE_DRAIN_TIMEOUT_S):

@@ -128,8 +128,12 @@ async def test_spaced_passes_batch_sessions_that_started_apart(onnx_model, word_
         results = await asyncio.wait_for(asyncio.gather(*(session(i) for i in range(4))), scaled(60))
         for index, result in enumerate(results):
             assert result.frames == _expected_wire_frames(onnx_model, word_vectors, pcm, 16000, None, index)
+        # Steps shared calls: a tenth of the decoder calls or more held several sessions
+        # (without pass spacing every call holds one). Not the median: the calls of the
+        # start and the end, one session each, were half of all in some runs on a slow
+        # hour (29 calls: median 1, p90 4).
         batches = server.metrics.decoder_batch
-        assert batches.quantiles()[0.5] > 1, (batches.quantiles(), batches.count)
+        assert batches.quantiles()[0.9] > 1, (batches.quantiles(), batches.count)
     finally:
         await server.stop()
 

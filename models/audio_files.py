@@ -30,10 +30,6 @@ class DecodedAudio:
     channels: int  # in the file, before mixing down
     format_name: str  # libsndfile's words, e.g. "FLAC", "WAV, PCM_24"
 
-    @property
-    def duration_s(self) -> float:
-        return self.samples.size / self.sample_rate_hz
-
     def pcm_s16le(self) -> bytes:
         """The samples as the wire's audio: 16-bit little-endian PCM (rounded, clipped). The
         scale is libsndfile's (x 32768), so a 16-bit file's samples come back unchanged."""

@@ -131,7 +131,7 @@ class _Tokens:
             raise BvhError(f"line {self.line_index}: bad number in {what}: {error}") from None
 
 
-def parse_bvh(text: str) -> BvhMotion:
+def parse_bvh(text: str, short_ok: bool = False) -> BvhMotion:
     tokens = _Tokens(text)
     tokens.expect("HIERARCHY")
     names: list[str] = []
@@ -205,13 +205,17 @@ def parse_bvh(text: str) -> BvhMotion:
         values = np.array(body.split(), dtype=np.float64)
     except ValueError as error:
         raise BvhError(f"bad number in MOTION: {error}") from None
+    if short_ok and values.size < frame_count * channel_count and values.size % channel_count == 0:
+        frame_count = values.size // channel_count  # a file cut short: the whole frames it has
     if values.size != frame_count * channel_count:
         raise BvhError(f"MOTION has {values.size} values, expected {frame_count} frames x {channel_count} channels")
     return BvhMotion(skeleton=skeleton, frame_time_s=frame_time_s, channel_values=values.reshape(frame_count, channel_count))
 
 
-def read_bvh(path: str | Path) -> BvhMotion:
-    return parse_bvh(Path(path).read_text(encoding="ascii", errors="strict"))
+def read_bvh(path: str | Path, short_ok: bool = False) -> BvhMotion:
+    """``short_ok``: a file with fewer frames than its header says (a cut-short copy)
+    gives the whole frames it has instead of an error."""
+    return parse_bvh(Path(path).read_text(encoding="ascii", errors="strict"), short_ok)
 
 
 def _format_number(value: float) -> str:

@@ -533,12 +533,14 @@ def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:
     translations, rotations = model.layout.decode(motion)
     root_joint = model.layout.translation_joint
     keys = [Keyframe(translations[r, root_joint], rotations[r]) for r in range(len(rows))]
-    last: dict[int, Keyframe | None] = {}
-    previous = []
+    # Each row's keys before it: the session's last framed ones, then this batch's.
+    chains: dict[int, list[Keyframe]] = {}
+    earlier = []
     for (decoder, _, _), key in zip(rows, keys, strict=True):
-        previous.append(last.get(id(decoder), decoder.interpolator.previous))
-        last[id(decoder)] = key
-    interpolated = interpolate_keyframes(previous, keys, model.keyframe_interval)
+        chain = chains.setdefault(id(decoder), decoder.interpolator.earlier)
+        earlier.append(chain[-2:])
+        chain.append(key)
+    interpolated = interpolate_keyframes(earlier, keys, model.keyframe_interval)
     for (decoder, _, _), key, (roots, frame_rotations) in zip(rows, keys, interpolated, strict=True):
         decoder.interpolator.advance(key, len(roots))
         decoder.emit(roots, frame_rotations)

@@ -179,6 +179,8 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     measure_blends(library.skeleton, translations, rotations, report, composer.root)
     if job["beats"] == "prosody":
         rotations = _prosody_beats(library, audio, rotations, report.fades, FPS)
+    elif job["beats"] == "gestures":
+        rotations = _gesture_layer(library, audio, translations, rotations, report.fades, spec.speaker_id, rng)
     _write_take(job, audio, speech.words, frames, report, library.skeleton, translations, rotations, composer.root)
     return {
         "name": job["name"],
@@ -245,6 +247,18 @@ def _prosody_beats(library: Any, audio: np.ndarray, rotations: np.ndarray, fades
     return prosody.apply_layer(rotations, poses, weight)
 
 
+def _gesture_layer(
+    library: Any, audio: np.ndarray, translations: np.ndarray, rotations: np.ndarray, fades: list[Any], speaker: int, rng: Any
+) -> np.ndarray:
+    """Gestures with a vocabulary, two hands and a living trunk (tools/corpus/gestures.py)."""
+    from gesturestream.tools.corpus import gestures, prosody
+
+    loudness = prosody.frame_loudness(audio, TARGET_SAMPLE_RATE_HZ, len(rotations), FPS)
+    windows = [(start, stop) for start, _, _, stop in fades]
+    habits = gestures.speaker_habits(speaker)
+    return gestures.apply_gestures(library.skeleton, translations, rotations, loudness, habits, windows, FPS, rng)
+
+
 def _word_timing_check(audio: np.ndarray, words: list[tuple[float, float, str]], gaps: list[tuple[float, float]]) -> float | None:
     """Mean energy inside words over mean energy in the gaps between words, in dB:
     accurate timings put the gaps in the pauses (a large positive number)."""
@@ -262,7 +276,7 @@ def _word_timing_check(audio: np.ndarray, words: list[tuple[float, float, str]],
 
 
 GESTURE_TIMINGS = ("stroke", "start")
-BEAT_STYLES = ("prosody", "stressed")
+BEAT_STYLES = ("gestures", "prosody", "stressed")
 
 
 def build_corpus(
@@ -274,14 +288,16 @@ def build_corpus(
     workers: int = 2,
     gesture_timing: str = "start",
     beat_gap_s: float = BEAT_GAP_S,
-    beats: str = "prosody",
+    beats: str = "gestures",
 ) -> dict[str, Any]:
     """``gesture_timing``: where a lexical gesture sits against its trigger word:
     ``start`` (it begins 0.05 s after the word's onset: what a model that sees only its
     look-ahead ahead can learn to follow; the corpus the bundled model was trained on)
     or ``stroke`` (its stroke 0.05 s after the onset, the preparation before it).
-    ``beats``: ``prosody`` (the default: the arms follow the voice's loudness, a beat on
-    each loud syllable, tools/corpus/prosody.py) or ``stressed`` (the bundled model's
+    ``beats``: ``gestures`` (the default: a vocabulary of gestures in gesture space, one
+    hand or both, strokes on loud syllables, head and trunk alive, speakers with habits:
+    tools/corpus/gestures.py), ``prosody`` (the previous model's corpus: both arms lift
+    toward one pose and beat on loud syllables, tools/corpus/prosody.py) or ``stressed`` (the bundled model's
     corpus: a beat gesture on a stressed syllable at least ``beat_gap_s`` after the
     gesture before it)."""
     if gesture_timing not in GESTURE_TIMINGS:
@@ -397,9 +413,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--beats",
         choices=BEAT_STYLES,
-        default="prosody",
-        help="prosody (default): the arms follow the voice's loudness, a beat on each loud syllable; "
-        "stressed: beat gestures on stressed syllables every --beat-gap-s (the bundled model's corpus)",
+        default="gestures",
+        help="gestures (default): a gesture vocabulary, one hand or both, strokes on loud syllables, a living "
+        "head and trunk, speakers with habits; prosody: both arms lift toward one pose and beat on loud "
+        "syllables (the prosody-2026-12-15 model's corpus); stressed: beat gestures on stressed syllables "
+        "every --beat-gap-s",
     )
 
 

@@ -450,6 +450,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--join", action="store_true", help="--real-speech: join the files with their own noise floor (pauses to compare)"
     )
+    parser.add_argument(
+        "--reference",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="BVH",
+        help="--real-speech: also the body statistics of this capture, to compare (repeatable)",
+    )
+    parser.add_argument(
+        "--reference-fps", type=float, default=None, help="--reference: the capture's true frame rate, if its header is wrong"
+    )
     parser.add_argument("--model", type=Path, required=True, help="exported model directory")
     parser.add_argument(
         "--checkpoint", type=Path, default=None, help="training checkpoint, for the discriminator metrics (torch)"
@@ -471,10 +482,22 @@ def run(args: argparse.Namespace) -> int:
         plot(report, args.out)
     if args.real_speech is not None:
         from gesturestream.models.word_vectors import WordVectors
+        from gesturestream.training.body_stats import body_table, bvh_body_stats
         from gesturestream.training.voice_coupling import real_speech_check, real_speech_table
 
         report["real_speech"] = real_speech_check(model, WordVectors.load(), args.real_speech, join=args.join)
         report["real_speech_table_markdown"] = real_speech_table(report["real_speech"])
         print(report["real_speech_table_markdown"])
+        rows = {
+            f"model, {label.replace('_', ' ')}": report["real_speech"][label]
+            for label in ("audio_only", "with_words")
+            if label in report["real_speech"]
+        }
+        for path in args.reference:
+            rows[f"reference {path.name}"] = report.setdefault("references", {})[path.name] = bvh_body_stats(
+                path, fps=args.reference_fps
+            )
+        report["body_table_markdown"] = body_table(rows)
+        print(report["body_table_markdown"])
     (args.out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     return 0

@@ -213,6 +213,7 @@ def real_speech_check(
     each averaged over ``speakers`` x ``seeds``."""
     from gesturestream.models.pipeline import generate_offline
     from gesturestream.models.skeleton import forward_kinematics
+    from gesturestream.training.body_stats import body_stats, hand_heights, mean_stats
 
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in AUDIO_SUFFIXES)
     if not files:
@@ -239,7 +240,7 @@ def real_speech_check(
         for label, timed in (("audio_only", ()), ("with_words", words)):
             if timed is None:
                 continue
-            rows = []
+            rows, bodies, heights = [], [], {}
             for speaker in speakers:
                 for seed in seeds:
                     frames = generate_offline(model, word_vectors, samples, rate, timed, speaker=speaker, seed=seed)
@@ -247,8 +248,11 @@ def real_speech_check(
                     rotations = np.stack([f.rotations for f in frames])
                     positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
                     rows.append(coupling(positions, samples, rate, model.fps, hands))
+                    speech, _ = speech_and_silence(frame_rms(samples, rate, len(frames), model.fps), model.fps)
+                    bodies.append(body_stats(skeleton, translations, rotations, model.fps, speech))
+                    heights[speaker, seed] = hand_heights(skeleton, translations, rotations)
                     bar.update()
-            entry[label] = mean_coupling(rows)
+            entry[label] = {**mean_coupling(rows), **mean_stats(bodies), **people_correlations(heights)}
         report["clips"][name] = entry
     bar.close()
     for label in ("audio_only", "with_words"):
@@ -256,6 +260,21 @@ def real_speech_check(
         if means:
             report[label] = {k: round(float(np.nanmean([m[k] for m in means])), 4) for k in means[0]}
     return report
+
+
+def people_correlations(heights: dict[tuple[int, int], Array]) -> dict[str, float]:
+    """Hand-height r between runs on the same audio: different speakers (same seed) and
+    different seeds (same speaker), each the mean over pairs; nan where there is no pair."""
+    from itertools import combinations
+
+    from gesturestream.training.body_stats import pair_correlation
+
+    speaker_pairs = [pair_correlation(heights[a], heights[b]) for a, b in combinations(heights, 2) if a[1] == b[1]]
+    seed_pairs = [pair_correlation(heights[a], heights[b]) for a, b in combinations(heights, 2) if a[0] == b[0]]
+    return {
+        "speakers_hand_height_r": round(float(np.nanmean(speaker_pairs)), 4) if speaker_pairs else float("nan"),
+        "seeds_hand_height_r": round(float(np.nanmean(seed_pairs)), 4) if seed_pairs else float("nan"),
+    }
 
 
 def real_speech_table(report: dict[str, Any]) -> str:

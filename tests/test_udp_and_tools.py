@@ -255,6 +255,27 @@ def test_render_draws_a_strip(tmp_path):
             assert cell.sum() > 200
 
 
+def test_render_draws_a_contact_sheet_beside_real_capture(tmp_path, capsys):
+    """A frame every 0.5 s of a bundled clip beside the BEAT fixture (a different skeleton,
+    15 fps): four rows (front and side of each), every cell with a figure in it."""
+    out = tmp_path / "sheet.png"
+    reference = Path(__file__).parent / "fixtures" / "beat_scott_talking_20s.bvh"
+    command = ["render", str(BUNDLED_CLIP_DIR / "bow.bvh"), "--sheet", str(out), "--beside", str(reference)]
+    assert main([*command, "--seconds", "2", "--every-s", "0.5"]) == 0
+    import matplotlib.image
+
+    pixels = matplotlib.image.imread(out)
+    ink = (pixels[..., :3].sum(axis=-1) < 1.5) & (pixels[..., 2] > pixels[..., 0])
+    height = ink.shape[0]
+    for row in range(4):  # each row: four separate figures (the labels are black text, not ink)
+        columns = ink[row * height // 4 : (row + 1) * height // 4].any(axis=0)
+        starts = np.flatnonzero(columns[1:] & ~columns[:-1])
+        figures = [a for a, b in itertools.pairwise([-10, *starts]) if b - a > 5]
+        assert len(figures) == 4, (row, starts)
+    assert main(["render", str(BUNDLED_CLIP_DIR / "bow.bvh"), "--beside", str(reference), "-o", str(tmp_path / "x.png")]) == 2
+    assert "--beside goes on a --sheet" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_bench_command_measures_real_sessions(tmp_path, capsys):
     out, table = tmp_path / "bench.json", tmp_path / "bench.md"

@@ -12,14 +12,15 @@ from gesturestream.models.rotations import FloatArray, euler_to_quat, from_wxyz
 from gesturestream.models.skeleton import POSITION_CHANNELS, Skeleton
 
 
-def read_bvh_for_command(path: Path) -> BvhMotion:
-    """A BVH named on the command line; missing, unreadable or not BVH is one CommandError line."""
+def read_bvh_for_command(path: Path, short_ok: bool = False) -> BvhMotion:
+    """A BVH named on the command line; missing, unreadable or not BVH is one CommandError
+    line. ``short_ok``: a file cut short gives the frames it has (models/bvh.read_bvh)."""
     from gesturestream.tools.errors import CommandError
 
     if not path.is_file():
         raise CommandError(f"no such BVH file: {path}")
     try:
-        return read_bvh(path)
+        return read_bvh(path, short_ok)
     except UnicodeDecodeError:
         raise CommandError(f"{path}: not a BVH file (BVH is plain text: HIERARCHY, then MOTION)") from None
     except BvhError as error:

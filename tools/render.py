@@ -77,6 +77,46 @@ def _draw_strip(segments: FloatArray, fps: float, out: Path, panels: int, title:
     plt.close(figure)
 
 
+def render_contact_sheet(
+    motions: list[tuple[str, BvhMotion]], out: Path, seconds: float = 10.0, every_s: float = 0.5, start_s: float = 0.0
+) -> None:
+    """A frame every ``every_s`` for ``seconds`` from ``start_s``, two rows per motion
+    (front, side), each motion labelled and scaled to its own height: the model beside
+    real capture, to look at before any figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    times = start_s + np.arange(round(seconds / every_s)) * every_s
+    figure, axes = plt.subplots(2 * len(motions), len(times), figsize=(0.9 * len(times), 2.6 * len(motions)), squeeze=False)
+    for index, (label, motion) in enumerate(motions):
+        segments = bone_segments(motion)
+        up = segments[..., 1]
+        low, high = up.min(), up.max()
+        half_width = 0.32 * (high - low)
+        frames = np.minimum((times * motion.fps).round().astype(int), motion.frame_count - 1)
+        for view, across_axis in enumerate((0, 2)):
+            row = axes[2 * index + view]
+            across = segments[..., across_axis]
+            for axis, frame, time_s in zip(row, frames, times, strict=True):
+                centre = across[frame].mean()
+                for (x0, x1), (y0, y1) in zip(across[frame], up[frame], strict=True):
+                    axis.plot([x0, x1], [y0, y1], color="#1f3b73", linewidth=1.2, solid_capstyle="round")
+                axis.set_xlim(centre - half_width, centre + half_width)
+                axis.set_ylim(low - 5, high + 5)
+                axis.set_aspect("equal")
+                axis.axis("off")
+                if view == 0:
+                    axis.set_title(f"{time_s:.1f} s", fontsize=7)
+            row[0].text(
+                -0.1, 0.5, f"{label}\n{('front', 'side')[view]}", transform=row[0].transAxes, ha="right", va="center", fontsize=8
+            )
+    figure.tight_layout()
+    figure.savefig(out, dpi=90)
+    plt.close(figure)
+
+
 def render_video(
     motion: BvhMotion, out: Path, audio: Path | None = None, up_axis: int = 1, title: str = "", fps: float | None = None
 ) -> None:
@@ -156,11 +196,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--up-axis", choices=["x", "y", "z"], default="y", help="the file's up axis (y for BVH, z for --coordinates unreal)"
     )
+    parser.add_argument("--sheet", type=Path, help="contact sheet (PNG): a frame every --every-s, front and side")
+    parser.add_argument(
+        "--beside", type=Path, action="append", default=[], metavar="BVH", help="--sheet: also this file (repeatable)"
+    )
+    parser.add_argument(
+        "--beside-fps", type=float, default=None, help="--beside: the files' true frame rate, if a header is wrong"
+    )
+    parser.add_argument("--every-s", type=float, default=0.5, help="--sheet: seconds between frames")
+    parser.add_argument("--seconds", type=float, default=10.0, help="--sheet: how long a stretch")
+    parser.add_argument("--start-s", type=float, default=0.0, help="--sheet: where it starts")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.output is None and args.video is None:
-        raise CommandError("give -o STRIP.png and/or --video CLIP.mp4")
+    if args.output is None and args.video is None and args.sheet is None:
+        raise CommandError("give -o STRIP.png, --video CLIP.mp4 and/or --sheet SHEET.png")
+    if args.beside and args.sheet is None:
+        raise CommandError("--beside goes on a --sheet")
     if args.audio is not None and args.video is None:
         raise CommandError("--audio goes under a --video")
     motion = read_bvh_for_command(args.file)
@@ -173,4 +225,13 @@ def run(args: argparse.Namespace) -> int:
     if args.video is not None:
         render_video(motion, args.video, args.audio, up_axis=up, title=args.title)
         print(f"render: wrote {args.video}")
+    if args.sheet is not None:
+        motions = [(args.title or args.file.stem, motion)]
+        for path in args.beside:
+            beside = read_bvh_for_command(path, short_ok=True)
+            if args.beside_fps:
+                beside = BvhMotion(beside.skeleton, 1.0 / args.beside_fps, beside.channel_values)
+            motions.append((path.stem, beside))
+        render_contact_sheet(motions, args.sheet, args.seconds, args.every_s, args.start_s)
+        print(f"render: wrote {args.sheet}")
     return 0

@@ -66,37 +66,47 @@ def test_the_arm_solver_puts_the_hand_on_the_target(scene):
 def test_gestures_are_in_gesture_space_with_one_hand_or_both_and_the_head_moves(scene):
     skeleton, translations, _, _ = scene
     speech = slice(round(WORDS_S[0] * FPS), round(WORDS_S[1] * FPS))
-    rows = [body_stats(skeleton, translations[speech], _layered(scene, s)[speech], FPS) for s in range(8)]
+    layered = [_layered(scene, s) for s in range(8)]
+    rows = [body_stats(skeleton, t[speech], r[speech], FPS) for t, r in layered]
     assert np.mean([r.hand_raised_share for r in rows]) >= 0.5
     assert np.mean([r.elbow_flexion_deg for r in rows]) >= 50
     assert np.mean([r.left_right_height_r for r in rows]) <= 0.6
     assert np.mean([r.one_hand_alone_share for r in rows]) >= 0.1
     assert min(r.head_vs_chest_p95_deg for r in rows) >= 5
     assert np.mean([r.chest_speed_deg_s for r in rows]) >= 5
-    # Before the first word the arms hang as captured (the trunk already lives).
+    # Weight shifts, in speech and before it; the feet stay where the capture put them.
+    whole = [body_stats(skeleton, t, r, FPS) for t, r in layered]
+    assert min(r.hip_sway_cm for r in whole) >= 1.0 and np.mean([r.hip_sway_cm for r in whole]) >= 2.0
     skeleton, translations, rotations, _ = scene
-    layered = _layered(scene, 0)
-    rig = gestures.Rig.of(skeleton)
+    captured, _ = forward_kinematics(skeleton.parents, translations, rotations)
+    feet = [list(skeleton.names).index(n) for n in ("Foot_L", "Foot_R", "Toes_L", "Toes_R")]
+    for t, r in layered:
+        shifted, _ = forward_kinematics(skeleton.parents, t, r)
+        assert np.abs(shifted[:, feet] - captured[:, feet]).max() < 0.01  # cm
+    # Before the first word the elbows bend as captured (the trunk and hips already live).
     quiet = slice(0, round(1.5 * FPS))
-    for arm in rig.arms.values():
-        np.testing.assert_allclose(layered[quiet, arm.lower], rotations[quiet, arm.lower], atol=1e-6)
+    for arm in gestures.Rig.of(skeleton).arms.values():
+        np.testing.assert_allclose(layered[0][1][quiet, arm.lower], rotations[quiet, arm.lower], atol=1e-6)
 
 
 def test_speakers_differ_and_lexical_gestures_keep_their_arms(scene):
-    skeleton, translations, rotations, _ = scene
+    skeleton, _, rotations, _ = scene
     speech = slice(round(WORDS_S[0] * FPS), round(WORDS_S[1] * FPS))
-    heights = {s: hand_heights(skeleton, translations[speech], _layered(scene, s)[speech]) for s in range(4)}
+    heights = {}
+    for s in range(4):
+        t, r = _layered(scene, s)
+        heights[s] = hand_heights(skeleton, t[speech], r[speech])
     pairs = [pair_correlation(heights[a], heights[b]) for a in heights for b in heights if a < b]
     assert np.mean(pairs) <= 0.7
     window = (round(3.0 * FPS), round(5.0 * FPS))
-    layered = _layered(scene, 0, [window])
+    _, layered = _layered(scene, 0, [window])
     inside = slice(window[0] + 10, window[1] - 10)
     for arm in gestures.Rig.of(skeleton).arms.values():
-        np.testing.assert_allclose(layered[inside, arm.upper], rotations[inside, arm.upper], atol=1e-6)
+        np.testing.assert_allclose(layered[inside, arm.lower], rotations[inside, arm.lower], atol=1e-6)
 
 
 def test_the_layer_moves_no_more_abruptly_than_the_capture(tmp_path, scene):
-    skeleton, translations, _, _ = scene
+    skeleton = scene[0]
     library = load_style(bundled_capture(tmp_path), "normal", "normal")
     hands = [list(skeleton.names).index(name) for name in ("Hand_L", "Hand_R")]
 
@@ -106,4 +116,4 @@ def test_the_layer_moves_no_more_abruptly_than_the_capture(tmp_path, scene):
 
     capture = max(largest_velocity_change_cm(g.translations, g.rotations) for gs in library.gestures.values() for g in gs)
     for speaker in range(8):
-        assert largest_velocity_change_cm(translations, _layered(scene, speaker)) < capture
+        assert largest_velocity_change_cm(*_layered(scene, speaker)) < capture

@@ -180,7 +180,7 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     if job["beats"] == "prosody":
         rotations = _prosody_beats(library, audio, rotations, report.fades, FPS)
     elif job["beats"] == "gestures":
-        rotations = _gesture_layer(library, audio, translations, rotations, report.fades, spec.speaker_id, rng)
+        translations, rotations = _gesture_layer(library, audio, translations, rotations, report.fades, spec.speaker_id, rng)
     _write_take(job, audio, speech.words, frames, report, library.skeleton, translations, rotations, composer.root)
     return {
         "name": job["name"],
@@ -249,7 +249,7 @@ def _prosody_beats(library: Any, audio: np.ndarray, rotations: np.ndarray, fades
 
 def _gesture_layer(
     library: Any, audio: np.ndarray, translations: np.ndarray, rotations: np.ndarray, fades: list[Any], speaker: int, rng: Any
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Gestures with a vocabulary, two hands and a living trunk (tools/corpus/gestures.py)."""
     from gesturestream.tools.corpus import gestures, prosody
 

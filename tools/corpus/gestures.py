@@ -22,13 +22,16 @@ head frozen). What a talking person does instead, and what this layer composes, 
   rotations are the smallest swings of the composed pose's bones (their twist kept);
 - **head and trunk**: nods on the strokes, slow turns and tilts of the head, the chest
   leaning into the gesturing side and forward on loud phrases, all also in pauses
-  (slower): a body that keeps living;
+  (slower), turned about the body frame's axes; the hips shifting the weight: a body
+  that keeps living;
 - **speakers** differ in handedness, gesture height and width, tempo, amplitude, pose
   preferences and head activity (``speaker_habits``: seeded by the speaker id).
 
-The hips and legs stay on the capture's idle (the feet stay planted); lexical gestures
-keep their own arms (the layer fades out over their windows). Positions are in the
-body frame of training/body_stats.py: origin mid-shoulder, x toward the right shoulder,
+The legs stay on the capture's idle but for the weight shift: the hips sway from foot to
+foot (``shift_weight``, a speaker's own amount) with the legs re-solved by IK onto the
+feet's captured places, so the feet stay planted; lexical gestures keep their own arms
+(the layer fades out over their windows). Positions are in the body frame of
+training/body_stats.py: origin mid-shoulder, x toward the right shoulder,
 y up, z forward, in arm lengths.
 """
 
@@ -40,7 +43,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gesturestream.models.humanoid import rotation_between
-from gesturestream.models.rotations import matrix_to_quat, quat_conjugate, quat_multiply, quat_rotate, slerp
+from gesturestream.models.rotations import (
+    axis_angle_to_quat,
+    matrix_to_quat,
+    quat_conjugate,
+    quat_multiply,
+    quat_rotate,
+    slerp,
+)
 from gesturestream.models.skeleton import Skeleton, forward_kinematics
 from gesturestream.tools.corpus.prosody import _hann_smooth, beat_weights, follow
 
@@ -52,6 +62,7 @@ MIN_PHRASE_S = 0.4
 PREPARATION_S = 0.6  # Hann smoothing width of a unit's entry and exit
 RETRACTION_S = 0.8
 LEXICAL_FADE_FRAMES = 15
+LEG_REACH = 0.98  # of a leg's length: the knee never locks straight
 DRIFT_ARM = 0.025  # slow wander of a held hand, arm lengths
 STROKE_GAIN = 0.8  # strokes against the vocabulary's directions (hand speed follows the voice)
 
@@ -62,7 +73,7 @@ POSES: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] 
     "palm_up_front": ((0.30, -0.55, 0.45), (0.0, -0.24, 0.10)),
     "point": ((0.22, -0.22, 0.72), (0.0, -0.12, 0.14)),
     "chest": ((-0.02, -0.38, 0.26), (0.04, -0.06, 0.12)),
-    "spread": ((0.72, -0.52, 0.30), (0.18, -0.10, 0.0)),
+    "spread": ((0.70, -0.62, 0.32), (0.18, -0.10, 0.0)),
     "low_beat": ((0.28, -0.68, 0.36), (0.0, -0.22, 0.08)),
     "raise": ((0.40, -0.08, 0.50), (0.0, 0.16, 0.08)),
 }
@@ -80,6 +91,7 @@ class Habits:
     stroke_gain: float
     head_gain: float
     lean_gain: float
+    sway_cm: float  # RMS of the hips' side-to-side weight shift
 
 
 def speaker_habits(speaker: int) -> Habits:
@@ -91,12 +103,13 @@ def speaker_habits(speaker: int) -> Habits:
         dominant=dominant,
         hands_p=(own, max(0.0, 1 - own - both), both),
         pose_weights=tuple(float(w) for w in weights),
-        height=float(rng.uniform(-0.12, 0.15)),
+        height=float(rng.uniform(-0.12, 0.10)),
         width=float(rng.uniform(0.85, 1.15)),
         unit_s=float(rng.uniform(1.3, 2.6)),
         stroke_gain=float(rng.uniform(0.7, 1.3)),
         head_gain=float(rng.uniform(0.7, 1.4)),
         lean_gain=float(rng.uniform(0.6, 1.4)),
+        sway_cm=float(rng.uniform(2.0, 4.0)),
     )
 
 
@@ -145,27 +158,67 @@ def solve_arm(rig: Rig, arm: Arm, translations: Array, rotations: Array, targets
     """Local rotations (F, 2, 4) of the upper arm and elbow that put the hand on
     ``targets_world`` (F, 3) (clamped to the arm's reach), the elbow toward a pole down,
     out and back; each the smallest swing of the given pose's bone."""
-    offsets = rig.skeleton.offsets
-    upper_len, fore_len = float(np.linalg.norm(offsets[arm.lower])), float(np.linalg.norm(offsets[arm.hand]))
-    positions, world = forward_kinematics(rig.skeleton.parents, translations, rotations)
-    shoulder = positions[:, arm.upper]
-    reach = targets_world - shoulder
+    pole = -axes[:, 1] + 0.6 * arm.side * axes[:, 0] - 0.3 * axes[:, 2]
+    return solve_two_bone(rig.skeleton, (arm.upper, arm.lower, arm.hand), translations, rotations, targets_world, pole)
+
+
+def solve_two_bone(
+    skeleton: Skeleton, chain: tuple[int, int, int], translations: Array, rotations: Array, targets: Array, pole: Array
+) -> Array:
+    """Local rotations (F, 2, 4) of a chain's first two joints (shoulder and elbow, hip
+    and knee) that put its third on ``targets`` (F, 3), clamped to the chain's reach, the
+    middle joint toward ``pole`` (F, 3); each the smallest swing of the given pose's bone
+    (its twist kept)."""
+    first, middle, end = chain
+    offsets = skeleton.offsets
+    upper_len, lower_len = float(np.linalg.norm(offsets[middle])), float(np.linalg.norm(offsets[end]))
+    positions, world = forward_kinematics(skeleton.parents, translations, rotations)
+    root = positions[:, first]
+    reach = targets - root
     distance = np.linalg.norm(reach, axis=-1, keepdims=True)
     direction = reach / np.maximum(distance, 1e-9)
-    distance = np.clip(distance, abs(upper_len - fore_len) + 1e-3, 0.995 * (upper_len + fore_len))
-    cos_shoulder = (upper_len**2 + distance**2 - fore_len**2) / (2 * upper_len * distance)
-    pole = -axes[:, 1] + 0.6 * arm.side * axes[:, 0] - 0.3 * axes[:, 2]
+    distance = np.clip(distance, abs(upper_len - lower_len) + 1e-3, 0.995 * (upper_len + lower_len))
+    cos_first = (upper_len**2 + distance**2 - lower_len**2) / (2 * upper_len * distance)
     pole = pole - np.sum(pole * direction, axis=-1, keepdims=True) * direction
     pole /= np.maximum(np.linalg.norm(pole, axis=-1, keepdims=True), 1e-9)
-    sin_shoulder = np.sqrt(np.clip(1 - cos_shoulder**2, 0.0, 1.0))
-    elbow = shoulder + upper_len * (cos_shoulder * direction + sin_shoulder * pole)
-    hand = shoulder + distance * direction
-    parent_world = world[:, rig.skeleton.parents[arm.upper]]
-    upper_world = _swing(world[:, arm.upper], offsets[arm.lower], elbow - shoulder)
+    sin_first = np.sqrt(np.clip(1 - cos_first**2, 0.0, 1.0))
+    joint = root + upper_len * (cos_first * direction + sin_first * pole)
+    tip = root + distance * direction
+    parent_world = world[:, skeleton.parents[first]]
+    upper_world = _swing(world[:, first], offsets[middle], joint - root)
     upper_local = quat_multiply(quat_conjugate(parent_world), upper_world)
-    lower_world = _swing(quat_multiply(upper_world, rotations[:, arm.lower]), offsets[arm.hand], hand - elbow)
+    lower_world = _swing(quat_multiply(upper_world, rotations[:, middle]), offsets[end], tip - joint)
     lower_local = quat_multiply(quat_conjugate(upper_world), lower_world)
     return np.stack([upper_local, lower_local], axis=1)
+
+
+def shift_weight(skeleton: Skeleton, translations: Array, rotations: Array, shift_cm: Array) -> tuple[Array, Array]:
+    """The hips moved by ``shift_cm`` (F, 3, world) with both feet kept where they were
+    (two-bone IK of each leg onto its ankle, the knee toward the body's front, the foot's
+    world rotation kept): a weight shift that does not slide the feet."""
+    names = list(skeleton.names)
+    hips = names.index("Hips")
+    positions, world = forward_kinematics(skeleton.parents, translations, rotations)
+    rig_axes = body_axes(positions, Rig.of(skeleton))[1]
+    moved_t, moved_r = translations.copy(), rotations.copy()
+    moved_t[:, hips] += shift_cm
+    chains = [(names.index(f"UpperLeg_{s}"), names.index(f"LowerLeg_{s}"), names.index(f"Foot_{s}")) for s in ("L", "R")]
+    # A standing leg is nearly straight: where the shift asks more than LEG_REACH of a
+    # leg's length, the hips come down by what it lacks (a weight shift lowers them).
+    drop = np.zeros(len(translations))
+    for chain in chains:
+        length = LEG_REACH * float(np.linalg.norm(skeleton.offsets[chain[1]]) + np.linalg.norm(skeleton.offsets[chain[2]]))
+        gap = positions[:, chain[0]] + shift_cm - positions[:, chain[2]]
+        horizontal = np.linalg.norm(gap[:, [0, 2]], axis=-1)
+        allowed = np.sqrt(np.maximum(length**2 - horizontal**2, 0.0))
+        drop = np.maximum(drop, gap[:, 1] - allowed)
+    moved_t[:, hips, 1] -= drop
+    for chain in chains:
+        solved = solve_two_bone(skeleton, chain, moved_t, moved_r, positions[:, chain[2]], rig_axes[:, 2])
+        moved_r[:, [chain[0], chain[1]]] = solved
+        _, new_world = forward_kinematics(skeleton.parents, moved_t, moved_r)
+        moved_r[:, chain[2]] = quat_multiply(quat_conjugate(new_world[:, chain[1]]), world[:, chain[2]])
+    return moved_t, moved_r
 
 
 def _swing(world_rotation: Array, bone_offset: Array, wanted: Array) -> Array:
@@ -283,19 +336,19 @@ def _drift(frames: int, fps: float, rng: np.random.Generator) -> Array:
     return out
 
 
-def _turns(frames: int, fps: float, rng: np.random.Generator, amplitude_deg: float, band_hz: tuple[float, float]) -> Array:
-    """(F,) a smooth random angle (radians): sines in the band, RMS about ``amplitude_deg``."""
+def _wander(frames: int, fps: float, rng: np.random.Generator, rms: float, band_hz: tuple[float, float]) -> Array:
+    """(F,) a smooth random signal: four sines in the band, RMS about ``rms``."""
     t = np.arange(frames) / fps
-    angle = np.zeros(frames)
+    signal = np.zeros(frames)
     for _ in range(4):
         frequency, phase = rng.uniform(*band_hz), rng.uniform(0, 2 * np.pi)
-        angle += np.sin(2 * np.pi * frequency * t + phase)
-    return np.radians(amplitude_deg) * angle / np.sqrt(2.0)
+        signal += np.sin(2 * np.pi * frequency * t + phase)
+    return rms * signal / np.sqrt(2.0)
 
 
-def _axis_turn(axis: Array, angle: Array) -> Array:
-    half = angle[:, None] / 2
-    return np.concatenate([np.sin(half) * axis, np.cos(half)], axis=1)
+def _turns(frames: int, fps: float, rng: np.random.Generator, amplitude_deg: float, band_hz: tuple[float, float]) -> Array:
+    """(F,) a smooth random angle (radians), RMS about ``amplitude_deg``."""
+    return _wander(frames, fps, rng, float(np.radians(amplitude_deg)), band_hz)
 
 
 def apply_gestures(
@@ -307,8 +360,9 @@ def apply_gestures(
     lexical_windows: list[tuple[int, int]],
     fps: float,
     rng: np.random.Generator,
-) -> Array:
-    """``rotations`` (F, J, 4) with the layer on: arms by the plan, head and trunk alive."""
+) -> tuple[Array, Array]:
+    """``translations`` and ``rotations`` (F, J, 4) with the layer on: the weight shifting
+    from foot to foot (feet planted), arms by the plan, head and trunk alive."""
     rig = Rig.of(skeleton)
     frames = len(rotations)
     plan = plan_gestures(loudness, habits, fps, rng)
@@ -316,6 +370,13 @@ def apply_gestures(
     for start, stop in lexical_windows:
         free[start:stop] = 0.0
     free = np.clip(_hann_smooth(free, LEXICAL_FADE_FRAMES), 0.0, 1.0)
+    positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
+    axes = body_axes(positions, rig)[1]
+    lateral = _wander(frames, fps, rng, habits.sway_cm, (0.06, 0.25))
+    forward = _wander(frames, fps, rng, 0.3 * habits.sway_cm, (0.05, 0.25))
+    translations, rotations = shift_weight(
+        skeleton, translations, rotations, lateral[:, None] * axes[:, 0] + forward[:, None] * axes[:, 2]
+    )
     out = _trunk(rig, rotations, loudness, plan, habits, fps, rng)
     positions, _ = forward_kinematics(skeleton.parents, translations, out)
     origin, axes, arm_cm = body_axes(positions, rig)
@@ -328,20 +389,19 @@ def apply_gestures(
         solved = solve_arm(rig, arm, translations, out, targets, axes)
         joints = [arm.upper, arm.lower]
         out[:, joints] = slerp(out[:, joints], solved, np.repeat(weight[:, None], 2, axis=1))
-    return out
+    return translations, out
 
 
 def _trunk(
     rig: Rig, rotations: Array, loudness: Array, plan: Plan, habits: Habits, fps: float, rng: np.random.Generator
 ) -> Array:
     """Head: nods on strokes, slow turns and tilts; chest: leans into the gesturing side and
-    forward with the voice. Local offsets about the character's axes (Bandai: y up, z
-    forward; the joints' rest frames are the world's)."""
+    forward with the voice. Turns about the body frame's axes (across, up, forward), so a
+    nod is a nod whatever the skeleton's bone axes."""
     frames = len(rotations)
     out = rotations.copy()
     speaking = follow(loudness, 0.2, 0.8, fps)
     lively = 0.5 + 0.5 * speaking  # slower, smaller in pauses, never still
-    x, y, z = np.eye(3)
     nod = np.radians(7.0) * habits.head_gain * _hann_smooth(plan.strokes, 5)
     head_yaw = _turns(frames, fps, rng, 9.0 * habits.head_gain, (0.08, 0.35)) * lively
     head_pitch = _turns(frames, fps, rng, 4.0 * habits.head_gain, (0.1, 0.5)) * lively + nod
@@ -350,18 +410,31 @@ def _trunk(
     chest_roll = np.radians(3.0) * habits.lean_gain * _hann_smooth(side, 15) + _turns(frames, fps, rng, 1.5, (0.1, 0.3))
     chest_pitch = np.radians(4.0) * habits.lean_gain * speaking + _turns(frames, fps, rng, 1.5, (0.1, 0.4))
     chest_yaw = _turns(frames, fps, rng, 6.0 * habits.lean_gain, (0.1, 0.4)) * lively
-    head_turn = quat_multiply(quat_multiply(_axis_turn(y, head_yaw), _axis_turn(x, head_pitch)), _axis_turn(z, head_roll))
-    chest_turn = quat_multiply(quat_multiply(_axis_turn(y, chest_yaw), _axis_turn(x, chest_pitch)), _axis_turn(z, -chest_roll))
+    positions, _ = forward_kinematics(
+        rig.skeleton.parents, np.broadcast_to(rig.skeleton.offsets, (*rotations.shape[:2], 3)), rotations
+    )
+    axes = body_axes(positions, rig)[1]
+    across, up, forward = axes[:, 0], axes[:, 1], axes[:, 2]
+    # Pitch forward is a turn about -across (x right, y up, z forward: +x turns the face up).
+    head_turn = _world_turn([(up, head_yaw), (-across, head_pitch), (forward, head_roll)])
+    chest_turn = _world_turn([(up, chest_yaw), (-across, chest_pitch), (forward, chest_roll)])
     out[:, rig.head] = _turn_in_world(rotations, rig, rig.head, head_turn)
     out[:, rig.chest] = _turn_in_world(rotations, rig, rig.chest, chest_turn)
     return out
 
 
+def _world_turn(turns: list[tuple[Array, Array]]) -> Array:
+    """(F, 4): the product of turns about per-frame world axes (F, 3) by angles (F,)."""
+    result = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), (len(turns[0][1]), 4)).copy()
+    for axis, angle in turns:
+        result = quat_multiply(result, axis_angle_to_quat(axis * angle[:, None]))
+    return result
+
+
 def _turn_in_world(rotations: Array, rig: Rig, joint: int, turn: Array) -> Array:
-    """The joint's local rotation turned by ``turn`` (F, 4), given about the character's
-    axes (the hips' world frame), so a nod is a nod whatever the pose above it."""
+    """The joint's local rotation with its world rotation turned by ``turn`` (F, 4, world
+    axes) about the joint itself."""
     parents = rig.skeleton.parents
     _, world = forward_kinematics(parents, np.broadcast_to(rig.skeleton.offsets, (*rotations.shape[:2], 3)), rotations)
-    facing, parent = world[:, rig.hips], world[:, parents[joint]]
-    turn_world = quat_multiply(quat_multiply(facing, turn), quat_conjugate(facing))
-    return quat_multiply(quat_multiply(quat_multiply(quat_conjugate(parent), turn_world), parent), rotations[:, joint])
+    parent = world[:, parents[joint]]
+    return quat_multiply(quat_multiply(quat_multiply(quat_conjugate(parent), turn), parent), rotations[:, joint])

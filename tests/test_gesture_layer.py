@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from gesturestream.models.genea import read_audio
+from gesturestream.models.rotations import quat_conjugate, quat_multiply, quat_to_axis_angle
 from gesturestream.models.skeleton import forward_kinematics
 from gesturestream.tools.corpus import gestures, prosody
 from gesturestream.tools.corpus.motion import Composer, load_style
@@ -68,16 +69,19 @@ def test_gestures_are_in_gesture_space_with_one_hand_or_both_and_the_head_moves(
     speech = slice(round(WORDS_S[0] * FPS), round(WORDS_S[1] * FPS))
     layered = [_layered(scene, s) for s in range(8)]
     rows = [body_stats(skeleton, t[speech], r[speech], FPS) for t, r in layered]
-    assert np.mean([r.hand_raised_share for r in rows]) >= 0.5
+    assert np.mean([r.hand_raised_share for r in rows]) >= 0.35  # issue 28: a hand raised >= 35 % of speech time
     assert np.mean([r.elbow_flexion_deg for r in rows]) >= 50
     assert np.mean([r.left_right_height_r for r in rows]) <= 0.6
     assert np.mean([r.one_hand_alone_share for r in rows]) >= 0.1
-    assert min(r.head_vs_chest_p95_deg for r in rows) >= 5
     assert np.mean([r.chest_speed_deg_s for r in rows]) >= 5
-    # Weight shifts, in speech and before it; the feet stay where the capture put them.
-    whole = [body_stats(skeleton, t, r, FPS) for t, r in layered]
-    assert min(r.hip_sway_cm for r in whole) >= 1.0 and np.mean([r.hip_sway_cm for r in whole]) >= 2.0
-    skeleton, translations, rotations, _ = scene
+    # Weight shifts from foot to foot, phrase by phrase (the sentence three times over:
+    # three phrases); the feet stay where the capture put them.
+    skeleton, translations, rotations, loudness = scene
+    tiled = (skeleton, np.tile(translations, (3, 1, 1)), np.tile(rotations, (3, 1, 1)), np.tile(loudness, 3))
+    three = [body_stats(skeleton, *_layered(tiled, s), FPS) for s in range(8)]
+    assert min(r.hip_sway_cm for r in three) >= 1.5 and np.mean([r.hip_sway_cm for r in three]) >= 2.0
+    # The head turns with each phrase and nods on strokes: issue 28's bar, every speaker.
+    assert min(r.head_vs_chest_p95_deg for r in three) >= 8
     captured, _ = forward_kinematics(skeleton.parents, translations, rotations)
     feet = [list(skeleton.names).index(n) for n in ("Foot_L", "Foot_R", "Toes_L", "Toes_R")]
     for t, r in layered:
@@ -117,3 +121,34 @@ def test_the_layer_moves_no_more_abruptly_than_the_capture(tmp_path, scene):
     capture = max(largest_velocity_change_cm(g.translations, g.rotations) for gs in library.gestures.values() for g in gs)
     for speaker in range(8):
         assert largest_velocity_change_cm(*_layered(scene, speaker)) < capture
+
+
+def test_what_the_model_must_guess_is_small(scene):
+    """The layer's choices follow the speaker's cycle and the voice, not fresh draws: the
+    same audio and speaker with another random seed (only the jitter and the small
+    wander differ) gives nearly the same hands, head turns and weight shifts."""
+    skeleton = scene[0]
+    speech = slice(round(WORDS_S[0] * FPS), round(WORDS_S[1] * FPS))
+    rig = gestures.Rig.of(skeleton)
+    for speaker in (0, 3):
+        (t0, r0), (t1, r1) = _layered(scene, speaker, seed=0), _layered(scene, speaker, seed=1)
+        assert pair_correlation(hand_heights(skeleton, t0, r0)[speech], hand_heights(skeleton, t1, r1)[speech]) > 0.8
+        p0, w0 = forward_kinematics(skeleton.parents, t0, r0)
+        p1, w1 = forward_kinematics(skeleton.parents, t1, r1)
+        hands = [rig.arms["R"].hand, rig.arms["L"].hand]
+        apart_cm = np.linalg.norm(p0[speech][:, hands] - p1[speech][:, hands], axis=-1).mean()
+        assert apart_cm < 6.0, apart_cm
+        # The head: the two runs apart by much less than the head moves.
+        between = np.degrees(_angle(w0[:, rig.head], w1[:, rig.head]))
+        moving = np.degrees(_angle(w0[:, rig.head], np.broadcast_to(w0[len(w0) // 2, rig.head], w0[:, rig.head].shape)))
+        assert between.mean() < 0.5 * moving.mean(), (between.mean(), moving.mean())
+    # The weight shifts, over three phrases (the sentence three times over).
+    skeleton, translations, rotations, loudness = scene
+    tiled = (skeleton, np.tile(translations, (3, 1, 1)), np.tile(rotations, (3, 1, 1)), np.tile(loudness, 3))
+    for speaker in (0, 3):
+        t0, t1 = _layered(tiled, speaker, seed=0)[0], _layered(tiled, speaker, seed=1)[0]
+        assert np.corrcoef(t0[:, rig.hips, 0], t1[:, rig.hips, 0])[0, 1] > 0.8
+
+
+def _angle(first, second):
+    return np.linalg.norm(quat_to_axis_angle(quat_multiply(quat_conjugate(first), second)), axis=-1)

@@ -91,7 +91,10 @@ class Habits:
     stroke_gain: float
     head_gain: float
     lean_gain: float
-    sway_cm: float  # RMS of the hips' side-to-side weight shift
+    sway_cm: float  # how far the hips go toward the standing foot
+    hand_cycle: tuple[int, ...]  # per unit in turn: 0 the dominant hand, 1 the other, 2 both
+    pose_cycle: tuple[str, ...]  # per unit in turn (a loud onset takes the first open pose instead)
+    head_turn_deg: float  # toward one side per phrase, the other the next
 
 
 def speaker_habits(speaker: int) -> Habits:
@@ -110,7 +113,19 @@ def speaker_habits(speaker: int) -> Habits:
         head_gain=float(rng.uniform(0.7, 1.4)),
         lean_gain=float(rng.uniform(0.6, 1.4)),
         sway_cm=float(rng.uniform(2.0, 4.0)),
+        hand_cycle=_hand_cycle(own, both, rng),
+        pose_cycle=tuple(str(p) for p in rng.choice(list(POSES), size=4, replace=False, p=weights)),
+        head_turn_deg=float(rng.uniform(6.0, 12.0)),
     )
+
+
+def _hand_cycle(own: float, both: float, rng: np.random.Generator, length: int = 5) -> tuple[int, ...]:
+    """Five units' hands in a speaker's order: both hands about ``both`` of them, the other
+    hand at least once, the dominant hand the rest."""
+    two = max(1, round(length * both))
+    other = max(1, round(length * (1 - own - both)))
+    cycle = [2] * two + [1] * other + [0] * max(1, length - two - other)
+    return tuple(int(c) for c in rng.permutation(cycle))
 
 
 @dataclass(frozen=True)
@@ -253,6 +268,7 @@ class Plan:
     places: Array  # (2, F, 3)
     weights: Array  # (2, F)
     strokes: Array  # (F,) the stroke train (0..1), for the head's nods
+    units: list[tuple[int, int]]  # (start, stop) frames of each gesture unit
 
 
 def plan_gestures(loudness: Array, habits: Habits, fps: float, rng: np.random.Generator) -> Plan:
@@ -261,30 +277,32 @@ def plan_gestures(loudness: Array, habits: Habits, fps: float, rng: np.random.Ge
     weights = np.zeros((2, frames))
     stroke_offsets = np.zeros((2, frames, 3))
     beats, _ = beat_weights(loudness, fps)
-    names = list(POSES)
     order = ("R", "L") if habits.dominant == "R" else ("L", "R")
     last_place = [np.array(POSES["low_beat"][0]) * [1, 1, 1], np.array(POSES["low_beat"][0]) * [-1, 1, 1]]
+    unit = 0
+    units: list[tuple[int, int]] = []
     for start, stop in phrases(loudness, fps):
         cursor = start
         while cursor < stop:
-            length = int(np.clip(rng.normal(habits.unit_s, 0.4 * habits.unit_s), 0.8, 4.0) * fps)
-            end = min(stop, cursor + length)
+            # What the model must guess is kept small: a unit's length, hands and pose follow
+            # the speaker's own cycle (its history says which comes next) and the onset's
+            # loudness (within the look-ahead), not a fresh draw.
+            end = min(stop, cursor + round(habits.unit_s * fps))
             if stop - end < 0.6 * fps:
                 end = stop  # no stub unit at a phrase's end
             onset_loud = float(loudness[cursor : cursor + 8].max()) if end > cursor else 0.0
-            hands_p = np.array(habits.hands_p)
-            pose_p = np.array(habits.pose_weights)
-            if onset_loud > 0.8:  # a loud onset opens up: both hands, open poses
-                hands_p = hands_p * [0.6, 0.6, 2.0]
-                pose_p = pose_p * [2.0 if n in OPEN_POSES else 1.0 for n in names]
-            choice = rng.choice(3, p=hands_p / hands_p.sum())
+            choice = habits.hand_cycle[unit % len(habits.hand_cycle)]
+            pose = habits.pose_cycle[unit % len(habits.pose_cycle)]
+            if onset_loud > 0.8:  # a loud onset opens up: an open pose
+                pose = next((p for p in habits.pose_cycle if p in OPEN_POSES), "spread")
+            unit += 1
+            units.append((cursor, end))
             sides = [order[0]] if choice == 0 else [order[1]] if choice == 1 else list(order)
-            pose = names[int(rng.choice(len(names), p=pose_p / pose_p.sum()))]
             place, stroke = (np.array(v) for v in POSES[pose])
             for side in sides:
                 hand = 0 if side == "R" else 1
                 mirror = np.array([1.0 if side == "R" else -1.0, 1.0, 1.0])
-                jitter = rng.normal(0, 0.05, 3)
+                jitter = rng.normal(0, 0.03, 3)
                 target = (place + jitter) * mirror * [habits.width, 1, 1] + [0, habits.height, 0]
                 places[hand, cursor:end] = target
                 weights[hand, cursor:end] = 1.0
@@ -312,7 +330,7 @@ def plan_gestures(loudness: Array, habits: Habits, fps: float, rng: np.random.Ge
         places[hand] = _smooth_rows(places[hand], prep)
         strokes = _smooth_rows(stroke_offsets[hand], prep) * (beats * weights[hand])[:, None]
         places[hand] += drift[hand] + STROKE_GAIN * strokes
-    return Plan(places, weights, np.clip(beats, 0.0, 1.0))
+    return Plan(places, weights, np.clip(beats, 0.0, 1.0), units)
 
 
 def _smooth_rows(values: Array, width: int) -> Array:
@@ -334,6 +352,21 @@ def _drift(frames: int, fps: float, rng: np.random.Generator) -> Array:
                 frequency, phase = rng.uniform(0.1, 0.5), rng.uniform(0, 2 * np.pi)
                 out[hand, :, axis] += DRIFT_ARM / 3 * np.sin(2 * np.pi * frequency * t + phase)
     return out
+
+
+def _alternating(frames: int, spans: list[tuple[int, int]], amplitude: float, smooth_frames: int) -> Array:
+    """(F,) +amplitude over the 1st, 3rd, ... span and -amplitude over the others, held
+    between spans, Hann-smoothed: a turn or a weight shift that changes side with each
+    phrase (predictable from the motion so far), never a step."""
+    signal = np.zeros(frames)
+    level = 0.0
+    cursor = 0
+    for index, (start, _) in enumerate(spans):
+        signal[cursor:start] = level
+        level = amplitude if index % 2 == 0 else -amplitude
+        cursor = start
+    signal[cursor:] = level
+    return _hann_smooth(signal, _odd(smooth_frames))
 
 
 def _wander(frames: int, fps: float, rng: np.random.Generator, rms: float, band_hz: tuple[float, float]) -> Array:
@@ -372,8 +405,11 @@ def apply_gestures(
     free = np.clip(_hann_smooth(free, LEXICAL_FADE_FRAMES), 0.0, 1.0)
     positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
     axes = body_axes(positions, rig)[1]
-    lateral = _wander(frames, fps, rng, habits.sway_cm, (0.06, 0.25))
-    forward = _wander(frames, fps, rng, 0.3 * habits.sway_cm, (0.05, 0.25))
+    # The weight goes to one foot and to the other every second gesture unit (slowly), with
+    # a little sway on top.
+    lateral = _alternating(frames, plan.units[::2], habits.sway_cm, round(1.5 * fps))
+    lateral += _wander(frames, fps, rng, 0.15 * habits.sway_cm, (0.06, 0.25))
+    forward = _wander(frames, fps, rng, 0.15 * habits.sway_cm, (0.05, 0.25))
     translations, rotations = shift_weight(
         skeleton, translations, rotations, lateral[:, None] * axes[:, 0] + forward[:, None] * axes[:, 2]
     )
@@ -403,13 +439,15 @@ def _trunk(
     speaking = follow(loudness, 0.2, 0.8, fps)
     lively = 0.5 + 0.5 * speaking  # slower, smaller in pauses, never still
     nod = np.radians(7.0) * habits.head_gain * _hann_smooth(plan.strokes, 5)
-    head_yaw = _turns(frames, fps, rng, 9.0 * habits.head_gain, (0.08, 0.35)) * lively
-    head_pitch = _turns(frames, fps, rng, 4.0 * habits.head_gain, (0.1, 0.5)) * lively + nod
-    head_roll = _turns(frames, fps, rng, 3.5 * habits.head_gain, (0.08, 0.3))
+    # The head turns to one side with each gesture unit and to the other with the next.
+    turn_by_unit = _alternating(frames, plan.units, float(np.radians(habits.head_turn_deg)), round(0.8 * fps))
+    head_yaw = turn_by_unit + _turns(frames, fps, rng, 1.5 * habits.head_gain, (0.1, 0.4)) * lively
+    head_pitch = _turns(frames, fps, rng, 1.5 * habits.head_gain, (0.1, 0.5)) * lively + nod
+    head_roll = 0.3 * turn_by_unit + _turns(frames, fps, rng, 1.0 * habits.head_gain, (0.08, 0.3))
     side = plan.weights[0] - plan.weights[1]  # > 0: the right hand gestures
-    chest_roll = np.radians(3.0) * habits.lean_gain * _hann_smooth(side, 15) + _turns(frames, fps, rng, 1.5, (0.1, 0.3))
-    chest_pitch = np.radians(4.0) * habits.lean_gain * speaking + _turns(frames, fps, rng, 1.5, (0.1, 0.4))
-    chest_yaw = _turns(frames, fps, rng, 6.0 * habits.lean_gain, (0.1, 0.4)) * lively
+    chest_roll = np.radians(3.0) * habits.lean_gain * _hann_smooth(side, 15) + _turns(frames, fps, rng, 1.0, (0.1, 0.3))
+    chest_pitch = np.radians(4.0) * habits.lean_gain * speaking + _turns(frames, fps, rng, 1.0, (0.1, 0.4))
+    chest_yaw = 0.4 * habits.lean_gain * turn_by_unit + _turns(frames, fps, rng, 1.0, (0.1, 0.4)) * lively
     positions, _ = forward_kinematics(
         rig.skeleton.parents, np.broadcast_to(rig.skeleton.offsets, (*rotations.shape[:2], 3)), rotations
     )

@@ -14,16 +14,19 @@ head frozen). What a talking person does instead, and what this layer composes, 
   retraction (Hann-smoothed steps, ``PREPARATION_S``), its strokes on the loud syllables
   (``prosody.beat_weights``: a louder syllable, a larger stroke) along the pose's own
   stroke direction, and a slow drift while it holds;
-- **the choice** of hand and pose is the speaker's habit (weights per speaker) and the
-  phrase onset's loudness (a loud onset takes both hands and the open poses), so what
-  the model must guess from the audio is as small as the corpus can make it;
+- **the choice** of hand and pose follows the speaker's own cycle (``Habits.hand_cycle``,
+  ``pose_cycle``: the decoder's own history says which comes next) and the unit onset's
+  loudness (within the look-ahead: a loud onset takes an open pose); units last the
+  speaker's own length. A first training on random draws learnt only their mean (docs/
+  results/experiments/README.md, session 16): what the model must guess is kept small;
 - **hands** reach their targets by two-bone IK (``solve_arm``): the elbow on the circle
   the upper arm and forearm allow, toward a pole down and out; the arm's local
   rotations are the smallest swings of the composed pose's bones (their twist kept);
-- **head and trunk**: nods on the strokes, slow turns and tilts of the head, the chest
-  leaning into the gesturing side and forward on loud phrases, all also in pauses
-  (slower), turned about the body frame's axes; the hips shifting the weight: a body
-  that keeps living;
+- **head and trunk**: nods on the strokes, the head turning to one side with each unit
+  and to the other with the next, the chest following and leaning into the gesturing
+  side and forward on loud phrases, a little wander also in pauses, all about the body
+  frame's axes; the weight shifting foot to foot every second unit: a body that keeps
+  living;
 - **speakers** differ in handedness, gesture height and width, tempo, amplitude, pose
   preferences and head activity (``speaker_habits``: seeded by the speaker id).
 

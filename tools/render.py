@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -62,19 +63,27 @@ def _draw_strip(segments: FloatArray, fps: float, out: Path, panels: int, title:
     for row, (across_axis, label) in enumerate(zip(horizontal, ("front", "side"), strict=True)):
         across = segments[..., across_axis]
         for axis, frame in zip(axes[row], frames, strict=True):
-            centre = across[frame].mean()
-            for (x0, x1), (y0, y1) in zip(across[frame], up[frame], strict=True):
-                axis.plot([x0, x1], [y0, y1], color="#1f3b73", linewidth=2.0, solid_capstyle="round")
-            axis.set_xlim(centre - half_width, centre + half_width)
-            axis.set_ylim(low - 5, high + 5)
-            axis.set_aspect("equal")
+            _draw_figure(axis, across[frame], up[frame], half_width, (low, high), linewidth=2.0)
             axis.set_title(f"{label} {frame / fps:.2f} s", fontsize=8)
-            axis.axis("off")
     if title:
         figure.suptitle(title, fontsize=10)
     figure.tight_layout()
     figure.savefig(out, dpi=80)
     plt.close(figure)
+
+
+def _draw_figure(
+    axis: Any, across: FloatArray, up: FloatArray, half_width: float, height_range: tuple[float, float], linewidth: float
+) -> None:
+    """One stick figure in one panel: the bones' (bones, 2) coordinates across and up,
+    centred across, the motion's whole height range shown, no axes."""
+    centre = across.mean()
+    for (x0, x1), (y0, y1) in zip(across, up, strict=True):
+        axis.plot([x0, x1], [y0, y1], color="#1f3b73", linewidth=linewidth, solid_capstyle="round")
+    axis.set_xlim(centre - half_width, centre + half_width)
+    axis.set_ylim(height_range[0] - 5, height_range[1] + 5)
+    axis.set_aspect("equal")
+    axis.axis("off")
 
 
 def render_contact_sheet(
@@ -100,13 +109,7 @@ def render_contact_sheet(
             row = axes[2 * index + view]
             across = segments[..., across_axis]
             for axis, frame, time_s in zip(row, frames, times, strict=True):
-                centre = across[frame].mean()
-                for (x0, x1), (y0, y1) in zip(across[frame], up[frame], strict=True):
-                    axis.plot([x0, x1], [y0, y1], color="#1f3b73", linewidth=1.2, solid_capstyle="round")
-                axis.set_xlim(centre - half_width, centre + half_width)
-                axis.set_ylim(low - 5, high + 5)
-                axis.set_aspect("equal")
-                axis.axis("off")
+                _draw_figure(axis, across[frame], up[frame], half_width, (low, high), linewidth=1.2)
                 if view == 0:
                     axis.set_title(f"{time_s:.1f} s", fontsize=7)
             row[0].text(

@@ -104,6 +104,18 @@ class BodyFrame:
     arm_length_cm: float
 
 
+def shoulder_frame(positions: Array, left_upper_arm: int, right_upper_arm: int) -> tuple[Array, Array]:
+    """Per frame the body frame's origin (F, 3: mid-shoulder, the upper arms' heads) and
+    axes (F, 3, 3; rows x toward the right shoulder, horizontal; y up; z forward)."""
+    left, right = positions[:, left_upper_arm], positions[:, right_upper_arm]
+    origin = (right + left) / 2
+    across = right - left
+    across[:, 1] = 0.0
+    across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-9)
+    up = np.broadcast_to(np.array([0.0, 1.0, 0.0]), across.shape)
+    return origin, np.stack([across, up, np.cross(up, across)], axis=1)  # right-handed
+
+
 def body_frame(positions: Array, roles: dict[str, int]) -> BodyFrame:
     upper = [roles["upper_l"], roles["upper_r"]]
     lower = [roles["lower_l"], roles["lower_r"]]
@@ -114,13 +126,7 @@ def body_frame(positions: Array, roles: dict[str, int]) -> BodyFrame:
             + np.linalg.norm(positions[:, hands] - positions[:, lower], axis=-1)
         )
     )
-    origin = positions[:, upper].mean(axis=1)  # mid-shoulder (the upper arms' heads)
-    across = positions[:, roles["upper_r"]] - positions[:, roles["upper_l"]]
-    across[:, 1] = 0.0
-    across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-9)
-    up = np.broadcast_to(np.array([0.0, 1.0, 0.0]), across.shape)
-    forward = np.cross(up, across)  # right-handed: x right, y up, z forward
-    basis = np.stack([across, up, forward], axis=1)  # (F, 3, 3): rows are the axes
+    origin, basis = shoulder_frame(positions, roles["upper_l"], roles["upper_r"])
     relative = positions[:, hands] - origin[:, None]
     local = np.einsum("fij,fhj->fhi", basis, relative) / max(arm_cm, 1e-9)
     return BodyFrame(local, arm_cm)

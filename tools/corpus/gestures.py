@@ -56,6 +56,7 @@ from gesturestream.models.rotations import (
 )
 from gesturestream.models.skeleton import Skeleton, forward_kinematics
 from gesturestream.tools.corpus.prosody import _hann_smooth, beat_weights, follow
+from gesturestream.training.body_stats import shoulder_frame
 
 Array = NDArray[np.float64]
 
@@ -161,12 +162,7 @@ def body_axes(positions: Array, rig: Rig) -> tuple[Array, Array, float]:
     """Per frame the mid-shoulder origin (F, 3) and axes (F, 3, 3: rows x, y, z), and
     the arm length (cm) of the skeleton's rest offsets."""
     right, left = rig.arms["R"], rig.arms["L"]
-    origin = (positions[:, right.upper] + positions[:, left.upper]) / 2
-    across = positions[:, right.upper] - positions[:, left.upper]
-    across[:, 1] = 0.0
-    across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-9)
-    up = np.broadcast_to(np.array([0.0, 1.0, 0.0]), across.shape)
-    axes = np.stack([across, up, np.cross(up, across)], axis=1)  # x right, y up, z forward
+    origin, axes = shoulder_frame(positions, left.upper, right.upper)
     offsets = rig.skeleton.offsets
     arm_cm = float(np.linalg.norm(offsets[right.lower]) + np.linalg.norm(offsets[right.hand]))
     return origin, axes, arm_cm

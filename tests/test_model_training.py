@@ -249,3 +249,24 @@ def test_evaluate_command_writes_the_table_checks_and_plots(tiny_model, tmp_path
     assert checks["model_speed_speech_cm_s"] is not None
     assert (out / "metrics.png").stat().st_size > 0
     assert "| model |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("passes", [2, 3, 4])
+def test_each_feedback_pass_puts_a_copying_decoder_one_keyframe_further_behind(passes):
+    """The scheduled-sampling inputs of ``train --feedback-passes N``: a decoder that only
+    copies the pose it is given (the mean-pose collapse's shortcut) reads poses N - 1
+    keyframes old where every token is its own, so the loss sees its lag; where no
+    token is its own, it reads the truth."""
+    from gesturestream.training.train import scheduled_sampling_inputs
+
+    target = torch.arange(1.0, 13.0).reshape(1, 12, 1)
+
+    def copy(previous):
+        return previous
+
+    everyone = scheduled_sampling_inputs(copy, target, lambda: torch.ones(1, 12, 1, dtype=torch.bool), passes)
+    lag = passes - 1
+    assert torch.equal(everyone[0, lag:, 0], target[0, :-lag, 0])
+    assert torch.equal(everyone[0, :lag, 0], torch.zeros(lag))
+    nobody = scheduled_sampling_inputs(copy, target, lambda: torch.zeros(1, 12, 1, dtype=torch.bool), passes)
+    assert torch.equal(nobody, target)

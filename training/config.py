@@ -77,7 +77,12 @@ class TrainConfig:
     word_dropout: float = 0.0
     adversarial_from: float = 0.2  # fraction of generator steps before the GAN terms start
     sampling_probability: float = 0.5  # scheduled sampling: chance a token sees the model's own pose
-    input_noise: float = 0.1  # Gaussian noise (normalised units) on the poses fed back in pass 2
+    input_noise: float = 0.1  # Gaussian noise (normalised units) on the poses fed back in the last pass
+    # Decoder passes per step (4.2 uses 2: teacher-forced, then mixed). Each further pass
+    # feeds the previous pass's mixed-in predictions back again, so a decoder that copies
+    # its history falls one keyframe further behind per pass: the loss sees the drift
+    # free running would show, which two passes hide (pass 1 is teacher-forced).
+    feedback_passes: int = 2
     # Exponential moving average of the generator's weights (0: off). Checkpoints carry
     # both; export takes the average when a checkpoint has one (training/export.py).
     ema_decay: float = 0.0

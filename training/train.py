@@ -23,6 +23,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -74,6 +75,24 @@ def _weighted_mse(predicted: Tensor, target: Tensor, weight: Tensor) -> Tensor:
 
 def _previous(keyframes: Tensor) -> Tensor:
     return torch.cat([torch.zeros_like(keyframes[:, :1]), keyframes[:, :-1]], dim=1)
+
+
+def scheduled_sampling_inputs(
+    decode: Callable[[Tensor], Tensor], target: Tensor, choose_tokens: Callable[[], Tensor], passes: int
+) -> Tensor:
+    """The keyframes whose predecessors the last decoder pass reads: ``target`` where
+    teacher-forced, the previous pass's prediction on the tokens ``choose_tokens``
+    picks (once, after the first pass: the random stream of the two-pass original).
+    ``decode`` maps previous poses (B, K, D) to keyframes. With every token chosen, a
+    decoder that copies its history lags ``passes - 1`` keyframes behind ``target``."""
+    mixed = target
+    use_model: Tensor | None = None
+    for _ in range(max(1, passes - 1)):
+        fed_back = decode(_previous(mixed))
+        if use_model is None:
+            use_model = choose_tokens()
+        mixed = torch.where(use_model, fed_back, target)
+    return mixed
 
 
 class Trainer:
@@ -234,11 +253,14 @@ class Trainer:
         noise = torch.randn(target.shape[0], mc.style_dim, device=self.device)
         model = self.model
         # Scheduled sampling (4.2): pass 1 teacher-forced, then each token sees its
-        # predecessor's prediction with probability p, pass 2 gives the output.
+        # predecessor's prediction with probability p; the last pass gives the output.
         with torch.no_grad():
-            first, *_ = model(batch["features"], batch["speaker"], noise, _previous(target))
-        use_model = torch.rand(target.shape[:2], device=self.device)[..., None] < c.sampling_probability
-        mixed = torch.where(use_model, first, target)
+            mixed = scheduled_sampling_inputs(
+                lambda previous: model(batch["features"], batch["speaker"], noise, previous)[0],
+                target,
+                lambda: torch.rand(target.shape[:2], device=self.device)[..., None] < c.sampling_probability,
+                c.feedback_passes,
+            )
         if c.input_noise > 0:  # the model must not trust its history blindly: it will be its own
             mixed = mixed + c.input_noise * torch.randn_like(mixed)
         predicted, mean, log_var, hidden = self.wrapped_model(batch["features"], batch["speaker"], noise, _previous(mixed))
@@ -328,6 +350,10 @@ class Trainer:
             "val_sync_distance": float(self.semantic.distance(audio, free).mean()),
             "val_real_sync_distance": float(self.semantic.distance(audio, target).mean()),
             "val_motion_speed": float((free[:, 1:] - free[:, :-1]).abs().mean()),
+            # Yardsticks for a collapse to the mean pose: the zero (mean) pose's error,
+            # and the free-running poses' spread over time against the real ones'.
+            "val_mean_pose_l1": float(target.abs().mean()),
+            "val_free_spread_ratio": float(free.std(dim=1).mean() / target.std(dim=1).mean().clamp(min=1e-9)),
             "val_real_motion_speed": float((target[:, 1:] - target[:, :-1]).abs().mean()),
         }
         self.model.train()

@@ -41,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gesturestream.models.humanoid import Retarget, rotation_between
+from gesturestream.models.pose_filters import PoseFilter, PoseFilterSettings
 from gesturestream.models.rotations import matrix_to_quat
 
 FloatArray = NDArray[np.float64]
@@ -332,3 +333,40 @@ class LandmarkRetarget:
             parent = skeleton.parents[hips]
             translations[hips] += world[parent].T @ moved if parent >= 0 else moved
         return translations, matrix_to_quat(local)
+
+
+MAX_STEP_S = 0.5  # a longer gap between two frames (a dropped detection, a paused video) is filtered as this one
+
+
+class PoseSolver:
+    """One person's landmarks, frame after frame, to filtered local transforms: the
+    retarget above, then the 1-euro filter of models/pose_filters.py on the rotations
+    and the hips' place. The one solver of pose sessions (server/pose_session.py) and
+    of ``gesturestream track`` without a server; per-person state, so one per stream."""
+
+    def __init__(self, retarget: Retarget, first_step_s: float, filter_settings: PoseFilterSettings | None = None) -> None:
+        """``first_step_s``: the step the first frame is filtered with (a frame of the
+        video or of the session's nominal rate)."""
+        self.retarget = LandmarkRetarget(retarget)
+        self._filter = PoseFilter(filter_settings)
+        self._hips = int(retarget.joints[0])
+        self._first_step_s = first_step_s
+        self._last_time_s: float | None = None
+
+    @property
+    def last_time_s(self) -> float | None:
+        """The time of the last frame solved (None before the first)."""
+        return self._last_time_s
+
+    def solve(
+        self, landmarks: FloatArray, visibility: FloatArray, time_s: float, root_offset_m: FloatArray | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """Local translations (J, 3) and rotations (J, 4) at ``time_s`` (seconds, the
+        video's clock): the step since the last frame, kept within 1 ms .. ``MAX_STEP_S``
+        (a repeated or a long-missing time would blow the filter up or freeze it)."""
+        step_s = self._first_step_s if self._last_time_s is None else time_s - self._last_time_s
+        step_s = min(max(step_s, 1e-3), MAX_STEP_S)
+        self._last_time_s = time_s
+        translations, rotations = self.retarget.pose(landmarks, visibility, step_s, root_offset_m)
+        rotations, translations[self._hips] = self._filter(rotations, translations[self._hips], step_s)
+        return translations, rotations

@@ -22,8 +22,8 @@ import numpy as np
 from gesturestream.models.clips import ClipLibrary
 from gesturestream.models.humanoid import Retarget, retarget_for
 from gesturestream.models.motion import MotionFrame
-from gesturestream.models.pose_filters import PoseFilter, PoseFilterSettings
-from gesturestream.models.pose_retarget import LandmarkRetarget
+from gesturestream.models.pose_filters import PoseFilterSettings
+from gesturestream.models.pose_retarget import PoseSolver
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import ClientMessage, End, EndMessage, FrameMessage, Landmarks, Start
 from gesturestream.server.config import ServerConfig
@@ -33,7 +33,6 @@ from gesturestream.server.sendqueue import SendQueue
 from gesturestream.server.sinks import SessionOutputs, Sink
 
 MAX_PENDING = 8  # landmarks messages waiting to be solved
-MAX_STEP_S = 0.5  # a longer gap between two frames is filtered as this one
 
 
 def pose_retarget(library: ClipLibrary) -> Retarget | None:
@@ -63,18 +62,15 @@ class PoseSession:
         self.outputs = SessionOutputs(sinks, start.subject, skeleton, self.framer.curve_names)
         self.idle_timeout_s: float | None = config.speech_idle_timeout_s
         self.frames_made = 0
-        self._tracker = LandmarkRetarget(retarget)
-        self._filter = PoseFilter(PoseFilterSettings(start.filter_min_cutoff_hz, start.filter_beta))
-        self._hips = int(retarget.joints[0])
+        self._solver = PoseSolver(retarget, 1.0 / self.fps, PoseFilterSettings(start.filter_min_cutoff_hz, start.filter_beta))
         self._pending: deque[Landmarks] = deque()
         self._dropped_inputs = 0
-        self._last_time_s: float | None = None
         self._ended = False
         self._wake = asyncio.Event()
 
     def handle(self, message: ClientMessage) -> None:
         if isinstance(message, Landmarks):
-            latest = self._pending[-1].time_s if self._pending else self._last_time_s
+            latest = self._pending[-1].time_s if self._pending else self._solver.last_time_s
             if latest is not None and message.time_s < latest:
                 raise PeerError("invalid_message", f"landmarks.time_s {message.time_s} is before the last one ({latest})")
             if len(self._pending) >= MAX_PENDING:
@@ -96,12 +92,9 @@ class PoseSession:
         self.queue.put_final(self.end_message("client_end"))
 
     def _solve(self, landmarks: Landmarks) -> MotionFrame:
-        step_s = 1.0 / self.fps if self._last_time_s is None else landmarks.time_s - self._last_time_s
-        step_s = min(max(step_s, 1e-3), MAX_STEP_S)
-        self._last_time_s = landmarks.time_s
         root = None if landmarks.root_m is None else np.asarray(landmarks.root_m)
-        translations, rotations = self._tracker.pose(np.asarray(landmarks.points), np.asarray(landmarks.visibility), step_s, root)
-        rotations, translations[self._hips] = self._filter(rotations, translations[self._hips], step_s)
+        points, visibility = np.asarray(landmarks.points), np.asarray(landmarks.visibility)
+        translations, rotations = self._solver.solve(points, visibility, landmarks.time_s, root)
         seq = self.frames_made
         self.frames_made += 1
         return MotionFrame(seq, landmarks.time_s, translations, rotations)

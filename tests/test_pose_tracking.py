@@ -263,3 +263,24 @@ def test_the_body_moves_by_the_root_offset(library, bandai):
     ours = np.array(ours)
     assert np.abs(moved).max() > 0.05  # the clip does move
     assert np.linalg.norm((ours - ours[0]) - (positions[:, hips] - positions[0, hips]), axis=-1).max() < 0.5  # cm
+
+
+def test_the_solver_filters_a_long_gap_as_half_a_second(library, bandai):
+    """One solver for pose sessions and `track` without a server (models/pose_retarget.
+    PoseSolver): a gap in the video (a lost detection, a paused camera) is filtered as a
+    0.5 s step, so 10 s or 0.5 s of gap give the same frame and a shorter one does not."""
+    from gesturestream.models.pose_retarget import PoseSolver
+
+    clip = library.clips["call"]
+    landmarks = synthetic_landmarks(bandai, clip.translations[:12], clip.rotations[:12])
+    seen = np.ones(len(L))
+
+    def after_gap(gap_s):
+        solver = PoseSolver(bandai, 1 / FPS)
+        for frame in range(10):
+            solver.solve(landmarks[frame], seen, frame / FPS)
+        assert solver.last_time_s == pytest.approx(9 / FPS)
+        return solver.solve(landmarks[11], seen, 9 / FPS + gap_s)[1]
+
+    np.testing.assert_array_equal(after_gap(10.0), after_gap(0.5))
+    assert np.abs(after_gap(0.1) - after_gap(0.5)).max() > 1e-3

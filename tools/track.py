@@ -36,13 +36,13 @@ import numpy as np
 
 from gesturestream.models.bvh import BvhMotion, write_bvh
 from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.humanoid import retarget_for
 from gesturestream.models.motion import MotionFrame
-from gesturestream.models.pose_filters import PoseFilter, PoseFilterSettings
-from gesturestream.models.pose_retarget import L, LandmarkRetarget, TrackingSettings, mirror_landmarks
+from gesturestream.models.pose_filters import PoseFilterSettings
+from gesturestream.models.pose_retarget import L, PoseSolver, mirror_landmarks
 from gesturestream.protocol import client as messages
 from gesturestream.server.cli import parse_host_port
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.pose_session import pose_retarget
 from gesturestream.server.sinks import JsonLiveLinkUdpSink, Sink, SinkStream
 from gesturestream.server.vmc import VmcSink
 from gesturestream.tools.errors import CommandError
@@ -204,13 +204,11 @@ def _open_video(source: str | int) -> Any:
 class _LocalOutputs:
     """Retarget and filter here; frames to UDP / VMC sinks and a BVH."""
 
-    def __init__(self, args: argparse.Namespace) -> None:
+    def __init__(self, args: argparse.Namespace, video_fps: float) -> None:
         self.library = ClipLibrary.load()
-        retarget = pose_retarget(self.library)
+        retarget = retarget_for(self.library.skeleton, self.library)
         assert retarget is not None  # the bundled skeleton has a map
-        self.tracker = LandmarkRetarget(retarget, TrackingSettings())
-        self.filter = PoseFilter(PoseFilterSettings(args.min_cutoff, args.beta))
-        self.root = int(retarget.joints[0])
+        self.solver = PoseSolver(retarget, 1.0 / video_fps, PoseFilterSettings(args.min_cutoff, args.beta))
         self.sinks: list[Sink] = []
         self.streams: list[SinkStream] = []
         self.translations: list[np.ndarray] = []
@@ -224,11 +222,8 @@ class _LocalOutputs:
             self.sinks.append(await VmcSink.to_target(args.vmc, Metrics()))
         self.streams = [sink.open(args.subject, skeleton, ()) for sink in self.sinks]
 
-    def frame(
-        self, seq: int, time_s: float, points: np.ndarray, visibility: np.ndarray, step_s: float, root_m: np.ndarray
-    ) -> None:
-        translations, rotations = self.tracker.pose(points, visibility, step_s, root_m)
-        rotations, translations[self.root] = self.filter(rotations, translations[self.root], step_s)
+    def frame(self, seq: int, time_s: float, points: np.ndarray, visibility: np.ndarray, root_m: np.ndarray) -> None:
+        translations, rotations = self.solver.solve(points, visibility, time_s, root_m)
         motion = MotionFrame(seq, time_s, translations, rotations)
         for stream in self.streams:
             stream.publish(motion)
@@ -249,7 +244,7 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
     total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if args.camera is None else 0
     root_estimator = RootEstimator()
     times = StageTimes()
-    local = None if args.url else _LocalOutputs(args)
+    local = None if args.url else _LocalOutputs(args, video_fps)
     connection: ClientConnection | None = None
     received: list[dict[str, Any]] = []
     captured: dict[float, float] = {}  # time_s -> when its video frame was read (perf_counter)
@@ -270,7 +265,6 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
 
     progress = tqdm(total=total or None, unit="frame", disable=args.camera is not None or not sys.stderr.isatty())
     origin = time.monotonic()
-    previous_time_s: float | None = None
     index = 0
     try:
         while args.max_frames is None or index < args.max_frames:
@@ -294,10 +288,8 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
                 if args.mirror:  # in a mirror, a step to the person's left shows to the picture's left
                     root_m[0] = -root_m[0]
                 times.tracked += 1
-                step_s = 1 / video_fps if previous_time_s is None else time_s - previous_time_s
-                previous_time_s = time_s
                 if local is not None:
-                    local.frame(times.tracked - 1, time_s, points, visibility, step_s, root_m)
+                    local.frame(times.tracked - 1, time_s, points, visibility, root_m)
                     done = time.perf_counter()
                     times.seconds["retarget"] += done - located
                     times.latencies_s.append(done - began)

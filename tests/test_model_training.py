@@ -270,3 +270,31 @@ def test_each_feedback_pass_puts_a_copying_decoder_one_keyframe_further_behind(p
     assert torch.equal(everyone[0, :lag, 0], torch.zeros(lag))
     nobody = scheduled_sampling_inputs(copy, target, lambda: torch.zeros(1, 12, 1, dtype=torch.bool), passes)
     assert torch.equal(nobody, target)
+
+
+def test_a_decoder_trained_without_pose_feedback_ignores_the_pose_it_is_given(tiny_model, tmp_path):
+    """`train --pose-feedback 0`: the pose input's weights stay zero through training and
+    export, so the streamed decoder step gives the same keyframes whatever poses it is
+    fed (here its own free run, then zeros): no history to copy, no exposure bias."""
+    import argparse
+
+    from gesturestream.models.onnx_model import OnnxGestureModel
+    from gesturestream.tools import export_onnx
+    from gesturestream.training import config as train_config
+    from gesturestream.training import train
+    from tests.conftest import TINY_TRAINING_ARGS
+
+    parser = argparse.ArgumentParser()
+    train_config.add_arguments(parser)
+    run = tmp_path / "run"
+    args = [str(tiny_model["store"]), "-o", str(run), *TINY_TRAINING_ARGS, "--threads", "1", "--pose-feedback", "0"]
+    train.main(parser.parse_args(args))
+    state = torch.load(run / "best.pt", weights_only=False)["model"]
+    assert not state["decoder.pose_in.weight"].any()
+    assert state["decoder.pose_in.bias"].any()  # the rest trained
+    assert export_onnx.main([str(run / "best.pt"), "-o", str(tmp_path / "model"), "--store", str(tiny_model["store"])]) == 0
+    model = OnnxGestureModel.load(tmp_path / "model")
+    features = np.random.default_rng(0).normal(size=(120, model.encoder_input_dim)).astype(np.float32)
+    style = model.speaker_style(1, seed=0)
+    free = model.generate_keyframes(features, style)
+    np.testing.assert_array_equal(model.generate_keyframes(features, style, follow=np.zeros_like(free)), free)

@@ -83,6 +83,10 @@ class TrainConfig:
     # its history falls one keyframe further behind per pass: the loss sees the drift
     # free running would show, which two passes hide (pass 1 is teacher-forced).
     feedback_passes: int = 2
+    # 1: each keyframe token reads the previous keyframe's pose (the thesis's decoder);
+    # 0: it never does (the pose input's weights held at zero, so the exported step
+    # ignores the pose it is given): the decoder hears and remembers, it cannot copy.
+    pose_feedback: int = 1
     # Exponential moving average of the generator's weights (0: off). Checkpoints carry
     # both; export takes the average when a checkpoint has one (training/export.py).
     ema_decay: float = 0.0

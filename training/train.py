@@ -123,6 +123,10 @@ class Trainer:
         self.rng = np.random.default_rng([train_config.seed, self.rank])
         mc = self.model_config
         self.model = GestureModel(mc).to(self.device)
+        if not train_config.pose_feedback:  # before the average's copy: it ignores poses too
+            with torch.no_grad():
+                self.model.decoder.pose_in.weight.zero_()
+            self.model.decoder.pose_in.weight.requires_grad_(False)
         self.quality = QualityDiscriminator(mc.motion_dim).to(self.device)
         audio_per_keyframe = mc.audio_dim * mc.audio_frames_per_motion_frame * mc.keyframe_interval
         self.semantic = SemanticDiscriminator(audio_per_keyframe, mc.motion_dim).to(self.device)
@@ -255,13 +259,17 @@ class Trainer:
         # Scheduled sampling (4.2): pass 1 teacher-forced, then each token sees its
         # predecessor's prediction with probability p; the last pass gives the output.
         with torch.no_grad():
-            mixed = scheduled_sampling_inputs(
-                lambda previous: model(batch["features"], batch["speaker"], noise, previous)[0],
-                target,
-                lambda: torch.rand(target.shape[:2], device=self.device)[..., None] < c.sampling_probability,
-                c.feedback_passes,
+            mixed = (
+                target
+                if not c.pose_feedback
+                else scheduled_sampling_inputs(
+                    lambda previous: model(batch["features"], batch["speaker"], noise, previous)[0],
+                    target,
+                    lambda: torch.rand(target.shape[:2], device=self.device)[..., None] < c.sampling_probability,
+                    c.feedback_passes,
+                )
             )
-        if c.input_noise > 0:  # the model must not trust its history blindly: it will be its own
+        if c.input_noise > 0 and c.pose_feedback:  # the model must not trust its history blindly: it will be its own
             mixed = mixed + c.input_noise * torch.randn_like(mixed)
         predicted, mean, log_var, hidden = self.wrapped_model(batch["features"], batch["speaker"], noise, _previous(mixed))
         kinds = _keyframes(batch["gesture_kind"][..., None], mc, count)[..., 0]  # (B, K), 0 = none

@@ -152,3 +152,22 @@ def test_what_the_model_must_guess_is_small(scene):
 
 def _angle(first, second):
     return np.linalg.norm(quat_to_axis_angle(quat_multiply(quat_conjugate(first), second)), axis=-1)
+
+
+def test_each_phrase_starts_the_speakers_cycle_again(scene):
+    """What a model can know: the same sentence said three times gets the same gestures
+    each time (the cycle of hands and poses restarts with every phrase, so the voice's last
+    pause says which comes next), not poses counted since the take began."""
+    skeleton, translations, rotations, loudness = scene
+    tiled = (skeleton, np.tile(translations, (3, 1, 1)), np.tile(rotations, (3, 1, 1)), np.tile(loudness, 3))
+    rig = gestures.Rig.of(skeleton)
+    hands = [rig.arms["R"].hand, rig.arms["L"].hand]
+    frames = len(loudness)
+    speech = np.arange(round(WORDS_S[0] * FPS), round(WORDS_S[1] * FPS))
+    for speaker in (0, 3):
+        t, r = _layered(tiled, speaker)
+        positions, _ = forward_kinematics(skeleton.parents, t, r)
+        second, third = positions[frames + speech][:, hands], positions[2 * frames + speech][:, hands]
+        apart_cm = np.linalg.norm(second - third, axis=-1).mean()
+        moving_cm = np.linalg.norm(second - second.mean(axis=0), axis=-1).mean()
+        assert apart_cm < 6.0 and apart_cm < 0.5 * moving_cm, (speaker, apart_cm, moving_cm)

@@ -14,19 +14,20 @@ head frozen). What a talking person does instead, and what this layer composes, 
   retraction (Hann-smoothed steps, ``PREPARATION_S``), its strokes on the loud syllables
   (``prosody.beat_weights``: a louder syllable, a larger stroke) along the pose's own
   stroke direction, and a slow drift while it holds;
-- **the choice** of hand and pose follows the speaker's own cycle (``Habits.hand_cycle``,
-  ``pose_cycle``: the decoder's own history says which comes next) and the unit onset's
-  loudness (within the look-ahead: a loud onset takes an open pose); units last the
-  speaker's own length. A first training on random draws learnt only their mean (docs/
-  results/experiments/README.md, session 16): what the model must guess is kept small;
+- **the choice** of hand and pose follows the speaker's own cycle from the phrase's
+  start (``Habits.hand_cycle``, ``pose_cycle``: the voice's last pause says which comes
+  next) and the unit onset's loudness (within the look-ahead: a loud onset takes an open
+  pose); units last the speaker's own length. Trainings on random draws, then on a
+  cycle counted from the take's start, learnt only the mean pose (docs/results/
+  experiments/README.md, sessions 16-17): what the model must guess is kept small;
 - **hands** reach their targets by two-bone IK (``solve_arm``): the elbow on the circle
   the upper arm and forearm allow, toward a pole down and out; the arm's local
   rotations are the smallest swings of the composed pose's bones (their twist kept);
-- **head and trunk**: nods on the strokes, the head turning to one side with each unit
-  and to the other with the next, the chest following and leaning into the gesturing
-  side and forward on loud phrases, a little wander also in pauses, all about the body
-  frame's axes; the weight shifting foot to foot every second unit: a body that keeps
-  living;
+- **head and trunk**: nods on the strokes, the head turning to one side with a
+  phrase's 1st, 3rd ... unit and to the other with the rest, the chest following and
+  leaning into the gesturing side and forward on loud phrases, a little wander also in
+  pauses, all about the body frame's axes; the weight shifting foot to foot every
+  second unit of a phrase: a body that keeps living;
 - **speakers** differ in handedness, gesture height and width, tempo, amplitude, pose
   preferences and head activity (``speaker_habits``: seeded by the speaker id).
 
@@ -268,6 +269,7 @@ class Plan:
     weights: Array  # (2, F)
     strokes: Array  # (F,) the stroke train (0..1), for the head's nods
     units: list[tuple[int, int]]  # (start, stop) frames of each gesture unit
+    unit_in_phrase: list[int]  # each unit's place in its phrase (0: the phrase's first)
 
 
 def plan_gestures(loudness: Array, habits: Habits, fps: float, rng: np.random.Generator) -> Plan:
@@ -278,14 +280,16 @@ def plan_gestures(loudness: Array, habits: Habits, fps: float, rng: np.random.Ge
     beats, _ = beat_weights(loudness, fps)
     order = ("R", "L") if habits.dominant == "R" else ("L", "R")
     last_place = [np.array(POSES["low_beat"][0]) * [1, 1, 1], np.array(POSES["low_beat"][0]) * [-1, 1, 1]]
-    unit = 0
     units: list[tuple[int, int]] = []
+    unit_in_phrase: list[int] = []
     for start, stop in phrases(loudness, fps):
         cursor = start
+        unit = 0  # the cycle starts again with every phrase: a pause says where it is
         while cursor < stop:
             # What the model must guess is kept small: a unit's length, hands and pose follow
-            # the speaker's own cycle (its history says which comes next) and the onset's
-            # loudness (within the look-ahead), not a fresh draw.
+            # the speaker's own cycle from the phrase's start (the voice's last pause and the
+            # speaker say which comes next) and the onset's loudness (within the look-ahead),
+            # not a fresh draw nor a count since the take began, which no window can see.
             end = min(stop, cursor + round(habits.unit_s * fps))
             if stop - end < 0.6 * fps:
                 end = stop  # no stub unit at a phrase's end
@@ -294,8 +298,9 @@ def plan_gestures(loudness: Array, habits: Habits, fps: float, rng: np.random.Ge
             pose = habits.pose_cycle[unit % len(habits.pose_cycle)]
             if onset_loud > 0.8:  # a loud onset opens up: an open pose
                 pose = next((p for p in habits.pose_cycle if p in OPEN_POSES), "spread")
-            unit += 1
             units.append((cursor, end))
+            unit_in_phrase.append(unit)
+            unit += 1
             sides = [order[0]] if choice == 0 else [order[1]] if choice == 1 else list(order)
             place, stroke = (np.array(v) for v in POSES[pose])
             for side in sides:
@@ -329,7 +334,7 @@ def plan_gestures(loudness: Array, habits: Habits, fps: float, rng: np.random.Ge
         places[hand] = _smooth_rows(places[hand], prep)
         strokes = _smooth_rows(stroke_offsets[hand], prep) * (beats * weights[hand])[:, None]
         places[hand] += drift[hand] + STROKE_GAIN * strokes
-    return Plan(places, weights, np.clip(beats, 0.0, 1.0), units)
+    return Plan(places, weights, np.clip(beats, 0.0, 1.0), units, unit_in_phrase)
 
 
 def _smooth_rows(values: Array, width: int) -> Array:
@@ -353,16 +358,16 @@ def _drift(frames: int, fps: float, rng: np.random.Generator) -> Array:
     return out
 
 
-def _alternating(frames: int, spans: list[tuple[int, int]], amplitude: float, smooth_frames: int) -> Array:
-    """(F,) +amplitude over the 1st, 3rd, ... span and -amplitude over the others, held
-    between spans, Hann-smoothed: a turn or a weight shift that changes side with each
-    phrase (predictable from the motion so far), never a step."""
+def _alternating(frames: int, starts: list[tuple[int, bool]], amplitude: float, smooth_frames: int) -> Array:
+    """(F,) from each (start frame, positive) on, +amplitude or -amplitude, held until the
+    next start, Hann-smoothed: a turn or a weight shift that changes side by the unit's
+    place in its phrase (predictable from the voice's last pause), never a step."""
     signal = np.zeros(frames)
     level = 0.0
     cursor = 0
-    for index, (start, _) in enumerate(spans):
+    for start, positive in starts:
         signal[cursor:start] = level
-        level = amplitude if index % 2 == 0 else -amplitude
+        level = amplitude if positive else -amplitude
         cursor = start
     signal[cursor:] = level
     return _hann_smooth(signal, _odd(smooth_frames))
@@ -404,9 +409,15 @@ def apply_gestures(
     free = np.clip(_hann_smooth(free, LEXICAL_FADE_FRAMES), 0.0, 1.0)
     positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
     axes = body_axes(positions, rig)[1]
-    # The weight goes to one foot and to the other every second gesture unit (slowly), with
-    # a little sway on top.
-    lateral = _alternating(frames, plan.units[::2], habits.sway_cm, round(1.5 * fps))
+    # The weight goes to one foot as a phrase begins, to the other after its second unit
+    # and in the pause after it (slowly): the voice says when; a little sway on top.
+    shifts: list[tuple[int, bool]] = []
+    for index, ((start, stop), place) in enumerate(zip(plan.units, plan.unit_in_phrase, strict=True)):
+        if place % 2 == 0:
+            shifts.append((start, place % 4 == 0))
+        if index + 1 == len(plan.units) or plan.unit_in_phrase[index + 1] == 0:  # the phrase ends
+            shifts.append((stop, False))
+    lateral = _alternating(frames, shifts, habits.sway_cm, round(1.5 * fps))
     lateral += _wander(frames, fps, rng, 0.15 * habits.sway_cm, (0.06, 0.25))
     forward = _wander(frames, fps, rng, 0.15 * habits.sway_cm, (0.05, 0.25))
     translations, rotations = shift_weight(
@@ -438,8 +449,9 @@ def _trunk(
     speaking = follow(loudness, 0.2, 0.8, fps)
     lively = 0.5 + 0.5 * speaking  # slower, smaller in pauses, never still
     nod = np.radians(7.0) * habits.head_gain * _hann_smooth(plan.strokes, 5)
-    # The head turns to one side with each gesture unit and to the other with the next.
-    turn_by_unit = _alternating(frames, plan.units, float(np.radians(habits.head_turn_deg)), round(0.8 * fps))
+    # The head turns to one side with a phrase's 1st, 3rd ... gesture unit, to the other with the rest.
+    turn_starts = [(start, place % 2 == 0) for (start, _), place in zip(plan.units, plan.unit_in_phrase, strict=True)]
+    turn_by_unit = _alternating(frames, turn_starts, float(np.radians(habits.head_turn_deg)), round(0.8 * fps))
     head_yaw = turn_by_unit + _turns(frames, fps, rng, 1.5 * habits.head_gain, (0.1, 0.4)) * lively
     head_pitch = _turns(frames, fps, rng, 1.5 * habits.head_gain, (0.1, 0.5)) * lively + nod
     head_roll = 0.3 * turn_by_unit + _turns(frames, fps, rng, 1.0 * habits.head_gain, (0.08, 0.3))

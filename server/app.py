@@ -20,8 +20,8 @@ from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.asyncio.server import serve as websocket_serve
 from websockets.http11 import Request, Response
 
-import gesturestream.server.vmc  # noqa: F401  (registers the VMC sink)
 from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
+from gesturestream.models.humanoid import HumanoidMap
 from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from gesturestream.models.word_vectors import WordVectors
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry, sessions_to_shed
@@ -32,7 +32,7 @@ from gesturestream.server.gc_tuning import settle_after_start
 from gesturestream.server.inference import InferenceScheduler, Scheduler
 from gesturestream.server.inference_process import ProcessInferenceScheduler, ShardedInferenceScheduler
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks import Sink, build_sinks
+from gesturestream.server.sinks import SINKS, Sink, SinkContext, SinkPlugin, build_sinks
 from gesturestream.server.sources import SourceSession
 from gesturestream.server.speech_session import speech_sessions_on_worker
 from gesturestream.server.viewer import viewer_response
@@ -61,11 +61,20 @@ def load_speech_model(config: ServerConfig) -> OnnxGestureModel | None:
 
 
 class GestureServer:
-    def __init__(self, config: ServerConfig, library: ClipLibrary | None = None, model: OnnxGestureModel | None = None) -> None:
+    def __init__(
+        self,
+        config: ServerConfig,
+        library: ClipLibrary | None = None,
+        model: OnnxGestureModel | None = None,
+        sink_plugins: tuple[SinkPlugin, ...] = SINKS,
+    ) -> None:
         self.config = config
         self.library = library or ClipLibrary.load(config.clip_dir or BUNDLED_CLIP_DIR, config.rest_clip)
         self.model = model if model is not None else load_speech_model(config)
         self.metrics = Metrics()
+        self.sink_plugins = sink_plugins
+        humanoid_map = HumanoidMap.load(config.humanoid_map) if config.humanoid_map is not None else None
+        self.sink_context = SinkContext(self.metrics, self.library, humanoid_map)
         self.scheduler: Scheduler | None = None
         if self.model is not None and config.inference == "process" and config.inference_processes > 1:
             self.scheduler = ShardedInferenceScheduler(
@@ -86,7 +95,7 @@ class GestureServer:
                 self.model, WordVectors.load(), config.max_batch_sessions, self.metrics, config.inference_pass_interval_s
             )
         self.stopping = asyncio.Event()
-        self.sinks: list[Sink] = []  # outputs every session also goes to (server/sinks.py)
+        self.sinks: list[Sink] = []  # outputs every session also goes to (server/sinks/)
         self._sessions_held = 0
         self.pending_connections = 0  # connections whose session has not started (capped)
         self.pending_by_address: Counter[str] = Counter()  # ... per client address (capped too)
@@ -127,7 +136,7 @@ class GestureServer:
             self.scheduler.start()
             if config.max_inference_load is not None and config.shed_late_s is not None:
                 self._shedder = asyncio.ensure_future(self._shed_when_behind(config.max_inference_load, config.shed_late_s))
-        self.sinks = await build_sinks(config, self.metrics)
+        self.sinks = await build_sinks(config.sinks, self.sink_context, self.sink_plugins)
         if config.tcp_port is not None:
             self._tcp_server = await asyncio.start_server(
                 self._on_tcp, config.host, config.tcp_port, ssl=context,
@@ -148,11 +157,10 @@ class GestureServer:
                 ssl_handshake_timeout=config.handshake_timeout_s if context is not None else None,  # to create_server
             )
         log.info(
-            "listening: websocket %s, tcp %s, udp target %s, sinks %s",
+            "listening: websocket %s, tcp %s, sinks %s",
             self.ws_port,
             self.tcp_port,
-            config.udp_target,
-            [sink.name for sink in self.sinks] or "none",
+            {name: getattr(block, "target", block) for name, block in config.sinks.items()} or "none",
         )
 
     @property

@@ -16,32 +16,19 @@ from gesturestream.models.onnx_model import ModelLoadError
 from gesturestream.server import event_loop
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
-
-
-def parse_host_port(text: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit():
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host, int(port)
+from gesturestream.server.sinks import SINKS, SinkPlugin, add_sink_arguments, sink_settings_from_args
 
 
 def _port_or_off(text: str) -> int | None:
     return None if text == "off" else int(text)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...] = SINKS) -> None:
     defaults = ServerConfig()
     parser.add_argument("--host", default=defaults.host, help="bind address (default: localhost only)")
     parser.add_argument("--ws-port", type=_port_or_off, default=defaults.ws_port, help="WebSocket + HTTP port, or 'off'")
     parser.add_argument("--tcp-port", type=_port_or_off, default=defaults.tcp_port, help="TCP port, or 'off'")
-    parser.add_argument(
-        "--udp-target", type=parse_host_port, metavar="HOST:PORT", help="also send every frame as JSONLiveLink UDP"
-    )
-    parser.add_argument("--udp-coordinates", default=defaults.udp_coordinates, choices=["authored", "unreal", "unity"])
-    parser.add_argument(
-        "--vmc-target", type=parse_host_port, metavar="HOST:PORT",
-        help="also send every frame as VMC (OSC over UDP) for VTuber apps; their default port is 39539",
-    )  # fmt: skip
+    add_sink_arguments(parser, "serve", sinks)  # --udp-target, --vmc-target, ... (server/sinks/)
     parser.add_argument(
         "--humanoid-map", type=Path, metavar="FILE",
         help="JSON map of HumanBodyBones to the --clips skeleton's joints, for --vmc-target (models/humanoid_maps/README.md)",
@@ -175,7 +162,7 @@ def _check_paths(args: argparse.Namespace) -> None:
             raise ServeSetupError(f"{option} {path}: not a {kind}")
 
 
-def config_from_args(args: argparse.Namespace) -> ServerConfig:
+def config_from_args(args: argparse.Namespace, sinks: tuple[SinkPlugin, ...] = SINKS) -> ServerConfig:
     token = os.environ.get("GESTURESTREAM_TOKEN") or None
     if args.token_file is not None:
         token = args.token_file.read_text(encoding="utf-8").strip()
@@ -183,9 +170,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         host=args.host,
         ws_port=args.ws_port,
         tcp_port=args.tcp_port,
-        udp_target=args.udp_target,
-        udp_coordinates=args.udp_coordinates,
-        vmc_target=args.vmc_target,
+        sinks=sink_settings_from_args(args, sinks),
         humanoid_map=args.humanoid_map,
         max_sessions=args.max_sessions,
         max_message_bytes=args.max_message_bytes,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from gesturestream.server.event_loop import EVENT_LOOPS
 
@@ -13,9 +14,9 @@ class ServerConfig:
     host: str = "127.0.0.1"  # localhost only unless asked
     ws_port: int | None = 8765  # WebSocket + HTTP /healthz, /metrics; None: off
     tcp_port: int | None = 8766  # length-prefixed TCP; None: off
-    udp_target: tuple[str, int] | None = None  # JSONLiveLink datagrams for every session
-    udp_coordinates: str = "unreal"  # what Epic's plugin expects
-    vmc_target: tuple[str, int] | None = None  # VMC (OSC) bundles for every session
+    # Outputs every session also goes to: each sink's own settings block by its name
+    # (server/sinks/, e.g. {"jsonlivelink-udp": JsonLiveLinkUdpSettings(("127.0.0.1", 54321))}).
+    sinks: dict[str, Any] = field(default_factory=dict)
     humanoid_map: Path | None = None  # a --clips skeleton's HumanBodyBones map, for VMC
     max_sessions: int = 64
     max_message_bytes: int = 1 << 20  # one client message, checked before buffering

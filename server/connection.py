@@ -33,7 +33,7 @@ from gesturestream.protocol.messages import (
 from gesturestream.protocol.session import ServerProtocol, State, error_message
 from gesturestream.server.admission import AuthBackoff, MessageBudget, SubjectRegistry
 from gesturestream.server.deadline import RepeatingDeadline
-from gesturestream.server.sinks import build_session_sinks
+from gesturestream.server.sinks import SinkContext, SinkPlugin, build_session_sinks
 from gesturestream.server.sources import SOURCE_REGISTRY, ServerResources, SourceSession
 
 log = logging.getLogger(__name__)
@@ -55,6 +55,8 @@ class ConnectionHost(ServerResources, Protocol):
     auth_backoff: AuthBackoff
     subjects: SubjectRegistry
     sessions: dict[str, SourceSession]
+    sink_context: SinkContext  # what a session's own sinks (start.vmc_port) are built with
+    sink_plugins: tuple[SinkPlugin, ...]
 
     def take_slot(self) -> bool: ...
     def release_slot(self) -> None: ...
@@ -330,7 +332,7 @@ async def _run_session(transport: Transport, server: ConnectionHost, start: Star
     # Live from here, before any await: admission (a source's ``unavailable``) counts it.
     server.sessions[session_id] = session
     try:
-        session.outputs.add_own(await build_session_sinks(start, transport.peer_host, server.metrics))
+        session.outputs.add_own(await build_session_sinks(start, transport.peer_host, server.sink_context, server.sink_plugins))
         transport.protocol.accept_start(start)
         transport.session_started()
         ready = Ready(

@@ -163,6 +163,7 @@ async def capture() -> dict[str, Any]:
     datagrams' digests (sorted by subject, then in arrival order)."""
     from gesturestream.server.app import GestureServer
     from gesturestream.server.config import ServerConfig
+    from gesturestream.server.sinks.jsonlivelink_udp import JsonLiveLinkUdpSettings
 
     received: list[bytes] = []
 
@@ -174,7 +175,9 @@ async def capture() -> dict[str, Any]:
     transport, _ = await loop.create_datagram_endpoint(Receiver, local_addr=("127.0.0.1", 0))
     transport.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     target = transport.get_extra_info("sockname")[:2]
-    config = ServerConfig(ws_port=0, tcp_port=None, udp_target=target, inference="thread")
+    config = ServerConfig(
+        ws_port=0, tcp_port=None, sinks={"jsonlivelink-udp": JsonLiveLinkUdpSettings(target)}, inference="thread"
+    )
     server = GestureServer(config)
     await server.start()
     try:
@@ -204,7 +207,7 @@ async def capture() -> dict[str, Any]:
     }
     for subject, data in sorted(datagrams.items()):
         if subject.startswith("speech-"):
-            speech[f"udp/{subject}"] = datagram_transforms(data, config.udp_coordinates)
+            speech[f"udp/{subject}"] = datagram_transforms(data, config.sinks["jsonlivelink-udp"].coordinates)
     udp = {subject: [_digest(d) for d in data] for subject, data in sorted(datagrams.items()) if subject.startswith("clip-")}
     return {"sessions": sessions, "udp": udp, "speech": speech}
 

@@ -19,6 +19,7 @@ from gesturestream.models.bvh import read_bvh
 from gesturestream.protocol import client as messages
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
+from gesturestream.server.sinks.jsonlivelink_udp import JsonLiveLinkUdpSettings
 from gesturestream.tools.cli import main
 from gesturestream.tools.client import run_session, write_wav_pcm16
 from gesturestream.tools.recording import read_recording
@@ -187,7 +188,9 @@ def test_rotation_difference_of_identical_rounded_quaternions_is_zero():
 @pytest.mark.slow
 async def test_each_session_gets_its_own_subject_and_explicit_ones_do_not_collide():
     transport, collector, port = await udp_listener()
-    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, udp_target=("127.0.0.1", port)))
+    server = GestureServer(
+        ServerConfig(ws_port=0, tcp_port=None, sinks={"jsonlivelink-udp": JsonLiveLinkUdpSettings(("127.0.0.1", port))})
+    )
     await server.start()
     url = f"ws://127.0.0.1:{server.ws_port}/"
     try:

@@ -1,4 +1,4 @@
-"""Sinks (server/sinks.py): a sink registered beside the JSONLiveLink UDP one sees
+"""Sinks (server/sinks/): a plug-in listed beside the JSONLiveLink UDP one sees
 every frame of clip and speech sessions, once, in order, equal to what the session's
 own client gets; its streams close when the sessions end; a config that asks for no
 sink gets none."""
@@ -15,6 +15,7 @@ from gesturestream.server import sinks
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.framer import Framer
+from gesturestream.server.sinks.jsonlivelink_udp import JsonLiveLinkUdpSettings
 from gesturestream.tools.client import clip_inputs, run_session, speech_inputs
 from tests.conftest import scaled
 
@@ -48,28 +49,43 @@ class RecordingSink:
         self.shut = True
 
 
+class RecordingPlugin:
+    """A sink plug-in for tests: on when its settings block is in ServerConfig.sinks."""
+
+    name = RecordingSink.name
+
+    def __init__(self) -> None:
+        self.made: list[RecordingSink] = []
+
+    def add_arguments(self, parser, role) -> None:
+        parser.add_argument("--record-frames", action="store_true")
+
+    def settings_from_args(self, args):
+        return True if args.record_frames else None
+
+    async def build(self, settings, ctx) -> RecordingSink:
+        self.made.append(RecordingSink())
+        return self.made[-1]
+
+    async def for_session(self, start, peer_host, ctx) -> None:
+        return None
+
+
 @pytest.fixture
-def recording_sink():
-    made: list[RecordingSink] = []
-
-    async def factory(config, metrics):
-        made.append(RecordingSink())
-        return made[-1]
-
-    sinks.register_sink(RecordingSink.name, factory)
-    yield made
-    del sinks.SINK_FACTORIES[RecordingSink.name]
+def recording_plugin():
+    return RecordingPlugin()
 
 
 def _as_wire(framer: Framer, frame: MotionFrame) -> dict:
     return framer.frame(frame.seq, frame.time_s, frame.translations, frame.rotations).to_wire()
 
 
-async def test_a_registered_sink_sees_every_frame_of_every_session(recording_sink):
-    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, inference="thread"))
+async def test_a_registered_sink_sees_every_frame_of_every_session(recording_plugin):
+    config = ServerConfig(ws_port=0, tcp_port=None, inference="thread", sinks={RecordingSink.name: True})
+    server = GestureServer(config, sink_plugins=(*sinks.SINKS, recording_plugin))
     await server.start()
     try:
-        (sink,) = [s for s in server.sinks if isinstance(s, RecordingSink)]
+        (sink,) = recording_plugin.made
         assert [s.name for s in server.sinks] == [RecordingSink.name]  # no UDP target: no UDP sink
         url = f"ws://127.0.0.1:{server.ws_port}/"
         clip = run_session(
@@ -94,37 +110,76 @@ async def test_a_registered_sink_sees_every_frame_of_every_session(recording_sin
         assert [_as_wire(framer, f) for f in seen] == result.frames  # the client's frames, pose for pose
 
 
-async def test_sinks_are_built_from_config(recording_sink):
-    config = ServerConfig(ws_port=0, tcp_port=None, speech=False, udp_target=("127.0.0.1", 9))
-    built = await sinks.build_sinks(config, GestureServer(config).metrics)
+async def test_sinks_are_built_from_settings_in_plugin_order_and_a_typo_is_refused(recording_plugin):
+    plugins = (*sinks.SINKS, recording_plugin)
+    settings = {RecordingSink.name: True, "jsonlivelink-udp": JsonLiveLinkUdpSettings(("127.0.0.1", 9))}
+    built = await sinks.build_sinks(settings, sinks.SinkContext(), plugins)
     try:
         assert [s.name for s in built] == ["jsonlivelink-udp", RecordingSink.name]
     finally:
         for sink in built:
             sink.close()
+    with pytest.raises(ValueError, match="no such sink: jsonlivelink"):
+        await sinks.build_sinks({"jsonlivelink": JsonLiveLinkUdpSettings(("127.0.0.1", 9))}, sinks.SinkContext(), plugins)
+    assert await sinks.build_sinks({}, sinks.SinkContext(), plugins) == []
+
+
+def test_serve_and_the_tools_parse_a_sinks_options_into_the_same_settings(recording_plugin):
+    """Each plug-in's options: ``serve --udp-target`` and a tool's ``--udp`` give one
+    settings block; a plug-in's own option reaches its settings through the real parsers."""
+    import argparse
+
+    from gesturestream.server.cli import add_arguments as serve_arguments
+    from gesturestream.server.cli import config_from_args
+    from gesturestream.server.sinks.vmc import VmcSettings
+    from gesturestream.tools.replay import add_arguments as replay_arguments
+
+    serve, replay = argparse.ArgumentParser(), argparse.ArgumentParser()
+    serve_arguments(serve)
+    replay_arguments(replay)
+    served = config_from_args(
+        serve.parse_args(["--udp-target", "10.0.0.2:54321", "--udp-coordinates", "unity", "--vmc-target", "h:39539"])
+    )
+    replayed = sinks.sink_settings_from_args(
+        replay.parse_args(["x.jsonl", "--udp", "10.0.0.2:54321", "--udp-coordinates", "unity", "--vmc", "h:39539"])
+    )
+    expected = {"jsonlivelink-udp": JsonLiveLinkUdpSettings(("10.0.0.2", 54321), "unity"), "vmc": VmcSettings(("h", 39539))}
+    assert served.sinks == replayed == expected
+    assert config_from_args(serve.parse_args([])).sinks == {}
+    own = argparse.ArgumentParser()
+    sinks.add_sink_arguments(own, "tool", (*sinks.SINKS, recording_plugin))
+    parsed = own.parse_args(["--record-frames"])
+    assert sinks.sink_settings_from_args(parsed, (*sinks.SINKS, recording_plugin)) == {RecordingSink.name: True}
 
 
 async def test_the_toy_sink_in_the_architecture_doc_works(tmp_path, monkeypatch):
-    """The example in docs/ARCHITECTURE.md ("Adding an output"), run as written."""
+    """The example in docs/ARCHITECTURE.md ("Adding an output"), run as written: its
+    module, plus its one line in SINKS, switched on by its own ``serve`` option."""
+    import argparse
     import re
     from pathlib import Path
 
+    from gesturestream.server.cli import add_arguments as serve_arguments
+    from gesturestream.server.cli import config_from_args
+
     doc = (Path(__file__).parents[1] / "docs" / "ARCHITECTURE.md").read_text()
-    (code,) = re.findall(r"```python\n(# server/sinks_hands.py.*?)```", doc, flags=re.S)
-    assert len(code.splitlines()) <= 50
-    monkeypatch.chdir(tmp_path)
-    exec(compile(code, "sinks_hands.py", "exec"), {"__name__": "sinks_hands"})
+    (code,) = re.findall(r"```python\n(# server/sinks/hand_height.py.*?)```", doc, flags=re.S)
+    assert len(code.splitlines()) <= 60
+    module: dict = {"__name__": "hand_height"}
+    exec(compile(code, "hand_height.py", "exec"), module)
+    plugins = (*sinks.SINKS, module["PLUGIN"])
+    parser = argparse.ArgumentParser()
+    serve_arguments(parser, plugins)
+    options = ["--ws-port", "0", "--tcp-port", "off", "--no-speech", "--hand-height-file", str(tmp_path / "hands.tsv")]
+    config = config_from_args(parser.parse_args(options), plugins)
+    server = GestureServer(config, sink_plugins=plugins)
+    await server.start()
     try:
-        server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
-        await server.start()
-        try:
-            url = f"ws://127.0.0.1:{server.ws_port}/"
-            start = messages.start(subject="toy", pacing="realtime", duration_s=2.0)
-            result = await asyncio.wait_for(run_session(url, start, clip_inputs(["raise_right_hand"])), scaled(30))
-        finally:
-            await server.stop()
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        start = messages.start(subject="toy", pacing="realtime", duration_s=2.0)
+        result = await asyncio.wait_for(run_session(url, start, clip_inputs(["raise_right_hand"])), scaled(30))
     finally:
-        del sinks.SINK_FACTORIES["hand-height"]
+        await server.stop()
     rows = [line.split("\t") for line in (tmp_path / "hands.tsv").read_text().splitlines()]
     assert [int(seq) for _, seq, _ in rows] == list(range(len(result.frames))) == list(range(60))
     assert {subject for subject, _, _ in rows} == {"toy"}

@@ -21,6 +21,7 @@ from gesturestream.models.skeleton import forward_kinematics
 from gesturestream.protocol import client as messages
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
+from gesturestream.server.sinks.jsonlivelink_udp import JsonLiveLinkUdpSettings
 from gesturestream.tools.cli import main
 from gesturestream.tools.client import clip_inputs, run_session
 from gesturestream.tools.recording import Recorder, read_recording
@@ -65,7 +66,9 @@ def parse_like_jsonlivelink(datagram: bytes) -> tuple[str, list[dict]]:
 
 async def test_udp_frames_are_epics_datagrams_for_every_session():
     transport, collector, port = await udp_listener()
-    instance = GestureServer(ServerConfig(ws_port=0, tcp_port=None, udp_target=("127.0.0.1", port)))
+    instance = GestureServer(
+        ServerConfig(ws_port=0, tcp_port=None, sinks={"jsonlivelink-udp": JsonLiveLinkUdpSettings(("127.0.0.1", port))})
+    )
     await instance.start()
     try:
         url = f"ws://127.0.0.1:{instance.ws_port}/"

@@ -26,6 +26,7 @@ from gesturestream.models.skeleton import forward_kinematics
 from gesturestream.protocol import client as messages
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
+from gesturestream.server.sinks.vmc import VmcSettings
 from gesturestream.tools.client import SessionRefused, run_session
 from tests.conftest import GENEA_SKELETON, scaled
 
@@ -166,7 +167,9 @@ async def test_a_server_sends_every_frame_as_one_valid_vmc_bundle():
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     transport, collector = await loop.create_datagram_endpoint(_Collector, sock=sock)
-    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False, vmc_target=("127.0.0.1", sock.getsockname()[1])))
+    server = GestureServer(
+        ServerConfig(ws_port=0, tcp_port=None, speech=False, sinks={"vmc": VmcSettings(("127.0.0.1", sock.getsockname()[1]))})
+    )
     await server.start()
     try:
 
@@ -202,7 +205,7 @@ def test_the_wave_arrives_as_an_upright_figure_waving_its_right_hand(library, ba
     from the received local rotations only (no knowledge of our skeleton but the T-pose
     offsets it sends), the figure stands and its right hand, not its left, rises past
     its head. Rendered to a strip (docs/images/vmc-wave-right-hand.png, looked at)."""
-    from gesturestream.server.vmc import vmc_bundle
+    from gesturestream.server.sinks.vmc import vmc_bundle
 
     clip = library.clips["wave_right_hand"]
     frames = range(0, len(clip.translations), 3)
@@ -252,7 +255,7 @@ def _same_rotations(received: dict[str, np.ndarray], expected: dict[str, np.ndar
 
 @pytest.mark.slow
 async def test_play_bvh_and_replay_send_the_same_bundles_as_the_sink(library, bandai, tmp_path):
-    from gesturestream.server.vmc import vmc_bundle
+    from gesturestream.server.sinks.vmc import vmc_bundle
     from gesturestream.tools.cli import main
     from gesturestream.tools.recording import Recorder
 
@@ -314,3 +317,40 @@ async def test_a_session_can_ask_for_its_own_vmc_port_on_its_own_host():
         transport.close()
     assert len(with_vmc.frames) == len(without.frames) == 30
     assert len(collector.datagrams) == 30  # the first session's, only
+
+
+async def test_a_sessions_own_vmc_sink_uses_the_servers_clips_and_humanoid_map(tmp_path):
+    """``--clips`` with a skeleton no bundled map fits, plus ``--humanoid-map``: a
+    session's own VMC output (``start.vmc_port``) retargets with that map too (it once
+    loaded the bundled clips instead and sent nothing for such a skeleton)."""
+    import json
+    import re
+
+    from gesturestream.models.clips import BUNDLED_CLIP_DIR
+
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    renamed = re.sub(r"\b(ROOT|JOINT) (\w+)", r"\1 rig_\2", (BUNDLED_CLIP_DIR / "bye.bvh").read_text())
+    (clips / "bye.bvh").write_text(renamed)
+    bundled = json.loads((MAP_DIR / "bandai-namco.json").read_text())
+    humanoid = {**bundled, "name": "rig", "bones": {bone: f"rig_{joint}" for bone, joint in bundled["bones"].items()}}
+    (tmp_path / "rig.json").write_text(json.dumps(humanoid))
+    transport, collector, port = await _udp_collector()
+    config = ServerConfig(ws_port=0, tcp_port=None, speech=False, clip_dir=clips, humanoid_map=tmp_path / "rig.json")
+    server = GestureServer(config)
+    await server.start()
+    try:
+
+        async def plays(connection, ready):
+            await connection.send(messages.play("bye"))
+
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        result = await asyncio.wait_for(run_session(url, messages.start(duration_s=1.0, vmc_port=port), plays), scaled(30))
+        await asyncio.sleep(0.2)
+    finally:
+        await server.stop()
+        transport.close()
+    assert result.ready["skeleton"]["names"][1].startswith("rig_")
+    assert len(collector.datagrams) == len(result.frames) == 30
+    bones = [args[0] for address, args in _parse_both_ways(collector.datagrams[10][1]) if address == "/VMC/Ext/Bone/Pos"]
+    assert bones[0] == "Hips" and len(bones) == 21

@@ -1,6 +1,6 @@
 """Plays a prepared sequence of frames, at its frame rate, to consumers that need no
-model at all: UDP JSONLiveLink (Epic's plugin), VMC (VTuber apps: the server's VMC sink,
-server/vmc.py) and WebSocket watchers.
+model at all: the server's own sinks (server/sinks/: JSONLiveLink UDP for Epic's plugin,
+VMC for VTuber apps, ...) and WebSocket watchers.
 
 A watcher connects and receives the ``ready`` message, then the frames as they are
 played (it sends nothing). Each watcher has a bounded queue that drops its oldest
@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections import deque
+from collections import Counter, deque
+from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -23,11 +24,10 @@ from websockets.asyncio.server import serve as websocket_serve
 from websockets.exceptions import ConnectionClosed
 
 from gesturestream.models.conventions import CONVENTIONS
+from gesturestream.models.humanoid import HumanoidMap
 from gesturestream.models.motion import MotionFrame
 from gesturestream.protocol.codec import encode_json
-from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks import JsonLiveLinkUdpSink, Sink, SinkStream
-from gesturestream.server.vmc import VmcSink
+from gesturestream.server.sinks import Sink, SinkContext, SinkStream, build_sinks
 from gesturestream.tools.frames import frame_arrays, skeleton_from_ready
 
 log = logging.getLogger(__name__)
@@ -58,7 +58,7 @@ class Broadcaster:
         self.fps = float(ready["fps"])
         self.subject = str(ready["subject"])
         self._watchers: set[_Watcher] = set()
-        # UDP and VMC go through the server's own sinks (server/sinks.py, server/vmc.py),
+        # Sinks are the server's own (server/sinks/),
         # which read poses in the skeleton's authored units: each frame is converted back
         # from its own format and conventions (a recording in Unity coordinates, Euler
         # angles, wxyz or arrays), then each sink writes what its receiver reads (Epic's
@@ -67,24 +67,17 @@ class Broadcaster:
         skeleton = skeleton_from_ready(ready)
         self._skeleton = replace(skeleton, offsets=self._session_convention.to_authored_locations(skeleton.offsets))
         self._sinks: list[Sink] = []
-        self._udp: SinkStream | None = None
-        self._vmc: SinkStream | None = None
+        self._streams: list[tuple[str, SinkStream]] = []
         self._ws_server: WebSocketServer | None = None
         self.frames_played = 0
-        self.datagrams_sent = 0
-        self.vmc_bundles_sent = 0
+        self.published: Counter[str] = Counter()  # frames given to each sink, by its name
 
-    async def open_udp(self, host: str, port: int) -> None:
-        """JSONLiveLink datagrams to ``host:port``, in Unreal's coordinates."""
-        sink = await JsonLiveLinkUdpSink.to_target((host, port), "unreal", Metrics())
-        self._sinks.append(sink)
-        self._udp = sink.open(self.subject, self._skeleton, ())
-
-    async def open_vmc(self, host: str, port: int, humanoid_map: Path | None = None) -> None:
-        """VMC bundles to ``host:port``."""
-        sink = await VmcSink.to_target((host, port), Metrics(), humanoid_map)
-        self._sinks.append(sink)
-        self._vmc = sink.open(self.subject, self._skeleton, tuple(self.ready.get("curves", ())))
+    async def open_sinks(self, settings: Mapping[str, Any], humanoid_map: Path | None = None) -> None:
+        """The sinks these settings ask for (``sink_settings_from_args``), as the server builds them."""
+        extra = HumanoidMap.load(humanoid_map) if humanoid_map is not None else None
+        self._sinks += await build_sinks(settings, SinkContext(humanoid_map=extra))
+        curves = tuple(self.ready.get("curves", ()))
+        self._streams = [(sink.name, sink.open(self.subject, self._skeleton, curves)) for sink in self._sinks]
 
     async def open_websocket(self, host: str, port: int) -> int:
         self._ws_server = await websocket_serve(self._on_watcher, host, port, compression=None)
@@ -112,15 +105,12 @@ class Broadcaster:
         message = {**frame, "seq": seq, "time_s": round(seq / self.fps, 6)}
         for watcher in self._watchers:
             watcher.offer(message)
-        if self._udp is None and self._vmc is None:
+        if not self._streams:
             return
         pose = self.motion_frame(frame, seq)
-        if self._udp is not None:
-            self._udp.publish(pose)
-            self.datagrams_sent += 1
-        if self._vmc is not None:
-            self._vmc.publish(pose)
-            self.vmc_bundles_sent += 1
+        for name, stream in self._streams:
+            stream.publish(pose)
+            self.published[name] += 1
 
     def motion_frame(self, frame: dict[str, Any], seq: int) -> MotionFrame:
         """A wire frame back in the skeleton's authored units, curves in ``ready.curves`` order."""
@@ -154,18 +144,14 @@ class Broadcaster:
 
     async def play_to(
         self,
-        udp: tuple[str, int] | None,
+        sinks: Mapping[str, Any],
         ws_host: str,
         ws_port: int | None,
         label: str,
-        vmc: tuple[str, int] | None = None,
         humanoid_map: Path | None = None,
     ) -> None:
         """Open the requested sinks, play everything, let watchers flush, close."""
-        if udp:
-            await self.open_udp(*udp)
-        if vmc:
-            await self.open_vmc(*vmc, humanoid_map=humanoid_map)
+        await self.open_sinks(sinks, humanoid_map)
         if ws_port is not None:
             port = await self.open_websocket(ws_host, ws_port)
             print(f"{label}: websocket watchers on ws://{ws_host}:{port}/", flush=True)
@@ -174,8 +160,8 @@ class Broadcaster:
             await asyncio.sleep(0.2)  # let watchers flush the end message
         finally:
             await self.close()
-        vmc_note = f", {self.vmc_bundles_sent} VMC bundles" if vmc else ""
-        print(f"{label}: {self.frames_played} frames, {self.datagrams_sent} datagrams{vmc_note}", flush=True)
+        sent = "".join(f", {count} to {name}" for name, count in self.published.items())
+        print(f"{label}: {self.frames_played} frames{sent}", flush=True)
 
     async def close(self) -> None:
         if self._ws_server is not None:

@@ -12,8 +12,8 @@ from typing import Any
 from gesturestream.models.bvh import read_bvh
 from gesturestream.models.humanoid import HumanoidMapError
 from gesturestream.protocol.messages import Ready
-from gesturestream.server.cli import parse_host_port
 from gesturestream.server.framer import Framer
+from gesturestream.server.sinks import add_sink_arguments, sink_settings_from_args
 from gesturestream.tools.broadcast import WATCHER_QUEUE_FRAMES, Broadcaster
 from gesturestream.tools.errors import CommandError
 from gesturestream.tools.frames import read_bvh_for_command
@@ -45,8 +45,7 @@ def bvh_broadcast_material(path: Path, subject: str, coordinates: str) -> tuple[
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", type=Path, help="BVH file")
-    parser.add_argument("--udp", type=parse_host_port, metavar="HOST:PORT", help="send JSONLiveLink datagrams here")
-    parser.add_argument("--vmc", type=parse_host_port, metavar="HOST:PORT", help="send VMC (OSC) bundles here (port 39539)")
+    add_sink_arguments(parser, "tool")  # --udp, --vmc, ... (server/sinks/)
     parser.add_argument("--humanoid-map", type=Path, metavar="FILE", help="HumanBodyBones map for a skeleton not bundled")
     parser.add_argument("--ws-port", type=int, default=None, help="serve WebSocket watchers on this port")
     parser.add_argument("--host", default="127.0.0.1", help="WebSocket bind address")
@@ -58,11 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 async def _play(args: argparse.Namespace) -> None:
     ready, frames = bvh_broadcast_material(args.file, args.subject, args.coordinates)
     broadcaster = Broadcaster(ready, frames, loop=args.loop)
-    await broadcaster.play_to(args.udp, args.host, args.ws_port, "play-bvh", args.vmc, args.humanoid_map)
+    await broadcaster.play_to(sink_settings_from_args(args), args.host, args.ws_port, "play-bvh", args.humanoid_map)
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.udp and not args.vmc and args.ws_port is None:
+    if not sink_settings_from_args(args) and args.ws_port is None:
         raise CommandError("give --udp HOST:PORT, --vmc HOST:PORT and/or --ws-port PORT")
     read_bvh_for_command(args.file)  # a missing or broken file: one line, before any socket opens
     try:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from gesturestream.server.cli import parse_host_port
+from gesturestream.server.sinks import add_sink_arguments, sink_settings_from_args
 from gesturestream.tools.broadcast import Broadcaster
 from gesturestream.tools.client import Inputs, SessionRefused, SessionResult, run_session
 from gesturestream.tools.errors import CommandError
@@ -105,10 +105,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", type=Path, help="a session recording (gesturestream client --record)")
     parser.add_argument("--url", help="re-send the inputs to this server and compare the frames")
     parser.add_argument("--asap", action="store_true", help="re-send inputs without the original timing")
-    parser.add_argument(
-        "--udp", type=parse_host_port, metavar="HOST:PORT", help="play the recorded frames as JSONLiveLink datagrams"
-    )
-    parser.add_argument("--vmc", type=parse_host_port, metavar="HOST:PORT", help="play the recorded frames as VMC bundles")
+    add_sink_arguments(parser, "tool")  # --udp, --vmc, ...: play the recorded frames there (server/sinks/)
     parser.add_argument("--ws-port", type=int, default=None, help="play the recorded frames to WebSocket watchers on this port")
     parser.add_argument("--host", default="127.0.0.1", help="WebSocket bind address for --ws-port")
 
@@ -126,7 +123,8 @@ def load_recording(path: Path) -> RecordedSession:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not (args.url or args.udp or args.vmc or args.ws_port is not None):
+    sinks = sink_settings_from_args(args)
+    if not (args.url or sinks or args.ws_port is not None):
         raise CommandError("give --url (re-send to a server), --udp, --vmc or --ws-port (play its frames)")
     if args.url:
         check_url(args.url)
@@ -142,5 +140,5 @@ def run(args: argparse.Namespace) -> int:
         return 0 if comparison.identical else 1
     if not frames:
         raise CommandError(f"{args.recording}: the recording has no frames to play")
-    asyncio.run(Broadcaster(ready, frames).play_to(args.udp, args.host, args.ws_port, "replay", args.vmc))
+    asyncio.run(Broadcaster(ready, frames).play_to(sinks, args.host, args.ws_port, "replay"))
     return 0

@@ -41,10 +41,7 @@ from gesturestream.models.motion import MotionFrame
 from gesturestream.models.pose_filters import PoseFilterSettings
 from gesturestream.models.pose_retarget import L, PoseSolver, mirror_landmarks
 from gesturestream.protocol import client as messages
-from gesturestream.server.cli import parse_host_port
-from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks import JsonLiveLinkUdpSink, Sink, SinkStream
-from gesturestream.server.vmc import VmcSink
+from gesturestream.server.sinks import Sink, SinkContext, SinkStream, add_sink_arguments, build_sinks, sink_settings_from_args
 from gesturestream.tools.errors import CommandError
 from gesturestream.tools.frames import frame_arrays
 from gesturestream.tools.wire import ClientConnection, check_url
@@ -215,12 +212,8 @@ class _LocalOutputs:
         self.rotations: list[np.ndarray] = []
 
     async def open(self, args: argparse.Namespace) -> None:
-        skeleton = self.library.skeleton
-        if args.udp:
-            self.sinks.append(await JsonLiveLinkUdpSink.to_target(args.udp, "unreal", Metrics()))
-        if args.vmc:
-            self.sinks.append(await VmcSink.to_target(args.vmc, Metrics()))
-        self.streams = [sink.open(args.subject, skeleton, ()) for sink in self.sinks]
+        self.sinks = await build_sinks(sink_settings_from_args(args), SinkContext(library=self.library))
+        self.streams = [sink.open(args.subject, self.library.skeleton, ()) for sink in self.sinks]
 
     def frame(self, seq: int, time_s: float, points: np.ndarray, visibility: np.ndarray, root_m: np.ndarray) -> None:
         translations, rotations = self.solver.solve(points, visibility, time_s, root_m)
@@ -364,8 +357,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("video", type=Path, nargs="?", help="a video file (or --camera N)")
     parser.add_argument("--camera", type=int, default=None, help="a camera by index (OpenCV)")
     parser.add_argument("--url", help="stream as a pose session to this server (ws://... or tcp://...)")
-    parser.add_argument("--udp", type=parse_host_port, metavar="HOST:PORT", help="JSONLiveLink datagrams here (without --url)")
-    parser.add_argument("--vmc", type=parse_host_port, metavar="HOST:PORT", help="VMC bundles here (without --url)")
+    add_sink_arguments(parser, "tool")  # --udp, --vmc, ... (server/sinks/): without --url
     parser.add_argument("--bvh", type=Path, help="record the motion as BVH")
     parser.add_argument("--subject", default="gesturestream-video")
     parser.add_argument("--mirror", action="store_true", help="the video is mirrored (a selfie view)")
@@ -382,9 +374,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if (args.video is None) == (args.camera is None):
         raise CommandError("give a video file or --camera N")
-    if args.url and (args.udp or args.vmc):
+    sinks = sink_settings_from_args(args)
+    if args.url and sinks:
         raise CommandError("--udp and --vmc are for tracking without a server; a server has its own --udp-target")
-    if not (args.url or args.udp or args.vmc or args.bvh):
+    if not (args.url or sinks or args.bvh):
         raise CommandError("no output: give --url (a server), --udp, --vmc and/or --bvh")
     if args.video is not None and not args.video.is_file():
         raise CommandError(f"no such video file: {args.video}")

@@ -19,12 +19,17 @@ One bundle per frame, built with python-osc:
 
 A skeleton with no humanoid map (models/humanoid_maps/, or ``--humanoid-map``) cannot
 drive a humanoid: its sessions send nothing here, logged once per skeleton.
+
+``serve --vmc-target HOST:PORT`` sends every session's bundles; a ``start`` with
+``vmc_port`` gets its own, to the client's host only; the tools that send frames
+themselves take ``--vmc HOST:PORT``.
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
@@ -35,9 +40,8 @@ from gesturestream.models.humanoid import HumanoidMap, HumanoidPose, Retarget, r
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol.messages import Start
-from gesturestream.server.config import ServerConfig
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks import UdpTarget, register_session_sink, register_sink
+from gesturestream.server.sinks.base import Role, SinkContext, UdpTarget, parse_host_port
 
 log = logging.getLogger(__name__)
 
@@ -91,35 +95,28 @@ class Retargets:
         return retarget
 
 
+@dataclass(frozen=True)
+class VmcSettings:
+    target: tuple[str, int]
+
+
 class VmcSink:
     name = "vmc"
 
-    def __init__(self, udp: UdpTarget, retargets: Retargets, metrics: Metrics) -> None:
+    def __init__(self, udp: UdpTarget, retargets: Retargets, metrics: Metrics | None) -> None:
         self._udp = udp
         self._retargets = retargets
         self._metrics = metrics
 
-    @classmethod
-    async def from_config(cls, config: ServerConfig, metrics: Metrics) -> VmcSink | None:
-        if config.vmc_target is None:
-            return None
-        library = ClipLibrary.load(config.clip_dir, config.rest_clip) if config.clip_dir else None
-        return await cls.to_target(config.vmc_target, metrics, config.humanoid_map, library)
-
-    @classmethod
-    async def to_target(
-        cls, target: tuple[str, int], metrics: Metrics, humanoid_map: Path | None = None, library: ClipLibrary | None = None
-    ) -> VmcSink:
-        """A sink sending to ``target``; ``library``: where rest poses come from (the
-        bundled clips by default)."""
-        extra = HumanoidMap.load(humanoid_map) if humanoid_map is not None else None
-        return cls(await UdpTarget.open(target), Retargets(library or ClipLibrary.load(), extra), metrics)
+    @property
+    def sent(self) -> int:
+        return self._udp.sent
 
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> VmcStream:
         return VmcStream(self, self._retargets.get(skeleton), curve_names)
 
     def send(self, payload: bytes) -> None:
-        if self._udp.send(payload):
+        if self._udp.send(payload) and self._metrics is not None:
             self._metrics.vmc_bundles_sent_total += 1
 
     def close(self) -> None:
@@ -141,13 +138,30 @@ class VmcStream:
         pass
 
 
-async def _for_session(start: Start, client_host: str, metrics: Metrics) -> VmcSink | None:
-    """``start.vmc_port``: this session's bundles to the client's own host only (a
-    client cannot aim the server's datagrams at a third machine)."""
-    if start.vmc_port is None:
-        return None
-    return await VmcSink.to_target((client_host, start.vmc_port), metrics)
+class VmcPlugin:
+    name = VmcSink.name
+
+    def add_arguments(self, parser: argparse.ArgumentParser, role: Role) -> None:
+        flag, what = ("--vmc-target", "also send every frame") if role == "serve" else ("--vmc", "send the frames")
+        parser.add_argument(
+            flag, dest="vmc_target", type=parse_host_port, metavar="HOST:PORT",
+            help=f"{what} as VMC (OSC over UDP) bundles for VTuber apps; their default port is {DEFAULT_VMC_PORT}",
+        )  # fmt: skip
+
+    def settings_from_args(self, args: argparse.Namespace) -> VmcSettings | None:
+        return None if args.vmc_target is None else VmcSettings(args.vmc_target)
+
+    async def build(self, settings: VmcSettings, ctx: SinkContext) -> VmcSink:
+        # The rest poses come from the server's clip library (the tools: the bundled one).
+        retargets = Retargets(ctx.library or ClipLibrary.load(), ctx.humanoid_map)
+        return VmcSink(await UdpTarget.open(settings.target), retargets, ctx.metrics)
+
+    async def for_session(self, start: Start, peer_host: str, ctx: SinkContext) -> VmcSink | None:
+        """``start.vmc_port``: this session's bundles to the client's own host only (a
+        client cannot aim the server's datagrams at a third machine)."""
+        if start.vmc_port is None:
+            return None
+        return await self.build(VmcSettings((peer_host, start.vmc_port)), ctx)
 
 
-register_sink(VmcSink.name, VmcSink.from_config)
-register_session_sink(VmcSink.name, _for_session)
+PLUGIN = VmcPlugin()

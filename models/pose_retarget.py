@@ -341,7 +341,7 @@ MAX_STEP_S = 0.5  # a longer gap between two frames (a dropped detection, a paus
 class PoseSolver:
     """One person's landmarks, frame after frame, to filtered local transforms: the
     retarget above, then the 1-euro filter of models/pose_filters.py on the rotations
-    and the hips' place. The one solver of pose sessions (server/pose_session.py) and
+    and the hips' place. The one solver of pose sessions (server/sources/pose.py) and
     of ``gesturestream track`` without a server; per-person state, so one per stream."""
 
     def __init__(self, retarget: Retarget, first_step_s: float, filter_settings: PoseFilterSettings | None = None) -> None:

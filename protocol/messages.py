@@ -131,7 +131,8 @@ class SourceInputs:
 
 
 # The session sources, by the name ``start.source`` gives. A new source is one entry
-# here (plus its message types above) and one in server/sources.py.
+# here (plus its message types above), one module under server/sources/ and one line
+# in its default_sources.
 SOURCE_INPUTS: dict[str, SourceInputs] = {
     "clip": SourceInputs(messages=(Play,), binary=None),
     "speech": SourceInputs(messages=(Audio, Words, Style), binary=Audio),

@@ -1,4 +1,4 @@
-"""The server: listeners, admission, shared models, shutdown."""
+"""The server: listeners, admission, its sources and sinks, shutdown."""
 
 from __future__ import annotations
 
@@ -22,19 +22,17 @@ from websockets.http11 import Request, Response
 
 from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
 from gesturestream.models.humanoid import HumanoidMap
-from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-from gesturestream.models.word_vectors import WordVectors
-from gesturestream.server.admission import AuthBackoff, SubjectRegistry, sessions_to_shed
+from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.server.admission import AuthBackoff, SubjectRegistry
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.connection import TcpTransport, WebSocketTransport, serve_connection
 from gesturestream.server.fd_budget import ensure_descriptors
 from gesturestream.server.gc_tuning import settle_after_start
-from gesturestream.server.inference import InferenceScheduler, Scheduler
-from gesturestream.server.inference_process import ProcessInferenceScheduler, ShardedInferenceScheduler
+from gesturestream.server.inference import Scheduler
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sinks import SINKS, Sink, SinkContext, SinkPlugin, build_sinks
-from gesturestream.server.sources import SourceSession
-from gesturestream.server.speech_session import speech_sessions_on_worker
+from gesturestream.server.sources import Source, SourceContext, SourceSession, default_sources, source_registry
+from gesturestream.server.sources.speech import SpeechSource
 from gesturestream.server.viewer import viewer_response
 
 log = logging.getLogger(__name__)
@@ -44,21 +42,6 @@ log = logging.getLogger(__name__)
 WEBSOCKETS_LOG = logging.getLogger("gesturestream.server.websockets")
 WEBSOCKETS_LOG.setLevel(logging.INFO)
 
-SHED_CHECK_EVERY_S = 0.5  # as often as the inference reports its load
-SHED_COOLDOWN_S = 2.0  # the load window: after shedding, the cost is measured afresh
-
-
-def load_speech_model(config: ServerConfig) -> OnnxGestureModel | None:
-    """The configured model, else the bundled default; None when speech is off or no
-    model is bundled (clip sessions still work)."""
-    if not config.speech:
-        return None
-    directory = config.model_dir or DEFAULT_MODEL_DIR
-    if config.model_dir is None and not (directory / "encoder.onnx").exists():
-        log.warning("no bundled speech model at %s: speech sessions are refused", directory)
-        return None
-    return OnnxGestureModel.load(directory)  # a configured but broken model is an error
-
 
 class GestureServer:
     def __init__(
@@ -67,33 +50,16 @@ class GestureServer:
         library: ClipLibrary | None = None,
         model: OnnxGestureModel | None = None,
         sink_plugins: tuple[SinkPlugin, ...] = SINKS,
+        extra_sources: tuple[Source, ...] = (),
     ) -> None:
         self.config = config
         self.library = library or ClipLibrary.load(config.clip_dir or BUNDLED_CLIP_DIR, config.rest_clip)
-        self.model = model if model is not None else load_speech_model(config)
         self.metrics = Metrics()
         self.sink_plugins = sink_plugins
         humanoid_map = HumanoidMap.load(config.humanoid_map) if config.humanoid_map is not None else None
         self.sink_context = SinkContext(self.metrics, self.library, humanoid_map)
-        self.scheduler: Scheduler | None = None
-        if self.model is not None and config.inference == "process" and config.inference_processes > 1:
-            self.scheduler = ShardedInferenceScheduler(
-                self.model,
-                config.max_batch_sessions,
-                self.metrics,
-                config.inference_processes,
-                config.inference_pass_interval_s,
-            )
-        elif self.model is not None and config.inference == "process":
-            # The child loads, warms and runs the model; this process only reads its metadata.
-            self.scheduler = ProcessInferenceScheduler(
-                self.model, config.max_batch_sessions, self.metrics, config.inference_pass_interval_s
-            )
-        elif self.model is not None:
-            self.model.warm_up()
-            self.scheduler = InferenceScheduler(
-                self.model, WordVectors.load(), config.max_batch_sessions, self.metrics, config.inference_pass_interval_s
-            )
+        # By name: what a start's ``source`` opens (server/sources/); started in start().
+        self.sources = source_registry((*default_sources(config, self.metrics, model), *extra_sources))
         self.stopping = asyncio.Event()
         self.sinks: list[Sink] = []  # outputs every session also goes to (server/sinks/)
         self._sessions_held = 0
@@ -105,7 +71,12 @@ class GestureServer:
         self._connections: set[asyncio.Task[None]] = set()
         self._tcp_server: asyncio.Server | None = None
         self._ws_server: WebSocketServer | None = None
-        self._shedder: asyncio.Future[None] | None = None  # _shed_when_behind, with a model and a limit
+
+    @property
+    def scheduler(self) -> Scheduler | None:
+        """The speech source's inference scheduler (None: no speech model), for inspection."""
+        speech = self.sources.get("speech")
+        return speech.scheduler if isinstance(speech, SpeechSource) else None
 
     # ------------------------------------------------------------ admission
 
@@ -132,11 +103,10 @@ class GestureServer:
         config = self.config
         ensure_descriptors(config)
         context = self._ssl_context()
-        if self.scheduler is not None:
-            self.scheduler.start()
-            if config.max_inference_load is not None and config.shed_late_s is not None:
-                self._shedder = asyncio.ensure_future(self._shed_when_behind(config.max_inference_load, config.shed_late_s))
         self.sinks = await build_sinks(config.sinks, self.sink_context, self.sink_plugins)
+        sources_context = SourceContext(config, self.metrics, self.library, self.sinks, self.sessions)
+        for source in self.sources.values():
+            await source.start(sources_context)
         if config.tcp_port is not None:
             self._tcp_server = await asyncio.start_server(
                 self._on_tcp, config.host, config.tcp_port, ssl=context,
@@ -226,13 +196,10 @@ class GestureServer:
     def _http_answer(self, connection: WebSocketConnection, request: Request) -> Response:
         path = request.path.split("?", 1)[0]
         if path == "/healthz":
-            inference = self.scheduler.state if self.scheduler is not None else "off"
             status_text = "stopping" if self.stopping.is_set() else "ok"
-            health: dict[str, object] = {"status": status_text, "sessions": self._sessions_held, "inference": inference}
-            if self.scheduler is not None:  # what admission judges by (server/admission.InferenceLoad)
-                share, cost = self.scheduler.load_share, self.scheduler.session_share
-                health["inference_busy_share"] = None if share is None else round(share, 4)
-                health["speech_session_share"] = None if cost is None else round(cost, 5)
+            health: dict[str, object] = {"status": status_text, "sessions": self._sessions_held}
+            for source in self.sources.values():
+                health.update(source.health())
             body = json.dumps(health)
             status = HTTPStatus.SERVICE_UNAVAILABLE if self.stopping.is_set() else HTTPStatus.OK
             return _respond(connection, status, body + "\n", "application/json")
@@ -240,9 +207,8 @@ class GestureServer:
             body = json.dumps({"clips": list(self.library.describe_clips())})
             return _respond(connection, HTTPStatus.OK, body + "\n", "application/json")
         if path == "/metrics":
-            if self.scheduler is not None:
-                self.metrics.inference_load_share = self.scheduler.load_share
-                self.metrics.inference_session_share = self.scheduler.session_share
+            for source in self.sources.values():
+                source.health()  # brings the sources' gauges up to date
             return _respond(connection, HTTPStatus.OK, self.metrics.render(), "text/plain; version=0.0.4; charset=utf-8")
         page = viewer_response(connection, path)
         if page is not None:
@@ -255,38 +221,9 @@ class GestureServer:
     def connection_count(self) -> int:
         return len(self._connections)
 
-    async def _shed_when_behind(self, limit: float, late_s: float) -> None:
-        """Every SHED_CHECK_EVERY_S: if realtime speech frames come from inference more
-        than ``late_s`` late, end the newest speech sessions past what fits under the load
-        limit at the cost measured now (server/admission.sessions_to_shed); then wait a
-        load window before judging again, so the cost is measured on those that stay."""
-        scheduler = self.scheduler
-        assert scheduler is not None
-        while True:
-            await asyncio.sleep(SHED_CHECK_EVERY_S)
-            speech = speech_sessions_on_worker(self.sessions.values())
-            count = sessions_to_shed([s.ready_lateness_s for s in speech], scheduler.expected_load, limit, late_s)
-            if not count:
-                continue
-            late_ms = 1000 * max(s.ready_lateness_s for s in speech)
-            text = (
-                f"inference fell {late_ms:.0f} ms behind real time (the machine slowed): {len(speech) - count} speech"
-                f" sessions fit under this server's limit of {limit:.0%}; the {count} newest end. Reconnect later or elsewhere"
-            )
-            log.warning("load shedding: %s", text)
-            for session in speech[-count:]:
-                session.shed(text)
-            self.metrics.sessions_shed_total += count
-            self.metrics.errors_total["server_busy"] += count
-            await asyncio.sleep(max(0.0, SHED_COOLDOWN_S - SHED_CHECK_EVERY_S))
-
     async def stop(self) -> None:
         """End every session with ``end`` (reason shutdown), then close the listeners."""
         self.stopping.set()
-        if self._shedder is not None:
-            self._shedder.cancel()
-            await asyncio.gather(self._shedder, return_exceptions=True)
-            self._shedder = None
         if self._tcp_server is not None:
             self._tcp_server.close()
         if self._connections:
@@ -302,8 +239,8 @@ class GestureServer:
         for sink in self.sinks:
             sink.close()
         self.sinks = []
-        if self.scheduler is not None:
-            self.scheduler.stop()
+        for source in self.sources.values():
+            await source.stop()
 
     async def serve_until_signalled(self) -> None:
         await self.start()

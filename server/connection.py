@@ -18,6 +18,7 @@ from typing import Any, Protocol
 from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.exceptions import ConnectionClosed
 
+from gesturestream.models.clips import ClipLibrary
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.framing import KIND_JSON, Frame, FrameDecoder
 from gesturestream.protocol.messages import (
@@ -32,9 +33,11 @@ from gesturestream.protocol.messages import (
 )
 from gesturestream.protocol.session import ServerProtocol, State, error_message
 from gesturestream.server.admission import AuthBackoff, MessageBudget, SubjectRegistry
+from gesturestream.server.config import ServerConfig
 from gesturestream.server.deadline import RepeatingDeadline
-from gesturestream.server.sinks import SinkContext, SinkPlugin, build_session_sinks
-from gesturestream.server.sources import SOURCE_REGISTRY, ServerResources, SourceSession
+from gesturestream.server.metrics import Metrics
+from gesturestream.server.sinks import Sink, SinkContext, SinkPlugin, build_session_sinks
+from gesturestream.server.sources import Source, SourceSession
 
 log = logging.getLogger(__name__)
 
@@ -44,11 +47,16 @@ TCP_READ_BYTES = 65_536
 CLOSE_DRAIN_TIMEOUT_S = 1.0
 
 
-class ConnectionHost(ServerResources, Protocol):
+class ConnectionHost(Protocol):
     """What a connection needs of the server (server/app.GestureServer provides it):
-    the sources' resources plus admission and shutdown state. A protocol, so this
+    its config, sources and sinks plus admission and shutdown state. A protocol, so this
     module does not import the server that imports it."""
 
+    config: ServerConfig
+    metrics: Metrics
+    library: ClipLibrary  # ready.clips
+    sources: dict[str, Source]  # by name (server/sources/)
+    sinks: list[Sink]
     stopping: asyncio.Event
     pending_connections: int
     pending_by_address: Counter[str]  # connections not started yet, per client address
@@ -305,10 +313,10 @@ async def _room_for(start: Start, server: ConnectionHost) -> PeerError | None:
     """Why the start's source cannot take it (None: it can). A refusal for load
     (``server_busy``) is rechecked until ``admission_wait_s`` has passed; the caller
     admits on the same loop step as the last check, so nothing else is let in between."""
-    source = SOURCE_REGISTRY[start.source]
+    source = server.sources[start.source]
     loop = asyncio.get_running_loop()
     deadline = loop.time() + server.config.admission_wait_s
-    while (refusal := source.unavailable(server)) is not None and refusal.code == "server_busy":
+    while (refusal := source.unavailable()) is not None and refusal.code == "server_busy":
         if loop.time() + ADMISSION_RECHECK_S > deadline or server.stopping.is_set():
             break
         await asyncio.sleep(ADMISSION_RECHECK_S)
@@ -317,7 +325,7 @@ async def _room_for(start: Start, server: ConnectionHost) -> PeerError | None:
 
 def _joint_names(start: Start, server: ConnectionHost) -> tuple[str, ...]:
     """The bones this session will stream (what a LiveLink subject caches)."""
-    return tuple(SOURCE_REGISTRY[start.source].skeleton(server).names)
+    return tuple(server.sources[start.source].skeleton().names)
 
 
 def _authorized(start: Start, server: ConnectionHost) -> bool:
@@ -328,7 +336,7 @@ def _authorized(start: Start, server: ConnectionHost) -> bool:
 
 
 async def _run_session(transport: Transport, server: ConnectionHost, start: Start, session_id: str) -> None:
-    session = SOURCE_REGISTRY[start.source].open(session_id, start, server)
+    session = server.sources[start.source].open(session_id, start)
     # Live from here, before any await: admission (a source's ``unavailable``) counts it.
     server.sessions[session_id] = session
     try:

@@ -6,7 +6,6 @@ where a new curve set goes."""
 import asyncio
 import json
 from pathlib import Path
-from typing import Any
 
 import jsonschema
 import msgpack
@@ -17,13 +16,11 @@ from gesturestream.models.motion import MotionFrame
 from gesturestream.protocol import client as client_messages
 from gesturestream.protocol import messages
 from gesturestream.protocol.codec import encode_json
-from gesturestream.protocol.messages import SOURCE_INPUTS, ClientMessage, EndMessage, FrameMessage, SourceInputs, Start
+from gesturestream.protocol.messages import SOURCE_INPUTS, ClientMessage, SourceInputs, Start
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.framer import Framer
-from gesturestream.server.sendqueue import SendQueue
-from gesturestream.server.sinks import SessionOutputs
-from gesturestream.server.sources import SOURCE_REGISTRY, ServerResources, register_source
+from gesturestream.server.sources import SourceContext, StreamCore
 from gesturestream.tools.client import run_session
 from tests.conftest import scaled
 
@@ -98,20 +95,12 @@ def test_curves_must_match_what_was_announced(library):
 # ------------------------------------------------------------------ a toy source with curves
 
 
-class _BlinkSession:
+class _BlinkSession(StreamCore):
     """Rest pose, ``jawOpen`` rising and a blink curve, ten frames, then the end."""
 
-    fps = 30.0
-    idle_timeout_s = None
-
-    def __init__(self, session_id: str, start: Start, resources: ServerResources) -> None:
-        skeleton = resources.library.skeleton
-        self.session_id, self.start, self.frames_made = session_id, start, 0
-        self.skeleton = skeleton
-        self.framer = Framer.for_start(skeleton, start, ("jawOpen", "blink"))
-        self.queue = SendQueue(resources.config.send_queue_frames, resources.config.control_queue_messages)
-        assert start.subject is not None
-        self.outputs = SessionOutputs(resources.sinks, start.subject, skeleton, self.framer.curve_names)
+    def __init__(self, session_id: str, start: Start, ctx: SourceContext) -> None:
+        super().__init__(session_id, start, 30.0, ctx.library.skeleton, ctx, curve_names=("jawOpen", "blink"))
+        self.skeleton = ctx.library.skeleton
 
     def handle(self, message: ClientMessage) -> None:
         pass
@@ -127,40 +116,38 @@ class _BlinkSession:
             await self.queue.put_frame(message)
         self.queue.put_final(self.end_message("complete"))
 
-    def frame_sent(self, message: FrameMessage, now: float) -> None:
-        pass
-
-    def end_message(self, reason: str) -> EndMessage:
-        return EndMessage(frames=self.frames_made, dropped=self.queue.dropped_total, reason=reason)
-
-    def model_description(self) -> dict[str, Any] | None:
-        return None
-
 
 class _BlinkSource:
     name = "toy-blink"
 
-    def unavailable(self, resources):
+    async def start(self, ctx: SourceContext) -> None:
+        self.ctx = ctx
+
+    async def stop(self) -> None:
+        pass
+
+    def unavailable(self):
         return None
 
-    def skeleton(self, resources):
-        return resources.library.skeleton
+    def skeleton(self):
+        return self.ctx.library.skeleton
 
-    def open(self, session_id, start, resources):
-        return _BlinkSession(session_id, start, resources)
+    def health(self):
+        return {}
+
+    def open(self, session_id, start):
+        return _BlinkSession(session_id, start, self.ctx)
 
 
 @pytest.fixture
 def blink_source(monkeypatch):
     monkeypatch.setitem(SOURCE_INPUTS, _BlinkSource.name, SourceInputs(messages=(), binary=None))
-    register_source(_BlinkSource())
-    yield
-    del SOURCE_REGISTRY[_BlinkSource.name]
+    return _BlinkSource()
 
 
 @pytest.mark.parametrize(("frame_format", "encoding"), [("livelink", "json"), ("arrays", "msgpack")])
 async def test_a_source_with_curves_announces_them_and_streams_them(blink_source, frame_format, encoding):
-    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False), extra_sources=(blink_source,))
     await server.start()
     try:
         start = client_messages.start(source="toy-blink", format=frame_format, encoding=encoding)
@@ -176,3 +163,35 @@ async def test_a_source_with_curves_announces_them_and_streams_them(blink_source
     assert len(result.frames) == 10
     jaw = [f["curves"][0] if frame_format == "arrays" else f["curves"]["jawOpen"] for f in result.frames]
     assert jaw == [seq / 10 for seq in range(10)]
+
+
+async def test_the_toy_source_in_the_architecture_doc_works(monkeypatch):
+    """The example in docs/ARCHITECTURE.md ("Adding an input"), run as written: its
+    module, its SOURCE_INPUTS entry and its line among the server's sources."""
+    import re
+
+    from gesturestream.protocol.messages import Play
+
+    doc = (Path(__file__).parents[1] / "docs" / "ARCHITECTURE.md").read_text()
+    (code,) = re.findall(r"```python\n(# server/sources/nod.py.*?)```", doc, flags=re.S)
+    assert len(code.splitlines()) <= 70
+    module: dict = {"__name__": "nod"}
+    exec(compile(code, "nod.py", "exec"), module)
+    monkeypatch.setitem(SOURCE_INPUTS, "nod", SourceInputs(messages=(Play,), binary=None))
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False), extra_sources=(module["NodSource"](),))
+    await server.start()
+    try:
+
+        async def five_plays(connection, ready):
+            for _ in range(5):
+                await connection.send(client_messages.play("bye"))
+            await connection.send(client_messages.end())
+
+        start = client_messages.start(source="nod", subject="nodder")
+        result = await asyncio.wait_for(run_session(f"ws://127.0.0.1:{server.ws_port}/", start, five_plays), scaled(20))
+    finally:
+        await server.stop()
+    assert result.ready["source"] == "nod" and result.end["reason"] == "client_end"
+    assert [f["seq"] for f in result.frames] == list(range(5))
+    heads = [next(r for r in f["joints"] if r["Name"] == "Head")["Rotation"] for f in result.frames]
+    assert len({tuple(round(v, 4) for v in head) for head in heads}) == 5  # the head moves every frame

@@ -92,14 +92,18 @@ async def test_words_too_late_to_count_are_told_and_counted(onnx_model):
 
 
 def test_ready_says_what_the_words_wait_costs(onnx_model):
-    from gesturestream.server.speech_session import SpeechSession
+    from gesturestream.models.clips import ClipLibrary
+    from gesturestream.server.metrics import Metrics
+    from gesturestream.server.sources import SourceContext
+    from gesturestream.server.sources.speech_session import SpeechSession
 
     costs = {}
     for wait in (0.0, 0.5):
         from gesturestream.protocol.messages import Start
 
         start = Start(source="speech", subject="x", words_wait_s=wait)
-        session = SpeechSession("x", start, _FakeScheduler(onnx_model), ServerConfig(), None, [])
+        context = SourceContext(ServerConfig(), Metrics(), ClipLibrary.load(), [], {})
+        session = SpeechSession("x", start, _FakeScheduler(onnx_model), context)
         costs[wait] = session.model_description()["realtime_delay_ms"]
     assert costs[0.5] - costs[0.0] == pytest.approx(500.0, abs=1000 / 30 + 1)
 

@@ -257,8 +257,7 @@ async def test_a_shed_session_leaves_the_inference_worker_at_once_and_takes_no_m
     has read the error (a slow reader would keep costing the load it was shed for); audio
     it sends meanwhile goes nowhere, and admission no longer counts it."""
     from gesturestream.protocol.messages import Audio
-    from gesturestream.server.sources import SOURCE_REGISTRY
-    from gesturestream.server.speech_session import SpeechSession
+    from gesturestream.server.sources.speech_session import SpeechSession
 
     # A limit no second session fits under: a shed session still counted would refuse the next.
     config = ServerConfig(ws_port=0, tcp_port=None, inference=inference, max_inference_load=1e-6, shed_late_s=None)
@@ -273,14 +272,14 @@ async def test_a_shed_session_leaves_the_inference_worker_at_once_and_takes_no_m
             (session,) = server.sessions.values()
             assert isinstance(session, SpeechSession) and server.scheduler is not None
             assert server.scheduler.sessions == 1
-            speech = SOURCE_REGISTRY["speech"]
-            assert speech.unavailable(server) is not None  # measured by now: a second would not fit
+            speech = server.sources["speech"]
+            assert speech.unavailable() is not None  # measured by now: a second would not fit
             queued = session.work.queued_samples
             session.shed("fell behind (test)")
             assert server.scheduler.sessions == 0  # in the same step, before any send
             session.handle(Audio(b"\x00\x00" * 320))
             assert session.work.queued_samples == queued
-            assert speech.unavailable(server) is None  # the shed one is not counted as live
+            assert speech.unavailable() is None  # the shed one is not counted as live
             others: list = []
             with pytest.raises(websockets.ConnectionClosed):
                 while True:

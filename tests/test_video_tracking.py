@@ -15,11 +15,11 @@ skimage_data = pytest.importorskip("skimage.data", reason="the video extra (scik
 
 from gesturestream.models.bvh import read_bvh  # noqa: E402
 from gesturestream.models.clips import ClipLibrary  # noqa: E402
+from gesturestream.models.humanoid import retarget_for  # noqa: E402
 from gesturestream.models.pose_retarget import L, LandmarkRetarget  # noqa: E402
 from gesturestream.models.skeleton import forward_kinematics  # noqa: E402
 from gesturestream.server.app import GestureServer  # noqa: E402
 from gesturestream.server.config import ServerConfig  # noqa: E402
-from gesturestream.server.pose_session import pose_retarget  # noqa: E402
 from gesturestream.tools.cli import main  # noqa: E402
 from gesturestream.tools.track import PoseTracker, RootEstimator, astronaut_video, mirror_landmarks  # noqa: E402
 from tests.conftest import scaled  # noqa: E402
@@ -32,7 +32,8 @@ def astronaut():
 
 @pytest.fixture(scope="module")
 def retarget():
-    return pose_retarget(ClipLibrary.load())
+    library = ClipLibrary.load()
+    return retarget_for(library.skeleton, library)
 
 
 def _sides(retarget, points, visibility):

@@ -15,53 +15,48 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
-from typing import Any
 
 import numpy as np
 
-from gesturestream.models.clips import ClipLibrary
 from gesturestream.models.humanoid import Retarget, retarget_for
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.pose_filters import PoseFilterSettings
 from gesturestream.models.pose_retarget import PoseSolver
 from gesturestream.protocol.errors import PeerError
-from gesturestream.protocol.messages import ClientMessage, End, EndMessage, FrameMessage, Landmarks, Start
-from gesturestream.server.config import ServerConfig
-from gesturestream.server.framer import Framer
-from gesturestream.server.metrics import Metrics
-from gesturestream.server.sendqueue import SendQueue
-from gesturestream.server.sinks import SessionOutputs, Sink
+from gesturestream.protocol.messages import ClientMessage, End, EndMessage, Landmarks, Start
+from gesturestream.server.sources.base import LibrarySource, SourceContext, StreamCore
 
 MAX_PENDING = 8  # landmarks messages waiting to be solved
 
 
-def pose_retarget(library: ClipLibrary) -> Retarget | None:
-    """The clip library's skeleton as a humanoid (what pose sessions drive), or None."""
-    return retarget_for(library.skeleton, library)
+class PoseSource(LibrarySource):
+    """Tracked body landmarks from the client's video, onto the clip library's skeleton."""
+
+    name = "pose"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._retarget: Retarget | None = None  # the library's skeleton as a humanoid; None: no map
+
+    async def start(self, ctx: SourceContext) -> None:
+        await super().start(ctx)
+        self._retarget = retarget_for(ctx.library.skeleton, ctx.library)
+
+    def unavailable(self) -> PeerError | None:
+        if self._retarget is None:
+            return PeerError("source_unavailable", "this server's clip skeleton has no humanoid map; pose sessions need one")
+        return None
+
+    def open(self, session_id: str, start: Start) -> PoseSession:
+        assert self._retarget is not None  # unavailable() said so first
+        return PoseSession(session_id, start, self._retarget, self.ctx)
 
 
-class PoseSession:
-    def __init__(
-        self,
-        session_id: str,
-        start: Start,
-        library: ClipLibrary,
-        retarget: Retarget,
-        config: ServerConfig,
-        metrics: Metrics,
-        sinks: list[Sink],
-    ) -> None:
-        self.session_id = session_id
-        self.start = start
-        self.fps = library.fps  # nominal: frames follow the client's video and carry its time_s
-        skeleton = library.skeleton
-        self.framer = Framer.for_start(skeleton, start)
-        self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
-        self.metrics = metrics
-        assert start.subject is not None
-        self.outputs = SessionOutputs(sinks, start.subject, skeleton, self.framer.curve_names)
-        self.idle_timeout_s: float | None = config.speech_idle_timeout_s
-        self.frames_made = 0
+class PoseSession(StreamCore):
+    def __init__(self, session_id: str, start: Start, retarget: Retarget, ctx: SourceContext) -> None:
+        # fps is nominal: frames follow the client's video and carry its time_s
+        super().__init__(session_id, start, ctx.library.fps, ctx.library.skeleton, ctx)
+        self.idle_timeout_s: float | None = ctx.config.speech_idle_timeout_s
         self._solver = PoseSolver(retarget, 1.0 / self.fps, PoseFilterSettings(start.filter_min_cutoff_hz, start.filter_beta))
         self._pending: deque[Landmarks] = deque()
         self._dropped_inputs = 0
@@ -104,11 +99,5 @@ class PoseSession:
         self.outputs.publish(frame)
         self.queue.offer_frame(message)
 
-    def frame_sent(self, message: FrameMessage, now: float) -> None:
-        pass
-
     def end_message(self, reason: str) -> EndMessage:
         return EndMessage(frames=self.frames_made, dropped=self.queue.dropped_total + self._dropped_inputs, reason=reason)
-
-    def model_description(self) -> dict[str, Any] | None:
-        return None

@@ -1,6 +1,7 @@
-"""One streaming session: its source, its pacing loop and its send queue.
+"""The clip source (``start.source: "clip"``, the default): motion-capture clips from
+the server's library, played on ``play``, paced by the session's own loop.
 
-All per-session state lives here; the clip library is shared and read-only.
+All per-session state lives in ``ClipSession``; the clip library is shared and read-only.
 """
 
 from __future__ import annotations
@@ -10,15 +11,11 @@ import bisect
 import contextlib
 import logging
 
-from gesturestream.models.clips import ClipLibrary, ClipPlayer, UnknownClip
+from gesturestream.models.clips import ClipPlayer, UnknownClip
 from gesturestream.models.motion import MotionFrame
 from gesturestream.protocol.errors import PeerError
-from gesturestream.protocol.messages import ClientMessage, End, EndMessage, FrameMessage, Play, Start
-from gesturestream.server.config import ServerConfig
-from gesturestream.server.framer import Framer
-from gesturestream.server.metrics import Metrics
-from gesturestream.server.sendqueue import SendQueue
-from gesturestream.server.sinks import SessionOutputs, Sink
+from gesturestream.protocol.messages import ClientMessage, End, FrameMessage, Play, Start
+from gesturestream.server.sources.base import LibrarySource, SourceContext, StreamCore
 
 log = logging.getLogger(__name__)
 
@@ -29,31 +26,24 @@ MAX_SCHEDULED_PLAYS = 64
 FIRST_INPUT_WAIT_S = 0.25
 
 
-class Session:
-    """A clip session (``source: clip``; server/sources.ClipSource opens it)."""
+class ClipSource(LibrarySource):
+    """Motion-capture clips from the server's library, played on ``play``."""
+
+    name = "clip"
+
+    def open(self, session_id: str, start: Start) -> ClipSession:
+        return ClipSession(session_id, start, self.ctx)
+
+
+class ClipSession(StreamCore):
+    """A clip session: clips the client plays (``at_s`` schedules them), blended, paced."""
 
     idle_timeout_s: float | None = None  # a clip session may wait for its next play for ever
 
-    def __init__(
-        self,
-        session_id: str,
-        start: Start,
-        library: ClipLibrary,
-        config: ServerConfig,
-        metrics: Metrics,
-        sinks: list[Sink],
-    ) -> None:
-        self.session_id = session_id
-        self.start = start
-        self.fps = library.fps
-        self.player = ClipPlayer(library, config.default_blend_s)
-        self.framer = Framer.for_start(library.skeleton, start)
-        self.queue = SendQueue(config.send_queue_frames, config.control_queue_messages)
-        self.metrics = metrics
-        assert start.subject is not None  # named at the handshake
-        self.outputs = SessionOutputs(sinks, start.subject, library.skeleton, self.framer.curve_names)
+    def __init__(self, session_id: str, start: Start, ctx: SourceContext) -> None:
+        super().__init__(session_id, start, ctx.library.fps, ctx.library.skeleton, ctx)
+        self.player = ClipPlayer(ctx.library, ctx.config.default_blend_s)
         self.frame_limit = None if start.duration_s is None else round(start.duration_s * self.fps)
-        self.frames_made = 0
         self.start_time: float | None = None  # loop time of frame 0's due time (realtime)
         self._end_requested = False
         self._input_arrived = asyncio.Event()
@@ -106,15 +96,9 @@ class Session:
             self.outputs.publish(MotionFrame(seq, seq / self.fps, translations, rotations))
         return frame
 
-    def model_description(self) -> None:
-        return None  # ready.model is for speech sessions
-
     def frame_sent(self, message: FrameMessage, now: float) -> None:
         if self.start_time is not None:  # realtime: how late it left against its due time
             self.metrics.frame_lateness.add(now - (self.start_time + message.seq / self.fps))
-
-    def end_message(self, reason: str) -> EndMessage:
-        return EndMessage(frames=self.frames_made, dropped=self.queue.dropped_total, reason=reason)
 
     async def produce(self) -> None:
         """Make frames until the session is over, then queue ``end``. Shutdown cancels

@@ -22,14 +22,10 @@ from gesturestream.models.batch import EndOfInput, PcmChunk, PipelineFailure, Pi
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.pipeline import latency_parts_s, samples_needed_for_frame
 from gesturestream.protocol.errors import PeerError
-from gesturestream.protocol.messages import Audio, ClientMessage, End, EndMessage, ErrorMessage, FrameMessage, Start, Style, Words
+from gesturestream.protocol.messages import Audio, ClientMessage, End, ErrorMessage, FrameMessage, Start, Style, Words
 from gesturestream.protocol.session import BYTES_PER_SAMPLE, error_message
-from gesturestream.server.config import ServerConfig
-from gesturestream.server.framer import Framer
 from gesturestream.server.inference import Scheduler, SpeechWork, words_from_message
-from gesturestream.server.metrics import Metrics
-from gesturestream.server.sendqueue import SendQueue
-from gesturestream.server.sinks import SessionOutputs, Sink
+from gesturestream.server.sources.base import SourceContext, StreamCore
 
 # A realtime schedule counts from the first chunk's arrival: samples arrive a chunk at a
 # time, and counting from the first sample's capture made every frame late by up to a
@@ -48,31 +44,15 @@ MAX_WORDS_PER_AUDIO_S = 20
 WORDS_LATE_NOTICE_EVERY_S = 1.0  # words_late notices are rate-limited; the metric counts every word
 
 
-class SpeechSession:
-    def __init__(
-        self,
-        session_id: str,
-        start: Start,
-        scheduler: Scheduler,
-        config: ServerConfig,
-        metrics: Metrics,
-        sinks: list[Sink],
-    ) -> None:
-        model = scheduler.model
-        self.session_id = session_id
-        self.start = start
-        self.fps = model.fps
-        self.idle_timeout_s: float | None = config.speech_idle_timeout_s
-        self.scheduler = scheduler
-        self.metrics = metrics
-        skeleton = model.layout.skeleton
-        self.framer = Framer.for_start(skeleton, start)
-        assert start.subject is not None  # named at the handshake
-        self.outputs = SessionOutputs(sinks, start.subject, skeleton, self.framer.curve_names)
+class SpeechSession(StreamCore):
+    def __init__(self, session_id: str, start: Start, scheduler: Scheduler, ctx: SourceContext) -> None:
+        model, config = scheduler.model, ctx.config
         # Frames come in bursts (one client chunk can make many): the realtime queue holds
         # speech_queue_s of them before it drops the oldest for a slow reader.
-        capacity = max(config.send_queue_frames, round(config.speech_queue_s * self.fps))
-        self.queue = SendQueue(capacity, config.control_queue_messages)
+        capacity = max(config.send_queue_frames, round(config.speech_queue_s * model.fps))
+        super().__init__(session_id, start, model.fps, model.layout.skeleton, ctx, capacity)
+        self.idle_timeout_s: float | None = config.speech_idle_timeout_s
+        self.scheduler = scheduler
         self.words_wait_s = config.words_wait_s if start.words_wait_s is None else start.words_wait_s
         options = PipelineOptions(
             start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s, start.audio_format
@@ -80,7 +60,6 @@ class SpeechSession:
         self._bytes_per_sample = BYTES_PER_SAMPLE[start.audio_format]
         self.work = SpeechWork(options, on_frames=self._on_frames)
         self.max_backlog_samples = int(config.max_audio_backlog_s * start.sample_rate_hz)
-        self.frames_made = 0
         self.start_time: float | None = None  # clip sessions' realtime origin; unused here
         self._samples_in = 0
         self._words_in = 0  # words accepted (MAX_WORDS_PER_AUDIO_S)
@@ -207,9 +186,6 @@ class SpeechSession:
         # client that reads slowly would otherwise keep costing the load it was shed for.
         self.scheduler.unregister(self.session_id)
         self.queue.put_final(ErrorMessage(code="server_busy", message=reason, fatal=True))
-
-    def end_message(self, reason: str) -> EndMessage:
-        return EndMessage(frames=self.frames_made, dropped=self.queue.dropped_total, reason=reason)
 
     def _total_frames(self) -> int | None:
         if not self._ended:

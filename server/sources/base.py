@@ -1,0 +1,139 @@
+"""What every source is and gets: the ``Source`` and ``SourceSession`` protocols, the
+``SourceContext`` a source is started with, and ``StreamCore``, the part of a session
+every source shares (identity, frame rate, framing, send queue, sinks, end message).
+
+A ``Source`` is started once with the server's context (``start``: shared models, worker
+processes, background checks), says whether it can take one more session now
+(``unavailable``), which skeleton its sessions stream (what a LiveLink subject caches),
+what ``/healthz`` shows of it (``health``), and opens a ``SourceSession``: the object that
+takes the client's inputs (``handle``; the protocol has already routed them by
+``protocol.messages.SOURCE_INPUTS``), makes frames by due time into its send queue and to
+every sink (``produce``), describes itself in ``ready`` (``model_description``) and ends
+with an ``end_message``. The connection code (server/connection.py) knows only these.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.skeleton import Skeleton
+from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.messages import ClientMessage, EndMessage, FrameMessage, Start
+from gesturestream.server.config import ServerConfig
+from gesturestream.server.framer import Framer
+from gesturestream.server.metrics import Metrics
+from gesturestream.server.sendqueue import SendQueue
+from gesturestream.server.sinks import SessionOutputs, Sink
+
+
+@dataclass(frozen=True)
+class SourceContext:
+    """What sources draw on, given once at start: shared, read-only (the server owns it)."""
+
+    config: ServerConfig
+    metrics: Metrics
+    library: ClipLibrary
+    sinks: list[Sink]  # every session's outputs besides its connection (server/sinks/)
+    sessions: dict[str, SourceSession]  # the live sessions, of every source (one is added as it opens)
+
+
+class SourceSession(Protocol):
+    session_id: str
+    start: Start
+    fps: float
+    framer: Framer
+    queue: SendQueue
+    outputs: SessionOutputs
+    frames_made: int
+    idle_timeout_s: float | None  # a streaming session with no input for this long ends
+
+    def handle(self, message: ClientMessage) -> None: ...
+    async def produce(self) -> None: ...
+    def frame_sent(self, message: FrameMessage, now: float) -> None: ...
+    def end_message(self, reason: str) -> EndMessage: ...
+    def model_description(self) -> dict[str, Any] | None: ...
+
+
+class Source(Protocol):
+    name: str  # what start.source names; protocol.messages.SOURCE_INPUTS has its inputs
+
+    async def start(self, ctx: SourceContext) -> None: ...
+    async def stop(self) -> None: ...
+    def unavailable(self) -> PeerError | None: ...
+    def skeleton(self) -> Skeleton: ...
+    def health(self) -> dict[str, Any]:
+        """This source's part of /healthz (and its gauges in the metrics brought up to date)."""
+        ...
+
+    def open(self, session_id: str, start: Start) -> SourceSession: ...
+
+
+class LibrarySource:
+    """Defaults for a source whose sessions stream the clip library's skeleton and that
+    starts nothing of its own: it names itself and writes ``open`` (clip, pose)."""
+
+    name: str
+
+    def __init__(self) -> None:
+        self._ctx: SourceContext | None = None
+
+    @property
+    def ctx(self) -> SourceContext:
+        assert self._ctx is not None, "the server starts its sources before it opens sessions"
+        return self._ctx
+
+    async def start(self, ctx: SourceContext) -> None:
+        self._ctx = ctx
+
+    async def stop(self) -> None:
+        pass
+
+    def unavailable(self) -> PeerError | None:
+        return None
+
+    def skeleton(self) -> Skeleton:
+        return self.ctx.library.skeleton
+
+    def health(self) -> dict[str, Any]:
+        return {}
+
+
+class StreamCore:
+    """The part of a session every source shares; a source's session class extends it.
+
+    ``queue_frames``: the send queue's frame lane (realtime drops the oldest past it);
+    ``curve_names``: the session's curves (``ready.curves``), none by default."""
+
+    idle_timeout_s: float | None = None
+
+    def __init__(
+        self,
+        session_id: str,
+        start: Start,
+        fps: float,
+        skeleton: Skeleton,
+        ctx: SourceContext,
+        queue_frames: int | None = None,
+        curve_names: tuple[str, ...] = (),
+    ) -> None:
+        config = ctx.config
+        self.session_id = session_id
+        self.start = start
+        self.fps = fps
+        self.metrics = ctx.metrics
+        self.framer = Framer.for_start(skeleton, start, curve_names)
+        self.queue = SendQueue(queue_frames or config.send_queue_frames, config.control_queue_messages)
+        assert start.subject is not None  # named at the handshake
+        self.outputs = SessionOutputs(ctx.sinks, start.subject, skeleton, self.framer.curve_names)
+        self.frames_made = 0
+
+    def frame_sent(self, message: FrameMessage, now: float) -> None:
+        pass  # a source that measures its frames' latency overrides this
+
+    def end_message(self, reason: str) -> EndMessage:
+        return EndMessage(frames=self.frames_made, dropped=self.queue.dropped_total, reason=reason)
+
+    def model_description(self) -> dict[str, Any] | None:
+        return None  # ready.model is for sources with a model

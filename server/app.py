@@ -23,6 +23,7 @@ from websockets.http11 import Request, Response
 from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
 from gesturestream.models.humanoid import HumanoidMap
 from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.protocol.messages import Start
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.connection import TcpTransport, WebSocketTransport, serve_connection
@@ -30,7 +31,7 @@ from gesturestream.server.fd_budget import ensure_descriptors
 from gesturestream.server.gc_tuning import settle_after_start
 from gesturestream.server.inference import Scheduler
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks import SINKS, Sink, SinkContext, SinkPlugin, build_sinks
+from gesturestream.server.sinks import SINKS, Sink, SinkContext, SinkPlugin, build_session_sinks, build_sinks
 from gesturestream.server.sources import Source, SourceContext, SourceSession, default_sources, source_registry
 from gesturestream.server.sources.speech import SpeechSource
 from gesturestream.server.viewer import viewer_response
@@ -71,6 +72,10 @@ class GestureServer:
         self._connections: set[asyncio.Task[None]] = set()
         self._tcp_server: asyncio.Server | None = None
         self._ws_server: WebSocketServer | None = None
+
+    async def session_sinks(self, start: Start, peer_host: str) -> list[Sink]:
+        """The sinks a session's ``start`` asks for (e.g. ``vmc_port``), built with the server's context."""
+        return await build_session_sinks(start, peer_host, self.sink_context, self.sink_plugins)
 
     @property
     def scheduler(self) -> Scheduler | None:
@@ -130,7 +135,7 @@ class GestureServer:
             "listening: websocket %s, tcp %s, sinks %s",
             self.ws_port,
             self.tcp_port,
-            {name: getattr(block, "target", block) for name, block in config.sinks.items()} or "none",
+            config.sinks or "none",
         )
 
     @property
@@ -207,8 +212,6 @@ class GestureServer:
             body = json.dumps({"clips": list(self.library.describe_clips())})
             return _respond(connection, HTTPStatus.OK, body + "\n", "application/json")
         if path == "/metrics":
-            for source in self.sources.values():
-                source.health()  # brings the sources' gauges up to date
             return _respond(connection, HTTPStatus.OK, self.metrics.render(), "text/plain; version=0.0.4; charset=utf-8")
         page = viewer_response(connection, path)
         if page is not None:

@@ -36,7 +36,7 @@ from gesturestream.server.admission import AuthBackoff, MessageBudget, SubjectRe
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.deadline import RepeatingDeadline
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks import Sink, SinkContext, SinkPlugin, build_session_sinks
+from gesturestream.server.sinks import Sink
 from gesturestream.server.sources import Source, SourceSession
 
 log = logging.getLogger(__name__)
@@ -63,11 +63,10 @@ class ConnectionHost(Protocol):
     auth_backoff: AuthBackoff
     subjects: SubjectRegistry
     sessions: dict[str, SourceSession]
-    sink_context: SinkContext  # what a session's own sinks (start.vmc_port) are built with
-    sink_plugins: tuple[SinkPlugin, ...]
 
     def take_slot(self) -> bool: ...
     def release_slot(self) -> None: ...
+    async def session_sinks(self, start: Start, peer_host: str) -> list[Sink]: ...
 
 
 class Transport(Protocol):
@@ -340,7 +339,7 @@ async def _run_session(transport: Transport, server: ConnectionHost, start: Star
     # Live from here, before any await: admission (a source's ``unavailable``) counts it.
     server.sessions[session_id] = session
     try:
-        session.outputs.add_own(await build_session_sinks(start, transport.peer_host, server.sink_context, server.sink_plugins))
+        session.outputs.add_own(await server.session_sinks(start, transport.peer_host))
         transport.protocol.accept_start(start)
         transport.session_started()
         ready = Ready(

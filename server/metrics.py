@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,12 +62,16 @@ class Metrics:
     decoder_seconds: Reservoir = field(default_factory=Reservoir)  # one batched decoder step
     decoder_batch: Reservoir = field(default_factory=Reservoir)
     inference_pass_seconds: Reservoir = field(default_factory=Reservoir)  # one runner pass that did work
-    # Set by the server before each render: the busiest inference worker's share of its
-    # time in passes (last 2 s), and what it measures one speech session to cost.
+    # The busiest inference worker's share of its time in passes (last 2 s), and what it
+    # measures one speech session to cost: set by the speech source before each render.
     inference_load_share: float | None = None
     inference_session_share: float | None = None
+    # Called before each render: whoever owns a gauge read from elsewhere brings it up to date.
+    before_render: list[Callable[[], None]] = field(default_factory=list)
 
     def render(self) -> str:
+        for refresh in self.before_render:
+            refresh()
         lines = []
         for name, kind, value in (
             ("sessions_active", "gauge", self.sessions_active),

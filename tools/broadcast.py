@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -67,17 +67,16 @@ class Broadcaster:
         skeleton = skeleton_from_ready(ready)
         self._skeleton = replace(skeleton, offsets=self._session_convention.to_authored_locations(skeleton.offsets))
         self._sinks: list[Sink] = []
-        self._streams: list[tuple[str, SinkStream]] = []
+        self._streams: list[SinkStream] = []  # one per sink; each gets every frame played
         self._ws_server: WebSocketServer | None = None
         self.frames_played = 0
-        self.published: Counter[str] = Counter()  # frames given to each sink, by its name
 
     async def open_sinks(self, settings: Mapping[str, Any], humanoid_map: Path | None = None) -> None:
         """The sinks these settings ask for (``sink_settings_from_args``), as the server builds them."""
         extra = HumanoidMap.load(humanoid_map) if humanoid_map is not None else None
         self._sinks += await build_sinks(settings, SinkContext(humanoid_map=extra))
         curves = tuple(self.ready.get("curves", ()))
-        self._streams = [(sink.name, sink.open(self.subject, self._skeleton, curves)) for sink in self._sinks]
+        self._streams = [sink.open(self.subject, self._skeleton, curves) for sink in self._sinks]
 
     async def open_websocket(self, host: str, port: int) -> int:
         self._ws_server = await websocket_serve(self._on_watcher, host, port, compression=None)
@@ -108,9 +107,8 @@ class Broadcaster:
         if not self._streams:
             return
         pose = self.motion_frame(frame, seq)
-        for name, stream in self._streams:
+        for stream in self._streams:
             stream.publish(pose)
-            self.published[name] += 1
 
     def motion_frame(self, frame: dict[str, Any], seq: int) -> MotionFrame:
         """A wire frame back in the skeleton's authored units, curves in ``ready.curves`` order."""
@@ -160,7 +158,7 @@ class Broadcaster:
             await asyncio.sleep(0.2)  # let watchers flush the end message
         finally:
             await self.close()
-        sent = "".join(f", {count} to {name}" for name, count in self.published.items())
+        sent = f" to {', '.join(sink.name for sink in self._sinks)}" if self._sinks else ""
         print(f"{label}: {self.frames_played} frames{sent}", flush=True)
 
     async def close(self) -> None:

@@ -109,7 +109,6 @@ class UdpTarget:
     def __init__(self, transport: asyncio.DatagramTransport) -> None:
         self._transport = transport
         self.dropped_oversize = 0
-        self.sent = 0
 
     @classmethod
     async def open(cls, target: tuple[str, int]) -> UdpTarget:
@@ -123,7 +122,6 @@ class UdpTarget:
             self.dropped_oversize += 1
             return False
         self._transport.sendto(payload)
-        self.sent += 1
         return True
 
     def close(self) -> None:

@@ -41,10 +41,6 @@ class JsonLiveLinkUdpSink:
         self._coordinates = coordinates
         self._metrics = metrics
 
-    @property
-    def sent(self) -> int:
-        return self._udp.sent
-
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> _JsonLiveLinkStream:
         return _JsonLiveLinkStream(self, subject, Framer(skeleton, "livelink", "xyzw", self._coordinates))
 

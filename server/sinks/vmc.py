@@ -108,10 +108,6 @@ class VmcSink:
         self._retargets = retargets
         self._metrics = metrics
 
-    @property
-    def sent(self) -> int:
-        return self._udp.sent
-
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> VmcStream:
         return VmcStream(self, self._retargets.get(skeleton), curve_names)
 

@@ -4,7 +4,7 @@
 (the protocols they implement and ``StreamCore``, the part of a session they share, are
 in ``base.py``): clips from the library (``clip.py``), speech through the model
 (``speech.py``, its sessions in ``speech_session.py``), tracked video landmarks
-(``pose.py``). A server may be given others (``GestureServer(sources=...)``).
+(``pose.py``). A server may be given others (``GestureServer(extra_sources=...)``).
 
 A new source: its client messages and options in protocol/messages.py with one
 ``SOURCE_INPUTS`` entry there, one module here, one line in ``default_sources``

@@ -64,7 +64,7 @@ class Source(Protocol):
     def unavailable(self) -> PeerError | None: ...
     def skeleton(self) -> Skeleton: ...
     def health(self) -> dict[str, Any]:
-        """This source's part of /healthz (and its gauges in the metrics brought up to date)."""
+        """This source's part of /healthz."""
         ...
 
     def open(self, session_id: str, start: Start) -> SourceSession: ...
@@ -106,7 +106,7 @@ class StreamCore:
     ``queue_frames``: the send queue's frame lane (realtime drops the oldest past it);
     ``curve_names``: the session's curves (``ready.curves``), none by default."""
 
-    idle_timeout_s: float | None = None
+    idle_timeout_s: float | None = None  # None: waits for input for ever (a clip session for its next play)
 
     def __init__(
         self,

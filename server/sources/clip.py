@@ -38,8 +38,6 @@ class ClipSource(LibrarySource):
 class ClipSession(StreamCore):
     """A clip session: clips the client plays (``at_s`` schedules them), blended, paced."""
 
-    idle_timeout_s: float | None = None  # a clip session may wait for its next play for ever
-
     def __init__(self, session_id: str, start: Start, ctx: SourceContext) -> None:
         super().__init__(session_id, start, ctx.library.fps, ctx.library.skeleton, ctx)
         self.player = ClipPlayer(ctx.library, ctx.config.default_blend_s)

@@ -72,6 +72,7 @@ class SpeechSource:
         config = ctx.config
         if self.scheduler is None:
             return
+        ctx.metrics.before_render.append(self._refresh_gauges)
         self.scheduler.start()
         if config.max_inference_load is not None and config.shed_late_s is not None:
             self._shedder = asyncio.ensure_future(self._shed_when_behind(config.max_inference_load, config.shed_late_s))
@@ -121,15 +122,17 @@ class SpeechSource:
         if scheduler is None:
             return {"inference": "off"}
         share, cost = scheduler.load_share, scheduler.session_share
-        if self._ctx is not None:
-            self._ctx.metrics.inference_load_share = share
-            self._ctx.metrics.inference_session_share = cost
         # What admission judges by (server/admission.InferenceLoad).
         return {
             "inference": scheduler.state,
             "inference_busy_share": None if share is None else round(share, 4),
             "speech_session_share": None if cost is None else round(cost, 5),
         }
+
+    def _refresh_gauges(self) -> None:
+        assert self.scheduler is not None and self._ctx is not None
+        self._ctx.metrics.inference_load_share = self.scheduler.load_share
+        self._ctx.metrics.inference_session_share = self.scheduler.session_share
 
     def open(self, session_id: str, start: Start) -> SpeechSession:
         assert self.scheduler is not None and self._ctx is not None

@@ -60,7 +60,6 @@ class SpeechSession(StreamCore):
         self._bytes_per_sample = BYTES_PER_SAMPLE[start.audio_format]
         self.work = SpeechWork(options, on_frames=self._on_frames)
         self.max_backlog_samples = int(config.max_audio_backlog_s * start.sample_rate_hz)
-        self.start_time: float | None = None  # clip sessions' realtime origin; unused here
         self._samples_in = 0
         self._words_in = 0  # words accepted (MAX_WORDS_PER_AUDIO_S)
         self._arrivals: deque[tuple[int, float]] = deque()  # (samples received so far, loop time)

@@ -28,6 +28,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from gesturestream.models.face import FaceModel
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.models.pipeline import MAX_ENCODER_BLOCKS, SpeechPipeline, materialise_features, materialise_frames
@@ -47,6 +48,7 @@ class PipelineOptions:
     input_rate_hz: int
     words_wait_s: float
     audio_format: str = "pcm_s16le"  # of PcmChunk input (start.audio_format): the client's bytes as they came
+    face: bool = False  # the face's curves on every frame (the runner's face model)
 
 
 def decode_pcm(data: bytes, audio_format: str) -> NDArray[np.float32]:
@@ -199,8 +201,10 @@ class BatchRunner:
         metrics: BatchMetrics,
         deliver: Callable[[str, BatchSession, list[MotionFrame]], None],
         fail: Callable[[str, BatchSession, BaseException], None],
+        face: FaceModel | None = None,
     ) -> None:
         self.model = model
+        self.face = face  # shared by the sessions whose options ask for a face
         self.word_vectors = word_vectors
         self.max_batch = max_batch
         self.metrics = metrics
@@ -214,6 +218,8 @@ class BatchRunner:
 
     def add(self, session_id: str, work: BatchSession) -> None:
         o = work.options
+        if o.face and self.face is None:
+            raise ValueError("a session asked for a face from a runner without a face model")
         work.pipeline = SpeechPipeline(
             self.model,
             self.word_vectors,
@@ -222,6 +228,7 @@ class BatchRunner:
             gain=o.gain,
             input_rate_hz=o.input_rate_hz,
             words_wait_s=o.words_wait_s,
+            face=self.face if o.face else None,
         )
         work.pipeline._features.defer = True  # features for every session at once, per pass
         with self._lock:

@@ -26,6 +26,7 @@ does both for one session alone.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -33,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gesturestream.models.audio_features import AudioFeatureExtractor, FeatureWindows, StreamingResampler, frame_features
+from gesturestream.models.face import FaceModel, FaceStream, face_rows_needed
 from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator, interpolate_keyframes
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
@@ -63,9 +65,10 @@ class _AudioFeatures:
     """Client audio -> the model's rate -> normalised feature rows, grouped per motion
     frame (``audio_frames_per_motion_frame`` rows each) until word settling takes them."""
 
-    def __init__(self, model: OnnxGestureModel, input_rate_hz: int) -> None:
+    def __init__(self, model: OnnxGestureModel, input_rate_hz: int, face: FaceStream | None = None) -> None:
         self.model = model
         self.input_rate_hz = input_rate_hz
+        self.face = face  # reads the raw rows too (models/face.py)
         self._resampler = StreamingResampler(input_rate_hz, model.audio_config.sample_rate_hz)
         self._extractor = AudioFeatureExtractor(model.audio_config, mel_basis_t64=model.mel_basis_t64)
         self.input_samples = 0  # at the client's rate
@@ -125,6 +128,8 @@ class _AudioFeatures:
         pad_samples = max(0, int(np.ceil((frames_needed - have_frames) * config.sample_rate_hz / self.model.fps)))
         self.add_features(self._extractor.push(np.zeros(pad_samples + config.reach, np.float32)))
         self.add_features(self._extractor.finish())
+        if self.face is not None:
+            self.face.finish()
 
     def flush(self) -> None:
         """The deferred windows' features, computed here (row-wise: the same numbers as
@@ -137,6 +142,8 @@ class _AudioFeatures:
         if not features.size:
             return
         per = self.model.audio_frames_per_motion_frame
+        if self.face is not None:
+            self.face.push_rows(features)
         self._rows.extend(self.model.normalise_audio(features))
         while len(self._rows) >= per:
             self.frames.append(np.concatenate(self._rows[:per]))
@@ -289,8 +296,12 @@ class _DecoderStream:
     """The autoregressive keyframe decoder's state (fed-back pose, attention cache), the
     keyframes decoded and not yet framed, and the frames made from them."""
 
-    def __init__(self, model: OnnxGestureModel, seed: int) -> None:
+    def __init__(self, model: OnnxGestureModel, seed: int, face: FaceStream | None = None) -> None:
         self.model = model
+        # A frame waits in ``faceless`` until its face is made too (with the shipped
+        # model's look-ahead it always is: models/face.py).
+        self.face = face
+        self.faceless: deque[MotionFrame] = deque()
         self.state = model.empty_state()
         self.previous_pose = model.start_pose.copy()  # see training/export.start_pose
         self.keyframes = 0
@@ -340,8 +351,17 @@ class _DecoderStream:
             translations = layout.static_translations.copy()
             translations[joint] = root
             seq = self.frames_out
-            self.frames.append(MotionFrame(seq, seq / fps, translations, frame_rotations))
+            frame = MotionFrame(seq, seq / fps, translations, frame_rotations)
+            (self.frames if self.face is None else self.faceless).append(frame)
             self.frames_out += 1
+        self.add_faces()
+
+    def add_faces(self) -> None:
+        """Frames whose face is made, with it, out of ``faceless``."""
+        face, waiting = self.face, self.faceless
+        while face is not None and waiting and waiting[0].seq < face.frames_ready:
+            body = waiting.popleft()
+            self.frames.append(MotionFrame(body.seq, body.time_s, body.translations, body.rotations, face.curves_for(body.seq)))
 
 
 class SpeechPipeline:
@@ -357,17 +377,20 @@ class SpeechPipeline:
         gain: float = 1.0,
         input_rate_hz: int | None = None,
         words_wait_s: float = 0.0,
+        face: FaceModel | None = None,
     ) -> None:
+        """``face``: also the face's curves (``ARKIT_CURVES``) on every frame."""
         self.model = model
         self.seed = seed
         self.words_wait_s = words_wait_s
         self.fps = model.fps
         self.input_rate_hz = input_rate_hz or model.audio_config.sample_rate_hz
-        self._features = _AudioFeatures(model, self.input_rate_hz)
+        face_stream = None if face is None else FaceStream(face, seed, model.fps)
+        self._features = _AudioFeatures(model, self.input_rate_hz, face_stream)
         self._words = _WordSettling(model, word_vectors, words_wait_s)
         self._encoder = _EncoderStream(model)
         self._style = _StyleGlide(model, speaker, seed, gain)
-        self._decoder = _DecoderStream(model, seed)
+        self._decoder = _DecoderStream(model, seed, face_stream)
         self._finished = False
 
     # ------------------------------------------------------------ input
@@ -431,6 +454,7 @@ class SpeechPipeline:
 
     def take_frames(self) -> list[MotionFrame]:
         materialise_frames([self])
+        self._decoder.add_faces()  # the audio since may have made faces for waiting bodies
         frames, self._decoder.frames = self._decoder.frames, []
         return frames
 
@@ -467,6 +491,7 @@ class SpeechPipeline:
             and decoder.frames_out >= decoder.total_frames
             and not decoder.frames
             and not decoder.pending_keyframes
+            and not decoder.faceless
         )
 
     def run_until_blocked(self) -> None:
@@ -550,17 +575,19 @@ def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:
             decoder.emit(*decoder.interpolator.finish(decoder.total_frames))
 
 
-def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: float = 0.0) -> int:
+def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: float = 0.0, face: bool = False) -> int:
     """How many model-rate samples must have arrived before frame ``frame`` can be made:
     its next keyframe, that keyframe's look-ahead, the audio features' analysis window
-    and the words wait. The algorithmic latency of the
-    frame is this instant minus the frame's own time."""
+    and the words wait (and with ``face``, the face's window, when it reaches further).
+    The algorithmic latency of the frame is this instant minus the frame's own time."""
     interval = model.keyframe_interval
     keyframe = -(-frame // interval)
     # Through the keyframe's look-ahead: encoder blocks end there (see _EncoderStream).
     settled_needed = keyframe * interval + model.lookahead_frames + 1
     config = model.audio_config
     last_audio_frame = settled_needed * model.audio_frames_per_motion_frame - 1
+    if face:
+        last_audio_frame = max(last_audio_frame, face_rows_needed(frame) - 1)
     # Python's round and math.ceil: numpy's answers, a tenth of the time (this runs for
     # every frame sent, for its latency metric).
     centre = config.centre_of(last_audio_frame)
@@ -569,7 +596,7 @@ def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: 
     return max(centre + config.reach, by_words)
 
 
-def latency_parts_s(model: OnnxGestureModel, words_wait_s: float = 0.0) -> dict[str, float]:
+def latency_parts_s(model: OnnxGestureModel, words_wait_s: float = 0.0, face: bool = False) -> dict[str, float]:
     """What the largest algorithmic latency (the frame that waits longest; the pattern
     repeats every keyframe) is made of, in seconds; the parts add up to it exactly.
 
@@ -577,7 +604,9 @@ def latency_parts_s(model: OnnxGestureModel, words_wait_s: float = 0.0) -> dict[
     two keyframes). ``lookahead``: the keyframe sees this far ahead. ``frame``: the
     look-ahead's last frame needs its own 1/fps of audio. ``audio_window``: the feature
     analysis window reaches past that frame's audio. ``words_wait``: the time a word
-    may come late, when it is longer than the analysis window (which it then hides)."""
+    may come late, when it is longer than the analysis window (which it then hides).
+    With ``face``, ``face_window``: how much longer the face's window makes the wait (0
+    when the body's look-ahead covers it, as the shipped model's does)."""
     config, fps, interval = model.audio_config, model.fps, model.keyframe_interval
     rate = config.sample_rate_hz
 
@@ -591,6 +620,12 @@ def latency_parts_s(model: OnnxGestureModel, words_wait_s: float = 0.0) -> dict[
     audio_bound = samples_needed_for_frame(model, worst, 0.0) >= samples_needed_for_frame(model, worst, words_wait_s)
     parts["audio_window"] = rest if audio_bound else 0.0
     parts["words_wait"] = 0.0 if audio_bound else rest
+    if face:
+
+        def with_face_s(frame: int) -> float:
+            return samples_needed_for_frame(model, frame, words_wait_s, face=True) / rate - frame / fps
+
+        parts["face_window"] = max(0.0, max(map(with_face_s, range(1, 2 * interval + 1))) - latency_s(worst))
     return parts
 
 
@@ -606,11 +641,12 @@ def generate_offline(
     speaker: int | None = None,
     seed: int = 0,
     gain: float = 1.0,
+    face: FaceModel | None = None,
 ) -> list[MotionFrame]:
     """A whole clip through the streaming pipeline, as a session would stream it (the
     same frames for the same inputs): what ``gesturestream generate`` and the
     evaluation's real-speech check run."""
-    pipeline = SpeechPipeline(model, word_vectors, speaker=speaker, seed=seed, gain=gain, input_rate_hz=sample_rate_hz)
+    pipeline = SpeechPipeline(model, word_vectors, speaker=speaker, seed=seed, gain=gain, input_rate_hz=sample_rate_hz, face=face)
     pipeline.push_words(words)
     chunk = max(1, int(OFFLINE_CHUNK_S * sample_rate_hz))
     frames: list[MotionFrame] = []

@@ -118,6 +118,13 @@ def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...]
     parser.add_argument("--tls-key", type=Path, help="PEM private key for --tls-cert")
     parser.add_argument("--model", type=Path, default=None, help="exported speech model directory (default: the bundled one)")
     parser.add_argument("--no-speech", action="store_true", help="load no speech model: clip sessions only")
+    parser.add_argument(
+        "--face-model",
+        type=Path,
+        default=None,
+        help="face model directory for speech sessions' curves (default: the bundled one)",
+    )
+    parser.add_argument("--no-face", action="store_true", help="speech sessions without a face (no ARKit curves)")
     parser.add_argument("--words-wait-s", type=float, default=defaults.words_wait_s, help="how late an ASR word may arrive (s)")
     parser.add_argument("--max-batch-sessions", type=int, default=defaults.max_batch_sessions)
     parser.add_argument(
@@ -149,6 +156,7 @@ def _check_paths(args: argparse.Namespace) -> None:
     for option, path, kind in (
         ("--clips", args.clips, "folder"),
         ("--model", args.model, "folder"),
+        ("--face-model", args.face_model, "folder"),
         ("--token-file", args.token_file, "file"),
         ("--tls-cert", args.tls_cert, "file"),
         ("--tls-key", args.tls_key, "file"),
@@ -195,6 +203,8 @@ def config_from_args(args: argparse.Namespace, sinks: tuple[SinkPlugin, ...] = S
         tls_key=args.tls_key,
         model_dir=args.model,
         speech=not args.no_speech,
+        face=not args.no_face,
+        face_model_dir=args.face_model,
         words_wait_s=args.words_wait_s,
         max_batch_sessions=args.max_batch_sessions,
         inference=args.inference,

@@ -63,6 +63,10 @@ class ServerConfig:
     # Speech: the exported model directory; None: the bundled default model, if present.
     model_dir: Path | None = None
     speech: bool = True  # False: serve clip sessions only (no model loaded)
+    # Speech sessions' face (ARKit curves, models/face.py): the model directory, None: the
+    # bundled one; face False: no face model loaded, no session has curves.
+    face: bool = True
+    face_model_dir: Path | None = None
     # Default for start.words_wait_s: how late (after its frames' audio) an ASR word may
     # arrive and still count. A live recogniser finalises a word after its end: 0.5 s
     # covers a word of up to 0.5 s sent at its end (or a 0.3 s word 0.2 s after it). It

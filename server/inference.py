@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from gesturestream.models.batch import BatchMetrics, BatchRunner, BatchSession, PassSpacing, SessionInput
+from gesturestream.models.face import FaceModel
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.models.word_vectors import WordVectors
@@ -53,6 +54,7 @@ class Scheduler(Protocol):
     process one and the sharded processes all provide it)."""
 
     model: OnnxGestureModel
+    face: FaceModel | None  # sessions whose options ask for it get a face
 
     def start(self) -> None: ...
     def stop(self) -> None: ...
@@ -120,9 +122,11 @@ class InferenceScheduler(OneWorkerLoad):
         max_batch: int,
         metrics: BatchMetrics,
         pass_interval_s: float = 0.0,
+        face: FaceModel | None = None,
     ) -> None:
         self.model = model
-        self.runner = BatchRunner(model, word_vectors, max_batch, metrics, self._deliver, self._failed)
+        self.face = face
+        self.runner = BatchRunner(model, word_vectors, max_batch, metrics, self._deliver, self._failed, face)
         self._spacing = PassSpacing(pass_interval_s)
         self._wake = threading.Event()
         self._running = False

@@ -62,6 +62,7 @@ from gesturestream.models.batch import (
     PipelineOptions,
     SessionInput,
 )
+from gesturestream.models.face import FaceModel
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.server.admission import InferenceLoad
@@ -116,12 +117,15 @@ class FramesMade:
         # Across the pipe as two stacked arrays, not two small ones per frame: 3,000
         # frames a second pickled 6.9 -> 3.1 us a frame, loaded 3.6 -> 1.7 (measured).
         frames = self.frames
-        if not frames or any(frame.curves is not None for frame in frames):
+        with_curves = [frame.curves is not None for frame in frames]
+        if not frames or (any(with_curves) and not all(with_curves)):
             return (FramesMade, (self.session_id, frames, self.drained_samples, self.late_words))
         translations = np.stack([frame.translations for frame in frames])
         rotations = np.stack([frame.rotations for frame in frames])
+        curves = np.stack([frame.curves for frame in frames]) if with_curves[0] else None  # type: ignore[misc]
         seqs, times_s = [frame.seq for frame in frames], [frame.time_s for frame in frames]
-        return (_frames_made, (self.session_id, seqs, times_s, translations, rotations, self.drained_samples, self.late_words))
+        arrays = (translations, rotations, curves)
+        return (_frames_made, (self.session_id, seqs, times_s, *arrays, self.drained_samples, self.late_words))
 
 
 def _frames_made(
@@ -130,11 +134,12 @@ def _frames_made(
     times_s: list[float],
     translations: NDArray[np.float64],
     rotations: NDArray[np.float64],
+    curves: NDArray[np.float64] | None,
     drained_samples: int,
     late_words: int,
 ) -> FramesMade:
     frames = [
-        MotionFrame(seq, time_s, translations[index], rotations[index])
+        MotionFrame(seq, time_s, translations[index], rotations[index], None if curves is None else curves[index])
         for index, (seq, time_s) in enumerate(zip(seqs, times_s, strict=True))
     ]
     return FramesMade(session_id, frames, drained_samples, late_words)
@@ -168,11 +173,16 @@ def failure_message(session_id: str, error: BaseException) -> SessionFailed:
 
 
 def _child_main(
-    connection: Connection, model_dir: str, max_batch: int, pass_interval_s: float = 0.0, parent_pid: int | None = None
+    connection: Connection,
+    model_dir: str,
+    max_batch: int,
+    pass_interval_s: float = 0.0,
+    parent_pid: int | None = None,
+    face_dir: str | None = None,
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent decides
     die_with_parent(parent_pid)
-    _ChildLoop(connection, model_dir, max_batch, pass_interval_s).serve()
+    _ChildLoop(connection, model_dir, max_batch, pass_interval_s, face_dir).serve()
 
 
 def die_with_parent(parent_pid: int | None, every_s: float = 0.5) -> None:
@@ -197,19 +207,22 @@ class _ChildLoop:
     on the pipe, runs rounds of batched passes while there is work, and sends back
     frames, failures and metrics. The pipe's end (EOF) stops it."""
 
-    def __init__(self, connection: Connection, model_dir: str, max_batch: int, pass_interval_s: float = 0.0) -> None:
+    def __init__(
+        self, connection: Connection, model_dir: str, max_batch: int, pass_interval_s: float = 0.0, face_dir: str | None = None
+    ) -> None:
         from gesturestream.models.word_vectors import WordVectors
 
         self.connection = connection
         model = OnnxGestureModel.load(Path(model_dir))
         model.warm_up()
         vectors = WordVectors.load()
+        face = None if face_dir is None else FaceModel.load(Path(face_dir))
         # What loading made lives for good: full collections while serving skip it (measured
         # at 100 sessions: a full collection in a pass 25-30 ms -> 0.2 ms); server/gc_tuning.py.
         settle_after_start()
         self.metrics = CollectedMetrics()
         self.outgoing: list[FromChild] = []
-        self.runner = BatchRunner(model, vectors, max_batch, self.metrics, self._deliver, self._fail)
+        self.runner = BatchRunner(model, vectors, max_batch, self.metrics, self._deliver, self._fail, face)
         self.spacing = PassSpacing(pass_interval_s)
 
     def _deliver(self, session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:
@@ -316,8 +329,11 @@ class _ChildPipe(asyncio.Protocol):
 class ProcessInferenceScheduler(OneWorkerLoad):
     """The scheduler interface of ``InferenceScheduler``, the runner in a child process."""
 
-    def __init__(self, model: OnnxGestureModel, max_batch: int, metrics: Any, pass_interval_s: float = 0.0) -> None:
+    def __init__(
+        self, model: OnnxGestureModel, max_batch: int, metrics: Any, pass_interval_s: float = 0.0, face: FaceModel | None = None
+    ) -> None:
         self.model = model
+        self.face = face  # the child loads its own copy from face.directory
         self.max_batch = max_batch
         self.pass_interval_s = pass_interval_s
         self.metrics = metrics
@@ -373,7 +389,14 @@ class ProcessInferenceScheduler(OneWorkerLoad):
         parent_end, child_end = context.Pipe(duplex=True)
         process = context.Process(
             target=_child_main,
-            args=(child_end, str(self.model.directory), self.max_batch, self.pass_interval_s, os.getpid()),
+            args=(
+                child_end,
+                str(self.model.directory),
+                self.max_batch,
+                self.pass_interval_s,
+                os.getpid(),
+                None if self.face is None else str(self.face.directory),
+            ),
             name="gesturestream-inference",
             daemon=True,
         )
@@ -575,12 +598,19 @@ class ShardedInferenceScheduler:
     row-wise). More processes use more cores; each holds its own copy of the model."""
 
     def __init__(
-        self, model: OnnxGestureModel, max_batch: int, metrics: Any, processes: int, pass_interval_s: float = 0.0
+        self,
+        model: OnnxGestureModel,
+        max_batch: int,
+        metrics: Any,
+        processes: int,
+        pass_interval_s: float = 0.0,
+        face: FaceModel | None = None,
     ) -> None:
         if processes < 1:
             raise ValueError("processes must be >= 1")
         self.model = model
-        self.shards = [ProcessInferenceScheduler(model, max_batch, metrics, pass_interval_s) for _ in range(processes)]
+        self.face = face
+        self.shards = [ProcessInferenceScheduler(model, max_batch, metrics, pass_interval_s, face) for _ in range(processes)]
         self._shard_of: dict[str, ProcessInferenceScheduler] = {}
 
     def start(self) -> None:

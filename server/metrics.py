@@ -43,6 +43,7 @@ class Metrics:
     frames_dropped_total: int = 0
     udp_datagrams_sent_total: int = 0
     vmc_bundles_sent_total: int = 0
+    livelinkface_packets_sent_total: int = 0
     words_late_total: int = 0  # ASR words that came after their frames were made
     errors_total: Counter[str] = field(default_factory=Counter)
     # Realtime frames: send time minus due time (start + n / fps), seconds.
@@ -84,6 +85,7 @@ class Metrics:
             ("frames_dropped_total", "counter", self.frames_dropped_total),
             ("udp_datagrams_sent_total", "counter", self.udp_datagrams_sent_total),
             ("vmc_bundles_sent_total", "counter", self.vmc_bundles_sent_total),
+            ("livelinkface_packets_sent_total", "counter", self.livelinkface_packets_sent_total),
             ("words_late_total", "counter", self.words_late_total),
         ):
             lines += [f"# TYPE gesturestream_{name} {kind}", f"gesturestream_{name} {value}"]

@@ -113,6 +113,7 @@ class _FakeScheduler:
 
     def __init__(self, model):
         self.model = model
+        self.face = None
 
 
 # ------------------------------------------------------------------ 2. the README's example, run

@@ -63,6 +63,10 @@ COMMANDS = {
     "gesturestream track --camera 0 --url ws://127.0.0.1:8765/": PARSE,
     "gesturestream track talk.mp4 --vmc 127.0.0.1:39539 --bvh talk.bvh": RUN,
     "gesturestream track --camera 0 --udp 127.0.0.1:54321 --mirror": PARSE,
+    "gesturestream generate speech.wav --words speech.tsv -o offline.bvh --curves face.csv": RUN,
+    "gesturestream client --wav speech.wav --curves face.csv": RUN,
+    "gesturestream render face.csv -o faces.png --audio speech.wav": RUN,
+    "gesturestream serve --livelinkface-target 127.0.0.1:11111": RUN,
 }
 
 
@@ -306,3 +310,46 @@ def _assert_video_with_audio(path: Path, audio: bool) -> None:
     probe = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)], capture_output=True, text=True)
     assert "Video: h264" in probe.stderr, probe.stderr
     assert ("Audio: aac" in probe.stderr) == audio, probe.stderr
+
+
+# ------------------------------------------------------------------ the face
+
+
+def _face_rows(path: Path) -> list[list[str]]:
+    import csv
+
+    from gesturestream.models.face import ARKIT_CURVES
+
+    rows = list(csv.reader(path.open()))
+    assert rows[0] == ["Timecode", "BlendShapeCount", *ARKIT_CURVES]
+    return rows[1:]
+
+
+def test_the_face_offline_from_a_session_and_drawn(workspace):
+    generate, client, render = list(COMMANDS)[-4:-1]
+    workspace.sh(generate)
+    offline = _face_rows(workspace.folder / "face.csv")
+    assert len(offline) == 120 and max(float(row[2 + 17]) for row in offline) > 0.15  # JawOpen opens
+    workspace.sh(workspace.with_server(client))
+    streamed = _face_rows(workspace.folder / "face.csv")
+    assert len(streamed) == 120 and [row[0] for row in streamed] == [row[0] for row in offline]
+    np.testing.assert_allclose(np.array(streamed)[:, 2:].astype(float), np.array(offline)[:, 2:].astype(float), atol=2e-6)
+    workspace.sh(render)
+    assert (workspace.folder / "faces.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_serve_with_a_live_link_face_target(workspace):
+    from gesturestream.protocol.livelinkface import decode
+
+    receiver = _receiver()
+    line = list(COMMANDS)[-1].replace("127.0.0.1:11111", f"127.0.0.1:{receiver.getsockname()[1]}")
+    line += " --ws-port 0 --tcp-port off"
+
+    def check(process):
+        started = process.stdout.readline()
+        port = int(started.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
+        workspace.sh(f"gesturestream client --wav speech.wav --url ws://127.0.0.1:{port}/")
+        packet = decode(_datagrams(receiver, 1)[0])
+        assert packet.device_id == "gesturestream" and len(packet.values) == 61
+
+    _until_stopped(line, workspace, check)

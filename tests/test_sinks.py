@@ -8,6 +8,7 @@ import asyncio
 import numpy as np
 import pytest
 
+from gesturestream.models.face import ARKIT_CURVES
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol import client as messages
@@ -38,11 +39,13 @@ class RecordingSink:
     def __init__(self) -> None:
         self.frames: dict[str, list[MotionFrame]] = {}
         self.skeletons: dict[str, Skeleton] = {}
+        self.curve_names: dict[str, tuple[str, ...]] = {}
         self.closed: list[str] = []
         self.shut = False
 
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...]) -> _Stream:
         self.skeletons[subject] = skeleton
+        self.curve_names[subject] = curve_names
         return _Stream(self, subject)
 
     def close(self) -> None:
@@ -77,7 +80,7 @@ def recording_plugin():
 
 
 def _as_wire(framer: Framer, frame: MotionFrame) -> dict:
-    return framer.frame(frame.seq, frame.time_s, frame.translations, frame.rotations).to_wire()
+    return framer.frame(frame.seq, frame.time_s, frame.translations, frame.rotations, frame.curves).to_wire()
 
 
 async def test_a_registered_sink_sees_every_frame_of_every_session(recording_plugin):
@@ -106,8 +109,9 @@ async def test_a_registered_sink_sees_every_frame_of_every_session(recording_plu
     for subject, result in (("clip-one", clip_result), ("speech-one", speech_result)):
         seen = sink.frames[subject]
         assert [f.seq for f in seen] == list(range(len(result.frames))) and len(seen) >= 60
-        framer = Framer(sink.skeletons[subject], "livelink", "xyzw", "authored")
-        assert [_as_wire(framer, f) for f in seen] == result.frames  # the client's frames, pose for pose
+        framer = Framer(sink.skeletons[subject], "livelink", "xyzw", "authored", curve_names=sink.curve_names[subject])
+        assert [_as_wire(framer, f) for f in seen] == result.frames  # the client's frames, pose (and face) for pose
+    assert sink.curve_names == {"clip-one": (), "speech-one": ARKIT_CURVES}  # speech has a face, clips have none
 
 
 async def test_sinks_are_built_from_settings_in_plugin_order_and_a_typo_is_refused(recording_plugin):

@@ -15,6 +15,7 @@ import websockets
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
+from gesturestream.models.face import ARKIT_CURVES, load_face_model
 from gesturestream.models.words import TimedWord
 from gesturestream.protocol import client as messages
 from gesturestream.server.framer import Framer
@@ -32,13 +33,18 @@ def _pcm(seconds, seed, rate=16000):
     return (speechlike(seconds, rate, seed) * 32767).astype("<i2").tobytes()
 
 
-def _expected_wire_frames(model, vectors, pcm, rate, speaker, seed, frame_format="livelink"):
+def _expected_wire_frames(model, vectors, pcm, rate, speaker, seed, frame_format="livelink", face=True):
+    """What ``generate`` makes of the same input, framed as the server frames it: with the
+    bundled face, as a server with default settings gives every speech session."""
     samples = np.frombuffer(pcm, "<i2").astype(np.float32) / 32768.0
     words = [TimedWord(w["start_s"], w["end_s"], w["word"]) for w in WORDS]
-    frames = generate_frames(model, vectors, samples, rate, words, speaker=speaker, seed=seed)
-    framer = Framer(model.layout.skeleton, frame_format, "xyzw", "authored")
+    face_model = load_face_model() if face else None
+    frames = generate_frames(model, vectors, samples, rate, words, speaker=speaker, seed=seed, face=face_model)
+    framer = Framer(model.layout.skeleton, frame_format, "xyzw", "authored", curve_names=ARKIT_CURVES if face else ())
     # through JSON, as a client sees it
-    return [json.loads(json.dumps(framer.frame(f.seq, f.time_s, f.translations, f.rotations).to_wire())) for f in frames]
+    return [
+        json.loads(json.dumps(framer.frame(f.seq, f.time_s, f.translations, f.rotations, f.curves).to_wire())) for f in frames
+    ]
 
 
 def _start(**fields):
@@ -289,7 +295,7 @@ async def test_realtime_pacing_spaces_frames_evenly_and_asap_sends_keyframe_burs
     model = paced.ready["model"]
     assert model["realtime_delay_ms"] > model["algorithmic_latency_ms_max"]
     parts = model["latency_parts_ms"]  # what the delay is made of, part by part
-    assert set(parts) == {"keyframe_wait", "lookahead", "frame", "audio_window", "words_wait", "compute_margin"}
+    assert set(parts) == {"keyframe_wait", "lookahead", "frame", "audio_window", "words_wait", "face_window", "compute_margin"}
     assert sum(parts.values()) == pytest.approx(model["realtime_delay_ms"], abs=0.3)
     assert parts["lookahead"] == pytest.approx(model["lookahead_ms"], abs=0.1)
     assert parts["words_wait"] == pytest.approx(1000 * model["words_wait_s"], abs=0.1)  # WORDS: the wait binds

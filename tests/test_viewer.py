@@ -150,7 +150,10 @@ def test_a_clip_session_in_the_browser_draws_moving_frames(tmp_path):
             driver.quit()
 
 
-def _speech_session_hand_path(fake_audio: Path, seconds: float) -> tuple[float, int, list[str]]:
+def _speech_session_hand_path(fake_audio: Path, seconds: float, screenshot: Path | None = None):
+    """How far the right hand travelled in ``seconds`` of a microphone session, the
+    frames that came, the console's errors, and the face's mouth apertures, sampled
+    every 0.1 s."""
     with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
         driver = _browser(fake_audio)
         try:
@@ -159,10 +162,17 @@ def _speech_session_hand_path(fake_audio: Path, seconds: float) -> tuple[float, 
             _wait(driver, "return window.viewerState.frames > 30", 40, "speech frames")
             start_path = driver.execute_script("return window.viewerState.handPathM")
             start_frames = driver.execute_script("return window.viewerState.frames")
-            time.sleep(seconds)
+            apertures = []
+            deadline = time.monotonic() + seconds
+            while time.monotonic() < deadline:
+                face = driver.execute_script("return window.viewerState.face")
+                apertures.append(face["aperture"] if face else None)
+                time.sleep(0.1)
+            if screenshot is not None:
+                driver.save_screenshot(str(screenshot))
             path = driver.execute_script("return window.viewerState.handPathM") - start_path
             frames = driver.execute_script("return window.viewerState.frames") - start_frames
-            return path, frames, _console_errors(driver)
+            return path, frames, _console_errors(driver), apertures
         finally:
             driver.quit()
 
@@ -180,11 +190,16 @@ def test_a_speech_session_from_the_microphone_moves_with_the_voice(tmp_path):
     speech_file, silence_file = tmp_path / "speech.wav", tmp_path / "silence.wav"
     write_wav_pcm16(speech_file, np.tile(spoken, 6), rate)
     write_wav_pcm16(silence_file, np.zeros(len(spoken) * 6, np.float32), rate)
-    speech_path, speech_frames, speech_errors = _speech_session_hand_path(speech_file, 4.0)
-    silence_path, silence_frames, silence_errors = _speech_session_hand_path(silence_file, 4.0)
+    speech_path, speech_frames, speech_errors, speech_mouth = _speech_session_hand_path(
+        speech_file, 4.0, tmp_path / "speaking.png"
+    )
+    silence_path, silence_frames, silence_errors, silence_mouth = _speech_session_hand_path(silence_file, 4.0)
     assert speech_errors == [] and silence_errors == []
     assert speech_frames > 90 and silence_frames > 90  # ~30 fps for the 4 s
     assert speech_path > 2.0 * silence_path, (speech_path, silence_path)
+    # The face is drawn (the session has curves) and its mouth opens with the voice only.
+    assert None not in speech_mouth and None not in silence_mouth
+    assert max(speech_mouth) > 0.15 and max(silence_mouth) < 0.05, (speech_mouth, silence_mouth)
 
 
 @browser_test

@@ -41,9 +41,21 @@ def package_version() -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     from gesturestream.server import cli as serve_cli
-    from gesturestream.tools import asr_words, bench, build_corpus, client, features, generate, play_bvh, render, replay, track
+    from gesturestream.tools import (
+        asr_words,
+        bench,
+        build_corpus,
+        client,
+        evaluate,
+        features,
+        generate,
+        play_bvh,
+        render,
+        replay,
+        track,
+        train_face,
+    )
     from gesturestream.training import cli as train_cli
-    from gesturestream.training import evaluate
 
     parser = argparse.ArgumentParser(prog="gesturestream", description="speech / motion capture to streamed skeletal animation")
     parser.add_argument("--version", action="version", version=f"gesturestream {package_version()}")
@@ -58,6 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
         ("build-corpus", build_corpus, "build the demo corpus: real capture composed onto synthetic speech"),
         ("features", features, "build the training feature store from a corpus in the GENEA 2022 layout"),
         ("train", train_cli, "train the gesture model on a feature store (needs the train extra: torch)"),
+        (
+            "train-face",
+            train_face,
+            "train the face's viseme network on synthetic speech with known phones (train + corpus extras)",
+        ),
         ("evaluate", evaluate, "chapter 5.6 metrics of an exported model and baselines on held-out takes"),
         ("generate", generate, "speech (WAV + word timings) to a BVH, offline, with the streaming pipeline"),
         ("asr-words", asr_words, "word timings from a real recogniser (PocketSphinx), <stem>.tsv beside each audio file"),

@@ -20,7 +20,7 @@ import numpy as np
 from gesturestream.models.bvh import write_bvh
 from gesturestream.protocol import client as messages
 from gesturestream.tools.errors import CommandError
-from gesturestream.tools.frames import frames_to_bvh
+from gesturestream.tools.frames import frame_curves, frames_to_bvh
 from gesturestream.tools.recording import Recorder
 from gesturestream.tools.speech_files import read_speech_file, read_word_file
 from gesturestream.tools.wire import ClientConnection, check_url
@@ -241,6 +241,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--token", default=None, help="access token, if the server wants one")
     parser.add_argument("--bvh", type=Path, help="write the received frames to this BVH file")
     parser.add_argument("--record", type=Path, help="write a session recording (JSON Lines) here")
+    parser.add_argument("--curves", type=Path, help="write the session's face curves here (Live Link Face CSV)")
     parser.add_argument("--stats-json", type=Path, help="write the printed statistics here too")
 
 
@@ -300,6 +301,16 @@ def refuse_conflicting_options(args: argparse.Namespace) -> None:
         raise CommandError("give --wav AUDIO, --pcm-stdin RATE, --play CLIP or --duration S")
 
 
+def save_curves(path: Path, result: SessionResult) -> None:
+    from gesturestream.tools.face_csv import write_face_csv
+
+    names = tuple(result.ready.get("curves", ()))
+    if not names:
+        raise CommandError("--curves: the session has no curves (a speech session of a server with a face model has)")
+    rows = [(float(frame["time_s"]), values) for frame in result.frames if (values := frame_curves(frame, result.ready))]
+    write_face_csv(path, rows, float(result.ready["fps"]), names)
+
+
 def run(args: argparse.Namespace) -> int:
     check_url(args.url)
     refuse_conflicting_options(args)
@@ -327,6 +338,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"the connection to {args.url} was lost: {error or type(error).__name__}") from None
     if args.bvh is not None and result.frames:
         write_bvh(args.bvh, frames_to_bvh(result.ready, result.frames))
+    if args.curves is not None:
+        save_curves(args.curves, result)
     stats = summary(result)
     text = json.dumps(stats, indent=2)
     print(text)

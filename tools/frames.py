@@ -48,6 +48,17 @@ def frame_arrays(frame: dict[str, Any], ready: dict[str, Any]) -> tuple[FloatArr
     return locations, rotations
 
 
+def frame_curves(frame: dict[str, Any], ready: dict[str, Any]) -> list[float] | None:
+    """A wire frame's curve values in ``ready.curves`` order (a livelink frame names them,
+    an arrays frame lists them); None when the session has none."""
+    curves = frame.get("curves")
+    if curves is None:
+        return None
+    if isinstance(curves, dict):
+        return [float(curves[name]) for name in ready.get("curves", ())]
+    return [float(value) for value in curves]
+
+
 def skeleton_from_ready(ready: dict[str, Any]) -> Skeleton:
     description = ready["skeleton"]
     channels = tuple(POSITION_CHANNELS + tuple(f"{axis}rotation" for axis in order) for order in description["euler_orders"])

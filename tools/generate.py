@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from gesturestream.models.bvh import BvhMotion, write_bvh
+from gesturestream.models.face import DEFAULT_FACE_DIR, FaceModel, load_face_model
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, ModelLoadError, OnnxGestureModel
 from gesturestream.models.pipeline import OFFLINE_CHUNK_S, generate_offline
@@ -34,8 +35,9 @@ def generate_frames(
     speaker: int | None = None,
     seed: int = 0,
     gain: float = 1.0,
+    face: FaceModel | None = None,
 ) -> list[MotionFrame]:
-    return generate_offline(model, word_vectors, samples, sample_rate_hz, words, speaker, seed, gain)
+    return generate_offline(model, word_vectors, samples, sample_rate_hz, words, speaker, seed, gain, face)
 
 
 @dataclass(frozen=True)
@@ -175,6 +177,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gain", type=float, default=1.0, help="motion amount, 0..3 (1: as trained)")
     parser.add_argument("--model", type=Path, default=DEFAULT_MODEL_DIR, help="exported model directory")
     parser.add_argument("--processes", type=int, default=1, help="several WAVs: processes sharing them (one per core)")
+    parser.add_argument(
+        "--curves", type=Path, default=None, help="also the face's ARKit curves, as a Live Link Face CSV (one WAV)"
+    )
+    parser.add_argument(
+        "--face-model", type=Path, default=None, help=f"--curves: face model directory (default {DEFAULT_FACE_DIR})"
+    )
     parser.add_argument("--video", type=Path, default=None, help="also render an MP4 with the audio (one WAV)")
     parser.add_argument("--strip", type=Path, default=None, help="also render a PNG strip of frames (one WAV)")
 
@@ -200,8 +208,10 @@ def _expand(paths: list[Path]) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     args.audio = _expand(args.audio)
     if len(args.audio) > 1:
-        if args.words or args.video or args.strip:
-            raise CommandError("with several files, words come from each <stem>.tsv; --words/--video/--strip take one file")
+        if args.words or args.video or args.strip or args.curves:
+            raise CommandError(
+                "with several files, words come from each <stem>.tsv; --words/--video/--strip/--curves take one file"
+            )
         if args.processes < 1:
             raise CommandError("--processes must be >= 1")
         started = time.perf_counter()
@@ -216,8 +226,13 @@ def run(args: argparse.Namespace) -> int:
     samples, rate = read_speech_float(audio)
     words = read_word_file(args.words) if args.words else ()
     model = load_model(args.model)
+    face = None
+    if args.curves:
+        face = load_face_model(args.face_model)
+        if face is None:
+            raise CommandError(f"--curves needs a face model; none at {DEFAULT_FACE_DIR} (give --face-model DIR)")
     started = time.perf_counter()
-    frames = generate_frames(model, WordVectors.load(), samples, rate, words, args.speaker, args.seed, args.gain)
+    frames = generate_frames(model, WordVectors.load(), samples, rate, words, args.speaker, args.seed, args.gain, face)
     elapsed = time.perf_counter() - started
     motion = frames_to_bvh(model, frames)
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -225,6 +240,11 @@ def run(args: argparse.Namespace) -> int:
     duration = len(samples) / rate
     speed = duration / max(elapsed, 1e-9)
     print(f"{len(frames)} frames ({duration:.2f} s of audio) in {elapsed:.2f} s: {speed:.0f}x real time -> {args.out}")
+    if args.curves:
+        from gesturestream.tools.face_csv import write_face_csv
+
+        write_face_csv(args.curves, ((f.time_s, f.curves.tolist()) for f in frames if f.curves is not None), model.fps)
+        print(f"face curves -> {args.curves}")
     if args.strip or args.video:
         from gesturestream.tools.render import render_strip, render_video
 

@@ -190,10 +190,12 @@ def render_video(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", type=Path, help="BVH file")
+    parser.add_argument(
+        "file", type=Path, help="BVH file; or a face's Live Link Face CSV (generate/client --curves): -o draws its faces"
+    )
     parser.add_argument("-o", "--output", type=Path, help="image strip (PNG) to write")
     parser.add_argument("--video", type=Path, help="video (MP4) to write")
-    parser.add_argument("--audio", type=Path, help="wav to put under the video")
+    parser.add_argument("--audio", type=Path, help="wav to put under the video (a face CSV: its loudness and phones)")
     parser.add_argument("--panels", type=int, default=8)
     parser.add_argument("--title", default="")
     parser.add_argument(
@@ -211,7 +213,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start-s", type=float, default=0.0, help="--sheet: where it starts")
 
 
+def run_face(args: argparse.Namespace) -> int:
+    from gesturestream.tools.face_csv import read_face_csv
+    from gesturestream.tools.render_face import render_face_sheet
+
+    if args.output is None:
+        raise CommandError("a face CSV draws a sheet: give -o FACES.png")
+    try:
+        _, rows = read_face_csv(args.file)
+    except (ValueError, KeyError, OSError) as error:
+        raise CommandError(f"{args.file}: {error}") from None
+    samples, phones = None, None
+    if args.audio is not None:
+        from gesturestream.models.genea import read_audio
+        from gesturestream.tools.face_metrics import align_phones, transcript_words
+
+        read_speech_file(args.audio, quiet=True)  # a bad file is one line, not a traceback
+        samples = read_audio(args.audio, 16000)
+        phones = align_phones(samples, transcript_words(args.audio, samples)[0])
+    every_s = args.every_s if args.every_s != 0.5 else 0.1  # the sheet's default is the body's
+    seconds = args.seconds if args.seconds != 10.0 else 3.0
+    # The CSV's rows are the session's frames (30 fps, the bundled model's rate).
+    render_face_sheet(np.asarray(rows), 30.0, args.output, samples, 16000, phones, args.start_s, seconds, every_s, args.title)
+    print(f"render: wrote {args.output}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.file.suffix.lower() == ".csv":
+        return run_face(args)
     if args.output is None and args.video is None and args.sheet is None:
         raise CommandError("give -o STRIP.png, --video CLIP.mp4 and/or --sheet SHEET.png")
     if args.beside and args.sheet is None:

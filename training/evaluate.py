@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from gesturestream.models.feature_store import FeatureStore
 from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator
-from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from gesturestream.models.rotations import matrix_to_6d, quat_to_axis_angle, quat_to_matrix
 from gesturestream.models.skeleton import forward_kinematics
 from gesturestream.training import metrics
@@ -461,7 +461,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--reference-fps", type=float, default=None, help="--reference: the capture's true frame rate, if its header is wrong"
     )
-    parser.add_argument("--model", type=Path, required=True, help="exported model directory")
+    parser.add_argument("--model", type=Path, default=DEFAULT_MODEL_DIR, help="exported model directory")
     parser.add_argument(
         "--checkpoint", type=Path, default=None, help="training checkpoint, for the discriminator metrics (torch)"
     )

@@ -21,12 +21,13 @@ from collections.abc import Mapping
 from typing import Any
 
 from gesturestream.protocol.messages import Start
-from gesturestream.server.sinks import jsonlivelink_udp, vmc
+from gesturestream.server.sinks import jsonlivelink_udp, livelinkface_udp, vmc
 from gesturestream.server.sinks.base import Role, SessionOutputs, Sink, SinkContext, SinkPlugin, SinkStream, UdpTarget
 
 SINKS: tuple[SinkPlugin, ...] = (
     jsonlivelink_udp.PLUGIN,
     vmc.PLUGIN,
+    livelinkface_udp.PLUGIN,
 )
 
 __all__ = [

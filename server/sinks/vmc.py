@@ -14,8 +14,10 @@ One bundle per frame, built with python-osc:
   this skeleton's proportions (receivers that copy bone positions, like EVMC4U with
   ``BonePositionSynchronize``, then keep this skeleton's proportions: turn that off for an
   avatar of another build);
-- with curves (``ready.curves``): ``/VMC/Ext/Blend/Val <name> <value>`` each, then
-  ``/VMC/Ext/Blend/Apply``.
+- with curves (``ready.curves``): ``/VMC/Ext/Blend/Val <name> <value>`` each (for a
+  face, the ARKit names, as "perfect sync" avatars read them), with a face also the VRM
+  presets made from them (``A I U E O Blink Blink_L Blink_R``: models/face.vrm_presets),
+  then one ``/VMC/Ext/Blend/Apply``.
 
 A skeleton with no humanoid map (models/humanoid_maps/, or ``--humanoid-map``) cannot
 drive a humanoid: its sessions send nothing here, logged once per skeleton.
@@ -36,6 +38,7 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
 from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.face import ARKIT_CURVES, vrm_presets
 from gesturestream.models.humanoid import HumanoidMap, HumanoidPose, Retarget, retarget_for
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.skeleton import Skeleton
@@ -122,12 +125,16 @@ class VmcSink:
 class VmcStream:
     def __init__(self, sink: VmcSink, retarget: Retarget | None, curve_names: tuple[str, ...]) -> None:
         self._sink, self._retarget, self._curve_names = sink, retarget, curve_names
+        self._face = set(ARKIT_CURVES) <= set(curve_names)
 
     def publish(self, frame: MotionFrame) -> None:
         if self._retarget is None:
             return
         pose = self._retarget.pose(frame.translations, frame.rotations)
-        curves = () if frame.curves is None else tuple(zip(self._curve_names, frame.curves.tolist(), strict=True))
+        curves: tuple[tuple[str, float], ...] = ()
+        if frame.curves is not None:
+            named = dict(zip(self._curve_names, frame.curves.tolist(), strict=True))
+            curves = (*named.items(), *(vrm_presets(named) if self._face else ()))
         self._sink.send(vmc_bundle(self._retarget, pose, frame.time_s, curves))
 
     def close(self) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import logging
 
+from gesturestream.models.face import FaceModel, load_face_model
 from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.models.word_vectors import WordVectors
@@ -42,17 +43,21 @@ def load_speech_model(config: ServerConfig) -> OnnxGestureModel | None:
     return OnnxGestureModel.load(directory)  # a configured but broken model is an error
 
 
-def make_scheduler(model: OnnxGestureModel, config: ServerConfig, metrics: Metrics) -> Scheduler:
+def make_scheduler(model: OnnxGestureModel, config: ServerConfig, metrics: Metrics, face: FaceModel | None = None) -> Scheduler:
     """Where the model work runs (``config.inference``): child processes or a thread."""
+    interval = config.inference_pass_interval_s
     if config.inference == "process" and config.inference_processes > 1:
-        return ShardedInferenceScheduler(
-            model, config.max_batch_sessions, metrics, config.inference_processes, config.inference_pass_interval_s
-        )
+        return ShardedInferenceScheduler(model, config.max_batch_sessions, metrics, config.inference_processes, interval, face)
     if config.inference == "process":
         # The child loads, warms and runs the model; this process only reads its metadata.
-        return ProcessInferenceScheduler(model, config.max_batch_sessions, metrics, config.inference_pass_interval_s)
+        return ProcessInferenceScheduler(model, config.max_batch_sessions, metrics, interval, face)
     model.warm_up()
-    return InferenceScheduler(model, WordVectors.load(), config.max_batch_sessions, metrics, config.inference_pass_interval_s)
+    return InferenceScheduler(model, WordVectors.load(), config.max_batch_sessions, metrics, interval, face)
+
+
+def load_session_face(config: ServerConfig) -> FaceModel | None:
+    """The configured face model, else the bundled one; None with ``face`` off."""
+    return load_face_model(config.face_model_dir) if config.face else None
 
 
 class SpeechSource:
@@ -63,7 +68,8 @@ class SpeechSource:
 
     def __init__(self, config: ServerConfig, metrics: Metrics, model: OnnxGestureModel | None = None) -> None:
         self.model = model if model is not None else load_speech_model(config)
-        self.scheduler: Scheduler | None = None if self.model is None else make_scheduler(self.model, config, metrics)
+        face = None if self.model is None else load_session_face(config)
+        self.scheduler: Scheduler | None = None if self.model is None else make_scheduler(self.model, config, metrics, face)
         self._ctx: SourceContext | None = None
         self._shedder: asyncio.Future[None] | None = None  # _shed_when_behind, with a model and a limit
 

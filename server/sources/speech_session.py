@@ -19,6 +19,7 @@ from collections import deque
 from collections.abc import Iterable
 
 from gesturestream.models.batch import EndOfInput, PcmChunk, PipelineFailure, PipelineOptions, StyleChange, WordsUpdate
+from gesturestream.models.face import ARKIT_CURVES
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.pipeline import latency_parts_s, samples_needed_for_frame
 from gesturestream.protocol.errors import PeerError
@@ -50,12 +51,13 @@ class SpeechSession(StreamCore):
         # Frames come in bursts (one client chunk can make many): the realtime queue holds
         # speech_queue_s of them before it drops the oldest for a slow reader.
         capacity = max(config.send_queue_frames, round(config.speech_queue_s * model.fps))
-        super().__init__(session_id, start, model.fps, model.layout.skeleton, ctx, capacity)
+        face = start.face and scheduler.face is not None
+        super().__init__(session_id, start, model.fps, model.layout.skeleton, ctx, capacity, ARKIT_CURVES if face else ())
         self.idle_timeout_s: float | None = config.speech_idle_timeout_s
         self.scheduler = scheduler
         self.words_wait_s = config.words_wait_s if start.words_wait_s is None else start.words_wait_s
         options = PipelineOptions(
-            start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s, start.audio_format
+            start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s, start.audio_format, face
         )
         self._bytes_per_sample = BYTES_PER_SAMPLE[start.audio_format]
         self.work = SpeechWork(options, on_frames=self._on_frames)
@@ -67,7 +69,7 @@ class SpeechSession(StreamCore):
         self._first_audio_time: float | None = None
         self._frames: deque[MotionFrame] = deque()
         # The largest wait any frame has for its audio, part by part (ready.model says).
-        algorithmic = latency_parts_s(model, self.words_wait_s)
+        algorithmic = latency_parts_s(model, self.words_wait_s, face)
         self.algorithmic_latency_s = sum(algorithmic.values())
         self.latency_parts_s = {**algorithmic, "compute_margin": config.speech_pacing_margin_s}
         self.pacing_delay_s = sum(self.latency_parts_s.values())  # what ready.model's parts add up to
@@ -244,7 +246,7 @@ class SpeechSession(StreamCore):
         rate = self.start.sample_rate_hz
         model = self.scheduler.model
         instant = int(message.seq * rate / self.fps)
-        needed_model = samples_needed_for_frame(model, message.seq, self.words_wait_s)
+        needed_model = samples_needed_for_frame(model, message.seq, self.words_wait_s, self.work.options.face)
         needed = math.ceil(needed_model * rate / model.audio_config.sample_rate_hz) - 1
         needed_at = self._arrival_of(needed, consume=False)
         arrived = self._arrival_of(instant, consume=True)

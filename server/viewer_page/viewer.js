@@ -13,6 +13,7 @@ const state = {
   arrivals: [],
   handPathM: 0, // how far the right hand has travelled: motion that follows the audio moves it
   ready: null,
+  face: null, // the last frame's mouth aperture, blink, rounding and spread (sessions with a face)
 };
 window.viewerState = state; // for tests and the curious
 
@@ -39,6 +40,54 @@ const joints = new THREE.Points(jointGeometry, new THREE.PointsMaterial({ color:
 bones.frustumCulled = false;
 joints.frustumCulled = false;
 scene.add(bones, joints);
+
+// The face, when the session has one (ready.curves: the Live Link Face app's ARKit
+// curves): eyes, brows and a mouth drawn in front of the head, facing the camera.
+// The mouth opens with the aperture (JawOpen - MouthClose), narrows when rounded
+// (MouthFunnel, MouthPucker) and widens when spread (MouthStretch, MouthSmile); the
+// eyes close with the blinks; the brows rise with BrowInnerUp.
+const faceMaterial = new THREE.LineBasicMaterial({ color: 0x7a2e1d });
+function ring(segments = 24) {
+  const points = [];
+  for (let i = 0; i < segments; i++) {
+    const a = (2 * Math.PI * i) / segments;
+    points.push(new THREE.Vector3(Math.cos(a), Math.sin(a), 0));
+  }
+  return new THREE.LineLoop(new THREE.BufferGeometry().setFromPoints(points), faceMaterial);
+}
+const face = {
+  group: new THREE.Group(),
+  mouth: ring(),
+  eyes: [ring(16), ring(16)],
+  brows: [0, 1].map(() => new THREE.Line(new THREE.BufferGeometry().setFromPoints([new THREE.Vector3(-1, 0, 0), new THREE.Vector3(1, 0, 0)]), faceMaterial)),
+  outline: ring(32),
+};
+face.outline.scale.set(0.085, 0.11, 1);
+face.group.add(face.mouth, face.outline, ...face.eyes, ...face.brows);
+face.group.visible = false;
+scene.add(face.group);
+
+function drawFace(curves, headPosition) {
+  const c = (name) => curves[name] ?? 0;
+  const aperture = Math.max(0, c("JawOpen") - c("MouthClose"));
+  const rounded = Math.max(c("MouthFunnel"), c("MouthPucker"));
+  const spread = (c("MouthStretchLeft") + c("MouthStretchRight") + c("MouthSmileLeft") + c("MouthSmileRight")) / 4;
+  face.mouth.scale.set(0.03 * (1 + 0.8 * spread - 0.45 * rounded), 0.002 + 0.045 * aperture, 1);
+  face.mouth.position.set(0, -0.055 + 0.01 * c("JawOpen") * -1, 0);
+  [c("EyeBlinkLeft"), c("EyeBlinkRight")].forEach((blink, side) => {
+    const eye = face.eyes[side];
+    eye.scale.set(0.014, 0.001 + 0.009 * (1 - blink), 1);
+    eye.position.set(side === 0 ? 0.032 : -0.032, 0.02, 0); // the subject's left is the viewer's right
+    eye.position.x += 0.006 * (side === 0 ? c("EyeLookOutLeft") - c("EyeLookInLeft") : c("EyeLookInRight") - c("EyeLookOutRight"));
+    eye.position.y += 0.006 * (c(side === 0 ? "EyeLookUpLeft" : "EyeLookUpRight") - c(side === 0 ? "EyeLookDownLeft" : "EyeLookDownRight"));
+    const brow = face.brows[side];
+    brow.scale.set(0.016, 1, 1);
+    brow.position.set(eye.position.x, 0.045 + 0.02 * c("BrowInnerUp"), 0);
+  });
+  face.group.position.set(headPosition.x, headPosition.y + 0.09, headPosition.z + 0.11);
+  face.group.visible = true;
+  state.face = { aperture, blink: c("EyeBlinkLeft"), rounded, spread };
+}
 
 function resize() {
   const width = stage.clientWidth, height = stage.clientHeight;
@@ -78,6 +127,7 @@ function drawFrame(records) {
   const hand = world[skeleton.hand];
   if (lastHand) state.handPathM += hand.distanceTo(lastHand);
   lastHand = hand;
+  return world;
 }
 
 function animate() {
@@ -118,7 +168,10 @@ function openSession(start, onReady) {
       state.ready = message;
       const names = message.skeleton.names;
       const hand = ["Hand_R", "b_r_wrist", "RightHand"].map((n) => names.indexOf(n)).find((i) => i >= 0);
-      skeleton = { names, parents: message.skeleton.parents, hand: hand ?? names.length - 1 };
+      const head = ["Head", "b_head", "head"].map((n) => names.indexOf(n)).find((i) => i >= 0);
+      skeleton = { names, parents: message.skeleton.parents, hand: hand ?? names.length - 1, head };
+      face.group.visible = false; // until a frame brings curves
+      state.face = null;
       fillClips(message.clips);
       setStatus(`session ${message.session_id}: ${message.source}, ${message.fps} fps`);
       onReady(ws, message);
@@ -127,7 +180,8 @@ function openSession(start, onReady) {
       const now = performance.now();
       state.arrivals.push(now);
       if (audioStartMs !== null) state.latenciesMs.push(now - audioStartMs - 1000 * message.time_s);
-      drawFrame(message.joints);
+      const world = drawFrame(message.joints);
+      if (message.curves && skeleton.head !== undefined) drawFace(message.curves, world[skeleton.head]);
     } else if (message.type === "dropped") {
       state.dropped = message.total;
     } else if (message.type === "error") {

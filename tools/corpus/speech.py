@@ -110,7 +110,7 @@ class _EspeakEvent(ctypes.Structure):
     ]
 
 
-_EVENT_WORD, _EVENT_END, _EVENT_LIST_TERMINATED = 1, 5, 0
+_EVENT_WORD, _EVENT_END, _EVENT_PHONEME, _EVENT_LIST_TERMINATED = 1, 5, 7, 0
 _CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(ctypes.c_short), ctypes.c_int, ctypes.POINTER(_EspeakEvent))
 _ESPEAK: dict[str, Any] = {}
 
@@ -122,7 +122,9 @@ def _espeak_library() -> Any:
         lib = ctypes.CDLL(espeakng_loader.get_library_path())
         lib.espeak_Initialize.restype = ctypes.c_int
         lib.espeak_Initialize.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_char_p, ctypes.c_int]
-        rate = lib.espeak_Initialize(2, 0, espeakng_loader.get_data_path().encode(), 0)  # 2: synchronous
+        # 2: synchronous; options 3: phoneme events, their names in IPA (the face's
+        # training data reads them: tools/face_corpus.py; the word events are unchanged).
+        rate = lib.espeak_Initialize(2, 0, espeakng_loader.get_data_path().encode(), 3)
         if rate <= 0:
             raise RuntimeError("eSpeak NG failed to initialise")
         lib.espeak_SetVoiceByName.argtypes = [ctypes.c_char_p]
@@ -146,6 +148,11 @@ class EspeakSpeaker:
         _espeak_library()
 
     def say(self, text: str) -> Utterance | None:
+        return self.say_with_phonemes(text)[0]
+
+    def say_with_phonemes(self, text: str) -> tuple[Utterance | None, list[tuple[str, float]]]:
+        """The utterance and its phonemes, ``(IPA, start_s)`` each, as the synthesizer
+        placed them."""
         lib = _espeak_library()
         sample_rate = int(_ESPEAK["sample_rate"])
         if lib.espeak_SetVoiceByName(self.voice.encode()) != 0:
@@ -155,6 +162,7 @@ class EspeakSpeaker:
         lib.espeak_SetParameter(self.RANGE, self.pitch_range, 0)
         samples: list[NDArray[np.int16]] = []
         word_events: list[tuple[int, int, int]] = []  # (audio ms, text position, length)
+        phonemes: list[tuple[str, float]] = []
 
         def on_audio(wav: Any, count: int, events: Any) -> int:
             if count > 0:
@@ -164,6 +172,9 @@ class EspeakSpeaker:
                 event = events[index]
                 if event.type == _EVENT_WORD:
                     word_events.append((event.audio_position, event.text_position, event.length))
+                elif event.type == _EVENT_PHONEME:
+                    name = bytes(event.id).split(b"\0")[0].decode("utf-8", "replace")
+                    phonemes.append((name, event.audio_position / 1000.0))
                 index += 1
             return 0
 
@@ -172,17 +183,17 @@ class EspeakSpeaker:
         data = text.encode("utf-8") + b"\0"
         lib.espeak_Synth(data, len(data), 0, 0, 0, 0, None, None)  # POS_CHARACTER, espeakCHARS_AUTO
         if not samples:
-            return None
+            return None, phonemes
         audio = np.concatenate(samples).astype(np.float32) / 32768.0
         words = text_words(text)
         if len(word_events) != len(words):
-            return None
+            return None, phonemes
         starts = [ms / 1000.0 for ms, _, _ in word_events]
         ends = [*starts[1:], audio.size / sample_rate]
         timings = []
         for start, end, word in zip(starts, ends, words, strict=True):
             timings.append((start, _trim_trailing_quiet(audio, sample_rate, start, end), word))
-        return Utterance(audio, sample_rate, tuple(timings), energy_peaks(audio, sample_rate))
+        return Utterance(audio, sample_rate, tuple(timings), energy_peaks(audio, sample_rate)), phonemes
 
 
 def energy_peaks(audio: NDArray[np.float32], sample_rate: int, spacing_s: float = 0.3) -> tuple[float, ...]:

@@ -1,0 +1,402 @@
+"""The face from speech: ARKit blendshape curves, frame by frame, from the same streaming
+audio features the gesture model reads.
+
+A small network (``FaceModel``, numpy, weights in ``models/face_model/``) reads a window of
+audio feature rows around each motion frame and gives the probability of each of
+``VISEMES`` (mouth shapes of phone classes: lips meet on p/b/m, lower lip to teeth on
+f/v, rounded on oo/oh/w, spread on ee/ih, ...). The curves are the probability-weighted
+shapes (``VISEME_SHAPES``), lightly smoothed across frames (coarticulation: no snapping
+per phone), the jaw scaled by loudness; the lips meet whenever p/b/m is the likely
+class, whatever the jaw does. Blinks (a human rate, more at phrase ends), eye saccades
+and brows on pitch accents are procedural, from a per-session seed. The head stays the
+body's: ``HeadYaw/Pitch/Roll`` are 0.
+
+Per session the state is explicit (``FaceStream``); the weights are shared. Frame ``n``
+needs feature rows up to ``2n + 1 + CONTEXT_AFTER_ROWS + 2`` (the window plus one frame
+for the smoothing): 183 ms of audio after the frame, less than the body's look-ahead,
+so a frame's face is always ready before its body.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+Float32Array = NDArray[np.float32]
+Float64Array = NDArray[np.float64]
+
+# The Live Link Face app's 61 values, in its packet order (Unreal's EARKitBlendShape
+# order: checked against the JimWest/PyLiveLinkFace receiver), Apple's names.
+ARKIT_CURVES: tuple[str, ...] = (
+    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft", "EyeSquintLeft",
+    "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight", "EyeLookOutRight", "EyeLookUpRight",
+    "EyeSquintRight", "EyeWideRight", "JawForward", "JawLeft", "JawRight", "JawOpen", "MouthClose", "MouthFunnel",
+    "MouthPucker", "MouthLeft", "MouthRight", "MouthSmileLeft", "MouthSmileRight", "MouthFrownLeft",
+    "MouthFrownRight", "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft", "MouthStretchRight",
+    "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper", "MouthPressLeft", "MouthPressRight",
+    "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft", "MouthUpperUpRight", "BrowDownLeft",
+    "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft", "BrowOuterUpRight", "CheekPuff", "CheekSquintLeft",
+    "CheekSquintRight", "NoseSneerLeft", "NoseSneerRight", "TongueOut", "HeadYaw", "HeadPitch", "HeadRoll",
+    "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll", "RightEyeYaw", "RightEyePitch", "RightEyeRoll",
+)  # fmt: skip
+CURVE_INDEX = {name: index for index, name in enumerate(ARKIT_CURVES)}
+MOUTH = [*range(CURVE_INDEX["JawForward"], CURVE_INDEX["MouthUpperUpRight"] + 1), CURVE_INDEX["TongueOut"]]  # jaw, lips, tongue
+
+VISEMES: tuple[str, ...] = ("sil", "PBM", "FV", "TH", "SH", "round", "spread", "open", "mid", "R", "other")
+
+# ARKit values per viseme (unlisted curves 0). Aperture = JawOpen - MouthClose: 0 where
+# the lips meet (PBM), small on f/v, widest on open vowels.
+VISEME_SHAPES: dict[str, dict[str, float]] = {
+    "sil": {},
+    "PBM": {"JawOpen": 0.08, "MouthClose": 0.08, "MouthPressLeft": 0.35, "MouthPressRight": 0.35,
+            "MouthRollLower": 0.1, "MouthRollUpper": 0.1},
+    "FV": {"JawOpen": 0.12, "MouthClose": 0.05, "MouthRollLower": 0.55, "MouthUpperUpLeft": 0.25,
+           "MouthUpperUpRight": 0.25, "MouthShrugUpper": 0.1},
+    "TH": {"JawOpen": 0.18, "TongueOut": 0.35, "MouthLowerDownLeft": 0.1, "MouthLowerDownRight": 0.1},
+    "SH": {"JawOpen": 0.15, "MouthFunnel": 0.55, "MouthPucker": 0.25, "MouthShrugUpper": 0.2, "MouthShrugLower": 0.2},
+    "round": {"JawOpen": 0.22, "MouthFunnel": 0.35, "MouthPucker": 0.7},
+    "spread": {"JawOpen": 0.22, "MouthSmileLeft": 0.25, "MouthSmileRight": 0.25, "MouthStretchLeft": 0.35,
+               "MouthStretchRight": 0.35, "MouthDimpleLeft": 0.1, "MouthDimpleRight": 0.1},
+    "open": {"JawOpen": 0.5, "MouthLowerDownLeft": 0.3, "MouthLowerDownRight": 0.3, "MouthUpperUpLeft": 0.15,
+             "MouthUpperUpRight": 0.15},
+    "mid": {"JawOpen": 0.3, "MouthLowerDownLeft": 0.15, "MouthLowerDownRight": 0.15},
+    "R": {"JawOpen": 0.15, "MouthFunnel": 0.3, "MouthPucker": 0.35},
+    "other": {"JawOpen": 0.14, "MouthStretchLeft": 0.1, "MouthStretchRight": 0.1, "MouthLowerDownLeft": 0.1,
+              "MouthLowerDownRight": 0.1},
+}  # fmt: skip
+
+# eSpeak NG's IPA symbols (what Piper's alignments name) -> viseme. Length and stress
+# marks, word gaps and punctuation are handled by the training labeller.
+PHONE_VISEME: dict[str, str] = {
+    **dict.fromkeys("pbm", "PBM"),
+    **dict.fromkeys("fv", "FV"),
+    **dict.fromkeys("θð", "TH"),
+    **dict.fromkeys("ʃʒ", "SH"),
+    **dict.fromkeys("uʊowɔ", "round"),
+    **dict.fromkeys("iɪeɛæjᵻ", "spread"),
+    **dict.fromkeys("ɑaʌɐɒ", "open"),
+    **dict.fromkeys("əɜ", "mid"),
+    **dict.fromkeys("ɹɚɝ", "R"),
+    **dict.fromkeys("tdnlszkɡgŋhɾʔxç", "other"),
+}
+
+CONTEXT_BEFORE_ROWS = 8  # 60 Hz feature rows before a frame's two rows (133 ms)
+CONTEXT_AFTER_ROWS = 8  # and after them
+SMOOTHING = np.array([0.25, 0.5, 0.25])  # across frames, centred: one frame of look-ahead more
+ROWS_PER_FRAME = 2
+N_MELS = 64
+INPUT_DIM = N_MELS + 2  # spectral shape, loudness below the running peak, voicing
+WINDOW_ROWS = CONTEXT_BEFORE_ROWS + ROWS_PER_FRAME + CONTEXT_AFTER_ROWS
+PEAK_DECAY_PER_ROW = 1.0 / 120.0  # the loudness peak follower falls 1 nat (8.7 dB) in 2 s
+PEAK_START = -3.0  # log RMS the follower starts from (RMS 0.05, quiet speech)
+SILENCE_BELOW_PEAK = -10.0  # the loudness input of padding rows (digital silence is ~-11)
+
+
+def face_rows_needed(frame: int) -> int:
+    """Feature rows that must exist before frame ``frame``'s face is made: its window's,
+    and the next frame's (the smoothing reaches it)."""
+    return ROWS_PER_FRAME * (frame + 2) + CONTEXT_AFTER_ROWS
+
+
+def vrm_presets(curves: dict[str, float]) -> tuple[tuple[str, float], ...]:
+    """VRM's expression presets from ARKit values, for avatars without ARKit shapes:
+    the vowels by how open (aperture over 0.5 is fully open), rounded (funnel or
+    pucker) and spread (stretch and smile) the mouth is; the blinks as they are."""
+    aperture = max(0.0, curves["JawOpen"] - curves["MouthClose"])
+    openness = min(1.0, aperture / 0.5)
+    rounded = min(1.0, max(curves["MouthFunnel"], curves["MouthPucker"]) / 0.6)
+    spread = min(1.0, (curves["MouthStretchLeft"] + curves["MouthStretchRight"] + curves["MouthSmileLeft"]
+                       + curves["MouthSmileRight"]) / 1.2)  # fmt: skip
+    left, right = curves["EyeBlinkLeft"], curves["EyeBlinkRight"]
+    return (
+        ("A", openness * (1.0 - rounded) * (1.0 - spread)),
+        ("I", (1.0 - openness) * spread),
+        ("U", (1.0 - openness) * rounded),
+        ("E", openness * spread),
+        ("O", openness * rounded),
+        ("Blink", min(left, right)),
+        ("Blink_L", left),
+        ("Blink_R", right),
+    )
+
+
+def shape_matrix() -> Float64Array:
+    """``(len(VISEMES), len(ARKIT_CURVES))``: each viseme's curve values."""
+    matrix = np.zeros((len(VISEMES), len(ARKIT_CURVES)))
+    for row, viseme in enumerate(VISEMES):
+        for name, value in VISEME_SHAPES[viseme].items():
+            matrix[row, CURVE_INDEX[name]] = value
+    return matrix
+
+
+class FaceInputs:
+    """Raw audio feature rows ``(n, 67)`` (models/audio_features: log mel, log RMS, log
+    F0, voicing) to the network's rows ``(n, INPUT_DIM)``: the mel spectrum's shape (its
+    mean over bands removed: the level and the microphone's gain drop out), loudness
+    below a decaying running peak, voicing. Streaming: the peak is the only state, so
+    training (a whole utterance) and a session (chunk by chunk) give the same rows."""
+
+    def __init__(self) -> None:
+        self._peak = PEAK_START
+
+    def rows(self, raw: Float32Array) -> Float32Array:
+        raw = np.asarray(raw, np.float32)
+        out = np.empty((raw.shape[0], INPUT_DIM), np.float32)
+        mel = raw[:, :N_MELS]
+        out[:, :N_MELS] = mel - mel.mean(axis=1, keepdims=True)
+        peak = self._peak
+        for index, loudness in enumerate(raw[:, N_MELS].tolist()):
+            peak = max(loudness, peak - PEAK_DECAY_PER_ROW)
+            out[index, N_MELS] = loudness - peak
+        self._peak = peak
+        out[:, N_MELS + 1] = raw[:, N_MELS + 2]
+        return out
+
+
+@dataclass(frozen=True)
+class FaceModel:
+    """The viseme network: windows of ``FaceInputs`` rows -> viseme probabilities. A
+    two-hidden-layer perceptron, weights float32; shared by every session."""
+
+    mean: Float32Array  # (INPUT_DIM,) row normalisation
+    std: Float32Array
+    layers: tuple[tuple[Float32Array, Float32Array], ...]  # (weight (in, out), bias (out,))
+    version: str
+    shapes: Float64Array
+    directory: Path  # where it was loaded from (an inference child loads it again)
+
+    @classmethod
+    def load(cls, directory: Path) -> FaceModel:
+        with np.load(directory / "face_model.npz") as data:
+            count = int(data["layer_count"])
+            layers = tuple((data[f"w{i}"].astype(np.float32), data[f"b{i}"].astype(np.float32)) for i in range(count))
+            mean, std = data["mean"].astype(np.float32), data["std"].astype(np.float32)
+        card = json.loads((directory / "face_model.json").read_text(encoding="utf-8"))
+        if tuple(card["visemes"]) != VISEMES or int(card["window_rows"]) != WINDOW_ROWS:
+            raise ValueError(f"{directory}: face model made for other visemes or window; re-train it")
+        return cls(mean, std, layers, str(card["version"]), shape_matrix(), directory)
+
+    def probabilities(self, windows: Float32Array) -> Float64Array:
+        """``(n, WINDOW_ROWS, INPUT_DIM)`` normalised rows -> ``(n, len(VISEMES))``."""
+        # One BLAS call per frame (a stacked matmul loops over the stack): a batched
+        # GEMM's blocking depends on the batch size, so a frame's numbers would depend on
+        # how many frames the audio chunking made computable at once.
+        hidden = windows.reshape(windows.shape[0], 1, -1)
+        for index, (weight, bias) in enumerate(self.layers):
+            hidden = np.matmul(hidden, weight) + bias
+            if index < len(self.layers) - 1:
+                hidden = np.maximum(hidden, 0.0)
+        logits = hidden[:, 0, :].astype(np.float64)
+        logits -= logits.max(axis=1, keepdims=True)
+        exp = np.exp(logits)
+        return exp / exp.sum(axis=1, keepdims=True)
+
+
+DEFAULT_FACE_DIR = Path(__file__).parent / "face_model"
+
+
+def load_face_model(directory: Path | None = None) -> FaceModel | None:
+    """The face model in ``directory``, else the bundled one; None when no directory is
+    given and none is bundled (sessions then have no face)."""
+    if directory is None:
+        if not (DEFAULT_FACE_DIR / "face_model.npz").exists():
+            return None
+        directory = DEFAULT_FACE_DIR
+    return FaceModel.load(directory)
+
+
+class FaceStream:
+    """One session's face: feature rows in (``push_rows``, 60 Hz, raw), curves out per
+    motion frame (``curves_for(n)``, in ``ARKIT_CURVES`` order), frame by frame as the
+    audio allows; ``finish()`` once the audio (and its silence padding) is all in."""
+
+    def __init__(self, model: FaceModel, seed: int, fps: float = 30.0) -> None:
+        self.model = model
+        self.fps = fps
+        self._inputs = FaceInputs()
+        # Left padding: rows of silence before the session began (as training's
+        # utterances, which start with silence).
+        self._rows: Float32Array = np.repeat(self._silence_row(), CONTEXT_BEFORE_ROWS, axis=0)
+        self._rows_start = -CONTEXT_BEFORE_ROWS  # row index of _rows[0]
+        self._loudness: list[float] = []  # per row from _meta_start: log RMS below the running peak
+        self._pitch: list[float] = []  # per row from _meta_start: log F0 (0 unvoiced)
+        self._meta_start = 0
+        self._probabilities: list[Float64Array] = []  # per frame from _probabilities_start
+        self._probabilities_start = 0
+        self._curves: dict[int, Float64Array] = {}
+        self._next_frame = 0  # next frame to turn into curves
+        self._finished = False
+        self._procedural = Procedural(np.random.default_rng([seed, 7]), fps)
+
+    @property
+    def frames_ready(self) -> int:
+        return self._next_frame
+
+    def _silence_row(self) -> Float32Array:
+        row = np.zeros((1, INPUT_DIM), np.float32)
+        row[0, N_MELS] = SILENCE_BELOW_PEAK
+        return ((row - self.model.mean) / self.model.std).astype(np.float32)
+
+    def push_rows(self, raw: Float32Array) -> None:
+        if not len(raw):
+            return
+        rows = self._inputs.rows(raw)
+        self._loudness.extend(rows[:, N_MELS].tolist())
+        self._pitch.extend(np.asarray(raw, np.float32)[:, N_MELS + 1].tolist())
+        self._rows = np.concatenate([self._rows, ((rows - self.model.mean) / self.model.std).astype(np.float32)])
+        self._advance()
+
+    def finish(self) -> None:
+        """No more rows: the last frames' windows are padded with silence."""
+        self._finished = True
+        self._advance()
+
+    def curves_for(self, frame: int) -> Float64Array:
+        """Frame ``frame``'s curves (each frame asked for once)."""
+        curves = self._curves.pop(frame, None)
+        if curves is None:
+            raise LookupError(f"face frame {frame} not ready ({self._next_frame} made)")
+        return curves
+
+    def _rows_available(self) -> int:
+        return self._rows_start + len(self._rows)
+
+    def _advance(self) -> None:
+        available = self._rows_available()
+        first = self._probabilities_start + len(self._probabilities)
+        # Frames whose whole window has arrived (finished: every frame with a row).
+        stop = (available - CONTEXT_AFTER_ROWS) // ROWS_PER_FRAME
+        if self._finished:
+            stop = max(stop, -(-available // ROWS_PER_FRAME))
+        if stop > first:
+            self._probabilities.extend(self._window_probabilities(first, stop))
+        made = self._probabilities_start + len(self._probabilities)
+        # Curves for frames whose next frame (the smoothing's) has probabilities.
+        last = made if self._finished else made - 1
+        while self._next_frame < last:
+            self._curves[self._next_frame] = self._frame_curves(self._next_frame, made)
+            self._next_frame += 1
+        self._forget()
+
+    def _window_probabilities(self, first: int, stop: int) -> Float64Array:
+        need_end = stop * ROWS_PER_FRAME + CONTEXT_AFTER_ROWS
+        short = need_end - self._rows_available()
+        if short > 0:  # only once finished: the windows run into silence
+            self._rows = np.concatenate([self._rows, np.repeat(self._silence_row(), short, axis=0)])
+        offsets = np.arange(first, stop) * ROWS_PER_FRAME - CONTEXT_BEFORE_ROWS - self._rows_start
+        index = offsets[:, None] + np.arange(WINDOW_ROWS)[None, :]
+        return self.model.probabilities(self._rows[index])
+
+    def _frame_curves(self, frame: int, made: int) -> Float64Array:
+        start = self._probabilities_start
+        neighbours = [self._probabilities[min(max(n, start), made - 1) - start] for n in (frame - 1, frame, frame + 1)]
+        smoothed = SMOOTHING[0] * neighbours[0] + SMOOTHING[1] * neighbours[1] + SMOOTHING[2] * neighbours[2]
+        curves = smoothed @ self.model.shapes
+        rows = slice(frame * ROWS_PER_FRAME - self._meta_start, (frame + 1) * ROWS_PER_FRAME - self._meta_start)
+        loudness = self._loudness[rows] or [SILENCE_BELOW_PEAK]
+        below_peak = float(np.mean(loudness))
+        # Louder speech opens the jaw wider, quieter less: 0.6 .. 1.3 of the shape; and
+        # the whole mouth fades to rest as the voice falls to a pause's level (3 to 6
+        # nats, 26 to 52 dB, below the running peak), whatever the network guesses there.
+        scale = float(np.clip(1.3 + 0.25 * below_peak, 0.6, 1.3))
+        for name in ("JawOpen", "MouthLowerDownLeft", "MouthLowerDownRight"):
+            curves[CURVE_INDEX[name]] *= scale
+        curves[MOUTH] *= float(np.clip((below_peak + 6.0) / 3.0, 0.0, 1.0))
+        # Lips meet on p/b/m whatever the jaw does: MouthClose follows the jaw as far as
+        # the closure's probability (this frame's, sharper than the smoothing's).
+        closure = float(np.clip(2.0 * neighbours[1][VISEMES.index("PBM")], 0.0, 1.0))
+        jaw, close = CURVE_INDEX["JawOpen"], CURVE_INDEX["MouthClose"]
+        curves[close] = max(curves[close], closure * curves[jaw])
+        pitch = max(self._pitch[rows] or [0.0])
+        self._procedural.apply(curves, below_peak, pitch)
+        return np.clip(curves, -1.0, 1.0)
+
+    def _forget(self) -> None:
+        # The smoothing reaches one frame back, the next window CONTEXT_BEFORE_ROWS back.
+        keep = max(self._next_frame - 1, self._probabilities_start)
+        drop = keep - self._probabilities_start
+        if drop > 0:
+            del self._probabilities[:drop]
+            self._probabilities_start += drop
+        first_row = (self._probabilities_start + len(self._probabilities)) * ROWS_PER_FRAME - CONTEXT_BEFORE_ROWS
+        if first_row > self._rows_start:
+            self._rows = self._rows[first_row - self._rows_start :]
+            self._rows_start = first_row
+        meta_drop = self._next_frame * ROWS_PER_FRAME - self._meta_start
+        if meta_drop > 0:
+            del self._loudness[:meta_drop], self._pitch[:meta_drop]
+            self._meta_start += meta_drop
+
+
+class Procedural:
+    """What the voice does not say but a face does: blinks (about 15 a minute, half of
+    them at the start of a pause after speech, none within 1.5 s of the last), eye
+    saccades while speaking (a new gaze every 0.4-2 s, small angles), brows raised on
+    pitch accents (F0 above its running mean while voiced)."""
+
+    BLINK_SHAPE = (0.5, 1.0, 1.0, 0.7, 0.35, 0.1)  # per frame: ~200 ms, fast close, slower open
+
+    def __init__(self, rng: np.random.Generator, fps: float) -> None:
+        self.rng = rng
+        self.fps = fps
+        self._since_blink = int(rng.integers(0, int(2 * fps)))
+        self._blink_frame = -1  # index into BLINK_SHAPE while blinking
+        self._speaking_frames = 0
+        self._quiet_frames = 0
+        self._gaze = np.zeros(2)  # yaw, pitch in the curves' units (-1 .. 1 of the look shapes)
+        self._gaze_target = np.zeros(2)
+        self._next_saccade = int(rng.integers(int(0.4 * fps), int(2 * fps)))
+        self._pitch_mean = 0.0
+        self._brow = 0.0
+
+    def apply(self, curves: Float64Array, below_peak: float, log_f0: float) -> None:
+        speaking = below_peak > -3.0
+        self._speaking_frames = self._speaking_frames + 1 if speaking else 0
+        self._quiet_frames = 0 if speaking else self._quiet_frames + 1
+        self._blink(curves)
+        self._saccade(curves, speaking)
+        self._brows(curves, log_f0)
+
+    def _blink(self, curves: Float64Array) -> None:
+        self._since_blink += 1
+        if self._blink_frame < 0 and self._since_blink > 1.5 * self.fps:
+            # A pause just began after speech: blink more often there (phrase ends).
+            rate_per_s = 1.2 if self._quiet_frames == 3 else 0.17
+            if self.rng.random() < rate_per_s / self.fps or self._since_blink > 6 * self.fps:
+                self._blink_frame = 0
+        if self._blink_frame >= 0:
+            value = self.BLINK_SHAPE[self._blink_frame]
+            curves[CURVE_INDEX["EyeBlinkLeft"]] = curves[CURVE_INDEX["EyeBlinkRight"]] = value
+            self._blink_frame += 1
+            if self._blink_frame == len(self.BLINK_SHAPE):
+                self._blink_frame, self._since_blink = -1, 0
+
+    def _saccade(self, curves: Float64Array, speaking: bool) -> None:
+        self._next_saccade -= 1
+        if self._next_saccade <= 0:
+            spread = (0.25, 0.15) if speaking else (0.12, 0.08)
+            self._gaze_target = self.rng.normal(0.0, spread) * (self.rng.random() > 0.3)
+            self._next_saccade = int(self.rng.integers(int(0.4 * self.fps), int(2 * self.fps)))
+        self._gaze += 0.7 * (self._gaze_target - self._gaze)  # a saccade lands in ~2 frames
+        yaw, pitch = np.clip(self._gaze, -1.0, 1.0)
+        # Looking to the subject's left: left eye out, right eye in (ARKit's sides).
+        curves[CURVE_INDEX["EyeLookOutLeft"]] = curves[CURVE_INDEX["EyeLookInRight"]] = max(yaw, 0.0)
+        curves[CURVE_INDEX["EyeLookInLeft"]] = curves[CURVE_INDEX["EyeLookOutRight"]] = max(-yaw, 0.0)
+        curves[CURVE_INDEX["EyeLookUpLeft"]] = curves[CURVE_INDEX["EyeLookUpRight"]] = max(pitch, 0.0)
+        curves[CURVE_INDEX["EyeLookDownLeft"]] = curves[CURVE_INDEX["EyeLookDownRight"]] = max(-pitch, 0.0)
+        for side in ("LeftEye", "RightEye"):  # radians, as the app sends; 1.0 of the shapes ~ 30 degrees
+            curves[CURVE_INDEX[f"{side}Yaw"]] = 0.52 * yaw
+            curves[CURVE_INDEX[f"{side}Pitch"]] = -0.52 * pitch
+
+    def _brows(self, curves: Float64Array, log_f0: float) -> None:
+        target = 0.0
+        if log_f0 > 0:
+            self._pitch_mean = log_f0 if self._pitch_mean == 0 else self._pitch_mean + 0.02 * (log_f0 - self._pitch_mean)
+            target = float(np.clip(4.0 * (log_f0 - self._pitch_mean - 0.05), 0.0, 0.6))
+        self._brow += (0.5 if target > self._brow else 0.12) * (target - self._brow)
+        curves[CURVE_INDEX["BrowInnerUp"]] = self._brow
+        curves[CURVE_INDEX["BrowOuterUpLeft"]] = curves[CURVE_INDEX["BrowOuterUpRight"]] = 0.7 * self._brow

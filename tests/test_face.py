@@ -1,0 +1,262 @@
+"""The face channel: the bundled face model through the streaming pipeline (curves on
+every frame, independent of chunking, ready before the body, the body unchanged), what
+it does with speech and silence, the Live Link Face packet against a reader written
+here from the layout, and a real server's sessions: ready.curves, the frames' curves,
+Live Link Face packets and VMC blend values over real UDP sockets."""
+
+import asyncio
+import csv
+import struct
+
+import numpy as np
+import pytest
+from pythonosc.osc_bundle import OscBundle
+
+from gesturestream.models.audio_features import AudioFeatureConfig, extract_features
+from gesturestream.models.face import ARKIT_CURVES, CURVE_INDEX, FaceStream, load_face_model, vrm_presets
+from gesturestream.models.genea import read_audio
+from gesturestream.models.pipeline import SpeechPipeline, generate_offline
+from gesturestream.protocol import livelinkface
+from gesturestream.protocol.livelinkface import LiveLinkFaceError, LiveLinkFacePacket
+from tests.conftest import FIXTURES, inference_ready, scaled
+
+SPEECH_WAV = FIXTURES / "speech_hello.wav"
+
+
+@pytest.fixture(scope="module")
+def face():
+    model = load_face_model()
+    assert model is not None, "the face model ships in models/face_model/"
+    return model
+
+
+@pytest.fixture(scope="module")
+def speech_16k():
+    return read_audio(SPEECH_WAV, 16000)
+
+
+def _aperture(curves):
+    return np.maximum(0.0, curves[:, CURVE_INDEX["JawOpen"]] - curves[:, CURVE_INDEX["MouthClose"]])
+
+
+# ------------------------------------------------------------------ the model in the pipe
+
+
+def test_the_curves_do_not_depend_on_how_the_rows_arrive(face, speech_16k):
+    rows = extract_features(speech_16k, AudioFeatureConfig())
+    whole = FaceStream(face, seed=3)
+    whole.push_rows(rows)
+    whole.finish()
+    chunked = FaceStream(face, seed=3)
+    rng = np.random.default_rng(0)
+    at = 0
+    while at < len(rows):
+        step = int(rng.integers(1, 9))
+        chunked.push_rows(rows[at : at + step])
+        at += step
+    chunked.finish()
+    frames = len(rows) // 2
+    assert whole.frames_ready >= frames and chunked.frames_ready >= frames
+    a = np.stack([whole.curves_for(n) for n in range(frames)])
+    b = np.stack([chunked.curves_for(n) for n in range(frames)])
+    assert a.shape == (frames, 61)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_every_frame_carries_the_face_and_the_body_is_what_it_was_without(onnx_model, word_vectors, face, speech_16k):
+    with_face = generate_offline(onnx_model, word_vectors, speech_16k, 16000, seed=1, face=face)
+    without = generate_offline(onnx_model, word_vectors, speech_16k, 16000, seed=1)
+    assert len(with_face) == len(without) == int(len(speech_16k) * 30 // 16000)
+    for a, b in zip(with_face, without, strict=True):
+        assert a.curves is not None and a.curves.shape == (61,) and b.curves is None
+        np.testing.assert_array_equal(a.rotations, b.rotations)
+        np.testing.assert_array_equal(a.translations, b.translations)
+
+
+def test_streamed_in_small_chunks_the_face_is_ready_with_each_body_frame(onnx_model, word_vectors, face, speech_16k):
+    offline = generate_offline(onnx_model, word_vectors, speech_16k, 16000, seed=2, face=face)
+    pipeline = SpeechPipeline(onnx_model, word_vectors, seed=2, input_rate_hz=16000, face=face)
+    frames = []
+    for start in range(0, len(speech_16k), 320):  # 20 ms chunks, frames taken after each
+        pipeline.push_audio(speech_16k[start : start + 320])
+        pipeline.run_until_blocked()
+        frames += pipeline.take_frames()  # a face not ready would raise here
+    pipeline.finish()
+    pipeline.run_until_blocked()
+    frames += pipeline.take_frames()
+    assert len(frames) == len(offline)
+    np.testing.assert_allclose(np.stack([f.curves for f in frames]), np.stack([f.curves for f in offline]), atol=1e-6)
+
+
+def test_the_mouth_moves_with_speech_and_shuts_in_silence(face, speech_16k):
+    from gesturestream.tools.face_metrics import face_curves, frame_loudness
+
+    silence_s = 1.5
+    rng = np.random.default_rng(0)
+    quiet = rng.normal(0, 5e-4, int(silence_s * 16000)).astype(np.float32)  # a microphone's floor
+    samples = np.concatenate([quiet, speech_16k, quiet])
+    curves = face_curves(face, samples)
+    aperture = _aperture(curves)
+    lead = int(silence_s * 30)
+    assert aperture[5 : lead - 5].max() < 0.1  # closed before the speech
+    assert aperture[-lead + 8 : -3].max() < 0.1  # and after it
+    speech = slice(lead, len(curves) - lead)
+    assert np.percentile(aperture[speech], 90) > 0.15  # open while speaking
+    loudness = frame_loudness(samples, 16000, len(curves))
+    assert np.corrcoef(curves[speech, CURVE_INDEX["JawOpen"]], loudness[speech])[0, 1] > 0.4
+    assert np.all(curves[:, :52] >= 0) and np.all(curves[:, :52] <= 1)
+    assert not curves[:, CURVE_INDEX["HeadYaw"] : CURVE_INDEX["HeadRoll"] + 1].any()  # the head is the body's
+
+
+def test_blinks_come_at_a_human_rate(face):
+    rng = np.random.default_rng(1)
+    quiet = rng.normal(0, 5e-4, 60 * 16000).astype(np.float32)
+    from gesturestream.tools.face_metrics import face_curves
+
+    blink = face_curves(face, quiet, seed=4)[:, CURVE_INDEX["EyeBlinkLeft"]]
+    per_minute = int(np.sum((blink[1:] >= 0.5) & (blink[:-1] < 0.5)))
+    assert 6 <= per_minute <= 30
+
+
+def test_vrm_presets_follow_the_mouth():
+    closed = dict.fromkeys(ARKIT_CURVES, 0.0)
+    assert all(value == 0.0 for _, value in vrm_presets(closed))
+    open_a = {**closed, "JawOpen": 0.5}
+    assert dict(vrm_presets(open_a))["A"] == pytest.approx(1.0)
+    rounded = {**closed, "JawOpen": 0.1, "MouthPucker": 0.6}
+    presets = dict(vrm_presets(rounded))
+    assert presets["U"] > 0.7 and presets["A"] < 0.2
+    blink = dict(vrm_presets({**closed, "EyeBlinkLeft": 1.0, "EyeBlinkRight": 0.4}))
+    assert (blink["Blink_L"], blink["Blink_R"], blink["Blink"]) == (1.0, 0.4, 0.4)
+
+
+# ------------------------------------------------------------------ the Live Link Face packet
+
+
+def _read_packet(data: bytes):
+    """The layout, read here without the project's code: u8 version, two (i32 length,
+    UTF-8), i32 frame, f32 sub-frame, i32 numerator, i32 denominator, u8 count, floats;
+    all big-endian."""
+    version = data[0]
+    (device_length,) = struct.unpack(">i", data[1:5])
+    device = data[5 : 5 + device_length].decode()
+    at = 5 + device_length
+    (subject_length,) = struct.unpack(">i", data[at : at + 4])
+    subject = data[at + 4 : at + 4 + subject_length].decode()
+    at += 4 + subject_length
+    frame, sub_frame, numerator, denominator = struct.unpack(">ifii", data[at : at + 16])
+    count = data[at + 16]
+    values = struct.unpack(f">{count}f", data[at + 17 :])
+    return version, device, subject, frame, sub_frame, numerator, denominator, values
+
+
+def test_a_packet_is_the_apps_layout_byte_for_byte():
+    values = tuple(np.linspace(0, 1, 61).astype(np.float32).tolist())
+    packet = LiveLinkFacePacket("iPhone-é", "Face1", 1234, 0.5, 60, 1, values)
+    data = livelinkface.encode(packet)
+    assert len(data) == 1 + 4 + len("iPhone-é".encode()) + 4 + 5 + 16 + 1 + 61 * 4
+    assert _read_packet(data) == (6, "iPhone-é", "Face1", 1234, 0.5, 60, 1, values)
+    assert livelinkface.decode(data) == packet
+    announcement = livelinkface.encode(LiveLinkFacePacket("dev", "Face1"))
+    assert livelinkface.decode(announcement) == LiveLinkFacePacket("dev", "Face1")
+
+
+@pytest.mark.parametrize(
+    ("mutate", "code"),
+    [
+        (lambda d: d[:7], "truncated"),
+        (lambda d: b"\x05" + d[1:], "bad_version"),
+        (lambda d: d[:1] + struct.pack(">i", 9999) + d[5:], "bad_length"),
+        (lambda d: d[:1] + struct.pack(">i", -1) + d[5:], "bad_length"),
+        (lambda d: d + b"\x00", "bad_length"),
+        (lambda d: d[:-3], "bad_length"),
+        (lambda d: d[:1] + struct.pack(">i", 2) + b"\xff\xfe" + d[5 + 3 :], "bad_text"),
+        (lambda d: d[:-245] + b"\x3c" + d[-244:], "bad_count"),
+        (lambda d: d[:-4] + struct.pack(">f", float("nan")), "bad_value"),
+        (lambda d: d + b"\x00" * 2000, "too_long"),
+    ],
+)
+def test_a_bad_packet_is_refused_with_its_reason(mutate, code):
+    data = livelinkface.encode(LiveLinkFacePacket("dev", "Face1", 1, 0.0, 60, 1, (0.25,) * 61))
+    with pytest.raises(LiveLinkFaceError) as caught:
+        livelinkface.decode(mutate(data))
+    assert caught.value.code == code
+
+
+# ------------------------------------------------------------------ a real server
+
+
+class _Collect(asyncio.DatagramProtocol):
+    def __init__(self):
+        self.datagrams = []
+
+    def datagram_received(self, data, addr):
+        self.datagrams.append(data)
+
+
+async def _udp_receiver():
+    """A real UDP socket on port 0, read by the loop as datagrams come (a burst of an
+    asap session overflows a socket buffer read only at the end)."""
+    transport, protocol = await asyncio.get_running_loop().create_datagram_endpoint(_Collect, local_addr=("127.0.0.1", 0))
+    return transport, protocol
+
+
+async def test_a_speech_session_names_its_curves_and_sends_them_everywhere(onnx_model, tmp_path):
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
+    from gesturestream.server.sinks.livelinkface_udp import LiveLinkFaceSettings
+    from gesturestream.server.sinks.vmc import VmcSettings
+    from gesturestream.tools.client import read_speech_pcm16, run_session, save_curves, speech_inputs
+
+    (face_transport, face_in), (vmc_transport, vmc_in) = await _udp_receiver(), await _udp_receiver()
+    sinks = {
+        "livelinkface": LiveLinkFaceSettings(face_transport.get_extra_info("sockname")),
+        "vmc": VmcSettings(vmc_transport.get_extra_info("sockname")),
+    }
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, sinks=sinks), model=onnx_model)
+    await server.start()
+    try:
+        await inference_ready(server)  # else the first frames come in a burst, more than a socket buffer holds
+        pcm, rate = read_speech_pcm16(SPEECH_WAV)
+        pcm = pcm[: 2 * rate * 3]  # 3 s, paced in real time: the UDP readers keep up
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        start = {"type": "start", "version": 1, "source": "speech", "sample_rate_hz": rate, "subject": "Talker"}
+        result, plain = await asyncio.wait_for(
+            asyncio.gather(
+                run_session(url, start, speech_inputs(pcm, rate, [], 100, realtime=False)),
+                run_session(
+                    url, {**start, "face": False, "subject": "NoFace"}, speech_inputs(pcm, rate, [], 100, realtime=False)
+                ),
+            ),
+            scaled(60),
+        )
+        await asyncio.sleep(0.3)
+    finally:
+        await server.stop()
+        face_transport.close()
+        vmc_transport.close()
+    assert tuple(result.ready["curves"]) == ARKIT_CURVES
+    assert all(set(frame["curves"]) == set(ARKIT_CURVES) for frame in result.frames)
+    assert "curves" not in plain.ready and all("curves" not in frame for frame in plain.frames)
+
+    packets = [_read_packet(p) for p in face_in.datagrams]
+    assert len(packets) == len(result.frames)  # one a frame, none for the session without a face
+    for (version, device, subject, frame, sub_frame, numerator, _, values), sent in zip(packets, result.frames, strict=True):
+        assert (version, device, subject, numerator) == (6, "gesturestream", "Talker", 60)
+        assert frame + sub_frame == pytest.approx(sent["time_s"] * 60, abs=1e-3)
+        np.testing.assert_allclose(values, [sent["curves"][name] for name in ARKIT_CURVES], atol=1e-5)
+
+    bundles = [OscBundle(p) for p in vmc_in.datagrams]
+    assert len(bundles) == len(result.frames) + len(plain.frames)
+    with_face = [b for b in bundles if any(m.address == "/VMC/Ext/Blend/Val" for m in b)]
+    assert len(with_face) == len(result.frames)
+    names = [m.params[0] for m in with_face[10] if m.address == "/VMC/Ext/Blend/Val"]
+    assert names == [*ARKIT_CURVES, "A", "I", "U", "E", "O", "Blink", "Blink_L", "Blink_R"]
+    assert [m.address for m in with_face[10]][-1] == "/VMC/Ext/Blend/Apply"
+
+    out = tmp_path / "face.csv"
+    save_curves(out, result)
+    rows = list(csv.reader(out.open()))
+    assert rows[0] == ["Timecode", "BlendShapeCount", *ARKIT_CURVES]
+    assert len(rows) == 1 + len(result.frames) and rows[1][:2] == ["00:00:00:00.000", "61"]
+    assert rows[31][0] == "00:00:01:00.000"

@@ -1,0 +1,151 @@
+"""Training the face's viseme network (models/face.py) on ``tools/face_corpus.py``'s
+labelled feature rows: a two-hidden-layer perceptron over each frame's window of rows,
+cross-entropy with rarer visemes weighted up, a random spectral tilt per window (a
+microphone's colour), a held-out tenth of the utterances; writes ``face_model.npz``
+(copy it and ``face_model.json`` into ``models/face_model/``). PyTorch: the train extra.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gesturestream.models.face import (
+    CONTEXT_AFTER_ROWS,
+    CONTEXT_BEFORE_ROWS,
+    INPUT_DIM,
+    N_MELS,
+    ROWS_PER_FRAME,
+    SILENCE_BELOW_PEAK,
+    VISEMES,
+    WINDOW_ROWS,
+)
+
+
+def windows_index(utterance_frames: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """For every frame, the row index its window starts at (into the rows padded per
+    utterance with silence rows either side) and its utterance number."""
+    starts, owners = [], []
+    padded_start = 0
+    for number, frames in enumerate(utterance_frames.tolist()):
+        # Each utterance is laid out as CONTEXT_BEFORE silence rows, its rows, CONTEXT_AFTER silence rows.
+        starts.append(padded_start + np.arange(frames) * ROWS_PER_FRAME)
+        owners.append(np.full(frames, number))
+        padded_start += CONTEXT_BEFORE_ROWS + frames * ROWS_PER_FRAME + CONTEXT_AFTER_ROWS
+    return np.concatenate(starts), np.concatenate(owners)
+
+
+def padded_rows(rows: NDArray[np.float32], utterance_frames: NDArray[np.int64]) -> NDArray[np.float32]:
+    silence = np.zeros((1, INPUT_DIM), np.float32)
+    silence[0, -2] = SILENCE_BELOW_PEAK
+    parts, at = [], 0
+    for frames in utterance_frames.tolist():
+        count = frames * ROWS_PER_FRAME
+        parts += [np.repeat(silence, CONTEXT_BEFORE_ROWS, 0), rows[at : at + count], np.repeat(silence, CONTEXT_AFTER_ROWS, 0)]
+        at += count
+    return np.concatenate(parts)
+
+
+def train(
+    data: dict[str, Any],
+    out: Path,
+    epochs: int,
+    hidden: tuple[int, int],
+    seed: int,
+    threads: int,
+    class_weight_power: float = 0.5,
+) -> dict[str, Any]:
+    import torch
+
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    frames = data["utterance_frames"]
+    rows = padded_rows(data["rows"], frames)
+    mean = rows.mean(axis=0)
+    std = rows.std(axis=0) + 1e-3
+    normalised = torch.from_numpy(((rows - mean) / std).astype(np.float32))
+    starts, owners = windows_index(frames)
+    labels = torch.from_numpy(data["labels"])
+    copies = int(data["copies"])
+    held_out = (owners // copies) % 10 == 0  # every copy of a held-out utterance
+    train_index = torch.from_numpy(np.flatnonzero(~held_out))
+    test_index = torch.from_numpy(np.flatnonzero(held_out))
+    offsets = torch.arange(WINDOW_ROWS)
+    starts_t = torch.from_numpy(starts)
+
+    def batch(index: torch.Tensor) -> torch.Tensor:
+        return normalised[starts_t[index][:, None] + offsets[None, :]].reshape(len(index), -1)
+
+    # A microphone's and room's colour: a random spectral tilt (up to about +-6 dB across
+    # the band) on each training window's mel rows, in normalised units.
+    ramp = torch.from_numpy((np.linspace(-1.0, 1.0, N_MELS) / std[:N_MELS]).astype(np.float32))
+
+    def tilted(inputs: torch.Tensor) -> torch.Tensor:
+        windows = inputs.reshape(len(inputs), WINDOW_ROWS, INPUT_DIM).clone()
+        tilt = 0.35 * torch.randn(len(inputs), 1, 1)
+        windows[:, :, :N_MELS] += tilt * ramp
+        return windows.reshape(len(inputs), -1)
+
+    counts = np.bincount(data["labels"][~held_out], minlength=len(VISEMES)).astype(np.float64)
+    # Rare classes count more (p/b/m closures are short and few), softened by a power below 1.
+    weights = torch.tensor((counts.sum() / np.maximum(counts, 1) / len(VISEMES)) ** class_weight_power, dtype=torch.float32)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(WINDOW_ROWS * INPUT_DIM, hidden[0]),
+        torch.nn.ReLU(),
+        torch.nn.Dropout(0.2),
+        torch.nn.Linear(hidden[0], hidden[1]),
+        torch.nn.ReLU(),
+        torch.nn.Linear(hidden[1], len(VISEMES)),
+    )
+    optimiser = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    steps_per_epoch = -(-len(train_index) // 512)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=2e-3, total_steps=epochs * steps_per_epoch)
+    loss_fn = torch.nn.CrossEntropyLoss(weight=weights, label_smoothing=0.05)
+    history = []
+    for epoch in range(epochs):
+        net.train()
+        order = train_index[torch.randperm(len(train_index))]
+        total = 0.0
+        for first in range(0, len(order), 512):
+            index = order[first : first + 512]
+            inputs = tilted(batch(index))
+            inputs = inputs + 0.05 * torch.randn_like(inputs)
+            loss = loss_fn(net(inputs), labels[index])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            total += float(loss) * len(index)
+        accuracy, per_class = _accuracy(net, batch, test_index, labels)
+        history.append({"epoch": epoch + 1, "loss": total / len(order), "held_out_accuracy": accuracy})
+        print(f"epoch {epoch + 1}/{epochs}: loss {total / len(order):.3f}, held-out accuracy {accuracy:.3f}", file=sys.stderr)
+    layers = [module for module in net if isinstance(module, torch.nn.Linear)]
+    arrays: dict[str, Any] = {
+        "mean": mean.astype(np.float32),
+        "std": std.astype(np.float32),
+        "layer_count": np.array(len(layers)),
+    }
+    for number, layer in enumerate(layers):
+        arrays[f"w{number}"] = layer.weight.detach().numpy().T.astype(np.float32)
+        arrays[f"b{number}"] = layer.bias.detach().numpy().astype(np.float32)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "face_model.npz", **arrays)
+    return {"history": history, "held_out_per_class_recall": per_class, "train_frames": len(train_index)}
+
+
+def _accuracy(net: Any, batch: Any, index: Any, labels: Any) -> tuple[float, dict[str, float]]:
+    import torch
+
+    net.eval()
+    with torch.no_grad():
+        predicted = torch.cat([net(batch(index[first : first + 4096])).argmax(1) for first in range(0, len(index), 4096)])
+    truth = labels[index]
+    recall = {
+        name: float((predicted[truth == number] == number).float().mean()) if bool((truth == number).any()) else float("nan")
+        for number, name in enumerate(VISEMES)
+    }
+    return float((predicted == truth).float().mean()), recall

@@ -59,6 +59,7 @@ class Start:
     words_wait_s: float | None = None  # speech: how late words may arrive and still count
     vmc_port: int | None = None  # this session also as VMC bundles to the client's own host, this port
     livelinkface_port: int | None = None  # this session's face also as Live Link Face packets to the client's host
+    face_subject: str | None = None  # a Live Link Face phone subject whose face this session's frames carry
     face: bool = True  # speech: the face's ARKit curves on every frame (when the server has a face model)
     filter_min_cutoff_hz: float = 1.0  # pose: the 1-euro filter's cutoff at rest (lower: smoother, more lag)
     filter_beta: float = 0.7  # pose: how fast its cutoff rises with speed (higher: less lag in fast motion)
@@ -382,6 +383,9 @@ def _parse_start(obj: dict[str, Any]) -> Start:
         vmc_port = _integer(obj, "vmc_port", 0, "start")
         if not 1 <= vmc_port <= 65535:
             raise _invalid("start.vmc_port must be a UDP port, 1 to 65535")
+    face_subject = None
+    if obj.get("face_subject") is not None:
+        face_subject = _string(obj, "face_subject", None, "start", MAX_SUBJECT_CHARS)
     livelinkface_port = None
     if obj.get("livelinkface_port") is not None:
         livelinkface_port = _integer(obj, "livelinkface_port", 0, "start")
@@ -389,6 +393,7 @@ def _parse_start(obj: dict[str, Any]) -> Start:
             raise _invalid("start.livelinkface_port must be a UDP port, 1 to 65535")
     opt = "unsupported_option"
     return Start(
+        face_subject=face_subject,
         livelinkface_port=livelinkface_port,
         face=_bool(obj, "face", Start.face, "start"),
         version=version,

@@ -27,6 +27,7 @@ from gesturestream.protocol.messages import Start
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.connection import TcpTransport, WebSocketTransport, serve_connection
+from gesturestream.server.face_input import FaceInput
 from gesturestream.server.fd_budget import ensure_descriptors
 from gesturestream.server.gc_tuning import settle_after_start
 from gesturestream.server.inference import Scheduler
@@ -63,6 +64,7 @@ class GestureServer:
         self.sources = source_registry((*default_sources(config, self.metrics, model), *extra_sources))
         self.stopping = asyncio.Event()
         self.sinks: list[Sink] = []  # outputs every session also goes to (server/sinks/)
+        self.face_input: FaceInput | None = None  # phones' faces (--livelinkface-port), once started
         self._sessions_held = 0
         self.pending_connections = 0  # connections whose session has not started (capped)
         self.pending_by_address: Counter[str] = Counter()  # ... per client address (capped too)
@@ -109,7 +111,9 @@ class GestureServer:
         ensure_descriptors(config)
         context = self._ssl_context()
         self.sinks = await build_sinks(config.sinks, self.sink_context, self.sink_plugins)
-        sources_context = SourceContext(config, self.metrics, self.library, self.sinks, self.sessions)
+        if config.livelinkface_port is not None:
+            self.face_input = await FaceInput.listen(config.host, config.livelinkface_port, self.metrics)
+        sources_context = SourceContext(config, self.metrics, self.library, self.sinks, self.sessions, self.face_input)
         for source in self.sources.values():
             await source.start(sources_context)
         if config.tcp_port is not None:
@@ -242,6 +246,9 @@ class GestureServer:
         for sink in self.sinks:
             sink.close()
         self.sinks = []
+        if self.face_input is not None:
+            self.face_input.close()
+            self.face_input = None
         for source in self.sources.values():
             await source.stop()
 

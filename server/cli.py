@@ -125,6 +125,11 @@ def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...]
         help="face model directory for speech sessions' curves (default: the bundled one)",
     )
     parser.add_argument("--no-face", action="store_true", help="speech sessions without a face (no ARKit curves)")
+    parser.add_argument(
+        "--livelinkface-port", type=int, default=None, metavar="PORT",
+        help="listen for the Live Link Face app's packets here (UDP, on --host; the app's default target port is 11111):"
+        " a session's start.face_subject then takes that phone's face",
+    )  # fmt: skip
     parser.add_argument("--words-wait-s", type=float, default=defaults.words_wait_s, help="how late an ASR word may arrive (s)")
     parser.add_argument("--max-batch-sessions", type=int, default=defaults.max_batch_sessions)
     parser.add_argument(
@@ -205,6 +210,7 @@ def config_from_args(args: argparse.Namespace, sinks: tuple[SinkPlugin, ...] = S
         speech=not args.no_speech,
         face=not args.no_face,
         face_model_dir=args.face_model,
+        livelinkface_port=args.livelinkface_port,
         words_wait_s=args.words_wait_s,
         max_batch_sessions=args.max_batch_sessions,
         inference=args.inference,

@@ -67,6 +67,9 @@ class ServerConfig:
     # bundled one; face False: no face model loaded, no session has curves.
     face: bool = True
     face_model_dir: Path | None = None
+    # The Live Link Face app in (server/face_input.py): the UDP port phones send to, on
+    # ``host``; None: no listener (``start.face_subject`` is refused).
+    livelinkface_port: int | None = None
     # Default for start.words_wait_s: how late (after its frames' audio) an ASR word may
     # arrive and still count. A live recogniser finalises a word after its end: 0.5 s
     # covers a word of up to 0.5 s sent at its end (or a 0.3 s word 0.2 s after it). It

@@ -35,6 +35,7 @@ from gesturestream.protocol.session import ServerProtocol, State, error_message
 from gesturestream.server.admission import AuthBackoff, MessageBudget, SubjectRegistry
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.deadline import RepeatingDeadline
+from gesturestream.server.face_input import FaceInput
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sinks import Sink
 from gesturestream.server.sources import Source, SourceSession
@@ -63,6 +64,7 @@ class ConnectionHost(Protocol):
     auth_backoff: AuthBackoff
     subjects: SubjectRegistry
     sessions: dict[str, SourceSession]
+    face_input: FaceInput | None  # phones' faces, with --livelinkface-port
 
     def take_slot(self) -> bool: ...
     def release_slot(self) -> None: ...
@@ -287,6 +289,8 @@ async def _handshake(transport: Transport, server: ConnectionHost, session_id: s
                 await asyncio.sleep(server.auth_backoff.failed(transport.peer_host))
                 raise PeerError("unauthorized", "missing or wrong access token")
             server.auth_backoff.succeeded(transport.peer_host)
+            if message.face_subject is not None and server.face_input is None:
+                raise PeerError("unsupported_option", "start.face_subject needs a server started with --livelinkface-port")
             if (refusal := await _room_for(message, server)) is not None:
                 raise refusal
             if not server.take_slot():

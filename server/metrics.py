@@ -44,6 +44,8 @@ class Metrics:
     udp_datagrams_sent_total: int = 0
     vmc_bundles_sent_total: int = 0
     livelinkface_packets_sent_total: int = 0
+    livelinkface_packets_received_total: int = 0  # whole packets from phones (serve --livelinkface-port)
+    livelinkface_packets_dropped_total: Counter[str] = field(default_factory=Counter)  # by reason
     words_late_total: int = 0  # ASR words that came after their frames were made
     errors_total: Counter[str] = field(default_factory=Counter)
     # Realtime frames: send time minus due time (start + n / fps), seconds.
@@ -86,6 +88,7 @@ class Metrics:
             ("udp_datagrams_sent_total", "counter", self.udp_datagrams_sent_total),
             ("vmc_bundles_sent_total", "counter", self.vmc_bundles_sent_total),
             ("livelinkface_packets_sent_total", "counter", self.livelinkface_packets_sent_total),
+            ("livelinkface_packets_received_total", "counter", self.livelinkface_packets_received_total),
             ("words_late_total", "counter", self.words_late_total),
         ):
             lines += [f"# TYPE gesturestream_{name} {kind}", f"gesturestream_{name} {value}"]
@@ -98,6 +101,9 @@ class Metrics:
         lines.append("# TYPE gesturestream_errors_total counter")
         for code, count in sorted(self.errors_total.items()):
             lines.append(f'gesturestream_errors_total{{code="{code}"}} {count}')
+        lines.append("# TYPE gesturestream_livelinkface_packets_dropped_total counter")
+        for reason, count in sorted(self.livelinkface_packets_dropped_total.items()):
+            lines.append(f'gesturestream_livelinkface_packets_dropped_total{{reason="{reason}"}} {count}')
         lines.append("# TYPE gesturestream_frame_send_lateness_seconds summary")
         for quantile, seconds in self.frame_lateness.quantiles().items():
             lines.append(f'gesturestream_frame_send_lateness_seconds{{quantile="{quantile:g}"}} {seconds:.6f}')

@@ -6,6 +6,7 @@ Live Link Face packets and VMC blend values over real UDP sockets."""
 
 import asyncio
 import csv
+import socket
 import struct
 
 import numpy as np
@@ -260,3 +261,116 @@ async def test_a_speech_session_names_its_curves_and_sends_them_everywhere(onnx_
     assert rows[0] == ["Timecode", "BlendShapeCount", *ARKIT_CURVES]
     assert len(rows) == 1 + len(result.frames) and rows[1][:2] == ["00:00:00:00.000", "61"]
     assert rows[31][0] == "00:00:01:00.000"
+
+
+# ------------------------------------------------------------------ a phone's face in
+
+
+async def test_a_phones_face_is_passed_through_to_the_session_that_names_it():
+    """Packets built byte by byte from the layout reach a clip session bound to their
+    subject: each frame carries the latest face as it leaves; bad packets are counted
+    and dropped; a session of another subject and an unbound one are untouched."""
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
+    from gesturestream.tools.client import clip_inputs, run_session
+
+    def packet(subject: str, values) -> bytes:
+        device, name = b"phone-1", subject.encode()
+        head = bytes([6]) + struct.pack(">i", len(device)) + device + struct.pack(">i", len(name)) + name
+        return head + struct.pack(">ifii", 10, 0.0, 60, 1) + bytes([61]) + struct.pack(">61f", *values)
+
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False, livelinkface_port=0))
+    await server.start()
+    phone = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    target = ("127.0.0.1", server.face_input.port)
+    try:
+        url = f"ws://127.0.0.1:{server.ws_port}/"
+        start = {"type": "start", "version": 1, "source": "clip", "duration_s": 2.0}
+        seen = []
+
+        async def phone_talks():
+            await asyncio.sleep(0.3)
+            for garbage in (b"", b"\x06", b"\x07" + bytes(300), packet("iPhone", [0.5] * 61)[:-3]):
+                phone.sendto(garbage, target)
+            for step in range(1, 13):  # a new face every 0.1 s, JawOpen = step / 20
+                values = [0.0] * 61
+                values[CURVE_INDEX["JawOpen"]] = step / 20
+                phone.sendto(packet("iPhone", values), target)
+                seen.append(step / 20)
+                await asyncio.sleep(0.1)
+
+        bound, other, plain, _ = await asyncio.wait_for(
+            asyncio.gather(
+                run_session(url, {**start, "subject": "Body", "face_subject": "iPhone"}, clip_inputs(["bye"], send_end=False)),
+                run_session(url, {**start, "subject": "Other", "face_subject": "iPad"}, clip_inputs(["bye"], send_end=False)),
+                run_session(url, {**start, "subject": "Plain"}, clip_inputs(["bye"], send_end=False)),
+                phone_talks(),
+            ),
+            scaled(30),
+        )
+    finally:
+        phone.close()
+        await server.stop()
+    assert tuple(bound.ready["curves"]) == ARKIT_CURVES and len(bound.frames) == 60
+    jaw = [frame["curves"]["JawOpen"] for frame in bound.frames]
+    assert jaw[0] == 0.0  # at rest before the phone's first packet
+    assert [value for value in dict.fromkeys(jaw) if value] == seen  # every face, in order, none skipped
+    runs = [jaw.count(value) for value in seen[:-1]]
+    assert max(runs) <= 5, runs  # each held ~3 frames (0.1 s at 30 fps), not late by a burst
+    assert {frame["curves"]["JawOpen"] for frame in other.frames} == {0.0}  # the iPad never sent
+    assert "curves" not in plain.ready and all("curves" not in frame for frame in plain.frames)
+    dropped = server.metrics.livelinkface_packets_dropped_total
+    assert dropped["truncated"] == 2 and dropped["bad_version"] == 1 and dropped["bad_length"] == 1
+    assert server.metrics.livelinkface_packets_received_total == 12
+
+
+async def test_a_face_subject_without_a_listener_is_refused_with_a_reason():
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
+    from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
+
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await server.start()
+    try:
+        start = {"type": "start", "version": 1, "source": "clip", "face_subject": "iPhone"}
+        with pytest.raises(SessionRefused) as refused:
+            await asyncio.wait_for(run_session(f"ws://127.0.0.1:{server.ws_port}/", start, clip_inputs(["bye"])), scaled(10))
+    finally:
+        await server.stop()
+    assert refused.value.error["code"] == "unsupported_option" and "--livelinkface-port" in refused.value.error["message"]
+
+
+async def test_a_speech_session_can_take_its_face_from_a_phone(onnx_model):
+    from gesturestream.server.app import GestureServer
+    from gesturestream.server.config import ServerConfig
+    from gesturestream.tools.client import read_speech_pcm16, run_session, speech_inputs
+
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, livelinkface_port=0), model=onnx_model)
+    await server.start()
+    phone = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        values = np.linspace(0.0, 0.6, 61)
+        face = livelinkface.encode(LiveLinkFacePacket("phone", "iPhone", 1, 0.0, 60, 1, tuple(values.tolist())))
+        pcm, rate = read_speech_pcm16(SPEECH_WAV)
+        pcm = pcm[: 2 * rate]
+        start = {"type": "start", "version": 1, "source": "speech", "sample_rate_hz": rate, "face_subject": "iPhone"}
+
+        async def keep_sending():
+            while True:
+                phone.sendto(face, ("127.0.0.1", server.face_input.port))
+                await asyncio.sleep(0.05)
+
+        sender = asyncio.ensure_future(keep_sending())
+        try:
+            result = await asyncio.wait_for(
+                run_session(f"ws://127.0.0.1:{server.ws_port}/", start, speech_inputs(pcm, rate, [], 100, realtime=True)),
+                scaled(60),
+            )
+        finally:
+            sender.cancel()
+    finally:
+        phone.close()
+        await server.stop()
+    assert tuple(result.ready["curves"]) == ARKIT_CURVES and len(result.frames) == 30
+    for frame in result.frames:  # the phone's face, not the speech face
+        np.testing.assert_allclose([frame["curves"][name] for name in ARKIT_CURVES], values, atol=1e-6)

@@ -249,6 +249,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=None, help="speech/offline: model directory (default: bundled)")
     parser.add_argument("--models", default=None, help="speech: comma-separated model directories, one row each (1 session)")
     parser.add_argument("--chunk-ms", type=float, default=20.0, help="speech: client audio chunk")
+    parser.add_argument(
+        "--face", choices=["on", "off"], default="on", help="speech/stream: sessions with the face (the server's default) or not"
+    )
     parser.add_argument("--realtime-sessions", default="", help="speech: also these counts with realtime pacing (jitter rows)")
     parser.add_argument(
         "--wire",
@@ -328,7 +331,9 @@ def run(args: argparse.Namespace) -> int:
             f"{ms['decode']} / {ms['landmarks']} / {ms['retarget']} | {result['latency_ms_p50']} / {result['latency_ms_p99']} |\n"
         )
     if args.scenario == "stream":
-        stream_rows = bench_speech.streaming_cost(args.model, counts, args.seconds, args.chunk_ms, args.passes_per_chunk)
+        stream_rows = bench_speech.streaming_cost(
+            args.model, counts, args.seconds, args.chunk_ms, args.passes_per_chunk, args.face == "on"
+        )
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), "rows": stream_rows}, indent=2))
         table = "| sessions | audio (s) | chunk (ms) | passes per chunk | frames | CPU % of a core | per session "
         table += "| decoder batch p50 |\n|---|---|---|---|---|---|---|---|\n"
@@ -350,6 +355,7 @@ def run(args: argparse.Namespace) -> int:
             "pass_ms": args.pass_ms,
             "max_load_pct": args.max_load,
             "shed_late_s": args.shed_late_s,
+            "face": args.face == "on",
         }
 
         async def rows_for() -> list[dict[str, Any]]:

@@ -134,7 +134,12 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
 
 
 def streaming_cost(
-    model_dir: Path | None, counts: list[int], seconds: float, chunk_ms: float, passes_per_chunk: int = 1
+    model_dir: Path | None,
+    counts: list[int],
+    seconds: float,
+    chunk_ms: float,
+    passes_per_chunk: int = 1,
+    face: bool = False,
 ) -> list[dict[str, Any]]:
     """The inference side alone, in this process, no sockets: N sessions each pushing a
     ``chunk_ms`` chunk per tick, their starts spread over a second (as independent users
@@ -142,8 +147,9 @@ def streaming_cost(
     tick, then passes (as ``--inference-pass-ms`` = chunk_ms); P > 1: P rounds of passes
     per tick, each after a 1/P share of the sessions' chunks (passes chunk_ms / P apart;
     P = N: a pass per arrival). CPU seconds per second of audio: a quieter measure of a
-    lever than the socket bench's totals."""
+    lever than the socket bench's totals. ``face``: every session with the bundled face too."""
     from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, PipelineOptions
+    from gesturestream.models.face import load_face_model
     from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
     from gesturestream.models.word_vectors import WordVectors
 
@@ -163,10 +169,10 @@ def streaming_cost(
             raise error
 
         metrics = CollectedMetrics()
-        runner = BatchRunner(model, vectors, max(1, count), metrics, deliver, fail)
+        runner = BatchRunner(model, vectors, max(1, count), metrics, deliver, fail, load_face_model() if face else None)
         works = []
         for index in range(count):
-            work = BatchSession(PipelineOptions(index % 8, index, 1.0, 16000, words_wait_s=0.0))
+            work = BatchSession(PipelineOptions(index % 8, index, 1.0, 16000, words_wait_s=0.0, face=face))
             runner.add(str(index), work)
             works.append(work)
         first_tick = [int(i / count * 1000 / chunk_ms) for i in range(count)]  # session i starts i / N s late
@@ -187,6 +193,7 @@ def streaming_cost(
                 "audio_s": seconds,
                 "chunk_ms": chunk_ms,
                 "passes_per_chunk": passes_per_chunk,
+                "face": face,
                 "frames": made[0],
                 "cpu_percent_of_a_core": round(100 * cpu_s / seconds, 1),
                 "per_session_percent": round(100 * cpu_s / seconds / count, 3),
@@ -427,8 +434,10 @@ async def speech_row(
     pass_ms: float | None = None,
     max_load_pct: float = 0.0,
     shed_late_s: float | None = None,
+    face: bool = True,
 ) -> dict[str, Any]:
-    """``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
+    """``face`` False: the server runs with ``--no-face``.
+    ``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case).
     ``max_load_pct``: the server's ``--max-inference-load`` (0, the default here: off, so
     a row measures what ``count`` sessions do; else refused sessions are counted)."""
@@ -436,6 +445,8 @@ async def speech_row(
 
     mode = ["--inference", inference, "--inference-processes", str(inference_processes), "--event-loop", event_loop]
     mode += ["--max-inference-load", str(max_load_pct)]
+    if not face:
+        mode += ["--no-face"]
     if shed_late_s is not None:
         mode += ["--shed-late-s", str(shed_late_s)]
     if margin_ms is not None:
@@ -486,6 +497,7 @@ async def speech_row(
         "refused_busy": count - len(admitted),
         "shed": len(admitted) - len(results),
         "shed_late_s": shed_late_s,
+        "face": face,
         "audio_s": seconds,
         "chunk_ms": chunk_ms,
         "sample_rate_hz": rate,

@@ -17,11 +17,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import numpy as np
+
 from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.face import ARKIT_CURVES
+from gesturestream.models.motion import MotionFrame
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import ClientMessage, EndMessage, FrameMessage, Start
 from gesturestream.server.config import ServerConfig
+from gesturestream.server.face_input import FaceInput
 from gesturestream.server.framer import Framer
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sendqueue import SendQueue
@@ -37,6 +42,7 @@ class SourceContext:
     library: ClipLibrary
     sinks: list[Sink]  # every session's outputs besides its connection (server/sinks/)
     sessions: dict[str, SourceSession]  # the live sessions, of every source (one is added as it opens)
+    face_input: FaceInput | None = None  # phones' faces (serve --livelinkface-port), for start.face_subject
 
 
 class SourceSession(Protocol):
@@ -104,7 +110,9 @@ class StreamCore:
     """The part of a session every source shares; a source's session class extends it.
 
     ``queue_frames``: the send queue's frame lane (realtime drops the oldest past it);
-    ``curve_names``: the session's curves (``ready.curves``), none by default."""
+    ``curve_names``: the session's curves (``ready.curves``), none by default; a start
+    with ``face_subject`` has the Live Link Face curves instead, the phone's, put on each
+    frame as it leaves (``with_phone_face``)."""
 
     idle_timeout_s: float | None = None  # None: waits for input for ever (a clip session for its next play)
 
@@ -123,11 +131,24 @@ class StreamCore:
         self.start = start
         self.fps = fps
         self.metrics = ctx.metrics
+        self.phone_face = ctx.face_input if start.face_subject is not None else None
+        if start.face_subject is not None:
+            curve_names = ARKIT_CURVES
         self.framer = Framer.for_start(skeleton, start, curve_names)
         self.queue = SendQueue(queue_frames or config.send_queue_frames, config.control_queue_messages)
         assert start.subject is not None  # named at the handshake
         self.outputs = SessionOutputs(ctx.sinks, start.subject, skeleton, self.framer.curve_names)
         self.frames_made = 0
+
+    def with_phone_face(self, frame: MotionFrame) -> MotionFrame:
+        """The frame with the bound phone's latest face (at rest while none is fresh);
+        as it is without ``face_subject``."""
+        if self.phone_face is None:
+            return frame
+        assert self.start.face_subject is not None
+        values = self.phone_face.latest(self.start.face_subject)
+        curves = np.zeros(len(ARKIT_CURVES)) if values is None else values
+        return MotionFrame(frame.seq, frame.time_s, frame.translations, frame.rotations, curves)
 
     def frame_sent(self, message: FrameMessage, now: float) -> None:
         pass  # a source that measures its frames' latency overrides this

@@ -88,8 +88,12 @@ class ClipSession(StreamCore):
             self._play(self._scheduled.pop(0)[2])
         translations, rotations = self.player.next_pose()
         seq = self.frames_made
-        frame = self.framer.frame(seq, seq / self.fps, translations, rotations)
         self.frames_made += 1
+        if self.phone_face is not None:  # the phone's face on the clip's body
+            motion = self.with_phone_face(MotionFrame(seq, seq / self.fps, translations, rotations))
+            self.outputs.publish(motion)
+            return self.framer.frame(seq, motion.time_s, translations, rotations, motion.curves)
+        frame = self.framer.frame(seq, seq / self.fps, translations, rotations)
         if self.outputs.streams:
             self.outputs.publish(MotionFrame(seq, seq / self.fps, translations, rotations))
         return frame

@@ -51,7 +51,8 @@ class SpeechSession(StreamCore):
         # Frames come in bursts (one client chunk can make many): the realtime queue holds
         # speech_queue_s of them before it drops the oldest for a slow reader.
         capacity = max(config.send_queue_frames, round(config.speech_queue_s * model.fps))
-        face = start.face and scheduler.face is not None
+        # A phone's face (start.face_subject) replaces the speech face: none is computed.
+        face = start.face and scheduler.face is not None and start.face_subject is None
         super().__init__(session_id, start, model.fps, model.layout.skeleton, ctx, capacity, ARKIT_CURVES if face else ())
         self.idle_timeout_s: float | None = config.speech_idle_timeout_s
         self.scheduler = scheduler
@@ -211,6 +212,10 @@ class SpeechSession(StreamCore):
                 while self._frames:
                     ready = list(self._frames)
                     self._frames.clear()
+                    if self.phone_face is not None:  # framed one by one as they leave: the phone's face then
+                        for frame in ready:
+                            await self._send(frame, None)
+                        continue
                     messages = self.framer.motion_frames(ready)
                     for frame, message in zip(ready, messages, strict=True):
                         await self._send(frame, message)
@@ -218,14 +223,18 @@ class SpeechSession(StreamCore):
         finally:
             self.scheduler.unregister(self.session_id)
 
-    async def _send(self, frame: MotionFrame, message: FrameMessage) -> None:
-        """One frame out: paced (realtime), to every sink, to the send queue."""
+    async def _send(self, frame: MotionFrame, message: FrameMessage | None) -> None:
+        """One frame out: paced (realtime), to every sink, to the send queue. ``message``
+        None: framed here, once it is due, with the phone's face."""
         self.frames_made += 1
         if self.start.pacing == "realtime":
             wait = self._due(frame.seq) - asyncio.get_running_loop().time()
             if wait > 0:
                 await asyncio.sleep(wait)
             self.metrics.speech_pacing_lateness.add(max(0.0, -wait))
+        if message is None:
+            frame = self.with_phone_face(frame)
+            (message,) = self.framer.motion_frames([frame])
         self.outputs.publish(frame)  # every sink, paced as the stream
         if self.start.pacing == "realtime":
             self.queue.offer_frame(message)

@@ -157,6 +157,23 @@ class FaceInputs:
         return out
 
 
+SPEECH_BELOW_PEAK = -3.0  # rows louder than this below the running peak count as speech
+SPECTRAL_MEAN_RATE = 1.0 / 120.0  # per speech row: the mean spectrum follows over ~2 s of speech
+
+
+def subtract_spectral_mean(rows: Float32Array, mean: Float32Array) -> tuple[Float32Array, Float32Array]:
+    """The rows' mel shape less the speaker's and channel's long-term spectrum (a running
+    mean over speech rows only, from ``mean``), and the mean after them: what stays is
+    what the mouth changes. The same row by row, however the rows come."""
+    out = rows.copy()
+    mean = mean.astype(np.float32, copy=True)
+    for index in range(len(rows)):
+        if rows[index, N_MELS] > SPEECH_BELOW_PEAK:
+            mean += SPECTRAL_MEAN_RATE * (rows[index, :N_MELS] - mean)
+        out[index, :N_MELS] -= mean
+    return out, mean
+
+
 @dataclass(frozen=True)
 class FaceModel:
     """The viseme network: windows of ``FaceInputs`` rows -> viseme probabilities. A
@@ -168,6 +185,7 @@ class FaceModel:
     version: str
     shapes: Float64Array
     directory: Path  # where it was loaded from (an inference child loads it again)
+    spectral_mean_start: Float32Array | None = None  # trained with subtract_spectral_mean: its start
 
     @classmethod
     def load(cls, directory: Path) -> FaceModel:
@@ -175,10 +193,11 @@ class FaceModel:
             count = int(data["layer_count"])
             layers = tuple((data[f"w{i}"].astype(np.float32), data[f"b{i}"].astype(np.float32)) for i in range(count))
             mean, std = data["mean"].astype(np.float32), data["std"].astype(np.float32)
+            start = data["spectral_mean_start"].astype(np.float32) if "spectral_mean_start" in data.files else None
         card = json.loads((directory / "face_model.json").read_text(encoding="utf-8"))
         if tuple(card["visemes"]) != VISEMES or int(card["window_rows"]) != WINDOW_ROWS:
             raise ValueError(f"{directory}: face model made for other visemes or window; re-train it")
-        return cls(mean, std, layers, str(card["version"]), shape_matrix(), directory)
+        return cls(mean, std, layers, str(card["version"]), shape_matrix(), directory, start)
 
     def probabilities(self, windows: Float32Array) -> Float64Array:
         """``(n, WINDOW_ROWS, INPUT_DIM)`` normalised rows -> ``(n, len(VISEMES))``."""
@@ -218,6 +237,7 @@ class FaceStream:
         self.model = model
         self.fps = fps
         self._inputs = FaceInputs()
+        self._spectral_mean = model.spectral_mean_start
         # Left padding: rows of silence before the session began (as training's
         # utterances, which start with silence).
         self._rows: Float32Array = np.repeat(self._silence_row(), CONTEXT_BEFORE_ROWS, axis=0)
@@ -245,6 +265,8 @@ class FaceStream:
         if not len(raw):
             return
         rows = self._inputs.rows(raw)
+        if self._spectral_mean is not None:
+            rows, self._spectral_mean = subtract_spectral_mean(rows, self._spectral_mean)
         self._loudness.extend(rows[:, N_MELS].tolist())
         self._pitch.extend(np.asarray(raw, np.float32)[:, N_MELS + 1].tolist())
         self._rows = np.concatenate([self._rows, ((rows - self.model.mean) / self.model.std).astype(np.float32)])

@@ -64,6 +64,21 @@ def test_the_curves_do_not_depend_on_how_the_rows_arrive(face, speech_16k):
     np.testing.assert_allclose(a, b, atol=1e-6)
 
 
+def test_the_running_spectral_mean_is_the_same_in_chunks_and_follows_speech_only(speech_16k):
+    from gesturestream.models.face import N_MELS, FaceInputs, subtract_spectral_mean
+
+    rows = FaceInputs().rows(extract_features(speech_16k, AudioFeatureConfig()))
+    start = np.zeros(N_MELS, np.float32)
+    whole, whole_mean = subtract_spectral_mean(rows, start)
+    first, mean = subtract_spectral_mean(rows[:37], start)
+    second, mean = subtract_spectral_mean(rows[37:], mean)
+    np.testing.assert_allclose(np.concatenate([first, second]), whole, atol=1e-6)
+    np.testing.assert_allclose(mean, whole_mean, atol=1e-6)
+    quiet = rows.copy()
+    quiet[:, N_MELS] = -9.0  # all below the speech level: the mean never moves
+    assert np.array_equal(subtract_spectral_mean(quiet, start)[1], start)
+
+
 def test_every_frame_carries_the_face_and_the_body_is_what_it_was_without(onnx_model, word_vectors, face, speech_16k):
     with_face = generate_offline(onnx_model, word_vectors, speech_16k, 16000, seed=1, face=face)
     without = generate_offline(onnx_model, word_vectors, speech_16k, 16000, seed=1)
@@ -254,6 +269,16 @@ async def test_a_speech_session_names_its_curves_and_sends_them_everywhere(onnx_
     names = [m.params[0] for m in with_face[10] if m.address == "/VMC/Ext/Blend/Val"]
     assert names == [*ARKIT_CURVES, "A", "I", "U", "E", "O", "Blink", "Blink_L", "Blink_R"]
     assert [m.address for m in with_face[10]][-1] == "/VMC/Ext/Blend/Apply"
+    # The independent receiver (osc4py3's parser, vmcp's events) reads the same blend values.
+    from osc4py3.oscbuildparse import OSCMessage, decode_packet
+    from vmcp.events import BlendShapeEvent
+
+    raw = next(p for p in vmc_in.datagrams if b"/VMC/Ext/Blend/Val" in p)
+    theirs = [m for m in decode_packet(raw).elements if isinstance(m, OSCMessage) and m.addrpattern == "/VMC/Ext/Blend/Val"]
+    events = [BlendShapeEvent.from_message_data("test", m.addrpattern, tuple(m.arguments)) for m in theirs]
+    ours = [m for m in OscBundle(raw) if m.address == "/VMC/Ext/Blend/Val"]
+    assert [e.key for e in events] == [m.params[0] for m in ours] and len(events) == 69
+    np.testing.assert_allclose([e.value for e in events], [m.params[1] for m in ours], atol=1e-6)
 
     out = tmp_path / "face.csv"
     save_curves(out, result)

@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hidden", type=int, nargs=2, default=(192, 96), metavar=("H1", "H2"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
+        "--spectral-mean", action="store_true", help="subtract a running mean spectrum of the speech (models/face.py)"
+    )
+    parser.add_argument(
         "--class-weight-power", type=float, default=0.5, help="loss weight per viseme: (1 / its share) to this power"
     )
     parser.add_argument("--threads", type=int, default=2)
@@ -33,7 +36,9 @@ def run(args: argparse.Namespace) -> int:
     from gesturestream.training.face import train
 
     data = synthesise(args.out, args.sentences, args.copies, args.seed)
-    report = train(data, args.out, args.epochs, tuple(args.hidden), args.seed, args.threads, args.class_weight_power)
+    report = train(
+        data, args.out, args.epochs, tuple(args.hidden), args.seed, args.threads, args.class_weight_power, args.spectral_mean
+    )
     card = {
         "version": args.version,
         "visemes": list(VISEMES),
@@ -42,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
         " copies (the first clean, the rest augmented and pitch-shifted)",
         "hidden": list(args.hidden),
         "epochs": args.epochs,
+        "spectral_mean": args.spectral_mean,
+        "class_weight_power": args.class_weight_power,
         **report,
     }
     (args.out / "face_model.json").write_text(json.dumps(card, indent=1) + "\n", encoding="utf-8")

@@ -21,8 +21,10 @@ from gesturestream.models.face import (
     N_MELS,
     ROWS_PER_FRAME,
     SILENCE_BELOW_PEAK,
+    SPEECH_BELOW_PEAK,
     VISEMES,
     WINDOW_ROWS,
+    subtract_spectral_mean,
 )
 
 
@@ -58,13 +60,24 @@ def train(
     seed: int,
     threads: int,
     class_weight_power: float = 0.5,
+    spectral_mean: bool = False,
 ) -> dict[str, Any]:
     import torch
 
     torch.manual_seed(seed)
     torch.set_num_threads(threads)
     frames = data["utterance_frames"]
-    rows = padded_rows(data["rows"], frames)
+    raw_rows = data["rows"]
+    spectral_mean_start = None
+    if spectral_mean:  # each utterance from the training speech's mean spectrum, as a session starts
+        speech = raw_rows[:, N_MELS] > SPEECH_BELOW_PEAK
+        spectral_mean_start = raw_rows[speech, :N_MELS].mean(axis=0).astype(np.float32)
+        parts, at = [], 0
+        for count in (frames * ROWS_PER_FRAME).tolist():
+            parts.append(subtract_spectral_mean(raw_rows[at : at + count], spectral_mean_start)[0])
+            at += count
+        raw_rows = np.concatenate(parts)
+    rows = padded_rows(raw_rows, frames)
     mean = rows.mean(axis=0)
     std = rows.std(axis=0) + 1e-3
     normalised = torch.from_numpy(((rows - mean) / std).astype(np.float32))
@@ -129,6 +142,8 @@ def train(
         "std": std.astype(np.float32),
         "layer_count": np.array(len(layers)),
     }
+    if spectral_mean_start is not None:
+        arrays["spectral_mean_start"] = spectral_mean_start
     for number, layer in enumerate(layers):
         arrays[f"w{number}"] = layer.weight.detach().numpy().T.astype(np.float32)
         arrays[f"b{number}"] = layer.bias.detach().numpy().astype(np.float32)

@@ -44,6 +44,7 @@ ARKIT_CURVES: tuple[str, ...] = (
     "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll", "RightEyeYaw", "RightEyePitch", "RightEyeRoll",
 )  # fmt: skip
 CURVE_INDEX = {name: index for index, name in enumerate(ARKIT_CURVES)}
+JAW_SCALED = [CURVE_INDEX[name] for name in ("JawOpen", "MouthLowerDownLeft", "MouthLowerDownRight")]
 MOUTH = [*range(CURVE_INDEX["JawForward"], CURVE_INDEX["MouthUpperUpRight"] + 1), CURVE_INDEX["TongueOut"]]  # jaw, lips, tongue
 
 VISEMES: tuple[str, ...] = ("sil", "PBM", "FV", "TH", "SH", "round", "spread", "open", "mid", "R", "other")
@@ -299,9 +300,11 @@ class FaceStream:
         made = self._probabilities_start + len(self._probabilities)
         # Curves for frames whose next frame (the smoothing's) has probabilities.
         last = made if self._finished else made - 1
-        while self._next_frame < last:
-            self._curves[self._next_frame] = self._frame_curves(self._next_frame, made)
-            self._next_frame += 1
+        if last > self._next_frame:
+            curves = self._frames_curves(self._next_frame, last, made)
+            for offset, row in enumerate(curves):
+                self._curves[self._next_frame + offset] = row
+            self._next_frame = last
         self._forget()
 
     def _window_probabilities(self, first: int, stop: int) -> Float64Array:
@@ -313,28 +316,31 @@ class FaceStream:
         index = offsets[:, None] + np.arange(WINDOW_ROWS)[None, :]
         return self.model.probabilities(self._rows[index])
 
-    def _frame_curves(self, frame: int, made: int) -> Float64Array:
+    def _frames_curves(self, first: int, stop: int, made: int) -> Float64Array:
+        """Frames ``first .. stop - 1``, together (frame by frame, the same numbers)."""
         start = self._probabilities_start
-        neighbours = [self._probabilities[min(max(n, start), made - 1) - start] for n in (frame - 1, frame, frame + 1)]
-        smoothed = SMOOTHING[0] * neighbours[0] + SMOOTHING[1] * neighbours[1] + SMOOTHING[2] * neighbours[2]
+        probabilities = np.asarray(self._probabilities)
+        frames = np.arange(first, stop)
+        at = [np.clip(frames + step, start, made - 1) - start for step in (-1, 0, 1)]
+        smoothed = SMOOTHING[0] * probabilities[at[0]] + SMOOTHING[1] * probabilities[at[1]] + SMOOTHING[2] * probabilities[at[2]]
         curves = smoothed @ self.model.shapes
-        rows = slice(frame * ROWS_PER_FRAME - self._meta_start, (frame + 1) * ROWS_PER_FRAME - self._meta_start)
-        loudness = self._loudness[rows] or [SILENCE_BELOW_PEAK]
-        below_peak = float(np.mean(loudness))
+        rows = slice(first * ROWS_PER_FRAME - self._meta_start, stop * ROWS_PER_FRAME - self._meta_start)
+        loudness = np.full((stop - first) * ROWS_PER_FRAME, SILENCE_BELOW_PEAK)
+        pitch = np.zeros_like(loudness)
+        known = self._loudness[rows]
+        loudness[: len(known)], pitch[: len(known)] = known, self._pitch[rows]
+        below_peak = loudness.reshape(-1, ROWS_PER_FRAME).mean(axis=1)
         # Louder speech opens the jaw wider, quieter less: 0.6 .. 1.3 of the shape; and
         # the whole mouth fades to rest as the voice falls to a pause's level (3 to 6
         # nats, 26 to 52 dB, below the running peak), whatever the network guesses there.
-        scale = float(np.clip(1.3 + 0.25 * below_peak, 0.6, 1.3))
-        for name in ("JawOpen", "MouthLowerDownLeft", "MouthLowerDownRight"):
-            curves[CURVE_INDEX[name]] *= scale
-        curves[MOUTH] *= float(np.clip((below_peak + 6.0) / 3.0, 0.0, 1.0))
+        curves[:, JAW_SCALED] *= np.clip(1.3 + 0.25 * below_peak, 0.6, 1.3)[:, None]
+        curves[:, MOUTH] *= np.clip((below_peak + 6.0) / 3.0, 0.0, 1.0)[:, None]
         # Lips meet on p/b/m whatever the jaw does: MouthClose follows the jaw as far as
         # the closure's probability (this frame's, sharper than the smoothing's).
-        closure = float(np.clip(2.0 * neighbours[1][VISEMES.index("PBM")], 0.0, 1.0))
+        closure = np.clip(2.0 * probabilities[at[1], VISEMES.index("PBM")], 0.0, 1.0)
         jaw, close = CURVE_INDEX["JawOpen"], CURVE_INDEX["MouthClose"]
-        curves[close] = max(curves[close], closure * curves[jaw])
-        pitch = max(self._pitch[rows] or [0.0])
-        self._procedural.apply(curves, below_peak, pitch)
+        curves[:, close] = np.maximum(curves[:, close], closure * curves[:, jaw])
+        self._procedural.apply(curves, below_peak.tolist(), pitch.reshape(-1, ROWS_PER_FRAME).max(axis=1).tolist())
         return np.clip(curves, -1.0, 1.0)
 
     def _forget(self) -> None:
@@ -367,58 +373,75 @@ class Procedural:
         self.fps = fps
         self._since_blink = int(rng.integers(0, int(2 * fps)))
         self._blink_frame = -1  # index into BLINK_SHAPE while blinking
-        self._speaking_frames = 0
         self._quiet_frames = 0
-        self._gaze = np.zeros(2)  # yaw, pitch in the curves' units (-1 .. 1 of the look shapes)
-        self._gaze_target = np.zeros(2)
+        self._gaze = (0.0, 0.0)  # yaw, pitch in the curves' units (-1 .. 1 of the look shapes)
+        self._gaze_target = (0.0, 0.0)
         self._next_saccade = int(rng.integers(int(0.4 * fps), int(2 * fps)))
         self._pitch_mean = 0.0
         self._brow = 0.0
 
-    def apply(self, curves: Float64Array, below_peak: float, log_f0: float) -> None:
-        speaking = below_peak > -3.0
-        self._speaking_frames = self._speaking_frames + 1 if speaking else 0
-        self._quiet_frames = 0 if speaking else self._quiet_frames + 1
-        self._blink(curves)
-        self._saccade(curves, speaking)
-        self._brows(curves, log_f0)
+    def apply(self, curves: Float64Array, below_peaks: list[float], log_f0s: list[float]) -> None:
+        """Frames' blinks, gaze and brows into ``curves`` (n, 61), frame after frame."""
+        blinks, gazes, brows = [], [], []
+        for below_peak, log_f0 in zip(below_peaks, log_f0s, strict=True):
+            speaking = below_peak > SPEECH_BELOW_PEAK
+            self._quiet_frames = 0 if speaking else self._quiet_frames + 1
+            blinks.append(self._blink())
+            gazes.append(self._saccade(speaking))
+            brows.append(self._brows(log_f0))
+        blink = np.array(blinks)
+        has_blink = ~np.isnan(blink)
+        for name in ("EyeBlinkLeft", "EyeBlinkRight"):
+            curves[has_blink, CURVE_INDEX[name]] = blink[has_blink]
+        yaw, pitch = np.array(gazes).T
+        # Looking to the subject's left: left eye out, right eye in (ARKit's sides).
+        for names, values in (
+            (("EyeLookOutLeft", "EyeLookInRight"), np.maximum(yaw, 0.0)),
+            (("EyeLookInLeft", "EyeLookOutRight"), np.maximum(-yaw, 0.0)),
+            (("EyeLookUpLeft", "EyeLookUpRight"), np.maximum(pitch, 0.0)),
+            (("EyeLookDownLeft", "EyeLookDownRight"), np.maximum(-pitch, 0.0)),
+            (("LeftEyeYaw", "RightEyeYaw"), 0.52 * yaw),  # radians, as the app sends; 1.0 of the shapes ~ 30 degrees
+            (("LeftEyePitch", "RightEyePitch"), -0.52 * pitch),
+        ):
+            for name in names:
+                curves[:, CURVE_INDEX[name]] = values
+        brow = np.array(brows)
+        curves[:, CURVE_INDEX["BrowInnerUp"]] = brow
+        curves[:, CURVE_INDEX["BrowOuterUpLeft"]] = curves[:, CURVE_INDEX["BrowOuterUpRight"]] = 0.7 * brow
 
-    def _blink(self, curves: Float64Array) -> None:
+    def _blink(self) -> float:
+        """This frame's blink value; NaN: not blinking (the shapes' value stays)."""
         self._since_blink += 1
         if self._blink_frame < 0 and self._since_blink > 1.5 * self.fps:
             # A pause just began after speech: blink more often there (phrase ends).
             rate_per_s = 1.2 if self._quiet_frames == 3 else 0.17
             if self.rng.random() < rate_per_s / self.fps or self._since_blink > 6 * self.fps:
                 self._blink_frame = 0
-        if self._blink_frame >= 0:
-            value = self.BLINK_SHAPE[self._blink_frame]
-            curves[CURVE_INDEX["EyeBlinkLeft"]] = curves[CURVE_INDEX["EyeBlinkRight"]] = value
-            self._blink_frame += 1
-            if self._blink_frame == len(self.BLINK_SHAPE):
-                self._blink_frame, self._since_blink = -1, 0
+        if self._blink_frame < 0:
+            return float("nan")
+        value = self.BLINK_SHAPE[self._blink_frame]
+        self._blink_frame += 1
+        if self._blink_frame == len(self.BLINK_SHAPE):
+            self._blink_frame, self._since_blink = -1, 0
+        return value
 
-    def _saccade(self, curves: Float64Array, speaking: bool) -> None:
+    def _saccade(self, speaking: bool) -> tuple[float, float]:
         self._next_saccade -= 1
         if self._next_saccade <= 0:
             spread = (0.25, 0.15) if speaking else (0.12, 0.08)
-            self._gaze_target = self.rng.normal(0.0, spread) * (self.rng.random() > 0.3)
+            target = self.rng.normal(0.0, spread) * (self.rng.random() > 0.3)
+            self._gaze_target = (float(target[0]), float(target[1]))
             self._next_saccade = int(self.rng.integers(int(0.4 * self.fps), int(2 * self.fps)))
-        self._gaze += 0.7 * (self._gaze_target - self._gaze)  # a saccade lands in ~2 frames
-        yaw, pitch = np.clip(self._gaze, -1.0, 1.0)
-        # Looking to the subject's left: left eye out, right eye in (ARKit's sides).
-        curves[CURVE_INDEX["EyeLookOutLeft"]] = curves[CURVE_INDEX["EyeLookInRight"]] = max(yaw, 0.0)
-        curves[CURVE_INDEX["EyeLookInLeft"]] = curves[CURVE_INDEX["EyeLookOutRight"]] = max(-yaw, 0.0)
-        curves[CURVE_INDEX["EyeLookUpLeft"]] = curves[CURVE_INDEX["EyeLookUpRight"]] = max(pitch, 0.0)
-        curves[CURVE_INDEX["EyeLookDownLeft"]] = curves[CURVE_INDEX["EyeLookDownRight"]] = max(-pitch, 0.0)
-        for side in ("LeftEye", "RightEye"):  # radians, as the app sends; 1.0 of the shapes ~ 30 degrees
-            curves[CURVE_INDEX[f"{side}Yaw"]] = 0.52 * yaw
-            curves[CURVE_INDEX[f"{side}Pitch"]] = -0.52 * pitch
+        # A saccade lands in ~2 frames.
+        yaw = self._gaze[0] + 0.7 * (self._gaze_target[0] - self._gaze[0])
+        pitch = self._gaze[1] + 0.7 * (self._gaze_target[1] - self._gaze[1])
+        self._gaze = (yaw, pitch)
+        return min(1.0, max(-1.0, yaw)), min(1.0, max(-1.0, pitch))
 
-    def _brows(self, curves: Float64Array, log_f0: float) -> None:
+    def _brows(self, log_f0: float) -> float:
         target = 0.0
         if log_f0 > 0:
             self._pitch_mean = log_f0 if self._pitch_mean == 0 else self._pitch_mean + 0.02 * (log_f0 - self._pitch_mean)
-            target = float(np.clip(4.0 * (log_f0 - self._pitch_mean - 0.05), 0.0, 0.6))
+            target = min(0.6, max(0.0, 4.0 * (log_f0 - self._pitch_mean - 0.05)))
         self._brow += (0.5 if target > self._brow else 0.12) * (target - self._brow)
-        curves[CURVE_INDEX["BrowInnerUp"]] = self._brow
-        curves[CURVE_INDEX["BrowOuterUpLeft"]] = curves[CURVE_INDEX["BrowOuterUpRight"]] = 0.7 * self._brow
+        return self._brow

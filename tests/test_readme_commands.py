@@ -221,7 +221,7 @@ def test_replay_a_recording_to_epics_plugin(workspace):
     receiver = _receiver()
     line = list(COMMANDS)[7].replace("127.0.0.1:54321", f"127.0.0.1:{receiver.getsockname()[1]}")
     datagrams: list[bytes] = []
-    receiver.settimeout(1.0)
+    receiver.settimeout(scaled(60))  # the first: the command starts (imports) first, slowly on a busy machine
 
     def collect() -> None:  # while the replay plays: a socket buffer holds ~50 of these
         while True:
@@ -229,6 +229,7 @@ def test_replay_a_recording_to_epics_plugin(workspace):
                 datagrams.append(receiver.recvfrom(65536)[0])
             except TimeoutError:
                 return
+            receiver.settimeout(1.0)  # then a second without one: the replay has ended
 
     collector = threading.Thread(target=collect)
     collector.start()

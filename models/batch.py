@@ -31,7 +31,13 @@ from numpy.typing import NDArray
 from gesturestream.models.face import FaceModel
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
-from gesturestream.models.pipeline import MAX_ENCODER_BLOCKS, SpeechPipeline, materialise_features, materialise_frames
+from gesturestream.models.pipeline import (
+    MAX_ENCODER_BLOCKS,
+    SpeechPipeline,
+    materialise_faces,
+    materialise_features,
+    materialise_frames,
+)
 from gesturestream.models.word_vectors import WordVectors
 from gesturestream.models.words import TimedWord
 
@@ -314,9 +320,10 @@ class BatchRunner:
         with self._lock:
             live = set(self._work)
         delivering = [(i, w) for i, w in sessions if i in live and w.failed is None and w.pipeline]
-        try:  # every session's new keyframes framed in one vectorised call
+        try:  # every session's new keyframes framed in one vectorised call, and their faces
             materialise_frames([w.pipeline for _, w in delivering if w.pipeline])
-        except Exception:  # nothing was changed: take_frames below finds the session at fault
+            materialise_faces([w.pipeline for _, w in delivering if w.pipeline])
+        except Exception:  # take_frames below finds the session at fault
             log.exception("batched framing failed; framing one session at a time")
         for _, work in sessions:
             work.may_have_work = id(work) in busy

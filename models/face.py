@@ -263,6 +263,8 @@ class FaceStream:
         return ((row - self.model.mean) / self.model.std).astype(np.float32)
 
     def push_rows(self, raw: Float32Array) -> None:
+        """Raw feature rows in; their curves are made at the next ``advance`` (or, for
+        many sessions at once, ``advance_faces``)."""
         if not len(raw):
             return
         rows = self._inputs.rows(raw)
@@ -271,12 +273,14 @@ class FaceStream:
         self._loudness.extend(rows[:, N_MELS].tolist())
         self._pitch.extend(np.asarray(raw, np.float32)[:, N_MELS + 1].tolist())
         self._rows = np.concatenate([self._rows, ((rows - self.model.mean) / self.model.std).astype(np.float32)])
-        self._advance()
 
     def finish(self) -> None:
         """No more rows: the last frames' windows are padded with silence."""
         self._finished = True
-        self._advance()
+
+    def advance(self) -> None:
+        """Curves for every frame the rows allow, this session alone."""
+        advance_faces([self])
 
     def curves_for(self, frame: int) -> Float64Array:
         """Frame ``frame``'s curves (each frame asked for once)."""
@@ -288,60 +292,53 @@ class FaceStream:
     def _rows_available(self) -> int:
         return self._rows_start + len(self._rows)
 
-    def _advance(self) -> None:
+    def _window_span(self) -> tuple[int, int]:
+        """Frames whose probabilities can be computed now: their whole window has
+        arrived (finished: every frame with a row)."""
         available = self._rows_available()
         first = self._probabilities_start + len(self._probabilities)
-        # Frames whose whole window has arrived (finished: every frame with a row).
         stop = (available - CONTEXT_AFTER_ROWS) // ROWS_PER_FRAME
         if self._finished:
             stop = max(stop, -(-available // ROWS_PER_FRAME))
-        if stop > first:
-            self._probabilities.extend(self._window_probabilities(first, stop))
-        made = self._probabilities_start + len(self._probabilities)
-        # Curves for frames whose next frame (the smoothing's) has probabilities.
-        last = made if self._finished else made - 1
-        if last > self._next_frame:
-            curves = self._frames_curves(self._next_frame, last, made)
-            for offset, row in enumerate(curves):
-                self._curves[self._next_frame + offset] = row
-            self._next_frame = last
-        self._forget()
+        return first, max(first, stop)
 
-    def _window_probabilities(self, first: int, stop: int) -> Float64Array:
+    def _windows(self, first: int, stop: int) -> Float32Array:
         need_end = stop * ROWS_PER_FRAME + CONTEXT_AFTER_ROWS
         short = need_end - self._rows_available()
         if short > 0:  # only once finished: the windows run into silence
             self._rows = np.concatenate([self._rows, np.repeat(self._silence_row(), short, axis=0)])
         offsets = np.arange(first, stop) * ROWS_PER_FRAME - CONTEXT_BEFORE_ROWS - self._rows_start
-        index = offsets[:, None] + np.arange(WINDOW_ROWS)[None, :]
-        return self.model.probabilities(self._rows[index])
+        return self._rows[offsets[:, None] + np.arange(WINDOW_ROWS)[None, :]]
 
-    def _frames_curves(self, first: int, stop: int, made: int) -> Float64Array:
-        """Frames ``first .. stop - 1``, together (frame by frame, the same numbers)."""
+    def _curve_inputs(self) -> tuple[int, int, Float64Array, Float64Array, Float64Array, Float64Array] | None:
+        """The frames whose curves can be made now (the smoothing needs the next frame's
+        probabilities) and what makes them: smoothed probabilities, this frame's p/b/m
+        probability, loudness below the peak and the highest log F0, per frame."""
+        made = self._probabilities_start + len(self._probabilities)
+        first, stop = self._next_frame, made if self._finished else made - 1
+        if stop <= first:
+            return None
         start = self._probabilities_start
         probabilities = np.asarray(self._probabilities)
         frames = np.arange(first, stop)
         at = [np.clip(frames + step, start, made - 1) - start for step in (-1, 0, 1)]
         smoothed = SMOOTHING[0] * probabilities[at[0]] + SMOOTHING[1] * probabilities[at[1]] + SMOOTHING[2] * probabilities[at[2]]
-        curves = smoothed @ self.model.shapes
         rows = slice(first * ROWS_PER_FRAME - self._meta_start, stop * ROWS_PER_FRAME - self._meta_start)
         loudness = np.full((stop - first) * ROWS_PER_FRAME, SILENCE_BELOW_PEAK)
         pitch = np.zeros_like(loudness)
         known = self._loudness[rows]
         loudness[: len(known)], pitch[: len(known)] = known, self._pitch[rows]
         below_peak = loudness.reshape(-1, ROWS_PER_FRAME).mean(axis=1)
-        # Louder speech opens the jaw wider, quieter less: 0.6 .. 1.3 of the shape; and
-        # the whole mouth fades to rest as the voice falls to a pause's level (3 to 6
-        # nats, 26 to 52 dB, below the running peak), whatever the network guesses there.
-        curves[:, JAW_SCALED] *= np.clip(1.3 + 0.25 * below_peak, 0.6, 1.3)[:, None]
-        curves[:, MOUTH] *= np.clip((below_peak + 6.0) / 3.0, 0.0, 1.0)[:, None]
-        # Lips meet on p/b/m whatever the jaw does: MouthClose follows the jaw as far as
-        # the closure's probability (this frame's, sharper than the smoothing's).
-        closure = np.clip(2.0 * probabilities[at[1], VISEMES.index("PBM")], 0.0, 1.0)
-        jaw, close = CURVE_INDEX["JawOpen"], CURVE_INDEX["MouthClose"]
-        curves[:, close] = np.maximum(curves[:, close], closure * curves[:, jaw])
-        self._procedural.apply(curves, below_peak.tolist(), pitch.reshape(-1, ROWS_PER_FRAME).max(axis=1).tolist())
-        return np.clip(curves, -1.0, 1.0)
+        closure = probabilities[at[1], VISEMES.index("PBM")]
+        return first, stop, smoothed, closure, below_peak, pitch.reshape(-1, ROWS_PER_FRAME).max(axis=1)
+
+    def _accept_curves(self, first: int, curves: Float64Array, below_peak: Float64Array, pitch: Float64Array) -> None:
+        self._procedural.apply(curves, below_peak.tolist(), pitch.tolist())
+        np.clip(curves, -1.0, 1.0, out=curves)
+        for offset, row in enumerate(curves):
+            self._curves[first + offset] = row
+        self._next_frame = first + len(curves)
+        self._forget()
 
     def _forget(self) -> None:
         # The smoothing reaches one frame back, the next window CONTEXT_BEFORE_ROWS back.
@@ -358,6 +355,45 @@ class FaceStream:
         if meta_drop > 0:
             del self._loudness[:meta_drop], self._pitch[:meta_drop]
             self._meta_start += meta_drop
+
+
+def advance_faces(streams: list[FaceStream]) -> None:
+    """Curves for every frame the rows allow, of many sessions (one face model) at once:
+    one network call for every waiting window, the curves of every frame in one
+    vectorised pass, then each session's blinks, gaze and brows. All of it row-wise, so
+    each session gets the numbers it would get alone (a call per session cost more than
+    its arithmetic)."""
+    if not streams:
+        return
+    model = streams[0].model
+    spans = [stream._window_span() for stream in streams]
+    waiting = [(stream, span) for stream, span in zip(streams, spans, strict=True) if span[1] > span[0]]
+    if waiting:
+        probabilities = model.probabilities(np.concatenate([stream._windows(*span) for stream, span in waiting]))
+        at = 0
+        for stream, (first, stop) in waiting:
+            stream._probabilities.extend(probabilities[at : at + stop - first])
+            at += stop - first
+    ready = [(stream, inputs) for stream in streams if (inputs := stream._curve_inputs()) is not None]
+    if not ready:
+        return
+    smoothed = np.concatenate([inputs[2] for _, inputs in ready])
+    closure = np.clip(2.0 * np.concatenate([inputs[3] for _, inputs in ready]), 0.0, 1.0)
+    below_peak = np.concatenate([inputs[4] for _, inputs in ready])
+    curves = np.einsum("nv,vc->nc", smoothed, model.shapes)  # not BLAS: a row's sums never depend on the batch
+    # Louder speech opens the jaw wider, quieter less: 0.6 .. 1.3 of the shape; and the
+    # whole mouth fades to rest as the voice falls to a pause's level (3 to 6 nats, 26
+    # to 52 dB, below the running peak), whatever the network guesses there.
+    curves[:, JAW_SCALED] *= np.clip(1.3 + 0.25 * below_peak, 0.6, 1.3)[:, None]
+    curves[:, MOUTH] *= np.clip((below_peak + 6.0) / 3.0, 0.0, 1.0)[:, None]
+    # Lips meet on p/b/m whatever the jaw does: MouthClose follows the jaw as far as the
+    # closure's probability (the frame's own, sharper than the smoothing's).
+    jaw, close = CURVE_INDEX["JawOpen"], CURVE_INDEX["MouthClose"]
+    curves[:, close] = np.maximum(curves[:, close], closure * curves[:, jaw])
+    at = 0
+    for stream, (first, stop, _, _, frame_below_peak, pitch) in ready:
+        stream._accept_curves(first, curves[at : at + stop - first], frame_below_peak, pitch)
+        at += stop - first
 
 
 class Procedural:

@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gesturestream.models.audio_features import AudioFeatureExtractor, FeatureWindows, StreamingResampler, frame_features
-from gesturestream.models.face import FaceModel, FaceStream, face_rows_needed
+from gesturestream.models.face import FaceModel, FaceStream, advance_faces, face_rows_needed
 from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator, interpolate_keyframes
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
@@ -454,7 +454,8 @@ class SpeechPipeline:
 
     def take_frames(self) -> list[MotionFrame]:
         materialise_frames([self])
-        self._decoder.add_faces()  # the audio since may have made faces for waiting bodies
+        materialise_faces([self])  # (nothing left to do after a runner's batched call)
+        self._decoder.add_faces()
         frames, self._decoder.frames = self._decoder.frames, []
         return frames
 
@@ -537,6 +538,12 @@ def materialise_features(pipelines: Sequence[SpeechPipeline]) -> None:
         pipeline._features.deferred = []
         pipeline._features.add_features(features[start : start + count])
         start += count
+
+
+def materialise_faces(pipelines: Sequence[SpeechPipeline]) -> None:
+    """The faces every pipeline's audio allows, across ``pipelines`` at once
+    (models/face.advance_faces: row-wise, each session's own numbers)."""
+    advance_faces([p._features.face for p in pipelines if p._features.face is not None])
 
 
 def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:

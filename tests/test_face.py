@@ -48,20 +48,48 @@ def test_the_curves_do_not_depend_on_how_the_rows_arrive(face, speech_16k):
     whole = FaceStream(face, seed=3)
     whole.push_rows(rows)
     whole.finish()
+    whole.advance()
     chunked = FaceStream(face, seed=3)
     rng = np.random.default_rng(0)
     at = 0
     while at < len(rows):
         step = int(rng.integers(1, 9))
         chunked.push_rows(rows[at : at + step])
+        chunked.advance()  # curves made as the rows allow, a few frames at a time
         at += step
     chunked.finish()
+    chunked.advance()
     frames = len(rows) // 2
     assert whole.frames_ready >= frames and chunked.frames_ready >= frames
     a = np.stack([whole.curves_for(n) for n in range(frames)])
     b = np.stack([chunked.curves_for(n) for n in range(frames)])
     assert a.shape == (frames, 61)
     np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_faces_made_for_many_sessions_at_once_are_each_sessions_own(face, speech_16k):
+    from gesturestream.models.face import advance_faces
+
+    rows = extract_features(speech_16k, AudioFeatureConfig())
+    clips = [rows, rows[::-1].copy(), rows[100:]]  # three sessions, three different voices' worth of rows
+
+    def alone(clip, seed):
+        stream = FaceStream(face, seed)
+        stream.push_rows(clip)
+        stream.finish()
+        stream.advance()
+        return np.stack([stream.curves_for(n) for n in range(len(clip) // 2)])
+
+    together = [FaceStream(face, seed) for seed in range(3)]
+    for start in range(0, len(rows), 25):  # arriving in steps, advanced together
+        for stream, clip in zip(together, clips, strict=True):
+            stream.push_rows(clip[start : start + 25])
+        advance_faces(together)
+    for stream in together:
+        stream.finish()
+    advance_faces(together)
+    for seed, (stream, clip) in enumerate(zip(together, clips, strict=True)):
+        np.testing.assert_array_equal(np.stack([stream.curves_for(n) for n in range(len(clip) // 2)]), alone(clip, seed))
 
 
 def test_the_running_spectral_mean_is_the_same_in_chunks_and_follows_speech_only(speech_16k):

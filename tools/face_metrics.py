@@ -219,6 +219,7 @@ def face_curves(model: Any, samples: NDArray[np.floating], seed: int = 0) -> Arr
     stream = FaceStream(model, seed)
     stream.push_rows(extract_features(samples, AudioFeatureConfig()))
     stream.finish()
+    stream.advance()
     frames = int(len(samples) * FPS // 16000)
     return np.stack([stream.curves_for(frame) for frame in range(frames)])
 

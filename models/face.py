@@ -204,7 +204,8 @@ class FaceModel:
         """``(n, WINDOW_ROWS, INPUT_DIM)`` normalised rows -> ``(n, len(VISEMES))``."""
         # One BLAS call per frame (a stacked matmul loops over the stack): a batched
         # GEMM's blocking depends on the batch size, so a frame's numbers would depend on
-        # how many frames the audio chunking made computable at once.
+        # how many frames the audio chunking made computable at once (GEMMs of a fixed
+        # 16-row shape were tried: a row's numbers then depend on its place in the block).
         hidden = windows.reshape(windows.shape[0], 1, -1)
         for index, (weight, bias) in enumerate(self.layers):
             hidden = np.matmul(hidden, weight) + bias
@@ -251,6 +252,7 @@ class FaceStream:
         self._curves: dict[int, Float64Array] = {}
         self._next_frame = 0  # next frame to turn into curves
         self._finished = False
+        self.waiting = False  # rows (or the finish) came since the last advance
         self._procedural = Procedural(np.random.default_rng([seed, 7]), fps)
 
     @property
@@ -273,10 +275,12 @@ class FaceStream:
         self._loudness.extend(rows[:, N_MELS].tolist())
         self._pitch.extend(np.asarray(raw, np.float32)[:, N_MELS + 1].tolist())
         self._rows = np.concatenate([self._rows, ((rows - self.model.mean) / self.model.std).astype(np.float32)])
+        self.waiting = True
 
     def finish(self) -> None:
         """No more rows: the last frames' windows are padded with silence."""
         self._finished = True
+        self.waiting = True
 
     def advance(self) -> None:
         """Curves for every frame the rows allow, this session alone."""
@@ -363,6 +367,7 @@ def advance_faces(streams: list[FaceStream]) -> None:
     vectorised pass, then each session's blinks, gaze and brows. All of it row-wise, so
     each session gets the numbers it would get alone (a call per session cost more than
     its arithmetic)."""
+    streams = [stream for stream in streams if stream.waiting]
     if not streams:
         return
     model = streams[0].model
@@ -375,6 +380,8 @@ def advance_faces(streams: list[FaceStream]) -> None:
             stream._probabilities.extend(probabilities[at : at + stop - first])
             at += stop - first
     ready = [(stream, inputs) for stream in streams if (inputs := stream._curve_inputs()) is not None]
+    for stream in streams:  # everything their rows allow is made below
+        stream.waiting = False
     if not ready:
         return
     smoothed = np.concatenate([inputs[2] for _, inputs in ready])

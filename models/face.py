@@ -97,6 +97,15 @@ PEAK_START = -3.0  # log RMS the follower starts from (RMS 0.05, quiet speech)
 SILENCE_BELOW_PEAK = -10.0  # the loudness input of padding rows (digital silence is ~-11)
 
 
+def silence_input_row() -> Float32Array:
+    """``(1, INPUT_DIM)``: the network's input row (before normalisation) for digital
+    silence, what pads the windows before a session's first row and after its last
+    (and each training utterance's)."""
+    row = np.zeros((1, INPUT_DIM), np.float32)
+    row[0, N_MELS] = SILENCE_BELOW_PEAK
+    return row
+
+
 def face_rows_needed(frame: int) -> int:
     """Feature rows that must exist before frame ``frame``'s face is made: its window's,
     and the next frame's (the smoothing reaches it)."""
@@ -260,9 +269,7 @@ class FaceStream:
         return self._next_frame
 
     def _silence_row(self) -> Float32Array:
-        row = np.zeros((1, INPUT_DIM), np.float32)
-        row[0, N_MELS] = SILENCE_BELOW_PEAK
-        return ((row - self.model.mean) / self.model.std).astype(np.float32)
+        return ((silence_input_row() - self.model.mean) / self.model.std).astype(np.float32)
 
     def push_rows(self, raw: Float32Array) -> None:
         """Raw feature rows in; their curves are made at the next ``advance`` (or, for

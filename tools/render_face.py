@@ -72,9 +72,9 @@ def render_face_sheet(
     plot.plot(times, aperture, color="#7a2e1d", label="aperture (JawOpen - MouthClose)")
     plot.plot(times, rounding, color="#2b6cb0", lw=1, label="rounding (MouthFunnel + MouthPucker)")
     if samples is not None:
-        hop = rate / fps
-        loud = np.array([np.sqrt(np.mean(np.square(samples[int(f * hop) : int((f + 1) * hop)], dtype=np.float64)) + 1e-12)
-                         for f in range(first, last)])  # fmt: skip
+        from gesturestream.tools.face_metrics import frame_loudness  # (30 fps, the sessions' rate)
+
+        loud = np.exp(frame_loudness(samples, rate, last)[first:last])
         plot.fill_between(times, 0, 0.6 * loud / max(float(loud.max()), 1e-9), color="0.85", label="loudness (scaled)")
     for name, begin, end in phones or ():
         if end < times[0] or begin > times[-1] or name == "SIL":

@@ -20,10 +20,10 @@ from gesturestream.models.face import (
     INPUT_DIM,
     N_MELS,
     ROWS_PER_FRAME,
-    SILENCE_BELOW_PEAK,
     SPEECH_BELOW_PEAK,
     VISEMES,
     WINDOW_ROWS,
+    silence_input_row,
     subtract_spectral_mean,
 )
 
@@ -42,8 +42,7 @@ def windows_index(utterance_frames: NDArray[np.int64]) -> tuple[NDArray[np.int64
 
 
 def padded_rows(rows: NDArray[np.float32], utterance_frames: NDArray[np.int64]) -> NDArray[np.float32]:
-    silence = np.zeros((1, INPUT_DIM), np.float32)
-    silence[0, -2] = SILENCE_BELOW_PEAK
+    silence = silence_input_row()
     parts, at = [], 0
     for frames in utterance_frames.tolist():
         count = frames * ROWS_PER_FRAME

@@ -89,14 +89,10 @@ class ClipSession(StreamCore):
         translations, rotations = self.player.next_pose()
         seq = self.frames_made
         self.frames_made += 1
-        if self.phone_face is not None:  # the phone's face on the clip's body
-            motion = self.with_phone_face(MotionFrame(seq, seq / self.fps, translations, rotations))
-            self.outputs.publish(motion)
-            return self.framer.frame(seq, motion.time_s, translations, rotations, motion.curves)
-        frame = self.framer.frame(seq, seq / self.fps, translations, rotations)
+        motion = self.with_phone_face(MotionFrame(seq, seq / self.fps, translations, rotations))  # a phone's face, if bound
         if self.outputs.streams:
-            self.outputs.publish(MotionFrame(seq, seq / self.fps, translations, rotations))
-        return frame
+            self.outputs.publish(motion)
+        return self.framer.frame(seq, motion.time_s, translations, rotations, motion.curves)
 
     def frame_sent(self, message: FrameMessage, now: float) -> None:
         if self.start_time is not None:  # realtime: how late it left against its due time

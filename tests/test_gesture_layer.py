@@ -87,10 +87,14 @@ def test_gestures_are_in_gesture_space_with_one_hand_or_both_and_the_head_moves(
     for t, r in layered:
         shifted, _ = forward_kinematics(skeleton.parents, t, r)
         assert np.abs(shifted[:, feet] - captured[:, feet]).max() < 0.01  # cm
-    # Before the first word the elbows bend as captured (the trunk and hips already live).
+    # Before the first word both hands rest (the rest place, not the capture's own arm
+    # motion, which no voice predicts): low, nearly still (the trunk and hips already live).
     quiet = slice(0, round(1.5 * FPS))
-    for arm in gestures.Rig.of(skeleton).arms.values():
-        np.testing.assert_allclose(layered[0][1][quiet, arm.lower], rotations[quiet, arm.lower], atol=1e-6)
+    for t, r in layered:
+        resting = body_stats(skeleton, t[quiet], r[quiet], FPS)
+        assert resting.hand_raised_share == 0.0
+        assert resting.hand_speed < 0.1  # arm lengths/s; in speech the hands move several times faster
+    assert np.mean([r.hand_speed for r in rows]) > 0.3
 
 
 def test_speakers_differ_and_lexical_gestures_keep_their_arms(scene):

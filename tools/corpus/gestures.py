@@ -9,23 +9,29 @@ head frozen). What a talking person does instead, and what this layer composes, 
   across gaps shorter than ``JOIN_GAP_S``; each phrase is cut into gesture *units* of
   a speaker's own length;
 - **a unit**: one pose of the vocabulary (``POSES``: palm up in front, point, hand to
-  chest, spread, low beat, raise) held in gesture space by the right hand, the left or
-  both (the speaker's handedness), entered with a preparation and left with a
-  retraction (Hann-smoothed steps, ``PREPARATION_S``), its strokes on the loud syllables
-  (``prosody.beat_weights``: a louder syllable, a larger stroke) along the pose's own
-  stroke direction, and a slow drift while it holds;
-- **the choice** of hand and pose follows the speaker's own cycle from the phrase's
-  start (``Habits.hand_cycle``, ``pose_cycle``: the voice's last pause says which comes
-  next) and the unit onset's loudness (within the look-ahead: a loud onset takes an open
-  pose); units last the speaker's own length. Trainings on random draws, then on a
-  cycle counted from the take's start, learnt only the mean pose (docs/results/
-  experiments/README.md, sessions 16-17): what the model must guess is kept small;
+  chest, spread, low beat, raise) held in gesture space by the speaker's dominant hand,
+  or by both where the unit's onset is loud, entered and left with Hann-smoothed steps
+  (``PREPARATION_S``), its strokes on the loud syllables (``prosody.beat_weights``: a
+  louder syllable, a larger stroke) along the pose's own stroke direction, and a slow
+  drift while it holds;
+- **the choice** of pose follows the speaker's own cycle of three from the phrase's
+  start (``Habits.pose_cycle``: the voice's last pause and the unit before say which
+  comes next); the second hand joins, and an open pose is taken, where the unit's onset
+  is loud (within the look-ahead, ``Habits.both_hands_loudness``). Trainings on random
+  draws, then on a cycle counted from the take's start, learnt only the mean pose
+  (docs/results/experiments/README.md, sessions 16-17): what the model must guess is
+  kept small;
+- **rest**: a hand that does not gesture is at a rest place (``PAUSE_REST`` hanging
+  relaxed in pauses, ``SPEECH_REST`` waiting in front of the hip within a phrase), and
+  the shoulders and wrists hold the take's average: the capture's own arm motion, most
+  of the previous corpus's arm variance and predicted by no voice, is gone;
 - **hands** reach their targets by two-bone IK (``solve_arm``): the elbow on the circle
   the upper arm and forearm allow, toward a pole down and out; the arm's local
   rotations are the smallest swings of the composed pose's bones (their twist kept);
 - **head and trunk**: nods on the strokes, the head turning to one side with a
-  phrase's 1st, 3rd ... unit and to the other with the rest, the chest following and
-  leaning into the gesturing side and forward on loud phrases, a little wander also in
+  phrase's 1st, 3rd ... unit and to the other with the rest, the chest following,
+  turning and leaning into the gesturing side, forward on loud phrases and dipping on
+  the strokes, a little wander also in
   pauses, all about the body frame's axes; the weight shifting foot to foot every
   second unit of a phrase: a body that keeps living;
 - **speakers** differ in handedness, gesture height and width, tempo, amplitude, pose
@@ -65,21 +71,26 @@ SPEECH_LEVEL = 0.15  # slow loudness follower above this: speaking
 JOIN_GAP_S = 0.45  # pauses shorter than this do not end a phrase
 MIN_PHRASE_S = 0.4
 PREPARATION_S = 0.6  # Hann smoothing width of a unit's entry and exit
-RETRACTION_S = 0.8
+OPEN_POSE_LOUDNESS = 0.9  # a unit's onset louder than this takes an open pose
+# Rest places (right hand; the left mirrors x): hanging relaxed in pauses, waiting in
+# front of the hip in a phrase while the other hand gestures.
+PAUSE_REST = (0.18, -0.85, 0.22)
+SPEECH_REST = (0.20, -0.70, 0.30)
 LEXICAL_FADE_FRAMES = 15
 LEG_REACH = 0.98  # of a leg's length: the knee never locks straight
 DRIFT_ARM = 0.025  # slow wander of a held hand, arm lengths
-STROKE_GAIN = 0.8  # strokes against the vocabulary's directions (hand speed follows the voice)
+STROKE_SMOOTHING = 7  # frames (Hann) over the beat train
+STROKE_GAIN = 1.1  # strokes against the vocabulary's directions (hand speed follows the voice)
 
 # name -> (right hand's place, stroke direction), body frame, arm lengths. The left hand
 # mirrors x. Places read off talking capture (BEAT's: the hands spend most of the time
 # between the navel and the chest, a forearm's length in front).
 POSES: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
-    "palm_up_front": ((0.30, -0.55, 0.45), (0.0, -0.24, 0.10)),
-    "point": ((0.22, -0.22, 0.72), (0.0, -0.12, 0.14)),
-    "chest": ((-0.02, -0.38, 0.26), (0.04, -0.06, 0.12)),
-    "spread": ((0.70, -0.62, 0.32), (0.18, -0.10, 0.0)),
-    "low_beat": ((0.28, -0.68, 0.36), (0.0, -0.22, 0.08)),
+    "palm_up_front": ((0.30, -0.47, 0.45), (0.0, -0.24, 0.10)),
+    "point": ((0.22, -0.18, 0.72), (0.0, -0.12, 0.14)),
+    "chest": ((-0.02, -0.32, 0.26), (0.04, -0.06, 0.12)),
+    "spread": ((0.70, -0.54, 0.32), (0.18, -0.10, 0.0)),
+    "low_beat": ((0.28, -0.58, 0.36), (0.0, -0.22, 0.08)),
     "raise": ((0.40, -0.08, 0.50), (0.0, 0.16, 0.08)),
 }
 OPEN_POSES = ("palm_up_front", "spread", "raise")
@@ -88,7 +99,6 @@ OPEN_POSES = ("palm_up_front", "spread", "raise")
 @dataclass(frozen=True)
 class Habits:
     dominant: str  # "R" or "L"
-    hands_p: tuple[float, float, float]  # dominant, other, both
     pose_weights: tuple[float, ...]  # over POSES
     height: float  # added to every place's y
     width: float  # scales every place's x
@@ -97,7 +107,7 @@ class Habits:
     head_gain: float
     lean_gain: float
     sway_cm: float  # how far the hips go toward the standing foot
-    hand_cycle: tuple[int, ...]  # per unit in turn: 0 the dominant hand, 1 the other, 2 both
+    both_hands_loudness: float  # a unit whose onset is louder than this takes both hands
     pose_cycle: tuple[str, ...]  # per unit in turn (a loud onset takes the first open pose instead)
     head_turn_deg: float  # toward one side per phrase, the other the next
 
@@ -105,11 +115,9 @@ class Habits:
 def speaker_habits(speaker: int) -> Habits:
     rng = np.random.default_rng([speaker, 28])
     dominant = "L" if speaker % 3 == 2 else "R"
-    own, both = rng.uniform(0.4, 0.6), rng.uniform(0.2, 0.35)
     weights = rng.dirichlet(np.full(len(POSES), 0.9))
     return Habits(
         dominant=dominant,
-        hands_p=(own, max(0.0, 1 - own - both), both),
         pose_weights=tuple(float(w) for w in weights),
         height=float(rng.uniform(-0.12, 0.10)),
         width=float(rng.uniform(0.85, 1.15)),
@@ -118,19 +126,10 @@ def speaker_habits(speaker: int) -> Habits:
         head_gain=float(rng.uniform(0.7, 1.4)),
         lean_gain=float(rng.uniform(0.6, 1.4)),
         sway_cm=float(rng.uniform(2.0, 4.0)),
-        hand_cycle=_hand_cycle(own, both, rng),
-        pose_cycle=tuple(str(p) for p in rng.choice(list(POSES), size=4, replace=False, p=weights)),
+        both_hands_loudness=float(rng.uniform(0.82, 0.94)),
+        pose_cycle=tuple(str(p) for p in rng.choice(list(POSES), size=3, replace=False, p=weights)),
         head_turn_deg=float(rng.uniform(6.0, 12.0)),
     )
-
-
-def _hand_cycle(own: float, both: float, rng: np.random.Generator, length: int = 5) -> tuple[int, ...]:
-    """Five units' hands in a speaker's order: both hands about ``both`` of them, the other
-    hand at least once, the dominant hand the rest."""
-    two = max(1, round(length * both))
-    other = max(1, round(length * (1 - own - both)))
-    cycle = [2] * two + [1] * other + [0] * max(1, length - two - other)
-    return tuple(int(c) for c in rng.permutation(cycle))
 
 
 @dataclass(frozen=True)
@@ -263,76 +262,74 @@ def phrases(loudness: Array, fps: float) -> list[tuple[int, int]]:
 
 @dataclass
 class Plan:
-    """Per hand (index 0 right, 1 left) the target place (F, 3) and the layer's weight (F,)."""
+    """Per hand (index 0 right, 1 left) the target place (F, 3) and how far it gestures (F,)."""
 
     places: Array  # (2, F, 3)
-    weights: Array  # (2, F)
+    weights: Array  # (2, F): 1 in a gesture unit, 0 at rest (smoothed)
     strokes: Array  # (F,) the stroke train (0..1), for the head's nods
     units: list[tuple[int, int]]  # (start, stop) frames of each gesture unit
     unit_in_phrase: list[int]  # each unit's place in its phrase (0: the phrase's first)
 
 
+def rest_place(side: str, habits: Habits, speaking: bool) -> Array:
+    """A hand at rest: hanging relaxed a little forward in pauses; in a phrase the hand
+    that is not gesturing waits higher, in front of the hip."""
+    place = np.array(SPEECH_REST if speaking else PAUSE_REST)
+    mirror = np.array([1.0 if side == "R" else -1.0, 1.0, 1.0])
+    return place * mirror * [habits.width, 1, 1]
+
+
 def plan_gestures(loudness: Array, habits: Habits, fps: float, rng: np.random.Generator) -> Plan:
     frames = len(loudness)
-    places = np.zeros((2, frames, 3))
-    weights = np.zeros((2, frames))
-    stroke_offsets = np.zeros((2, frames, 3))
     beats, _ = beat_weights(loudness, fps)
     order = ("R", "L") if habits.dominant == "R" else ("L", "R")
-    last_place = [np.array(POSES["low_beat"][0]) * [1, 1, 1], np.array(POSES["low_beat"][0]) * [-1, 1, 1]]
+    # Every frame has a place for both hands: the rest places unless a unit says otherwise.
+    # The arms never fall back on the capture's own arm motion, which no voice predicts
+    # (session 17: most of the corpus's arm variance was the capture's, in pauses too).
+    places = np.stack([np.tile(rest_place(side, habits, False), (frames, 1)) for side in ("R", "L")])
+    weights = np.zeros((2, frames))
+    stroke_offsets = np.zeros((2, frames, 3))
     units: list[tuple[int, int]] = []
     unit_in_phrase: list[int] = []
     for start, stop in phrases(loudness, fps):
+        for hand, side in enumerate(("R", "L")):
+            places[hand, start:stop] = rest_place(side, habits, True)
         cursor = start
         unit = 0  # the cycle starts again with every phrase: a pause says where it is
         while cursor < stop:
-            # What the model must guess is kept small: a unit's length, hands and pose follow
-            # the speaker's own cycle from the phrase's start (the voice's last pause and the
-            # speaker say which comes next) and the onset's loudness (within the look-ahead),
-            # not a fresh draw nor a count since the take began, which no window can see.
+            # What the model must guess is kept small: a unit's length and pose follow the
+            # speaker's own cycle from the phrase's start (the voice's last pause and the
+            # decoder's own last unit say which comes next); the second hand joins where
+            # the onset is loud (within the look-ahead), not by a fresh draw.
             end = min(stop, cursor + round(habits.unit_s * fps))
             if stop - end < 0.6 * fps:
                 end = stop  # no stub unit at a phrase's end
             onset_loud = float(loudness[cursor : cursor + 8].max()) if end > cursor else 0.0
-            choice = habits.hand_cycle[unit % len(habits.hand_cycle)]
             pose = habits.pose_cycle[unit % len(habits.pose_cycle)]
-            if onset_loud > 0.8:  # a loud onset opens up: an open pose
+            both = onset_loud > habits.both_hands_loudness
+            if onset_loud > OPEN_POSE_LOUDNESS:  # a loud onset opens up: an open pose
                 pose = next((p for p in habits.pose_cycle if p in OPEN_POSES), "spread")
             units.append((cursor, end))
             unit_in_phrase.append(unit)
             unit += 1
-            sides = [order[0]] if choice == 0 else [order[1]] if choice == 1 else list(order)
+            sides = list(order) if both else [order[0]]
             place, stroke = (np.array(v) for v in POSES[pose])
             for side in sides:
                 hand = 0 if side == "R" else 1
                 mirror = np.array([1.0 if side == "R" else -1.0, 1.0, 1.0])
-                jitter = rng.normal(0, 0.03, 3)
-                target = (place + jitter) * mirror * [habits.width, 1, 1] + [0, habits.height, 0]
-                places[hand, cursor:end] = target
+                jitter = rng.normal(0, 0.02, 3)
+                places[hand, cursor:end] = (place + jitter) * mirror * [habits.width, 1, 1] + [0, habits.height, 0]
                 weights[hand, cursor:end] = 1.0
                 gain = habits.stroke_gain * (1.0 if side == order[0] else 0.7)
                 stroke_offsets[hand, cursor:end] = stroke * mirror * gain
-                last_place[hand] = target
             cursor = end
-        # Between phrases the hands keep their last place while the weight retracts.
-    for hand in range(2):
-        active = weights[hand] > 0
-        # Where a hand is not gesturing, its place is the last one it had (the weight
-        # takes it home), so the smoothing below never drags it through the body.
-        held = places[hand].copy()
-        last = last_place[hand]
-        for f in range(frames):
-            if active[f]:
-                last = held[f]
-            else:
-                held[f] = last
-        places[hand] = held
-    prep, retract = _odd(PREPARATION_S * fps), _odd(RETRACTION_S * fps)
+    prep = _odd(PREPARATION_S * fps)
     drift = _drift(frames, fps, rng)
     for hand in range(2):
-        weights[hand] = np.clip(_hann_smooth(weights[hand], retract), 0.0, 1.0)
+        weights[hand] = np.clip(_hann_smooth(weights[hand], prep), 0.0, 1.0)
         places[hand] = _smooth_rows(places[hand], prep)
-        strokes = _smooth_rows(stroke_offsets[hand], prep) * (beats * weights[hand])[:, None]
+        # The beat train widened a little: larger strokes, no more abrupt than the capture's.
+        strokes = _smooth_rows(stroke_offsets[hand], prep) * _hann_smooth(beats * weights[hand], STROKE_SMOOTHING)[:, None]
         places[hand] += drift[hand] + STROKE_GAIN * strokes
     return Plan(places, weights, np.clip(beats, 0.0, 1.0), units, unit_in_phrase)
 
@@ -426,16 +423,29 @@ def apply_gestures(
     out = _trunk(rig, rotations, loudness, plan, habits, fps, rng)
     positions, _ = forward_kinematics(skeleton.parents, translations, out)
     origin, axes, arm_cm = body_axes(positions, rig)
+    names = list(skeleton.names)
+    for side in ("R", "L"):
+        # The shoulder and wrist held at the take's own average: their captured wobble is
+        # variance no voice predicts (the arms' places below are the gestures').
+        for joint in (names.index(f"Shoulder_{side}"), rig.arms[side].hand):
+            held = np.broadcast_to(_mean_rotation(out[:, joint]), (frames, 4))
+            out[:, joint] = slerp(out[:, joint], held, free)
+    positions, _ = forward_kinematics(skeleton.parents, translations, out)
+    origin, axes, arm_cm = body_axes(positions, rig)
     for hand, side in enumerate(("R", "L")):
         arm = rig.arms[side]
-        weight = plan.weights[hand] * free
-        if not (weight > 1e-4).any():
-            continue
         targets = origin + arm_cm * np.einsum("fi,fij->fj", plan.places[hand], axes)
         solved = solve_arm(rig, arm, translations, out, targets, axes)
         joints = [arm.upper, arm.lower]
-        out[:, joints] = slerp(out[:, joints], solved, np.repeat(weight[:, None], 2, axis=1))
+        out[:, joints] = slerp(out[:, joints], solved, np.repeat(free[:, None], 2, axis=1))
     return translations, out
+
+
+def _mean_rotation(quats: Array) -> Array:
+    """(4,) the normalised mean of (F, 4) rotations, signs aligned to the first."""
+    aligned = np.where((quats @ quats[0])[:, None] < 0, -quats, quats)
+    mean = aligned.mean(axis=0)
+    return mean / max(float(np.linalg.norm(mean)), 1e-12)
 
 
 def _trunk(
@@ -448,7 +458,8 @@ def _trunk(
     out = rotations.copy()
     speaking = follow(loudness, 0.2, 0.8, fps)
     lively = 0.5 + 0.5 * speaking  # slower, smaller in pauses, never still
-    nod = np.radians(7.0) * habits.head_gain * _hann_smooth(plan.strokes, 5)
+    nod = np.radians(9.0) * habits.head_gain * _hann_smooth(plan.strokes, 5)
+    chest_beat = np.radians(2.5) * habits.lean_gain * _hann_smooth(plan.strokes, 7)
     # The head turns to one side with a phrase's 1st, 3rd ... gesture unit, to the other with the rest.
     turn_starts = [(start, place % 2 == 0) for (start, _), place in zip(plan.units, plan.unit_in_phrase, strict=True)]
     turn_by_unit = _alternating(frames, turn_starts, float(np.radians(habits.head_turn_deg)), round(0.8 * fps))
@@ -457,8 +468,9 @@ def _trunk(
     head_roll = 0.3 * turn_by_unit + _turns(frames, fps, rng, 1.0 * habits.head_gain, (0.08, 0.3))
     side = plan.weights[0] - plan.weights[1]  # > 0: the right hand gestures
     chest_roll = np.radians(3.0) * habits.lean_gain * _hann_smooth(side, 15) + _turns(frames, fps, rng, 1.0, (0.1, 0.3))
-    chest_pitch = np.radians(4.0) * habits.lean_gain * speaking + _turns(frames, fps, rng, 1.0, (0.1, 0.4))
-    chest_yaw = 0.4 * habits.lean_gain * turn_by_unit + _turns(frames, fps, rng, 1.0, (0.1, 0.4)) * lively
+    chest_pitch = np.radians(4.0) * habits.lean_gain * speaking + chest_beat + _turns(frames, fps, rng, 1.0, (0.1, 0.4))
+    toward_side = np.radians(5.0) * _hann_smooth(side, 15)
+    chest_yaw = 0.4 * habits.lean_gain * turn_by_unit + toward_side + _turns(frames, fps, rng, 1.0, (0.1, 0.4)) * lively
     positions, _ = forward_kinematics(
         rig.skeleton.parents, np.broadcast_to(rig.skeleton.offsets, (*rotations.shape[:2], 3)), rotations
     )

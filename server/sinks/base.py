@@ -1,6 +1,6 @@
 """What every sink is and gets: the ``SinkPlugin`` / ``Sink`` / ``SinkStream`` protocols,
-the ``SinkContext`` a sink is built with, a session's ``SessionOutputs``, and ``UdpTarget``
-(a datagram destination that never blocks).
+the ``SinkContext`` a sink is built with, a session's ``SessionOutputs``, ``UdpTarget``
+(a datagram destination that never blocks) and ``UdpSink`` (what the UDP sinks share).
 
 A plug-in (one module under server/sinks/, one line in ``SINKS``) owns its settings
 block, its command-line options (the same for ``serve`` and the tools that send frames
@@ -126,6 +126,28 @@ class UdpTarget:
 
     def close(self) -> None:
         self._transport.close()
+
+
+class UdpSink:
+    """A sink whose payloads all go to one ``UdpTarget``: ``send`` counts each payload
+    sent in the server's metrics (``_count``, the subclass's own counter), ``close``
+    closes the target."""
+
+    name: str
+
+    def __init__(self, udp: UdpTarget, metrics: Metrics | None) -> None:
+        self._udp = udp
+        self._metrics = metrics
+
+    def _count(self, metrics: Metrics) -> None:
+        raise NotImplementedError
+
+    def send(self, payload: bytes) -> None:
+        if self._udp.send(payload) and self._metrics is not None:
+            self._count(self._metrics)
+
+    def close(self) -> None:
+        self._udp.close()
 
 
 def parse_host_port(text: str) -> tuple[str, int]:

@@ -18,7 +18,7 @@ from gesturestream.protocol.formats import livelink_datagram
 from gesturestream.protocol.messages import Start
 from gesturestream.server.framer import Framer
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks.base import Role, SinkContext, UdpTarget, parse_host_port
+from gesturestream.server.sinks.base import Role, SinkContext, UdpSink, UdpTarget, parse_host_port
 
 COORDINATES = ("authored", "unreal", "unity")
 
@@ -33,23 +33,18 @@ class JsonLiveLinkUdpSettings:
             raise ValueError(f"udp coordinates must be one of {', '.join(COORDINATES)}")
 
 
-class JsonLiveLinkUdpSink:
+class JsonLiveLinkUdpSink(UdpSink):
     name = "jsonlivelink-udp"
 
     def __init__(self, udp: UdpTarget, coordinates: str, metrics: Metrics | None) -> None:
-        self._udp = udp
+        super().__init__(udp, metrics)
         self._coordinates = coordinates
-        self._metrics = metrics
 
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> _JsonLiveLinkStream:
         return _JsonLiveLinkStream(self, subject, Framer(skeleton, "livelink", "xyzw", self._coordinates))
 
-    def send(self, payload: bytes) -> None:
-        if self._udp.send(payload) and self._metrics is not None:
-            self._metrics.udp_datagrams_sent_total += 1
-
-    def close(self) -> None:
-        self._udp.close()
+    def _count(self, metrics: Metrics) -> None:
+        metrics.udp_datagrams_sent_total += 1
 
 
 class _JsonLiveLinkStream:

@@ -22,7 +22,7 @@ from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol.livelinkface import LiveLinkFacePacket, encode
 from gesturestream.protocol.messages import Start
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks.base import Role, SinkContext, UdpTarget, parse_host_port
+from gesturestream.server.sinks.base import Role, SinkContext, UdpSink, UdpTarget, parse_host_port
 
 DEFAULT_LIVELINKFACE_PORT = 11111  # Unreal's Live Link Face source
 DEVICE_ID = "gesturestream"
@@ -34,22 +34,14 @@ class LiveLinkFaceSettings:
     target: tuple[str, int]
 
 
-class LiveLinkFaceSink:
+class LiveLinkFaceSink(UdpSink):
     name = "livelinkface"
-
-    def __init__(self, udp: UdpTarget, metrics: Metrics | None) -> None:
-        self._udp = udp
-        self._metrics = metrics
 
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> _LiveLinkFaceStream:
         return _LiveLinkFaceStream(self, subject, curve_names)
 
-    def send(self, payload: bytes) -> None:
-        if self._udp.send(payload) and self._metrics is not None:
-            self._metrics.livelinkface_packets_sent_total += 1
-
-    def close(self) -> None:
-        self._udp.close()
+    def _count(self, metrics: Metrics) -> None:
+        metrics.livelinkface_packets_sent_total += 1
 
 
 class _LiveLinkFaceStream:

@@ -44,7 +44,7 @@ from gesturestream.models.motion import MotionFrame
 from gesturestream.models.skeleton import Skeleton
 from gesturestream.protocol.messages import Start
 from gesturestream.server.metrics import Metrics
-from gesturestream.server.sinks.base import Role, SinkContext, UdpTarget, parse_host_port
+from gesturestream.server.sinks.base import Role, SinkContext, UdpSink, UdpTarget, parse_host_port
 
 log = logging.getLogger(__name__)
 
@@ -103,23 +103,18 @@ class VmcSettings:
     target: tuple[str, int]
 
 
-class VmcSink:
+class VmcSink(UdpSink):
     name = "vmc"
 
     def __init__(self, udp: UdpTarget, retargets: Retargets, metrics: Metrics | None) -> None:
-        self._udp = udp
+        super().__init__(udp, metrics)
         self._retargets = retargets
-        self._metrics = metrics
 
     def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> VmcStream:
         return VmcStream(self, self._retargets.get(skeleton), curve_names)
 
-    def send(self, payload: bytes) -> None:
-        if self._udp.send(payload) and self._metrics is not None:
-            self._metrics.vmc_bundles_sent_total += 1
-
-    def close(self) -> None:
-        self._udp.close()
+    def _count(self, metrics: Metrics) -> None:
+        metrics.vmc_bundles_sent_total += 1
 
 
 class VmcStream:

@@ -298,3 +298,44 @@ def test_a_decoder_trained_without_pose_feedback_ignores_the_pose_it_is_given(ti
     style = model.speaker_style(1, seed=0)
     free = model.generate_keyframes(features, style)
     np.testing.assert_array_equal(model.generate_keyframes(features, style, follow=np.zeros_like(free)), free)
+
+
+def test_a_conditional_quality_discriminator_reads_each_keyframes_audio(tiny_model, tmp_path):
+    """`train --conditional-quality 1`: the discriminator's verdict on the same motion
+    depends on the audio under it (an unconditioned one cannot tell a pause from speech),
+    the run trains with it, and `evaluate` reads it back from the checkpoint."""
+    import argparse
+
+    from gesturestream.training import config as train_config
+    from gesturestream.training import evaluate, train
+    from gesturestream.training.model import QualityDiscriminator
+    from tests.conftest import TINY_TRAINING_ARGS
+
+    torch.manual_seed(0)
+    conditional = QualityDiscriminator(12, d=16, audio_dim=8).eval()
+    keyframes = torch.randn(1, 10, 12)
+    speech, pause = torch.randn(1, 10, 8), torch.zeros(1, 10, 8)
+    with torch.no_grad():
+        assert float(conditional(keyframes, speech)) != float(conditional(keyframes, pause))
+        plain = QualityDiscriminator(12, d=16).eval()
+        assert float(plain(keyframes, speech)) == float(plain(keyframes, pause))  # the thesis's: motion only
+    with pytest.raises(ValueError, match="audio"):
+        conditional(keyframes)
+
+    parser = argparse.ArgumentParser()
+    train_config.add_arguments(parser)
+    run = tmp_path / "run"
+    args = [str(tiny_model["store"]), "-o", str(run), *TINY_TRAINING_ARGS, "--threads", "1", "--conditional-quality", "1"]
+    args += ["--adversarial-from", "0.1"]
+    train.main(parser.parse_args(args))
+    state = torch.load(run / "best.pt", weights_only=False)
+    assert state["train_config"]["conditional_quality"] == 1 and "audio.weight" in state["quality"]
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any("quality_d" in row for row in metrics)  # the adversarial steps ran with it
+    evaluate_parser = argparse.ArgumentParser()
+    evaluate.add_arguments(evaluate_parser)
+    out = tmp_path / "eval"
+    evaluate_args = [str(tiny_model["store"]), "--model", str(tiny_model["model"]), "--checkpoint", str(run / "best.pt")]
+    assert evaluate.run(evaluate_parser.parse_args([*evaluate_args, "--seeds", "2", "--no-checks", "-o", str(out)])) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert 0 <= report["methods"]["model"]["quality_real_probability"] <= 1

@@ -90,6 +90,9 @@ class TrainConfig:
     # Exponential moving average of the generator's weights (0: off). Checkpoints carry
     # both; export takes the average when a checkpoint has one (training/export.py).
     ema_decay: float = 0.0
+    # 1: the quality discriminator also reads each keyframe's audio (training/model.py
+    # QualityDiscriminator), so lively motion in a pause reads as fake (0: the thesis's).
+    conditional_quality: int = 0
     seed: int = 0
     log_every: int = 25
     validate_every: int = 250

@@ -226,11 +226,11 @@ class Evaluation:
 
         state = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
         config = ModelConfig(**state["model_config"])
-        quality = QualityDiscriminator(config.motion_dim)
+        audio_per_keyframe = config.audio_dim * config.audio_frames_per_motion_frame * config.keyframe_interval
+        conditional = state.get("train_config", {}).get("conditional_quality", 0)
+        quality = QualityDiscriminator(config.motion_dim, audio_dim=audio_per_keyframe if conditional else 0)
         quality.load_state_dict(state["quality"])
-        semantic = SemanticDiscriminator(
-            config.audio_dim * config.audio_frames_per_motion_frame * config.keyframe_interval, config.motion_dim
-        )
+        semantic = SemanticDiscriminator(audio_per_keyframe, config.motion_dim)
         semantic.load_state_dict(state["semantic"])
         quality.eval()
         semantic.eval()
@@ -253,7 +253,7 @@ class Evaluation:
                         ]
                         audio = keyframe_audio(f, config, k.shape[1])
                         distances.append(float(semantic.distance(audio, k)))
-                        probabilities.append(float(torch.sigmoid(quality(k))))
+                        probabilities.append(float(torch.sigmoid(quality(k, audio))))
             return {"semantic_distance": float(np.mean(distances)), "quality_real_probability": float(np.mean(probabilities))}
 
         return score

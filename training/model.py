@@ -343,17 +343,32 @@ class _SequenceEncoder(nn.Module):
 class QualityDiscriminator(nn.Module):
     """Two branches (pose, velocity), pooled and joined: a logit for 'real' (4.1.5).
     It reads keyframe sequences: the frames between keyframes are their interpolation
-    for real and generated motion alike, so the keyframes carry all the information."""
+    for real and generated motion alike, so the keyframes carry all the information.
 
-    def __init__(self, motion_dim: int, d: int = 96, dropout: float = 0.1) -> None:
+    With ``audio_dim`` (``train --conditional-quality 1``; not the thesis's) each
+    keyframe also carries a small projection of its own audio, aligned in time, so the
+    discriminator can tell motion in a pause from motion in speech: an unconditioned one
+    rewards any lively motion, and the generators it trained moved as much in pauses as
+    in speech (docs/results/experiments/README.md, session 20)."""
+
+    AUDIO_SUMMARY = 16
+
+    def __init__(self, motion_dim: int, d: int = 96, dropout: float = 0.1, audio_dim: int = 0) -> None:
         super().__init__()
-        self.pose = _SequenceEncoder(motion_dim, d, dropout)
-        self.velocity = _SequenceEncoder(motion_dim, d, dropout)
+        self.audio = nn.Linear(audio_dim, self.AUDIO_SUMMARY) if audio_dim else None
+        extra = self.AUDIO_SUMMARY if audio_dim else 0
+        self.pose = _SequenceEncoder(motion_dim + extra, d, dropout)
+        self.velocity = _SequenceEncoder(motion_dim + extra, d, dropout)
         self.out = nn.Linear(2 * d, 1)
 
-    def forward(self, keyframes: Tensor) -> Tensor:  # (B, K, D) -> (B,)
-        velocity = keyframes[:, 1:] - keyframes[:, :-1]
-        return self.out(torch.cat([self.pose(keyframes[:, 1:]), self.velocity(velocity)], dim=1))[:, 0]
+    def forward(self, keyframes: Tensor, audio: Tensor | None = None) -> Tensor:  # (B, K, D) [, (B, K, A)] -> (B,)
+        pose, velocity = keyframes[:, 1:], keyframes[:, 1:] - keyframes[:, :-1]
+        if self.audio is not None:
+            if audio is None:
+                raise ValueError("a conditional quality discriminator needs the keyframes' audio")
+            summary = self.audio(audio[:, 1:])
+            pose, velocity = torch.cat([pose, summary], dim=-1), torch.cat([velocity, summary], dim=-1)
+        return self.out(torch.cat([self.pose(pose), self.velocity(velocity)], dim=1))[:, 0]
 
 
 class SemanticDiscriminator(nn.Module):

@@ -127,8 +127,10 @@ class Trainer:
             with torch.no_grad():
                 self.model.decoder.pose_in.weight.zero_()
             self.model.decoder.pose_in.weight.requires_grad_(False)
-        self.quality = QualityDiscriminator(mc.motion_dim).to(self.device)
         audio_per_keyframe = mc.audio_dim * mc.audio_frames_per_motion_frame * mc.keyframe_interval
+        self.quality = QualityDiscriminator(
+            mc.motion_dim, audio_dim=audio_per_keyframe if train_config.conditional_quality else 0
+        ).to(self.device)
         self.semantic = SemanticDiscriminator(audio_per_keyframe, mc.motion_dim).to(self.device)
         self.opt_model = torch.optim.AdamW(self.model.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
         self.opt_quality = torch.optim.AdamW(self.quality.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
@@ -302,9 +304,9 @@ class Trainer:
             "kl": kl.item(),
         }
         if adversarial:
-            quality_logit = self.quality(fake)
-            quality_loss = F.binary_cross_entropy_with_logits(quality_logit, torch.ones_like(quality_logit))
             audio = keyframe_audio(batch["features"], mc, count)
+            quality_logit = self.quality(fake, audio)
+            quality_loss = F.binary_cross_entropy_with_logits(quality_logit, torch.ones_like(quality_logit))
             sync = (self.semantic.distance(audio, fake) ** 2).mean()  # eq. 4.11, y = 1
             loss = loss + c.quality_weight * quality_loss + c.sync_weight * sync
             record |= {"quality_g": quality_loss.item(), "sync": sync.item()}
@@ -316,8 +318,8 @@ class Trainer:
         self.opt_gesture.step()
         self._update_average()
         if adversarial:
-            real_logit = self.quality(real)
-            fake_logit = self.quality(fake.detach())
+            real_logit = self.quality(real, audio)
+            fake_logit = self.quality(fake.detach(), audio)
             d_loss = F.binary_cross_entropy_with_logits(
                 real_logit, torch.ones_like(real_logit)
             ) + F.binary_cross_entropy_with_logits(fake_logit, torch.zeros_like(fake_logit))

@@ -85,6 +85,15 @@ def test_evaluate_real_speech_on_a_folder(tiny_model, tmp_path):
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())["real_speech"]
     assert report["with_words"]["speech_hand_speed_cm_s"] >= 0 and report["clips"]["hello"]["seconds"] == 12.82
+    assert report["speakers"] == list(range(8)) and report["seeds"] == [0, 1, 2]  # the 8 x 3 by default
+    # A quicker look (a checkpoint during training): fewer speakers and one seed, which
+    # leaves no pair of seeds to correlate.
+    args += ["--real-speakers", "2", "--real-seeds", "1"]
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())["real_speech"]
+    assert report["speakers"] == [0, 1] and report["seeds"] == [0]
+    assert np.isfinite(report["audio_only"]["speakers_hand_height_r"])
+    assert np.isnan(report["audio_only"]["seeds_hand_height_r"])
 
 
 def test_asr_words_writes_a_recognisers_timings_beside_the_audio(tmp_path):

@@ -450,6 +450,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--join", action="store_true", help="--real-speech: join the files with their own noise floor (pauses to compare)"
     )
+    parser.add_argument("--real-speakers", type=int, default=8, metavar="N", help="--real-speech: speakers 0 .. N-1 (default 8)")
+    parser.add_argument(
+        "--real-seeds", type=int, default=3, metavar="N", help="--real-speech: seeds 0 .. N-1 per speaker (default 3)"
+    )
     parser.add_argument(
         "--reference",
         type=Path,
@@ -485,7 +489,14 @@ def run(args: argparse.Namespace) -> int:
         from gesturestream.training.body_stats import body_table, bvh_body_stats
         from gesturestream.training.voice_coupling import real_speech_check, real_speech_table
 
-        report["real_speech"] = real_speech_check(model, WordVectors.load(), args.real_speech, join=args.join)
+        report["real_speech"] = real_speech_check(
+            model,
+            WordVectors.load(),
+            args.real_speech,
+            speakers=range(args.real_speakers),
+            seeds=range(args.real_seeds),
+            join=args.join,
+        )
         report["real_speech_table_markdown"] = real_speech_table(report["real_speech"])
         print(report["real_speech_table_markdown"])
         rows = {

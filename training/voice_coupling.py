@@ -232,7 +232,14 @@ def real_speech_check(
         clips = [("joined", joined, words)]
     skeleton = model.layout.skeleton
     hands = hand_joints(skeleton.names)
-    report: dict[str, Any] = {"folder": str(folder), "files": [p.name for p in files], "joined": join, "clips": {}}
+    report: dict[str, Any] = {
+        "folder": str(folder),
+        "files": [p.name for p in files],
+        "joined": join,
+        "speakers": list(speakers),
+        "seeds": list(seeds),
+        "clips": {},
+    }
     runs = sum(len(speakers) * len(seeds) * (2 if words else 1) for _, _, words in clips)
     bar = tqdm(total=runs, desc="real speech", unit="run", disable=not progress)
     for name, samples, words in clips:

@@ -421,8 +421,6 @@ def apply_gestures(
         skeleton, translations, rotations, lateral[:, None] * axes[:, 0] + forward[:, None] * axes[:, 2]
     )
     out = _trunk(rig, rotations, loudness, plan, habits, fps, rng)
-    positions, _ = forward_kinematics(skeleton.parents, translations, out)
-    origin, axes, arm_cm = body_axes(positions, rig)
     names = list(skeleton.names)
     for side in ("R", "L"):
         # The shoulder and wrist held at the take's own average: their captured wobble is
@@ -430,6 +428,7 @@ def apply_gestures(
         for joint in (names.index(f"Shoulder_{side}"), rig.arms[side].hand):
             held = np.broadcast_to(_mean_rotation(out[:, joint]), (frames, 4))
             out[:, joint] = slerp(out[:, joint], held, free)
+    # The body frame of the held shoulders: the arms are solved from where they now are.
     positions, _ = forward_kinematics(skeleton.parents, translations, out)
     origin, axes, arm_cm = body_axes(positions, rig)
     for hand, side in enumerate(("R", "L")):

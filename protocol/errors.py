@@ -37,6 +37,7 @@ ERROR_CODES: dict[str, str] = {
     "start_timeout": "no start within the handshake time",
     "idle_timeout": "a speech session sent nothing for too long; its slot is freed",
     "shutting_down": "the server is stopping",
+    "draining": "the server is draining (being stopped or replaced): start the session on another replica",
     "inference_restarted": "the inference worker died and a new one starts: this session ended, start a new one",
     "internal_error": "a bug on our side; the server log has the details",
 }
@@ -51,6 +52,7 @@ FATAL: frozenset[str] = frozenset(
         "start_timeout",
         "idle_timeout",
         "shutting_down",
+        "draining",
         "inference_restarted",
         "internal_error",
     }

@@ -1,4 +1,4 @@
-"""The server: listeners, admission, its sources and sinks, shutdown."""
+"""The server: listeners, admission, its sources and sinks, readiness, draining, shutdown."""
 
 from __future__ import annotations
 
@@ -63,6 +63,11 @@ class GestureServer:
         # By name: what a start's ``source`` opens (server/sources/); started in start().
         self.sources = source_registry((*default_sources(config, self.metrics, model), *extra_sources))
         self.stopping = asyncio.Event()
+        # SIGTERM: no new session, the running ones finish (up to drain_grace_s), then stop.
+        self.draining = asyncio.Event()
+        self._no_sessions = asyncio.Event()  # set while no slot is held (drain waits on it)
+        self._no_sessions.set()
+        self.metrics.before_render.append(self._refresh_gauges)
         self.sinks: list[Sink] = []  # outputs every session also goes to (server/sinks/)
         self.face_input: FaceInput | None = None  # phones' faces (--livelinkface-port), once started
         self._sessions_held = 0
@@ -91,10 +96,41 @@ class GestureServer:
         if self._sessions_held >= self.config.max_sessions or self.stopping.is_set():
             return False
         self._sessions_held += 1
+        self._no_sessions.clear()
         return True
 
     def release_slot(self) -> None:
         self._sessions_held -= 1
+        if self._sessions_held == 0:
+            self._no_sessions.set()
+
+    def unready_reasons(self) -> list[str]:
+        """Why a new session would be refused now (empty: ready): what /readyz answers, so
+        that a load balancer sends the next session elsewhere. A source that is not loaded
+        (no speech model) is not a reason: it refuses every time, on every replica alike."""
+        reasons = []
+        if self.stopping.is_set():
+            reasons.append("stopping")
+        elif self.draining.is_set():
+            reasons.append("draining")
+        if self._sessions_held >= self.config.max_sessions:
+            reasons.append("server_full")
+        if self.pending_connections >= self.config.max_pending_connections:
+            reasons.append("waiting_room_full")
+        for name, source in self.sources.items():
+            refusal = source.unavailable()
+            if refusal is not None and refusal.code == "server_busy":
+                reasons.append(f"{name}_busy")
+        return reasons
+
+    def _refresh_gauges(self) -> None:
+        metrics = self.metrics
+        metrics.sessions_by_source = Counter({name: 0 for name in self.sources})
+        metrics.sessions_by_source.update(session.start.source for session in self.sessions.values())
+        metrics.sessions_held = self._sessions_held
+        metrics.max_sessions = self.config.max_sessions
+        metrics.draining = self.draining.is_set() or self.stopping.is_set()
+        metrics.ready = not self.unready_reasons()
 
     # ------------------------------------------------------------ listeners
 
@@ -204,13 +240,18 @@ class GestureServer:
 
     def _http_answer(self, connection: WebSocketConnection, request: Request) -> Response:
         path = request.path.split("?", 1)[0]
-        if path == "/healthz":
-            status_text = "stopping" if self.stopping.is_set() else "ok"
+        if path == "/healthz":  # liveness: 200 while draining too (a drain is no reason to restart)
+            status_text = "stopping" if self.stopping.is_set() else "draining" if self.draining.is_set() else "ok"
             health: dict[str, object] = {"status": status_text, "sessions": self._sessions_held}
             for source in self.sources.values():
                 health.update(source.health())
             body = json.dumps(health)
             status = HTTPStatus.SERVICE_UNAVAILABLE if self.stopping.is_set() else HTTPStatus.OK
+            return _respond(connection, status, body + "\n", "application/json")
+        if path == "/readyz":  # readiness: would a new session be taken now?
+            reasons = self.unready_reasons()
+            body = json.dumps({"ready": not reasons, "reasons": reasons, "sessions": self._sessions_held})
+            status = HTTPStatus.SERVICE_UNAVAILABLE if reasons else HTTPStatus.OK
             return _respond(connection, status, body + "\n", "application/json")
         if path == "/clips":  # the viewer's clip list before any session (what ready.clips holds)
             body = json.dumps({"clips": list(self.library.describe_clips())})
@@ -252,21 +293,51 @@ class GestureServer:
         for source in self.sources.values():
             await source.stop()
 
+    async def drain(self, stop_now: asyncio.Event | None = None) -> None:
+        """Refuse new sessions (``draining``; /readyz 503, /healthz still 200), let the
+        running ones finish for up to ``drain_grace_s`` (or until ``stop_now`` is set),
+        then stop: what is left gets ``end`` (shutdown)."""
+        self.draining.set()
+        grace_s = self.config.drain_grace_s
+        log.info("draining: %d sessions may run for up to %.1f s, new ones are refused", self._sessions_held, grace_s)
+        waits = [asyncio.ensure_future(self._no_sessions.wait())]
+        if stop_now is not None:
+            waits.append(asyncio.ensure_future(stop_now.wait()))
+        try:
+            await asyncio.wait(waits, timeout=grace_s, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for waiting in waits:
+                waiting.cancel()
+        log.info("drained: ending %d sessions, %d connections", self._sessions_held, self.connection_count)
+        await self.stop()
+
     async def serve_until_signalled(self) -> None:
+        """Serve until SIGINT (stop now) or SIGTERM (drain, then stop; a second SIGTERM:
+        stop now), the signal a container runtime or Kubernetes sends."""
         await self.start()
         settle_after_start()  # server/gc_tuning.py: what starting made is frozen
         loop = asyncio.get_running_loop()
-        stop_requested = asyncio.Event()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, stop_requested.set)
+        drain_requested, stop_requested = asyncio.Event(), asyncio.Event()
+
+        def on_sigterm() -> None:
+            (stop_requested if drain_requested.is_set() else drain_requested).set()
+
+        loop.add_signal_handler(signal.SIGTERM, on_sigterm)
+        loop.add_signal_handler(signal.SIGINT, stop_requested.set)
         print(
             f"gesturestream: websocket on {self.config.host}:{self.ws_port}, tcp on "
             + (f"{self.config.host}:{self.tcp_port}" if self.tcp_port is not None else "off"),
             flush=True,
         )
-        await stop_requested.wait()
-        log.info("signal received, ending %d connections", self.connection_count)
-        await self.stop()
+        signals = [asyncio.ensure_future(drain_requested.wait()), asyncio.ensure_future(stop_requested.wait())]
+        await asyncio.wait(signals, return_when=asyncio.FIRST_COMPLETED)
+        for waiting in signals:
+            waiting.cancel()
+        if stop_requested.is_set():
+            log.info("signal received, ending %d connections", self.connection_count)
+            await self.stop()
+        else:
+            await self.drain(stop_requested)
 
 
 def origin_allowed(origin: str, host_header: str | None, allowed: tuple[str, ...]) -> bool:

@@ -53,6 +53,13 @@ def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...]
         help="a TLS handshake or WebSocket upgrade not done by then is closed",
     )
     parser.add_argument(
+        "--drain-grace-s",
+        type=float,
+        default=defaults.drain_grace_s,
+        help="on SIGTERM, how long running sessions may go on while new ones are refused (draining;"
+        " SIGINT or a second SIGTERM stops at once)",
+    )
+    parser.add_argument(
         "--max-start-message-bytes",
         type=int,
         default=defaults.max_start_message_bytes,
@@ -192,6 +199,7 @@ def config_from_args(args: argparse.Namespace, sinks: tuple[SinkPlugin, ...] = S
         max_pending_connections=args.max_pending_connections,
         max_pending_per_address=args.max_pending_per_address,
         handshake_timeout_s=args.handshake_timeout_s,
+        drain_grace_s=args.drain_grace_s,
         max_start_message_bytes=args.max_start_message_bytes,
         speech_idle_timeout_s=args.speech_idle_timeout_s,
         speech_pacing_margin_s=args.speech_margin_ms / 1000,

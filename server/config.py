@@ -45,7 +45,11 @@ class ServerConfig:
     control_queue_messages: int = 32  # errors / notices waiting to be written
     start_timeout_s: float = 10.0
     write_timeout_s: float = 10.0  # a client that reads nothing for this long is dropped
-    shutdown_grace_s: float = 5.0
+    shutdown_grace_s: float = 5.0  # after the end messages, for connections to close
+    # SIGTERM drains: new sessions are refused (draining), /readyz says 503, the running
+    # ones may finish for up to this long before they get end (shutdown). 8 s fits inside
+    # `docker stop`'s 10 s; a Kubernetes pod gives its own (deploy/k8s: 300 s).
+    drain_grace_s: float = 8.0
     token: str | None = field(default=None, repr=False)  # a secret: never in a log line
     # A wrong token delays its refusal, per client address, doubling from this to
     # auth_backoff_max_s (reset by a right token): guessing gets slow.

@@ -59,6 +59,7 @@ class ConnectionHost(Protocol):
     sources: dict[str, Source]  # by name (server/sources/)
     sinks: list[Sink]
     stopping: asyncio.Event
+    draining: asyncio.Event  # SIGTERM: new starts are refused (draining)
     pending_connections: int
     pending_by_address: Counter[str]  # connections not started yet, per client address
     auth_backoff: AuthBackoff
@@ -291,7 +292,10 @@ async def _handshake(transport: Transport, server: ConnectionHost, session_id: s
             server.auth_backoff.succeeded(transport.peer_host)
             if message.face_subject is not None and server.face_input is None:
                 raise PeerError("unsupported_option", "start.face_subject needs a server started with --livelinkface-port")
-            if (refusal := await _room_for(message, server)) is not None:
+            refusal = await _room_for(message, server)
+            if server.draining.is_set():  # checked after the wait for room: a drain may begin in it
+                raise PeerError("draining", "this server is draining and starts no new session: start it again (elsewhere)")
+            if refusal is not None:
                 raise refusal
             if not server.take_slot():
                 raise PeerError("server_full", f"the server holds its maximum of {config.max_sessions} sessions")
@@ -302,7 +306,7 @@ async def _handshake(transport: Transport, server: ConnectionHost, session_id: s
                 raise
             return dataclasses.replace(message, subject=subject)
         except PeerError as error:
-            if error.code in ("server_full", "server_busy", "unauthorized"):
+            if error.code in ("server_full", "server_busy", "unauthorized", "draining"):
                 server.metrics.sessions_refused_total += 1
             await _send_error(transport, server, error)
             if error.fatal:
@@ -320,7 +324,7 @@ async def _room_for(start: Start, server: ConnectionHost) -> PeerError | None:
     loop = asyncio.get_running_loop()
     deadline = loop.time() + server.config.admission_wait_s
     while (refusal := source.unavailable()) is not None and refusal.code == "server_busy":
-        if loop.time() + ADMISSION_RECHECK_S > deadline or server.stopping.is_set():
+        if loop.time() + ADMISSION_RECHECK_S > deadline or server.stopping.is_set() or server.draining.is_set():
             break
         await asyncio.sleep(ADMISSION_RECHECK_S)
     return refusal

@@ -69,6 +69,12 @@ class Metrics:
     # measures one speech session to cost: set by the speech source before each render.
     inference_load_share: float | None = None
     inference_session_share: float | None = None
+    # The server's own gauges (set before each render by server/app.GestureServer).
+    sessions_by_source: Counter[str] = field(default_factory=Counter)
+    sessions_held: int = 0  # admission slots taken (sessions starting or running)
+    max_sessions: int = 0
+    draining: bool = False  # SIGTERM received: no new sessions
+    ready: bool = True  # what /readyz answers
     # Called before each render: whoever owns a gauge read from elsewhere brings it up to date.
     before_render: list[Callable[[], None]] = field(default_factory=list)
 
@@ -90,6 +96,10 @@ class Metrics:
             ("livelinkface_packets_sent_total", "counter", self.livelinkface_packets_sent_total),
             ("livelinkface_packets_received_total", "counter", self.livelinkface_packets_received_total),
             ("words_late_total", "counter", self.words_late_total),
+            ("sessions_held", "gauge", self.sessions_held),
+            ("max_sessions", "gauge", self.max_sessions),
+            ("draining", "gauge", int(self.draining)),
+            ("ready", "gauge", int(self.ready)),
         ):
             lines += [f"# TYPE gesturestream_{name} {kind}", f"gesturestream_{name} {value}"]
         for name, share in (
@@ -98,6 +108,9 @@ class Metrics:
         ):
             if share is not None:
                 lines += [f"# TYPE gesturestream_{name} gauge", f"gesturestream_{name} {share:.6f}"]
+        lines.append("# TYPE gesturestream_sessions gauge")  # live sessions by source, for an autoscaler
+        for source, count in sorted(self.sessions_by_source.items()):
+            lines.append(f'gesturestream_sessions{{source="{source}"}} {count}')
         lines.append("# TYPE gesturestream_errors_total counter")
         for code, count in sorted(self.errors_total.items()):
             lines.append(f'gesturestream_errors_total{{code="{code}"}} {count}')

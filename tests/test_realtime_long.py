@@ -1,4 +1,4 @@
-"""Pacing over minutes, and a real process stopped by SIGTERM."""
+"""Pacing over minutes, and a real process stopped by SIGTERM (twice: drain, then now)."""
 
 import asyncio
 import gc
@@ -67,14 +67,19 @@ async def test_two_minute_realtime_session_is_exact_and_on_time():
     assert stats["lateness_ms_p99"] < 1000 / fps
 
 
-async def test_sigterm_ends_sessions_with_end_and_exits_cleanly():
-    process, port = await _serve()
+async def test_a_second_sigterm_ends_a_drain_with_end_and_the_process_exits_cleanly():
+    """The first SIGTERM drains (the looping session goes on: tests/test_replicas.py), a
+    second one stops at once: the session gets ``end`` (shutdown), the process exits 0."""
+    process, port = await _serve("--drain-grace-s", "600")
     try:
         async with websockets.connect(f"ws://127.0.0.1:{port}/") as ws:
             await ws.send(json.dumps({**START, "subject": "Term"}))
             assert json.loads(await ws.recv())["type"] == "ready"
             await ws.send(json.dumps(messages.play("call", loop=True)))
             for _ in range(5):
+                assert json.loads(await ws.recv())["type"] == "frame"
+            process.send_signal(signal.SIGTERM)
+            for _ in range(30):  # a second of frames while draining
                 assert json.loads(await ws.recv())["type"] == "frame"
             signalled_at = time.monotonic()
             process.send_signal(signal.SIGTERM)

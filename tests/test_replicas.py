@@ -1,0 +1,149 @@
+"""What a load balancer reads of one replica: /readyz, /metrics, and a drain on SIGTERM
+(issue 35; the balancer itself in tests/test_haproxy.py)."""
+
+import asyncio
+import json
+import os
+import signal
+import sys
+import time
+
+import pytest
+import websockets
+
+from gesturestream.protocol import client as messages
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
+from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
+from tests.conftest import http_get, scaled
+
+START = messages.start()
+PLAYS = ["call", "bye"]  # 5.7 s + 3.7 s of real time, then the client's end
+PLAYS_FRAMES = 171 + 111  # the clips' own frames; the session adds its blends
+
+
+def _whole(result) -> bool:
+    """The session got its own end (the client's) and every frame it made."""
+    end = result.end
+    return end is not None and end["reason"] == "client_end" and end["frames"] == len(result.frames) >= PLAYS_FRAMES
+
+
+def _status_and_body(response: str) -> tuple[int, str]:
+    status = int(response.split(" ", 2)[1])
+    return status, response.split("\r\n\r\n", 1)[1]
+
+
+def _gauge(metrics_text: str, name: str) -> float:
+    for line in metrics_text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[1])
+    raise AssertionError(f"{name} not in /metrics")
+
+
+async def _until(predicate, timeout_s: float) -> None:
+    deadline = time.monotonic() + scaled(timeout_s)
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        await asyncio.sleep(0.02)
+
+
+async def test_readiness_says_whether_the_next_session_would_be_taken():
+    instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0, speech=False, max_sessions=1))
+    await instance.start()
+    try:
+        port = instance.ws_port
+        status, body = _status_and_body(await http_get(port, "/readyz"))
+        assert status == 200 and json.loads(body) == {"ready": True, "reasons": [], "sessions": 0}
+        session = asyncio.ensure_future(run_session(f"ws://127.0.0.1:{port}/", START, clip_inputs(["call"], loop_last=True)))
+        await _until(lambda: instance.sessions, 10)
+        status, body = _status_and_body(await http_get(port, "/readyz"))
+        assert status == 503 and json.loads(body)["reasons"] == ["server_full"]
+        # Liveness is another question: a full replica is alive.
+        assert _status_and_body(await http_get(port, "/healthz"))[0] == 200
+        metrics = _status_and_body(await http_get(port, "/metrics"))[1]
+        assert 'gesturestream_sessions{source="clip"} 1' in metrics
+        assert 'gesturestream_sessions{source="pose"} 0' in metrics
+        assert _gauge(metrics, "gesturestream_ready") == 0 and _gauge(metrics, "gesturestream_sessions_held") == 1
+        assert _gauge(metrics, "gesturestream_max_sessions") == 1 and _gauge(metrics, "gesturestream_draining") == 0
+        session.cancel()
+        await asyncio.gather(session, return_exceptions=True)
+        await _until(lambda: not instance.sessions, 10)
+        assert _status_and_body(await http_get(port, "/readyz"))[0] == 200
+    finally:
+        await instance.stop()
+
+
+async def test_a_drain_refuses_new_sessions_and_lets_running_ones_finish():
+    instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0, speech=False, drain_grace_s=scaled(60)))
+    await instance.start()
+    port = instance.ws_port
+    url, tcp_url = f"ws://127.0.0.1:{port}/", f"tcp://127.0.0.1:{instance.tcp_port}"
+    running = [asyncio.ensure_future(run_session(u, START, clip_inputs(PLAYS))) for u in (url, url, tcp_url)]
+    await _until(lambda: len(instance.sessions) == 3, 10)
+    drain = asyncio.ensure_future(instance.drain())
+    await _until(instance.draining.is_set, 1)
+    status, body = _status_and_body(await http_get(port, "/readyz"))
+    assert status == 503 and json.loads(body)["reasons"] == ["draining"]
+    status, body = _status_and_body(await http_get(port, "/healthz"))
+    assert status == 200 and json.loads(body)["status"] == "draining"
+    assert _gauge(_status_and_body(await http_get(port, "/metrics"))[1], "gesturestream_draining") == 1
+    for new_url in (url, tcp_url):
+        with pytest.raises(SessionRefused) as refused:
+            await run_session(new_url, START, clip_inputs(["bye"]))
+        assert refused.value.error["code"] == "draining"
+    assert not drain.done()
+    for result in await asyncio.wait_for(asyncio.gather(*running), scaled(30)):
+        assert _whole(result)  # every frame of both clips, none cut
+    # The last session's end lets the drain finish at once, long before its grace.
+    await asyncio.wait_for(drain, scaled(5))
+    assert instance.stopping.is_set()
+
+
+async def test_what_is_running_when_the_drain_grace_ends_gets_end_shutdown():
+    instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0, speech=False, drain_grace_s=1.0))
+    await instance.start()
+    url = f"ws://127.0.0.1:{instance.ws_port}/"
+    looping = asyncio.ensure_future(run_session(url, START, clip_inputs(["call"], loop_last=True)))
+    await _until(lambda: instance.sessions, 10)
+    started = time.monotonic()
+    await asyncio.wait_for(instance.drain(), scaled(10))
+    result = await asyncio.wait_for(looping, scaled(5))
+    assert result.end is not None and result.end["reason"] == "shutdown"
+    assert 1.0 <= time.monotonic() - started < scaled(1.0 + instance.config.shutdown_grace_s)
+    # It went on through the grace: about a second of frames after the drain began.
+    assert len(result.frames) > 30
+
+
+@pytest.mark.slow
+async def test_sigterm_drains_ten_sessions_then_the_process_exits():
+    """``gesturestream serve`` in its own process, as a container runs it: SIGTERM while
+    ten sessions stream; each gets every frame and its own end, a new start is refused
+    with ``draining`` meanwhile, and the process exits 0 within the grace."""
+    grace_s = scaled(30)
+    process = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off",
+        "--no-speech", "--drain-grace-s", str(grace_s),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    try:
+        line = (await asyncio.wait_for(process.stdout.readline(), scaled(30))).decode()
+        port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
+        url = f"ws://127.0.0.1:{port}/"
+        running = [asyncio.ensure_future(run_session(url, START, clip_inputs(PLAYS))) for _ in range(10)]
+        await asyncio.sleep(1.0)
+        signalled_at = time.monotonic()
+        process.send_signal(signal.SIGTERM)
+        await asyncio.sleep(0.3)
+        async with websockets.connect(url) as late:
+            await late.send(json.dumps(START))
+            refusal = json.loads(await late.recv())
+        assert refusal["type"] == "error" and refusal["code"] == "draining"
+        assert _status_and_body(await http_get(port, "/readyz"))[0] == 503
+        for result in await asyncio.wait_for(asyncio.gather(*running), scaled(30)):
+            assert _whole(result)
+        assert await asyncio.wait_for(process.wait(), scaled(10)) == 0
+        assert time.monotonic() - signalled_at < grace_s
+    finally:
+        if process.returncode is None:
+            process.kill()
+            await process.wait()

@@ -239,7 +239,15 @@ def offline_markdown(result: dict[str, Any]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--scenario", choices=["clip", "speech", "offline", "stream", "fuzz", "soak", "track", "flood"], default="clip"
+        "--scenario",
+        choices=["clip", "speech", "offline", "stream", "fuzz", "soak", "track", "flood", "replicas"],
+        default="clip",
+    )
+    parser.add_argument(
+        "--haproxy-config",
+        type=Path,
+        default=Path("deploy/haproxy/haproxy.cfg"),
+        help="replicas: the HAProxy configuration to run (its addresses are set from the environment)",
     )
     parser.add_argument(
         "--floods", default="style,audio,words,play", help="flood: the message kinds one client floods with, one run each"
@@ -314,6 +322,18 @@ def run(args: argparse.Namespace) -> int:
         if not kinds or set(kinds) - set(FLOODS):
             raise CommandError(f"--floods takes {', '.join(FLOODS)} (comma-separated)")
         return run_flood(kinds, args.seconds, args.output, args.model)
+    if args.scenario == "replicas":
+        from gesturestream.tools import bench_replicas
+        from gesturestream.tools.errors import CommandError
+
+        haproxy = bench_replicas.find_haproxy()
+        if haproxy is None:
+            raise CommandError("the replicas scenario needs HAProxy (Debian: apt-get install haproxy)")
+        if not args.haproxy_config.is_file():
+            raise CommandError(f"--haproxy-config {args.haproxy_config}: no such file (run from the repository)")
+        figures = event_loop.run(bench_replicas.replica_scenario(haproxy, args.haproxy_config), args.event_loop)
+        args.output.write_text(json.dumps({"machine": machine(args.event_loop), **figures}, indent=2))
+        table = bench_replicas.markdown(figures)
     if args.scenario == "soak":
         from gesturestream.tools.soak import run_soak
 

@@ -1,4 +1,4 @@
-# gesturestream server image: non-root, stops cleanly on SIGTERM (sessions get `end`).
+# gesturestream server image: non-root; on SIGTERM it drains (no new sessions, running ones finish for --drain-grace-s), then sessions get `end`.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1

@@ -150,6 +150,12 @@ async def _metric(port: int, name: str) -> float:
     return float(next(line.split()[1] for line in text.splitlines() if line.startswith(name + " ")))
 
 
+def _cpu_s(pid: int) -> float:
+    """A process's user + system CPU time so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _lateness_s(result: SessionResult) -> np.ndarray:
     arrivals = np.asarray(result.arrivals_s)
     return arrivals - arrivals[0] - np.arange(arrivals.size) / float(result.ready["fps"])
@@ -174,7 +180,10 @@ async def replica_scenario(
         # own send lateness stayed under 20 ms). This client's pauses are not what is measured.
         gc.disable()
         try:
-            return await _scenario(replicas, balancer, stats_socket, lb_ws, lb_tcp, websocket_sessions, tcp_sessions)
+            began = time.monotonic()
+            figures = await _scenario(replicas, balancer, stats_socket, lb_ws, lb_tcp, websocket_sessions, tcp_sessions)
+            figures["balancer_cpu_percent_of_a_core"] = round(100 * _cpu_s(balancer.pid) / (time.monotonic() - began), 2)
+            return figures
         finally:
             gc.enable()
             for replica in replicas:
@@ -276,4 +285,5 @@ def markdown(result: dict[str, Any]) -> str:
         f"/ {drain['drained_replica_exit_after_s']} "
         f"| {kill['sessions_lost']} / {kill['sessions_on_killed_replica']} / {kill['started_again_whole']} "
         f"(ready again within {kill['lost_to_ready_again_s_max']} s) |\n"
+        f"\nHAProxy's CPU over the run: {result['balancer_cpu_percent_of_a_core']} % of a core.\n"
     )

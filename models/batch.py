@@ -416,11 +416,13 @@ class BatchRunner:
 
     def _decode_batch(self, batch: list[tuple[str, BatchSession, Any]]) -> None:
         def call(rows: list[tuple[str, BatchSession, Any]]) -> tuple[Any, ...]:
+            noises = [s.token_noise for _, _, s in rows]
             return self.model.decode_steps(
                 np.stack([s.previous_pose for _, _, s in rows]),
                 np.stack([s.style for _, _, s in rows]),
                 np.stack([s.memory for _, _, s in rows]),
                 [s.state for _, _, s in rows],
+                None if any(noise is None for noise in noises) else np.stack(noises),
             )
 
         metrics = self.metrics

@@ -41,6 +41,19 @@ class DecoderState:
     cache_valid: Float32Array
 
 
+class TokenDraws:
+    """One session's Gumbel noise for its pose-token draws, one row per keyframe, from
+    its seed: argmax(logits + noise) draws a token with softmax(logits)'s chances."""
+
+    def __init__(self, tokens: int, seed: int) -> None:
+        self._rng = np.random.default_rng([seed, 2])  # [seed, 1]: the fed-back pose's noise
+        self.tokens = tokens
+
+    def next(self) -> Float32Array:
+        uniform = self._rng.uniform(1e-12, 1.0 - 1e-7, self.tokens)
+        return (-np.log(-np.log(uniform))).astype(np.float32)
+
+
 class OnnxGestureModel:
     def __init__(self, directory: Path, meta: dict[str, Any], encoder: Any, decoder: Any) -> None:
         self.directory = directory
@@ -62,6 +75,9 @@ class OnnxGestureModel:
         self.audio_dim = int(config["audio_dim"])
         self.audio_frames_per_motion_frame = int(config["audio_frames_per_motion_frame"])
         self.word_dim = int(config["word_dim"])
+        # Pose tokens (training/config.ModelConfig.pose_tokens): each decoder step draws
+        # its pose's token as argmax(logits + the Gumbel noise it is given); 0: none.
+        self.pose_tokens = int(config.get("pose_tokens", 0))
         layers, _, heads, window, head_dim = meta["cache_shape"]
         self.cache_shape = (int(layers), int(heads), int(window), int(head_dim))
         self.layout = MotionLayout.from_dict(meta["layout"])
@@ -127,6 +143,8 @@ class OnnxGestureModel:
             "cache_v": [layers, heads, window, head_dim],
             "cache_valid": [window],
         }
+        if self.pose_tokens:
+            expected["token_noise"] = [self.pose_tokens]
         self._check_inputs("decoder", self._decoder, expected)
         if self.layout.dim != self.motion_dim:
             raise ModelLoadError(f"layout has {self.layout.dim} dims, the model {self.motion_dim}")
@@ -235,24 +253,36 @@ class OnnxGestureModel:
         return np.concatenate(encoded) if encoded else np.zeros((0, self.d_model), np.float32)
 
     def decode_steps(
-        self, previous_pose: Float32Array, style: Float32Array, memory: Float32Array, states: list[DecoderState]
+        self,
+        previous_pose: Float32Array,
+        style: Float32Array,
+        memory: Float32Array,
+        states: list[DecoderState],
+        token_noise: Float32Array | None = None,
     ) -> tuple[Float32Array, list[DecoderState]]:
-        """One keyframe for each of B sessions: (B, D), (B, S), (B, C, d) -> poses (B, D)."""
+        """One keyframe for each of B sessions: (B, D), (B, S), (B, C, d) -> poses (B, D).
+        A model with pose tokens draws with ``token_noise`` (B, pose_tokens), each
+        session's own (``TokenDraws``); None: no noise, the likeliest token."""
         cache_k = np.stack([s.cache_k for s in states], axis=1)
         cache_v = np.stack([s.cache_v for s in states], axis=1)
         valid = np.stack([s.cache_valid for s in states])
-        pose, next_k, next_v, next_valid = self._decoder.run(
-            None,
-            {
-                "previous_pose": np.ascontiguousarray(previous_pose, dtype=np.float32),
-                "style": np.ascontiguousarray(style, dtype=np.float32),
-                "memory": np.ascontiguousarray(memory, dtype=np.float32),
-                "cache_k": cache_k,
-                "cache_v": cache_v,
-                "cache_valid": valid,
-            },
-        )
+        inputs = {
+            "previous_pose": np.ascontiguousarray(previous_pose, dtype=np.float32),
+            "style": np.ascontiguousarray(style, dtype=np.float32),
+            "memory": np.ascontiguousarray(memory, dtype=np.float32),
+            "cache_k": cache_k,
+            "cache_v": cache_v,
+            "cache_valid": valid,
+        }
+        if self.pose_tokens:
+            noise = np.zeros((len(states), self.pose_tokens), np.float32) if token_noise is None else token_noise
+            inputs["token_noise"] = np.ascontiguousarray(noise, dtype=np.float32)
+        pose, next_k, next_v, next_valid = self._decoder.run(None, inputs)
         return pose, [DecoderState(next_k[:, b], next_v[:, b], next_valid[b]) for b in range(len(states))]
+
+    def token_draws(self, seed: int) -> TokenDraws | None:
+        """A session's stream of pose-token noise from its seed (None: the model has no tokens)."""
+        return TokenDraws(self.pose_tokens, seed) if self.pose_tokens else None
 
     def generate_keyframes(
         self,
@@ -260,13 +290,17 @@ class OnnxGestureModel:
         style: Float32Array,
         start_pose: Float32Array | None = None,
         follow: Float32Array | None = None,
+        seed: int = 0,
+        token_noise: Float32Array | None = None,
     ) -> Float32Array:
         """Offline reference (export parity, evaluation): the whole clip (T, in) through the
         encoder, then every keyframe stepped, without the pipeline's input noise.
         (T, in), (S,) -> (K, D) normalised; the first step starts from ``start_pose``
         (default: the model's, as sessions do). ``follow`` (K, D): poses fed back in
         place of its own (step k sees ``follow[k - 1]``; the cache stays its own), so
-        export parity can step along PyTorch's trajectory."""
+        export parity can step along PyTorch's trajectory. With pose tokens, each step
+        draws with ``token_noise[k]`` (K, pose_tokens), or else from ``seed``'s stream as
+        a session with that seed does."""
         interval = self.keyframe_interval
         whole = -(-features.shape[0] // interval) * interval  # zeros after the end: outputs there are unused
         padded = np.concatenate([features, np.zeros((whole - features.shape[0], features.shape[1]), np.float32)])
@@ -275,10 +309,12 @@ class OnnxGestureModel:
         state = self.empty_state()
         pose = (self.start_pose if start_pose is None else np.asarray(start_pose, np.float32))[None]
         poses = []
+        draws = self.token_draws(seed)
         for k in range(count):
             end = k * self.keyframe_interval + self.lookahead_frames  # in unpadded frames
             memory = encoded[end : end + self.cross_window][None]
-            pose, (state,) = self.decode_steps(pose, style[None], memory, [state])
+            noise = None if draws is None else (draws.next() if token_noise is None else token_noise[k])
+            pose, (state,) = self.decode_steps(pose, style[None], memory, [state], None if noise is None else noise[None])
             poses.append(pose[0])
             if follow is not None:
                 pose = np.asarray(follow[k : k + 1], np.float32)

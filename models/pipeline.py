@@ -53,6 +53,7 @@ class DecoderInput:
     style: Float32Array  # (S,)
     memory: Float32Array  # (C, d)
     state: DecoderState
+    token_noise: Float32Array | None = None  # (pose_tokens,): this keyframe's draw (OnnxGestureModel.TokenDraws)
 
 
 def _check_gain(gain: float) -> float:
@@ -314,6 +315,7 @@ class _DecoderStream:
         # feeding it the same keeps it off a fixed point in steady input (silence would freeze).
         self._pose_noise = model.input_noise
         self._noise_rng = np.random.default_rng([seed, 1])
+        self._token_draws = model.token_draws(seed)  # None: a model without pose tokens
 
     @property
     def next_keyframe_reach(self) -> int:
@@ -325,6 +327,10 @@ class _DecoderStream:
         if self._pose_noise > 0:  # as in training: the fed-back pose carries a little noise
             previous = (previous + self._pose_noise * self._noise_rng.standard_normal(previous.shape)).astype(np.float32)
         return previous
+
+    def token_noise(self) -> Float32Array | None:
+        """The next keyframe's pose-token draw (called once a keyframe, like ``fed_back_pose``)."""
+        return None if self._token_draws is None else self._token_draws.next()
 
     def all_decoded(self) -> bool:
         if self.total_frames is None:
@@ -440,7 +446,8 @@ class SpeechPipeline:
         if self._encoder.frames_encoded <= reach or self._decoder.all_decoded():
             return None
         memory = self._encoder.memory(reach)
-        return DecoderInput(self._decoder.fed_back_pose(), self._style.style(), memory, self._decoder.state)
+        decoder = self._decoder
+        return DecoderInput(decoder.fed_back_pose(), self._style.style(), memory, decoder.state, decoder.token_noise())
 
     def accept_decoded(self, pose: Float32Array, state: DecoderState) -> None:
         """The decoder's pose for the next keyframe. Its frames are made when taken
@@ -506,7 +513,10 @@ class SpeechPipeline:
             step = self.decoder_input()
             if step is None:
                 return
-            poses, (state,) = self.model.decode_steps(step.previous_pose[None], step.style[None], step.memory[None], [step.state])
+            noise = None if step.token_noise is None else step.token_noise[None]
+            poses, (state,) = self.model.decode_steps(
+                step.previous_pose[None], step.style[None], step.memory[None], [step.state], noise
+            )
             self.accept_decoded(poses[0], state)
 
 

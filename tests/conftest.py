@@ -90,8 +90,7 @@ def tcp_url(server) -> str:
     return f"tcp://127.0.0.1:{server.tcp_port}"
 
 
-@pytest.fixture(scope="session")
-def tiny_model(tmp_path_factory):
+def _train_tiny(root: Path, extra_args: list[str]) -> dict[str, Path]:
     """A real train -> export -> parity run on a tiny corpus (seconds): the store, the
     run directory and the exported model directory. Needs the train extra (torch)."""
     pytest.importorskip("torch")
@@ -103,13 +102,12 @@ def tiny_model(tmp_path_factory):
     from gesturestream.training import train
     from tests.corpus_helpers import make_corpus
 
-    root = tmp_path_factory.mktemp("tiny-model")
     make_corpus(root / "corpus", "bandai")
     store = build_feature_store(root / "corpus", root / "store")
     parser = argparse.ArgumentParser()
     train_config.add_arguments(parser)
     args = parser.parse_args(
-        [str(store), "-o", str(root / "run"), *TINY_TRAINING_ARGS, "--lookahead-ms", "100", "--threads", "1"]
+        [str(store), "-o", str(root / "run"), *TINY_TRAINING_ARGS, "--lookahead-ms", "100", "--threads", "1", *extra_args]
     )
     train.main(args)
     code = export_onnx.main(
@@ -117,6 +115,17 @@ def tiny_model(tmp_path_factory):
     )
     assert code == 0, "export parity failed"
     return {"store": store, "run": root / "run", "model": root / "model", "corpus": root / "corpus"}
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    return _train_tiny(tmp_path_factory.mktemp("tiny-model"), [])
+
+
+@pytest.fixture(scope="session")
+def tiny_token_model(tmp_path_factory):
+    """The tiny model with pose tokens (`train --pose-tokens 4`), exported and parity-checked."""
+    return _train_tiny(tmp_path_factory.mktemp("tiny-token-model"), ["--pose-tokens", "4"])
 
 
 TINY_TRAINING_ARGS = [

@@ -339,3 +339,63 @@ def test_a_conditional_quality_discriminator_reads_each_keyframes_audio(tiny_mod
     assert evaluate.run(evaluate_parser.parse_args([*evaluate_args, "--seeds", "2", "--no-checks", "-o", str(out)])) == 0
     report = json.loads((out / "report.json").read_text())
     assert 0 <= report["methods"]["model"]["quality_real_probability"] <= 1
+
+
+def test_pose_tokens_draw_what_the_noise_says_and_the_step_decoder_draws_what_trains():
+    """`--pose-tokens K`: a keyframe's pose is a drawn token's (argmax of logits + the
+    Gumbel noise given) plus a regressed detail. The step decoder and the parallel one
+    draw the same tokens from the same noise (what trains is what streams); other noise
+    draws other poses; a given token sets the pose (teacher forcing)."""
+    config = replace(SMALL, pose_tokens=6)
+    torch.manual_seed(0)
+    model = GestureModel(config).eval()
+    with torch.no_grad():  # tokens that matter: an untrained embedding is small beside the state
+        model.decoder.token_in.weight.mul_(20)
+    frames = 120
+    features = torch.randn(2, frames, config.encoder_input_dim)
+    count = keyframe_count(frames, config)
+    style = torch.randn(2, config.style_dim)
+    generator = torch.Generator().manual_seed(1)
+    noise = -torch.log(-torch.log(torch.rand(2, count, 6, generator=generator).clamp(1e-12, 1 - 1e-7)))
+    free = generate_keyframes(model, features, style, count, noise)
+    assert torch.equal(free, generate_keyframes(model, features, style, count, noise))
+    previous = torch.cat([torch.zeros_like(free[:, :1]), free[:, :-1]], dim=1)
+    memory = model.keyframe_memory(model.encode_window(features), count)
+    with torch.no_grad():
+        parallel = model.decoder.forward_parallel(previous, style, memory, token_noise=noise)
+        hidden = model.decoder.hidden_parallel(previous, style, memory)
+        drawn = torch.argmax(model.decoder.token_out(hidden) + noise, dim=-1)
+        forced = model.decoder.forward_parallel(previous, style, memory, tokens=drawn)
+        other_token = model.decoder.forward_parallel(previous, style, memory, tokens=(drawn + 1) % 6)
+    assert torch.allclose(parallel, free, atol=1e-5) and torch.allclose(forced, free, atol=1e-5)
+    assert (other_token - forced).abs().amax() > 0.1
+    assert len(torch.unique(drawn)) > 1
+    other_noise = generate_keyframes(model, features, style, count, noise.flip(-1))
+    assert (other_noise - free).abs().amax() > 0.1
+
+
+def test_training_with_pose_tokens_teaches_the_draw_and_exports_it(tiny_token_model):
+    """A run with `--pose-tokens 4` (the fixture: trained, exported, parity-checked with
+    the same draws on both sides): the checkpoint keeps the arms' clusters, the records
+    the draw's loss and how often tokens change, the export draws from a seed's noise."""
+    from gesturestream.training import train
+
+    run = tiny_token_model["run"]
+    state = torch.load(run / "best.pt", weights_only=False)
+    assert state["model_config"]["pose_tokens"] == 4
+    arm_channels = train.token_channels(state["store_meta"]["layout"])
+    assert state["token_centers"].shape == (4, len(arm_channels))
+    assert 0 < len(arm_channels) < state["model_config"]["motion_dim"]  # the arms' channels
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any("token" in row for row in metrics)
+    validation = [row for row in metrics if "val_forced_token_accuracy" in row]
+    assert validation and 0 <= validation[-1]["val_forced_token_accuracy"] <= 1
+    assert 0 <= validation[-1]["val_free_token_changes"] <= 1
+    model = OnnxGestureModel.load(tiny_token_model["model"])
+    assert model.pose_tokens == 4 and model.token_draws(0) is not None
+    features = np.random.default_rng(0).standard_normal((120, model.encoder_input_dim)).astype(np.float32)
+    style = model.speaker_style(0, 0)
+    same = model.generate_keyframes(features, style, seed=3)
+    np.testing.assert_array_equal(same, model.generate_keyframes(features, style, seed=3))
+    greedy = model.generate_keyframes(features, style, token_noise=np.zeros((same.shape[0], 4), np.float32))
+    assert not np.array_equal(same, greedy)  # the draw matters

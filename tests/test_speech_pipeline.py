@@ -40,7 +40,18 @@ def _same(a, b):
     )
 
 
-def test_random_chunking_gives_identical_frames_and_matches_generate(onnx_model, word_vectors):
+@pytest.fixture
+def token_onnx_model(tiny_token_model):
+    from gesturestream.models.onnx_model import OnnxGestureModel
+
+    return OnnxGestureModel.load(tiny_token_model["model"])
+
+
+@pytest.mark.parametrize("model_fixture", ["onnx_model", "token_onnx_model"])
+def test_random_chunking_gives_identical_frames_and_matches_generate(request, model_fixture, word_vectors):
+    """Also for a model with pose tokens: a session's draws are its seed's, keyframe by
+    keyframe, whatever the chunking."""
+    onnx_model = request.getfixturevalue(model_fixture)
     audio = speechlike(6.2, 16000, 4).astype(np.float32)
     rng = np.random.default_rng(1)
     chunks = rng.integers(16, 32_000, size=400)  # 1 ms .. 2 s
@@ -190,15 +201,20 @@ def test_batched_model_calls_give_the_same_numbers_as_single_ones(onnx_model):
 
 
 @pytest.mark.slow
-def test_batched_generation_of_many_files_equals_one_at_a_time(tiny_model, onnx_model, word_vectors, tmp_path):
+@pytest.mark.parametrize("trained", ["tiny_model", "tiny_token_model"])
+def test_batched_generation_of_many_files_equals_one_at_a_time(request, trained, word_vectors, tmp_path):
     """`gesturestream generate A.wav B.wav C.wav -o DIR --processes 2`: each BVH is
-    byte-identical to the file's own one-clip run (words from each <stem>.tsv)."""
+    byte-identical to the file's own one-clip run (words from each <stem>.tsv); with
+    pose tokens too (each session draws its own)."""
     import argparse
 
     from gesturestream.models.bvh import write_bvh
+    from gesturestream.models.onnx_model import OnnxGestureModel
     from gesturestream.tools import generate
     from tests.corpus_helpers import write_wav
 
+    tiny_model = request.getfixturevalue(trained)
+    onnx_model = OnnxGestureModel.load(tiny_model["model"])
     wavs = []
     for index, (seconds, rate) in enumerate([(2.0, 16000), (3.1, 22050), (1.2, 48000)]):
         path = tmp_path / f"clip{index}.wav"

@@ -31,6 +31,11 @@ class ModelConfig:
     style_dim: int = 16
     speaker_embedding_dim: int = 32
     dropout: float = 0.1
+    # Pose tokens (0: off, the thesis's decoder): each keyframe's pose is one of this many
+    # arm-pose clusters of the corpus, drawn from the decoder's categorical (Gumbel-max on
+    # noise the caller gives: a seed's), plus a regressed detail. A regression loss
+    # averages the poses a voice leaves open into the mean pose; a draw commits to one.
+    pose_tokens: int = 0
 
     @property
     def encoder_input_dim(self) -> int:
@@ -93,6 +98,8 @@ class TrainConfig:
     # 1: the quality discriminator also reads each keyframe's audio (training/model.py
     # QualityDiscriminator), so lively motion in a pause reads as fake (0: the thesis's).
     conditional_quality: int = 0
+    # With pose tokens: the cross-entropy weight of the token the decoder should draw.
+    token_weight: float = 1.0
     seed: int = 0
     log_every: int = 25
     validate_every: int = 250
@@ -109,6 +116,7 @@ MODEL_OVERRIDES = (
     "cross_window",
     "style_dim",
     "text_channels",
+    "pose_tokens",
 )
 
 

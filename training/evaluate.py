@@ -68,7 +68,7 @@ def from_features(model: OnnxGestureModel, features: NDArray[np.float32]) -> Mot
 
 def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int | None, seed: int, frames: int) -> Motion:
     """The model on one take's encoder inputs; keyframes Slerp-interpolated to ``frames``."""
-    keyframes = model.generate_keyframes(inputs, model.speaker_style(speaker, seed))
+    keyframes = model.generate_keyframes(inputs, model.speaker_style(speaker, seed), seed=seed)
     denormalised = model.denormalise_motion(keyframes)
     translations, rotations = model.layout.decode(denormalised)
     joint = model.layout.translation_joint

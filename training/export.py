@@ -170,8 +170,8 @@ def _export_graphs(model: Any, encoder_path: Path, decoder_path: Path) -> None:
             super().__init__()
             self.decoder = model.decoder
 
-        def forward(self, previous_pose, style, memory, cache_k, cache_v, cache_valid):  # type: ignore[no-untyped-def]
-            return self.decoder.forward_step(previous_pose, style, memory, cache_k, cache_v, cache_valid)
+        def forward(self, previous_pose, style, memory, cache_k, cache_v, cache_valid, token_noise=None):  # type: ignore[no-untyped-def]
+            return self.decoder.forward_step(previous_pose, style, memory, cache_k, cache_v, cache_valid, token_noise)
 
     class EncoderStep(nn.Module):
         def __init__(self) -> None:
@@ -185,7 +185,7 @@ def _export_graphs(model: Any, encoder_path: Path, decoder_path: Path) -> None:
     features = torch.zeros(batch, config.keyframe_interval, config.encoder_input_dim)
     encoder_state = model.encoder.initial_state(batch)
     cache_k, cache_v, valid = model.decoder.empty_cache(batch)
-    step_inputs = (
+    step_inputs: tuple[Any, ...] = (
         torch.zeros(batch, config.motion_dim),
         torch.zeros(batch, config.style_dim),
         torch.zeros(batch, config.cross_window, config.d_model),
@@ -193,7 +193,12 @@ def _export_graphs(model: Any, encoder_path: Path, decoder_path: Path) -> None:
         cache_v,
         valid,
     )
-    batch_first = ("previous_pose", "style", "memory", "cache_valid", "pose", "next_cache_valid")
+    step_names = ["previous_pose", "style", "memory", "cache_k", "cache_v", "cache_valid"]
+    batch_first: tuple[str, ...] = ("previous_pose", "style", "memory", "cache_valid", "pose", "next_cache_valid")
+    if config.pose_tokens:  # the draw's Gumbel noise: the caller's (a session's seed), so runs repeat
+        step_inputs = (*step_inputs, torch.zeros(batch, config.pose_tokens))
+        step_names.append("token_noise")
+        batch_first = (*batch_first, "token_noise")
     decoder_axes = {name: {0: "batch"} for name in batch_first} | {
         name: {1: "batch"} for name in ("cache_k", "cache_v", "next_cache_k", "next_cache_v")
     }
@@ -216,7 +221,7 @@ def _export_graphs(model: Any, encoder_path: Path, decoder_path: Path) -> None:
             Step(),
             step_inputs,
             decoder_path,
-            input_names=["previous_pose", "style", "memory", "cache_k", "cache_v", "cache_valid"],
+            input_names=step_names,
             output_names=["pose", "next_cache_k", "next_cache_v", "next_cache_valid"],
             dynamic_axes=decoder_axes,
             opset_version=17,
@@ -272,18 +277,28 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
 
     keyframes = (long_features.shape[0] - 1 - config.lookahead_frames) // config.keyframe_interval + 1
     style = np.asarray(onnx_model.speaker_style(speakers[0], seed=7), dtype=np.float32)[None]
+    draws = onnx_model.token_draws(7)  # with pose tokens: the same draws on both sides
+    token_noise = None if draws is None else np.stack([draws.next() for _ in range(keyframes)])
     with torch.no_grad():
-        expected_poses = generate_keyframes(model, torch.from_numpy(long_features[None]), torch.from_numpy(style), keyframes)
+        expected_poses = generate_keyframes(
+            model,
+            torch.from_numpy(long_features[None]),
+            torch.from_numpy(style),
+            keyframes,
+            None if token_noise is None else torch.from_numpy(token_noise[None]),
+        )
     expected_poses_np = expected_poses[0].numpy()
     zero = np.zeros(config.motion_dim, np.float32)
     denormalise = onnx_model.denormalise_motion
     # The export's error: onnxruntime stepped along PyTorch's trajectory (each step fed
     # PyTorch's previous pose, its KV cache its own over the whole run).
-    following = onnx_model.generate_keyframes(long_features, style[0], start_pose=zero, follow=expected_poses_np)
+    following = onnx_model.generate_keyframes(
+        long_features, style[0], start_pose=zero, follow=expected_poses_np, token_noise=token_noise
+    )
     decoder_error = float(np.abs(denormalise(following) - denormalise(expected_poses_np)).max())
     # Both free-running: float rounding fed back through an autoregressive model grows
     # at the model's own rate (a model property, reported, not the export's error).
-    free = onnx_model.generate_keyframes(long_features, style[0], start_pose=zero)
+    free = onnx_model.generate_keyframes(long_features, style[0], start_pose=zero, token_noise=token_noise)
     free_error = np.abs(denormalise(free) - denormalise(expected_poses_np)).max(axis=1)
     beyond = np.flatnonzero(free_error > PARITY_TOLERANCE)
     return {

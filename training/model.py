@@ -224,7 +224,23 @@ class MotionDecoder(nn.Module):
         self.layers = nn.ModuleList(DecoderLayer(config) for _ in range(config.layers))
         self.norm = nn.LayerNorm(config.d_model)
         self.pose_out = nn.Linear(config.d_model, config.motion_dim)
+        if config.pose_tokens:  # ModelConfig.pose_tokens: the token's logits, and its pose's offset in the state
+            self.token_out = nn.Linear(config.d_model, config.pose_tokens)
+            self.token_in = nn.Embedding(config.pose_tokens, config.d_model)
         self.register_buffer("slopes", alibi_slopes(config.heads), persistent=False)
+
+    def pose_from_hidden(self, hidden: Tensor, tokens: Tensor | None = None, token_noise: Tensor | None = None) -> Tensor:
+        """The pose ``pose_out`` reads from the decoder's state (..., d); with pose tokens,
+        from the state and a token: ``tokens`` given (teacher forcing), or drawn as the
+        argmax of the logits plus ``token_noise`` (Gumbel noise, (..., pose_tokens);
+        None: drawn here from torch's generator)."""
+        if not self.config.pose_tokens:
+            return self.pose_out(hidden)
+        if tokens is None:
+            logits = self.token_out(hidden)
+            noise = gumbel_noise(logits.shape, logits) if token_noise is None else token_noise
+            tokens = torch.argmax(logits + noise, dim=-1)
+        return self.pose_out(hidden + self.token_in(tokens))
 
     def parallel_bias(self, keyframes: int) -> Tensor:
         """(H, K, K): ALiBi over the last ``self_window`` keyframes, causal."""
@@ -245,9 +261,16 @@ class MotionDecoder(nn.Module):
             x = layer.forward_parallel(x, memory, bias)
         return self.norm(x)
 
-    def forward_parallel(self, previous_poses: Tensor, style: Tensor, memory: Tensor) -> Tensor:
-        """(B, K, motion_dim) keyframe poses; arguments as ``hidden_parallel``."""
-        return self.pose_out(self.hidden_parallel(previous_poses, style, memory))
+    def forward_parallel(
+        self,
+        previous_poses: Tensor,
+        style: Tensor,
+        memory: Tensor,
+        tokens: Tensor | None = None,
+        token_noise: Tensor | None = None,
+    ) -> Tensor:
+        """(B, K, motion_dim) keyframe poses; arguments as ``hidden_parallel`` and ``pose_from_hidden``."""
+        return self.pose_from_hidden(self.hidden_parallel(previous_poses, style, memory), tokens, token_noise)
 
     def step_bias(self, cache_valid: Tensor) -> Tensor:
         """cache_valid (B, W) of 0/1, oldest first -> (B, H, 1, W + 1) bias."""
@@ -259,10 +282,18 @@ class MotionDecoder(nn.Module):
         return (bias + masked)[:, :, None, :]
 
     def forward_step(
-        self, previous_pose: Tensor, style: Tensor, memory: Tensor, cache_k: Tensor, cache_v: Tensor, cache_valid: Tensor
+        self,
+        previous_pose: Tensor,
+        style: Tensor,
+        memory: Tensor,
+        cache_k: Tensor,
+        cache_v: Tensor,
+        cache_valid: Tensor,
+        token_noise: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """One keyframe. previous_pose (B, motion_dim), style (B, S), memory (B, C, d),
-        cache_k/v (layers, B, H, W, dh), cache_valid (B, W) -> pose, caches, valid."""
+        cache_k/v (layers, B, H, W, dh), cache_valid (B, W), with pose tokens the draw's
+        Gumbel noise (B, pose_tokens) -> pose, caches, valid."""
         x = (self.pose_in(previous_pose) + self.style_in(style))[:, None]
         bias = self.step_bias(cache_valid)
         new_k, new_v = [], []
@@ -271,7 +302,7 @@ class MotionDecoder(nn.Module):
             x, k, v = layer.forward_step(x, memory, cache_k[index], cache_v[index], bias)
             new_k.append(k)
             new_v.append(v)
-        pose = self.pose_out(self.norm(x))[:, 0]
+        pose = self.pose_from_hidden(self.norm(x)[:, 0], token_noise=token_noise)
         valid = torch.cat([cache_valid[:, 1:], torch.ones_like(cache_valid[:, :1])], dim=1)
         return pose, torch.stack(new_k), torch.stack(new_v), valid
 
@@ -306,16 +337,17 @@ class GestureModel(nn.Module):
         return padded[:, index]
 
     def forward(
-        self, features: Tensor, speaker: Tensor, style_noise: Tensor, previous_poses: Tensor
+        self, features: Tensor, speaker: Tensor, style_noise: Tensor, previous_poses: Tensor, tokens: Tensor | None = None
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """features (B, T, in); previous_poses (B, K, motion_dim) -> keyframe poses (B, K, motion_dim),
         style mean, style log-variance, and the decoder's last hidden state (B, K, d) for
-        training's auxiliary heads."""
+        training's auxiliary heads. With pose tokens: ``tokens`` (B, K) the poses' tokens
+        (teacher forcing), None: drawn."""
         encoded = self.encode_window(features)
         memory = self.keyframe_memory(encoded, previous_poses.shape[1])
         style, mean, log_var = self.style(speaker, style_noise)
         hidden = self.decoder.hidden_parallel(previous_poses, style, memory)
-        return self.decoder.pose_out(hidden), mean, log_var, hidden
+        return self.decoder.pose_from_hidden(hidden, tokens), mean, log_var, hidden
 
 
 def interpolate_keyframes(keyframes: Tensor, interval: int) -> Tensor:
@@ -415,10 +447,19 @@ def kl_to_standard_normal(mean: Tensor, log_var: Tensor) -> Tensor:
     return (-0.5 * (1 + log_var - mean**2 - log_var.exp()).sum(dim=-1)).mean()
 
 
+def gumbel_noise(shape: tuple[int, ...] | torch.Size, like: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """-log(-log U), U uniform in (0, 1): argmax(logits + this) draws from softmax(logits)."""
+    uniform = torch.rand(shape, generator=generator, dtype=like.dtype, device=like.device).clamp(1e-12, 1 - 1e-7)
+    return -torch.log(-torch.log(uniform))
+
+
 @torch.no_grad()
-def generate_keyframes(model: GestureModel, features: Tensor, style: Tensor, keyframes: int) -> Tensor:
+def generate_keyframes(
+    model: GestureModel, features: Tensor, style: Tensor, keyframes: int, token_noise: Tensor | None = None
+) -> Tensor:
     """Free-running generation with the step decoder, as the server runs it:
-    features (B, T, in) for the whole clip, style (B, S) -> (B, K, motion_dim)."""
+    features (B, T, in) for the whole clip, style (B, S) -> (B, K, motion_dim). With
+    pose tokens, ``token_noise`` (B, K, pose_tokens) is each step's draw (None: torch's)."""
     config = model.config
     encoded = model.encode_window(features)
     memory = model.keyframe_memory(encoded, keyframes)
@@ -427,6 +468,7 @@ def generate_keyframes(model: GestureModel, features: Tensor, style: Tensor, key
     pose = torch.zeros(features.shape[0], config.motion_dim, dtype=features.dtype, device=features.device)
     poses = []
     for k in range(keyframes):
-        pose, cache_k, cache_v, valid = model.decoder.forward_step(pose, style, memory[:, k], cache_k, cache_v, valid)
+        noise = None if token_noise is None else token_noise[:, k]
+        pose, cache_k, cache_v, valid = model.decoder.forward_step(pose, style, memory[:, k], cache_k, cache_v, valid, noise)
         poses.append(pose)
     return torch.stack(poses, dim=1)

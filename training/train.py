@@ -42,6 +42,7 @@ from gesturestream.training.model import (
     SemanticDiscriminator,
     contrastive_loss,
     generate_keyframes,
+    gumbel_noise,
     keyframe_audio,
     keyframe_count,
     kl_to_standard_normal,
@@ -95,6 +96,34 @@ def scheduled_sampling_inputs(
     return mixed
 
 
+def token_channels(layout: dict[str, Any]) -> list[int]:
+    """The motion vector's channels a pose token clusters: the arms' rotations (every
+    joint whose name has "Arm": UpperArm/LowerArm, GENEA's LeftArm/LeftForeArm), all
+    channels where a skeleton has none."""
+    channels = [
+        3 + 6 * position + offset
+        for position, joint in enumerate(layout["rotation_joints"])
+        if "arm" in layout["names"][joint].lower()
+        for offset in range(6)
+    ]
+    return channels or list(range(3 + 6 * len(layout["rotation_joints"])))
+
+
+def pose_token_centers(takes: list[Any], channels: list[int], tokens: int, interval: int, seed: int) -> np.ndarray:
+    """k-means (k-means++ start) over every keyframe's token channels of the training
+    takes' normalised motion: (tokens, len(channels))."""
+    from scipy.cluster.vq import kmeans2
+
+    points = np.concatenate([take.motion[::interval][:, channels] for take in takes]).astype(np.float64)
+    centers, _ = kmeans2(points, tokens, minit="++", seed=seed)
+    return centers.astype(np.float32)
+
+
+def nearest_tokens(keyframes: Tensor, centers: Tensor, channels: Tensor) -> Tensor:
+    """(B, K, D) -> (B, K): each keyframe's nearest pose-token centre."""
+    return torch.cdist(keyframes[..., channels], centers[None].expand(keyframes.shape[0], -1, -1)).argmin(dim=-1)
+
+
 class Trainer:
     def __init__(self, store_dir: Path, run_dir: Path, model_config: ModelConfig, train_config: TrainConfig) -> None:
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -142,6 +171,15 @@ class Trainer:
         self.ema_model: GestureModel | None = None
         if train_config.ema_decay > 0:
             self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
+        # Pose tokens (ModelConfig.pose_tokens): the clusters whose index each keyframe's
+        # draw is taught, from the training takes' arms (saved with the checkpoint).
+        self.token_channels = torch.tensor(token_channels(self.store.meta["layout"]), device=self.device)
+        self.token_centers: Tensor | None = None
+        if mc.pose_tokens:
+            centers = pose_token_centers(
+                self.train_data.takes, self.token_channels.tolist(), mc.pose_tokens, mc.keyframe_interval, train_config.seed
+            )
+            self.token_centers = torch.from_numpy(centers).to(self.device)
         self.step = 0  # semantic steps first, then generator steps
         self.best_error = math.inf
         # The generator runs under DDP; the discriminators, called through methods
@@ -169,6 +207,7 @@ class Trainer:
             "opt_quality": self.opt_quality.state_dict(),
             "opt_semantic": self.opt_semantic.state_dict(),
             **({"ema_model": self.ema_model.state_dict()} if self.ema_model is not None else {}),
+            **({"token_centers": self.token_centers.cpu()} if self.token_centers is not None else {}),
             "step": self.step,
             "best_error": self.best_error,
             "numpy_rng": self.rng.bit_generator.state,
@@ -197,6 +236,8 @@ class Trainer:
             self.opt_gesture.load_state_dict(state["opt_gesture"])
         if self.ema_model is not None:  # a run without an average starts it from its weights
             self.ema_model.load_state_dict(state.get("ema_model", state["model"]))
+        if "token_centers" in state:
+            self.token_centers = state["token_centers"].to(self.device)
         self.step, self.best_error = int(state["step"]), float(state["best_error"])
         # The run's config governs: a resumed run may go on at another learning rate.
         for optimizer, rate in (
@@ -273,7 +314,9 @@ class Trainer:
             )
         if c.input_noise > 0 and c.pose_feedback:  # the model must not trust its history blindly: it will be its own
             mixed = mixed + c.input_noise * torch.randn_like(mixed)
-        predicted, mean, log_var, hidden = self.wrapped_model(batch["features"], batch["speaker"], noise, _previous(mixed))
+        tokens = None if self.token_centers is None else nearest_tokens(target, self.token_centers, self.token_channels)
+        features, speaker = batch["features"], batch["speaker"]
+        predicted, mean, log_var, hidden = self.wrapped_model(features, speaker, noise, _previous(mixed), tokens)
         kinds = _keyframes(batch["gesture_kind"][..., None], mc, count)[..., 0]  # (B, K), 0 = none
         weight = 1.0 + c.gesture_weight * (kinds > 0).float()
         reconstruction = _weighted_mse(predicted, target, weight)
@@ -303,6 +346,10 @@ class Trainer:
             "acceleration": acceleration.item(),
             "kl": kl.item(),
         }
+        if tokens is not None:  # the draw taught the keyframe's own token
+            token_loss = F.cross_entropy(model.decoder.token_out(hidden).flatten(0, 1), tokens.flatten())
+            loss = loss + c.token_weight * token_loss
+            record["token"] = token_loss.item()
         if adversarial:
             audio = keyframe_audio(batch["features"], mc, count)
             quality_logit = self.quality(fake, audio)
@@ -351,8 +398,13 @@ class Trainer:
         count = keyframe_count(batch["motion"].shape[1], mc)
         target = _keyframes(batch["motion"], mc, count)
         mean, _ = self.model.style.distribution(batch["speaker"])
-        free = generate_keyframes(self.model, batch["features"], mean, count)
-        forced, *_ = self.model(batch["features"], batch["speaker"], torch.zeros_like(mean), _previous(target))
+        token_noise, tokens = None, None
+        if self.token_centers is not None:  # the same draws every time
+            shape = (target.shape[0], count, mc.pose_tokens)
+            token_noise = gumbel_noise(shape, target, torch.Generator(device=self.device).manual_seed(12345))
+            tokens = nearest_tokens(target, self.token_centers, self.token_channels)
+        free = generate_keyframes(self.model, batch["features"], mean, count, token_noise)
+        forced, _, _, hidden = self.model(batch["features"], batch["speaker"], torch.zeros_like(mean), _previous(target), tokens)
         audio = keyframe_audio(batch["features"], mc, count)
         record = {
             "val_free_l1": float((free - target).abs().mean()),
@@ -366,6 +418,14 @@ class Trainer:
             "val_free_spread_ratio": float(free.std(dim=1).mean() / target.std(dim=1).mean().clamp(min=1e-9)),
             "val_real_motion_speed": float((target[:, 1:] - target[:, :-1]).abs().mean()),
         }
+        if tokens is not None:
+            assert self.token_centers is not None
+            drawn = nearest_tokens(free, self.token_centers, self.token_channels)
+            forced_tokens = self.model.decoder.token_out(hidden).argmax(-1)
+            record["val_forced_token_accuracy"] = float((forced_tokens == tokens).float().mean())
+            # How often the free run's token changes, against the real motion's: held poses.
+            record["val_free_token_changes"] = float((drawn[:, 1:] != drawn[:, :-1]).float().mean())
+            record["val_real_token_changes"] = float((tokens[:, 1:] != tokens[:, :-1]).float().mean())
         self.model.train()
         return record
 

@@ -12,6 +12,7 @@ import pytest
 import websockets
 
 from gesturestream.protocol import client as messages
+from gesturestream.protocol.errors import PeerError
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
@@ -69,6 +70,26 @@ async def test_readiness_says_whether_the_next_session_would_be_taken():
         await asyncio.gather(session, return_exceptions=True)
         await _until(lambda: not instance.sessions, 10)
         assert _status_and_body(await http_get(port, "/readyz"))[0] == 200
+    finally:
+        await instance.stop()
+
+
+async def test_readiness_fails_while_a_source_would_refuse_for_load():
+    """A replica whose inference is too busy for one more speech session says so
+    (server/sources/speech.py's admission answers server_busy then), so a balancer sends
+    the next one elsewhere. Here the clip source is told to answer as a busy one would;
+    a source that is not loaded at all (no speech model: source_unavailable) is no reason."""
+    instance = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await instance.start()
+    try:
+        assert instance.sources["speech"].unavailable().code == "source_unavailable"
+        assert _status_and_body(await http_get(instance.ws_port, "/readyz"))[0] == 200
+        busy = PeerError("server_busy", "no room")
+        instance.sources["clip"].unavailable = lambda: busy
+        status, body = _status_and_body(await http_get(instance.ws_port, "/readyz"))
+        assert status == 503 and json.loads(body)["reasons"] == ["clip_busy"]
+        instance.sources["clip"].unavailable = lambda: None
+        assert _status_and_body(await http_get(instance.ws_port, "/readyz"))[0] == 200
     finally:
         await instance.stop()
 

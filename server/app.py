@@ -32,6 +32,7 @@ from gesturestream.server.fd_budget import ensure_descriptors
 from gesturestream.server.gc_tuning import settle_after_start
 from gesturestream.server.inference import Scheduler
 from gesturestream.server.metrics import Metrics
+from gesturestream.server.proxies import parse_networks
 from gesturestream.server.sinks import SINKS, Sink, SinkContext, SinkPlugin, build_session_sinks, build_sinks
 from gesturestream.server.sources import Source, SourceContext, SourceSession, default_sources, source_registry
 from gesturestream.server.sources.speech import SpeechSource
@@ -74,6 +75,7 @@ class GestureServer:
         self.pending_connections = 0  # connections whose session has not started (capped)
         self.pending_by_address: Counter[str] = Counter()  # ... per client address (capped too)
         self.auth_backoff = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
+        self.trusted_proxies = parse_networks(config.trusted_proxies)  # server/proxies.py
         self.subjects = SubjectRegistry()
         self.sessions: dict[str, SourceSession] = {}  # live sessions by id, for inspection
         self._connections: set[asyncio.Task[None]] = set()
@@ -206,13 +208,15 @@ class GestureServer:
         self._track()
         self._limit_send_buffer(writer.transport)
         config = self.config
-        await serve_connection(TcpTransport(reader, writer, config.max_message_bytes, config.max_start_message_bytes), self)
+        transport = TcpTransport(reader, writer, config.max_message_bytes, config.max_start_message_bytes, self.trusted_proxies)
+        await serve_connection(transport, self)
 
     async def _on_websocket(self, websocket: WebSocketConnection) -> None:
         self._track()
         self._limit_send_buffer(websocket.transport)
         config = self.config
-        await serve_connection(WebSocketTransport(websocket, config.max_message_bytes, config.max_start_message_bytes), self)
+        transport = WebSocketTransport(websocket, config.max_message_bytes, config.max_start_message_bytes, self.trusted_proxies)
+        await serve_connection(transport, self)
 
     def _process_http(self, connection: WebSocketConnection, request: Request) -> Response | None:
         """Plain HTTP (GET and HEAD: health, clips, metrics, the viewer) or, for a WebSocket

@@ -121,6 +121,12 @@ def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...]
         help="web pages from these origins (http://app.example:3000; '*': any) may open WebSocket sessions; by default only"
         " the server's own page and clients that send no Origin (engines, tools)",
     )  # fmt: skip
+    parser.add_argument(
+        "--trusted-proxies", nargs="+", default=[], metavar="ADDRESS",
+        help="load balancers (addresses or networks, 10.0.0.0/8) whose connections name their client: WebSocket by"
+        " X-Forwarded-For, TCP by a PROXY protocol v1 line (HAProxy: option forwardfor, send-proxy); per-address"
+        " limits then count the client, not the balancer",
+    )  # fmt: skip
     parser.add_argument("--tls-cert", type=Path, help="PEM certificate: TLS on WebSocket and TCP")
     parser.add_argument("--tls-key", type=Path, help="PEM private key for --tls-cert")
     parser.add_argument("--model", type=Path, default=None, help="exported speech model directory (default: the bundled one)")
@@ -212,6 +218,7 @@ def config_from_args(args: argparse.Namespace, sinks: tuple[SinkPlugin, ...] = S
         rest_clip=args.rest_clip,
         token=token,
         allowed_origins=tuple(args.allowed_origins),
+        trusted_proxies=tuple(args.trusted_proxies),
         tls_cert=args.tls_cert,
         tls_key=args.tls_key,
         model_dir=args.model,

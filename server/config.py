@@ -59,6 +59,9 @@ class ServerConfig:
     # them only clients that send no Origin (engines, tools) and the server's own page
     # (by IP address or localhost) may (server/app.origin_allowed).
     allowed_origins: tuple[str, ...] = ()
+    # Load balancers whose connections name their client (server/proxies.py): WebSocket
+    # by X-Forwarded-For, TCP by a PROXY v1 line; addresses or networks ("10.0.0.0/8").
+    trusted_proxies: tuple[str, ...] = ()
     tls_cert: Path | None = None
     tls_key: Path | None = None
     clip_dir: Path | None = None  # None: the bundled clip library

@@ -37,6 +37,7 @@ from gesturestream.server.config import ServerConfig
 from gesturestream.server.deadline import RepeatingDeadline
 from gesturestream.server.face_input import FaceInput
 from gesturestream.server.metrics import Metrics
+from gesturestream.server.proxies import Network, forwarded_client, is_trusted, read_proxy_v1
 from gesturestream.server.sinks import Sink
 from gesturestream.server.sources import Source, SourceSession
 
@@ -87,6 +88,9 @@ class Transport(Protocol):
     def session_started(self) -> None:
         """The start was taken: messages up to the full size limit are admitted now."""
 
+    async def resolve_client(self, timeout_s: float) -> None:
+        """From a trusted proxy: take the client it names as ``peer_host`` (server/proxies.py)."""
+
     async def close(self) -> None: ...
 
 
@@ -99,12 +103,18 @@ def _peer_host(address: object) -> str:
 
 class TcpTransport:
     def __init__(
-        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, max_message_bytes: int, max_start_bytes: int
+        self,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+        max_message_bytes: int,
+        max_start_bytes: int,
+        trusted_proxies: tuple[Network, ...] = (),
     ) -> None:
         self.protocol = ServerProtocol()
         address = writer.get_extra_info("peername")
         self.peer = str(address)
         self.peer_host = _peer_host(address)
+        self._trusted_proxies = trusted_proxies
         self._reader = reader
         self._writer = writer
         self._max_message_bytes = max_message_bytes
@@ -114,6 +124,12 @@ class TcpTransport:
 
     def session_started(self) -> None:
         self._decoder.max_payload_bytes = self._max_message_bytes
+
+    async def resolve_client(self, timeout_s: float) -> None:
+        if is_trusted(self.peer_host, self._trusted_proxies):  # its first line names the client (PROXY v1)
+            client = await read_proxy_v1(self._reader, timeout_s)
+            if client is not None:
+                self.peer, self.peer_host = f"{client} (via {self.peer})", client
 
     async def receive(self) -> ClientMessage | None:
         while not self._frames:
@@ -167,10 +183,21 @@ class TcpTransport:
 
 
 class WebSocketTransport:
-    def __init__(self, websocket: WebSocketConnection, max_message_bytes: int, max_start_bytes: int) -> None:
+    def __init__(
+        self,
+        websocket: WebSocketConnection,
+        max_message_bytes: int,
+        max_start_bytes: int,
+        trusted_proxies: tuple[Network, ...] = (),
+    ) -> None:
         self.protocol = ServerProtocol()
         self.peer = str(websocket.remote_address)
         self.peer_host = _peer_host(websocket.remote_address)
+        request = websocket.request
+        if request is not None and is_trusted(self.peer_host, trusted_proxies):  # X-Forwarded-For names the client
+            client = forwarded_client(request.headers.get_all("X-Forwarded-For"))
+            if client is not None:
+                self.peer, self.peer_host = f"{client} (via {self.peer})", client
         self._websocket = websocket
         self._max_message_bytes = max_message_bytes
         # websockets checks each frame's length against this before reading the frame.
@@ -179,6 +206,9 @@ class WebSocketTransport:
 
     def session_started(self) -> None:
         self._websocket.protocol.max_message_size = self._max_message_bytes
+
+    async def resolve_client(self, timeout_s: float) -> None:
+        pass  # read from the upgrade request's headers already
 
     async def receive(self) -> ClientMessage | None:
         try:
@@ -202,13 +232,19 @@ async def serve_connection(transport: Transport, server: ConnectionHost) -> None
     metrics = server.metrics
     metrics.connections_active += 1
     slot_taken = False
-    pending = True
+    pending = False
     start: Start | None = None
     session_id = uuid.uuid4().hex[:16]
-    address = transport.peer_host
-    server.pending_connections += 1
-    server.pending_by_address[address] += 1
     try:
+        try:
+            await transport.resolve_client(server.config.handshake_timeout_s)
+        except PeerError as error:  # a trusted proxy's connection without its PROXY line
+            await _send_error(transport, server, error)
+            return
+        address = transport.peer_host  # the client's, behind a trusted proxy too
+        server.pending_connections += 1
+        server.pending_by_address[address] += 1
+        pending = True
         if server.pending_connections > server.config.max_pending_connections:
             limit = server.config.max_pending_connections
             await _send_error(transport, server, PeerError("server_full", f"{limit} connections are already waiting to start"))

@@ -168,3 +168,67 @@ async def test_sigterm_drains_ten_sessions_then_the_process_exits():
         if process.returncode is None:
             process.kill()
             await process.wait()
+
+
+async def _tcp_messages(reader, client, count: int) -> list[dict]:
+    received: list[dict] = []
+    while len(received) < count:
+        chunk = await asyncio.wait_for(reader.read(65536), scaled(5))
+        if not chunk:
+            break
+        received += client.receive_tcp(chunk)
+    return received
+
+
+@pytest.mark.parametrize("trusted", [True, False], ids=["trusted-proxy", "untrusted"])
+async def test_behind_a_trusted_proxy_one_clients_wrong_token_holds_no_other_client_back(trusted):
+    """Behind a balancer every connection comes from its address: the wrong-token
+    back-off would make one guessing client hold every other client's start back. With
+    `--trusted-proxies` the client is the one X-Forwarded-For names; without it the
+    header is ignored (anyone could send it)."""
+    proxies = ("127.0.0.0/8",) if trusted else ()
+    config = ServerConfig(ws_port=0, tcp_port=None, speech=False, token="s3cret", auth_backoff_s=1.0, trusted_proxies=proxies)
+    instance = GestureServer(config)
+    await instance.start()
+    url = f"ws://127.0.0.1:{instance.ws_port}/"
+    try:
+        async with (
+            websockets.connect(url, additional_headers={"X-Forwarded-For": "203.0.113.9"}) as guesser,
+            websockets.connect(url, additional_headers={"X-Forwarded-For": "198.51.100.4, 192.0.2.1"}) as user,
+        ):
+            await guesser.send(json.dumps({**START, "token": "wrong"}))
+            await asyncio.sleep(0.2)  # the guesser's refusal is held for its back-off (1 s)
+            await user.send(json.dumps({**START, "token": "s3cret"}))
+            answer = json.loads(await asyncio.wait_for(user.recv(), scaled(5)))
+            assert json.loads(await asyncio.wait_for(guesser.recv(), scaled(5)))["code"] == "unauthorized"
+        if trusted:  # 192.0.2.1: the last entry, the one the trusted proxy added
+            assert answer["type"] == "ready"
+        else:
+            assert answer["type"] == "error" and answer["code"] == "unauthorized"
+    finally:
+        await instance.stop()
+
+
+async def test_a_trusted_proxys_tcp_connection_names_its_client_in_a_proxy_line():
+    from gesturestream.protocol.client import ClientProtocol
+
+    instance = GestureServer(ServerConfig(ws_port=None, tcp_port=0, speech=False, trusted_proxies=("127.0.0.1",)))
+    await instance.start()
+    try:
+        client = ClientProtocol("tcp")
+        reader, writer = await asyncio.open_connection("127.0.0.1", instance.tcp_port)
+        writer.write(b"PROXY TCP4 203.0.113.7 127.0.0.1 40000 8766\r\n")
+        await writer.drain()
+        await _until(lambda: "203.0.113.7" in instance.pending_by_address, 5)  # counted as the client's
+        writer.write(client.encode(START))
+        (ready,) = await _tcp_messages(reader, client, 1)
+        assert ready["type"] == "ready"
+        writer.close()
+        # From a trusted proxy the PROXY line is required: a frame first is refused, coded.
+        reader, writer = await asyncio.open_connection("127.0.0.1", instance.tcp_port)
+        writer.write(client.encode(START))
+        (refusal,) = await _tcp_messages(reader, client, 1)
+        assert refusal["type"] == "error" and refusal["code"] == "malformed_frame"
+        writer.close()
+    finally:
+        await instance.stop()

@@ -97,7 +97,7 @@ def _played_s(result: SessionResult) -> float:
 async def _start_replica() -> Replica:
     process = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0",
-        "--no-speech", "--drain-grace-s", "60",
+        "--no-speech", "--drain-grace-s", "60", "--trusted-proxies", "127.0.0.1",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip
     assert process.stdout is not None

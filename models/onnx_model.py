@@ -45,13 +45,14 @@ class TokenDraws:
     """One session's Gumbel noise for its pose-token draws, one row per keyframe, from
     its seed: argmax(logits + noise) draws a token with softmax(logits)'s chances."""
 
-    def __init__(self, tokens: int, seed: int) -> None:
+    def __init__(self, tokens: int, seed: int, temperature: float = 1.0) -> None:
         self._rng = np.random.default_rng([seed, 2])  # [seed, 1]: the fed-back pose's noise
         self.tokens = tokens
+        self.temperature = temperature  # argmax(logits + T g): a draw at temperature T
 
     def next(self) -> Float32Array:
         uniform = self._rng.uniform(1e-12, 1.0 - 1e-7, self.tokens)
-        return (-np.log(-np.log(uniform))).astype(np.float32)
+        return (self.temperature * -np.log(-np.log(uniform))).astype(np.float32)
 
 
 class OnnxGestureModel:
@@ -78,6 +79,8 @@ class OnnxGestureModel:
         # Pose tokens (training/config.ModelConfig.pose_tokens): each decoder step draws
         # its pose's token as argmax(logits + the Gumbel noise it is given); 0: none.
         self.pose_tokens = int(config.get("pose_tokens", 0))
+        # Gumbel noise times T draws at temperature T (argmax(logits / T + g) = argmax(logits + T g)).
+        self.token_temperature = float(meta.get("token_temperature", 1.0))
         layers, _, heads, window, head_dim = meta["cache_shape"]
         self.cache_shape = (int(layers), int(heads), int(window), int(head_dim))
         self.layout = MotionLayout.from_dict(meta["layout"])
@@ -282,7 +285,7 @@ class OnnxGestureModel:
 
     def token_draws(self, seed: int) -> TokenDraws | None:
         """A session's stream of pose-token noise from its seed (None: the model has no tokens)."""
-        return TokenDraws(self.pose_tokens, seed) if self.pose_tokens else None
+        return TokenDraws(self.pose_tokens, seed, self.token_temperature) if self.pose_tokens else None
 
     def generate_keyframes(
         self,

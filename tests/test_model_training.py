@@ -399,3 +399,5 @@ def test_training_with_pose_tokens_teaches_the_draw_and_exports_it(tiny_token_mo
     np.testing.assert_array_equal(same, model.generate_keyframes(features, style, seed=3))
     greedy = model.generate_keyframes(features, style, token_noise=np.zeros((same.shape[0], 4), np.float32))
     assert not np.array_equal(same, greedy)  # the draw matters
+    model.token_temperature = 0.0  # export --token-temperature 0: always the likeliest token
+    np.testing.assert_array_equal(model.generate_keyframes(features, style, seed=3), greedy)

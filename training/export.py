@@ -119,6 +119,7 @@ def export(
     store_dir: Path | None = None,
     inference_noise: float | None = None,
     which: str = "auto",
+    token_temperature: float = 1.0,
 ) -> Path:
     """The checkpoint's generator as ``encoder.onnx`` + ``decoder_step.onnx`` in
     ``out_dir``, each stamped with the metadata the server reads."""
@@ -129,6 +130,8 @@ def export(
     meta["start_pose"] = start_pose(store_dir) if store_dir is not None else [0.0] * model.config.motion_dim
     # Noise on the fed-back pose at inference (default: the training's input noise).
     meta["inference_noise"] = float(state["train_config"].get("input_noise", 0.0) if inference_noise is None else inference_noise)
+    if model.config.pose_tokens:  # the draws' temperature in sessions (OnnxGestureModel.TokenDraws)
+        meta["token_temperature"] = float(token_temperature)
     encoder_path, decoder_path = out_dir / "encoder.onnx", out_dir / "decoder_step.onnx"
     _export_graphs(model, encoder_path, decoder_path)
     for path in (encoder_path, decoder_path):
@@ -325,8 +328,12 @@ def main(argv: list[str] | None = None) -> int:
         "--weights", choices=WEIGHTS, default="auto",
         help="the generator's moving-average weights (auto: when the checkpoint has them) or its last step's",
     )  # fmt: skip
+    parser.add_argument(
+        "--token-temperature", type=float, default=1.0,
+        help="pose tokens: the draws' temperature in sessions (1: as trained; lower holds the likeliest poses, 0: always them)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    export(args.checkpoint, args.out, args.model_version, args.store, args.inference_noise, args.weights)
+    export(args.checkpoint, args.out, args.model_version, args.store, args.inference_noise, args.weights, args.token_temperature)
     report = parity(args.checkpoint, args.out, args.store, args.min_keyframes, args.weights)
     (args.out / "parity.json").write_text(json.dumps(report, indent=2) + "\n")
     for key, value in report.items():

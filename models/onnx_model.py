@@ -45,14 +45,24 @@ class TokenDraws:
     """One session's Gumbel noise for its pose-token draws, one row per keyframe, from
     its seed: argmax(logits + noise) draws a token with softmax(logits)'s chances."""
 
-    def __init__(self, tokens: int, seed: int, temperature: float = 1.0) -> None:
+    def __init__(self, tokens: int, seed: int, temperature: float = 1.0, hold_keyframes: int = 1) -> None:
         self._rng = np.random.default_rng([seed, 2])  # [seed, 1]: the fed-back pose's noise
         self.tokens = tokens
         self.temperature = temperature  # argmax(logits + T g): a draw at temperature T
+        # Fresh noise every hold_keyframes: in between, the token changes only where the
+        # logits do (the voice, the history), not with each keyframe's noise (jitter).
+        self.hold_keyframes = max(1, hold_keyframes)
+        self._held: Float32Array | None = None
+        self._left = 0
 
     def next(self) -> Float32Array:
-        uniform = self._rng.uniform(1e-12, 1.0 - 1e-7, self.tokens)
-        return (self.temperature * -np.log(-np.log(uniform))).astype(np.float32)
+        if self._left == 0:
+            uniform = self._rng.uniform(1e-12, 1.0 - 1e-7, self.tokens)
+            self._held = (self.temperature * -np.log(-np.log(uniform))).astype(np.float32)
+            self._left = self.hold_keyframes
+        self._left -= 1
+        assert self._held is not None
+        return self._held
 
 
 class OnnxGestureModel:
@@ -81,6 +91,8 @@ class OnnxGestureModel:
         self.pose_tokens = int(config.get("pose_tokens", 0))
         # Gumbel noise times T draws at temperature T (argmax(logits / T + g) = argmax(logits + T g)).
         self.token_temperature = float(meta.get("token_temperature", 1.0))
+        # A draw's noise held this many keyframes: the choice stands while the logits allow.
+        self.token_hold_keyframes = int(meta.get("token_hold_keyframes", 1))
         layers, _, heads, window, head_dim = meta["cache_shape"]
         self.cache_shape = (int(layers), int(heads), int(window), int(head_dim))
         self.layout = MotionLayout.from_dict(meta["layout"])
@@ -285,7 +297,9 @@ class OnnxGestureModel:
 
     def token_draws(self, seed: int) -> TokenDraws | None:
         """A session's stream of pose-token noise from its seed (None: the model has no tokens)."""
-        return TokenDraws(self.pose_tokens, seed, self.token_temperature) if self.pose_tokens else None
+        if not self.pose_tokens:
+            return None
+        return TokenDraws(self.pose_tokens, seed, self.token_temperature, self.token_hold_keyframes)
 
     def generate_keyframes(
         self,

@@ -401,3 +401,6 @@ def test_training_with_pose_tokens_teaches_the_draw_and_exports_it(tiny_token_mo
     assert not np.array_equal(same, greedy)  # the draw matters
     model.token_temperature = 0.0  # export --token-temperature 0: always the likeliest token
     np.testing.assert_array_equal(model.generate_keyframes(features, style, seed=3), greedy)
+    held = type(model.token_draws(3))(4, 3, 1.0, hold_keyframes=3)  # export --token-hold-keyframes 3
+    rows = [held.next() for _ in range(7)]
+    assert np.array_equal(rows[0], rows[2]) and not np.array_equal(rows[2], rows[3]) and np.array_equal(rows[3], rows[5])

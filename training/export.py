@@ -120,6 +120,7 @@ def export(
     inference_noise: float | None = None,
     which: str = "auto",
     token_temperature: float = 1.0,
+    token_hold_keyframes: int = 1,
 ) -> Path:
     """The checkpoint's generator as ``encoder.onnx`` + ``decoder_step.onnx`` in
     ``out_dir``, each stamped with the metadata the server reads."""
@@ -132,6 +133,7 @@ def export(
     meta["inference_noise"] = float(state["train_config"].get("input_noise", 0.0) if inference_noise is None else inference_noise)
     if model.config.pose_tokens:  # the draws' temperature in sessions (OnnxGestureModel.TokenDraws)
         meta["token_temperature"] = float(token_temperature)
+        meta["token_hold_keyframes"] = int(token_hold_keyframes)
     encoder_path, decoder_path = out_dir / "encoder.onnx", out_dir / "decoder_step.onnx"
     _export_graphs(model, encoder_path, decoder_path)
     for path in (encoder_path, decoder_path):
@@ -332,8 +334,15 @@ def main(argv: list[str] | None = None) -> int:
         "--token-temperature", type=float, default=1.0,
         help="pose tokens: the draws' temperature in sessions (1: as trained; lower holds the likeliest poses, 0: always them)",
     )  # fmt: skip
+    parser.add_argument(
+        "--token-hold-keyframes", type=int, default=1,
+        help="pose tokens: keep each draw's noise this many keyframes (1: fresh every keyframe; more: fewer, steadier changes)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    export(args.checkpoint, args.out, args.model_version, args.store, args.inference_noise, args.weights, args.token_temperature)
+    export(
+        args.checkpoint, args.out, args.model_version, args.store, args.inference_noise, args.weights,
+        args.token_temperature, args.token_hold_keyframes,
+    )  # fmt: skip
     report = parity(args.checkpoint, args.out, args.store, args.min_keyframes, args.weights)
     (args.out / "parity.json").write_text(json.dumps(report, indent=2) + "\n")
     for key, value in report.items():

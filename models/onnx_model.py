@@ -64,6 +64,10 @@ class TokenDraws:
         assert self._held is not None
         return self._held
 
+    def rows(self, count: int) -> Float32Array:
+        """The next ``count`` keyframes' draws, (count, tokens)."""
+        return np.stack([self.next() for _ in range(count)]) if count else np.zeros((0, self.tokens), np.float32)
+
 
 class OnnxGestureModel:
     def __init__(self, directory: Path, meta: dict[str, Any], encoder: Any, decoder: Any) -> None:
@@ -326,12 +330,13 @@ class OnnxGestureModel:
         state = self.empty_state()
         pose = (self.start_pose if start_pose is None else np.asarray(start_pose, np.float32))[None]
         poses = []
-        draws = self.token_draws(seed)
+        if token_noise is None and (draws := self.token_draws(seed)) is not None:
+            token_noise = draws.rows(count)
         for k in range(count):
             end = k * self.keyframe_interval + self.lookahead_frames  # in unpadded frames
             memory = encoded[end : end + self.cross_window][None]
-            noise = None if draws is None else (draws.next() if token_noise is None else token_noise[k])
-            pose, (state,) = self.decode_steps(pose, style[None], memory, [state], None if noise is None else noise[None])
+            noise = None if token_noise is None else token_noise[k : k + 1]
+            pose, (state,) = self.decode_steps(pose, style[None], memory, [state], noise)
             poses.append(pose[0])
             if follow is not None:
                 pose = np.asarray(follow[k : k + 1], np.float32)

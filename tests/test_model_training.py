@@ -9,9 +9,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from gesturestream.models.onnx_model import ModelLoadError, OnnxGestureModel  # noqa: E402
+from gesturestream.models.onnx_model import ModelLoadError, OnnxGestureModel, TokenDraws  # noqa: E402
 from gesturestream.training.config import ModelConfig  # noqa: E402
-from gesturestream.training.model import GestureModel, generate_keyframes, keyframe_count  # noqa: E402
+from gesturestream.training.model import GestureModel, generate_keyframes, gumbel_noise, keyframe_count  # noqa: E402
 
 pytestmark = pytest.mark.slow  # PyTorch training runs
 
@@ -355,8 +355,7 @@ def test_pose_tokens_draw_what_the_noise_says_and_the_step_decoder_draws_what_tr
     features = torch.randn(2, frames, config.encoder_input_dim)
     count = keyframe_count(frames, config)
     style = torch.randn(2, config.style_dim)
-    generator = torch.Generator().manual_seed(1)
-    noise = -torch.log(-torch.log(torch.rand(2, count, 6, generator=generator).clamp(1e-12, 1 - 1e-7)))
+    noise = gumbel_noise((2, count, 6), features, torch.Generator().manual_seed(1))
     free = generate_keyframes(model, features, style, count, noise)
     assert torch.equal(free, generate_keyframes(model, features, style, count, noise))
     previous = torch.cat([torch.zeros_like(free[:, :1]), free[:, :-1]], dim=1)
@@ -401,6 +400,5 @@ def test_training_with_pose_tokens_teaches_the_draw_and_exports_it(tiny_token_mo
     assert not np.array_equal(same, greedy)  # the draw matters
     model.token_temperature = 0.0  # export --token-temperature 0: always the likeliest token
     np.testing.assert_array_equal(model.generate_keyframes(features, style, seed=3), greedy)
-    held = type(model.token_draws(3))(4, 3, 1.0, hold_keyframes=3)  # export --token-hold-keyframes 3
-    rows = [held.next() for _ in range(7)]
+    rows = TokenDraws(4, 3, 1.0, hold_keyframes=3).rows(7)  # export --token-hold-keyframes 3
     assert np.array_equal(rows[0], rows[2]) and not np.array_equal(rows[2], rows[3]) and np.array_equal(rows[3], rows[5])

@@ -283,7 +283,7 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
     keyframes = (long_features.shape[0] - 1 - config.lookahead_frames) // config.keyframe_interval + 1
     style = np.asarray(onnx_model.speaker_style(speakers[0], seed=7), dtype=np.float32)[None]
     draws = onnx_model.token_draws(7)  # with pose tokens: the same draws on both sides
-    token_noise = None if draws is None else np.stack([draws.next() for _ in range(keyframes)])
+    token_noise = None if draws is None else draws.rows(keyframes)
     with torch.no_grad():
         expected_poses = generate_keyframes(
             model,

@@ -304,14 +304,7 @@ class GestureServer:
         self.draining.set()
         grace_s = self.config.drain_grace_s
         log.info("draining: %d sessions may run for up to %.1f s, new ones are refused", self._sessions_held, grace_s)
-        waits = [asyncio.ensure_future(self._no_sessions.wait())]
-        if stop_now is not None:
-            waits.append(asyncio.ensure_future(stop_now.wait()))
-        try:
-            await asyncio.wait(waits, timeout=grace_s, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            for waiting in waits:
-                waiting.cancel()
+        await _first_set([self._no_sessions] + ([stop_now] if stop_now is not None else []), grace_s)
         log.info("drained: ending %d sessions, %d connections", self._sessions_held, self.connection_count)
         await self.stop()
 
@@ -333,15 +326,22 @@ class GestureServer:
             + (f"{self.config.host}:{self.tcp_port}" if self.tcp_port is not None else "off"),
             flush=True,
         )
-        signals = [asyncio.ensure_future(drain_requested.wait()), asyncio.ensure_future(stop_requested.wait())]
-        await asyncio.wait(signals, return_when=asyncio.FIRST_COMPLETED)
-        for waiting in signals:
-            waiting.cancel()
+        await _first_set([drain_requested, stop_requested])
         if stop_requested.is_set():
             log.info("signal received, ending %d connections", self.connection_count)
             await self.stop()
         else:
             await self.drain(stop_requested)
+
+
+async def _first_set(events: list[asyncio.Event], timeout_s: float | None = None) -> None:
+    """Until one of ``events`` is set, or ``timeout_s`` has passed; nothing left waiting."""
+    waits = [asyncio.ensure_future(event.wait()) for event in events]
+    try:
+        await asyncio.wait(waits, timeout=timeout_s, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for waiting in waits:
+            waiting.cancel()
 
 
 def origin_allowed(origin: str, host_header: str | None, allowed: tuple[str, ...]) -> bool:

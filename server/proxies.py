@@ -56,12 +56,16 @@ def forwarded_client(header_values: list[str]) -> str | None:
         return None
 
 
+def _no_proxy_line() -> PeerError:
+    return PeerError("malformed_frame", "a connection from a trusted proxy must begin with a PROXY protocol v1 line")
+
+
 def parse_proxy_v1(line: bytes) -> str | None:
     """``PROXY TCP4 <src> <dst> <sport> <dport>\\r\\n`` -> the source address; ``PROXY
     UNKNOWN ...``: None (the proxy's own address stands). Raises PeerError
     (malformed_frame) for anything else."""
     if not line.startswith(b"PROXY ") or not line.endswith(b"\r\n") or len(line) > PROXY_V1_MAX_BYTES:
-        raise PeerError("malformed_frame", "a connection from a trusted proxy must begin with a PROXY protocol v1 line")
+        raise _no_proxy_line()
     parts = line[:-2].decode("ascii", errors="replace").split(" ")
     if len(parts) >= 2 and parts[1] == "UNKNOWN":
         return None
@@ -78,9 +82,9 @@ async def read_proxy_v1(reader: asyncio.StreamReader, timeout_s: float) -> str |
     """Read a PROXY v1 line from a trusted proxy's connection (within ``timeout_s``)."""
     try:
         async with asyncio.timeout(timeout_s):
-            line = await reader.readexactly(6)  # not "PROXY ": refused at once, not after the timeout
-            if line != b"PROXY ":
-                return parse_proxy_v1(line)
+            line = await reader.readexactly(6)
+            if line != b"PROXY ":  # refused at once, not after the timeout
+                raise _no_proxy_line()
             line += await reader.readuntil(b"\r\n")
     except asyncio.LimitOverrunError:
         raise PeerError("malformed_frame", "PROXY line too long") from None

@@ -15,7 +15,9 @@ from gesturestream.protocol import client as messages
 from gesturestream.protocol.errors import PeerError
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
+from gesturestream.tools.bench_replicas import gauge
 from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
+from gesturestream.tools.measure import listening_ports
 from tests.conftest import http_get, scaled
 
 START = messages.start()
@@ -32,13 +34,6 @@ def _whole(result) -> bool:
 def _status_and_body(response: str) -> tuple[int, str]:
     status = int(response.split(" ", 2)[1])
     return status, response.split("\r\n\r\n", 1)[1]
-
-
-def _gauge(metrics_text: str, name: str) -> float:
-    for line in metrics_text.splitlines():
-        if line.startswith(name + " "):
-            return float(line.split()[1])
-    raise AssertionError(f"{name} not in /metrics")
 
 
 async def _until(predicate, timeout_s: float) -> None:
@@ -64,8 +59,8 @@ async def test_readiness_says_whether_the_next_session_would_be_taken():
         metrics = _status_and_body(await http_get(port, "/metrics"))[1]
         assert 'gesturestream_sessions{source="clip"} 1' in metrics
         assert 'gesturestream_sessions{source="pose"} 0' in metrics
-        assert _gauge(metrics, "gesturestream_ready") == 0 and _gauge(metrics, "gesturestream_sessions_held") == 1
-        assert _gauge(metrics, "gesturestream_max_sessions") == 1 and _gauge(metrics, "gesturestream_draining") == 0
+        assert gauge(metrics, "gesturestream_ready") == 0 and gauge(metrics, "gesturestream_sessions_held") == 1
+        assert gauge(metrics, "gesturestream_max_sessions") == 1 and gauge(metrics, "gesturestream_draining") == 0
         session.cancel()
         await asyncio.gather(session, return_exceptions=True)
         await _until(lambda: not instance.sessions, 10)
@@ -107,7 +102,7 @@ async def test_a_drain_refuses_new_sessions_and_lets_running_ones_finish():
     assert status == 503 and json.loads(body)["reasons"] == ["draining"]
     status, body = _status_and_body(await http_get(port, "/healthz"))
     assert status == 200 and json.loads(body)["status"] == "draining"
-    assert _gauge(_status_and_body(await http_get(port, "/metrics"))[1], "gesturestream_draining") == 1
+    assert gauge(_status_and_body(await http_get(port, "/metrics"))[1], "gesturestream_draining") == 1
     for new_url in (url, tcp_url):
         with pytest.raises(SessionRefused) as refused:
             await run_session(new_url, START, clip_inputs(["bye"]))
@@ -148,7 +143,7 @@ async def test_sigterm_drains_ten_sessions_then_the_process_exits():
     )  # fmt: skip
     try:
         line = (await asyncio.wait_for(process.stdout.readline(), scaled(30))).decode()
-        port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
+        port, _ = listening_ports(line)
         url = f"ws://127.0.0.1:{port}/"
         running = [asyncio.ensure_future(run_session(url, START, clip_inputs(PLAYS))) for _ in range(10)]
         await asyncio.sleep(1.0)

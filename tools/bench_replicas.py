@@ -14,9 +14,9 @@ import os
 import shutil
 import signal
 import socket
-import sys
 import tempfile
 import time
+import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,7 @@ import numpy as np
 
 from gesturestream.protocol import client as messages
 from gesturestream.tools.client import SessionResult, clip_inputs, run_session
+from gesturestream.tools.measure import process_cpu_s, start_server_with_ports
 
 REPLICAS = 3
 # ~24 s of real time each, then the client's end: long enough to drain and kill under them.
@@ -95,17 +96,11 @@ def _played_s(result: SessionResult) -> float:
 
 
 async def _start_replica() -> Replica:
-    process = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "0",
-        "--no-speech", "--drain-grace-s", "60", "--trusted-proxies", "127.0.0.1",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
-    assert process.stdout is not None
-    line = (await asyncio.wait_for(process.stdout.readline(), 60)).decode()
-    if "websocket on " not in line:
-        raise RuntimeError(f"a replica did not start: {line!r}")
-    ws_part, tcp_part = line.split("websocket on ")[1].split(", tcp on ")
-    return Replica(process, int(ws_part.rsplit(":", 1)[1]), int(tcp_part.strip().rsplit(":", 1)[1]))
+    process, ws_port, tcp_port = await start_server_with_ports(
+        "--tcp-port", "0", "--no-speech", "--drain-grace-s", "60", "--trusted-proxies", "127.0.0.1"
+    )
+    assert tcp_port is not None  # asked for
+    return Replica(process, ws_port, tcp_port)
 
 
 def _free_port() -> int:
@@ -137,23 +132,15 @@ async def _until_states(stats_socket: str, wanted: dict[str, str], timeout_s: fl
         await asyncio.sleep(0.1)
 
 
-async def _http_get(port: int, path: str) -> str:
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    writer.write(f"GET {path} HTTP/1.1\r\nHost: localhost\r\n\r\n".encode())
-    response = (await asyncio.wait_for(reader.read(1 << 20), 10)).decode()
-    writer.close()
-    return response.split("\r\n\r\n", 1)[1]
+def gauge(metrics_text: str, name: str) -> float:
+    """One unlabelled figure of a /metrics page."""
+    return float(next(line.split()[1] for line in metrics_text.splitlines() if line.startswith(name + " ")))
 
 
 async def _metric(port: int, name: str) -> float:
-    text = await _http_get(port, "/metrics")
-    return float(next(line.split()[1] for line in text.splitlines() if line.startswith(name + " ")))
-
-
-def _cpu_s(pid: int) -> float:
-    """A process's user + system CPU time so far (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    url = f"http://127.0.0.1:{port}/metrics"
+    text = await asyncio.to_thread(lambda: urllib.request.urlopen(url, timeout=10).read().decode())
+    return gauge(text, name)
 
 
 def _lateness_s(result: SessionResult) -> np.ndarray:
@@ -182,7 +169,7 @@ async def replica_scenario(
         try:
             began = time.monotonic()
             figures = await _scenario(replicas, balancer, stats_socket, lb_ws, lb_tcp, websocket_sessions, tcp_sessions)
-            figures["balancer_cpu_percent_of_a_core"] = round(100 * _cpu_s(balancer.pid) / (time.monotonic() - began), 2)
+            figures["balancer_cpu_percent_of_a_core"] = round(100 * process_cpu_s(balancer.pid) / (time.monotonic() - began), 2)
             return figures
         finally:
             gc.enable()

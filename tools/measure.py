@@ -84,10 +84,21 @@ class PeakRss:
             await asyncio.sleep(0.25)
 
 
-async def start_server(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
-    """A fresh ``gesturestream serve`` (WebSocket on an ephemeral port) and its port.
-    Benchmarks run the sessions they ask for: no session limit, no load limit (``extra``
-    may set one: the last of a flag wins)."""
+def listening_ports(line: str) -> tuple[int, int | None]:
+    """``serve``'s first line ("gesturestream: websocket on H:P, tcp on H:P" or "... tcp
+    on off") -> (WebSocket port, TCP port or None)."""
+    if "websocket on " not in line:
+        raise RuntimeError(f"the server did not start: {line!r}")
+    ws_part, tcp_part = line.split("websocket on ")[1].split(", tcp on ")
+    tcp = tcp_part.strip()
+    return int(ws_part.rsplit(":", 1)[1]), None if tcp == "off" else int(tcp.rsplit(":", 1)[1])
+
+
+async def start_server_with_ports(*extra: str) -> tuple[asyncio.subprocess.Process, int, int | None]:
+    """A fresh ``gesturestream serve`` (WebSocket on an ephemeral port, TCP off unless
+    ``extra`` says ``--tcp-port 0``), its WebSocket and TCP ports. Benchmarks run the
+    sessions they ask for: no session limit, no load limit (``extra`` may set one: the
+    last of a flag wins)."""
     process = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "gesturestream.tools.cli", "serve", "--ws-port", "0", "--tcp-port", "off", "--max-sessions", "1000",
         "--max-inference-load", "0", "--log-level", "WARNING", *extra,
@@ -95,8 +106,13 @@ async def start_server(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
     )  # fmt: skip
     assert process.stdout is not None
     line = (await asyncio.wait_for(process.stdout.readline(), 60)).decode()
-    port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
-    return process, port
+    return process, *listening_ports(line)
+
+
+async def start_server(*extra: str) -> tuple[asyncio.subprocess.Process, int]:
+    """``start_server_with_ports`` for benches that need only the WebSocket port."""
+    process, ws_port, _ = await start_server_with_ports(*extra)
+    return process, ws_port
 
 
 def start_server_logged(log_path: Path, extra: list[str] | None = None) -> tuple[subprocess.Popen[bytes], int, int]:
@@ -114,6 +130,6 @@ def start_server_logged(log_path: Path, extra: list[str] | None = None) -> tuple
     if "websocket on" not in line:
         process.kill()
         raise RuntimeError(f"the server did not start: {log_path.read_text()[-2000:]}")
-    ws_port = int(line.split("websocket on ")[1].split(",")[0].rsplit(":", 1)[1])
-    tcp_port = int(line.split("tcp on ")[1].strip().rsplit(":", 1)[1])
+    ws_port, tcp_port = listening_ports(line)
+    assert tcp_port is not None  # asked for above
     return process, ws_port, tcp_port

@@ -5,14 +5,13 @@ generate`` both drive. No threads, no loop, no sockets.
 A ``BatchRunner`` owns one ``SpeechPipeline`` per session (``BatchSession``) and
 repeats passes until no session has work: a pass drains every session's inbox of typed
 inputs (``PcmChunk``, ``AudioChunk``, ``WordsUpdate``, ``StyleChange``,
-``EndOfInput``; feature extraction happens here), steps the encoder through the blocks
-ready in every session (one block of each session per onnxruntime call, the state
-carried from block to block; rounds until none is left), then one decoder step from
-each session that can step into one call (at most ``max_batch`` sessions per call; the
-rest wait for the next pass), and turns the new keyframes of all of them into frames in
-one vectorised call (``materialise_frames``). A pass visits only the sessions with
-input or work left. A session whose step raises fails alone (``fail``); a batched call
-that raises is retried one session at a time.
+``EndOfInput``), then runs the pipeline's phases in order (models/pipeline_phases.py:
+features, encoder blocks, one decoder step, keyframes to frames, faces), each phase for
+every session that has a row in one call (the model calls at most ``max_batch`` rows
+each; the encoder in rounds, one block of each session per call, since a block needs
+the state the one before left), and delivers each session's new frames. A pass visits
+only the sessions with input or work left. A session whose step raises fails alone
+(``fail``); a batched call that raises is retried one session at a time.
 """
 
 from __future__ import annotations
@@ -31,13 +30,8 @@ from numpy.typing import NDArray
 from gesturestream.models.face import FaceModel
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
-from gesturestream.models.pipeline import (
-    MAX_ENCODER_BLOCKS,
-    SpeechPipeline,
-    materialise_faces,
-    materialise_features,
-    materialise_frames,
-)
+from gesturestream.models.pipeline import SpeechPipeline
+from gesturestream.models.pipeline_phases import PHASES, Phase
 from gesturestream.models.word_vectors import WordVectors
 from gesturestream.models.words import TimedWord
 
@@ -114,13 +108,24 @@ class BatchSession:
 
     options: PipelineOptions
     inbox: deque[SessionInput] = field(default_factory=deque)
-    queued_samples: int = 0  # input samples handed in, not yet in the pipeline
-    failed: BaseException | None = None
+    queued_samples: int = 0  # input samples handed in, not yet in the pipeline (``queue`` / ``next_input``)
+    failed: BaseException | None = None  # set by the runner that owns the session (``BatchRunner._fail``)
     late_words: int = 0  # the pipeline's count, as last delivered with frames
     pipeline: SpeechPipeline | None = None  # made by the runner that owns the session
     # Work appears only with new input or after work done: a pass visits a session
     # only then (100 idle visits per pass cost more than the work itself).
     may_have_work: bool = True
+
+    def queue(self, item: SessionInput) -> None:
+        """Input for the runner (any thread; the runner pops from the other end)."""
+        self.queued_samples += item.samples
+        self.inbox.append(item)
+
+    def next_input(self) -> SessionInput:
+        """The oldest input queued, out of the queue."""
+        item = self.inbox.popleft()
+        self.queued_samples -= item.samples
+        return item
 
 
 class PipelineFailure(RuntimeError):
@@ -216,6 +221,11 @@ class BatchRunner:
         self.metrics = metrics
         self._deliver = deliver
         self._on_fail = fail
+        # The model phases' timings and batch sizes (the other phases are not timed).
+        self._phase_metrics = {
+            "encoder": (metrics.encoder_seconds, metrics.encoder_batch),
+            "decoder": (metrics.decoder_seconds, metrics.decoder_batch),
+        }
         self._work: dict[str, BatchSession] = {}
         self._lock = threading.Lock()  # guards _work between a loop thread and the passes
         # Seconds of session audio the passes have taken in: the unit a real-time session's
@@ -235,8 +245,8 @@ class BatchRunner:
             input_rate_hz=o.input_rate_hz,
             words_wait_s=o.words_wait_s,
             face=self.face if o.face else None,
+            batched_features=True,  # features for every session at once, per pass
         )
-        work.pipeline._features.defer = True  # features for every session at once, per pass
         with self._lock:
             self._work[session_id] = work
 
@@ -267,33 +277,20 @@ class BatchRunner:
         assert pipeline is not None
         budget = MAX_AUDIO_PER_PASS_S * work.options.input_rate_hz  # input samples
         while work.inbox and budget > 0:
-            item = work.inbox.popleft()
+            item = work.next_input()
             budget -= item.samples
             self.audio_s_total += item.samples / work.options.input_rate_hz
             match item:
-                case PcmChunk(data=data, samples=samples):
+                case PcmChunk(data=data):
                     pipeline.push_audio(decode_pcm(data, work.options.audio_format))
-                    work.queued_samples -= samples
                 case AudioChunk(audio=audio):
                     pipeline.push_audio(audio)
-                    work.queued_samples -= item.samples
                 case WordsUpdate(words=words):
                     pipeline.push_words(words)
                 case StyleChange(speaker=speaker, gain=gain):
                     pipeline.set_style(speaker=speaker, gain=gain)
                 case EndOfInput():
                     pipeline.finish()
-
-    def _features(self, sessions: list[tuple[str, BatchSession]]) -> None:
-        """Every drained session's new audio features in one call; if that call raises,
-        one session at a time, so only the session at fault fails."""
-        pipelines = [w.pipeline for _, w in sessions if w.pipeline is not None and w.failed is None]
-        try:
-            materialise_features(pipelines)
-        except Exception:
-            for session_id, work in sessions:
-                if work.pipeline is not None and work.failed is None:
-                    self._guarded(session_id, work, work.pipeline._features.flush)
 
     def run_pass(self) -> bool:
         """One pass; True if it did model work or left input waiting (another pass may
@@ -307,33 +304,24 @@ class BatchRunner:
     def _pass(self) -> bool:
         """Every step of one session is guarded: a session whose input or numbers make
         its step raise fails alone (it ends with ``internal_error``); the rest of the
-        batch goes on. A batched model call that raises is retried one session at a
-        time, so only the session at fault fails."""
+        batch goes on. A batched call that raises is retried one session at a time, so
+        only the session at fault fails."""
         with self._lock:
             sessions = [(i, w) for i, w in self._work.items() if w.inbox or w.may_have_work]
         for session_id, work in sessions:
             self._guarded(session_id, work, self._drain, work)
-        self._features(sessions)
-        busy: set[int] = set()
-        did_work = self._encode(sessions, busy)
-        did_work = self._decode(sessions, busy) or did_work
-        with self._lock:
-            live = set(self._work)
-        delivering = [(i, w) for i, w in sessions if i in live and w.failed is None and w.pipeline]
-        try:  # every session's new keyframes framed in one vectorised call, and their faces
-            materialise_frames([w.pipeline for _, w in delivering if w.pipeline])
-            materialise_faces([w.pipeline for _, w in delivering if w.pipeline])
-        except Exception:  # take_frames below finds the session at fault
-            log.exception("batched framing failed; framing one session at a time")
+        busy: set[int] = set()  # sessions a model phase had a row of: they may have more
+        for phase in PHASES:
+            self._run_phase(phase, sessions, busy)
         for _, work in sessions:
             work.may_have_work = id(work) in busy
-        for session_id, work in delivering:
+        for session_id, work in self._live(sessions):
             assert work.pipeline is not None
             frames = self._guarded(session_id, work, work.pipeline.take_frames)
             if frames:
                 self._deliver(session_id, work, frames)
         # Input left waiting (MAX_AUDIO_PER_PASS_S) is work for the next pass.
-        return did_work or any(work.inbox and work.failed is None for _, work in sessions)
+        return bool(busy) or any(work.inbox and work.failed is None for _, work in sessions)
 
     def _guarded(self, session_id: str, work: BatchSession, step: Callable[..., Any], *args: Any) -> Any:
         """``step(*args)`` for one session; if it raises, that session fails (None)."""
@@ -344,86 +332,46 @@ class BatchRunner:
             return None
 
     def _live(self, sessions: list[tuple[str, BatchSession]]) -> list[tuple[str, BatchSession]]:
-        return [(i, w) for i, w in sessions if w.failed is None and w.pipeline is not None]
+        """The sessions still held (not removed meanwhile) and not failed."""
+        with self._lock:
+            held = set(self._work)
+        return [(i, w) for i, w in sessions if i in held and w.failed is None and w.pipeline is not None]
 
-    def _encode(self, sessions: list[tuple[str, BatchSession]], busy: set[int]) -> bool:
-        """Encoder: one block per session per call (each block needs the state the one
-        before left), rounds until no session has a block ready."""
-        encoding = self._live(sessions)
-        did_work = False
-        for _ in range(MAX_ENCODER_BLOCKS):
-            blocks = []
-            for session_id, work in encoding:
-                assert work.pipeline is not None
-                if (ready := self._guarded(session_id, work, work.pipeline.encoder_input)) is not None:
-                    blocks.append((session_id, work, ready))
-            if not blocks:
-                break
-            for start in range(0, len(blocks), self.max_batch):
-                self._encode_batch(blocks[start : start + self.max_batch])
-            busy |= {id(w) for _, w, _ in blocks}
-            encoding = self._live([(i, w) for i, w, _ in blocks])
-            did_work = True
-        return did_work
+    def _run_phase(self, phase: Phase[Any, Any], sessions: list[tuple[str, BatchSession]], busy: set[int]) -> None:
+        """``phase`` for every session with a row, in calls of at most ``max_batch`` rows
+        for a model phase; its rounds ask again only the sessions that had a row."""
+        asking = self._live(sessions)
+        for _ in range(phase.rounds):
+            rows = []
+            for session_id, work in asking:
+                if (row := self._guarded(session_id, work, phase.take, work.pipeline)) is not None:
+                    rows.append((session_id, work, row))
+            if not rows:
+                return
+            size = self.max_batch if phase.model_call else len(rows)
+            for start in range(0, len(rows), size):
+                self._run_batch(phase, rows[start : start + size])
+            if phase.model_call:
+                busy |= {id(w) for _, w, _ in rows}
+            asking = [(i, w) for i, w, _ in rows if w.failed is None]
 
-    def _encode_batch(self, batch: list[tuple[str, BatchSession, Any]]) -> None:
-        def call(rows: list[tuple[str, BatchSession, Any]]) -> tuple[Any, ...]:
-            return self.model.encode(np.stack([b[0] for _, _, b in rows]), np.stack([b[1] for _, _, b in rows]))
-
-        metrics = self.metrics
-        self._run_batch(batch, call, "accept_encoded", metrics.encoder_seconds, metrics.encoder_batch, "encoder call")
-
-    def _run_batch(
-        self,
-        batch: list[tuple[str, BatchSession, Any]],
-        call: Callable[[list[tuple[str, BatchSession, Any]]], tuple[Any, ...]],
-        accept: str,
-        seconds: Any,
-        sizes: Any,
-        what: str,
-    ) -> None:
-        """One batched model call; its outputs row by row to each pipeline's ``accept``
-        method. A call that raises is retried one session at a time, so that only the
-        session at fault fails."""
+    def _run_batch(self, phase: Phase[Any, Any], batch: list[tuple[str, BatchSession, Any]]) -> None:
+        """One call of ``phase.compute``; each result to its session's ``accept``. A call
+        that raises is retried one session at a time, so that only the session at fault
+        fails."""
         began = time.perf_counter()
         try:
-            outputs = call(batch)
+            results = phase.compute(self.model, [row for _, _, row in batch])
         except Exception as error:
             if len(batch) == 1:
                 self._fail(batch[0][0], batch[0][1], error)
                 return
-            log.exception("batched %s failed; stepping its %d sessions one at a time", what, len(batch))
+            log.exception("batched %s failed; running its %d sessions one at a time", phase.name, len(batch))
             for one in batch:
-                self._run_batch([one], call, accept, seconds, sizes, what)
+                self._run_batch(phase, [one])
             return
-        seconds.add(time.perf_counter() - began)
-        sizes.add(len(batch))
-        for (session_id, work, _), *row in zip(batch, *outputs, strict=True):
-            assert work.pipeline is not None
-            self._guarded(session_id, work, getattr(work.pipeline, accept), *row)
-
-    def _decode(self, sessions: list[tuple[str, BatchSession]], busy: set[int]) -> bool:
-        """Decoder: one step of every session that can step, ``max_batch`` per call."""
-        steps = []
-        for session_id, work in self._live(sessions):
-            assert work.pipeline is not None
-            if (step := self._guarded(session_id, work, work.pipeline.decoder_input)) is not None:
-                steps.append((session_id, work, step))
-        for start in range(0, len(steps), self.max_batch):
-            self._decode_batch(steps[start : start + self.max_batch])
-        busy |= {id(w) for _, w, _ in steps}
-        return bool(steps)
-
-    def _decode_batch(self, batch: list[tuple[str, BatchSession, Any]]) -> None:
-        def call(rows: list[tuple[str, BatchSession, Any]]) -> tuple[Any, ...]:
-            noises = [s.token_noise for _, _, s in rows]
-            return self.model.decode_steps(
-                np.stack([s.previous_pose for _, _, s in rows]),
-                np.stack([s.style for _, _, s in rows]),
-                np.stack([s.memory for _, _, s in rows]),
-                [s.state for _, _, s in rows],
-                None if any(noise is None for noise in noises) else np.stack(noises),
-            )
-
-        metrics = self.metrics
-        self._run_batch(batch, call, "accept_decoded", metrics.decoder_seconds, metrics.decoder_batch, "decoder step")
+        if (timing := self._phase_metrics.get(phase.name)) is not None:
+            timing[0].add(time.perf_counter() - began)
+            timing[1].add(len(batch))
+        for (session_id, work, _), result in zip(batch, results, strict=True):
+            self._guarded(session_id, work, phase.accept, work.pipeline, result)

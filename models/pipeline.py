@@ -18,42 +18,41 @@ frames, frame n stamped ``n / fps`` seconds of session audio.
 Speaker style and motion gain may change mid-session: both glide to their new value
 over ``STYLE_GLIDE_S``, so the change never pops.
 
-The work is split so a scheduler can batch it across sessions: ``encoder_input()`` /
-``accept_encoded()`` and ``decoder_input()`` / ``accept_decoded()``; ``run_until_blocked``
-does both for one session alone.
+The work is split so a runner can batch it across sessions: the pipeline's phases
+(features, encoder, decoder, keyframes, faces) are declared in models/pipeline_phases.py,
+each a take/compute/accept over this object's public methods; ``run_until_blocked`` and
+``take_frames`` run the same phases for one session alone.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gesturestream.models.audio_features import AudioFeatureExtractor, FeatureWindows, StreamingResampler, frame_features
-from gesturestream.models.face import FaceModel, FaceStream, advance_faces, face_rows_needed
-from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator, interpolate_keyframes
+from gesturestream.models.face import FaceModel, FaceStream, face_rows_needed
+from gesturestream.models.keyframes import KeyframeInterpolator
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
+from gesturestream.models.pipeline_phases import (
+    DECODER,
+    ENCODER,
+    FACES,
+    KEYFRAMES,
+    DecoderInput,
+    FramedKeyframes,
+    KeyframesToFrame,
+    run_alone,
+)
 from gesturestream.models.word_vectors import WordVectors
 from gesturestream.models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
 
 STYLE_GLIDE_S = 0.5
 MAX_GAIN = 3.0
-MAX_ENCODER_BLOCKS = 64  # per session per scheduler pass: bounds a pass after a long upload
-FEATURE_BATCH_ROWS = 64  # audio feature frames per call when many sessions' are computed together
-
-
-@dataclass(frozen=True)
-class DecoderInput:
-    previous_pose: Float32Array  # (D,)
-    style: Float32Array  # (S,)
-    memory: Float32Array  # (C, d)
-    state: DecoderState
-    token_noise: Float32Array | None = None  # (pose_tokens,): this keyframe's draw (OnnxGestureModel.TokenDraws)
 
 
 def _check_gain(gain: float) -> float:
@@ -66,7 +65,7 @@ class _AudioFeatures:
     """Client audio -> the model's rate -> normalised feature rows, grouped per motion
     frame (``audio_frames_per_motion_frame`` rows each) until word settling takes them."""
 
-    def __init__(self, model: OnnxGestureModel, input_rate_hz: int, face: FaceStream | None = None) -> None:
+    def __init__(self, model: OnnxGestureModel, input_rate_hz: int, face: FaceStream | None, defer: bool) -> None:
         self.model = model
         self.input_rate_hz = input_rate_hz
         self.face = face  # reads the raw rows too (models/face.py)
@@ -77,8 +76,8 @@ class _AudioFeatures:
         self._pending_audio: list[Float32Array] = []  # resampled, not yet through the extractor
         self._next_extract_at = 0
         # With ``defer`` (a batch runner's pipelines), windows wait here and the runner
-        # computes every session's features in one call (``materialise_features``).
-        self.defer = False
+        # computes every session's features in one call (pipeline_phases.FEATURES).
+        self.defer = defer
         self.deferred: list[FeatureWindows] = []
         self._rows: list[Float32Array] = []  # normalised 60 Hz frames not yet grouped
         self.frames: list[Float32Array] = []  # per motion frame (2 x audio_dim), not yet settled
@@ -384,15 +383,18 @@ class SpeechPipeline:
         input_rate_hz: int | None = None,
         words_wait_s: float = 0.0,
         face: FaceModel | None = None,
+        batched_features: bool = False,
     ) -> None:
-        """``face``: also the face's curves (``ARKIT_CURVES``) on every frame."""
+        """``face``: also the face's curves (``ARKIT_CURVES``) on every frame.
+        ``batched_features``: audio windows wait for a runner's ``FEATURES`` phase (many
+        sessions in one call) instead of being computed as they arrive."""
         self.model = model
         self.seed = seed
         self.words_wait_s = words_wait_s
         self.fps = model.fps
         self.input_rate_hz = input_rate_hz or model.audio_config.sample_rate_hz
         face_stream = None if face is None else FaceStream(face, seed, model.fps)
-        self._features = _AudioFeatures(model, self.input_rate_hz, face_stream)
+        self._features = _AudioFeatures(model, self.input_rate_hz, face_stream, batched_features)
         self._words = _WordSettling(model, word_vectors, words_wait_s)
         self._encoder = _EncoderStream(model)
         self._style = _StyleGlide(model, speaker, seed, gain)
@@ -427,7 +429,17 @@ class SpeechPipeline:
         needed_frames = (total // interval + 2) * interval + self.model.lookahead_frames + 1
         self._features.finish(needed_frames, self._words.first_unsettled)
 
-    # ------------------------------------------------------------ model work
+    # ------------------------------------------------------------ the phases' work
+
+    def feature_windows(self) -> list[FeatureWindows]:
+        """Audio windows waiting for their features (``batched_features``); they stay
+        until ``accept_features`` takes their rows."""
+        return self._features.deferred
+
+    def accept_features(self, features: Float32Array) -> None:
+        """The feature rows of every window ``feature_windows`` gave, in order."""
+        self._features.deferred = []
+        self._features.add_features(features)
 
     def encoder_input(self) -> tuple[Float32Array, Float32Array] | None:
         """The next encoder block, ``(interval, in)``, with the encoder state before it;
@@ -451,17 +463,39 @@ class SpeechPipeline:
 
     def accept_decoded(self, pose: Float32Array, state: DecoderState) -> None:
         """The decoder's pose for the next keyframe. Its frames are made when taken
-        (``take_frames``, or ``materialise_frames`` for many sessions at once)."""
+        (``take_frames``, or a runner's ``KEYFRAMES`` phase for many sessions at once)."""
         self._style.advance()
         self._decoder.advance(pose, state, self._style.gain)
         # Drop encoder outputs no later keyframe's window reaches.
         self._encoder.forget_before(self._decoder.next_keyframe_reach - self.model.cross_window + 1)
 
+    def keyframes_to_frame(self) -> KeyframesToFrame | None:
+        decoder = self._decoder
+        if not decoder.pending_keyframes:
+            return None
+        poses, gains = [pose for pose, _ in decoder.pending_keyframes], [gain for _, gain in decoder.pending_keyframes]
+        return KeyframesToFrame(poses, gains, decoder.interpolator.earlier)
+
+    def accept_framed(self, framed: FramedKeyframes) -> None:
+        """The frames of every keyframe ``keyframes_to_frame`` gave (and, after the last
+        keyframe, the session's last frames)."""
+        decoder = self._decoder
+        for key, roots, rotations in framed:
+            decoder.interpolator.advance(key, len(roots))
+            decoder.emit(roots, rotations)
+        decoder.pending_keyframes = []
+        if decoder.all_decoded() and decoder.total_frames is not None:
+            decoder.emit(*decoder.interpolator.finish(decoder.total_frames))
+
+    @property
+    def face_stream(self) -> FaceStream | None:
+        return self._features.face
+
     # ------------------------------------------------------------ output
 
     def take_frames(self) -> list[MotionFrame]:
-        materialise_frames([self])
-        materialise_faces([self])  # (nothing left to do after a runner's batched call)
+        run_alone(KEYFRAMES, self, self.model)  # (nothing left to do after a runner's phases)
+        run_alone(FACES, self, self.model)
         self._decoder.add_faces()
         frames, self._decoder.frames = self._decoder.frames, []
         return frames
@@ -504,92 +538,8 @@ class SpeechPipeline:
 
     def run_until_blocked(self) -> None:
         """Run every encoder block and decoder step the input allows, batch of one."""
-        while True:
-            block = self.encoder_input()
-            if block is not None:
-                encoded, encoder_state = self.model.encode(block[0][None], block[1][None])
-                self.accept_encoded(encoded[0], encoder_state[0])
-                continue
-            step = self.decoder_input()
-            if step is None:
-                return
-            noise = None if step.token_noise is None else step.token_noise[None]
-            poses, (state,) = self.model.decode_steps(
-                step.previous_pose[None], step.style[None], step.memory[None], [step.state], noise
-            )
-            self.accept_decoded(poses[0], state)
-
-
-def materialise_features(pipelines: Sequence[SpeechPipeline]) -> None:
-    """The audio features of every deferred window across ``pipelines`` (one model) in one
-    call: the pitch tracker and the FFTs were a third of the inference process as one
-    small call per session per pass (docs/BENCHMARKS.md). ``frame_features`` is row-wise,
-    so each session gets the numbers it would get alone. Raises before any pipeline
-    changes."""
-    waiting = [p for p in pipelines if p._features.deferred]
-    if not waiting:
-        return
-    # One copy of every window into one array (joining each session's first, then all,
-    # copied each row twice; py-spy put joining at 13 % of the inference child at 100
-    # sessions, though no gain was measurable in process).
-    counts = [sum(part.count for part in p._features.deferred) for p in waiting]
-    model = waiting[0].model
-    windows = FeatureWindows.joined([part for p in waiting for part in p._features.deferred])
-    # In slices: one call's float64 FFT temporaries for a thousand windows outgrow the
-    # CPU caches and cost more per row than small calls (measured: a server behind with
-    # its backlog in one call fell further behind).
-    features = np.concatenate([
-        frame_features(FeatureWindows(windows.mel[i : i + FEATURE_BATCH_ROWS], windows.pitch[i : i + FEATURE_BATCH_ROWS]),
-                       model.audio_config, model.mel_basis_t64)
-        for i in range(0, windows.count, FEATURE_BATCH_ROWS)
-    ])  # fmt: skip
-    start = 0
-    for pipeline, count in zip(waiting, counts, strict=True):
-        pipeline._features.deferred = []
-        pipeline._features.add_features(features[start : start + count])
-        start += count
-
-
-def materialise_faces(pipelines: Sequence[SpeechPipeline]) -> None:
-    """The faces every pipeline's audio allows, across ``pipelines`` at once
-    (models/face.advance_faces: row-wise, each session's own numbers)."""
-    advance_faces([p._features.face for p in pipelines if p._features.face is not None])
-
-
-def materialise_frames(pipelines: Sequence[SpeechPipeline]) -> None:
-    """Frames for every keyframe decoded and not yet framed, across ``pipelines`` (one
-    model): the poses are denormalised, turned into rotations and Slerped as one batch,
-    whatever sessions and keyframes they come from (per-call numpy overhead, not
-    arithmetic, is the cost of one keyframe). All of it is row-wise, so every session
-    gets the numbers it would get alone; everything that can fail runs before any
-    pipeline changes."""
-    rows = [(p._decoder, pose, gain) for p in pipelines for pose, gain in p._decoder.pending_keyframes]
-    if not rows:
-        return
-    model = pipelines[0].model
-    gains = np.array([gain for _, _, gain in rows])
-    motion = model.denormalise_motion(np.stack([pose for _, pose, _ in rows]))
-    scaled = gains != 1.0
-    if scaled.any():  # scale the pose's departure from the corpus's mean pose
-        motion[scaled] = model.motion_mean + gains[scaled, None].astype(np.float32) * (motion[scaled] - model.motion_mean)
-    translations, rotations = model.layout.decode(motion)
-    root_joint = model.layout.translation_joint
-    keys = [Keyframe(translations[r, root_joint], rotations[r]) for r in range(len(rows))]
-    # Each row's keys before it: the session's last framed ones, then this batch's.
-    chains: dict[int, list[Keyframe]] = {}
-    earlier = []
-    for (decoder, _, _), key in zip(rows, keys, strict=True):
-        chain = chains.setdefault(id(decoder), decoder.interpolator.earlier)
-        earlier.append(chain[-2:])
-        chain.append(key)
-    interpolated = interpolate_keyframes(earlier, keys, model.keyframe_interval)
-    for (decoder, _, _), key, (roots, frame_rotations) in zip(rows, keys, interpolated, strict=True):
-        decoder.interpolator.advance(key, len(roots))
-        decoder.emit(roots, frame_rotations)
-    for decoder in {id(d): d for d, _, _ in rows}.values():
-        decoder.pending_keyframes = []
-        if decoder.all_decoded() and decoder.total_frames is not None:
-            decoder.emit(*decoder.interpolator.finish(decoder.total_frames))
+        while run_alone(ENCODER, self, self.model) or run_alone(DECODER, self, self.model):
+            pass
 
 
 def samples_needed_for_frame(model: OnnxGestureModel, frame: int, words_wait_s: float = 0.0, face: bool = False) -> int:

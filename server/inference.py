@@ -39,14 +39,28 @@ def _no_frames(frames: list[MotionFrame]) -> None:
     pass
 
 
+def _no_failure(error: BaseException) -> None:
+    pass
+
+
 @dataclass(kw_only=True)
 class SpeechWork(BatchSession):
     """One session's side of the scheduler: the runner's session plus where its frames
     go on the loop thread."""
 
     on_frames: Callable[[list[MotionFrame]], None] = _no_frames  # called on the loop thread
+    on_failed: Callable[[BaseException], None] = _no_failure  # called on the loop thread, once
     session_id: str = ""  # set at registration
-    submitted_samples: int = 0  # input samples handed in since the start (process mode)
+    submitted_samples: int = 0  # input samples sent to an inference process since the start
+
+    def sent(self, item: SessionInput) -> None:
+        """``item`` went to the inference process: waiting there until it says it took it."""
+        self.queued_samples += item.samples
+        self.submitted_samples += item.samples
+
+    def taken_by_child(self, drained_samples: int) -> None:
+        """The inference process took ``drained_samples`` of the input since the start."""
+        self.queued_samples = self.submitted_samples - drained_samples
 
 
 class Scheduler(Protocol):
@@ -165,8 +179,7 @@ class InferenceScheduler(OneWorkerLoad):
         return self.runner.sessions
 
     def submit(self, work: SpeechWork, item: SessionInput) -> None:
-        work.queued_samples += item.samples
-        work.inbox.append(item)
+        work.queue(item)
         self._wake.set()
 
     # ------------------------------------------------------------ worker side
@@ -201,7 +214,7 @@ class InferenceScheduler(OneWorkerLoad):
     def _failed(self, session_id: str, work: BatchSession, error: BaseException) -> None:
         assert isinstance(work, SpeechWork)
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(work.on_frames, [])
+            self._loop.call_soon_threadsafe(work.on_failed, error)
 
 
 def words_from_message(words: Any) -> list[TimedWord]:

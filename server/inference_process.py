@@ -16,9 +16,9 @@ pickled list of the typed messages below (frozen dataclasses, read with ``match`
   taken in, late words), ``SessionFailed`` (an error code and a description),
   ``ChildMetrics`` (every 0.5 s).
 
-Neither side uses a thread for the pipe. The parent's end lives on the event loop
-(``_ChildPipe``, an asyncio protocol that speaks ``multiprocessing.Connection``'s
-framing): writes never block the loop (what the kernel does not take waits in the
+The pipe is a socket pair framed by server/child_pipe.py (a length, then the pickle;
+the same code on both ends). Neither side uses a thread for it. The parent's end lives
+on the event loop (``_ChildPipe``, an asyncio protocol): writes never block the loop (what the kernel does not take waits in the
 transport's buffer, bounded by the sessions' audio backlog limits) and reads arrive as
 loop callbacks. The child reads everything waiting at the start of each round of
 passes. (Threads did this before: the parent's sender and receiver threads took ~14 %
@@ -38,15 +38,12 @@ import contextlib
 import logging
 import multiprocessing
 import os
-import pickle
 import signal
 import socket
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from multiprocessing.connection import Connection
-from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 from typing import Any, cast
 
@@ -66,6 +63,7 @@ from gesturestream.models.face import FaceModel
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.server.admission import InferenceLoad
+from gesturestream.server.child_pipe import BlockingEnd, RecordReader, encode
 from gesturestream.server.gc_tuning import settle_after_start
 from gesturestream.server.inference import OneWorkerLoad, SpeechWork
 
@@ -173,7 +171,7 @@ def failure_message(session_id: str, error: BaseException) -> SessionFailed:
 
 
 def _child_main(
-    connection: Connection,
+    connection: socket.socket,
     model_dir: str,
     max_batch: int,
     pass_interval_s: float = 0.0,
@@ -182,7 +180,7 @@ def _child_main(
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent decides
     die_with_parent(parent_pid)
-    _ChildLoop(connection, model_dir, max_batch, pass_interval_s, face_dir).serve()
+    _ChildLoop(BlockingEnd(connection), model_dir, max_batch, pass_interval_s, face_dir).serve()
 
 
 def die_with_parent(parent_pid: int | None, every_s: float = 0.5) -> None:
@@ -208,7 +206,7 @@ class _ChildLoop:
     frames, failures and metrics. The pipe's end (EOF) stops it."""
 
     def __init__(
-        self, connection: Connection, model_dir: str, max_batch: int, pass_interval_s: float = 0.0, face_dir: str | None = None
+        self, connection: BlockingEnd, model_dir: str, max_batch: int, pass_interval_s: float = 0.0, face_dir: str | None = None
     ) -> None:
         from gesturestream.models.word_vectors import WordVectors
 
@@ -236,8 +234,7 @@ class _ChildLoop:
         match message:
             case ToSession(session_id=session_id, item=item):
                 if (work := self.runner.get(session_id)) is not None:
-                    work.queued_samples += item.samples
-                    work.inbox.append(item)
+                    work.queue(item)
             case OpenSession(session_id=session_id, options=options):
                 self.runner.add(session_id, BatchSession(options))
             case CloseSession(session_id=session_id):
@@ -278,40 +275,24 @@ class _ChildLoop:
 
 
 class _ChildPipe(asyncio.Protocol):
-    """The parent's end of one child's pipe, on the event loop: the framing of
-    ``multiprocessing.Connection`` (a 4-byte big-endian length, or -1 and an 8-byte
-    one, then the pickle), so the child keeps its plain ``Connection``."""
+    """The parent's end of one child's pipe, on the event loop (server/child_pipe.py's
+    framing)."""
 
     def __init__(self, on_message: Callable[[list[FromChild]], None], on_lost: Callable[[_ChildPipe], None]) -> None:
         self._on_message = on_message
         self._on_lost = on_lost
-        self._buffer = bytearray()
+        self._reader = RecordReader()
         self.transport: asyncio.Transport | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = cast(asyncio.Transport, transport)  # uvloop's is not a subclass
 
     def data_received(self, data: bytes) -> None:
-        buffer = self._buffer
-        buffer += data
-        start = 0
-        while len(buffer) - start >= 4:
-            size = int.from_bytes(buffer[start : start + 4], "big", signed=True)
-            header = 4
-            if size == -1:
-                if len(buffer) - start < 12:
-                    break
-                size, header = int.from_bytes(buffer[start + 4 : start + 12], "big"), 12
-            end = start + header + size
-            if len(buffer) < end:
-                break
-            message = pickle.loads(memoryview(buffer)[start + header : end])
-            start = end
+        for batch in self._reader.feed(data):
             try:
-                self._on_message(message)
+                self._on_message(batch)
             except Exception:  # a bug in handling one message: log it, keep the pipe
                 log.exception("handling a message from the inference process failed")
-        del buffer[:start]
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._on_lost(self)
@@ -320,10 +301,7 @@ class _ChildPipe(asyncio.Protocol):
         """Written at once as far as the kernel takes it; the rest waits in the
         transport (flow control is not needed: what can wait is bounded per session)."""
         assert self.transport is not None
-        payload = ForkingPickler.dumps(messages)
-        size = len(payload)
-        header = size.to_bytes(4, "big", signed=True) if size <= 0x7FFFFFFF else b"\xff\xff\xff\xff" + size.to_bytes(8, "big")
-        self.transport.write(header + bytes(payload))
+        self.transport.write(encode(messages))
 
 
 class ProcessInferenceScheduler(OneWorkerLoad):
@@ -386,11 +364,12 @@ class ProcessInferenceScheduler(OneWorkerLoad):
     def _spawn_child(self) -> None:
         """Spawner thread: start a child and wait for it to load; the loop takes its pipe."""
         context = multiprocessing.get_context("spawn")  # no fork of a process with threads
-        parent_end, child_end = context.Pipe(duplex=True)
+        parent_socket, child_socket = socket.socketpair()
+        parent_end = BlockingEnd(parent_socket)
         process = context.Process(
             target=_child_main,
             args=(
-                child_end,
+                child_socket,  # the spawn hands the child a duplicate of the descriptor
                 str(self.model.directory),
                 self.max_batch,
                 self.pass_interval_s,
@@ -401,16 +380,18 @@ class ProcessInferenceScheduler(OneWorkerLoad):
             daemon=True,
         )
         process.start()
-        child_end.close()
+        child_socket.close()
         deadline = time.monotonic() + START_TIMEOUT_S
         ready = False
         while self._running and process.is_alive() and time.monotonic() < deadline:
             if parent_end.poll(0.05):
-                ready = parent_end.recv() == [ChildReady()]
+                try:
+                    ready = parent_end.recv() == [ChildReady()]
+                except (EOFError, OSError):  # it died while loading: as a failed start
+                    ready = False
                 break
         if ready and self._running and self._loop is not None:
-            pipe_socket = socket.socket(fileno=os.dup(parent_end.fileno()))  # the same pipe, for asyncio
-            parent_end.close()
+            pipe_socket = parent_socket  # read exactly to ChildReady's end: the loop takes it from here
             pipe_socket.setblocking(False)
             try:
                 self._loop.call_soon_threadsafe(self._begin_attach, process, pipe_socket)
@@ -493,8 +474,7 @@ class ProcessInferenceScheduler(OneWorkerLoad):
         self._broken = self._broken or broken
         held, self._work = self._work, {}
         for work in held.values():
-            work.failed = PipelineFailure(code, reason)
-            work.on_frames([])
+            work.on_failed(PipelineFailure(code, reason))
 
     # ------------------------------------------------------------ loop side
 
@@ -502,16 +482,13 @@ class ProcessInferenceScheduler(OneWorkerLoad):
         work.session_id = session_id
         self.registered_total += 1
         if self._broken:
-            work.failed = PipelineFailure("internal_error", "inference process did not start")
             if self._loop is not None:
-                self._loop.call_soon(work.on_frames, [])
+                self._loop.call_soon(work.on_failed, PipelineFailure("internal_error", "inference process did not start"))
             return
         self._work[session_id] = work
         self._send(OpenSession(session_id, work.options))
         while work.inbox:  # input that came before the session was registered
-            item = work.inbox.popleft()
-            work.queued_samples -= item.samples
-            self.submit(work, item)
+            self.submit(work, work.next_input())
 
     def unregister(self, session_id: str) -> None:
         if self._work.pop(session_id, None) is not None:
@@ -536,13 +513,11 @@ class ProcessInferenceScheduler(OneWorkerLoad):
     def submit(self, work: SpeechWork, item: SessionInput) -> None:
         session_id = work.session_id
         if not session_id:  # not registered yet: held until it is
-            work.queued_samples += item.samples
-            work.inbox.append(item)
+            work.queue(item)
             return
         if session_id not in self._work:
             return  # ended or failed: nothing more goes to the child
-        work.queued_samples += item.samples
-        work.submitted_samples += item.samples
+        work.sent(item)
         self._send(ToSession(session_id, item))
 
     def _send(self, message: ToChild) -> None:
@@ -564,14 +539,13 @@ class ProcessInferenceScheduler(OneWorkerLoad):
                 case FramesMade(session_id=session_id, frames=frames, drained_samples=drained, late_words=late_words):
                     work = self._work.get(session_id)
                     if work is not None:
-                        work.queued_samples = work.submitted_samples - drained
+                        work.taken_by_child(drained)
                         work.late_words = late_words
                         work.on_frames(frames)
                 case SessionFailed(session_id=session_id, code=code, message=text):
                     failed = self._work.pop(session_id, None)
                     if failed is not None:
-                        failed.failed = PipelineFailure(code, text)
-                        failed.on_frames([])
+                        failed.on_failed(PipelineFailure(code, text))
                 case ChildMetrics(samples=samples, sessions=sessions, clock_s=clock_s, busy_s=busy_s, audio_s=audio_s):
                     self.child_sessions = sessions
                     self.load.add(clock_s, busy_s, audio_s, sessions)

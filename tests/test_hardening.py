@@ -149,8 +149,8 @@ def test_a_session_that_raises_inside_a_batch_fails_alone(onnx_model, word_vecto
         data = pcm[session_id]
         for offset in range(0, len(data), 3200):
             chunk = data[offset : offset + 3200]
-            work.inbox.append(PcmChunk(chunk, len(chunk) // 2))
-        work.inbox.append(EndOfInput())
+            work.queue(PcmChunk(chunk, len(chunk) // 2))
+        work.queue(EndOfInput())
     for _ in range(10_000):
         if not runner.run_pass():
             break

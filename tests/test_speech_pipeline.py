@@ -5,7 +5,8 @@ import pytest
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
-from gesturestream.models.pipeline import SpeechPipeline, materialise_frames, samples_needed_for_frame
+from gesturestream.models.pipeline import SpeechPipeline, samples_needed_for_frame
+from gesturestream.models.pipeline_phases import KEYFRAMES
 from gesturestream.models.rotations import quat_conjugate, quat_multiply
 from gesturestream.models.words import TimedWord
 from gesturestream.tools.generate import generate_frames
@@ -145,9 +146,17 @@ def test_gain_zero_holds_the_mean_pose(onnx_model, word_vectors):
 
 
 def test_keyframes_framed_as_a_batch_equal_one_session_at_a_time(onnx_model, word_vectors):
-    """The scheduler turns the new keyframes of many sessions into frames in one
-    vectorised call; each session (own gain glide, own history) must get exactly the
-    frames it gets alone, keyframe by keyframe."""
+    """The runner's keyframes phase turns the new keyframes of many sessions into frames
+    in one vectorised call; each session (own gain glide, own history) must get exactly
+    the frames it gets alone, keyframe by keyframe."""
+
+    def frame_together(pipelines):
+        rows = [(p, row) for p in pipelines if (row := KEYFRAMES.take(p)) is not None]
+        if not rows:
+            return
+        for (pipeline, _), result in zip(rows, KEYFRAMES.compute(onnx_model, [r for _, r in rows]), strict=True):
+            KEYFRAMES.accept(pipeline, result)
+
     rng = np.random.default_rng(1)
     options = [dict(speaker=0, gain=1.0), dict(speaker=1, gain=2.5), dict(speaker=None, gain=0.4)]
     alone = [SpeechPipeline(onnx_model, word_vectors, **o) for o in options]
@@ -161,11 +170,11 @@ def test_keyframes_framed_as_a_batch_equal_one_session_at_a_time(onnx_model, wor
         for pipeline, pose, state in zip(together, poses, states, strict=True):
             pipeline.accept_decoded(pose, state)
         if rng.random() < 0.5:  # sometimes several keyframes pile up before framing
-            materialise_frames(together)
+            frame_together(together)
         for pipeline, pose, state, frames in zip(alone, poses, states, alone_frames, strict=True):
             pipeline.accept_decoded(pose, state)
             frames += pipeline.take_frames()
-    materialise_frames(together)
+    frame_together(together)
     for frames, pipeline in zip(alone_frames, together, strict=True):
         framed_together = pipeline.take_frames()
         assert len(framed_together) == 1 + 7 * onnx_model.keyframe_interval
@@ -237,7 +246,7 @@ def test_batched_generation_of_many_files_equals_one_at_a_time(request, trained,
 
 def test_features_computed_for_many_sessions_in_one_call_equal_each_alone(onnx_model, word_vectors):
     """The batch runner defers every session's feature windows and computes them in one
-    call per pass (models/pipeline.materialise_features): each session's frames must be
+    call per pass (models/pipeline_phases.FEATURES): each session's frames must be
     exactly those of the same audio through a pipeline on its own."""
     from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PipelineOptions
     from gesturestream.models.pipeline import generate_offline
@@ -256,11 +265,11 @@ def test_features_computed_for_many_sessions_in_one_call_equal_each_alone(onnx_m
     chunks = [np.array_split(a, 7) for a in audio]
     for step in range(7):  # interleaved, as sessions' audio arrives
         for index in range(len(rates)):
-            works[str(index)].inbox.append(AudioChunk(chunks[index][step]))
+            works[str(index)].queue(AudioChunk(chunks[index][step]))
         while runner.run_pass():
             pass
     for index in range(len(rates)):
-        works[str(index)].inbox.append(EndOfInput())
+        works[str(index)].queue(EndOfInput())
     while runner.run_pass():
         pass
     for index, rate in enumerate(rates):
@@ -293,8 +302,8 @@ def test_a_backlog_is_taken_a_bounded_share_a_pass_with_the_same_frames(onnx_mod
     runner.add("s", work)
     chunk = rate // 50
     for start in range(0, len(audio), chunk):
-        work.inbox.append(AudioChunk(audio[start : start + chunk]))
-    work.inbox.append(EndOfInput())
+        work.queue(AudioChunk(audio[start : start + chunk]))
+    work.queue(EndOfInput())
     passes = 0
     while True:
         waiting_before = sum(item.samples for item in work.inbox)

@@ -182,7 +182,7 @@ def streaming_cost(
             for share in range(passes_per_chunk):
                 for index in range(share, count, passes_per_chunk):
                     if tick >= first_tick[index]:
-                        works[index].inbox.append(AudioChunk(audio[sent[index] * chunk : (sent[index] + 1) * chunk]))
+                        works[index].queue(AudioChunk(audio[sent[index] * chunk : (sent[index] + 1) * chunk]))
                         sent[index] += 1
                 while runner.run_pass():
                     pass

@@ -82,11 +82,11 @@ def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list
         options = PipelineOptions(job.speaker, job.seed, job.gain, job.sample_rate_hz, words_wait_s=0.0)
         work = BatchSession(options)
         runner.add(str(index), work)
-        work.inbox.append(WordsUpdate(tuple(job.words)))
+        work.queue(WordsUpdate(tuple(job.words)))
         chunk = max(1, int(OFFLINE_CHUNK_S * job.sample_rate_hz))
         for start in range(0, len(job.samples), chunk):
-            work.inbox.append(AudioChunk(job.samples[start : start + chunk]))
-        work.inbox.append(EndOfInput())
+            work.queue(AudioChunk(job.samples[start : start + chunk]))
+        work.queue(EndOfInput())
     while runner.run_pass() and not failures:
         pass
     if failures:

@@ -61,7 +61,8 @@ class SpeechSession(StreamCore):
             start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s, start.audio_format, face
         )
         self._bytes_per_sample = BYTES_PER_SAMPLE[start.audio_format]
-        self.work = SpeechWork(options, on_frames=self._on_frames)
+        self.work = SpeechWork(options, on_frames=self._on_frames, on_failed=self._on_failed)
+        self._failure: BaseException | None = None  # the scheduler's word: the pipeline failed
         self.max_backlog_samples = int(config.max_audio_backlog_s * start.sample_rate_hz)
         self._samples_in = 0
         self._words_in = 0  # words accepted (MAX_WORDS_PER_AUDIO_S)
@@ -158,6 +159,10 @@ class SpeechSession(StreamCore):
         self._frames.extend(frames)
         self._frames_ready.set()
 
+    def _on_failed(self, failure: BaseException) -> None:
+        self._failure = failure
+        self._frames_ready.set()
+
     def _note_late_words(self) -> None:
         """Count late words at once; tell the client at most every WORDS_LATE_NOTICE_EVERY_S."""
         if self.work.late_words > self._late_words_seen:
@@ -203,7 +208,7 @@ class SpeechSession(StreamCore):
                     break
                 await self._frames_ready.wait()
                 self._frames_ready.clear()
-                if (failure := self.work.failed) is not None:
+                if (failure := self._failure) is not None:
                     if not isinstance(failure, PipelineFailure) or failure.code == "internal_error":
                         raise RuntimeError(f"pipeline failed: {failure!r}")  # a bug: logged with its traceback
                     # An event the scheduler logged once for all its sessions: the code, no traceback.

@@ -150,6 +150,69 @@ def test_a_clip_session_in_the_browser_draws_moving_frames(tmp_path):
             driver.quit()
 
 
+# The share of the canvas that is the mannequin's (its lit blue-grey: blue well above
+# red; the background, the grid and the stick figure's thin lines are not, or are few),
+# and, against the canvas kept by the call before, the share of those pixels that changed.
+_BODY_PIXELS = """
+const canvas = document.querySelector('#stage canvas');
+const copy = document.createElement('canvas');
+copy.width = canvas.width; copy.height = canvas.height;
+const context = copy.getContext('2d');
+context.drawImage(canvas, 0, 0);
+const pixels = context.getImageData(0, 0, copy.width, copy.height).data;
+const before = window.bodyPixelsBefore;
+let body = 0, changed = 0;
+for (let i = 0; i < pixels.length; i += 4) {
+  if (pixels[i + 2] - pixels[i] > 30) {
+    body += 1;
+    let step = 0;
+    for (let k = 0; before && k < 3; k++) step += Math.abs(pixels[i + k] - before[i + k]);
+    if (step > 12) changed += 1;
+  }
+}
+window.bodyPixelsBefore = pixels;
+return [body / (copy.width * copy.height), body ? changed / body : 0];
+"""
+
+
+@browser_test
+def test_the_mannequin_is_drawn_and_moves_and_the_stick_figure_is_a_toggle(tmp_path):
+    """The default figure is a body (capsules bound to the served bones, a head with the
+    face on it): it fills a good part of the picture and its pixels change as the clip
+    plays; the stick figure covers far less; the upper-body camera shows the body larger."""
+    from selenium.webdriver.support.ui import Select
+
+    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, speech=False)) as server:
+        driver = _browser()
+        try:
+            driver.get(f"http://127.0.0.1:{server.port}/")
+            driver.find_element("id", "play-clip").click()
+            _wait(driver, "return window.viewerState.frames > 20", 20, "clip frames")
+            parts = driver.execute_script("return window.viewerState.bodyParts")
+            assert parts >= len(server.server.library.skeleton.names) - 2  # a shape for (nearly) every bone
+            share, _ = driver.execute_script(_BODY_PIXELS)
+            time.sleep(0.7)
+            share_later, changed = driver.execute_script(_BODY_PIXELS)
+            driver.save_screenshot(str(tmp_path / "mannequin.png"))
+            assert share > 0.02 and share_later > 0.02, (share, share_later)
+            assert changed > 0.05, changed  # the body moved, not only lines
+            assert driver.execute_script("return window.viewerState.headOnScreen")  # framed: the head is in the picture
+            Select(driver.find_element("id", "figure")).select_by_value("stick")
+            time.sleep(0.3)
+            stick_share, _ = driver.execute_script(_BODY_PIXELS)
+            assert stick_share < 0.3 * share, (stick_share, share)
+            Select(driver.find_element("id", "figure")).select_by_value("mannequin")
+            Select(driver.find_element("id", "view")).select_by_value("upper")
+            time.sleep(0.3)
+            upper_share, _ = driver.execute_script(_BODY_PIXELS)
+            driver.save_screenshot(str(tmp_path / "upper.png"))
+            assert upper_share > 1.5 * share, (upper_share, share)
+            assert driver.execute_script("return window.viewerState.headOnScreen")
+            assert _console_errors(driver) == []
+        finally:
+            driver.quit()
+
+
 def _speech_session_hand_path(fake_audio: Path, seconds: float, screenshot: Path | None = None):
     """How far the right hand travelled in ``seconds`` of a microphone session, the
     frames that came, the console's errors, and the face's mouth apertures, sampled

@@ -240,7 +240,7 @@ def offline_markdown(result: dict[str, Any]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scenario",
-        choices=["clip", "speech", "offline", "stream", "fuzz", "soak", "track", "flood", "replicas"],
+        choices=["clip", "speech", "offline", "stream", "instructions", "fuzz", "soak", "track", "flood", "replicas"],
         default="clip",
     )
     parser.add_argument(
@@ -286,6 +286,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="speech: the server's --shed-late-s (with --max-load; 0: never shed; default: the server's)",
+    )
+    parser.add_argument(
+        "--against",
+        default=None,
+        metavar="REV",
+        help="instructions: also measure this git revision (a worktree), alternating with this tree",
     )
     parser.add_argument(
         "--passes-per-chunk",
@@ -360,6 +366,12 @@ def run(args: argparse.Namespace) -> int:
         for r in stream_rows:
             cells = [r["sessions"], r["audio_s"], r["chunk_ms"], r["passes_per_chunk"], r["frames"], r["cpu_percent_of_a_core"]]
             table += "| " + " | ".join(str(c) for c in [*cells, r["per_session_percent"], r["decoder_batch_p50"]]) + " |\n"
+    if args.scenario == "instructions":
+        from gesturestream.tools import bench_instructions
+
+        result = bench_instructions.measure(counts[0] if counts else 8, args.seconds, args.face == "on", args.against)
+        args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))
+        table = bench_instructions.markdown(result)
     if args.scenario == "offline":
         result = bench_speech.offline(args.model)
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))

@@ -1,7 +1,9 @@
 // The live viewer: one WebSocket session at a time with the server that served this
-// page, frames drawn as a stick figure with three.js (vendored: three.module.min.js,
-// MIT, THREE-LICENSE.txt). Frames are asked for in the skeleton's authored coordinates
-// (cm, Y up, right-handed, like three.js) and drawn in metres.
+// page, frames drawn with three.js (vendored: three.module.min.js, MIT,
+// THREE-LICENSE.txt) as a mannequin (a body of capsules bound to the served skeleton's
+// bones, built from ready.skeleton; the face drawn on its head) or as a stick figure.
+// Frames are asked for in the skeleton's authored coordinates (cm, Y up, right-handed,
+// like three.js) and drawn in metres.
 import * as THREE from "./three.module.min.js";
 
 const state = {
@@ -14,6 +16,10 @@ const state = {
   handPathM: 0, // how far the right hand has travelled: motion that follows the audio moves it
   ready: null,
   face: null, // the last frame's mouth aperture, blink, rounding and spread (sessions with a face)
+  figure: "mannequin", // what is drawn: "mannequin", "stick" or "both"
+  view: "full", // the camera's framing: "full" body or "upper" body
+  bodyParts: 0, // the mannequin's shapes (capsules, head, hands, feet)
+  headOnScreen: null, // whether the last frame's head is inside the picture
 };
 window.viewerState = state; // for tests and the curious
 
@@ -32,6 +38,10 @@ const camera = new THREE.PerspectiveCamera(40, 1, 0.05, 50);
 camera.position.set(0, 1.05, 2.9);
 camera.lookAt(0, 0.92, 0);
 scene.add(new THREE.GridHelper(4, 16, 0x9aa3ad, 0xc9ced4));
+scene.add(new THREE.HemisphereLight(0xffffff, 0x8d8d8d, 2.2));
+const sun = new THREE.DirectionalLight(0xffffff, 2.0);
+sun.position.set(1.5, 3, 2.5);
+scene.add(sun);
 const boneGeometry = new THREE.BufferGeometry();
 const bones = new THREE.LineSegments(boneGeometry, new THREE.LineBasicMaterial({ color: 0x1f3b73 }));
 const jointGeometry = new THREE.BufferGeometry();
@@ -84,7 +94,7 @@ function drawFace(curves, headPosition) {
     brow.scale.set(0.016, 1, 1);
     brow.position.set(eye.position.x, 0.045 + 0.02 * c("BrowInnerUp"), 0);
   });
-  face.group.position.set(headPosition.x, headPosition.y + 0.09, headPosition.z + 0.11);
+  if (face.group.parent === scene) face.group.position.set(headPosition.x, headPosition.y + 0.09, headPosition.z + 0.11);
   face.group.visible = true;
   state.face = { aperture, blink: c("EyeBlinkLeft"), rounded, spread };
 }
@@ -98,8 +108,152 @@ function resize() {
 window.addEventListener("resize", resize);
 resize();
 
-let skeleton = null; // {names, parents, hand}
+let skeleton = null; // {names, parents, hand, head}
 let lastHand = null;
+
+// ------------------------------------------------------------------ the mannequin
+
+// One Object3D per served joint, parented as the skeleton is: each frame sets their local
+// Location and Rotation and three.js does the forward kinematics. Each bone (a joint to
+// its child, at the rest offset) is a capsule carried by the joint it starts at, so it
+// turns with that joint; leaves (head, hands, feet) get an end shape of their own. The
+// root's link to the hips is the ground point, not a bone (as in the stick figure).
+const skin = new THREE.MeshStandardMaterial({ color: 0x8ea4c2, roughness: 0.65, metalness: 0.0 });
+const mannequin = { group: new THREE.Group(), joints: [], head: null, headShape: null, faceAt: null, faceTurn: null, framed: false };
+scene.add(mannequin.group);
+
+// A capsule's radius (m) by the name of the joint the bone starts at, for the usual
+// naming schemes (Bandai's Hips/Spine/Chest, GENEA's b_spine0, Mixamo's Spine1 ...).
+const TORSO = /hip|pelvis|spine|chest|torso|waist/i;
+function boneRadius(name, length) {
+  if (TORSO.test(name)) return Math.min(0.11, Math.max(0.07, 0.6 * length));
+  if (/neck/i.test(name)) return 0.045;
+  if (/shoulder|clavicle|collar/i.test(name)) return Math.min(0.055, 0.35 * length);
+  if (/upleg|upperleg|thigh/i.test(name)) return 0.068;
+  if (/leg|knee|calf|shin/i.test(name)) return 0.05;
+  if (/upperarm|uparm|arm(?!.*(low|fore))/i.test(name)) return 0.044;
+  if (/lowerarm|forearm|elbow/i.test(name)) return 0.036;
+  return Math.min(0.05, Math.max(0.02, 0.25 * length));
+}
+
+function capsule(radius, from, to, parent) {
+  const along = new THREE.Vector3().subVectors(to, from);
+  const length = along.length();
+  const mesh = new THREE.Mesh(new THREE.CapsuleGeometry(radius, Math.max(0.001, length - radius), 6, 14), skin);
+  mesh.position.copy(from).addScaledVector(along, 0.5);
+  mesh.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), along.normalize());
+  parent.add(mesh);
+  state.bodyParts += 1;
+  return mesh;
+}
+
+function buildMannequin(description) {
+  scene.add(face.group); // off the old head before it goes
+  mannequin.group.clear();
+  Object.assign(mannequin, { head: null, headShape: null, faceAt: null, faceTurn: null });
+  state.bodyParts = 0;
+  const { names, parents } = description;
+  const rest = description.rest_offsets.map((o) => new THREE.Vector3(o[0], o[1], o[2]).multiplyScalar(0.01));
+  mannequin.joints = names.map(() => new THREE.Object3D());
+  names.forEach((_, j) => (parents[j] < 0 ? mannequin.group : mannequin.joints[parents[j]]).add(mannequin.joints[j]));
+  const children = names.map((_, j) => names.map((__, c) => c).filter((c) => parents[c] === j));
+  const origin = new THREE.Vector3();
+  names.forEach((name, j) => {
+    const joint = mannequin.joints[j];
+    joint.position.copy(rest[j]);
+    if (parents[j] < 0) return; // the root: the ground point
+    for (const c of children[j]) {
+      const length = rest[c].length();
+      if (length > 0.005) capsule(boneRadius(name, length), origin, rest[c], joint);
+    }
+    if (children[j].length || parents[j] === 0) return;
+    // A leaf: its shape continues the bone that reaches it (the rest pose's local axes
+    // are the parent's, so that direction is the incoming offset's).
+    const onward = rest[j].clone().normalize();
+    if (/head/i.test(name)) {
+      const head = new THREE.Mesh(new THREE.SphereGeometry(0.095, 24, 16), skin);
+      head.scale.set(0.85, 1.1, 0.95); // upright and facing forward once the first frame says where that is
+      head.position.copy(onward).multiplyScalar(0.07);
+      joint.add(head);
+      state.bodyParts += 1;
+      mannequin.head = joint;
+      mannequin.headShape = head;
+    } else if (/hand|wrist/i.test(name)) {
+      capsule(0.032, origin, onward.multiplyScalar(0.09), joint);
+    } else if (/foot|ankle/i.test(name)) {
+      capsule(0.035, origin, new THREE.Vector3(0, -0.02, 0.1), joint); // a foot with no toe joint: forward (+z)
+    } else {
+      capsule(0.025, origin, onward.multiplyScalar(0.05), joint);
+    }
+  });
+  mannequin.framed = false; // the first frame sets the camera
+}
+
+const headWorld = new THREE.Vector3();
+function poseMannequin(records) {
+  for (let j = 0; j < records.length && j < mannequin.joints.length; j++) {
+    const r = records[j], joint = mannequin.joints[j];
+    joint.position.set(0.01 * r.Location[0], 0.01 * r.Location[1], 0.01 * r.Location[2]);
+    joint.quaternion.set(r.Rotation[0], r.Rotation[1], r.Rotation[2], r.Rotation[3]);
+  }
+  if (skeleton.head === undefined) return;
+  mannequin.group.updateMatrixWorld(true);
+  mannequin.joints[skeleton.head].getWorldPosition(headWorld);
+  if (!mannequin.framed && headWorld.y > 0.3) {
+    headHeightM = headWorld.y; // the rest offsets' axes differ between skeletons: the first pose says
+    mannequin.framed = true;
+    frameCamera();
+    dressHead();
+  }
+  const onScreen = headWorld.clone().project(camera);
+  state.headOnScreen = Math.abs(onScreen.x) < 1 && Math.abs(onScreen.y) < 1 && onScreen.z < 1;
+}
+
+// A joint's local axes are the skeleton's own (a head's may point its x forward): the
+// head's shape and the face are set upright and facing the camera (+z, the authored
+// coordinates' front) in the first frame's pose, and turn with the head from there.
+function dressHead() {
+  const joint = mannequin.head;
+  if (!joint) return;
+  const inverse = joint.getWorldQuaternion(new THREE.Quaternion()).invert();
+  mannequin.headShape.quaternion.copy(inverse);
+  const centre = joint.localToWorld(mannequin.headShape.position.clone());
+  mannequin.faceAt = joint.worldToLocal(centre.add(new THREE.Vector3(0, -0.005, 0.092)));
+  mannequin.faceTurn = inverse;
+  showFigure();
+}
+
+// The camera: the whole body, or the upper body at a useful size, from the standing
+// head height of the session's first frame (skeletons differ: a child's, a giant's).
+let headHeightM = 1.6;
+function frameCamera() {
+  const h = headHeightM;
+  const [height, target, distance] = state.view === "upper" ? [0.95 * h, 0.84 * h, 0.95 * h] : [0.66 * h, 0.56 * h, 1.8 * h];
+  camera.position.set(0, height, distance);
+  camera.lookAt(0, target, 0);
+}
+
+function showFigure() {
+  const stick = state.figure !== "mannequin", body = state.figure !== "stick";
+  bones.visible = joints.visible = stick;
+  mannequin.group.visible = body;
+  const onHead = body && mannequin.faceAt !== null;
+  if (onHead) {
+    face.group.position.copy(mannequin.faceAt); // on the head's front, turning with it
+    face.group.quaternion.copy(mannequin.faceTurn);
+    mannequin.head.add(face.group);
+  } else {
+    face.group.quaternion.identity();
+    scene.add(face.group); // in front of the stick figure's head, placed each frame
+  }
+  face.outline.visible = !onHead; // the mannequin's head is the outline
+}
+for (const [id, key, after] of [["figure", "figure", showFigure], ["view", "view", frameCamera]]) {
+  document.getElementById(id).onchange = (event) => {
+    state[key] = event.target.value;
+    after();
+  };
+}
 
 function drawFrame(records) {
   // Forward kinematics of LiveLink records: parents come before their children.
@@ -170,6 +324,8 @@ function openSession(start, onReady) {
       const hand = ["Hand_R", "b_r_wrist", "RightHand"].map((n) => names.indexOf(n)).find((i) => i >= 0);
       const head = ["Head", "b_head", "head"].map((n) => names.indexOf(n)).find((i) => i >= 0);
       skeleton = { names, parents: message.skeleton.parents, hand: hand ?? names.length - 1, head };
+      buildMannequin(message.skeleton);
+      showFigure();
       face.group.visible = false; // until a frame brings curves
       state.face = null;
       fillClips(message.clips);
@@ -181,6 +337,7 @@ function openSession(start, onReady) {
       state.arrivals.push(now);
       if (audioStartMs !== null) state.latenciesMs.push(now - audioStartMs - 1000 * message.time_s);
       const world = drawFrame(message.joints);
+      poseMannequin(message.joints);
       if (message.curves && skeleton.head !== undefined) drawFace(message.curves, world[skeleton.head]);
     } else if (message.type === "dropped") {
       state.dropped = message.total;

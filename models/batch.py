@@ -315,7 +315,11 @@ class BatchRunner:
             self._run_phase(phase, sessions, busy)
         for _, work in sessions:
             work.may_have_work = id(work) in busy
+        with self._lock:
+            held = set(self._work)  # a session removed meanwhile gets nothing more
         for session_id, work in self._live(sessions):
+            if session_id not in held:
+                continue
             assert work.pipeline is not None
             frames = self._guarded(session_id, work, work.pipeline.take_frames)
             if frames:
@@ -332,10 +336,7 @@ class BatchRunner:
             return None
 
     def _live(self, sessions: list[tuple[str, BatchSession]]) -> list[tuple[str, BatchSession]]:
-        """The sessions still held (not removed meanwhile) and not failed."""
-        with self._lock:
-            held = set(self._work)
-        return [(i, w) for i, w in sessions if i in held and w.failed is None and w.pipeline is not None]
+        return [(i, w) for i, w in sessions if w.failed is None and w.pipeline is not None]
 
     def _run_phase(self, phase: Phase[Any, Any], sessions: list[tuple[str, BatchSession]], busy: set[int]) -> None:
         """``phase`` for every session with a row, in calls of at most ``max_batch`` rows

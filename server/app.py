@@ -21,7 +21,7 @@ from websockets.asyncio.server import serve as websocket_serve
 from websockets.http11 import Request, Response
 
 from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
-from gesturestream.models.humanoid import HumanoidMap
+from gesturestream.models.humanoid import HumanoidMap, bundled_maps
 from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.protocol.messages import Start
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry
@@ -259,6 +259,10 @@ class GestureServer:
             return _respond(connection, status, body + "\n", "application/json")
         if path == "/clips":  # the viewer's clip list before any session (what ready.clips holds)
             body = json.dumps({"clips": list(self.library.describe_clips())})
+            return _respond(connection, HTTPStatus.OK, body + "\n", "application/json")
+        if path == "/humanoid":  # the viewer's avatar: humanoid bone -> joint, per skeleton it may serve
+            maps = [self.sink_context.humanoid_map] if self.sink_context.humanoid_map is not None else []
+            body = json.dumps({"maps": [{"name": m.name, "bones": m.bones} for m in [*maps, *bundled_maps()]]})
             return _respond(connection, HTTPStatus.OK, body + "\n", "application/json")
         if path == "/metrics":
             return _respond(connection, HTTPStatus.OK, self.metrics.render(), "text/plain; version=0.0.4; charset=utf-8")

@@ -1,8 +1,9 @@
 """The live viewer page (``GET /`` or ``/viewer`` on the WebSocket port): one HTML page
 and an ES module (server/viewer_page/) that connect back to this server over WebSocket
-and draw the streamed skeleton with three.js, shipped in the package (MIT,
-THREE-LICENSE.txt): nothing is fetched from anywhere else. Only the files listed here
-are served."""
+and draw the streamed skeleton with three.js, and a user's VRM avatar with three-vrm
+(both shipped in the package, MIT: THREE-LICENSE.txt, THREE-VRM-LICENSE.txt;
+VENDORED.md says how the bundle was built): nothing is fetched from anywhere else. Only
+the files listed here are served."""
 
 from __future__ import annotations
 
@@ -21,10 +22,13 @@ FILES = {
     "/viewer/pcm-worklet.js": ("pcm-worklet.js", "text/javascript; charset=utf-8"),
     "/viewer/three.module.min.js": ("three.module.min.js", "text/javascript; charset=utf-8"),
     "/viewer/THREE-LICENSE.txt": ("THREE-LICENSE.txt", "text/plain; charset=utf-8"),
+    "/viewer/vrm.bundle.min.js": ("vrm.bundle.min.js", "text/javascript; charset=utf-8"),
+    "/viewer/THREE-VRM-LICENSE.txt": ("THREE-VRM-LICENSE.txt", "text/plain; charset=utf-8"),
 }
-# The page may load only itself and talk only to this server.
+# The page may load only itself and talk only to this server (blob: images: the textures
+# inside a VRM file the user opens, which three.js decodes through object URLs).
 CONTENT_SECURITY_POLICY = (
-    "default-src 'self'; connect-src 'self' ws: wss:; img-src 'self' data:; style-src 'self' 'unsafe-inline'"
+    "default-src 'self'; connect-src 'self' ws: wss:; img-src 'self' data: blob:; style-src 'self' 'unsafe-inline'"
 )
 
 

@@ -213,6 +213,56 @@ def test_the_mannequin_is_drawn_and_moves_and_the_stick_figure_is_a_toggle(tmp_p
             driver.quit()
 
 
+@browser_test
+def test_a_vrm_avatar_follows_the_served_bones_and_its_mouth_the_jaw(tmp_path):
+    """A VRM written by the test (tests/vrm_builder.py: a T-pose rig whose nodes' local
+    axes are turned at random, so copied local rotations would bend it wrongly) is opened
+    with the page's file picker: its humanoid bones point where the served bones point
+    (world space, within 5 deg) while a clip plays, and in a speech session its ``aa``
+    expression follows the face's jaw."""
+    from tests.vrm_builder import write_vrm
+
+    avatar_file = write_vrm(tmp_path / "test-avatar.vrm")
+    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
+        driver = _browser()
+        try:
+            driver.get(f"http://127.0.0.1:{server.port}/")
+            driver.find_element("id", "play-clip").click()
+            _wait(driver, "return window.viewerState.frames > 10", 20, "clip frames")
+            driver.find_element("id", "avatar").send_keys(str(avatar_file))
+            _wait(driver, "return window.viewerState.avatar && window.viewerState.avatar.bones", 20, "the avatar")
+            avatar = driver.execute_script("return window.viewerState.avatar")
+            assert avatar["bones"] == 17 and avatar["map"] == "bandai-namco", avatar
+            worst = []
+            for _ in range(10):  # over a second of the clip
+                errors = driver.execute_script("return window.avatarDirectionErrors()")
+                assert len(errors) == 12, errors  # every bone with a bone after it
+                worst.append(max(errors.values()))
+                time.sleep(0.1)
+            assert max(worst) < 5.0, (worst, errors)
+            driver.save_screenshot(str(tmp_path / "avatar-clip.png"))
+            driver.find_element("id", "wav").send_keys(str(FIXTURES / "speech_hello.wav"))
+            driver.find_element("id", "play-wav").click()
+            _wait(driver, "return window.viewerState.ready && window.viewerState.ready.source === 'speech'", 30, "speech")
+            pairs = []
+            deadline = time.monotonic() + scaled(6)
+            while time.monotonic() < deadline:
+                state = driver.execute_script("return [window.viewerState.face, window.viewerState.avatar]")
+                if state[0] is not None:
+                    pairs.append((state[0]["aperture"], state[1]["aa"]))
+                time.sleep(0.05)
+            assert len(pairs) > 20
+            assert max(aa for _, aa in pairs) > 0.15, pairs  # the mouth opens with the voice
+            # aa is the jaw's aperture (the same frame's, sampled together: allow a frame between)
+            assert np.corrcoef(*zip(*pairs, strict=True))[0, 1] > 0.9, pairs
+            errors = driver.execute_script("return window.avatarDirectionErrors()")
+            assert max(errors.values()) < 5.0, errors
+            driver.save_screenshot(str(tmp_path / "avatar-speech.png"))
+            assert _console_errors(driver) == []
+        finally:
+            driver.quit()
+
+
 def _speech_session_hand_path(fake_audio: Path, seconds: float, screenshot: Path | None = None):
     """How far the right hand travelled in ``seconds`` of a microphone session, the
     frames that came, the console's errors, and the face's mouth apertures, sampled

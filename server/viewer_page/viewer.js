@@ -5,6 +5,7 @@
 // Frames are asked for in the skeleton's authored coordinates (cm, Y up, right-handed,
 // like three.js) and drawn in metres.
 import * as THREE from "./three.module.min.js";
+import { GLTFLoader, VRMLoaderPlugin, VRMUtils } from "./vrm.bundle.min.js";
 
 const state = {
   session: null, // "clip" | "microphone" | "file"
@@ -20,6 +21,7 @@ const state = {
   view: "full", // the camera's framing: "full" body or "upper" body
   bodyParts: 0, // the mannequin's shapes (capsules, head, hands, feet)
   headOnScreen: null, // whether the last frame's head is inside the picture
+  avatar: null, // a loaded VRM: {name, bones (humanoid bones driven), expressions}
 };
 window.viewerState = state; // for tests and the curious
 
@@ -95,7 +97,7 @@ function drawFace(curves, headPosition) {
     brow.position.set(eye.position.x, 0.045 + 0.02 * c("BrowInnerUp"), 0);
   });
   if (face.group.parent === scene) face.group.position.set(headPosition.x, headPosition.y + 0.09, headPosition.z + 0.11);
-  face.group.visible = true;
+  face.group.visible = state.figure !== "avatar"; // an avatar shows the face with its own expressions
   state.face = { aperture, blink: c("EyeBlinkLeft"), rounded, spread };
 }
 
@@ -234,9 +236,11 @@ function frameCamera() {
 }
 
 function showFigure() {
-  const stick = state.figure !== "mannequin", body = state.figure !== "stick";
+  const stick = state.figure === "stick" || state.figure === "both";
+  const body = state.figure === "mannequin" || state.figure === "both";
   bones.visible = joints.visible = stick;
   mannequin.group.visible = body;
+  if (avatar.vrm) avatar.vrm.scene.visible = state.figure === "avatar";
   const onHead = body && mannequin.faceAt !== null;
   if (onHead) {
     face.group.position.copy(mannequin.faceAt); // on the head's front, turning with it
@@ -290,6 +294,187 @@ function animate() {
 }
 animate();
 
+// ------------------------------------------------------------------ your avatar (VRM)
+
+// A VRM 0.x / 1.0 file (three-vrm, vendored in vrm.bundle.min.js, MIT) by file picker or
+// drag and drop, driven by the served motion through the server's humanoid map (GET
+// /humanoid: humanoid bone -> served joint). Rest-pose aware: each of the avatar's
+// normalized humanoid bones (three-vrm's: identity in its T-pose) is turned so that its
+// bone points where the served bone points in world space (the direction to the next
+// humanoid bone; for the trunk also its side axis, so it twists as the body does),
+// never by copying local rotations, whose rest differs between rigs. The head and hands
+// turn as the served ones have turned since the avatar was bound. Face curves drive
+// its expressions (VRM presets aa, ou, ee, blinkLeft, blinkRight).
+let humanoidMaps = [];
+fetch("/humanoid")
+  .then((response) => (response.ok ? response.json() : Promise.reject(new Error(`HTTP ${response.status}`))))
+  .then((body) => (humanoidMaps = body.maps))
+  .catch((error) => setStatus(`no humanoid map: ${error.message}`));
+
+// Humanoid bones in parent-first order, each with the bones its direction may aim at
+// (the first both rigs have) and, for the trunk, the pair whose difference is its side axis.
+const ARMS_SIDE = ["leftUpperArm", "rightUpperArm"];
+const AVATAR_BONES = [
+  ["hips", ["spine"], ["leftUpperLeg", "rightUpperLeg"]],
+  ["spine", ["chest", "upperChest", "neck"], ARMS_SIDE],
+  ["chest", ["upperChest", "neck"], ARMS_SIDE],
+  ["upperChest", ["neck"], ARMS_SIDE],
+  ["neck", ["head"], ARMS_SIDE],
+  ["head", [], null],
+  ...["left", "right"].flatMap((side) => [
+    [`${side}Shoulder`, [`${side}UpperArm`], null],
+    [`${side}UpperArm`, [`${side}LowerArm`], null],
+    [`${side}LowerArm`, [`${side}Hand`], null],
+    [`${side}Hand`, [], null],
+    [`${side}UpperLeg`, [`${side}LowerLeg`], null],
+    [`${side}LowerLeg`, [`${side}Foot`], null],
+    [`${side}Foot`, [`${side}Toes`], null],
+    [`${side}Toes`, [], null],
+  ]),
+];
+const avatar = { vrm: null, drive: [], servedIndex: {}, restWorld: {}, bindQuats: null, hipsRest: null, servedHipsBind: null, scale: 1 };
+
+function vrmName(unityName) {
+  return unityName[0].toLowerCase() + unityName.slice(1); // HumanBodyBones -> VRM humanoid
+}
+
+async function loadAvatar(file) {
+  const loader = new GLTFLoader();
+  loader.register((parser) => new VRMLoaderPlugin(parser));
+  const gltf = await loader.parseAsync(await file.arrayBuffer(), "");
+  const vrm = gltf.userData.vrm;
+  if (!vrm) throw new Error("no VRM humanoid in it (a .vrm file: VRM 0.x or 1.0)");
+  VRMUtils.rotateVRM0(vrm); // a VRM 0.x faces -z: turned to face +z like 1.0 and the served body
+  if (avatar.vrm) scene.remove(avatar.vrm.scene);
+  avatar.vrm = vrm;
+  scene.add(vrm.scene);
+  vrm.scene.updateMatrixWorld(true);
+  avatar.restWorld = {};
+  for (const [bone] of AVATAR_BONES) {
+    const node = vrm.humanoid.getNormalizedBoneNode(bone);
+    if (node) avatar.restWorld[bone] = node.getWorldPosition(new THREE.Vector3());
+  }
+  avatar.hipsRest = vrm.humanoid.getNormalizedBoneNode("hips").position.clone();
+  bindAvatar();
+  const figure = document.getElementById("figure");
+  figure.querySelector("option[value=avatar]").disabled = false;
+  figure.value = state.figure = "avatar";
+  showFigure();
+  setStatus(`avatar ${file.name}: ${avatar.drive.length} humanoid bones follow the stream`);
+}
+
+// Which served joint drives which avatar bone: the first map whose joints the served
+// skeleton has. Called when an avatar loads and when a session starts.
+function bindAvatar() {
+  if (!avatar.vrm || !skeleton) return;
+  const map = humanoidMaps.find((m) => Object.values(m.bones).every((joint) => skeleton.names.includes(joint)));
+  avatar.servedIndex = {};
+  if (map) for (const [bone, joint] of Object.entries(map.bones)) avatar.servedIndex[vrmName(bone)] = skeleton.names.indexOf(joint);
+  const has = (bone) => bone !== null && avatar.restWorld[bone] !== undefined && avatar.servedIndex[bone] !== undefined;
+  avatar.drive = AVATAR_BONES.filter(([bone]) => has(bone)).map(([bone, aims, side]) => [
+    bone,
+    aims.find(has) ?? null,
+    side && side.every(has) ? side : null,
+  ]);
+  avatar.bindQuats = null; // the next frame's served rotations are the reference for head and hands
+  state.avatar = { name: avatar.vrm.meta?.name ?? "avatar", bones: avatar.drive.length, map: map ? map.name : null, aa: 0 };
+}
+
+function servedPosition(bone) {
+  return mannequin.joints[avatar.servedIndex[bone]].getWorldPosition(new THREE.Vector3());
+}
+
+function servedQuaternion(bone) {
+  return mannequin.joints[avatar.servedIndex[bone]].getWorldQuaternion(new THREE.Quaternion());
+}
+
+// The rotation that takes the frame (primary, side) to (primary', side'): primary exactly,
+// side as near as it can be.
+function frameRotation(primary, side) {
+  const y = primary.clone().normalize();
+  const x = side.clone().addScaledVector(y, -side.dot(y)).normalize();
+  const z = new THREE.Vector3().crossVectors(x, y);
+  return new THREE.Quaternion().setFromRotationMatrix(new THREE.Matrix4().makeBasis(x, y, z));
+}
+
+function poseAvatar(curves) {
+  const vrm = avatar.vrm;
+  if (!vrm || !avatar.drive.length) return;
+  if (avatar.bindQuats === null) {
+    avatar.bindQuats = Object.fromEntries(avatar.drive.map(([bone]) => [bone, servedQuaternion(bone)]));
+    avatar.servedHipsBind = servedPosition("hips");
+    const restHipsHeight = avatar.restWorld.hips.y, servedHipsHeight = avatar.servedHipsBind.y;
+    avatar.scale = servedHipsHeight > 0.1 ? restHipsHeight / servedHipsHeight : 1;
+  }
+  const parentWorld = new THREE.Quaternion();
+  for (const [bone, aim, side] of avatar.drive) {
+    const node = vrm.humanoid.getNormalizedBoneNode(bone);
+    let world;
+    if (aim) {
+      const rest = avatar.restWorld[aim].clone().sub(avatar.restWorld[bone]);
+      const now = servedPosition(aim).sub(servedPosition(bone));
+      if (side) {
+        const restSide = avatar.restWorld[side[0]].clone().sub(avatar.restWorld[side[1]]);
+        const nowSide = servedPosition(side[0]).sub(servedPosition(side[1]));
+        world = frameRotation(now, nowSide).multiply(frameRotation(rest, restSide).invert());
+      } else {
+        world = new THREE.Quaternion().setFromUnitVectors(rest.normalize(), now.normalize());
+      }
+    } else {
+      world = servedQuaternion(bone).multiply(avatar.bindQuats[bone].clone().invert());
+    }
+    node.parent.getWorldQuaternion(parentWorld);
+    node.quaternion.copy(parentWorld.invert().multiply(world));
+    if (bone === "hips") {
+      const moved = servedPosition("hips").sub(avatar.servedHipsBind).multiplyScalar(avatar.scale);
+      node.position.copy(avatar.hipsRest).add(moved);
+    }
+    node.updateMatrixWorld(true);
+  }
+  if (curves && vrm.expressionManager) {
+    const c = (name) => curves[name] ?? 0;
+    const expressions = vrm.expressionManager;
+    expressions.setValue("aa", Math.min(1, Math.max(0, c("JawOpen") - c("MouthClose"))));
+    expressions.setValue("ou", Math.max(c("MouthFunnel"), c("MouthPucker")));
+    expressions.setValue("ee", (c("MouthStretchLeft") + c("MouthStretchRight") + c("MouthSmileLeft") + c("MouthSmileRight")) / 4);
+    expressions.setValue("blinkLeft", c("EyeBlinkLeft"));
+    expressions.setValue("blinkRight", c("EyeBlinkRight"));
+    state.avatar.aa = expressions.getValue("aa");
+  }
+  vrm.update(1 / 30);
+}
+
+// For tests and the curious: per driven bone with an aim, the angle (degrees) between
+// the avatar's raw bone (as the file's rig has it) and the served bone, in world space.
+window.avatarDirectionErrors = () => {
+  const vrm = avatar.vrm;
+  if (!vrm) return null;
+  vrm.scene.updateMatrixWorld(true);
+  const errors = {};
+  for (const [bone, aim] of avatar.drive) {
+    if (!aim) continue;
+    const from = vrm.humanoid.getRawBoneNode(bone).getWorldPosition(new THREE.Vector3());
+    const to = vrm.humanoid.getRawBoneNode(aim).getWorldPosition(new THREE.Vector3());
+    const served = servedPosition(aim).sub(servedPosition(bone));
+    errors[bone] = THREE.MathUtils.radToDeg(to.sub(from).angleTo(served));
+  }
+  return errors;
+};
+
+function chooseAvatar(file) {
+  if (!file) return;
+  loadAvatar(file).catch((error) => {
+    state.errors.push(`avatar: ${error.message}`);
+    setStatus(`${file.name}: ${error.message}`);
+  });
+}
+document.getElementById("avatar").onchange = (event) => chooseAvatar(event.target.files[0]);
+stage.addEventListener("dragover", (event) => event.preventDefault());
+stage.addEventListener("drop", (event) => {
+  event.preventDefault();
+  chooseAvatar(event.dataTransfer.files[0]);
+});
+
 // ------------------------------------------------------------------ the session
 
 let socket = null;
@@ -326,6 +511,7 @@ function openSession(start, onReady) {
       skeleton = { names, parents: message.skeleton.parents, hand: hand ?? names.length - 1, head };
       buildMannequin(message.skeleton);
       showFigure();
+      bindAvatar();
       face.group.visible = false; // until a frame brings curves
       state.face = null;
       fillClips(message.clips);
@@ -338,6 +524,7 @@ function openSession(start, onReady) {
       if (audioStartMs !== null) state.latenciesMs.push(now - audioStartMs - 1000 * message.time_s);
       const world = drawFrame(message.joints);
       poseMannequin(message.joints);
+      poseAvatar(message.curves);
       if (message.curves && skeleton.head !== undefined) drawFace(message.curves, world[skeleton.head]);
     } else if (message.type === "dropped") {
       state.dropped = message.total;

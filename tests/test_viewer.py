@@ -55,6 +55,12 @@ async def test_the_page_and_its_modules_are_served_and_nothing_else():
         listed = json.loads(clips.split("\r\n\r\n", 1)[1])["clips"]
         assert [clip["name"] for clip in listed] == [clip["name"] for clip in server.library.describe_clips()]
         assert len(listed) > 5
+        humanoid = await http_get(server.ws_port, "/humanoid")  # the avatar's bone maps
+        assert humanoid.startswith("HTTP/1.1 200") and "application/json" in humanoid
+        maps = json.loads(humanoid.split("\r\n\r\n", 1)[1])["maps"]
+        bandai = next(m for m in maps if m["name"] == "bandai-namco")
+        assert set(bandai["bones"].values()) <= set(server.library.skeleton.names)
+        assert bandai["bones"]["LeftUpperArm"] == "UpperArm_L"
     finally:
         await server.stop()
     for name, _ in FILES.values():

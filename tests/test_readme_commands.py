@@ -57,6 +57,7 @@ COMMANDS = {
     'gesturestream bench --scenario speech --sessions "" --realtime-sessions 10,25,50 --stagger-s 1': PARSE,
     "gesturestream bench --scenario offline": PARSE,
     "gesturestream bench --scenario stream --sessions 25,100 --passes-per-chunk 1": PARSE,
+    "gesturestream bench --scenario instructions --sessions 8 --seconds 2 --against main": PARSE,  # test_bench_instructions
     "gesturestream bench --sessions 1,10,50,100": PARSE,
     # no camera on a build machine; the same paths from a video file: the talk.mp4 row,
     # tests/test_video_tracking.py
@@ -296,7 +297,8 @@ def test_track_a_video_to_a_vtuber_app_and_a_bvh(workspace):
 
     astronaut_video(workspace.folder / "talk.mp4", frames=30)  # the test photograph, panned: a person in view
     receiver = _receiver()
-    line = list(COMMANDS)[18].replace("127.0.0.1:39539", f"127.0.0.1:{receiver.getsockname()[1]}")
+    line = next(c for c in COMMANDS if c.startswith("gesturestream track talk.mp4"))
+    line = line.replace("127.0.0.1:39539", f"127.0.0.1:{receiver.getsockname()[1]}")
     result = workspace.sh(line)
     assert result.stderr == ""  # MediaPipe's, TFLite's, OpenCV's and protobuf's own lines stay hidden (--verbose shows them)
     summary = json.loads(result.stdout)

@@ -5,7 +5,6 @@ them. Skipped, with the reason, where Chromium or its driver is not installed, e
 where GESTURESTREAM_REQUIRE_BROWSER=1 (.ci/run sets it): there a missing browser fails."""
 
 import asyncio
-import base64
 import json
 import os
 import shutil
@@ -126,34 +125,8 @@ def _wait(driver, condition, seconds: float, what: str):
     raise AssertionError(f"timed out waiting for {what}: {driver.execute_script('return JSON.stringify(window.viewerState)')}")
 
 
-def _canvas_png(driver) -> bytes:
-    data_url = driver.execute_script("return document.querySelector('canvas').toDataURL('image/png')")
-    return base64.b64decode(data_url.split(",", 1)[1])
-
-
 def _console_errors(driver) -> list[str]:
     return [entry["message"] for entry in driver.get_log("browser") if entry["level"] in ("SEVERE", "ERROR")]
-
-
-@browser_test
-def test_a_clip_session_in_the_browser_draws_moving_frames(tmp_path):
-    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, speech=False)) as server:
-        driver = _browser()
-        try:
-            driver.get(f"http://127.0.0.1:{server.port}/")
-            driver.find_element("id", "play-clip").click()
-            _wait(driver, "return window.viewerState.frames > 20", 20, "clip frames")
-            first = _canvas_png(driver)
-            time.sleep(0.7)
-            second = _canvas_png(driver)
-            (tmp_path / "first.png").write_bytes(first)
-            assert first != second  # the figure moved between the two
-            stats = driver.find_element("id", "stats").text
-            assert "frames" in stats and "dropped   0" in stats
-            driver.save_screenshot(str(tmp_path / "viewer.png"))
-            assert _console_errors(driver) == []
-        finally:
-            driver.quit()
 
 
 # The share of the canvas that is the mannequin's (its lit blue-grey: blue well above
@@ -182,7 +155,7 @@ return [body / (copy.width * copy.height), body ? changed / body : 0];
 
 
 @browser_test
-def test_the_mannequin_is_drawn_and_moves_and_the_stick_figure_is_a_toggle(tmp_path):
+def test_a_clip_session_draws_a_moving_mannequin_and_the_stick_figure_is_a_toggle(tmp_path):
     """The default figure is a body (capsules bound to the served bones, a head with the
     face on it): it fills a good part of the picture and its pixels change as the clip
     plays; the stick figure covers far less; the upper-body camera shows the body larger."""
@@ -200,6 +173,8 @@ def test_the_mannequin_is_drawn_and_moves_and_the_stick_figure_is_a_toggle(tmp_p
             time.sleep(0.7)
             share_later, changed = driver.execute_script(_BODY_PIXELS)
             driver.save_screenshot(str(tmp_path / "mannequin.png"))
+            stats = driver.find_element("id", "stats").text
+            assert "frames" in stats and "dropped   0" in stats
             assert share > 0.02 and share_later > 0.02, (share, share_later)
             assert changed > 0.05, changed  # the body moved, not only lines
             assert driver.execute_script("return window.viewerState.headOnScreen")  # framed: the head is in the picture

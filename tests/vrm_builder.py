@@ -76,16 +76,9 @@ def write_vrm(path: Path, seed: int = 0) -> Path:
     nodes[head]["children"].append(face_node)
     body_node = len(nodes)
     nodes.append({"name": "body", "mesh": 1, "skin": 0})
-    binary = positions.tobytes() + opened.tobytes() + np.array([0, 1, 2], np.uint16).tobytes() + b"\0\0"
-    views, accessors = (
-        [
-            {"buffer": 0, "byteOffset": 0, "byteLength": 36},
-            {"buffer": 0, "byteOffset": 36, "byteLength": 36},
-            {"buffer": 0, "byteOffset": 72, "byteLength": 6},
-        ],
-        [],
-    )
-    for array, kind, component in body:
+    binary, views, accessors = b"", [], []
+    mouth = [(positions, "VEC3", 5126), (opened, "VEC3", 5126), (np.array([0, 1, 2], np.uint16), "SCALAR", 5123)]
+    for array, kind, component in mouth + body:  # accessors 0-2: the mouth; 3-7: the body
         views.append({"buffer": 0, "byteOffset": len(binary), "byteLength": array.nbytes})
         accessor = {"bufferView": len(views) - 1, "componentType": component, "count": len(array), "type": kind}
         if kind == "VEC3":
@@ -110,26 +103,7 @@ def write_vrm(path: Path, seed: int = 0) -> Path:
         "skins": [{"joints": list(range(len(names))), "inverseBindMatrices": 7}],
         "buffers": [{"byteLength": len(binary)}],
         "bufferViews": views,
-        "accessors": [
-            {
-                "bufferView": 0,
-                "componentType": 5126,
-                "count": 3,
-                "type": "VEC3",
-                "min": positions.min(0).tolist(),
-                "max": positions.max(0).tolist(),
-            },
-            {
-                "bufferView": 1,
-                "componentType": 5126,
-                "count": 3,
-                "type": "VEC3",
-                "min": opened.min(0).tolist(),
-                "max": opened.max(0).tolist(),
-            },
-            {"bufferView": 2, "componentType": 5123, "count": 3, "type": "SCALAR"},
-            *accessors,
-        ],
+        "accessors": accessors,
         "extensions": {
             "VRMC_vrm": {
                 "specVersion": "1.0",

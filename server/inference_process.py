@@ -5,24 +5,19 @@ WebSocket messages) share one interpreter lock, so on two cores they take turns;
 child process the passes get a core of their own (``gesturestream bench --scenario
 speech`` shows the difference, docs/BENCHMARKS.md).
 
-The child loads the same model directory and word vectors, owns every pipeline and runs
-``models/batch.BatchRunner`` passes, exactly as the worker thread does (so a session's
-frames are the same in both). The two sides talk over one duplex pipe, each write a
-pickled list of the typed messages below (frozen dataclasses, read with ``match``):
-
-- parent -> child: ``OpenSession``, ``ToSession`` (one ``SessionInput``),
-  ``CloseSession`` (the pipe's end stops the child);
-- child -> parent: ``ChildReady``, ``FramesMade`` (frames, samples the pipeline has
-  taken in, late words), ``SessionFailed`` (an error code and a description),
-  ``ChildMetrics`` (every 0.5 s).
-
-The pipe is a socket pair framed by server/child_pipe.py (a length, then the pickle;
-the same code on both ends). Neither side uses a thread for it. The parent's end lives
-on the event loop (``_ChildPipe``, an asyncio protocol): writes never block the loop (what the kernel does not take waits in the
-transport's buffer, bounded by the sessions' audio backlog limits) and reads arrive as
-loop callbacks. The child reads everything waiting at the start of each round of
-passes. (Threads did this before: the parent's sender and receiver threads took ~14 %
-of its CPU at 100 sessions, measured per thread from /proc, the child's receiver ~5 %.)
+The child (server/inference_child.py) loads the same model directory and word vectors,
+owns every pipeline and runs ``models/batch.BatchRunner`` passes, exactly as the worker
+thread does (so a session's frames are the same in both). The two sides talk over one
+socket pair, each write a pickled list of the typed messages of server/child_pipe.py
+(parent -> child ``OpenSession``, ``ToSession``, ``CloseSession``: the pipe's end stops
+the child; child -> parent ``ChildReady``, ``FramesMade``, ``SessionFailed``,
+``ChildMetrics``), framed by the same code on both ends. Neither side uses a thread for
+it. The parent's end lives on the event loop (``_ChildPipe``, an asyncio protocol):
+writes never block the loop (what the kernel does not take waits in the transport's
+buffer, bounded by the sessions' audio backlog limits) and reads arrive as loop
+callbacks. The child reads everything waiting at the start of each round of passes.
+(Threads did this before: the parent's sender and receiver threads took ~14 % of its
+CPU at 100 sessions, measured per thread from /proc, the child's receiver ~5 %.)
 A child starts in the background
 (the server listens at once; messages of sessions that start before it is ready wait
 for it). If the child dies, every session it held fails (the sessions end with an
@@ -38,240 +33,39 @@ import contextlib
 import logging
 import multiprocessing
 import os
-import signal
 import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, cast
 
-import numpy as np
-from numpy.typing import NDArray
-
 from gesturestream.models.batch import (
-    BatchRunner,
-    BatchSession,
-    CollectedMetrics,
-    PassSpacing,
     PipelineFailure,
-    PipelineOptions,
     SessionInput,
 )
 from gesturestream.models.face import FaceModel
-from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.server.admission import InferenceLoad
-from gesturestream.server.child_pipe import BlockingEnd, RecordReader, encode
-from gesturestream.server.gc_tuning import settle_after_start
+from gesturestream.server.child_pipe import (
+    BlockingEnd,
+    ChildMetrics,
+    ChildReady,
+    CloseSession,
+    FramesMade,
+    FromChild,
+    OpenSession,
+    RecordReader,
+    SessionFailed,
+    ToChild,
+    ToSession,
+    encode,
+)
 from gesturestream.server.inference import OneWorkerLoad, SpeechWork
+from gesturestream.server.inference_child import child_main
 
 log = logging.getLogger(__name__)
 
-METRICS_EVERY_S = 0.5
 START_TIMEOUT_S = 120.0
-
-
-# ------------------------------------------------------------------ parent -> child
-
-
-@dataclass(frozen=True)
-class OpenSession:
-    session_id: str
-    options: PipelineOptions
-
-
-@dataclass(frozen=True)
-class ToSession:
-    session_id: str
-    item: SessionInput
-
-
-@dataclass(frozen=True)
-class CloseSession:
-    session_id: str
-
-
-ToChild = OpenSession | ToSession | CloseSession
-
-
-# ------------------------------------------------------------------ child -> parent
-
-
-@dataclass(frozen=True)
-class ChildReady:
-    pass
-
-
-@dataclass(frozen=True)
-class FramesMade:
-    session_id: str
-    frames: list[MotionFrame]
-    drained_samples: int  # input samples the pipeline has taken in, since the start
-    late_words: int
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        # Across the pipe as two stacked arrays, not two small ones per frame: 3,000
-        # frames a second pickled 6.9 -> 3.1 us a frame, loaded 3.6 -> 1.7 (measured).
-        frames = self.frames
-        with_curves = [frame.curves is not None for frame in frames]
-        if not frames or (any(with_curves) and not all(with_curves)):
-            return (FramesMade, (self.session_id, frames, self.drained_samples, self.late_words))
-        translations = np.stack([frame.translations for frame in frames])
-        rotations = np.stack([frame.rotations for frame in frames])
-        curves = np.stack([frame.curves for frame in frames]) if with_curves[0] else None  # type: ignore[misc]
-        seqs, times_s = [frame.seq for frame in frames], [frame.time_s for frame in frames]
-        arrays = (translations, rotations, curves)
-        return (_frames_made, (self.session_id, seqs, times_s, *arrays, self.drained_samples, self.late_words))
-
-
-def _frames_made(
-    session_id: str,
-    seqs: list[int],
-    times_s: list[float],
-    translations: NDArray[np.float64],
-    rotations: NDArray[np.float64],
-    curves: NDArray[np.float64] | None,
-    drained_samples: int,
-    late_words: int,
-) -> FramesMade:
-    frames = [
-        MotionFrame(seq, time_s, translations[index], rotations[index], None if curves is None else curves[index])
-        for index, (seq, time_s) in enumerate(zip(seqs, times_s, strict=True))
-    ]
-    return FramesMade(session_id, frames, drained_samples, late_words)
-
-
-@dataclass(frozen=True)
-class SessionFailed:
-    session_id: str
-    code: str  # a protocol error code (protocol/errors.py)
-    message: str
-
-
-@dataclass(frozen=True)
-class ChildMetrics:
-    samples: dict[str, list[float]]  # BatchMetrics name -> values since the last report
-    sessions: int  # sessions the child holds
-    clock_s: float  # the child's monotonic clock at this report
-    busy_s: float  # wall seconds its rounds of passes took since it started (admission.InferenceLoad)
-    audio_s: float  # seconds of session audio its passes took in since it started
-
-
-FromChild = ChildReady | FramesMade | SessionFailed | ChildMetrics
-
-
-def failure_message(session_id: str, error: BaseException) -> SessionFailed:
-    """An error as it crosses the pipe: its code (``internal_error`` unless it is a
-    ``PipelineFailure`` with one) and a one-line description."""
-    if isinstance(error, PipelineFailure):
-        return SessionFailed(session_id, error.code, error.message)
-    return SessionFailed(session_id, "internal_error", f"{type(error).__name__}: {error}")
-
-
-def _child_main(
-    connection: socket.socket,
-    model_dir: str,
-    max_batch: int,
-    pass_interval_s: float = 0.0,
-    parent_pid: int | None = None,
-    face_dir: str | None = None,
-) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group; the parent decides
-    die_with_parent(parent_pid)
-    _ChildLoop(BlockingEnd(connection), model_dir, max_batch, pass_interval_s, face_dir).serve()
-
-
-def die_with_parent(parent_pid: int | None, every_s: float = 0.5) -> None:
-    """End this child when the server dies, even a SIGKILLed one: the pipe's EOF stops a
-    serving child, but one still loading the model reads no pipe (seen: a child alive a
-    minute or two after its parent, reparented to pid 1). A daemon thread checks the
-    parent every ``every_s``. (Linux's parent-death signal would follow the spawner
-    *thread* that started the child, which ends once the child is ready.)"""
-    if parent_pid is None:
-        return
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(every_s)
-        os._exit(0)
-
-    threading.Thread(target=watch, name="gesturestream-parent-watch", daemon=True).start()
-
-
-class _ChildLoop:
-    """The child's side: the model loaded once, and a loop that takes everything waiting
-    on the pipe, runs rounds of batched passes while there is work, and sends back
-    frames, failures and metrics. The pipe's end (EOF) stops it."""
-
-    def __init__(
-        self, connection: BlockingEnd, model_dir: str, max_batch: int, pass_interval_s: float = 0.0, face_dir: str | None = None
-    ) -> None:
-        from gesturestream.models.word_vectors import WordVectors
-
-        self.connection = connection
-        model = OnnxGestureModel.load(Path(model_dir))
-        model.warm_up()
-        vectors = WordVectors.load()
-        face = None if face_dir is None else FaceModel.load(Path(face_dir))
-        # What loading made lives for good: full collections while serving skip it (measured
-        # at 100 sessions: a full collection in a pass 25-30 ms -> 0.2 ms); server/gc_tuning.py.
-        settle_after_start()
-        self.metrics = CollectedMetrics()
-        self.outgoing: list[FromChild] = []
-        self.runner = BatchRunner(model, vectors, max_batch, self.metrics, self._deliver, self._fail, face)
-        self.spacing = PassSpacing(pass_interval_s)
-
-    def _deliver(self, session_id: str, work: BatchSession, frames: list[MotionFrame]) -> None:
-        assert work.pipeline is not None
-        self.outgoing.append(FramesMade(session_id, frames, work.pipeline.input_samples, work.pipeline.late_words))
-
-    def _fail(self, session_id: str, work: BatchSession, error: BaseException) -> None:
-        self.outgoing.append(failure_message(session_id, error))
-
-    def _apply(self, message: ToChild) -> None:
-        match message:
-            case ToSession(session_id=session_id, item=item):
-                if (work := self.runner.get(session_id)) is not None:
-                    work.queue(item)
-            case OpenSession(session_id=session_id, options=options):
-                self.runner.add(session_id, BatchSession(options))
-            case CloseSession(session_id=session_id):
-                self.runner.remove(session_id)
-
-    def serve(self) -> None:
-        self.connection.send([ChildReady()])
-        last_metrics = time.monotonic()
-        busy_s = 0.0  # wall time of rounds, for admission (server/admission.InferenceLoad)
-        self.outgoing.append(ChildMetrics({}, 0, last_metrics, busy_s, self.runner.audio_s_total))
-        try:
-            while True:
-                self.connection.poll(METRICS_EVERY_S)  # input, the pipe's end, or time for metrics
-                self.spacing.wait_turn()  # what arrives meanwhile joins this round's passes
-                round_began = time.monotonic()
-                while self.connection.poll():  # everything waiting, without blocking
-                    for message in self.connection.recv():
-                        self._apply(message)
-                more = True
-                while more:  # each pass's frames go back at once (a backlog takes several passes)
-                    try:
-                        more = self.runner.run_pass()
-                    except Exception:  # a bug: log it, keep serving the other sessions
-                        log.exception("inference pass failed")
-                        more = False
-                    now = time.monotonic()
-                    if now - last_metrics >= METRICS_EVERY_S:
-                        runner, busy_now = self.runner, busy_s + now - round_began
-                        report = ChildMetrics(self.metrics.take(), runner.sessions, now, busy_now, runner.audio_s_total)
-                        self.outgoing.append(report)
-                        last_metrics = now
-                    if self.outgoing:
-                        batch, self.outgoing[:] = list(self.outgoing), []
-                        self.connection.send(batch)
-                busy_s += time.monotonic() - round_began
-        except (EOFError, OSError):  # the parent closed its end (or is gone): stop
-            return
 
 
 class _ChildPipe(asyncio.Protocol):
@@ -367,7 +161,7 @@ class ProcessInferenceScheduler(OneWorkerLoad):
         parent_socket, child_socket = socket.socketpair()
         parent_end = BlockingEnd(parent_socket)
         process = context.Process(
-            target=_child_main,
+            target=child_main,
             args=(
                 child_socket,  # the spawn hands the child a duplicate of the descriptor
                 str(self.model.directory),

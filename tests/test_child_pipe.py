@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from gesturestream.models.batch import PcmChunk
-from gesturestream.server.child_pipe import BlockingEnd, RecordReader, encode
-from gesturestream.server.inference_process import CloseSession, FramesMade, ToSession, _ChildPipe
+from gesturestream.server.child_pipe import BlockingEnd, CloseSession, FramesMade, RecordReader, ToSession, encode
+from gesturestream.server.inference_process import _ChildPipe
 
 
 class _Transport:

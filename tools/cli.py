@@ -39,6 +39,12 @@ def package_version() -> str:
         return "unknown"
 
 
+# Where a user goes next from the help of the commands that feed engines and apps.
+EPILOGS = {
+    "serve": "Set-up guides for Unreal (Live Link), Unity, VTuber apps (VMC), Blender and the web: docs/ENGINES.md",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     from gesturestream.server import cli as serve_cli
     from gesturestream.tools import (
@@ -57,7 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     from gesturestream.training import cli as train_cli
 
-    parser = argparse.ArgumentParser(prog="gesturestream", description="speech / motion capture to streamed skeletal animation")
+    parser = argparse.ArgumentParser(
+        prog="gesturestream",
+        description="speech / motion capture to streamed skeletal animation",
+        epilog=EPILOGS["serve"],
+    )
     parser.add_argument("--version", action="version", version=f"gesturestream {package_version()}")
     commands = parser.add_subparsers(dest="command", required=True)
     for name, module, text in (
@@ -80,7 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("asr-words", asr_words, "word timings from a real recogniser (PocketSphinx), <stem>.tsv beside each audio file"),
         ("track", track, "a person in video (file or camera) drives the skeleton: MediaPipe landmarks, retargeted"),
     ):
-        sub = commands.add_parser(name, help=text, description=text, formatter_class=HelpWithDefaults)
+        epilog = EPILOGS.get(name)
+        sub = commands.add_parser(name, help=text, description=text, epilog=epilog, formatter_class=HelpWithDefaults)
         module.add_arguments(sub)
         for action in sub._actions:  # argparse shows no help line at all for an option without help
             if action.help is None and action.option_strings and action.default not in (None, False):

@@ -36,7 +36,9 @@ SKELETON: dict[str, tuple[str | None, tuple[float, float, float]]] = {
 }
 
 
-def write_vrm(path: Path, seed: int = 0) -> Path:
+def write_vrm(path: Path, seed: int = 0, perfect_sync: bool = False) -> Path:
+    """``perfect_sync``: the mouth's morph is also a custom expression named as ARKit's
+    ``jawOpen`` (as perfect-sync avatars name theirs)."""
     rng = np.random.default_rng(seed)
     names = list(SKELETON)
     world_position: dict[str, np.ndarray] = {}
@@ -86,6 +88,7 @@ def write_vrm(path: Path, seed: int = 0) -> Path:
         accessors.append(accessor)
         binary += array.tobytes()
         binary += b"\0" * (-len(binary) % 4)
+    mouth_bind = [{"node": face_node, "index": 0, "weight": 1.0}]
     gltf = {
         "asset": {"version": "2.0", "generator": "gesturestream tests/vrm_builder.py"},
         "extensionsUsed": ["VRMC_vrm"],
@@ -116,7 +119,10 @@ def write_vrm(path: Path, seed: int = 0) -> Path:
                     "commercialUsage": "personalNonProfit",
                 },
                 "humanoid": {"humanBones": {name: {"node": index} for index, name in enumerate(names)}},
-                "expressions": {"preset": {"aa": {"morphTargetBinds": [{"node": face_node, "index": 0, "weight": 1.0}]}}},
+                "expressions": {
+                    "preset": {"aa": {"morphTargetBinds": mouth_bind}},
+                    **({"custom": {"jawOpen": {"morphTargetBinds": mouth_bind}}} if perfect_sync else {}),
+                },
             }
         },
     }

@@ -304,7 +304,8 @@ animate();
 // humanoid bone; for the trunk also its side axis, so it twists as the body does),
 // never by copying local rotations, whose rest differs between rigs. The head and hands
 // turn as the served ones have turned since the avatar was bound. Face curves drive
-// its expressions (VRM presets aa, ou, ee, blinkLeft, blinkRight).
+// its expressions (its own ARKit-named ones, "perfect sync", else the VRM presets aa, ou,
+// ee, blinkLeft, blinkRight).
 let humanoidMaps = [];
 fetch("/humanoid")
   .then((response) => (response.ok ? response.json() : Promise.reject(new Error(`HTTP ${response.status}`))))
@@ -332,7 +333,7 @@ const AVATAR_BONES = [
     [`${side}Toes`, [], null],
   ]),
 ];
-const avatar = { vrm: null, drive: [], servedIndex: {}, restWorld: {}, bindQuats: null, hipsRest: null, servedHipsBind: null, scale: 1 };
+const avatar = { vrm: null, drive: [], servedIndex: {}, restWorld: {}, bindQuats: null, hipsRest: null, servedHipsBind: null, scale: 1, arkit: null };
 
 function vrmName(unityName) {
   return unityName[0].toLowerCase() + unityName.slice(1); // HumanBodyBones -> VRM humanoid
@@ -377,6 +378,7 @@ function bindAvatar() {
     side && side.every(has) ? side : null,
   ]);
   avatar.bindQuats = null; // the next frame's served rotations are the reference for head and hands
+  avatar.arkit = null; // the first frame with curves says which ARKit-named expressions it has
   state.avatar = { name: avatar.vrm.meta?.name ?? "avatar", bones: avatar.drive.length, map: map ? map.name : null, aa: 0 };
 }
 
@@ -431,17 +433,34 @@ function poseAvatar(curves) {
     }
     node.updateMatrixWorld(true);
   }
-  if (curves && vrm.expressionManager) {
-    const c = (name) => curves[name] ?? 0;
-    const expressions = vrm.expressionManager;
+  if (curves && vrm.expressionManager) driveExpressions(vrm.expressionManager, curves);
+  vrm.update(1 / 30);
+}
+
+// A "perfect sync" avatar has expressions named as the ARKit curves (JawOpen or jawOpen
+// ...): they take the curves as they are. The VRM presets are the fallback: the mouth's
+// aa/ou/ee when the avatar has no JawOpen of its own, the blinks when no EyeBlink.
+function driveExpressions(expressions, curves) {
+  if (avatar.arkit === null) {
+    const byLowerName = Object.fromEntries(Object.keys(expressions.expressionMap).map((name) => [name.toLowerCase(), name]));
+    avatar.arkit = Object.fromEntries(
+      Object.keys(curves).filter((curve) => byLowerName[curve.toLowerCase()]).map((curve) => [curve, byLowerName[curve.toLowerCase()]]),
+    );
+    state.avatar.perfectSync = Object.keys(avatar.arkit).length;
+  }
+  for (const [curve, expression] of Object.entries(avatar.arkit)) expressions.setValue(expression, curves[curve]);
+  const c = (name) => curves[name] ?? 0;
+  if (!avatar.arkit.JawOpen) {
     expressions.setValue("aa", Math.min(1, Math.max(0, c("JawOpen") - c("MouthClose"))));
     expressions.setValue("ou", Math.max(c("MouthFunnel"), c("MouthPucker")));
     expressions.setValue("ee", (c("MouthStretchLeft") + c("MouthStretchRight") + c("MouthSmileLeft") + c("MouthSmileRight")) / 4);
+  }
+  if (!avatar.arkit.EyeBlinkLeft) {
     expressions.setValue("blinkLeft", c("EyeBlinkLeft"));
     expressions.setValue("blinkRight", c("EyeBlinkRight"));
-    state.avatar.aa = expressions.getValue("aa");
   }
-  vrm.update(1 / 30);
+  state.avatar.aa = expressions.getValue("aa");
+  state.avatar.jawOpen = avatar.arkit.JawOpen ? expressions.getValue(avatar.arkit.JawOpen) : null;
 }
 
 // For tests and the curious: per driven bone with an aim, the angle (degrees) between

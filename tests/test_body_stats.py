@@ -80,3 +80,22 @@ def test_pair_correlation_tells_the_same_motion_from_another(reference):
     assert pair_correlation(heights, heights) == pytest.approx(1.0)
     shifted = np.roll(heights, 90, axis=0)  # 6 s later
     assert pair_correlation(heights, shifted) < 0.5
+
+
+def test_jerk_is_compared_at_one_rate(reference):
+    """The same take at 15 fps and interpolated to 30 (scipy's Slerp, frames between):
+    its jerk at its own rate differs by far more than its jerk taken at 15 fps, which is
+    what the table compares against the BEAT reference (15 fps)."""
+    skeleton, translations, rotations, fps = reference
+    assert fps == 15
+    frames = len(rotations)
+    doubled = np.empty((2 * frames - 1, *rotations.shape[1:]))
+    times = np.arange(2 * frames - 1) / 2
+    for joint in range(rotations.shape[1]):
+        doubled[:, joint] = Slerp(np.arange(frames), Rotation.from_quat(rotations[:, joint]))(times).as_quat()
+    doubled_translations = np.repeat(translations, 2, axis=0)[: 2 * frames - 1]
+    at_15 = body_stats(skeleton, translations, rotations, fps)
+    at_30 = body_stats(skeleton, doubled_translations, doubled, 2 * fps)
+    assert at_15.hand_jerk_at_15_fps == at_15.hand_jerk
+    assert abs(at_30.hand_jerk_at_15_fps / at_15.hand_jerk_at_15_fps - 1) < 0.01  # the same frames
+    assert at_30.hand_jerk > 1.5 * at_30.hand_jerk_at_15_fps  # Slerp's kinks at 30 fps

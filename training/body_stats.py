@@ -25,7 +25,10 @@ forearm), so skeletons of any size and any facing compare. A hanging hand is nea
   over its mean, the largest: 1 for motion with no grid, the interval's ratio for
   motion that changes only on keyframes;
 - ``hand_speed`` (arm lengths/s), ``hand_jerk`` (arm lengths/s^3), ``foot_slide_cm_s``
-  (toe horizontal speed while the toe is within 2 cm of its lowest, median).
+  (toe horizontal speed while the toe is within 2 cm of its lowest, median);
+- ``hand_jerk_at_15_fps``: the jerk of the hands taken every ``round(fps / 15)`` frames:
+  finite-difference jerk grows with the frame rate, so motion at 30 fps and the BEAT
+  reference (15 fps) compare only at one rate, the reference's (the table's column).
 
 numpy only (no torch): the server's dependencies compute it.
 """
@@ -64,6 +67,9 @@ ROLES: dict[str, tuple[str, ...]] = {
 }
 
 
+JERK_COMPARED_AT_FPS = 15.0  # the BEAT reference's true rate
+
+
 @dataclass(frozen=True)
 class BodyStats:
     hand_raised_share: float
@@ -80,6 +86,7 @@ class BodyStats:
     hand_speed: float
     hand_jerk: float
     foot_slide_cm_s: float
+    hand_jerk_at_15_fps: float
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}
@@ -196,7 +203,8 @@ def body_stats(
     elbow_velocity = quat_to_axis_angle(quat_multiply(quat_conjugate(elbow_local[:-1]), elbow_local[1:])) * fps
     elbow_accel = np.linalg.norm(np.diff(elbow_velocity, axis=0), axis=-1) * fps  # (F-2, 2)
     hand_accel = np.linalg.norm(np.diff(velocity, axis=0), axis=-1).mean(axis=1) * fps
-    jerk = np.linalg.norm(np.diff(hands, n=3, axis=0), axis=-1).mean() * fps**3 if len(hands) > 3 else 0.0
+    jerk = _jerk(hands, fps)
+    step = max(1, round(fps / JERK_COMPARED_AT_FPS))
     return BodyStats(
         hand_raised_share=float(raised.mean()) if raised.size else float("nan"),
         elbow_flexion_deg=float(flexion.mean()),
@@ -212,7 +220,13 @@ def body_stats(
         hand_speed=float(speed.mean()) if speed.size else 0.0,
         hand_jerk=float(jerk),
         foot_slide_cm_s=_foot_slide(positions, [roles["toe_l"], roles["toe_r"]], fps),
+        hand_jerk_at_15_fps=_jerk(hands[::step], fps / step),
     )
+
+
+def _jerk(hands: Array, fps: float) -> float:
+    """Mean |third difference| of the hands' places (arm lengths/s^3)."""
+    return float(np.linalg.norm(np.diff(hands, n=3, axis=0), axis=-1).mean() * fps**3) if len(hands) > 3 else 0.0
 
 
 def _median_rotation(quats: Array) -> Array:
@@ -276,7 +290,7 @@ TABLE_COLUMNS = (
     ("hip sway cm", "hip_sway_cm", ">= 2"),
     ("zero accel", "zero_elbow_accel_share", "<= 0.2"),
     ("phase lock", "phase_lock", "<= 1.3"),
-    ("jerk", "hand_jerk", "0.5-2x ref"),
+    ("jerk at 15 fps", "hand_jerk_at_15_fps", "0.5-2x ref"),
     ("speakers r", "speakers_hand_height_r", "<= 0.7"),
     ("seeds r", "seeds_hand_height_r", "<= 0.9"),
 )

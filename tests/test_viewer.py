@@ -242,11 +242,13 @@ def test_a_vrm_avatar_follows_the_served_bones_and_its_mouth_the_jaw(tmp_path):
             # A perfect-sync avatar (an ARKit-named jawOpen of its own) takes the curve as it
             # is, and its aa preset is left alone.
             driver.find_element("id", "avatar").send_keys(str(write_vrm(tmp_path / "sync.vrm", perfect_sync=True)))
-            _wait(driver, "return window.viewerState.avatar && window.viewerState.avatar.perfectSync === 1", 20, "sync")
+            driver.find_element("id", "play-wav").click()  # the file again, from its start
+            _wait(driver, "return window.viewerState.avatar && window.viewerState.avatar.perfectSync === 1", 30, "sync")
             synced = []
-            for _ in range(30):
-                state = driver.execute_script("return [window.viewerState.face, window.viewerState.avatar]")
-                synced.append((state[1]["jawOpen"], state[1]["aa"]))
+            deadline = time.monotonic() + scaled(6)
+            while time.monotonic() < deadline:
+                state = driver.execute_script("return window.viewerState.avatar")
+                synced.append((state.get("jawOpen") or 0, state.get("aa") or 0))  # none until its curves come
                 time.sleep(0.05)
             assert max(jaw for jaw, _ in synced) > 0.1 and max(aa for _, aa in synced) == 0, synced
             assert _console_errors(driver) == []

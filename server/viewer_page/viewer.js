@@ -309,7 +309,10 @@ animate();
 let humanoidMaps = [];
 fetch("/humanoid")
   .then((response) => (response.ok ? response.json() : Promise.reject(new Error(`HTTP ${response.status}`))))
-  .then((body) => (humanoidMaps = body.maps))
+  .then((body) => {
+    humanoidMaps = body.maps;
+    bindAvatar(); // an avatar opened before the maps came
+  })
   .catch((error) => setStatus(`no humanoid map: ${error.message}`));
 
 // Humanoid bones in parent-first order, each with the bones its direction may aim at

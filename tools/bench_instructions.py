@@ -76,7 +76,11 @@ if toggle:
 print("RESULT", made[0], cpu_s, flush=True)
 """
 
-SUMMARY = re.compile(rb"^(?:summary|totals): (\d+)", re.MULTILINE)
+# A callgrind file's ``totals:`` line is its count (its ``summary:`` line says 0 when
+# collection starts off and is switched on later, as here); callgrind also prints the
+# total it collected on stderr: the two must agree.
+TOTALS = re.compile(rb"^totals: (\d+)", re.MULTILINE)
+COLLECTED = re.compile(rb"Collected : (\d+)")
 
 
 def _environment(import_root: Path | None) -> dict[str, str]:
@@ -105,10 +109,13 @@ def count_instructions(sessions: int, seconds: float, face: bool, import_root: P
     done = subprocess.run(command, env=_environment(import_root), capture_output=True, cwd=scratch)
     if done.returncode != 0 or b"RESULT" not in done.stdout:
         raise CommandError(f"the workload under callgrind failed: {done.stderr.decode(errors='replace')[-2000:]}")
-    totals = [int(m) for path in scratch.glob(out.name + "*") for m in SUMMARY.findall(path.read_bytes())]
+    counted = sum(int(m) for path in scratch.glob(out.name + "*") for m in TOTALS.findall(path.read_bytes()))
     for path in scratch.glob(out.name + "*"):
         path.unlink()
-    return sum(totals)
+    collected = sum(int(m) for m in COLLECTED.findall(done.stderr))
+    if counted != collected:
+        raise CommandError(f"callgrind's files count {counted} instructions, its own summary {collected}")
+    return counted
 
 
 def native_cpu_s(sessions: int, seconds: float, face: bool, import_root: Path | None, scratch: Path) -> float:

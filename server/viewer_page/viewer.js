@@ -191,6 +191,11 @@ function buildMannequin(description) {
   mannequin.framed = false; // the first frame sets the camera
 }
 
+// A joint's world place as the last poseMannequin left it.
+function jointWorld(j) {
+  return new THREE.Vector3().setFromMatrixPosition(mannequin.joints[j].matrixWorld);
+}
+
 const headWorld = new THREE.Vector3();
 function poseMannequin(records) {
   for (let j = 0; j < records.length && j < mannequin.joints.length; j++) {
@@ -198,9 +203,9 @@ function poseMannequin(records) {
     joint.position.set(0.01 * r.Location[0], 0.01 * r.Location[1], 0.01 * r.Location[2]);
     joint.quaternion.set(r.Rotation[0], r.Rotation[1], r.Rotation[2], r.Rotation[3]);
   }
+  mannequin.group.updateMatrixWorld(true); // every joint's world place, once a frame
   if (skeleton.head === undefined) return;
-  mannequin.group.updateMatrixWorld(true);
-  mannequin.joints[skeleton.head].getWorldPosition(headWorld);
+  headWorld.copy(jointWorld(skeleton.head));
   if (!mannequin.framed && headWorld.y > 0.3) {
     headHeightM = headWorld.y; // the rest offsets' axes differ between skeletons: the first pose says
     mannequin.framed = true;
@@ -260,20 +265,9 @@ for (const [id, key, after] of [["figure", "figure", showFigure], ["view", "view
 }
 
 function drawFrame(records) {
-  // Forward kinematics of LiveLink records: parents come before their children.
-  const world = [], rotation = [];
-  for (let j = 0; j < records.length; j++) {
-    const r = records[j];
-    const local = new THREE.Vector3(r.Location[0], r.Location[1], r.Location[2]).multiplyScalar(0.01);
-    const q = new THREE.Quaternion(r.Rotation[0], r.Rotation[1], r.Rotation[2], r.Rotation[3]);
-    if (r.Parent < 0) {
-      world.push(local);
-      rotation.push(q);
-    } else {
-      world.push(local.applyQuaternion(rotation[r.Parent]).add(world[r.Parent]));
-      rotation.push(rotation[r.Parent].clone().multiply(q));
-    }
-  }
+  // The joints' world positions: the mannequin's forward kinematics (poseMannequin), for
+  // the stick figure too.
+  const world = records.map((_, j) => jointWorld(j));
   const segments = [];
   for (let j = 1; j < records.length; j++) {
     if (records[j].Parent === 0) continue; // the root is the ground point under the body, not a bone
@@ -386,7 +380,7 @@ function bindAvatar() {
 }
 
 function servedPosition(bone) {
-  return mannequin.joints[avatar.servedIndex[bone]].getWorldPosition(new THREE.Vector3());
+  return jointWorld(avatar.servedIndex[bone]);
 }
 
 function servedQuaternion(bone) {
@@ -544,8 +538,8 @@ function openSession(start, onReady) {
       const now = performance.now();
       state.arrivals.push(now);
       if (audioStartMs !== null) state.latenciesMs.push(now - audioStartMs - 1000 * message.time_s);
-      const world = drawFrame(message.joints);
       poseMannequin(message.joints);
+      const world = drawFrame(message.joints);
       poseAvatar(message.curves);
       if (message.curves && skeleton.head !== undefined) drawFace(message.curves, world[skeleton.head]);
     } else if (message.type === "dropped") {

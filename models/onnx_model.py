@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from gesturestream.models.audio_features import AudioFeatureConfig, mel_basis_for_features
 from gesturestream.models.motion_features import MotionLayout
+from gesturestream.models.voice_pacing import VoicePacingConfig
 
 DEFAULT_MODEL_DIR = Path(__file__).parent / "default"
 MODEL_FORMAT = "gesturestream-onnx"
@@ -97,6 +98,11 @@ class OnnxGestureModel:
         self.token_temperature = float(meta.get("token_temperature", 1.0))
         # A draw's noise held this many keyframes: the choice stands while the logits allow.
         self.token_hold_keyframes = int(meta.get("token_hold_keyframes", 1))
+        # The arms' pace from the voice (models/voice_pacing.py); None: poses as decoded.
+        try:
+            self.voice_pacing = VoicePacingConfig.from_dict(meta["voice_pacing"]) if "voice_pacing" in meta else None
+        except (TypeError, ValueError) as error:
+            raise ModelLoadError(f"{directory}: voice_pacing: {error}") from error
         layers, _, heads, window, head_dim = meta["cache_shape"]
         self.cache_shape = (int(layers), int(heads), int(window), int(head_dim))
         self.layout = MotionLayout.from_dict(meta["layout"])
@@ -167,6 +173,16 @@ class OnnxGestureModel:
         self._check_inputs("decoder", self._decoder, expected)
         if self.layout.dim != self.motion_dim:
             raise ModelLoadError(f"layout has {self.layout.dim} dims, the model {self.motion_dim}")
+        pacing = self.voice_pacing
+        if pacing is not None:
+            # Its loudness must exist before a frame is made: within the look-ahead, no added latency.
+            if pacing.reach_frames > self.lookahead_frames:
+                raise ModelLoadError(
+                    f"voice pacing reaches {pacing.reach_frames} frames ahead, the look-ahead {self.lookahead_frames}"
+                )
+            unknown = sorted(set(pacing.joints) - set(self.layout.skeleton.names))
+            if unknown:
+                raise ModelLoadError(f"voice pacing joints not in the skeleton: {unknown}")
 
     @staticmethod
     def _check_inputs(graph: str, session: Any, expected: dict[str, list[int]]) -> None:

@@ -53,6 +53,7 @@ from gesturestream.models.pipeline_phases import (
     KeyframesToFrame,
     run_alone,
 )
+from gesturestream.models.voice_pacing import VoicePacing
 from gesturestream.models.word_vectors import WordVectors
 from gesturestream.models.words import TimedWord
 
@@ -82,11 +83,17 @@ class SpeechPipeline:
         self.fps = model.fps
         self.input_rate_hz = input_rate_hz or model.audio_config.sample_rate_hz
         face_stream = None if face is None else FaceStream(face, seed, model.fps)
-        self._features = AudioFeatures(model, self.input_rate_hz, face_stream, batched_features)
+        self._pacing = None
+        if model.voice_pacing is not None:
+            self._pacing = VoicePacing(
+                model.voice_pacing, model.layout.skeleton.names, model.fps, model.audio_frames_per_motion_frame
+            )
+            self._pacing.set_speaker(speaker, seed)
+        self._features = AudioFeatures(model, self.input_rate_hz, face_stream, batched_features, self._pacing)
         self._words = WordSettling(model, word_vectors, words_wait_s)
         self._encoder = EncoderStream(model)
         self._style = StyleGlide(model, speaker, seed, gain)
-        self._decoder = DecoderStream(model, seed, face_stream)
+        self._decoder = DecoderStream(model, seed, face_stream, self._pacing)
         self._finished = False
 
     # ------------------------------------------------------------ input
@@ -106,6 +113,8 @@ class SpeechPipeline:
     def set_style(self, speaker: int | None = None, gain: float | None = None) -> None:
         """Change speaker and/or gain; both glide over STYLE_GLIDE_S from where they are."""
         self._style.change(speaker, gain)
+        if self._pacing is not None and speaker is not None:
+            self._pacing.set_speaker(speaker, self.seed)
 
     def finish(self) -> None:
         """End of audio: pad with silence far enough for the last keyframe's look-ahead."""

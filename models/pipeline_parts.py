@@ -24,6 +24,7 @@ from gesturestream.models.face import FaceStream
 from gesturestream.models.keyframes import KeyframeInterpolator
 from gesturestream.models.motion import MotionFrame
 from gesturestream.models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
+from gesturestream.models.voice_pacing import VoicePacing
 from gesturestream.models.word_vectors import WordVectors
 from gesturestream.models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
 
@@ -41,10 +42,13 @@ class AudioFeatures:
     """Client audio -> the model's rate -> normalised feature rows, grouped per motion
     frame (``audio_frames_per_motion_frame`` rows each) until word settling takes them."""
 
-    def __init__(self, model: OnnxGestureModel, input_rate_hz: int, face: FaceStream | None, defer: bool) -> None:
+    def __init__(
+        self, model: OnnxGestureModel, input_rate_hz: int, face: FaceStream | None, defer: bool, pacing: VoicePacing | None = None
+    ) -> None:
         self.model = model
         self.input_rate_hz = input_rate_hz
         self.face = face  # reads the raw rows too (models/face.py)
+        self.pacing = pacing  # reads their log energy (models/voice_pacing.py)
         self._resampler = StreamingResampler(input_rate_hz, model.audio_config.sample_rate_hz)
         self._extractor = AudioFeatureExtractor(model.audio_config, mel_basis_t64=model.mel_basis_t64)
         self.input_samples = 0  # at the client's rate
@@ -120,6 +124,8 @@ class AudioFeatures:
         per = self.model.audio_frames_per_motion_frame
         if self.face is not None:
             self.face.push_rows(features)
+        if self.pacing is not None:
+            self.pacing.push_log_energy(features[:, self.model.audio_config.n_mels])
         self._rows.extend(self.model.normalise_audio(features))
         while len(self._rows) >= per:
             self.frames.append(np.concatenate(self._rows[:per]))
@@ -272,8 +278,11 @@ class DecoderStream:
     """The autoregressive keyframe decoder's state (fed-back pose, attention cache), the
     keyframes decoded and not yet framed, and the frames made from them."""
 
-    def __init__(self, model: OnnxGestureModel, seed: int, face: FaceStream | None = None) -> None:
+    def __init__(
+        self, model: OnnxGestureModel, seed: int, face: FaceStream | None = None, pacing: VoicePacing | None = None
+    ) -> None:
         self.model = model
+        self.pacing = pacing  # the arms' pace from the voice, applied as frames are made
         # A frame waits in ``faceless`` until its face is made too (with the shipped
         # model's look-ahead it always is: models/face.py).
         self.face = face
@@ -326,9 +335,12 @@ class DecoderStream:
         layout = self.model.layout
         joint = layout.translation_joint
         fps = self.model.fps
+        if self.total_frames is not None:
+            count = max(0, min(len(roots), self.total_frames - self.frames_out))
+            roots, rotations = roots[:count], rotations[:count]
+        if self.pacing is not None and len(rotations):
+            rotations = self.pacing.pace(rotations)
         for root, frame_rotations in zip(roots, rotations, strict=True):
-            if self.total_frames is not None and self.frames_out >= self.total_frames:
-                return
             translations = layout.static_translations.copy()
             translations[joint] = root
             seq = self.frames_out

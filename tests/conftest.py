@@ -142,6 +142,26 @@ def onnx_model(tiny_model):
 
 
 @pytest.fixture(scope="session")
+def paced_onnx_model(tiny_token_model, tmp_path_factory):
+    """The tiny token model exported again with pacing (its look-ahead is 3 frames, so
+    the pacing looks 1 ahead and smooths over 3: it reaches 2)."""
+    from gesturestream.models.onnx_model import OnnxGestureModel
+    from gesturestream.training.export import export
+
+    out = tmp_path_factory.mktemp("paced-model")
+    pacing = {"min_follow": 0.02, "follow_power": 2.0, "offhand_power_factor": 2.0, "lookahead_frames": 1}
+    export(tiny_token_model["run"] / "best.pt", out, store_dir=tiny_token_model["store"], voice_pacing=pacing)
+    return OnnxGestureModel.load(out)
+
+
+@pytest.fixture(scope="session")
+def token_onnx_model(tiny_token_model):
+    from gesturestream.models.onnx_model import OnnxGestureModel
+
+    return OnnxGestureModel.load(tiny_token_model["model"])
+
+
+@pytest.fixture(scope="session")
 def word_vectors():
     from gesturestream.models.word_vectors import WordVectors
 

@@ -41,17 +41,11 @@ def _same(a, b):
     )
 
 
-@pytest.fixture
-def token_onnx_model(tiny_token_model):
-    from gesturestream.models.onnx_model import OnnxGestureModel
-
-    return OnnxGestureModel.load(tiny_token_model["model"])
-
-
-@pytest.mark.parametrize("model_fixture", ["onnx_model", "token_onnx_model"])
+@pytest.mark.parametrize("model_fixture", ["onnx_model", "token_onnx_model", "paced_onnx_model"])
 def test_random_chunking_gives_identical_frames_and_matches_generate(request, model_fixture, word_vectors):
     """Also for a model with pose tokens: a session's draws are its seed's, keyframe by
-    keyframe, whatever the chunking."""
+    keyframe, whatever the chunking; and with voice pacing (its loudness and held
+    joints run frame by frame, whatever the pieces)."""
     onnx_model = request.getfixturevalue(model_fixture)
     audio = speechlike(6.2, 16000, 4).astype(np.float32)
     rng = np.random.default_rng(1)
@@ -244,10 +238,13 @@ def test_batched_generation_of_many_files_equals_one_at_a_time(request, trained,
     assert len(alone) == int(1.2 * 30)
 
 
-def test_features_computed_for_many_sessions_in_one_call_equal_each_alone(onnx_model, word_vectors):
+@pytest.mark.parametrize("model_fixture", ["onnx_model", "paced_onnx_model"])
+def test_features_computed_for_many_sessions_in_one_call_equal_each_alone(request, model_fixture, word_vectors):
     """The batch runner defers every session's feature windows and computes them in one
     call per pass (models/pipeline_phases.FEATURES): each session's frames must be
-    exactly those of the same audio through a pipeline on its own."""
+    exactly those of the same audio through a pipeline on its own (with voice pacing
+    too: its loudness arrives with the batch's features)."""
+    onnx_model = request.getfixturevalue(model_fixture)
     from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PipelineOptions
     from gesturestream.models.pipeline import generate_offline
 

@@ -121,6 +121,7 @@ def export(
     which: str = "auto",
     token_temperature: float = 1.0,
     token_hold_keyframes: int = 1,
+    voice_pacing: dict[str, Any] | None = None,
 ) -> Path:
     """The checkpoint's generator as ``encoder.onnx`` + ``decoder_step.onnx`` in
     ``out_dir``, each stamped with the metadata the server reads."""
@@ -134,6 +135,12 @@ def export(
     if model.config.pose_tokens:  # the draws' temperature in sessions (OnnxGestureModel.TokenDraws)
         meta["token_temperature"] = float(token_temperature)
         meta["token_hold_keyframes"] = int(token_hold_keyframes)
+    if voice_pacing is not None:  # the arms' pace from the voice in sessions (models/voice_pacing.py)
+        from gesturestream.models.motion_features import MotionLayout
+        from gesturestream.models.voice_pacing import VoicePacingConfig, arm_joints
+
+        names = MotionLayout.from_dict(meta["layout"]).skeleton.names
+        meta["voice_pacing"] = VoicePacingConfig(joints=arm_joints(names), **voice_pacing).to_dict()
     encoder_path, decoder_path = out_dir / "encoder.onnx", out_dir / "decoder_step.onnx"
     _export_graphs(model, encoder_path, decoder_path)
     for path in (encoder_path, decoder_path):
@@ -338,10 +345,22 @@ def main(argv: list[str] | None = None) -> int:
         "--token-hold-keyframes", type=int, default=1,
         help="pose tokens: keep each draw's noise this many keyframes (1: fresh every keyframe; more: fewer, steadier changes)",
     )  # fmt: skip
+    parser.add_argument(
+        "--voice-pacing", metavar="MIN,POWER,OFFHAND", default=None,
+        help="the arms' pace from the voice's loudness (models/voice_pacing.py): the share of the way an arm goes per "
+        "frame in silence, the loudness power, the off hand's power factor, e.g. 0.02,2,2 (default: off)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    pacing = None
+    if args.voice_pacing is not None:
+        try:
+            min_follow, power, offhand = (float(v) for v in args.voice_pacing.split(","))
+        except ValueError:
+            parser.error("--voice-pacing wants three numbers: MIN,POWER,OFFHAND")
+        pacing = {"min_follow": min_follow, "follow_power": power, "offhand_power_factor": offhand}
     export(
         args.checkpoint, args.out, args.model_version, args.store, args.inference_noise, args.weights,
-        args.token_temperature, args.token_hold_keyframes,
+        args.token_temperature, args.token_hold_keyframes, pacing,
     )  # fmt: skip
     report = parity(args.checkpoint, args.out, args.store, args.min_keyframes, args.weights)
     (args.out / "parity.json").write_text(json.dumps(report, indent=2) + "\n")

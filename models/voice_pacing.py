@@ -1,0 +1,183 @@
+"""Voice pacing: the arms move as fast as the voice lets them (one session's state).
+
+A decoder trained on synthetic voices keeps gesturing through a real voice's pauses and
+its soft syllables (issue 28: hand speed in pauses 0.72 of speech, loudness r 0.11 on
+real readers). Pacing keeps the decoder's poses and changes when the arms reach them:
+each frame, each arm joint goes a share ``k`` of the way from where it is to the
+model's rotation (a normalised linear step between unit quaternions, the first-order
+low-pass of a rotation), with
+
+    k = min_follow + (1 - min_follow) * level ** follow_power
+
+where ``level`` is the voice's loudness ``lookahead_frames`` ahead over its recent
+peak (0 in silence, 1 at the loudest syllable so far; the peak falls
+``level_fall_per_s`` nepers a second, so a quieter speaker reaches 1 again), averaged
+over ``smoothing_frames`` centred frames. Loud syllables let the arms through at once
+(a stroke lands on the stress), soft ones slow them, a pause nearly holds them; the
+next onset catches up. The speaker's off hand (left for even speaker ids, right for odd;
+the seed's parity for a session without one) follows with ``follow_power *
+offhand_power_factor``: it moves on the loudest syllables only, so one hand often moves
+alone. A step turns a joint by at most about ``max_step_deg`` (the share is cut to it):
+the catch-up on the first loud syllable after a pause is a stroke, not a jump. The loudness is the audio features' own log energy (``AudioFeatureConfig``:
+the RMS of each 60 Hz analysis window), which exists for ``lookahead_frames +
+smoothing_frames // 2`` frames ahead before any frame is made (the model's look-ahead
+is longer: ``check_reach``): no added latency, and every number depends only on the
+audio before it, so frames are identical under any chunking (tested).
+
+Off for a model whose metadata has no ``voice_pacing`` (tools/export_onnx.py
+``--voice-pacing``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+Float64Array = NDArray[np.float64]
+START_PEAK_RMS = 1e-4  # a level below speech at any sensible gain, -80 dBFS
+
+
+@dataclass(frozen=True)
+class VoicePacingConfig:
+    joints: tuple[str, ...]  # the paced joints (the arms: shoulders to hands)
+    min_follow: float = 0.02  # k in silence: a time constant of 1.6 s at 30 fps
+    follow_power: float = 2.0
+    offhand_power_factor: float = 2.0
+    lookahead_frames: int = 3
+    smoothing_frames: int = 3
+    level_fall_per_s: float = 0.5
+    max_step_deg: float = 8.0  # per frame and joint: a catch-up after a pause is a stroke, not a jump
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.min_follow <= 1.0:
+            raise ValueError("voice pacing: min_follow must be in (0, 1]")
+        if self.follow_power <= 0 or self.offhand_power_factor <= 0:
+            raise ValueError("voice pacing: powers must be positive")
+        if not 0.0 < self.max_step_deg <= 180.0:
+            raise ValueError("voice pacing: max_step_deg must be in (0, 180]")
+        if self.lookahead_frames < 0 or self.smoothing_frames < 1 or self.smoothing_frames % 2 == 0:
+            raise ValueError("voice pacing: lookahead_frames >= 0, smoothing_frames odd and >= 1")
+
+    @property
+    def reach_frames(self) -> int:
+        """How many frames after a frame its loudness must exist."""
+        return self.lookahead_frames + self.smoothing_frames // 2
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "joints": list(self.joints)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> VoicePacingConfig:
+        return cls(**{**data, "joints": tuple(data["joints"])})
+
+
+ARM_JOINT_WORDS = ("Shoulder", "UpperArm", "LowerArm", "Hand")
+
+
+def arm_joints(names: list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """The bundled skeleton's arm joints, shoulders to hands (fingers stay as made)."""
+    found = tuple(n for n in names if any(n.startswith(w + "_") for w in ARM_JOINT_WORDS))
+    if not found:
+        raise ValueError(f"voice pacing: no arm joints ({', '.join(ARM_JOINT_WORDS)}_L/_R) among {list(names)[:8]}...")
+    return found
+
+
+class VoicePacing:
+    """One session's pacing: the loudness it has heard and where each paced joint is."""
+
+    def __init__(
+        self, config: VoicePacingConfig, joint_names: tuple[str, ...], fps: float, audio_frames_per_motion_frame: int
+    ) -> None:
+        self.config = config
+        names = list(joint_names)
+        missing = [j for j in config.joints if j not in names]
+        if missing:
+            raise ValueError(f"voice pacing: joints {missing} not in the model's skeleton")
+        self._joints = np.array([names.index(j) for j in config.joints])
+        self._left = np.array([j.endswith("_L") for j in config.joints])
+        self._per_frame = audio_frames_per_motion_frame
+        self._peak_fall = math.exp(-config.level_fall_per_s / fps)
+        self._energy: list[float] = []  # mean square per audio frame, not yet a motion frame's
+        self._loudness: list[float] = []  # RMS per motion frame, from ``_first_loudness``
+        self._first_loudness = 0
+        self._levels: list[float] = []  # level per motion frame (before smoothing), from ``_first_level``
+        self._first_level = 0
+        self._peak = START_PEAK_RMS
+        self._held: Float64Array | None = None  # (paced joints, 4) where they are
+        self._offhand_is_left = True
+        self.frames_paced = 0
+
+    def set_speaker(self, speaker: int | None, seed: int) -> None:
+        """The off hand: the left for an even speaker id (right-handed), else the right."""
+        self._offhand_is_left = (speaker if speaker is not None else seed) % 2 == 0
+
+    def push_log_energy(self, log_rms: NDArray[np.floating]) -> None:
+        """The features' log-energy column, one value per audio frame, in order."""
+        self._energy.extend(np.exp(2.0 * np.asarray(log_rms, np.float64)).tolist())
+        per = self._per_frame
+        while len(self._energy) >= per:
+            self._loudness.append(math.sqrt(sum(self._energy[:per]) / per))
+            del self._energy[:per]
+        # Levels for every frame whose look-ahead loudness exists (the peak runs in order).
+        cfg = self.config
+        while self._first_level + len(self._levels) + cfg.lookahead_frames < self._first_loudness + len(self._loudness):
+            ahead = self._loudness[self._first_level + len(self._levels) + cfg.lookahead_frames - self._first_loudness]
+            self._peak = max(ahead, self._peak * self._peak_fall)
+            self._levels.append(ahead / self._peak)
+
+    def frames_ready(self) -> int:
+        """Frames whose level (with its smoothing window) is known."""
+        return self._first_level + len(self._levels) - self.config.smoothing_frames // 2
+
+    def _follow(self, frame: int) -> tuple[float, float]:
+        half = self.config.smoothing_frames // 2
+        lo = max(0, frame - half) - self._first_level
+        window = self._levels[lo : frame + half + 1 - self._first_level]
+        level = min(1.0, sum(window) / len(window))
+        cfg = self.config
+        main = cfg.min_follow + (1.0 - cfg.min_follow) * level**cfg.follow_power
+        off = cfg.min_follow + (1.0 - cfg.min_follow) * level ** (cfg.follow_power * cfg.offhand_power_factor)
+        return main, off
+
+    def pace(self, rotations: Float64Array) -> Float64Array:
+        """The next ``len(rotations)`` frames' rotations (n, J, 4) xyzw, paced (a copy)."""
+        count = len(rotations)
+        if count and self.frames_ready() < self.frames_paced + count:
+            raise RuntimeError(
+                f"voice pacing: frame {self.frames_paced + count - 1} before its loudness (known to {self.frames_ready() - 1})"
+            )
+        out = np.array(rotations, dtype=np.float64)
+        joints = self._joints
+        offhand = self._left == self._offhand_is_left
+        max_step_rad = math.radians(self.config.max_step_deg)
+        held = self._held if self._held is not None else (out[0, joints] if count else None)
+        for i in range(count):
+            frame = self.frames_paced + i
+            main, off = self._follow(frame)
+            share = np.where(offhand, off, main)[:, None]
+            target = out[i, joints]
+            dot = np.sum(target * held, axis=1, keepdims=True)
+            target = np.where(dot < 0.0, -target, target)
+            angle_rad = 2.0 * np.arccos(np.minimum(np.abs(dot), 1.0))  # the rotation between them
+            share = np.minimum(share, max_step_rad / np.maximum(angle_rad, 1e-12))
+            step = held + share * (target - held)
+            held = step / np.linalg.norm(step, axis=1, keepdims=True)
+            out[i, joints] = held
+        self._held = held
+        self.frames_paced += count
+        self._forget()
+        return out
+
+    def _forget(self) -> None:
+        """Drop levels and loudness no frame still to come reads."""
+        keep_from = self.frames_paced - self.config.smoothing_frames // 2
+        drop = max(0, keep_from - self._first_level)
+        del self._levels[:drop]
+        self._first_level += drop
+        drop = max(0, self._first_level + self.config.lookahead_frames - self._first_loudness)
+        del self._loudness[:drop]
+        self._first_loudness += drop

@@ -4,7 +4,7 @@ A decoder trained on synthetic voices keeps gesturing through a real voice's pau
 its soft syllables (issue 28: hand speed in pauses 0.72 of speech, loudness r 0.11 on
 real readers). Pacing keeps the decoder's poses and changes when the arms reach them:
 each frame, each arm joint goes a share ``k`` of the way from where it is to the
-model's rotation (a normalised linear step between unit quaternions, the first-order
+model's rotation (a moving average of the unit quaternions, normalised: the first-order
 low-pass of a rotation), with
 
     k = min_follow + (1 - min_follow) * level ** follow_power
@@ -17,12 +17,18 @@ over ``smoothing_frames`` centred frames. Loud syllables let the arms through at
 next onset catches up. The speaker's off hand (left for even speaker ids, right for odd;
 the seed's parity for a session without one) follows with ``follow_power *
 offhand_power_factor``: it moves on the loudest syllables only, so one hand often moves
-alone. A step turns a joint by at most about ``max_step_deg`` (the share is cut to it):
-the catch-up on the first loud syllable after a pause is a stroke, not a jump. The loudness is the audio features' own log energy (``AudioFeatureConfig``:
-the RMS of each 60 Hz analysis window), which exists for ``lookahead_frames +
-smoothing_frames // 2`` frames ahead before any frame is made (the model's look-ahead
-is longer: ``check_reach``): no added latency, and every number depends only on the
-audio before it, so frames are identical under any chunking (tested).
+alone. A step turns a joint by at most ``max_step_deg`` (the share is cut to it,
+measured from where the joint is at the start of the frames paced together): the
+catch-up on the first loud syllable after a pause is a stroke, not a jump.
+
+The loudness is the audio features' own log energy (``AudioFeatureConfig``: the RMS of
+each 60 Hz analysis window), which exists ``lookahead_frames + smoothing_frames // 2``
+frames ahead before any frame is made (the model's look-ahead is longer: checked when
+the model loads): no added latency, and every number depends only on the audio before
+it, so a session's frames are identical under any chunking (tested).
+
+Cost: one small moving average per frame and the loudness bookkeeping (instruction
+counts in docs/BENCHMARKS.md).
 
 Off for a model whose metadata has no ``voice_pacing`` (tools/export_onnx.py
 ``--voice-pacing``).
@@ -107,13 +113,17 @@ class VoicePacing:
         self._levels: list[float] = []  # level per motion frame (before smoothing), from ``_first_level``
         self._first_level = 0
         self._peak = START_PEAK_RMS
-        self._held: Float64Array | None = None  # (paced joints, 4) where they are
-        self._offhand_is_left = True
+        self._average: Float64Array | None = None  # (paced joints, 4): where they are, unnormalised
+        # Unit quaternions a rotation theta apart are 2 sin(theta / 4) apart (the chord).
+        self._max_chord = 2.0 * math.sin(math.radians(config.max_step_deg) / 4.0)
+        self._offhand_column = np.zeros(len(config.joints), np.intp)  # 0: the main hand's share, 1: the off hand's
+        self.set_speaker(None, 0)
         self.frames_paced = 0
 
     def set_speaker(self, speaker: int | None, seed: int) -> None:
         """The off hand: the left for an even speaker id (right-handed), else the right."""
-        self._offhand_is_left = (speaker if speaker is not None else seed) % 2 == 0
+        offhand_is_left = (speaker if speaker is not None else seed) % 2 == 0
+        self._offhand_column = (self._left == offhand_is_left).astype(np.intp)
 
     def push_log_energy(self, log_rms: NDArray[np.floating]) -> None:
         """The features' log-energy column, one value per audio frame, in order."""
@@ -144,30 +154,39 @@ class VoicePacing:
         return main, off
 
     def pace(self, rotations: Float64Array) -> Float64Array:
-        """The next ``len(rotations)`` frames' rotations (n, J, 4) xyzw, paced (a copy)."""
+        """The next ``len(rotations)`` frames' rotations (n, J, 4) xyzw, paced (a copy).
+
+        The moving average is kept unnormalised (each output is normalised), so its
+        step is a straight line in quaternion space, cut to the chord of ``max_step_deg``."""
         count = len(rotations)
-        if count and self.frames_ready() < self.frames_paced + count:
+        out = np.array(rotations, dtype=np.float64)
+        if not count:
+            return out
+        if self.frames_ready() < self.frames_paced + count:
             raise RuntimeError(
                 f"voice pacing: frame {self.frames_paced + count - 1} before its loudness (known to {self.frames_ready() - 1})"
             )
-        out = np.array(rotations, dtype=np.float64)
         joints = self._joints
-        offhand = self._left == self._offhand_is_left
-        max_step_rad = math.radians(self.config.max_step_deg)
-        held = self._held if self._held is not None else (out[0, joints] if count else None)
+        targets = out[:, joints]  # (n, paced joints, 4)
+        average = self._average if self._average is not None else targets[0]
+        follow = np.array([self._follow(self.frames_paced + i) for i in range(count)])  # (n, 2): main, off
+        share = follow[:, self._offhand_column][..., None]  # (n, paced joints, 1)
+        # q and -q are the same rotation: the first target on the side of where the joint
+        # is, each next one on the side of the one before it (frames a 30th of a second apart).
+        before = np.concatenate([average[None], targets[:-1]])
+        turns = np.where(np.einsum("njc,njc->nj", targets, before) < 0.0, -1.0, 1.0)
+        targets *= np.cumprod(turns, axis=0)[..., None]
+        limit_sq = self._max_chord**2
         for i in range(count):
-            frame = self.frames_paced + i
-            main, off = self._follow(frame)
-            share = np.where(offhand, off, main)[:, None]
-            target = out[i, joints]
-            dot = np.sum(target * held, axis=1, keepdims=True)
-            target = np.where(dot < 0.0, -target, target)
-            angle_rad = 2.0 * np.arccos(np.minimum(np.abs(dot), 1.0))  # the rotation between them
-            share = np.minimum(share, max_step_rad / np.maximum(angle_rad, 1e-12))
-            step = held + share * (target - held)
-            held = step / np.linalg.norm(step, axis=1, keepdims=True)
-            out[i, joints] = held
-        self._held = held
+            step = share[i] * (targets[i] - average)
+            # The chord against the average's length (it is under 1 while it averages).
+            chord_sq = np.einsum("jc,jc->j", step, step) / np.einsum("jc,jc->j", average, average)
+            if chord_sq.max() > limit_sq:  # a catch-up: cut the step to the limit
+                step *= np.minimum(1.0, self._max_chord / np.sqrt(np.maximum(chord_sq, 1e-30)))[:, None]
+            average = average + step
+            targets[i] = average
+        out[:, joints] = targets / np.sqrt(np.einsum("njc,njc->nj", targets, targets))[..., None]
+        self._average = average
         self.frames_paced += count
         self._forget()
         return out

@@ -75,4 +75,4 @@ async def test_scripts_serve_set_up_works_in_a_brand_new_venv(tmp_path):
         await server.wait()
     assert result.end is not None and result.errors == []
     assert len(result.frames) == len(pcm) // 2 * 30 // rate  # every frame of the 12.8 s of speech
-    assert result.ready["model"]["version"] == "prosody-2026-12-15"  # the bundled model, from the clone's install
+    assert result.ready["model"]["version"] == "tokens-paced-2026-12-24"  # the bundled model, from the clone's install

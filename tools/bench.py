@@ -255,7 +255,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inputs", type=int, default=5000, help="fuzz: hostile inputs to send (seeded, both transports)")
     parser.add_argument("--seed", type=int, default=0, help="fuzz: the generator's seed")
     parser.add_argument("--model", type=Path, default=None, help="speech/offline: model directory (default: bundled)")
-    parser.add_argument("--models", default=None, help="speech: comma-separated model directories, one row each (1 session)")
+    parser.add_argument(
+        "--models",
+        default=None,
+        help="speech: comma-separated model directories, one row each (1 session); instructions: one version each",
+    )
     parser.add_argument("--chunk-ms", type=float, default=20.0, help="speech: client audio chunk")
     parser.add_argument(
         "--face", choices=["on", "off"], default="on", help="speech/stream: sessions with the face (the server's default) or not"
@@ -369,7 +373,10 @@ def run(args: argparse.Namespace) -> int:
     if args.scenario == "instructions":
         from gesturestream.tools import bench_instructions
 
-        result = bench_instructions.measure(counts[0] if counts else 8, args.seconds, args.face == "on", args.against)
+        models = [Path(m).resolve() for m in args.models.split(",")] if args.models else None
+        result = bench_instructions.measure(
+            counts[0] if counts else 8, args.seconds, args.face == "on", args.against, models=models
+        )
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))
         table = bench_instructions.markdown(result)
     if args.scenario == "offline":

@@ -45,7 +45,7 @@ from gesturestream.models.word_vectors import WordVectors
 from gesturestream.tools.bench_speech import test_audio
 
 sessions, seconds, face, toggle = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "1", sys.argv[4] == "1"
-model = OnnxGestureModel.load(DEFAULT_MODEL_DIR)
+model = OnnxGestureModel.load(sys.argv[5] if len(sys.argv) > 5 and sys.argv[5] else DEFAULT_MODEL_DIR)
 vectors = WordVectors.load()
 face_model = load_face_model() if face else None
 audio = test_audio(seconds + 1.0, 16000)
@@ -92,11 +92,14 @@ def _environment(import_root: Path | None) -> dict[str, str]:
     return env
 
 
-def _workload_args(sessions: int, seconds: float, face: bool, toggle: bool) -> list[str]:
-    return [sys.executable, "-c", WORKLOAD, str(sessions), str(seconds), "1" if face else "0", "1" if toggle else "0"]
+def _workload_args(sessions: int, seconds: float, face: bool, toggle: bool, model_dir: Path | None) -> list[str]:
+    flags = ["1" if face else "0", "1" if toggle else "0", str(model_dir or "")]
+    return [sys.executable, "-c", WORKLOAD, str(sessions), str(seconds), *flags]
 
 
-def count_instructions(sessions: int, seconds: float, face: bool, import_root: Path | None, scratch: Path) -> int:
+def count_instructions(
+    sessions: int, seconds: float, face: bool, import_root: Path | None, scratch: Path, model_dir: Path | None = None
+) -> int:
     """Instructions the workload's part after start-up executes, by callgrind."""
     out = scratch / f"callgrind-{time.monotonic_ns()}.out"
     command = [
@@ -104,7 +107,7 @@ def count_instructions(sessions: int, seconds: float, face: bool, import_root: P
         "--tool=callgrind",
         "--instr-atstart=no",
         f"--callgrind-out-file={out}",
-        *_workload_args(sessions, seconds, face, toggle=True),
+        *_workload_args(sessions, seconds, face, toggle=True, model_dir=model_dir),
     ]
     done = subprocess.run(command, env=_environment(import_root), capture_output=True, cwd=scratch)
     if done.returncode != 0 or b"RESULT" not in done.stdout:
@@ -118,9 +121,14 @@ def count_instructions(sessions: int, seconds: float, face: bool, import_root: P
     return counted
 
 
-def native_cpu_s(sessions: int, seconds: float, face: bool, import_root: Path | None, scratch: Path) -> float:
+def native_cpu_s(
+    sessions: int, seconds: float, face: bool, import_root: Path | None, scratch: Path, model_dir: Path | None = None
+) -> float:
     done = subprocess.run(
-        _workload_args(sessions, seconds, face, toggle=False), env=_environment(import_root), capture_output=True, cwd=scratch
+        _workload_args(sessions, seconds, face, toggle=False, model_dir=model_dir),
+        env=_environment(import_root),
+        capture_output=True,
+        cwd=scratch,
     )
     match = re.search(rb"RESULT (\d+) ([0-9.e+-]+)", done.stdout)
     if done.returncode != 0 or match is None:
@@ -147,10 +155,13 @@ def remove_worktree(scratch: Path) -> None:
     subprocess.run(["git", "worktree", "remove", "--force", str(scratch / "worktree")], capture_output=True)
 
 
-def measure(sessions: int, seconds: float, face: bool, against: str | None, repeats: int = 2) -> dict[str, Any]:
+def measure(
+    sessions: int, seconds: float, face: bool, against: str | None, repeats: int = 2, models: list[Path] | None = None
+) -> dict[str, Any]:
     """Per version: the counts at ``seconds`` and ``2 * seconds`` (the longer one
     ``repeats`` times, to show the count repeats), the difference per session-second,
-    and a native timing of the longer run."""
+    and a native timing of the longer run. ``models``: this tree with each of these
+    model directories instead (one version each), rather than the bundled model."""
     if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
         raise CommandError("the instructions scenario needs valgrind (Debian: apt-get install valgrind)")
     from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
@@ -158,19 +169,25 @@ def measure(sessions: int, seconds: float, face: bool, against: str | None, repe
 
     with tempfile.TemporaryDirectory(prefix="gesturestream-instructions-") as name:
         scratch = Path(name)
-        versions: dict[str, Path | None] = {"this tree": None}
+        # version -> (the import root: None for this tree; the model directory: None for the bundled one)
+        versions: dict[str, tuple[Path | None, Path | None]] = {"this tree": (None, None)}
+        if models:
+            versions = {f"this tree, model {path}": (None, path) for path in models}
         try:
             if against:
-                versions[f"{against}"] = import_root_for(against, scratch)
+                versions[f"{against}"] = (import_root_for(against, scratch), None)
             counts: dict[str, dict[str, list[int]]] = {version: {"short": [], "long": []} for version in versions}
             for _ in range(repeats):  # alternating: version A, version B, A, B ...
-                for version, root in versions.items():
+                for version, (root, model_dir) in versions.items():
                     for length, audio_s in (("short", seconds), ("long", 2 * seconds)):
                         if length == "short" and counts[version]["short"]:
                             continue  # one short run suffices: the long ones show the repeatability
-                        counts[version][length].append(count_instructions(sessions, audio_s, face, root, scratch))
+                        counts[version][length].append(count_instructions(sessions, audio_s, face, root, scratch, model_dir))
                         print(json.dumps({"version": version, "audio_s": audio_s, "instructions": counts[version][length][-1]}))
-            cpu = {version: native_cpu_s(sessions, 2 * seconds, face, root, scratch) for version, root in versions.items()}
+            cpu = {
+                version: native_cpu_s(sessions, 2 * seconds, face, root, scratch, model_dir)
+                for version, (root, model_dir) in versions.items()
+            }
         finally:
             if against:
                 remove_worktree(scratch)

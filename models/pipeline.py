@@ -93,7 +93,7 @@ class SpeechPipeline:
         self._words = WordSettling(model, word_vectors, words_wait_s)
         self._encoder = EncoderStream(model)
         self._style = StyleGlide(model, speaker, seed, gain)
-        self._decoder = DecoderStream(model, seed, face_stream, self._pacing)
+        self._decoder = DecoderStream(model, seed, face_stream)
         self._finished = False
 
     # ------------------------------------------------------------ input
@@ -171,18 +171,28 @@ class SpeechPipeline:
         if not decoder.pending_keyframes:
             return None
         poses, gains = [pose for pose, _ in decoder.pending_keyframes], [gain for _, gain in decoder.pending_keyframes]
-        return KeyframesToFrame(poses, gains, decoder.interpolator.earlier)
+        earlier = decoder.interpolator.earlier
+        pacing = None
+        if self._pacing is not None:  # the session's first keyframe makes one frame, each later one an interval
+            interval = self.model.keyframe_interval
+            pacing = self._pacing.row(len(poses) * interval - (0 if earlier else interval - 1))
+        return KeyframesToFrame(poses, gains, earlier, pacing)
 
     def accept_framed(self, framed: FramedKeyframes) -> None:
         """The frames of every keyframe ``keyframes_to_frame`` gave (and, after the last
         keyframe, the session's last frames)."""
         decoder = self._decoder
-        for key, roots, rotations in framed:
+        for key, roots, rotations in framed.keys:
             decoder.interpolator.advance(key, len(roots))
             decoder.emit(roots, rotations)
+        if self._pacing is not None and framed.paced_average is not None:
+            self._pacing.advance(sum(len(roots) for _, roots, _ in framed.keys), framed.paced_average)
         decoder.pending_keyframes = []
         if decoder.all_decoded() and decoder.total_frames is not None:
-            decoder.emit(*decoder.interpolator.finish(decoder.total_frames))
+            roots, rotations = decoder.interpolator.finish(decoder.total_frames)
+            if self._pacing is not None and len(rotations):
+                rotations = self._pacing.pace(rotations)
+            decoder.emit(roots, rotations)
 
     @property
     def face_stream(self) -> FaceStream | None:

@@ -278,11 +278,8 @@ class DecoderStream:
     """The autoregressive keyframe decoder's state (fed-back pose, attention cache), the
     keyframes decoded and not yet framed, and the frames made from them."""
 
-    def __init__(
-        self, model: OnnxGestureModel, seed: int, face: FaceStream | None = None, pacing: VoicePacing | None = None
-    ) -> None:
+    def __init__(self, model: OnnxGestureModel, seed: int, face: FaceStream | None = None) -> None:
         self.model = model
-        self.pacing = pacing  # the arms' pace from the voice, applied as frames are made
         # A frame waits in ``faceless`` until its face is made too (with the shipped
         # model's look-ahead it always is: models/face.py).
         self.face = face
@@ -338,8 +335,6 @@ class DecoderStream:
         if self.total_frames is not None:
             count = max(0, min(len(roots), self.total_frames - self.frames_out))
             roots, rotations = roots[:count], rotations[:count]
-        if self.pacing is not None and len(rotations):
-            rotations = self.pacing.pace(rotations)
         for root, frame_rotations in zip(roots, rotations, strict=True):
             translations = layout.static_translations.copy()
             translations[joint] = root

@@ -41,6 +41,7 @@ from gesturestream.models.audio_features import FeatureWindows, frame_features
 from gesturestream.models.face import FaceStream, advance_faces
 from gesturestream.models.keyframes import Keyframe, interpolate_keyframes
 from gesturestream.models.onnx_model import DecoderState, Float32Array, OnnxGestureModel
+from gesturestream.models.voice_pacing import PacingRow, pace_rows
 
 Row = TypeVar("Row")
 Result = TypeVar("Result")
@@ -65,9 +66,16 @@ class KeyframesToFrame:
     poses: list[Float32Array]  # (D,) each, normalised, as the decoder gave them
     gains: list[float]
     earlier: list[Keyframe]  # the last keys framed, oldest first (2 at most)
+    pacing: PacingRow | None = None  # the voice pacing of their frames (models/voice_pacing.py)
 
 
-FramedKeyframes = list[tuple[Keyframe, NDArray[np.float64], NDArray[np.float64]]]  # (key, roots (n, 3), rotations (n, J, 4))
+@dataclass(frozen=True)
+class FramedKeyframes:
+    """A session's keyframes framed: (key, roots (n, 3), rotations (n, J, 4)) each, and
+    with voice pacing where its paced joints' moving average ended."""
+
+    keys: list[tuple[Keyframe, NDArray[np.float64], NDArray[np.float64]]]
+    paced_average: NDArray[np.float64] | None = None
 
 
 class PhasedPipeline(Protocol):
@@ -195,13 +203,26 @@ def frame_keyframes(model: OnnxGestureModel, rows: list[KeyframesToFrame]) -> li
             chain.append(key)
         at += len(row.poses)
     interpolated = interpolate_keyframes(earlier, keys, model.keyframe_interval)
-    out: list[FramedKeyframes] = []
-    at = 0
+    spans, at = [], 0
     for row in rows:
-        span = range(at, at + len(row.poses))
-        out.append([(keys[i], interpolated[i][0], interpolated[i][1]) for i in span])
+        spans.append(range(at, at + len(row.poses)))
         at += len(row.poses)
-    return out
+    paced_rows = [(row.pacing, span) for row, span in zip(rows, spans, strict=True) if row.pacing is not None]
+    averages: dict[int, NDArray[np.float64]] = {}
+    if paced_rows:  # every paced session's frames in one pass, frame by frame
+        targets = [np.concatenate([interpolated[i][1][:, pacing.joints] for i in span]) for pacing, span in paced_rows]
+        paced = pace_rows([pacing for pacing, _ in paced_rows], targets)
+        for (pacing, span), (rotations, average) in zip(paced_rows, paced, strict=True):
+            averages[span.start] = average
+            first = 0
+            for i in span:
+                count = len(interpolated[i][1])
+                interpolated[i][1][:, pacing.joints] = rotations[first : first + count]
+                first += count
+    return [
+        FramedKeyframes([(keys[i], interpolated[i][0], interpolated[i][1]) for i in span], averages.get(span.start))
+        for span in spans
+    ]
 
 
 def _accept_frames(pipeline: PhasedPipeline, framed: FramedKeyframes) -> None:

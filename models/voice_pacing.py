@@ -27,8 +27,9 @@ frames ahead before any frame is made (the model's look-ahead is longer: checked
 the model loads): no added latency, and every number depends only on the audio before
 it, so a session's frames are identical under any chunking (tested).
 
-Cost: one small moving average per frame and the loudness bookkeeping (instruction
-counts in docs/BENCHMARKS.md).
+Cost: per session the loudness bookkeeping and each frame's share (Python); the moving
+average itself runs for every session of a runner's ``KEYFRAMES`` phase at once
+(``pace_rows``; instruction counts in docs/BENCHMARKS.md).
 
 Off for a model whose metadata has no ``voice_pacing`` (tools/export_onnx.py
 ``--voice-pacing``).
@@ -153,42 +154,31 @@ class VoicePacing:
         off = cfg.min_follow + (1.0 - cfg.min_follow) * level ** (cfg.follow_power * cfg.offhand_power_factor)
         return main, off
 
-    def pace(self, rotations: Float64Array) -> Float64Array:
-        """The next ``len(rotations)`` frames' rotations (n, J, 4) xyzw, paced (a copy).
-
-        The moving average is kept unnormalised (each output is normalised), so its
-        step is a straight line in quaternion space, cut to the chord of ``max_step_deg``."""
-        count = len(rotations)
-        out = np.array(rotations, dtype=np.float64)
-        if not count:
-            return out
+    def row(self, count: int) -> PacingRow:
+        """The next ``count`` frames' shares, and where the joints are: what ``pace_rows``
+        needs for them (a runner's ``KEYFRAMES`` phase paces many sessions at once)."""
         if self.frames_ready() < self.frames_paced + count:
             raise RuntimeError(
                 f"voice pacing: frame {self.frames_paced + count - 1} before its loudness (known to {self.frames_ready() - 1})"
             )
-        joints = self._joints
-        targets = out[:, joints]  # (n, paced joints, 4)
-        average = self._average if self._average is not None else targets[0]
-        follow = np.array([self._follow(self.frames_paced + i) for i in range(count)])  # (n, 2): main, off
-        share = follow[:, self._offhand_column][..., None]  # (n, paced joints, 1)
-        # q and -q are the same rotation: the first target on the side of where the joint
-        # is, each next one on the side of the one before it (frames a 30th of a second apart).
-        before = np.concatenate([average[None], targets[:-1]])
-        turns = np.where(np.einsum("njc,njc->nj", targets, before) < 0.0, -1.0, 1.0)
-        targets *= np.cumprod(turns, axis=0)[..., None]
-        limit_sq = self._max_chord**2
-        for i in range(count):
-            step = share[i] * (targets[i] - average)
-            # The chord against the average's length (it is under 1 while it averages).
-            chord_sq = np.einsum("jc,jc->j", step, step) / np.einsum("jc,jc->j", average, average)
-            if chord_sq.max() > limit_sq:  # a catch-up: cut the step to the limit
-                step *= np.minimum(1.0, self._max_chord / np.sqrt(np.maximum(chord_sq, 1e-30)))[:, None]
-            average = average + step
-            targets[i] = average
-        out[:, joints] = targets / np.sqrt(np.einsum("njc,njc->nj", targets, targets))[..., None]
+        follow = np.array([self._follow(self.frames_paced + i) for i in range(count)]).reshape(count, 2)
+        return PacingRow(follow[:, self._offhand_column], self._average, self._joints, self._max_chord)
+
+    def advance(self, count: int, average: Float64Array) -> None:
+        """``count`` frames paced (``pace_rows`` gave ``average``)."""
         self._average = average
         self.frames_paced += count
         self._forget()
+
+    def pace(self, rotations: Float64Array) -> Float64Array:
+        """The next ``len(rotations)`` frames' rotations (n, J, 4) xyzw, paced (a copy)."""
+        out = np.array(rotations, dtype=np.float64)
+        if not len(out):
+            return out
+        row = self.row(len(out))
+        [(paced, average)] = pace_rows([row], [out[:, self._joints]])
+        out[:, self._joints] = paced
+        self.advance(len(out), average)
         return out
 
     def _forget(self) -> None:
@@ -200,3 +190,54 @@ class VoicePacing:
         drop = max(0, self._first_level + self.config.lookahead_frames - self._first_loudness)
         del self._loudness[:drop]
         self._first_loudness += drop
+
+
+@dataclass(frozen=True)
+class PacingRow:
+    """One session's next frames to pace."""
+
+    shares: Float64Array  # (frames, paced joints): the share of the way each frame goes
+    average: Float64Array | None  # (paced joints, 4): where the joints are (None: at the first frame)
+    joints: NDArray[np.intp]  # the paced joints' indices in a frame's rotations
+    max_chord: float  # the longest step, in quaternion space
+
+
+def _dot(a: Float64Array, b: Float64Array) -> Float64Array:
+    return np.sum(a * b, axis=-1)  # length 4: a plain loop, the same numbers for any other axes
+
+
+def pace_rows(rows: list[PacingRow], targets: list[Float64Array]) -> list[tuple[Float64Array, Float64Array]]:
+    """Each row's frames paced: ``targets[r]`` the model's rotations of its paced joints
+    (F_r, P, 4); returns each row's paced unit quaternions (F_r, P, 4) and its new
+    average. All rows in one vectorised pass, frame by frame (per-call numpy overhead,
+    not arithmetic, is the cost of a frame); row-wise, so a row's numbers are those it
+    gets alone. The moving average is kept unnormalised, so a step is a straight line in
+    quaternion space, cut to ``max_chord``; q and -q being the same rotation, each
+    target takes the sign of the one before it (the first: of where the joint is)."""
+    if not rows:
+        return []
+    frames = max(len(t) for t in targets)
+    count, joints = len(rows), targets[0].shape[1]
+    target = np.zeros((count, frames, joints, 4))
+    share = np.zeros((count, frames, joints))  # padding: a share of 0 leaves the average as it is
+    average = np.empty((count, joints, 4))
+    for r, (row, rotations) in enumerate(zip(rows, targets, strict=True)):
+        if len(row.shares) != len(rotations):
+            raise RuntimeError(f"voice pacing: {len(row.shares)} shares for {len(rotations)} frames")
+        target[r, : len(rotations)] = rotations
+        share[r, : len(rotations)] = row.shares
+        average[r] = rotations[0] if row.average is None else row.average
+    before = np.concatenate([average[:, None], target[:, :-1]], axis=1)
+    target *= np.cumprod(np.where(_dot(target, before) < 0.0, -1.0, 1.0), axis=1)[..., None]
+    limit = np.array([row.max_chord for row in rows])[:, None]
+    paced = np.empty_like(target)
+    for f in range(frames):
+        step = share[:, f, :, None] * (target[:, f] - average)
+        chord = np.sqrt(_dot(step, step) / _dot(average, average))  # against the average's length (under 1)
+        over = chord > limit
+        if over.any():  # a catch-up after a pause: cut the step to the limit
+            step *= np.where(over, limit / np.maximum(chord, 1e-30), 1.0)[..., None]
+        average = average + step
+        paced[:, f] = average
+    paced /= np.sqrt(_dot(paced, paced))[..., None]
+    return [(paced[r, : len(t)], average[r].copy()) for r, t in enumerate(targets)]

@@ -108,11 +108,12 @@ class VoicePacing:
         self._left = np.array([j.endswith("_L") for j in config.joints])
         self._per_frame = audio_frames_per_motion_frame
         self._peak_fall = math.exp(-config.level_fall_per_s / fps)
-        self._energy: list[float] = []  # mean square per audio frame, not yet a motion frame's
+        self._energy_tail = np.zeros(0)  # mean squares of audio frames not yet a motion frame's
         self._loudness: list[float] = []  # RMS per motion frame, from ``_first_loudness``
         self._first_loudness = 0
         self._levels: list[float] = []  # level per motion frame (before smoothing), from ``_first_level``
         self._first_level = 0
+        self._shares: list[tuple[float, float]] = []  # (main, off hand) per frame, from ``frames_paced``
         self._peak = START_PEAK_RMS
         self._average: Float64Array | None = None  # (paced joints, 4): where they are, unnormalised
         # Unit quaternions a rotation theta apart are 2 sin(theta / 4) apart (the chord).
@@ -128,31 +129,31 @@ class VoicePacing:
 
     def push_log_energy(self, log_rms: NDArray[np.floating]) -> None:
         """The features' log-energy column, one value per audio frame, in order."""
-        self._energy.extend(np.exp(2.0 * np.asarray(log_rms, np.float64)).tolist())
-        per = self._per_frame
-        while len(self._energy) >= per:
-            self._loudness.append(math.sqrt(sum(self._energy[:per]) / per))
-            del self._energy[:per]
+        per, cfg = self._per_frame, self.config
+        energy = np.concatenate([self._energy_tail, np.exp(2.0 * np.asarray(log_rms, np.float64))])
+        whole = len(energy) // per * per
+        self._loudness.extend(np.sqrt(energy[:whole].reshape(-1, per).mean(axis=1)).tolist())
+        self._energy_tail = energy[whole:]
         # Levels for every frame whose look-ahead loudness exists (the peak runs in order).
-        cfg = self.config
-        while self._first_level + len(self._levels) + cfg.lookahead_frames < self._first_loudness + len(self._loudness):
+        loudness_end = self._first_loudness + len(self._loudness)
+        while self._first_level + len(self._levels) + cfg.lookahead_frames < loudness_end:
             ahead = self._loudness[self._first_level + len(self._levels) + cfg.lookahead_frames - self._first_loudness]
             self._peak = max(ahead, self._peak * self._peak_fall)
             self._levels.append(ahead / self._peak)
+        # Shares for every frame whose smoothing window is known.
+        half, levels_end = cfg.smoothing_frames // 2, self._first_level + len(self._levels)
+        while self.frames_ready() + half < levels_end:
+            frame = self.frames_ready()
+            window = self._levels[max(0, frame - half) - self._first_level : frame + half + 1 - self._first_level]
+            level = min(1.0, sum(window) / len(window))
+            main = cfg.min_follow + (1.0 - cfg.min_follow) * level**cfg.follow_power
+            off = cfg.min_follow + (1.0 - cfg.min_follow) * level ** (cfg.follow_power * cfg.offhand_power_factor)
+            self._shares.append((main, off))
+        self._forget()
 
     def frames_ready(self) -> int:
-        """Frames whose level (with its smoothing window) is known."""
-        return self._first_level + len(self._levels) - self.config.smoothing_frames // 2
-
-    def _follow(self, frame: int) -> tuple[float, float]:
-        half = self.config.smoothing_frames // 2
-        lo = max(0, frame - half) - self._first_level
-        window = self._levels[lo : frame + half + 1 - self._first_level]
-        level = min(1.0, sum(window) / len(window))
-        cfg = self.config
-        main = cfg.min_follow + (1.0 - cfg.min_follow) * level**cfg.follow_power
-        off = cfg.min_follow + (1.0 - cfg.min_follow) * level ** (cfg.follow_power * cfg.offhand_power_factor)
-        return main, off
+        """Frames whose share (their level with its smoothing window) is known."""
+        return self.frames_paced + len(self._shares)
 
     def row(self, count: int) -> PacingRow:
         """The next ``count`` frames' shares, and where the joints are: what ``pace_rows``
@@ -161,14 +162,14 @@ class VoicePacing:
             raise RuntimeError(
                 f"voice pacing: frame {self.frames_paced + count - 1} before its loudness (known to {self.frames_ready() - 1})"
             )
-        follow = np.array([self._follow(self.frames_paced + i) for i in range(count)]).reshape(count, 2)
+        follow = np.array(self._shares[:count]).reshape(count, 2)
         return PacingRow(follow[:, self._offhand_column], self._average, self._joints, self._max_chord)
 
     def advance(self, count: int, average: Float64Array) -> None:
         """``count`` frames paced (``pace_rows`` gave ``average``)."""
         self._average = average
         self.frames_paced += count
-        self._forget()
+        del self._shares[:count]
 
     def pace(self, rotations: Float64Array) -> Float64Array:
         """The next ``len(rotations)`` frames' rotations (n, J, 4) xyzw, paced (a copy)."""
@@ -182,12 +183,12 @@ class VoicePacing:
         return out
 
     def _forget(self) -> None:
-        """Drop levels and loudness no frame still to come reads."""
-        keep_from = self.frames_paced - self.config.smoothing_frames // 2
-        drop = max(0, keep_from - self._first_level)
+        """Drop levels and loudness no share still to come reads."""
+        drop = max(0, self.frames_ready() - self.config.smoothing_frames // 2 - self._first_level)
         del self._levels[:drop]
         self._first_level += drop
-        drop = max(0, self._first_level + self.config.lookahead_frames - self._first_loudness)
+        unread = self._first_level + len(self._levels) + self.config.lookahead_frames - self._first_loudness
+        drop = max(0, min(len(self._loudness), unread))
         del self._loudness[:drop]
         self._first_loudness += drop
 

@@ -34,3 +34,15 @@ def test_matrix_flops_counted_from_the_profile_are_2_m_k_n(tmp_path):
 def test_one_core_rate_is_a_plausible_float32_rate():
     rate = core_flop_rate(seconds=0.2, size=256)
     assert 1e8 < rate < 1e13 and np.isfinite(rate)
+
+
+@pytest.mark.parametrize("model_fixture", ["onnx_model", "token_onnx_model"])
+def test_a_models_flops_per_session_second_count_its_decoder_and_encoder(request, model_fixture):
+    """Also for a model with pose tokens (the bundled one): its step takes the draw's noise."""
+    from gesturestream.tools.flops import model_flops
+
+    model = request.getfixturevalue(model_fixture)
+    report = model_flops(model)
+    per_call = sum(report[k]["matrix_flops"] + report[k]["other_flops"] for k in ("decoder_step", "encoder_call"))
+    assert report["decoder_step"]["matrix_flops"] > 0 and report["encoder_call"]["matrix_flops"] > 0
+    assert report["flops_per_session_second"] == pytest.approx(per_call * model.fps / model.keyframe_interval)

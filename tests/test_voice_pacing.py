@@ -180,3 +180,24 @@ def test_paced_hands_slow_down_in_the_pauses_of_speech_and_move_in_it(paced_onnx
     speech = slice(round(2.2 * 30), round(6.8 * 30))
     assert speeds["paced"][pause].mean() < 0.5 * speeds["unpaced"][pause].mean()
     assert speeds["paced"][speech].mean() > 1.2 * speeds["paced"][pause].mean()
+
+
+def test_the_evaluations_offline_takes_are_paced_as_a_session_paces_them(paced_onnx_model, token_onnx_model, tiny_token_model):
+    """`gesturestream evaluate STORE` generates held-out takes from the store's features,
+    not through a session: with a paced model it paces them from the features' own
+    log energy, so its figures are of what a session serves. The same decoder's frames
+    with and without: the arms differ, every other joint is the same."""
+    from gesturestream.models.feature_store import FeatureStore
+    from gesturestream.training.data import TrainingData
+    from gesturestream.training.evaluate import generate
+
+    data = TrainingData(FeatureStore(tiny_token_model["store"]), "validation")
+    take = data.takes[0]
+    frames = take.motion.shape[0]
+    features = data.features(take, 0, frames)
+    paced = generate(paced_onnx_model, features, take.speaker, 0, frames)
+    unpaced = generate(token_onnx_model, features, take.speaker, 0, frames)
+    arms = [paced_onnx_model.layout.skeleton.names.index(j) for j in paced_onnx_model.voice_pacing.joints]
+    others = [j for j in range(len(paced_onnx_model.layout.skeleton.names)) if j not in arms]
+    np.testing.assert_array_equal(paced.rotations[:, others], unpaced.rotations[:, others])
+    assert np.abs(paced.rotations[:, arms] - unpaced.rotations[:, arms]).max() > 1e-3

@@ -84,6 +84,8 @@ def model_flops(model: OnnxGestureModel) -> dict[str, Any]:
         "cache_v": state.cache_v[:, None],
         "cache_valid": state.cache_valid[None],
     }
+    if model.pose_tokens:  # the step's pose-token draw (models/onnx_model.TokenDraws)
+        decoder_feeds["token_noise"] = np.zeros((1, model.pose_tokens), np.float32)
     encoder_feeds = {
         "features": np.zeros((1, model.keyframe_interval, model.encoder_input_dim), np.float32),
         "encoder_state": model.initial_encoder_state[None],

@@ -82,11 +82,30 @@ def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int 
     roots.append(root)
     rots.append(rot)
     all_roots, all_rots = np.concatenate(roots)[:frames], np.concatenate(rots)[:frames]
+    if model.voice_pacing is not None:  # as a session serves it (models/voice_pacing.py)
+        all_rots = _paced(model, inputs, speaker, seed, all_rots)
     full_translations = np.broadcast_to(translations[:1], (frames, *translations.shape[1:])).copy()
     full_translations[:, joint] = all_roots
     motion = _motion(model, full_translations, all_rots)
     motion.normalised = keyframes
     return motion
+
+
+def _paced(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int | None, seed: int, rotations: Array) -> Array:
+    """The frames' rotations voice-paced from the take's own audio features (the encoder
+    inputs' normalised log-energy column, denormalised), as a session paces them."""
+    from gesturestream.models.voice_pacing import VoicePacing
+
+    assert model.voice_pacing is not None
+    per, dim, energy_column = model.audio_frames_per_motion_frame, model.audio_dim, model.audio_config.n_mels
+    audio = inputs[:, : per * dim].reshape(-1, dim) * model.audio_std + model.audio_mean
+    pacing = VoicePacing(model.voice_pacing, model.layout.skeleton.names, model.fps, per)
+    pacing.set_speaker(speaker, seed)
+    # The last frames' look-ahead: the take's end padded with its last loudness.
+    reach = model.voice_pacing.reach_frames + 1
+    log_energy = np.concatenate([audio[:, energy_column], np.repeat(audio[-1:, energy_column], reach * per)])
+    pacing.push_log_energy(log_energy)
+    return pacing.pace(rotations)
 
 
 def speed_per_frame(positions: Array, fps: float, joints: list[int] | None = None) -> Array:

@@ -348,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--voice-pacing", metavar="MIN,POWER,OFFHAND", default=None,
         help="the arms' pace from the voice's loudness (models/voice_pacing.py): the share of the way an arm goes per "
-        "frame in silence, the loudness power, the off hand's power factor, e.g. 0.02,2,2 (default: off)",
+        "frame in silence, the loudness power, the off hand's power factor, e.g. 0.012,2,4 (the bundled model's; default: off)",
     )  # fmt: skip
     args = parser.parse_args(argv)
     pacing = None

@@ -8,45 +8,68 @@ Every problem with a client message is a ``PeerError``; nothing else escapes.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeAlias
 
 import msgpack
 
 from gesturestream.protocol.errors import PeerError
+from gesturestream.protocol.fields import (
+    MAX_SESSION_TIME_S,
+    check_keys,
+    choice,
+    integer,
+    invalid,
+    number,
+    string,
+)
+from gesturestream.protocol.sources import clip, pose, speech
+from gesturestream.protocol.sources.clip import MAX_BLEND_S, ClipOptions, Play
+from gesturestream.protocol.sources.pose import LANDMARK_COUNT, MAX_LANDMARK_M, MAX_ROOT_M, Landmarks, PoseOptions
+from gesturestream.protocol.sources.speech import (
+    AUDIO_FORMATS,
+    MAX_GAIN,
+    MAX_SPEAKER_ID,
+    MAX_WORD_CHARS,
+    MAX_WORDS_WAIT_S,
+    SAMPLE_RATES_HZ,
+    Audio,
+    SpeechOptions,
+    Style,
+    Word,
+    Words,
+)
 
 PROTOCOL_VERSION = 1
-AUDIO_FORMATS = ("pcm_s16le", "f32le")
-SAMPLE_RATES_HZ = (8000, 16000, 22050, 24000, 32000, 44100, 48000)
 FRAME_FORMATS = ("livelink", "livelink-euler", "arrays")
 ENCODINGS = ("json", "msgpack")
 PACINGS = ("realtime", "asap")
 ROTATION_ORDERS = ("xyzw", "wxyz")
 COORDINATES = ("authored", "unreal", "unity")
 MAX_SUBJECT_CHARS = 64
-MAX_WORD_CHARS = 64
-MAX_GAIN = 3.0
-MAX_WORDS_WAIT_S = 5.0
-MAX_BLEND_S = 10.0
-MAX_SPEAKER_ID = 1_000_000
-# Session times (duration_s, at_s, word times) are bounded so that frame arithmetic on
-# them stays finite: a week of session time is far beyond any real session.
-MAX_SESSION_TIME_S = 7 * 24 * 3600.0
+# Re-exported for the modules that import them from here: each source's own names.
+__all__ = [
+    "AUDIO_FORMATS", "LANDMARK_COUNT", "MAX_BLEND_S", "MAX_GAIN", "MAX_LANDMARK_M", "MAX_ROOT_M", "MAX_SESSION_TIME_S",
+    "MAX_SPEAKER_ID", "MAX_WORDS_WAIT_S", "MAX_WORD_CHARS", "SAMPLE_RATES_HZ", "Audio", "ClipOptions", "Landmarks",
+    "Play", "PoseOptions", "SpeechOptions", "Style", "Word", "Words",
+]  # fmt: skip
 
 
 # ------------------------------------------------------------------ client messages
 
 
+SourceOptions: TypeAlias = ClipOptions | SpeechOptions | PoseOptions
+
+
 @dataclass(frozen=True)
 class Start:
+    """The session's common fields, and its source's own options (``options``: the block
+    of the source it names; on the wire every field is at the top level)."""
+
     version: int = PROTOCOL_VERSION
     subject: str | None = None  # None: the server names it (gesturestream-<n>, in ready)
     source: str = "clip"
-    speaker: int | None = None
-    sample_rate_hz: int = 16000
-    audio_format: str = "pcm_s16le"
     format: str = "livelink"
     encoding: str = "json"
     pacing: str = "realtime"
@@ -54,48 +77,29 @@ class Start:
     coordinates: str = "authored"
     duration_s: float | None = None
     token: str | None = field(default=None, repr=False)  # a secret: never in a log line
-    seed: int = 0  # speech: the style sample; the same seed gives the same motion
-    gain: float = 1.0  # speech: motion amount, 0 .. MAX_GAIN
-    words_wait_s: float | None = None  # speech: how late words may arrive and still count
     vmc_port: int | None = None  # this session also as VMC bundles to the client's own host, this port
     livelinkface_port: int | None = None  # this session's face also as Live Link Face packets to the client's host
     face_subject: str | None = None  # a Live Link Face phone subject whose face this session's frames carry
-    face: bool = True  # speech: the face's ARKit curves on every frame (when the server has a face model)
-    filter_min_cutoff_hz: float = 1.0  # pose: the 1-euro filter's cutoff at rest (lower: smoother, more lag)
-    filter_beta: float = 0.7  # pose: how fast its cutoff rises with speed (higher: less lag in fast motion)
+    options: SourceOptions = field(default_factory=ClipOptions)
 
+    def __post_init__(self) -> None:
+        expected = SOURCE_INPUTS[self.source].options if self.source in SOURCE_INPUTS else None
+        if expected is not None and not isinstance(self.options, expected):
+            raise TypeError(f"a {self.source} start takes {expected.__name__}, not {type(self.options).__name__}")
 
-@dataclass(frozen=True)
-class Style:
-    """Speech sessions: change speaker and/or gain mid-session (they glide, never pop)."""
+    @property
+    def speech(self) -> SpeechOptions:
+        """A speech session's options (a TypeError for another source's start)."""
+        if not isinstance(self.options, SpeechOptions):
+            raise TypeError(f"a {self.source} start has no speech options")
+        return self.options
 
-    speaker: int | None = None
-    gain: float | None = None
-
-
-@dataclass(frozen=True)
-class Audio:
-    data: bytes
-
-
-@dataclass(frozen=True)
-class Word:
-    word: str
-    start_s: float
-    end_s: float
-
-
-@dataclass(frozen=True)
-class Words:
-    words: tuple[Word, ...]
-
-
-@dataclass(frozen=True)
-class Play:
-    clip: str
-    loop: bool = False
-    blend_s: float = 0.3
-    at_s: float | None = None  # session time to start at; None: now
+    @property
+    def pose(self) -> PoseOptions:
+        """A pose session's options (a TypeError for another source's start)."""
+        if not isinstance(self.options, PoseOptions):
+            raise TypeError(f"a {self.source} start has no pose options")
+        return self.options
 
 
 @dataclass(frozen=True)
@@ -103,43 +107,30 @@ class End:
     pass
 
 
-LANDMARK_COUNT = 33  # MediaPipe's pose landmarks, in its order (models/pose_retarget.LANDMARKS)
-MAX_LANDMARK_M = 10.0  # world landmarks are metres from the hips: a body fits well inside
-MAX_ROOT_M = 100.0  # how far a tracked body may walk from where it started
-
-
-@dataclass(frozen=True)
-class Landmarks:
-    """Pose sessions: one video frame's body landmarks, MediaPipe's 33 world landmarks
-    (metres, origin between the hips, x to the image's right, y down, z away from the
-    camera), each one's visibility 0..1, and the frame's capture time."""
-
-    time_s: float
-    points: tuple[tuple[float, float, float], ...]
-    visibility: tuple[float, ...]
-    root_m: tuple[float, float, float] | None = None  # the body's move since tracking began, same axes
-
-
-ClientMessage = Start | Audio | Words | Play | Style | End | Landmarks
+ClientMessage: TypeAlias = Start | Audio | Words | Play | Style | End | Landmarks
 
 
 @dataclass(frozen=True)
 class SourceInputs:
     """What a session of one source takes while streaming, declared so the state machine
-    (protocol/session.py) routes and refuses by it: its message types, and the type a raw
-    binary payload is (None: the source takes none)."""
+    (protocol/session.py) routes and refuses by it: its message types, the type a raw
+    binary payload is (None: the source takes none), and its block of start options
+    with its parser (protocol/sources/<name>.py)."""
 
     messages: tuple[type, ...]
     binary: type | None
+    options: type = ClipOptions  # a source with no start options of its own takes the empty block
+    parse_options: Callable[[dict[str, Any]], Any] = clip.parse_options
+    option_keys: frozenset[str] = frozenset()
 
 
-# The session sources, by the name ``start.source`` gives. A new source is one entry
-# here (plus its message types above), one module under server/sources/ and one line
-# in its default_sources.
+# The session sources, by the name ``start.source`` gives. A new source is one module
+# under protocol/sources/ (its messages and options), one entry here, one module under
+# server/sources/ and one line in its default_sources.
 SOURCE_INPUTS: dict[str, SourceInputs] = {
-    "clip": SourceInputs(messages=(Play,), binary=None),
-    "speech": SourceInputs(messages=(Audio, Words, Style), binary=Audio),
-    "pose": SourceInputs(messages=(Landmarks,), binary=None),
+    "clip": SourceInputs((Play,), None, ClipOptions, clip.parse_options, clip.OPTION_KEYS),
+    "speech": SourceInputs((Audio, Words, Style), Audio, SpeechOptions, speech.parse_options, speech.OPTION_KEYS),
+    "pose": SourceInputs((Landmarks,), None, PoseOptions, pose.parse_options, pose.OPTION_KEYS),
 }
 SOURCES = tuple(SOURCE_INPUTS)
 
@@ -269,259 +260,78 @@ ServerMessage = Ready | FrameMessage | Dropped | EndMessage | ErrorMessage
 # ------------------------------------------------------------------ validation
 
 
-def _invalid(message: str) -> PeerError:
-    return PeerError("invalid_message", message)
-
-
-def _check_keys(obj: dict[str, Any], allowed: frozenset[str], kind: str) -> None:
-    if not all(isinstance(key, str) for key in obj):  # msgpack maps may have bin keys
-        raise _invalid(f"{kind}: field names must be strings")
-    unknown = sorted(set(obj) - allowed - {"type"})
-    if unknown:
-        raise _invalid(f"{kind}: unknown field(s) {unknown}")
-
-
-def _string(obj: dict[str, Any], key: str, default: str | None, kind: str, max_chars: int = 256) -> str:
-    value = obj.get(key, default)
-    if not isinstance(value, str):
-        raise _invalid(f"{kind}.{key} must be a string")
-    if not value or len(value) > max_chars:
-        raise _invalid(f"{kind}.{key} must have 1 to {max_chars} characters")
-    return value
-
-
-def _choice(obj: dict[str, Any], key: str, default: str, choices: tuple[str, ...], kind: str, code: str) -> str:
-    value = obj.get(key, default)
-    if not isinstance(value, str):
-        raise _invalid(f"{kind}.{key} must be a string")
-    if value not in choices:
-        raise PeerError(code, f"{kind}.{key}={value!r} is not one of {list(choices)}")
-    return value
-
-
-def _number(
-    obj: dict[str, Any], key: str, default: float | None, kind: str, minimum: float = 0.0, maximum: float = math.inf
-) -> float:
-    value = obj.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _invalid(f"{kind}.{key} must be a number")
-    try:
-        number = float(value)  # a 400-digit JSON integer does not fit a float
-    except OverflowError:
-        number = math.inf
-    if not math.isfinite(number) or number < minimum or number > maximum:
-        bounds = f">= {minimum}" if maximum == math.inf else f"within [{minimum}, {maximum}]"
-        raise _invalid(f"{kind}.{key} must be finite and {bounds}")
-    return number
-
-
-def _as_integer(value: object) -> int | None:
-    """JSON has one number type: 16000.0 is the integer 16000, as JSON Schema says too."""
-    if isinstance(value, bool):
-        return None
-    if isinstance(value, int):
-        return value
-    if isinstance(value, float) and value.is_integer():
-        return int(value)
-    return None
-
-
-def _integer(obj: dict[str, Any], key: str, default: int | None, kind: str) -> int:
-    value = _as_integer(obj.get(key, default))
-    if value is None:
-        raise _invalid(f"{kind}.{key} must be an integer")
-    return value
-
-
-def _bool(obj: dict[str, Any], key: str, default: bool, kind: str) -> bool:
-    value = obj.get(key, default)
-    if not isinstance(value, bool):
-        raise _invalid(f"{kind}.{key} must be true or false")
-    return value
-
-
-_START_KEYS = frozenset(Start.__dataclass_fields__)
+_COMMONSTART_FIELDS = frozenset(Start.__dataclass_fields__) - {"options"}
+START_FIELDS = _COMMONSTART_FIELDS.union(*(inputs.option_keys for inputs in SOURCE_INPUTS.values()))
 
 
 def _parse_start(obj: dict[str, Any]) -> Start:
-    _check_keys(obj, _START_KEYS, "start")
+    check_keys(obj, START_FIELDS, "start")
     if "version" not in obj:
-        raise _invalid("start.version is required")
-    version = _integer(obj, "version", None, "start")
+        raise invalid("start.version is required")
+    version = integer(obj, "version", None, "start")
     if version != PROTOCOL_VERSION:
         raise PeerError(
             "unsupported_version", f"protocol version {version} is not supported; this server speaks {PROTOCOL_VERSION}"
         )
     subject = None
     if obj.get("subject") is not None:
-        subject = _string(obj, "subject", None, "start", MAX_SUBJECT_CHARS)
+        subject = string(obj, "subject", None, "start", MAX_SUBJECT_CHARS)
         if not subject.isascii() or not subject.isprintable():
-            raise _invalid("start.subject must be printable ASCII (LiveLink reads names as ASCII)")
-    speaker = _speaker(obj, "start")
-    sample_rate_hz = _integer(obj, "sample_rate_hz", Start.sample_rate_hz, "start")
-    if sample_rate_hz not in SAMPLE_RATES_HZ:
-        raise PeerError("unsupported_sample_rate", f"sample_rate_hz={sample_rate_hz} is not one of {list(SAMPLE_RATES_HZ)}")
+            raise invalid("start.subject must be printable ASCII (LiveLink reads names as ASCII)")
+    # Every source's fields are checked whatever the source (a start that names a field
+    # wrongly is refused, not silently ignored); the session keeps its own source's block.
+    blocks = {name: inputs.parse_options(obj) for name, inputs in SOURCE_INPUTS.items()}
     duration_s = obj.get("duration_s")
     if duration_s is not None:
-        duration_s = _number(obj, "duration_s", None, "start", maximum=MAX_SESSION_TIME_S)
+        duration_s = number(obj, "duration_s", None, "start", maximum=MAX_SESSION_TIME_S)
     token = obj.get("token")
     if token is not None and not isinstance(token, str):
-        raise _invalid("start.token must be a string")
-    seed = _integer(obj, "seed", Start.seed, "start")
-    if not 0 <= seed < 2**63:
-        raise _invalid("start.seed must be a non-negative 64-bit integer")
-    gain = _gain(obj, Start.gain, "start")
-    words_wait_s = None
-    if obj.get("words_wait_s") is not None:
-        words_wait_s = _number(obj, "words_wait_s", None, "start", maximum=MAX_WORDS_WAIT_S)
-    filter_min_cutoff_hz = _number(obj, "filter_min_cutoff_hz", Start.filter_min_cutoff_hz, "start", maximum=30.0)
-    if filter_min_cutoff_hz <= 0:
-        raise _invalid("start.filter_min_cutoff_hz must be above 0")
-    filter_beta = _number(obj, "filter_beta", Start.filter_beta, "start", maximum=100.0)
-    vmc_port = None
-    if obj.get("vmc_port") is not None:
-        vmc_port = _integer(obj, "vmc_port", 0, "start")
-        if not 1 <= vmc_port <= 65535:
-            raise _invalid("start.vmc_port must be a UDP port, 1 to 65535")
+        raise invalid("start.token must be a string")
+    vmc_port = _port(obj, "vmc_port")
     face_subject = None
     if obj.get("face_subject") is not None:
-        face_subject = _string(obj, "face_subject", None, "start", MAX_SUBJECT_CHARS)
-    livelinkface_port = None
-    if obj.get("livelinkface_port") is not None:
-        livelinkface_port = _integer(obj, "livelinkface_port", 0, "start")
-        if not 1 <= livelinkface_port <= 65535:
-            raise _invalid("start.livelinkface_port must be a UDP port, 1 to 65535")
+        face_subject = string(obj, "face_subject", None, "start", MAX_SUBJECT_CHARS)
+    livelinkface_port = _port(obj, "livelinkface_port")
     opt = "unsupported_option"
+    source = choice(obj, "source", Start.source, tuple(SOURCE_INPUTS), "start", opt)  # registered now
     return Start(
-        face_subject=face_subject,
-        livelinkface_port=livelinkface_port,
-        face=_bool(obj, "face", Start.face, "start"),
         version=version,
         subject=subject,
-        source=_choice(obj, "source", Start.source, tuple(SOURCE_INPUTS), "start", opt),  # registered now
-        speaker=speaker,
-        sample_rate_hz=sample_rate_hz,
-        audio_format=_choice(obj, "audio_format", Start.audio_format, AUDIO_FORMATS, "start", "unsupported_audio_format"),
-        format=_choice(obj, "format", Start.format, FRAME_FORMATS, "start", opt),
-        encoding=_choice(obj, "encoding", Start.encoding, ENCODINGS, "start", opt),
-        pacing=_choice(obj, "pacing", Start.pacing, PACINGS, "start", opt),
-        rotation_order=_choice(obj, "rotation_order", Start.rotation_order, ROTATION_ORDERS, "start", opt),
-        coordinates=_choice(obj, "coordinates", Start.coordinates, COORDINATES, "start", opt),
+        source=source,
+        format=choice(obj, "format", Start.format, FRAME_FORMATS, "start", opt),
+        encoding=choice(obj, "encoding", Start.encoding, ENCODINGS, "start", opt),
+        pacing=choice(obj, "pacing", Start.pacing, PACINGS, "start", opt),
+        rotation_order=choice(obj, "rotation_order", Start.rotation_order, ROTATION_ORDERS, "start", opt),
+        coordinates=choice(obj, "coordinates", Start.coordinates, COORDINATES, "start", opt),
         duration_s=duration_s,
         token=token,
-        seed=seed,
-        gain=gain,
-        words_wait_s=words_wait_s,
         vmc_port=vmc_port,
-        filter_min_cutoff_hz=filter_min_cutoff_hz,
-        filter_beta=filter_beta,
+        livelinkface_port=livelinkface_port,
+        face_subject=face_subject,
+        options=blocks[source],
     )
 
 
-def _gain(obj: dict[str, Any], default: float, kind: str) -> float:
-    return _number(obj, "gain", default, kind, maximum=MAX_GAIN)
-
-
-def _speaker(obj: dict[str, Any], kind: str) -> int | None:
-    if obj.get("speaker") is None:
+def _port(obj: dict[str, Any], key: str) -> int | None:
+    if obj.get(key) is None:
         return None
-    speaker = _as_integer(obj["speaker"])
-    if speaker is None or not 0 <= speaker <= MAX_SPEAKER_ID:
-        raise _invalid(f"{kind}.speaker must be an integer in [0, {MAX_SPEAKER_ID}] or null")
-    return speaker
-
-
-def _parse_style(obj: dict[str, Any]) -> Style:
-    _check_keys(obj, frozenset({"speaker", "gain"}), "style")
-    if obj.get("speaker") is None and obj.get("gain") is None:
-        raise _invalid("style needs speaker and/or gain")
-    gain = None if obj.get("gain") is None else _gain(obj, 1.0, "style")
-    return Style(speaker=_speaker(obj, "style"), gain=gain)
-
-
-def _parse_words(obj: dict[str, Any]) -> Words:
-    _check_keys(obj, frozenset({"words"}), "words")
-    items = obj.get("words")
-    if not isinstance(items, list):
-        raise _invalid("words.words must be a list")
-    words = []
-    for index, item in enumerate(items):
-        kind = f"words.words[{index}]"
-        if not isinstance(item, dict):
-            raise _invalid(f"{kind} must be an object")
-        _check_keys(item, frozenset({"word", "start_s", "end_s"}), kind)
-        word = _string(item, "word", None, kind, MAX_WORD_CHARS)
-        start_s = _number(item, "start_s", None, kind, maximum=MAX_SESSION_TIME_S)
-        end_s = _number(item, "end_s", None, kind, maximum=MAX_SESSION_TIME_S)
-        if end_s < start_s:
-            raise _invalid(f"{kind}: end_s {end_s} is before start_s {start_s}")
-        words.append(Word(word, start_s, end_s))
-    return Words(tuple(words))
-
-
-def _parse_landmarks(obj: dict[str, Any]) -> Landmarks:
-    _check_keys(obj, frozenset({"time_s", "points", "visibility", "root_m"}), "landmarks")
-    time_s = _number(obj, "time_s", None, "landmarks", maximum=MAX_SESSION_TIME_S)
-    points = obj.get("points")
-    if not isinstance(points, list) or len(points) != LANDMARK_COUNT:
-        raise _invalid(f"landmarks.points must be a list of {LANDMARK_COUNT} [x, y, z] points")
-    parsed = []
-    for index, point in enumerate(points):
-        if not isinstance(point, list) or len(point) != 3:
-            raise _invalid(f"landmarks.points[{index}] must be [x, y, z]")
-        parsed.append(tuple(_coordinate(value, f"landmarks.points[{index}]") for value in point))
-    visibility = obj.get("visibility", [1.0] * LANDMARK_COUNT)
-    if not isinstance(visibility, list) or len(visibility) != LANDMARK_COUNT:
-        raise _invalid(f"landmarks.visibility must be a list of {LANDMARK_COUNT} numbers")
-    seen = tuple(_number({"v": v}, "v", None, f"landmarks.visibility[{i}]", maximum=1.0) for i, v in enumerate(visibility))
-    root_m = obj.get("root_m")
-    if root_m is not None:
-        if not isinstance(root_m, list) or len(root_m) != 3:
-            raise _invalid("landmarks.root_m must be [x, y, z] metres")
-        root_m = tuple(_coordinate(value, "landmarks.root_m", MAX_ROOT_M) for value in root_m)
-    return Landmarks(time_s=time_s, points=tuple(parsed), visibility=seen, root_m=root_m)  # type: ignore[arg-type]
-
-
-def _coordinate(value: object, kind: str, bound: float = MAX_LANDMARK_M) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _invalid(f"{kind} must hold numbers")
-    try:
-        number = float(value)
-    except OverflowError:
-        number = math.inf
-    if not math.isfinite(number) or abs(number) > bound:
-        raise _invalid(f"{kind}: coordinates must be finite metres within +-{bound}")
-    return number
-
-
-def _parse_play(obj: dict[str, Any]) -> Play:
-    _check_keys(obj, frozenset({"clip", "loop", "blend_s", "at_s"}), "play")
-    blend_s = _number(obj, "blend_s", Play.blend_s, "play", maximum=MAX_BLEND_S)
-    at_s = None if obj.get("at_s") is None else _number(obj, "at_s", None, "play", maximum=MAX_SESSION_TIME_S)
-    return Play(clip=_string(obj, "clip", None, "play"), loop=_bool(obj, "loop", False, "play"), blend_s=blend_s, at_s=at_s)
-
-
-def _parse_audio(obj: dict[str, Any]) -> Audio:
-    _check_keys(obj, frozenset({"data"}), "audio")
-    data = obj.get("data")
-    if not isinstance(data, bytes):
-        raise _invalid("audio.data must be binary (msgpack bin)")
-    return Audio(data)
+    port = integer(obj, key, 0, "start")
+    if not 1 <= port <= 65535:
+        raise invalid(f"start.{key} must be a UDP port, 1 to 65535")
+    return port
 
 
 def _parse_end(obj: dict[str, Any]) -> End:
-    _check_keys(obj, frozenset(), "end")
+    check_keys(obj, frozenset(), "end")
     return End()
 
 
 _PARSERS: dict[str, Callable[[dict[str, Any]], ClientMessage]] = {
     "start": _parse_start,
-    "words": _parse_words,
-    "play": _parse_play,
-    "style": _parse_style,
-    "audio": _parse_audio,
     "end": _parse_end,
-    "landmarks": _parse_landmarks,
+    **clip.PARSERS,
+    **speech.PARSERS,
+    **pose.PARSERS,
 }
 
 
@@ -529,10 +339,10 @@ def parse_client_message(obj: object) -> ClientMessage:
     if not isinstance(obj, dict):
         raise PeerError("malformed_message", f"a message must be an object, got {type(obj).__name__}")
     if not all(isinstance(key, str) for key in obj):  # msgpack maps may have bin keys
-        raise _invalid("field names must be strings")
+        raise invalid("field names must be strings")
     kind = obj.get("type")
     if not isinstance(kind, str):
-        raise _invalid("message has no string 'type' field")
+        raise invalid("message has no string 'type' field")
     parser = _PARSERS.get(kind)
     if parser is None:
         raise PeerError("unknown_message_type", f"unknown message type {kind!r}; expected one of {sorted(_PARSERS)}")

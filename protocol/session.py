@@ -131,14 +131,15 @@ class ServerProtocol:
 
     def _check_audio(self, data: bytes) -> None:
         assert self.start is not None
-        width = BYTES_PER_SAMPLE[self.start.audio_format]
+        width = BYTES_PER_SAMPLE[self.start.speech.audio_format]
         if not data:
             raise PeerError("bad_audio", "empty audio payload")
         if len(data) % width:
             raise PeerError(
-                "bad_audio", f"{len(data)} bytes is not a whole number of {self.start.audio_format} samples ({width} bytes each)"
+                "bad_audio",
+                f"{len(data)} bytes is not a whole number of {self.start.speech.audio_format} samples ({width} bytes each)",
             )
-        if self.start.audio_format == "f32le":
+        if self.start.speech.audio_format == "f32le":
             samples = np.frombuffer(data, dtype="<f4")
             if not np.all(np.isfinite(samples)) or np.max(np.abs(samples)) > F32_MAX_ABS_SAMPLE:
                 raise PeerError(

@@ -99,9 +99,9 @@ def test_ready_says_what_the_words_wait_costs(onnx_model):
 
     costs = {}
     for wait in (0.0, 0.5):
-        from gesturestream.protocol.messages import Start
+        from gesturestream.protocol.messages import SpeechOptions, Start
 
-        start = Start(source="speech", subject="x", words_wait_s=wait)
+        start = Start(source="speech", subject="x", options=SpeechOptions(words_wait_s=wait))
         context = SourceContext(ServerConfig(), Metrics(), ClipLibrary.load(), [], {})
         session = SpeechSession("x", start, _FakeScheduler(onnx_model), context)
         costs[wait] = session.model_description()["realtime_delay_ms"]

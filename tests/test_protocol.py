@@ -20,7 +20,7 @@ from gesturestream.protocol.formats import (
     livelink_datagram,
 )
 from gesturestream.protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
-from gesturestream.protocol.messages import Audio, End, Play, Start, Words, parse_client_message
+from gesturestream.protocol.messages import Audio, ClipOptions, End, Play, SpeechOptions, Start, Words, parse_client_message
 from gesturestream.protocol.session import ServerProtocol, State
 
 SCHEMA = json.loads((Path(messages.__file__).parent / "schema.json").read_text())
@@ -85,7 +85,7 @@ def test_start_defaults_and_full_form():
     full = {
         **START,
         "subject": "Avatar",
-        "source": "clip",
+        "source": "speech",
         "speaker": 3,
         "sample_rate_hz": 48000,
         "audio_format": "f32le",
@@ -98,7 +98,19 @@ def test_start_defaults_and_full_form():
         "token": "t",
     }
     parsed = parse_client_message(full)
-    assert isinstance(parsed, Start) and parsed.format == "arrays" and parsed.speaker == 3 and parsed.duration_s == 2.5
+    assert isinstance(parsed, Start) and parsed.format == "arrays" and parsed.duration_s == 2.5
+    assert parsed.speech == SpeechOptions(speaker=3, sample_rate_hz=48000, audio_format="f32le")
+    # The wire is flat: a clip start may carry speech fields; they are checked, and the
+    # session keeps its own source's block.
+    clip = parse_client_message({**full, "source": "clip"})
+    assert isinstance(clip, Start) and clip.options == ClipOptions()
+    with pytest.raises(TypeError, match="no speech options"):
+        _ = clip.speech
+    with pytest.raises(PeerError) as refused:
+        parse_client_message({**full, "source": "clip", "sample_rate_hz": 12345})
+    assert refused.value.code == "unsupported_sample_rate"
+    with pytest.raises(TypeError, match="takes SpeechOptions"):
+        Start(source="speech")  # a start in code names its source's block too
 
 
 BAD_MESSAGES = [
@@ -176,7 +188,7 @@ def test_schema_enums_are_the_codes_constants():
     assert tuple(start["coordinates"]["enum"]) == messages.COORDINATES
     assert tuple(start["audio_format"]["enum"]) == messages.AUDIO_FORMATS
     assert tuple(start["sample_rate_hz"]["enum"]) == messages.SAMPLE_RATES_HZ
-    assert set(start) - {"type"} == set(Start.__dataclass_fields__)
+    assert set(start) - {"type"} == messages.START_FIELDS  # the wire is flat: common fields and every source's
     assert SCHEMA["$defs"]["error"]["properties"]["code"]["enum"] == list(ERROR_CODES)
 
 

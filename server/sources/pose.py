@@ -57,7 +57,9 @@ class PoseSession(StreamCore):
         # fps is nominal: frames follow the client's video and carry its time_s
         super().__init__(session_id, start, ctx.library.fps, ctx.library.skeleton, ctx)
         self.idle_timeout_s: float | None = ctx.config.speech_idle_timeout_s
-        self._solver = PoseSolver(retarget, 1.0 / self.fps, PoseFilterSettings(start.filter_min_cutoff_hz, start.filter_beta))
+        self._solver = PoseSolver(
+            retarget, 1.0 / self.fps, PoseFilterSettings(start.pose.filter_min_cutoff_hz, start.pose.filter_beta)
+        )
         self._pending: deque[Landmarks] = deque()
         self._dropped_inputs = 0
         self._ended = False

@@ -52,18 +52,19 @@ class SpeechSession(StreamCore):
         # speech_queue_s of them before it drops the oldest for a slow reader.
         capacity = max(config.send_queue_frames, round(config.speech_queue_s * model.fps))
         # A phone's face (start.face_subject) replaces the speech face: none is computed.
-        face = start.face and scheduler.face is not None and start.face_subject is None
+        face = start.speech.face and scheduler.face is not None and start.face_subject is None
         super().__init__(session_id, start, model.fps, model.layout.skeleton, ctx, capacity, ARKIT_CURVES if face else ())
         self.idle_timeout_s: float | None = config.speech_idle_timeout_s
         self.scheduler = scheduler
-        self.words_wait_s = config.words_wait_s if start.words_wait_s is None else start.words_wait_s
+        speech = start.speech
+        self.words_wait_s = config.words_wait_s if speech.words_wait_s is None else speech.words_wait_s
         options = PipelineOptions(
-            start.speaker, start.seed, start.gain, start.sample_rate_hz, self.words_wait_s, start.audio_format, face
+            speech.speaker, speech.seed, speech.gain, speech.sample_rate_hz, self.words_wait_s, speech.audio_format, face
         )
-        self._bytes_per_sample = BYTES_PER_SAMPLE[start.audio_format]
+        self._bytes_per_sample = BYTES_PER_SAMPLE[start.speech.audio_format]
         self.work = SpeechWork(options, on_frames=self._on_frames, on_failed=self._on_failed)
         self._failure: BaseException | None = None  # the scheduler's word: the pipeline failed
-        self.max_backlog_samples = int(config.max_audio_backlog_s * start.sample_rate_hz)
+        self.max_backlog_samples = int(config.max_audio_backlog_s * start.speech.sample_rate_hz)
         self._samples_in = 0
         self._words_in = 0  # words accepted (MAX_WORDS_PER_AUDIO_S)
         self._arrivals: deque[tuple[int, float]] = deque()  # (samples received so far, loop time)
@@ -93,11 +94,11 @@ class SpeechSession(StreamCore):
             "version": model.version,
             "lookahead_ms": round(1000 * model.lookahead_frames / self.fps, 3),
             "keyframe_interval": model.keyframe_interval,
-            "speaker": self.start.speaker,
-            "speaker_known": model.knows_speaker(self.start.speaker),
+            "speaker": self.start.speech.speaker,
+            "speaker_known": model.knows_speaker(self.start.speech.speaker),
             "speakers": model.speaker_count,
-            "seed": self.start.seed,
-            "gain": self.start.gain,
+            "seed": self.start.speech.seed,
+            "gain": self.start.speech.gain,
             "words_wait_s": self.words_wait_s,
             "algorithmic_latency_ms_max": round(1000 * self.algorithmic_latency_s, 1),
             "realtime_delay_ms": round(1000 * self.pacing_delay_s, 1),
@@ -113,17 +114,17 @@ class SpeechSession(StreamCore):
         if isinstance(message, Audio):
             count = len(message.data) // self._bytes_per_sample  # whole samples: the protocol checked
             if self.work.queued_samples + count > self.max_backlog_samples:
-                limit_s = self.max_backlog_samples / self.start.sample_rate_hz
+                limit_s = self.max_backlog_samples / self.start.speech.sample_rate_hz
                 raise PeerError("audio_backlog", f"more than {limit_s:.0f} s of audio waiting; send at most real time")
             self._samples_in += count
             self._arrivals.append((self._samples_in, loop_time))
             if self._first_audio_time is None:
                 self._first_audio_time = loop_time
-                first_chunk_s = count / self.start.sample_rate_hz
+                first_chunk_s = count / self.start.speech.sample_rate_hz
                 self._origin = loop_time - first_chunk_s + min(first_chunk_s, MAX_CHUNK_ALLOWANCE_S)
             self.scheduler.submit(self.work, PcmChunk(message.data, count))
         elif isinstance(message, Words):
-            heard_s = self._samples_in / self.start.sample_rate_hz
+            heard_s = self._samples_in / self.start.speech.sample_rate_hz
             allowed = int(MAX_WORDS_PER_AUDIO_S * (heard_s + MAX_WORDS_AHEAD_S))
             if self._words_in + len(message.words) > allowed:
                 raise PeerError(
@@ -197,7 +198,7 @@ class SpeechSession(StreamCore):
     def _total_frames(self) -> int | None:
         if not self._ended:
             return None
-        return int(self._samples_in * self.fps // self.start.sample_rate_hz)
+        return int(self._samples_in * self.fps // self.start.speech.sample_rate_hz)
 
     async def produce(self) -> None:
         self.scheduler.register(self.session_id, self.work)
@@ -257,7 +258,7 @@ class SpeechSession(StreamCore):
         return self._end_time
 
     def frame_sent(self, message: FrameMessage, now: float) -> None:
-        rate = self.start.sample_rate_hz
+        rate = self.start.speech.sample_rate_hz
         model = self.scheduler.model
         instant = int(message.seq * rate / self.fps)
         needed_model = samples_needed_for_frame(model, message.seq, self.words_wait_s, self.work.options.face)

@@ -36,3 +36,17 @@ def test_the_count_repeats_and_grows_with_the_audio():
     assert 5e6 < row["instructions_per_session_s"] < 1e9, row
     assert row["sessions_per_core_at_that_rate"] > 1
     assert "instructions per session-second" in bench_instructions.markdown(result)
+
+
+def test_the_serving_side_counts_a_real_servers_frames_and_repeats():
+    """A real server under callgrind streams clip sessions to real WebSocket clients in
+    the test's process: every frame of the session time arrives, the count repeats
+    within 1 %, and the longer sessions' extra frames are what the figure divides."""
+    _require_valgrind()
+    row = bench_instructions.measure_serving(sessions=2, seconds=0.5, repeats=2)
+    assert row["frames"] == [2 * 15, 2 * 30]  # 30 fps of session time, each session
+    assert row["long_runs_spread_percent"] < 1.0, row
+    assert min(row["instructions_long"]) > 1.2 * row["instructions_short"], row
+    # Per frame: framing and sending JSON and the clip player's pose, not a server's start-up.
+    assert 1e4 < row["instructions_per_frame"] < 1e8, row
+    assert "serving" in bench_instructions.serving_markdown(row)

@@ -292,6 +292,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="speech: the server's --shed-late-s (with --max-load; 0: never shed; default: the server's)",
     )
     parser.add_argument(
+        "--side",
+        choices=["inference", "serving", "both"],
+        default="inference",
+        help="instructions: the inference side (audio to frames), the serving side (clip sessions' frames framed and "
+        "sent over WebSocket by a real server), or both",
+    )
+    parser.add_argument(
         "--against",
         default=None,
         metavar="REV",
@@ -374,11 +381,15 @@ def run(args: argparse.Namespace) -> int:
         from gesturestream.tools import bench_instructions
 
         models = [Path(m).resolve() for m in args.models.split(",")] if args.models else None
-        result = bench_instructions.measure(
-            counts[0] if counts else 8, args.seconds, args.face == "on", args.against, models=models
-        )
+        sessions = counts[0] if counts else 8
+        result, table = {}, ""
+        if args.side in ("inference", "both"):
+            result = bench_instructions.measure(sessions, args.seconds, args.face == "on", args.against, models=models)
+            table = bench_instructions.markdown(result)
+        if args.side in ("serving", "both"):
+            result["serving"] = bench_instructions.measure_serving(sessions, args.seconds)
+            table += "\n" + bench_instructions.serving_markdown(result["serving"])
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))
-        table = bench_instructions.markdown(result)
     if args.scenario == "offline":
         result = bench_speech.offline(args.model)
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))

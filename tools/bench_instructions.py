@@ -19,6 +19,7 @@ instruction rate now, hence how many sessions one core would hold at that rate.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import re
@@ -232,3 +233,132 @@ def markdown(result: dict[str, Any]) -> str:
     if flop:
         lines.append(f"\nThe model's own arithmetic: {flop / 1e6:.1f} MFLOP per session-second.")
     return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------ the serving side
+
+# A real server (no model: clip sessions) under callgrind, its clients in the bench's own
+# process (not counted): each session streams a looping clip as JSON LiveLink frames over
+# WebSocket, asap, for duration_s of session time. Collection is on from before the
+# sessions start to after they end, so the difference of two durations is the frames'
+# own cost: the clip player's pose, framing and sending.
+SERVER = r"""
+import asyncio, signal
+from gesturestream.server.app import GestureServer
+from gesturestream.server.config import ServerConfig
+
+async def main():
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await server.start()
+    stop = asyncio.Event()
+    asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+    print("PORT", server.ws_port, flush=True)
+    await stop.wait()
+    await server.stop()
+
+asyncio.run(main())
+"""
+SERVING_CLIP = "wave_right_hand"
+SERVER_START_TIMEOUT_S = 600.0  # imports under valgrind are slow
+
+
+async def _clip_sessions(port: int, sessions: int, seconds: float) -> int:
+    import websockets
+
+    start = {"type": "start", "version": 1, "source": "clip", "format": "livelink", "encoding": "json"}
+    start.update(pacing="asap", duration_s=seconds)
+
+    async def one() -> int:
+        async with websockets.connect(f"ws://127.0.0.1:{port}/", max_size=None, open_timeout=120) as ws:
+            await ws.send(json.dumps(start))
+            await ws.recv()  # ready
+            await ws.send(json.dumps({"type": "play", "clip": SERVING_CLIP, "loop": True}))
+            frames = 0
+            async for message in ws:
+                kind = json.loads(message).get("type")
+                if kind == "frame":
+                    frames += 1
+                elif kind == "end":
+                    return frames
+                elif kind == "error":
+                    raise CommandError(f"the serving workload's session failed: {message!r}")
+        return frames
+
+    return sum(await asyncio.gather(*(one() for _ in range(sessions))))
+
+
+def count_serving(sessions: int, seconds: float, scratch: Path) -> tuple[int, int]:
+    """Instructions the server executes while ``sessions`` clip sessions stream
+    ``seconds`` each, and the frames the clients received."""
+    import signal
+
+    out = scratch / f"callgrind-serving-{time.monotonic_ns()}.out"
+    command = ["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={out}", sys.executable, "-c", SERVER]
+    server = subprocess.Popen(
+        command, env=_environment(None), stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=scratch, text=True
+    )
+    try:
+        began = time.monotonic()
+        assert server.stdout is not None
+        line = server.stdout.readline()  # blocks until the server listens (or exits)
+        if not line.startswith("PORT") or time.monotonic() - began > SERVER_START_TIMEOUT_S:
+            raise CommandError(f"the server under callgrind did not start: {line!r}")
+        port = int(line.split()[1])
+        subprocess.run(["callgrind_control", "--instr=on", str(server.pid)], check=True, capture_output=True)
+        frames = asyncio.run(_clip_sessions(port, sessions, seconds))
+        subprocess.run(["callgrind_control", "--instr=off", str(server.pid)], check=True, capture_output=True)
+        server.send_signal(signal.SIGTERM)
+        _, stderr = server.communicate(timeout=SERVER_START_TIMEOUT_S)
+    finally:
+        if server.poll() is None:
+            server.kill()
+            server.wait()
+    counted = sum(int(m) for path in scratch.glob(out.name + "*") for m in TOTALS.findall(path.read_bytes()))
+    for path in scratch.glob(out.name + "*"):
+        path.unlink()
+    collected = sum(int(m) for m in COLLECTED.findall(stderr.encode()))
+    if counted != collected or counted == 0:
+        raise CommandError(f"callgrind's files count {counted} instructions, its own summary {collected}")
+    return counted, frames
+
+
+def measure_serving(sessions: int, seconds: float, repeats: int = 2) -> dict[str, Any]:
+    """The serving side per session-second: the counts at ``seconds`` and ``2 * seconds``
+    of session time (the longer ``repeats`` times), their difference over the extra
+    session-seconds, and per frame sent."""
+    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
+        raise CommandError("the instructions scenario needs valgrind (Debian: apt-get install valgrind)")
+    with tempfile.TemporaryDirectory(prefix="gesturestream-serving-") as name:
+        scratch = Path(name)
+        short, short_frames = count_serving(sessions, seconds, scratch)
+        print(json.dumps({"side": "serving", "seconds": seconds, "instructions": short, "frames": short_frames}))
+        long_runs, long_frames = [], 0
+        for _ in range(repeats):
+            count, long_frames = count_serving(sessions, 2 * seconds, scratch)
+            long_runs.append(count)
+            print(json.dumps({"side": "serving", "seconds": 2 * seconds, "instructions": count, "frames": long_frames}))
+    extra_frames = long_frames - short_frames
+    per_session_s = (min(long_runs) - short) / (sessions * seconds)
+    return {
+        "side": "serving",
+        "sessions": sessions,
+        "session_s": [seconds, 2 * seconds],
+        "frames": [short_frames, long_frames],
+        "instructions_short": short,
+        "instructions_long": long_runs,
+        "long_runs_spread_percent": round(100 * (max(long_runs) - min(long_runs)) / min(long_runs), 4),
+        "instructions_per_session_s": round(per_session_s),
+        "instructions_per_frame": round((min(long_runs) - short) / extra_frames) if extra_frames > 0 else None,
+    }
+
+
+def serving_markdown(row: dict[str, Any]) -> str:
+    seconds = " / ".join(f"{s:g}" for s in row["session_s"])
+    frames = " / ".join(str(f) for f in row["frames"])
+    return (
+        "| side | sessions | session time (s) | frames | instructions per session-second | per frame | long runs' spread |\n"
+        "|---|---|---|---|---|---|---|\n"
+        f"| serving (clip sessions, JSON LiveLink over WebSocket) | {row['sessions']} | {seconds} | {frames} | "
+        f"{row['instructions_per_session_s'] / 1e6:.2f} M | {row['instructions_per_frame']} | "
+        f"{row['long_runs_spread_percent']} % |\n"
+    )

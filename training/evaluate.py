@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,90 +27,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gesturestream.models.feature_store import FeatureStore
-from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator
 from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-from gesturestream.models.rotations import matrix_to_6d, quat_to_axis_angle, quat_to_matrix
-from gesturestream.models.skeleton import forward_kinematics
 from gesturestream.training import metrics
 from gesturestream.training.data import GESTURE_WINDOW_S, gesture_onsets, word_onsets
+from gesturestream.training.evaluate_report import plot, print_table
+from gesturestream.training.take_motion import Motion, from_features, generate, speed_per_frame
+
+__all__ = ["Evaluation", "Motion", "from_features", "generate", "speed_per_frame"]
 
 TRIGGER_KINDS = ("greeting", "farewell", "thanks", "call", "deictic")
 Array = NDArray[np.float64]
-
-
-@dataclass
-class Motion:
-    translations: Array  # (F, J, 3)
-    rotations: Array  # (F, J, 4)
-    positions: Array  # (F, J, 3) global
-    normalised: NDArray[np.float32] | None = None  # (F, D) model features, for the discriminators
-
-    @property
-    def axis_angle(self) -> Array:
-        return quat_to_axis_angle(self.rotations)
-
-    @property
-    def sixd(self) -> Array:
-        return matrix_to_6d(quat_to_matrix(self.rotations)).reshape(len(self.rotations), -1)
-
-
-def _motion(model: OnnxGestureModel, translations: Array, rotations: Array) -> Motion:
-    positions, _ = forward_kinematics(model.layout.skeleton.parents, translations, rotations)
-    return Motion(translations, rotations, positions)
-
-
-def from_features(model: OnnxGestureModel, features: NDArray[np.float32]) -> Motion:
-    """Denormalised model features (F, D) -> Motion."""
-    translations, rotations = model.layout.decode(features)
-    return _motion(model, translations, rotations)
-
-
-def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int | None, seed: int, frames: int) -> Motion:
-    """The model on one take's encoder inputs; keyframes Slerp-interpolated to ``frames``."""
-    keyframes = model.generate_keyframes(inputs, model.speaker_style(speaker, seed), seed=seed)
-    denormalised = model.denormalise_motion(keyframes)
-    translations, rotations = model.layout.decode(denormalised)
-    joint = model.layout.translation_joint
-    interpolator = KeyframeInterpolator(model.keyframe_interval)
-    roots, rots = [], []
-    for k in range(len(keyframes)):
-        root, rot = interpolator.push(Keyframe(translations[k, joint], rotations[k]))
-        roots.append(root)
-        rots.append(rot)
-    root, rot = interpolator.finish(frames)
-    roots.append(root)
-    rots.append(rot)
-    all_roots, all_rots = np.concatenate(roots)[:frames], np.concatenate(rots)[:frames]
-    if model.voice_pacing is not None:  # as a session serves it (models/voice_pacing.py)
-        all_rots = _paced(model, inputs, speaker, seed, all_rots)
-    full_translations = np.broadcast_to(translations[:1], (frames, *translations.shape[1:])).copy()
-    full_translations[:, joint] = all_roots
-    motion = _motion(model, full_translations, all_rots)
-    motion.normalised = keyframes
-    return motion
-
-
-def _paced(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int | None, seed: int, rotations: Array) -> Array:
-    """The frames' rotations voice-paced from the take's own audio features (the encoder
-    inputs' normalised log-energy column, denormalised), as a session paces them."""
-    from gesturestream.models.voice_pacing import VoicePacing
-
-    assert model.voice_pacing is not None
-    per, dim, energy_column = model.audio_frames_per_motion_frame, model.audio_dim, model.audio_config.n_mels
-    audio = inputs[:, : per * dim].reshape(-1, dim) * model.audio_std + model.audio_mean
-    pacing = VoicePacing(model.voice_pacing, model.layout.skeleton.names, model.fps, per)
-    pacing.set_speaker(speaker, seed)
-    # The last frames' look-ahead: the take's end padded with its last loudness.
-    reach = model.voice_pacing.reach_frames + 1
-    log_energy = np.concatenate([audio[:, energy_column], np.repeat(audio[-1:, energy_column], reach * per)])
-    pacing.push_log_energy(log_energy)
-    return pacing.pace(rotations)
-
-
-def speed_per_frame(positions: Array, fps: float, joints: list[int] | None = None) -> Array:
-    chosen = positions if joints is None else positions[:, joints]
-    speed = np.linalg.norm(np.diff(chosen, axis=0), axis=-1).mean(axis=1) * fps
-    return np.concatenate([speed[:1], speed])
 
 
 class Evaluation:
@@ -412,43 +337,6 @@ class Evaluation:
                 correct += int(guess == speaker)
                 total += 1
         return {"accuracy": correct / max(total, 1), "chance": 1.0 / len(speakers), "windows": float(total)}
-
-
-def print_table(report: dict[str, Any]) -> str:
-    table = report["methods"]
-    columns = sorted(
-        {k for row in table.values() for k in row}, key=lambda k: list(table["model"]).index(k) if k in table["model"] else 99
-    )
-    lines = ["| method | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
-    for name, row in table.items():
-        lines.append(f"| {name} | " + " | ".join(f"{row[c]:.4g}" if c in row else "" for c in columns) + " |")
-    text = "\n".join(lines)
-    print(text)
-    print(json.dumps(report["checks"], indent=2))
-    return text
-
-
-def plot(report: dict[str, Any], out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    table = report["methods"]
-    columns = list(table["model"])
-    figure, axes = plt.subplots(2, (len(columns) + 1) // 2, figsize=(3.0 * ((len(columns) + 1) // 2), 6.0), squeeze=False)
-    for axis, column in zip(axes.ravel(), columns, strict=False):
-        names = [n for n in table if column in table[n]]
-        axis.bar(
-            range(len(names)), [table[n][column] for n in names], color=["#c0392b" if n == "model" else "#7f8c8d" for n in names]
-        )
-        axis.set_xticks(range(len(names)), names, rotation=45, ha="right", fontsize=7)
-        axis.set_title(column, fontsize=9)
-    for axis in axes.ravel()[len(columns) :]:
-        axis.axis("off")
-    figure.tight_layout()
-    figure.savefig(out / "metrics.png", dpi=80)
-    plt.close(figure)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

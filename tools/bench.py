@@ -323,7 +323,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gesturestream.tools import bench_speech
+    from gesturestream.tools import bench_offline, bench_speech
 
     counts = [int(c) for c in args.sessions.split(",") if c]
     args.output.parent.mkdir(parents=True, exist_ok=True)
@@ -368,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
             f"{ms['decode']} / {ms['landmarks']} / {ms['retarget']} | {result['latency_ms_p50']} / {result['latency_ms_p99']} |\n"
         )
     if args.scenario == "stream":
-        stream_rows = bench_speech.streaming_cost(
+        stream_rows = bench_offline.streaming_cost(
             args.model, counts, args.seconds, args.chunk_ms, args.passes_per_chunk, args.face == "on"
         )
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), "rows": stream_rows}, indent=2))
@@ -391,7 +391,7 @@ def run(args: argparse.Namespace) -> int:
             table += "\n" + bench_instructions.serving_markdown(result["serving"])
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))
     if args.scenario == "offline":
-        result = bench_speech.offline(args.model)
+        result = bench_offline.offline(args.model)
         args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))
         table = offline_markdown(result)
     if args.scenario == "speech":

@@ -26,7 +26,7 @@ from gesturestream.models.onnx_model import OnnxGestureModel
 from gesturestream.protocol.messages import Start
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry
 from gesturestream.server.config import ServerConfig
-from gesturestream.server.connection import TcpTransport, WebSocketTransport, serve_connection
+from gesturestream.server.connection import serve_connection
 from gesturestream.server.face_input import FaceInput
 from gesturestream.server.fd_budget import ensure_descriptors
 from gesturestream.server.gc_tuning import settle_after_start
@@ -36,6 +36,7 @@ from gesturestream.server.proxies import parse_networks
 from gesturestream.server.sinks import SINKS, Sink, SinkContext, SinkPlugin, build_session_sinks, build_sinks
 from gesturestream.server.sources import Source, SourceContext, SourceSession, default_sources, source_registry
 from gesturestream.server.sources.speech import SpeechSource
+from gesturestream.server.transports import TcpTransport, WebSocketTransport
 from gesturestream.server.viewer import viewer_response
 
 log = logging.getLogger(__name__)

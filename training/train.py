@@ -23,7 +23,6 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,16 @@ from torch import Tensor, nn
 from gesturestream.models.feature_store import FeatureStore
 from gesturestream.training.config import ModelConfig, TrainConfig
 from gesturestream.training.data import IGNORED_KIND, TrainingData
+from gesturestream.training.decoder_targets import (
+    keyframes_of,
+    nearest_tokens,
+    pose_token_centers,
+    previous_keyframes,
+    scheduled_sampling_inputs,
+    second_difference,
+    token_channels,
+    weighted_mse,
+)
 from gesturestream.training.model import (
     GestureModel,
     QualityDiscriminator,
@@ -57,71 +66,6 @@ def _device() -> torch.device:
 
 def _tensor(batch: dict[str, Any], device: torch.device) -> dict[str, Tensor]:
     return {k: torch.as_tensor(v, device=device) for k, v in batch.items()}
-
-
-def _keyframes(motion: Tensor, config: ModelConfig, count: int) -> Tensor:
-    return motion[:, : (count - 1) * config.keyframe_interval + 1 : config.keyframe_interval]
-
-
-def _second_difference(keyframes: Tensor) -> Tensor:
-    return keyframes[:, 2:] - 2 * keyframes[:, 1:-1] + keyframes[:, :-2]
-
-
-def _weighted_mse(predicted: Tensor, target: Tensor, weight: Tensor) -> Tensor:
-    """Mean squared error with a weight per keyframe (B, K), normalised by the weights:
-    equal to F.mse_loss where every weight is 1."""
-    error = ((predicted - target) ** 2).mean(dim=-1)
-    return (weight * error).sum() / weight.sum()
-
-
-def _previous(keyframes: Tensor) -> Tensor:
-    return torch.cat([torch.zeros_like(keyframes[:, :1]), keyframes[:, :-1]], dim=1)
-
-
-def scheduled_sampling_inputs(
-    decode: Callable[[Tensor], Tensor], target: Tensor, choose_tokens: Callable[[], Tensor], passes: int
-) -> Tensor:
-    """The keyframes whose predecessors the last decoder pass reads: ``target`` where
-    teacher-forced, the previous pass's prediction on the tokens ``choose_tokens``
-    picks (once, after the first pass: the random stream of the two-pass original).
-    ``decode`` maps previous poses (B, K, D) to keyframes. With every token chosen, a
-    decoder that copies its history lags ``passes - 1`` keyframes behind ``target``."""
-    mixed = target
-    use_model: Tensor | None = None
-    for _ in range(max(1, passes - 1)):
-        fed_back = decode(_previous(mixed))
-        if use_model is None:
-            use_model = choose_tokens()
-        mixed = torch.where(use_model, fed_back, target)
-    return mixed
-
-
-def token_channels(layout: dict[str, Any]) -> list[int]:
-    """The motion vector's channels a pose token clusters: the arms' rotations (every
-    joint whose name has "Arm": UpperArm/LowerArm, GENEA's LeftArm/LeftForeArm), all
-    channels where a skeleton has none."""
-    channels = [
-        3 + 6 * position + offset
-        for position, joint in enumerate(layout["rotation_joints"])
-        if "arm" in layout["names"][joint].lower()
-        for offset in range(6)
-    ]
-    return channels or list(range(3 + 6 * len(layout["rotation_joints"])))
-
-
-def pose_token_centers(takes: list[Any], channels: list[int], tokens: int, interval: int, seed: int) -> np.ndarray:
-    """k-means (k-means++ start) over every keyframe's token channels of the training
-    takes' normalised motion: (tokens, len(channels))."""
-    from scipy.cluster.vq import kmeans2
-
-    points = np.concatenate([take.motion[::interval][:, channels] for take in takes]).astype(np.float64)
-    centers, _ = kmeans2(points, tokens, minit="++", seed=seed)
-    return centers.astype(np.float32)
-
-
-def nearest_tokens(keyframes: Tensor, centers: Tensor, channels: Tensor) -> Tensor:
-    """(B, K, D) -> (B, K): each keyframe's nearest pose-token centre."""
-    return torch.cdist(keyframes[..., channels], centers[None].expand(keyframes.shape[0], -1, -1)).argmin(dim=-1)
 
 
 class Trainer:
@@ -265,8 +209,8 @@ class Trainer:
         c, mc = self.config, self.model_config
         batch = _tensor(self.train_data.sample(self.rng, c.batch, c.frames), self.device)
         count = keyframe_count(batch["motion"].shape[1], replace(mc, lookahead_frames=0))
-        real = _keyframes(batch["motion"], mc, count)
-        shifted = _keyframes(batch["shifted_motion"], mc, count)
+        real = keyframes_of(batch["motion"], mc, count)
+        shifted = keyframes_of(batch["shifted_motion"], mc, count)
         audio = keyframe_audio(batch["features"], mc, count)
         matched = self.semantic.distance(audio, real)
         mismatched = self.semantic.distance(audio, shifted)
@@ -296,7 +240,7 @@ class Trainer:
         c, mc = self.config, self.model_config
         batch = _tensor(self.train_data.sample(self.rng, c.batch, c.frames, c.word_dropout), self.device)
         count = keyframe_count(batch["motion"].shape[1], mc)
-        target = _keyframes(batch["motion"], mc, count)
+        target = keyframes_of(batch["motion"], mc, count)
         noise = torch.randn(target.shape[0], mc.style_dim, device=self.device)
         model = self.model
         # Scheduled sampling (4.2): pass 1 teacher-forced, then each token sees its
@@ -316,11 +260,11 @@ class Trainer:
             mixed = mixed + c.input_noise * torch.randn_like(mixed)
         tokens = None if self.token_centers is None else nearest_tokens(target, self.token_centers, self.token_channels)
         features, speaker = batch["features"], batch["speaker"]
-        predicted, mean, log_var, hidden = self.wrapped_model(features, speaker, noise, _previous(mixed), tokens)
-        kinds = _keyframes(batch["gesture_kind"][..., None], mc, count)[..., 0]  # (B, K), 0 = none
+        predicted, mean, log_var, hidden = self.wrapped_model(features, speaker, noise, previous_keyframes(mixed), tokens)
+        kinds = keyframes_of(batch["gesture_kind"][..., None], mc, count)[..., 0]  # (B, K), 0 = none
         weight = 1.0 + c.gesture_weight * (kinds > 0).float()
-        reconstruction = _weighted_mse(predicted, target, weight)
-        velocity = _weighted_mse(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1], weight[:, 1:])
+        reconstruction = weighted_mse(predicted, target, weight)
+        velocity = weighted_mse(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1], weight[:, 1:])
         # Crops without words carry no gesture labels (IGNORED_KIND); a sum over the
         # labelled ones, not F.cross_entropy's mean, which is NaN when none is labelled.
         labelled = (kinds.flatten() != IGNORED_KIND).sum().clamp(min=1)
@@ -328,7 +272,7 @@ class Trainer:
             F.cross_entropy(self.gesture_head(hidden).flatten(0, 1), kinds.flatten(), ignore_index=IGNORED_KIND, reduction="sum")
             / labelled
         )
-        acceleration = F.mse_loss(_second_difference(predicted), _second_difference(target))
+        acceleration = F.mse_loss(second_difference(predicted), second_difference(target))
         kl = kl_to_standard_normal(mean, log_var)
         fake, real = predicted, target
         adversarial = generator_step >= c.adversarial_from * generator_steps
@@ -396,7 +340,7 @@ class Trainer:
         mc = self.model_config
         self.model.eval()
         count = keyframe_count(batch["motion"].shape[1], mc)
-        target = _keyframes(batch["motion"], mc, count)
+        target = keyframes_of(batch["motion"], mc, count)
         mean, _ = self.model.style.distribution(batch["speaker"])
         token_noise, tokens = None, None
         if self.token_centers is not None:  # the same draws every time
@@ -404,7 +348,9 @@ class Trainer:
             token_noise = gumbel_noise(shape, target, torch.Generator(device=self.device).manual_seed(12345))
             tokens = nearest_tokens(target, self.token_centers, self.token_channels)
         free = generate_keyframes(self.model, batch["features"], mean, count, token_noise)
-        forced, _, _, hidden = self.model(batch["features"], batch["speaker"], torch.zeros_like(mean), _previous(target), tokens)
+        forced, _, _, hidden = self.model(
+            batch["features"], batch["speaker"], torch.zeros_like(mean), previous_keyframes(target), tokens
+        )
         audio = keyframe_audio(batch["features"], mc, count)
         record = {
             "val_free_l1": float((free - target).abs().mean()),

@@ -25,6 +25,16 @@ def _port_or_off(text: str) -> int | None:
 
 def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...] = SINKS) -> None:
     defaults = ServerConfig()
+    _listener_arguments(parser, defaults, sinks)
+    _connection_limit_arguments(parser, defaults)
+    _speech_load_arguments(parser, defaults)
+    _message_and_clip_arguments(parser, defaults)
+    _access_arguments(parser, defaults)
+    _model_arguments(parser, defaults)
+
+
+def _listener_arguments(parser: argparse.ArgumentParser, defaults: ServerConfig, sinks: tuple[SinkPlugin, ...]) -> None:
+    """`serve`: listeners and outputs."""
     parser.add_argument("--host", default=defaults.host, help="bind address (default: localhost only)")
     parser.add_argument("--ws-port", type=_port_or_off, default=defaults.ws_port, help="WebSocket + HTTP port, or 'off'")
     parser.add_argument("--tcp-port", type=_port_or_off, default=defaults.tcp_port, help="TCP port, or 'off'")
@@ -33,6 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...]
         "--humanoid-map", type=Path, metavar="FILE",
         help="JSON map of HumanBodyBones to the --clips skeleton's joints, for --vmc-target (models/humanoid_maps/README.md)",
     )  # fmt: skip
+
+
+def _connection_limit_arguments(parser: argparse.ArgumentParser, defaults: ServerConfig) -> None:
+    """`serve`: connections and their limits."""
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
     parser.add_argument(
         "--max-pending-connections",
@@ -71,6 +85,10 @@ def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...]
         default=defaults.speech_idle_timeout_s,
         help="a speech session with no input for this long ends (idle_timeout)",
     )
+
+
+def _speech_load_arguments(parser: argparse.ArgumentParser, defaults: ServerConfig) -> None:
+    """`serve`: speech sessions' pacing, batching and load."""
     parser.add_argument(
         "--speech-margin-ms",
         type=float,
@@ -104,6 +122,10 @@ def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...]
         help="when real-time speech frames come this late from inference, end the newest speech sessions past"
         " --max-inference-load (server_busy); 0: never",
     )
+
+
+def _message_and_clip_arguments(parser: argparse.ArgumentParser, defaults: ServerConfig) -> None:
+    """`serve`: messages and the clip library."""
     parser.add_argument("--max-message-bytes", type=int, default=defaults.max_message_bytes)
     parser.add_argument(
         "--max-messages-per-s",
@@ -115,6 +137,10 @@ def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...]
     parser.add_argument("--send-queue-frames", type=int, default=defaults.send_queue_frames)
     parser.add_argument("--clips", type=Path, default=None, help="directory of BVH clips (default: the bundled library)")
     parser.add_argument("--rest-clip", default=None, help="clip whose first frame is the rest pose")
+
+
+def _access_arguments(parser: argparse.ArgumentParser, defaults: ServerConfig) -> None:
+    """`serve`: who may connect."""
     parser.add_argument("--token-file", type=Path, help="file holding the access token (or set GESTURESTREAM_TOKEN)")
     parser.add_argument(
         "--allowed-origins", nargs="+", default=[], metavar="ORIGIN",
@@ -129,6 +155,10 @@ def add_arguments(parser: argparse.ArgumentParser, sinks: tuple[SinkPlugin, ...]
     )  # fmt: skip
     parser.add_argument("--tls-cert", type=Path, help="PEM certificate: TLS on WebSocket and TCP")
     parser.add_argument("--tls-key", type=Path, help="PEM private key for --tls-cert")
+
+
+def _model_arguments(parser: argparse.ArgumentParser, defaults: ServerConfig) -> None:
+    """`serve`: the models, inference and logging."""
     parser.add_argument("--model", type=Path, default=None, help="exported speech model directory (default: the bundled one)")
     parser.add_argument("--no-speech", action="store_true", help="load no speech model: clip sessions only")
     parser.add_argument(

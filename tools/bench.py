@@ -137,6 +137,12 @@ def markdown(rows: list[dict[str, Any]], seconds: float, loop: str = "auto") -> 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    _scenario_arguments(parser)
+    _scenario_option_arguments(parser)
+
+
+def _scenario_arguments(parser: argparse.ArgumentParser) -> None:
+    """The scenario, its sessions, length, model and output."""
     parser.add_argument(
         "--scenario",
         choices=["clip", "speech", "offline", "stream", "instructions", "fuzz", "soak", "track", "flood", "replicas"],
@@ -174,6 +180,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--stagger-s", type=float, default=0.0, help="speech: spread the clients' starts over this long (0: all at once)"
     )
     parser.add_argument("--inference", choices=["process", "thread"], default="process", help="speech: the server's mode")
+
+
+def _scenario_option_arguments(parser: argparse.ArgumentParser) -> None:
+    """Each scenario's own options."""
     parser.add_argument("--inference-processes", type=int, default=1, help="speech: the server's inference processes")
     parser.add_argument("--margin-ms", type=float, default=None, help="speech: the server's --speech-margin-ms")
     parser.add_argument("--pass-ms", type=float, default=None, help="speech: the server's --inference-pass-ms")

@@ -294,12 +294,12 @@ def build_corpus(
     ``start`` (it begins 0.05 s after the word's onset: what a model that sees only its
     look-ahead ahead can learn to follow; the corpus the bundled model was trained on)
     or ``stroke`` (its stroke 0.05 s after the onset, the preparation before it).
-    ``beats``: ``gestures`` (the default: a vocabulary of gestures in gesture space, one
-    hand or both, strokes on loud syllables, head and trunk alive, speakers with habits:
-    tools/corpus/gestures.py), ``prosody`` (the previous model's corpus: both arms lift
-    toward one pose and beat on loud syllables, tools/corpus/prosody.py) or ``stressed`` (the bundled model's
-    corpus: a beat gesture on a stressed syllable at least ``beat_gap_s`` after the
-    gesture before it)."""
+    ``beats``: ``gestures`` (the default and the bundled model's corpus: a vocabulary of
+    gestures in gesture space, one hand or both, strokes on loud syllables, head and
+    trunk alive, speakers with habits: tools/corpus/gestures.py), ``prosody`` (the
+    previous model's corpus: both arms lift toward one pose and beat on loud syllables,
+    tools/corpus/prosody.py) or ``stressed`` (an older model's corpus: a beat gesture on
+    a stressed syllable at least ``beat_gap_s`` after the gesture before it)."""
     if gesture_timing not in GESTURE_TIMINGS:
         raise ValueError(f"gesture_timing must be one of {GESTURE_TIMINGS}")
     if beats not in BEAT_STYLES:
@@ -415,9 +415,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=BEAT_STYLES,
         default="gestures",
         help="gestures (default): a gesture vocabulary, one hand or both, strokes on loud syllables, a living "
-        "head and trunk, speakers with habits; prosody: both arms lift toward one pose and beat on loud "
-        "syllables (the prosody-2026-12-15 model's corpus); stressed: beat gestures on stressed syllables "
-        "every --beat-gap-s",
+        "head and trunk, speakers with habits (the bundled model's corpus); prosody: both arms lift toward one "
+        "pose and beat on loud syllables (the prosody-2026-12-15 model's corpus); stressed: beat gestures on "
+        "stressed syllables every --beat-gap-s",
     )
 
 

@@ -44,6 +44,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gesturestream.models.rotations import quat_normalize
+
 Float64Array = NDArray[np.float64]
 START_PEAK_RMS = 1e-4  # a level below speech at any sensible gain, -80 dBFS
 
@@ -118,7 +120,6 @@ class VoicePacing:
         self._average: Float64Array | None = None  # (paced joints, 4): where they are, unnormalised
         # Unit quaternions a rotation theta apart are 2 sin(theta / 4) apart (the chord).
         self._max_chord = 2.0 * math.sin(math.radians(config.max_step_deg) / 4.0)
-        self._offhand_column = np.zeros(len(config.joints), np.intp)  # 0: the main hand's share, 1: the off hand's
         self.set_speaker(None, 0)
         self.frames_paced = 0
 
@@ -240,5 +241,5 @@ def pace_rows(rows: list[PacingRow], targets: list[Float64Array]) -> list[tuple[
             step *= np.where(over, limit / np.maximum(chord, 1e-30), 1.0)[..., None]
         average = average + step
         paced[:, f] = average
-    paced /= np.sqrt(_dot(paced, paced))[..., None]
+    paced = quat_normalize(paced)
     return [(paced[r, : len(t)], average[r].copy()) for r, t in enumerate(targets)]

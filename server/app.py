@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import functools
 import ipaddress
 import json
 import logging
@@ -12,7 +13,9 @@ import signal
 import socket
 import ssl
 from collections import Counter
+from collections.abc import Callable
 from http import HTTPStatus
+from typing import cast
 from urllib.parse import urlsplit
 
 from websockets.asyncio.server import Server as WebSocketServer
@@ -23,7 +26,16 @@ from websockets.http11 import Request, Response
 from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
 from gesturestream.models.humanoid import HumanoidMap, bundled_maps
 from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import Start
+from gesturestream.protocol.session import ServerProtocol, error_message
+from gesturestream.server.accept_gate import (
+    AcceptGate,
+    GatedStreamProtocol,
+    GatedWebSocketConnection,
+    WaitingRoom,
+    WaitingTicket,
+)
 from gesturestream.server.admission import AuthBackoff, SubjectRegistry
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.connection import serve_connection
@@ -73,8 +85,10 @@ class GestureServer:
         self.sinks: list[Sink] = []  # outputs every session also goes to (server/sinks/)
         self.face_input: FaceInput | None = None  # phones' faces (--livelinkface-port), once started
         self._sessions_held = 0
-        self.pending_connections = 0  # connections whose session has not started (capped)
-        self.pending_by_address: Counter[str] = Counter()  # ... per client address (capped too)
+        # Connections whose session has not started, from accept on (capped per address
+        # and in all: server/accept_gate.py).
+        self.waiting_room = WaitingRoom(config.max_pending_connections, config.max_pending_per_address)
+        self._gates: list[AcceptGate] = []
         self.auth_backoff = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
         self.trusted_proxies = parse_networks(config.trusted_proxies)  # server/proxies.py
         self.subjects = SubjectRegistry()
@@ -118,7 +132,7 @@ class GestureServer:
             reasons.append("draining")
         if self._sessions_held >= self.config.max_sessions:
             reasons.append("server_full")
-        if self.pending_connections >= self.config.max_pending_connections:
+        if self.waiting_room.total >= self.config.max_pending_connections:
             reasons.append("waiting_room_full")
         for name, source in self.sources.items():
             refusal = source.unavailable()
@@ -134,6 +148,9 @@ class GestureServer:
         metrics.max_sessions = self.config.max_sessions
         metrics.draining = self.draining.is_set() or self.stopping.is_set()
         metrics.ready = not self.unready_reasons()
+        metrics.connections_waiting = self.waiting_room.total
+        metrics.connections_refused_at_accept_total = self.waiting_room.refused_at_accept
+        metrics.tls_handshakes_failed_total = sum(gate.failed_handshakes for gate in self._gates)
 
     # ------------------------------------------------------------ listeners
 
@@ -155,24 +172,26 @@ class GestureServer:
         sources_context = SourceContext(config, self.metrics, self.library, self.sinks, self.sessions, self.face_input)
         for source in self.sources.values():
             await source.start(sources_context)
+        # Both listeners are plain: each connection is judged at accept, then its TLS
+        # handshake (if any) is done by its gate (server/accept_gate.py).
         if config.tcp_port is not None:
-            self._tcp_server = await asyncio.start_server(
-                self._on_tcp, config.host, config.tcp_port, ssl=context,
-                ssl_handshake_timeout=config.handshake_timeout_s if context is not None else None,
-            )  # fmt: skip
+            tcp_gate = self._gate(context, _tcp_refusal)
+            self._tcp_server = await asyncio.get_running_loop().create_server(
+                lambda: GatedStreamProtocol(tcp_gate, self._on_tcp), config.host, config.tcp_port
+            )
         if config.ws_port is not None:
+            ws_gate = self._gate(context, _http_refusal)
             self._ws_server = await websocket_serve(
                 self._on_websocket,
                 config.host,
                 config.ws_port,
-                ssl=context,
+                create_connection=functools.partial(GatedWebSocketConnection, gate=ws_gate),  # type: ignore[arg-type]
                 process_request=self._process_http,
                 max_size=config.max_message_bytes,
                 max_queue=16,
                 compression=None,
                 logger=WEBSOCKETS_LOG,
                 open_timeout=config.handshake_timeout_s,  # the HTTP upgrade
-                ssl_handshake_timeout=config.handshake_timeout_s if context is not None else None,  # to create_server
             )
         log.info(
             "listening: websocket %s, tcp %s, sinks %s",
@@ -180,6 +199,11 @@ class GestureServer:
             self.tcp_port,
             config.sinks or "none",
         )
+
+    def _gate(self, context: ssl.SSLContext | None, refusal_bytes: Callable[[str], bytes]) -> AcceptGate:
+        gate = AcceptGate(self.waiting_room, context, self.config.handshake_timeout_s, self.trusted_proxies, refusal_bytes)
+        self._gates.append(gate)
+        return gate
 
     @property
     def tcp_port(self) -> int | None:
@@ -202,22 +226,23 @@ class GestureServer:
         with contextlib.suppress(OSError, RuntimeError):
             if size is not None and sock is not None:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
-            if isinstance(transport, asyncio.WriteTransport):
-                transport.set_write_buffer_limits(high=16_384)
+            # (uvloop's transports are not asyncio.WriteTransport subclasses: no isinstance)
+            cast(asyncio.WriteTransport, transport).set_write_buffer_limits(high=16_384)
 
-    async def _on_tcp(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    async def _on_tcp(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, ticket: WaitingTicket) -> None:
         self._track()
         self._limit_send_buffer(writer.transport)
         config = self.config
         transport = TcpTransport(reader, writer, config.max_message_bytes, config.max_start_message_bytes, self.trusted_proxies)
-        await serve_connection(transport, self)
+        await serve_connection(transport, self, ticket)
 
     async def _on_websocket(self, websocket: WebSocketConnection) -> None:
         self._track()
         self._limit_send_buffer(websocket.transport)
         config = self.config
         transport = WebSocketTransport(websocket, config.max_message_bytes, config.max_start_message_bytes, self.trusted_proxies)
-        await serve_connection(transport, self)
+        assert isinstance(websocket, GatedWebSocketConnection) and websocket.ticket is not None
+        await serve_connection(transport, self, websocket.ticket)
 
     def _process_http(self, connection: WebSocketConnection, request: Request) -> Response | None:
         """Plain HTTP (GET and HEAD: health, clips, metrics, the viewer) or, for a WebSocket
@@ -281,6 +306,8 @@ class GestureServer:
     async def stop(self) -> None:
         """End every session with ``end`` (reason shutdown), then close the listeners."""
         self.stopping.set()
+        for gate in self._gates:
+            gate.cancel_handshakes()
         if self._tcp_server is not None:
             self._tcp_server.close()
         if self._connections:
@@ -347,6 +374,18 @@ async def _first_set(events: list[asyncio.Event], timeout_s: float | None = None
     finally:
         for waiting in waits:
             waiting.cancel()
+
+
+def _tcp_refusal(reason: str) -> bytes:
+    """A coded ``server_full`` in the TCP framing, for a plain connection over a cap at accept."""
+    return ServerProtocol().encode_frame(error_message(PeerError("server_full", reason)))
+
+
+def _http_refusal(reason: str) -> bytes:
+    """An HTTP 503 for a plain WebSocket-port connection over a cap at accept."""
+    body = f"server_full: {reason}\n".encode()
+    head = f"HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: {len(body)}\r\n"
+    return (head + "Connection: close\r\nRetry-After: 1\r\n\r\n").encode() + body
 
 
 def origin_allowed(origin: str, host_header: str | None, allowed: tuple[str, ...]) -> bool:

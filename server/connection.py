@@ -12,7 +12,6 @@ import dataclasses
 import hmac
 import logging
 import uuid
-from collections import Counter
 from typing import Any, Protocol
 
 from websockets.exceptions import ConnectionClosed
@@ -29,6 +28,7 @@ from gesturestream.protocol.messages import (
     Start,
 )
 from gesturestream.protocol.session import State, error_message
+from gesturestream.server.accept_gate import WaitingRoom, WaitingTicket
 from gesturestream.server.admission import AuthBackoff, MessageBudget, SubjectRegistry
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.deadline import RepeatingDeadline
@@ -53,8 +53,7 @@ class ConnectionHost(Protocol):
     sinks: list[Sink]
     stopping: asyncio.Event
     draining: asyncio.Event  # SIGTERM: new starts are refused (draining)
-    pending_connections: int
-    pending_by_address: Counter[str]  # connections not started yet, per client address
+    waiting_room: WaitingRoom  # connections without a session, from accept (server/accept_gate.py)
     auth_backoff: AuthBackoff
     subjects: SubjectRegistry
     sessions: dict[str, SourceSession]
@@ -65,11 +64,12 @@ class ConnectionHost(Protocol):
     async def session_sinks(self, start: Start, peer_host: str) -> list[Sink]: ...
 
 
-async def serve_connection(transport: Transport, server: ConnectionHost) -> None:
+async def serve_connection(transport: Transport, server: ConnectionHost, waiting: WaitingTicket) -> None:
+    """One connection, from its gate's admission (``waiting``: its place in the waiting
+    room since accept, left once its session starts) to its close."""
     metrics = server.metrics
     metrics.connections_active += 1
     slot_taken = False
-    pending = False
     start: Start | None = None
     session_id = uuid.uuid4().hex[:16]
     try:
@@ -78,22 +78,14 @@ async def serve_connection(transport: Transport, server: ConnectionHost) -> None
         except PeerError as error:  # a trusted proxy's connection without its PROXY line
             await _send_error(transport, server, error)
             return
-        address = transport.peer_host  # the client's, behind a trusted proxy too
-        server.pending_connections += 1
-        server.pending_by_address[address] += 1
-        pending = True
-        if server.pending_connections > server.config.max_pending_connections:
-            limit = server.config.max_pending_connections
-            await _send_error(transport, server, PeerError("server_full", f"{limit} connections are already waiting to start"))
-            return
-        if server.pending_by_address[address] > server.config.max_pending_per_address:
+        waiting.move(transport.peer_host)  # the client's, behind a trusted proxy too
+        if waiting.room.by_address[waiting.host] > server.config.max_pending_per_address:  # judged at accept unless proxied
             limit = server.config.max_pending_per_address
             text = f"{limit} connections from your address are already waiting to start; start sessions on them or close them"
             await _send_error(transport, server, PeerError("server_full", text))
             return
         start = await _handshake(transport, server, session_id)
-        _leave_waiting_room(server, address)
-        pending = False
+        waiting.leave()
         if start is None:
             return
         slot_taken = True
@@ -102,21 +94,13 @@ async def serve_connection(transport: Transport, server: ConnectionHost) -> None
         metrics.connections_lost_total += 1
         log.info("connection %s lost: %s", transport.peer, error or type(error).__name__)
     finally:
-        if pending:
-            _leave_waiting_room(server, address)
+        waiting.leave()
         if slot_taken:
             server.release_slot()
             assert start is not None and start.subject is not None  # named at the handshake
             server.subjects.release(start.subject, session_id)
         metrics.connections_active -= 1
         await transport.close()
-
-
-def _leave_waiting_room(server: ConnectionHost, address: str) -> None:
-    server.pending_connections -= 1
-    server.pending_by_address[address] -= 1
-    if server.pending_by_address[address] <= 0:
-        del server.pending_by_address[address]  # bounded: only addresses waiting now
 
 
 async def _send(transport: Transport, server: ConnectionHost, message: ServerMessage) -> None:

@@ -47,6 +47,11 @@ class Metrics:
     livelinkface_packets_received_total: int = 0  # whole packets from phones (serve --livelinkface-port)
     livelinkface_packets_dropped_total: Counter[str] = field(default_factory=Counter)  # by reason
     words_late_total: int = 0  # ASR words that came after their frames were made
+    # Connections without a session (TLS handshake, HTTP upgrade, no start yet) and those
+    # refused at accept over a cap (server/accept_gate.py): set before each render.
+    connections_waiting: int = 0
+    connections_refused_at_accept_total: int = 0
+    tls_handshakes_failed_total: int = 0
     errors_total: Counter[str] = field(default_factory=Counter)
     # Realtime frames: send time minus due time (start + n / fps), seconds.
     frame_lateness: Reservoir = field(default_factory=Reservoir)
@@ -96,6 +101,9 @@ class Metrics:
             ("livelinkface_packets_sent_total", "counter", self.livelinkface_packets_sent_total),
             ("livelinkface_packets_received_total", "counter", self.livelinkface_packets_received_total),
             ("words_late_total", "counter", self.words_late_total),
+            ("connections_waiting", "gauge", self.connections_waiting),
+            ("connections_refused_at_accept_total", "counter", self.connections_refused_at_accept_total),
+            ("tls_handshakes_failed_total", "counter", self.tls_handshakes_failed_total),
             ("sessions_held", "gauge", self.sessions_held),
             ("max_sessions", "gauge", self.max_sessions),
             ("draining", "gauge", int(self.draining)),

@@ -16,6 +16,7 @@ from websockets.exceptions import ConnectionClosed
 from gesturestream.protocol.framing import KIND_JSON, Frame, FrameDecoder
 from gesturestream.protocol.messages import ClientMessage, ServerMessage
 from gesturestream.protocol.session import ServerProtocol
+from gesturestream.server.accept_gate import peer_host
 from gesturestream.server.proxies import Network, forwarded_client, is_trusted, read_proxy_v1
 
 TCP_READ_BYTES = 65_536
@@ -45,13 +46,6 @@ class Transport(Protocol):
     async def close(self) -> None: ...
 
 
-def _peer_host(address: object) -> str:
-    """The client's address without its port (what back-offs are counted by)."""
-    if isinstance(address, tuple) and address:
-        return str(address[0])
-    return str(address)
-
-
 class TcpTransport:
     def __init__(
         self,
@@ -64,7 +58,7 @@ class TcpTransport:
         self.protocol = ServerProtocol()
         address = writer.get_extra_info("peername")
         self.peer = str(address)
-        self.peer_host = _peer_host(address)
+        self.peer_host = peer_host(address)
         self._trusted_proxies = trusted_proxies
         self._reader = reader
         self._writer = writer
@@ -143,7 +137,7 @@ class WebSocketTransport:
     ) -> None:
         self.protocol = ServerProtocol()
         self.peer = str(websocket.remote_address)
-        self.peer_host = _peer_host(websocket.remote_address)
+        self.peer_host = peer_host(websocket.remote_address)
         request = websocket.request
         if request is not None and is_trusted(self.peer_host, trusted_proxies):  # X-Forwarded-For names the client
             client = forwarded_client(request.headers.get_all("X-Forwarded-For"))

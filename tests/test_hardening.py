@@ -353,7 +353,7 @@ async def test_websocket_clients_that_never_read_are_cut_loose_too():
             await asyncio.sleep(0.1)
         assert server.metrics.connections_active == 0 and server.connection_count == 0
         assert _established_at(server.ws_port) == 0
-        assert server.metrics.sessions_active == 0 and server.pending_connections == 0
+        assert server.metrics.sessions_active == 0 and server.waiting_room.total == 0
     finally:
         for ws in clients:
             ws.transport.abort()
@@ -370,9 +370,11 @@ async def test_connections_waiting_to_start_are_capped_and_bounded_in_size():
         for _ in range(5):
             idle.append(await asyncio.open_connection("127.0.0.1", server.tcp_port))
         await asyncio.sleep(0.2)
-        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
-            error = json.loads(await asyncio.wait_for(ws.recv(), scaled(5)))
-            assert (error["code"], error["fatal"]) == ("server_full", True) and "waiting to start" in error["message"]
+        # Refused at accept, before its HTTP upgrade is read: an HTTP 503 naming the code.
+        with pytest.raises(websockets.InvalidStatus) as refused:
+            await websockets.connect(f"ws://127.0.0.1:{server.ws_port}/")
+        response = refused.value.response
+        assert response.status_code == 503 and b"server_full" in response.body and b"waiting to start" in response.body
         for _, writer in idle:
             writer.close()
         await asyncio.sleep(0.2)
@@ -518,7 +520,7 @@ def test_abrupt_disconnects_are_counted_not_tracebacks(loop_name, caplog):
     assert len(fds_after) <= len(fds_before), {k: v for k, v in fds_after.items() if fds_before.get(k) != v}
     assert server.metrics.connections_active == 0 and server.metrics.sessions_active == 0
     assert server._sessions_held == 0  # every slot came back
-    assert server.pending_connections == 0
+    assert server.waiting_room.total == 0
     errors = [r for r in caplog.records if r.levelno >= logging.ERROR or "Traceback" in (r.exc_text or "")]
     assert not errors, errors[0].getMessage()
 

@@ -214,7 +214,7 @@ async def test_a_trusted_proxys_tcp_connection_names_its_client_in_a_proxy_line(
         reader, writer = await asyncio.open_connection("127.0.0.1", instance.tcp_port)
         writer.write(b"PROXY TCP4 203.0.113.7 127.0.0.1 40000 8766\r\n")
         await writer.drain()
-        await _until(lambda: "203.0.113.7" in instance.pending_by_address, 5)  # counted as the client's
+        await _until(lambda: "203.0.113.7" in instance.waiting_room.by_address, 5)  # counted as the client's
         writer.write(client.encode(START))
         (ready,) = await _tcp_messages(reader, client, 1)
         assert ready["type"] == "ready"

@@ -322,7 +322,7 @@ async def test_one_address_cannot_fill_the_waiting_room_for_everyone():
         for _ in range(4):
             idle.append(await asyncio.open_connection("127.0.0.1", instance.tcp_port))
         for _ in range(50):  # until the server has taken all four
-            if instance.pending_connections == 4:
+            if instance.waiting_room.total == 4:
                 break
             await asyncio.sleep(0.02)
         with pytest.raises(SessionRefused) as refused:
@@ -337,7 +337,7 @@ async def test_one_address_cannot_fill_the_waiting_room_for_everyone():
         for _, writer in idle:
             writer.close()
         await instance.stop()
-    assert not instance.pending_by_address  # nothing left counted
+    assert not instance.waiting_room.by_address and instance.waiting_room.total == 0  # nothing left counted
 
 
 async def test_a_silent_tls_connection_is_closed_after_the_handshake_timeout(tmp_path):

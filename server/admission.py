@@ -11,35 +11,55 @@ from gesturestream.protocol.errors import PeerError
 
 
 class AuthBackoff:
-    """How long to delay the refusal of a wrong token, per client address.
+    """How long to delay the refusal of a wrong token, per client address, and how many
+    wrong tokens the whole server compares.
 
-    The delay doubles with each wrong token from an address (``base_s``, 2x, 4x, ... up
-    to ``max_s``), a right token forgets the address, and so does a minute without a
-    wrong one. While an address waits for a refusal it is in penalty: a start with a
-    token from it is refused at once, its token not even compared (``penalty_s``), so
-    guesses sent in parallel learn no more than sequential ones and hold no slot while
-    they wait (an outside probe's 120 parallel guesses got 25/s when each waited only its
-    own delay). At most ``max_addresses`` are remembered (the oldest go first), so a
+    Per address: the delay doubles with each wrong token (``base_s``, 2x, 4x, ... up to
+    ``max_s``), a right token forgets the address, and so does a minute without a wrong
+    one. While an address waits for a refusal it is in penalty: a start with a token from
+    it is refused at once, its token not even compared, so guesses sent in parallel learn
+    no more than sequential ones and hold no slot while they wait (an outside probe's 120
+    parallel guesses got 25/s when each waited only its own delay).
+
+    In all: wrong tokens compared are a bucket of ``global_burst`` refilled at one per
+    ``max_s`` (what one address guessing in sequence gets at most), so a spray from many
+    addresses learns no more than one address would. While the bucket is empty, starts
+    from addresses not known to the server are refused uncompared (a retryable
+    ``unauthorized`` that says so); an address that gave a right token in the last
+    ``KNOWN_FOR_S`` is still compared, so a spray does not lock out the clients already
+    in use. At most ``max_addresses`` of each are remembered (the oldest go first), so a
     spray of addresses costs bounded memory.
     """
 
     FORGET_AFTER_S = 60.0
+    KNOWN_FOR_S = 24 * 3600.0
 
-    def __init__(self, base_s: float, max_s: float, max_addresses: int = 4096) -> None:
+    def __init__(self, base_s: float, max_s: float, max_addresses: int = 4096, global_burst: int = 16) -> None:
         self.base_s = base_s
         self.max_s = max_s
         self.max_addresses = max_addresses
         # host -> (wrong tokens, last wrong token, end of its penalty), monotonic seconds
         self._failures: OrderedDict[str, tuple[int, float, float]] = OrderedDict()
+        self._known: OrderedDict[str, float] = OrderedDict()  # host -> its last right token
+        self._server_wide = MessageBudget(1.0 / max_s, global_burst)  # wrong tokens compared
+        self.compared_wrong_total = 0
 
-    def penalty_s(self, host: str) -> float:
-        """Seconds until ``host`` may have a token compared again (0: now)."""
+    def refusal(self, host: str) -> str | None:
+        """Why a token from ``host`` is not compared now (None: it is)."""
+        now = time.monotonic()
         entry = self._failures.get(host)
-        return 0.0 if entry is None else max(0.0, entry[2] - time.monotonic())
+        if entry is not None and entry[2] > now:
+            return f"too many wrong tokens from this address; try again in {entry[2] - now:.1f} s"
+        known = self._known.get(host)
+        if (known is None or now - known > self.KNOWN_FOR_S) and (wait_s := self._server_wide.wait_s()) > 0:
+            return f"too many wrong tokens on this server from many addresses; try again in {wait_s:.1f} s"
+        return None
 
     def failed(self, host: str) -> float:
         """Record a wrong token from ``host``; the seconds to wait before refusing it."""
         now = time.monotonic()
+        self.compared_wrong_total += 1
+        self._server_wide.take()
         count, last, _ = self._failures.pop(host, (0, now, now))
         if now - last > self.FORGET_AFTER_S:
             count = 0
@@ -51,6 +71,10 @@ class AuthBackoff:
 
     def succeeded(self, host: str) -> None:
         self._failures.pop(host, None)
+        self._known.pop(host, None)
+        self._known[host] = time.monotonic()
+        while len(self._known) > self.max_addresses:
+            self._known.popitem(last=False)
 
 
 class MessageBudget:
@@ -68,11 +92,19 @@ class MessageBudget:
         self._at = time.monotonic()
 
     def take(self, cost: float = 1.0) -> float:
+        self._refill()
+        self._tokens -= cost
+        return 0.0 if self._tokens >= 0 else -self._tokens / self.per_s
+
+    def wait_s(self) -> float:
+        """Seconds until one more unit could be taken without a wait (0: now)."""
+        self._refill()
+        return 0.0 if self._tokens >= 1.0 else (1.0 - self._tokens) / self.per_s
+
+    def _refill(self) -> None:
         now = time.monotonic()
         self._tokens = min(self.burst, self._tokens + (now - self._at) * self.per_s)
         self._at = now
-        self._tokens -= cost
-        return 0.0 if self._tokens >= 0 else -self._tokens / self.per_s
 
 
 class SubjectRegistry:

@@ -440,6 +440,53 @@ async def test_the_token_is_in_no_log_line_and_wrong_tokens_back_off(caplog):
     assert secret not in server.metrics.render()
 
 
+async def test_a_spray_of_wrong_tokens_from_many_addresses_learns_no_more_than_one_address():
+    """The back-off was per address only: guesses from many addresses (120 parallel ones
+    sustained 25/s) were each compared. Now the server compares at most a burst of wrong
+    tokens plus one per max back-off; meanwhile a new address is refused uncompared (even
+    with the right token: it is told to retry) and an address known by a right token is
+    still served."""
+    secret = "s3cr3t-spray"
+    max_s = 0.5
+    server = GestureServer(
+        ServerConfig(ws_port=0, tcp_port=None, token=secret, auth_backoff_s=0.05, auth_backoff_max_s=max_s, speech=False)
+    )
+    await server.start()
+    url = f"ws://127.0.0.1:{server.ws_port}/"
+
+    async def start_from(address: str, token: str) -> dict:
+        sock = socket.create_connection(("127.0.0.1", server.ws_port), source_address=(address, 0))
+        async with websockets.connect(url, sock=sock) as ws:
+            await ws.send(json.dumps({"type": "start", "version": 1, "token": token, "duration_s": 0.1}))
+            return json.loads(await asyncio.wait_for(ws.recv(), scaled(10)))
+
+    async def guess(address: str, until: float) -> int:
+        tries = 0
+        while time.monotonic() < until:
+            assert (await start_from(address, "wrong"))["code"] == "unauthorized"
+            tries += 1
+        return tries
+
+    try:
+        assert (await start_from("127.0.0.1", secret))["type"] == "ready"  # a client in use before the spray
+        began = time.monotonic()
+        spray_s = 2.0
+        tries = await asyncio.gather(*(guess(f"127.0.1.{n}", began + spray_s) for n in range(1, 21)))
+        during_new = await start_from("127.0.2.1", secret)
+        during_known = await start_from("127.0.0.1", secret)
+        elapsed = time.monotonic() - began
+        compared = server.auth_backoff.compared_wrong_total
+        # 20 addresses alone would each get ~6 compared in 2 s (0.05 s doubling to 0.5 s): 100+.
+        assert compared <= 16 + elapsed / max_s + 1, (compared, sum(tries))
+        assert sum(tries) > 3 * compared  # the rest were refused uncompared
+        assert during_new["code"] == "unauthorized" and "on this server" in during_new["message"], during_new
+        assert during_known["type"] == "ready", during_known
+        await asyncio.sleep(max_s * 1.5)  # the bucket refills: a new address is compared again
+        assert (await start_from("127.0.2.2", secret))["type"] == "ready"
+    finally:
+        await server.stop()
+
+
 async def test_the_token_is_in_no_log_line_at_debug_on_either_transport(caplog):
     """websockets logs each frame's first bytes at DEBUG: a start that begins with its
     token put it in the log (seen in an outside probe at --log-level DEBUG)."""

@@ -138,11 +138,11 @@ async def _handshake(transport: Transport, server: ConnectionHost, session_id: s
             if message is None:
                 return None
             assert isinstance(message, Start)  # the protocol admits nothing else here
-            if server.config.token is not None and (refusal := server.auth_backoff.refusal(transport.peer_host)):
+            if server.config.token is not None and (guess_refusal := server.auth_backoff.refusal(transport.peer_host)):
                 # A wrong token from this address waits for its refusal, or the server has
                 # compared its share of wrong tokens from many: no token is compared now
                 # (parallel guesses learn nothing), and this one holds no slot.
-                raise PeerError("unauthorized", refusal)
+                raise PeerError("unauthorized", guess_refusal)
             if not _authorized(message, server):
                 # Refused after a delay that doubles per wrong token from this address.
                 await asyncio.sleep(server.auth_backoff.failed(transport.peer_host))

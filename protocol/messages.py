@@ -32,6 +32,7 @@ from gesturestream.protocol.sources.speech import (
     MAX_GAIN,
     MAX_SPEAKER_ID,
     MAX_WORD_CHARS,
+    MAX_WORDS_PER_MESSAGE,
     MAX_WORDS_WAIT_S,
     SAMPLE_RATES_HZ,
     Audio,
@@ -51,8 +52,8 @@ MAX_SUBJECT_CHARS = 64
 # Re-exported for the modules that import them from here: each source's own names.
 __all__ = [
     "AUDIO_FORMATS", "LANDMARK_COUNT", "MAX_BLEND_S", "MAX_GAIN", "MAX_LANDMARK_M", "MAX_ROOT_M", "MAX_SESSION_TIME_S",
-    "MAX_SPEAKER_ID", "MAX_WORDS_WAIT_S", "MAX_WORD_CHARS", "SAMPLE_RATES_HZ", "Audio", "ClipOptions", "Landmarks",
-    "Play", "PoseOptions", "SpeechOptions", "Style", "Word", "Words",
+    "MAX_SPEAKER_ID", "MAX_WORDS_PER_MESSAGE", "MAX_WORDS_WAIT_S", "MAX_WORD_CHARS", "SAMPLE_RATES_HZ", "Audio",
+    "ClipOptions", "Landmarks", "Play", "PoseOptions", "SpeechOptions", "Style", "Word", "Words",
 ]  # fmt: skip
 
 

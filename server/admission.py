@@ -79,11 +79,21 @@ class AuthBackoff:
 
 class MessageBudget:
     """A connection's message rate: a token bucket of ``burst`` messages refilled at
-    ``per_s``; a message costs one, and one more per KiB of text (parsing JSON is what a
-    large message costs the loop). ``take`` answers how long to wait before the next
-    message may be read: a
-    client over its budget is read slower (its socket fills, its sends block), so its
-    flood costs the loop no more than ``per_s`` messages a second and stalls nobody else."""
+    ``per_s``; a message costs one, and ``TEXT_KIB_COST`` more per whole KiB of text
+    (parsing and checking JSON is what a large message costs the loop: ~130 us a KiB of
+    words against ~10 us for a small message). ``take`` answers how long to wait before
+    the next message may be read: a client over its budget is read slower (its socket
+    fills, its sends block), so its flood costs the loop no more than ``per_s`` small
+    messages a second and stalls nobody else."""
+
+    # 4: a 60 fps pose client (2-3 KiB of landmarks a frame) costs 540 a second, within
+    # the default 1,000; a words flood (500-word messages) is read at ~11 a second.
+    TEXT_KIB_COST = 4.0
+
+    @classmethod
+    def cost(cls, text_bytes: int) -> float:
+        """What one message with ``text_bytes`` of JSON text (0: binary) costs."""
+        return 1.0 + cls.TEXT_KIB_COST * (text_bytes // 1024)
 
     def __init__(self, per_s: float, burst: int) -> None:
         self.per_s = per_s

@@ -188,7 +188,9 @@ class GestureServer:
                 create_connection=functools.partial(GatedWebSocketConnection, gate=ws_gate),  # type: ignore[arg-type]
                 process_request=self._process_http,
                 max_size=config.max_message_bytes,
-                max_queue=16,
+                # Frames read ahead of the session's reader, at most (then reading pauses): a
+                # connection holds at most ~5 of its largest messages, waiting to start or not.
+                max_queue=4,
                 compression=None,
                 logger=WEBSOCKETS_LOG,
                 open_timeout=config.handshake_timeout_s,  # the HTTP upgrade

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import hmac
 import logging
 import uuid
+from collections.abc import Awaitable, Callable
 from typing import Any, Protocol
 
 from websockets.exceptions import ConnectionClosed
@@ -64,6 +66,29 @@ class ConnectionHost(Protocol):
     async def session_sinks(self, start: Start, peer_host: str) -> list[Sink]: ...
 
 
+class ReadPacing:
+    """A connection's message budget (``MessageBudget``), charged for each message once it
+    has arrived and before it is parsed, before ``start`` and after: a client over it is
+    read slower and told once (``rate_limited``, not fatal) through ``tell``."""
+
+    def __init__(self, server: ConnectionHost, tell: Callable[[ErrorMessage], Awaitable[None]]) -> None:
+        self._server = server
+        self._budget = MessageBudget(server.config.max_messages_per_s, server.config.message_burst)
+        self.tell = tell  # before start: an error sent at once; in a session: its control queue
+        self._told = False
+
+    async def __call__(self, text_bytes: int) -> None:
+        if (wait_s := self._budget.take(MessageBudget.cost(text_bytes))) <= 0:
+            return
+        if not self._told:
+            self._told = True
+            self._server.metrics.errors_total["rate_limited"] += 1
+            per_s = self._server.config.max_messages_per_s
+            text = f"more than {per_s:g} messages a second (a KiB of text counts four): read slower from now on"
+            await self.tell(error_message(PeerError("rate_limited", text)))
+        await asyncio.sleep(wait_s)
+
+
 async def serve_connection(transport: Transport, server: ConnectionHost, waiting: WaitingTicket) -> None:
     """One connection, from its gate's admission (``waiting``: its place in the waiting
     room since accept, left once its session starts) to its close."""
@@ -84,12 +109,13 @@ async def serve_connection(transport: Transport, server: ConnectionHost, waiting
             text = f"{limit} connections from your address are already waiting to start; start sessions on them or close them"
             await _send_error(transport, server, PeerError("server_full", text))
             return
-        start = await _handshake(transport, server, session_id)
+        pacing = ReadPacing(server, functools.partial(_send, transport, server))
+        start = await _handshake(transport, server, session_id, pacing)
         waiting.leave()
         if start is None:
             return
         slot_taken = True
-        await _run_session(transport, server, start, session_id)
+        await _run_session(transport, server, start, session_id, pacing)
     except (TimeoutError, ConnectionError, ConnectionClosed) as error:
         metrics.connections_lost_total += 1
         log.info("connection %s lost: %s", transport.peer, error or type(error).__name__)
@@ -115,14 +141,14 @@ async def _send_error(transport: Transport, server: ConnectionHost, error: PeerE
     await _send(transport, server, error_message(error))
 
 
-async def _handshake(transport: Transport, server: ConnectionHost, session_id: str) -> Start | None:
+async def _handshake(transport: Transport, server: ConnectionHost, session_id: str, pacing: ReadPacing) -> Start | None:
     """Read until an acceptable start (its subject named); None if the connection is to
     close. A start returned holds a slot and its subject."""
     config = server.config
     loop = asyncio.get_running_loop()
     deadline = loop.time() + config.start_timeout_s
     while True:
-        receive = asyncio.ensure_future(transport.receive())
+        receive = asyncio.ensure_future(transport.receive(pacing))
         stopping = asyncio.ensure_future(server.stopping.wait())
         try:
             await asyncio.wait([receive, stopping], timeout=max(0.0, deadline - loop.time()), return_when=asyncio.FIRST_COMPLETED)
@@ -200,7 +226,7 @@ def _authorized(start: Start, server: ConnectionHost) -> bool:
     return start.token is not None and hmac.compare_digest(start.token.encode(), expected.encode())
 
 
-async def _run_session(transport: Transport, server: ConnectionHost, start: Start, session_id: str) -> None:
+async def _run_session(transport: Transport, server: ConnectionHost, start: Start, session_id: str, pacing: ReadPacing) -> None:
     session = server.sources[start.source].open(session_id, start)
     # Live from here, before any await: admission (a source's ``unavailable``) counts it.
     server.sessions[session_id] = session
@@ -225,18 +251,18 @@ async def _run_session(transport: Transport, server: ConnectionHost, start: Star
             curves=session.framer.curve_names,
         )
         await _send(transport, server, ready)
-        await _stream(transport, server, session)
+        await _stream(transport, server, session, pacing)
     finally:
         del server.sessions[session_id]
         session.outputs.close()
 
 
-async def _stream(transport: Transport, server: ConnectionHost, session: SourceSession) -> None:
+async def _stream(transport: Transport, server: ConnectionHost, session: SourceSession, pacing: ReadPacing) -> None:
     session_id = session.session_id
     server.metrics.sessions_started_total += 1
     server.metrics.sessions_active += 1
     log.info("session %s started for %s: %s", session_id, transport.peer, session.start)
-    reader = asyncio.ensure_future(_read_loop(transport, session, server))
+    reader = asyncio.ensure_future(_read_loop(transport, session, server, pacing))
     producer = asyncio.ensure_future(session.produce())
     writer = asyncio.ensure_future(_write_loop(transport, session, server))
     stopping = asyncio.ensure_future(server.stopping.wait())
@@ -268,30 +294,19 @@ async def _stream(transport: Transport, server: ConnectionHost, session: SourceS
         log.info("session %s ended: %d frames, %d dropped", session_id, session.frames_made, session.queue.dropped_total)
 
 
-async def _read_loop(transport: Transport, session: SourceSession, server: ConnectionHost) -> bool:
+async def _read_loop(transport: Transport, session: SourceSession, server: ConnectionHost, pacing: ReadPacing) -> bool:
     """Feed client messages to the session. Returns True if the client ended the
     session with ``end`` (or a fatal error ended it) before closing, False if it vanished."""
     idle_timeout_s = session.idle_timeout_s
     idle = RepeatingDeadline(None)  # one timer for every read, not one per read
-    budget = MessageBudget(server.config.max_messages_per_s, server.config.message_burst)
-    told_over_budget = False
+    pacing.tell = session.queue.put_control  # the budget's notice, in turn with the frames
     try:
         while True:
             try:
-                if (wait_s := budget.take(1.0 + transport.last_text_bytes // 1024)) > 0:
-                    if not told_over_budget:
-                        told_over_budget = True
-                        server.metrics.errors_total["rate_limited"] += 1
-                        text = (
-                            f"more than {server.config.max_messages_per_s:g} messages a second (a KiB of text counts one):"
-                            " read slower from now on"
-                        )
-                        await session.queue.put_control(error_message(PeerError("rate_limited", text)))
-                    await asyncio.sleep(wait_s)
                 try:
                     idle.seconds = idle_timeout_s if transport.protocol.state is State.STREAMING else None
                     with idle:
-                        message = await transport.receive()
+                        message = await transport.receive(pacing)
                 except ConnectionError:
                     message = None  # reset by the peer: the same as a close
                 except TimeoutError:

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
+from collections.abc import Awaitable, Callable
 from typing import Protocol
 
 from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.exceptions import ConnectionClosed
 
+from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.framing import KIND_JSON, Frame, FrameDecoder
 from gesturestream.protocol.messages import ClientMessage, ServerMessage
 from gesturestream.protocol.session import ServerProtocol
@@ -25,15 +27,18 @@ TCP_READ_BYTES = 65_536
 CLOSE_DRAIN_TIMEOUT_S = 1.0
 
 
+BeforeParse = Callable[[int], Awaitable[None]]
+
+
 class Transport(Protocol):
     protocol: ServerProtocol
     peer: str
     peer_host: str
 
-    last_text_bytes: int  # the size of the last text (JSON) message received, for the message budget
-
-    async def receive(self) -> ClientMessage | None:
-        """The next client message, None once the peer has closed; raises PeerError."""
+    async def receive(self, before_parse: BeforeParse | None = None) -> ClientMessage | None:
+        """The next client message, None once the peer has closed; raises PeerError.
+        ``before_parse(text_bytes)`` is awaited once a message has arrived, before it is
+        parsed (its JSON text's size, 0 for binary): the connection's message budget."""
 
     async def send(self, message: ServerMessage) -> None: ...
 
@@ -65,7 +70,6 @@ class TcpTransport:
         self._max_message_bytes = max_message_bytes
         self._decoder = FrameDecoder(min(max_start_bytes, max_message_bytes))
         self._frames: deque[Frame] = deque()
-        self.last_text_bytes = 0
 
     def session_started(self) -> None:
         self._decoder.max_payload_bytes = self._max_message_bytes
@@ -76,7 +80,7 @@ class TcpTransport:
             if client is not None:
                 self.peer, self.peer_host = f"{client} (via {self.peer})", client
 
-    async def receive(self) -> ClientMessage | None:
+    async def receive(self, before_parse: BeforeParse | None = None) -> ClientMessage | None:
         while not self._frames:
             # What is left of earlier reads first, judged by the limit as it is now (raised
             # once a start is taken): a bad header behind whole frames raises here, not
@@ -90,7 +94,8 @@ class TcpTransport:
                 return None
             self._frames.extend(self._decoder.receive_data(data))
         frame = self._frames.popleft()
-        self.last_text_bytes = len(frame.payload) if frame.kind == KIND_JSON else 0
+        if before_parse is not None:
+            await before_parse(len(frame.payload) if frame.kind == KIND_JSON else 0)
         return self.protocol.receive_frame(frame)
 
     async def send(self, message: ServerMessage) -> None:
@@ -127,6 +132,13 @@ class TcpTransport:
             pass
 
 
+def _size_bytes(data: str | bytes, limit: int) -> int:
+    """The message's size in bytes as sent, exactly where it may be over ``limit``."""
+    if isinstance(data, bytes) or len(data) * 4 <= limit:  # (UTF-8: at most 4 bytes a character)
+        return len(data)
+    return len(data.encode("utf-8", "surrogatepass"))
+
+
 class WebSocketTransport:
     def __init__(
         self,
@@ -144,26 +156,32 @@ class WebSocketTransport:
             if client is not None:
                 self.peer, self.peer_host = f"{client} (via {self.peer})", client
         self._websocket = websocket
-        self._max_message_bytes = max_message_bytes
-        # websockets checks each frame's length against this before reading the frame.
-        websocket.protocol.max_message_size = min(max_start_bytes, max_message_bytes)
-        self.last_text_bytes = 0
+        # websockets checks each frame's length against the session's limit (max_size) as
+        # it arrives, whether a start was taken or not: it parses what comes in one burst at
+        # once, so a large message right behind its start must not be judged by the smaller
+        # limit before the start (an outside probe's 282 KB landmarks were closed with 1009).
+        # The messages read before a start is taken are checked against that one here.
+        self._max_start_bytes = min(max_start_bytes, max_message_bytes)
+        self._started = False
 
     def session_started(self) -> None:
-        self._websocket.protocol.max_message_size = self._max_message_bytes
+        self._started = True
 
     async def resolve_client(self, timeout_s: float) -> None:
         pass  # read from the upgrade request's headers already
 
-    async def receive(self) -> ClientMessage | None:
+    async def receive(self, before_parse: BeforeParse | None = None) -> ClientMessage | None:
         try:
             data = await self._websocket.recv()
         except ConnectionClosed:
             return None
+        if not self._started and (size := _size_bytes(data, self._max_start_bytes)) > self._max_start_bytes:
+            limit = self._max_start_bytes
+            raise PeerError("payload_too_large", f"message of {size} bytes before start exceeds the limit of {limit}")
+        if before_parse is not None:  # audio, or msgpack (cheap to parse): binary costs one
+            await before_parse(len(data) if isinstance(data, str) else 0)
         if isinstance(data, str):
-            self.last_text_bytes = len(data)
             return self.protocol.receive_text(data)
-        self.last_text_bytes = 0  # audio, or msgpack (cheap to parse): one token a message
         return self.protocol.receive_binary(data)
 
     async def send(self, message: ServerMessage) -> None:

@@ -27,6 +27,17 @@ def scaled(seconds: float) -> float:
     return seconds * TIMEOUT_SCALE
 
 
+async def until(condition, timeout_s: float) -> None:
+    """Wait until ``condition()`` holds; fail after ``timeout_s`` (scaled)."""
+    import asyncio
+    import time
+
+    deadline = time.monotonic() + scaled(timeout_s)
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        await asyncio.sleep(0.02)
+
+
 async def inference_ready(server) -> None:
     """Wait for a server's inference child to have loaded the model, so timing checks
     measure serving, not its start (sessions that start sooner wait for it: tested apart)."""

@@ -19,7 +19,7 @@ import websockets
 from gesturestream.protocol.framing import KIND_JSON, FrameDecoder, encode_frame
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
-from tests.conftest import scaled
+from tests.conftest import scaled, until
 
 OTHER_ADDRESS = "127.0.0.2"  # Linux routes all of 127/8 to loopback
 START = {"type": "start", "version": 1, "pacing": "asap", "duration_s": 0.1}
@@ -29,13 +29,6 @@ def _socket_from(address: str, port: int) -> socket.socket:
     sock = socket.create_connection(("127.0.0.1", port), source_address=(address, 0))
     sock.setblocking(False)
     return sock
-
-
-async def _until(condition, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, "timed out"
-        await asyncio.sleep(0.02)
 
 
 async def _tcp_messages(reader: asyncio.StreamReader, timeout_s: float) -> list[dict]:
@@ -104,7 +97,7 @@ def test_silent_connections_count_from_accept_and_one_address_cannot_starve_anot
         try:
             for port in (server.tcp_port, server.ws_port, server.tcp_port):  # the cap is the address's, over both ports
                 silent.append(await asyncio.open_connection("127.0.0.1", port))
-            await _until(lambda: server.waiting_room.by_address.get("127.0.0.1") == per_address, scaled(5))
+            await until(lambda: server.waiting_room.by_address.get("127.0.0.1") == per_address, 5)
             for port in (server.tcp_port, server.ws_port):  # one more from that address: refused at once
                 began = time.monotonic()
                 reader, writer = await asyncio.open_connection("127.0.0.1", port)
@@ -125,7 +118,7 @@ def test_silent_connections_count_from_accept_and_one_address_cannot_starve_anot
         finally:
             for _, writer in silent:
                 writer.close()
-            await _until(lambda: server.waiting_room.total == 0, scaled(5))
+            await until(lambda: server.waiting_room.total == 0, 5)
             await server.stop()
         assert not server.waiting_room.by_address  # nothing left counted
 
@@ -159,8 +152,8 @@ def test_a_failed_tls_handshake_leaves_nothing_counted(tmp_path):
             writer.write(b"\x16\x03\x01\x00")  # the first bytes of a record, then gone
             await writer.drain()
             writer.close()
-            await _until(lambda: server.waiting_room.total == 0, scaled(5))
-            await _until(lambda: "gesturestream_tls_handshakes_failed_total 2" in server.metrics.render(), scaled(5))
+            await until(lambda: server.waiting_room.total == 0, 5)
+            await until(lambda: "gesturestream_tls_handshakes_failed_total 2" in server.metrics.render(), 5)
             url = f"https://localhost:{server.ws_port}/healthz"
             body = await asyncio.to_thread(lambda: urllib.request.urlopen(url, context=client_tls, timeout=scaled(5)).read())
             assert json.loads(body)["status"] == "ok"

@@ -23,7 +23,7 @@ from gesturestream.protocol.messages import parse_client_message
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.tools.client import SessionRefused, run_session, speech_inputs
-from tests.conftest import http_get, inference_ready, scaled
+from tests.conftest import http_get, inference_ready, scaled, until
 from tests.corpus_helpers import speechlike
 
 SPEECH_START = {"type": "start", "version": 1, "source": "speech"}
@@ -380,9 +380,8 @@ async def test_connections_waiting_to_start_are_capped_and_bounded_in_size():
         await asyncio.sleep(0.2)
         async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/") as ws:
             await ws.send(json.dumps({"type": "start", "version": 1, "subject": "x" * 5000}))  # over 4096 before start
-            with pytest.raises(websockets.ConnectionClosed) as closed:
-                await asyncio.wait_for(ws.recv(), scaled(5))
-            assert closed.value.rcvd.code == 1009  # message too big
+            error = json.loads(await asyncio.wait_for(ws.recv(), scaled(5)))
+            assert (error["code"], error["fatal"]) == ("payload_too_large", True) and "before start" in error["message"]
         from gesturestream.tools.wire import ClientConnection
 
         connection = await ClientConnection.open(f"tcp://127.0.0.1:{server.tcp_port}")
@@ -401,6 +400,51 @@ async def test_connections_waiting_to_start_are_capped_and_bounded_in_size():
     finally:
         for _, writer in idle:
             writer.close()
+        await server.stop()
+
+
+async def test_a_large_message_in_the_same_burst_as_its_start_gets_the_sessions_limit():
+    """websockets parses every frame of a burst as it arrives: a 282 KB landmarks message
+    written right behind its start was closed with 1009 (the 64 KiB limit before start)
+    in 1 of 2 runs of an outside probe. Here, once the connection is open, the start and
+    a 300 KB message leave in one write, so the server has both before it reads the start."""
+    from websockets.client import ClientProtocol
+    from websockets.frames import Frame, Opcode
+    from websockets.http11 import Response
+    from websockets.uri import parse_uri
+
+    server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
+    await server.start()
+    try:
+        client = ClientProtocol(parse_uri(f"ws://127.0.0.1:{server.ws_port}/"), max_size=None)
+        client.send_request(client.connect())
+        start = json.dumps({"type": "start", "version": 1, "duration_s": 2})
+        large = json.dumps({"type": "play", "clip": "y" * 300_000})  # over 64 KiB, within 1 MiB
+        reader, writer = await asyncio.open_connection("127.0.0.1", server.ws_port)
+        writer.write(b"".join(client.data_to_send()))  # the upgrade
+        async with asyncio.timeout(scaled(10)):
+            while not (events := client.events_received()):
+                client.receive_data(await reader.read(65_536))
+        assert isinstance(events[0], Response) and events[0].status_code == 101
+        await until(lambda: server.waiting_room.total == 1 and server.connection_count == 1, 5)  # its handler runs
+        await asyncio.sleep(0.1)
+        writer.write(b"".join(Frame(Opcode.TEXT, text.encode()).serialize(mask=True) for text in (start, large)))
+        messages: list[dict] = []
+        async with asyncio.timeout(scaled(10)):
+            while not any(m["type"] == "error" for m in messages) and (data := await reader.read(65_536)):
+                client.receive_data(data)
+                for event in client.events_received():
+                    if isinstance(event, Response):
+                        assert event.status_code == 101
+                    elif event.opcode is Opcode.TEXT:
+                        messages.append(json.loads(event.data))
+                    elif event.opcode is Opcode.CLOSE:
+                        pytest.fail(f"closed: {event.data!r}")  # 1009 before
+        writer.close()
+        assert messages[0]["type"] == "ready"
+        (error,) = [m for m in messages if m["type"] == "error"]
+        assert (error["code"], error["fatal"]) == ("invalid_message", False), error  # judged for its content
+    finally:
         await server.stop()
 
 
@@ -447,7 +491,7 @@ async def test_a_spray_of_wrong_tokens_from_many_addresses_learns_no_more_than_o
     with the right token: it is told to retry) and an address known by a right token is
     still served."""
     secret = "s3cr3t-spray"
-    max_s = 0.5
+    max_s = 2.0  # the bucket refills one guess per 2 s: empty from ~0.1 s into the spray to ~2 s
     server = GestureServer(
         ServerConfig(ws_port=0, tcp_port=None, token=secret, auth_backoff_s=0.05, auth_backoff_max_s=max_s, speech=False)
     )
@@ -467,21 +511,25 @@ async def test_a_spray_of_wrong_tokens_from_many_addresses_learns_no_more_than_o
             tries += 1
         return tries
 
+    async def during_the_spray() -> tuple[dict, dict]:
+        await asyncio.sleep(1.0)
+        return await start_from("127.0.2.1", secret), await start_from("127.0.0.1", secret)
+
     try:
         assert (await start_from("127.0.0.1", secret))["type"] == "ready"  # a client in use before the spray
         began = time.monotonic()
         spray_s = 2.0
-        tries = await asyncio.gather(*(guess(f"127.0.1.{n}", began + spray_s) for n in range(1, 21)))
-        during_new = await start_from("127.0.2.1", secret)
-        during_known = await start_from("127.0.0.1", secret)
+        (during_new, during_known), *tries = await asyncio.gather(
+            during_the_spray(), *(guess(f"127.0.1.{n}", began + spray_s) for n in range(1, 21))
+        )
         elapsed = time.monotonic() - began
         compared = server.auth_backoff.compared_wrong_total
-        # 20 addresses alone would each get ~6 compared in 2 s (0.05 s doubling to 0.5 s): 100+.
+        # 20 addresses alone would each get ~5 compared in 2 s (0.05 s doubling): 100+.
         assert compared <= 16 + elapsed / max_s + 1, (compared, sum(tries))
         assert sum(tries) > 3 * compared  # the rest were refused uncompared
         assert during_new["code"] == "unauthorized" and "on this server" in during_new["message"], during_new
         assert during_known["type"] == "ready", during_known
-        await asyncio.sleep(max_s * 1.5)  # the bucket refills: a new address is compared again
+        await asyncio.sleep(max_s * 1.2)  # the bucket refills: a new address is compared again
         assert (await start_from("127.0.2.2", secret))["type"] == "ready"
     finally:
         await server.stop()
@@ -748,3 +796,30 @@ async def test_a_client_over_its_message_budget_is_read_slower_and_told_once():
     assert notices == [("rate_limited", False)]
     assert end is not None and end["reason"] == "client_end"  # the session went on to its end
     assert took >= 2.5 - 0.1, took
+
+
+@pytest.mark.parametrize("transport", ["ws", "tcp"])
+async def test_messages_before_start_are_on_the_same_budget_charged_before_they_are_parsed(transport):
+    """Before start the budget did not apply: a client could send messages that are no
+    start (each answered, not fatal) as fast as it liked until its start timeout. Now
+    the same budget holds from the first message, charged once a message has arrived
+    and before it is parsed: 300 of them at 200/s after a burst of 40 take at least
+    (300 - 40) / 200 = 1.3 s, with one rate_limited notice among their answers."""
+    from gesturestream.tools.wire import ClientConnection
+
+    config = ServerConfig(ws_port=0, tcp_port=0, speech=False, max_messages_per_s=200, message_burst=40)
+    server = GestureServer(config)
+    await server.start()
+    try:
+        port = server.ws_port if transport == "ws" else server.tcp_port
+        connection = await ClientConnection.open(f"{transport}://127.0.0.1:{port}" + ("/" if transport == "ws" else ""))
+        began = time.monotonic()
+        for _ in range(300):
+            await connection.send({"type": "play", "clip": "bye"})  # before start: not_started, not fatal
+        codes = [(await asyncio.wait_for(connection.receive(), scaled(10)))["code"] for _ in range(301)]
+        took = time.monotonic() - began
+        await connection.close()
+    finally:
+        await server.stop()
+    assert codes.count("rate_limited") == 1 and codes.count("not_started") == 300, set(codes)
+    assert took >= 1.3 - 0.1, took

@@ -391,3 +391,17 @@ def test_the_protocol_and_the_pipeline_agree_on_the_largest_gain():
     from gesturestream.protocol import messages
 
     assert messages.MAX_GAIN == pipeline_parts.MAX_GAIN
+
+
+def test_a_words_message_holds_at_most_max_words_per_message_and_the_schema_says_so():
+    """Each word costs the server's loop ~6 us to check: a 20,000-word message took it
+    0.1 s. The parser and the schema agree on the cap."""
+    word = {"word": "hi", "start_s": 0.0, "end_s": 0.1}
+    most = messages.MAX_WORDS_PER_MESSAGE
+    assert len(parse_client_message({"type": "words", "words": [word] * most}).words) == most
+    with pytest.raises(PeerError) as refused:
+        parse_client_message({"type": "words", "words": [word] * (most + 1)})
+    assert refused.value.code == "invalid_message" and f"at most {most}" in refused.value.message
+    words = validator("words")
+    assert words.is_valid({"type": "words", "words": [word] * most})
+    assert not words.is_valid({"type": "words", "words": [word] * (most + 1)})

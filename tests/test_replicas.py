@@ -18,7 +18,7 @@ from gesturestream.server.config import ServerConfig
 from gesturestream.tools.bench_replicas import gauge
 from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
 from gesturestream.tools.measure import listening_ports
-from tests.conftest import http_get, scaled
+from tests.conftest import http_get, scaled, until
 
 START = messages.start()
 PLAYS = ["call", "bye"]  # 5.7 s + 3.7 s of real time, then the client's end
@@ -36,13 +36,6 @@ def _status_and_body(response: str) -> tuple[int, str]:
     return status, response.split("\r\n\r\n", 1)[1]
 
 
-async def _until(predicate, timeout_s: float) -> None:
-    deadline = time.monotonic() + scaled(timeout_s)
-    while not predicate():
-        assert time.monotonic() < deadline, "timed out"
-        await asyncio.sleep(0.02)
-
-
 async def test_readiness_says_whether_the_next_session_would_be_taken():
     instance = GestureServer(ServerConfig(ws_port=0, tcp_port=0, speech=False, max_sessions=1))
     await instance.start()
@@ -51,7 +44,7 @@ async def test_readiness_says_whether_the_next_session_would_be_taken():
         status, body = _status_and_body(await http_get(port, "/readyz"))
         assert status == 200 and json.loads(body) == {"ready": True, "reasons": [], "sessions": 0}
         session = asyncio.ensure_future(run_session(f"ws://127.0.0.1:{port}/", START, clip_inputs(["call"], loop_last=True)))
-        await _until(lambda: instance.sessions, 10)
+        await until(lambda: instance.sessions, 10)
         status, body = _status_and_body(await http_get(port, "/readyz"))
         assert status == 503 and json.loads(body)["reasons"] == ["server_full"]
         # Liveness is another question: a full replica is alive.
@@ -63,7 +56,7 @@ async def test_readiness_says_whether_the_next_session_would_be_taken():
         assert gauge(metrics, "gesturestream_max_sessions") == 1 and gauge(metrics, "gesturestream_draining") == 0
         session.cancel()
         await asyncio.gather(session, return_exceptions=True)
-        await _until(lambda: not instance.sessions, 10)
+        await until(lambda: not instance.sessions, 10)
         assert _status_and_body(await http_get(port, "/readyz"))[0] == 200
     finally:
         await instance.stop()
@@ -95,9 +88,9 @@ async def test_a_drain_refuses_new_sessions_and_lets_running_ones_finish():
     port = instance.ws_port
     url, tcp_url = f"ws://127.0.0.1:{port}/", f"tcp://127.0.0.1:{instance.tcp_port}"
     running = [asyncio.ensure_future(run_session(u, START, clip_inputs(PLAYS))) for u in (url, url, tcp_url)]
-    await _until(lambda: len(instance.sessions) == 3, 10)
+    await until(lambda: len(instance.sessions) == 3, 10)
     drain = asyncio.ensure_future(instance.drain())
-    await _until(instance.draining.is_set, 1)
+    await until(instance.draining.is_set, 1)
     status, body = _status_and_body(await http_get(port, "/readyz"))
     assert status == 503 and json.loads(body)["reasons"] == ["draining"]
     status, body = _status_and_body(await http_get(port, "/healthz"))
@@ -120,7 +113,7 @@ async def test_what_is_running_when_the_drain_grace_ends_gets_end_shutdown():
     await instance.start()
     url = f"ws://127.0.0.1:{instance.ws_port}/"
     looping = asyncio.ensure_future(run_session(url, START, clip_inputs(["call"], loop_last=True)))
-    await _until(lambda: instance.sessions, 10)
+    await until(lambda: instance.sessions, 10)
     started = time.monotonic()
     await asyncio.wait_for(instance.drain(), scaled(10))
     result = await asyncio.wait_for(looping, scaled(5))
@@ -214,7 +207,7 @@ async def test_a_trusted_proxys_tcp_connection_names_its_client_in_a_proxy_line(
         reader, writer = await asyncio.open_connection("127.0.0.1", instance.tcp_port)
         writer.write(b"PROXY TCP4 203.0.113.7 127.0.0.1 40000 8766\r\n")
         await writer.drain()
-        await _until(lambda: "203.0.113.7" in instance.waiting_room.by_address, 5)  # counted as the client's
+        await until(lambda: "203.0.113.7" in instance.waiting_room.by_address, 5)  # counted as the client's
         writer.write(client.encode(START))
         (ready,) = await _tcp_messages(reader, client, 1)
         assert ready["type"] == "ready"

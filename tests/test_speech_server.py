@@ -511,7 +511,8 @@ async def test_words_denser_than_speech_are_refused_and_the_session_goes_on(spee
         assert json.loads(await ws.recv())["type"] == "ready"
         await ws.send(np.zeros(16000, "<i2").tobytes())  # 1 s heard: 20 x 61 = 1220 words allowed
         word = {"word": "hi", "start_s": 0.5, "end_s": 0.6}
-        await ws.send(json.dumps({"type": "words", "words": [word] * 1200}))
+        for _ in range(3):  # at most 500 words a message
+            await ws.send(json.dumps({"type": "words", "words": [word] * 400}))
         await ws.send(json.dumps({"type": "words", "words": [word] * 21}))  # 1221: one too many
         await ws.send(json.dumps({"type": "words", "words": [word] * 20}))  # 1220: fits
         await ws.send(json.dumps(messages.end()))

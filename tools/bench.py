@@ -145,7 +145,7 @@ def _scenario_arguments(parser: argparse.ArgumentParser) -> None:
     """The scenario, its sessions, length, model and output."""
     parser.add_argument(
         "--scenario",
-        choices=["clip", "speech", "offline", "stream", "instructions", "fuzz", "soak", "track", "flood", "replicas"],
+        choices=["clip", "speech", "offline", "stream", "instructions", "fuzz", "soak", "track", "flood", "replicas", "churn"],
         default="clip",
     )
     parser.add_argument(
@@ -155,8 +155,11 @@ def _scenario_arguments(parser: argparse.ArgumentParser) -> None:
         help="replicas: the HAProxy configuration to run (its addresses are set from the environment)",
     )
     parser.add_argument(
-        "--floods", default="style,audio,words,play", help="flood: the message kinds one client floods with, one run each"
+        "--floods",
+        default="style,audio,words,bigwords,play,landmarks",
+        help="flood: the message kinds one client floods with, one run each",
     )
+    parser.add_argument("--tls", action="store_true", help="churn: over TLS (a certificate from the test extra's trustme)")
     parser.add_argument("--inputs", type=int, default=5000, help="fuzz: hostile inputs to send (seeded, both transports)")
     parser.add_argument("--seed", type=int, default=0, help="fuzz: the generator's seed")
     parser.add_argument("--model", type=Path, default=None, help="speech/offline: model directory (default: bundled)")
@@ -246,6 +249,10 @@ def run(args: argparse.Namespace) -> int:
         if not kinds or set(kinds) - set(FLOODS):
             raise CommandError(f"--floods takes {', '.join(FLOODS)} (comma-separated)")
         return run_flood(kinds, args.seconds, args.output, args.model)
+    if args.scenario == "churn":
+        from gesturestream.tools.churn import run_churn
+
+        return run_churn(counts[-1] if counts else 100, args.tls, args.output)
     if args.scenario == "soak":
         from gesturestream.tools.soak import run_soak
 

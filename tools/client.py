@@ -19,6 +19,7 @@ import numpy as np
 
 from gesturestream.models.bvh import write_bvh
 from gesturestream.protocol import client as messages
+from gesturestream.protocol.messages import MAX_WORDS_PER_MESSAGE
 from gesturestream.tools.errors import CommandError
 from gesturestream.tools.frames import frame_curves, frames_to_bvh
 from gesturestream.tools.recording import Recorder
@@ -142,6 +143,12 @@ def read_words_tsv(path: Path) -> list[dict[str, Any]]:
     return [{"word": w.word, "start_s": w.start_s, "end_s": w.end_s} for w in read_word_file(path)]
 
 
+async def _send_words(connection: ClientConnection, words: list[dict[str, Any]]) -> None:
+    """``words`` in messages of at most the server's MAX_WORDS_PER_MESSAGE."""
+    for first in range(0, len(words), MAX_WORDS_PER_MESSAGE):
+        await connection.send(messages.words(words[first : first + MAX_WORDS_PER_MESSAGE]))
+
+
 def speech_inputs(pcm: bytes, sample_rate_hz: int, words: list[dict[str, Any]], chunk_ms: float, realtime: bool) -> Inputs:
     """Audio in ``chunk_ms`` chunks (paced at real time or as fast as possible); each
     word is sent once the audio has passed its end, as a streaming ASR would."""
@@ -161,9 +168,8 @@ def speech_inputs(pcm: bytes, sample_rate_hz: int, words: list[dict[str, Any]], 
             ready_words = [w for w in pending if w["end_s"] <= audio_end_s]
             if ready_words:
                 pending = pending[len(ready_words) :]
-                await connection.send(messages.words(ready_words))
-        if pending:
-            await connection.send(messages.words(pending))
+                await _send_words(connection, ready_words)
+        await _send_words(connection, pending)
         await connection.send(messages.end())
 
     return send

@@ -4,9 +4,10 @@ reports the healthy sessions' worst gap between frames (their nominal gap: 1/fps
 
 The server runs in this process (the bundled model unless ``--model``, inference in its
 child); the flooder is a process of its own, so its sending does not share this loop:
-a speech session that sends ``style`` messages, 1-sample audio messages or 2,000-word
-``words`` messages as fast as one websockets client can, or ``play`` messages on a clip
-session. Figures: docs/BENCHMARKS.md (session 15).
+a speech session that sends ``style`` messages, 1-sample audio messages, ``words``
+messages of the most words one may hold (500) or of 20,000 (``bigwords``: refused, each
+parsed first) as fast as one websockets client can, ``play`` messages on a clip session,
+or ``landmarks`` on a pose session. Figures: docs/BENCHMARKS.md (sessions 15 and 24).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-FLOODS = ("style", "audio", "words", "play")
+FLOODS = ("style", "audio", "words", "bigwords", "play", "landmarks")
 LEAD_S = 1.0  # the healthy sessions run alone this long first, and after the flood
 
 
@@ -100,10 +101,20 @@ async def _flooder(kind: str, url: str, seconds: float) -> dict[str, Any]:
     import websockets
 
     sent, errors = 0, dict[str, int]()
-    words = json.dumps({"type": "words", "words": [{"word": "hi", "start_s": 0.0, "end_s": 0.1}] * 2000})
-    start = {"type": "start", "version": 1, **({"duration_s": 60} if kind == "play" else {"source": "speech", "words_wait_s": 0})}
+    from gesturestream.protocol.messages import MAX_WORDS_PER_MESSAGE
+
+    word = {"word": "hi", "start_s": 0.0, "end_s": 0.1}
+    words = json.dumps({"type": "words", "words": [word] * MAX_WORDS_PER_MESSAGE})
+    bigwords = json.dumps({"type": "words", "words": [word] * 20_000})
+    points = np.random.default_rng(0).normal(0.0, 0.3, (33, 3)).round(4).tolist()
+    start: dict[str, Any] = {"type": "start", "version": 1, "source": "speech", "words_wait_s": 0}
+    if kind == "play":
+        start = {"type": "start", "version": 1, "duration_s": 60}
+    elif kind == "landmarks":
+        start = {"type": "start", "version": 1, "source": "pose"}
     try:
-        async with websockets.connect(url, max_size=None) as ws:
+        # No keepalive: its pings would wait behind the flood in the server's socket.
+        async with websockets.connect(url, max_size=None, ping_interval=None) as ws:
             await ws.send(json.dumps(start))
             await ws.recv()
 
@@ -114,20 +125,30 @@ async def _flooder(kind: str, url: str, seconds: float) -> dict[str, Any]:
                         errors[code] = errors.get(code, 0) + 1
 
             reader = asyncio.ensure_future(read())
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
-                for n in range(100):
-                    if kind == "style":
-                        await ws.send(json.dumps({"type": "style", "speaker": n % 7, "gain": (n % 30) / 10}))
-                    elif kind == "audio":
-                        await ws.send(b"\x00\x00")
-                    elif kind == "words":
-                        await ws.send(words)
-                    else:
-                        await ws.send(json.dumps({"type": "play", "clip": "bye", "blend_s": 0.1}))
-                    sent += 1
-                await asyncio.sleep(0)
+            try:
+                # A send waits while the server reads this client slower: the flood ends on
+                # time even then (a 20,000-word message costs the budget ~3.6 s).
+                async with asyncio.timeout(seconds):
+                    while True:
+                        for n in range(100):
+                            if kind == "style":
+                                await ws.send(json.dumps({"type": "style", "speaker": n % 7, "gain": (n % 30) / 10}))
+                            elif kind == "audio":
+                                await ws.send(b"\x00\x00")
+                            elif kind == "words":
+                                await ws.send(words)
+                            elif kind == "bigwords":
+                                await ws.send(bigwords)
+                            elif kind == "landmarks":
+                                await ws.send(json.dumps({"type": "landmarks", "time_s": sent / 30, "points": points}))
+                            else:
+                                await ws.send(json.dumps({"type": "play", "clip": "bye", "blend_s": 0.1}))
+                            sent += 1
+                        await asyncio.sleep(0)
+            except TimeoutError:
+                pass
             reader.cancel()
+            ws.transport.abort()  # no closing handshake behind the flood still in flight
     except (OSError, websockets.ConnectionClosed) as error:
         errors[f"closed: {error}"[:80]] = 1
     return {"flood_messages": sent, "flood_rate_per_s": round(sent / seconds), "flood_errors": errors}

@@ -4,7 +4,8 @@ The server runs as its own process (``gesturestream serve``, the bundled clips a
 model), as a user runs it, beside one healthy real-time clip session. Each *case* is
 one connection: hostile bytes or messages (mutated starts, in-session messages with
 wrong types and extreme numbers, msgpack maps with binary keys, odd audio, broken TCP
-frames), then a probe message whose answer is certain (an unknown message type, or
+frames, and in 1 % of cases a flood: hundreds of valid small messages of one kind
+back to back), then a probe message whose answer is certain (an unknown message type, or
 ``end`` before ``start``), read until that answer or the connection's end. Counted:
 
 - crashes: the server process exited;
@@ -37,6 +38,8 @@ from tqdm import tqdm
 
 from gesturestream.protocol.errors import ERROR_CODES
 from gesturestream.protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
+from gesturestream.server.admission import MessageBudget
+from gesturestream.server.config import ServerConfig
 from gesturestream.tools.measure import start_server_logged
 
 ANSWER_TIMEOUT_S = 5.0
@@ -71,6 +74,7 @@ class FuzzReport:
     undocumented_codes: int = 0
     tracebacks: int = 0
     codes: dict[str, int] = field(default_factory=dict)
+    floods: int = 0  # cases that were floods of valid messages
     healthy_frames: int = 0
     healthy_max_gap_s: float = 0.0
     healthy_dropped: int = 0
@@ -137,6 +141,28 @@ def _session_message(rng: random.Random, source: str) -> dict[Any, Any] | bytes:
     return {rng.choice(["type", "x", b"type"]): _value(rng, ["play", "dance", 5])}
 
 
+FLOOD_SHARE = 0.01  # of cases
+FLOOD_MESSAGES = (200, 800)
+
+
+def _flood(rng: random.Random, source: str) -> list[dict[Any, Any] | bytes]:
+    """Valid messages of one kind, back to back: each source's own."""
+    count = rng.randint(*FLOOD_MESSAGES)
+    if source == "clip":
+        return [{"type": "play", "clip": "bye", "blend_s": 0.1}] * count
+    if source == "pose":
+        point = [0.1, -0.4, 0.0]
+        return [{"type": "landmarks", "time_s": n / 30, "points": [point] * 33} for n in range(count)]
+    kind = rng.choice(["style", "audio", "words"])
+    if kind == "style":
+        return [{"type": "style", "speaker": n % 7, "gain": (n % 30) / 10} for n in range(count)]
+    if kind == "audio":
+        return [b"\x00\x00"] * count
+    per_message = rng.choice([1, 20, 100])  # 100 words (4.6 KB) cost the budget 17: fewer of them
+    words = [{"word": "hi", "start_s": 0.0, "end_s": 0.1}] * per_message
+    return [{"type": "words", "words": words}] * (count if per_message < 100 else count // 8)
+
+
 def _encode(obj: dict[Any, Any], encoding: str) -> bytes | str:
     if encoding == "msgpack":
         try:
@@ -167,7 +193,12 @@ def make_case(rng: random.Random) -> tuple[str, list[bytes | str]]:
     encoding = rng.choice(["json", "msgpack"])
     messages: list[dict[Any, Any] | bytes] = []
     mode = rng.random()
-    if mode < 0.3:  # hostile starts and garbage before any session
+    if mode < FLOOD_SHARE:  # a valid session, then a burst of valid small messages (issue 32's floods)
+        source = rng.choice(["clip", "speech", "pose"])
+        start = _start(rng, source, hostile=False)
+        start["encoding"] = encoding
+        messages = [start, *_flood(rng, source)]
+    elif mode < 0.3:  # hostile starts and garbage before any session
         messages = [_start(rng) if rng.random() < 0.7 else bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 40)))
                     for _ in range(rng.randint(1, 3))]  # fmt: skip
     else:  # a valid session, then hostile input inside it
@@ -240,13 +271,21 @@ class _Case:
 PROBE = {"type": "probe-unknown-type"}
 
 
+def _answer_timeout_s(payloads: list[bytes | str]) -> float:
+    """ANSWER_TIMEOUT_S plus the time the server's message budget (its defaults) takes to
+    read the case's messages: a flood is read slower by design, which is not a hang."""
+    config = ServerConfig()
+    cost = sum(MessageBudget.cost(len(payload)) for payload in payloads)  # text or not: at most this
+    return ANSWER_TIMEOUT_S + max(0.0, cost - config.message_burst) / config.max_messages_per_s
+
+
 async def _run_ws_case(url: str, payloads: list[bytes | str], case: _Case) -> None:
     async with websockets.connect(url, max_size=None, compression=None, open_timeout=ANSWER_TIMEOUT_S) as ws:
         for payload in payloads:
             await ws.send(payload)
         await ws.send(json.dumps(PROBE))  # text is JSON in any session
         try:
-            async with asyncio.timeout(ANSWER_TIMEOUT_S):
+            async with asyncio.timeout(_answer_timeout_s(payloads)):
                 while True:
                     if case.seen(_decode_ws(await ws.recv())):
                         return
@@ -268,7 +307,7 @@ async def _run_tcp_case(host: str, port: int, payloads: list[bytes | str], case:
             await writer.drain()
         decoder = FrameDecoder(64 << 20)
         try:
-            async with asyncio.timeout(ANSWER_TIMEOUT_S):
+            async with asyncio.timeout(_answer_timeout_s(payloads)):
                 while True:
                     data = await reader.read(65536)
                     if not data:
@@ -357,6 +396,7 @@ async def fuzz(inputs: int, seed: int, log_path: Path, progress: bool = True) ->
             case = _Case(report, f"{transport} {payloads!r}")
             report.cases += 1
             report.inputs += len(payloads)
+            report.floods += len(payloads) > FLOOD_MESSAGES[0]
             bar.update(len(payloads))
             try:
                 if transport == "ws":

@@ -23,6 +23,10 @@ from gesturestream.protocol.fields import (
 AUDIO_FORMATS = ("pcm_s16le", "f32le")
 SAMPLE_RATES_HZ = (8000, 16000, 22050, 24000, 32000, 44100, 48000)
 MAX_WORD_CHARS = 64
+# An ASR revision or a TTS sentence holds tens of words; each costs the event loop ~6 us
+# to check, so one message is held to a few milliseconds (a 20,000-word message took the
+# loop 0.1 s, and a flood of 2,000-word ones stalled every session beside it).
+MAX_WORDS_PER_MESSAGE = 500
 MAX_GAIN = 3.0
 MAX_WORDS_WAIT_S = 5.0
 MAX_SPEAKER_ID = 1_000_000
@@ -117,6 +121,8 @@ def parse_words(obj: dict[str, Any]) -> Words:
     items = obj.get("words")
     if not isinstance(items, list):
         raise invalid("words.words must be a list")
+    if len(items) > MAX_WORDS_PER_MESSAGE:
+        raise invalid(f"{len(items)} words in one message; at most {MAX_WORDS_PER_MESSAGE}: send them in several")
     words = []
     for index, item in enumerate(items):
         kind = f"words.words[{index}]"

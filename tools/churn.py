@@ -1,0 +1,100 @@
+"""``gesturestream bench --scenario churn``: many short sessions opened and closed
+against a ``gesturestream serve --no-speech`` process, over WebSocket and TCP in turn
+(and both over TLS when the test extra's ``trustme`` is installed to make a
+certificate), 10 at a time, each a clip session to its ``end``; the server's resident
+memory and open files every ``--sessions / 30`` sessions, to see whether they level off
+(issue 32, item 11). Figures: docs/BENCHMARKS.md."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import ssl
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from gesturestream.tools.measure import _rss_kb, start_server_with_ports
+from gesturestream.tools.wire import ClientConnection
+
+CONCURRENT = 10
+START = {"type": "start", "version": 1, "pacing": "asap", "duration_s": 0.05}
+
+
+def _tls_files(folder: Path) -> tuple[list[str], ssl.SSLContext] | None:
+    """serve's TLS arguments and a client context trusting them, or None without trustme."""
+    try:
+        import trustme
+    except ImportError:
+        return None
+    authority = trustme.CA()
+    certificate = authority.issue_cert("localhost", "127.0.0.1")
+    cert, key = folder / "cert.pem", folder / "key.pem"
+    certificate.cert_chain_pems[0].write_to_path(cert)
+    certificate.private_key_pem.write_to_path(key)
+    context = ssl.create_default_context()
+    authority.configure_trust(context)
+    return ["--tls-cert", str(cert), "--tls-key", str(key)], context
+
+
+async def _one_session(url: str, context: ssl.SSLContext | None) -> None:
+    connection = await ClientConnection.open(url, ssl_context=context)
+    try:
+        await connection.send(START)
+        while True:
+            message = await asyncio.wait_for(connection.receive(), 30)
+            if message is None or message["type"] == "error":
+                raise RuntimeError(f"the session did not run to its end: {message}")
+            if message["type"] == "end":
+                return
+    finally:
+        await connection.close()
+
+
+async def churn(sessions: int, tls: bool) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as folder:
+        tls_setup = _tls_files(Path(folder)) if tls else None
+        extra = ["--no-speech", "--tcp-port", "0", *(tls_setup[0] if tls_setup else [])]
+        process, ws_port, tcp_port = await start_server_with_ports(*extra)
+        context = tls_setup[1] if tls_setup else None
+        scheme = ("wss", "tcps") if context else ("ws", "tcp")
+        urls = [f"{scheme[0]}://localhost:{ws_port}/", f"{scheme[1]}://localhost:{tcp_port}"]
+        every = max(1, sessions // 30)
+        samples: list[dict[str, float]] = []
+        done = 0
+
+        def sample() -> None:
+            fds = len(os.listdir(f"/proc/{process.pid}/fd"))
+            samples.append({"sessions": done, "rss_mb": round(_rss_kb(process.pid) / 1024, 1), "fds": fds})
+
+        try:
+            await asyncio.sleep(1.0)
+            sample()
+            bar = tqdm(total=sessions, unit="session", desc="churn")
+            next_sample = every
+            while done < sessions:
+                batch = min(CONCURRENT, sessions - done)
+                await asyncio.gather(*(_one_session(urls[(done + n) % 2], context) for n in range(batch)))
+                done += batch
+                bar.update(batch)
+                if done >= next_sample:
+                    sample()
+                    next_sample += every
+            bar.close()
+        finally:
+            process.terminate()
+            await process.wait()
+    return {"sessions": sessions, "transports": urls, "tls": context is not None, "samples": samples}
+
+
+def run_churn(sessions: int, tls: bool, output: Path) -> int:
+    report = asyncio.run(churn(sessions, tls))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"churn over {', '.join(report['transports'])} (TLS: {report['tls']}):")
+    for row in report["samples"]:
+        print(f"  {row['sessions']:>7} sessions: RSS {row['rss_mb']:>6} MB, {row['fds']} fds")
+    return 0

@@ -232,7 +232,45 @@ class AcceptGate:
             task.cancel()
 
 
-class GatedStreamProtocol(asyncio.StreamReaderProtocol):
+class _Gated:
+    """What both listeners' protocols add to their own: judged by an ``AcceptGate`` at
+    ``connection_made``, they begin (their base's ``connection_made``) once it lets them
+    through; what arrives before that is kept for the TLS protocol. A mixin, first in
+    the bases, so ``super()`` is the protocol's own class."""
+
+    def _gate_init(self, gate: AcceptGate) -> None:
+        self._gate = gate
+        self.ticket: WaitingTicket | None = None
+        self._connected_through = False
+        self._early_bytes = bytearray()
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.ticket = self._gate.admit(transport)
+        if self.ticket is not None:
+            self._gate.connect(cast(GatedProtocol, self), transport, self.ticket, self._through)
+
+    def _through(self, transport: asyncio.BaseTransport) -> None:
+        self._connected_through = True
+        super().connection_made(transport)  # type: ignore[misc]
+
+    def data_received(self, data: bytes) -> None:
+        if self._connected_through:
+            super().data_received(data)  # type: ignore[misc]
+        else:
+            self._early_bytes += data
+
+    def take_early_bytes(self) -> bytes:
+        early, self._early_bytes = bytes(self._early_bytes), bytearray()
+        return early
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self.ticket is not None:
+            self.ticket.leave()
+        if self._connected_through:
+            super().connection_lost(exc)  # type: ignore[misc]
+
+
+class GatedStreamProtocol(_Gated, asyncio.StreamReaderProtocol):
     """The TCP port's protocol: asyncio's streams, admitted by an ``AcceptGate`` first."""
 
     def __init__(
@@ -242,74 +280,18 @@ class GatedStreamProtocol(asyncio.StreamReaderProtocol):
         limit: int = 2**16,
     ) -> None:
         super().__init__(asyncio.StreamReader(limit=limit), self._connected)
-        self._gate = gate
+        self._gate_init(gate)
         self._on_connection = on_connection
-        self.ticket: WaitingTicket | None = None
-        self._connected_through = False
-        self._early_bytes = bytearray()
 
     def _connected(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> Any:
         assert self.ticket is not None
         return self._on_connection(reader, writer, self.ticket)
 
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.ticket = self._gate.admit(transport)
-        if self.ticket is not None:
-            self._gate.connect(self, transport, self.ticket, self._through)
 
-    def _through(self, transport: asyncio.BaseTransport) -> None:
-        self._connected_through = True
-        super().connection_made(transport)
-
-    def data_received(self, data: bytes) -> None:
-        if self._connected_through:
-            super().data_received(data)
-        else:
-            self._early_bytes += data
-
-    def take_early_bytes(self) -> bytes:
-        early, self._early_bytes = bytes(self._early_bytes), bytearray()
-        return early
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        if self.ticket is not None:
-            self.ticket.leave()
-        if self._connected_through:
-            super().connection_lost(exc)
-
-
-class GatedWebSocketConnection(ServerConnection):
+class GatedWebSocketConnection(_Gated, ServerConnection):
     """The WebSocket port's connection (websockets' ``create_connection``), admitted by an
     ``AcceptGate`` before its HTTP upgrade is read."""
 
     def __init__(self, *args: Any, gate: AcceptGate, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self._gate = gate
-        self.ticket: WaitingTicket | None = None
-        self._connected_through = False
-        self._early_bytes = bytearray()
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.ticket = self._gate.admit(transport)
-        if self.ticket is not None:
-            self._gate.connect(self, transport, self.ticket, self._through)
-
-    def _through(self, transport: asyncio.BaseTransport) -> None:
-        self._connected_through = True
-        super().connection_made(transport)
-
-    def data_received(self, data: bytes) -> None:
-        if self._connected_through:
-            super().data_received(data)
-        else:
-            self._early_bytes += data
-
-    def take_early_bytes(self) -> bytes:
-        early, self._early_bytes = bytes(self._early_bytes), bytearray()
-        return early
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        if self.ticket is not None:
-            self.ticket.leave()
-        if self._connected_through:
-            super().connection_lost(exc)
+        self._gate_init(gate)

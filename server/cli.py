@@ -14,7 +14,7 @@ from gesturestream.models.clips import UnknownClip
 from gesturestream.models.humanoid import HumanoidMapError
 from gesturestream.models.onnx_model import ModelLoadError
 from gesturestream.server import event_loop
-from gesturestream.server.app import GestureServer
+from gesturestream.server.app import WEBSOCKETS_LOG, GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.sinks import SINKS, SinkPlugin, add_sink_arguments, sink_settings_from_args
 
@@ -269,6 +269,9 @@ def run(args: argparse.Namespace) -> int:
         _check_paths(args)
         config = config_from_args(args)
         logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        # websockets' own logger is pinned at INFO (never DEBUG: its frame log holds tokens);
+        # above INFO it follows --log-level (it logged each connection at WARNING too).
+        WEBSOCKETS_LOG.setLevel(max(logging.INFO, logging.getLogger().level))
         server = GestureServer(config)
     except (ServeSetupError, ModelLoadError, BvhError, HumanoidMapError, ValueError) as error:
         return _refuse(f"{'--model ' if isinstance(error, ModelLoadError) else ''}{error}")

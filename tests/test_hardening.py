@@ -823,3 +823,32 @@ async def test_messages_before_start_are_on_the_same_budget_charged_before_they_
         await server.stop()
     assert codes.count("rate_limited") == 1 and codes.count("not_started") == 300, set(codes)
     assert took >= 1.3 - 0.1, took
+
+
+@pytest.mark.parametrize("level", ["WARNING", "DEBUG"])
+def test_serve_logs_websockets_lines_as_its_log_level_says_and_never_a_token(level, tmp_path):
+    """websockets' logger was pinned at INFO, so `serve --log-level WARNING` still logged
+    two lines per connection; at DEBUG it must stay at INFO (its frame log holds tokens)."""
+    import subprocess
+
+    from gesturestream.tools.measure import start_server_logged
+
+    secret = "s3cr3t-log-level-4711"
+    token_file = tmp_path / "token"
+    token_file.write_text(secret)
+    log_path = tmp_path / "serve.log"
+    process, ws_port, _ = start_server_logged(log_path, ["--no-speech", "--log-level", level, "--token-file", str(token_file)])
+    try:
+        for token in (secret, "wrong"):
+            start = {"type": "start", "version": 1, "token": token, "pacing": "asap", "duration_s": 0.1}
+            try:
+                asyncio.run(run_session(f"ws://127.0.0.1:{ws_port}/", start, no_inputs))
+            except SessionRefused as refused:
+                assert refused.error["code"] == "unauthorized"
+    finally:
+        process.terminate()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(10)
+    text = log_path.read_text()
+    assert secret not in text
+    assert ("connection open" in text) == (level == "DEBUG"), text[-2000:]

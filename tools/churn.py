@@ -17,7 +17,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from gesturestream.tools.measure import _rss_kb, start_server_with_ports
+from gesturestream.tools.measure import rss_kb, start_server_with_ports
 from gesturestream.tools.wire import ClientConnection
 
 CONCURRENT = 10
@@ -68,7 +68,7 @@ async def churn(sessions: int, tls: bool) -> dict[str, Any]:
 
         def sample() -> None:
             fds = len(os.listdir(f"/proc/{process.pid}/fd"))
-            samples.append({"sessions": done, "rss_mb": round(_rss_kb(process.pid) / 1024, 1), "fds": fds})
+            samples.append({"sessions": done, "rss_mb": round(rss_kb(process.pid) / 1024, 1), "fds": fds})
 
         try:
             await asyncio.sleep(1.0)

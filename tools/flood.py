@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from gesturestream.tools.measure import rss_kb
 
 FLOODS = ("style", "audio", "words", "bigwords", "play", "landmarks")
 LEAD_S = 1.0  # the healthy sessions run alone this long first, and after the flood
@@ -80,10 +83,12 @@ async def flood(kind: str, seconds: float, model_dir: Path | None = None) -> dic
         speech_start = {"type": "start", "version": 1, "source": "speech", "words_wait_s": 0}
         speech = asyncio.ensure_future(_healthy(url, speech_start, True, total_s))
         await asyncio.sleep(LEAD_S)
+        rss_before_mb = rss_kb(os.getpid()) / 1024  # the server is in this process
         flooder = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "gesturestream.tools.flood", kind, url, str(seconds), stdout=asyncio.subprocess.PIPE
         )
         sent, _ = await flooder.communicate()
+        rss_after_mb = rss_kb(os.getpid()) / 1024
         clip_result, speech_result = await clip, await speech
     finally:
         await server.stop()
@@ -93,6 +98,7 @@ async def flood(kind: str, seconds: float, model_dir: Path | None = None) -> dic
         **json.loads(sent.decode() or "{}"),
         "clip": clip_result,
         "speech": speech_result,
+        "process_rss_mb": {"before": round(rss_before_mb, 1), "after": round(rss_after_mb, 1)},
     }
 
 
@@ -162,7 +168,8 @@ def run_flood(kinds: list[str], seconds: float, output: Path, model_dir: Path | 
         clip, speech = row["clip"], row["speech"]
         print(
             f"{row['flood']:>5} flood {row.get('flood_rate_per_s', 0):>6}/s {row.get('flood_errors')}: worst frame gap"
-            f" clip {clip['worst_gap_s']} s ({clip['dropped']} dropped), speech {speech['worst_gap_s']} s"
+            f" clip {clip['worst_gap_s']} s ({clip['dropped']} dropped), speech {speech['worst_gap_s']} s;"
+            f" RSS {row['process_rss_mb']['before']} -> {row['process_rss_mb']['after']} MB"
         )
     return 0
 

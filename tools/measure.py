@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 
-def _rss_kb(pid: int) -> int:
+def rss_kb(pid: int) -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1])
@@ -75,12 +75,12 @@ class PeakRss:
 
     def __init__(self, pid: int) -> None:
         self.pid = pid
-        self.idle_kb = _rss_kb(pid)
+        self.idle_kb = rss_kb(pid)
         self.peak_kb = 0
 
     async def sample(self) -> None:
         while True:
-            self.peak_kb = max(self.peak_kb, _rss_kb(self.pid))
+            self.peak_kb = max(self.peak_kb, rss_kb(self.pid))
             await asyncio.sleep(0.25)
 
 

@@ -79,9 +79,10 @@ class AuthBackoff:
 
 class MessageBudget:
     """A connection's message rate: a token bucket of ``burst`` messages refilled at
-    ``per_s``; a message costs one, and ``TEXT_KIB_COST`` more per whole KiB of text
+    ``per_s``; a message costs one, ``TEXT_KIB_COST`` more per whole KiB of text
     (parsing and checking JSON is what a large message costs the loop: ~130 us a KiB of
-    words against ~10 us for a small message). ``take`` answers how long to wait before
+    words against ~10 us for a small message) and one more per 64 KiB of binary.
+    ``take`` answers how long to wait before
     the next message may be read: a client over its budget is read slower (its socket
     fills, its sends block), so its flood costs the loop no more than ``per_s`` small
     messages a second and stalls nobody else."""
@@ -90,10 +91,17 @@ class MessageBudget:
     # the default 1,000; a words flood (500-word messages) is read at ~11 a second.
     TEXT_KIB_COST = 4.0
 
+    # Binary messages (audio, msgpack) are cheap to take in: one more per whole 64 KiB
+    # bounds a flood of large ones (1 MiB each: ~60 a second) and costs a client that
+    # streams even 48 kHz float audio as fast as it can nothing it would notice.
+    BINARY_CHUNK_BYTES = 65_536
+
     @classmethod
-    def cost(cls, text_bytes: int) -> float:
-        """What one message with ``text_bytes`` of JSON text (0: binary) costs."""
-        return 1.0 + cls.TEXT_KIB_COST * (text_bytes // 1024)
+    def cost(cls, size_bytes: int, text: bool) -> float:
+        """What one message of ``size_bytes`` costs: JSON text, or binary."""
+        if text:
+            return 1.0 + cls.TEXT_KIB_COST * (size_bytes // 1024)
+        return 1.0 + size_bytes // cls.BINARY_CHUNK_BYTES
 
     def __init__(self, per_s: float, burst: int) -> None:
         self.per_s = per_s

@@ -77,15 +77,18 @@ class ReadPacing:
         self.tell = tell  # before start: an error sent at once; in a session: its control queue
         self._told = False
 
-    async def __call__(self, text_bytes: int) -> None:
-        if (wait_s := self._budget.take(MessageBudget.cost(text_bytes))) <= 0:
+    async def __call__(self, size_bytes: int, text: bool) -> None:
+        if (wait_s := self._budget.take(MessageBudget.cost(size_bytes, text))) <= 0:
             return
         if not self._told:
             self._told = True
             self._server.metrics.errors_total["rate_limited"] += 1
             per_s = self._server.config.max_messages_per_s
-            text = f"more than {per_s:g} messages a second (a KiB of text counts four): read slower from now on"
-            await self.tell(error_message(PeerError("rate_limited", text)))
+            notice = (
+                f"more than {per_s:g} messages a second (a KiB of text counts four more, 64 KiB of binary one):"
+                " read slower from now on"
+            )
+            await self.tell(error_message(PeerError("rate_limited", notice)))
         await asyncio.sleep(wait_s)
 
 

@@ -27,7 +27,7 @@ TCP_READ_BYTES = 65_536
 CLOSE_DRAIN_TIMEOUT_S = 1.0
 
 
-BeforeParse = Callable[[int], Awaitable[None]]
+BeforeParse = Callable[[int, bool], Awaitable[None]]  # (size in bytes, text or binary)
 
 
 class Transport(Protocol):
@@ -37,8 +37,8 @@ class Transport(Protocol):
 
     async def receive(self, before_parse: BeforeParse | None = None) -> ClientMessage | None:
         """The next client message, None once the peer has closed; raises PeerError.
-        ``before_parse(text_bytes)`` is awaited once a message has arrived, before it is
-        parsed (its JSON text's size, 0 for binary): the connection's message budget."""
+        ``before_parse(size_bytes, text)`` is awaited once a message has arrived, before it
+        is parsed (JSON text or binary): the connection's message budget."""
 
     async def send(self, message: ServerMessage) -> None: ...
 
@@ -95,7 +95,7 @@ class TcpTransport:
             self._frames.extend(self._decoder.receive_data(data))
         frame = self._frames.popleft()
         if before_parse is not None:
-            await before_parse(len(frame.payload) if frame.kind == KIND_JSON else 0)
+            await before_parse(len(frame.payload), frame.kind == KIND_JSON)
         return self.protocol.receive_frame(frame)
 
     async def send(self, message: ServerMessage) -> None:
@@ -178,8 +178,8 @@ class WebSocketTransport:
         if not self._started and (size := _size_bytes(data, self._max_start_bytes)) > self._max_start_bytes:
             limit = self._max_start_bytes
             raise PeerError("payload_too_large", f"message of {size} bytes before start exceeds the limit of {limit}")
-        if before_parse is not None:  # audio, or msgpack (cheap to parse): binary costs one
-            await before_parse(len(data) if isinstance(data, str) else 0)
+        if before_parse is not None:  # text: its characters (a fair stand-in for its bytes)
+            await before_parse(len(data), isinstance(data, str))
         if isinstance(data, str):
             return self.protocol.receive_text(data)
         return self.protocol.receive_binary(data)

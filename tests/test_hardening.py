@@ -852,3 +852,30 @@ def test_serve_logs_websockets_lines_as_its_log_level_says_and_never_a_token(lev
     text = log_path.read_text()
     assert secret not in text
     assert ("connection open" in text) == (level == "DEBUG"), text[-2000:]
+
+
+async def test_large_binary_messages_cost_the_budget_by_their_bytes():
+    """Binary messages cost one each: 1 MiB audio messages at 1,000 a second would be a
+    gigabyte a second taken in. Each whole 64 KiB now costs one more: 60 messages of
+    192 KiB (4 each) at 100/s after a burst of 10 take at least (240 - 10) / 100 = 2.3 s
+    (0.5 s at one a message)."""
+    config = ServerConfig(ws_port=0, tcp_port=None, speech=False, max_messages_per_s=100, message_burst=10)
+    server = GestureServer(config)
+    await server.start()
+    try:
+        async with websockets.connect(f"ws://127.0.0.1:{server.ws_port}/", max_size=None) as ws:
+            await ws.send(json.dumps({"type": "start", "version": 1, "duration_s": 30}))
+            assert json.loads(await ws.recv())["type"] == "ready"
+            began = time.monotonic()
+            for _ in range(60):
+                await ws.send(bytes(192 * 1024))  # a clip session takes no binary: each answered
+            codes = []
+            while len(codes) < 61:
+                message = json.loads(await asyncio.wait_for(ws.recv(), scaled(10)))
+                if message["type"] == "error":
+                    codes.append(message["code"])
+            took = time.monotonic() - began
+    finally:
+        await server.stop()
+    assert codes.count("rate_limited") == 1 and codes.count("unexpected_input") == 60, set(codes)
+    assert took >= 2.3 - 0.1, took

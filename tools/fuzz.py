@@ -275,7 +275,7 @@ def _answer_timeout_s(payloads: list[bytes | str]) -> float:
     """ANSWER_TIMEOUT_S plus the time the server's message budget (its defaults) takes to
     read the case's messages: a flood is read slower by design, which is not a hang."""
     config = ServerConfig()
-    cost = sum(MessageBudget.cost(len(payload)) for payload in payloads)  # text or not: at most this
+    cost = sum(MessageBudget.cost(len(payload), text=True) for payload in payloads)  # text or not: at most this
     return ANSWER_TIMEOUT_S + max(0.0, cost - config.message_burst) / config.max_messages_per_s
 
 

@@ -252,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
     if args.scenario == "churn":
         from gesturestream.tools.churn import run_churn
 
-        return run_churn(counts[-1] if counts else 100, args.tls, args.output)
+        return run_churn(counts[-1] if counts else 100, args.tls, args.output, args.event_loop)
     if args.scenario == "soak":
         from gesturestream.tools.soak import run_soak
 

@@ -54,10 +54,10 @@ async def _one_session(url: str, context: ssl.SSLContext | None) -> None:
         await connection.close()
 
 
-async def churn(sessions: int, tls: bool) -> dict[str, Any]:
+async def churn(sessions: int, tls: bool, event_loop: str = "auto") -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as folder:
         tls_setup = _tls_files(Path(folder)) if tls else None
-        extra = ["--no-speech", "--tcp-port", "0", *(tls_setup[0] if tls_setup else [])]
+        extra = ["--no-speech", "--tcp-port", "0", "--event-loop", event_loop, *(tls_setup[0] if tls_setup else [])]
         process, ws_port, tcp_port = await start_server_with_ports(*extra)
         context = tls_setup[1] if tls_setup else None
         scheme = ("wss", "tcps") if context else ("ws", "tcp")
@@ -87,14 +87,15 @@ async def churn(sessions: int, tls: bool) -> dict[str, Any]:
         finally:
             process.terminate()
             await process.wait()
-    return {"sessions": sessions, "transports": urls, "tls": context is not None, "samples": samples}
+    report = {"sessions": sessions, "transports": urls, "tls": context is not None, "event_loop": event_loop}
+    return {**report, "samples": samples}
 
 
-def run_churn(sessions: int, tls: bool, output: Path) -> int:
-    report = asyncio.run(churn(sessions, tls))
+def run_churn(sessions: int, tls: bool, output: Path, event_loop: str = "auto") -> int:
+    report = asyncio.run(churn(sessions, tls, event_loop))
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"churn over {', '.join(report['transports'])} (TLS: {report['tls']}):")
+    print(f"churn over {', '.join(report['transports'])} (TLS: {report['tls']}, serve's loop: {event_loop}):")
     for row in report["samples"]:
         print(f"  {row['sessions']:>7} sessions: RSS {row['rss_mb']:>6} MB, {row['fds']} fds")
     return 0

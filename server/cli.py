@@ -191,7 +191,7 @@ def _model_arguments(parser: argparse.ArgumentParser, defaults: ServerConfig) ->
         "--event-loop",
         choices=event_loop.EVENT_LOOPS,
         default=defaults.event_loop,
-        help="auto: uvloop where installed (less CPU per session), else asyncio's",
+        help="auto: uvloop where installed (less CPU per session), else asyncio's; with TLS asyncio's (memory levels off)",
     )
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"], type=str.upper)
 
@@ -280,7 +280,7 @@ def run(args: argparse.Namespace) -> int:
     except FileNotFoundError as error:
         return _refuse(str(error))
     try:
-        event_loop.run(server.serve_until_signalled(), config.event_loop)
+        event_loop.run(server.serve_until_signalled(), config.serving_loop())
     except ssl.SSLError as error:
         return _refuse(f"--tls-cert/--tls-key: {error.reason or error}")
     return 0

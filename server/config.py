@@ -112,7 +112,16 @@ class ServerConfig:
     # fits under max_inference_load at the cost measured now end with server_busy, so the
     # rest catch up (server/admission.sessions_to_shed). None: never.
     shed_late_s: float | None = 1.0
-    event_loop: str = "auto"  # "auto" (uvloop where installed), "asyncio" or "uvloop"
+    event_loop: str = "auto"  # "auto" (uvloop where installed; asyncio's with TLS), "asyncio" or "uvloop"
+
+    def serving_loop(self) -> str:
+        """The event loop ``serve`` runs on: ``auto`` with TLS is asyncio's, because a TLS
+        server's memory creeps on uvloop (~0.3 MB per 1,000 sessions, levelling off on
+        asyncio's: docs/BENCHMARKS.md session 24; MagicStack/uvloop#565); otherwise as
+        ``event_loop.resolve`` says (uvloop where installed)."""
+        if self.event_loop == "auto" and self.tls_cert is not None:
+            return "asyncio"
+        return self.event_loop
 
     def __post_init__(self) -> None:
         if self.max_sessions < 1 or self.send_queue_frames < 1 or self.control_queue_messages < 1:

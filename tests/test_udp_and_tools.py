@@ -335,3 +335,17 @@ def test_event_loop_choice_is_checked():
     assert event_loop.run(which(), "asyncio").startswith("asyncio")
     if event_loop.uvloop_available():
         assert event_loop.run(which(), "uvloop").startswith("uvloop")
+
+
+def test_a_tls_server_runs_on_asyncios_loop_unless_told():
+    """uvloop's TLS grows a server's memory ~0.3 MB per 1,000 sessions without levelling
+    off (asyncio's levels off: BENCHMARKS session 24), so `auto` with TLS is asyncio's;
+    an explicit choice stands."""
+    from pathlib import Path
+
+    from gesturestream.server.config import ServerConfig
+
+    tls = {"tls_cert": Path("cert.pem"), "tls_key": Path("key.pem")}
+    assert ServerConfig(**tls).serving_loop() == "asyncio"
+    assert ServerConfig(event_loop="uvloop", **tls).serving_loop() == "uvloop"
+    assert ServerConfig().serving_loop() == "auto"  # event_loop.resolve: uvloop where installed

@@ -86,6 +86,9 @@ class Metrics:
     def render(self) -> str:
         for refresh in self.before_render:
             refresh()
+        return "\n".join([*self._scalar_lines(), *self._labelled_lines(), *self._summary_lines()]) + "\n"
+
+    def _scalar_lines(self) -> list[str]:
         lines = []
         for name, kind, value in (
             ("sessions_active", "gauge", self.sessions_active),
@@ -116,7 +119,10 @@ class Metrics:
         ):
             if share is not None:
                 lines += [f"# TYPE gesturestream_{name} gauge", f"gesturestream_{name} {share:.6f}"]
-        lines.append("# TYPE gesturestream_sessions gauge")  # live sessions by source, for an autoscaler
+        return lines
+
+    def _labelled_lines(self) -> list[str]:
+        lines = ["# TYPE gesturestream_sessions gauge"]  # live sessions by source, for an autoscaler
         for source, count in sorted(self.sessions_by_source.items()):
             lines.append(f'gesturestream_sessions{{source="{source}"}} {count}')
         lines.append("# TYPE gesturestream_errors_total counter")
@@ -125,7 +131,10 @@ class Metrics:
         lines.append("# TYPE gesturestream_livelinkface_packets_dropped_total counter")
         for reason, count in sorted(self.livelinkface_packets_dropped_total.items()):
             lines.append(f'gesturestream_livelinkface_packets_dropped_total{{reason="{reason}"}} {count}')
-        lines.append("# TYPE gesturestream_frame_send_lateness_seconds summary")
+        return lines
+
+    def _summary_lines(self) -> list[str]:
+        lines = ["# TYPE gesturestream_frame_send_lateness_seconds summary"]
         for quantile, seconds in self.frame_lateness.quantiles().items():
             lines.append(f'gesturestream_frame_send_lateness_seconds{{quantile="{quantile:g}"}} {seconds:.6f}')
         lines.append(f"gesturestream_frame_send_lateness_seconds_count {self.frame_lateness.count}")
@@ -145,4 +154,4 @@ class Metrics:
             for quantile, number in reservoir.quantiles().items():
                 lines.append(f'gesturestream_{name}{{quantile="{quantile:g}"}} {number:.6f}')
             lines.append(f"gesturestream_{name}_count {reservoir.count}")
-        return "\n".join(lines) + "\n"
+        return lines

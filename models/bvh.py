@@ -133,54 +133,81 @@ class _Tokens:
 
 def parse_bvh(text: str, short_ok: bool = False) -> BvhMotion:
     tokens = _Tokens(text)
-    tokens.expect("HIERARCHY")
-    names: list[str] = []
-    parents: list[int] = []
-    offsets: list[tuple[float, ...]] = []
-    channels: list[tuple[str, ...]] = []
-    end_sites: list[tuple[int, tuple[float, float, float]]] = []
+    skeleton = _Hierarchy(tokens).read()
+    frame_time_s, values = _read_motion(tokens, sum(len(c) for c in skeleton.channels), short_ok)
+    return BvhMotion(skeleton=skeleton, frame_time_s=frame_time_s, channel_values=values)
 
-    def read_joint(parent: int) -> None:
+
+class _Hierarchy:
+    """The HIERARCHY section: joints in file order (a child after its parent)."""
+
+    def __init__(self, tokens: _Tokens) -> None:
+        self.tokens = tokens
+        self.names: list[str] = []
+        self.parents: list[int] = []
+        self.offsets: list[tuple[float, ...]] = []
+        self.channels: list[tuple[str, ...]] = []
+        self.end_sites: list[tuple[int, tuple[float, float, float]]] = []
+
+    def read(self) -> Skeleton:
+        self.tokens.expect("HIERARCHY")
+        self.tokens.expect("ROOT")
+        self._joint(-1)
+        return Skeleton(
+            names=tuple(self.names),
+            parents=tuple(self.parents),
+            offsets=np.asarray(self.offsets, dtype=np.float64).reshape(len(self.names), 3),
+            channels=tuple(self.channels),
+            end_sites=tuple(self.end_sites),
+        )
+
+    def _joint(self, parent: int) -> None:
+        tokens = self.tokens
         name = tokens.next("joint name")
         tokens.expect("{")
-        index = len(names)
-        names.append(name)
-        parents.append(parent)
+        index = len(self.names)
+        self.names.append(name)
+        self.parents.append(parent)
         # Filled in below; children are appended after this joint, keeping file order.
-        offsets.append(())
-        channels.append(())
+        self.offsets.append(())
+        self.channels.append(())
         while True:
             word = tokens.next("OFFSET, CHANNELS, JOINT, End Site or }")
             upper = word.upper()
             if upper == "OFFSET":
-                offsets[index] = tokens.floats(3, f"OFFSET of {name}")
+                self.offsets[index] = tokens.floats(3, f"OFFSET of {name}")
             elif upper == "CHANNELS":
-                try:
-                    count = int(tokens.next("channel count"))
-                except ValueError:
-                    raise BvhError(f"line {tokens.line_index}: bad channel count for {name}") from None
-                channels[index] = tuple(tokens.next("channel name") for _ in range(count))
-                unknown = [c for c in channels[index] if c not in _KNOWN_CHANNELS]
-                if unknown:
-                    raise BvhError(f"joint {name!r}: unknown channels {unknown}")
+                self.channels[index] = self._channels(name)
             elif upper == "JOINT":
-                read_joint(index)
+                self._joint(index)
             elif upper == "END":
                 tokens.expect("Site")
                 tokens.expect("{")
                 tokens.expect("OFFSET")
                 site = tokens.floats(3, f"End Site of {name}")
-                end_sites.append((index, (site[0], site[1], site[2])))
+                self.end_sites.append((index, (site[0], site[1], site[2])))
                 tokens.expect("}")
             elif word == "}":
                 break
             else:
                 raise BvhError(f"line {tokens.line_index}: unexpected {word!r} in joint {name!r}")
-        if len(offsets[index]) != 3:
+        if len(self.offsets[index]) != 3:
             raise BvhError(f"joint {name!r} has no OFFSET")
 
-    tokens.expect("ROOT")
-    read_joint(-1)
+    def _channels(self, name: str) -> tuple[str, ...]:
+        try:
+            count = int(self.tokens.next("channel count"))
+        except ValueError:
+            raise BvhError(f"line {self.tokens.line_index}: bad channel count for {name}") from None
+        channels = tuple(self.tokens.next("channel name") for _ in range(count))
+        unknown = [c for c in channels if c not in _KNOWN_CHANNELS]
+        if unknown:
+            raise BvhError(f"joint {name!r}: unknown channels {unknown}")
+        return channels
+
+
+def _read_motion(tokens: _Tokens, channel_count: int, short_ok: bool) -> tuple[float, np.ndarray]:
+    """The MOTION section: the frame time and one row of channel values per frame."""
     tokens.expect("MOTION")
     tokens.expect("Frames:")
     try:
@@ -192,14 +219,6 @@ def parse_bvh(text: str, short_ok: bool = False) -> BvhMotion:
     (frame_time_s,) = tokens.floats(1, "frame time")
     if frame_time_s <= 0:
         raise BvhError(f"frame time must be positive, got {frame_time_s}")
-    skeleton = Skeleton(
-        names=tuple(names),
-        parents=tuple(parents),
-        offsets=np.asarray(offsets, dtype=np.float64).reshape(len(names), 3),
-        channels=tuple(channels),
-        end_sites=tuple(end_sites),
-    )
-    channel_count = sum(len(c) for c in channels)
     body = " ".join([" ".join(tokens.words), *tokens.lines[tokens.line_index :]])
     try:
         values = np.array(body.split(), dtype=np.float64)
@@ -209,7 +228,7 @@ def parse_bvh(text: str, short_ok: bool = False) -> BvhMotion:
         frame_count = values.size // channel_count  # a file cut short: the whole frames it has
     if values.size != frame_count * channel_count:
         raise BvhError(f"MOTION has {values.size} values, expected {frame_count} frames x {channel_count} channels")
-    return BvhMotion(skeleton=skeleton, frame_time_s=frame_time_s, channel_values=values.reshape(frame_count, channel_count))
+    return frame_time_s, values.reshape(frame_count, channel_count)
 
 
 def read_bvh(path: str | Path, short_ok: bool = False) -> BvhMotion:

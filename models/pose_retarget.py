@@ -35,6 +35,7 @@ scaled to metres).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -220,42 +221,54 @@ class LandmarkRetarget:
         if "Neck" in self._joint and "Head" in turns:
             turns["Neck"] = _slerp_matrix(turns["Chest"], turns["Head"], 0.5)
         for side, s in (("Left", "left"), ("Right", "right")):
-            shoulder = f"{side}Shoulder"
-            if shoulder in self._joint:
-                turns[shoulder] = turns["Chest"] @ self._rest_relative[shoulder]  # the clavicle as it stands
-            arm_parent = shoulder if shoulder in self._joint else "Chest"
-            upper_arm, forearm = p[L[f"{s}_elbow"]] - p[L[f"{s}_shoulder"]], p[L[f"{s}_wrist"]] - p[L[f"{s}_elbow"]]
-            thigh, shin = p[L[f"{s}_knee"]] - p[L[f"{s}_hip"]], p[L[f"{s}_ankle"]] - p[L[f"{s}_knee"]]
-            across = p[L[f"{s}_index"]] - p[L[f"{s}_pinky"]]
-            hand_seen = float(visible(f"{s}_index", f"{s}_pinky"))
-            twists = {
-                f"{side}UpperArm": self._hinge_twist(f"{side}UpperArm", upper_arm, forearm),
-                # the forearm carries the hand's roll (a wrist hardly twists): palm down in the T-pose
-                f"{side}LowerArm": lambda across=across, w=hand_seen: (basis[:, 2], across, w),
-                f"{side}UpperLeg": self._hinge_twist(f"{side}UpperLeg", thigh, shin),
-                f"{side}LowerLeg": None,  # a knee is a hinge: the shin twists with the thigh
-            }
-            for bone, parent in ((f"{side}UpperArm", arm_parent), (f"{side}LowerArm", f"{side}UpperArm"),
-                                 (f"{side}UpperLeg", "Hips"), (f"{side}LowerLeg", f"{side}UpperLeg")):  # fmt: skip
-                a, b = _LIMBS[bone]
-                limb = self._limb(turns, parent, bone, p[L[b]] - p[L[a]], twists[bone])
-                self._set(turns, bone, visible(a, b), limb, parent, dt_s)
-
-            def hand(s: str = s, side: str = side) -> FloatArray:
-                fingers = (p[L[f"{s}_index"]] + p[L[f"{s}_pinky"]]) / 2 - p[L[f"{s}_wrist"]]
-                across = p[L[f"{s}_index"]] - p[L[f"{s}_pinky"]]
-                parent_turn = turns[f"{side}LowerArm"]
-                t_primary = parent_turn @ self._tdir[f"{side}Hand"]
-                t_across = parent_turn @ basis[:, 2]  # T-pose palm down: index forward of pinky
-                return _frame(fingers, across) @ _frame(t_primary, t_across).T @ parent_turn
-
-            self._set(turns, f"{side}Hand", visible(f"{s}_wrist", f"{s}_index", f"{s}_pinky"), hand, f"{side}LowerArm", dt_s)
-            self._set(turns, f"{side}Foot", visible(f"{s}_ankle", f"{s}_foot_index"),
-                      self._limb(turns, f"{side}LowerLeg", f"{side}Foot", p[L[f"{s}_foot_index"]] - p[L[f"{s}_ankle"]]),
-                      f"{side}LowerLeg", dt_s)  # fmt: skip
-            if f"{side}Toes" in self._joint:
-                turns[f"{side}Toes"] = turns[f"{side}Foot"] @ self._rest_relative[f"{side}Toes"]
+            self._side_turns(turns, p, visible, side, s, dt_s)
         return turns
+
+    def _side_turns(
+        self,
+        turns: dict[str, FloatArray],
+        p: FloatArray,
+        visible: Callable[..., bool],
+        side: str,
+        s: str,
+        dt_s: float,
+    ) -> None:
+        """One side's clavicle, arm, hand, leg and foot (``side`` "Left", ``s`` "left")."""
+        basis = self.retarget.basis
+        shoulder = f"{side}Shoulder"
+        if shoulder in self._joint:
+            turns[shoulder] = turns["Chest"] @ self._rest_relative[shoulder]  # the clavicle as it stands
+        arm_parent = shoulder if shoulder in self._joint else "Chest"
+        upper_arm, forearm = p[L[f"{s}_elbow"]] - p[L[f"{s}_shoulder"]], p[L[f"{s}_wrist"]] - p[L[f"{s}_elbow"]]
+        thigh, shin = p[L[f"{s}_knee"]] - p[L[f"{s}_hip"]], p[L[f"{s}_ankle"]] - p[L[f"{s}_knee"]]
+        across = p[L[f"{s}_index"]] - p[L[f"{s}_pinky"]]
+        hand_seen = float(visible(f"{s}_index", f"{s}_pinky"))
+        twists = {
+            f"{side}UpperArm": self._hinge_twist(f"{side}UpperArm", upper_arm, forearm),
+            # the forearm carries the hand's roll (a wrist hardly twists): palm down in the T-pose
+            f"{side}LowerArm": lambda across=across, w=hand_seen: (basis[:, 2], across, w),
+            f"{side}UpperLeg": self._hinge_twist(f"{side}UpperLeg", thigh, shin),
+            f"{side}LowerLeg": None,  # a knee is a hinge: the shin twists with the thigh
+        }
+        for bone, parent in ((f"{side}UpperArm", arm_parent), (f"{side}LowerArm", f"{side}UpperArm"),
+                             (f"{side}UpperLeg", "Hips"), (f"{side}LowerLeg", f"{side}UpperLeg")):  # fmt: skip
+            a, b = _LIMBS[bone]
+            limb = self._limb(turns, parent, bone, p[L[b]] - p[L[a]], twists[bone])
+            self._set(turns, bone, visible(a, b), limb, parent, dt_s)
+
+        def hand() -> FloatArray:
+            fingers = (p[L[f"{s}_index"]] + p[L[f"{s}_pinky"]]) / 2 - p[L[f"{s}_wrist"]]
+            parent_turn = turns[f"{side}LowerArm"]
+            t_primary = parent_turn @ self._tdir[f"{side}Hand"]
+            t_across = parent_turn @ basis[:, 2]  # T-pose palm down: index forward of pinky
+            return _frame(fingers, across) @ _frame(t_primary, t_across).T @ parent_turn
+
+        self._set(turns, f"{side}Hand", visible(f"{s}_wrist", f"{s}_index", f"{s}_pinky"), hand, f"{side}LowerArm", dt_s)
+        self._set(turns, f"{side}Foot", visible(f"{s}_ankle", f"{s}_foot_index"),
+                  self._limb(turns, f"{side}LowerLeg", f"{side}Foot", p[L[f"{s}_foot_index"]] - p[L[f"{s}_ankle"]]),
+                  f"{side}LowerLeg", dt_s)  # fmt: skip
+        if f"{side}Toes" in self._joint:
+            turns[f"{side}Toes"] = turns[f"{side}Foot"] @ self._rest_relative[f"{side}Toes"]
 
     def _limb(self, turns: dict[str, FloatArray], parent: str, bone: str, observed: FloatArray, twist=None):  # type: ignore[no-untyped-def]
         """The bone's turn: swung from its parent's onto ``observed``; ``twist`` (a T-pose

@@ -13,12 +13,12 @@ import time
 import urllib.request
 
 import pytest
-import trustme
 import websockets
 
 from gesturestream.protocol.framing import KIND_JSON, FrameDecoder, encode_frame
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
+from gesturestream.tools.measure import local_tls
 from tests.conftest import scaled, until
 
 OTHER_ADDRESS = "127.0.0.2"  # Linux routes all of 127/8 to loopback
@@ -74,17 +74,11 @@ def test_silent_connections_count_from_accept_and_one_address_cannot_starve_anot
     pytest.importorskip(loop_name)
     from gesturestream.server import event_loop
 
-    authority = trustme.CA()
     tls_config: dict[str, object] = {}
     client_tls = None
     if tls:
-        certificate = authority.issue_cert("localhost", "127.0.0.1")
-        cert_path, key_path = tmp_path / "cert.pem", tmp_path / "key.pem"
-        certificate.cert_chain_pems[0].write_to_path(cert_path)
-        certificate.private_key_pem.write_to_path(key_path)
+        cert_path, key_path, client_tls = local_tls(tmp_path)
         tls_config = {"tls_cert": cert_path, "tls_key": key_path}
-        client_tls = ssl.create_default_context()
-        authority.configure_trust(client_tls)
     per_address = 3
 
     async def scenario() -> None:
@@ -131,13 +125,7 @@ def test_a_failed_tls_handshake_leaves_nothing_counted(tmp_path):
     port keeps serving."""
     from gesturestream.server import event_loop
 
-    authority = trustme.CA()
-    certificate = authority.issue_cert("localhost", "127.0.0.1")
-    cert_path, key_path = tmp_path / "cert.pem", tmp_path / "key.pem"
-    certificate.cert_chain_pems[0].write_to_path(cert_path)
-    certificate.private_key_pem.write_to_path(key_path)
-    client_tls = ssl.create_default_context()
-    authority.configure_trust(client_tls)
+    cert_path, key_path, client_tls = local_tls(tmp_path)
 
     async def scenario() -> None:
         server = GestureServer(ServerConfig(ws_port=0, tcp_port=0, speech=False, tls_cert=cert_path, tls_key=key_path))

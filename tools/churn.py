@@ -17,7 +17,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from gesturestream.tools.measure import rss_kb, start_server_with_ports
+from gesturestream.tools.measure import local_tls, rss_kb, start_server_with_ports
 from gesturestream.tools.wire import ClientConnection
 
 CONCURRENT = 10
@@ -27,17 +27,10 @@ START = {"type": "start", "version": 1, "pacing": "asap", "duration_s": 0.05}
 def _tls_files(folder: Path) -> tuple[list[str], ssl.SSLContext] | None:
     """serve's TLS arguments and a client context trusting them, or None without trustme."""
     try:
-        import trustme
+        cert_path, key_path, context = local_tls(folder)
     except ImportError:
         return None
-    authority = trustme.CA()
-    certificate = authority.issue_cert("localhost", "127.0.0.1")
-    cert, key = folder / "cert.pem", folder / "key.pem"
-    certificate.cert_chain_pems[0].write_to_path(cert)
-    certificate.private_key_pem.write_to_path(key)
-    context = ssl.create_default_context()
-    authority.configure_trust(context)
-    return ["--tls-cert", str(cert), "--tls-key", str(key)], context
+    return ["--tls-cert", str(cert_path), "--tls-key", str(key_path)], context
 
 
 async def _one_session(url: str, context: ssl.SSLContext | None) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import ssl
 import subprocess
 import sys
 import time
@@ -133,3 +134,18 @@ def start_server_logged(log_path: Path, extra: list[str] | None = None) -> tuple
     ws_port, tcp_port = listening_ports(line)
     assert tcp_port is not None  # asked for above
     return process, ws_port, tcp_port
+
+
+def local_tls(folder: Path) -> tuple[Path, Path, ssl.SSLContext]:
+    """A certificate for localhost / 127.0.0.1 from a throwaway authority (the test extra's
+    trustme), as PEM files in ``folder``, and a client context that trusts it."""
+    import trustme
+
+    authority = trustme.CA()
+    certificate = authority.issue_cert("localhost", "127.0.0.1")
+    cert_path, key_path = folder / "cert.pem", folder / "key.pem"
+    certificate.cert_chain_pems[0].write_to_path(cert_path)
+    certificate.private_key_pem.write_to_path(key_path)
+    context = ssl.create_default_context()
+    authority.configure_trust(context)
+    return cert_path, key_path, context

@@ -306,9 +306,39 @@ def build_corpus(
         raise ValueError(f"beats must be one of {BEAT_STYLES}")
     from tqdm import tqdm
 
+    out = Path(out)
+    style = {"gesture_timing": gesture_timing, "beat_gap_s": beat_gap_s, "beats": beats}
+    jobs = _take_jobs(out, motion_dir, minutes, seed, take_seconds, style)
+    for split in ("trn", "val"):
+        for sub in ("wav", "tsv", "bvh", "gestures"):
+            (out / split / sub).mkdir(parents=True, exist_ok=True)
+    results = []
+    context = multiprocessing.get_context("spawn")
+    # One fresh process per take: eSpeak NG carries state from one utterance to the next
+    # inside a process, so a take is reproducible only when it starts from a fresh one.
+    with context.Pool(workers, maxtasksperchild=1) as pool_workers:
+        for result in tqdm(
+            pool_workers.imap(_build_take, jobs, chunksize=1), total=len(jobs), desc="building takes", unit="take"
+        ):
+            results.append(result)
+    results.sort(key=lambda r: r["name"])
+    for split in ("trn", "val"):
+        rows = ["name,fingers,speaker_id"]
+        rows += [f"{r['name']},fingers_excl,{r['speaker']}" for r in results if r["split"] == split]
+        (out / split / f"{split}_metadata.csv").write_text("\n".join(rows) + "\n")
+    report = _report(results)
+    (out / "report.json").write_text(json.dumps({"report": report, "takes": results}, indent=2))
+    return report
+
+
+def _take_jobs(
+    out: Path, motion_dir: Path, minutes: float, seed: int, take_seconds: float, style: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """One job per take (speakers in turn, every tenth take held out for validation), each
+    with its own seed and the next sentences of the seeded pool; ``style``: the corpus's
+    gesture timing, beat gap and beat style, the same for every take."""
     from gesturestream.tools.corpus.sentences import sentence_pool
 
-    out = Path(out)
     pool = sentence_pool(seed)
     take_count = max(len(SPEAKERS), math.ceil(minutes * 60 / take_seconds))
     rng = random.Random(seed)
@@ -330,31 +360,10 @@ def build_corpus(
                 "sentences": sentences,
                 "motion_dir": str(motion_dir),
                 "out": str(out),
-                "gesture_timing": gesture_timing,
-                "beat_gap_s": beat_gap_s,
-                "beats": beats,
+                **style,
             }
         )
-    for split in ("trn", "val"):
-        for sub in ("wav", "tsv", "bvh", "gestures"):
-            (out / split / sub).mkdir(parents=True, exist_ok=True)
-    results = []
-    context = multiprocessing.get_context("spawn")
-    # One fresh process per take: eSpeak NG carries state from one utterance to the next
-    # inside a process, so a take is reproducible only when it starts from a fresh one.
-    with context.Pool(workers, maxtasksperchild=1) as pool_workers:
-        for result in tqdm(
-            pool_workers.imap(_build_take, jobs, chunksize=1), total=len(jobs), desc="building takes", unit="take"
-        ):
-            results.append(result)
-    results.sort(key=lambda r: r["name"])
-    for split in ("trn", "val"):
-        rows = ["name,fingers,speaker_id"]
-        rows += [f"{r['name']},fingers_excl,{r['speaker']}" for r in results if r["split"] == split]
-        (out / split / f"{split}_metadata.csv").write_text("\n".join(rows) + "\n")
-    report = _report(results)
-    (out / "report.json").write_text(json.dumps({"report": report, "takes": results}, indent=2))
-    return report
+    return jobs
 
 
 def _report(results: list[dict[str, Any]]) -> dict[str, Any]:

@@ -59,14 +59,41 @@ class Evaluation:
         return motion
 
     def run(self, progress: bool = True) -> dict[str, Any]:
+        model, fps = self.model, self.fps
+        takes = self.val.takes
+        inputs = [self.val.features(t, 0, t.motion.shape[0]) for t in takes]
+        methods, truths = self._methods(inputs, progress)
+        reference = np.concatenate(
+            [metrics.window_features(m.positions, m.sixd, fps) for m in (self.ground_truth(t) for t in self.train.takes)]
+        )
+        audio_beats = [metrics.audio_beats(self._log_mel(t), fps * self.val.per) for t in takes]
+        discriminators = self._discriminators()
+        table: dict[str, dict[str, float]] = {}
+        for name, motions in methods.items():
+            table[name] = self._row(motions, truths, reference, audio_beats)
+            if discriminators is not None:
+                table[name] |= discriminators(motions, inputs)
+        table["model"]["multimodality_cm"] = self._multimodality(takes, inputs)
+        checks = self._checks(takes, inputs, methods["model"], truths) if self.with_checks else {}
+        return {
+            "methods": table,
+            "checks": checks,
+            "takes": [t.name for t in takes],
+            "model_version": model.version,
+            "lookahead_ms": 1000.0 * model.lookahead_frames / model.fps,
+            "training_step": model.meta["training"]["step"],
+        }
+
+    def _methods(self, inputs: list[Any], progress: bool) -> tuple[dict[str, list[Motion]], list[Motion]]:
+        """Each method's motion for every held-out take (the model, the capture, the mean
+        pose, the capture shifted by half a take, another take's capture), and the captures."""
         from tqdm import tqdm
 
-        model, fps = self.model, self.fps
+        model = self.model
         rng = np.random.default_rng(0)
         mean_features = self.store.denormalise_motion(np.zeros((1, model.motion_dim), np.float32))
         methods: dict[str, list[Motion]] = {k: [] for k in ("model", "ground_truth", "mean_pose", "shifted_gt", "random_clip")}
         takes = self.val.takes
-        inputs = [self.val.features(t, 0, t.motion.shape[0]) for t in takes]
         truths = []
         for take, features in tqdm(list(zip(takes, inputs, strict=True)), desc="generating held-out takes", disable=not progress):
             frames = take.motion.shape[0]
@@ -90,53 +117,26 @@ class Evaluation:
             )
             methods["random_clip"].append(from_features(model, self.store.denormalise_motion(clip)))
             methods["random_clip"][-1].normalised = clip
+        return methods, truths
 
-        reference = np.concatenate(
-            [metrics.window_features(m.positions, m.sixd, fps) for m in (self.ground_truth(t) for t in self.train.takes)]
-        )
-        audio_beats = [metrics.audio_beats(self._log_mel(t), fps * self.val.per) for t in takes]
-        discriminators = self._discriminators()
-        table: dict[str, dict[str, float]] = {}
-        for name, motions in methods.items():
-            row: dict[str, float] = {}
-            row["l1_position_cm"] = float(
-                np.mean([metrics.l1(m.positions, t.positions) for m, t in zip(motions, truths, strict=True)])
-            )
-            row["l2_position_cm"] = float(
-                np.mean([metrics.l2(m.positions, t.positions) for m, t in zip(motions, truths, strict=True)])
-            )
-            row["l1_rotation_rad"] = float(
-                np.mean([metrics.l1(m.axis_angle, t.axis_angle) for m, t in zip(motions, truths, strict=True)])
-            )
-            row["l2_rotation_rad"] = float(
-                np.mean([metrics.l2(m.axis_angle, t.axis_angle) for m, t in zip(motions, truths, strict=True)])
-            )
-            generated_windows = np.concatenate([metrics.window_features(m.positions, m.sixd, fps) for m in motions])
-            row["fgd"] = metrics.frechet_distance(reference, generated_windows)
-            row["diversity_cm"] = float(np.mean([metrics.diversity(self._root_relative(m.positions)) for m in motions]))
-            row["beat_alignment"] = float(
-                np.mean(
-                    [
-                        metrics.beat_alignment(metrics.motion_beats(m.positions, fps), b)
-                        for m, b in zip(motions, audio_beats, strict=True)
-                    ]
-                )
-            )
-            row["acceleration_cm_s2"] = float(np.mean([metrics.derivative_magnitude(m.positions, fps, 2) for m in motions]))
-            row["jerk_cm_s3"] = float(np.mean([metrics.derivative_magnitude(m.positions, fps, 3) for m in motions]))
-            if discriminators is not None:
-                row |= discriminators(motions, inputs)
-            table[name] = row
-        table["model"]["multimodality_cm"] = self._multimodality(takes, inputs)
-        checks = self._checks(takes, inputs, methods["model"], truths) if self.with_checks else {}
-        return {
-            "methods": table,
-            "checks": checks,
-            "takes": [t.name for t in takes],
-            "model_version": model.version,
-            "lookahead_ms": 1000.0 * model.lookahead_frames / model.fps,
-            "training_step": model.meta["training"]["step"],
-        }
+    def _row(self, motions: list[Motion], truths: list[Motion], reference: Array, audio_beats: list[Array]) -> dict[str, float]:
+        """One method's figures against the captures (chapter 5.6)."""
+        fps = self.fps
+        pairs = list(zip(motions, truths, strict=True))
+        row: dict[str, float] = {}
+        row["l1_position_cm"] = float(np.mean([metrics.l1(m.positions, t.positions) for m, t in pairs]))
+        row["l2_position_cm"] = float(np.mean([metrics.l2(m.positions, t.positions) for m, t in pairs]))
+        row["l1_rotation_rad"] = float(np.mean([metrics.l1(m.axis_angle, t.axis_angle) for m, t in pairs]))
+        row["l2_rotation_rad"] = float(np.mean([metrics.l2(m.axis_angle, t.axis_angle) for m, t in pairs]))
+        generated_windows = np.concatenate([metrics.window_features(m.positions, m.sixd, fps) for m in motions])
+        row["fgd"] = metrics.frechet_distance(reference, generated_windows)
+        row["diversity_cm"] = float(np.mean([metrics.diversity(self._root_relative(m.positions)) for m in motions]))
+        motion_beats = [metrics.motion_beats(m.positions, fps) for m in motions]
+        alignments = [metrics.beat_alignment(m, b) for m, b in zip(motion_beats, audio_beats, strict=True)]
+        row["beat_alignment"] = float(np.mean(alignments))
+        row["acceleration_cm_s2"] = float(np.mean([metrics.derivative_magnitude(m.positions, fps, 2) for m in motions]))
+        row["jerk_cm_s3"] = float(np.mean([metrics.derivative_magnitude(m.positions, fps, 3) for m in motions]))
+        return row
 
     @staticmethod
     def _root_relative(positions: Array) -> Array:

@@ -52,13 +52,14 @@ def _connection_limit_arguments(parser: argparse.ArgumentParser, defaults: Serve
         "--max-pending-connections",
         type=int,
         default=defaults.max_pending_connections,
-        help="connections that have not started a session yet (more are refused with server_full)",
+        help="connections that have not started a session yet, counted from accept (TLS handshakes and HTTP"
+        " upgrades included); more are refused at once (server_full; HTTP 503 on the WebSocket port)",
     )
     parser.add_argument(
         "--max-pending-per-address",
         type=int,
         default=defaults.max_pending_per_address,
-        help="of those, from one client address (more are refused with server_full)",
+        help="of those, from one client address (behind --trusted-proxies: the client it names)",
     )
     parser.add_argument(
         "--handshake-timeout-s",

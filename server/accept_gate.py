@@ -66,16 +66,28 @@ class WaitingRoom:
         self.by_address: Counter[str] = Counter()
         self.refused_at_accept = 0
 
+    @property
+    def full(self) -> bool:
+        return self.total >= self.max_total
+
     def refusal(self, host: str, per_address: bool = True) -> str | None:
         """Why one more connection from ``host`` would be too many (None: it is not)."""
-        if self.total >= self.max_total:
+        if self.full:
             return f"{self.max_total} connections are already waiting to start"
         if per_address and self.by_address[host] >= self.max_per_address:
-            return (
-                f"{self.max_per_address} connections from your address are already waiting to start;"
-                " start sessions on them or close them"
-            )
+            return self._address_refusal()
         return None
+
+    def over_address_cap(self, host: str) -> str | None:
+        """Why ``host``'s connections, this one counted among them, are too many (a
+        connection moved to the client a trusted proxy names; None: they are not)."""
+        return self._address_refusal() if self.by_address[host] > self.max_per_address else None
+
+    def _address_refusal(self) -> str:
+        return (
+            f"{self.max_per_address} connections from your address are already waiting to start;"
+            " start sessions on them or close them"
+        )
 
     def enter(self, host: str) -> WaitingTicket:
         self.total += 1

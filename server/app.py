@@ -132,7 +132,7 @@ class GestureServer:
             reasons.append("draining")
         if self._sessions_held >= self.config.max_sessions:
             reasons.append("server_full")
-        if self.waiting_room.total >= self.config.max_pending_connections:
+        if self.waiting_room.full:
             reasons.append("waiting_room_full")
         for name, source in self.sources.items():
             refusal = source.unavailable()

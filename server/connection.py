@@ -107,10 +107,8 @@ async def serve_connection(transport: Transport, server: ConnectionHost, waiting
             await _send_error(transport, server, error)
             return
         waiting.move(transport.peer_host)  # the client's, behind a trusted proxy too
-        if waiting.room.by_address[waiting.host] > server.config.max_pending_per_address:  # judged at accept unless proxied
-            limit = server.config.max_pending_per_address
-            text = f"{limit} connections from your address are already waiting to start; start sessions on them or close them"
-            await _send_error(transport, server, PeerError("server_full", text))
+        if (refusal := waiting.room.over_address_cap(waiting.host)) is not None:  # judged at accept unless proxied
+            await _send_error(transport, server, PeerError("server_full", refusal))
             return
         pacing = ReadPacing(server, functools.partial(_send, transport, server))
         start = await _handshake(transport, server, session_id, pacing)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import ssl
 import tempfile
 from pathlib import Path
@@ -17,7 +16,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from gesturestream.tools.measure import local_tls, rss_kb, start_server_with_ports
+from gesturestream.tools.measure import local_tls, rss_mb_and_fds, start_server_with_ports
 from gesturestream.tools.wire import ClientConnection
 
 CONCURRENT = 10
@@ -60,8 +59,8 @@ async def churn(sessions: int, tls: bool, event_loop: str = "auto") -> dict[str,
         done = 0
 
         def sample() -> None:
-            fds = len(os.listdir(f"/proc/{process.pid}/fd"))
-            samples.append({"sessions": done, "rss_mb": round(rss_kb(process.pid) / 1024, 1), "fds": fds})
+            rss_mb, fds = rss_mb_and_fds(process.pid)
+            samples.append({"sessions": done, "rss_mb": round(rss_mb, 1), "fds": fds})
 
         try:
             await asyncio.sleep(1.0)

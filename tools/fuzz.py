@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import os
 import random
 import struct
 import subprocess
@@ -40,7 +39,7 @@ from gesturestream.protocol.errors import ERROR_CODES
 from gesturestream.protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, KIND_MSGPACK, FrameDecoder, encode_frame
 from gesturestream.server.admission import MessageBudget
 from gesturestream.server.config import ServerConfig
-from gesturestream.tools.measure import start_server_logged
+from gesturestream.tools.measure import rss_mb_and_fds, start_server_logged
 
 ANSWER_TIMEOUT_S = 5.0
 HUGE: list[Any] = [10**400, -(10**400), 1e308, -1e308, 2**63, 2**64, -1, 0, 1e-320, 3.5, True, None, "1", [], {}]
@@ -269,14 +268,14 @@ class _Case:
 
 
 PROBE = {"type": "probe-unknown-type"}
+_DEFAULTS = ServerConfig()  # the budget a served process has unless told
 
 
 def _answer_timeout_s(payloads: list[bytes | str]) -> float:
     """ANSWER_TIMEOUT_S plus the time the server's message budget (its defaults) takes to
     read the case's messages: a flood is read slower by design, which is not a hang."""
-    config = ServerConfig()
     cost = sum(MessageBudget.cost(len(payload), text=True) for payload in payloads)  # text or not: at most this
-    return ANSWER_TIMEOUT_S + max(0.0, cost - config.message_burst) / config.max_messages_per_s
+    return ANSWER_TIMEOUT_S + max(0.0, cost - _DEFAULTS.message_burst) / _DEFAULTS.max_messages_per_s
 
 
 async def _run_ws_case(url: str, payloads: list[bytes | str], case: _Case) -> None:
@@ -334,15 +333,6 @@ async def _run_tcp_case(host: str, port: int, payloads: list[bytes | str], case:
 # ------------------------------------------------------------------ the run
 
 
-def _proc_figures(pid: int) -> tuple[float, int]:
-    try:
-        status = Path(f"/proc/{pid}/status").read_text()
-        rss_kb = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:"))
-        return rss_kb / 1024, len(os.listdir(f"/proc/{pid}/fd"))
-    except (OSError, StopIteration):
-        return 0.0, 0
-
-
 async def _healthy(url: str, report: FuzzReport, stop: asyncio.Event) -> None:
     async with websockets.connect(url, max_size=None) as ws:
         await ws.send(json.dumps({"type": "start", "version": 1}))
@@ -388,7 +378,7 @@ async def fuzz(inputs: int, seed: int, log_path: Path, progress: bool = True) ->
                 break
             await asyncio.sleep(0.1)
         await asyncio.sleep(1.0)
-        report.server_rss_mb_before, report.server_fds_before = _proc_figures(process.pid)
+        report.server_rss_mb_before, report.server_fds_before = rss_mb_and_fds(process.pid)
         healthy = asyncio.ensure_future(_healthy(url, report, stop))
         bar = tqdm(total=inputs, unit="input", disable=not progress, desc="fuzz")
         while report.inputs < inputs:
@@ -412,7 +402,7 @@ async def fuzz(inputs: int, seed: int, log_path: Path, progress: bool = True) ->
                 case._escape("hangs", "/healthz unanswered")
         bar.close()
         await asyncio.sleep(1.0)  # let closed sessions finish
-        report.server_rss_mb_after, report.server_fds_after = _proc_figures(process.pid)
+        report.server_rss_mb_after, report.server_fds_after = rss_mb_and_fds(process.pid)
         stop.set()
         await asyncio.gather(healthy, return_exceptions=True)
     finally:

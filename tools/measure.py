@@ -20,6 +20,14 @@ def rss_kb(pid: int) -> int:
     return 0
 
 
+def rss_mb_and_fds(pid: int) -> tuple[float, int]:
+    """Resident memory (MB) and open files of a live process (0, 0 once it is gone)."""
+    try:
+        return rss_kb(pid) / 1024, len(os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return 0.0, 0
+
+
 def process_cpu_s(pid: int) -> float:
     """User + system CPU seconds of one live process (Linux /proc; 0 elsewhere)."""
     try:

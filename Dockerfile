@@ -10,9 +10,9 @@ COPY server ./server
 COPY tools ./tools
 COPY training ./training
 # librosa's numba cache is written once here (as root, beside the package), not by
-# server processes starting together (models/audio_features.warm_librosa_cache).
+# server processes starting together (models/speech/audio_features.warm_librosa_cache).
 RUN pip install . \
-    && python -c "from gesturestream.models.audio_features import warm_librosa_cache; warm_librosa_cache()" \
+    && python -c "from gesturestream.models.speech.audio_features import warm_librosa_cache; warm_librosa_cache()" \
     && useradd --create-home --uid 10001 gesturestream
 USER gesturestream
 

@@ -1,7 +1,7 @@
 """The client side of one connection, Sans-I/O: builds the client's messages (checked by
 the same parser the server uses, so a mistake is caught before it is sent), encodes them
 for the transport in the session's encoding, and turns the server's bytes back into
-messages. tools/wire.py is the I/O shell around it; no sockets here.
+messages. tools/client/wire.py is the I/O shell around it; no sockets here.
 
 States: ``awaiting_ready`` (start sent or about to be) -> ``streaming`` (``ready``
 came; from then on a msgpack session is written in msgpack) -> ``closed`` (``end`` or a

@@ -10,7 +10,7 @@ Layout, all big-endian (network order):
     i32 fps numerator, i32 fps denominator (the frame rate)
     u8  value count (61), then that many f32
 
-The values are ``models.face.ARKIT_CURVES`` in order: the 52 ARKit blendshapes
+The values are ``models.face.model.ARKIT_CURVES`` in order: the 52 ARKit blendshapes
 (0 .. 1), then head yaw/pitch/roll and each eye's yaw/pitch/roll (radians). The first
 packet of a connection in the app's own stream may be shorter (no frame data: a
 subject announcement); ``decode`` reads it as a packet with no values.

@@ -23,9 +23,9 @@ from websockets.asyncio.server import ServerConnection as WebSocketConnection
 from websockets.asyncio.server import serve as websocket_serve
 from websockets.http11 import Request, Response
 
-from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
-from gesturestream.models.humanoid import HumanoidMap, bundled_maps
-from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR, ClipLibrary
+from gesturestream.models.motion.humanoid import HumanoidMap, bundled_maps
+from gesturestream.models.speech.onnx_model import OnnxGestureModel
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import Start
 from gesturestream.protocol.session import ServerProtocol, error_message

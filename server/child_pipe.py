@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.batch import PipelineFailure, PipelineOptions, SessionInput
-from gesturestream.models.motion import MotionFrame
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.speech.batch import PipelineFailure, PipelineOptions, SessionInput
 
 HEADER_BYTES = 8
 

@@ -9,10 +9,10 @@ import ssl
 import sys
 from pathlib import Path
 
-from gesturestream.models.bvh import BvhError
-from gesturestream.models.clips import UnknownClip
-from gesturestream.models.humanoid import HumanoidMapError
-from gesturestream.models.onnx_model import ModelLoadError
+from gesturestream.models.motion.bvh import BvhError
+from gesturestream.models.motion.clips import UnknownClip
+from gesturestream.models.motion.humanoid import HumanoidMapError
+from gesturestream.models.speech.onnx_model import ModelLoadError
 from gesturestream.server import event_loop
 from gesturestream.server.app import WEBSOCKETS_LOG, GestureServer
 from gesturestream.server.config import ServerConfig

@@ -70,7 +70,7 @@ class ServerConfig:
     # Speech: the exported model directory; None: the bundled default model, if present.
     model_dir: Path | None = None
     speech: bool = True  # False: serve clip sessions only (no model loaded)
-    # Speech sessions' face (ARKit curves, models/face.py): the model directory, None: the
+    # Speech sessions' face (ARKit curves, models/face/model.py): the model directory, None: the
     # bundled one; face False: no face model loaded, no session has curves.
     face: bool = True
     face_model_dir: Path | None = None
@@ -96,7 +96,7 @@ class ServerConfig:
     # + the model's largest algorithmic latency + this margin for compute.
     speech_pacing_margin_s: float = 0.06
     # Inference passes at most this often, so model calls batch the sessions whose input
-    # came meanwhile (models/batch.PassSpacing); part of what the margin above covers.
+    # came meanwhile (models/speech/batch.PassSpacing); part of what the margin above covers.
     inference_pass_interval_s: float = 0.02
     # A new speech session is refused (server_busy) when the speech sessions it would make
     # would need more than this share of an inference worker's time, at what a second of

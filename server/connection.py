@@ -18,7 +18,7 @@ from typing import Any, Protocol
 
 from websockets.exceptions import ConnectionClosed
 
-from gesturestream.models.clips import ClipLibrary
+from gesturestream.models.motion.clips import ClipLibrary
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import (
     Dropped,

@@ -9,10 +9,10 @@ from typing import Any
 
 import numpy as np
 
-from gesturestream.models.conventions import CONVENTIONS
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.rotations import FloatArray, quat_to_euler, to_wxyz
-from gesturestream.models.skeleton import Skeleton
+from gesturestream.models.motion.conventions import CONVENTIONS
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.rotations import FloatArray, quat_to_euler, to_wxyz
+from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol.formats import ArraysMsgpack, LiveLinkJson, arrays_bodies, livelink_bodies, livelink_records
 from gesturestream.protocol.messages import FrameMessage, Start
 

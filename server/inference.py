@@ -1,8 +1,8 @@
 """The inference scheduler: every speech session's model work, batched, off the loop.
 
 The event loop never runs the model. Sessions hand their typed inputs
-(``models/batch.SessionInput``) to their ``SpeechWork`` inbox (a deque: appends from the
-loop, pops on the worker); a ``models/batch.BatchRunner`` owns the pipelines and runs the
+(``models/speech/batch.SessionInput``) to their ``SpeechWork`` inbox (a deque: appends from the
+loop, pops on the worker); a ``models/speech/batch.BatchRunner`` owns the pipelines and runs the
 passes. Two schedulers drive the runner. ``InferenceScheduler``: one worker thread in
 the server's process (simple; shares the interpreter lock with the event loop).
 ``server/inference_process.py``: the runner in a child process, so the model work and
@@ -22,12 +22,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from gesturestream.models.batch import BatchMetrics, BatchRunner, BatchSession, PassSpacing, SessionInput
-from gesturestream.models.face import FaceModel
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.onnx_model import OnnxGestureModel
-from gesturestream.models.word_vectors import WordVectors
-from gesturestream.models.words import TimedWord
+from gesturestream.models.face.model import FaceModel
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.speech.batch import BatchMetrics, BatchRunner, BatchSession, PassSpacing, SessionInput
+from gesturestream.models.speech.onnx_model import OnnxGestureModel
+from gesturestream.models.speech.word_vectors import WordVectors
+from gesturestream.models.speech.words import TimedWord
 from gesturestream.server.admission import InferenceLoad
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """The inference child process (server/inference_process.py starts it): the model loaded
 once, and a loop that takes everything waiting on the pipe (server/child_pipe.py), runs
-rounds of batched passes (``models/batch.BatchRunner``) while there is work, and sends
+rounds of batched passes (``models/speech/batch.BatchRunner``) while there is work, and sends
 back frames, failures and metrics. The pipe's end (EOF) stops it; so does its parent's
 death."""
 
@@ -14,10 +14,10 @@ import threading
 import time
 from pathlib import Path
 
-from gesturestream.models.batch import BatchRunner, BatchSession, CollectedMetrics, PassSpacing
-from gesturestream.models.face import FaceModel
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.models.face.model import FaceModel
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.speech.batch import BatchRunner, BatchSession, CollectedMetrics, PassSpacing
+from gesturestream.models.speech.onnx_model import OnnxGestureModel
 from gesturestream.server.child_pipe import (
     BlockingEnd,
     ChildMetrics,
@@ -75,7 +75,7 @@ class _ChildLoop:
     def __init__(
         self, connection: BlockingEnd, model_dir: str, max_batch: int, pass_interval_s: float = 0.0, face_dir: str | None = None
     ) -> None:
-        from gesturestream.models.word_vectors import WordVectors
+        from gesturestream.models.speech.word_vectors import WordVectors
 
         self.connection = connection
         model = OnnxGestureModel.load(Path(model_dir))

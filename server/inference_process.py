@@ -6,7 +6,7 @@ child process the passes get a core of their own (``gesturestream bench --scenar
 speech`` shows the difference, docs/BENCHMARKS.md).
 
 The child (server/inference_child.py) loads the same model directory and word vectors,
-owns every pipeline and runs ``models/batch.BatchRunner`` passes, exactly as the worker
+owns every pipeline and runs ``models/speech/batch.BatchRunner`` passes, exactly as the worker
 thread does (so a session's frames are the same in both). The two sides talk over one
 socket pair, each write a pickled list of the typed messages of server/child_pipe.py
 (parent -> child ``OpenSession``, ``ToSession``, ``CloseSession``: the pipe's end stops
@@ -39,12 +39,12 @@ import time
 from collections.abc import Callable
 from typing import Any, cast
 
-from gesturestream.models.batch import (
+from gesturestream.models.face.model import FaceModel
+from gesturestream.models.speech.batch import (
     PipelineFailure,
     SessionInput,
 )
-from gesturestream.models.face import FaceModel
-from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.models.speech.onnx_model import OnnxGestureModel
 from gesturestream.server.admission import InferenceLoad
 from gesturestream.server.child_pipe import (
     BlockingEnd,
@@ -128,7 +128,7 @@ class ProcessInferenceScheduler(OneWorkerLoad):
         # Set once this scheduler's first child is up or has failed; a shard's first child
         # waits for the shard before it (``start_after``): children that import librosa
         # at the same moment on a fresh install can corrupt numba's cache
-        # (models/audio_features.warm_librosa_cache).
+        # (models/speech/audio_features.warm_librosa_cache).
         self.first_start_done = threading.Event()
         self.start_after: threading.Event | None = None
         self._broken = False  # a child could not start: speech sessions fail at once

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from gesturestream.models.clips import BUNDLED_CLIP_DIR, ClipLibrary
+from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR, ClipLibrary
 
 FIXTURES = Path(__file__).parent / "fixtures"
 GENEA_SKELETON = FIXTURES / "genea2022_skeleton.bvh"
@@ -17,8 +17,8 @@ TIMEOUT_SCALE = float(os.environ.get("GESTURESTREAM_TEST_TIMEOUT_SCALE", "1"))
 def pytest_sessionstart(session):
     """librosa's numba cache made in this one process before any test starts servers,
     inference children or torchrun workers that import librosa together (a race there
-    can leave cache files that crash a later call: models/audio_features.warm_librosa_cache)."""
-    from gesturestream.models.audio_features import warm_librosa_cache
+    can leave cache files that crash a later call: models/speech/audio_features.warm_librosa_cache)."""
+    from gesturestream.models.speech.audio_features import warm_librosa_cache
 
     warm_librosa_cache()
 
@@ -107,7 +107,7 @@ def _train_tiny(root: Path, extra_args: list[str]) -> dict[str, Path]:
     pytest.importorskip("torch")
     import argparse
 
-    from gesturestream.models.feature_store import build_feature_store
+    from gesturestream.models.dataset.feature_store import build_feature_store
     from gesturestream.tools import export_onnx
     from gesturestream.training import config as train_config
     from gesturestream.training import train
@@ -147,7 +147,7 @@ TINY_TRAINING_ARGS = [
 
 @pytest.fixture(scope="session")
 def onnx_model(tiny_model):
-    from gesturestream.models.onnx_model import OnnxGestureModel
+    from gesturestream.models.speech.onnx_model import OnnxGestureModel
 
     return OnnxGestureModel.load(tiny_model["model"])
 
@@ -156,7 +156,7 @@ def onnx_model(tiny_model):
 def paced_onnx_model(tiny_token_model, tmp_path_factory):
     """The tiny token model exported again with pacing (its look-ahead is 3 frames, so
     the pacing looks 1 ahead and smooths over 3: it reaches 2)."""
-    from gesturestream.models.onnx_model import OnnxGestureModel
+    from gesturestream.models.speech.onnx_model import OnnxGestureModel
     from gesturestream.training.export import export
 
     out = tmp_path_factory.mktemp("paced-model")
@@ -167,14 +167,14 @@ def paced_onnx_model(tiny_token_model, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def token_onnx_model(tiny_token_model):
-    from gesturestream.models.onnx_model import OnnxGestureModel
+    from gesturestream.models.speech.onnx_model import OnnxGestureModel
 
     return OnnxGestureModel.load(tiny_token_model["model"])
 
 
 @pytest.fixture(scope="session")
 def word_vectors():
-    from gesturestream.models.word_vectors import WordVectors
+    from gesturestream.models.speech.word_vectors import WordVectors
 
     return WordVectors.load()
 
@@ -200,7 +200,7 @@ def library():
 @pytest.fixture(scope="module")
 def bandai(library):
     """The bundled (Bandai Namco) skeleton as a humanoid, from the library's rest pose."""
-    from gesturestream.models.humanoid import MAP_DIR, HumanoidMap, Retarget
+    from gesturestream.models.motion.humanoid import MAP_DIR, HumanoidMap, Retarget
 
     return Retarget(
         library.skeleton, HumanoidMap.load(MAP_DIR / "bandai-namco.json"), library.rest_translations, library.rest_rotations

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from gesturestream.models import rotations as rot
-from gesturestream.models.bvh import BvhMotion, read_bvh, write_bvh
-from gesturestream.models.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.motion import rotations as rot
+from gesturestream.models.motion.bvh import BvhMotion, read_bvh, write_bvh
+from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR
 from tests.conftest import GENEA_SKELETON
 
 

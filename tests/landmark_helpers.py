@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from gesturestream.models.humanoid import Retarget
-from gesturestream.models.pose_retarget import LANDMARKS, L
-from gesturestream.models.rotations import quat_to_matrix
-from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.motion.humanoid import Retarget
+from gesturestream.models.motion.rotations import quat_to_matrix
+from gesturestream.models.motion.skeleton import forward_kinematics
+from gesturestream.models.pose.retarget import LANDMARKS, L
 
 # Points on a bone, in the bone's T-pose frame: (left, up, forward) cm from its joint.
 _ON_HEAD = {

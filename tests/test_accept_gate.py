@@ -18,7 +18,7 @@ import websockets
 from gesturestream.protocol.framing import KIND_JSON, FrameDecoder, encode_frame
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
-from gesturestream.tools.measure import local_tls
+from gesturestream.tools.bench.measure import local_tls
 from tests.conftest import scaled, until
 
 OTHER_ADDRESS = "127.0.0.2"  # Linux routes all of 127/8 to loopback

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gesturestream.models.audio_features import AudioFeatureConfig, AudioFeatureExtractor, extract_features
+from gesturestream.models.speech.audio_features import AudioFeatureConfig, AudioFeatureExtractor, extract_features
 
 CONFIG = AudioFeatureConfig()
 

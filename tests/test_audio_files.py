@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import soundfile
 
-from gesturestream.models.audio_files import AudioFileError, read_audio_file
-from gesturestream.models.bvh import read_bvh
-from gesturestream.tools import generate
+from gesturestream.models.motion.bvh import read_bvh
+from gesturestream.models.speech.audio_files import AudioFileError, read_audio_file
+from gesturestream.tools.client.speech_files import read_speech_file, session_rate_for
+from gesturestream.tools.commands import generate
 from gesturestream.tools.errors import CommandError
-from gesturestream.tools.speech_files import read_speech_file, session_rate_for
 from tests.conftest import FIXTURES
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -4,8 +4,8 @@ word dropout in the training batches (issue 12's levers), on real parts."""
 import numpy as np
 import pytest
 
-from gesturestream.models.audio_augment import augment_speech, augmentation_seed
-from gesturestream.models.feature_store import FeatureStore, FeatureStoreConfig, build_feature_store
+from gesturestream.models.dataset.audio_augment import augment_speech, augmentation_seed
+from gesturestream.models.dataset.feature_store import FeatureStore, FeatureStoreConfig, build_feature_store
 from tests.corpus_helpers import make_corpus, speechlike
 
 pytestmark = pytest.mark.slow  # builds an augmented feature store

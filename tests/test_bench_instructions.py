@@ -1,4 +1,4 @@
-"""The instruction-count bench (tools/bench_instructions.py) under real valgrind: the
+"""The instruction-count bench (tools/bench/instructions.py) under real valgrind: the
 count of the same workload repeats within 1 %, a longer run counts more, and the figure
 per session-second is their difference. Skipped where valgrind is not installed, except
 where GESTURESTREAM_REQUIRE_VALGRIND=1 (.ci/run sets it): there it fails."""
@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from gesturestream.tools import bench_instructions
+from gesturestream.tools.bench import instructions as bench_instructions
 
 pytestmark = pytest.mark.slow  # callgrind runs the model ~50x slower than it runs
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from gesturestream.models.bvh import read_bvh
-from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator
+from gesturestream.models.motion.bvh import read_bvh
+from gesturestream.models.motion.keyframes import Keyframe, KeyframeInterpolator
 from gesturestream.training.body_stats import body_stats, bvh_body_stats, hand_heights, pair_correlation
 
 REFERENCE = Path(__file__).parent / "fixtures" / "beat_scott_talking_20s.bvh"

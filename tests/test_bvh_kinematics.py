@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gesturestream.models import rotations as rot
-from gesturestream.models.bvh import BvhError, BvhMotion, format_bvh, parse_bvh, read_bvh, write_bvh
-from gesturestream.models.skeleton import Skeleton, complete_animation, forward_kinematics
+from gesturestream.models.motion import rotations as rot
+from gesturestream.models.motion.bvh import BvhError, BvhMotion, format_bvh, parse_bvh, read_bvh, write_bvh
+from gesturestream.models.motion.skeleton import Skeleton, complete_animation, forward_kinematics
 from tests.conftest import BANDAI_CLIPS, GENEA_SKELETON
 
 TOLERANCE_CM = 1e-3

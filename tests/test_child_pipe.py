@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gesturestream.models.batch import PcmChunk
+from gesturestream.models.speech.batch import PcmChunk
 from gesturestream.server.child_pipe import BlockingEnd, CloseSession, FramesMade, RecordReader, ToSession, encode
 from gesturestream.server.inference_process import _ChildPipe
 
@@ -98,7 +98,7 @@ def test_a_blocking_end_reads_no_byte_past_its_record() -> None:
 def test_frames_cross_the_pipe_exactly_stacked_or_not() -> None:
     import pickle
 
-    from gesturestream.models.motion import MotionFrame
+    from gesturestream.models.motion.frame import MotionFrame
 
     values = np.random.default_rng(3)
     plain = [MotionFrame(7 + i, (7 + i) / 30, values.normal(size=(22, 3)), values.normal(size=(22, 4))) for i in range(5)]

@@ -7,7 +7,7 @@ import wave
 import numpy as np
 
 from gesturestream.tools.cli import main
-from gesturestream.tools.client import read_speech_pcm16, read_words_tsv
+from gesturestream.tools.client.run import read_speech_pcm16, read_words_tsv
 
 
 def write_wav(path, samples: np.ndarray, rate: int, channels: int) -> None:
@@ -39,7 +39,7 @@ def test_genea_tsv_reader(tmp_path):
 async def test_client_streams_a_wav_and_gets_exactly_its_frames(tmp_path, ws_url, capsys):
     import json
 
-    from gesturestream.models.bvh import read_bvh
+    from gesturestream.models.motion.bvh import read_bvh
 
     tone = (3000 * np.sin(2 * np.pi * 220 * np.arange(44100) / 44100)).astype(np.int16)  # 1 s at 44.1 kHz
     write_wav(tmp_path / "t.wav", np.stack([tone, tone], axis=1).ravel(), 44100, 2)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from gesturestream.models.clips import ClipLibrary, ClipPlayer
-from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.motion.clips import ClipLibrary, ClipPlayer
+from gesturestream.models.motion.skeleton import forward_kinematics
 
 
 @pytest.fixture(scope="module")

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gesturestream.models.bvh import read_bvh
-from gesturestream.models.conventions import CONVENTIONS
-from gesturestream.models.rotations import matrix_to_quat
-from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.motion.bvh import read_bvh
+from gesturestream.models.motion.conventions import CONVENTIONS
+from gesturestream.models.motion.rotations import matrix_to_quat
+from gesturestream.models.motion.skeleton import forward_kinematics
 
 
 @pytest.mark.parametrize("name", ["authored", "unreal", "unity"])

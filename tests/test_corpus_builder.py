@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gesturestream.models.bvh import read_bvh
-from gesturestream.models.clips import BUNDLED_CLIP_DIR
-from gesturestream.models.feature_store import FeatureStore, build_feature_store
-from gesturestream.models.genea import load_take, read_split
-from gesturestream.tools.build_corpus import SPEAKERS, build_corpus
+from gesturestream.models.dataset.feature_store import FeatureStore, build_feature_store
+from gesturestream.models.dataset.genea import load_take, read_split
+from gesturestream.models.motion.bvh import read_bvh
+from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR
+from gesturestream.tools.corpus.build import SPEAKERS, build_corpus
 from gesturestream.tools.corpus.speech import EspeakSpeaker, PiperSpeaker
 
 pytestmark = pytest.mark.slow  # builds corpora with the real synthesizers: ~2 min
@@ -92,7 +92,7 @@ def test_the_feature_store_reads_the_corpus_unchanged(tiny):
     assert store.meta["vocabulary"]
     # The placed lexical gestures travel with each take: one per trigger word that got
     # one, its stroke 0.05 s after that word's onset.
-    from gesturestream.models.gesture_words import TRIGGERS
+    from gesturestream.models.dataset.gesture_words import TRIGGERS
 
     placed = [g for t in store.takes for g in t["gestures"]]
     lexical_kinds = {k: n for k, n in report["gesture_counts"].items() if k != "beat"}
@@ -134,8 +134,8 @@ def test_trigger_check_scores_only_the_gestures_the_corpus_placed(tiny_store):
     """The evaluation's trigger-word rows are the placed lexical gestures, labelled with
     their kind; trigger words that got no gesture are in neither class."""
     pytest.importorskip("torch")  # training.evaluate lives in the train extra
-    from gesturestream.models.gesture_words import TRIGGERS
-    from gesturestream.models.skeleton import forward_kinematics
+    from gesturestream.models.dataset.gesture_words import TRIGGERS
+    from gesturestream.models.motion.skeleton import forward_kinematics
     from gesturestream.training.data import word_onsets
     from gesturestream.training.evaluate import Evaluation, Motion
 

@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from gesturestream.models.motion import MotionFrame
+from gesturestream.models.motion.frame import MotionFrame
 from gesturestream.protocol import client as client_messages
 from gesturestream.protocol import messages
 from gesturestream.protocol.codec import encode_json
@@ -21,7 +21,7 @@ from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.framer import Framer
 from gesturestream.server.sources import SourceContext, StreamCore
-from gesturestream.tools.client import run_session
+from gesturestream.tools.client.run import run_session
 from tests.conftest import scaled
 
 SCHEMA = json.loads((Path(messages.__file__).parent / "schema.json").read_text())

@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-from gesturestream.models.skeleton import forward_kinematics
-from gesturestream.models.word_vectors import TABLE_DIR
-from gesturestream.tools.generate import generate_frames, read_speech_float
+from gesturestream.models.motion.skeleton import forward_kinematics
+from gesturestream.models.speech.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+from gesturestream.models.speech.word_vectors import TABLE_DIR
+from gesturestream.tools.commands.generate import generate_frames, read_speech_float
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -36,7 +36,7 @@ def test_default_model_loads_and_fits_the_budget(default_model):
 
 
 def test_silence_is_calm_but_alive_and_speech_moves_more(default_model, word_vectors):
-    from gesturestream.models.genea import read_words
+    from gesturestream.models.dataset.genea import read_words
 
     samples, rate = read_speech_float(FIXTURES / "speech_hello.wav")
     words = read_words(FIXTURES / "speech_hello.tsv")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gesturestream.tools.client import write_wav_pcm16
+from gesturestream.tools.client.run import write_wav_pcm16
 from tests.conftest import FIXTURES
 from tests.test_first_hour import _command, _one_clear_line
 
@@ -94,7 +94,7 @@ def test_an_everyday_mistake_is_one_line_and_exit_2(mistake, files):
 def test_track_with_no_server_running_says_so(tmp_path):
     pytest.importorskip("cv2")
     pytest.importorskip("skimage")
-    from gesturestream.tools.track import astronaut_video
+    from gesturestream.tools.commands.track import astronaut_video
 
     video = astronaut_video(tmp_path / "a.mp4", frames=5)
     result = _command("track", str(video), "--url", f"ws://127.0.0.1:{_closed_port()}/")

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from pythonosc.osc_bundle import OscBundle
 
-from gesturestream.models.audio_features import AudioFeatureConfig, extract_features
-from gesturestream.models.face import ARKIT_CURVES, CURVE_INDEX, FaceStream, load_face_model, vrm_presets
-from gesturestream.models.genea import read_audio
-from gesturestream.models.pipeline import SpeechPipeline, generate_offline
+from gesturestream.models.dataset.genea import read_audio
+from gesturestream.models.face.model import ARKIT_CURVES, CURVE_INDEX, FaceStream, load_face_model, vrm_presets
+from gesturestream.models.speech.audio_features import AudioFeatureConfig, extract_features
+from gesturestream.models.speech.pipeline import SpeechPipeline, generate_offline
 from gesturestream.protocol import livelinkface
 from gesturestream.protocol.livelinkface import LiveLinkFaceError, LiveLinkFacePacket
 from tests.conftest import FIXTURES, inference_ready, scaled
@@ -68,7 +68,7 @@ def test_the_curves_do_not_depend_on_how_the_rows_arrive(face, speech_16k):
 
 
 def test_faces_made_for_many_sessions_at_once_are_each_sessions_own(face, speech_16k):
-    from gesturestream.models.face import advance_faces
+    from gesturestream.models.face.model import advance_faces
 
     rows = extract_features(speech_16k, AudioFeatureConfig())
     clips = [rows, rows[::-1].copy(), rows[100:]]  # three sessions, three different voices' worth of rows
@@ -93,7 +93,7 @@ def test_faces_made_for_many_sessions_at_once_are_each_sessions_own(face, speech
 
 
 def test_the_running_spectral_mean_is_the_same_in_chunks_and_follows_speech_only(speech_16k):
-    from gesturestream.models.face import N_MELS, FaceInputs, subtract_spectral_mean
+    from gesturestream.models.face.model import N_MELS, FaceInputs, subtract_spectral_mean
 
     rows = FaceInputs().rows(extract_features(speech_16k, AudioFeatureConfig()))
     start = np.zeros(N_MELS, np.float32)
@@ -133,7 +133,7 @@ def test_streamed_in_small_chunks_the_face_is_ready_with_each_body_frame(onnx_mo
 
 
 def test_the_mouth_moves_with_speech_and_shuts_in_silence(face, speech_16k):
-    from gesturestream.tools.face_metrics import face_curves, frame_loudness
+    from gesturestream.tools.commands.face_metrics import face_curves, frame_loudness
 
     silence_s = 1.5
     rng = np.random.default_rng(0)
@@ -155,7 +155,7 @@ def test_the_mouth_moves_with_speech_and_shuts_in_silence(face, speech_16k):
 def test_blinks_come_at_a_human_rate(face):
     rng = np.random.default_rng(1)
     quiet = rng.normal(0, 5e-4, 60 * 16000).astype(np.float32)
-    from gesturestream.tools.face_metrics import face_curves
+    from gesturestream.tools.commands.face_metrics import face_curves
 
     blink = face_curves(face, quiet, seed=4)[:, CURVE_INDEX["EyeBlinkLeft"]]
     per_minute = int(np.sum((blink[1:] >= 0.5) & (blink[:-1] < 0.5)))
@@ -250,7 +250,7 @@ async def test_a_speech_session_names_its_curves_and_sends_them_everywhere(onnx_
     from gesturestream.server.config import ServerConfig
     from gesturestream.server.sinks.livelinkface_udp import LiveLinkFaceSettings
     from gesturestream.server.sinks.vmc import VmcSettings
-    from gesturestream.tools.client import read_speech_pcm16, run_session, save_curves, speech_inputs
+    from gesturestream.tools.client.run import read_speech_pcm16, run_session, save_curves, speech_inputs
 
     (face_transport, face_in), (vmc_transport, vmc_in) = await _udp_receiver(), await _udp_receiver()
     sinks = {
@@ -325,7 +325,7 @@ async def test_a_phones_face_is_passed_through_to_the_session_that_names_it():
     and dropped; a session of another subject and an unbound one are untouched."""
     from gesturestream.server.app import GestureServer
     from gesturestream.server.config import ServerConfig
-    from gesturestream.tools.client import clip_inputs, run_session
+    from gesturestream.tools.client.run import clip_inputs, run_session
 
     def packet(subject: str, values) -> bytes:
         device, name = b"phone-1", subject.encode()
@@ -380,7 +380,7 @@ async def test_a_phones_face_is_passed_through_to_the_session_that_names_it():
 async def test_a_face_subject_without_a_listener_is_refused_with_a_reason():
     from gesturestream.server.app import GestureServer
     from gesturestream.server.config import ServerConfig
-    from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
+    from gesturestream.tools.client.run import SessionRefused, clip_inputs, run_session
 
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, speech=False))
     await server.start()
@@ -396,7 +396,7 @@ async def test_a_face_subject_without_a_listener_is_refused_with_a_reason():
 async def test_a_speech_session_can_take_its_face_from_a_phone(onnx_model):
     from gesturestream.server.app import GestureServer
     from gesturestream.server.config import ServerConfig
-    from gesturestream.tools.client import read_speech_pcm16, run_session, speech_inputs
+    from gesturestream.tools.client.run import read_speech_pcm16, run_session, speech_inputs
 
     server = GestureServer(ServerConfig(ws_port=0, tcp_port=None, livelinkface_port=0), model=onnx_model)
     await server.start()

@@ -6,11 +6,11 @@ import os
 import numpy as np
 import pytest
 
-from gesturestream.models.audio_features import AudioFeatureConfig, AudioFeatureExtractor
-from gesturestream.models.feature_store import FeatureStore, FeatureStoreConfig, build_feature_store
-from gesturestream.models.genea import load_take, read_split, read_words
-from gesturestream.models.skeleton import forward_kinematics
-from gesturestream.models.word_vectors import WordVectors
+from gesturestream.models.dataset.feature_store import FeatureStore, FeatureStoreConfig, build_feature_store
+from gesturestream.models.dataset.genea import load_take, read_split, read_words
+from gesturestream.models.motion.skeleton import forward_kinematics
+from gesturestream.models.speech.audio_features import AudioFeatureConfig, AudioFeatureExtractor
+from gesturestream.models.speech.word_vectors import WordVectors
 from gesturestream.tools.cli import main
 from tests.corpus_helpers import make_corpus
 

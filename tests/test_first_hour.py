@@ -15,15 +15,15 @@ import numpy as np
 import pytest
 import websockets
 
-from gesturestream.models.bvh import read_bvh
+from gesturestream.models.motion.bvh import read_bvh
 from gesturestream.protocol import client as messages
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.sinks.jsonlivelink_udp import JsonLiveLinkUdpSettings
 from gesturestream.tools.cli import main
-from gesturestream.tools.client import run_session, write_wav_pcm16
-from gesturestream.tools.recording import read_recording
-from gesturestream.tools.replay import recorded_session, rotation_difference_deg
+from gesturestream.tools.client.recording import read_recording
+from gesturestream.tools.client.run import run_session, write_wav_pcm16
+from gesturestream.tools.commands.replay import recorded_session, rotation_difference_deg
 from tests.conftest import FIXTURES, scaled
 from tests.corpus_helpers import speechlike
 from tests.test_udp_and_tools import parse_like_jsonlivelink, udp_listener
@@ -92,7 +92,7 @@ async def test_words_too_late_to_count_are_told_and_counted(onnx_model):
 
 
 def test_ready_says_what_the_words_wait_costs(onnx_model):
-    from gesturestream.models.clips import ClipLibrary
+    from gesturestream.models.motion.clips import ClipLibrary
     from gesturestream.server.metrics import Metrics
     from gesturestream.server.sources import SourceContext
     from gesturestream.server.sources.speech_session import SpeechSession

@@ -7,7 +7,7 @@ docs/BENCHMARKS.md, not asserted here (timing on a shared machine)."""
 
 import pytest
 
-from gesturestream.tools.flood import LEAD_S, flood
+from gesturestream.tools.bench.flood import LEAD_S, flood
 
 pytestmark = pytest.mark.slow  # a server (a model child, a flooder process): ~10 s each
 
@@ -26,7 +26,7 @@ async def test_the_churn_bench_opens_and_closes_sessions_on_every_transport_and_
     """`bench --scenario churn`, small: every session over WebSocket and TCP with TLS (the
     accept gate's own handshake path) runs to its end, and the server's memory and open
     files are sampled from the first session to the last."""
-    from gesturestream.tools.churn import churn
+    from gesturestream.tools.bench.churn import churn
 
     report = await churn(40, tls=True)
     assert report["tls"] and [url.split(":")[0] for url in report["transports"]] == ["wss", "tcps"]

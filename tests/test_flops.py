@@ -1,11 +1,11 @@
-"""FLOPs counted from onnxruntime's profile of a real exported graph (tools/flops.py)."""
+"""FLOPs counted from onnxruntime's profile of a real exported graph (tools/bench/flops.py)."""
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from gesturestream.tools.flops import core_flop_rate, graph_flops  # noqa: E402
+from gesturestream.tools.bench.flops import core_flop_rate, graph_flops  # noqa: E402
 
 
 class _Block(torch.nn.Module):
@@ -39,7 +39,7 @@ def test_one_core_rate_is_a_plausible_float32_rate():
 @pytest.mark.parametrize("model_fixture", ["onnx_model", "token_onnx_model"])
 def test_a_models_flops_per_session_second_count_its_decoder_and_encoder(request, model_fixture):
     """Also for a model with pose tokens (the bundled one): its step takes the draw's noise."""
-    from gesturestream.tools.flops import model_flops
+    from gesturestream.tools.bench.flops import model_flops
 
     model = request.getfixturevalue(model_fixture)
     report = model_flops(model)

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from gesturestream.protocol import client as messages
-from gesturestream.tools.client import read_speech_pcm16, run_session, speech_inputs
+from gesturestream.tools.client.run import read_speech_pcm16, run_session, speech_inputs
 from tests.conftest import FIXTURES, scaled
 
 ROOT = Path(__file__).resolve().parent.parent

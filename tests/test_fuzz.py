@@ -1,10 +1,10 @@
-"""A short run of the fuzzer (tools/fuzz.py) against a real ``gesturestream serve``
+"""A short run of the fuzzer (tools/bench/fuzz.py) against a real ``gesturestream serve``
 process: every hostile input gets a documented code or a documented close, nothing
 crashes, hangs or logs a traceback, and the healthy session beside it keeps its pace."""
 
 import pytest
 
-from gesturestream.tools.fuzz import fuzz
+from gesturestream.tools.bench.fuzz import fuzz
 
 
 @pytest.mark.slow

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gesturestream.models.genea import read_audio
-from gesturestream.models.rotations import quat_conjugate, quat_multiply, quat_to_axis_angle
-from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.dataset.genea import read_audio
+from gesturestream.models.motion.rotations import quat_conjugate, quat_multiply, quat_to_axis_angle
+from gesturestream.models.motion.skeleton import forward_kinematics
 from gesturestream.tools.corpus import gestures, prosody
 from gesturestream.tools.corpus.motion import Composer, load_style
 from gesturestream.training.body_stats import body_stats, hand_heights, pair_correlation

@@ -1,5 +1,5 @@
 """Three replicas behind HAProxy (Debian's haproxy, deploy/haproxy/haproxy.cfg as shipped,
-its addresses from the environment; tools/bench_replicas.py runs them): sessions spread by
+its addresses from the environment; tools/bench/replicas.py runs them): sessions spread by
 least connections among the ready replicas, a drained replica finishes its sessions and
 gets no new ones, a killed one costs only its own sessions (issue 35)."""
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from gesturestream.tools.bench_replicas import find_haproxy, replica_scenario
+from gesturestream.tools.bench.replicas import find_haproxy, replica_scenario
 
 pytestmark = pytest.mark.system
 

@@ -22,7 +22,7 @@ from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import parse_client_message
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
-from gesturestream.tools.client import SessionRefused, run_session, speech_inputs
+from gesturestream.tools.client.run import SessionRefused, run_session, speech_inputs
 from tests.conftest import http_get, inference_ready, scaled, until
 from tests.corpus_helpers import speechlike
 
@@ -74,7 +74,7 @@ def test_msgpack_maps_with_binary_keys_are_invalid_messages():
 async def test_hostile_numbers_inside_a_clip_session_leave_it_intact(server, tcp_url):
     """The probe killed sessions with internal_error here; now each is a non-fatal
     invalid_message and the session plays on to its end."""
-    from gesturestream.tools.wire import ClientConnection
+    from gesturestream.tools.client.wire import ClientConnection
 
     connection = await ClientConnection.open(tcp_url)
     try:
@@ -110,8 +110,15 @@ def test_a_session_that_raises_inside_a_batch_fails_alone(onnx_model, word_vecto
     """Four sessions in one runner: s1's decoder step raises on purpose after a few
     keyframes, s2 hands in a wrong-shaped decoder input (so the *batched* call raises).
     Exactly those two fail; s0 and s3 make every frame, equal to their solo generation."""
-    from gesturestream.models.batch import BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PcmChunk, PipelineOptions
-    from gesturestream.tools.generate import generate_frames
+    from gesturestream.models.speech.batch import (
+        BatchRunner,
+        BatchSession,
+        CollectedMetrics,
+        EndOfInput,
+        PcmChunk,
+        PipelineOptions,
+    )
+    from gesturestream.tools.commands.generate import generate_frames
 
     delivered = defaultdict(list)
     failed: dict[str, BaseException] = {}
@@ -382,7 +389,7 @@ async def test_connections_waiting_to_start_are_capped_and_bounded_in_size():
             await ws.send(json.dumps({"type": "start", "version": 1, "subject": "x" * 5000}))  # over 4096 before start
             error = json.loads(await asyncio.wait_for(ws.recv(), scaled(5)))
             assert (error["code"], error["fatal"]) == ("payload_too_large", True) and "before start" in error["message"]
-        from gesturestream.tools.wire import ClientConnection
+        from gesturestream.tools.client.wire import ClientConnection
 
         connection = await ClientConnection.open(f"tcp://127.0.0.1:{server.tcp_port}")
         await connection.send({"type": "start", "version": 1, "subject": "x" * 5000})
@@ -621,14 +628,14 @@ def test_abrupt_disconnects_are_counted_not_tracebacks(loop_name, caplog):
 
 
 async def test_a_bad_tcp_header_behind_whole_frames_is_answered_at_once(server):
-    """Found by tools/fuzz.py: a start and a broken header in one write got the start's
+    """Found by tools/bench/fuzz.py: a start and a broken header in one write got the start's
     answer, then nothing (the broken header's error waited for more bytes)."""
     from gesturestream.protocol.framing import HEADER, KIND_JSON, encode_frame
 
     reader, writer = await asyncio.open_connection("127.0.0.1", server.tcp_port)
     start = json.dumps({"type": "start", "version": 1, "duration_s": 5}).encode()
     writer.write(encode_frame(KIND_JSON, start) + HEADER.pack(2**40, KIND_JSON))
-    from gesturestream.tools.wire import ClientConnection
+    from gesturestream.tools.client.wire import ClientConnection
 
     connection = ClientConnection(f"tcp://127.0.0.1:{server.tcp_port}")
     connection._reader, connection._writer = reader, writer
@@ -646,7 +653,7 @@ async def test_a_large_tcp_message_in_the_same_write_as_start_is_judged_by_the_s
     outside probe's 282 KB landmarks after its start); the start is taken first now, and
     the message behind it has the session's 1 MiB limit."""
     from gesturestream.protocol.framing import KIND_JSON, encode_frame
-    from gesturestream.tools.wire import ClientConnection
+    from gesturestream.tools.client.wire import ClientConnection
 
     reader, writer = await asyncio.open_connection("127.0.0.1", server.tcp_port)
     start = json.dumps({"type": "start", "version": 1, "pacing": "asap", "duration_s": 0.5}).encode()
@@ -805,7 +812,7 @@ async def test_messages_before_start_are_on_the_same_budget_charged_before_they_
     the same budget holds from the first message, charged once a message has arrived
     and before it is parsed: 300 of them at 200/s after a burst of 40 take at least
     (300 - 40) / 200 = 1.3 s, with one rate_limited notice among their answers."""
-    from gesturestream.tools.wire import ClientConnection
+    from gesturestream.tools.client.wire import ClientConnection
 
     config = ServerConfig(ws_port=0, tcp_port=0, speech=False, max_messages_per_s=200, message_burst=40)
     server = GestureServer(config)
@@ -831,7 +838,7 @@ def test_serve_logs_websockets_lines_as_its_log_level_says_and_never_a_token(lev
     two lines per connection; at DEBUG it must stay at INFO (its frame log holds tokens)."""
     import subprocess
 
-    from gesturestream.tools.measure import start_server_logged
+    from gesturestream.tools.bench.measure import start_server_logged
 
     secret = "s3cr3t-log-level-4711"
     token_file = tmp_path / "token"

@@ -35,7 +35,13 @@ def _lint_with(tmp_path: Path, module: str, line: str) -> subprocess.CompletedPr
         ("server/sinks/base.py", "import gesturestream.server.app", "they never import the server that holds them"),
         ("server/sources/clip.py", "import gesturestream.server.connection", "they never import the server that holds them"),
         ("server/sinks/vmc.py", "import gesturestream.server.sources.clip", "an output never depends on an input"),
-        ("models/motion.py", "import gesturestream.server.framer", "never upwards"),
+        ("models/motion/frame.py", "import gesturestream.server.framer", "never upwards"),
+        ("models/motion/bvh.py", "import gesturestream.models.speech.words", "motion and face import nothing else of ours"),
+        ("models/face/arkit.py", "import gesturestream.models.motion.rotations", "motion and face import nothing else of ours"),
+        ("models/speech/words.py", "import gesturestream.models.dataset.genea", "motion and face import nothing else of ours"),
+        ("tools/client/wire.py", "import gesturestream.tools.commands.generate", "cli -> bench -> commands -> corpus -> client"),
+        ("server/framer.py", "import asyncio", "the server's pure parts do no I/O"),
+        ("models/speech/audio_features.py", "import gesturestream.models.speech.batch", "cycles among a package's modules"),
     ],
 )
 def test_an_injected_violation_breaks_its_contract(tmp_path, module, line, contract):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from gesturestream.models.audio_features import StreamingResampler
-from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator
+from gesturestream.models.motion.keyframes import Keyframe, KeyframeInterpolator
+from gesturestream.models.speech.audio_features import StreamingResampler
 
 
 def _run(interpolator, roots, rotations, total):

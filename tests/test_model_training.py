@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from gesturestream.models.onnx_model import ModelLoadError, OnnxGestureModel, TokenDraws  # noqa: E402
+from gesturestream.models.speech.onnx_model import ModelLoadError, OnnxGestureModel, TokenDraws  # noqa: E402
 from gesturestream.training.config import ModelConfig  # noqa: E402
 from gesturestream.training.model import GestureModel, generate_keyframes, gumbel_noise, keyframe_count  # noqa: E402
 
@@ -278,7 +278,7 @@ def test_a_decoder_trained_without_pose_feedback_ignores_the_pose_it_is_given(ti
     fed (here its own free run, then zeros): no history to copy, no exposure bias."""
     import argparse
 
-    from gesturestream.models.onnx_model import OnnxGestureModel
+    from gesturestream.models.speech.onnx_model import OnnxGestureModel
     from gesturestream.tools import export_onnx
     from gesturestream.training import config as train_config
     from gesturestream.training import train

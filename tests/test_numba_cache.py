@@ -16,7 +16,7 @@ pytestmark = pytest.mark.slow  # processes racing on a cold numba cache: ~2 min
 ROOT = Path(__file__).resolve().parent.parent
 
 OURS = (
-    "from gesturestream.models.audio_features import import_librosa\n"
+    "from gesturestream.models.speech.audio_features import import_librosa\n"
     "import numpy as np\n"
     "librosa = import_librosa('core.audio')\n"
     "y = np.random.default_rng(1).standard_normal(48000).astype('float32')\n"

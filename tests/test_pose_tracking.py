@@ -1,6 +1,6 @@
 """Video-driven skeleton without video: the bundled capture through forward kinematics
 gives MediaPipe-layout landmarks (tests/landmark_helpers.py); retargeted onto the same
-skeleton (models/pose_retarget.py) and filtered (models/pose_filters.py), it must come
+skeleton (models/pose/retarget.py) and filtered (models/pose/filters.py), it must come
 back near the capture. Errors and the filters' lag are printed, bounded and reported in
 the issue note."""
 
@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gesturestream.models.humanoid import MAP_DIR, HumanoidMap, Retarget
-from gesturestream.models.pose_filters import WEIGHTED_MEAN_DELAY_FRAMES, OneEuro, PoseFilter, PoseFilterSettings, WeightedMean
-from gesturestream.models.pose_retarget import L, LandmarkRetarget
-from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.motion.humanoid import MAP_DIR, HumanoidMap, Retarget
+from gesturestream.models.motion.skeleton import forward_kinematics
+from gesturestream.models.pose.filters import WEIGHTED_MEAN_DELAY_FRAMES, OneEuro, PoseFilter, PoseFilterSettings, WeightedMean
+from gesturestream.models.pose.retarget import L, LandmarkRetarget
 from tests.landmark_helpers import synthetic_landmarks
 
 FPS = 30.0
@@ -172,7 +172,7 @@ async def test_a_pose_session_streams_the_retargeted_filtered_landmarks(library,
     from gesturestream.server.app import GestureServer
     from gesturestream.server.config import ServerConfig
     from gesturestream.server.framer import Framer
-    from gesturestream.tools.client import run_session
+    from gesturestream.tools.client.run import run_session
     from tests.conftest import scaled
 
     clip = library.clips["call"]
@@ -214,7 +214,7 @@ def test_the_genea_skeleton_takes_landmarks_too():
     """The GENEA 2022 skeleton (T-pose bind pose, folded spine and twist bones): moderate
     turns of its limbs through landmarks and back. (A bend spread over its four spine
     joints comes back as the hips-to-shoulders turn shared halfway, not joint by joint.)"""
-    from gesturestream.models.bvh import read_bvh
+    from gesturestream.models.motion.bvh import read_bvh
     from tests.conftest import GENEA_SKELETON
 
     skeleton = read_bvh(GENEA_SKELETON).skeleton
@@ -269,7 +269,7 @@ def test_the_solver_filters_a_long_gap_as_half_a_second(library, bandai):
     """One solver for pose sessions and `track` without a server (models/pose_retarget.
     PoseSolver): a gap in the video (a lost detection, a paused camera) is filtered as a
     0.5 s step, so 10 s or 0.5 s of gap give the same frame and a shorter one does not."""
-    from gesturestream.models.pose_retarget import PoseSolver
+    from gesturestream.models.pose.retarget import PoseSolver
 
     clip = library.clips["call"]
     landmarks = synthetic_landmarks(bandai, clip.translations[:12], clip.rotations[:12])

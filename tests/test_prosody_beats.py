@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gesturestream.models.bvh import read_bvh
-from gesturestream.models.clips import BUNDLED_CLIP_DIR
-from gesturestream.models.genea import read_audio
-from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.dataset.genea import read_audio
+from gesturestream.models.motion.bvh import read_bvh
+from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.motion.skeleton import forward_kinematics
 from gesturestream.tools.corpus import prosody
 from gesturestream.tools.corpus.motion import load_style, upright
 from tests.test_corpus_builder import bundled_capture

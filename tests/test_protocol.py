@@ -387,7 +387,7 @@ def test_the_protocol_and_the_pipeline_agree_on_the_largest_gain():
     """`start.gain` / `style.gain` are refused above protocol's MAX_GAIN and the pipeline
     refuses gains above its own: the import contract keeps the two packages apart, so
     the one number is written twice and must stay the same."""
-    from gesturestream.models import pipeline_parts
+    from gesturestream.models.speech import pipeline_parts
     from gesturestream.protocol import messages
 
     assert messages.MAX_GAIN == pipeline_parts.MAX_GAIN

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 import soundfile
 
-from gesturestream.models.bvh import read_bvh
+from gesturestream.models.motion.bvh import read_bvh
 from gesturestream.tools.cli import build_parser
 from tests.conftest import FIXTURES, scaled
 from tests.test_udp_and_tools import parse_like_jsonlivelink
@@ -294,7 +294,7 @@ def test_render_a_strip_and_a_silent_video(workspace):
 
 def test_track_a_video_to_a_vtuber_app_and_a_bvh(workspace):
     pytest.importorskip("mediapipe")
-    from gesturestream.tools.track import astronaut_video
+    from gesturestream.tools.commands.track import astronaut_video
 
     astronaut_video(workspace.folder / "talk.mp4", frames=30)  # the test photograph, panned: a person in view
     receiver = _receiver()
@@ -322,7 +322,7 @@ def _assert_video_with_audio(path: Path, audio: bool) -> None:
 def _face_rows(path: Path) -> list[list[str]]:
     import csv
 
-    from gesturestream.models.face import ARKIT_CURVES
+    from gesturestream.models.face.model import ARKIT_CURVES
 
     rows = list(csv.reader(path.open()))
     assert rows[0] == ["Timecode", "BlendShapeCount", *ARKIT_CURVES]

@@ -12,7 +12,7 @@ import pytest
 import websockets
 
 from gesturestream.protocol import client as messages
-from gesturestream.tools.client import clip_inputs, run_session, timing_stats
+from gesturestream.tools.client.run import clip_inputs, run_session, timing_stats
 from tests.conftest import scaled
 
 pytestmark = pytest.mark.slow  # two minutes of real time

@@ -15,9 +15,9 @@ from gesturestream.protocol import client as messages
 from gesturestream.protocol.errors import PeerError
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
-from gesturestream.tools.bench_replicas import gauge
-from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
-from gesturestream.tools.measure import listening_ports
+from gesturestream.tools.bench.measure import listening_ports
+from gesturestream.tools.bench.replicas import gauge
+from gesturestream.tools.client.run import SessionRefused, clip_inputs, run_session
 from tests.conftest import http_get, scaled, until
 
 START = messages.start()

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from gesturestream.models import rotations as rot
+from gesturestream.models.motion import rotations as rot
 
 RNG = np.random.default_rng(7)
 

@@ -21,8 +21,8 @@ from gesturestream.protocol import client as messages
 from gesturestream.protocol.framing import HEADER, KIND_AUDIO, KIND_JSON, FrameDecoder, encode_frame
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
-from gesturestream.tools.client import SessionRefused, clip_inputs, run_session
-from gesturestream.tools.wire import ClientConnection
+from gesturestream.tools.client.run import SessionRefused, clip_inputs, run_session
+from gesturestream.tools.client.wire import ClientConnection
 from tests.conftest import scaled
 
 START = messages.start()

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import websockets
 
-from gesturestream.models.clips import BUNDLED_CLIP_DIR
-from gesturestream.models.rotations import quat_to_matrix
+from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.motion.rotations import quat_to_matrix
 from gesturestream.protocol import client as client_messages
 from gesturestream.protocol import messages
-from gesturestream.tools.client import clip_inputs, run_session
-from gesturestream.tools.frames import frame_arrays
+from gesturestream.tools.client.frames import frame_arrays
+from gesturestream.tools.client.run import clip_inputs, run_session
 from tests.conftest import http_get, scaled
 
 SCHEMA = json.loads((Path(messages.__file__).parent / "schema.json").read_text())

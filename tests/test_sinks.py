@@ -8,16 +8,16 @@ import asyncio
 import numpy as np
 import pytest
 
-from gesturestream.models.face import ARKIT_CURVES
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.skeleton import Skeleton
+from gesturestream.models.face.model import ARKIT_CURVES
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol import client as messages
 from gesturestream.server import sinks
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.framer import Framer
 from gesturestream.server.sinks.jsonlivelink_udp import JsonLiveLinkUdpSettings
-from gesturestream.tools.client import clip_inputs, run_session, speech_inputs
+from gesturestream.tools.client.run import clip_inputs, run_session, speech_inputs
 from tests.conftest import scaled
 
 
@@ -136,7 +136,7 @@ def test_serve_and_the_tools_parse_a_sinks_options_into_the_same_settings(record
     from gesturestream.server.cli import add_arguments as serve_arguments
     from gesturestream.server.cli import config_from_args
     from gesturestream.server.sinks.vmc import VmcSettings
-    from gesturestream.tools.replay import add_arguments as replay_arguments
+    from gesturestream.tools.commands.replay import add_arguments as replay_arguments
 
     serve, replay = argparse.ArgumentParser(), argparse.ArgumentParser()
     serve_arguments(serve)

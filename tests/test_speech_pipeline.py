@@ -5,12 +5,12 @@ import pytest
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
-from gesturestream.models.pipeline import SpeechPipeline, samples_needed_for_frame
-from gesturestream.models.pipeline_phases import KEYFRAMES
-from gesturestream.models.rotations import quat_conjugate, quat_multiply
-from gesturestream.models.words import TimedWord
-from gesturestream.tools.generate import generate_frames
-from gesturestream.tools.speech_files import read_word_file
+from gesturestream.models.motion.rotations import quat_conjugate, quat_multiply
+from gesturestream.models.speech.pipeline import SpeechPipeline, samples_needed_for_frame
+from gesturestream.models.speech.pipeline_phases import KEYFRAMES
+from gesturestream.models.speech.words import TimedWord
+from gesturestream.tools.client.speech_files import read_word_file
+from gesturestream.tools.commands.generate import generate_frames
 from tests.corpus_helpers import speechlike
 
 WORDS = [TimedWord(0.4, 0.8, "hello"), TimedWord(0.9, 1.3, "there"), TimedWord(2.6, 3.1, "thanks")]
@@ -211,9 +211,9 @@ def test_batched_generation_of_many_files_equals_one_at_a_time(request, trained,
     pose tokens too (each session draws its own)."""
     import argparse
 
-    from gesturestream.models.bvh import write_bvh
-    from gesturestream.models.onnx_model import OnnxGestureModel
-    from gesturestream.tools import generate
+    from gesturestream.models.motion.bvh import write_bvh
+    from gesturestream.models.speech.onnx_model import OnnxGestureModel
+    from gesturestream.tools.commands import generate
     from tests.corpus_helpers import write_wav
 
     tiny_model = request.getfixturevalue(trained)
@@ -241,12 +241,19 @@ def test_batched_generation_of_many_files_equals_one_at_a_time(request, trained,
 @pytest.mark.parametrize("model_fixture", ["onnx_model", "paced_onnx_model"])
 def test_features_computed_for_many_sessions_in_one_call_equal_each_alone(request, model_fixture, word_vectors):
     """The batch runner defers every session's feature windows and computes them in one
-    call per pass (models/pipeline_phases.FEATURES): each session's frames must be
+    call per pass (models/speech/pipeline_phases.FEATURES): each session's frames must be
     exactly those of the same audio through a pipeline on its own (with voice pacing
     too: its loudness arrives with the batch's features)."""
     onnx_model = request.getfixturevalue(model_fixture)
-    from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PipelineOptions
-    from gesturestream.models.pipeline import generate_offline
+    from gesturestream.models.speech.batch import (
+        AudioChunk,
+        BatchRunner,
+        BatchSession,
+        CollectedMetrics,
+        EndOfInput,
+        PipelineOptions,
+    )
+    from gesturestream.models.speech.pipeline import generate_offline
 
     rates = (16000, 22050, 48000)
     audio = [speechlike(2.5 + index, rate, seed=index).astype(np.float32) for index, rate in enumerate(rates)]
@@ -282,9 +289,16 @@ def test_a_backlog_is_taken_a_bounded_share_a_pass_with_the_same_frames(onnx_mod
     made it fall further behind), reports that input waits even when it could do no model
     work yet (0.05 s shares: so its caller runs another pass), and the frames are those of
     the clip alone."""
-    from gesturestream.models import batch
-    from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, EndOfInput, PipelineOptions
-    from gesturestream.models.pipeline import generate_offline
+    from gesturestream.models.speech import batch
+    from gesturestream.models.speech.batch import (
+        AudioChunk,
+        BatchRunner,
+        BatchSession,
+        CollectedMetrics,
+        EndOfInput,
+        PipelineOptions,
+    )
+    from gesturestream.models.speech.pipeline import generate_offline
 
     if share_s is not None:
         monkeypatch.setattr(batch, "MAX_AUDIO_PER_PASS_S", share_s)

@@ -15,14 +15,14 @@ import websockets
 
 pytest.importorskip("torch")  # the tiny model is trained in the suite
 
-from gesturestream.models.face import ARKIT_CURVES, load_face_model
-from gesturestream.models.words import TimedWord
+from gesturestream.models.face.model import ARKIT_CURVES, load_face_model
+from gesturestream.models.speech.words import TimedWord
 from gesturestream.protocol import client as messages
 from gesturestream.server.framer import Framer
-from gesturestream.tools.client import run_session, speech_inputs
-from gesturestream.tools.generate import generate_frames
-from gesturestream.tools.recording import Recorder, read_recording
-from gesturestream.tools.replay import compare_frames, recorded_session, replay_inputs
+from gesturestream.tools.client.recording import Recorder, read_recording
+from gesturestream.tools.client.run import run_session, speech_inputs
+from gesturestream.tools.commands.generate import generate_frames
+from gesturestream.tools.commands.replay import compare_frames, recorded_session, replay_inputs
 from tests.conftest import http_get, inference_ready, scaled
 from tests.corpus_helpers import speechlike
 
@@ -111,7 +111,7 @@ async def test_spaced_passes_batch_sessions_that_started_apart(onnx_model, word_
     """Sessions 40 ms apart never share a keyframe instant; with passes 0.2 s apart
     (``inference_pass_interval_s``) their steps still share calls, and each session's
     frames are still its own generation's."""
-    from gesturestream.models.batch import PassSpacing
+    from gesturestream.models.speech.batch import PassSpacing
     from gesturestream.server.app import GestureServer
     from gesturestream.server.config import ServerConfig
 

@@ -14,18 +14,18 @@ import bvhio
 import numpy as np
 import pytest
 
-from gesturestream.models.bvh import read_bvh
-from gesturestream.models.clips import BUNDLED_CLIP_DIR
-from gesturestream.models.conventions import CONVENTIONS
-from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.motion.bvh import read_bvh
+from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR
+from gesturestream.models.motion.conventions import CONVENTIONS
+from gesturestream.models.motion.skeleton import forward_kinematics
 from gesturestream.protocol import client as messages
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.sinks.jsonlivelink_udp import JsonLiveLinkUdpSettings
 from gesturestream.tools.cli import main
-from gesturestream.tools.client import clip_inputs, run_session
-from gesturestream.tools.recording import Recorder, read_recording
-from gesturestream.tools.replay import compare_frames, recorded_session, replay_inputs
+from gesturestream.tools.client.recording import Recorder, read_recording
+from gesturestream.tools.client.run import clip_inputs, run_session
+from gesturestream.tools.commands.replay import compare_frames, recorded_session, replay_inputs
 from tests.conftest import scaled
 
 START = messages.start()
@@ -296,7 +296,7 @@ def test_bench_command_measures_real_sessions(tmp_path, capsys):
 
 
 def test_bench_cpu_use_counts_a_busy_server_and_its_child():
-    from gesturestream.tools.measure import CpuUse
+    from gesturestream.tools.bench.measure import CpuUse
 
     # A "server" that idles while its child spins for 0.8 s: the child's CPU is counted
     # as inference, not as the server's own.

@@ -13,15 +13,15 @@ cv2 = pytest.importorskip("cv2", reason="the video extra (mediapipe, opencv) is 
 pytest.importorskip("mediapipe", reason="the video extra (mediapipe==0.10.14) is not installed")
 skimage_data = pytest.importorskip("skimage.data", reason="the video extra (scikit-image) is not installed")
 
-from gesturestream.models.bvh import read_bvh  # noqa: E402
-from gesturestream.models.clips import ClipLibrary  # noqa: E402
-from gesturestream.models.humanoid import retarget_for  # noqa: E402
-from gesturestream.models.pose_retarget import L, LandmarkRetarget  # noqa: E402
-from gesturestream.models.skeleton import forward_kinematics  # noqa: E402
+from gesturestream.models.motion.bvh import read_bvh  # noqa: E402
+from gesturestream.models.motion.clips import ClipLibrary  # noqa: E402
+from gesturestream.models.motion.humanoid import retarget_for  # noqa: E402
+from gesturestream.models.motion.skeleton import forward_kinematics  # noqa: E402
+from gesturestream.models.pose.retarget import L, LandmarkRetarget  # noqa: E402
 from gesturestream.server.app import GestureServer  # noqa: E402
 from gesturestream.server.config import ServerConfig  # noqa: E402
 from gesturestream.tools.cli import main  # noqa: E402
-from gesturestream.tools.track import PoseTracker, RootEstimator, astronaut_video, mirror_landmarks  # noqa: E402
+from gesturestream.tools.commands.track import PoseTracker, RootEstimator, astronaut_video, mirror_landmarks  # noqa: E402
 from tests.conftest import scaled  # noqa: E402
 
 

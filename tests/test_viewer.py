@@ -19,7 +19,7 @@ import pytest
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.viewer import FILES, PAGE_DIR
-from gesturestream.tools.client import write_wav_pcm16
+from gesturestream.tools.client.run import write_wav_pcm16
 from tests.conftest import FIXTURES, http_get, scaled
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -1,4 +1,4 @@
-"""The VMC output: the humanoid retarget (models/humanoid.py) against the skeleton's own
+"""The VMC output: the humanoid retarget (models/motion/humanoid.py) against the skeleton's own
 forward kinematics, and the bundles a real server sends over a real UDP socket, parsed
 by python-osc and by an independent VMC receiver (vmcp's event model on osc4py3's OSC
 parser)."""
@@ -20,14 +20,14 @@ from vmcp.events import (
     StateEvent,
 )
 
-from gesturestream.models.bvh import read_bvh
-from gesturestream.models.humanoid import HUMAN_BONE_NAMES, MAP_DIR, HumanoidMap, Retarget, humanoid_positions, map_for
-from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.motion.bvh import read_bvh
+from gesturestream.models.motion.humanoid import HUMAN_BONE_NAMES, MAP_DIR, HumanoidMap, Retarget, humanoid_positions, map_for
+from gesturestream.models.motion.skeleton import forward_kinematics
 from gesturestream.protocol import client as messages
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.sinks.vmc import VmcSettings
-from gesturestream.tools.client import SessionRefused, run_session
+from gesturestream.tools.client.run import SessionRefused, run_session
 from tests.conftest import GENEA_SKELETON, scaled
 
 VMC_EVENTS = {
@@ -223,7 +223,7 @@ def test_the_wave_arrives_as_an_upright_figure_waving_its_right_hand(library, ba
     assert not (at["LeftHand"][:, 1] > at["Neck"][:, 1]).any()
     assert (at["RightHand"][:, 0] > 0).mean() > 0.9  # +X: the character's right in Unity
     pytest.importorskip("matplotlib")
-    from gesturestream.tools.render import render_humanoid_strip
+    from gesturestream.tools.commands.render import render_humanoid_strip
 
     out = tmp_path / "wave.png"
     render_humanoid_strip(shown, bandai.parent_index, out, title="VMC wave_right_hand (Unity axes, as received)")
@@ -257,7 +257,7 @@ def _same_rotations(received: dict[str, np.ndarray], expected: dict[str, np.ndar
 async def test_play_bvh_and_replay_send_the_same_bundles_as_the_sink(library, bandai, tmp_path):
     from gesturestream.server.sinks.vmc import vmc_bundle
     from gesturestream.tools.cli import main
-    from gesturestream.tools.recording import Recorder
+    from gesturestream.tools.client.recording import Recorder
 
     clip_path = library.clips["raise_right_hand"]
     expected = [
@@ -265,7 +265,7 @@ async def test_play_bvh_and_replay_send_the_same_bundles_as_the_sink(library, ba
         for n in range(len(clip_path.translations))
     ]
     transport, collector, port = await _udp_collector()
-    from gesturestream.models.clips import BUNDLED_CLIP_DIR
+    from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR
 
     code = await asyncio.to_thread(
         main, ["play-bvh", str(BUNDLED_CLIP_DIR / "raise_right_hand.bvh"), "--vmc", f"127.0.0.1:{port}"]
@@ -326,7 +326,7 @@ async def test_a_sessions_own_vmc_sink_uses_the_servers_clips_and_humanoid_map(t
     import json
     import re
 
-    from gesturestream.models.clips import BUNDLED_CLIP_DIR
+    from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR
 
     clips = tmp_path / "clips"
     clips.mkdir()

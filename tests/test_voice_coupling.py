@@ -101,7 +101,7 @@ def test_asr_words_writes_a_recognisers_timings_beside_the_audio(tmp_path):
     it writes is read by the project's reader, and most words it finds are the spoken
     ones near their true times."""
     pytest.importorskip("pocketsphinx")
-    from gesturestream.models.genea import read_words
+    from gesturestream.models.dataset.genea import read_words
     from gesturestream.tools.cli import main
 
     wav = tmp_path / "hello.wav"

@@ -1,4 +1,4 @@
-"""Voice pacing (models/voice_pacing.py): the arms' pace follows the voice's loudness.
+"""Voice pacing (models/speech/voice_pacing.py): the arms' pace follows the voice's loudness.
 
 The unit tests drive ``VoicePacing`` with log energies and rotations directly (scipy's
 rotations as the reference for angles); the pipeline tests run a real exported model
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gesturestream.models.voice_pacing import VoicePacing, VoicePacingConfig, arm_joints
+from gesturestream.models.speech.voice_pacing import VoicePacing, VoicePacingConfig, arm_joints
 
 NAMES = ("Hips", "Spine", "Shoulder_L", "UpperArm_L", "LowerArm_L", "Hand_L", "Shoulder_R", "UpperArm_R", "LowerArm_R", "Hand_R")
 LOUD, SILENT = math.log(0.3), math.log(1e-6)  # features' log RMS
@@ -139,7 +139,7 @@ def test_an_export_with_pacing_carries_it_and_a_model_without_has_none(paced_onn
 def test_a_model_whose_pacing_reaches_past_its_look_ahead_is_refused(paced_onnx_model, tmp_path):
     import onnx
 
-    from gesturestream.models.onnx_model import ModelLoadError, OnnxGestureModel
+    from gesturestream.models.speech.onnx_model import ModelLoadError, OnnxGestureModel
 
     for name in ("encoder.onnx", "decoder_step.onnx"):
         graph = onnx.load(str(paced_onnx_model.directory / name))
@@ -153,7 +153,7 @@ def test_a_model_whose_pacing_reaches_past_its_look_ahead_is_refused(paced_onnx_
 
 
 def _hand_speed(model, frames):
-    from gesturestream.models.skeleton import forward_kinematics
+    from gesturestream.models.motion.skeleton import forward_kinematics
     from gesturestream.training.voice_coupling import hand_joints, hand_speed
 
     translations = np.stack([f.translations for f in frames])
@@ -167,8 +167,8 @@ def test_paced_hands_slow_down_in_the_pauses_of_speech_and_move_in_it(paced_onnx
     and without pacing: in the pause the paced hands are far slower than the unpaced
     ones (measured 0.30x), and faster in speech than in the pause (1.5x; the tiny
     model's jittery motion is slowed in speech too, 0.44x)."""
-    from gesturestream.models.pipeline import generate_offline
-    from gesturestream.tools.generate import read_speech_float
+    from gesturestream.models.speech.pipeline import generate_offline
+    from gesturestream.tools.commands.generate import read_speech_float
     from tests.conftest import FIXTURES
 
     samples, rate = read_speech_float(FIXTURES / "speech_hello.wav")
@@ -187,7 +187,7 @@ def test_the_evaluations_offline_takes_are_paced_as_a_session_paces_them(paced_o
     not through a session: with a paced model it paces them from the features' own
     log energy, so its figures are of what a session serves. The same decoder's frames
     with and without: the arms differ, every other joint is the same."""
-    from gesturestream.models.feature_store import FeatureStore
+    from gesturestream.models.dataset.feature_store import FeatureStore
     from gesturestream.training.data import TrainingData
     from gesturestream.training.evaluate import generate
 

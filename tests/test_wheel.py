@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from gesturestream.protocol import client as messages
-from gesturestream.tools.client import read_speech_pcm16, read_words_tsv, run_session, speech_inputs
+from gesturestream.tools.client.run import read_speech_pcm16, read_words_tsv, run_session, speech_inputs
 from tests.conftest import FIXTURES, scaled
 
 pytestmark = pytest.mark.system  # the built wheel alone, a server from it
@@ -95,7 +95,7 @@ async def test_a_server_run_from_the_wheel_alone_streams_what_the_clone_streams(
     try:
         servers.append(await _serve(["-S", "-m", "gesturestream.tools.cli"], wheel_env, tmp_path))
         probe = subprocess.run(
-            [sys.executable, "-S", "-c", "import gesturestream.models.onnx_model as m, sys; print(m.__file__); "
+            [sys.executable, "-S", "-c", "import gesturestream.models.speech.onnx_model as m, sys; print(m.__file__); "
              "print(any(name.split('.')[0] in ('models', 'server', 'tools') for name in sys.modules))"],
             env=wheel_env, cwd=tmp_path, capture_output=True, text=True, check=True,
         )  # fmt: skip

@@ -3,14 +3,14 @@ the store's: same frames, same vectors."""
 
 import numpy as np
 
-from gesturestream.models.word_vectors import WordVectors
-from gesturestream.models.words import TimedWord, WordTimeline, frame_span, frame_word_indices
+from gesturestream.models.speech.word_vectors import WordVectors
+from gesturestream.models.speech.words import TimedWord, WordTimeline, frame_span, frame_word_indices
 
 VECTORS = WordVectors.load()
 
 
 def store_style_ids(words: list[TimedWord], frame_count: int, fps: float) -> tuple[np.ndarray, list[str]]:
-    """The feature store's assignment (models/feature_store.py), restated."""
+    """The feature store's assignment (models/dataset/feature_store.py), restated."""
     vocabulary: dict[str, int] = {}
     ids = np.full(frame_count, -1)
     for word in words:

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from gesturestream.models.word_vectors import TABLE_DIR, TABLE_FILE, WordVectors
+from gesturestream.models.speech.word_vectors import TABLE_DIR, TABLE_FILE, WordVectors
 
 VECTORS = WordVectors.load()
 

@@ -1,6 +1,6 @@
 """ASR word revisions on the audio timeline."""
 
-from gesturestream.models.words import TimedWord, WordTimeline
+from gesturestream.models.speech.words import TimedWord, WordTimeline
 
 
 def w(word: str, start_s: float, end_s: float) -> TimedWord:

@@ -47,11 +47,10 @@ EPILOGS = {
 
 def build_parser() -> argparse.ArgumentParser:
     from gesturestream.server import cli as serve_cli
-    from gesturestream.tools import (
+    from gesturestream.tools.bench import command as bench
+    from gesturestream.tools.client import run as client
+    from gesturestream.tools.commands import (
         asr_words,
-        bench,
-        build_corpus,
-        client,
         evaluate,
         features,
         generate,
@@ -61,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
         track,
         train_face,
     )
+    from gesturestream.tools.corpus import build as build_corpus
     from gesturestream.training import cli as train_cli
 
     parser = argparse.ArgumentParser(

@@ -41,8 +41,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.rotations import quat_conjugate, quat_multiply, quat_to_axis_angle
-from gesturestream.models.skeleton import Skeleton, forward_kinematics
+from gesturestream.models.motion.rotations import quat_conjugate, quat_multiply, quat_to_axis_angle
+from gesturestream.models.motion.skeleton import Skeleton, forward_kinematics
 
 Array = NDArray[np.float64]
 RAISED_HEIGHT = -0.6  # arm lengths below the shoulders
@@ -267,7 +267,7 @@ def bvh_body_stats(path: Any, target_fps: float = 30.0, fps: float | None = None
     120 fps compares with served motion at 30. ``fps`` overrides the header's frame time
     (the BEAT reference holds 957 frames at 15 fps under a header of 7669 at 120: the
     cache it comes from decimated the frames and kept the header)."""
-    from gesturestream.models.bvh import read_bvh
+    from gesturestream.models.motion.bvh import read_bvh
 
     motion = read_bvh(path, short_ok=True)
     rate = fps or motion.fps

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gesturestream.models.word_vectors import TABLE_DIR, TABLE_FILE
+from gesturestream.models.speech.word_vectors import TABLE_DIR, TABLE_FILE
 
 
 def build(out_dir: Path, batch_size: int = 256) -> Path:

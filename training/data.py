@@ -1,4 +1,4 @@
-"""Training batches from a feature store (``models/feature_store.py``), held in memory.
+"""Training batches from a feature store (``models/dataset/feature_store.py``), held in memory.
 
 A batch is random crops of ``frames`` motion frames from random takes of a split. Per
 crop: encoder input (two stacked audio frames + the word vector per motion frame),
@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.feature_store import FeatureStore
+from gesturestream.models.dataset.feature_store import FeatureStore
 
 SHIFT_S = 10.0
 IGNORED_KIND = -100  # torch's cross-entropy ignore_index: no gesture label for the crop
@@ -29,7 +29,7 @@ def word_onsets(word_ids: NDArray[np.int32]) -> NDArray[np.int64]:
 def gesture_onsets(gestures: list[list[Any]], word_ids: NDArray[np.int32]) -> dict[int, str]:
     """Word-onset frame -> kind of the lexical gesture the corpus placed on that word:
     the trigger word's onset where the annotation gives it (start-timed corpus), else
-    the last onset before the stroke (tools/build_corpus.py)."""
+    the last onset before the stroke (tools/corpus/build.py)."""
     starts = word_onsets(word_ids)
     onsets: dict[int, str] = {}
     for stroke, kind, _, *cue in gestures:

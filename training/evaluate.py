@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.feature_store import FeatureStore
-from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+from gesturestream.models.dataset.feature_store import FeatureStore
+from gesturestream.models.speech.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
 from gesturestream.training import metrics
 from gesturestream.training.data import GESTURE_WINDOW_S, gesture_onsets, word_onsets
 from gesturestream.training.evaluate_report import plot, print_table
@@ -235,7 +235,7 @@ class Evaluation:
         gesture (many trigger words get none: a 2 s refractory time, 'I'/'me' sampled,
         overlaps), so the check scores gestures that exist; other trigger words are left
         out of both classes."""
-        from gesturestream.models.gesture_words import TRIGGERS
+        from gesturestream.models.dataset.gesture_words import TRIGGERS
 
         length = round(GESTURE_WINDOW_S * self.fps)
         rows = []
@@ -258,7 +258,7 @@ class Evaluation:
     def _annotated_onsets(self, takes: list[Any]) -> list[dict[int, str]] | None:
         """Per take: word-onset frame -> kind of the lexical gesture placed on that word
         (the trigger word's onset where the annotation gives it; else the last onset
-        before the stroke, which lands 0.05 s after it: tools/build_corpus.py), or None
+        before the stroke, which lands 0.05 s after it: tools/corpus/build.py), or None
         when the store has no annotations."""
         entries = {t["name"]: t for t in self.store.takes}
         if not takes or any("gestures" not in entries[t.name] for t in takes):
@@ -392,7 +392,7 @@ def run(args: argparse.Namespace) -> int:
         report["table_markdown"] = print_table(report)
         plot(report, args.out)
     if args.real_speech is not None:
-        from gesturestream.models.word_vectors import WordVectors
+        from gesturestream.models.speech.word_vectors import WordVectors
         from gesturestream.training.body_stats import body_table, bvh_body_stats
         from gesturestream.training.voice_coupling import real_speech_check, real_speech_table
 

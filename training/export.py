@@ -7,7 +7,7 @@ MODEL_DIR gets ``encoder.onnx`` (one streaming step: features ``(B, interval, in
 the convolution state ``(B, context, channels)`` in; encoded ``(B, interval, d)`` and the
 next state out) and ``decoder_step.onnx`` (one keyframe: previous pose, style, the
 keyframe's encoder window and the KV cache in; pose and the next cache out). Both
-carry the same metadata JSON under the key ``gesturestream`` (models/onnx_model.py
+carry the same metadata JSON under the key ``gesturestream`` (models/speech/onnx_model.py
 checks it at load): frame rate, keyframe
 interval, look-ahead, joint names/parents/offsets (the motion layout), normalisation,
 audio feature settings, cache shapes, speaker styles and the model version.
@@ -88,7 +88,7 @@ def start_pose(store_dir: Path) -> list[float]:
     """The normalised training frame nearest the mean (a real, typical pose): what a
     session's first keyframe is decoded from. Zeros (the mean itself) average the
     capture's facings into no real pose, and the first half second shows it."""
-    from gesturestream.models.feature_store import FeatureStore
+    from gesturestream.models.dataset.feature_store import FeatureStore
 
     store = FeatureStore(store_dir)
     frames = np.concatenate(
@@ -135,9 +135,9 @@ def export(
     if model.config.pose_tokens:  # the draws' temperature in sessions (OnnxGestureModel.TokenDraws)
         meta["token_temperature"] = float(token_temperature)
         meta["token_hold_keyframes"] = int(token_hold_keyframes)
-    if voice_pacing is not None:  # the arms' pace from the voice in sessions (models/voice_pacing.py)
-        from gesturestream.models.motion_features import MotionLayout
-        from gesturestream.models.voice_pacing import VoicePacingConfig, arm_joints
+    if voice_pacing is not None:  # the arms' pace from the voice in sessions (models/speech/voice_pacing.py)
+        from gesturestream.models.motion.features import MotionLayout
+        from gesturestream.models.speech.voice_pacing import VoicePacingConfig, arm_joints
 
         names = MotionLayout.from_dict(meta["layout"]).skeleton.names
         meta["voice_pacing"] = VoicePacingConfig(joints=arm_joints(names), **voice_pacing).to_dict()
@@ -256,8 +256,8 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
     """Largest |onnxruntime - PyTorch| after denormalisation, on real inputs."""
     import torch
 
-    from gesturestream.models.feature_store import FeatureStore
-    from gesturestream.models.onnx_model import OnnxGestureModel
+    from gesturestream.models.dataset.feature_store import FeatureStore
+    from gesturestream.models.speech.onnx_model import OnnxGestureModel
     from gesturestream.training.data import TrainingData
     from gesturestream.training.model import GestureModel, ModelConfig, generate_keyframes
 
@@ -347,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     parser.add_argument(
         "--voice-pacing", metavar="MIN,POWER,OFFHAND", default=None,
-        help="the arms' pace from the voice's loudness (models/voice_pacing.py): the share of the way an arm goes per "
+        help="the arms' pace from the voice's loudness (models/speech/voice_pacing.py): the share of the way an arm goes per "
         "frame in silence, the loudness power, the off hand's power factor, e.g. 0.012,2,4 (the bundled model's; default: off)",
     )  # fmt: skip
     args = parser.parse_args(argv)

@@ -1,4 +1,4 @@
-"""Training the face's viseme network (models/face.py) on ``tools/face_corpus.py``'s
+"""Training the face's viseme network (models/face/model.py) on ``tools/corpus/face_speech.py``'s
 labelled feature rows: a two-hidden-layer perceptron over each frame's window of rows,
 cross-entropy with rarer visemes weighted up, a random spectral tilt per window (a
 microphone's colour), a held-out tenth of the utterances; writes ``face_model.npz``
@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.face import (
+from gesturestream.models.face.model import (
     CONTEXT_AFTER_ROWS,
     CONTEXT_BEFORE_ROWS,
     INPUT_DIM,

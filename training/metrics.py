@@ -92,7 +92,7 @@ def motion_beats(positions: Array, fps: float, min_speed_ratio: float = 0.1) -> 
 
 def audio_beats(log_mel: Array, frame_rate_hz: float) -> Array:
     """Beat times (s) from librosa's beat tracker on the onset strength of the log-mel."""
-    from gesturestream.models.audio_features import import_librosa
+    from gesturestream.models.speech.audio_features import import_librosa
 
     librosa = import_librosa("onset", "beat")
     hop = 512

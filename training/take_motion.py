@@ -1,7 +1,7 @@
 """A take's motion for the evaluation: the capture's, from the feature store's
 denormalised features, or the exported model's, generated from the take's encoder
 inputs as a session would serve it (keyframes interpolated as the server does, and
-voice-paced for a model exported with pacing: models/voice_pacing.py)."""
+voice-paced for a model exported with pacing: models/speech/voice_pacing.py)."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.keyframes import Keyframe, KeyframeInterpolator
-from gesturestream.models.onnx_model import OnnxGestureModel
-from gesturestream.models.rotations import matrix_to_6d, quat_to_axis_angle, quat_to_matrix
-from gesturestream.models.skeleton import forward_kinematics
+from gesturestream.models.motion.keyframes import Keyframe, KeyframeInterpolator
+from gesturestream.models.motion.rotations import matrix_to_6d, quat_to_axis_angle, quat_to_matrix
+from gesturestream.models.motion.skeleton import forward_kinematics
+from gesturestream.models.speech.onnx_model import OnnxGestureModel
 
 Array = NDArray[np.float64]
 
@@ -61,7 +61,7 @@ def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int 
     roots.append(root)
     rots.append(rot)
     all_roots, all_rots = np.concatenate(roots)[:frames], np.concatenate(rots)[:frames]
-    if model.voice_pacing is not None:  # as a session serves it (models/voice_pacing.py)
+    if model.voice_pacing is not None:  # as a session serves it (models/speech/voice_pacing.py)
         all_rots = _paced(model, inputs, speaker, seed, all_rots)
     full_translations = np.broadcast_to(translations[:1], (frames, *translations.shape[1:])).copy()
     full_translations[:, joint] = all_roots
@@ -73,7 +73,7 @@ def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int 
 def _paced(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int | None, seed: int, rotations: Array) -> Array:
     """The frames' rotations voice-paced from the take's own audio features (the encoder
     inputs' normalised log-energy column, denormalised), as a session paces them."""
-    from gesturestream.models.voice_pacing import VoicePacing
+    from gesturestream.models.speech.voice_pacing import VoicePacing
 
     assert model.voice_pacing is not None
     per, dim, energy_column = model.audio_frames_per_motion_frame, model.audio_dim, model.audio_config.n_mels

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gesturestream.models.feature_store import FeatureStore
+from gesturestream.models.dataset.feature_store import FeatureStore
 from gesturestream.training.config import ModelConfig, TrainConfig
 from gesturestream.training.data import IGNORED_KIND, TrainingData
 from gesturestream.training.decoder_targets import (

@@ -166,7 +166,7 @@ def mean_coupling(rows: list[Coupling]) -> dict[str, float]:
 
 
 def load_audio(path: Path, rate: int = 16_000) -> NDArray[np.float32]:
-    from gesturestream.models.genea import read_audio
+    from gesturestream.models.dataset.genea import read_audio
 
     return read_audio(path, rate)
 
@@ -193,7 +193,7 @@ def join_with_noise_floor(clips: list[NDArray[np.float32]], rate: int, seed: int
 
 
 def read_words_beside(path: Path) -> list[Any] | None:
-    from gesturestream.models.genea import read_words
+    from gesturestream.models.dataset.genea import read_words
 
     tsv = path.with_suffix(".tsv")
     return list(read_words(tsv)) if tsv.exists() else None
@@ -211,8 +211,8 @@ def real_speech_check(
     """The measure for every clip of ``folder`` (or for all of them joined by their noise
     floor, ``join``), audio only and, where a ``<stem>.tsv`` is beside it, with words;
     each averaged over ``speakers`` x ``seeds``."""
-    from gesturestream.models.pipeline import generate_offline
-    from gesturestream.models.skeleton import forward_kinematics
+    from gesturestream.models.motion.skeleton import forward_kinematics
+    from gesturestream.models.speech.pipeline import generate_offline
     from gesturestream.training.body_stats import body_stats, hand_heights, mean_stats
 
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in AUDIO_SUFFIXES)

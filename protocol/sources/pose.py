@@ -8,7 +8,7 @@ from typing import Any
 
 from gesturestream.protocol.fields import MAX_SESSION_TIME_S, check_keys, invalid, number
 
-LANDMARK_COUNT = 33  # MediaPipe's pose landmarks, in its order (models/pose_retarget.LANDMARKS)
+LANDMARK_COUNT = 33  # MediaPipe's pose landmarks, in its order (models/pose/retarget.LANDMARKS)
 MAX_LANDMARK_M = 10.0  # world landmarks are metres from the hips: a body fits well inside
 MAX_ROOT_M = 100.0  # how far a tracked body may walk from where it started
 

@@ -8,7 +8,7 @@ themselves: ``track``, ``replay``, ``play-bvh``) and how it is built: once for t
 (``build``, from its settings in ``ServerConfig.sinks``) and, if a ``start`` may ask for
 one, per session (``for_session``). A built ``Sink`` opens one ``SinkStream`` per session
 (its subject, skeleton and curve names); the session publishes each frame
-(``models/motion.MotionFrame``) once, when it leaves, paced as the stream. Streams never
+(``models/motion/frame.MotionFrame``) once, when it leaves, paced as the stream. Streams never
 block and never queue without bound (UDP has no backpressure: a datagram that cannot go
 now is lost).
 """
@@ -21,10 +21,10 @@ import logging
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
-from gesturestream.models.clips import ClipLibrary
-from gesturestream.models.humanoid import HumanoidMap
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.skeleton import Skeleton
+from gesturestream.models.motion.clips import ClipLibrary
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.humanoid import HumanoidMap
+from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol.messages import Start
 from gesturestream.server.metrics import Metrics
 

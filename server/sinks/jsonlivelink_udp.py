@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.skeleton import Skeleton
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol.codec import encode_json
 from gesturestream.protocol.formats import livelink_datagram
 from gesturestream.protocol.messages import Start

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gesturestream.models.face import ARKIT_CURVES
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.skeleton import Skeleton
+from gesturestream.models.face.model import ARKIT_CURVES
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol.livelinkface import LiveLinkFacePacket, encode
 from gesturestream.protocol.messages import Start
 from gesturestream.server.metrics import Metrics

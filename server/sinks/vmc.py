@@ -9,14 +9,14 @@ One bundle per frame, built with python-osc:
   receiver put it; the body moves by its hips;
 - ``/VMC/Ext/Bone/Pos <HumanBodyBones name> px py pz qx qy qz qw`` per mapped bone:
   the local rotation a receiver sets on the avatar's bone (relative to its T-pose,
-  Unity axes: left-handed, Y up, facing +Z; models/humanoid.py), and the bone's
+  Unity axes: left-handed, Y up, facing +Z; models/motion/humanoid.py), and the bone's
   position: the hips' in metres, every other bone's T-pose offset from its parent in
   this skeleton's proportions (receivers that copy bone positions, like EVMC4U with
   ``BonePositionSynchronize``, then keep this skeleton's proportions: turn that off for an
   avatar of another build);
 - with curves (``ready.curves``): ``/VMC/Ext/Blend/Val <name> <value>`` each (for a
   face, the ARKit names, as "perfect sync" avatars read them), with a face also the VRM
-  presets made from them (``A I U E O Blink Blink_L Blink_R``: models/face.vrm_presets),
+  presets made from them (``A I U E O Blink Blink_L Blink_R``: models/face/model.vrm_presets),
   then one ``/VMC/Ext/Blend/Apply``.
 
 A skeleton with no humanoid map (models/humanoid_maps/, or ``--humanoid-map``) cannot
@@ -37,11 +37,11 @@ from typing import Any
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from gesturestream.models.clips import ClipLibrary
-from gesturestream.models.face import ARKIT_CURVES, vrm_presets
-from gesturestream.models.humanoid import HumanoidMap, HumanoidPose, Retarget, retarget_for
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.skeleton import Skeleton
+from gesturestream.models.face.model import ARKIT_CURVES, vrm_presets
+from gesturestream.models.motion.clips import ClipLibrary
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.humanoid import HumanoidMap, HumanoidPose, Retarget, retarget_for
+from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol.messages import Start
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sinks.base import Role, SinkContext, UdpSink, UdpTarget, parse_host_port

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from gesturestream.models.onnx_model import OnnxGestureModel
+from gesturestream.models.speech.onnx_model import OnnxGestureModel
 from gesturestream.protocol.messages import SOURCE_INPUTS
 from gesturestream.server.config import ServerConfig
 from gesturestream.server.metrics import Metrics

@@ -19,10 +19,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from gesturestream.models.clips import ClipLibrary
-from gesturestream.models.face import ARKIT_CURVES
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.skeleton import Skeleton
+from gesturestream.models.face.model import ARKIT_CURVES
+from gesturestream.models.motion.clips import ClipLibrary
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import ClientMessage, EndMessage, FrameMessage, Start
 from gesturestream.server.config import ServerConfig

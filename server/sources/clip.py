@@ -11,8 +11,8 @@ import bisect
 import contextlib
 import logging
 
-from gesturestream.models.clips import ClipPlayer, UnknownClip
-from gesturestream.models.motion import MotionFrame
+from gesturestream.models.motion.clips import ClipPlayer, UnknownClip
+from gesturestream.models.motion.frame import MotionFrame
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import ClientMessage, End, FrameMessage, Play, Start
 from gesturestream.server.sources.base import LibrarySource, SourceContext, StreamCore

@@ -1,7 +1,7 @@
 """A pose session (``start.source: "pose"``): the client tracks a person in video (``gesturestream
 track``, MediaPipe) and sends each frame's 33 world landmarks; the server retargets them
-onto the clip library's skeleton (models/pose_retarget.py), filters them
-(models/pose_filters.py, the session's ``filter_*`` settings) and sends one frame per
+onto the clip library's skeleton (models/pose/retarget.py), filters them
+(models/pose/filters.py, the session's ``filter_*`` settings) and sends one frame per
 landmarks message to the client and every sink (UDP, VMC, the viewer).
 
 Frames leave as they are made (the client's video paces the session) and carry the
@@ -18,10 +18,10 @@ from collections import deque
 
 import numpy as np
 
-from gesturestream.models.humanoid import Retarget, retarget_for
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.pose_filters import PoseFilterSettings
-from gesturestream.models.pose_retarget import PoseSolver
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.humanoid import Retarget, retarget_for
+from gesturestream.models.pose.filters import PoseFilterSettings
+from gesturestream.models.pose.retarget import PoseSolver
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import ClientMessage, End, EndMessage, Landmarks, Start
 from gesturestream.server.sources.base import LibrarySource, SourceContext, StreamCore

@@ -11,10 +11,10 @@ from __future__ import annotations
 import asyncio
 import logging
 
-from gesturestream.models.face import FaceModel, load_face_model
-from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-from gesturestream.models.skeleton import Skeleton
-from gesturestream.models.word_vectors import WordVectors
+from gesturestream.models.face.model import FaceModel, load_face_model
+from gesturestream.models.motion.skeleton import Skeleton
+from gesturestream.models.speech.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+from gesturestream.models.speech.word_vectors import WordVectors
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import Start
 from gesturestream.server.admission import sessions_to_shed

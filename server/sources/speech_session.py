@@ -18,10 +18,10 @@ import math
 from collections import deque
 from collections.abc import Iterable
 
-from gesturestream.models.batch import EndOfInput, PcmChunk, PipelineFailure, PipelineOptions, StyleChange, WordsUpdate
-from gesturestream.models.face import ARKIT_CURVES
-from gesturestream.models.motion import MotionFrame
-from gesturestream.models.pipeline import latency_parts_s, samples_needed_for_frame
+from gesturestream.models.face.model import ARKIT_CURVES
+from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.speech.batch import EndOfInput, PcmChunk, PipelineFailure, PipelineOptions, StyleChange, WordsUpdate
+from gesturestream.models.speech.pipeline import latency_parts_s, samples_needed_for_frame
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import Audio, ClientMessage, End, ErrorMessage, FrameMessage, Start, Style, Words
 from gesturestream.protocol.session import BYTES_PER_SAMPLE, error_message

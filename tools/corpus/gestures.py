@@ -52,13 +52,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.rotations import (
+from gesturestream.models.motion.rotations import (
     axis_angle_to_quat,
     quat_conjugate,
     quat_multiply,
     slerp,
 )
-from gesturestream.models.skeleton import Skeleton, forward_kinematics
+from gesturestream.models.motion.skeleton import Skeleton, forward_kinematics
 from gesturestream.tools.corpus.ik import Arm, Rig, body_axes, shift_weight, solve_arm, solve_two_bone
 from gesturestream.tools.corpus.prosody import _hann_smooth, beat_weights, follow
 

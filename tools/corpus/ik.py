@@ -9,9 +9,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.humanoid import rotation_between
-from gesturestream.models.rotations import matrix_to_quat, quat_conjugate, quat_multiply, quat_rotate
-from gesturestream.models.skeleton import Skeleton, forward_kinematics
+from gesturestream.models.motion.humanoid import rotation_between
+from gesturestream.models.motion.rotations import matrix_to_quat, quat_conjugate, quat_multiply, quat_rotate
+from gesturestream.models.motion.skeleton import Skeleton, forward_kinematics
 from gesturestream.training.body_stats import shoulder_frame
 
 Array = NDArray[np.float64]

@@ -4,7 +4,7 @@ Per speaker a motion style (the capture's own styles). The timeline of a take:
 - idle in silence and between gestures: low-motion stretches of the style's takes
   (standing, breathing, weight shifts), played forward and backward so they never end
   and never freeze;
-- lexical gestures on trigger words (models/gesture_words.TRIGGERS), the clip's
+- lexical gestures on trigger words (models/dataset/gesture_words.TRIGGERS), the clip's
   stroke (peak hand speed) placed on the word's onset;
 - beat gestures (an excerpt around a stroke, at reduced amplitude) on stressed
   syllables at utterance onsets and every few seconds of running speech.
@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.bvh import BvhMotion, read_bvh
-from gesturestream.models.clips import smoothstep
-from gesturestream.models.rotations import quat_conjugate, quat_multiply, quat_rotate, slerp
-from gesturestream.models.skeleton import Skeleton, forward_kinematics
+from gesturestream.models.motion.bvh import BvhMotion, read_bvh
+from gesturestream.models.motion.clips import smoothstep
+from gesturestream.models.motion.rotations import quat_conjugate, quat_multiply, quat_rotate, slerp
+from gesturestream.models.motion.skeleton import Skeleton, forward_kinematics
 
 FPS = 30.0
 BLEND_S = 0.3

@@ -31,8 +31,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.rotations import slerp
-from gesturestream.models.skeleton import Skeleton, forward_kinematics
+from gesturestream.models.motion.rotations import slerp
+from gesturestream.models.motion.skeleton import Skeleton, forward_kinematics
 
 Array = NDArray[np.float64]
 

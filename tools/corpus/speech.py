@@ -123,7 +123,7 @@ def _espeak_library() -> Any:
         lib.espeak_Initialize.restype = ctypes.c_int
         lib.espeak_Initialize.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_char_p, ctypes.c_int]
         # 2: synchronous; options 3: phoneme events, their names in IPA (the face's
-        # training data reads them: tools/face_corpus.py; the word events are unchanged).
+        # training data reads them: tools/corpus/face_speech.py; the word events are unchanged).
         rate = lib.espeak_Initialize(2, 0, espeakng_loader.get_data_path().encode(), 3)
         if rate <= 0:
             raise RuntimeError("eSpeak NG failed to initialise")

@@ -23,6 +23,25 @@ def pytest_sessionstart(session):
     warm_librosa_cache()
 
 
+# Every test carries exactly one tier (pyproject.toml's markers; docs/ARCHITECTURE.md
+# "Tests"): a module's `pytestmark`, or each test's own where a module mixes tiers.
+TIERS = ("unit", "sockets", "system", "browser", "training")
+# Fixtures that open real sockets: a test using one is not a unit test.
+SOCKET_FIXTURES = {"server", "ws_url", "tcp_url", "speech_server"}
+
+
+def pytest_collection_modifyitems(config, items):
+    wrong = []
+    for item in items:
+        tiers = sorted({mark.name for mark in item.iter_markers() if mark.name in TIERS})
+        if len(tiers) != 1:
+            wrong.append(f"{item.nodeid}: {', '.join(tiers) or 'no tier'}")
+        elif tiers == ["unit"] and SOCKET_FIXTURES & set(getattr(item, "fixturenames", ())):
+            wrong.append(f"{item.nodeid}: unit, but it uses a server fixture")
+    if wrong:
+        raise pytest.UsageError("each test needs exactly one tier marker of " + ", ".join(TIERS) + ":\n  " + "\n  ".join(wrong))
+
+
 def scaled(seconds: float) -> float:
     return seconds * TIMEOUT_SCALE
 

@@ -121,9 +121,9 @@ async def _session(url: str, start: dict[str, Any], inputs: list[bytes | str]) -
 def authored_transforms(ready: dict[str, Any], frames: list[bytes | str]) -> tuple[np.ndarray, np.ndarray]:
     """A session's frames as the skeleton's authored local locations (F, J, 3) and xyzw
     rotations (F, J, 4, sign made canonical), whatever format and convention it used."""
-    from gesturestream.models.conventions import CONVENTIONS
-    from gesturestream.models.rotations import quat_canonical
-    from gesturestream.tools.frames import frame_arrays
+    from gesturestream.models.motion.conventions import CONVENTIONS
+    from gesturestream.models.motion.rotations import quat_canonical
+    from gesturestream.tools.client.frames import frame_arrays
 
     convention = CONVENTIONS[ready["conventions"]["coordinates"]]
     arrays = [frame_arrays(_decode(frame), ready) for frame in frames]
@@ -134,8 +134,8 @@ def authored_transforms(ready: dict[str, Any], frames: list[bytes | str]) -> tup
 
 def datagram_transforms(datagrams: list[bytes], coordinates: str) -> tuple[np.ndarray, np.ndarray]:
     """JSONLiveLink datagrams ({subject: bones}) as authored local transforms, as above."""
-    from gesturestream.models.conventions import CONVENTIONS
-    from gesturestream.models.rotations import quat_canonical
+    from gesturestream.models.motion.conventions import CONVENTIONS
+    from gesturestream.models.motion.rotations import quat_canonical
 
     convention = CONVENTIONS[coordinates]
     bones = [next(iter(json.loads(data).values())) for data in datagrams]
@@ -147,7 +147,7 @@ def datagram_transforms(datagrams: list[bytes], coordinates: str) -> tuple[np.nd
 def _speech_inputs() -> list[bytes | str]:
     import soundfile
 
-    from gesturestream.models.genea import read_words
+    from gesturestream.models.dataset.genea import read_words
 
     samples, rate = soundfile.read(SPEECH_WAV, dtype="int16")
     assert rate == 22050

@@ -78,3 +78,25 @@ def pose_token_centers(takes: list[Any], channels: list[int], tokens: int, inter
 def nearest_tokens(keyframes: Tensor, centers: Tensor, channels: Tensor) -> Tensor:
     """(B, K, D) -> (B, K): each keyframe's nearest pose-token centre."""
     return torch.cdist(keyframes[..., channels], centers[None].expand(keyframes.shape[0], -1, -1)).argmin(dim=-1)
+
+
+def keyframe_loss_terms(
+    predicted: Tensor, target: Tensor, kinds: Tensor, gesture_logits: Tensor, gesture_weight: float, ignored_kind: int
+) -> dict[str, Tensor]:
+    """The generator's terms against the target keyframes: position (keyframes inside a
+    gesture weighted up), velocity, acceleration, and the gesture-kind head's
+    cross-entropy. Crops without words carry no gesture labels (``ignored_kind``): a sum
+    over the labelled ones, not F.cross_entropy's mean, which is NaN when none is labelled."""
+    import torch.nn.functional as F
+
+    weight = 1.0 + gesture_weight * (kinds > 0).float()
+    labelled = (kinds.flatten() != ignored_kind).sum().clamp(min=1)
+    gesture_kind = (
+        F.cross_entropy(gesture_logits.flatten(0, 1), kinds.flatten(), ignore_index=ignored_kind, reduction="sum") / labelled
+    )
+    return {
+        "reconstruction": weighted_mse(predicted, target, weight),
+        "gesture_kind": gesture_kind,
+        "velocity": weighted_mse(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1], weight[:, 1:]),
+        "acceleration": F.mse_loss(second_difference(predicted), second_difference(target)),
+    }

@@ -196,24 +196,7 @@ def _export_graphs(model: Any, encoder_path: Path, decoder_path: Path) -> None:
     batch = 2
     features = torch.zeros(batch, config.keyframe_interval, config.encoder_input_dim)
     encoder_state = model.encoder.initial_state(batch)
-    cache_k, cache_v, valid = model.decoder.empty_cache(batch)
-    step_inputs: tuple[Any, ...] = (
-        torch.zeros(batch, config.motion_dim),
-        torch.zeros(batch, config.style_dim),
-        torch.zeros(batch, config.cross_window, config.d_model),
-        cache_k,
-        cache_v,
-        valid,
-    )
-    step_names = ["previous_pose", "style", "memory", "cache_k", "cache_v", "cache_valid"]
-    batch_first: tuple[str, ...] = ("previous_pose", "style", "memory", "cache_valid", "pose", "next_cache_valid")
-    if config.pose_tokens:  # the draw's Gumbel noise: the caller's (a session's seed), so runs repeat
-        step_inputs = (*step_inputs, torch.zeros(batch, config.pose_tokens))
-        step_names.append("token_noise")
-        batch_first = (*batch_first, "token_noise")
-    decoder_axes = {name: {0: "batch"} for name in batch_first} | {
-        name: {1: "batch"} for name in ("cache_k", "cache_v", "next_cache_k", "next_cache_v")
-    }
+    step_inputs, step_names, decoder_axes = _decoder_step_example(model, batch)
     # The TorchScript exporter is deprecated but is the one that needs no onnxscript; its
     # tracer warns about the constant head size, which is meant to be constant.
     with torch.no_grad(), warnings.catch_warnings():
@@ -241,6 +224,32 @@ def _export_graphs(model: Any, encoder_path: Path, decoder_path: Path) -> None:
         )
 
 
+def _decoder_step_example(model: Any, batch: int) -> tuple[tuple[Any, ...], list[str], dict[str, dict[int, str]]]:
+    """The decoder step's example inputs, their names and the axes that are the batch."""
+    import torch
+
+    config = model.config
+    cache_k, cache_v, valid = model.decoder.empty_cache(batch)
+    step_inputs: tuple[Any, ...] = (
+        torch.zeros(batch, config.motion_dim),
+        torch.zeros(batch, config.style_dim),
+        torch.zeros(batch, config.cross_window, config.d_model),
+        cache_k,
+        cache_v,
+        valid,
+    )
+    step_names = ["previous_pose", "style", "memory", "cache_k", "cache_v", "cache_valid"]
+    batch_first: tuple[str, ...] = ("previous_pose", "style", "memory", "cache_valid", "pose", "next_cache_valid")
+    if config.pose_tokens:  # the draw's Gumbel noise: the caller's (a session's seed), so runs repeat
+        step_inputs = (*step_inputs, torch.zeros(batch, config.pose_tokens))
+        step_names.append("token_noise")
+        batch_first = (*batch_first, "token_noise")
+    decoder_axes = {name: {0: "batch"} for name in batch_first} | {
+        name: {1: "batch"} for name in ("cache_k", "cache_v", "next_cache_k", "next_cache_v")
+    }
+    return step_inputs, step_names, decoder_axes
+
+
 def _stamp_metadata(path: Path, meta: dict[str, Any]) -> None:
     """The server's metadata as the ONNX file's one ``gesturestream`` property."""
     import onnx
@@ -252,13 +261,33 @@ def _stamp_metadata(path: Path, meta: dict[str, Any]) -> None:
     onnx.save(proto, path)
 
 
+def _parity_inputs(store_dir: Path, config: Any, min_keyframes: int) -> tuple[list[np.ndarray], list[int], np.ndarray]:
+    """Real inputs: every validation take's features (the training takes' without a
+    validation split), their speakers, and a long run of them one after another until it
+    holds ``min_keyframes``."""
+    from gesturestream.models.dataset.feature_store import FeatureStore
+    from gesturestream.training.data import TrainingData
+
+    store = FeatureStore(store_dir)
+    try:
+        data = TrainingData(store, "validation")
+    except ValueError:
+        data = TrainingData(store, "train")
+    clips = [data.features(take, 0, take.motion.shape[0]) for take in data.takes]
+    speakers = [take.speaker for take in data.takes]
+    needed_frames = (min_keyframes + 2) * config.keyframe_interval + config.lookahead_frames
+    parts: list[np.ndarray] = []
+    while sum(len(p) for p in parts) < needed_frames:
+        parts.append(clips[len(parts) % len(clips)])
+    long_features = np.concatenate(parts)[: max(needed_frames, len(parts[0]))]
+    return clips, speakers, long_features
+
+
 def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: int = 600, which: str = "auto") -> dict[str, float]:
     """Largest |onnxruntime - PyTorch| after denormalisation, on real inputs."""
     import torch
 
-    from gesturestream.models.dataset.feature_store import FeatureStore
     from gesturestream.models.speech.onnx_model import OnnxGestureModel
-    from gesturestream.training.data import TrainingData
     from gesturestream.training.model import GestureModel, ModelConfig, generate_keyframes
 
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
@@ -267,19 +296,7 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
     model.load_state_dict(generator_weights(state, which))
     model.eval()
     onnx_model = OnnxGestureModel.load(model_dir)
-    store = FeatureStore(store_dir)
-    try:
-        data = TrainingData(store, "validation")
-    except ValueError:
-        data = TrainingData(store, "train")
-    clips = [data.features(take, 0, take.motion.shape[0]) for take in data.takes]
-    speakers = [take.speaker for take in data.takes]
-    # The long run: takes one after another until it holds min_keyframes.
-    needed_frames = (min_keyframes + 2) * config.keyframe_interval + config.lookahead_frames
-    parts: list[np.ndarray] = []
-    while sum(len(p) for p in parts) < needed_frames:
-        parts.append(clips[len(parts) % len(clips)])
-    long_features = np.concatenate(parts)[: max(needed_frames, len(parts[0]))]
+    clips, speakers, long_features = _parity_inputs(store_dir, config, min_keyframes)
     encoder_error = 0.0
     for clip in clips:
         frames = clip.shape[0] // config.keyframe_interval * config.keyframe_interval

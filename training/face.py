@@ -65,44 +65,10 @@ def train(
 
     torch.manual_seed(seed)
     torch.set_num_threads(threads)
-    frames = data["utterance_frames"]
-    raw_rows = data["rows"]
-    spectral_mean_start = None
-    if spectral_mean:  # each utterance from the training speech's mean spectrum, as a session starts
-        speech = raw_rows[:, N_MELS] > SPEECH_BELOW_PEAK
-        spectral_mean_start = raw_rows[speech, :N_MELS].mean(axis=0).astype(np.float32)
-        parts, at = [], 0
-        for count in (frames * ROWS_PER_FRAME).tolist():
-            parts.append(subtract_spectral_mean(raw_rows[at : at + count], spectral_mean_start)[0])
-            at += count
-        raw_rows = np.concatenate(parts)
-    rows = padded_rows(raw_rows, frames)
-    mean = rows.mean(axis=0)
-    std = rows.std(axis=0) + 1e-3
-    normalised = torch.from_numpy(((rows - mean) / std).astype(np.float32))
-    starts, owners = windows_index(frames)
+    raw_rows, spectral_mean_start = _from_spectral_mean(data["rows"], data["utterance_frames"], spectral_mean)
+    windows = _FaceWindows(raw_rows, data["utterance_frames"], int(data["copies"]))
     labels = torch.from_numpy(data["labels"])
-    copies = int(data["copies"])
-    held_out = (owners // copies) % 10 == 0  # every copy of a held-out utterance
-    train_index = torch.from_numpy(np.flatnonzero(~held_out))
-    test_index = torch.from_numpy(np.flatnonzero(held_out))
-    offsets = torch.arange(WINDOW_ROWS)
-    starts_t = torch.from_numpy(starts)
-
-    def batch(index: torch.Tensor) -> torch.Tensor:
-        return normalised[starts_t[index][:, None] + offsets[None, :]].reshape(len(index), -1)
-
-    # A microphone's and room's colour: a random spectral tilt (up to about +-6 dB across
-    # the band) on each training window's mel rows, in normalised units.
-    ramp = torch.from_numpy((np.linspace(-1.0, 1.0, N_MELS) / std[:N_MELS]).astype(np.float32))
-
-    def tilted(inputs: torch.Tensor) -> torch.Tensor:
-        windows = inputs.reshape(len(inputs), WINDOW_ROWS, INPUT_DIM).clone()
-        tilt = 0.35 * torch.randn(len(inputs), 1, 1)
-        windows[:, :, :N_MELS] += tilt * ramp
-        return windows.reshape(len(inputs), -1)
-
-    counts = np.bincount(data["labels"][~held_out], minlength=len(VISEMES)).astype(np.float64)
+    counts = np.bincount(data["labels"][~windows.held_out], minlength=len(VISEMES)).astype(np.float64)
     # Rare classes count more (p/b/m closures are short and few), softened by a power below 1.
     weights = torch.tensor((counts.sum() / np.maximum(counts, 1) / len(VISEMES)) ** class_weight_power, dtype=torch.float32)
     net = torch.nn.Sequential(
@@ -114,6 +80,7 @@ def train(
         torch.nn.Linear(hidden[1], len(VISEMES)),
     )
     optimiser = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    train_index, test_index = windows.train_index, windows.test_index
     steps_per_epoch = -(-len(train_index) // 512)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=2e-3, total_steps=epochs * steps_per_epoch)
     loss_fn = torch.nn.CrossEntropyLoss(weight=weights, label_smoothing=0.05)
@@ -124,7 +91,7 @@ def train(
         total = 0.0
         for first in range(0, len(order), 512):
             index = order[first : first + 512]
-            inputs = tilted(batch(index))
+            inputs = windows.tilted(windows.batch(index))
             inputs = inputs + 0.05 * torch.randn_like(inputs)
             loss = loss_fn(net(inputs), labels[index])
             optimiser.zero_grad()
@@ -132,13 +99,70 @@ def train(
             optimiser.step()
             schedule.step()
             total += float(loss) * len(index)
-        accuracy, per_class = _accuracy(net, batch, test_index, labels)
+        accuracy, per_class = _accuracy(net, windows.batch, test_index, labels)
         history.append({"epoch": epoch + 1, "loss": total / len(order), "held_out_accuracy": accuracy})
         print(f"epoch {epoch + 1}/{epochs}: loss {total / len(order):.3f}, held-out accuracy {accuracy:.3f}", file=sys.stderr)
+    _save(net, windows, spectral_mean_start, out)
+    return {"history": history, "held_out_per_class_recall": per_class, "train_frames": len(train_index)}
+
+
+def _from_spectral_mean(
+    raw_rows: NDArray[np.float32], frames: NDArray[np.int64], spectral_mean: bool
+) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
+    """Each utterance's rows from the training speech's mean spectrum, as a session
+    starts (``spectral_mean``), and that starting mean; else the rows as they are."""
+    if not spectral_mean:
+        return raw_rows, None
+    speech = raw_rows[:, N_MELS] > SPEECH_BELOW_PEAK
+    start = raw_rows[speech, :N_MELS].mean(axis=0).astype(np.float32)
+    parts, at = [], 0
+    for count in (frames * ROWS_PER_FRAME).tolist():
+        parts.append(subtract_spectral_mean(raw_rows[at : at + count], start)[0])
+        at += count
+    return np.concatenate(parts), start
+
+
+class _FaceWindows:
+    """The training rows padded per utterance and normalised, each frame's window of
+    rows by index, a held-out tenth of the utterances (every copy of one)."""
+
+    def __init__(self, raw_rows: NDArray[np.float32], frames: NDArray[np.int64], copies: int) -> None:
+        import torch
+
+        rows = padded_rows(raw_rows, frames)
+        self.mean = rows.mean(axis=0)
+        self.std = rows.std(axis=0) + 1e-3
+        self.normalised = torch.from_numpy(((rows - self.mean) / self.std).astype(np.float32))
+        starts, owners = windows_index(frames)
+        self.held_out = (owners // copies) % 10 == 0
+        self.train_index = torch.from_numpy(np.flatnonzero(~self.held_out))
+        self.test_index = torch.from_numpy(np.flatnonzero(self.held_out))
+        self.offsets = torch.arange(WINDOW_ROWS)
+        self.starts = torch.from_numpy(starts)
+        # A microphone's and room's colour: a random spectral tilt (up to about +-6 dB across
+        # the band) on each training window's mel rows, in normalised units.
+        self.ramp = torch.from_numpy((np.linspace(-1.0, 1.0, N_MELS) / self.std[:N_MELS]).astype(np.float32))
+
+    def batch(self, index: Any) -> Any:
+        return self.normalised[self.starts[index][:, None] + self.offsets[None, :]].reshape(len(index), -1)
+
+    def tilted(self, inputs: Any) -> Any:
+        import torch
+
+        windows = inputs.reshape(len(inputs), WINDOW_ROWS, INPUT_DIM).clone()
+        tilt = 0.35 * torch.randn(len(inputs), 1, 1)
+        windows[:, :, :N_MELS] += tilt * self.ramp
+        return windows.reshape(len(inputs), -1)
+
+
+def _save(net: Any, windows: _FaceWindows, spectral_mean_start: NDArray[np.float32] | None, out: Path) -> None:
+    """``face_model.npz``: the normalisation, each layer's weights (inputs x outputs) and bias."""
+    import torch
+
     layers = [module for module in net if isinstance(module, torch.nn.Linear)]
     arrays: dict[str, Any] = {
-        "mean": mean.astype(np.float32),
-        "std": std.astype(np.float32),
+        "mean": windows.mean.astype(np.float32),
+        "std": windows.std.astype(np.float32),
         "layer_count": np.array(len(layers)),
     }
     if spectral_mean_start is not None:
@@ -148,7 +172,6 @@ def train(
         arrays[f"b{number}"] = layer.bias.detach().numpy().astype(np.float32)
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "face_model.npz", **arrays)
-    return {"history": history, "held_out_per_class_recall": per_class, "train_frames": len(train_index)}
 
 
 def _accuracy(net: Any, batch: Any, index: Any, labels: Any) -> tuple[float, dict[str, float]]:

@@ -36,14 +36,13 @@ from gesturestream.models.dataset.feature_store import FeatureStore
 from gesturestream.training.config import ModelConfig, TrainConfig
 from gesturestream.training.data import IGNORED_KIND, TrainingData
 from gesturestream.training.decoder_targets import (
+    keyframe_loss_terms,
     keyframes_of,
     nearest_tokens,
     pose_token_centers,
     previous_keyframes,
     scheduled_sampling_inputs,
-    second_difference,
     token_channels,
-    weighted_mse,
 )
 from gesturestream.training.model import (
     GestureModel,
@@ -94,36 +93,7 @@ class Trainer:
         self.run_dir = Path(run_dir)
         torch.manual_seed(train_config.seed)
         self.rng = np.random.default_rng([train_config.seed, self.rank])
-        mc = self.model_config
-        self.model = GestureModel(mc).to(self.device)
-        if not train_config.pose_feedback:  # before the average's copy: it ignores poses too
-            with torch.no_grad():
-                self.model.decoder.pose_in.weight.zero_()
-            self.model.decoder.pose_in.weight.requires_grad_(False)
-        audio_per_keyframe = mc.audio_dim * mc.audio_frames_per_motion_frame * mc.keyframe_interval
-        self.quality = QualityDiscriminator(
-            mc.motion_dim, audio_dim=audio_per_keyframe if train_config.conditional_quality else 0
-        ).to(self.device)
-        self.semantic = SemanticDiscriminator(audio_per_keyframe, mc.motion_dim).to(self.device)
-        self.opt_model = torch.optim.AdamW(self.model.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
-        self.opt_quality = torch.optim.AdamW(self.quality.parameters(), lr=train_config.learning_rate, betas=(0.5, 0.99))
-        self.opt_semantic = torch.optim.AdamW(self.semantic.parameters(), lr=train_config.semantic_learning_rate)
-        # Auxiliary gesture-kind head on the decoder state (training only, never exported).
-        self.gesture_head = nn.Linear(mc.d_model, 1 + len(self.train_data.gesture_kinds)).to(self.device)
-        self.opt_gesture = torch.optim.AdamW(self.gesture_head.parameters(), lr=train_config.learning_rate)
-        # The weights' moving average: a steadier generator than the last step's weights.
-        self.ema_model: GestureModel | None = None
-        if train_config.ema_decay > 0:
-            self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
-        # Pose tokens (ModelConfig.pose_tokens): the clusters whose index each keyframe's
-        # draw is taught, from the training takes' arms (saved with the checkpoint).
-        self.token_channels = torch.tensor(token_channels(self.store.meta["layout"]), device=self.device)
-        self.token_centers: Tensor | None = None
-        if mc.pose_tokens:
-            centers = pose_token_centers(
-                self.train_data.takes, self.token_channels.tolist(), mc.pose_tokens, mc.keyframe_interval, train_config.seed
-            )
-            self.token_centers = torch.from_numpy(centers).to(self.device)
+        self._build_networks()
         self.step = 0  # semantic steps first, then generator steps
         self.best_error = math.inf
         # The generator runs under DDP; the discriminators, called through methods
@@ -134,6 +104,41 @@ class Trainer:
 
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.wrapped_model = DistributedDataParallel(self.model, device_ids=ids)
+
+    def _build_networks(self) -> None:
+        """The generator, the two discriminators, the gesture-kind head, their optimisers,
+        the weights' moving average and the pose tokens' centres (in this order: the
+        seeded draws of their initial weights depend on it)."""
+        mc = self.model_config
+        self.model = GestureModel(mc).to(self.device)
+        if not self.config.pose_feedback:  # before the average's copy: it ignores poses too
+            with torch.no_grad():
+                self.model.decoder.pose_in.weight.zero_()
+            self.model.decoder.pose_in.weight.requires_grad_(False)
+        audio_per_keyframe = mc.audio_dim * mc.audio_frames_per_motion_frame * mc.keyframe_interval
+        self.quality = QualityDiscriminator(
+            mc.motion_dim, audio_dim=audio_per_keyframe if self.config.conditional_quality else 0
+        ).to(self.device)
+        self.semantic = SemanticDiscriminator(audio_per_keyframe, mc.motion_dim).to(self.device)
+        self.opt_model = torch.optim.AdamW(self.model.parameters(), lr=self.config.learning_rate, betas=(0.5, 0.99))
+        self.opt_quality = torch.optim.AdamW(self.quality.parameters(), lr=self.config.learning_rate, betas=(0.5, 0.99))
+        self.opt_semantic = torch.optim.AdamW(self.semantic.parameters(), lr=self.config.semantic_learning_rate)
+        # Auxiliary gesture-kind head on the decoder state (training only, never exported).
+        self.gesture_head = nn.Linear(mc.d_model, 1 + len(self.train_data.gesture_kinds)).to(self.device)
+        self.opt_gesture = torch.optim.AdamW(self.gesture_head.parameters(), lr=self.config.learning_rate)
+        # The weights' moving average: a steadier generator than the last step's weights.
+        self.ema_model: GestureModel | None = None
+        if self.config.ema_decay > 0:
+            self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
+        # Pose tokens (ModelConfig.pose_tokens): the clusters whose index each keyframe's
+        # draw is taught, from the training takes' arms (saved with the checkpoint).
+        self.token_channels = torch.tensor(token_channels(self.store.meta["layout"]), device=self.device)
+        self.token_centers: Tensor | None = None
+        if mc.pose_tokens:
+            centers = pose_token_centers(
+                self.train_data.takes, self.token_channels.tolist(), mc.pose_tokens, mc.keyframe_interval, self.config.seed
+            )
+            self.token_centers = torch.from_numpy(centers).to(self.device)
 
     # ------------------------------------------------------------ persistence
 
@@ -242,9 +247,37 @@ class Trainer:
         count = keyframe_count(batch["motion"].shape[1], mc)
         target = keyframes_of(batch["motion"], mc, count)
         noise = torch.randn(target.shape[0], mc.style_dim, device=self.device)
-        model = self.model
-        # Scheduled sampling (4.2): pass 1 teacher-forced, then each token sees its
-        # predecessor's prediction with probability p; the last pass gives the output.
+        mixed = self._fed_back(batch, target, noise)
+        tokens = None if self.token_centers is None else nearest_tokens(target, self.token_centers, self.token_channels)
+        features, speaker = batch["features"], batch["speaker"]
+        predicted, mean, log_var, hidden = self.wrapped_model(features, speaker, noise, previous_keyframes(mixed), tokens)
+        kinds = keyframes_of(batch["gesture_kind"][..., None], mc, count)[..., 0]  # (B, K), 0 = none
+        loss, record = self._supervised_loss(predicted, target, kinds, mean, log_var, hidden, tokens)
+        adversarial = generator_step >= c.adversarial_from * generator_steps
+        audio = keyframe_audio(batch["features"], mc, count) if adversarial else None
+        if audio is not None:
+            quality_logit = self.quality(predicted, audio)
+            quality_loss = F.binary_cross_entropy_with_logits(quality_logit, torch.ones_like(quality_logit))
+            sync = (self.semantic.distance(audio, predicted) ** 2).mean()  # eq. 4.11, y = 1
+            loss = loss + c.quality_weight * quality_loss + c.sync_weight * sync
+            record |= {"quality_g": quality_loss.item(), "sync": sync.item()}
+        self.opt_model.zero_grad()
+        self.opt_gesture.zero_grad()
+        loss.backward()
+        self._sync_grads(self.gesture_head)
+        self.opt_model.step()
+        self.opt_gesture.step()
+        self._update_average()
+        if audio is not None:
+            record["quality_d"] = self._quality_step(target, predicted.detach(), audio)
+        record["loss"] = loss.item()
+        return record
+
+    def _fed_back(self, batch: dict[str, Tensor], target: Tensor, noise: Tensor) -> Tensor:
+        """The keyframes the decoder sees as its history. Scheduled sampling (4.2): pass 1
+        teacher-forced, then each token sees its predecessor's prediction with
+        probability p; the last pass gives the output."""
+        c, model = self.config, self.model
         with torch.no_grad():
             mixed = (
                 target
@@ -258,69 +291,51 @@ class Trainer:
             )
         if c.input_noise > 0 and c.pose_feedback:  # the model must not trust its history blindly: it will be its own
             mixed = mixed + c.input_noise * torch.randn_like(mixed)
-        tokens = None if self.token_centers is None else nearest_tokens(target, self.token_centers, self.token_channels)
-        features, speaker = batch["features"], batch["speaker"]
-        predicted, mean, log_var, hidden = self.wrapped_model(features, speaker, noise, previous_keyframes(mixed), tokens)
-        kinds = keyframes_of(batch["gesture_kind"][..., None], mc, count)[..., 0]  # (B, K), 0 = none
-        weight = 1.0 + c.gesture_weight * (kinds > 0).float()
-        reconstruction = weighted_mse(predicted, target, weight)
-        velocity = weighted_mse(predicted[:, 1:] - predicted[:, :-1], target[:, 1:] - target[:, :-1], weight[:, 1:])
-        # Crops without words carry no gesture labels (IGNORED_KIND); a sum over the
-        # labelled ones, not F.cross_entropy's mean, which is NaN when none is labelled.
-        labelled = (kinds.flatten() != IGNORED_KIND).sum().clamp(min=1)
-        gesture_kind = (
-            F.cross_entropy(self.gesture_head(hidden).flatten(0, 1), kinds.flatten(), ignore_index=IGNORED_KIND, reduction="sum")
-            / labelled
-        )
-        acceleration = F.mse_loss(second_difference(predicted), second_difference(target))
+        return mixed
+
+    def _supervised_loss(
+        self,
+        predicted: Tensor,
+        target: Tensor,
+        kinds: Tensor,
+        mean: Tensor,
+        log_var: Tensor,
+        hidden: Tensor,
+        tokens: Tensor | None,
+    ) -> tuple[Tensor, dict[str, float]]:
+        """The generator's loss without the discriminators, and each term's value."""
+        c = self.config
+        terms = keyframe_loss_terms(predicted, target, kinds, self.gesture_head(hidden), c.gesture_weight, IGNORED_KIND)
         kl = kl_to_standard_normal(mean, log_var)
-        fake, real = predicted, target
-        adversarial = generator_step >= c.adversarial_from * generator_steps
         loss = (
-            reconstruction
-            + c.velocity_weight * velocity
-            + c.acceleration_weight * acceleration
+            terms["reconstruction"]
+            + c.velocity_weight * terms["velocity"]
+            + c.acceleration_weight * terms["acceleration"]
             + c.kl_weight * kl
-            + c.gesture_kind_weight * gesture_kind
+            + c.gesture_kind_weight * terms["gesture_kind"]
         )
         record: dict[str, float] = {
-            "reconstruction": reconstruction.item(),
-            "gesture_kind": gesture_kind.item(),
-            "velocity": velocity.item(),
-            "acceleration": acceleration.item(),
-            "kl": kl.item(),
+            name: terms[name].item() for name in ("reconstruction", "gesture_kind", "velocity", "acceleration")
         }
+        record["kl"] = kl.item()
         if tokens is not None:  # the draw taught the keyframe's own token
-            token_loss = F.cross_entropy(model.decoder.token_out(hidden).flatten(0, 1), tokens.flatten())
+            token_loss = F.cross_entropy(self.model.decoder.token_out(hidden).flatten(0, 1), tokens.flatten())
             loss = loss + c.token_weight * token_loss
             record["token"] = token_loss.item()
-        if adversarial:
-            audio = keyframe_audio(batch["features"], mc, count)
-            quality_logit = self.quality(fake, audio)
-            quality_loss = F.binary_cross_entropy_with_logits(quality_logit, torch.ones_like(quality_logit))
-            sync = (self.semantic.distance(audio, fake) ** 2).mean()  # eq. 4.11, y = 1
-            loss = loss + c.quality_weight * quality_loss + c.sync_weight * sync
-            record |= {"quality_g": quality_loss.item(), "sync": sync.item()}
-        self.opt_model.zero_grad()
-        self.opt_gesture.zero_grad()
-        loss.backward()
-        self._sync_grads(self.gesture_head)
-        self.opt_model.step()
-        self.opt_gesture.step()
-        self._update_average()
-        if adversarial:
-            real_logit = self.quality(real, audio)
-            fake_logit = self.quality(fake.detach(), audio)
-            d_loss = F.binary_cross_entropy_with_logits(
-                real_logit, torch.ones_like(real_logit)
-            ) + F.binary_cross_entropy_with_logits(fake_logit, torch.zeros_like(fake_logit))
-            self.opt_quality.zero_grad()
-            d_loss.backward()
-            self._sync_grads(self.quality)
-            self.opt_quality.step()
-            record["quality_d"] = d_loss.item()
-        record["loss"] = loss.item()
-        return record
+        return loss, record
+
+    def _quality_step(self, real: Tensor, fake: Tensor, audio: Tensor) -> float:
+        """One step of the quality discriminator: real keyframes against the generator's."""
+        real_logit = self.quality(real, audio)
+        fake_logit = self.quality(fake, audio)
+        d_loss = F.binary_cross_entropy_with_logits(real_logit, torch.ones_like(real_logit)) + F.binary_cross_entropy_with_logits(
+            fake_logit, torch.zeros_like(fake_logit)
+        )
+        self.opt_quality.zero_grad()
+        d_loss.backward()
+        self._sync_grads(self.quality)
+        self.opt_quality.step()
+        return float(d_loss.item())
 
     @torch.no_grad()
     def _update_average(self) -> None:

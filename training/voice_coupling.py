@@ -211,27 +211,13 @@ def real_speech_check(
     """The measure for every clip of ``folder`` (or for all of them joined by their noise
     floor, ``join``), audio only and, where a ``<stem>.tsv`` is beside it, with words;
     each averaged over ``speakers`` x ``seeds``."""
-    from gesturestream.models.motion.skeleton import forward_kinematics
-    from gesturestream.models.speech.pipeline import generate_offline
-    from gesturestream.training.body_stats import body_stats, hand_heights, mean_stats
-
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in AUDIO_SUFFIXES)
     if not files:
         raise ValueError(f"no audio files ({', '.join(AUDIO_SUFFIXES)}) in {folder}")
     rate = model.audio_config.sample_rate_hz
     clips = [(p.stem, load_audio(p, rate), read_words_beside(p)) for p in files]
     if join:
-        joined, starts = join_with_noise_floor([c for _, c, _ in clips], rate)
-        words = None
-        if all(w is not None for _, _, w in clips):  # every clip's words, moved with it
-            words = [
-                replace(w, start_s=w.start_s + t, end_s=w.end_s + t)
-                for (_, _, clip_words), t in zip(clips, starts, strict=True)
-                for w in clip_words or ()
-            ]
-        clips = [("joined", joined, words)]
-    skeleton = model.layout.skeleton
-    hands = hand_joints(skeleton.names)
+        clips = [_joined_clip(clips, rate)]
     report: dict[str, Any] = {
         "folder": str(folder),
         "files": [p.name for p in files],
@@ -245,21 +231,8 @@ def real_speech_check(
     for name, samples, words in clips:
         entry: dict[str, Any] = {"seconds": round(len(samples) / rate, 2)}
         for label, timed in (("audio_only", ()), ("with_words", words)):
-            if timed is None:
-                continue
-            rows, bodies, heights = [], [], {}
-            for speaker in speakers:
-                for seed in seeds:
-                    frames = generate_offline(model, word_vectors, samples, rate, timed, speaker=speaker, seed=seed)
-                    translations = np.stack([f.translations for f in frames])
-                    rotations = np.stack([f.rotations for f in frames])
-                    positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
-                    rows.append(coupling(positions, samples, rate, model.fps, hands))
-                    speech, _ = speech_and_silence(frame_rms(samples, rate, len(frames), model.fps), model.fps)
-                    bodies.append(body_stats(skeleton, translations, rotations, model.fps, speech))
-                    heights[speaker, seed] = hand_heights(skeleton, translations, rotations)
-                    bar.update()
-            entry[label] = {**mean_coupling(rows), **mean_stats(bodies), **people_correlations(heights)}
+            if timed is not None:
+                entry[label] = _clip_figures(model, word_vectors, samples, rate, timed, speakers, seeds, bar)
         report["clips"][name] = entry
     bar.close()
     for label in ("audio_only", "with_words"):
@@ -267,6 +240,45 @@ def real_speech_check(
         if means:
             report[label] = {k: round(float(np.nanmean([m[k] for m in means])), 4) for k in means[0]}
     return report
+
+
+def _joined_clip(clips: list[tuple[str, Array, list[Any] | None]], rate: int) -> tuple[str, Array, list[Any] | None]:
+    """Every clip one after another, joined by their noise floor; their words moved with
+    them where every clip has words."""
+    joined, starts = join_with_noise_floor([c for _, c, _ in clips], rate)
+    words = None
+    if all(w is not None for _, _, w in clips):
+        words = [
+            replace(w, start_s=w.start_s + t, end_s=w.end_s + t)
+            for (_, _, clip_words), t in zip(clips, starts, strict=True)
+            for w in clip_words or ()
+        ]
+    return "joined", joined, words
+
+
+def _clip_figures(
+    model: Any, word_vectors: Any, samples: Array, rate: int, timed: Any, speakers: range, seeds: range, bar: Any
+) -> dict[str, float]:
+    """One clip's coupling, body and people figures, each averaged over speakers x seeds."""
+    from gesturestream.models.motion.skeleton import forward_kinematics
+    from gesturestream.models.speech.pipeline import generate_offline
+    from gesturestream.training.body_stats import body_stats, hand_heights, mean_stats
+
+    skeleton = model.layout.skeleton
+    hands = hand_joints(skeleton.names)
+    rows, bodies, heights = [], [], {}
+    for speaker in speakers:
+        for seed in seeds:
+            frames = generate_offline(model, word_vectors, samples, rate, timed, speaker=speaker, seed=seed)
+            translations = np.stack([f.translations for f in frames])
+            rotations = np.stack([f.rotations for f in frames])
+            positions, _ = forward_kinematics(skeleton.parents, translations, rotations)
+            rows.append(coupling(positions, samples, rate, model.fps, hands))
+            speech, _ = speech_and_silence(frame_rms(samples, rate, len(frames), model.fps), model.fps)
+            bodies.append(body_stats(skeleton, translations, rotations, model.fps, speech))
+            heights[speaker, seed] = hand_heights(skeleton, translations, rotations)
+            bar.update()
+    return {**mean_coupling(rows), **mean_stats(bodies), **people_correlations(heights)}
 
 
 def people_correlations(heights: dict[tuple[int, int], Array]) -> dict[str, float]:

@@ -39,13 +39,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 
 from gesturestream.models.motion.clips import ClipLibrary
-from gesturestream.models.motion.rotations import matrix_to_quat, quat_to_matrix
+from gesturestream.models.motion.rotations import FloatArray, matrix_to_quat, quat_to_matrix
 from gesturestream.models.motion.skeleton import Skeleton, forward_kinematics
-
-FloatArray = NDArray[np.float64]
 
 # Unity's HumanBodyBones used here, each with its humanoid parent, parents first.
 HUMAN_BONES: tuple[tuple[str, str | None], ...] = (

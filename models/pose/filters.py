@@ -21,9 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from gesturestream.models.motion.rotations import FloatArray
+
 WEIGHTED_MEAN = np.array([3.0, 2.0, 1.0]) / 6.0  # x(n), x(n-1), x(n-2)
 WEIGHTED_MEAN_DELAY_FRAMES = float(np.dot(WEIGHTED_MEAN, [0.0, 1.0, 2.0]))
 

@@ -39,13 +39,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from gesturestream.models.motion.humanoid import Retarget, rotation_between
-from gesturestream.models.motion.rotations import matrix_to_quat
+from gesturestream.models.motion.rotations import FloatArray, matrix_to_quat
 from gesturestream.models.pose.filters import PoseFilter, PoseFilterSettings
-
-FloatArray = NDArray[np.float64]
 
 LANDMARKS = (
     "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye", "right_eye_outer",

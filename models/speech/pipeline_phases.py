@@ -13,7 +13,7 @@ The contract every phase keeps, so batching never changes a number and a failure
 with its session:
 
 - ``compute`` is row-wise: a row's result never depends on the other rows or on how
-  many there are (tests/test_speech_pipeline.py runs sessions alone and together);
+  many there are (tests/models/test_speech_pipeline.py runs sessions alone and together);
 - ``take`` may move a session's own bookkeeping on (settle words, draw the next
   keyframe's noise) but leaves nothing that a failed ``compute`` would need undone: a
   runner whose batched call raises calls ``compute`` again with each row alone;

@@ -20,16 +20,23 @@ from gesturestream.tools.bench.speech import percentiles, test_audio, test_words
 
 def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
     from gesturestream.models.speech.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-    from gesturestream.models.speech.pipeline import SpeechPipeline
     from gesturestream.models.speech.word_vectors import WordVectors
-    from gesturestream.models.speech.words import TimedWord
     from gesturestream.tools.bench.flops import arithmetic_report
-    from gesturestream.tools.commands.generate import generate_frames
 
     model = OnnxGestureModel.load(model_dir or DEFAULT_MODEL_DIR)
     vectors = WordVectors.load()
+    result: dict[str, Any] = {"model_version": model.version, **_model_call_times(model)}
+    result["offline_generation"] = _offline_speed(model, vectors, repeats)
+    result["offline_batch"] = _batch_generation(model.directory)
+    result["memory_per_session_kb"] = _memory_per_session_kb(model, vectors)
+    result["arithmetic"] = arithmetic_report(model)
+    return result
+
+
+def _model_call_times(model: Any) -> dict[str, list[dict[str, Any]]]:
+    """The decoder step's and the encoder block's call times at batches of 1 to 100."""
     rng = np.random.default_rng(0)
-    result: dict[str, Any] = {"model_version": model.version, "decoder_step": [], "encoder_block": []}
+    result: dict[str, list[dict[str, Any]]] = {"decoder_step": [], "encoder_block": []}
     for batch in (1, 8, 32, 100):
         states = [model.empty_state() for _ in range(batch)]
         pose = rng.standard_normal((batch, model.motion_dim)).astype(np.float32)
@@ -48,6 +55,14 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
         for key, times in (("decoder_step", step_times), ("encoder_block", block_times)):
             per_session_ms = round(1000 * float(np.median(times)) / batch, 4)
             result[key].append({"batch": batch, "call_ms": percentiles(times), "per_session_ms_p50": per_session_ms})
+    return result
+
+
+def _offline_speed(model: Any, vectors: Any, repeats: int) -> list[dict[str, Any]]:
+    """``generate``'s speed on 5 s to 2 min of test speech at three sample rates."""
+    from gesturestream.models.speech.words import TimedWord
+    from gesturestream.tools.commands.generate import generate_frames
+
     speed = []
     for seconds in (5.0, 30.0, 120.0):
         for rate in (16000, 44100, 48000):
@@ -69,11 +84,14 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
                 }
             )
             print(json.dumps(speed[-1]), flush=True)
-    result["offline_generation"] = speed
-    result["offline_batch"] = _batch_generation(model.directory)
-    # Memory per live session: N pipelines holding 5 s of streamed state each.
+    return speed
+
+
+def _memory_per_session_kb(model: Any, vectors: Any, count: int = 50) -> float:
+    """Memory per live session: ``count`` pipelines holding 5 s of streamed state each."""
+    from gesturestream.models.speech.pipeline import SpeechPipeline
+
     audio = test_audio(5.0, 16000)
-    count = 50
     tracemalloc.start()
     before = tracemalloc.get_traced_memory()[0]
     pipelines = []
@@ -85,9 +103,7 @@ def offline(model_dir: Path | None, repeats: int = 5) -> dict[str, Any]:
         pipelines.append(pipeline)
     after = tracemalloc.get_traced_memory()[0]
     tracemalloc.stop()
-    result["memory_per_session_kb"] = round((after - before) / count / 1024, 1)
-    result["arithmetic"] = arithmetic_report(model)
-    return result
+    return round((after - before) / count / 1024, 1)
 
 
 def streaming_cost(
@@ -106,44 +122,15 @@ def streaming_cost(
     P = N: a pass per arrival). CPU seconds per second of audio: a quieter measure of a
     lever than the socket bench's totals. ``face``: every session with the bundled face too."""
     from gesturestream.models.face.model import load_face_model
-    from gesturestream.models.speech.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, PipelineOptions
     from gesturestream.models.speech.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
     from gesturestream.models.speech.word_vectors import WordVectors
 
     model = OnnxGestureModel.load(model_dir or DEFAULT_MODEL_DIR)
     vectors = WordVectors.load()
-    audio = test_audio(seconds + 1.0, 16000)
-    chunk = max(1, round(chunk_ms * 16))
-    ticks = int(seconds * 1000 / chunk_ms)
+    face_model = load_face_model() if face else None
     rows = []
     for count in counts:
-        made = [0]
-
-        def deliver(session_id: str, work: BatchSession, frames: list[Any], made: list[int] = made) -> None:
-            made[0] += len(frames)
-
-        def fail(session_id: str, work: BatchSession, error: BaseException) -> None:
-            raise error
-
-        metrics = CollectedMetrics()
-        runner = BatchRunner(model, vectors, max(1, count), metrics, deliver, fail, load_face_model() if face else None)
-        works = []
-        for index in range(count):
-            work = BatchSession(PipelineOptions(index % 8, index, 1.0, 16000, words_wait_s=0.0, face=face))
-            runner.add(str(index), work)
-            works.append(work)
-        first_tick = [int(i / count * 1000 / chunk_ms) for i in range(count)]  # session i starts i / N s late
-        sent = [0] * count
-        cpu_began = time.process_time()
-        for tick in range(ticks):
-            for share in range(passes_per_chunk):
-                for index in range(share, count, passes_per_chunk):
-                    if tick >= first_tick[index]:
-                        works[index].queue(AudioChunk(audio[sent[index] * chunk : (sent[index] + 1) * chunk]))
-                        sent[index] += 1
-                while runner.run_pass():
-                    pass
-        cpu_s = time.process_time() - cpu_began
+        made, decoder_batch, cpu_s = _stream_sessions(model, vectors, face_model, count, seconds, chunk_ms, passes_per_chunk)
         rows.append(
             {
                 "sessions": count,
@@ -151,14 +138,55 @@ def streaming_cost(
                 "chunk_ms": chunk_ms,
                 "passes_per_chunk": passes_per_chunk,
                 "face": face,
-                "frames": made[0],
+                "frames": made,
                 "cpu_percent_of_a_core": round(100 * cpu_s / seconds, 1),
                 "per_session_percent": round(100 * cpu_s / seconds / count, 3),
-                "decoder_batch_p50": float(np.median(metrics.decoder_batch.values)) if metrics.decoder_batch.values else 0.0,
+                "decoder_batch_p50": decoder_batch,
             }
         )
         print(json.dumps(rows[-1]), flush=True)
     return rows
+
+
+def _stream_sessions(
+    model: Any, vectors: Any, face_model: Any, count: int, seconds: float, chunk_ms: float, passes_per_chunk: int
+) -> tuple[int, float, float]:
+    """``count`` sessions streamed through one BatchRunner: frames made, the decoder's
+    median batch, CPU seconds."""
+    from gesturestream.models.speech.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, PipelineOptions
+
+    audio = test_audio(seconds + 1.0, 16000)
+    chunk = max(1, round(chunk_ms * 16))
+    ticks = int(seconds * 1000 / chunk_ms)
+    made = [0]
+
+    def deliver(session_id: str, work: BatchSession, frames: list[Any]) -> None:
+        made[0] += len(frames)
+
+    def fail(session_id: str, work: BatchSession, error: BaseException) -> None:
+        raise error
+
+    metrics = CollectedMetrics()
+    runner = BatchRunner(model, vectors, max(1, count), metrics, deliver, fail, face_model)
+    works = []
+    for index in range(count):
+        work = BatchSession(PipelineOptions(index % 8, index, 1.0, 16000, words_wait_s=0.0, face=face_model is not None))
+        runner.add(str(index), work)
+        works.append(work)
+    first_tick = [int(i / count * 1000 / chunk_ms) for i in range(count)]  # session i starts i / N s late
+    sent = [0] * count
+    cpu_began = time.process_time()
+    for tick in range(ticks):
+        for share in range(passes_per_chunk):
+            for index in range(share, count, passes_per_chunk):
+                if tick >= first_tick[index]:
+                    works[index].queue(AudioChunk(audio[sent[index] * chunk : (sent[index] + 1) * chunk]))
+                    sent[index] += 1
+            while runner.run_pass():
+                pass
+    cpu_s = time.process_time() - cpu_began
+    decoder_batch = float(np.median(metrics.decoder_batch.values)) if metrics.decoder_batch.values else 0.0
+    return made[0], decoder_batch, cpu_s
 
 
 _WORKER: dict[str, Any] = {}

@@ -2,7 +2,7 @@
 behind HAProxy (the shipped deploy/haproxy/haproxy.cfg, its addresses from the
 environment), real-time clip sessions through it; then one replica drained (SIGTERM)
 and another killed (SIGKILL) under them. Reports how the sessions spread, the healthy
-sessions' lateness, and what the drain and the kill cost. tests/test_haproxy.py runs it
+sessions' lateness, and what the drain and the kill cost. tests/product/test_haproxy.py runs it
 and judges the figures; docs/BENCHMARKS.md has a run's.
 """
 
@@ -151,7 +151,7 @@ def _lateness_s(result: SessionResult) -> np.ndarray:
 async def replica_scenario(
     haproxy: str, config: Path, websocket_sessions: int = 45, tcp_sessions: int = 15, workdir: Path | None = None
 ) -> dict[str, Any]:
-    """Run the scenario once; its figures (what tests/test_haproxy.py judges)."""
+    """Run the scenario once; its figures (what tests/product/test_haproxy.py judges)."""
     with tempfile.TemporaryDirectory() as scratch:
         stats_socket = str((workdir or Path(scratch)) / "haproxy.sock")
         replicas = [await _start_replica() for _ in range(REPLICAS)]
@@ -182,6 +182,41 @@ async def replica_scenario(
             await balancer.wait()
 
 
+async def _balancer_up(balancer: asyncio.subprocess.Process, stats_socket: str) -> None:
+    """haproxy's stats socket there and every replica UP in it."""
+    deadline = time.monotonic() + 15
+    while not os.path.exists(stats_socket):
+        if balancer.returncode is not None or time.monotonic() > deadline:
+            assert balancer.stderr is not None
+            raise RuntimeError(f"haproxy did not start: {(await balancer.stderr.read()).decode()}")
+        await asyncio.sleep(0.1)
+    await _until_states(stats_socket, {f"replica{i}": "UP" for i in range(1, REPLICAS + 1)})
+
+
+async def _all_running(replicas: list[Replica], count: int, began: float) -> list[float]:
+    """Each replica's held sessions once all ``count`` are running (30 s at most)."""
+    per_replica: list[float] = []
+    while sum(per_replica) < count:
+        if time.monotonic() - began > 30:
+            raise TimeoutError(f"only {per_replica} sessions running")
+        await asyncio.sleep(0.2)
+        per_replica = [await _metric(replica.ws_port, "gesturestream_sessions_held") for replica in replicas]
+    return per_replica
+
+
+async def _drain(drained: Replica, stats_socket: str, ws_url: str, tcp_url: str) -> tuple[float, list[Any], float]:
+    """Drain a replica: out of the rotation within a check or two, no new session on it
+    (how long it took, the newcomers' outcomes, how many of them it started)."""
+    drained.process.send_signal(signal.SIGTERM)
+    drain_began = time.monotonic()
+    await _until_states(stats_socket, {"replica1": "DOWN"})
+    out_of_rotation_s = time.monotonic() - drain_began
+    started_before = await _metric(drained.ws_port, "gesturestream_sessions_started_total")
+    newcomers = await asyncio.gather(*(_session(url, SHORT_PLAYS) for url in [ws_url] * 4 + [tcp_url] * 2))
+    newcomers_on_drained = await _metric(drained.ws_port, "gesturestream_sessions_started_total") - started_before
+    return out_of_rotation_s, list(newcomers), newcomers_on_drained
+
+
 async def _scenario(
     replicas: list[Replica],
     balancer: asyncio.subprocess.Process,
@@ -191,35 +226,17 @@ async def _scenario(
     websocket_sessions: int,
     tcp_sessions: int,
 ) -> dict[str, Any]:
-    deadline = time.monotonic() + 15
-    while not os.path.exists(stats_socket):
-        if balancer.returncode is not None or time.monotonic() > deadline:
-            assert balancer.stderr is not None
-            raise RuntimeError(f"haproxy did not start: {(await balancer.stderr.read()).decode()}")
-        await asyncio.sleep(0.1)
-    await _until_states(stats_socket, {f"replica{i}": "UP" for i in range(1, REPLICAS + 1)})
+    await _balancer_up(balancer, stats_socket)
     ws_url, tcp_url = f"ws://127.0.0.1:{lb_ws}/", f"tcp://127.0.0.1:{lb_tcp}"
-
     urls = [ws_url] * websocket_sessions + [tcp_url] * tcp_sessions
     began = time.monotonic()
     sessions = [asyncio.ensure_future(_session_started_again_if_lost(url, LONG_PLAYS)) for url in urls]
-    per_replica: list[float] = []
-    while sum(per_replica) < len(sessions):
-        if time.monotonic() - began > 30:
-            raise TimeoutError(f"only {per_replica} sessions running")
-        await asyncio.sleep(0.2)
-        per_replica = [await _metric(replica.ws_port, "gesturestream_sessions_held") for replica in replicas]
+    per_replica = await _all_running(replicas, len(sessions), began)
     all_started_s = time.monotonic() - began
 
-    # Drain replica 1: out of the rotation within a check or two, no new session on it.
     drained = replicas[0]
-    drained.process.send_signal(signal.SIGTERM)
     drain_began = time.monotonic()
-    await _until_states(stats_socket, {"replica1": "DOWN"})
-    out_of_rotation_s = time.monotonic() - drain_began
-    started_before = await _metric(drained.ws_port, "gesturestream_sessions_started_total")
-    newcomers = await asyncio.gather(*(_session(url, SHORT_PLAYS) for url in [ws_url] * 4 + [tcp_url] * 2))
-    newcomers_on_drained = await _metric(drained.ws_port, "gesturestream_sessions_started_total") - started_before
+    out_of_rotation_s, newcomers, newcomers_on_drained = await _drain(drained, stats_socket, ws_url, tcp_url)
 
     # Kill replica 2: its sessions are lost; they start again through the balancer.
     replicas[1].process.kill()

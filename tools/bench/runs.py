@@ -4,6 +4,7 @@ its figures to ``--output`` and returns its Markdown table; and the tables' help
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -187,18 +188,18 @@ def offline(args: argparse.Namespace) -> str:
 def speech(args: argparse.Namespace, counts: list[int]) -> str:
     from gesturestream.tools.bench import speech as bench_speech
 
-    common: dict[str, Any] = {
-        "wire": args.wire,
-        "stagger_s": args.stagger_s,
-        "inference": args.inference,
-        "inference_processes": args.inference_processes,
-        "event_loop": args.event_loop,
-        "margin_ms": args.margin_ms,
-        "pass_ms": args.pass_ms,
-        "max_load_pct": args.max_load,
-        "shed_late_s": args.shed_late_s,
-        "face": args.face == "on",
-    }
+    common = bench_speech.SpeechRowOptions(
+        wire=args.wire,
+        stagger_s=args.stagger_s,
+        inference=args.inference,
+        inference_processes=args.inference_processes,
+        event_loop=args.event_loop,
+        margin_ms=args.margin_ms,
+        pass_ms=args.pass_ms,
+        max_load_pct=args.max_load,
+        shed_late_s=args.shed_late_s,
+        face=args.face == "on",
+    )
 
     async def rows_for() -> list[dict[str, Any]]:
         rows = []
@@ -207,10 +208,11 @@ def speech(args: argparse.Namespace, counts: list[int]) -> str:
                 rows.append(await bench_speech.speech_row(1, args.seconds, args.chunk_ms, Path(directory)))
                 print(json.dumps(rows[-1]), flush=True)
         for count in counts:
-            rows.append(await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model, **common))
+            rows.append(await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model, common))
             print(json.dumps(rows[-1]), flush=True)
         for count in [int(c) for c in args.realtime_sessions.split(",") if c]:
-            row = await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model, pacing="realtime", **common)
+            realtime = dataclasses.replace(common, pacing="realtime")
+            row = await bench_speech.speech_row(count, args.seconds, args.chunk_ms, args.model, realtime)
             rows.append(row)
             print(json.dumps(rows[-1]), flush=True)
         return rows

@@ -39,9 +39,28 @@ def _rss_mb(pid: int) -> float:
     return round(total_kb / 1024, 1)
 
 
+async def _sample(port: int, pid: int, began: float, samples: list[dict[str, float]]) -> None:
+    """The server's memory and pacing lateness every SAMPLE_EVERY_S (cancel to stop)."""
+    from gesturestream.tools.bench.speech import _metrics
+
+    while True:
+        metrics = await asyncio.to_thread(_metrics, port)
+        lateness = metrics.get("speech_pacing_lateness_seconds", {})
+        samples.append(
+            {
+                "t_s": round(time.monotonic() - began, 1),
+                "rss_mb": _rss_mb(pid),
+                "pacing_lateness_p99_ms": lateness.get("p99", 0.0),
+                "pacing_lateness_max_ms": lateness.get("max", 0.0),
+            }
+        )
+        print(json.dumps(samples[-1]), flush=True)
+        await asyncio.sleep(SAMPLE_EVERY_S)
+
+
 async def soak(sessions: int, seconds: float, event_loop: str = "auto") -> dict[str, Any]:
     from gesturestream.tools.bench.measure import start_server
-    from gesturestream.tools.bench.speech import _inference_ready, _metrics, _speech_client, test_audio, test_words
+    from gesturestream.tools.bench.speech import _inference_ready, _speech_client, test_audio, test_words
 
     process, port = await start_server("--event-loop", event_loop)
     samples: list[dict[str, float]] = []
@@ -52,22 +71,7 @@ async def soak(sessions: int, seconds: float, event_loop: str = "auto") -> dict[
         pcm = (test_audio(seconds, 16000) * 32767).astype("<i2").tobytes()
         words = test_words(seconds)
 
-        async def sample() -> None:
-            while True:
-                metrics = await asyncio.to_thread(_metrics, port)
-                lateness = metrics.get("speech_pacing_lateness_seconds", {})
-                samples.append(
-                    {
-                        "t_s": round(time.monotonic() - began, 1),
-                        "rss_mb": _rss_mb(process.pid),
-                        "pacing_lateness_p99_ms": lateness.get("p99", 0.0),
-                        "pacing_lateness_max_ms": lateness.get("max", 0.0),
-                    }
-                )
-                print(json.dumps(samples[-1]), flush=True)
-                await asyncio.sleep(SAMPLE_EVERY_S)
-
-        sampler = asyncio.ensure_future(sample())
+        sampler = asyncio.ensure_future(_sample(port, process.pid, began, samples))
         try:
             outcomes = await asyncio.gather(
                 *(

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -95,53 +96,69 @@ async def _speech_client(
         if ready["type"] == "error" and ready["code"] in ("server_busy", "server_full"):
             return None  # refused by the load limit (--max-load) or while too many waited for it
         assert ready["type"] == "ready", ready
-        frames = 0
-        dropped = 0
-        shed = False
-        arrivals: list[float] = []
-        done = asyncio.Event()
-
-        async def read() -> None:
-            nonlocal frames, dropped, shed
-            async for message in ws:
-                if (isinstance(message, str) and message.startswith('{"type":"frame"')) or (
-                    isinstance(message, bytes) and MSGPACK_FRAME_PREFIX in message[:16]
-                ):
-                    frames += 1
-                    arrivals.append(time.monotonic())
-                    continue
-                parsed = client.receive_websocket(message)
-                if parsed["type"] == "end" or (parsed["type"] == "error" and parsed.get("code") == "server_busy"):
-                    dropped = int(parsed.get("dropped", 0))
-                    shed = parsed["type"] == "error"  # load shedding ended it (--shed-late-s)
-                    done.set()
-                    return
-
-        reader = asyncio.ensure_future(read())
-        step = max(2, int(rate * chunk_ms / 1000) * 2)
-        pending = sorted(words, key=lambda w: w["end_s"])
-        origin = time.monotonic()
-        for offset in range(0, len(pcm), step):
-            if shed:
-                break
-            chunk = pcm[offset : offset + step]
-            end_s = (offset + len(chunk)) / 2 / rate
-            delay = origin + end_s - time.monotonic()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            try:
-                await ws.send(client.encode_audio(chunk))  # in a msgpack session, msgpack too
-                ready_words = [w for w in pending if w["end_s"] <= end_s]
-                if ready_words:
-                    pending = pending[len(ready_words) :]
-                    await ws.send(client.encode(messages.words(ready_words)))
-            except websockets.ConnectionClosed:
-                break  # shed (the reader saw why) or gone
-        if not shed:
+        counter = _FrameCounter(client)
+        reader = asyncio.ensure_future(counter.read(ws))
+        await _stream_audio(ws, client, pcm, rate, words, chunk_ms, counter)
+        if not counter.shed:
             await ws.send(client.encode(messages.end()))
-        await asyncio.wait_for(done.wait(), 60)
+        await asyncio.wait_for(counter.done.wait(), 60)
         await reader
-        return frames, dropped, arrivals, shed
+        return counter.frames, counter.dropped, counter.arrivals, counter.shed
+
+
+class _FrameCounter:
+    """A light client's reader: frames counted (and their arrival times kept) without
+    parsing them; the end's dropped count, or whether load shedding ended the session."""
+
+    def __init__(self, client: ClientProtocol) -> None:
+        self.client = client
+        self.frames = 0
+        self.dropped = 0
+        self.shed = False
+        self.arrivals: list[float] = []
+        self.done = asyncio.Event()
+
+    async def read(self, ws: Any) -> None:
+        async for message in ws:
+            if (isinstance(message, str) and message.startswith('{"type":"frame"')) or (
+                isinstance(message, bytes) and MSGPACK_FRAME_PREFIX in message[:16]
+            ):
+                self.frames += 1
+                self.arrivals.append(time.monotonic())
+                continue
+            parsed = self.client.receive_websocket(message)
+            if parsed["type"] == "end" or (parsed["type"] == "error" and parsed.get("code") == "server_busy"):
+                self.dropped = int(parsed.get("dropped", 0))
+                self.shed = parsed["type"] == "error"  # load shedding ended it (--shed-late-s)
+                self.done.set()
+                return
+
+
+async def _stream_audio(
+    ws: Any, client: ClientProtocol, pcm: bytes, rate: int, words: list[dict[str, Any]], chunk_ms: float, counter: _FrameCounter
+) -> None:
+    """The audio at real time in ``chunk_ms`` chunks, each word once the audio has passed its end."""
+    import websockets
+
+    step = max(2, int(rate * chunk_ms / 1000) * 2)
+    pending = sorted(words, key=lambda w: w["end_s"])
+    origin = time.monotonic()
+    for offset in range(0, len(pcm), step):
+        if counter.shed:
+            break
+        chunk = pcm[offset : offset + step]
+        end_s = (offset + len(chunk)) / 2 / rate
+        delay = origin + end_s - time.monotonic()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        try:
+            await ws.send(client.encode_audio(chunk))  # in a msgpack session, msgpack too
+            ready_words = [w for w in pending if w["end_s"] <= end_s]
+            if ready_words:
+                pending = pending[len(ready_words) :]
+                await ws.send(client.encode(messages.words(ready_words)))
+        except websockets.ConnectionClosed:
+            break  # shed (the reader saw why) or gone
 
 
 async def _inference_ready(port: int, timeout_s: float = 60.0) -> None:
@@ -204,89 +221,124 @@ def _metrics(port: int) -> dict[str, dict[str, float]]:
     return found
 
 
-async def speech_row(
-    count: int,
-    seconds: float,
-    chunk_ms: float,
-    model_dir: Path | None,
-    rate: int = 16000,
-    pacing: str = "asap",
-    wire: str = "livelink-json",
-    stagger_s: float = 0.0,
-    inference: str = "process",
-    inference_processes: int = 1,
-    event_loop: str = "auto",
-    margin_ms: float | None = None,
-    pass_ms: float | None = None,
-    max_load_pct: float = 0.0,
-    shed_late_s: float | None = None,
-    face: bool = True,
-) -> dict[str, Any]:
-    """``face`` False: the server runs with ``--no-face``.
+@dataclass(frozen=True)
+class SpeechRowOptions:
+    """How a speech row's server runs and its clients stream.
+    ``face`` False: the server runs with ``--no-face``.
     ``stagger_s``: client i starts at i / count * stagger_s (0: all at once, so all
     sessions reach their keyframes in the same instant: the worst case).
     ``max_load_pct``: the server's ``--max-inference-load`` (0, the default here: off, so
     a row measures what ``count`` sessions do; else refused sessions are counted)."""
-    from gesturestream.tools.bench.measure import CpuUse, PeakRss, start_server
 
-    mode = ["--inference", inference, "--inference-processes", str(inference_processes), "--event-loop", event_loop]
-    mode += ["--max-inference-load", str(max_load_pct)]
-    if not face:
-        mode += ["--no-face"]
-    if shed_late_s is not None:
-        mode += ["--shed-late-s", str(shed_late_s)]
-    if margin_ms is not None:
-        mode += ["--speech-margin-ms", str(margin_ms)]
-    if pass_ms is not None:
-        mode += ["--inference-pass-ms", str(pass_ms)]
-    process, port = await start_server(*mode, *(["--model", str(model_dir)] if model_dir else []))
+    rate: int = 16000
+    pacing: str = "asap"
+    wire: str = "livelink-json"
+    stagger_s: float = 0.0
+    inference: str = "process"
+    inference_processes: int = 1
+    event_loop: str = "auto"
+    margin_ms: float | None = None
+    pass_ms: float | None = None
+    max_load_pct: float = 0.0
+    shed_late_s: float | None = None
+    face: bool = True
+
+    def server_flags(self, model_dir: Path | None) -> list[str]:
+        flags = ["--inference", self.inference, "--inference-processes", str(self.inference_processes)]
+        flags += ["--event-loop", self.event_loop, "--max-inference-load", str(self.max_load_pct)]
+        if not self.face:
+            flags += ["--no-face"]
+        if self.shed_late_s is not None:
+            flags += ["--shed-late-s", str(self.shed_late_s)]
+        if self.margin_ms is not None:
+            flags += ["--speech-margin-ms", str(self.margin_ms)]
+        if self.pass_ms is not None:
+            flags += ["--inference-pass-ms", str(self.pass_ms)]
+        return flags + (["--model", str(model_dir)] if model_dir else [])
+
+
+@dataclass
+class _RowMeasures:
+    outcomes: list[tuple[int, int, list[float], bool] | None]
+    memory: Any  # tools/bench/measure.PeakRss
+    load_samples: list[tuple[int, float, float]]
+    cpu_percent: float
+    metrics: dict[str, dict[str, float]]
+
+
+async def _measure_row(
+    process_pid: int, port: int, pcm: bytes, words: list[dict[str, Any]], count: int, chunk_ms: float, options: SpeechRowOptions
+) -> _RowMeasures:
+    """``count`` clients against a running server, its memory, load and CPU sampled meanwhile."""
+    from gesturestream.tools.bench.measure import CpuUse, PeakRss
+
+    url = f"ws://127.0.0.1:{port}/"
+    memory = PeakRss(process_pid)
+    sampler = asyncio.ensure_future(memory.sample())
+    load_samples: list[tuple[int, float, float]] = []
+    load_sampler = asyncio.ensure_future(_sample_load(port, load_samples))
+    cpu = CpuUse(process_pid)
+    o = options
+    try:
+        outcomes = await asyncio.gather(
+            *(
+                _speech_client(url, pcm, o.rate, words, chunk_ms, seed, o.pacing, o.wire, seed / count * o.stagger_s)
+                for seed in range(count)
+            )
+        )
+    finally:
+        sampler.cancel()
+        load_sampler.cancel()
+    cpu_percent = cpu.stop()
+    metrics = await asyncio.to_thread(_metrics, port)
+    return _RowMeasures(list(outcomes), memory, load_samples, cpu_percent, metrics)
+
+
+async def speech_row(
+    count: int, seconds: float, chunk_ms: float, model_dir: Path | None, options: SpeechRowOptions = SpeechRowOptions()
+) -> dict[str, Any]:
+    """One row: a server started with ``options``, ``count`` sessions of ``seconds`` of
+    test speech streamed in ``chunk_ms`` chunks, what they received and what the server's
+    /metrics, memory and CPU said."""
+    from gesturestream.tools.bench.measure import start_server
+
+    process, port = await start_server(*options.server_flags(model_dir))
     try:
         await _inference_ready(port)
-        url = f"ws://127.0.0.1:{port}/"
-        pcm = (test_audio(seconds, rate) * 32767).astype("<i2").tobytes()
-        words = test_words(seconds)
-        memory = PeakRss(process.pid)
-        sampler = asyncio.ensure_future(memory.sample())
-        load_samples: list[tuple[int, float, float]] = []
-        load_sampler = asyncio.ensure_future(_sample_load(port, load_samples))
-        cpu = CpuUse(process.pid)
-        try:
-            outcomes = await asyncio.gather(
-                *(
-                    _speech_client(url, pcm, rate, words, chunk_ms, seed, pacing, wire, seed / count * stagger_s)
-                    for seed in range(count)
-                )
-            )
-        finally:
-            sampler.cancel()
-            load_sampler.cancel()
-        cpu_percent = cpu.stop()
-        metrics = await asyncio.to_thread(_metrics, port)
+        pcm = (test_audio(seconds, options.rate) * 32767).astype("<i2").tobytes()
+        measured = await _measure_row(process.pid, port, pcm, test_words(seconds), count, chunk_ms, options)
     finally:
         process.terminate()
         await process.wait()
-    admitted = [outcome for outcome in outcomes if outcome is not None]
+    return _row_record(count, seconds, chunk_ms, model_dir, options, len(pcm), measured)
+
+
+def _row_record(
+    count: int, seconds: float, chunk_ms: float, model_dir: Path | None, o: SpeechRowOptions, pcm_bytes: int, m: _RowMeasures
+) -> dict[str, Any]:
+    admitted = [outcome for outcome in m.outcomes if outcome is not None]
     results = [(frames, dropped, arrivals) for frames, dropped, arrivals, shed in admitted if not shed]
-    expected = int(len(pcm) // 2 * 30 // rate)
+    expected = int(pcm_bytes // 2 * 30 // o.rate)
     jitter = np.concatenate([np.abs(np.diff(a) - 1 / 30) for _, _, a in results if len(a) > 1] or [np.zeros(0)])
+    metrics, memory = m.metrics, m.memory
     return {
-        "pacing": pacing,
-        "wire": wire,
-        "stagger_s": stagger_s,
-        "margin_ms": margin_ms,
-        "pass_ms": pass_ms,
-        "inference": inference if inference_processes == 1 else f"{inference} x{inference_processes}",
-        "event_loop": event_loop,
+        "pacing": o.pacing,
+        "wire": o.wire,
+        "stagger_s": o.stagger_s,
+        "margin_ms": o.margin_ms,
+        "pass_ms": o.pass_ms,
+        "inference": o.inference if o.inference_processes == 1 else f"{o.inference} x{o.inference_processes}",
+        "event_loop": o.event_loop,
         "client_jitter_ms": percentiles(list(jitter)) if jitter.size else {},
         "sessions": count,
-        "max_load_pct": max_load_pct,
+        "max_load_pct": o.max_load_pct,
         "refused_busy": count - len(admitted),
         "shed": len(admitted) - len(results),
-        "shed_late_s": shed_late_s,
-        "face": face,
+        "shed_late_s": o.shed_late_s,
+        "face": o.face,
         "audio_s": seconds,
         "chunk_ms": chunk_ms,
-        "sample_rate_hz": rate,
+        "sample_rate_hz": o.rate,
         "model": str(model_dir) if model_dir else "default",
         "frames": sum(f for f, _, _ in results),
         "expected_frames": len(results) * expected,
@@ -301,6 +353,6 @@ async def speech_row(
         "decoder_batch_sessions": {k: v / 1000 for k, v in metrics.get("decoder_batch_sessions", {}).items()},
         "server_rss_kb_idle": memory.idle_kb,
         "server_kb_per_session": round((memory.peak_kb - memory.idle_kb) / max(1, len(results)), 1),
-        "cpu_percent": cpu_percent,
-        "inference_load": _load_summary(load_samples),
+        "cpu_percent": m.cpu_percent,
+        "inference_load": _load_summary(m.load_samples),
     }

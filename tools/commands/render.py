@@ -127,7 +127,6 @@ def render_video(
     when given (H.264 + AAC; ffmpeg from the imageio-ffmpeg package)."""
     import subprocess
 
-    import imageio_ffmpeg
     import matplotlib
 
     matplotlib.use("Agg")
@@ -151,26 +150,7 @@ def render_video(
     caption = figure.suptitle(title, fontsize=9)
     figure.canvas.draw()
     width, height = figure.canvas.get_width_height()
-    rate = fps or motion.fps
-    command = [
-        imageio_ffmpeg.get_ffmpeg_exe(),
-        "-y",
-        "-loglevel",
-        "error",
-        "-f",
-        "rawvideo",
-        "-pix_fmt",
-        "rgba",
-        "-s",
-        f"{width}x{height}",
-        "-r",
-        str(rate),
-        "-i",
-        "-",
-    ]
-    if audio is not None:
-        command += ["-i", str(audio), "-c:a", "aac", "-shortest"]
-    command += ["-c:v", "libx264", "-pix_fmt", "yuv420p", str(out)]
+    command = _ffmpeg_command(width, height, fps or motion.fps, audio, out)
     encoder = subprocess.Popen(command, stdin=subprocess.PIPE)
     assert encoder.stdin is not None
     try:
@@ -187,6 +167,18 @@ def render_video(
         plt.close(figure)
     if encoder.returncode != 0:
         raise RuntimeError(f"ffmpeg failed with exit code {encoder.returncode}")
+
+
+def _ffmpeg_command(width: int, height: int, rate: float, audio: Path | None, out: Path) -> list[str]:
+    """ffmpeg reading RGBA frames on its stdin at ``rate``, H.264 out, the audio muxed in
+    as AAC when given (ffmpeg from the imageio-ffmpeg package)."""
+    import imageio_ffmpeg
+
+    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgba"]
+    command += ["-s", f"{width}x{height}", "-r", str(rate), "-i", "-"]
+    if audio is not None:
+        command += ["-i", str(audio), "-c:a", "aac", "-shortest"]
+    return [*command, "-c:v", "libx264", "-pix_fmt", "yuv420p", str(out)]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

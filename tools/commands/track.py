@@ -211,21 +211,77 @@ class _LocalOutputs:
         self.translations: list[np.ndarray] = []
         self.rotations: list[np.ndarray] = []
 
-    async def open(self, args: argparse.Namespace) -> None:
+    async def open(self, args: argparse.Namespace, times: StageTimes) -> None:
         self.sinks = await build_sinks(sink_settings_from_args(args), SinkContext(library=self.library))
         self.streams = [sink.open(args.subject, self.library.skeleton, ()) for sink in self.sinks]
 
-    def frame(self, seq: int, time_s: float, points: np.ndarray, visibility: np.ndarray, root_m: np.ndarray) -> None:
+    async def frame(self, seq: int, time_s: float, began: float, landmarks: _Landmarks, times: StageTimes) -> None:
+        located = time.perf_counter()
+        points, visibility, root_m = landmarks
         translations, rotations = self.solver.solve(points, visibility, time_s, root_m)
         motion = MotionFrame(seq, time_s, translations, rotations)
         for stream in self.streams:
             stream.publish(motion)
         self.translations.append(translations)
         self.rotations.append(rotations)
+        done = time.perf_counter()
+        times.seconds["retarget"] += done - located
+        times.latencies_s.append(done - began)
 
-    def close(self) -> None:
+    async def close(self, summary: dict[str, Any], bvh: Path | None, video_fps: float) -> None:
         for sink in self.sinks:
             sink.close()
+        summary["frames_out"] = len(self.rotations)
+        if bvh and self.rotations:
+            motion = BvhMotion.from_transforms(
+                self.library.skeleton, 1 / video_fps, np.array(self.translations), np.array(self.rotations)
+            )
+            write_bvh(bvh, motion)
+
+
+_Landmarks = tuple[np.ndarray, np.ndarray, np.ndarray]  # points (m), visibility, the root's offset (m)
+
+
+class _ServerOutputs:
+    """Landmarks to a server's pose session; its frames read back (and timed) as they come."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.connection: ClientConnection | None = None
+        self.received: list[dict[str, Any]] = []
+        self.captured: dict[float, float] = {}  # time_s -> when its video frame was read (perf_counter)
+        self.reader: asyncio.Task[None] | None = None
+
+    async def open(self, args: argparse.Namespace, times: StageTimes) -> None:
+        self.connection = connection = await ClientConnection.open(self.url)
+        await connection.send(messages.start(source="pose", subject=args.subject, filter_min_cutoff_hz=args.min_cutoff,
+                                             filter_beta=args.beta))  # fmt: skip
+        ready = await connection.receive()
+        if ready is None or ready.get("type") != "ready":
+            raise CommandError(f"the server refused the pose session: {ready}")
+        self.received.append(ready)
+        self.reader = asyncio.ensure_future(_collect(connection, self.received, self.captured, times))
+
+    async def frame(self, seq: int, time_s: float, began: float, landmarks: _Landmarks, times: StageTimes) -> None:
+        assert self.connection is not None
+        points, visibility, root_m = landmarks
+        sent = time.perf_counter()
+        self.captured[round(time_s, 6)] = began
+        await self.connection.send(
+            messages.landmarks(
+                np.round(points, 5).tolist(), time_s, np.round(visibility, 4).tolist(), np.round(root_m, 5).tolist()
+            )
+        )
+        times.seconds["send"] += time.perf_counter() - sent
+
+    async def close(self, summary: dict[str, Any], bvh: Path | None, video_fps: float) -> None:
+        if self.connection is not None and self.reader is not None:
+            await self.connection.send(messages.end())
+            await asyncio.wait_for(self.reader, 30)
+            await self.connection.close()
+        summary["frames_out"] = sum(1 for m in self.received if m.get("type") == "frame")
+        if bvh:
+            _received_bvh(bvh, self.received, video_fps)
 
 
 async def _track(args: argparse.Namespace) -> dict[str, Any]:
@@ -235,29 +291,40 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
     capture = _open_video(source)
     video_fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0) or 30.0
     total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if args.camera is None else 0
-    root_estimator = RootEstimator()
     times = StageTimes()
-    local = None if args.url else _LocalOutputs(args, video_fps)
-    connection: ClientConnection | None = None
-    received: list[dict[str, Any]] = []
-    captured: dict[float, float] = {}  # time_s -> when its video frame was read (perf_counter)
-    reader: asyncio.Task[None] | None = None
-    if local is not None:
-        await local.open(args)
-    else:
-        connection = await ClientConnection.open(args.url)
-        await connection.send(messages.start(source="pose", subject=args.subject, filter_min_cutoff_hz=args.min_cutoff,
-                                             filter_beta=args.beta))  # fmt: skip
-        ready = await connection.receive()
-        if ready is None or ready.get("type") != "ready":
-            raise CommandError(f"the server refused the pose session: {ready}")
-        received.append(ready)
-        reader = asyncio.ensure_future(_collect(connection, received, captured, times))
+    outputs = _ServerOutputs(args.url) if args.url else _LocalOutputs(args, video_fps)
+    await outputs.open(args, times)
     tracker = PoseTracker(args.model_complexity, verbose=args.verbose)  # after the server said yes: its warm-up takes seconds
+    origin = time.monotonic()
+    try:
+        await _track_frames(args, capture, tracker, outputs, times, video_fps, total, origin)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        capture.release()
+        tracker.close()
+    summary = times.summary(time.monotonic() - origin)
+    await outputs.close(summary, args.bvh, video_fps)
+    return summary
+
+
+async def _track_frames(
+    args: argparse.Namespace,
+    capture: Any,
+    tracker: PoseTracker,
+    outputs: _LocalOutputs | _ServerOutputs,
+    times: StageTimes,
+    video_fps: float,
+    total: int,
+    origin: float,
+) -> None:
+    """Every video frame's landmarks to the outputs, a file at its own rate."""
+    import cv2
     from tqdm import tqdm
 
+    root_estimator = RootEstimator()
+    to_server = isinstance(outputs, _ServerOutputs)
     progress = tqdm(total=total or None, unit="frame", disable=args.camera is not None or not sys.stderr.isatty())
-    origin = time.monotonic()
     index = 0
     try:
         while args.max_frames is None or index < args.max_frames:
@@ -269,63 +336,26 @@ async def _track(args: argparse.Namespace) -> dict[str, Any]:
             decoded = time.perf_counter()
             # In a thread, so that frames coming back from a server are read (and timed) while
             # the landmarker works, not after it: it holds the core for tens of milliseconds.
-            found = await asyncio.to_thread(tracker.landmarks, rgb) if connection is not None else tracker.landmarks(rgb)
-            located = time.perf_counter()
+            found = await asyncio.to_thread(tracker.landmarks, rgb) if to_server else tracker.landmarks(rgb)
             time_s = index / video_fps if args.camera is None else time.monotonic() - origin
             times.frames += 1
             times.seconds["decode"] += decoded - began
-            times.seconds["landmarks"] += located - decoded
+            times.seconds["landmarks"] += time.perf_counter() - decoded
             if found is not None:
                 points, visibility = mirror_landmarks(*found) if args.mirror else found
                 root_m = root_estimator(found[0], found[1], tracker.image_px).copy()
                 if args.mirror:  # in a mirror, a step to the person's left shows to the picture's left
                     root_m[0] = -root_m[0]
                 times.tracked += 1
-                if local is not None:
-                    local.frame(times.tracked - 1, time_s, points, visibility, root_m)
-                    done = time.perf_counter()
-                    times.seconds["retarget"] += done - located
-                    times.latencies_s.append(done - began)
-                elif connection is not None:
-                    sent = time.perf_counter()
-                    captured[round(time_s, 6)] = began
-                    await connection.send(
-                        messages.landmarks(
-                            np.round(points, 5).tolist(), time_s, np.round(visibility, 4).tolist(), np.round(root_m, 5).tolist()
-                        )
-                    )
-                    times.seconds["send"] += time.perf_counter() - sent
+                await outputs.frame(times.tracked - 1, time_s, began, (points, visibility, root_m), times)
             index += 1
             progress.update(1)
             # A file plays at its own rate; behind it (tracking slower than the video) or with
             # --asap, the loop still yields once a frame so the frames coming back are read.
             delay = origin + index / video_fps - time.monotonic() if args.camera is None and not args.asap else 0.0
             await asyncio.sleep(max(delay, 0.0))
-    except KeyboardInterrupt:
-        pass
     finally:
         progress.close()
-        capture.release()
-        tracker.close()
-    wall_s = time.monotonic() - origin
-    if connection is not None and reader is not None:
-        await connection.send(messages.end())
-        await asyncio.wait_for(reader, 30)
-        await connection.close()
-    summary = times.summary(wall_s)
-    if local is not None:
-        local.close()
-        summary["frames_out"] = len(local.rotations)
-        if args.bvh and local.rotations:
-            motion = BvhMotion.from_transforms(
-                local.library.skeleton, 1 / video_fps, np.array(local.translations), np.array(local.rotations)
-            )
-            write_bvh(args.bvh, motion)
-    else:
-        summary["frames_out"] = sum(1 for m in received if m.get("type") == "frame")
-        if args.bvh:
-            _received_bvh(args.bvh, received, video_fps)
-    return summary
 
 
 async def _collect(

@@ -175,7 +175,7 @@ def _build_take(job: dict[str, Any]) -> dict[str, Any]:
     composer = Composer(library, rng)
     translations, rotations, report = composer.compose(frames, speech.events)
     # The blend check is about the cross-fades: measured before the voice layer, whose
-    # own smoothness tests/test_prosody_beats.py checks against the capture's.
+    # own smoothness tests/tools/test_prosody_beats.py checks against the capture's.
     measure_blends(library.skeleton, translations, rotations, report, composer.root)
     if job["beats"] == "prosody":
         rotations = _prosody_beats(library, audio, rotations, report.fades, FPS)

@@ -118,7 +118,7 @@ def layer_weight(loudness: Array, gesture_windows: list[tuple[int, int]], fps: f
         free[start:stop] = 0.0
     # Hann smoothing takes the corners off the followers' attacks and the gate's edges,
     # so the hands change speed no more abruptly than the capture does
-    # (tests/test_prosody_beats.py).
+    # (tests/tools/test_prosody_beats.py).
     return np.clip(_hann_smooth(weight, SMOOTHING_FRAMES) * _hann_smooth(free, GESTURE_FADE_FRAMES), 0.0, 1.0)
 
 

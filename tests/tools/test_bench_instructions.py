@@ -1,0 +1,52 @@
+"""The instruction-count bench (tools/bench/instructions.py) under real valgrind: the
+count of the same workload repeats within 1 %, a longer run counts more, and the figure
+per session-second is their difference. Skipped where valgrind is not installed, except
+where GESTURESTREAM_REQUIRE_VALGRIND=1 (.ci/run sets it): there it fails."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import pytest
+
+from gesturestream.tools.bench import instructions as bench_instructions
+
+pytestmark = [pytest.mark.slow, pytest.mark.system]  # callgrind runs the model ~50x slower than it runs
+
+
+def _require_valgrind() -> None:
+    if shutil.which("valgrind") and shutil.which("callgrind_control"):
+        return
+    reason = "valgrind is not installed (apt-get install valgrind)"
+    if os.environ.get("GESTURESTREAM_REQUIRE_VALGRIND") == "1":
+        pytest.fail(reason)
+    pytest.skip(reason)
+
+
+def test_the_count_repeats_and_grows_with_the_audio():
+    _require_valgrind()
+    result = bench_instructions.measure(sessions=1, seconds=0.4, face=False, against=None, repeats=2)
+    (row,) = result["rows"]
+    assert len(row["instructions_long"]) == 2
+    assert row["long_runs_spread_percent"] < 1.0, row
+    assert min(row["instructions_long"]) > 1.5 * row["instructions_short"], row
+    # Per session-second: tens of millions (the model's own arithmetic is 75 MFLOP, done
+    # eight wide), not the ~8e9 of a start-up that the difference leaves out.
+    assert 5e6 < row["instructions_per_session_s"] < 1e9, row
+    assert row["sessions_per_core_at_that_rate"] > 1
+    assert "instructions per session-second" in bench_instructions.markdown(result)
+
+
+def test_the_serving_side_counts_a_real_servers_frames_and_repeats():
+    """A real server under callgrind streams clip sessions to real WebSocket clients in
+    the test's process: every frame of the session time arrives, the count repeats
+    within 1 %, and the longer sessions' extra frames are what the figure divides."""
+    _require_valgrind()
+    row = bench_instructions.measure_serving(sessions=2, seconds=0.5, repeats=2)
+    assert row["frames"] == [2 * 15, 2 * 30]  # 30 fps of session time, each session
+    assert row["long_runs_spread_percent"] < 1.0, row
+    assert min(row["instructions_long"]) > 1.2 * row["instructions_short"], row
+    # Per frame: framing and sending JSON and the clip player's pose, not a server's start-up.
+    assert 1e4 < row["instructions_per_frame"] < 1e8, row
+    assert "serving" in bench_instructions.serving_markdown(row)

@@ -242,7 +242,9 @@ def real_speech_check(
     return report
 
 
-def _joined_clip(clips: list[tuple[str, Array, list[Any] | None]], rate: int) -> tuple[str, Array, list[Any] | None]:
+def _joined_clip(
+    clips: list[tuple[str, NDArray[np.float32], list[Any] | None]], rate: int
+) -> tuple[str, NDArray[np.float32], list[Any] | None]:
     """Every clip one after another, joined by their noise floor; their words moved with
     them where every clip has words."""
     joined, starts = join_with_noise_floor([c for _, c, _ in clips], rate)
@@ -257,7 +259,7 @@ def _joined_clip(clips: list[tuple[str, Array, list[Any] | None]], rate: int) ->
 
 
 def _clip_figures(
-    model: Any, word_vectors: Any, samples: Array, rate: int, timed: Any, speakers: range, seeds: range, bar: Any
+    model: Any, word_vectors: Any, samples: NDArray[np.float32], rate: int, timed: Any, speakers: range, seeds: range, bar: Any
 ) -> dict[str, float]:
     """One clip's coupling, body and people figures, each averaged over speakers x seeds."""
     from gesturestream.models.motion.skeleton import forward_kinematics

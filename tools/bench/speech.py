@@ -262,7 +262,7 @@ class _RowMeasures:
     outcomes: list[tuple[int, int, list[float], bool] | None]
     memory: Any  # tools/bench/measure.PeakRss
     load_samples: list[tuple[int, float, float]]
-    cpu_percent: float
+    cpu_percent: dict[str, float]
     metrics: dict[str, dict[str, float]]
 
 

@@ -88,7 +88,9 @@ class LiveLinkJson:
     With ``rest_locations`` (J, 3), the joints whose Location is exactly that in every
     frame of a call are written from a template with those numbers already in it (the
     same text): a speech session moves only its root, so 63 of 154 numbers a frame are
-    never formatted again. One template per set of such joints, made when first seen."""
+    never formatted again. One template per set of such joints, made when first seen.
+    Curves likewise: those exactly 0 in every frame of a call come from a curves
+    template with their zeros written in."""
 
     def __init__(
         self,
@@ -102,6 +104,7 @@ class LiveLinkJson:
         self._rotation_width = rotation_width
         self._rest = None if rest_locations is None else np.round(np.asarray(rest_locations, np.float64), DECIMALS) + 0.0
         self._templates: dict[bytes, tuple[str, NDArray[np.bool_]]] = {}
+        self._curve_templates: dict[bytes, str] = {}
         self.template = self._build(np.zeros(len(names), dtype=bool))
 
     def _build(self, fixed: NDArray[np.bool_]) -> str:
@@ -118,9 +121,20 @@ class LiveLinkJson:
                 f'{{"Name":{_template_text(name)},"Parent":{parent:d},'
                 f'"Location":[{location}],"Rotation":[{rotation}],"Scale":[1.0,1.0,1.0]}}'
             )
-        template = '"joints":[' + ",".join(records) + "]"
-        if self._curve_names:
-            template += ',"curves":{' + ",".join(f"{_template_text(name)}:%.6f" for name in self._curve_names) + "}"
+        return '"joints":[' + ",".join(records) + "]"
+
+    def _curves_template_for(self, zero: NDArray[np.bool_]) -> str:
+        """The ``"curves"`` member with each ``zero`` curve's value written out: most of a
+        face's curves are exactly 0 in every frame of a call (78 % of the values of a
+        speech session), and a written zero costs nothing to format again."""
+        key = zero.tobytes()
+        template = self._curve_templates.get(key)
+        if template is None:
+            if len(self._curve_templates) > 256:  # faces whose resting curves keep changing: do not grow
+                self._curve_templates.clear()
+            values = ["0.000000" if is_zero else "%.6f" for is_zero in zero.tolist()]  # 0.0 as %.6f writes it
+            members = (f"{_template_text(name)}:{value}" for name, value in zip(self._curve_names, values, strict=True))
+            template = self._curve_templates[key] = ',"curves":{' + ",".join(members) + "}"
         return template
 
     def _template_for(self, fixed: NDArray[np.bool_]) -> tuple[str, NDArray[np.bool_]]:
@@ -141,10 +155,7 @@ class LiveLinkJson:
         Raises ValueError on a non-finite number, as ``json.dumps(allow_nan=False)`` does."""
         rounded_locations = np.round(locations, DECIMALS) + 0.0
         joints = np.concatenate([rounded_locations, np.round(rotations, DECIMALS)], axis=-1)
-        values = joints.reshape(len(joints), -1)  # per joint: its location, then its rotation
-        if curves is not None:
-            values = np.concatenate([values, np.round(curves, DECIMALS)], axis=1)
-        values = values + 0.0
+        values = joints.reshape(len(joints), -1) + 0.0  # per joint: its location, then its rotation
         if not np.isfinite(values).all():
             raise ValueError("a frame with a non-finite number is not JSON")
         template = self.template
@@ -152,9 +163,17 @@ class LiveLinkJson:
             fixed = (rounded_locations == self._rest).all(axis=(0, 2))
             if fixed.any():
                 template, left = self._template_for(fixed)
-                mask = left if curves is None else np.concatenate([left, np.ones(curves.shape[1], dtype=bool)])
-                values = values[:, mask]
-        return [template % tuple(frame) for frame in values.tolist()]
+                values = values[:, left]
+        texts = [template % tuple(frame) for frame in values.tolist()]
+        if curves is None or not self._curve_names:
+            return texts
+        curve_values = np.round(curves, DECIMALS) + 0.0
+        if not np.isfinite(curve_values).all():
+            raise ValueError("a frame with a non-finite number is not JSON")
+        zero = (curve_values == 0.0).all(axis=0) if len(curve_values) else np.zeros(len(self._curve_names), dtype=bool)
+        curve_template = self._curves_template_for(zero)
+        left_values = curve_values[:, ~zero].tolist()
+        return [text + curve_template % tuple(frame) for text, frame in zip(texts, left_values, strict=True)]
 
 
 def _template_text(name: str) -> str:

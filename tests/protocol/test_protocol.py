@@ -264,6 +264,33 @@ def test_livelink_json_with_locations_at_rest_baked_in_writes_the_same_text(curv
     assert len(baked._templates) >= 2  # a call with joint 3 at rest and one without
 
 
+def test_livelink_json_curves_at_zero_come_from_a_template_and_parse_as_json_dumps_writes():
+    """A face's curves are mostly exactly 0: those at 0 in every frame of a call are
+    written into a curves template. Parsed, each frame still equals json.dumps of the
+    records and curves (a curve 0 in some frames only, -0.0, values that round to 0 or
+    to -0.0, every curve at 0, none at 0), and a non-finite curve is refused."""
+    names, parents = ("Root", "Jaw"), (-1, 0)
+    curve_names = ("JawOpen", "Mouth%Close", "EyeBlinkLeft", "TongueOut", "CheekPuff")
+    rng = np.random.default_rng(2)
+    locations, rotations = rng.normal(size=(4, 2, 3)), rng.normal(size=(4, 2, 4))
+    curves = rng.random((4, 5))
+    curves[:, 1] = 0.0  # at rest in every frame
+    curves[:, 3] = [-0.0, 4e-7, -4e-7, 0.0]  # each rounds to 0
+    curves[1:, 4] = 0.0  # at rest in 3 frames of 4
+    writer = LiveLinkJson(names, parents, 4, curve_names)
+    for values in (curves, np.zeros_like(curves), curves + 1.0):
+        expected = livelink_bodies(names, parents, locations, rotations, curve_names, values)
+        texts = writer.members(locations, rotations, values)
+        for seq, (text, body) in enumerate(zip(texts, expected, strict=True)):
+            message = messages.FrameMessage(seq=seq, time_s=seq / 30, body_json=text)
+            assert json.loads(message.json_text()) == json.loads(encode_json(messages.FrameMessage(seq, seq / 30, body).to_wire()))
+    assert len(writer._curve_templates) == 3  # one per set of curves at rest
+    assert '"Mouth%Close":0.000000,' in writer.members(locations, rotations, curves)[0]  # as %.6f writes 0
+    curves[2, 0] = np.inf
+    with pytest.raises(ValueError, match="non-finite"):
+        writer.members(locations, rotations, curves)
+
+
 @pytest.mark.parametrize("joints", [4, 22, 83])
 def test_arrays_msgpack_writer_gives_the_bytes_msgpack_packb_gives(joints):
     """msgpack sessions' arrays frames are written from numpy: byte for byte the message

@@ -34,16 +34,24 @@ from typing import Any
 from gesturestream.tools.errors import CommandError
 
 # The workload, as a script that runs on any revision since the runner's typed inputs
-# (it uses nothing newer than BatchRunner, BatchSession, AudioChunk and the inbox): one
+# (it uses nothing newer than BatchRunner, BatchSession, AudioChunk and the inbox; either
+# module layout): one
 # process, N sessions of speech-like audio fed in 20 ms chunks, passes until idle.
 WORKLOAD = r"""
 import os, subprocess, sys, time
 import numpy as np
-from gesturestream.models.speech.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, PipelineOptions
-from gesturestream.models.face.model import load_face_model
-from gesturestream.models.speech.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
-from gesturestream.models.speech.word_vectors import WordVectors
-from gesturestream.tools.bench.speech import test_audio
+try:  # the layout since 3754914 (models/speech/, models/face/, tools/bench/)
+    from gesturestream.models.speech.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, PipelineOptions
+    from gesturestream.models.face.model import load_face_model
+    from gesturestream.models.speech.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+    from gesturestream.models.speech.word_vectors import WordVectors
+    from gesturestream.tools.bench.speech import test_audio
+except ImportError:  # a revision before it, measured with --against
+    from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, PipelineOptions
+    from gesturestream.models.face import load_face_model
+    from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
+    from gesturestream.models.word_vectors import WordVectors
+    from gesturestream.tools.bench_speech import test_audio
 
 sessions, seconds, face, toggle = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "1", sys.argv[4] == "1"
 model = OnnxGestureModel.load(sys.argv[5] if len(sys.argv) > 5 and sys.argv[5] else DEFAULT_MODEL_DIR)

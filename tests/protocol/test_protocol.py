@@ -283,7 +283,8 @@ def test_livelink_json_curves_at_zero_come_from_a_template_and_parse_as_json_dum
         texts = writer.members(locations, rotations, values)
         for seq, (text, body) in enumerate(zip(texts, expected, strict=True)):
             message = messages.FrameMessage(seq=seq, time_s=seq / 30, body_json=text)
-            assert json.loads(message.json_text()) == json.loads(encode_json(messages.FrameMessage(seq, seq / 30, body).to_wire()))
+            wire = encode_json(messages.FrameMessage(seq, seq / 30, body).to_wire())
+            assert json.loads(message.json_text()) == json.loads(wire)
     assert len(writer._curve_templates) == 3  # one per set of curves at rest
     assert '"Mouth%Close":0.000000,' in writer.members(locations, rotations, curves)[0]  # as %.6f writes 0
     curves[2, 0] = np.inf

@@ -35,6 +35,11 @@ class Procedural:
 
     def apply(self, curves: Float64Array, below_peaks: list[float], log_f0s: list[float]) -> None:
         """Frames' blinks, gaze and brows into ``curves`` (n, 61), frame after frame."""
+        write_procedural(curves, [self.draw(below_peaks, log_f0s)])
+
+    def draw(self, below_peaks: list[float], log_f0s: list[float]) -> tuple[list[float], list[tuple[float, float]], list[float]]:
+        """The next frames' blink values (NaN: not blinking), gaze (yaw, pitch) and brow
+        value, frame after frame (this session's own random draws, in order)."""
         blinks, gazes, brows = [], [], []
         for below_peak, log_f0 in zip(below_peaks, log_f0s, strict=True):
             speaking = below_peak > SPEECH_BELOW_PEAK
@@ -42,25 +47,7 @@ class Procedural:
             blinks.append(self._blink())
             gazes.append(self._saccade(speaking))
             brows.append(self._brows(log_f0))
-        blink = np.array(blinks)
-        has_blink = ~np.isnan(blink)
-        for name in ("EyeBlinkLeft", "EyeBlinkRight"):
-            curves[has_blink, CURVE_INDEX[name]] = blink[has_blink]
-        yaw, pitch = np.array(gazes).T
-        # Looking to the subject's left: left eye out, right eye in (ARKit's sides).
-        for names, values in (
-            (("EyeLookOutLeft", "EyeLookInRight"), np.maximum(yaw, 0.0)),
-            (("EyeLookInLeft", "EyeLookOutRight"), np.maximum(-yaw, 0.0)),
-            (("EyeLookUpLeft", "EyeLookUpRight"), np.maximum(pitch, 0.0)),
-            (("EyeLookDownLeft", "EyeLookDownRight"), np.maximum(-pitch, 0.0)),
-            (("LeftEyeYaw", "RightEyeYaw"), 0.52 * yaw),  # radians, as the app sends; 1.0 of the shapes ~ 30 degrees
-            (("LeftEyePitch", "RightEyePitch"), -0.52 * pitch),
-        ):
-            for name in names:
-                curves[:, CURVE_INDEX[name]] = values
-        brow = np.array(brows)
-        curves[:, CURVE_INDEX["BrowInnerUp"]] = brow
-        curves[:, CURVE_INDEX["BrowOuterUpLeft"]] = curves[:, CURVE_INDEX["BrowOuterUpRight"]] = 0.7 * brow
+        return blinks, gazes, brows
 
     def _blink(self) -> float:
         """This frame's blink value; NaN: not blinking (the shapes' value stays)."""
@@ -98,3 +85,27 @@ class Procedural:
             target = min(0.6, max(0.0, 4.0 * (log_f0 - self._pitch_mean - 0.05)))
         self._brow += (0.5 if target > self._brow else 0.12) * (target - self._brow)
         return self._brow
+
+
+def write_procedural(curves: Float64Array, draws: list[tuple[list[float], list[tuple[float, float]], list[float]]]) -> None:
+    """``draws`` (each session's ``Procedural.draw``, in the order of its rows of
+    ``curves``) written into ``curves``: one numpy pass for every session of a pass."""
+    blink = np.array([value for blinks, _, _ in draws for value in blinks])
+    has_blink = ~np.isnan(blink)
+    for name in ("EyeBlinkLeft", "EyeBlinkRight"):
+        curves[has_blink, CURVE_INDEX[name]] = blink[has_blink]
+    yaw, pitch = np.array([gaze for _, gazes, _ in draws for gaze in gazes]).reshape(-1, 2).T
+    # Looking to the subject's left: left eye out, right eye in (ARKit's sides).
+    for names, values in (
+        (("EyeLookOutLeft", "EyeLookInRight"), np.maximum(yaw, 0.0)),
+        (("EyeLookInLeft", "EyeLookOutRight"), np.maximum(-yaw, 0.0)),
+        (("EyeLookUpLeft", "EyeLookUpRight"), np.maximum(pitch, 0.0)),
+        (("EyeLookDownLeft", "EyeLookDownRight"), np.maximum(-pitch, 0.0)),
+        (("LeftEyeYaw", "RightEyeYaw"), 0.52 * yaw),  # radians, as the app sends; 1.0 of the shapes ~ 30 degrees
+        (("LeftEyePitch", "RightEyePitch"), -0.52 * pitch),
+    ):
+        for name in names:
+            curves[:, CURVE_INDEX[name]] = values
+    brow = np.array([value for _, _, brows in draws for value in brows])
+    curves[:, CURVE_INDEX["BrowInnerUp"]] = brow
+    curves[:, CURVE_INDEX["BrowOuterUpLeft"]] = curves[:, CURVE_INDEX["BrowOuterUpRight"]] = 0.7 * brow

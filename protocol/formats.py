@@ -156,7 +156,8 @@ class LiveLinkJson:
         rounded_locations = np.round(locations, DECIMALS) + 0.0
         joints = np.concatenate([rounded_locations, np.round(rotations, DECIMALS)], axis=-1)
         values = joints.reshape(len(joints), -1) + 0.0  # per joint: its location, then its rotation
-        if not np.isfinite(values).all():
+        curve_values = None if curves is None or not self._curve_names else np.round(curves, DECIMALS) + 0.0
+        if not np.isfinite(values).all() or (curve_values is not None and not np.isfinite(curve_values).all()):
             raise ValueError("a frame with a non-finite number is not JSON")
         template = self.template
         if self._rest is not None and len(values):
@@ -165,12 +166,9 @@ class LiveLinkJson:
                 template, left = self._template_for(fixed)
                 values = values[:, left]
         texts = [template % tuple(frame) for frame in values.tolist()]
-        if curves is None or not self._curve_names:
+        if curve_values is None:
             return texts
-        curve_values = np.round(curves, DECIMALS) + 0.0
-        if not np.isfinite(curve_values).all():
-            raise ValueError("a frame with a non-finite number is not JSON")
-        zero = (curve_values == 0.0).all(axis=0) if len(curve_values) else np.zeros(len(self._curve_names), dtype=bool)
+        zero = (curve_values == 0.0).all(axis=0)
         curve_template = self._curves_template_for(zero)
         left_values = curve_values[:, ~zero].tolist()
         return [text + curve_template % tuple(frame) for text, frame in zip(texts, left_values, strict=True)]

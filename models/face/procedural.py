@@ -33,10 +33,6 @@ class Procedural:
         self._pitch_mean = 0.0
         self._brow = 0.0
 
-    def apply(self, curves: Float64Array, below_peaks: list[float], log_f0s: list[float]) -> None:
-        """Frames' blinks, gaze and brows into ``curves`` (n, 61), frame after frame."""
-        write_procedural(curves, [self.draw(below_peaks, log_f0s)])
-
     def draw(self, below_peaks: list[float], log_f0s: list[float]) -> tuple[list[float], list[tuple[float, float]], list[float]]:
         """The next frames' blink values (NaN: not blinking), gaze (yaw, pitch) and brow
         value, frame after frame (this session's own random draws, in order)."""

@@ -204,11 +204,12 @@ async def _all_running(replicas: list[Replica], count: int, began: float) -> lis
     return per_replica
 
 
-async def _drain(drained: Replica, stats_socket: str, ws_url: str, tcp_url: str) -> tuple[float, list[Any], float]:
-    """Drain a replica: out of the rotation within a check or two, no new session on it
-    (how long it took, the newcomers' outcomes, how many of them it started)."""
-    drained.process.send_signal(signal.SIGTERM)
-    drain_began = time.monotonic()
+async def _drained(
+    drained: Replica, drain_began: float, stats_socket: str, ws_url: str, tcp_url: str
+) -> tuple[float, list[Any], float]:
+    """A replica told to drain at ``drain_began``: out of the rotation within a check or
+    two, no new session on it (how long it took, the newcomers' outcomes, how many of
+    them it started)."""
     await _until_states(stats_socket, {"replica1": "DOWN"})
     out_of_rotation_s = time.monotonic() - drain_began
     started_before = await _metric(drained.ws_port, "gesturestream_sessions_started_total")
@@ -235,8 +236,9 @@ async def _scenario(
     all_started_s = time.monotonic() - began
 
     drained = replicas[0]
+    drained.process.send_signal(signal.SIGTERM)
     drain_began = time.monotonic()
-    out_of_rotation_s, newcomers, newcomers_on_drained = await _drain(drained, stats_socket, ws_url, tcp_url)
+    out_of_rotation_s, newcomers, newcomers_on_drained = await _drained(drained, drain_began, stats_socket, ws_url, tcp_url)
 
     # Kill replica 2: its sessions are lost; they start again through the balancer.
     replicas[1].process.kill()

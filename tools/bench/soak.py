@@ -12,6 +12,7 @@ extra, a plot beside it (``<output>.png``).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -25,17 +26,12 @@ FPS = 30.0
 
 def _rss_mb(pid: int) -> float:
     """RSS of ``pid`` and its children (the inference process), MB."""
+    from gesturestream.tools.bench.measure import child_pids, rss_kb
+
     total_kb = 0
-    pids = [pid]
-    children = Path(f"/proc/{pid}/task/{pid}/children")
-    if children.exists():
-        pids += [int(p) for p in children.read_text().split()]
-    for one in pids:
-        try:
-            status = Path(f"/proc/{one}/status").read_text()
-            total_kb += next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:"))
-        except (OSError, StopIteration):
-            pass
+    for one in [pid, *child_pids(pid)]:
+        with contextlib.suppress(OSError):  # gone meanwhile
+            total_kb += rss_kb(one)
     return round(total_kb / 1024, 1)
 
 

@@ -34,6 +34,7 @@ ERROR_CODES: dict[str, str] = {
     "server_full": "the server holds its maximum number of sessions",
     "server_busy": "the inference has no room for another speech session now (its measured load); try later or elsewhere",
     "subject_in_use": "start names a LiveLink subject that another live session (or another skeleton) has",
+    "unmappable_skeleton": "start.target_skeleton cannot carry the served motion (the message names the missing humanoid bones)",
     "start_timeout": "no start within the handshake time",
     "idle_timeout": "a speech session sent nothing for too long; its slot is freed",
     "shutting_down": "the server is stopping",

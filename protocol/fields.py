@@ -12,6 +12,9 @@ from gesturestream.protocol.errors import PeerError
 # Session times (duration_s, at_s, word times) are bounded so that frame arithmetic on
 # them stays finite: a week of session time is far beyond any real session.
 MAX_SESSION_TIME_S = 7 * 24 * 3600.0
+# The coordinate conventions a client may name (a session's frames, an uploaded rig's
+# numbers): models/motion/conventions.CONVENTIONS has one of each.
+COORDINATES = ("authored", "unreal", "unity")
 
 
 def invalid(message: str) -> PeerError:

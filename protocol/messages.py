@@ -16,6 +16,7 @@ import msgpack
 
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.fields import (
+    COORDINATES,
     MAX_SESSION_TIME_S,
     check_keys,
     choice,
@@ -41,13 +42,13 @@ from gesturestream.protocol.sources.speech import (
     Word,
     Words,
 )
+from gesturestream.protocol.target_skeleton import TargetSkeletonSpec, parse_target_skeleton
 
 PROTOCOL_VERSION = 1
 FRAME_FORMATS = ("livelink", "livelink-euler", "arrays")
 ENCODINGS = ("json", "msgpack")
 PACINGS = ("realtime", "asap")
 ROTATION_ORDERS = ("xyzw", "wxyz")
-COORDINATES = ("authored", "unreal", "unity")
 MAX_SUBJECT_CHARS = 64
 # Re-exported for the modules that import them from here: each source's own names.
 __all__ = [
@@ -81,6 +82,8 @@ class Start:
     vmc_port: int | None = None  # this session also as VMC bundles to the client's own host, this port
     livelinkface_port: int | None = None  # this session's face also as Live Link Face packets to the client's host
     face_subject: str | None = None  # a Live Link Face phone subject whose face this session's frames carry
+    # The skeleton this session's frames come in (a preset or the client's rig); None: the source's.
+    target_skeleton: TargetSkeletonSpec | None = None
     options: SourceOptions = field(default_factory=ClipOptions)
 
     def __post_init__(self) -> None:
@@ -309,6 +312,7 @@ def _parse_start(obj: dict[str, Any]) -> Start:
         vmc_port=vmc_port,
         livelinkface_port=livelinkface_port,
         face_subject=face_subject,
+        target_skeleton=parse_target_skeleton(obj.get("target_skeleton")),
         options=blocks[source],
     )
 

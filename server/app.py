@@ -25,6 +25,7 @@ from websockets.http11 import Request, Response
 
 from gesturestream.models.motion.clips import BUNDLED_CLIP_DIR, ClipLibrary
 from gesturestream.models.motion.humanoid import HumanoidMap, bundled_maps
+from gesturestream.models.motion.skeleton_map import TargetSkeleton, preset_names
 from gesturestream.models.speech.onnx_model import OnnxGestureModel
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import Start
@@ -48,6 +49,7 @@ from gesturestream.server.proxies import parse_networks
 from gesturestream.server.sinks import SINKS, Sink, SinkContext, SinkPlugin, build_session_sinks, build_sinks
 from gesturestream.server.sources import Source, SourceContext, SourceSession, default_sources, source_registry
 from gesturestream.server.sources.speech import SpeechSource
+from gesturestream.server.target_skeletons import TargetSkeletons
 from gesturestream.server.transports import TcpTransport, WebSocketTransport
 from gesturestream.server.viewer import viewer_response
 
@@ -74,6 +76,7 @@ class GestureServer:
         self.sink_plugins = sink_plugins
         humanoid_map = HumanoidMap.load(config.humanoid_map) if config.humanoid_map is not None else None
         self.sink_context = SinkContext(self.metrics, self.library, humanoid_map)
+        self.targets = TargetSkeletons(self.library, humanoid_map)  # start.target_skeleton's maps, shared
         # By name: what a start's ``source`` opens (server/sources/); started in start().
         self.sources = source_registry((*default_sources(config, self.metrics, model), *extra_sources))
         self.stopping = asyncio.Event()
@@ -169,7 +172,9 @@ class GestureServer:
         self.sinks = await build_sinks(config.sinks, self.sink_context, self.sink_plugins)
         if config.livelinkface_port is not None:
             self.face_input = await FaceInput.listen(config.host, config.livelinkface_port, self.metrics)
-        sources_context = SourceContext(config, self.metrics, self.library, self.sinks, self.sessions, self.face_input)
+        sources_context = SourceContext(
+            config, self.metrics, self.library, self.sinks, self.sessions, self.face_input, self.targets
+        )
         for source in self.sources.values():
             await source.start(sources_context)
         # Both listeners are plain: each connection is judged at accept, then its TLS
@@ -290,7 +295,10 @@ class GestureServer:
             return _respond(connection, HTTPStatus.OK, body + "\n", "application/json")
         if path == "/humanoid":  # the viewer's avatar: humanoid bone -> joint, per skeleton it may serve
             maps = [self.sink_context.humanoid_map] if self.sink_context.humanoid_map is not None else []
-            body = json.dumps({"maps": [{"name": m.name, "bones": m.bones} for m in [*maps, *bundled_maps()]]})
+            # maps: the served skeletons'; rigs: the target presets' (a glTF avatar with their names)
+            served = [{"name": m.name, "bones": m.bones} for m in [*maps, *bundled_maps()]]
+            rigs = [{"name": name, "bones": TargetSkeleton.preset(name).humanoid.bones} for name in preset_names()]
+            body = json.dumps({"maps": served, "rigs": rigs})
             return _respond(connection, HTTPStatus.OK, body + "\n", "application/json")
         if path == "/metrics":
             return _respond(connection, HTTPStatus.OK, self.metrics.render(), "text/plain; version=0.0.4; charset=utf-8")

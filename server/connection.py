@@ -38,6 +38,7 @@ from gesturestream.server.face_input import FaceInput
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sinks import Sink
 from gesturestream.server.sources import Source, SourceSession
+from gesturestream.server.target_skeletons import TargetSkeletons
 from gesturestream.server.transports import Transport
 
 log = logging.getLogger(__name__)
@@ -60,6 +61,7 @@ class ConnectionHost(Protocol):
     subjects: SubjectRegistry
     sessions: dict[str, SourceSession]
     face_input: FaceInput | None  # phones' faces, with --livelinkface-port
+    targets: TargetSkeletons  # start.target_skeleton's maps
 
     def take_slot(self) -> bool: ...
     def release_slot(self) -> None: ...
@@ -182,6 +184,8 @@ async def _handshake(transport: Transport, server: ConnectionHost, session_id: s
                 raise PeerError("draining", "this server is draining and starts no new session: start it again (elsewhere)")
             if refusal is not None:
                 raise refusal
+            if message.target_skeleton is not None:  # built off the loop; refused here if it cannot be
+                await server.targets.prepare(server.sources[message.source].skeleton(), message.target_skeleton)
             if not server.take_slot():
                 raise PeerError("server_full", f"the server holds its maximum of {config.max_sessions} sessions")
             try:
@@ -216,8 +220,12 @@ async def _room_for(start: Start, server: ConnectionHost) -> PeerError | None:
 
 
 def _joint_names(start: Start, server: ConnectionHost) -> tuple[str, ...]:
-    """The bones this session will stream (what a LiveLink subject caches)."""
-    return tuple(server.sources[start.source].skeleton().names)
+    """The bones this session will stream (what a LiveLink subject caches): its source's,
+    or its target skeleton's (``unmappable_skeleton`` for one that cannot be mapped)."""
+    skeleton = server.sources[start.source].skeleton()
+    if start.target_skeleton is None:
+        return skeleton.names
+    return server.targets.mapping(skeleton, start.target_skeleton).skeleton.names
 
 
 def _authorized(start: Start, server: ConnectionHost) -> bool:

@@ -36,9 +36,15 @@ SKELETON: dict[str, tuple[str | None, tuple[float, float, float]]] = {
 }
 
 
-def write_vrm(path: Path, seed: int = 0, perfect_sync: bool = False) -> Path:
+def write_vrm(
+    path: Path, seed: int = 0, perfect_sync: bool = False, vrm0: bool = False, plain_names: dict[str, str] | None = None
+) -> Path:
     """``perfect_sync``: the mouth's morph is also a custom expression named as ARKit's
-    ``jawOpen`` (as perfect-sync avatars name theirs)."""
+    ``jawOpen`` (as perfect-sync avatars name theirs). ``vrm0``: a VRM 0.x file instead
+    (the ``VRM`` extension: its humanoid a list, its expressions blend shape groups with
+    weights 0-100), facing -Z as 0.x avatars do (the hips node turned half a turn).
+    ``plain_names``: a plain glTF humanoid instead, no VRM extension, its bone nodes
+    named by this map from the VRM bone names (e.g. Mixamo's ``mixamorig:Hips``)."""
     rng = np.random.default_rng(seed)
     names = list(SKELETON)
     world_position: dict[str, np.ndarray] = {}
@@ -126,11 +132,35 @@ def write_vrm(path: Path, seed: int = 0, perfect_sync: bool = False) -> Path:
             }
         },
     }
+    if vrm0:
+        _as_vrm0(gltf, names, perfect_sync)
+    if plain_names is not None:
+        del gltf["extensions"], gltf["extensionsUsed"]
+        for node in gltf["nodes"]:
+            node["name"] = plain_names.get(node["name"], node["name"])
     text = json.dumps(gltf).encode()
     text += b" " * (-len(text) % 4)
     body = struct.pack("<II", len(text), 0x4E4F534A) + text + struct.pack("<II", len(binary), 0x004E4942) + binary
     path.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body)
     return path
+
+
+def _as_vrm0(gltf: dict, names: list[str], perfect_sync: bool) -> None:
+    gltf["extensionsUsed"] = ["VRM"]
+    del gltf["extensions"]["VRMC_vrm"]
+    groups = [{"name": "A", "presetName": "a", "binds": [{"mesh": 0, "index": 0, "weight": 100}]}]
+    if perfect_sync:
+        groups.append({"name": "jawOpen", "presetName": "unknown", "binds": [{"mesh": 0, "index": 0, "weight": 100}]})
+    gltf["extensions"]["VRM"] = {
+        "exporterVersion": "gesturestream tests/vrm_builder.py",
+        "specVersion": "0.0",
+        "meta": {"title": "gesturestream test avatar (VRM 0.x)", "version": "1", "author": "gesturestream tests",
+                 "allowedUserName": "Everyone", "commercialUssageName": "Disallow", "licenseName": "Other"},
+        "humanoid": {"humanBones": [{"bone": name, "node": index, "useDefaultValues": True} for index, name in enumerate(names)]},
+        "blendShapeMaster": {"blendShapeGroups": groups},
+    }  # fmt: skip
+    hips = gltf["nodes"][names.index("hips")]
+    hips["rotation"] = (Rotation.from_euler("y", 180, degrees=True) * Rotation.from_quat(hips["rotation"])).as_quat().tolist()
 
 
 # Where a leaf bone's box goes (the T-pose's world directions) and each box's half width.

@@ -14,18 +14,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.face.model import (
-    CONTEXT_AFTER_ROWS,
-    CONTEXT_BEFORE_ROWS,
-    INPUT_DIM,
-    N_MELS,
-    ROWS_PER_FRAME,
-    SPEECH_BELOW_PEAK,
-    VISEMES,
-    WINDOW_ROWS,
-    silence_input_row,
-    subtract_spectral_mean,
-)
+from gesturestream.models.face.inputs import INPUT_DIM, N_MELS, silence_input_row, subtract_spectral_mean
+from gesturestream.models.face.model import CONTEXT_AFTER_ROWS, CONTEXT_BEFORE_ROWS, ROWS_PER_FRAME, VISEMES, WINDOW_ROWS
+from gesturestream.models.face.procedural import SPEECH_BELOW_PEAK
 
 
 def windows_index(utterance_frames: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:

@@ -27,7 +27,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gesturestream.models.face.arkit import ARKIT_CURVES, CURVE_INDEX
-from gesturestream.models.face.procedural import SPEECH_BELOW_PEAK, Procedural, write_procedural
+from gesturestream.models.face.inputs import (
+    N_MELS,
+    SILENCE_BELOW_PEAK,
+    FaceInputs,
+    silence_input_row,
+    stateless_rows,
+    subtract_spectral_means,
+)
+from gesturestream.models.face.procedural import Procedural, write_procedural
 
 Float32Array = NDArray[np.float32]
 Float64Array = NDArray[np.float64]
@@ -78,21 +86,7 @@ CONTEXT_BEFORE_ROWS = 8  # 60 Hz feature rows before a frame's two rows (133 ms)
 CONTEXT_AFTER_ROWS = 8  # and after them
 SMOOTHING = np.array([0.25, 0.5, 0.25])  # across frames, centred: one frame of look-ahead more
 ROWS_PER_FRAME = 2
-N_MELS = 64
-INPUT_DIM = N_MELS + 2  # spectral shape, loudness below the running peak, voicing
 WINDOW_ROWS = CONTEXT_BEFORE_ROWS + ROWS_PER_FRAME + CONTEXT_AFTER_ROWS
-PEAK_DECAY_PER_ROW = 1.0 / 120.0  # the loudness peak follower falls 1 nat (8.7 dB) in 2 s
-PEAK_START = -3.0  # log RMS the follower starts from (RMS 0.05, quiet speech)
-SILENCE_BELOW_PEAK = -10.0  # the loudness input of padding rows (digital silence is ~-11)
-
-
-def silence_input_row() -> Float32Array:
-    """``(1, INPUT_DIM)``: the network's input row (before normalisation) for digital
-    silence, what pads the windows before a session's first row and after its last
-    (and each training utterance's)."""
-    row = np.zeros((1, INPUT_DIM), np.float32)
-    row[0, N_MELS] = SILENCE_BELOW_PEAK
-    return row
 
 
 def face_rows_needed(frame: int) -> int:
@@ -130,46 +124,6 @@ def shape_matrix() -> Float64Array:
         for name, value in VISEME_SHAPES[viseme].items():
             matrix[row, CURVE_INDEX[name]] = value
     return matrix
-
-
-class FaceInputs:
-    """Raw audio feature rows ``(n, 67)`` (models/audio_features: log mel, log RMS, log
-    F0, voicing) to the network's rows ``(n, INPUT_DIM)``: the mel spectrum's shape (its
-    mean over bands removed: the level and the microphone's gain drop out), loudness
-    below a decaying running peak, voicing. Streaming: the peak is the only state, so
-    training (a whole utterance) and a session (chunk by chunk) give the same rows."""
-
-    def __init__(self) -> None:
-        self._peak = PEAK_START
-
-    def rows(self, raw: Float32Array) -> Float32Array:
-        raw = np.asarray(raw, np.float32)
-        out = np.empty((raw.shape[0], INPUT_DIM), np.float32)
-        mel = raw[:, :N_MELS]
-        out[:, :N_MELS] = mel - mel.mean(axis=1, keepdims=True)
-        peak = self._peak
-        for index, loudness in enumerate(raw[:, N_MELS].tolist()):
-            peak = max(loudness, peak - PEAK_DECAY_PER_ROW)
-            out[index, N_MELS] = loudness - peak
-        self._peak = peak
-        out[:, N_MELS + 1] = raw[:, N_MELS + 2]
-        return out
-
-
-SPECTRAL_MEAN_RATE = 1.0 / 120.0  # per speech row: the mean spectrum follows over ~2 s of speech
-
-
-def subtract_spectral_mean(rows: Float32Array, mean: Float32Array) -> tuple[Float32Array, Float32Array]:
-    """The rows' mel shape less the speaker's and channel's long-term spectrum (a running
-    mean over speech rows only, from ``mean``), and the mean after them: what stays is
-    what the mouth changes. The same row by row, however the rows come."""
-    out = rows.copy()
-    mean = mean.astype(np.float32, copy=True)
-    for index in range(len(rows)):
-        if rows[index, N_MELS] > SPEECH_BELOW_PEAK:
-            mean += SPECTRAL_MEAN_RATE * (rows[index, :N_MELS] - mean)
-        out[index, :N_MELS] -= mean
-    return out, mean
 
 
 @dataclass(frozen=True)
@@ -246,6 +200,7 @@ class FaceStream:
         self._meta_start = 0
         self._probabilities: list[Float64Array] = []  # per frame from _probabilities_start
         self._probabilities_start = 0
+        self._raw_waiting: list[Float32Array] = []  # raw rows pushed since the last advance
         self._curves: dict[int, Float64Array] = {}
         self._next_frame = 0  # next frame to turn into curves
         self._finished = False
@@ -260,17 +215,20 @@ class FaceStream:
         return ((silence_input_row() - self.model.mean) / self.model.std).astype(np.float32)
 
     def push_rows(self, raw: Float32Array) -> None:
-        """Raw feature rows in; their curves are made at the next ``advance`` (or, for
-        many sessions at once, ``advance_faces``)."""
+        """Raw feature rows in; they are read, and their curves made, at the next
+        ``advance`` (or, for many sessions at once, ``advance_faces``)."""
         if not len(raw):
             return
-        rows = self._inputs.rows(raw)
-        if self._spectral_mean is not None:
-            rows, self._spectral_mean = subtract_spectral_mean(rows, self._spectral_mean)
-        self._loudness.extend(rows[:, N_MELS].tolist())
-        self._pitch.extend(np.asarray(raw, np.float32)[:, N_MELS + 1].tolist())
-        self._rows = np.concatenate([self._rows, ((rows - self.model.mean) / self.model.std).astype(np.float32)])
+        self._raw_waiting.append(np.asarray(raw, np.float32))
         self.waiting = True
+
+    def _keep_rows(self, normalised: Float32Array, loudness: list[float], pitch: list[float]) -> None:
+        """This session's share of the rows ``_take_raw_rows`` read: the network's rows, each
+        row's log RMS below the peak and its log F0."""
+        self._raw_waiting = []
+        self._loudness.extend(loudness)
+        self._pitch.extend(pitch)
+        self._rows = np.concatenate([self._rows, normalised])
 
     def finish(self) -> None:
         """No more rows: the last frames' windows are padded with silence."""
@@ -351,6 +309,62 @@ class FaceStream:
             self._meta_start += meta_drop
 
 
+def _take_raw_rows(streams: list[FaceStream]) -> None:
+    """Every stream's raw rows pushed since its last advance, read in one pass (the
+    row-wise part in one numpy call for all; the running peak and spectral mean per
+    stream, in order)."""
+    taking = [stream for stream in streams if stream._raw_waiting]
+    if not taking:
+        return
+    parts = [part for stream in taking for part in stream._raw_waiting]
+    raw = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    rows = stateless_rows(raw)
+    spans, at = [], 0
+    for stream in taking:
+        count = sum(len(part) for part in stream._raw_waiting)
+        spans.append((at, count))
+        rows[at : at + count, N_MELS] = stream._inputs.below_peak(rows[at : at + count, N_MELS].tolist())
+        at += count
+    model = taking[0].model
+    if model.spectral_mean_start is not None:
+        means = [stream._spectral_mean for stream in taking]
+        assert all(mean is not None for mean in means)
+        for stream, mean in zip(taking, subtract_spectral_means(rows, spans, means), strict=True):  # type: ignore[arg-type]
+            stream._spectral_mean = mean
+    normalised = ((rows - model.mean) / model.std).astype(np.float32)
+    loudness, pitch = rows[:, N_MELS].tolist(), raw[:, N_MELS + 1].tolist()
+    for stream, (at, count) in zip(taking, spans, strict=True):
+        stream._keep_rows(normalised[at : at + count], loudness[at : at + count], pitch[at : at + count])
+
+
+def _mouth_curves(
+    model: FaceModel,
+    probabilities: Float64Array,
+    rows: tuple[list[int], list[int], list[int]],
+    loudness: list[float],
+    pitch: list[float],
+) -> tuple[Float64Array, Float64Array, Float64Array]:
+    """Every ready frame's curves from its viseme probabilities (its previous, own and next
+    rows in ``probabilities``) and its loudness and F0 rows; with each frame's loudness
+    below the peak and F0, what the procedural parts read."""
+    before, own, after = rows
+    smoothed = SMOOTHING[0] * probabilities[before] + SMOOTHING[1] * probabilities[own] + SMOOTHING[2] * probabilities[after]
+    closure = np.clip(2.0 * probabilities[own, VISEMES.index("PBM")], 0.0, 1.0)
+    below_peak = np.array(loudness).reshape(-1, ROWS_PER_FRAME).mean(axis=1)
+    frame_pitch = np.array(pitch).reshape(-1, ROWS_PER_FRAME).max(axis=1)
+    curves = np.einsum("nv,vc->nc", smoothed, model.shapes)  # not BLAS: a row's sums never depend on the batch
+    # Louder speech opens the jaw wider, quieter less: 0.6 .. 1.3 of the shape; and the
+    # whole mouth fades to rest as the voice falls to a pause's level (3 to 6 nats, 26
+    # to 52 dB, below the running peak), whatever the network guesses there.
+    curves[:, JAW_SCALED] *= np.clip(1.3 + 0.25 * below_peak, 0.6, 1.3)[:, None]
+    curves[:, MOUTH] *= np.clip((below_peak + 6.0) / 3.0, 0.0, 1.0)[:, None]
+    # Lips meet on p/b/m whatever the jaw does: MouthClose follows the jaw as far as the
+    # closure's probability (the frame's own, sharper than the smoothing's).
+    jaw, close = CURVE_INDEX["JawOpen"], CURVE_INDEX["MouthClose"]
+    curves[:, close] = np.maximum(curves[:, close], closure * curves[:, jaw])
+    return curves, below_peak, frame_pitch
+
+
 def advance_faces(streams: list[FaceStream]) -> None:
     """Curves for every frame the rows allow, of many sessions (one face model) at once:
     one network call for every waiting window, the curves of every frame in one
@@ -362,6 +376,7 @@ def advance_faces(streams: list[FaceStream]) -> None:
     streams = [stream for stream in streams if stream.waiting]
     if not streams:
         return
+    _take_raw_rows(streams)
     model = streams[0].model
     spans = [stream._window_span() for stream in streams]
     waiting = [(stream, span) for stream, span in zip(streams, spans, strict=True) if span[1] > span[0]]
@@ -389,20 +404,7 @@ def advance_faces(streams: list[FaceStream]) -> None:
         loudness += rows[3]
         pitch += rows[4]
     probabilities = np.array(probabilities_list)
-    smoothed = SMOOTHING[0] * probabilities[before] + SMOOTHING[1] * probabilities[own] + SMOOTHING[2] * probabilities[after]
-    closure = np.clip(2.0 * probabilities[own, VISEMES.index("PBM")], 0.0, 1.0)
-    below_peak = np.array(loudness).reshape(-1, ROWS_PER_FRAME).mean(axis=1)
-    frame_pitch = np.array(pitch).reshape(-1, ROWS_PER_FRAME).max(axis=1)
-    curves = np.einsum("nv,vc->nc", smoothed, model.shapes)  # not BLAS: a row's sums never depend on the batch
-    # Louder speech opens the jaw wider, quieter less: 0.6 .. 1.3 of the shape; and the
-    # whole mouth fades to rest as the voice falls to a pause's level (3 to 6 nats, 26
-    # to 52 dB, below the running peak), whatever the network guesses there.
-    curves[:, JAW_SCALED] *= np.clip(1.3 + 0.25 * below_peak, 0.6, 1.3)[:, None]
-    curves[:, MOUTH] *= np.clip((below_peak + 6.0) / 3.0, 0.0, 1.0)[:, None]
-    # Lips meet on p/b/m whatever the jaw does: MouthClose follows the jaw as far as the
-    # closure's probability (the frame's own, sharper than the smoothing's).
-    jaw, close = CURVE_INDEX["JawOpen"], CURVE_INDEX["MouthClose"]
-    curves[:, close] = np.maximum(curves[:, close], closure * curves[:, jaw])
+    curves, below_peak, frame_pitch = _mouth_curves(model, probabilities, (before, own, after), loudness, pitch)
     # Each session's blinks, gaze and brows, drawn in its own order, written at once.
     below_peaks, pitches, at = below_peak.tolist(), frame_pitch.tolist(), 0
     draws = []

@@ -239,10 +239,7 @@ class Retarget:
             if child is None:
                 continue
             joint, child_joint = self.skeleton.names.index(self.map.bones[name]), self.skeleton.names.index(child)
-            swing = rotation_between(positions[child_joint] - positions[joint], self.basis @ np.array(target_character))
-            subtree = [k for k in range(len(parents)) if _descends(k, joint, parents)]
-            positions[subtree] = positions[joint] + (positions[subtree] - positions[joint]) @ swing.T
-            world[subtree] = swing @ world[subtree]
+            swing_subtree(positions, world, parents, joint, child_joint, self.basis @ np.array(target_character))
         return positions, world
 
     def poses(self, translations: FloatArray, rotations: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -279,12 +276,26 @@ def humanoid_positions(retarget: Retarget, hips: FloatArray, rotations: FloatArr
     return positions
 
 
-def _descends(joint: int, ancestor: int, parents: tuple[int, ...]) -> bool:
-    while joint >= 0:
-        if joint == ancestor:
-            return True
-        joint = parents[joint]
-    return False
+def swing_subtree(
+    positions: FloatArray, world: FloatArray, parents: tuple[int, ...], joint: int, child: int, direction: FloatArray
+) -> None:
+    """Turn ``joint``'s subtree about ``joint`` (in place: world positions (J, 3) and world
+    rotation matrices (J, 3, 3)) by the smallest rotation that points ``joint`` -> ``child``
+    along ``direction``."""
+    swing = rotation_between(positions[child] - positions[joint], direction)
+    subtree = subtree_of(joint, parents)
+    positions[subtree] = positions[joint] + (positions[subtree] - positions[joint]) @ swing.T
+    world[subtree] = swing @ world[subtree]
+
+
+def subtree_of(joint: int, parents: tuple[int, ...]) -> list[int]:
+    """``joint`` and every joint below it. Joints are in depth-first order (every parent
+    before its children, a subtree contiguous), so the subtree runs from ``joint`` to the
+    first later joint whose parent comes before it."""
+    end = joint + 1
+    while end < len(parents) and parents[end] >= joint:
+        end += 1
+    return list(range(joint, end))
 
 
 def rotation_between(source: FloatArray, target: FloatArray) -> FloatArray:

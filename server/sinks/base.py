@@ -7,7 +7,8 @@ block, its command-line options (the same for ``serve`` and the tools that send 
 themselves: ``track``, ``replay``, ``play-bvh``) and how it is built: once for the server
 (``build``, from its settings in ``ServerConfig.sinks``) and, if a ``start`` may ask for
 one, per session (``for_session``). A built ``Sink`` opens one ``SinkStream`` per session
-(its subject, skeleton and curve names); the session publishes each frame
+(its subject, skeleton, curve names and, for a session in a target skeleton, that
+skeleton as a humanoid: what VMC needs of it); the session publishes each frame
 (``models/motion/frame.MotionFrame``) once, when it leaves, paced as the stream. Streams never
 block and never queue without bound (UDP has no backpressure: a datagram that cannot go
 now is lost).
@@ -23,7 +24,7 @@ from typing import Any, Literal, Protocol
 
 from gesturestream.models.motion.clips import ClipLibrary
 from gesturestream.models.motion.frame import MotionFrame
-from gesturestream.models.motion.humanoid import HumanoidMap
+from gesturestream.models.motion.humanoid import HumanoidMap, Retarget
 from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol.messages import Start
 from gesturestream.server.metrics import Metrics
@@ -53,7 +54,7 @@ class SinkStream(Protocol):
 class Sink(Protocol):
     name: str
 
-    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...]) -> SinkStream: ...
+    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...], humanoid: Retarget | None) -> SinkStream: ...
     def close(self) -> None: ...
 
 
@@ -76,9 +77,18 @@ class SinkPlugin(Protocol):
 class SessionOutputs:
     """One session's streams, one per sink: publish a pose to all of them."""
 
-    def __init__(self, sinks: list[Sink], subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> None:
-        self._describe = (subject, skeleton, curve_names)
-        self.streams = [sink.open(subject, skeleton, curve_names) for sink in sinks]
+    def __init__(
+        self,
+        sinks: list[Sink],
+        subject: str,
+        skeleton: Skeleton,
+        curve_names: tuple[str, ...] = (),
+        humanoid: Retarget | None = None,
+    ) -> None:
+        """``humanoid``: ``skeleton`` as a humanoid when it is a session's target skeleton
+        (None: a sink finds the served skeleton's own)."""
+        self._describe = (subject, skeleton, curve_names, humanoid)
+        self.streams = [sink.open(*self._describe) for sink in sinks]
         self._own_sinks: list[Sink] = []
 
     def add_own(self, sinks: list[Sink]) -> None:

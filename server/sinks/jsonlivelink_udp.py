@@ -12,15 +12,14 @@ import argparse
 from dataclasses import dataclass
 
 from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.humanoid import Retarget
 from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol.codec import encode_json
 from gesturestream.protocol.formats import livelink_datagram
-from gesturestream.protocol.messages import Start
+from gesturestream.protocol.messages import COORDINATES, Start
 from gesturestream.server.framer import Framer
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sinks.base import Role, SinkContext, UdpSink, UdpTarget, parse_host_port
-
-COORDINATES = ("authored", "unreal", "unity")
 
 
 @dataclass(frozen=True)
@@ -40,7 +39,9 @@ class JsonLiveLinkUdpSink(UdpSink):
         super().__init__(udp, metrics)
         self._coordinates = coordinates
 
-    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> _JsonLiveLinkStream:
+    def open(
+        self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = (), humanoid: Retarget | None = None
+    ) -> _JsonLiveLinkStream:
         return _JsonLiveLinkStream(self, subject, Framer(skeleton, "livelink", "xyzw", self._coordinates))
 
     def _count(self, metrics: Metrics) -> None:

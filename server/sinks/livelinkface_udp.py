@@ -18,6 +18,7 @@ import numpy as np
 
 from gesturestream.models.face.model import ARKIT_CURVES
 from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.humanoid import Retarget
 from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol.livelinkface import LiveLinkFacePacket, encode
 from gesturestream.protocol.messages import Start
@@ -37,7 +38,9 @@ class LiveLinkFaceSettings:
 class LiveLinkFaceSink(UdpSink):
     name = "livelinkface"
 
-    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> _LiveLinkFaceStream:
+    def open(
+        self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = (), humanoid: Retarget | None = None
+    ) -> _LiveLinkFaceStream:
         return _LiveLinkFaceStream(self, subject, curve_names)
 
     def _count(self, metrics: Metrics) -> None:

@@ -110,8 +110,12 @@ class VmcSink(UdpSink):
         super().__init__(udp, metrics)
         self._retargets = retargets
 
-    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = ()) -> VmcStream:
-        return VmcStream(self, self._retargets.get(skeleton), curve_names)
+    def open(
+        self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...] = (), humanoid: Retarget | None = None
+    ) -> VmcStream:
+        """``humanoid``: a session's target skeleton as a humanoid (its own rest pose and
+        map); else the served skeleton's, found here."""
+        return VmcStream(self, humanoid or self._retargets.get(skeleton), curve_names)
 
     def _count(self, metrics: Metrics) -> None:
         metrics.vmc_bundles_sent_total += 1

@@ -14,6 +14,7 @@ with an ``end_message``. The connection code (server/connection.py) knows only t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -23,6 +24,7 @@ from gesturestream.models.face.model import ARKIT_CURVES
 from gesturestream.models.motion.clips import ClipLibrary
 from gesturestream.models.motion.frame import MotionFrame
 from gesturestream.models.motion.skeleton import Skeleton
+from gesturestream.models.motion.skeleton_map import SkeletonMap
 from gesturestream.protocol.errors import PeerError
 from gesturestream.protocol.messages import ClientMessage, EndMessage, FrameMessage, Start
 from gesturestream.server.config import ServerConfig
@@ -31,6 +33,7 @@ from gesturestream.server.framer import Framer
 from gesturestream.server.metrics import Metrics
 from gesturestream.server.sendqueue import SendQueue
 from gesturestream.server.sinks import SessionOutputs, Sink
+from gesturestream.server.target_skeletons import TargetSkeletons
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,7 @@ class SourceContext:
     sinks: list[Sink]  # every session's outputs besides its connection (server/sinks/)
     sessions: dict[str, SourceSession]  # the live sessions, of every source (one is added as it opens)
     face_input: FaceInput | None = None  # phones' faces (serve --livelinkface-port), for start.face_subject
+    targets: TargetSkeletons | None = None  # start.target_skeleton's maps (None: a server that offers none)
 
 
 class SourceSession(Protocol):
@@ -112,7 +116,8 @@ class StreamCore:
     ``queue_frames``: the send queue's frame lane (realtime drops the oldest past it);
     ``curve_names``: the session's curves (``ready.curves``), none by default; a start
     with ``face_subject`` has the Live Link Face curves instead, the phone's, put on each
-    frame as it leaves (``with_phone_face``)."""
+    frame as it leaves (``with_phone_face``); a start with ``target_skeleton`` has its frames
+    in that skeleton (``in_target``: what the framer and the sinks are opened with)."""
 
     idle_timeout_s: float | None = None  # None: waits for input for ever (a clip session for its next play)
 
@@ -134,11 +139,29 @@ class StreamCore:
         self.phone_face = ctx.face_input if start.face_subject is not None else None
         if start.face_subject is not None:
             curve_names = ARKIT_CURVES
+        self.skeleton_map: SkeletonMap | None = None
+        if start.target_skeleton is not None:
+            assert ctx.targets is not None, "a server that takes target_skeleton gives its sources the maps"
+            self.skeleton_map = ctx.targets.mapping(skeleton, start.target_skeleton)  # built at the handshake
+            skeleton = self.skeleton_map.skeleton
         self.framer = Framer.for_start(skeleton, start, curve_names)
         self.queue = SendQueue(queue_frames or config.send_queue_frames, config.control_queue_messages)
         assert start.subject is not None  # named at the handshake
-        self.outputs = SessionOutputs(ctx.sinks, start.subject, skeleton, self.framer.curve_names)
+        humanoid = None if self.skeleton_map is None else self.skeleton_map.humanoid
+        self.outputs = SessionOutputs(ctx.sinks, start.subject, skeleton, self.framer.curve_names, humanoid)
         self.frames_made = 0
+
+    def in_target(self, frames: Sequence[MotionFrame]) -> list[MotionFrame]:
+        """``frames`` in the session's target skeleton, in one call (as they are without one)."""
+        if self.skeleton_map is None or not frames:
+            return list(frames)
+        translations = np.stack([frame.translations for frame in frames])
+        rotations = np.stack([frame.rotations for frame in frames])
+        mapped_translations, mapped_rotations = self.skeleton_map.frames(translations, rotations)
+        return [
+            MotionFrame(frame.seq, frame.time_s, t, r, frame.curves)
+            for frame, t, r in zip(frames, mapped_translations, mapped_rotations, strict=True)
+        ]
 
     def with_phone_face(self, frame: MotionFrame) -> MotionFrame:
         """The frame with the bound phone's latest face (at rest while none is fresh);

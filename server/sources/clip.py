@@ -90,9 +90,10 @@ class ClipSession(StreamCore):
         seq = self.frames_made
         self.frames_made += 1
         motion = self.with_phone_face(MotionFrame(seq, seq / self.fps, translations, rotations))  # a phone's face, if bound
+        (motion,) = self.in_target([motion])
         if self.outputs.streams:
             self.outputs.publish(motion)
-        return self.framer.frame(seq, motion.time_s, translations, rotations, motion.curves)
+        return self.framer.frame(seq, motion.time_s, motion.translations, motion.rotations, motion.curves)
 
     def frame_sent(self, message: FrameMessage, now: float) -> None:
         if self.start_time is not None:  # realtime: how late it left against its due time

@@ -97,7 +97,7 @@ class PoseSession(StreamCore):
         return MotionFrame(seq, landmarks.time_s, translations, rotations)
 
     def _send(self, frame: MotionFrame) -> None:
-        frame = self.with_phone_face(frame)
+        (frame,) = self.in_target([self.with_phone_face(frame)])
         (message,) = self.framer.motion_frames([frame])
         self.outputs.publish(frame)
         self.queue.offer_frame(message)

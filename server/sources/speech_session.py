@@ -222,6 +222,7 @@ class SpeechSession(StreamCore):
                         for frame in ready:
                             await self._send(frame, None)
                         continue
+                    ready = self.in_target(ready)
                     messages = self.framer.motion_frames(ready)
                     for frame, message in zip(ready, messages, strict=True):
                         await self._send(frame, message)
@@ -239,7 +240,7 @@ class SpeechSession(StreamCore):
                 await asyncio.sleep(wait)
             self.metrics.speech_pacing_lateness.add(max(0.0, -wait))
         if message is None:
-            frame = self.with_phone_face(frame)
+            (frame,) = self.in_target([self.with_phone_face(frame)])
             (message,) = self.framer.motion_frames([frame])
         self.outputs.publish(frame)  # every sink, paced as the stream
         if self.start.pacing == "realtime":

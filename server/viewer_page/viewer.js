@@ -288,11 +288,12 @@ function animate() {
 }
 animate();
 
-// ------------------------------------------------------------------ your avatar (VRM)
+// ------------------------------------------------------------------ your avatar (VRM, glTF)
 
-// A VRM 0.x / 1.0 file (three-vrm, vendored in vrm.bundle.min.js, MIT) by file picker or
-// drag and drop, driven by the served motion through the server's humanoid map (GET
-// /humanoid: humanoid bone -> served joint). Rest-pose aware: each of the avatar's
+// A VRM 0.x / 1.0 file (three-vrm, vendored in vrm.bundle.min.js, MIT) or a glTF humanoid
+// whose bones are named as a rig the server knows (GET /humanoid's rigs: Mixamo, the UE5
+// mannequin, VRM's names) by file picker or drag and drop, driven by the served motion
+// through the server's humanoid map (GET /humanoid's maps: humanoid bone -> served joint). Rest-pose aware: each of the avatar's
 // normalized humanoid bones (three-vrm's: identity in its T-pose) is turned so that its
 // bone points where the served bone points in world space (the direction to the next
 // humanoid bone; for the trunk also its side axis, so it twists as the body does),
@@ -301,10 +302,12 @@ animate();
 // its expressions (its own ARKit-named ones, "perfect sync", else the VRM presets aa, ou,
 // ee, blinkLeft, blinkRight).
 let humanoidMaps = [];
+let humanoidRigs = [];
 fetch("/humanoid")
   .then((response) => (response.ok ? response.json() : Promise.reject(new Error(`HTTP ${response.status}`))))
   .then((body) => {
     humanoidMaps = body.maps;
+    humanoidRigs = body.rigs;
     bindAvatar(); // an avatar opened before the maps came
   })
   .catch((error) => setStatus(`no humanoid map: ${error.message}`));
@@ -330,7 +333,33 @@ const AVATAR_BONES = [
     [`${side}Toes`, [], null],
   ]),
 ];
-const avatar = { vrm: null, drive: [], servedIndex: {}, restWorld: {}, bindQuats: null, hipsRest: null, servedHipsBind: null, scale: 1, arkit: null };
+const avatar = { vrm: null, drive: [], servedIndex: {}, restWorld: {}, restTurn: {}, bindQuats: null, hipsRest: null, servedHipsBind: null, scale: 1, arkit: null };
+
+// A glTF without a VRM extension, as the avatar code drives a VRM: its bones found by
+// the names of the known rig that names most of them (three.js's loader drops ":" and
+// "." from node names, so Mixamo's "mixamorig:Hips" is its "mixamorigHips"); its raw
+// bones driven directly (their rest rotations are whatever the file has: the drive is
+// rest-pose aware); no expressions.
+function gltfHumanoid(gltf) {
+  const found = humanoidRigs.map((rig) => {
+    const bones = {};
+    for (const [bone, joint] of Object.entries(rig.bones)) {
+      const node = gltf.scene.getObjectByName(THREE.PropertyBinding.sanitizeNodeName(joint));
+      if (node) bones[vrmName(bone)] = node;
+    }
+    return { rig, bones };
+  });
+  const best = found.sort((a, b) => Object.keys(b.bones).length - Object.keys(a.bones).length)[0];
+  const required = ["hips", "spine", "head", "leftUpperArm", "leftLowerArm", "leftHand", "rightUpperArm", "rightLowerArm", "rightHand"];
+  if (!best || !required.every((bone) => best.bones[bone])) {
+    throw new Error(`neither a VRM nor a glTF humanoid with bones named as ${humanoidRigs.map((r) => r.name).join(", ")}`);
+  }
+  const node = (bone) => best.bones[bone] ?? null;
+  return {
+    scene: gltf.scene, meta: { name: `glTF (${best.rig.name} names)` }, expressionManager: null,
+    humanoid: { getNormalizedBoneNode: node, getRawBoneNode: node }, update() {},
+  };
+}
 
 function vrmName(unityName) {
   return unityName[0].toLowerCase() + unityName.slice(1); // HumanBodyBones -> VRM humanoid
@@ -340,17 +369,18 @@ async function loadAvatar(file) {
   const loader = new GLTFLoader();
   loader.register((parser) => new VRMLoaderPlugin(parser));
   const gltf = await loader.parseAsync(await file.arrayBuffer(), "");
-  const vrm = gltf.userData.vrm;
-  if (!vrm) throw new Error("no VRM humanoid in it (a .vrm file: VRM 0.x or 1.0)");
+  const vrm = gltf.userData.vrm ?? gltfHumanoid(gltf);
   VRMUtils.rotateVRM0(vrm); // a VRM 0.x faces -z: turned to face +z like 1.0 and the served body
   if (avatar.vrm) scene.remove(avatar.vrm.scene);
   avatar.vrm = vrm;
   scene.add(vrm.scene);
   vrm.scene.updateMatrixWorld(true);
   avatar.restWorld = {};
+  avatar.restTurn = {}; // each normalized bone's world rotation at rest: identity, but a VRM 0.x's half turn
   for (const [bone] of AVATAR_BONES) {
     const node = vrm.humanoid.getNormalizedBoneNode(bone);
     if (node) avatar.restWorld[bone] = node.getWorldPosition(new THREE.Vector3());
+    if (node) avatar.restTurn[bone] = node.getWorldQuaternion(new THREE.Quaternion());
   }
   avatar.hipsRest = vrm.humanoid.getNormalizedBoneNode("hips").position.clone();
   bindAvatar();
@@ -422,11 +452,13 @@ function poseAvatar(curves) {
     } else {
       world = servedQuaternion(bone).multiply(avatar.bindQuats[bone].clone().invert());
     }
-    node.parent.getWorldQuaternion(parentWorld);
-    node.quaternion.copy(parentWorld.invert().multiply(world));
+    // ``world`` turns the bone from its rest: its world rotation is that times its rest's
+    // (the identity in a VRM 1.0; a VRM 0.x, turned round to face +z, rests half a turn).
+    node.parent.getWorldQuaternion(parentWorld).invert();
+    node.quaternion.copy(parentWorld.clone().multiply(world.multiply(avatar.restTurn[bone])));
     if (bone === "hips") {
       const moved = servedPosition("hips").sub(avatar.servedHipsBind).multiplyScalar(avatar.scale);
-      node.position.copy(avatar.hipsRest).add(moved);
+      node.position.copy(avatar.hipsRest).add(moved.applyQuaternion(parentWorld)); // into the parent's axes
     }
     node.updateMatrixWorld(true);
   }

@@ -69,7 +69,15 @@ COMMANDS = {
     "gesturestream client --wav speech.wav --curves face.csv": RUN,
     "gesturestream render face.csv -o faces.png --audio speech.wav": RUN,
     "gesturestream serve --livelinkface-target 127.0.0.1:11111": RUN,
+    "gesturestream client --wav speech.wav --target-skeleton mixamo --bvh mixamo.bvh": RUN,
+    "gesturestream generate speech.wav -o mannequin.bvh --target-skeleton ue5-mannequin": RUN,
 }
+
+
+def _line(text: str) -> str:
+    """The one README line that has ``text`` (rows are found by what they say, not where they are)."""
+    (line,) = [line for line in COMMANDS if text in line]
+    return line
 
 
 def readme_use_it_commands() -> list[str]:
@@ -330,7 +338,9 @@ def _face_rows(path: Path) -> list[list[str]]:
 
 
 def test_the_face_offline_from_a_session_and_drawn(workspace):
-    generate, client, render = list(COMMANDS)[-4:-1]
+    generate, client, render = (
+        _line(text) for text in ("offline.bvh --curves face.csv", "client --wav speech.wav --curves", "render face.csv")
+    )
     workspace.sh(generate)
     offline = _face_rows(workspace.folder / "face.csv")
     assert len(offline) == 120 and max(float(row[2 + 17]) for row in offline) > 0.15  # JawOpen opens
@@ -346,7 +356,8 @@ def test_serve_with_a_live_link_face_target(workspace):
     from gesturestream.protocol.livelinkface import decode
 
     receiver = _receiver()
-    line = list(COMMANDS)[-1].replace("127.0.0.1:11111", f"127.0.0.1:{receiver.getsockname()[1]}")
+    line = _line("--livelinkface-target")
+    line = line.replace("127.0.0.1:11111", f"127.0.0.1:{receiver.getsockname()[1]}")
     line += " --ws-port 0 --tcp-port off"
 
     def check(process):
@@ -357,3 +368,24 @@ def test_serve_with_a_live_link_face_target(workspace):
         assert packet.device_id == "gesturestream" and len(packet.values) == 61
 
     _until_stopped(line, workspace, check)
+
+
+def test_a_session_and_a_generated_file_in_another_skeleton(workspace):
+    """The README's "Your skeleton" lines: the BVH written is the preset's rig, read by bvhio."""
+    import bvhio
+
+    from gesturestream.models.motion.skeleton_map import TargetSkeleton
+
+    for line, out, preset in (
+        (_line("--target-skeleton mixamo"), "mixamo.bvh", "mixamo"),
+        (_line("--target-skeleton ue5-mannequin"), "mannequin.bvh", "ue5-mannequin"),
+    ):
+        workspace.sh(workspace.with_server(line) if " client " in f" {line} " else line)
+        motion = read_bvh(workspace.folder / out)
+        assert motion.frame_count == 120  # 4 s at 30 fps
+        assert sorted(motion.skeleton.names) == sorted(TargetSkeleton.preset(preset).skeleton.names)
+        root = bvhio.readAsHierarchy(str(workspace.folder / out))
+        root.loadPose(60)
+        heights = {joint.Name: joint.PositionWorld.y for joint, _, _ in root.layout()}
+        head = "mixamorig:Head" if preset == "mixamo" else "head"
+        assert 140 < heights[head] < 180  # a standing adult, in cm

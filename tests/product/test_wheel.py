@@ -48,6 +48,7 @@ def test_the_wheel_installs_one_namespace_with_its_data(installed_wheel):
         "models/word_vectors/minilm_wordpiece_int8.npz",
         "protocol/schema.json", "tools/export_onnx.py", "tools/corpus/prosody.py", "server/py.typed",
         "models/humanoid_maps/bandai-namco.json", "models/humanoid_maps/genea-2022.json",
+        "models/target_skeletons/mixamo.json", "models/target_skeletons/ue5-mannequin.json", "models/target_skeletons/vrm.json",
         "server/viewer_page/index.html", "server/viewer_page/three.module.min.js", "server/viewer_page/THREE-LICENSE.txt",
     ):  # fmt: skip
         assert (package / needed).is_file(), needed

@@ -96,7 +96,7 @@ def test_faces_made_for_many_sessions_at_once_are_each_sessions_own(face, speech
 
 @pytest.mark.unit
 def test_the_running_spectral_mean_is_the_same_in_chunks_and_follows_speech_only(speech_16k):
-    from gesturestream.models.face.model import N_MELS, FaceInputs, subtract_spectral_mean
+    from gesturestream.models.face.inputs import N_MELS, FaceInputs, subtract_spectral_mean
 
     rows = FaceInputs().rows(extract_features(speech_16k, AudioFeatureConfig()))
     start = np.zeros(N_MELS, np.float32)

@@ -10,6 +10,7 @@ import pytest
 
 from gesturestream.models.face.model import ARKIT_CURVES
 from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.humanoid import Retarget
 from gesturestream.models.motion.skeleton import Skeleton
 from gesturestream.protocol import client as messages
 from gesturestream.server import sinks
@@ -43,7 +44,7 @@ class RecordingSink:
         self.closed: list[str] = []
         self.shut = False
 
-    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...]) -> _Stream:
+    def open(self, subject: str, skeleton: Skeleton, curve_names: tuple[str, ...], humanoid: Retarget | None) -> _Stream:
         self.skeletons[subject] = skeleton
         self.curve_names[subject] = curve_names
         return _Stream(self, subject)

@@ -61,6 +61,8 @@ async def test_the_page_and_its_modules_are_served_and_nothing_else():
         bandai = next(m for m in maps if m["name"] == "bandai-namco")
         assert set(bandai["bones"].values()) <= set(server.library.skeleton.names)
         assert bandai["bones"]["LeftUpperArm"] == "UpperArm_L"
+        rigs = {rig["name"]: rig["bones"] for rig in json.loads(humanoid.split("\r\n\r\n", 1)[1])["rigs"]}
+        assert rigs["mixamo"]["Hips"] == "mixamorig:Hips" and rigs["ue5-mannequin"]["LeftUpperArm"] == "upperarm_l"
     finally:
         await server.stop()
     for name, _ in FILES.values():
@@ -196,6 +198,33 @@ def test_a_clip_session_draws_a_moving_mannequin_and_the_stick_figure_is_a_toggl
             driver.quit()
 
 
+def _play_speech_file(driver) -> None:
+    """The page streams the speech fixture through its file picker, at real time."""
+    driver.find_element("id", "wav").send_keys(str(FIXTURES / "speech_hello.wav"))
+    driver.find_element("id", "play-wav").click()
+    _wait(driver, "return window.viewerState.ready && window.viewerState.ready.source === 'speech'", 30, "speech")
+
+
+def _avatar_follows_a_clip(driver, port: int, avatar_file: Path) -> None:
+    """Open the page, play a clip, open ``avatar_file`` with the file picker: its 17
+    humanoid bones are bound through the bundled map and the 12 with a bone after them
+    point where the served bones point (world space, within 5 deg) over a second."""
+    driver.get(f"http://127.0.0.1:{port}/")
+    driver.find_element("id", "play-clip").click()
+    _wait(driver, "return window.viewerState.frames > 10", 20, "clip frames")
+    driver.find_element("id", "avatar").send_keys(str(avatar_file))
+    _wait(driver, "return window.viewerState.avatar && window.viewerState.avatar.bones", 20, "the avatar")
+    avatar = driver.execute_script("return window.viewerState.avatar")
+    assert avatar["bones"] == 17 and avatar["map"] == "bandai-namco", avatar
+    worst = []
+    for _ in range(10):  # over a second of the clip
+        errors = driver.execute_script("return window.avatarDirectionErrors()")
+        assert len(errors) == 12, errors  # every bone with a bone after it
+        worst.append(max(errors.values()))
+        time.sleep(0.1)
+    assert max(worst) < 5.0, (worst, errors)
+
+
 @pytest.mark.browser
 @browser_test
 def test_a_vrm_avatar_follows_the_served_bones_and_its_mouth_the_jaw(tmp_path):
@@ -210,24 +239,9 @@ def test_a_vrm_avatar_follows_the_served_bones_and_its_mouth_the_jaw(tmp_path):
     with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
         driver = _browser()
         try:
-            driver.get(f"http://127.0.0.1:{server.port}/")
-            driver.find_element("id", "play-clip").click()
-            _wait(driver, "return window.viewerState.frames > 10", 20, "clip frames")
-            driver.find_element("id", "avatar").send_keys(str(avatar_file))
-            _wait(driver, "return window.viewerState.avatar && window.viewerState.avatar.bones", 20, "the avatar")
-            avatar = driver.execute_script("return window.viewerState.avatar")
-            assert avatar["bones"] == 17 and avatar["map"] == "bandai-namco", avatar
-            worst = []
-            for _ in range(10):  # over a second of the clip
-                errors = driver.execute_script("return window.avatarDirectionErrors()")
-                assert len(errors) == 12, errors  # every bone with a bone after it
-                worst.append(max(errors.values()))
-                time.sleep(0.1)
-            assert max(worst) < 5.0, (worst, errors)
+            _avatar_follows_a_clip(driver, server.port, avatar_file)
             driver.save_screenshot(str(tmp_path / "avatar-clip.png"))
-            driver.find_element("id", "wav").send_keys(str(FIXTURES / "speech_hello.wav"))
-            driver.find_element("id", "play-wav").click()
-            _wait(driver, "return window.viewerState.ready && window.viewerState.ready.source === 'speech'", 30, "speech")
+            _play_speech_file(driver)
             pairs = []
             deadline = time.monotonic() + scaled(6)
             while time.monotonic() < deadline:
@@ -254,6 +268,56 @@ def test_a_vrm_avatar_follows_the_served_bones_and_its_mouth_the_jaw(tmp_path):
                 synced.append((state.get("jawOpen") or 0, state.get("aa") or 0))  # none until its curves come
                 time.sleep(0.05)
             assert max(jaw for jaw, _ in synced) > 0.1 and max(aa for _, aa in synced) == 0, synced
+            assert _console_errors(driver) == []
+        finally:
+            driver.quit()
+
+
+@pytest.mark.browser
+@browser_test
+def test_a_vrm_0x_avatar_facing_back_is_turned_round_and_follows_the_served_bones(tmp_path):
+    """A VRM 0.x file (the same test rig, its humanoid in the 0.x extension, facing -Z as
+    0.x avatars do): three-vrm reads it, the page turns it to face +Z, and its bones point
+    where the served bones point (within 5 deg) while a clip plays and its A follows the jaw."""
+    from tests.vrm_builder import write_vrm
+
+    avatar_file = write_vrm(tmp_path / "test-avatar-0x.vrm", seed=3, vrm0=True)
+    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
+        driver = _browser()
+        try:
+            _avatar_follows_a_clip(driver, server.port, avatar_file)
+            driver.save_screenshot(str(tmp_path / "avatar-0x-clip.png"))
+            _play_speech_file(driver)
+            opened = 0.0
+            deadline = time.monotonic() + scaled(6)
+            while time.monotonic() < deadline:
+                opened = max(opened, driver.execute_script("return window.viewerState.avatar").get("aa") or 0.0)
+                time.sleep(0.05)
+            assert opened > 0.15  # the 0.x A preset, driven as 1.0's aa is
+            assert _console_errors(driver) == []
+        finally:
+            driver.quit()
+
+
+@pytest.mark.browser
+@browser_test
+def test_a_plain_gltf_humanoid_with_mixamo_names_follows_the_served_bones(tmp_path):
+    """A glTF without a VRM extension whose bones are named as Mixamo's rig (the test rig,
+    its local axes turned at random): the page finds its humanoid bones by the names of
+    the server's rigs (GET /humanoid, with three.js's node-name sanitising) and drives its
+    raw bones, rest-pose aware, within 5 deg."""
+    from gesturestream.models.motion.skeleton_map import TargetSkeleton
+    from tests.vrm_builder import SKELETON, write_vrm
+
+    mixamo = TargetSkeleton.preset("mixamo").humanoid.bones
+    names = {bone: mixamo[bone[0].upper() + bone[1:]] for bone in SKELETON}
+    assert names["hips"] == "mixamorig:Hips"
+    avatar_file = write_vrm(tmp_path / "mixamo-named.glb", seed=6, plain_names=names)
+    with _ServerThread(ServerConfig(ws_port=0, tcp_port=None, inference="thread")) as server:
+        driver = _browser()
+        try:
+            _avatar_follows_a_clip(driver, server.port, avatar_file)
+            assert "mixamo" in driver.execute_script("return window.viewerState.avatar.name")
             assert _console_errors(driver) == []
         finally:
             driver.quit()

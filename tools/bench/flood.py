@@ -7,7 +7,10 @@ child); the flooder is a process of its own, so its sending does not share this 
 a speech session that sends ``style`` messages, 1-sample audio messages, ``words``
 messages of the most words one may hold (500) or of 20,000 (``bigwords``: refused, each
 parsed first) as fast as one websockets client can, ``play`` messages on a clip session,
-or ``landmarks`` on a pose session. Figures: docs/BENCHMARKS.md (sessions 15 and 24).
+``landmarks`` on a pose session, or ``rigs``: start after start on one connection, each
+with another 256-joint ``target_skeleton`` that the server must build all the way before
+it finds the rig lying down (``unmappable_skeleton``, and the connection stays open).
+Figures: docs/BENCHMARKS.md (sessions 15, 24 and 26).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import numpy as np
 
 from gesturestream.tools.bench.measure import rss_kb
 
-FLOODS = ("style", "audio", "words", "bigwords", "play", "landmarks")
+FLOODS = ("style", "audio", "words", "bigwords", "play", "landmarks", "rigs")
 LEAD_S = 1.0  # the healthy sessions run alone this long first, and after the flood
 
 
@@ -121,8 +124,9 @@ async def _flooder(kind: str, url: str, seconds: float) -> dict[str, Any]:
     try:
         # No keepalive: its pings would wait behind the flood in the server's socket.
         async with websockets.connect(url, max_size=None, ping_interval=None) as ws:
-            await ws.send(json.dumps(start))
-            await ws.recv()
+            if kind != "rigs":
+                await ws.send(json.dumps(start))
+                await ws.recv()
 
             async def read() -> None:
                 async for message in ws:
@@ -147,6 +151,8 @@ async def _flooder(kind: str, url: str, seconds: float) -> dict[str, Any]:
                                 await ws.send(bigwords)
                             elif kind == "landmarks":
                                 await ws.send(json.dumps({"type": "landmarks", "time_s": sent / 30, "points": points}))
+                            elif kind == "rigs":
+                                await ws.send(json.dumps({"type": "start", "version": 1, "target_skeleton": _lying_rig(sent)}))
                             else:
                                 await ws.send(json.dumps({"type": "play", "clip": "bye", "blend_s": 0.1}))
                             sent += 1
@@ -158,6 +164,25 @@ async def _flooder(kind: str, url: str, seconds: float) -> dict[str, Any]:
     except (OSError, websockets.ConnectionClosed) as error:
         errors[f"closed: {error}"[:80]] = 1
     return {"flood_messages": sent, "flood_rate_per_s": round(sent / seconds), "flood_errors": errors}
+
+
+def _lying_rig(serial: int) -> dict[str, Any]:
+    """The VRM preset's rig with a chain of joints under its spine to 256 joints, laid on
+    its back (the server builds its T-pose and reference pose before it finds the hips
+    not above the feet); ``serial`` makes each rig new to the server's cache."""
+    from gesturestream.models.motion.skeleton_map import PRESET_DIR
+
+    preset = json.loads((PRESET_DIR / "vrm.json").read_text())
+    kept = [j for j in preset["joints"] if not any(f in j["name"] for f in ("Thumb", "Index", "Middle", "Ring", "Little"))]
+    chain_length = 256 - len(kept)
+    chain = [
+        {"name": f"c{i}", "parent": "spine" if i == 0 else f"c{i - 1}", "offset": [0, 12.0 / chain_length, 0]}
+        for i in range(chain_length)
+    ]
+    joints = [{**j, "parent": f"c{chain_length - 1}" if j["parent"] == "spine" else j["parent"]} for j in kept]
+    lying = [{**j, "offset": [j["offset"][0], j["offset"][2], -j["offset"][1] - 1e-6 * serial]} for j in joints + chain]
+    bones = {k: v for k, v in preset["bones"].items() if v in {j["name"] for j in kept}}
+    return {"name": "lying", "bones": bones, "joints": lying}
 
 
 def run_flood(kinds: list[str], seconds: float, output: Path, model_dir: Path | None = None) -> int:

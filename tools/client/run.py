@@ -20,7 +20,9 @@ import numpy as np
 from gesturestream.models.motion.bvh import write_bvh
 from gesturestream.protocol import client as messages
 from gesturestream.protocol.messages import MAX_WORDS_PER_MESSAGE
+from gesturestream.protocol.target_skeleton import TARGET_SKELETON_PRESETS
 from gesturestream.tools.client.frames import frame_curves, frames_to_bvh
+from gesturestream.tools.client.gltf_rig import rig_from_gltf
 from gesturestream.tools.client.recording import Recorder
 from gesturestream.tools.client.speech_files import read_speech_file, read_word_file
 from gesturestream.tools.client.wire import ClientConnection, check_url
@@ -245,6 +247,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coordinates", default="authored", choices=["authored", "unreal", "unity"])
     parser.add_argument("--rotation-order", default="xyzw", choices=["xyzw", "wxyz"])
     parser.add_argument("--token", default=None, help="access token, if the server wants one")
+    parser.add_argument(
+        "--target-skeleton", default=None, metavar="PRESET|FILE",
+        help=f"frames in this skeleton: a preset ({', '.join(TARGET_SKELETON_PRESETS)}), a JSON rig (docs/PROTOCOL.md, "
+        "'Your own skeleton'), a VRM avatar (.vrm: its rig and humanoid), a glTF (.glb/.gltf, with --target-map) "
+        "or a BVH file's hierarchy (with --target-map)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--target-map", type=Path, default=None, metavar="MAP.json",
+        help="the humanoid map of a --target-skeleton BVH or glTF file (models/humanoid_maps/README.md's layout)",
+    )  # fmt: skip
     parser.add_argument("--bvh", type=Path, help="write the received frames to this BVH file")
     parser.add_argument("--record", type=Path, help="write a session recording (JSON Lines) here")
     parser.add_argument("--curves", type=Path, help="write the session's face curves here (Live Link Face CSV)")
@@ -273,7 +285,48 @@ def start_message(args: argparse.Namespace, source: str, sample_rate_hz: int = 1
         message |= {"seed": args.seed, "gain": args.gain, "words_wait_s": words_wait}
     if args.token:
         message["token"] = args.token
+    if args.target_skeleton is not None:
+        message["target_skeleton"] = target_skeleton_option(args.target_skeleton, args.target_map)
     return message
+
+
+def target_skeleton_option(value: str, map_path: Path | None = None) -> str | dict[str, Any]:
+    """``start.target_skeleton`` from ``--target-skeleton``: a preset's name as it is, a
+    ``.json`` rig as written, a VRM or glTF avatar's nodes (tools/client/gltf_rig.py), a
+    ``.bvh`` file's hierarchy and first frame with the map file's bones."""
+    if value in TARGET_SKELETON_PRESETS:
+        if map_path is not None:
+            raise CommandError("--target-map goes with a --target-skeleton BVH or glTF file, not a preset")
+        return value
+    path = Path(value)
+    if path.suffix.lower() in (".glb", ".gltf", ".vrm"):
+        return rig_from_gltf(path, map_path)
+    if path.suffix.lower() not in (".json", ".bvh"):
+        raise CommandError(
+            f"--target-skeleton {value}: not a preset ({', '.join(TARGET_SKELETON_PRESETS)}) nor a .json or .bvh file"
+        )
+    try:
+        text = path.read_text()
+        if path.suffix.lower() == ".json":
+            rig: dict[str, Any] = json.loads(text)
+        else:
+            if map_path is None:
+                raise CommandError("--target-skeleton FILE.bvh needs --target-map MAP.json (which joint each humanoid bone is)")
+            humanoid = json.loads(map_path.read_text())
+            rig = {"name": str(humanoid.get("name", path.stem)), "bones": humanoid["bones"], "bvh": _rest_of_bvh(text)}
+            rig |= {key: humanoid[key] for key in ("units_per_metre",) if key in humanoid}
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise CommandError(f"--target-skeleton {value}: {error}") from None
+    return rig
+
+
+def _rest_of_bvh(text: str) -> str:
+    """A BVH file's hierarchy and first frame (its rest pose): what a start carries of it."""
+    hierarchy, motion_word, motion = text.partition("MOTION")
+    lines = [line for line in motion.splitlines() if line.strip()]
+    if not motion_word or len(lines) < 3:
+        return hierarchy
+    return f"{hierarchy}MOTION\nFrames: 1\n{lines[1].strip()}\n{lines[2].strip()}\n"
 
 
 def stdin_inputs(sample_rate_hz: int, chunk_ms: float) -> Inputs:

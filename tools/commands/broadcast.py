@@ -76,7 +76,7 @@ class Broadcaster:
         extra = HumanoidMap.load(humanoid_map) if humanoid_map is not None else None
         self._sinks += await build_sinks(settings, SinkContext(humanoid_map=extra))
         curves = tuple(self.ready.get("curves", ()))
-        self._streams = [sink.open(self.subject, self._skeleton, curves) for sink in self._sinks]
+        self._streams = [sink.open(self.subject, self._skeleton, curves, None) for sink in self._sinks]
 
     async def open_websocket(self, host: str, port: int) -> int:
         self._ws_server = await websocket_serve(self._on_watcher, host, port, compression=None)

@@ -12,16 +12,21 @@ import glob
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from gesturestream.models.face.model import DEFAULT_FACE_DIR, FaceModel, load_face_model
 from gesturestream.models.motion.bvh import BvhMotion, write_bvh
+from gesturestream.models.motion.clips import ClipLibrary
 from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.skeleton_map import SkeletonMap, TargetSkeletonError, skeleton_map_for
 from gesturestream.models.speech.onnx_model import DEFAULT_MODEL_DIR, ModelLoadError, OnnxGestureModel
 from gesturestream.models.speech.pipeline import OFFLINE_CHUNK_S, generate_offline
 from gesturestream.models.speech.word_vectors import WordVectors
 from gesturestream.models.speech.words import TimedWord
+from gesturestream.protocol.target_skeleton import TARGET_SKELETON_PRESETS
+from gesturestream.tools.client.run import target_skeleton_option
 from gesturestream.tools.client.speech_files import read_speech_file, read_word_file
 from gesturestream.tools.errors import CommandError
 
@@ -94,11 +99,23 @@ def generate_many(model: OnnxGestureModel, word_vectors: WordVectors, jobs: list
     return frames
 
 
-def frames_to_bvh(model: OnnxGestureModel, frames: list[MotionFrame]) -> BvhMotion:
+def frames_to_bvh(model: OnnxGestureModel, frames: list[MotionFrame], mapping: SkeletonMap | None = None) -> BvhMotion:
+    """The frames as BVH, in the model's skeleton or, with ``mapping``, in its target's."""
     skeleton = model.layout.skeleton
     translations = np.stack([f.translations for f in frames]) if frames else np.zeros((0, skeleton.joint_count, 3))
     rotations = np.stack([f.rotations for f in frames]) if frames else np.zeros((0, skeleton.joint_count, 4))
+    if mapping is not None:
+        (translations, rotations), skeleton = mapping.frames(translations, rotations), mapping.skeleton
     return BvhMotion.from_transforms(skeleton, 1.0 / model.fps, translations, rotations)
+
+
+def target_map(model: OnnxGestureModel, target: str | dict[str, Any]) -> SkeletonMap:
+    """The model's skeleton onto ``target``, as a session with ``start.target_skeleton``
+    maps it (the bundled clips' rest pose is the model's)."""
+    try:
+        return skeleton_map_for(model.layout.skeleton, ClipLibrary.load(), target)
+    except TargetSkeletonError as error:
+        raise CommandError(f"--target-skeleton: {error}") from None
 
 
 def read_speech_float(path: Path, quiet: bool = False) -> tuple[np.ndarray, int]:
@@ -183,6 +200,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--face-model", type=Path, default=None, help=f"--curves: face model directory (default {DEFAULT_FACE_DIR})"
     )
+    parser.add_argument(
+        "--target-skeleton", default=None, metavar="PRESET|FILE",
+        help="write the BVH in this skeleton, as a session's start.target_skeleton: a preset "
+        f"({', '.join(TARGET_SKELETON_PRESETS)}), a JSON rig or a BVH file's hierarchy (with --target-map) (one WAV)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--target-map", type=Path, default=None, metavar="MAP.json", help="the humanoid map of a --target-skeleton BVH"
+    )
     parser.add_argument("--video", type=Path, default=None, help="also render an MP4 with the audio (one WAV)")
     parser.add_argument("--strip", type=Path, default=None, help="also render a PNG strip of frames (one WAV)")
 
@@ -208,9 +233,10 @@ def _expand(paths: list[Path]) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     args.audio = _expand(args.audio)
     if len(args.audio) > 1:
-        if args.words or args.video or args.strip or args.curves:
+        if args.words or args.video or args.strip or args.curves or args.target_skeleton:
             raise CommandError(
-                "with several files, words come from each <stem>.tsv; --words/--video/--strip/--curves take one file"
+                "with several files, words come from each <stem>.tsv; "
+                "--words/--video/--strip/--curves/--target-skeleton take one file"
             )
         if args.processes < 1:
             raise CommandError("--processes must be >= 1")
@@ -231,10 +257,13 @@ def run(args: argparse.Namespace) -> int:
         face = load_face_model(args.face_model)
         if face is None:
             raise CommandError(f"--curves needs a face model; none at {DEFAULT_FACE_DIR} (give --face-model DIR)")
+    mapping = None  # built before the generation: a rig that cannot be mapped is said at once
+    if args.target_skeleton is not None:
+        mapping = target_map(model, target_skeleton_option(args.target_skeleton, args.target_map))
     started = time.perf_counter()
     frames = generate_frames(model, WordVectors.load(), samples, rate, words, args.speaker, args.seed, args.gain, face)
     elapsed = time.perf_counter() - started
-    motion = frames_to_bvh(model, frames)
+    motion = frames_to_bvh(model, frames, mapping)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_bvh(args.out, motion)
     duration = len(samples) / rate

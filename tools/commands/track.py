@@ -213,7 +213,7 @@ class _LocalOutputs:
 
     async def open(self, args: argparse.Namespace, times: StageTimes) -> None:
         self.sinks = await build_sinks(sink_settings_from_args(args), SinkContext(library=self.library))
-        self.streams = [sink.open(args.subject, self.library.skeleton, ()) for sink in self.sinks]
+        self.streams = [sink.open(args.subject, self.library.skeleton, (), None) for sink in self.sinks]
 
     async def frame(self, seq: int, time_s: float, began: float, landmarks: _Landmarks, times: StageTimes) -> None:
         located = time.perf_counter()

@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gesturestream.models.face.model import PHONE_VISEME, ROWS_PER_FRAME, VISEMES, FaceInputs
+from gesturestream.models.face.inputs import FaceInputs
+from gesturestream.models.face.model import PHONE_VISEME, ROWS_PER_FRAME, VISEMES
 from gesturestream.models.speech.audio_features import AudioFeatureConfig, extract_features
 
 FPS = 30.0

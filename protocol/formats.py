@@ -30,11 +30,40 @@ import numpy as np
 from numpy.typing import NDArray
 
 DECIMALS = 6
+# Curves (blendshape weights, mostly in 0..1) carry 4 decimals: a step of 1e-4 of a
+# shape's full range is far below what a face shows, and a precomputed text per step
+# (``_CURVE_TEXTS``) saves formatting 40 numbers a frame (a %.6f float costs ~1,650
+# instructions; the face's JSON text was a fifth of its cost per session).
+CURVE_DECIMALS = 4
+_CURVE_STEPS = 10**CURVE_DECIMALS
+# Step k's text at [k]: 0..+1 first, then -1..-1e-4, so a negative step indexes from the end.
+_CURVE_TEXTS = np.array(
+    [f"{step / _CURVE_STEPS:.{CURVE_DECIMALS}f}" for step in [*range(_CURVE_STEPS + 1), *range(-_CURVE_STEPS, 0)]],
+    dtype=object,
+)
+_CURVE_ZERO_TEXT = str(_CURVE_TEXTS[0])  # 0.0 as the table writes it
 
 
-def _rounded(array: NDArray[np.float64]) -> list[Any]:
+def _rounded(array: NDArray[np.float64], decimals: int = DECIMALS) -> list[Any]:
     # +0.0 turns -0.0 into 0.0 so equal poses give equal bytes.
-    return (np.round(array, DECIMALS) + 0.0).tolist()
+    return (np.round(array, decimals) + 0.0).tolist()
+
+
+def _curve_texts(steps: NDArray[np.float64]) -> NDArray[np.object_] | None:
+    """Curve values in steps of 1e-4 (``np.rint(value * 1e4)``, the rounding ``np.round``
+    does) -> their texts: from the table within +-1, formatted beyond it; None if one
+    is not finite. (Few numpy calls: each costs more than a frame's lookups.)"""
+    if not steps.size:
+        return steps.astype(object)
+    if np.abs(steps).max() <= _CURVE_STEPS:  # False for inf and NaN too
+        return _CURVE_TEXTS[steps.astype(np.intp)]
+    if not np.isfinite(steps).all():
+        return None
+    inside = np.abs(steps) <= _CURVE_STEPS
+    texts = np.empty(steps.shape, dtype=object)
+    texts[inside] = _CURVE_TEXTS[steps[inside].astype(np.intp)]
+    texts[~inside] = [f"{value:.{CURVE_DECIMALS}f}" for value in (steps[~inside] / _CURVE_STEPS).tolist()]
+    return texts
 
 
 def livelink_records(
@@ -74,7 +103,7 @@ def livelink_bodies(
         for location_lists, rotation_lists in zip(_rounded(locations), _rounded(rotations), strict=True)
     ]
     if curves is not None:
-        for body, values in zip(bodies, _rounded(curves), strict=True):
+        for body, values in zip(bodies, _rounded(curves, CURVE_DECIMALS), strict=True):
             body["curves"] = dict(zip(curve_names, values, strict=True))
     return bodies
 
@@ -90,7 +119,8 @@ class LiveLinkJson:
     same text): a speech session moves only its root, so 63 of 154 numbers a frame are
     never formatted again. One template per set of such joints, made when first seen.
     Curves likewise: those exactly 0 in every frame of a call come from a curves
-    template with their zeros written in."""
+    template with their zeros written in; the rest, at ``CURVE_DECIMALS``, are texts
+    from a table (one per step), not formatted."""
 
     def __init__(
         self,
@@ -104,7 +134,7 @@ class LiveLinkJson:
         self._rotation_width = rotation_width
         self._rest = None if rest_locations is None else np.round(np.asarray(rest_locations, np.float64), DECIMALS) + 0.0
         self._templates: dict[bytes, tuple[str, NDArray[np.bool_]]] = {}
-        self._curve_templates: dict[bytes, str] = {}
+        self._curve_templates: dict[bytes, list[str]] = {}
         self.template = self._build(np.zeros(len(names), dtype=bool))
 
     def _build(self, fixed: NDArray[np.bool_]) -> str:
@@ -123,19 +153,29 @@ class LiveLinkJson:
             )
         return '"joints":[' + ",".join(records) + "]"
 
-    def _curves_template_for(self, zero: NDArray[np.bool_]) -> str:
-        """The ``"curves"`` member with each ``zero`` curve's value written out: most of a
-        face's curves are exactly 0 in every frame of a call (78 % of the values of a
-        speech session), and a written zero costs nothing to format again."""
-        key = zero.tobytes()
-        template = self._curve_templates.get(key)
-        if template is None:
+    def _curve_pieces_for(self, moving: NDArray[np.bool_]) -> list[str]:
+        """The ``"curves"`` member as pieces to join: ``["", text, "", text, ..., text]``,
+        each empty piece the place of a value, each text the names (and the zeros: the curves not ``moving``)
+        between them; a frame's values go in at ``[0::2]`` less the first, the joints'
+        text at ``[0]``. Most of a face's curves are exactly 0 in every frame of a call
+        (78 % of the values of a speech session): those are written in. Joined, not
+        %-formatted: ``%`` reads its whole template character by character every frame."""
+        key = moving.tobytes()
+        pieces = self._curve_templates.get(key)
+        if pieces is None:
             if len(self._curve_templates) > 256:  # faces whose resting curves keep changing: do not grow
                 self._curve_templates.clear()
-            values = ["0.000000" if is_zero else "%.6f" for is_zero in zero.tolist()]  # 0.0 as %.6f writes it
-            members = (f"{_template_text(name)}:{value}" for name, value in zip(self._curve_names, values, strict=True))
-            template = self._curve_templates[key] = ',"curves":{' + ",".join(members) + "}"
-        return template
+            pieces, text = [""], ',"curves":{'
+            for index, (name, is_moving) in enumerate(zip(self._curve_names, moving.tolist(), strict=True)):
+                text += ("," if index else "") + json.dumps(name) + ":"
+                if is_moving:
+                    pieces += [text, ""]
+                    text = ""
+                else:
+                    text += _CURVE_ZERO_TEXT
+            pieces.append(text + "}")
+            self._curve_templates[key] = pieces
+        return list(pieces)
 
     def _template_for(self, fixed: NDArray[np.bool_]) -> tuple[str, NDArray[np.bool_]]:
         """The template for these fixed joints and the mask of the numbers it leaves."""
@@ -156,9 +196,15 @@ class LiveLinkJson:
         rounded_locations = np.round(locations, DECIMALS) + 0.0
         joints = np.concatenate([rounded_locations, np.round(rotations, DECIMALS)], axis=-1)
         values = joints.reshape(len(joints), -1) + 0.0  # per joint: its location, then its rotation
-        curve_values = None if curves is None or not self._curve_names else np.round(curves, DECIMALS) + 0.0
-        if not np.isfinite(values).all() or (curve_values is not None and not np.isfinite(curve_values).all()):
+        if not np.isfinite(values).all():
             raise ValueError("a frame with a non-finite number is not JSON")
+        curve_texts = None
+        if curves is not None and self._curve_names:
+            steps = np.rint(curves * _CURVE_STEPS)
+            moving = steps.any(axis=0)  # curves not exactly 0 in every frame (NaN counts as moving)
+            curve_texts = _curve_texts(steps[:, moving])
+            if curve_texts is None:
+                raise ValueError("a frame with a non-finite number is not JSON")
         template = self.template
         if self._rest is not None and len(values):
             fixed = (rounded_locations == self._rest).all(axis=(0, 2))
@@ -166,12 +212,15 @@ class LiveLinkJson:
                 template, left = self._template_for(fixed)
                 values = values[:, left]
         texts = [template % tuple(frame) for frame in values.tolist()]
-        if curve_values is None:
+        if curve_texts is None:
             return texts
-        zero = (curve_values == 0.0).all(axis=0)
-        curve_template = self._curves_template_for(zero)
-        left_values = curve_values[:, ~zero].tolist()
-        return [text + curve_template % tuple(frame) for text, frame in zip(texts, left_values, strict=True)]
+        pieces = self._curve_pieces_for(moving)
+        joined = []
+        for text, frame in zip(texts, curve_texts.tolist(), strict=True):
+            pieces[0] = text
+            pieces[2::2] = frame
+            joined.append("".join(pieces))
+        return joined
 
 
 def _template_text(name: str) -> str:
@@ -230,7 +279,7 @@ class ArraysMsgpack:
             return members
         packed_curves = np.empty(np.shape(curves), dtype=self._curve_floats)
         packed_curves["tag"] = 0xCB
-        packed_curves["value"] = np.round(curves, DECIMALS) + 0.0
+        packed_curves["value"] = np.round(curves, CURVE_DECIMALS) + 0.0
         return [member + self._curves_key + row.tobytes() for member, row in zip(members, packed_curves, strict=True)]
 
 
@@ -244,7 +293,7 @@ def arrays_bodies(
         for location_lists, rotation_lists in zip(_rounded(locations), _rounded(rotations), strict=True)
     ]
     if curves is not None:
-        for body, values in zip(bodies, _rounded(curves), strict=True):
+        for body, values in zip(bodies, _rounded(curves, CURVE_DECIMALS), strict=True):
             body["curves"] = values
     return bodies
 

@@ -92,7 +92,7 @@ class Framer:
 
     def motion_frames(self, frames: Sequence[MotionFrame]) -> list[FrameMessage]:
         """``frames`` for a run of ``MotionFrame``s."""
-        curves = None if not self.curve_names else np.stack([_curves_of(frame) for frame in frames])
+        curves = None if not self.curve_names else np.array([_curves_of(frame) for frame in frames])  # one call: np.stack is ~10
         translations = np.stack([frame.translations for frame in frames])
         rotations = np.stack([frame.rotations for frame in frames])
         return self.frames([f.seq for f in frames], [f.time_s for f in frames], translations, rotations, curves)

@@ -84,6 +84,7 @@ PHONE_VISEME: dict[str, str] = {
 
 CONTEXT_BEFORE_ROWS = 8  # 60 Hz feature rows before a frame's two rows (133 ms)
 CONTEXT_AFTER_ROWS = 8  # and after them
+PBM_PEAK = 0.2  # a p/b/m probability peak at least this high closes the lips (_mouth_curves)
 SMOOTHING = np.array([0.25, 0.5, 0.25])  # across frames, centred: one frame of look-ahead more
 ROWS_PER_FRAME = 2
 WINDOW_ROWS = CONTEXT_BEFORE_ROWS + ROWS_PER_FRAME + CONTEXT_AFTER_ROWS
@@ -349,7 +350,14 @@ def _mouth_curves(
     below the peak and F0, what the procedural parts read."""
     before, own, after = rows
     smoothed = SMOOTHING[0] * probabilities[before] + SMOOTHING[1] * probabilities[own] + SMOOTHING[2] * probabilities[after]
-    closure = np.clip(2.0 * probabilities[own, VISEMES.index("PBM")], 0.0, 1.0)
+    pbm = VISEMES.index("PBM")
+    own_pbm = probabilities[own, pbm]
+    closure = np.clip(2.0 * own_pbm, 0.0, 1.0)
+    # A peak of the p/b/m probability (over the frame and its two neighbours) of at least
+    # PBM_PEAK is a bilabial: the lips meet there. On real speech the network's p/b/m
+    # peaks are often 0.2-0.3 where the synthetic voices it learnt from give 0.5-0.9, so
+    # 2 x the probability alone left a third of real p/b/m phones open.
+    closure[(own_pbm >= PBM_PEAK) & (own_pbm >= probabilities[before, pbm]) & (own_pbm >= probabilities[after, pbm])] = 1.0
     below_peak = np.array(loudness).reshape(-1, ROWS_PER_FRAME).mean(axis=1)
     frame_pitch = np.array(pitch).reshape(-1, ROWS_PER_FRAME).max(axis=1)
     curves = np.einsum("nv,vc->nc", smoothed, model.shapes)  # not BLAS: a row's sums never depend on the batch

@@ -12,6 +12,7 @@ from gesturestream.protocol import messages
 from gesturestream.protocol.codec import encode_json, encode_msgpack
 from gesturestream.protocol.errors import ERROR_CODES, PeerError
 from gesturestream.protocol.formats import (
+    CURVE_DECIMALS,
     ArraysMsgpack,
     LiveLinkJson,
     arrays_bodies,
@@ -266,30 +267,37 @@ def test_livelink_json_with_locations_at_rest_baked_in_writes_the_same_text(curv
 
 def test_livelink_json_curves_at_zero_come_from_a_template_and_parse_as_json_dumps_writes():
     """A face's curves are mostly exactly 0: those at 0 in every frame of a call are
-    written into a curves template. Parsed, each frame still equals json.dumps of the
-    records and curves (a curve 0 in some frames only, -0.0, values that round to 0 or
-    to -0.0, every curve at 0, none at 0), and a non-finite curve is refused."""
+    written into the curves' pieces; the rest are texts of 1e-4 steps from a table
+    within +-1 and formatted beyond it. Parsed, each frame still equals json.dumps of
+    the records and curves at CURVE_DECIMALS (a curve 0 in some frames only, -0.0,
+    values that round to 0 or to -0.0, to +-1 exactly, beyond +-1, every curve at 0,
+    none at 0), and a non-finite curve is refused."""
     names, parents = ("Root", "Jaw"), (-1, 0)
-    curve_names = ("JawOpen", "Mouth%Close", "EyeBlinkLeft", "TongueOut", "CheekPuff")
+    curve_names = ("JawOpen", "Mouth%Close", "EyeBlinkLeft", "TongueOut", "CheekPuff", "HeadYaw")
     rng = np.random.default_rng(2)
     locations, rotations = rng.normal(size=(4, 2, 3)), rng.normal(size=(4, 2, 4))
-    curves = rng.random((4, 5))
+    curves = rng.random((4, 6))
     curves[:, 1] = 0.0  # at rest in every frame
-    curves[:, 3] = [-0.0, 4e-7, -4e-7, 0.0]  # each rounds to 0
+    curves[:, 3] = [-0.0, 4e-5, -4e-5, 0.0]  # each rounds to 0 at 4 decimals
     curves[1:, 4] = 0.0  # at rest in 3 frames of 4
+    curves[:, 5] = [-1.0, 0.99996, -0.99996, 1e-4]  # the table's ends and its first step
     writer = LiveLinkJson(names, parents, 4, curve_names)
-    for values in (curves, np.zeros_like(curves), curves + 1.0):
+    for values in (curves, np.zeros_like(curves), curves + 1.0, -3.5 * curves):
         expected = livelink_bodies(names, parents, locations, rotations, curve_names, values)
         texts = writer.members(locations, rotations, values)
         for seq, (text, body) in enumerate(zip(texts, expected, strict=True)):
             message = messages.FrameMessage(seq=seq, time_s=seq / 30, body_json=text)
             wire = encode_json(messages.FrameMessage(seq, seq / 30, body).to_wire())
             assert json.loads(message.json_text()) == json.loads(wire)
-    assert len(writer._curve_templates) == 3  # one per set of curves at rest
-    assert '"Mouth%Close":0.000000,' in writer.members(locations, rotations, curves)[0]  # as %.6f writes 0
-    curves[2, 0] = np.inf
-    with pytest.raises(ValueError, match="non-finite"):
-        writer.members(locations, rotations, curves)
+            parsed = json.loads(message.json_text())["curves"]
+            assert list(parsed.values()) == np.round(values[seq], CURVE_DECIMALS).tolist()
+    assert len(writer._curve_templates) == 4  # one per set of curves at rest
+    first = writer.members(locations, rotations, curves)[0]
+    assert '"Mouth%Close":0.0000,' in first and '"TongueOut":0.0000,' in first and '"HeadYaw":-1.0000}' in first
+    for bad in (np.inf, np.nan):
+        curves[2, 0] = bad
+        with pytest.raises(ValueError, match="non-finite"):
+            writer.members(locations, rotations, curves)
 
 
 @pytest.mark.parametrize("joints", [4, 22, 83])

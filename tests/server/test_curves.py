@@ -16,6 +16,7 @@ from gesturestream.models.motion.frame import MotionFrame
 from gesturestream.protocol import client as client_messages
 from gesturestream.protocol import messages
 from gesturestream.protocol.codec import encode_json
+from gesturestream.protocol.formats import CURVE_DECIMALS
 from gesturestream.protocol.messages import SOURCE_INPUTS, ClientMessage, SourceInputs, Start
 from gesturestream.server.app import GestureServer
 from gesturestream.server.config import ServerConfig
@@ -56,7 +57,7 @@ def test_frames_carry_their_curves_in_every_format_and_encoding(library, frame_f
         wire = message.to_wire()
         # through the session's encoding, as a client parses it
         parsed = json.loads(encode_json(wire)) if encoding == "json" else msgpack.unpackb(msgpack.packb(wire))
-        expected = np.round(values[index], 6).tolist()
+        expected = np.round(values[index], CURVE_DECIMALS).tolist()  # curves carry 4 decimals, joints 6
         if frame_format == "arrays":
             assert parsed["curves"] == expected  # a block in the announced order
         else:
@@ -79,7 +80,7 @@ def test_fifty_two_curves_fit_the_msgpack_writer(library):
     framer = Framer(library.skeleton, "arrays", "xyzw", "authored", encoding="msgpack", curve_names=names)
     for message, row in zip(framer.frames([0, 1], [0.0, 0.1], translations, rotations, values), values, strict=True):
         assert message.msgpack_bytes() == msgpack.packb(message.to_wire())
-        assert msgpack.unpackb(message.msgpack_bytes())["curves"] == np.round(row, 6).tolist()
+        assert msgpack.unpackb(message.msgpack_bytes())["curves"] == np.round(row, CURVE_DECIMALS).tolist()
 
 
 @pytest.mark.unit

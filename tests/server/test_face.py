@@ -18,6 +18,7 @@ from gesturestream.models.face.model import ARKIT_CURVES, CURVE_INDEX, FaceStrea
 from gesturestream.models.speech.audio_features import AudioFeatureConfig, extract_features
 from gesturestream.models.speech.pipeline import SpeechPipeline, generate_offline
 from gesturestream.protocol import livelinkface
+from gesturestream.protocol.formats import CURVE_DECIMALS
 from gesturestream.protocol.livelinkface import LiveLinkFaceError, LiveLinkFacePacket
 from tests.conftest import FIXTURES, inference_ready, scaled
 
@@ -156,6 +157,33 @@ def test_the_mouth_moves_with_speech_and_shuts_in_silence(face, speech_16k):
     assert np.corrcoef(curves[speech, CURVE_INDEX["JawOpen"]], loudness[speech])[0, 1] > 0.4
     assert np.all(curves[:, :52] >= 0) and np.all(curves[:, :52] <= 1)
     assert not curves[:, CURVE_INDEX["HeadYaw"] : CURVE_INDEX["HeadRoll"] + 1].any()  # the head is the body's
+
+
+@pytest.mark.unit
+def test_the_lips_meet_on_a_peak_of_the_pbm_probability_and_not_beside_it(face):
+    """A frame whose p/b/m probability is a peak of at least PBM_PEAK over its
+    neighbours shuts the lips (aperture 0, however open the jaw); the same probability
+    on a rising slope, or a peak under PBM_PEAK, closes them only in proportion."""
+    from gesturestream.models.face.model import PBM_PEAK, VISEMES, _mouth_curves
+
+    pbm, open_vowel = VISEMES.index("PBM"), VISEMES.index("open")
+    frames = [(0.05, 0.10, 0.05), (0.05, PBM_PEAK, 0.05), (0.05, PBM_PEAK, PBM_PEAK + 0.1), (0.02, PBM_PEAK - 0.02, 0.02)]
+    probabilities = []
+    for row in frames:
+        for value in row:
+            p = np.zeros(len(VISEMES))
+            p[pbm], p[open_vowel] = value, 1.0 - value
+            probabilities.append(p)
+    before, own, after = ([3 * frame + step for frame in range(len(frames))] for step in range(3))
+    loud = [0.0] * (2 * len(frames))  # at the running peak: the jaw fully scaled
+    curves, _, _ = _mouth_curves(face, np.array(probabilities), (before, own, after), loud, [0.0] * len(loud))
+    aperture = _aperture(curves)
+    jaw = curves[:, CURVE_INDEX["JawOpen"]]
+    assert (jaw > 0.3).all()  # an open vowel around each
+    assert aperture[1] == 0.0  # the peak
+    assert aperture[2] == pytest.approx(jaw[2] * (1 - 2 * PBM_PEAK))  # not a peak: its next frame is higher
+    assert aperture[3] == pytest.approx(jaw[3] * (1 - 2 * (PBM_PEAK - 0.02)))  # a peak, but a low one
+    assert aperture[0] > 0.5 * jaw[0]
 
 
 @pytest.mark.unit
@@ -299,7 +327,8 @@ async def test_a_speech_session_names_its_curves_and_sends_them_everywhere(onnx_
     for (version, device, subject, frame, sub_frame, numerator, _, values), sent in zip(packets, result.frames, strict=True):
         assert (version, device, subject, numerator) == (6, "gesturestream", "Talker", 60)
         assert frame + sub_frame == pytest.approx(sent["time_s"] * 60, abs=1e-3)
-        np.testing.assert_allclose(values, [sent["curves"][name] for name in ARKIT_CURVES], atol=1e-5)
+        # The packet's float32 values against the frame's, which carry CURVE_DECIMALS: half a step apart at most.
+        np.testing.assert_allclose(values, [sent["curves"][name] for name in ARKIT_CURVES], atol=0.5 * 10**-CURVE_DECIMALS + 1e-6)
 
     bundles = [OscBundle(p) for p in vmc_in.datagrams]
     assert len(bundles) == len(result.frames) + len(plain.frames)

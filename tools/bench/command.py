@@ -205,10 +205,11 @@ def _scenario_option_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--side",
-        choices=["inference", "serving", "both"],
+        choices=["inference", "serving", "both", "framing"],
         default="inference",
         help="instructions: the inference side (audio to frames), the serving side (clip sessions' frames framed and "
-        "sent over WebSocket by a real server), or both",
+        "sent over WebSocket by a real server), or both; framing: a speech session's frames framed as JSON with and "
+        "without the face (its share of the serving side)",
     )
     parser.add_argument(
         "--against",

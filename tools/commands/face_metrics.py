@@ -15,7 +15,10 @@ Figures (aperture = max(0, JawOpen - MouthClose)):
   on IY/IH/EY/EH/AE;
 - ``silence_closed``: share of silence frames (runs >= 0.5 s below 10 % of the loudness
   p95, 0.2 s trimmed at each end) with aperture < 0.1;
-- ``blinks_per_minute``: EyeBlinkLeft rising through 0.5.
+- ``blinks_per_minute``: EyeBlinkLeft rising through 0.5;
+- ``vowel_closed`` (no bar: the price of the closures): share of vowel frames whose
+  aperture is as small as a p/b/m closure's (<= 0.3 x the vowel median): lips that
+  meet where they should not, or the alignment's vowel edges next to a p/b/m.
 """
 
 from __future__ import annotations
@@ -87,6 +90,7 @@ def face_figures(
     vowel_frames = sorted({f for name, start, end in phones if name in VOWELS for f in frames_of(start, end)})
     vowel_median = float(np.median(aperture[vowel_frames])) if vowel_frames else float("nan")
     figures["vowel_aperture"] = vowel_median
+    figures["vowel_closed"] = float((aperture[vowel_frames] <= 0.3 * vowel_median).mean()) if vowel_frames else float("nan")
     closures = []
     for name, start, end in phones:
         if name in BILABIAL and end - start >= 0.04:
@@ -138,6 +142,7 @@ def _silence_frames(loudness: Array) -> NDArray[np.bool_]:
 def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
     """Figures over several files: frame-weighted means of the shares, pooled counts."""
     keys = ("jaw_loudness_r", "vowel_aperture", "pbm_closure", "rounding_ratio", "silence_closed", "blinks_per_minute")
+    keys += ("vowel_closed",)
     weights = {"pbm_closure": "pbm_phones", "silence_closed": "silence_frames"}
     out = {}
     for key in keys:
@@ -170,6 +175,7 @@ def face_table(sets: dict[str, dict[str, float]]) -> str:
         bar_text = f">= {low:g}" if high == np.inf else f"{low:g}-{high:g}"
         cells = [f"{sets[n][key]:.2f}{'' if meets(key, sets[n][key]) else ' (miss)'}" for n in names]
         lines.append(f"| {key} | {bar_text} | " + " | ".join(cells) + " |")
+    lines.append("| vowel_closed (no bar) | - | " + " | ".join(f"{sets[n]['vowel_closed']:.3f}" for n in names) + " |")
     return "\n".join(lines)
 
 

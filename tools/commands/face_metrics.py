@@ -141,8 +141,8 @@ def _silence_frames(loudness: Array) -> NDArray[np.bool_]:
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
     """Figures over several files: frame-weighted means of the shares, pooled counts."""
-    keys = ("jaw_loudness_r", "vowel_aperture", "pbm_closure", "rounding_ratio", "silence_closed", "blinks_per_minute")
-    keys += ("vowel_closed",)
+    keys = ("jaw_loudness_r", "vowel_aperture", "pbm_closure", "rounding_ratio", "silence_closed", "blinks_per_minute",
+            "vowel_closed")  # fmt: skip
     weights = {"pbm_closure": "pbm_phones", "silence_closed": "silence_frames"}
     out = {}
     for key in keys:

@@ -31,9 +31,10 @@ from numpy.typing import NDArray
 
 DECIMALS = 6
 # Curves (blendshape weights, mostly in 0..1) carry 4 decimals: a step of 1e-4 of a
-# shape's full range is far below what a face shows, and a precomputed text per step
-# (``_CURVE_TEXTS``) saves formatting 40 numbers a frame (a %.6f float costs ~1,650
-# instructions; the face's JSON text was a fifth of its cost per session).
+# shape's full range is far below what a face shows, and a text per step made once
+# (``_CURVE_TEXTS``) is looked up, not formatted, for a face's ~40 moving values a frame
+# (with the joined pieces below, the face's share of framing fell from 80 k to 28 k
+# instructions a frame: docs/BENCHMARKS.md, session 27).
 CURVE_DECIMALS = 4
 _CURVE_STEPS = 10**CURVE_DECIMALS
 # Step k's text at [k]: 0..+1 first, then -1..-1e-4, so a negative step indexes from the end.
@@ -118,9 +119,9 @@ class LiveLinkJson:
     frame of a call are written from a template with those numbers already in it (the
     same text): a speech session moves only its root, so 63 of 154 numbers a frame are
     never formatted again. One template per set of such joints, made when first seen.
-    Curves likewise: those exactly 0 in every frame of a call come from a curves
-    template with their zeros written in; the rest, at ``CURVE_DECIMALS``, are texts
-    from a table (one per step), not formatted."""
+    Curves likewise: those exactly 0 in every frame of a call are written into the
+    curves' text pieces; the rest, at ``CURVE_DECIMALS``, are texts from a table (one
+    per step), not formatted."""
 
     def __init__(
         self,
@@ -154,12 +155,12 @@ class LiveLinkJson:
         return '"joints":[' + ",".join(records) + "]"
 
     def _curve_pieces_for(self, moving: NDArray[np.bool_]) -> list[str]:
-        """The ``"curves"`` member as pieces to join: ``["", text, "", text, ..., text]``,
-        each empty piece the place of a value, each text the names (and the zeros: the curves not ``moving``)
-        between them; a frame's values go in at ``[0::2]`` less the first, the joints'
-        text at ``[0]``. Most of a face's curves are exactly 0 in every frame of a call
-        (78 % of the values of a speech session): those are written in. Joined, not
-        %-formatted: ``%`` reads its whole template character by character every frame."""
+        """The ``"curves"`` member as pieces to join: ``["", text, "", text, ..., text]``:
+        the joints' text goes in at ``[0]``, a frame's moving values at ``[2::2]``, and
+        each text between is names and colons, with the value of every curve not
+        ``moving`` (exactly 0 in every frame of the call: 78 % of a speech session's
+        values) written in. Joined, not %-formatted: ``%`` reads its whole template
+        character by character every frame."""
         key = moving.tobytes()
         pieces = self._curve_templates.get(key)
         if pieces is None:

@@ -85,18 +85,28 @@ def subtract_spectral_means(rows: Float32Array, spans: list[tuple[int, int]], me
     them; returns each one's after): a step of the recurrence for every session per row
     index, not per row, with the same float32 operations on each element, so each
     session's numbers are what its own call gives."""
-    sessions, longest = len(spans), max(count for _, count in spans)
-    shapes = np.zeros((sessions, longest, N_MELS), np.float32)
-    speech = np.zeros((sessions, longest), bool)
-    for session, (at, count) in enumerate(spans):
-        shapes[session, :count] = rows[at : at + count, :N_MELS]
-        speech[session, :count] = rows[at : at + count, N_MELS] > SPEECH_BELOW_PEAK
+    longest = max(count for _, count in spans)
+    if longest == 0:
+        return [np.array(mean, np.float32) for mean in means]
+    # Every session's rows gathered (S, longest) at once; a session with fewer rows reads
+    # row 0 in its padding, at a rate of 0, and its padding is never written back.
+    starts, counts = np.array([at for at, _ in spans]), np.array([count for _, count in spans])
+    steps = np.arange(longest)
+    valid = steps[None, :] < counts[:, None]
+    index = np.where(valid, starts[:, None] + steps[None, :], 0)
+    shapes = rows[index, :N_MELS]
+    # Each row's rate: SPECTRAL_MEAN_RATE (as float32) on speech rows, 0 on the others,
+    # so a step is mean + rate * (row - mean) in float32 where it moves and mean + 0,
+    # exactly mean, where it does not: four in-place ufunc calls a step.
+    rates = ((rows[index, N_MELS] > SPEECH_BELOW_PEAK) & valid).astype(np.float32)[..., None]
+    rates *= np.float32(SPECTRAL_MEAN_RATE)
     mean = np.stack(means).astype(np.float32)
-    out = np.empty_like(shapes)
+    out, step_delta = np.empty_like(shapes), np.empty_like(mean)
     for step in range(longest):
         row = shapes[:, step]
-        mean = np.where(speech[:, step, None], mean + SPECTRAL_MEAN_RATE * (row - mean), mean)
-        out[:, step] = row - mean
-    for session, (at, count) in enumerate(spans):
-        rows[at : at + count, :N_MELS] = out[session, :count]
+        np.subtract(row, mean, out=step_delta)
+        step_delta *= rates[:, step]
+        mean += step_delta
+        np.subtract(row, mean, out=out[:, step])
+    rows[index[valid], :N_MELS] = out[valid]
     return list(mean)

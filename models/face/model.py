@@ -201,12 +201,11 @@ class FaceStream:
         self._meta_start = 0
         self._probabilities: list[Float64Array] = []  # per frame from _probabilities_start
         self._probabilities_start = 0
-        self._raw_waiting: list[Float32Array] = []  # raw rows pushed and not yet read
-        self._raw_count = 0  # rows in _raw_waiting
+        self._raw_waiting: list[Float32Array] = []  # raw rows pushed since the last advance
         self._curves: dict[int, Float64Array] = {}
         self._next_frame = 0  # next frame to turn into curves
         self._finished = False
-        self.waiting = False  # rows that complete a window (or the finish) came since the last advance
+        self.waiting = False  # rows (or the finish) came since the last advance
         self._procedural = Procedural(np.random.default_rng([seed, 7]), fps)
 
     @property
@@ -217,24 +216,17 @@ class FaceStream:
         return ((silence_input_row() - self.model.mean) / self.model.std).astype(np.float32)
 
     def push_rows(self, raw: Float32Array) -> None:
-        """Raw feature rows in; they are read, and their curves made, at the first
-        ``advance`` (or, for many sessions at once, ``advance_faces``) after they complete
-        a frame's window."""
+        """Raw feature rows in; they are read, and their curves made, at the next
+        ``advance`` (or, for many sessions at once, ``advance_faces``)."""
         if not len(raw):
             return
         self._raw_waiting.append(np.asarray(raw, np.float32))
-        self._raw_count += len(raw)
-        # Read once they complete the next frame's window: the reading is row by row, so
-        # its numbers do not depend on when, and a pass that read rows and made no frame
-        # (every other 20 ms chunk) cost each session its calls for nothing.
-        next_window = self._probabilities_start + len(self._probabilities)
-        complete = self._rows_available() + self._raw_count >= ROWS_PER_FRAME * (next_window + 1) + CONTEXT_AFTER_ROWS
-        self.waiting = self.waiting or complete
+        self.waiting = True
 
     def _keep_rows(self, normalised: Float32Array, loudness: list[float], pitch: list[float]) -> None:
         """This session's share of the rows ``_take_raw_rows`` read: the network's rows, each
         row's log RMS below the peak and its log F0."""
-        self._raw_waiting, self._raw_count = [], 0
+        self._raw_waiting = []
         self._loudness.extend(loudness)
         self._pitch.extend(pitch)
         self._rows = np.concatenate([self._rows, normalised])
@@ -328,12 +320,13 @@ def _take_raw_rows(streams: list[FaceStream]) -> None:
     parts = [part for stream in taking for part in stream._raw_waiting]
     raw = parts[0] if len(parts) == 1 else np.concatenate(parts)
     rows = stateless_rows(raw)
-    spans, at = [], 0
+    spans, at, raw_loudness, below = [], 0, rows[:, N_MELS].tolist(), []
     for stream in taking:
         count = sum(len(part) for part in stream._raw_waiting)
         spans.append((at, count))
-        rows[at : at + count, N_MELS] = stream._inputs.below_peak(rows[at : at + count, N_MELS].tolist())
+        below += stream._inputs.below_peak(raw_loudness[at : at + count])
         at += count
+    rows[:, N_MELS] = below  # one store for every session's rows
     model = taking[0].model
     if model.spectral_mean_start is not None:
         means = [stream._spectral_mean for stream in taking]

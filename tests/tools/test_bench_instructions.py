@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -50,3 +52,20 @@ def test_the_serving_side_counts_a_real_servers_frames_and_repeats():
     # Per frame: framing and sending JSON and the clip player's pose, not a server's start-up.
     assert 1e4 < row["instructions_per_frame"] < 1e8, row
     assert "serving" in bench_instructions.serving_markdown(row)
+
+
+def test_the_framing_side_counts_the_faces_share_per_frame():
+    """A speech session's frames framed as JSON under callgrind: every frame of three
+    repeats is framed, the count per frame (three repeats less one) is a framing's, not
+    a start-up's, and frames with the face's curves cost more than those without."""
+    _require_valgrind()
+    with tempfile.TemporaryDirectory() as name:
+        scratch = Path(name)
+        counts = {}
+        for face in (False, True):
+            once, frames = bench_instructions.count_framing(0.5, face, 1, None, scratch)
+            thrice, framed = bench_instructions.count_framing(0.5, face, 3, None, scratch)
+            assert framed == 3 * frames and frames == 15, (frames, framed)  # 30 fps
+            counts[face] = (thrice - once) / (2 * frames)
+            assert 1e4 < counts[face] < 1e7, counts
+    assert counts[True] > counts[False], counts  # the curves cost something to write

@@ -280,10 +280,11 @@ class DecoderStream:
 
     def __init__(self, model: OnnxGestureModel, seed: int, face: FaceStream | None = None) -> None:
         self.model = model
-        # A frame waits in ``faceless`` until its face is made too (with the shipped
-        # model's look-ahead it always is: models/face/model.py).
+        # A frame waits in ``faceless`` (seq, translations, rotations) until its face is
+        # made too (with the shipped model's look-ahead it always is: models/face/model.py),
+        # and becomes a MotionFrame once, with its curves.
         self.face = face
-        self.faceless: deque[MotionFrame] = deque()
+        self.faceless: deque[tuple[int, NDArray[np.float64], NDArray[np.float64]]] = deque()
         self.state = model.empty_state()
         self.previous_pose = model.start_pose.copy()  # see training/export.start_pose
         self.keyframes = 0
@@ -339,14 +340,16 @@ class DecoderStream:
             translations = layout.static_translations.copy()
             translations[joint] = root
             seq = self.frames_out
-            frame = MotionFrame(seq, seq / fps, translations, frame_rotations)
-            (self.frames if self.face is None else self.faceless).append(frame)
+            if self.face is None:
+                self.frames.append(MotionFrame(seq, seq / fps, translations, frame_rotations))
+            else:
+                self.faceless.append((seq, translations, frame_rotations))
             self.frames_out += 1
         self.add_faces()
 
     def add_faces(self) -> None:
         """Frames whose face is made, with it, out of ``faceless``."""
-        face, waiting = self.face, self.faceless
-        while face is not None and waiting and waiting[0].seq < face.frames_ready:
-            body = waiting.popleft()
-            self.frames.append(MotionFrame(body.seq, body.time_s, body.translations, body.rotations, face.curves_for(body.seq)))
+        face, waiting, fps = self.face, self.faceless, self.model.fps
+        while face is not None and waiting and waiting[0][0] < face.frames_ready:
+            seq, translations, rotations = waiting.popleft()
+            self.frames.append(MotionFrame(seq, seq / fps, translations, rotations, face.curves_for(seq)))

@@ -59,6 +59,7 @@ COMMANDS = {
     "gesturestream bench --scenario stream --sessions 25,100 --passes-per-chunk 1": PARSE,
     "gesturestream bench --scenario instructions --sessions 8 --seconds 2 --against main": PARSE,  # test_bench_instructions
     "gesturestream bench --scenario instructions --side serving --sessions 8 --seconds 2": PARSE,  # test_bench_instructions
+    "gesturestream bench --scenario instructions --side framing --seconds 4": PARSE,  # test_bench_instructions
     "gesturestream bench --sessions 1,10,50,100": PARSE,
     # no camera on a build machine; the same paths from a video file: the talk.mp4 row,
     # tests/tools/test_video_tracking.py

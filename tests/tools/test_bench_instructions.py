@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from gesturestream.tools.bench import framing as bench_framing
 from gesturestream.tools.bench import instructions as bench_instructions
 
 pytestmark = [pytest.mark.slow, pytest.mark.system]  # callgrind runs the model ~50x slower than it runs
@@ -63,8 +64,8 @@ def test_the_framing_side_counts_the_faces_share_per_frame():
         scratch = Path(name)
         counts = {}
         for face in (False, True):
-            once, frames = bench_instructions.count_framing(0.5, face, 1, None, scratch)
-            thrice, framed = bench_instructions.count_framing(0.5, face, 3, None, scratch)
+            once, frames = bench_framing.count_framing(0.5, face, 1, None, scratch)
+            thrice, framed = bench_framing.count_framing(0.5, face, 3, None, scratch)
             assert framed == 3 * frames and frames == 15, (frames, framed)  # 30 fps
             counts[face] = (thrice - once) / (2 * frames)
             assert 1e4 < counts[face] < 1e7, counts

@@ -173,8 +173,10 @@ def instructions(args: argparse.Namespace, counts: list[int]) -> str:
         result["serving"] = bench_instructions.measure_serving(sessions, args.seconds)
         table += "\n" + bench_instructions.serving_markdown(result["serving"])
     if args.side == "framing":
-        result = bench_instructions.measure_framing(args.seconds, args.against)
-        table = bench_instructions.framing_markdown(result)
+        from gesturestream.tools.bench import framing as bench_framing
+
+        result = bench_framing.measure_framing(args.seconds, args.against)
+        table = bench_framing.framing_markdown(result)
     args.output.write_text(json.dumps({"machine": machine(args.event_loop), **result}, indent=2))
     return table
 

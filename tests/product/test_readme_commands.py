@@ -28,6 +28,7 @@ import pytest
 import soundfile
 
 from gesturestream.models.motion.bvh import read_bvh
+from gesturestream.protocol.formats import CURVE_DECIMALS
 from gesturestream.tools.cli import build_parser
 from tests.conftest import FIXTURES, scaled
 from tests.server.test_udp_and_tools import parse_like_jsonlivelink
@@ -348,7 +349,9 @@ def test_the_face_offline_from_a_session_and_drawn(workspace):
     workspace.sh(workspace.with_server(client))
     streamed = _face_rows(workspace.folder / "face.csv")
     assert len(streamed) == 120 and [row[0] for row in streamed] == [row[0] for row in offline]
-    np.testing.assert_allclose(np.array(streamed)[:, 2:].astype(float), np.array(offline)[:, 2:].astype(float), atol=2e-6)
+    # The wire carries curves at CURVE_DECIMALS, the offline CSV its 6 significant digits.
+    step = 0.5 * 10**-CURVE_DECIMALS + 2e-6
+    np.testing.assert_allclose(np.array(streamed)[:, 2:].astype(float), np.array(offline)[:, 2:].astype(float), atol=step)
     workspace.sh(render)
     assert (workspace.folder / "faces.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

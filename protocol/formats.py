@@ -22,6 +22,7 @@ msgpack sessions' arrays frames by ``ArraysMsgpack`` straight from numpy (the by
 
 from __future__ import annotations
 
+import functools
 import json
 from typing import Any
 
@@ -32,17 +33,21 @@ from numpy.typing import NDArray
 DECIMALS = 6
 # Curves (blendshape weights, mostly in 0..1) carry 4 decimals: a step of 1e-4 of a
 # shape's full range is far below what a face shows, and a text per step made once
-# (``_CURVE_TEXTS``) is looked up, not formatted, for a face's ~40 moving values a frame
+# (``_curve_text_table``) is looked up, not formatted, for a face's ~40 moving values a frame
 # (with the joined pieces below, the face's share of framing fell from 80 k to 28 k
 # instructions a frame: docs/BENCHMARKS.md, session 27).
 CURVE_DECIMALS = 4
 _CURVE_STEPS = 10**CURVE_DECIMALS
-# Step k's text at [k]: 0..+1 first, then -1..-1e-4, so a negative step indexes from the end.
-_CURVE_TEXTS = np.array(
-    [f"{step / _CURVE_STEPS:.{CURVE_DECIMALS}f}" for step in [*range(_CURVE_STEPS + 1), *range(-_CURVE_STEPS, 0)]],
-    dtype=object,
-)
-_CURVE_ZERO_TEXT = str(_CURVE_TEXTS[0])  # 0.0 as the table writes it
+_CURVE_ZERO_TEXT = f"{0.0:.{CURVE_DECIMALS}f}"  # 0.0 as the table writes it
+
+
+@functools.cache
+def _curve_text_table() -> NDArray[np.object_]:
+    """Step k's text at [k]: 0..+1 first, then -1..-1e-4, so a negative step indexes from
+    the end. Made on first use, not at import (20,001 strings: ~100 M instructions, 1.3
+    MB), so a process that writes no curves never makes it."""
+    steps = [*range(_CURVE_STEPS + 1), *range(-_CURVE_STEPS, 0)]
+    return np.array([f"{step / _CURVE_STEPS:.{CURVE_DECIMALS}f}" for step in steps], dtype=object)
 
 
 def _rounded(array: NDArray[np.float64], decimals: int = DECIMALS) -> list[Any]:
@@ -57,12 +62,12 @@ def _curve_texts(steps: NDArray[np.float64]) -> NDArray[np.object_] | None:
     if not steps.size:
         return steps.astype(object)
     if np.abs(steps).max() <= _CURVE_STEPS:  # False for inf and NaN too
-        return _CURVE_TEXTS[steps.astype(np.intp)]
+        return _curve_text_table()[steps.astype(np.intp)]
     if not np.isfinite(steps).all():
         return None
     inside = np.abs(steps) <= _CURVE_STEPS
     texts = np.empty(steps.shape, dtype=object)
-    texts[inside] = _CURVE_TEXTS[steps[inside].astype(np.intp)]
+    texts[inside] = _curve_text_table()[steps[inside].astype(np.intp)]
     texts[~inside] = [f"{value:.{CURVE_DECIMALS}f}" for value in (steps[~inside] / _CURVE_STEPS).tolist()]
     return texts
 

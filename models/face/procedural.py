@@ -56,7 +56,7 @@ class Procedural:
         for below_peak, log_f0 in zip(below_peaks, log_f0s, strict=True):
             speaking = below_peak > SPEECH_BELOW_PEAK
             quiet = 0 if speaking else quiet + 1
-            # Blinks: about 10 a minute, more often as a pause begins after speech
+            # Blinks: about 15 a minute, more often as a pause begins after speech
             # (phrase ends), none within 1.5 s of the last, one at least every 6 s.
             since_blink += 1
             if blink_frame < 0 and since_blink > blink_after:

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gesturestream.tools.bench.instructions import TOTALS, _environment, import_root_for, remove_worktree
+from gesturestream.tools.bench.instructions import _environment, collected_instructions, import_root_for, remove_worktree
 from gesturestream.tools.errors import CommandError
 
 FRAMING = r"""
@@ -55,10 +55,7 @@ def count_framing(seconds: float, face: bool, repeats: int, import_root: Path | 
     match = re.search(rb"RESULT (\d+)", done.stdout)
     if done.returncode != 0 or match is None:
         raise CommandError(f"the framing workload under callgrind failed: {done.stderr.decode(errors='replace')[-2000:]}")
-    counted = sum(int(m) for path in scratch.glob(out.name + "*") for m in TOTALS.findall(path.read_bytes()))
-    for path in scratch.glob(out.name + "*"):
-        path.unlink()
-    return counted, int(match.group(1))
+    return collected_instructions(out, done.stderr), int(match.group(1))
 
 
 def measure_framing(seconds: float, against: str | None, fps: float = 30.0) -> dict[str, Any]:

@@ -92,6 +92,19 @@ TOTALS = re.compile(rb"^totals: (\d+)", re.MULTILINE)
 COLLECTED = re.compile(rb"Collected : (\d+)")
 
 
+def collected_instructions(out: Path, stderr: bytes) -> int:
+    """The instructions callgrind counted into ``out`` (and its per-thread files, which
+    are then deleted), checked against the total it printed on ``stderr``."""
+    files = list(out.parent.glob(out.name + "*"))
+    counted = sum(int(m) for path in files for m in TOTALS.findall(path.read_bytes()))
+    for path in files:
+        path.unlink()
+    collected = sum(int(m) for m in COLLECTED.findall(stderr))
+    if counted != collected:
+        raise CommandError(f"callgrind's files count {counted} instructions, its own summary {collected}")
+    return counted
+
+
 def _environment(import_root: Path | None) -> dict[str, str]:
     env = dict(os.environ)
     # Everything that could make two runs of the same code differ: hash seeds, thread pools.
@@ -121,13 +134,7 @@ def count_instructions(
     done = subprocess.run(command, env=_environment(import_root), capture_output=True, cwd=scratch)
     if done.returncode != 0 or b"RESULT" not in done.stdout:
         raise CommandError(f"the workload under callgrind failed: {done.stderr.decode(errors='replace')[-2000:]}")
-    counted = sum(int(m) for path in scratch.glob(out.name + "*") for m in TOTALS.findall(path.read_bytes()))
-    for path in scratch.glob(out.name + "*"):
-        path.unlink()
-    collected = sum(int(m) for m in COLLECTED.findall(done.stderr))
-    if counted != collected:
-        raise CommandError(f"callgrind's files count {counted} instructions, its own summary {collected}")
-    return counted
+    return collected_instructions(out, done.stderr)
 
 
 def native_cpu_s(
@@ -321,12 +328,9 @@ def count_serving(sessions: int, seconds: float, scratch: Path) -> tuple[int, in
         if server.poll() is None:
             server.kill()
             server.wait()
-    counted = sum(int(m) for path in scratch.glob(out.name + "*") for m in TOTALS.findall(path.read_bytes()))
-    for path in scratch.glob(out.name + "*"):
-        path.unlink()
-    collected = sum(int(m) for m in COLLECTED.findall(stderr.encode()))
-    if counted != collected or counted == 0:
-        raise CommandError(f"callgrind's files count {counted} instructions, its own summary {collected}")
+    counted = collected_instructions(out, stderr.encode())
+    if counted == 0:
+        raise CommandError("callgrind counted no instructions of the serving workload")
     return counted, frames
 
 

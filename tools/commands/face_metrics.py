@@ -37,6 +37,7 @@ VOWELS = {"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW"
 ROUNDED = {"UW", "OW", "W", "OY", "AW", "UH"}
 SPREAD = {"IY", "IH", "EY", "EH", "AE"}
 BILABIAL = {"P", "B", "M"}
+CLOSED_OF_VOWEL = 0.3  # an aperture at most this share of the vowels' median counts as lips closed
 
 
 def align_phones(samples: NDArray[np.floating], words: list[str], rate: int = 16000) -> list[tuple[str, float, float]]:
@@ -90,13 +91,14 @@ def face_figures(
     vowel_frames = sorted({f for name, start, end in phones if name in VOWELS for f in frames_of(start, end)})
     vowel_median = float(np.median(aperture[vowel_frames])) if vowel_frames else float("nan")
     figures["vowel_aperture"] = vowel_median
-    figures["vowel_closed"] = float((aperture[vowel_frames] <= 0.3 * vowel_median).mean()) if vowel_frames else float("nan")
+    closed = CLOSED_OF_VOWEL * vowel_median
+    figures["vowel_closed"] = float((aperture[vowel_frames] <= closed).mean()) if vowel_frames else float("nan")
     closures = []
     for name, start, end in phones:
         if name in BILABIAL and end - start >= 0.04:
             span = frames_of(start - 1 / FPS, end + 1 / FPS)
             if len(span):
-                closures.append(float(aperture[list(span)].min()) <= 0.3 * vowel_median)
+                closures.append(float(aperture[list(span)].min()) <= closed)
     figures["pbm_phones"] = len(closures)
     figures["pbm_closure"] = float(np.mean(closures)) if closures else float("nan")
     rounded = [f for name, start, end in phones if name in ROUNDED for f in frames_of(start, end)]

@@ -35,7 +35,7 @@ from gesturestream.tools.errors import CommandError
 
 # The workload, as a script that runs on any revision since the runner's typed inputs
 # (it uses nothing newer than BatchRunner, BatchSession, AudioChunk and the inbox; either
-# module layout): one
+# module layout; before the face, --face off only): one
 # process, N sessions of speech-like audio fed in 20 ms chunks, passes until idle.
 WORKLOAD = r"""
 import os, subprocess, sys, time
@@ -48,7 +48,10 @@ try:  # the layout since 3754914 (models/speech/, models/face/, tools/bench/)
     from gesturestream.tools.bench.speech import test_audio
 except ImportError:  # a revision before it, measured with --against
     from gesturestream.models.batch import AudioChunk, BatchRunner, BatchSession, CollectedMetrics, PipelineOptions
-    from gesturestream.models.face import load_face_model
+    try:
+        from gesturestream.models.face import load_face_model
+    except ImportError:  # before the face (issue 29): --face off only
+        load_face_model = None
     from gesturestream.models.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
     from gesturestream.models.word_vectors import WordVectors
     from gesturestream.tools.bench_speech import test_audio
@@ -56,7 +59,7 @@ except ImportError:  # a revision before it, measured with --against
 sessions, seconds, face, toggle = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "1", sys.argv[4] == "1"
 model = OnnxGestureModel.load(sys.argv[5] if len(sys.argv) > 5 and sys.argv[5] else DEFAULT_MODEL_DIR)
 vectors = WordVectors.load()
-face_model = load_face_model() if face else None
+face_model = load_face_model() if face and load_face_model is not None else None
 audio = test_audio(seconds + 1.0, 16000)
 chunk = 320
 made = [0]
@@ -64,10 +67,13 @@ def deliver(session_id, work, frames):
     made[0] += len(frames)
 def fail(session_id, work, error):
     raise error
-runner = BatchRunner(model, vectors, max(1, sessions), CollectedMetrics(), deliver, fail, face_model)
+faced = load_face_model is not None  # a revision with the face takes its model and option
+if face and not faced:
+    raise SystemExit("this revision has no face: measure it with --face off")
+runner = BatchRunner(model, vectors, max(1, sessions), CollectedMetrics(), deliver, fail, *([face_model] if faced else []))
 works = []
 for index in range(sessions):
-    work = BatchSession(PipelineOptions(index % 8, index, 1.0, 16000, words_wait_s=0.0, face=face))
+    work = BatchSession(PipelineOptions(index % 8, index, 1.0, 16000, words_wait_s=0.0, **({"face": face} if faced else {})))
     runner.add(str(index), work)
     works.append(work)
 ticks = int(seconds * 1000 / 20)

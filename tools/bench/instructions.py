@@ -59,7 +59,10 @@ except ImportError:  # a revision before it, measured with --against
 sessions, seconds, face, toggle = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "1", sys.argv[4] == "1"
 model = OnnxGestureModel.load(sys.argv[5] if len(sys.argv) > 5 and sys.argv[5] else DEFAULT_MODEL_DIR)
 vectors = WordVectors.load()
-face_model = load_face_model() if face and load_face_model is not None else None
+faced = load_face_model is not None  # a revision with the face takes its model and option
+if face and not faced:
+    raise SystemExit("this revision has no face: measure it with --face off")
+face_model = load_face_model() if face else None
 audio = test_audio(seconds + 1.0, 16000)
 chunk = 320
 made = [0]
@@ -67,9 +70,6 @@ def deliver(session_id, work, frames):
     made[0] += len(frames)
 def fail(session_id, work, error):
     raise error
-faced = load_face_model is not None  # a revision with the face takes its model and option
-if face and not faced:
-    raise SystemExit("this revision has no face: measure it with --face off")
 runner = BatchRunner(model, vectors, max(1, sessions), CollectedMetrics(), deliver, fail, *([face_model] if faced else []))
 works = []
 for index in range(sessions):

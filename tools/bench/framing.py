@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -18,7 +17,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gesturestream.tools.bench.instructions import _environment, collected_instructions, import_root_for, remove_worktree
+from gesturestream.tools.bench.instructions import (
+    _environment,
+    collected_instructions,
+    import_root_for,
+    remove_worktree,
+    require_callgrind,
+)
 from gesturestream.tools.errors import CommandError
 
 FRAMING = r"""
@@ -61,8 +66,7 @@ def count_framing(seconds: float, face: bool, repeats: int, import_root: Path | 
 def measure_framing(seconds: float, against: str | None, fps: float = 30.0) -> dict[str, Any]:
     """Per version and face off / on: instructions a frame of framing (the difference of
     3 and 1 repeats), twice each to show it repeats, and the face's share."""
-    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
-        raise CommandError("the instructions scenario needs valgrind (Debian: apt-get install valgrind)")
+    require_callgrind()
     rows = []
     with tempfile.TemporaryDirectory(prefix="gesturestream-framing-") as name:
         scratch = Path(name)

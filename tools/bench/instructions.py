@@ -98,6 +98,12 @@ TOTALS = re.compile(rb"^totals: (\d+)", re.MULTILINE)
 COLLECTED = re.compile(rb"Collected : (\d+)")
 
 
+def require_callgrind() -> None:
+    """Every side of the instructions scenario runs under valgrind's callgrind."""
+    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
+        raise CommandError("the instructions scenario needs valgrind (Debian: apt-get install valgrind)")
+
+
 def collected_instructions(out: Path, stderr: bytes) -> int:
     """The instructions callgrind counted into ``out`` (and its per-thread files, which
     are then deleted), checked against the total it printed on ``stderr``."""
@@ -184,8 +190,7 @@ def measure(
     ``repeats`` times, to show the count repeats), the difference per session-second,
     and a native timing of the longer run. ``models``: this tree with each of these
     model directories instead (one version each), rather than the bundled model."""
-    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
-        raise CommandError("the instructions scenario needs valgrind (Debian: apt-get install valgrind)")
+    require_callgrind()
     from gesturestream.models.speech.onnx_model import DEFAULT_MODEL_DIR, OnnxGestureModel
     from gesturestream.tools.bench.flops import arithmetic_report
 
@@ -344,8 +349,7 @@ def measure_serving(sessions: int, seconds: float, repeats: int = 2) -> dict[str
     """The serving side per session-second: the counts at ``seconds`` and ``2 * seconds``
     of session time (the longer ``repeats`` times), their difference over the extra
     session-seconds, and per frame sent."""
-    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
-        raise CommandError("the instructions scenario needs valgrind (Debian: apt-get install valgrind)")
+    require_callgrind()
     with tempfile.TemporaryDirectory(prefix="gesturestream-serving-") as name:
         scratch = Path(name)
         short, short_frames = count_serving(sessions, seconds, scratch)

@@ -85,14 +85,18 @@ def test_the_serving_side_counts_a_real_servers_frames_and_repeats():
     the test's process: every frame of the session time arrives, the count repeats
     within 1 %, and the longer sessions' extra frames are what the figure divides."""
     _require_valgrind()
-    row = bench_instructions.measure_serving(sessions=2, seconds=0.5, repeats=2)
-    assert row["frames"] == [2 * 15, 2 * 30]  # 30 fps of session time, each session
+    # 2 and 4 s of session time: a real server paced by the wall clock groups its socket
+    # reads and writes a little differently each run, so the count moves by ~0.1-0.4 M
+    # instructions whatever the length (0.5 / 1 s sessions spread 0.2-1.2 %, over the
+    # 1 % bar in a CI run; 2 / 4 s sessions 0.17 %).
+    row = bench_instructions.measure_serving(sessions=2, seconds=2.0, repeats=2)
+    assert row["frames"] == [2 * 60, 2 * 120]  # 30 fps of session time, each session
     assert row["long_runs_spread_percent"] < 1.0, row
     assert min(row["instructions_long"]) > 1.2 * row["instructions_short"], row
     # Per frame: framing and sending JSON and the clip player's pose, not a server's start-up.
     assert 1e4 < row["instructions_per_frame"] < 1e8, row
     assert "serving" in bench_instructions.serving_markdown(row)
-    _within_reference("serving_per_frame", {"sessions": 2, "seconds": [0.5, 1.0]}, row["instructions_per_frame"])
+    _within_reference("serving_per_frame", {"sessions": 2, "seconds": [2.0, 4.0]}, row["instructions_per_frame"])
 
 
 def test_the_framing_side_counts_the_faces_share_per_frame():

@@ -126,11 +126,15 @@ def read_speech_float(path: Path, quiet: bool = False) -> tuple[np.ndarray, int]
 
 
 def load_model(model_dir: Path) -> OnnxGestureModel:
-    """The exported model in ``model_dir``; a folder that holds none is a one-line error."""
+    """The exported model in ``model_dir``, its first-use costs paid (librosa's filterbank
+    and its imports, onnxruntime's first runs: ~1.2 s, which the printed "x real time"
+    counted as generation before); a folder that holds none is a one-line error."""
     try:
-        return OnnxGestureModel.load(model_dir)
+        model = OnnxGestureModel.load(model_dir)
     except ModelLoadError as error:
         raise CommandError(str(error)) from None
+    model.warm_up()
+    return model
 
 
 def generate_files(

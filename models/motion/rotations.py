@@ -38,9 +38,16 @@ def quat_identity(shape: tuple[int, ...] = ()) -> FloatArray:
     return q
 
 
+def _norm_last(v: FloatArray) -> FloatArray:
+    """``np.linalg.norm(v, axis=-1, keepdims=True)`` for real ``v``, the same numbers (what
+    that function runs for it), without its checks and copies: these arrays are a few
+    dozen quaternions, so a call's overhead, not its arithmetic, is the cost."""
+    return np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=True))
+
+
 def quat_normalize(q: object) -> FloatArray:
     q = _as_float(q)
-    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), _EPS)
+    return q / np.maximum(_norm_last(q), _EPS)
 
 
 def to_wxyz(q_xyzw: object) -> FloatArray:
@@ -53,21 +60,23 @@ def from_wxyz(q_wxyz: object) -> FloatArray:
     return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
 
 
+# The Hamilton product's terms, in the order written out:
+#   x = aw bx + ax bw + ay bz - az by      y = aw by - ax bz + ay bw + az bx
+#   z = aw bz + ax by - ay bx + az bw      w = aw bw - ax bx - ay by - az bz
+# term t of component c is a[_MUL_A[t]] * [b, -b][_MUL_B[t, c]] (index 4 + i is -b_i).
+_MUL_A = np.array([3, 0, 1, 2])
+_MUL_B = np.array([[0, 1, 2, 3], [3, 6, 1, 4], [2, 3, 4, 5], [5, 0, 3, 6]])
+
+
 def quat_multiply(a: object, b: object) -> FloatArray:
-    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``)."""
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``). All four components'
+    terms in one product and their sums in order, left to right: the numbers of the
+    written-out formula (x - y is x + (-y) exactly), in 5 numpy calls instead of ~30."""
     a = _as_float(a)
     b = _as_float(b)
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        axis=-1,
-    )
+    signed = np.concatenate([b, -b], axis=-1)
+    terms = a[..., _MUL_A, None] * signed[..., _MUL_B]  # (..., term, component)
+    return ((terms[..., 0, :] + terms[..., 1, :]) + terms[..., 2, :]) + terms[..., 3, :]
 
 
 def quat_conjugate(q: object) -> FloatArray:
@@ -97,28 +106,39 @@ def quat_to_matrix(q: object) -> FloatArray:
     return m
 
 
+# Shepperd's four candidates (rows: x, y, z, w largest; columns: x, y, z, w), each entry
+# of a 3x3 matrix's flat index: an off-diagonal sum or difference ``m[i] + [m, -m][j]``
+# (index 9 + k is -m_k), and a diagonal one ``((1 + d_a) + d_b) + d_c`` of the signed
+# diagonal; the w row's w is ``1 + trace``, as written out: ``1 + ((m00 + m11) + m22)``.
+_SHEPPERD_OFF = {  # (row, column): (i, j)
+    (0, 1): (1, 3), (0, 2): (2, 6), (0, 3): (7, 14),
+    (1, 0): (1, 3), (1, 2): (5, 7), (1, 3): (2, 15),
+    (2, 0): (2, 6), (2, 1): (5, 7), (2, 3): (3, 10),
+    (3, 0): (7, 14), (3, 1): (2, 15), (3, 2): (3, 10),
+}  # fmt: skip
+_OFF_CELLS = np.array([4 * r + c for r, c in _SHEPPERD_OFF])
+_OFF_LEFT = np.array([i for i, _ in _SHEPPERD_OFF.values()])
+_OFF_RIGHT = np.array([j for _, j in _SHEPPERD_OFF.values()])
+# 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22 over [d, -d]:
+_DIAG_TERMS = np.array([[0, 4, 5], [3, 1, 5], [3, 4, 2]])
+
+
 def matrix_to_quat(m: object) -> FloatArray:
-    """Shepperd's method: branch on the largest of trace and diagonal, stable everywhere."""
+    """Shepperd's method: branch on the largest of trace and diagonal, stable everywhere.
+    The candidates' entries are computed as written out (the same sums in the same
+    order), a few gathers for all sixteen: these are a few dozen matrices a call."""
     m = _as_float(m)
-    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    flat = m.reshape(*m.shape[:-2], 9)
+    diagonal = flat[..., [0, 4, 8]]
+    m00, m11, m22 = diagonal[..., 0], diagonal[..., 1], diagonal[..., 2]
     trace = m00 + m11 + m22
-    candidates = np.stack(
-        [
-            np.stack(
-                [1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1
-            ),
-            np.stack(
-                [m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1
-            ),
-            np.stack(
-                [m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22, m[..., 1, 0] - m[..., 0, 1]], -1
-            ),
-            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + trace], -1),
-        ],
-        axis=-2,
-    )
+    candidates = np.empty((*m.shape[:-2], 16))
+    candidates[..., _OFF_CELLS] = flat[..., _OFF_LEFT] + np.concatenate([flat, -flat], axis=-1)[..., _OFF_RIGHT]
+    signed = np.concatenate([diagonal, -diagonal], axis=-1)[..., _DIAG_TERMS]  # (..., 3, 3)
+    candidates[..., [0, 5, 10]] = ((1 + signed[..., 0]) + signed[..., 1]) + signed[..., 2]
+    candidates[..., 15] = 1 + trace
     choice = np.argmax(np.stack([m00, m11, m22, trace], -1), axis=-1)
-    q = np.take_along_axis(candidates, choice[..., None, None], axis=-2)[..., 0, :]
+    q = np.take_along_axis(candidates.reshape(*m.shape[:-2], 4, 4), choice[..., None, None], axis=-2)[..., 0, :]
     return quat_canonical(quat_normalize(q))
 
 
@@ -225,17 +245,19 @@ def sixd_to_matrix(d6: object) -> FloatArray:
     """Gram-Schmidt on the two stored columns; the third is their cross product."""
     d6 = _as_float(d6)
     a1, a2 = d6[..., :3], d6[..., 3:6]
-    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), _EPS)
-    a2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), _EPS)
-    b3 = np.cross(b1, b2)
+    b1 = a1 / np.maximum(_norm_last(a1), _EPS)
+    a2 = a2 - np.add.reduce(b1 * a2, axis=-1, keepdims=True) * b1  # np.sum's own reduction
+    b2 = a2 / np.maximum(_norm_last(a2), _EPS)
+    # np.cross(b1, b2) as it computes it (each product rounded, then their difference), in
+    # three calls instead of its ~15:
+    b3 = b1[..., [1, 2, 0]] * b2[..., [2, 0, 1]] - b1[..., [2, 0, 1]] * b2[..., [1, 2, 0]]
     return np.stack([b1, b2, b3], axis=-1)
 
 
 def quat_to_axis_angle(q: object) -> FloatArray:
     q = quat_canonical(quat_normalize(q))
     xyz = q[..., :3]
-    sin_half = np.linalg.norm(xyz, axis=-1, keepdims=True)
+    sin_half = _norm_last(xyz)
     angle = 2.0 * np.arctan2(sin_half, q[..., 3:4])
     # angle / sin(angle/2) -> 2 as the angle goes to 0.
     scale = np.where(sin_half > 1e-8, angle / np.maximum(sin_half, _EPS), 2.0)
@@ -244,7 +266,7 @@ def quat_to_axis_angle(q: object) -> FloatArray:
 
 def axis_angle_to_quat(rotvec: object) -> FloatArray:
     v = _as_float(rotvec)
-    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = _norm_last(v)
     half = 0.5 * angle
     # sin(angle/2) / angle -> 1/2 as the angle goes to 0.
     scale = np.where(angle > 1e-8, np.sin(half) / np.maximum(angle, _EPS), 0.5 - angle * angle / 48.0)

@@ -205,7 +205,9 @@ class PacingRow:
 
 
 def _dot(a: Float64Array, b: Float64Array) -> Float64Array:
-    return np.sum(a * b, axis=-1)  # length 4: a plain loop, the same numbers for any other axes
+    # length 4: a plain loop, the same numbers for any other axes (np.sum's own reduction,
+    # without its wrapper: this runs a few times a frame on a few dozen joints)
+    return np.add.reduce(a * b, axis=-1)
 
 
 def pace_rows(rows: list[PacingRow], targets: list[Float64Array]) -> list[tuple[Float64Array, Float64Array]]:

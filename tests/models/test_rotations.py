@@ -128,3 +128,52 @@ def test_slerp_antipodal_and_near_identical_inputs():
     # Endpoints are exact.
     assert same_rotation(rot.slerp(q, b, np.zeros(50)), q)
     assert same_rotation(rot.slerp(q, b, np.ones(50)), b)
+
+
+def _written_out_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def _written_out_shepperd(m: np.ndarray) -> np.ndarray:
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    trace = m00 + m11 + m22
+    rows = [
+        [1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]],
+        [m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]],
+        [m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22, m[..., 1, 0] - m[..., 0, 1]],
+        [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + trace],
+    ]
+    candidates = np.stack([np.stack(row, -1) for row in rows], axis=-2)
+    choice = np.argmax(np.stack([m00, m11, m22, trace], -1), axis=-1)
+    q = np.take_along_axis(candidates, choice[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+    return np.where(q[..., 3:4] < 0.0, -q, q)
+
+
+def test_the_few_call_forms_give_the_written_out_formulas_numbers_bit_for_bit():
+    """quat_multiply, matrix_to_quat, sixd_to_matrix's cross product and the norms are
+    written for few numpy calls (these arrays hold a few dozen joints: call overhead is
+    their cost); they must give the plain formulas' numbers exactly, not nearly: the
+    golden recordings are byte-compared."""
+    shapes = [(), (5,), (3, 4, 22), (2, 1)]
+    for shape in shapes:
+        a, b = RNG.standard_normal((*shape, 4)), RNG.standard_normal((*shape, 4)) * 1e-3
+        assert np.array_equal(rot.quat_multiply(a, b), _written_out_multiply(a, b))
+        assert np.array_equal(rot.quat_normalize(a), a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12))
+        six = RNG.standard_normal((*shape, 6))
+        matrix = rot.sixd_to_matrix(six)
+        assert np.array_equal(matrix[..., 2], np.cross(matrix[..., 0], matrix[..., 1]))
+        for m in (matrix, RNG.standard_normal((*shape, 3, 3)), np.broadcast_to(np.diag([1.0, -1.0, -1.0]), (*shape, 3, 3))):
+            assert np.array_equal(rot.matrix_to_quat(m), _written_out_shepperd(m))
+    wide = RNG.standard_normal((5, 1, 22, 4)), RNG.standard_normal((1, 3, 22, 4))
+    assert np.array_equal(rot.quat_multiply(*wide), _written_out_multiply(*wide))  # broadcasting

@@ -163,8 +163,8 @@ def _written_out_shepperd(m: np.ndarray) -> np.ndarray:
 def test_the_few_call_forms_give_the_written_out_formulas_numbers_bit_for_bit():
     """quat_multiply, matrix_to_quat, sixd_to_matrix's cross product and the norms are
     written for few numpy calls (these arrays hold a few dozen joints: call overhead is
-    their cost); they must give the plain formulas' numbers exactly, not nearly: the
-    golden recordings are byte-compared."""
+    their cost); they must give the plain formulas' numbers exactly, not nearly: a speed
+    refactor changes no number (the golden clip sessions are byte-compared)."""
     shapes = [(), (5,), (3, 4, 22), (2, 1)]
     for shape in shapes:
         a, b = RNG.standard_normal((*shape, 4)), RNG.standard_normal((*shape, 4)) * 1e-3

@@ -185,6 +185,22 @@ def paced_onnx_model(tiny_token_model, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def stance_onnx_model(token_onnx_model, tmp_path_factory):
+    """The tiny token model with the stance turned on (`export_onnx.py --restamp DIR
+    --stance on`: planted feet and weight shifts, models/motion/stance.py); no pacing,
+    so poses can be framed without audio."""
+    import shutil
+
+    from gesturestream.models.speech.onnx_model import OnnxGestureModel
+    from gesturestream.training.export import main
+
+    out = tmp_path_factory.mktemp("stance-model") / "model"
+    shutil.copytree(token_onnx_model.directory, out)
+    assert main(["--restamp", str(out), "--stance", "on"]) == 0
+    return OnnxGestureModel.load(out)
+
+
+@pytest.fixture(scope="session")
 def token_onnx_model(tiny_token_model):
     from gesturestream.models.speech.onnx_model import OnnxGestureModel
 

@@ -122,6 +122,7 @@ def export(
     token_temperature: float = 1.0,
     token_hold_keyframes: int = 1,
     voice_pacing: dict[str, Any] | None = None,
+    stance: bool = False,
 ) -> Path:
     """The checkpoint's generator as ``encoder.onnx`` + ``decoder_step.onnx`` in
     ``out_dir``, each stamped with the metadata the server reads."""
@@ -141,6 +142,8 @@ def export(
 
         names = MotionLayout.from_dict(meta["layout"]).skeleton.names
         meta["voice_pacing"] = VoicePacingConfig(joints=arm_joints(names), **voice_pacing).to_dict()
+    if stance:
+        meta["stance"] = _stance_metadata(meta)
     encoder_path, decoder_path = out_dir / "encoder.onnx", out_dir / "decoder_step.onnx"
     _export_graphs(model, encoder_path, decoder_path)
     for path in (encoder_path, decoder_path):
@@ -250,6 +253,30 @@ def _decoder_step_example(model: Any, batch: int) -> tuple[tuple[Any, ...], list
     return step_inputs, step_names, decoder_axes
 
 
+def _stance_metadata(meta: dict[str, Any]) -> dict[str, Any]:
+    """The default stance (models/motion/stance.py), checked against the model's skeleton."""
+    from gesturestream.models.motion.features import MotionLayout
+    from gesturestream.models.motion.stance import LegRig, StanceConfig
+
+    layout = MotionLayout.from_dict(meta["layout"])
+    LegRig.of(layout.skeleton.names, layout.skeleton.parents, layout.translation_joint, layout.static_translations)
+    return StanceConfig().to_dict()
+
+
+def restamp_stance(model_dir: Path, stance: bool) -> None:
+    """An exported model's stance turned on (the default one) or off, nothing else
+    changed: the graphs and every other metadata entry as they were."""
+    import onnx
+
+    paths = [model_dir / "encoder.onnx", model_dir / "decoder_step.onnx"]
+    metas = [json.loads(next(p.value for p in onnx.load(path).metadata_props if p.key == "gesturestream")) for path in paths]
+    for path, meta in zip(paths, metas, strict=True):
+        meta.pop("stance", None)
+        if stance:
+            meta["stance"] = _stance_metadata(meta)
+        _stamp_metadata(path, meta)
+
+
 def _stamp_metadata(path: Path, meta: dict[str, Any]) -> None:
     """The server's metadata as the ONNX file's one ``gesturestream`` property."""
     import onnx
@@ -339,7 +366,22 @@ def parity(checkpoint: Path, model_dir: Path, store_dir: Path, min_keyframes: in
     }
 
 
+def restamp_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="export_onnx.py --restamp", description="an exported model's run-time layers changed, the graphs kept"
+    )
+    parser.add_argument("--restamp", type=Path, required=True, metavar="MODEL_DIR")
+    parser.add_argument("--stance", choices=("on", "off"), required=True, help="planted feet and weight shifts in sessions")
+    args = parser.parse_args(argv)
+    restamp_stance(args.restamp, args.stance == "on")
+    print(f"{args.restamp}: stance {args.stance}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if "--restamp" in argv:
+        return restamp_main(argv)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("-o", "--out", type=Path, required=True)
@@ -367,6 +409,11 @@ def main(argv: list[str] | None = None) -> int:
         help="the arms' pace from the voice's loudness (models/speech/voice_pacing.py): the share of the way an arm goes per "
         "frame in silence, the loudness power, the off hand's power factor, e.g. 0.012,2,4 (the bundled model's; default: off)",
     )  # fmt: skip
+    parser.add_argument(
+        "--stance", action="store_true",
+        help="plant the feet and shift the weight in sessions (models/motion/stance.py; the bundled model's). "
+        "On a model already exported: --restamp MODEL_DIR --stance on|off",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     pacing = None
     if args.voice_pacing is not None:
@@ -377,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
         pacing = {"min_follow": min_follow, "follow_power": power, "offhand_power_factor": offhand}
     export(
         args.checkpoint, args.out, args.model_version, args.store, args.inference_noise, args.weights,
-        args.token_temperature, args.token_hold_keyframes, pacing,
+        args.token_temperature, args.token_hold_keyframes, pacing, args.stance,
     )  # fmt: skip
     report = parity(args.checkpoint, args.out, args.store, args.min_keyframes, args.weights)
     (args.out / "parity.json").write_text(json.dumps(report, indent=2) + "\n")

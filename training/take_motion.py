@@ -1,7 +1,8 @@
 """A take's motion for the evaluation: the capture's, from the feature store's
 denormalised features, or the exported model's, generated from the take's encoder
 inputs as a session would serve it (keyframes interpolated as the server does, and
-voice-paced for a model exported with pacing: models/speech/voice_pacing.py)."""
+voice-paced and standing for a model exported with pacing and a stance:
+models/speech/voice_pacing.py, models/motion/stance.py)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from numpy.typing import NDArray
 from gesturestream.models.motion.keyframes import Keyframe, KeyframeInterpolator
 from gesturestream.models.motion.rotations import matrix_to_6d, quat_to_axis_angle, quat_to_matrix
 from gesturestream.models.motion.skeleton import forward_kinematics
+from gesturestream.models.motion.stance import Stance
 from gesturestream.models.speech.onnx_model import OnnxGestureModel
 
 Array = NDArray[np.float64]
@@ -63,6 +65,8 @@ def generate(model: OnnxGestureModel, inputs: NDArray[np.float32], speaker: int 
     all_roots, all_rots = np.concatenate(roots)[:frames], np.concatenate(rots)[:frames]
     if model.voice_pacing is not None:  # as a session serves it (models/speech/voice_pacing.py)
         all_rots = _paced(model, inputs, speaker, seed, all_rots)
+    if model.stance is not None and model.leg_rig is not None:  # the same (models/motion/stance.py)
+        all_roots, all_rots = Stance(model.stance, model.fps, speaker, seed).apply(model.leg_rig, all_roots, all_rots)
     full_translations = np.broadcast_to(translations[:1], (frames, *translations.shape[1:])).copy()
     full_translations[:, joint] = all_roots
     motion = _motion(model, full_translations, all_rots)

@@ -142,14 +142,30 @@ def matrix_to_quat(m: object) -> FloatArray:
     return quat_canonical(quat_normalize(q))
 
 
+def _doubled(v: FloatArray) -> FloatArray:
+    """``(x, y, z, x, y, z)``: its slices ``[1:4]`` and ``[2:5]`` are v's components
+    turned by one and two places (views: cheaper than two gathers)."""
+    return np.concatenate([v, v], axis=-1)
+
+
+def _cross_doubled(a2: FloatArray, b2: FloatArray) -> FloatArray:
+    return a2[..., 1:4] * b2[..., 2:5] - a2[..., 2:5] * b2[..., 1:4]
+
+
+def cross3(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``np.cross(a, b)`` of 3-vectors (..., 3), broadcast, as it computes it (each product
+    rounded, then their difference: the same numbers) in five calls instead of its ~15."""
+    return _cross_doubled(_doubled(a), _doubled(b))
+
+
 def quat_rotate(q: object, v: object) -> FloatArray:
-    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
+    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4):
+    ``v + w t + u x t`` with ``t = 2 u x v`` (u the vector part; its doubled form shared)."""
     q = _as_float(q)
     v = _as_float(v)
-    u = q[..., :3]
-    w = q[..., 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    u2 = _doubled(q[..., :3])
+    t = 2.0 * _cross_doubled(u2, _doubled(v))
+    return v + q[..., 3:4] * t + _cross_doubled(u2, _doubled(t))
 
 
 def slerp(q0: object, q1: object, t: object) -> FloatArray:
@@ -248,10 +264,7 @@ def sixd_to_matrix(d6: object) -> FloatArray:
     b1 = a1 / np.maximum(_norm_last(a1), _EPS)
     a2 = a2 - np.add.reduce(b1 * a2, axis=-1, keepdims=True) * b1  # np.sum's own reduction
     b2 = a2 / np.maximum(_norm_last(a2), _EPS)
-    # np.cross(b1, b2) as it computes it (each product rounded, then their difference), in
-    # three calls instead of its ~15:
-    b3 = b1[..., [1, 2, 0]] * b2[..., [2, 0, 1]] - b1[..., [2, 0, 1]] * b2[..., [1, 2, 0]]
-    return np.stack([b1, b2, b3], axis=-1)
+    return np.stack([b1, b2, cross3(b1, b2)], axis=-1)
 
 
 def quat_to_axis_angle(q: object) -> FloatArray:

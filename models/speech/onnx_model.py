@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gesturestream.models.motion.features import MotionLayout
+from gesturestream.models.motion.stance import LegRig, StanceConfig
 from gesturestream.models.speech.audio_features import AudioFeatureConfig, mel_basis_for_features
 from gesturestream.models.speech.voice_pacing import VoicePacingConfig
 
@@ -106,6 +107,18 @@ class OnnxGestureModel:
         layers, _, heads, window, head_dim = meta["cache_shape"]
         self.cache_shape = (int(layers), int(heads), int(window), int(head_dim))
         self.layout = MotionLayout.from_dict(meta["layout"])
+        # The feet planted and the weight shifting (models/motion/stance.py); None: legs as decoded.
+        self.stance: StanceConfig | None = None
+        self.leg_rig: LegRig | None = None
+        if "stance" in meta:
+            try:
+                self.stance = StanceConfig.from_dict(meta["stance"])
+                skeleton = self.layout.skeleton
+                self.leg_rig = LegRig.of(
+                    skeleton.names, skeleton.parents, self.layout.translation_joint, self.layout.static_translations
+                )
+            except (TypeError, ValueError) as error:
+                raise ModelLoadError(f"{directory}: stance: {error}") from error
         self.audio_config = AudioFeatureConfig(**meta["audio_features"])
         norm = meta["normalisation"]
         self.normalisation = norm["kind"]

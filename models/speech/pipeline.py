@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from gesturestream.models.face.model import FaceModel, FaceStream, face_rows_needed
 from gesturestream.models.motion.frame import MotionFrame
+from gesturestream.models.motion.stance import Stance
 from gesturestream.models.speech.audio_features import FeatureWindows
 from gesturestream.models.speech.onnx_model import DecoderState, Float32Array, OnnxGestureModel
 from gesturestream.models.speech.pipeline_parts import (
@@ -89,6 +90,7 @@ class SpeechPipeline:
                 model.voice_pacing, model.layout.skeleton.names, model.fps, model.audio_frames_per_motion_frame
             )
             self._pacing.set_speaker(speaker, seed)
+        self._stance = None if model.stance is None else Stance(model.stance, model.fps, speaker, seed)
         self._features = AudioFeatures(model, self.input_rate_hz, face_stream, batched_features, self._pacing)
         self._words = WordSettling(model, word_vectors, words_wait_s)
         self._encoder = EncoderStream(model)
@@ -115,6 +117,8 @@ class SpeechPipeline:
         self._style.change(speaker, gain)
         if self._pacing is not None and speaker is not None:
             self._pacing.set_speaker(speaker, self.seed)
+        if self._stance is not None and speaker is not None:
+            self._stance.set_speaker(speaker, self.seed)
 
     def finish(self) -> None:
         """End of audio: pad with silence far enough for the last keyframe's look-ahead."""
@@ -172,11 +176,12 @@ class SpeechPipeline:
             return None
         poses, gains = [pose for pose, _ in decoder.pending_keyframes], [gain for _, gain in decoder.pending_keyframes]
         earlier = decoder.interpolator.earlier
-        pacing = None
-        if self._pacing is not None:  # the session's first keyframe makes one frame, each later one an interval
-            interval = self.model.keyframe_interval
-            pacing = self._pacing.row(len(poses) * interval - (0 if earlier else interval - 1))
-        return KeyframesToFrame(poses, gains, earlier, pacing)
+        # The session's first keyframe makes one frame, each later one an interval.
+        interval = self.model.keyframe_interval
+        frames = len(poses) * interval - (0 if earlier else interval - 1)
+        pacing = None if self._pacing is None else self._pacing.row(frames)
+        stance = None if self._stance is None else self._stance.row(frames)
+        return KeyframesToFrame(poses, gains, earlier, pacing, stance)
 
     def accept_framed(self, framed: FramedKeyframes) -> None:
         """The frames of every keyframe ``keyframes_to_frame`` gave (and, after the last
@@ -185,13 +190,18 @@ class SpeechPipeline:
         for key, roots, rotations in framed.keys:
             decoder.interpolator.advance(key, len(roots))
             decoder.emit(roots, rotations)
+        framed_count = sum(len(roots) for _, roots, _ in framed.keys)
         if self._pacing is not None and framed.paced_average is not None:
-            self._pacing.advance(sum(len(roots) for _, roots, _ in framed.keys), framed.paced_average)
+            self._pacing.advance(framed_count, framed.paced_average)
+        if self._stance is not None and framed.feet is not None:
+            self._stance.advance(framed_count, framed.feet)
         decoder.pending_keyframes = []
         if decoder.all_decoded() and decoder.total_frames is not None:
             roots, rotations = decoder.interpolator.finish(decoder.total_frames)
             if self._pacing is not None and len(rotations):
                 rotations = self._pacing.pace(rotations)
+            if self._stance is not None and self.model.leg_rig is not None:
+                roots, rotations = self._stance.apply(self.model.leg_rig, roots, rotations)
             decoder.emit(roots, rotations)
 
     @property

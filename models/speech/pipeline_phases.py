@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from gesturestream.models.face.model import FaceStream, advance_faces
 from gesturestream.models.motion.keyframes import Keyframe, interpolate_keyframes
+from gesturestream.models.motion.stance import Feet, StanceRow, plant_rows
 from gesturestream.models.speech.audio_features import FeatureWindows, frame_features
 from gesturestream.models.speech.onnx_model import DecoderState, Float32Array, OnnxGestureModel
 from gesturestream.models.speech.voice_pacing import PacingRow, pace_rows
@@ -67,6 +68,7 @@ class KeyframesToFrame:
     gains: list[float]
     earlier: list[Keyframe]  # the last keys framed, oldest first (2 at most)
     pacing: PacingRow | None = None  # the voice pacing of their frames (models/speech/voice_pacing.py)
+    stance: StanceRow | None = None  # their weight shifts and where the feet stand (models/motion/stance.py)
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,7 @@ class FramedKeyframes:
 
     keys: list[tuple[Keyframe, NDArray[np.float64], NDArray[np.float64]]]
     paced_average: NDArray[np.float64] | None = None
+    feet: Feet | None = None  # with a stance: where the feet stand after these frames
 
 
 class PhasedPipeline(Protocol):
@@ -219,10 +222,43 @@ def frame_keyframes(model: OnnxGestureModel, rows: list[KeyframesToFrame]) -> li
                 count = len(interpolated[i][1])
                 interpolated[i][1][:, pacing.joints] = rotations[first : first + count]
                 first += count
+    feet = _stand(model, rows, spans, interpolated)
     return [
-        FramedKeyframes([(keys[i], interpolated[i][0], interpolated[i][1]) for i in span], averages.get(span.start))
+        FramedKeyframes(
+            [(keys[i], interpolated[i][0], interpolated[i][1]) for i in span], averages.get(span.start), feet.get(span.start)
+        )
         for span in spans
     ]
+
+
+def _stand(
+    model: OnnxGestureModel,
+    rows: list[KeyframesToFrame],
+    spans: list[range],
+    interpolated: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+) -> dict[int, Feet]:
+    """Every stance session's frames (paced) given their weight shifts and planted feet
+    in one call (``plant_rows``), written back in place; each one's feet after."""
+    standing = [(row.stance, span) for row, span in zip(rows, spans, strict=True) if row.stance is not None]
+    if not standing or model.stance is None or model.leg_rig is None:
+        return {}
+    planted = plant_rows(
+        model.leg_rig,
+        model.stance,
+        [stance for stance, _ in standing],
+        [np.concatenate([interpolated[i][0] for i in span]) for _, span in standing],
+        [np.concatenate([interpolated[i][1] for i in span]) for _, span in standing],
+        model.fps,
+    )
+    feet = {}
+    for (_, span), (roots, rotations, after) in zip(standing, planted, strict=True):
+        feet[span.start] = after
+        first = 0
+        for i in span:
+            count = len(interpolated[i][0])
+            interpolated[i] = (roots[first : first + count], rotations[first : first + count])
+            first += count
+    return feet
 
 
 def _accept_frames(pipeline: PhasedPipeline, framed: FramedKeyframes) -> None:

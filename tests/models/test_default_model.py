@@ -49,3 +49,21 @@ def test_silence_is_calm_but_alive_and_speech_moves_more(default_model, word_vec
     assert silence.mean() < speech
     per_second = [silence[i : i + 30].mean() for i in range(0, len(silence) - 29, 30)]
     assert min(per_second) > 0.05  # never frozen: cm/s of mean joint motion in every second
+
+
+def test_its_feet_stay_planted_while_its_weight_shifts(default_model, word_vectors):
+    """The bundled model carries the stance (models/motion/stance.py): in a session its
+    toes do not move at all (the decoder's alone slide 0.5 cm/s) while its hips sway."""
+    samples, rate = read_speech_float(FIXTURES / "speech_hello.wav")
+    assert default_model.stance is not None
+    names = list(default_model.layout.skeleton.names)
+    for speaker in (0, 3):
+        frames = generate_frames(default_model, word_vectors, samples, rate, (), speaker=speaker, seed=0)
+        translations = np.stack([f.translations for f in frames])
+        rotations = np.stack([f.rotations for f in frames])
+        positions, _ = forward_kinematics(default_model.layout.skeleton.parents, translations, rotations)
+        for toe in ("Toes_L", "Toes_R"):
+            at = positions[:, names.index(toe)]
+            assert np.abs(at - at[0]).max() < 1e-6
+        hips = positions[:, names.index("Hips")]
+        assert np.sqrt(hips[:, [0, 2]].var(axis=0).sum()) > 1.5  # cm

@@ -161,7 +161,7 @@ def _written_out_shepperd(m: np.ndarray) -> np.ndarray:
 
 
 def test_the_few_call_forms_give_the_written_out_formulas_numbers_bit_for_bit():
-    """quat_multiply, matrix_to_quat, sixd_to_matrix's cross product and the norms are
+    """quat_multiply, matrix_to_quat, the cross product (cross3: quat_rotate, sixd_to_matrix) and the norms are
     written for few numpy calls (these arrays hold a few dozen joints: call overhead is
     their cost); they must give the plain formulas' numbers exactly, not nearly: a speed
     refactor changes no number (the golden clip sessions are byte-compared)."""
@@ -175,5 +175,11 @@ def test_the_few_call_forms_give_the_written_out_formulas_numbers_bit_for_bit():
         assert np.array_equal(matrix[..., 2], np.cross(matrix[..., 0], matrix[..., 1]))
         for m in (matrix, RNG.standard_normal((*shape, 3, 3)), np.broadcast_to(np.diag([1.0, -1.0, -1.0]), (*shape, 3, 3))):
             assert np.array_equal(rot.matrix_to_quat(m), _written_out_shepperd(m))
+        u, v = RNG.standard_normal((*shape, 3)), RNG.standard_normal((*shape, 3)) * 1e3
+        assert np.array_equal(rot.cross3(u, v), np.cross(u, v))
+        q = rot.quat_normalize(a)
+        t = 2.0 * np.cross(q[..., :3], v)
+        assert np.array_equal(rot.quat_rotate(q, v), v + q[..., 3:4] * t + np.cross(q[..., :3], t))
     wide = RNG.standard_normal((5, 1, 22, 4)), RNG.standard_normal((1, 3, 22, 4))
     assert np.array_equal(rot.quat_multiply(*wide), _written_out_multiply(*wide))  # broadcasting
+    assert np.array_equal(rot.cross3(wide[0][..., :3], wide[1][..., :3]), np.cross(wide[0][..., :3], wide[1][..., :3]))

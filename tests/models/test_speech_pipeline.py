@@ -43,11 +43,11 @@ def _same(a, b):
     )
 
 
-@pytest.mark.parametrize("model_fixture", ["onnx_model", "token_onnx_model", "paced_onnx_model"])
+@pytest.mark.parametrize("model_fixture", ["onnx_model", "token_onnx_model", "paced_onnx_model", "stance_onnx_model"])
 def test_random_chunking_gives_identical_frames_and_matches_generate(request, model_fixture, word_vectors):
     """Also for a model with pose tokens: a session's draws are its seed's, keyframe by
-    keyframe, whatever the chunking; and with voice pacing (its loudness and held
-    joints run frame by frame, whatever the pieces)."""
+    keyframe, whatever the chunking; with voice pacing (its loudness and held joints run
+    frame by frame, whatever the pieces); and with a stance (its feet and shifts too)."""
     onnx_model = request.getfixturevalue(model_fixture)
     audio = speechlike(6.2, 16000, 4).astype(np.float32)
     rng = np.random.default_rng(1)
@@ -141,10 +141,12 @@ def test_gain_zero_holds_the_mean_pose(onnx_model, word_vectors):
     assert np.abs(np.abs(np.sum(rotations * rotations[:1], axis=-1)) - 1).max() < 1e-6
 
 
-def test_keyframes_framed_as_a_batch_equal_one_session_at_a_time(onnx_model, word_vectors):
+@pytest.mark.parametrize("model_fixture", ["onnx_model", "stance_onnx_model"])
+def test_keyframes_framed_as_a_batch_equal_one_session_at_a_time(request, model_fixture, word_vectors):
     """The runner's keyframes phase turns the new keyframes of many sessions into frames
-    in one vectorised call; each session (own gain glide, own history) must get exactly
-    the frames it gets alone, keyframe by keyframe."""
+    in one vectorised call; each session (own gain glide, own history; with a stance its
+    own feet and shifts) must get exactly the frames it gets alone, keyframe by keyframe."""
+    onnx_model = request.getfixturevalue(model_fixture)
 
     def frame_together(pipelines):
         rows = [(p, row) for p in pipelines if (row := KEYFRAMES.take(p)) is not None]

@@ -244,7 +244,7 @@ def _first_feet(ankles: FloatArray, foot_turns: FloatArray) -> Feet:
     return Feet(ankles.copy(), foot_turns.copy(), ankles[:, 1].copy(), np.ones(2, bool), np.ones(2), ankles.copy())
 
 
-def _steady_rows(config: StanceConfig, feet: list[Feet], spans: FloatArray, ankles: FloatArray) -> NDArray[np.bool_]:
+def _steady_rows(config: StanceConfig, feet: list[Feet], spans: NDArray[np.intp], ankles: FloatArray) -> NDArray[np.bool_]:
     """Per row: its feet steady and every frame's ankles low and near their anchors, so
     its anchors stand unchanged (one check for all rows)."""
     counts = np.diff(spans)
@@ -282,7 +282,7 @@ def _feet_walk(
 
 
 def _feet_targets(
-    config: StanceConfig, rows: list[StanceRow], spans: FloatArray, shown: FloatArray, foot_turns: FloatArray, fps: float
+    config: StanceConfig, rows: list[StanceRow], spans: NDArray[np.intp], shown: FloatArray, foot_turns: FloatArray, fps: float
 ) -> tuple[FloatArray, FloatArray, FloatArray, list[Feet]]:
     """Every row's anchors (N, 2, 3), anchor rotations (N, 2, 4), weights (N, 2, 1) and
     feet after its frames: steady rows in one pass, a stepping one frame by frame."""

@@ -368,7 +368,7 @@ def _solve_legs(
     pole /= np.maximum(np.linalg.norm(pole, axis=-1, keepdims=True), 1e-9)
     cos_hip = (thigh[:, None] ** 2 + distance**2 - shin[:, None] ** 2) / (2.0 * thigh[:, None] * distance)
     knee = hip + thigh[:, None] * (cos_hip * direction + np.sqrt(np.clip(1.0 - cos_hip**2, 0.0, 1.0)) * pole)
-    thigh_turn = _swing(turns[:, :, 0], quat_rotate(turns[:, :, 0], rig.translations[list(rig.lower)]), knee - hip)
+    thigh_turn = _swing(turns[:, :, 0], points[:, :, 1] - points[:, :, 0], knee - hip)  # the thigh as generated: hip to knee
     shin_turn = quat_multiply(thigh_turn, turn[:, list(rig.lower)])
     shin_turn = _swing(shin_turn, quat_rotate(shin_turn, rig.translations[list(rig.foot)]), hip + distance * direction - knee)
     return move, thigh_turn, shin_turn

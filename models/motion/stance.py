@@ -186,18 +186,21 @@ class Stance:
     def set_speaker(self, speaker: int | None, seed: int) -> None:
         self._shift.set_speaker(speaker, seed)
 
-    def row(self, count: int) -> StanceRow:
-        return StanceRow(self._shift.offsets_cm(self.frames_done, count), self._feet)
+    def row(self, count: int, gains: FloatArray | float = 1.0) -> StanceRow:
+        """The next ``count`` frames' shifts, scaled by the session's motion gain (one per
+        frame, or one for all: gain 0 stands still, as it holds the mean pose)."""
+        return StanceRow(self._shift.offsets_cm(self.frames_done, count) * gains, self._feet)
 
     def advance(self, count: int, feet: Feet) -> None:
         self._feet = feet
         self.frames_done += count
 
-    def apply(self, rig: LegRig, roots: FloatArray, rotations: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def apply(self, rig: LegRig, roots: FloatArray, rotations: FloatArray, gain: float = 1.0) -> tuple[FloatArray, FloatArray]:
         """This session's next frames alone: roots (n, 3), rotations (n, J, 4), changed copies."""
         if not len(roots):
             return roots, rotations
-        [(out_roots, out_rotations, feet)] = plant_rows(rig, self.config, [self.row(len(roots))], [roots], [rotations], self.fps)
+        row = self.row(len(roots), gain)
+        [(out_roots, out_rotations, feet)] = plant_rows(rig, self.config, [row], [roots], [rotations], self.fps)
         self.advance(len(roots), feet)
         return out_roots, out_rotations
 

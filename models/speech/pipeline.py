@@ -180,7 +180,10 @@ class SpeechPipeline:
         interval = self.model.keyframe_interval
         frames = len(poses) * interval - (0 if earlier else interval - 1)
         pacing = None if self._pacing is None else self._pacing.row(frames)
-        stance = None if self._stance is None else self._stance.row(frames)
+        stance = None
+        if self._stance is not None:  # the weight shifts scaled by each keyframe's gain, as the pose is
+            per_key = [1 if i == 0 and not earlier else interval for i in range(len(gains))]
+            stance = self._stance.row(frames, np.repeat(gains, per_key))
         return KeyframesToFrame(poses, gains, earlier, pacing, stance)
 
     def accept_framed(self, framed: FramedKeyframes) -> None:
@@ -201,7 +204,7 @@ class SpeechPipeline:
             if self._pacing is not None and len(rotations):
                 rotations = self._pacing.pace(rotations)
             if self._stance is not None and self.model.leg_rig is not None:
-                roots, rotations = self._stance.apply(self.model.leg_rig, roots, rotations)
+                roots, rotations = self._stance.apply(self.model.leg_rig, roots, rotations, self._style.gain)
             decoder.emit(roots, rotations)
 
     @property

@@ -67,3 +67,11 @@ def test_its_feet_stay_planted_while_its_weight_shifts(default_model, word_vecto
             assert np.abs(at - at[0]).max() < 1e-6
         hips = positions[:, names.index("Hips")]
         assert np.sqrt(hips[:, [0, 2]].var(axis=0).sum()) > 1.5  # cm
+    # Gain 0 holds the mean pose: the weight shifts scale with the gain too, so it stands still.
+    from gesturestream.models.speech.pipeline import generate_offline
+
+    frames = generate_offline(default_model, word_vectors, samples, rate, (), speaker=0, seed=0, gain=0.0)
+    translations = np.stack([f.translations for f in frames])
+    rotations = np.stack([f.rotations for f in frames])
+    positions, _ = forward_kinematics(default_model.layout.skeleton.parents, translations, rotations)
+    assert np.ptp(positions[:, names.index("Hips")], axis=0).max() < 0.05

@@ -66,6 +66,17 @@ def test_the_feet_stay_where_they_stood_the_legs_keep_their_length_and_the_hips_
     np.testing.assert_allclose(turned[:, kept], rotations[:, kept], atol=1e-12)
 
 
+def test_the_shifts_scale_with_the_sessions_gain():
+    _, hips, rig, translations, rotations = _clip()
+    stance = Stance(StanceConfig(), 30.0, 0, 0)
+    roots, _ = stance.apply(rig, translations[:, hips], rotations, gain=0.0)
+    still = _apply(rig, translations[:, hips], rotations)[0] - translations[:, hips]
+    assert np.abs(roots - translations[:, hips]).max() < 1.0  # only the capture's own reach (the drop)
+    assert np.abs(still).max() > 3.0  # at gain 1 the hips travel several cm
+    halved = Stance(StanceConfig(), 30.0, 0, 0).row(600, 0.5).offsets_cm
+    np.testing.assert_allclose(halved, 0.5 * Stance(StanceConfig(), 30.0, 0, 0).row(600).offsets_cm)
+
+
 def test_the_head_moves_half_the_hips_shift():
     skeleton, hips, rig, translations, rotations = _clip()
     still = np.broadcast_to(rotations[:1], rotations.shape).copy()  # no motion of its own: the shift alone
